@@ -1,0 +1,133 @@
+"""Exceptions and warnings raised at dlsr_torch's public boundaries.
+
+Every error names the argument (or file and line), what was expected, what came, and a hint.
+Inner kernels do not re-check: the public function that calls them checks once.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Sequence
+
+import torch
+
+__all__ = [
+    "DLSRError",
+    "ShapeError",
+    "DTypeError",
+    "DeviceError",
+    "DataFormatError",
+    "NotFittedError",
+    "ConfigError",
+    "DLSRWarning",
+    "DroppedRectangleWarning",
+    "NumericalWarning",
+    "check_shape",
+    "check_float",
+    "check_same_device",
+]
+
+
+class DLSRError(Exception):
+    """Base class of dlsr_torch's own exceptions."""
+
+
+class ShapeError(DLSRError, ValueError):
+    """A tensor has the wrong number of dimensions or the wrong size along one of them."""
+
+
+class DTypeError(DLSRError, TypeError):
+    """A tensor has a dtype the kernel does not accept (numeric kernels take float32/float64)."""
+
+
+class DeviceError(DLSRError, ValueError):
+    """Tensors that must live together are on different devices."""
+
+
+class DataFormatError(DLSRError, ValueError):
+    """A data file is missing, unreadable or malformed. The message names the file (and line)."""
+
+    def __init__(self, message: str, path: str | os.PathLike | None = None, line: int | None = None):
+        where = ""
+        if path is not None:
+            where = f"{os.fspath(path)}"
+            if line is not None:
+                where += f", line {line}"
+            where += ": "
+        super().__init__(where + message)
+        self.path = None if path is None else os.fspath(path)
+        self.line = line
+
+
+class NotFittedError(DLSRError, RuntimeError):
+    """A learner or transform was used before ``fit``."""
+
+
+class ConfigError(DLSRError, ValueError):
+    """A configuration value is unknown or out of range."""
+
+
+class DLSRWarning(UserWarning):
+    """Base class of dlsr_torch's warnings."""
+
+
+class DroppedRectangleWarning(DLSRWarning):
+    """Rectangles were skipped (NaN corners, not a rectangle); the message counts them."""
+
+
+class NumericalWarning(DLSRWarning):
+    """Numerical degeneracy: dead atoms re-drawn, dependent atoms, no convergence; with counts."""
+
+
+def check_shape(x: torch.Tensor, name: str, shape: Sequence[int | str | None]) -> None:
+    """Check ``x.shape`` against ``shape``; ``None`` or a symbol string matches any size.
+
+    Symbol strings that repeat must have equal sizes (``("N", "P")`` against ``("K", "P")`` is
+    checked by the caller). Raises:
+        ShapeError: naming ``name``, the expected and the actual shape.
+    """
+    if not isinstance(x, torch.Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
+    pretty = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
+    if x.dim() != len(shape):
+        raise ShapeError(f"{name} must have shape {pretty}, got {tuple(x.shape)} ({x.dim()} dims instead of {len(shape)})")
+    seen: dict[str, int] = {}
+    for axis, (want, got) in enumerate(zip(shape, x.shape)):
+        if want is None:
+            continue
+        if isinstance(want, str):
+            if want in seen and seen[want] != got:
+                raise ShapeError(f"{name} must have shape {pretty}, got {tuple(x.shape)}: axis {axis} ({want}) is {got}, expected {seen[want]}")
+            seen[want] = got
+        elif got != want:
+            raise ShapeError(f"{name} must have shape {pretty}, got {tuple(x.shape)}: axis {axis} is {got}, expected {want}")
+
+
+def check_float(*named: tuple[str, torch.Tensor]) -> torch.dtype:
+    """Check that every tensor is float32 or float64, all of one dtype; return that dtype.
+
+    Raises:
+        DTypeError: naming the offending argument and its dtype.
+    """
+    dtype = None
+    for name, t in named:
+        if t.dtype not in (torch.float32, torch.float64):
+            raise DTypeError(f"{name} must be float32 or float64, got {t.dtype}; convert with {name}.float() or .double()")
+        if dtype is None:
+            dtype = t.dtype
+        elif t.dtype != dtype:
+            raise DTypeError(f"{name} has dtype {t.dtype} but {named[0][0]} has {dtype}; pass tensors of one dtype")
+    return dtype  # type: ignore[return-value]
+
+
+def check_same_device(*named: tuple[str, torch.Tensor]) -> torch.device:
+    """Check that every tensor is on one device; return it.
+
+    Raises:
+        DeviceError: naming both arguments and their devices.
+    """
+    first_name, first = named[0]
+    for name, t in named[1:]:
+        if t.device != first.device:
+            raise DeviceError(f"{name} is on {t.device} but {first_name} is on {first.device}; move them to one device")
+    return first.device

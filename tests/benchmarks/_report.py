@@ -1,0 +1,84 @@
+"""Write a benchmark's results into BENCHMARKS.md, one section per benchmark script.
+
+Each section is delimited by HTML comments so that re-running one benchmark replaces only its
+own section. Every section records the date, the machine, the thread count and the exact
+command that produced it, as the project's rules ask.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import os
+import platform
+import re
+import shlex
+import sys
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[2]
+BENCHMARKS = ROOT / "BENCHMARKS.md"
+HEADER = (
+    "# Benchmarks\n\n"
+    "Every section below is written by the script it names, with the command that produced it.\n"
+    "Absolute times on the shared 2-core development machine are noisy; the ratios against the\n"
+    "reference measured in the same run are what count.\n"
+)
+
+
+def machine() -> str:
+    """A one-line description of the machine and the thread settings."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "no GPU"
+    return (
+        f"{cpu}, {os.cpu_count()} cores visible, torch {torch.__version__} with "
+        f"{torch.get_num_threads()} threads, {gpu}, Python {platform.python_version()}"
+    )
+
+
+def command() -> str:
+    """The command line that is running, as a user would type it from the project root."""
+    argv = [a for a in sys.argv]
+    if argv and argv[0].endswith(".py"):
+        try:
+            argv[0] = str(Path(argv[0]).resolve().relative_to(ROOT))
+        except ValueError:
+            pass
+        return "python " + " ".join(shlex.quote(a) for a in argv)
+    return " ".join(shlex.quote(a) for a in argv)
+
+
+def write_section(name: str, body: str, cmd: str | None = None) -> None:
+    """Replace (or append) the section ``name`` of BENCHMARKS.md with ``body`` (markdown)."""
+    start, end = f"<!-- begin {name} -->", f"<!-- end {name} -->"
+    stamp = _dt.datetime.now().strftime("%Y-%m-%d %H:%M")
+    section = (
+        f"{start}\n## {name}\n\n"
+        f"- date: {stamp}\n- machine: {machine()}\n- command: `{cmd or command()}`\n\n"
+        f"{body.strip()}\n{end}"
+    )
+    text = BENCHMARKS.read_text() if BENCHMARKS.exists() else HEADER
+    pattern = re.compile(re.escape(start) + r".*?" + re.escape(end), re.S)
+    if pattern.search(text):
+        text = pattern.sub(lambda _m: section, text)
+    else:
+        text = text.rstrip() + "\n\n" + section + "\n"
+    BENCHMARKS.write_text(text)
+    print(section)
+
+
+def markdown_table(header: list[str], rows: list[list[object]]) -> str:
+    """A GitHub markdown table."""
+    out = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for r in rows:
+        out.append("| " + " | ".join(str(c) for c in r) + " |")
+    return "\n".join(out)

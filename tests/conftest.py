@@ -1,0 +1,30 @@
+"""Shared fixtures. Real Cornell data is read from ``../shared/cornell`` beside the project root
+(or ``$DLSR_CORNELL``); tests that need it skip cleanly when it is absent."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+import torch
+
+PROJECT_ROOT = Path(__file__).resolve().parents[1]
+
+
+def cornell_path() -> Path:
+    return Path(os.environ.get("DLSR_CORNELL", PROJECT_ROOT.parent / "shared" / "cornell"))
+
+
+@pytest.fixture(scope="session")
+def cornell_root() -> Path:
+    root = cornell_path()
+    if not (root / "01").is_dir():
+        pytest.skip(f"real Cornell subset not found at {root}")
+    return root
+
+
+@pytest.fixture(autouse=True)
+def _deterministic():
+    torch.manual_seed(0)
+    yield
