@@ -1,0 +1,171 @@
+"""The ``dlsr-grasp`` command line.
+
+Verbs:
+    data-info  count images, rectangles, dropped rectangles and objects of a Cornell-layout root
+    synth      write a synthetic RGB-D grasp dataset in the Cornell layout
+    draw       render an image with its grasp rectangles to PNG
+    demo       the main job on the embedded synthetic default
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+import warnings
+from pathlib import Path
+from typing import Callable, Sequence
+
+__all__ = ["main", "build_parser"]
+
+
+def _write_json(path: str | None, payload: dict) -> None:
+    text = json.dumps(payload, indent=2, sort_keys=False)
+    if path:
+        out = Path(path)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(text + "\n")
+    print(text)
+
+
+def _show_warnings() -> None:
+    """Print dlsr_torch's counted warnings once each, as ``warning: <message>`` on stderr."""
+
+    def _fmt(message, category, filename, lineno, file=None, line=None):  # noqa: ARG001
+        print(f"warning: {message}", file=sys.stderr)
+
+    warnings.showwarning = _fmt  # type: ignore[assignment]
+
+
+# --------------------------------------------------------------------------------------------
+def cmd_data_info(args: argparse.Namespace) -> int:
+    from dlsr_torch.data import CornellDataset
+
+    ds = CornellDataset(args.data, depth_source=args.depth_source)
+    _write_json(args.json, ds.summary())
+    return 0
+
+
+def cmd_synth(args: argparse.Namespace) -> int:
+    from dlsr_torch.data import CornellDataset, write_synthetic_dataset
+
+    t0 = time.perf_counter()
+    root = write_synthetic_dataset(args.out, n_images=args.n, seed=args.seed, depth_format=args.depth_format)
+    summary = CornellDataset(root).summary()
+    summary["seconds"] = round(time.perf_counter() - t0, 3)
+    summary["root"] = str(root)
+    _write_json(args.json, summary)
+    return 0
+
+
+def _find_image(ds, image_id: str | None) -> int:
+    if image_id is None:
+        return 0
+    ids = list(ds.image_ids)
+    key = image_id.removeprefix("pcd").removesuffix("r.png").zfill(4)
+    if key not in ids:
+        raise SystemExit(f"error: image id {image_id!r} is not in {ds.root} (it has {len(ids)} images, e.g. {ids[:3]})")
+    return ids.index(key)
+
+
+def cmd_draw(args: argparse.Namespace) -> int:
+    import torch
+
+    from dlsr_torch.viz import draw_grasps, save_png
+
+    if args.data:
+        from dlsr_torch.data import CornellDataset
+
+        ds = CornellDataset(args.data)
+        sample = ds[_find_image(ds, args.id)]
+        rgb, pos, neg = sample.rgb, sample.positives, sample.negatives
+    elif args.rgb:
+        from dlsr_torch.data import read_rectangles, read_rgb
+
+        rgb = read_rgb(args.rgb)
+        pos = read_rectangles(args.pos)[0] if args.pos else torch.zeros(0, 4, 2, dtype=torch.float64)
+        neg = read_rectangles(args.neg)[0] if args.neg else torch.zeros(0, 4, 2, dtype=torch.float64)
+    else:
+        raise SystemExit("error: draw needs --data DIR [--id ID] or --rgb R.png [--pos cpos.txt] [--neg cneg.txt]")
+    picture = rgb
+    if args.which in ("neg", "both") and len(neg):
+        # negatives in grey, so the positives stand out
+        picture = draw_grasps(picture, neg, plate_colour=(160, 160, 160), opening_colour=(90, 90, 90), thickness=1)
+    if args.which in ("pos", "both"):
+        picture = draw_grasps(picture, pos)
+    path = save_png(args.out, picture)
+    print(f"wrote {path} ({len(pos)} positive, {len(neg)} negative rectangles)")
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from dlsr_torch.data import CornellDataset, write_synthetic_dataset
+    from dlsr_torch.viz import draw_grasps, save_png
+
+    out = Path(args.out)
+    t0 = time.perf_counter()
+    root = write_synthetic_dataset(out / "data", n_images=args.n, seed=args.seed, depth_format="tiff")
+    ds = CornellDataset(root)
+    summary = ds.summary()
+    print(f"synthesized {summary['n_images']} scenes in {root} "
+          f"({summary['n_positive']} positive, {summary['n_negative']} negative rectangles, {summary['n_objects']} objects)")
+    sample = ds[0]
+    picture = draw_grasps(sample.rgb, sample.positives)
+    path = save_png(out / "overlay.png", picture)
+    print(f"wrote {path}; done in {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+# --------------------------------------------------------------------------------------------
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="dlsr-grasp", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="verb", required=True, metavar="VERB")
+
+    p = sub.add_parser("data-info", help="count images, rectangles and objects of a Cornell-layout root")
+    p.add_argument("--data", required=True, help="Cornell-layout root (folders 01/..10/ or flat)")
+    p.add_argument("--json", help="write the counts to this JSON file")
+    p.add_argument("--depth-source", default="auto", choices=["auto", "tiff", "pcd"])
+    p.set_defaults(func=cmd_data_info)
+
+    p = sub.add_parser("synth", help="write a synthetic RGB-D grasp dataset in the Cornell layout")
+    p.add_argument("--out", required=True)
+    p.add_argument("--n", type=int, default=100, help="number of images")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--depth-format", default="tiff", choices=["tiff", "pcd", "both"])
+    p.add_argument("--json", help="write the dataset summary to this JSON file")
+    p.set_defaults(func=cmd_synth)
+
+    p = sub.add_parser("draw", help="render an image with its grasp rectangles to PNG")
+    p.add_argument("--data", help="Cornell-layout root")
+    p.add_argument("--id", help="image id, e.g. 0100 (default: the first image)")
+    p.add_argument("--rgb", help="an RGB png, instead of --data")
+    p.add_argument("--pos", help="a cpos.txt rectangles file, with --rgb")
+    p.add_argument("--neg", help="a cneg.txt rectangles file, with --rgb")
+    p.add_argument("--which", default="both", choices=["pos", "neg", "both"])
+    p.add_argument("--out", required=True, help="output PNG")
+    p.set_defaults(func=cmd_draw)
+
+    p = sub.add_parser("demo", help="the main job on the embedded synthetic default")
+    p.add_argument("--out", default="demo_out", help="output folder (default: ./demo_out)")
+    p.add_argument("--n", type=int, default=40, help="number of synthetic scenes")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=cmd_demo)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    _show_warnings()
+    from dlsr_torch.errors import DLSRError
+
+    try:
+        return int(args.func(args) or 0)
+    except (DLSRError, FileNotFoundError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
