@@ -1,0 +1,17 @@
+"""Patches: dense extraction from crops, per-channel standardization, ZCA whitening."""
+
+from dlsr_torch.patches.extract import PatchExtractor, extract_patches, patch_grid
+from dlsr_torch.patches.standardize import ChannelStandardizer, channel_sums, standardize
+from dlsr_torch.patches.whitening import ZCAWhitening, zca_matrices, zca_whiten
+
+__all__ = [
+    "PatchExtractor",
+    "extract_patches",
+    "patch_grid",
+    "ChannelStandardizer",
+    "channel_sums",
+    "standardize",
+    "ZCAWhitening",
+    "zca_matrices",
+    "zca_whiten",
+]

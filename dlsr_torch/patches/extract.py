@@ -1,0 +1,107 @@
+"""Dense patch extraction from grasp-rectangle crops, with the validity mask carried along.
+
+Trottier, Giguere, Chaib-draa (WACV 2017) describe each 24x24 crop by all its 6x6 patches
+(stride 1, so L = (24 - 6 + 1)^2 = 361 patches per crop) over the 8 channels, P = 8*6*6 = 288.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+from dlsr_torch.errors import ConfigError, DTypeError, ShapeError, check_float, check_same_device, check_shape
+
+__all__ = ["extract_patches", "patch_grid", "PatchExtractor"]
+
+
+def _check_geometry(side: int, patch_size: int, stride: int) -> None:
+    if not isinstance(patch_size, int) or patch_size <= 0:
+        raise ConfigError(f"patch_size must be a positive int, got {patch_size!r}")
+    if not isinstance(stride, int) or stride <= 0:
+        raise ConfigError(f"stride must be a positive int, got {stride!r}")
+    if patch_size > side:
+        raise ConfigError(f"patch_size={patch_size} is larger than the crop side S={side}; use a smaller patch")
+
+
+def patch_grid(side: int, patch_size: int = 6, stride: int = 1) -> torch.Tensor:
+    """Top-left ``(row, col)`` of every patch, in the order :func:`extract_patches` returns them.
+
+    Args:
+        side: crop side S.
+        patch_size: patch side p.
+        stride: step between patches.
+
+    Returns:
+        ``(L, 2)`` int64, row-major (the order of ``F.unfold``), ``L = ((S - p) // stride + 1)^2``.
+    """
+    _check_geometry(side, patch_size, stride)
+    starts = torch.arange(0, side - patch_size + 1, stride)
+    rows, cols = torch.meshgrid(starts, starts, indexing="ij")
+    return torch.stack([rows.reshape(-1), cols.reshape(-1)], dim=1)
+
+
+def extract_patches(
+    crops: torch.Tensor,
+    mask: torch.Tensor | None = None,
+    patch_size: int = 6,
+    stride: int = 1,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """All ``p x p`` patches of every crop, flattened in conv-weight order, with their masks.
+
+    A patch is flattened as a conv weight ``(C, p, p)`` is (channel slowest, then row, then
+    column: the order of ``F.unfold``), so a dictionary ``(K, P)`` reshaped to ``(K, C, p, p)`` is
+    a conv weight. The per-crop axis is kept so pooling can map patch positions (see
+    :func:`patch_grid`) to quadrants.
+
+    The mask travels elementwise: entry ``(c, i, j)`` of a patch is valid iff its pixel ``(i, j)``
+    is valid; all channels share the pixel mask (missing depth masks the whole pixel).
+
+    Args:
+        crops: ``(N, C, S, S)`` float32/float64 crops.
+        mask: ``(N, S, S)`` bool pixel validity, or None for all valid.
+        patch_size: patch side p (6 in the paper).
+        stride: step between patches (1 in the paper).
+
+    Returns:
+        patches: ``(N, L, P)`` with ``P = C * p * p`` and ``L = ((S - p) // stride + 1)^2``.
+        patch_mask: ``(N, L, P)`` bool.
+
+    Raises:
+        ShapeError: ``crops`` not 4-D with square crops, or ``mask`` not ``(N, S, S)``.
+        DTypeError: ``crops`` not float32/float64 or ``mask`` not bool.
+        ConfigError: bad ``patch_size`` / ``stride``.
+    """
+    check_shape(crops, "crops", ("N", "C", "S", "S"))
+    check_float(("crops", crops))
+    n, c, side, _ = crops.shape
+    _check_geometry(side, patch_size, stride)
+    if mask is None:
+        mask = torch.ones(n, side, side, dtype=torch.bool, device=crops.device)
+    check_shape(mask, "mask", (n, side, side))
+    if mask.dtype != torch.bool:
+        raise DTypeError(f"mask must be a bool tensor, got {mask.dtype}; pass mask.bool() (True = valid pixel)")
+    check_same_device(("crops", crops), ("mask", mask))
+    patches = F.unfold(crops, kernel_size=patch_size, stride=stride).transpose(1, 2)
+    # Channels share the pixel mask: expand before unfolding so the order matches the patches.
+    m = mask[:, None].expand(n, c, side, side).to(crops.dtype)
+    patch_mask = F.unfold(m, kernel_size=patch_size, stride=stride).transpose(1, 2) > 0.5
+    return patches.contiguous(), patch_mask.contiguous()
+
+
+class PatchExtractor(torch.nn.Module):
+    """Module around :func:`extract_patches` (hyper-parameters stored, forward = one call)."""
+
+    def __init__(self, patch_size: int = 6, stride: int = 1):
+        super().__init__()
+        if not isinstance(patch_size, int) or patch_size <= 0:
+            raise ConfigError(f"patch_size must be a positive int, got {patch_size!r}")
+        if not isinstance(stride, int) or stride <= 0:
+            raise ConfigError(f"stride must be a positive int, got {stride!r}")
+        self.patch_size = patch_size
+        self.stride = stride
+
+    def forward(self, crops: torch.Tensor, mask: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        return extract_patches(crops, mask, self.patch_size, self.stride)
+
+    def extra_repr(self) -> str:
+        return f"patch_size={self.patch_size}, stride={self.stride}"

@@ -1,0 +1,203 @@
+"""Per-channel standardization of patches, fitted by streaming sums with masked entries excluded.
+
+Each of the C channels (R, G, B, gray, depth, three normals) gets one mean and one standard
+deviation over every valid pixel of every training patch, as Trottier et al. (WACV 2017) scale
+the channels before ZCA whitening. Statistics are accumulated in float64 so ``partial_fit`` streams
+over any number of batches.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+
+from dlsr_torch.errors import ConfigError, DTypeError, NotFittedError, ShapeError, check_float, check_same_device
+
+__all__ = ["ChannelStandardizer", "standardize", "channel_sums"]
+
+
+class FittedModule(torch.nn.Module):
+    """A Module whose learned buffers get their shape at ``fit`` time.
+
+    Buffers start empty; ``load_state_dict`` resizes them to the incoming shapes, so a fitted
+    state loads into a fresh instance (scikit-learn's learned attributes, as torch buffers).
+    """
+
+    def _load_from_state_dict(self, state_dict: dict[str, Any], prefix: str, *args: Any, **kwargs: Any) -> None:
+        for name, buf in list(self._buffers.items()):
+            key = prefix + name
+            if key in state_dict and buf is not None and buf.shape != state_dict[key].shape:
+                self._buffers[name] = torch.empty_like(state_dict[key], device=buf.device)
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+        self._dirty = False
+
+
+def _check_patches(x: torch.Tensor, name: str, n_features: int | None) -> None:
+    if not isinstance(x, torch.Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
+    if x.dim() < 2:
+        raise ShapeError(f"{name} must have shape (N, P) or (N, L, P), got {tuple(x.shape)}")
+    if n_features is not None and x.shape[-1] != n_features:
+        raise ShapeError(f"{name} must have P={n_features} features in its last axis, got {tuple(x.shape)}; check patch_size / n_channels")
+
+
+def _check_mask(mask: torch.Tensor | None, x: torch.Tensor) -> None:
+    if mask is None:
+        return
+    if not isinstance(mask, torch.Tensor) or mask.shape != x.shape:
+        got = tuple(mask.shape) if isinstance(mask, torch.Tensor) else type(mask).__name__
+        raise ShapeError(f"mask must have the shape of x {tuple(x.shape)}, got {got}")
+    if mask.dtype != torch.bool:
+        raise DTypeError(f"mask must be bool (True = valid), got {mask.dtype}")
+    check_same_device(("x", x), ("mask", mask))
+
+
+def channel_sums(
+    x: torch.Tensor, mask: torch.Tensor | None, n_channels: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Per-channel count, sum and sum of squares of the valid entries, in float64.
+
+    Args:
+        x: ``(N, P)`` patches in conv order, ``P = C * p * p``.
+        mask: ``(N, P)`` bool validity or None.
+        n_channels: C.
+
+    Returns:
+        count, sum, sumsq: ``(C,)`` float64 each.
+    """
+    v = x.reshape(-1, n_channels, x.shape[-1] // n_channels).double()
+    if mask is None:
+        w = torch.ones_like(v)
+    else:
+        w = mask.reshape(v.shape).double()
+        v = torch.where(mask.reshape(v.shape), v, torch.zeros((), dtype=v.dtype, device=v.device))
+    return w.sum((0, 2)), v.sum((0, 2)), (v * v).sum((0, 2))
+
+
+def standardize(
+    x: torch.Tensor, mean: torch.Tensor, std: torch.Tensor, mask: torch.Tensor | None = None
+) -> torch.Tensor:
+    """``(x - mean) / std`` with masked entries set to 0.
+
+    Zero is the standardized mean, so a masked entry contributes nothing to a linear response
+    ``x @ dictionary.T`` (it neither adds nor removes evidence), and no NaN leaves the kernel.
+
+    Args:
+        x: ``(..., P)``.
+        mean: ``(P,)``, same dtype as ``x``.
+        std: ``(P,)``, positive.
+        mask: ``(..., P)`` bool or None.
+
+    Returns:
+        ``(..., P)``, dtype of ``x``.
+    """
+    out = (x - mean) / std
+    if mask is not None:
+        out = torch.where(mask, out, torch.zeros((), dtype=out.dtype, device=out.device))
+    return out
+
+
+class ChannelStandardizer(FittedModule):
+    """Per-channel mean / std over valid entries; ``transform`` standardizes and zeroes masked entries.
+
+    Statistics are population ones (``ddof = 0``, numpy's default) over every valid entry of
+    the channel in every patch. A channel with zero variance keeps ``std_ = 1`` (it is then only
+    centred), so the transform never divides by zero.
+
+    Args:
+        n_channels: C (8 in the paper).
+        patch_size: p (6 in the paper); ``P = C * p * p``.
+
+    Attributes (buffers):
+        mean_, std_: ``(C,)``; :meth:`mean_features` / :meth:`std_features` broadcast them to
+            ``(P,)`` in conv order.
+        count_, sum_, sumsq_: ``(C,)`` float64 streaming accumulators.
+    """
+
+    def __init__(self, n_channels: int = 8, patch_size: int = 6):
+        super().__init__()
+        if not isinstance(n_channels, int) or n_channels <= 0:
+            raise ConfigError(f"n_channels must be a positive int, got {n_channels!r}")
+        if not isinstance(patch_size, int) or patch_size <= 0:
+            raise ConfigError(f"patch_size must be a positive int, got {patch_size!r}")
+        self.n_channels = n_channels
+        self.patch_size = patch_size
+        self.n_features = n_channels * patch_size * patch_size
+        for name in ("count_", "sum_", "sumsq_"):
+            self.register_buffer(name, torch.zeros(n_channels, dtype=torch.float64))
+        self.register_buffer("mean_", torch.zeros(n_channels, dtype=torch.float64))
+        self.register_buffer("std_", torch.ones(n_channels, dtype=torch.float64))
+        self._dirty = False
+
+    def reset(self) -> "ChannelStandardizer":
+        for name in ("count_", "sum_", "sumsq_", "mean_"):
+            getattr(self, name).zero_()
+        self.std_.fill_(1.0)
+        self._dirty = False
+        return self
+
+    def fit(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> "ChannelStandardizer":
+        """Fit on ``x`` ``(N, P)`` (or ``(N, L, P)``) with optional bool ``mask`` of its shape."""
+        self.reset()
+        return self.partial_fit(x, mask).finalize()
+
+    def partial_fit(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> "ChannelStandardizer":
+        """Add a batch to the running sums; statistics are finalized lazily."""
+        _check_patches(x, "x", self.n_features)
+        check_float(("x", x))
+        _check_mask(mask, x)
+        count, s, ss = channel_sums(x, mask, self.n_channels)
+        dev = self.count_.device
+        self.count_ += count.to(dev)
+        self.sum_ += s.to(dev)
+        self.sumsq_ += ss.to(dev)
+        self._dirty = True
+        return self
+
+    def finalize(self) -> "ChannelStandardizer":
+        """Turn the running sums into ``mean_`` / ``std_``."""
+        if not bool((self.count_ > 0).any()):
+            raise NotFittedError("ChannelStandardizer has seen no valid entry; call fit / partial_fit with data first")
+        n = self.count_.clamp_min(1.0)
+        mean = self.sum_ / n
+        var = (self.sumsq_ / n - mean * mean).clamp_min(0.0)
+        std = var.sqrt()
+        # A constant (or never-valid) channel keeps std 1: centring only, no division by ~0.
+        std = torch.where(std > 1e-12 * (1.0 + mean.abs()), std, torch.ones_like(std))
+        self.mean_.copy_(mean)
+        self.std_.copy_(std)
+        self._dirty = False
+        return self
+
+    def _ready(self) -> None:
+        if self._dirty:
+            self.finalize()
+        if not bool((self.count_ > 0).any()):
+            raise NotFittedError("ChannelStandardizer is not fitted; call fit(x, mask) on training patches first")
+
+    def mean_features(self) -> torch.Tensor:
+        """``mean_`` broadcast to ``(P,)`` in conv order (channel slowest)."""
+        self._ready()
+        return self.mean_.repeat_interleave(self.patch_size * self.patch_size)
+
+    def std_features(self) -> torch.Tensor:
+        """``std_`` broadcast to ``(P,)`` in conv order."""
+        self._ready()
+        return self.std_.repeat_interleave(self.patch_size * self.patch_size)
+
+    def transform(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        """Standardize ``x`` ``(..., P)``; masked entries become 0. Output dtype = input dtype."""
+        _check_patches(x, "x", self.n_features)
+        dtype = check_float(("x", x))
+        _check_mask(mask, x)
+        self._ready()
+        mean = self.mean_features().to(device=x.device, dtype=dtype)
+        std = self.std_features().to(device=x.device, dtype=dtype)
+        return standardize(x, mean, std, mask)
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        return self.transform(x, mask)
+
+    def extra_repr(self) -> str:
+        return f"n_channels={self.n_channels}, patch_size={self.patch_size}"

@@ -1,0 +1,86 @@
+import numpy as np
+import pytest
+import torch
+
+from dlsr_torch.errors import ConfigError, DTypeError, NotFittedError, ShapeError
+from dlsr_torch.patches import ChannelStandardizer, standardize
+
+
+def _data(dtype=torch.float64, n=200, c=3, p=2, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    scale = torch.arange(1, c + 1, dtype=dtype).repeat_interleave(p * p)
+    x = torch.randn(n, c * p * p, generator=g, dtype=dtype) * scale + 5 * scale
+    mask = torch.rand(n, c * p * p, generator=g) > 0.3
+    return x, mask
+
+
+def test_stats_equal_numpy_masked():
+    x, mask = _data()
+    st = ChannelStandardizer(3, 2).fit(x, mask)
+    xn = x.numpy().reshape(200, 3, 4).transpose(1, 0, 2).reshape(3, -1)
+    mn = ~mask.numpy().reshape(200, 3, 4).transpose(1, 0, 2).reshape(3, -1)
+    ma = np.ma.masked_array(xn, mn)
+    np.testing.assert_allclose(st.mean_.numpy(), ma.mean(axis=1).data, rtol=1e-12)
+    np.testing.assert_allclose(st.std_.numpy(), ma.std(axis=1).data, rtol=1e-10)
+    assert st.mean_features().shape == (12,)
+    assert torch.equal(st.mean_features()[:4], st.mean_[0].expand(4))
+
+
+def test_streaming_equals_fit_and_lazy_finalize():
+    x, mask = _data()
+    full = ChannelStandardizer(3, 2).fit(x, mask)
+    stream = ChannelStandardizer(3, 2)
+    for i in range(0, 200, 37):
+        stream.partial_fit(x[i : i + 37], mask[i : i + 37])
+    out = stream.transform(x, mask)  # finalizes lazily
+    torch.testing.assert_close(stream.mean_, full.mean_)
+    torch.testing.assert_close(stream.std_, full.std_)
+    torch.testing.assert_close(out, full(x, mask))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_transform_masked_zero_and_dtype(dtype):
+    x, mask = _data(dtype)
+    st = ChannelStandardizer(3, 2).fit(x, mask)
+    out = st.transform(x, mask)
+    assert out.dtype == dtype
+    assert (out[~mask] == 0).all()
+    valid = out.reshape(200, 3, 4)[mask.reshape(200, 3, 4)]
+    assert torch.isfinite(out).all()
+    ref = standardize(x, st.mean_features().to(dtype), st.std_features().to(dtype), mask)
+    torch.testing.assert_close(out, ref)
+    assert abs(float(valid.mean())) < 0.2
+    # module == function, and (N, L, P) inputs work
+    torch.testing.assert_close(st(x.view(20, 10, 12), mask.view(20, 10, 12)), out.view(20, 10, 12))
+
+
+def test_constant_channel_and_state_dict():
+    x, _ = _data()
+    x[:, :4] = 3.0
+    st = ChannelStandardizer(3, 2).fit(x)
+    assert st.std_[0] == 1.0 and torch.isfinite(st.transform(x)).all()
+    st2 = ChannelStandardizer(3, 2)
+    st2.load_state_dict(st.state_dict())
+    torch.testing.assert_close(st2.transform(x), st.transform(x))
+    assert "n_channels=3" in repr(st)
+
+
+def test_errors():
+    st = ChannelStandardizer(3, 2)
+    x, mask = _data()
+    with pytest.raises(NotFittedError, match="not fitted"):
+        st.transform(x)
+    with pytest.raises(ShapeError, match="P=12"):
+        st.fit(torch.randn(5, 11, dtype=torch.float64))
+    with pytest.raises(ShapeError, match="mask"):
+        st.fit(x, mask[:, :5])
+    with pytest.raises(DTypeError, match="mask"):
+        st.fit(x, mask.double())
+    with pytest.raises(DTypeError, match="x"):
+        st.fit(x.long())
+    with pytest.raises(NotFittedError, match="no valid"):
+        st.fit(x, torch.zeros_like(mask))
+    with pytest.raises(ConfigError, match="n_channels"):
+        ChannelStandardizer(0)
+    with pytest.raises(ConfigError, match="patch_size"):
+        ChannelStandardizer(8, -1)

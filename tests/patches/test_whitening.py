@@ -1,0 +1,78 @@
+import numpy as np
+import pytest
+import torch
+
+from dlsr_torch.errors import ConfigError, NotFittedError, ShapeError
+from dlsr_torch.patches import ZCAWhitening, zca_whiten
+
+
+def _correlated(n=4000, p=12, seed=0, dtype=torch.float64):
+    g = torch.Generator().manual_seed(seed)
+    mix = torch.randn(p, p, generator=g, dtype=dtype)
+    return torch.randn(n, p, generator=g, dtype=dtype) @ mix + 3.0
+
+
+def test_covariance_identity_small_eps():
+    x = _correlated()
+    zca = ZCAWhitening(eps=1e-8).fit(x)
+    y = zca.transform(x)
+    cov = np.cov(y.numpy(), rowvar=False, bias=True)
+    np.testing.assert_allclose(cov, np.eye(12), atol=1e-6)
+    np.testing.assert_allclose(y.mean(0).numpy(), 0, atol=1e-9)
+
+
+def test_covariance_with_eps_matches_formula():
+    x = _correlated()
+    eps = 0.1
+    y = ZCAWhitening(eps=eps).fit(x).transform(x)
+    c = np.cov(x.numpy(), rowvar=False, bias=True)
+    lam, u = np.linalg.eigh(c)
+    expected = (u * (lam / (lam + eps))) @ u.T
+    np.testing.assert_allclose(np.cov(y.numpy(), rowvar=False, bias=True), expected, atol=1e-9)
+    # ZCA is symmetric: the whitening closest to the identity.
+    w = ZCAWhitening(eps=eps).fit(x).whitening_
+    torch.testing.assert_close(w, w.T)
+
+
+def test_streaming_masked_inverse_state_dict():
+    x = _correlated()
+    mask = torch.ones_like(x, dtype=torch.bool)
+    mask[::7, 3] = False
+    full = ZCAWhitening().fit(x[mask.all(1)])
+    stream = ZCAWhitening()
+    for i in range(0, len(x), 999):
+        stream.partial_fit(x[i : i + 999], mask[i : i + 999])
+    torch.testing.assert_close(stream.transform(x), full.transform(x))
+    assert int(stream.count_) == int(mask.all(1).sum())
+    torch.testing.assert_close(stream.inverse_transform(stream.transform(x)), x)
+    fresh = ZCAWhitening()
+    fresh.load_state_dict(stream.state_dict())
+    torch.testing.assert_close(fresh(x), stream(x))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_dtype_and_function(dtype):
+    x = _correlated(dtype=dtype)
+    zca = ZCAWhitening().fit(x)
+    y = zca(x)
+    assert y.dtype == dtype
+    torch.testing.assert_close(y, zca_whiten(x, zca.mean_.to(dtype), zca.whitening_.to(dtype)))
+    if dtype == torch.float32:
+        y64 = ZCAWhitening().fit(x.double()).transform(x.double())
+        torch.testing.assert_close(y.double(), y64, atol=1e-4, rtol=1e-4)
+
+
+def test_errors():
+    zca = ZCAWhitening()
+    with pytest.raises(NotFittedError, match="not fitted"):
+        zca.transform(torch.randn(3, 4))
+    with pytest.raises(NotFittedError, match="at least 2"):
+        ZCAWhitening().fit(torch.randn(1, 4))
+    zca.fit(torch.randn(50, 4))
+    with pytest.raises(ShapeError, match="P=4"):
+        zca.transform(torch.randn(3, 5))
+    with pytest.raises(ShapeError, match="P=4"):
+        zca.partial_fit(torch.randn(3, 5))
+    with pytest.raises(ConfigError, match="eps"):
+        ZCAWhitening(eps=-1)
+    assert "eps=0.1" in repr(ZCAWhitening())
