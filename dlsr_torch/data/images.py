@@ -1,0 +1,125 @@
+"""Read and write the RGB and depth images of a Cornell-layout dataset.
+
+* ``pcdXXXXr.png``: 8-bit colour, read with OpenCV and turned from BGR to RGB, ``(3, H, W)`` uint8.
+* ``pcdXXXXd.tiff``: single-channel depth in **metres** (float32, as written by popular
+  open-source grasp code from the point cloud). Pixels whose value is 0, negative, NaN or inf
+  are missing: the mask says False there and the depth is 0. 16-bit integer depth images are
+  read as millimetres (the Kinect's raw unit) and divided by 1000.
+
+Missing depth is always a mask, never a silent value (the project's rule).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from dlsr_torch.errors import DataFormatError, DTypeError, ShapeError
+
+__all__ = ["read_rgb", "read_depth_tiff", "write_rgb", "write_depth_tiff", "depth_from_array"]
+
+
+def _imread(path: Path, flags: int, what: str) -> np.ndarray:
+    if not path.is_file():
+        raise DataFormatError(f"{what} file not found", path)
+    # np.fromfile + imdecode: also works for paths OpenCV's imread cannot open (non-ASCII).
+    try:
+        buffer = np.fromfile(str(path), dtype=np.uint8)
+    except OSError as exc:
+        raise DataFormatError(f"cannot read {what} file ({exc})", path) from exc
+    image = cv2.imdecode(buffer, flags) if buffer.size else None
+    if image is None:
+        raise DataFormatError(f"cannot decode {what} file (corrupt or not an image)", path)
+    return image
+
+
+def read_rgb(path: str | os.PathLike) -> torch.Tensor:
+    """Read a colour image as ``(3, H, W)`` uint8 in RGB order.
+
+    Grayscale files are repeated to 3 channels; an alpha channel is dropped.
+
+    Raises:
+        DataFormatError: missing, unreadable or corrupt file (names the file).
+    """
+    path = Path(path)
+    image = _imread(path, cv2.IMREAD_UNCHANGED, "RGB image")
+    if image.dtype != np.uint8:
+        raise DataFormatError(f"RGB image must be 8-bit, got {image.dtype}", path)
+    if image.ndim == 2:
+        image = np.repeat(image[:, :, None], 3, axis=2)
+    elif image.shape[2] == 4:
+        image = cv2.cvtColor(image, cv2.COLOR_BGRA2RGB)
+    elif image.shape[2] == 3:
+        image = cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+    else:
+        raise DataFormatError(f"RGB image must have 1, 3 or 4 channels, got {image.shape[2]}", path)
+    return torch.from_numpy(np.ascontiguousarray(image.transpose(2, 0, 1)))
+
+
+def depth_from_array(depth: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+    """Depth in metres ``(H, W)`` (any float) to ``(depth float32, mask bool)``.
+
+    Values that are 0, negative, NaN or inf are missing: mask False and depth 0.
+    """
+    depth = np.asarray(depth, dtype=np.float32)
+    mask = np.isfinite(depth) & (depth > 0)
+    depth = np.where(mask, depth, np.float32(0))
+    return torch.from_numpy(np.ascontiguousarray(depth)), torch.from_numpy(mask)
+
+
+def read_depth_tiff(path: str | os.PathLike) -> tuple[torch.Tensor, torch.Tensor]:
+    """Read a depth image (``pcdXXXXd.tiff``).
+
+    Returns:
+        ``depth`` ``(H, W)`` float32 in metres (0 where missing) and ``mask`` ``(H, W)`` bool,
+        True where the depth is valid (finite and > 0).
+
+    Raises:
+        DataFormatError: missing, corrupt, multi-channel file or an unsupported pixel type.
+    """
+    path = Path(path)
+    image = _imread(path, cv2.IMREAD_UNCHANGED, "depth image")
+    if image.ndim != 2:
+        raise DataFormatError(f"depth image must have one channel, got shape {image.shape}", path)
+    if image.dtype in (np.float32, np.float64):
+        metres = image
+    elif image.dtype == np.uint16:
+        metres = image.astype(np.float32) / 1000.0  # Kinect raw depth is in millimetres
+    else:
+        raise DataFormatError(f"depth image must be float (metres) or uint16 (millimetres), got {image.dtype}", path)
+    return depth_from_array(metres)
+
+
+def write_rgb(path: str | os.PathLike, rgb: torch.Tensor) -> Path:
+    """Write a ``(3, H, W)`` uint8 RGB tensor as a PNG (or any format OpenCV infers from the name)."""
+    if not isinstance(rgb, torch.Tensor) or rgb.dim() != 3 or rgb.shape[0] != 3:
+        got = tuple(rgb.shape) if isinstance(rgb, torch.Tensor) else type(rgb).__name__
+        raise ShapeError(f"rgb must have shape (3, H, W), got {got}")
+    if rgb.dtype != torch.uint8:
+        raise DTypeError(f"rgb must be uint8, got {rgb.dtype}")
+    path = Path(path)
+    bgr = cv2.cvtColor(np.ascontiguousarray(rgb.cpu().numpy().transpose(1, 2, 0)), cv2.COLOR_RGB2BGR)
+    if not cv2.imwrite(str(path), bgr):
+        raise DataFormatError("OpenCV could not write the image", path)
+    return path
+
+
+def write_depth_tiff(path: str | os.PathLike, depth: torch.Tensor, mask: torch.Tensor | None = None) -> Path:
+    """Write ``(H, W)`` depth in metres as a float32 TIFF; pixels where ``mask`` is False get 0
+    (which :func:`read_depth_tiff` reads back as missing)."""
+    if not isinstance(depth, torch.Tensor) or depth.dim() != 2:
+        got = tuple(depth.shape) if isinstance(depth, torch.Tensor) else type(depth).__name__
+        raise ShapeError(f"depth must have shape (H, W), got {got}")
+    values = depth.detach().to("cpu", torch.float32)
+    if mask is not None:
+        if tuple(mask.shape) != tuple(depth.shape):
+            raise ShapeError(f"mask must have the shape of depth {tuple(depth.shape)}, got {tuple(mask.shape)}")
+        values = torch.where(mask.cpu().bool(), values, torch.zeros((), dtype=torch.float32))
+    path = Path(path)
+    if not cv2.imwrite(str(path), np.ascontiguousarray(values.numpy())):
+        raise DataFormatError("OpenCV could not write the depth image", path)
+    return path

@@ -1,0 +1,185 @@
+"""Read and write Cornell grasp-rectangle files (``pcdXXXXcpos.txt``, ``pcdXXXXcneg.txt``).
+
+Format (Jiang, Moseson, Saxena, ICRA 2011; the dataset's own readme): four lines per rectangle,
+one corner ``x y`` per line in pixels, the corners in the order of
+:mod:`dlsr_torch.geometry.formats` (``p0 -> p1`` is a gripper plate, ``p1 -> p2`` the opening).
+
+Policy for imperfect rows, chosen so that nothing is read as a number it is not:
+
+* a rectangle with any ``NaN`` coordinate is **dropped** as a whole and counted
+  (the real subset has 3 such rectangles, e.g. rows ``NaN NaN`` / ``300 305`` / ``321 305`` /
+  ``NaN NaN``: two corners known, the rectangle is not);
+* a rectangle whose corners are far from a rectangle (:func:`rectangularity_error` above
+  :data:`RECTANGULARITY_TOLERANCE`) is **kept** (it is still a labelled grasp polygon, and the
+  rectangle metric works on polygons) but counted as "not rectangular" in the warning, so a user
+  sees a labelling problem rather than silently losing labels;
+* anything else that is not two floats per line, or a line count that is not a multiple of 4,
+  is a :class:`~dlsr_torch.errors.DataFormatError` naming the file and line.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from dlsr_torch.errors import DataFormatError, DroppedRectangleWarning, ShapeError
+from dlsr_torch.geometry.formats import rectangularity_error
+
+__all__ = [
+    "RECTANGULARITY_TOLERANCE",
+    "RectangleStats",
+    "read_rectangles",
+    "write_rectangles",
+    "dropped_rectangles_message",
+]
+
+#: Relative rectangularity error above which corners count as "not rectangular". The 615 valid
+#: rectangles of the real Cornell subset have errors up to 0.033 (median 0.005, 99th percentile
+#: 0.029), so 0.2 leaves a wide margin for hand labelling while catching swapped corners
+#: (a bow-tie order scores about 1).
+RECTANGULARITY_TOLERANCE = 0.2
+
+
+@dataclass
+class RectangleStats:
+    """What :func:`read_rectangles` found in one file.
+
+    Attributes:
+        path: the file.
+        n_kept: rectangles returned.
+        n_nan: rectangles dropped because a coordinate is NaN.
+        n_not_rectangular: kept rectangles whose rectangularity error exceeds the tolerance.
+    """
+
+    path: str
+    n_kept: int = 0
+    n_nan: int = 0
+    n_not_rectangular: int = 0
+
+
+def _parse_float(token: str) -> float | None:
+    try:
+        return float(token)
+    except ValueError:
+        return None
+
+
+def read_rectangles(
+    path: str | os.PathLike,
+    *,
+    tolerance: float = RECTANGULARITY_TOLERANCE,
+    warn: bool = True,
+) -> tuple[torch.Tensor, RectangleStats]:
+    """Read one Cornell rectangle file.
+
+    Blank lines are ignored (the real files have none inside, but editors add a final one);
+    line numbers in errors count every line of the file from 1.
+
+    Args:
+        path: a ``cpos``/``cneg`` text file.
+        tolerance: rectangularity error above which a kept rectangle counts as not rectangular.
+        warn: emit a :class:`DroppedRectangleWarning` when something was dropped or is not
+            rectangular. :class:`~dlsr_torch.data.CornellDataset` passes ``False`` and emits
+            one summary warning per dataset scan instead.
+
+    Returns:
+        ``corners`` ``(N, 4, 2)`` float64 (``x``, ``y`` in pixels) and the file's
+        :class:`RectangleStats`.
+
+    Raises:
+        DataFormatError: the file is missing or unreadable, a line is not two floats, or the
+            number of corner lines is not a multiple of 4 (names the file and line).
+    """
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise DataFormatError(f"cannot read rectangle file ({exc.__class__.__name__}: {exc})", path) from exc
+    values: list[tuple[float, float]] = []
+    line_numbers: list[int] = []
+    for number, line in enumerate(text.splitlines(), start=1):
+        tokens = line.split()
+        if not tokens:
+            continue
+        if len(tokens) != 2:
+            raise DataFormatError(
+                f"expected one corner 'x y' (two numbers), got {len(tokens)} fields: {line.strip()!r}", path, number
+            )
+        x, y = _parse_float(tokens[0]), _parse_float(tokens[1])
+        if x is None or y is None or math.isinf(x) or math.isinf(y):
+            raise DataFormatError(f"expected two floats 'x y' (or NaN), got {line.strip()!r}", path, number)
+        values.append((x, y))
+        line_numbers.append(number)
+    if len(values) % 4:
+        last = line_numbers[-1] if line_numbers else 0
+        raise DataFormatError(
+            f"{len(values)} corner lines is not a multiple of 4 (four corners per rectangle); "
+            f"the last rectangle, ending here, is incomplete",
+            path,
+            last,
+        )
+    corners = torch.tensor(values, dtype=torch.float64).reshape(-1, 4, 2)
+    finite = ~torch.isnan(corners).flatten(1).any(dim=1)
+    kept = corners[finite]
+    stats = RectangleStats(path=str(path), n_kept=int(kept.shape[0]), n_nan=int((~finite).sum()))
+    if kept.shape[0]:
+        stats.n_not_rectangular = int((rectangularity_error(kept) > tolerance).sum())
+    if warn and (stats.n_nan or stats.n_not_rectangular):
+        warnings.warn(dropped_rectangles_message([stats], tolerance), DroppedRectangleWarning, stacklevel=2)
+    return kept, stats
+
+
+def dropped_rectangles_message(stats: list[RectangleStats], tolerance: float = RECTANGULARITY_TOLERANCE) -> str:
+    """One line summarising NaN drops and non-rectangular rectangles over many files.
+
+    Example: ``"3 rectangles with NaN corners dropped (pcd0132cpos.txt: 2, pcd0165cpos.txt: 1)"``.
+    Returns ``""`` when there is nothing to report.
+    """
+    parts = []
+    nan = [(Path(s.path).name, s.n_nan) for s in stats if s.n_nan]
+    if nan:
+        total = sum(n for _, n in nan)
+        listing = ", ".join(f"{name}: {n}" for name, n in nan)
+        parts.append(f"{total} rectangle{'s' if total != 1 else ''} with NaN corners dropped ({listing})")
+    bad = [(Path(s.path).name, s.n_not_rectangular) for s in stats if s.n_not_rectangular]
+    if bad:
+        total = sum(n for _, n in bad)
+        listing = ", ".join(f"{name}: {n}" for name, n in bad)
+        parts.append(
+            f"{total} rectangle{'s' if total != 1 else ''} kept although not rectangular "
+            f"(rectangularity error > {tolerance:g}; {listing})"
+        )
+    return "; ".join(parts)
+
+
+def _format_number(v: float) -> str:
+    # The real files print up to 3 decimals with trailing zeros stripped ("253", "319.7").
+    s = f"{v:.3f}".rstrip("0").rstrip(".")
+    return "0" if s in ("-0", "") else s
+
+
+def write_rectangles(path: str | os.PathLike, corners: torch.Tensor) -> Path:
+    """Write rectangles in the Cornell text format (4 lines ``x y`` per rectangle, 3 decimals).
+
+    Args:
+        path: output file.
+        corners: ``(N, 4, 2)`` float tensor of finite corners.
+
+    Returns:
+        The path written.
+    """
+    if not isinstance(corners, torch.Tensor) or corners.dim() != 3 or tuple(corners.shape[1:]) != (4, 2):
+        got = tuple(corners.shape) if isinstance(corners, torch.Tensor) else type(corners).__name__
+        raise ShapeError(f"corners must have shape (N, 4, 2), got {got}")
+    flat = corners.detach().to("cpu", torch.float64).reshape(-1, 2).numpy()
+    if not np.isfinite(flat).all():
+        raise ValueError("corners must be finite to be written; drop NaN rectangles first")
+    path = Path(path)
+    path.write_text("".join(f"{_format_number(x)} {_format_number(y)}\n" for x, y in flat))
+    return path
