@@ -106,12 +106,12 @@ class CameraIntrinsics:
             )
         u = (torch.arange(width, dtype=dtype, device=device) - self.cx) / self.fx
         v = (torch.arange(height, dtype=dtype, device=device) - self.cy) / self.fy
-        r = torch.stack(
-            [u.expand(height, width), v[:, None].expand(height, width), torch.ones(height, width, dtype=dtype, device=device)]
-        )
+        u, v = u.expand(height, width), v[:, None].expand(height, width)
+        one = torch.ones(height, width, dtype=dtype, device=device)
         if normalize:
-            r = r / r.norm(dim=0, keepdim=True)
-        return r
+            inv = torch.rsqrt(u * u + v * v + 1.0)
+            return torch.stack([u * inv, v * inv, inv])
+        return torch.stack([u, v, one])
 
     def project(self, points: torch.Tensor) -> torch.Tensor:
         """Project camera-frame points ``(..., 3)`` to pixel coordinates ``(..., 2)`` = ``(u, v)``."""
