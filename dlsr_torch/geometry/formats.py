@@ -34,7 +34,10 @@ __all__ = ["corners_to_centre", "centre_to_corners", "wrap_angle", "rectangulari
 
 def wrap_angle(theta: torch.Tensor) -> torch.Tensor:
     """Wrap grasp angles (radians) to ``[-pi/2, pi/2)``; grasps are symmetric under a turn by pi."""
-    return torch.remainder(theta + math.pi / 2, math.pi) - math.pi / 2
+    wrapped = torch.remainder(theta + math.pi / 2, math.pi) - math.pi / 2
+    # remainder of a tiny negative number rounds up to pi itself (theta just below -pi/2), which
+    # would give pi/2, outside the half-open range.
+    return torch.where(wrapped >= math.pi / 2, wrapped - math.pi, wrapped)
 
 
 def corners_to_centre(corners: torch.Tensor) -> torch.Tensor:
@@ -95,6 +98,8 @@ def rectangularity_error(corners: torch.Tensor) -> torch.Tensor:
     hand-labelled Cornell rectangles are within a few percent.
     """
     check_shape(corners, "corners", (None, 4, 2))
+    if not corners.is_floating_point():
+        corners = corners.double()
     p0, p1, p2, p3 = corners.unbind(dim=1)
     opposite_a = ((p1 - p0) + (p3 - p2)).norm(dim=-1)
     opposite_b = ((p2 - p1) + (p0 - p3)).norm(dim=-1)

@@ -1,0 +1,180 @@
+r"""The rectangle metric for grasp detection (Jiang, Moseson, Saxena, ICRA 2011).
+
+A predicted grasp rectangle is **correct** when at least one ground-truth rectangle ``g`` has
+
+1. an angle difference ``|theta_pred - theta_g|`` (modulo ``pi``, since a rectangle turned by
+   ``pi`` is the same grasp) of **at most** ``angle_threshold_deg`` (30 degrees), and
+2. a Jaccard index ``|pred ∩ g| / |pred ∪ g|`` **strictly greater than** ``iou_threshold``
+   (25 %).
+
+Both conditions must hold for the *same* truth. The angle of a rectangle is that of its plate
+edge ``p0 -> p1`` (:func:`dlsr_torch.geometry.formats.corners_to_centre`).
+
+Edge semantics, exactly: a pair whose true angle difference is exactly 30 degrees passes, one
+whose true Jaccard index is exactly 25 % fails. Rounding would otherwise decide such pairs at
+random, so the comparisons carry fixed tolerances well above float64 rounding (~1e-15) and far
+below any meaningful geometric difference:
+
+* angle: ``difference <= radians(angle_threshold_deg) + ANGLE_TOL`` with ``ANGLE_TOL = 1e-9`` rad;
+* Jaccard: ``J > iou_threshold + IOU_TOL`` with ``IOU_TOL = 1e-9``.
+
+To make this independent of the input dtype, the metric evaluates angles and Jaccard indices in
+float64 (float32 corners are converted exactly): a pair therefore gets the same verdict whether
+its corners come as float32 or float64.
+
+No truths (``M = 0``): nothing can be matched, so the prediction is **not** correct (``False``),
+the convention that counts such a prediction as a miss.
+
+Symbols: ``N`` predictions, ``M`` ground-truth rectangles.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from dlsr_torch.errors import ConfigError, check_float, check_same_device, check_shape
+from dlsr_torch.geometry.formats import corners_to_centre
+from dlsr_torch.geometry.iou import _check_rectangles, _iou_matrix
+
+__all__ = [
+    "ANGLE_TOL",
+    "IOU_TOL",
+    "angle_difference",
+    "rectangle_metric",
+    "rectangle_metric_batch",
+    "RectangleMetric",
+]
+
+ANGLE_TOL = 1e-9  # radians; see the module docstring
+IOU_TOL = 1e-9
+
+
+def angle_difference(theta_a: torch.Tensor, theta_b: torch.Tensor) -> torch.Tensor:
+    """Difference of grasp angles modulo ``pi``, in ``[0, pi/2]``, broadcasting.
+
+    Grasp angles are defined modulo ``pi`` (:mod:`dlsr_torch.geometry.formats`), so 89 degrees
+    and -89 degrees differ by 2 degrees, and 0 and ``pi`` by 0.
+
+    Args:
+        theta_a: float tensor of angles in radians, any shape.
+        theta_b: float tensor broadcastable with ``theta_a``.
+
+    Returns:
+        The broadcast shape, values in ``[0, pi/2]``, dtype of the inputs.
+
+    Raises:
+        DTypeError: not float32/float64, or different dtypes.
+    """
+    if not isinstance(theta_a, torch.Tensor) or not isinstance(theta_b, torch.Tensor):
+        raise TypeError("theta_a and theta_b must be torch.Tensors")
+    check_float(("theta_a", theta_a), ("theta_b", theta_b))
+    d = torch.remainder(theta_a - theta_b, math.pi)
+    return torch.minimum(d, math.pi - d).clamp_min(0)
+
+
+def _check_thresholds(angle_threshold_deg: float, iou_threshold: float) -> None:
+    if not 0 <= angle_threshold_deg <= 90:
+        raise ConfigError(f"angle_threshold_deg must be in [0, 90] (angles are modulo 180), got {angle_threshold_deg}")
+    if not 0 <= iou_threshold < 1:
+        raise ConfigError(f"iou_threshold must be in [0, 1), got {iou_threshold}")
+
+
+def _metric_matrix(preds: torch.Tensor, truths: torch.Tensor, angle_threshold_deg: float, iou_threshold: float) -> torch.Tensor:
+    """``(N, M)`` bool: prediction i is correct with respect to truth j. Inputs checked."""
+    preds, truths = preds.double(), truths.double()
+    dtheta = angle_difference(corners_to_centre(preds)[:, 2, None], corners_to_centre(truths)[None, :, 2])
+    close = dtheta <= math.radians(angle_threshold_deg) + ANGLE_TOL
+    overlap = _iou_matrix(preds, truths) > iou_threshold + IOU_TOL
+    return close & overlap
+
+
+def rectangle_metric_batch(
+    preds: torch.Tensor,
+    truths: torch.Tensor,
+    angle_threshold_deg: float = 30.0,
+    iou_threshold: float = 0.25,
+) -> torch.Tensor:
+    """The rectangle metric for every prediction against one image's truths, ``-> (N,)`` bool.
+
+    See the module docstring for the criterion and its exact edge semantics.
+
+    Args:
+        preds: ``(N, 4, 2)`` float32/float64 corners of the predicted rectangles.
+        truths: ``(M, 4, 2)`` corners of the ground-truth rectangles (``M`` may be 0), same
+            dtype and device.
+        angle_threshold_deg: largest accepted angle difference, degrees (inclusive).
+        iou_threshold: Jaccard index that must be exceeded (exclusive).
+
+    Returns:
+        ``(N,)`` bool tensor on the device of ``preds``; all False when ``M = 0``.
+
+    Raises:
+        ShapeError: wrong shapes. DTypeError: wrong dtypes. DeviceError: different devices.
+        ValueError: NaN/inf, zero-area or non-convex rectangles (naming the argument and indices).
+        ConfigError: thresholds out of range.
+    """
+    check_shape(preds, "preds", (None, 4, 2))
+    check_shape(truths, "truths", (None, 4, 2))
+    check_float(("preds", preds), ("truths", truths))
+    _check_thresholds(angle_threshold_deg, iou_threshold)
+    check_same_device(("preds", preds), ("truths", truths))
+    _check_rectangles(preds, "preds")
+    _check_rectangles(truths, "truths")
+    if truths.shape[0] == 0 or preds.shape[0] == 0:
+        return torch.zeros(preds.shape[0], dtype=torch.bool, device=preds.device)
+    return _metric_matrix(preds, truths, angle_threshold_deg, iou_threshold).any(dim=1)
+
+
+def rectangle_metric(
+    pred: torch.Tensor,
+    truths: torch.Tensor,
+    angle_threshold_deg: float = 30.0,
+    iou_threshold: float = 0.25,
+) -> bool:
+    """Is one predicted rectangle correct under the rectangle metric (Jiang et al. 2011)?
+
+    True when some truth is within ``angle_threshold_deg`` (inclusive) in angle modulo ``pi``
+    and has a Jaccard index above ``iou_threshold`` (exclusive) with ``pred``; see the module
+    docstring for the tolerances at the edges. False when there are no truths.
+
+    Args:
+        pred: ``(4, 2)`` float32/float64 corners of the prediction.
+        truths: ``(M, 4, 2)`` corners of the ground truth, same dtype and device.
+        angle_threshold_deg: largest accepted angle difference, degrees.
+        iou_threshold: Jaccard index that must be exceeded.
+
+    Returns:
+        A Python bool.
+
+    Raises:
+        As :func:`rectangle_metric_batch`.
+    """
+    check_shape(pred, "pred", (4, 2))
+    check_shape(truths, "truths", (None, 4, 2))
+    check_float(("pred", pred), ("truths", truths))
+    check_same_device(("pred", pred), ("truths", truths))
+    _check_thresholds(angle_threshold_deg, iou_threshold)
+    _check_rectangles(pred[None], "pred")
+    _check_rectangles(truths, "truths")
+    if truths.shape[0] == 0:
+        return False
+    return bool(_metric_matrix(pred[None], truths, angle_threshold_deg, iou_threshold).any())
+
+
+class RectangleMetric(nn.Module):
+    """Module form of :func:`rectangle_metric_batch`: ``(N, 4, 2), (M, 4, 2) -> (N,)`` bool."""
+
+    def __init__(self, angle_threshold_deg: float = 30.0, iou_threshold: float = 0.25):
+        super().__init__()
+        _check_thresholds(angle_threshold_deg, iou_threshold)
+        self.angle_threshold_deg = angle_threshold_deg
+        self.iou_threshold = iou_threshold
+
+    def forward(self, preds: torch.Tensor, truths: torch.Tensor) -> torch.Tensor:
+        return rectangle_metric_batch(preds, truths, self.angle_threshold_deg, self.iou_threshold)
+
+    def extra_repr(self) -> str:
+        return f"angle_threshold_deg={self.angle_threshold_deg}, iou_threshold={self.iou_threshold}"
