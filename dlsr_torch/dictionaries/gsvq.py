@@ -1,0 +1,84 @@
+"""Gain-shape vector quantization (Gersho & Gray, "Vector Quantization and Signal Compression",
+1992, Section 12.8; spherical k-means with sign, as in Coates & Ng, "Learning Feature
+Representations with K-means", 2012, Section 3.2 / Coates & Ng ICML 2011).
+
+Each sample is coded by one atom and a gain: ``x_i ~ g_i d_{j(i)}`` with unit-norm ``d``. The
+objective ``sum_i || x_i - g_i d_{j(i)} ||^2`` is minimised by alternating
+
+    j(i) = argmax_j |<x_i, d_j>|,  g_i = <x_i, d_{j(i)}>,
+    d_j  = sum_{i: j(i)=j} g_i x_i / || sum_{i: j(i)=j} g_i x_i ||,
+
+the second being the leading eigenvector step of the cluster's scatter matrix. Empty atoms (no
+sample, or a zero sum) are re-drawn from the samples with the largest residual energy
+``||x||^2 - g^2`` with a counted :class:`~dlsr_torch.errors.NumericalWarning`.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from dlsr_torch.dictionaries.base import Seed, normalize_rows
+from dlsr_torch.dictionaries.kmeans import _AssignUpdateLearner
+
+__all__ = ["GainShapeVQ", "gsvq_assign"]
+
+
+def gsvq_assign(x: torch.Tensor, dictionary: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Atom of largest absolute correlation and its (signed) gain.
+
+    Args:
+        x: ``(N, P)``.
+        dictionary: ``(K, P)`` unit-norm rows.
+
+    Returns:
+        labels ``(N,)`` int64 and gains ``(N,)`` (dtype of x).
+    """
+    s = x @ dictionary.T
+    labels = s.abs().argmax(dim=1)
+    return labels, s.gather(1, labels[:, None]).squeeze(1)
+
+
+class GainShapeVQ(_AssignUpdateLearner):
+    """Gain-shape VQ dictionary: one atom per sample, atoms = normalized gain-weighted sums.
+
+    Args:
+        n_components: K.
+        init: ``"data"`` (K uniformly drawn samples, normalized) or a ``(K, P)`` tensor.
+        max_iter: passes for ``fit``.
+        tol: stop when the total squared atom change ``sum_j ||d_j^new - d_j^old||^2 <= tol``.
+        batch_size: rows per matmul when ``X`` is a tensor.
+        seed: int or ``torch.Generator``.
+
+    Attributes (buffers):
+        components_ ``(K, P)`` unit-norm; sums_ ``(K, P)`` float64 gain-weighted sums;
+        counts_ ``(K,)``; n_iter_; inertia_ (residual energy of the last pass or step).
+    """
+
+    def __init__(
+        self,
+        n_components: int = 300,
+        init: str | torch.Tensor = "data",
+        max_iter: int = 50,
+        tol: float = 1e-6,
+        batch_size: int = 8192,
+        seed: Seed = 0,
+    ):
+        super().__init__(n_components, init, max_iter, tol, batch_size, None, seed)
+
+    def _from_samples(self, rows: torch.Tensor) -> torch.Tensor:
+        return normalize_rows(rows)
+
+    def _init_from_sample(self, sample, gen):
+        return normalize_rows(super()._init_from_sample(sample, gen))
+
+    def _assign(self, x, state):
+        labels, gain = gsvq_assign(x, state)
+        return labels, gain, ((x * x).sum(1) - gain * gain).clamp_min(0.0)
+
+    def _update(self, sums, counts):
+        norms = sums.norm(dim=1)
+        empty = (counts <= 0) | (norms <= 1e-12 * norms.max().clamp_min(1e-300))
+        return normalize_rows(sums), empty
+
+    def _shift(self, old, new):
+        return float(((new - old).double() ** 2).sum())
