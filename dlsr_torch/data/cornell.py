@@ -191,8 +191,9 @@ class CornellDataset(Dataset):
 
         Returns:
             ``n_images``, ``n_positive``, ``n_negative`` (kept rectangles), ``n_dropped``
-            (rectangles with NaN corners), ``n_not_rectangular`` (kept, but beyond the
-            tolerance) and ``n_objects`` (distinct object ids; None without a mapping).
+            (rectangles with NaN corners) and ``n_objects`` (distinct object ids; None without a
+            mapping). Rectangles kept although not rectangular are counted by
+            :meth:`rectangle_stats`.
         """
         has_mapping = self.mapping_path is not None
         return {
@@ -200,9 +201,13 @@ class CornellDataset(Dataset):
             "n_positive": sum(int(p.shape[0]) for p in self._positives),
             "n_negative": sum(int(n.shape[0]) for n in self._negatives),
             "n_dropped": sum(s.n_nan for s in self._stats),
-            "n_not_rectangular": sum(s.n_not_rectangular for s in self._stats),
             "n_objects": len({o for o, _ in self._objects}) if has_mapping else None,
         }
+
+    def rectangle_stats(self) -> list[RectangleStats]:
+        """What reading each rectangle file found (kept, NaN-dropped, not rectangular), in
+        image order, positives before negatives."""
+        return list(self._stats)
 
     def paths(self, i: int) -> dict[str, Path]:
         """The files of image ``i``: ``rgb``, ``tiff``, ``pcd``, ``positives``, ``negatives``
