@@ -1,1 +1,21 @@
 """Sparse coders: patches ``x (N, P)`` against a dictionary ``(K, P)`` give codes ``(N, K)``."""
+
+from dlsr_torch.coding.kmeans_triangle import KMeansTriangle, kmeans_triangle
+from dlsr_torch.coding.masked_omp import MaskedOMP, masked_omp
+from dlsr_torch.coding.omp import OMP, omp, omp_gram
+from dlsr_torch.coding.polarity import PolaritySplit, polarity_split
+from dlsr_torch.coding.soft_threshold import SoftThreshold, soft_threshold
+
+__all__ = [
+    "omp",
+    "omp_gram",
+    "OMP",
+    "masked_omp",
+    "MaskedOMP",
+    "soft_threshold",
+    "SoftThreshold",
+    "kmeans_triangle",
+    "KMeansTriangle",
+    "polarity_split",
+    "PolaritySplit",
+]

@@ -25,6 +25,7 @@ def check_codes_input(x: torch.Tensor, dictionary: torch.Tensor, mask: torch.Ten
         ShapeError: wrong number of dimensions, or ``P`` differs between ``x`` and ``dictionary``.
         DTypeError: not float32/float64, or the two dtypes differ, or ``mask`` is not bool.
         DeviceError: the tensors are on different devices.
+        ValueError: NaN or inf in ``dictionary`` or in ``x`` (where ``mask`` is ``True``).
     """
     check_shape(x, "x", ("N", "P"))
     check_shape(dictionary, "dictionary", ("K", "P"))
@@ -44,7 +45,18 @@ def check_codes_input(x: torch.Tensor, dictionary: torch.Tensor, mask: torch.Ten
             raise DTypeError(f"mask must be a bool tensor (True = observed), got {mask.dtype}; use mask.bool()")
         named.append(("mask", mask))
     check_same_device(*named)
+    _check_finite("dictionary", dictionary)
+    _check_finite("x", x if mask is None else torch.where(mask, x, torch.zeros((), dtype=x.dtype, device=x.device)))
     return dtype
+
+
+def _check_finite(name: str, t: torch.Tensor) -> None:
+    bad = int((~torch.isfinite(t)).sum())
+    if bad:
+        raise ValueError(
+            f"{name} has {bad} NaN/inf entries; missing values must come as a mask "
+            "(use masked_omp with mask=False there), never as NaN"
+        )
 
 
 def check_gram_input(correlations: torch.Tensor, gram: torch.Tensor, norms_sq: torch.Tensor | None = None) -> torch.dtype:
