@@ -125,7 +125,9 @@ LIBLINEAR_CASES = [
 @pytest.mark.parametrize("dual", [False, True], ids=["primal", "dual"])
 @pytest.mark.parametrize("n,f,separable,C", LIBLINEAR_CASES)
 def test_matches_liblinear_with_penalized_intercept(n, f, separable, C, dual):
-    x, y = _problem(n, f, separable, seed=n + f)
+    # offset=1: an imbalanced problem (75 to 95 % positives) whose optimal intercept is large
+    # enough that fitting it unpenalised would fail these checks.
+    x, y = _problem(n, f, separable, seed=n + f, offset=1.0)
     w_ref, b_ref, pred_ref = _liblinear(x, y, C, dual)
     w, b, info = fit_l2svm(x, y, C, tol=1e-7, max_iter=5000, penalize_intercept=True)
     assert info["converged"], info
@@ -136,8 +138,8 @@ def test_matches_liblinear_with_penalized_intercept(n, f, separable, C, dual):
     assert f_ours <= f_ref * (1 + 1e-4)
     assert f_ours == pytest.approx(f_ref, rel=1e-4)
     # Strictly convex objective: the minimiser itself is unique.
-    assert float((w - w_ref).norm() / w_ref.norm()) < 1e-3
-    assert float(b - b_ref) == pytest.approx(0.0, abs=1e-3 * max(1.0, abs(float(b_ref))))
+    assert float((w - w_ref).norm() / w_ref.norm()) < 1e-4
+    assert float(b - b_ref) == pytest.approx(0.0, abs=1e-4 * max(1.0, abs(float(b_ref))))
     # Predictions may differ only for samples within rounding distance of the hyperplane (ties).
     pred = (x @ w + b) > 0
     agree = float((pred == pred_ref).double().mean())
@@ -147,8 +149,8 @@ def test_matches_liblinear_with_penalized_intercept(n, f, separable, C, dual):
 
 def test_realistic_size_pooled_features_match_liblinear():
     # N = 600 rectangles, F = 2400 = 4 quadrants x 2 polarities x K = 300 atoms, as in the paper.
-    # C = 0.01: in the F > N (separable) regime a large C makes L-BFGS slow (near hard margin);
-    # small C is also where the cross-validated C lands for standardized features of this size.
+    # C = 0.01 keeps this test fast: with F > N the data are separable and a large C (near hard
+    # margin) makes the problem ill-conditioned, so L-BFGS needs thousands of iterations.
     raw, y = _pooled_like(600, 2400, seed=5)
     x = FeatureScaler().fit_transform(raw)
     C = 0.01
@@ -162,7 +164,6 @@ def test_realistic_size_pooled_features_match_liblinear():
     assert f_ours == pytest.approx(f_ref, rel=1e-4)
     agree = float((((x @ w + b) > 0) == pred_ref).double().mean())
     assert agree >= 0.995
-    # Held-out features go through the same head.
     assert _relative_grad(w, b, x, y, C, True) < 1e-5
 
 
