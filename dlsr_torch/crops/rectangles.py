@@ -164,8 +164,9 @@ def crop_rectangles(
             (:mod:`dlsr_torch.geometry.formats`); converted to ``channels``' dtype.
         batch_index: ``(N,)`` integer, the image of each rectangle; may be None when ``B == 1``.
         size: the crop side ``S`` (24 in the paper).
-        chunk_size: rectangles sampled per ``grid_sample`` call; bounds the memory of the
-            sampling grids to about ``B * chunk_size * S^2`` coordinates.
+        chunk_size: grid slots per ``grid_sample`` call (a slot holds one rectangle; images with
+            fewer rectangles than others in a chunk leave slots empty): the sampling grids and
+            samples of one call hold at most ``chunk_size * S^2`` points.
 
     Returns:
         ``crops`` ``(N, C, S, S)`` of ``channels``' dtype, 0 in the padding band, and
