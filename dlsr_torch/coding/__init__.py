@@ -5,6 +5,7 @@ from dlsr_torch.coding.masked_omp import MaskedOMP, masked_omp
 from dlsr_torch.coding.omp import OMP, omp, omp_gram
 from dlsr_torch.coding.polarity import PolaritySplit, polarity_split
 from dlsr_torch.coding.soft_threshold import SoftThreshold, soft_threshold
+from dlsr_torch.coding.unrolled_omp import UnrolledOMP, unrolled_omp
 
 __all__ = [
     "omp",
@@ -18,4 +19,6 @@ __all__ = [
     "KMeansTriangle",
     "polarity_split",
     "PolaritySplit",
+    "unrolled_omp",
+    "UnrolledOMP",
 ]
