@@ -177,7 +177,8 @@ def crop_rectangles(
         DTypeError: ``channels`` not float32/float64, ``mask`` not bool, ``rects`` not float,
             ``batch_index`` not integer.
         DeviceError: inputs on different devices.
-        ValueError: rectangles with NaN/inf entries or zero/negative ``w`` or ``h`` (indices
+        ValueError: NaN/inf in ``channels`` (even where ``mask`` is False), rectangles with
+            NaN/inf entries or zero/negative ``w`` or ``h`` (indices
             named), ``batch_index`` missing while ``B > 1`` or out of ``[0, B)`` (indices named),
             ``size`` or ``chunk_size`` not positive.
     """
@@ -209,6 +210,11 @@ def crop_rectangles(
         raise ValueError(f"size must be a positive integer, got {size}")
     if int(chunk_size) != chunk_size or chunk_size < 1:
         raise ValueError(f"chunk_size must be a positive integer, got {chunk_size}")
+    if not bool(torch.isfinite(channels).all()):
+        raise ValueError(
+            "channels contain NaN/inf; bilinear sampling would spread them into the crops. "
+            "Zero invalid pixels and mark them False in mask (rgbd_to_channels does this)"
+        )
     bad = ~torch.isfinite(rects).all(dim=1) | ~(rects[:, 3] > 0) | ~(rects[:, 4] > 0)
     if bool(bad.any()):
         idx = bad.nonzero().flatten().tolist()

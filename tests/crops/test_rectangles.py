@@ -246,6 +246,10 @@ def test_errors():
         crop_rectangles(ch, mk, r, torch.tensor([0, 2, 1]))
     with pytest.raises(ValueError, match=r"rectangle\(s\) \[0\] have \[-1\]"):
         crop_rectangles(ch, mk, r, torch.tensor([-1, 0, 1]))
+    nan_ch = ch.clone()
+    nan_ch[0, 0, 0, 0] = float("nan")
+    with pytest.raises(ValueError, match="channels contain NaN/inf"):
+        crop_rectangles(nan_ch, mk, r, bi)
     bad = r.clone()
     bad[1, 3] = 0.0
     bad[2, 0] = float("nan")
