@@ -8,7 +8,7 @@ gain-shape VQ, normalized k-means (Coates, Lee, Ng 2011), random patches and ran
 from __future__ import annotations
 
 from dlsr_torch.dictionaries.base import DictionaryLearner, normalize_rows
-from dlsr_torch.dictionaries.gsvq import GainShapeVQ, gsvq_assign
+from dlsr_torch.dictionaries.gsvq import GainShapeVQ, gsvq_assign, gsvq_plusplus
 from dlsr_torch.dictionaries.kmeans import NormalizedKMeans, kmeans_assign, kmeans_plusplus
 from dlsr_torch.dictionaries.odl import ODL0, ODL1, OnlineDictionaryLearning, odl_beta, odl_dictionary_update, odl_step
 from dlsr_torch.dictionaries.random import RandomPatches, RandomUniform
@@ -27,6 +27,7 @@ __all__ = [
     "make_learner",
     "normalize_rows",
     "gsvq_assign",
+    "gsvq_plusplus",
     "kmeans_assign",
     "kmeans_plusplus",
     "odl_beta",

@@ -20,7 +20,32 @@ import torch
 from dlsr_torch.dictionaries.base import Seed, normalize_rows
 from dlsr_torch.dictionaries.kmeans import _AssignUpdateLearner
 
-__all__ = ["GainShapeVQ", "gsvq_assign"]
+__all__ = ["GainShapeVQ", "gsvq_assign", "gsvq_plusplus"]
+
+
+def gsvq_plusplus(x: torch.Tensor, k: int, generator: torch.Generator) -> torch.Tensor:
+    """k-means++-style seeding for gain-shape VQ (Arthur & Vassilvitskii 2007, with the
+    residual energy ``||x||^2 - max_j <x, d_j>^2`` in place of the squared distance).
+
+    Args:
+        x: ``(M, P)`` samples, ``M >= k``.
+        k: number of atoms.
+        generator: CPU generator.
+
+    Returns:
+        ``(k, P)`` unit-norm rows of ``x``.
+    """
+    xx = (x * x).sum(1)
+    resid = xx.clone()
+    chosen = []
+    for _ in range(k):
+        total = resid.sum()
+        probs = resid / total if float(total) > 0 else torch.full_like(resid, 1.0 / resid.numel())
+        i = int(torch.multinomial(probs.double().cpu(), 1, generator=generator))
+        chosen.append(i)
+        d = x[i] / x[i].norm().clamp_min(1e-300)
+        resid = torch.minimum(resid, (xx - (x @ d) ** 2).clamp_min(0.0))
+    return normalize_rows(x[torch.tensor(chosen, device=x.device)])
 
 
 def gsvq_assign(x: torch.Tensor, dictionary: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -43,7 +68,10 @@ class GainShapeVQ(_AssignUpdateLearner):
 
     Args:
         n_components: K.
-        init: ``"data"`` (K uniformly drawn samples, normalized) or a ``(K, P)`` tensor.
+        init: ``"k-means++"`` (default; :func:`gsvq_plusplus` on a uniform ``init_size``
+            subsample: plain random samples often start two atoms in one direction and the
+            alternation cannot separate them), ``"data"`` (K uniformly drawn samples,
+            normalized) or a ``(K, P)`` tensor.
         max_iter: passes for ``fit``.
         tol: stop when the total squared atom change ``sum_j ||d_j^new - d_j^old||^2 <= tol``.
         batch_size: rows per matmul when ``X`` is a tensor.
@@ -57,18 +85,23 @@ class GainShapeVQ(_AssignUpdateLearner):
     def __init__(
         self,
         n_components: int = 300,
-        init: str | torch.Tensor = "data",
+        init: str | torch.Tensor = "k-means++",
         max_iter: int = 50,
         tol: float = 1e-6,
         batch_size: int = 8192,
+        init_size: int | None = None,
         seed: Seed = 0,
     ):
-        super().__init__(n_components, init, max_iter, tol, batch_size, None, seed)
+        super().__init__(n_components, init, max_iter, tol, batch_size, init_size, seed)
+
+    _inits = ("k-means++", "data")
 
     def _from_samples(self, rows: torch.Tensor) -> torch.Tensor:
         return normalize_rows(rows)
 
     def _init_from_sample(self, sample, gen):
+        if isinstance(self.init, str) and self.init == "k-means++" and sample.shape[0] >= self.n_components:
+            return gsvq_plusplus(sample, self.n_components, gen)
         return normalize_rows(super()._init_from_sample(sample, gen))
 
     def _assign(self, x, state):

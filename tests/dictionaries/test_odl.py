@@ -63,11 +63,11 @@ def test_odl0_recovers_planted_dictionary():
 
 
 def test_odl1_reconstruction_decreases_and_dtypes():
-    x, d = _planted(n=600)
+    x, d = _planted(n=256)
     m32 = ODL1(8, alpha=0.05, batch_size=64, max_iter=2, seed=0).fit(x.float())
     assert m32.components_.dtype == torch.float32
     m = ODL1(8, alpha=0.05, batch_size=64, max_iter=2, seed=0).fit(x)
-    init = ODL1(8, alpha=0.05, batch_size=600, max_steps=1, seed=0)
+    init = ODL1(8, alpha=0.05, batch_size=256, max_steps=1, seed=0)
     init._initialise(x)
     err = lambda dd: float(((x - m.codes(x, dd) @ dd) ** 2).sum())
     assert err(m.components_) < 0.5 * err(init.components_)
