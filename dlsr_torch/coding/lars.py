@@ -1,0 +1,440 @@
+"""Exact lasso by least-angle regression (LARS-lasso), batched over samples.
+
+For every patch ``x`` (a row of ``x (N, P)``) and a dictionary ``D (K, P)`` the code ``w (K,)``
+minimises
+
+    0.5 * ||x - w D||_2^2 + alpha * ||w||_1,
+
+the objective of SPAMS ``spams.lasso(X, D, lambda1=alpha, mode=2)`` and of scikit-learn's
+``sparse_encode(X, D, algorithm="lasso_lars", alpha=alpha)`` (scikit-learn divides ``alpha`` by
+``P`` and its ``LassoLars`` multiplies the data term by ``1 / (2 P)``, so the minimisers are the
+same).
+
+Algorithm: the LARS homotopy with the lasso modification of Efron, Hastie, Johnstone and
+Tibshirani, "Least Angle Regression", Annals of Statistics 2004. The regularisation ``lambda``
+starts at ``max_k |x d_kᵀ|`` (where ``w = 0`` is optimal) and decreases; along each segment the
+active coefficients move so that every active correlation keeps ``|d_kᵀ r| = lambda`` with the sign
+of its coefficient. A segment ends at the first event: an inactive atom's correlation reaches
+``lambda`` (it joins), an active coefficient crosses zero (it leaves: the lasso modification), or
+``lambda`` reaches ``alpha`` (the last segment is cut there, so the solution is exact, not a
+kink of the path).
+
+Batching: all samples of a chunk advance one event per step together. The active set of each
+sample lives in ``cap`` padded slots (a validity mask marks the used ones; a dropped atom leaves a
+hole that a later atom fills). Only the Gram matrix ``G = D Dᵀ`` is used, never ``x`` again; the
+inverse ``G_AA^{-1}`` of the active Gram block is kept per sample and changed by one rank-one
+update per event (bordering on a join, the Schur-complement deletion on a leave), so no
+per-sample factorisation is ever recomputed. The final coefficients are recomputed from the
+final active set, ``w_A = G_AA^{-1} (x D_Aᵀ - alpha s_A)``, plus one step of iterative
+refinement, so roundoff does not accumulate along the path. Samples that are done are frozen and
+compacted out of the batch, so the cost follows the total number of events rather than the
+longest path.
+
+The core (:func:`lars_lasso_gram`) only talks to the Gram matrix through a small operator, which
+lets :mod:`dlsr_torch.coding.masked_lars` reuse it with per-sample Grams ``D diag(m_n) Dᵀ``
+that are never formed.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import torch
+from torch import nn
+
+from dlsr_torch.coding._checks import check_codes_input, check_gram_input
+from dlsr_torch.errors import ConfigError, NumericalWarning
+
+__all__ = ["lasso_lars", "lars_lasso_gram", "LassoLARS"]
+
+# Samples per chunk: the state is a few (n, K) tensors plus G_AA^{-1} (n, cap, cap). 2048 keeps
+# that well inside a CPU's last-level cache for active sets of ~60 while the (n, K) @ (K, K)
+# product per step stays large enough for BLAS to run at full speed.
+_CHUNK = 2048
+# Slots are added this many at a time when an active set outgrows its storage.
+_CAP_STEP = 16
+
+
+class _SharedGram:
+    """Gram operator of one dictionary shared by all samples: ``G (K, K)``."""
+
+    def __init__(self, gram: torch.Tensor):
+        self.gram = gram
+        self.diag = gram.diagonal()
+
+    def subset(self, rows: torch.Tensor) -> "_SharedGram":
+        return self
+
+    def matvec(self, v: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
+        """``v G`` for ``v (n, K)``."""
+        return torch.mm(v, self.gram, out=out)
+
+    def column_at(self, j: torch.Tensor, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Entries ``G[j_n, idx_n]`` ``(n, cap)`` and the diagonal ``G[j_n, j_n]`` ``(n,)``."""
+        return self.gram[j.unsqueeze(1), idx], self.diag[j]
+
+
+def _check_alpha(alpha: float) -> float:
+    if isinstance(alpha, torch.Tensor):
+        if alpha.numel() != 1:
+            raise ConfigError(f"alpha must be a scalar, got a tensor of shape {tuple(alpha.shape)}")
+        alpha = alpha.item()
+    if isinstance(alpha, bool) or not isinstance(alpha, (int, float)):
+        raise ConfigError(f"alpha must be a float, got {type(alpha).__name__}")
+    alpha = float(alpha)
+    if not math.isfinite(alpha) or alpha <= 0.0:
+        raise ConfigError(
+            f"alpha must be a finite float > 0, got {alpha}; alpha = 0 is (minimum-l1) least squares, "
+            "which is ill-posed for an overcomplete dictionary: use a small positive alpha or "
+            "orthogonal matching pursuit instead"
+        )
+    return alpha
+
+
+def _check_max_iter(max_iter: int | None, n_atoms: int) -> int:
+    if max_iter is None:
+        # Each atom joins and leaves at most a few times on practical paths; 4 K leaves room for
+        # drops while still bounding a degenerate (cycling) path.
+        return 4 * n_atoms + 10
+    if isinstance(max_iter, bool) or not isinstance(max_iter, int):
+        raise ConfigError(f"max_iter must be an int or None, got {type(max_iter).__name__}")
+    if max_iter < 1:
+        raise ConfigError(f"max_iter must be >= 1, got {max_iter}")
+    return max_iter
+
+
+def _lars_chunk(c0: torch.Tensor, op, alpha: float, max_iter: int, counts: dict) -> torch.Tensor:
+    """LARS-lasso for one chunk. ``c0 (n, K)`` correlations ``x Dᵀ``; returns codes ``(n, K)``."""
+    n, k = c0.shape
+    dtype, device = c0.dtype, c0.device
+    eps = torch.finfo(dtype).eps
+    # A joining atom whose Schur complement 1 - R^2 (relative to its own squared norm) is below
+    # this is taken as linearly dependent on the active ones (cf. scikit-learn's lars_path, which
+    # drops "degenerate regressors" on a tiny Cholesky pivot).
+    dep_tol = 1e3 * eps
+    inf = float("inf")
+    tiny = torch.finfo(dtype).tiny
+
+    out = torch.zeros(n, k, dtype=dtype, device=device)
+    lam = c0.abs().amax(dim=1) if k > 0 else torch.zeros(n, dtype=dtype, device=device)
+    live = torch.nonzero(lam > alpha).squeeze(1)  # alpha >= max |x Dᵀ|: the zero code is optimal
+    if live.numel() == 0:
+        return out
+
+    cap = min(_CAP_STEP, k)
+    m = live.numel()
+    st = {
+        "row": live,
+        "c0": c0[live],
+        "c": c0[live].clone(),
+        "lam": lam[live],
+        "idx": torch.zeros(m, cap, dtype=torch.long, device=device),
+        "valid": torch.zeros(m, cap, dtype=torch.bool, device=device),
+        "sgn": torch.zeros(m, cap, dtype=dtype, device=device),
+        "beta": torch.zeros(m, cap, dtype=dtype, device=device),
+        "u": torch.zeros(m, cap, dtype=dtype, device=device),
+        "ginv": torch.zeros(m, cap, cap, dtype=dtype, device=device),
+        "blocked": torch.zeros(m, k, dtype=torch.bool, device=device),  # active or dependent
+        "drop_atom": torch.full((m,), -1, dtype=torch.long, device=device),
+        "drop_sign": torch.zeros(m, dtype=dtype, device=device),
+        "iters": torch.zeros(m, dtype=torch.long, device=device),
+        "frozen": torch.zeros(m, dtype=torch.bool, device=device),
+    }
+    op = op.subset(live)
+    ar = torch.arange(m, device=device)
+
+    def grow(st: dict, extra: int) -> None:
+        pad2 = (0, extra)
+        st["idx"] = torch.nn.functional.pad(st["idx"], pad2)
+        st["valid"] = torch.nn.functional.pad(st["valid"], pad2)
+        for name in ("sgn", "beta", "u"):
+            st[name] = torch.nn.functional.pad(st[name], pad2)
+        st["ginv"] = torch.nn.functional.pad(st["ginv"], (0, extra, 0, extra))
+
+    def add(st: dict, op, ar: torch.Tensor, do: torch.Tensor, atom: torch.Tensor) -> None:
+        """Join ``atom (n,)`` where ``do (n,)``: bordering update of G_AA^{-1} and u."""
+        nonlocal cap
+        full = st["valid"].all(dim=1) & do
+        if bool(full.any()):
+            extra = min(_CAP_STEP, k - cap) if cap < k else 0
+            if extra > 0:
+                grow(st, extra)
+                cap += extra
+        b, gjj = op.column_at(atom, st["idx"])
+        b = b * st["valid"]
+        beta = torch.bmm(st["ginv"], b.unsqueeze(2)).squeeze(2)
+        sigma = gjj - (b * beta).sum(dim=1)
+        free = ~st["valid"]
+        has_slot = free.any(dim=1)
+        dependent = do & (~has_slot | (sigma <= dep_tol * gjj))
+        n_dep = int(dependent.sum())
+        if n_dep:
+            counts["dependent"] += n_dep
+            st["blocked"][ar[dependent], atom[dependent]] = True
+        do = do & ~dependent
+        slot = free.to(torch.uint8).argmax(dim=1)
+        s_new = torch.sign(st["c"].gather(1, atom.unsqueeze(1)).squeeze(1))
+        inv_sigma = torch.where(do, 1.0 / torch.where(do, sigma, torch.ones_like(sigma)), torch.zeros_like(sigma))
+        z = beta.clone()
+        z[ar, slot] = -1.0
+        z = z * do.unsqueeze(1)
+        # G'^{-1} = G^{-1} (padded with a zero row/column at the new slot) + z zᵀ / sigma.
+        st["ginv"].baddbmm_(z.unsqueeze(2), (z * inv_sigma.unsqueeze(1)).unsqueeze(1))
+        # u' = G'^{-1} s' = u + z (betaᵀ s - s_new) / sigma.
+        coef = ((beta * st["sgn"]).sum(dim=1) - s_new) * inv_sigma
+        st["u"].add_(z * coef.unsqueeze(1))
+        rows = ar[do]
+        sl = slot[do]
+        at = atom[do]
+        sn = s_new[do]
+        st["idx"][rows, sl] = at
+        st["valid"][rows, sl] = True
+        st["sgn"][rows, sl] = sn
+        st["beta"][rows, sl] = 0.0
+        st["blocked"][rows, at] = True
+
+    def drop(st: dict, ar: torch.Tensor, do: torch.Tensor, slot: torch.Tensor) -> None:
+        """Leave slot ``slot (n,)`` where ``do (n,)``: Schur-complement deletion from G_AA^{-1}."""
+        rows = ar[do]
+        sl = slot[do]
+        ginv = st["ginv"]
+        g = ginv[rows, :, sl]  # (d, cap) column of the dropped slot
+        gpp = g[torch.arange(rows.numel(), device=device), sl]
+        up = st["u"][rows, sl]
+        ginv[rows] -= g.unsqueeze(2) * (g / gpp.unsqueeze(1)).unsqueeze(1)
+        st["u"][rows] -= g * (up / gpp).unsqueeze(1)
+        ginv[rows, sl, :] = 0.0
+        ginv[rows, :, sl] = 0.0
+        st["u"][rows, sl] = 0.0
+        at = st["idx"][rows, sl]
+        st["drop_atom"][rows] = at
+        st["drop_sign"][rows] = st["sgn"][rows, sl]
+        st["valid"][rows, sl] = False
+        st["sgn"][rows, sl] = 0.0
+        st["beta"][rows, sl] = 0.0
+        st["idx"][rows, sl] = 0
+        st["blocked"][rows, at] = False
+
+    def finish(st: dict, op, keep: torch.Tensor) -> None:
+        """Write the codes of the samples ``keep`` (indices into the batch), recomputed exactly."""
+        sub_op = op.subset(keep)
+        ginv = st["ginv"][keep]
+        idx = st["idx"][keep]
+        valid = st["valid"][keep]
+        sgn = st["sgn"][keep]
+        c0 = st["c0"][keep]
+        target = (c0.gather(1, idx) - st["lam"][keep].unsqueeze(1) * sgn) * valid
+        w = torch.bmm(ginv, target.unsqueeze(2)).squeeze(2)
+        dense = torch.zeros(keep.numel(), k, dtype=dtype, device=device)
+        dense.scatter_add_(1, idx, w * valid)
+        # One step of iterative refinement: G_AA w = target up to roundoff in G_AA^{-1}.
+        resid = (target - sub_op.matvec(dense).gather(1, idx)) * valid
+        w = w + torch.bmm(ginv, resid.unsqueeze(2)).squeeze(2)
+        dense = torch.zeros(keep.numel(), k, dtype=dtype, device=device)
+        dense.scatter_add_(1, idx, w * valid)
+        out[st["row"][keep]] = dense
+
+    # First event: the most correlated atom joins at lambda_0 = max |c0|.
+    first = st["c"].abs().argmax(dim=1)
+    add(st, op, ar, torch.ones(m, dtype=torch.bool, device=device), first)
+    st["iters"] += 1
+
+    def buffers(m: int) -> list[torch.Tensor]:
+        return [torch.empty(m, k, dtype=dtype, device=device) for _ in range(6)]
+
+    udense, a, t1, t2, t3, t4 = buffers(m)
+    while True:
+        u = st["u"]
+        udense.zero_().scatter_add_(1, st["idx"], u)  # padded slots point at atom 0 with u = 0
+        op.matvec(udense, out=a)  # d c / d gamma = -a
+        c, lam = st["c"], st["lam"]
+        lam_ = lam.unsqueeze(1)
+        # Joins: c - gamma a = +-(lambda - gamma), solved for gamma >= 0. A root whose
+        # denominator is <= 0 has no crossing; clamping the denominator to `tiny` sends it past
+        # lambda, beyond the stop at lambda - alpha, so it is never chosen.
+        torch.sub(lam_, c, out=t1).clamp_min_(0.0)
+        torch.sub(1.0, a, out=t2).clamp_min_(tiny)
+        t1.div_(t2)
+        torch.add(lam_, c, out=t3).clamp_min_(0.0)
+        torch.add(a, 1.0, out=t4).clamp_min_(tiny)
+        t3.div_(t4)
+        # The atom that just left sits on the boundary it left from: that root (gamma = 0) is
+        # spurious (Efron et al. 2004, section 3.1, lasso modification).
+        just = st["drop_atom"] >= 0
+        if bool(just.any()):
+            r = ar[just]
+            ja = st["drop_atom"][just]
+            pos = st["drop_sign"][just] > 0
+            t1[r[pos], ja[pos]] = inf
+            t3[r[~pos], ja[~pos]] = inf
+            st["drop_atom"][just] = -1
+        torch.minimum(t1, t3, out=t1).masked_fill_(st["blocked"], inf)
+        gamma_join, atom = t1.min(dim=1)
+        # Leaves: an active coefficient moving towards zero reaches it.
+        beta = st["beta"]
+        shrinking = st["valid"] & (beta * u < 0)
+        g_drop = torch.where(shrinking, -beta / torch.where(shrinking, u, torch.ones_like(u)), inf)
+        gamma_drop, slot = g_drop.min(dim=1)
+        gamma_stop = lam - alpha
+        frozen = st["frozen"]
+        reached = ~frozen & (gamma_stop <= torch.minimum(gamma_join, gamma_drop))
+        stop = reached | frozen
+        is_drop = ~stop & (gamma_drop < gamma_join)
+        is_join = ~stop & ~is_drop
+        gamma = torch.where(reached, gamma_stop, torch.minimum(gamma_join, gamma_drop))
+        gamma.masked_fill_(frozen, 0.0)
+        # Move along the segment.
+        beta.add_(u * gamma.unsqueeze(1))
+        # Only inactive correlations are read again (active ones are lambda s by construction).
+        c.addcmul_(a, gamma.unsqueeze(1), value=-1.0)
+        lam.sub_(gamma)
+        lam[reached] = alpha
+        st["iters"] += 1
+        if bool(is_drop.any()):
+            drop(st, ar, is_drop, slot)
+        if bool(is_join.any()):
+            add(st, op, ar, is_join, atom)
+        exhausted = ~stop & (st["iters"] >= max_iter)
+        counts["max_iter"] += int(exhausted.sum())
+        done = stop | exhausted
+        n_done = int(done.sum())
+        m = done.numel()
+        if n_done == m:
+            finish(st, op, ar)
+            break
+        if n_done * 8 >= m or (n_done and m - n_done < 64):
+            # Compact: finished samples leave the batch.
+            finish(st, op, torch.nonzero(done).squeeze(1))
+            keep = torch.nonzero(~done).squeeze(1)
+            st = {name: t[keep] for name, t in st.items()}
+            op = op.subset(keep)
+            ar = torch.arange(keep.numel(), device=device)
+            udense, a, t1, t2, t3, t4 = buffers(keep.numel())
+        elif n_done:
+            # Freeze them until the next compaction: no direction, no event.
+            st["frozen"] = done
+            st["u"][done] = 0.0
+    bad = ~torch.isfinite(out).all(dim=1)
+    if bool(bad.any()):
+        counts["nonfinite"] += int(bad.sum())
+        out[bad] = 0.0
+    return out
+
+
+def _run_chunks(c0: torch.Tensor, op, alpha: float, max_iter: int, chunk_size: int, where: str) -> torch.Tensor:
+    """Run the core over chunks of samples and emit one counted warning for all of them."""
+    counts = {"dependent": 0, "max_iter": 0, "nonfinite": 0}
+    n, k = c0.shape
+    out = torch.empty(n, k, dtype=c0.dtype, device=c0.device)
+    for start in range(0, n, chunk_size):
+        stop = min(start + chunk_size, n)
+        rows = torch.arange(start, stop, device=c0.device)
+        out[start:stop] = _lars_chunk(c0[start:stop], op.subset(rows), alpha, max_iter, counts)
+    notes = []
+    if counts["dependent"]:
+        notes.append(f"{counts['dependent']} joining atoms were linearly dependent on the active ones and skipped")
+    if counts["max_iter"]:
+        notes.append(f"{counts['max_iter']} samples reached max_iter={max_iter} before lambda = alpha (their codes solve the lasso at a larger lambda)")
+    if counts["nonfinite"]:
+        notes.append(f"{counts['nonfinite']} samples gave non-finite codes and were set to zero")
+    if notes:
+        warnings.warn(f"{where}: " + "; ".join(notes), NumericalWarning, stacklevel=3)
+    return out
+
+
+def lars_lasso_gram(
+    correlations: torch.Tensor, gram: torch.Tensor, alpha: float, *, max_iter: int | None = None
+) -> torch.Tensor:
+    """Exact LARS-lasso in Gram form (Efron et al. 2004), batched over samples.
+
+    Solves ``min_w 0.5 w G wᵀ - w cᵀ + alpha ||w||_1`` per row ``c`` of ``correlations``, which is
+    the lasso ``0.5 ||x - w D||^2 + alpha ||w||_1`` when ``c = x Dᵀ`` and ``G = D Dᵀ``.
+
+    Args:
+        correlations: ``(N, K)`` correlations ``x Dᵀ``, float32 or float64.
+        gram: ``(K, K)`` Gram matrix ``D Dᵀ``, same dtype and device.
+        alpha: the l1 weight, a finite float > 0.
+        max_iter: largest number of path events (joins plus leaves) per sample; ``None`` means
+            ``4 K + 10``.
+
+    Returns:
+        ``(N, K)`` codes, dtype of ``correlations``.
+
+    Raises:
+        ShapeError, DTypeError, DeviceError: bad tensors.
+        ConfigError: ``alpha <= 0`` or not finite, ``max_iter < 1``.
+
+    Warns:
+        NumericalWarning: with counts, when joining atoms are linearly dependent on the active set
+            (they are skipped), when samples reach ``max_iter``, or when a code was non-finite
+            (it is set to zero; NaN never leaves this function).
+    """
+    check_gram_input(correlations, gram)
+    alpha = _check_alpha(alpha)
+    max_iter = _check_max_iter(max_iter, gram.shape[0])
+    return _run_chunks(correlations, _SharedGram(gram), alpha, max_iter, _CHUNK, "lars_lasso_gram")
+
+
+def lasso_lars(x: torch.Tensor, dictionary: torch.Tensor, alpha: float, *, max_iter: int | None = None) -> torch.Tensor:
+    """Lasso codes by LARS (Efron, Hastie, Johnstone, Tibshirani, "Least Angle Regression", 2004).
+
+    For each row ``x_n`` returns the exact minimiser of
+
+        0.5 * ||x_n - w D||_2^2 + alpha * ||w||_1,
+
+    the solution of ``spams.lasso(X, D, lambda1=alpha, mode=2)`` and of scikit-learn's
+    ``sparse_encode(X, D, algorithm="lasso_lars", alpha=alpha)``. Batched and device-agnostic;
+    see the module docstring for the algorithm.
+
+    Args:
+        x: ``(N, P)`` patches, float32 or float64.
+        dictionary: ``(K, P)`` atoms as rows (unit norm in this project, not required here).
+        alpha: the l1 weight, a finite float > 0. ``alpha >= max_k |x_n d_kᵀ|`` gives the zero
+            code for that sample. ``alpha = 0`` (least squares) is refused: it is ill-posed for an
+            overcomplete dictionary.
+        max_iter: largest number of path events (joins plus leaves) per sample; ``None`` means
+            ``4 K + 10``.
+
+    Returns:
+        ``(N, K)`` codes, dtype and device of ``x``.
+
+    Raises:
+        ShapeError: ``x`` is not ``(N, P)``, ``dictionary`` not ``(K, P)`` with the same ``P``.
+        DTypeError: not float32/float64, or the dtypes differ.
+        DeviceError: the tensors are on different devices.
+        ConfigError: ``alpha`` is not a finite float > 0, or ``max_iter`` is not an int >= 1.
+
+    Warns:
+        NumericalWarning: with counts, for linearly dependent atoms (skipped), samples that
+            reached ``max_iter``, and non-finite codes (set to zero).
+    """
+    check_codes_input(x, dictionary)
+    alpha = _check_alpha(alpha)
+    max_iter = _check_max_iter(max_iter, dictionary.shape[0])
+    correlations = x @ dictionary.T
+    gram = dictionary @ dictionary.T
+    return _run_chunks(correlations, _SharedGram(gram), alpha, max_iter, _CHUNK, "lasso_lars")
+
+
+class LassoLARS(nn.Module):
+    """Lasso coder by LARS: ``forward(x, dictionary)`` is :func:`lasso_lars`.
+
+    Args:
+        alpha: the l1 weight, a finite float > 0.
+        max_iter: largest number of path events per sample, or ``None`` (``4 K + 10``).
+    """
+
+    def __init__(self, alpha: float, *, max_iter: int | None = None):
+        super().__init__()
+        self.alpha = _check_alpha(alpha)
+        if max_iter is not None:
+            _check_max_iter(max_iter, 1)
+        self.max_iter = max_iter
+
+    def forward(self, x: torch.Tensor, dictionary: torch.Tensor) -> torch.Tensor:
+        """Codes ``(N, K)`` of ``x (N, P)`` against ``dictionary (K, P)``."""
+        return lasso_lars(x, dictionary, self.alpha, max_iter=self.max_iter)
+
+    def extra_repr(self) -> str:
+        return f"alpha={self.alpha}, max_iter={self.max_iter}"
