@@ -13,6 +13,13 @@ formula. Duplicates (a corner that is also a crossing, touching or coincident ed
 area, so the result is exact up to rounding whatever the configuration; unlike clipping
 (Sutherland–Hodgman) there is no vertex buffer that rounding noise can overflow.
 
+Rounding is handled by two rules: a corner counts as inside when it is at most a few machine
+epsilons (relative to the pair's size) outside, so corners on an edge (touching, nested or
+identical rectangles) are kept; and a computed edge crossing counts only if it lies in both
+polygons, which rejects the unreliable crossings of nearly parallel edges. The error against
+exact rational arithmetic is then O(eps) relative to the rectangles' area (tested to 1e-9 in
+float64 on nearly collinear pairs, where shapely/GEOS itself can fail).
+
 The rectangle metric that uses this Jaccard index is Jiang, Moseson, Saxena, "Efficient grasping
 from RGBD images: Learning using a new rectangle representation", ICRA 2011
 (:mod:`dlsr_torch.geometry.metric`). Corner convention: :mod:`dlsr_torch.geometry.formats`;
@@ -51,6 +58,9 @@ def _cross(u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
 def _signed_area(vertices: torch.Tensor) -> torch.Tensor:
     """Shoelace signed area, ``(..., V, 2) -> (...)``; positive for counter-clockwise order in a
     y-up frame (clockwise on screen with y down)."""
+    # Relative to the mean vertex, so the products carry the polygon's size, not its distance
+    # from the origin (pixel coordinates in float32 would otherwise lose ~4 digits).
+    vertices = vertices - vertices.mean(dim=-2, keepdim=True)
     nxt = torch.roll(vertices, shifts=-1, dims=-2)
     return 0.5 * _cross(vertices, nxt).sum(dim=-1)
 
@@ -168,10 +178,23 @@ def _intersection_area(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     crossing = (~parallel) & (t >= 0) & (t <= 1) & (u >= 0) & (u <= 1)
     px = (ax[:, :, None] + t * eax_).flatten(1)  # (C, 16)
     py = (ay[:, :, None] + t * eay_).flatten(1)
+    # Nearly parallel edges make t and u ill-conditioned (error ~ eps / sin(angle)): a computed
+    # crossing may then slide along its edge past a corner of the other polygon, which would
+    # add area. Keep a crossing only if it lies in both polygons (within tol); a point on the
+    # boundary of one and inside the other is on the boundary of the intersection, so it adds
+    # nothing, and a true crossing dropped this way is one where the two edges are nearly
+    # parallel, so the sliver it bounds has area O(eps * size^2).
+    def inside(x, y, vx, vy, ex, ey, elen):  # (C, 16) points against (C, 4) edges -> (C, 16)
+        side = ex[:, None, :] * (y[:, :, None] - vy[:, None, :]) - ey[:, None, :] * (x[:, :, None] - vx[:, None, :])
+        return (side >= -tol * elen[:, None, :]).all(dim=2)
+
+    ea_len, eb_len = torch.hypot(eax, eay), torch.hypot(ebx, eby)
+    crossing = crossing.flatten(1)
+    crossing = crossing & inside(px, py, ax, ay, eax, eay, ea_len) & inside(px, py, bx, by, ebx, eby, eb_len)
 
     cx = torch.cat([ax, bx, px], dim=1)  # (C, 24) candidate vertices
     cy = torch.cat([ay, by, py], dim=1)
-    valid = torch.cat([a_in_b, b_in_a, crossing.flatten(1)], dim=1)
+    valid = torch.cat([a_in_b, b_in_a, crossing], dim=1)
     count = valid.sum(dim=1, keepdim=True)
     w = valid.to(a.dtype)
     n = count.clamp_min(1).to(a.dtype)

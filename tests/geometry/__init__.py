@@ -1,0 +1,1 @@
+"""Tests of dlsr_torch.geometry."""
