@@ -28,3 +28,11 @@ def cornell_root() -> Path:
 def _deterministic():
     torch.manual_seed(0)
     yield
+
+
+@pytest.fixture(scope="session")
+def synthetic_root(tmp_path_factory) -> Path:
+    """A small synthetic dataset in the Cornell layout (10 images, tiff depth), made once."""
+    from dlsr_torch.data import write_synthetic_dataset
+
+    return write_synthetic_dataset(tmp_path_factory.mktemp("synthetic") / "cornell", n_images=10, seed=3, depth_format="tiff")

@@ -1,0 +1,1 @@
+"""Evaluation: recognition accuracy, nested cross-validation (and, later, detection)."""

@@ -1,0 +1,272 @@
+r"""Recognition accuracy and nested cross-validation (Table 1 of Trottier et al., WACV 2017).
+
+Nested K x K' cross-validation over images (image-wise) or objects (object-wise):
+
+* the outer folds split the images; the dictionary (with standardization and ZCA) is learned on
+  the outer training part only;
+* the hyper-parameters — the SVM's C and the coder's own (lambda for LARS, gamma for OMP, tau for
+  ST) — are chosen by the mean accuracy over K' inner folds of the outer training part, the
+  inner folds being made the same way (image- or object-wise) inside it;
+* the model with the chosen hyper-parameters is refitted on the whole outer training part and
+  scored on the outer test part.
+
+Recognition accuracy is the fraction of labelled rectangles (positive and negative) of the test
+images whose SVM decision has the right sign.
+
+A run can be interrupted: each finished outer fold is written to a checkpoint JSON, and a run
+started again with the same checkpoint skips the folds already done. Folds are seeded
+independently (from ``seed`` and the fold index), so a resumed run ends with exactly the result
+of an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import statistics
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import torch
+
+from dlsr_torch.errors import ConfigError
+from dlsr_torch.pipeline import GraspRecognizer, PipelineConfig, labelled_crops
+
+__all__ = ["CVGrid", "default_grid", "recognition_accuracy", "nested_cross_validation", "LabelledCrops", "crops_of_dataset"]
+
+
+@dataclass
+class LabelledCrops:
+    """All labelled rectangle crops of a dataset, computed once and reused by every fold."""
+
+    crops: torch.Tensor  # (N, C, S, S)
+    mask: torch.Tensor  # (N, S, S) bool
+    labels: torch.Tensor  # (N,) bool
+    image_index: torch.Tensor  # (N,) long, index of the image in the dataset
+    n_images: int
+
+    def subset(self, images: Sequence[int] | torch.Tensor) -> "LabelledCrops":
+        images = torch.as_tensor(images, dtype=torch.long)
+        keep = torch.isin(self.image_index, images)
+        return LabelledCrops(self.crops[keep], self.mask[keep], self.labels[keep], self.image_index[keep], len(images))
+
+
+def crops_of_dataset(dataset, *, size: int = 24, progress: bool = False) -> LabelledCrops:
+    """Crop every positive and negative rectangle of every image of ``dataset``."""
+    prog = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        prog = lambda it: tqdm(it, total=len(dataset), desc="crops", unit="img", leave=False)  # noqa: E731
+    samples = (dataset[i] for i in range(len(dataset)))
+    crops, mask, labels, index = labelled_crops(samples, size=size, progress=prog)
+    return LabelledCrops(crops, mask, labels, index, len(dataset))
+
+
+@dataclass
+class CVGrid:
+    """Hyper-parameter values searched on the inner folds."""
+
+    C: Sequence[float] = (0.001, 0.01, 0.1, 1.0)
+    alpha: Sequence[float] = (0.25, 0.5, 1.0)  # LARS lambda, on ZCA-whitened patches
+    n_nonzero_coefs: Sequence[int] = (1, 3, 5)  # OMP gamma
+    tau: Sequence[float] = (0.0, 0.5, 1.0)  # ST threshold
+
+    def coder_values(self, config: PipelineConfig) -> list[dict[str, Any]]:
+        """The coder hyper-parameter settings to try for ``config``'s (resolved) coder.
+
+        A natural coder keeps the learner's own hyper-parameter (changing it would change the
+        dictionary), so only C is searched for it.
+        """
+        if config.coder == "n":
+            return [{}]
+        name = config.coder_spec().name
+        if name in ("lars", "mlars"):
+            return [{"alpha": a} for a in self.alpha]
+        if name in ("omp", "momp"):
+            return [{"n_nonzero_coefs": g} for g in self.n_nonzero_coefs]
+        if name == "st":
+            return [{"tau": t} for t in self.tau]
+        return [{}]
+
+    def to_dict(self) -> dict[str, list]:
+        return {"C": list(self.C), "alpha": list(self.alpha), "n_nonzero_coefs": list(self.n_nonzero_coefs), "tau": list(self.tau)}
+
+
+def default_grid() -> CVGrid:
+    return CVGrid()
+
+
+def recognition_accuracy(model: GraspRecognizer, data: LabelledCrops) -> float:
+    """Fraction of rectangles whose predicted label equals the true one."""
+    pred = model.predict(data.crops, data.mask)
+    return float((pred == data.labels).double().mean())
+
+
+def _folds(split: str, image_ids: Sequence[int], object_ids: Sequence[Any] | None, n_folds: int, seed: int):
+    from dlsr_torch.data.splits import image_wise_folds, object_wise_folds
+
+    if split == "image":
+        folds = image_wise_folds(len(image_ids), n_folds=n_folds, seed=seed)
+    elif split == "object":
+        if object_ids is None:
+            raise ConfigError("object-wise splits need object ids (a mapping file such as cgd_objects.txt)")
+        folds = object_wise_folds(list(object_ids), n_folds=n_folds, seed=seed)
+    else:
+        raise ConfigError(f"split must be 'image' or 'object', got {split!r}")
+    # map positions in image_ids back to dataset image indices
+    ids = torch.as_tensor(list(image_ids), dtype=torch.long)
+    return [(ids[torch.as_tensor(tr, dtype=torch.long)], ids[torch.as_tensor(te, dtype=torch.long)]) for tr, te in folds]
+
+
+def _inner_select(
+    model: GraspRecognizer,
+    train: LabelledCrops,
+    coder_settings: list[dict[str, Any]],
+    grid: CVGrid,
+    split: str,
+    object_of_image: dict[int, Any] | None,
+    n_inner: int,
+    seed: int,
+) -> tuple[dict[str, Any], float, list[dict[str, Any]]]:
+    """Choose (coder setting, C) by mean inner-fold accuracy; the dictionary stays fixed."""
+    from dlsr_torch.coding.natural import Coder
+
+    images = sorted(set(train.image_index.tolist()))
+    objects = [object_of_image[i] for i in images] if object_of_image is not None else None
+    inner = _folds(split, images, objects, n_inner, seed)
+    trials = []
+    base_spec = model.config.coder_spec()
+    for setting in coder_settings:
+        spec = type(base_spec)(**{**base_spec.__dict__, **setting})
+        model.features.coder = Coder.from_spec(spec)
+        feats = model.features(train.crops, train.mask).double()
+        for C in grid.C:
+            accs = []
+            for tr_img, va_img in inner:
+                tr = torch.isin(train.image_index, tr_img)
+                va = torch.isin(train.image_index, va_img)
+                if train.labels[tr].all() or not train.labels[tr].any():
+                    continue  # an inner fold with one class only cannot train an SVM
+                model.fit_head(feats[tr], train.labels[tr], C=C)
+                pred = model.svm.decision_function(feats[va]) > 0
+                accs.append(float((pred == train.labels[va]).double().mean()))
+            if accs:
+                trials.append({**setting, "C": C, "inner_accuracy": statistics.fmean(accs)})
+    if not trials:
+        raise ValueError("no inner fold had both positive and negative rectangles; use fewer folds or more images")
+    best = max(trials, key=lambda t: t["inner_accuracy"])  # first of equals: grids run small to large
+    chosen = {k: v for k, v in best.items() if k != "inner_accuracy"}
+    return chosen, best["inner_accuracy"], trials
+
+
+def nested_cross_validation(
+    dataset,
+    config: PipelineConfig,
+    *,
+    split: str = "image",
+    n_folds: int = 5,
+    n_inner_folds: int = 5,
+    grid: CVGrid | None = None,
+    seed: int = 0,
+    checkpoint: str | os.PathLike | None = None,
+    progress: bool = True,
+    crops: LabelledCrops | None = None,
+    stop_after: int | None = None,
+) -> dict[str, Any]:
+    """Nested cross-validated recognition accuracy of ``config`` on ``dataset``.
+
+    Args:
+        dataset: a :class:`~dlsr_torch.data.CornellDataset` (or anything with ``len``,
+            ``__getitem__`` giving samples, and ``object_ids`` for object-wise splits).
+        config: the pipeline; its ``C`` and coder hyper-parameter are searched over ``grid``.
+        split: ``"image"`` or ``"object"``.
+        n_folds, n_inner_folds: K and K' (5 and 5 in the paper).
+        grid: the values searched on the inner folds (:func:`default_grid`).
+        seed: seeds the folds and every fold's dictionary learning.
+        checkpoint: JSON file where each finished outer fold is recorded; a run started again
+            with it resumes after the last finished fold.
+        progress: show progress bars.
+        crops: precomputed :func:`crops_of_dataset` (reused across configs).
+        stop_after: stop after this many newly computed folds (to test resuming).
+
+    Returns:
+        ``{"accuracy_mean", "accuracy_std", "folds": [...], "seconds", ...}``.
+    """
+    grid = grid or default_grid()
+    t0 = time.perf_counter()
+    data = crops if crops is not None else crops_of_dataset(dataset, size=config.crop_size, progress=progress)
+    object_ids = list(getattr(dataset, "object_ids", None) or []) or None
+    object_of_image = dict(enumerate(object_ids)) if object_ids is not None else None
+    outer = _folds(split, list(range(len(dataset))), object_ids, n_folds, seed)
+    state: dict[str, Any] = {"config": config.to_dict(), "split": split, "n_folds": n_folds, "n_inner_folds": n_inner_folds,
+                             "grid": grid.to_dict(), "seed": seed, "folds": {}}
+    ckpt = Path(checkpoint) if checkpoint else None
+    if ckpt is not None and ckpt.is_file():
+        previous = json.loads(ckpt.read_text())
+        same = all(previous.get(k) == state[k] for k in ("config", "split", "n_folds", "n_inner_folds", "grid", "seed"))
+        if not same:
+            raise ConfigError(f"checkpoint {ckpt} belongs to another run (config, split, folds, grid or seed differ); remove it or pick another path")
+        state["folds"] = previous["folds"]
+    coder_settings = grid.coder_values(config)
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=n_folds, initial=len(state["folds"]), desc=f"{config.learner}-{config.coder} {split}-wise CV", unit="fold")
+    computed = 0
+    for k, (train_img, test_img) in enumerate(outer):
+        if str(k) in state["folds"]:
+            continue
+        if stop_after is not None and computed >= stop_after:
+            break
+        tf = time.perf_counter()
+        train, test = data.subset(train_img), data.subset(test_img)
+        fold_cfg = config.replace(seed=seed * 1000 + k)
+        model = GraspRecognizer(fold_cfg)
+        model.features.fit(train.crops, train.mask)
+        chosen, inner_acc, trials = _inner_select(model, train, coder_settings, grid, split, object_of_image, n_inner_folds, seed + k)
+        final_cfg = fold_cfg.replace(**chosen)
+        model.config = final_cfg
+        from dlsr_torch.coding.natural import Coder
+
+        model.features.config = final_cfg
+        model.features.coder = Coder.from_spec(final_cfg.coder_spec())
+        model.fit_head(model.features(train.crops, train.mask), train.labels, C=final_cfg.C)
+        acc = recognition_accuracy(model, test)
+        state["folds"][str(k)] = {
+            "fold": k, "accuracy": acc, "chosen": chosen, "inner_accuracy": inner_acc, "n_train_images": int(len(train_img)),
+            "n_test_images": int(len(test_img)), "n_test_rectangles": int(test.labels.numel()), "seconds": time.perf_counter() - tf,
+            "trials": trials,
+        }
+        computed += 1
+        if ckpt is not None:
+            ckpt.parent.mkdir(parents=True, exist_ok=True)
+            tmp = ckpt.with_suffix(ckpt.suffix + ".tmp")
+            tmp.write_text(json.dumps(state, indent=1))
+            tmp.replace(ckpt)
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(acc=f"{acc:.3f}")
+    if bar is not None:
+        bar.close()
+    folds = [state["folds"][str(k)] for k in range(n_folds) if str(k) in state["folds"]]
+    accs = [f["accuracy"] for f in folds]
+    return {
+        "task": "recognition",
+        "learner": config.learner,
+        "coder": config.coder,
+        "split": split,
+        "n_folds": n_folds,
+        "n_inner_folds": n_inner_folds,
+        "complete": len(folds) == n_folds,
+        "n_images": len(dataset),
+        "n_rectangles": int(data.labels.numel()),
+        "accuracy_mean": statistics.fmean(accs) if accs else float("nan"),
+        "accuracy_std": statistics.pstdev(accs) if len(accs) > 1 else 0.0,
+        "folds": folds,
+        "seconds": time.perf_counter() - t0,
+        "seconds_folds": sum(f["seconds"] for f in folds),
+    }

@@ -1,0 +1,138 @@
+"""Trained models on disk: a folder with ``model.safetensors`` and ``model.json``.
+
+``model.json`` holds the library version, the model kind, the full
+:class:`~dlsr_torch.pipeline.PipelineConfig`, and a manifest of every tensor (name, shape,
+dtype) plus the SHA-256 of the weights file, so that a corrupt, truncated or mismatched folder
+is refused with an error that says what is wrong instead of failing deep inside ``torch``.
+Loading gives back tensors that are bit-identical to those saved.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+
+import dlsr_torch
+from dlsr_torch.errors import DataFormatError
+
+__all__ = ["save_model", "load_model", "WEIGHTS_FILE", "CONFIG_FILE", "FORMAT_VERSION"]
+
+WEIGHTS_FILE = "model.safetensors"
+CONFIG_FILE = "model.json"
+FORMAT_VERSION = 1
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def save_model(model: torch.nn.Module, folder: str | os.PathLike, *, extra: dict[str, Any] | None = None) -> Path:
+    """Save a fitted :class:`~dlsr_torch.pipeline.GraspRecognizer` to ``folder``.
+
+    Args:
+        model: the fitted model.
+        folder: created if absent; existing model files in it are replaced.
+        extra: JSON-serialisable metadata stored under ``"extra"`` (e.g. training data, timings).
+
+    Returns:
+        The folder.
+    """
+    from safetensors.torch import save_file
+
+    from dlsr_torch.pipeline import GraspRecognizer
+
+    if not isinstance(model, GraspRecognizer):
+        raise TypeError(f"save_model takes a GraspRecognizer, got {type(model).__name__}")
+    if not model.is_fitted:
+        raise ValueError("the model is not fitted; train it before saving")
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    tensors = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    weights = folder / WEIGHTS_FILE
+    save_file(tensors, str(weights), metadata={"library": "dlsr_torch", "version": dlsr_torch.__version__})
+    meta = {
+        "library": "dlsr_torch",
+        "version": dlsr_torch.__version__,
+        "format_version": FORMAT_VERSION,
+        "kind": type(model).__name__,
+        "config": model.config.to_dict(),
+        "tensors": {k: {"shape": list(v.shape), "dtype": str(v.dtype).removeprefix("torch.")} for k, v in tensors.items()},
+        "weights_sha256": _sha256(weights),
+        "extra": extra or {},
+    }
+    (folder / CONFIG_FILE).write_text(json.dumps(meta, indent=2) + "\n")
+    return folder
+
+
+def load_model(folder: str | os.PathLike, *, map_location: str | torch.device = "cpu") -> torch.nn.Module:
+    """Load a model saved by :func:`save_model`.
+
+    Raises:
+        DataFormatError: naming the file, when the folder, ``model.json`` or the weights are
+            missing, unreadable, corrupt (checksum), truncated, or do not match the config.
+    """
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    from dlsr_torch.pipeline import GraspRecognizer, PipelineConfig
+
+    folder = Path(folder)
+    cfg_path, weights = folder / CONFIG_FILE, folder / WEIGHTS_FILE
+    if not folder.is_dir():
+        raise DataFormatError("model folder does not exist (train one with `dlsr-grasp train`)", folder)
+    for p in (cfg_path, weights):
+        if not p.is_file():
+            raise DataFormatError(f"missing {p.name}; a model folder holds {CONFIG_FILE} and {WEIGHTS_FILE}", p)
+    try:
+        meta = json.loads(cfg_path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise DataFormatError(f"not valid JSON ({exc})", cfg_path) from None
+    if not isinstance(meta, dict) or meta.get("library") != "dlsr_torch":
+        raise DataFormatError("not a dlsr_torch model file (no 'library': 'dlsr_torch')", cfg_path)
+    if meta.get("format_version") != FORMAT_VERSION:
+        raise DataFormatError(f"model format version {meta.get('format_version')!r}; this dlsr_torch reads version {FORMAT_VERSION}", cfg_path)
+    if meta.get("kind") != "GraspRecognizer":
+        raise DataFormatError(f"unknown model kind {meta.get('kind')!r}", cfg_path)
+    if _sha256(weights) != meta.get("weights_sha256"):
+        raise DataFormatError("weights do not match the checksum in model.json (corrupt, truncated or from another model)", weights)
+    try:
+        tensors = load_file(str(weights), device="cpu")
+    except (SafetensorError, OSError, ValueError) as exc:
+        raise DataFormatError(f"cannot read the weights ({exc})", weights) from None
+    manifest = meta.get("tensors", {})
+    if set(manifest) != set(tensors):
+        raise DataFormatError(
+            f"weights hold tensors {sorted(set(tensors) ^ set(manifest))} that model.json does not list (or the reverse)", weights
+        )
+    for k, spec in manifest.items():
+        t = tensors[k]
+        if list(t.shape) != spec["shape"] or str(t.dtype).removeprefix("torch.") != spec["dtype"]:
+            raise DataFormatError(f"tensor {k!r} is {tuple(t.shape)} {t.dtype}, model.json says {spec}", weights)
+    try:
+        config = PipelineConfig.from_dict(meta["config"])
+    except (TypeError, KeyError, ValueError) as exc:
+        raise DataFormatError(f"bad config: {exc}", cfg_path) from None
+    # buffers resize on load, so check the learned shapes against the config explicitly
+    expected = {
+        "features.dictionary": [config.n_components, config.n_features],
+        "svm.coef_": [8 * config.n_components],
+    }
+    for k, shape in expected.items():
+        if k not in tensors or list(tensors[k].shape) != shape:
+            got = list(tensors[k].shape) if k in tensors else "absent"
+            raise DataFormatError(f"weights do not fit the model of this config: {k} is {got}, the config needs {shape}", weights)
+    model = GraspRecognizer(config)
+    try:
+        model.load_state_dict(tensors, strict=True)
+    except RuntimeError as exc:
+        raise DataFormatError(f"weights do not fit the model of this config: {exc}", weights) from None
+    return model.to(map_location)

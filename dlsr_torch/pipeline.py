@@ -1,0 +1,367 @@
+r"""The DLSR grasp-recognition pipeline of Trottier, Giguère, Chaib-draa (WACV 2017), end to end.
+
+    rectangle crops (N, C, S, S) + mask (N, S, S)
+      -> patches (N, L, P)                       dlsr_torch.patches.extract_patches
+      -> per-channel standardization, ZCA        dlsr_torch.patches
+      -> codes (N, L, K)                         dlsr_torch.coding (one of Table 1's coders)
+      -> polarity split (N, L, 2K)               Coates & Ng 2011
+      -> quadrant sum pooling (N, 4 * 2K)        dlsr_torch.pooling
+      -> standardized features, L2-SVM score      dlsr_torch.heads.LinearSVM
+
+:class:`DLSRFeatures` is the feature extractor (one Module, used per rectangle here and by the
+detectors); :class:`GraspRecognizer` adds the SVM head and the unsupervised + supervised ``fit``.
+:class:`PipelineConfig` holds every hyper-parameter, validated once.
+
+Symbols: N rectangles, C = 8 channels, S crop side, L patches per crop, P = C p p, K atoms.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from pathlib import Path
+from dataclasses import asdict, dataclass, field, fields
+from typing import Any, Callable, Iterable, Iterator, Sequence
+
+import torch
+from torch import nn
+
+from dlsr_torch.coding.natural import CODER_NAMES, LEARNER_NAMES, Coder, CoderSpec, resolve_coder
+from dlsr_torch.errors import ConfigError, NotFittedError, ShapeError, check_float, check_shape
+from dlsr_torch.pooling import QuadrantSumPool
+
+__all__ = ["PipelineConfig", "DLSRFeatures", "GraspRecognizer", "rectangle_crops", "labelled_crops"]
+
+
+@dataclass
+class PipelineConfig:
+    """Every hyper-parameter of the recognition pipeline.
+
+    Attributes:
+        learner: dictionary learner, one of ``odl0, odl1, gsvq, nkm, rp, r``.
+        coder: feature coder, one of ``lars, mlars, omp, momp, st, kmt, n`` (``n`` = the
+            learner's natural coder, see :mod:`dlsr_torch.coding.natural`).
+        n_components: dictionary size d (300 in the paper).
+        alpha: lambda of LARS coding and of ODL-1 learning.
+        n_nonzero_coefs: gamma of OMP coding and of ODL-0 learning.
+        tau: soft-threshold of the ST coder.
+        C: the L2-SVM's regularization constant.
+        crop_size: S, the crop side (24 in the paper).
+        patch_size: p, the patch side (6 in the paper).
+        n_channels: C (8: R, G, B, gray, depth, Nx, Ny, Nz).
+        zca_eps: ZCA regularizer added to the eigenvalues of the standardized-patch covariance
+            (0.1, as Coates, Lee, Ng 2011 use on normalized patches).
+        max_train_patches: at most this many fully valid whitened patches, drawn at random, go
+            into dictionary learning (the statistics of standardization and ZCA use all).
+        learner_kwargs: extra keyword arguments of the learner (``max_iter``, ``batch_size``, ...).
+        chunk_size: rectangles per chunk when coding, to bound memory.
+        seed: seed of every random draw of ``fit``.
+    """
+
+    learner: str = "nkm"
+    coder: str = "n"
+    n_components: int = 300
+    alpha: float = 0.1
+    n_nonzero_coefs: int = 5
+    tau: float = 0.0
+    C: float = 1.0
+    crop_size: int = 24
+    patch_size: int = 6
+    n_channels: int = 8
+    zca_eps: float = 0.1
+    max_train_patches: int = 200_000
+    learner_kwargs: dict = field(default_factory=dict)
+    chunk_size: int = 256
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        self.learner = str(self.learner).lower()
+        self.coder = str(self.coder).lower()
+        if self.learner not in LEARNER_NAMES:
+            raise ConfigError(f"learner: unknown learner {self.learner!r}; expected one of {', '.join(LEARNER_NAMES)}")
+        if self.coder not in CODER_NAMES:
+            raise ConfigError(f"coder: unknown coder {self.coder!r}; expected one of {', '.join(CODER_NAMES)}")
+        for name in ("n_components", "crop_size", "patch_size", "n_channels", "max_train_patches", "chunk_size", "n_nonzero_coefs"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ConfigError(f"{name} must be a positive integer, got {v!r}")
+        if self.patch_size > self.crop_size:
+            raise ConfigError(f"patch_size ({self.patch_size}) must not exceed crop_size ({self.crop_size})")
+        for name in ("C", "alpha", "zca_eps"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+                raise ConfigError(f"{name} must be a finite number > 0, got {v!r}")
+        if not isinstance(self.tau, (int, float)) or not math.isfinite(self.tau) or self.tau < 0:
+            raise ConfigError(f"tau must be a finite number >= 0, got {self.tau!r}")
+        if not isinstance(self.learner_kwargs, dict):
+            raise ConfigError(f"learner_kwargs must be a mapping, got {type(self.learner_kwargs).__name__}")
+
+    @property
+    def n_features(self) -> int:
+        """P = C p p, the patch length."""
+        return self.n_channels * self.patch_size * self.patch_size
+
+    def coder_spec(self) -> CoderSpec:
+        return resolve_coder(self.coder, self.learner, alpha=self.alpha, n_nonzero_coefs=self.n_nonzero_coefs, tau=self.tau)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "PipelineConfig":
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ConfigError(f"unknown pipeline option(s) {unknown}; known options: {sorted(known)}")
+        return cls(**d)
+
+    @classmethod
+    def from_yaml(cls, path: str | os.PathLike) -> "PipelineConfig":
+        """Read the ``model:`` section of a YAML config (the LightningCLI layout of
+        ``configs/``; a file without a ``model:`` key is read whole)."""
+        import yaml
+
+        from dlsr_torch.errors import DataFormatError
+
+        path = Path(path)
+        if not path.is_file():
+            raise DataFormatError("config file not found", path)
+        try:
+            doc = yaml.safe_load(path.read_text())
+        except yaml.YAMLError as exc:
+            raise DataFormatError(f"not valid YAML: {exc}", path) from None
+        if not isinstance(doc, dict):
+            raise DataFormatError("a config must be a YAML mapping", path)
+        section = doc.get("model", doc)
+        if isinstance(section, dict) and "init_args" in section:
+            section = section["init_args"]
+        if not isinstance(section, dict):
+            raise DataFormatError("the model section must be a mapping of pipeline options", path)
+        try:
+            return cls.from_dict(section)
+        except (ConfigError, TypeError) as exc:
+            raise ConfigError(f"{path}: {exc}") from None
+
+    def replace(self, **changes: Any) -> "PipelineConfig":
+        d = self.to_dict()
+        d.update(changes)
+        return PipelineConfig.from_dict(d)
+
+
+# ------------------------------------------------------------------------------------------------
+def rectangle_crops(sample: Any, corners: torch.Tensor, *, size: int = 24, intrinsics=None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Crops of the rectangles ``corners (N, 4, 2)`` of one RGB-D sample.
+
+    ``sample`` has ``rgb (3, H, W)``, ``depth (H, W)`` and ``depth_mask (H, W)`` (a
+    :class:`dlsr_torch.data.GraspSample`). Returns ``crops (N, C, S, S)`` float32 and
+    ``crop_mask (N, S, S)`` bool.
+    """
+    from dlsr_torch.channels import rgbd_to_channels
+    from dlsr_torch.crops import crop_rectangles
+    from dlsr_torch.geometry import corners_to_centre
+
+    channels, mask = rgbd_to_channels(sample.rgb, sample.depth, sample.depth_mask, intrinsics)
+    if channels.dim() == 3:
+        channels, mask = channels[None], mask[None]
+    if corners.shape[0] == 0:
+        return channels.new_zeros(0, channels.shape[1], size, size), mask.new_zeros(0, size, size)
+    rects = corners_to_centre(corners.double()).to(channels.dtype)
+    return crop_rectangles(channels, mask, rects, None, size=size)
+
+
+def labelled_crops(samples: Iterable[Any], *, size: int = 24, intrinsics=None, progress: Callable | None = None):
+    """Crops of every positive and negative rectangle of ``samples``.
+
+    Returns:
+        crops ``(N, C, S, S)``, crop_mask ``(N, S, S)``, labels ``(N,)`` bool (True = grasp),
+        image_index ``(N,)`` int64 (position of the sample in the iteration).
+    """
+    all_c, all_m, all_y, all_i = [], [], [], []
+    it = samples if progress is None else progress(samples)
+    for i, s in enumerate(it):
+        corners = torch.cat([s.positives.double(), s.negatives.double()])
+        c, m = rectangle_crops(s, corners, size=size, intrinsics=intrinsics)
+        y = torch.zeros(corners.shape[0], dtype=torch.bool)
+        y[: s.positives.shape[0]] = True
+        all_c.append(c), all_m.append(m), all_y.append(y), all_i.append(torch.full((corners.shape[0],), i, dtype=torch.long))
+    if not all_c:
+        raise ValueError("samples is empty: no image to take rectangles from")
+    return torch.cat(all_c), torch.cat(all_m), torch.cat(all_y), torch.cat(all_i)
+
+
+# ------------------------------------------------------------------------------------------------
+class DLSRFeatures(nn.Module):
+    """Rectangle crops to pooled sparse-code features ``(N, C, S, S), (N, S, S) -> (N, 8K)``.
+
+    Holds the per-channel standardizer, the ZCA whitening, the dictionary ``(K, P)`` (a buffer
+    with unit-norm rows) and the coder. The order of the ``8K`` features is quadrant-major: four
+    blocks (top-left, top-right, bottom-left, bottom-right) of ``2K`` polarity-split codes
+    ``[max(w, 0), max(-w, 0)]``.
+
+    A patch with no valid entry (all padding or missing depth) contributes nothing to the pools.
+    """
+
+    def __init__(self, config: PipelineConfig):
+        super().__init__()
+        from dlsr_torch.patches import ChannelStandardizer, ZCAWhitening
+
+        self.config = config
+        self.standardizer = ChannelStandardizer(config.n_channels, config.patch_size)
+        self.whitening = ZCAWhitening(eps=config.zca_eps)
+        self.register_buffer("dictionary", torch.zeros(0, config.n_features))
+        self.coder = Coder.from_spec(config.coder_spec())
+        self.pool = QuadrantSumPool(config.crop_size, config.patch_size)
+
+    # -- state ---------------------------------------------------------------------------------
+    @property
+    def is_fitted(self) -> bool:
+        return self.dictionary.shape[0] > 0
+
+    @property
+    def n_output_features(self) -> int:
+        return 4 * 2 * self.config.n_components
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        key = prefix + "dictionary"
+        if key in state_dict:
+            self.dictionary = torch.empty_like(state_dict[key])
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+    def _check_crops(self, crops: torch.Tensor, crop_mask: torch.Tensor) -> None:
+        cfg = self.config
+        check_shape(crops, "crops", (None, cfg.n_channels, cfg.crop_size, cfg.crop_size))
+        check_shape(crop_mask, "crop_mask", (crops.shape[0], cfg.crop_size, cfg.crop_size))
+        check_float(("crops", crops))
+
+    def patches(self, crops: torch.Tensor, crop_mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Standardized-then-whitened patches ``(N, L, P)`` and their mask ``(N, L, P)``."""
+        from dlsr_torch.patches import extract_patches
+
+        x, m = extract_patches(crops, crop_mask, self.config.patch_size)
+        z = self.standardizer.transform(x, m)
+        n, l, p = z.shape
+        w = self.whitening.transform(z.reshape(n * l, p)).reshape(n, l, p)
+        return w, m
+
+    # -- unsupervised fit ----------------------------------------------------------------------
+    def fit(self, crops: torch.Tensor, crop_mask: torch.Tensor, *, generator: torch.Generator | None = None) -> "DLSRFeatures":
+        """Fit standardization, ZCA and the dictionary on training crops (labels unused)."""
+        from dlsr_torch.dictionaries import make_learner
+        from dlsr_torch.patches import extract_patches
+
+        self._check_crops(crops, crop_mask)
+        cfg = self.config
+        g = generator if generator is not None else torch.Generator().manual_seed(cfg.seed)
+        chunks = range(0, crops.shape[0], cfg.chunk_size)
+        self.standardizer.reset() if hasattr(self.standardizer, "reset") else None
+        for s in chunks:
+            x, m = extract_patches(crops[s : s + cfg.chunk_size], crop_mask[s : s + cfg.chunk_size], cfg.patch_size)
+            self.standardizer.partial_fit(x.reshape(-1, x.shape[-1]), m.reshape(-1, m.shape[-1]))
+        self.standardizer.finalize()
+        # ZCA and the dictionary are fitted on fully valid patches only (no padding, no hole):
+        # a reservoir of at most max_train_patches of them, drawn uniformly at random.
+        n_valid_total = 0
+        keep: list[torch.Tensor] = []
+        for s in chunks:
+            x, m = extract_patches(crops[s : s + cfg.chunk_size], crop_mask[s : s + cfg.chunk_size], cfg.patch_size)
+            z = self.standardizer.transform(x, m).reshape(-1, x.shape[-1])
+            full = m.reshape(-1, m.shape[-1]).all(dim=1)
+            keep.append(z[full])
+            n_valid_total += int(full.sum())
+        if n_valid_total < cfg.n_components:
+            raise ValueError(
+                f"only {n_valid_total} fully valid training patches for a dictionary of {cfg.n_components} atoms; "
+                "give more rectangles or a smaller n_components"
+            )
+        pool = torch.cat(keep)
+        if pool.shape[0] > cfg.max_train_patches:
+            pool = pool[torch.randperm(pool.shape[0], generator=g)[: cfg.max_train_patches]]
+        self.whitening.fit(pool)
+        white = self.whitening.transform(pool)
+        learner_kwargs = dict(cfg.learner_kwargs)
+        if cfg.learner == "odl0":
+            learner_kwargs.setdefault("n_nonzero_coefs", cfg.n_nonzero_coefs)
+        if cfg.learner == "odl1":
+            learner_kwargs.setdefault("alpha", cfg.alpha)
+        learner = make_learner(cfg.learner, n_components=cfg.n_components, seed=int(torch.randint(0, 2**31 - 1, (1,), generator=g)), **learner_kwargs)
+        learner.fit(white)
+        self.dictionary = learner.components_.detach().to(torch.float32).clone()
+        return self
+
+    # -- features ------------------------------------------------------------------------------
+    def forward(self, crops: torch.Tensor, crop_mask: torch.Tensor) -> torch.Tensor:
+        """Features ``(N, 8K)`` of crops ``(N, C, S, S)`` with masks ``(N, S, S)``."""
+        if not self.is_fitted:
+            raise NotFittedError("DLSRFeatures is not fitted; call fit(crops, crop_mask) on training crops first")
+        self._check_crops(crops, crop_mask)
+        cfg = self.config
+        dictionary = self.dictionary.to(device=crops.device, dtype=crops.dtype)
+        out = []
+        for s in range(0, crops.shape[0], cfg.chunk_size):
+            w, m = self.patches(crops[s : s + cfg.chunk_size], crop_mask[s : s + cfg.chunk_size])
+            n, l, p = w.shape
+            flat_m = m.reshape(n * l, p)
+            codes = self.coder(w.reshape(n * l, p), dictionary, flat_m if self.coder.uses_mask else None)
+            split = torch.cat([codes.clamp_min(0), (-codes).clamp_min(0)], dim=1).reshape(n, l, -1)
+            out.append(self.pool(split, m.any(dim=2)))
+        if not out:
+            return crops.new_zeros(0, self.n_output_features)
+        return torch.cat(out)
+
+    def extra_repr(self) -> str:
+        c = self.config
+        return f"learner={c.learner}, coder={self.coder.extra_repr()}, n_components={c.n_components}, crop_size={c.crop_size}, patch_size={c.patch_size}"
+
+
+class GraspRecognizer(nn.Module):
+    """Is this rectangle a good grasp? :class:`DLSRFeatures` followed by an L2-SVM.
+
+    ``forward(crops, crop_mask)`` returns the SVM decision value ``(N,)``; positive = grasp.
+    """
+
+    def __init__(self, config: PipelineConfig | None = None):
+        super().__init__()
+        from dlsr_torch.heads import LinearSVM
+
+        self.config = config or PipelineConfig()
+        self.features = DLSRFeatures(self.config)
+        self.svm = LinearSVM(C=self.config.C)
+
+    @property
+    def is_fitted(self) -> bool:
+        return self.features.is_fitted and self.svm.is_fitted
+
+    def fit(self, crops: torch.Tensor, crop_mask: torch.Tensor, labels: torch.Tensor) -> "GraspRecognizer":
+        """Learn the dictionary (unsupervised) and the SVM on training crops with bool labels."""
+        check_shape(labels, "labels", (crops.shape[0],))
+        self.features.fit(crops, crop_mask)
+        return self.fit_head(self.features(crops, crop_mask), labels)
+
+    def fit_head(self, features: torch.Tensor, labels: torch.Tensor, C: float | None = None) -> "GraspRecognizer":
+        """Fit only the SVM on precomputed features (used by cross-validation over C)."""
+        from dlsr_torch.heads import LinearSVM
+
+        if C is not None and C != self.svm.C:
+            self.config = self.config.replace(C=C)
+            self.features.config = self.config
+            self.svm = LinearSVM(C=C)
+        self.svm.fit(features.double(), labels)
+        return self
+
+    def decision_function(self, crops: torch.Tensor, crop_mask: torch.Tensor) -> torch.Tensor:
+        if not self.is_fitted:
+            raise NotFittedError("GraspRecognizer is not fitted; call fit(crops, crop_mask, labels) first")
+        return self.svm.decision_function(self.features(crops, crop_mask).double())
+
+    def forward(self, crops: torch.Tensor, crop_mask: torch.Tensor) -> torch.Tensor:
+        return self.decision_function(crops, crop_mask)
+
+    def predict(self, crops: torch.Tensor, crop_mask: torch.Tensor) -> torch.Tensor:
+        """``(N,)`` bool: True where the rectangle is judged a grasp."""
+        return self.decision_function(crops, crop_mask) > 0
+
+    def score_rectangles(self, sample: Any, corners: torch.Tensor) -> torch.Tensor:
+        """SVM scores ``(N,)`` of rectangles ``corners (N, 4, 2)`` of one RGB-D sample."""
+        crops, mask = rectangle_crops(sample, corners, size=self.config.crop_size)
+        return self.decision_function(crops, mask)

@@ -1,0 +1,127 @@
+"""End-to-end recognition pipeline: config validation, fit, features, save/load."""
+
+import json
+
+import pytest
+import torch
+
+from dlsr_torch.errors import ConfigError, DataFormatError, NotFittedError, ShapeError
+from dlsr_torch.io import load_model, save_model
+from dlsr_torch.pipeline import DLSRFeatures, GraspRecognizer, PipelineConfig, labelled_crops
+
+SMALL = dict(n_components=24, max_train_patches=20_000, C=0.1)
+
+
+@pytest.fixture(scope="module")
+def crops(synthetic_root):
+    from dlsr_torch.data import CornellDataset
+
+    ds = CornellDataset(synthetic_root)
+    return labelled_crops(ds[i] for i in range(len(ds)))
+
+
+@pytest.fixture(scope="module")
+def trained(crops):
+    c, m, y, _ = crops
+    return GraspRecognizer(PipelineConfig(learner="nkm", coder="n", **SMALL)).fit(c, m, y)
+
+
+@pytest.mark.parametrize(
+    "bad,match",
+    [
+        (dict(learner="pca"), "unknown learner 'pca'"),
+        (dict(coder="fista"), "unknown coder 'fista'"),
+        (dict(C=-1.0), "C must be a finite number > 0"),
+        (dict(n_components=0), "n_components must be a positive integer"),
+        (dict(patch_size=30), "patch_size"),
+        (dict(tau=-0.1), "tau"),
+    ],
+)
+def test_bad_configs(bad, match):
+    with pytest.raises(ConfigError, match=match):
+        PipelineConfig(**bad)
+
+
+def test_unknown_option_and_yaml(tmp_path):
+    with pytest.raises(ConfigError, match="unknown pipeline option"):
+        PipelineConfig.from_dict({"learnr": "nkm"})
+    p = tmp_path / "c.yaml"
+    p.write_text("model:\n  learner: gsvq\n  coder: st\n  tau: 0.5\ntrainer:\n  max_epochs: 3\n")
+    cfg = PipelineConfig.from_yaml(p)
+    assert (cfg.learner, cfg.coder, cfg.tau) == ("gsvq", "st", 0.5)
+    p.write_text("model: [1, 2\n")
+    with pytest.raises(DataFormatError, match="not valid YAML"):
+        PipelineConfig.from_yaml(p)
+    with pytest.raises(DataFormatError, match="not found"):
+        PipelineConfig.from_yaml(tmp_path / "missing.yaml")
+
+
+def test_crops_and_labels(crops):
+    c, m, y, idx = crops
+    assert c.shape[1:] == (8, 24, 24) and m.shape == (c.shape[0], 24, 24)
+    assert y.dtype == torch.bool and 0 < int(y.sum()) < y.numel()
+    assert idx.max() == 9
+
+
+def test_fit_features_and_accuracy(trained, crops):
+    c, m, y, _ = crops
+    f = trained.features(c, m)
+    assert f.shape == (c.shape[0], 8 * 24)
+    assert (f >= 0).all(), "polarity-split, sum-pooled codes are non-negative"
+    d = trained.features.dictionary
+    torch.testing.assert_close(d.norm(dim=1), torch.ones(24), atol=1e-5, rtol=0)
+    # the synthetic grasps are separable: training accuracy well above chance
+    assert float((trained.predict(c, m) == y).double().mean()) > 0.85
+
+
+def test_unfitted_and_bad_shapes(crops):
+    c, m, y, _ = crops
+    model = GraspRecognizer(PipelineConfig(**SMALL))
+    with pytest.raises(NotFittedError, match="not fitted"):
+        model.predict(c[:2], m[:2])
+    with pytest.raises(ShapeError, match="crops"):
+        model.features.fit(c[:, :3], m)
+
+
+@pytest.mark.parametrize("coder", ["lars", "mlars", "omp", "momp", "st", "kmt"])
+def test_every_coder_runs(coder, crops):
+    c, m, y, _ = crops
+    cfg = PipelineConfig(learner="rp", coder=coder, alpha=0.5, n_nonzero_coefs=3, tau=0.25, **SMALL)
+    feats = DLSRFeatures(cfg).fit(c[:40], m[:40])
+    f = feats(c[:8], m[:8])
+    assert f.shape == (8, 8 * 24) and torch.isfinite(f).all()
+
+
+def test_save_load_round_trip(trained, crops, tmp_path):
+    c, m, _, _ = crops
+    save_model(trained, tmp_path / "model")
+    loaded = load_model(tmp_path / "model")
+    a, b = trained.state_dict(), loaded.state_dict()
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    assert torch.equal(trained.decision_function(c, m), loaded.decision_function(c, m))
+    assert loaded.config == trained.config
+
+
+def test_load_errors(trained, tmp_path):
+    folder = save_model(trained, tmp_path / "m")
+    weights = folder / "model.safetensors"
+    data = weights.read_bytes()
+    with pytest.raises(DataFormatError, match="model folder does not exist"):
+        load_model(tmp_path / "nowhere")
+    weights.write_bytes(data[: len(data) // 2])
+    with pytest.raises(DataFormatError, match="checksum"):
+        load_model(folder)
+    weights.write_bytes(data)
+    meta = json.loads((folder / "model.json").read_text())
+    meta["config"]["n_components"] = 25
+    (folder / "model.json").write_text(json.dumps(meta))
+    with pytest.raises(DataFormatError, match="do not fit the model"):
+        load_model(folder)
+    (folder / "model.json").write_text("{not json")
+    with pytest.raises(DataFormatError, match="not valid JSON"):
+        load_model(folder)
+    (folder / "model.json").unlink()
+    with pytest.raises(DataFormatError, match="missing model.json"):
+        load_model(folder)
