@@ -4,6 +4,9 @@ Verbs:
     data-info  count images, rectangles, dropped rectangles and objects of a Cornell-layout root
     synth      write a synthetic RGB-D grasp dataset in the Cornell layout
     draw       render an image with its grasp rectangles to PNG
+    train      learn a recognition model (dictionary + SVM) on every labelled rectangle of a root
+    evaluate   score a trained model on a root (recognition accuracy)
+    cv         nested cross-validated recognition accuracy of a config (Table 1)
     demo       the main job on the embedded synthetic default
 """
 
@@ -117,6 +120,103 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _progress(enabled: bool, total: int, desc: str):
+    if not enabled:
+        return None
+    from tqdm.auto import tqdm
+
+    return lambda it: tqdm(it, total=total, desc=desc, unit="img", leave=False)
+
+
+def train_recognizer(data: str, config, *, progress: bool = True, depth_source: str = "auto"):
+    """Train a GraspRecognizer on every labelled rectangle of the root ``data``; returns
+    (model, info dict)."""
+    from dlsr_torch.data import CornellDataset
+    from dlsr_torch.pipeline import GraspRecognizer, labelled_crops
+
+    t0 = time.perf_counter()
+    ds = CornellDataset(data, depth_source=depth_source)
+    samples = (ds[i] for i in range(len(ds)))
+    crops, mask, labels, _ = labelled_crops(samples, size=config.crop_size, progress=_progress(progress, len(ds), "crops"))
+    t_crops = time.perf_counter()
+    model = GraspRecognizer(config)
+    model.features.fit(crops, mask)
+    t_dict = time.perf_counter()
+    feats = model.features(crops, mask)
+    model.fit_head(feats, labels)
+    t_end = time.perf_counter()
+    train_acc = float(((model.svm.decision_function(feats.double()) > 0) == labels).double().mean())
+    info = {
+        "data": str(Path(data).resolve()),
+        "n_images": len(ds),
+        "n_rectangles": int(labels.numel()),
+        "n_positive": int(labels.sum()),
+        "train_accuracy": train_acc,
+        "seconds": {"crops": t_crops - t0, "dictionary": t_dict - t_crops, "features_and_svm": t_end - t_dict, "total": t_end - t0},
+    }
+    return model, info
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from dlsr_torch.io import save_model
+    from dlsr_torch.pipeline import PipelineConfig
+
+    config = PipelineConfig.from_yaml(args.config)
+    if args.n_components is not None:
+        config = config.replace(n_components=args.n_components)
+    model, info = train_recognizer(args.data, config, progress=not args.no_progress)
+    info["config_file"] = str(args.config)
+    save_model(model, args.out, extra={"training": info})
+    _write_json(args.json, {"model": str(args.out), **info})
+    return 0
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from dlsr_torch.data import CornellDataset
+    from dlsr_torch.io import load_model
+    from dlsr_torch.pipeline import labelled_crops
+
+    if args.task != "recognition":
+        raise SystemExit(f"error: --task {args.task} is not available yet; this version evaluates --task recognition")
+    t0 = time.perf_counter()
+    model = load_model(args.model)
+    ds = CornellDataset(args.data)
+    samples = (ds[i] for i in range(len(ds)))
+    crops, mask, labels, _ = labelled_crops(samples, size=model.config.crop_size, progress=_progress(not args.no_progress, len(ds), "crops"))
+    pred = model.predict(crops, mask)
+    payload = {
+        "task": "recognition",
+        "n_images": len(ds),
+        "n_rectangles": int(labels.numel()),
+        "accuracy": float((pred == labels).double().mean()),
+        "seconds": round(time.perf_counter() - t0, 3),
+    }
+    _write_json(args.json, payload)
+    return 0
+
+
+def cmd_cv(args: argparse.Namespace) -> int:
+    from dlsr_torch.data import CornellDataset
+    from dlsr_torch.evaluation.recognition import nested_cross_validation
+    from dlsr_torch.pipeline import PipelineConfig
+
+    if args.task != "recognition":
+        raise SystemExit(f"error: --task {args.task} is not available yet; this version cross-validates --task recognition")
+    config = PipelineConfig.from_yaml(args.config)
+    ds = CornellDataset(args.data)
+    checkpoint = args.checkpoint or (str(Path(args.json).with_suffix(".ckpt.json")) if args.json else None)
+    result = nested_cross_validation(
+        ds, config, split=args.split, n_folds=args.folds, n_inner_folds=args.inner_folds, seed=args.seed,
+        checkpoint=checkpoint, progress=not args.no_progress,
+    )
+    result["config_file"] = str(args.config)
+    if not args.verbose:
+        for f in result["folds"]:
+            f.pop("trials", None)
+    _write_json(args.json, result)
+    return 0
+
+
 # --------------------------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="dlsr-grasp", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -145,6 +245,37 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--which", default="both", choices=["pos", "neg", "both"])
     p.add_argument("--out", required=True, help="output PNG")
     p.set_defaults(func=cmd_draw)
+
+    p = sub.add_parser("train", help="learn a recognition model on every labelled rectangle of a root")
+    p.add_argument("--data", required=True, help="Cornell-layout root")
+    p.add_argument("--config", required=True, help="YAML config, e.g. configs/recognition/nkm_n.yaml")
+    p.add_argument("--out", required=True, help="model folder to write")
+    p.add_argument("--n-components", type=int, help="override the dictionary size d")
+    p.add_argument("--json", help="write the training summary to this JSON file")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("evaluate", help="score a trained model on a root")
+    p.add_argument("--task", default="recognition", choices=["recognition", "detection"])
+    p.add_argument("--model", required=True, help="model folder written by train")
+    p.add_argument("--data", required=True, help="Cornell-layout root")
+    p.add_argument("--json", help="write the result to this JSON file")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("cv", help="nested cross-validated accuracy of a config")
+    p.add_argument("--task", default="recognition", choices=["recognition", "detection"])
+    p.add_argument("--data", required=True)
+    p.add_argument("--config", required=True)
+    p.add_argument("--split", default="image", choices=["image", "object"])
+    p.add_argument("--folds", type=int, default=5, help="outer folds")
+    p.add_argument("--inner-folds", type=int, default=5, help="inner folds for hyper-parameter choice")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", help="write the result to this JSON file")
+    p.add_argument("--checkpoint", help="resume file (default: OUT.ckpt.json beside --json)")
+    p.add_argument("--verbose", action="store_true", help="keep every inner-fold trial in the JSON")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=cmd_cv)
 
     p = sub.add_parser("demo", help="the main job on the embedded synthetic default")
     p.add_argument("--out", default="demo_out", help="output folder (default: ./demo_out)")

@@ -1,0 +1,66 @@
+"""The dlsr-grasp command line, run in-process through dlsr_torch.cli.main."""
+
+import json
+
+import pytest
+
+from dlsr_torch.cli import main
+
+
+def _run(argv, capsys):
+    rc = main([str(a) for a in argv])
+    out = capsys.readouterr()
+    return rc, out.out, out.err
+
+
+def test_data_info_on_cornell(cornell_root, tmp_path, capsys):
+    with pytest.warns(UserWarning, match="3 rectangles"):
+        rc, out, err = _run(["data-info", "--data", cornell_root, "--json", tmp_path / "i.json"], capsys)
+    assert rc == 0
+    info = json.loads((tmp_path / "i.json").read_text())
+    assert info == {"n_images": 80, "n_positive": 381, "n_negative": 234, "n_dropped": 3, "n_objects": 21}
+
+
+def test_synth_then_data_info_and_draw(tmp_path, capsys):
+    rc, out, _ = _run(["synth", "--out", tmp_path / "s", "--n", 3, "--seed", 1, "--depth-format", "pcd"], capsys)
+    assert rc == 0
+    rc, _, _ = _run(["data-info", "--data", tmp_path / "s", "--json", tmp_path / "i.json"], capsys)
+    info = json.loads((tmp_path / "i.json").read_text())
+    assert info["n_images"] == 3 and info["n_positive"] > 0 and info["n_dropped"] == 0
+    rc, out, _ = _run(["draw", "--data", tmp_path / "s", "--out", tmp_path / "d.png"], capsys)
+    assert rc == 0 and (tmp_path / "d.png").stat().st_size > 1000
+
+
+def test_draw_from_files(cornell_root, tmp_path, capsys):
+    d = cornell_root / "01"
+    rc, out, _ = _run(["draw", "--rgb", d / "pcd0100r.png", "--pos", d / "pcd0100cpos.txt", "--out", tmp_path / "x.png"], capsys)
+    assert rc == 0 and "positive" in out
+    import cv2
+
+    img = cv2.imread(str(tmp_path / "x.png"))
+    assert img.shape == (480, 640, 3)
+
+
+def test_train_evaluate_cv(synthetic_root, tmp_path, capsys):
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("model:\n  learner: nkm\n  coder: n\n  n_components: 16\n  max_train_patches: 10000\n")
+    rc, _, _ = _run(["train", "--data", synthetic_root, "--config", cfg, "--out", tmp_path / "m", "--no-progress"], capsys)
+    assert rc == 0 and (tmp_path / "m" / "model.safetensors").is_file()
+    rc, _, _ = _run(["evaluate", "--task", "recognition", "--model", tmp_path / "m", "--data", synthetic_root,
+                     "--json", tmp_path / "e.json", "--no-progress"], capsys)
+    e = json.loads((tmp_path / "e.json").read_text())
+    assert set(e) == {"task", "n_images", "n_rectangles", "accuracy", "seconds"}
+    assert e["task"] == "recognition" and e["n_images"] == 10 and 0.8 < e["accuracy"] <= 1.0
+    rc, _, _ = _run(["cv", "--task", "recognition", "--data", synthetic_root, "--config", cfg, "--split", "image",
+                     "--folds", 2, "--inner-folds", 2, "--json", tmp_path / "cv.json", "--no-progress"], capsys)
+    cv = json.loads((tmp_path / "cv.json").read_text())
+    assert cv["complete"] and len(cv["folds"]) == 2 and 0 <= cv["accuracy_mean"] <= 1
+
+
+def test_errors_are_reported(tmp_path, capsys):
+    rc, _, err = _run(["data-info", "--data", tmp_path / "empty"], capsys)
+    assert rc == 2 and "error:" in err
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("model:\n  learner: nkm\n  C: -1\n")
+    rc, _, err = _run(["train", "--data", tmp_path, "--config", bad, "--out", tmp_path / "m"], capsys)
+    assert rc == 2 and "C must be" in err
