@@ -114,12 +114,12 @@ def write_depth_tiff(path: str | os.PathLike, depth: torch.Tensor, mask: torch.T
     if not isinstance(depth, torch.Tensor) or depth.dim() != 2:
         got = tuple(depth.shape) if isinstance(depth, torch.Tensor) else type(depth).__name__
         raise ShapeError(f"depth must have shape (H, W), got {got}")
-    values = depth.detach().to("cpu", torch.float32)
+    values = np.ascontiguousarray(depth.detach().to("cpu", torch.float32).numpy())
     if mask is not None:
         if tuple(mask.shape) != tuple(depth.shape):
             raise ShapeError(f"mask must have the shape of depth {tuple(depth.shape)}, got {tuple(mask.shape)}")
-        values = torch.where(mask.cpu().bool(), values, torch.zeros((), dtype=torch.float32))
+        values = np.where(mask.cpu().numpy().astype(bool), values, np.float32(0))
     path = Path(path)
-    if not cv2.imwrite(str(path), np.ascontiguousarray(values.numpy())):
+    if not cv2.imwrite(str(path), values):
         raise DataFormatError("OpenCV could not write the depth image", path)
     return path

@@ -5,8 +5,8 @@ Each scene imitates an image of the Cornell Grasping Dataset (Jiang, Moseson, Sa
 
 * **table**: a plane at 0.7–0.9 m, slightly tilted (rows nearer the bottom are nearer, a few
   centimetres across the image, plus a small sideways tilt), with Kinect-like depth noise
-  (Gaussian, :math:`\sigma \approx 1.2\,\mathrm{mm} \cdot (d / 0.8\,\mathrm{m})^2`, the
-  quadratic growth of structured-light noise with range);
+  (zero-mean uniform, standard deviation :math:`1.2\,\mathrm{mm} \cdot (d / 0.8\,\mathrm{m})^2`,
+  the quadratic growth of structured-light noise with range);
 * **objects**: 1–3 (the first is the image's *main* object, which the object id names), of shapes
   ``box``, ``disc`` (a cylinder seen from the top), ``ellipse`` (a gentle dome), ``bar`` (a long
   handle) and ``l_shape``; each is 2–12 cm tall (its depth is the table's minus its height) with a
@@ -176,9 +176,9 @@ class SyntheticScene:
 
 
 def _low_frequency(rng: np.random.Generator, height: int, width: int, cells: int) -> np.ndarray:
-    """Smooth noise in about [-1, 1]: a coarse random grid upsampled bicubically."""
+    """Smooth noise in [-1, 1]: a coarse random grid upsampled bilinearly."""
     grid = rng.uniform(-1.0, 1.0, size=(cells, max(2, cells * width // height))).astype(np.float32)
-    return cv2.resize(grid, (width, height), interpolation=cv2.INTER_CUBIC)
+    return cv2.resize(grid, (width, height), interpolation=cv2.INTER_LINEAR)
 
 
 @functools.lru_cache(maxsize=4)
@@ -191,10 +191,10 @@ def _grid(height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _noise(rng: np.random.Generator, shape) -> np.ndarray:
-    """Zero-mean, unit-variance noise, float32: a sum of two uniforms (triangular), which looks
-    like Gaussian sensor noise and costs a fraction of ``standard_normal`` on 300k pixels."""
-    u = rng.random(size=shape, dtype=np.float32) + rng.random(size=shape, dtype=np.float32)
-    return (u - 1.0) * math.sqrt(6.0)
+    """Zero-mean, unit-variance uniform noise, float32: at 0.1-1 mm on depth it looks like the
+    Kinect's (quantised) noise and costs a fraction of ``standard_normal`` on 300k pixels."""
+    u = rng.random(size=shape, dtype=np.float32)
+    return (u - 0.5) * math.sqrt(12.0)
 
 
 def _local(xx: np.ndarray, yy: np.ndarray, centre: tuple[float, float], phi: float) -> tuple[np.ndarray, np.ndarray]:
@@ -375,7 +375,6 @@ def generate_scene(
     # RGB: table colour with smooth and fine texture.
     table_colour = rng.uniform(90, 220, size=3).astype(np.float32)
     rgb = table_colour[:, None, None] + 14.0 * _low_frequency(rng, height, width, 6)[None]
-    rgb = rgb + 3.0 * _noise(rng, (1, height, width))
     shade = np.ones((height, width), dtype=np.float32)
     shadow_offset = (int(rng.integers(3, 9)), int(rng.integers(3, 9)))
 
@@ -418,8 +417,13 @@ def generate_scene(
 
     shade = cv2.GaussianBlur(shade, (0, 0), 2.0)
     rgb = np.where(labels[None] < 0, rgb * shade[None], rgb)
-    # Per-channel colour noise, uniform in [-3, 3] (cheaper than Gaussian over 3 x H x W).
-    rgb = np.clip(rgb + 6.0 * (rng.random(size=rgb.shape, dtype=np.float32) - 0.5), 0, 255).astype(np.uint8)
+    # Sensor noise, uniform in [-4, 4]: one field, shifted differently for each channel (as good
+    # as independent fields to the eye, a third of the cost of drawing 3 x H x W numbers).
+    grain = 8.0 * (rng.random(size=(height, width), dtype=np.float32) - 0.5)
+    rgb[0] += grain
+    rgb[1] += np.roll(grain, (7, 131), axis=(0, 1))
+    rgb[2] += np.roll(grain, (211, 17), axis=(0, 1))
+    rgb = np.clip(rgb, 0, 255).astype(np.uint8)
 
     # Depth noise growing with range (structured light), then missing depth.
     noise_sigma = 0.0012 * (depth / 0.8) ** 2
