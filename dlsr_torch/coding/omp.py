@@ -49,6 +49,7 @@ def _omp_kernel(
     tol: float | None = None,
     early_exit: bool = True,
     buffer: torch.Tensor | None = None,
+    proj_sq: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Run ``n_steps`` Batch-OMP steps on a block of samples (no input checks).
 
@@ -67,6 +68,8 @@ def _omp_kernel(
         early_exit: leave the loop when every sample has stopped; also selects the fast path
             that writes V into ``buffer`` instead of a list of fresh tensors.
         buffer: ``(γ, ≥N, K)`` scratch reused across chunks (fresh memory costs page faults).
+        proj_sq: ``(N, K)`` squared atom norms ``G_kk`` to select by ORMP (largest decrease of
+            the residual, ``α_k² / ‖P⊥ d_k‖²``) instead of OMP (largest ``|α_k|``); modified.
 
     Returns:
         ``(index, coef, n_dependent, n_steps_done)``: atom indices ``(N, γ)`` and coefficients
@@ -82,6 +85,7 @@ def _omp_kernel(
     # zero up to round-off (the residual is orthogonal to them), so they are never picked again
     # before this stop triggers; no "already selected" mask is needed.
     alpha0_sq = alpha.abs().amax(dim=1).square()
+    gram_diag = proj_sq.clone() if proj_sq is not None else None
     active = torch.ones(n, dtype=torch.bool, device=alpha.device)
     res_sq = norms_sq.clone() if norms_sq is not None else None
     dependent = torch.zeros(n, dtype=torch.bool, device=alpha.device)
@@ -101,9 +105,17 @@ def _omp_kernel(
     one = torch.ones((), dtype=alpha.dtype, device=alpha.device)
     steps_done = 0
     for step in range(n_steps):
-        a_abs, k = alpha.abs().max(dim=1)
-        k1 = k.unsqueeze(1)
-        alpha_k = alpha.gather(1, k1).squeeze(1)
+        if proj_sq is None:
+            a_abs, k = alpha.abs().max(dim=1)
+            k1 = k.unsqueeze(1)
+            alpha_k = alpha.gather(1, k1).squeeze(1)
+        else:
+            # ‖P⊥ d_k‖² ~ 0 for chosen and dependent atoms: never pick those.
+            gain = torch.where(proj_sq > eps * gram_diag, alpha.square() / proj_sq, zero)
+            k = gain.argmax(dim=1)
+            k1 = k.unsqueeze(1)
+            alpha_k = alpha.gather(1, k1).squeeze(1)
+            a_abs = alpha_k.abs()
         v = gram_rows(k, rows_v[step] if early_exit else None)  # G_k,: (N, K), finished in place
         g_kk = v.gather(1, k1).squeeze(1)
         w_cols = [rows_v[j].gather(1, k1) for j in range(step)]  # w = column k of V, (N, 1) each
@@ -126,6 +138,8 @@ def _omp_kernel(
         v = v.mul_(inv_l)
         y = alpha_k.unsqueeze(1) * inv_l
         alpha = alpha.addcmul_(v, y, value=-1.0)
+        if proj_sq is not None:
+            proj_sq = proj_sq.addcmul_(v, v, value=-1.0)
         if res_sq is not None:
             res_sq = res_sq - y.squeeze(1).square()
         if not early_exit:
@@ -182,6 +196,13 @@ def _check_tol(tol: float | None) -> None:
         raise ConfigError(f"tol must be a float >= 0 (a squared residual norm) or None, got {tol!r}")
 
 
+def _check_selection(selection: str) -> bool:
+    """Return True for ORMP, False for OMP."""
+    if selection not in ("omp", "ormp"):
+        raise ConfigError(f"selection must be 'omp' (Pati 1993, scikit-learn) or 'ormp' (SPAMS's forward selection), got {selection!r}")
+    return selection == "ormp"
+
+
 def _check_chunk_size(chunk_size: int | None) -> int:
     if chunk_size is None:
         return DEFAULT_CHUNK_SIZE
@@ -214,6 +235,7 @@ def omp_gram(
     *,
     tol: float | None = None,
     chunk_size: int | None = None,
+    selection: str = "omp",
 ) -> torch.Tensor:
     """Batch-OMP from the correlations ``α⁰ = x Dᵀ`` and the Gram matrix ``G = D Dᵀ`` only.
 
@@ -228,6 +250,10 @@ def omp_gram(
         tol: stop a sample once its squared residual norm ``‖x − w D‖²`` is ``<= tol``
             (scikit-learn's and SPAMS's convention); γ still caps the number of atoms.
         chunk_size: samples coded together (memory ``chunk_size × γ × K``); default 2048.
+        selection: ``"omp"`` (default): pick the atom most correlated with the residual,
+            ``argmax |α_k|`` (Pati 1993; scikit-learn's ``orthogonal_mp``). ``"ormp"``: pick the
+            atom whose addition lowers the residual most, ``argmax α_k² / ‖P⊥ d_k‖²`` (order
+            recursive MP / forward selection, which is what SPAMS's ``spams.omp`` computes).
 
     Returns:
         ``(N, K)`` codes, at most γ non-zeros per row, dtype of ``correlations``.
@@ -245,10 +271,11 @@ def omp_gram(
     if tol is not None and norms_sq is None:
         raise ConfigError("tol needs norms_sq (the squared norms ‖x‖² of the samples) in omp_gram")
     chunk = _check_chunk_size(chunk_size)
-    return _omp_gram_chunks(correlations, gram, n_nonzero_coefs, norms_sq, tol, chunk)
+    ormp = _check_selection(selection)
+    return _omp_gram_chunks(correlations, gram, n_nonzero_coefs, norms_sq, tol, chunk, ormp)
 
 
-def _omp_gram_chunks(correlations, gram, n_nonzero_coefs, norms_sq, tol, chunk) -> torch.Tensor:
+def _omp_gram_chunks(correlations, gram, n_nonzero_coefs, norms_sq, tol, chunk, ormp) -> torch.Tensor:
     n, k_atoms = correlations.shape
     out = correlations.new_zeros(n, k_atoms)
     buffer = correlations.new_empty(n_nonzero_coefs, min(chunk, n), k_atoms)
@@ -262,6 +289,7 @@ def _omp_gram_chunks(correlations, gram, n_nonzero_coefs, norms_sq, tol, chunk) 
             norms_sq=None if norms_sq is None else norms_sq[sl],
             tol=tol,
             buffer=buffer,
+            proj_sq=gram.diagonal().expand(correlations[sl].shape[0], -1).clone() if ormp else None,
         )
         out[sl].scatter_add_(1, index, coef)
         n_dependent += int(dep)
@@ -276,6 +304,7 @@ def omp(
     *,
     tol: float | None = None,
     chunk_size: int | None = None,
+    selection: str = "omp",
 ) -> torch.Tensor:
     """Orthogonal matching pursuit of every patch against the dictionary (Batch-OMP).
 
@@ -294,6 +323,10 @@ def omp(
         tol: optional stop on the squared residual norm ``‖x_n − w D‖² <= tol`` (scikit-learn's
             and SPAMS's convention); γ still caps the number of atoms.
         chunk_size: samples coded together (memory ``chunk_size × γ × K``); default 2048.
+        selection: ``"omp"`` (default): pick the atom most correlated with the residual,
+            ``argmax |α_k|`` (Pati 1993; scikit-learn's ``orthogonal_mp``). ``"ormp"``: pick the
+            atom whose addition lowers the residual most, ``argmax α_k² / ‖P⊥ d_k‖²`` (order
+            recursive MP / forward selection, which is what SPAMS's ``spams.omp`` computes).
 
     Returns:
         ``(N, K)`` codes with at most γ non-zeros per row, dtype of ``x``.
@@ -302,7 +335,8 @@ def omp(
         ShapeError: ``x`` not ``(N, P)``, ``dictionary`` not ``(K, P)`` with the same ``P``.
         DTypeError: not float32/float64, or mixed dtypes.
         DeviceError: ``x`` and ``dictionary`` on different devices.
-        ConfigError: γ not an int in ``[1, min(K, P)]``, negative ``tol``, bad ``chunk_size``.
+        ConfigError: γ not an int in ``[1, min(K, P)]``, negative ``tol``, bad ``chunk_size``
+            or ``selection``.
 
     Warns:
         NumericalWarning: with the count of samples that stopped early on a linearly dependent atom.
@@ -317,6 +351,7 @@ def omp(
     check_n_nonzero_coefs(n_nonzero_coefs, dictionary.shape[0], dictionary.shape[1])
     _check_tol(tol)
     chunk = _check_chunk_size(chunk_size)
+    ormp = _check_selection(selection)
     gram = dictionary @ dictionary.T
     n, k_atoms = x.shape[0], dictionary.shape[0]
     out = x.new_zeros(n, k_atoms)
@@ -326,7 +361,10 @@ def omp(
         xs = x[start : start + chunk]
         norms_sq = xs.square().sum(dim=1) if tol is not None else None
         index, coef, dep, _ = _omp_kernel(
-            xs @ dictionary.T, _gram_rows(gram), n_nonzero_coefs, norms_sq=norms_sq, tol=tol, buffer=buffer
+            xs @ dictionary.T, _gram_rows(gram), n_nonzero_coefs, norms_sq=norms_sq,
+            tol=tol,
+            buffer=buffer,
+            proj_sq=gram.diagonal().expand(xs.shape[0], -1).clone() if ormp else None,
         )
         out[start : start + chunk].scatter_add_(1, index, coef)
         n_dependent += int(dep)
@@ -341,21 +379,29 @@ class OMP(nn.Module):
         n_nonzero_coefs: γ, the largest number of non-zero coefficients per sample.
         tol: optional squared-residual-norm stop, see :func:`omp`.
         chunk_size: samples coded together, see :func:`omp`.
+        selection: ``"omp"`` or ``"ormp"``, see :func:`omp`.
     """
 
-    def __init__(self, n_nonzero_coefs: int, *, tol: float | None = None, chunk_size: int | None = None):
+    def __init__(
+        self, n_nonzero_coefs: int, *, tol: float | None = None, chunk_size: int | None = None, selection: str = "omp"
+    ):
         super().__init__()
         if isinstance(n_nonzero_coefs, bool) or not isinstance(n_nonzero_coefs, int) or n_nonzero_coefs < 1:
             raise ConfigError(f"n_nonzero_coefs must be a positive int, got {n_nonzero_coefs!r}")
         _check_tol(tol)
         _check_chunk_size(chunk_size)
+        _check_selection(selection)
         self.n_nonzero_coefs = n_nonzero_coefs
         self.tol = tol
         self.chunk_size = chunk_size
+        self.selection = selection
 
     def forward(self, x: torch.Tensor, dictionary: torch.Tensor) -> torch.Tensor:
         """Code ``x (N, P)`` against ``dictionary (K, P)``; returns ``(N, K)``."""
-        return omp(x, dictionary, self.n_nonzero_coefs, tol=self.tol, chunk_size=self.chunk_size)
+        return omp(x, dictionary, self.n_nonzero_coefs, tol=self.tol, chunk_size=self.chunk_size, selection=self.selection)
 
     def extra_repr(self) -> str:
-        return f"n_nonzero_coefs={self.n_nonzero_coefs}, tol={self.tol}, chunk_size={self.chunk_size}"
+        return (
+            f"n_nonzero_coefs={self.n_nonzero_coefs}, tol={self.tol}, chunk_size={self.chunk_size}, "
+            f"selection={self.selection!r}"
+        )

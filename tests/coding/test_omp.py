@@ -1,0 +1,195 @@
+"""Batch-OMP against scikit-learn, SPAMS, the textbook loop, planted and limit cases."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+from dlsr_torch.coding import OMP, omp, omp_gram
+from dlsr_torch.errors import ConfigError, DeviceError, DTypeError, NumericalWarning, ShapeError
+from tests._reference.omp_loop import omp_loop, planted_problem, random_problem
+
+
+def test_smoke_shapes_and_sparsity():
+    x, d = random_problem()
+    codes = omp(x, d, 5)
+    assert codes.shape == (40, 60) and codes.dtype == torch.float64
+    assert int((codes != 0).sum(dim=1).max()) == 5
+    assert torch.isfinite(codes).all()
+
+
+@pytest.mark.parametrize("gamma", [1, 3, 8, 32])
+def test_matches_reference_loop(gamma):
+    x, d = random_problem()
+    ref = omp_loop(x.numpy(), d.numpy(), gamma)
+    np.testing.assert_allclose(omp(x, d, gamma).numpy(), ref, atol=1e-8)
+
+
+@pytest.mark.parametrize("gamma", [1, 5, 10])
+def test_matches_sklearn_orthogonal_mp_gram(gamma):
+    linear_model = pytest.importorskip("sklearn.linear_model")
+    x, d = random_problem(n=60, p=48, k=80, seed=1)
+    gram, xy = (d @ d.T).numpy(), (x @ d.T).numpy().T
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        ref = linear_model.orthogonal_mp_gram(gram, xy, n_nonzero_coefs=gamma).T
+    np.testing.assert_allclose(omp(x, d, gamma).numpy(), ref, atol=1e-6)
+
+
+def test_tol_matches_sklearn():
+    linear_model = pytest.importorskip("sklearn.linear_model")
+    x, d = random_problem(n=60, p=48, k=80, seed=2)
+    tol = 15.0
+    gram, xy = (d @ d.T).numpy(), (x @ d.T).numpy().T
+    ref = linear_model.orthogonal_mp_gram(gram, xy, tol=tol, norms_squared=(x**2).sum(1).numpy()).T
+    ours = omp(x, d, 48, tol=tol)
+    np.testing.assert_allclose(ours.numpy(), ref, atol=1e-6)
+    residual_sq = (x - ours @ d).square().sum(dim=1)
+    assert (residual_sq <= tol + 1e-9).all()
+    assert (ours != 0).sum(dim=1).min() < 48  # the tol stop did act
+
+
+@pytest.mark.parametrize("gamma", [1, 5, 10])
+def test_ormp_matches_spams_omp(gamma):
+    # spams.omp selects by the largest residual decrease (ORMP / forward selection), not by the
+    # largest correlation; selection="ormp" is that rule.
+    spams = pytest.importorskip("spams")
+    x, d = random_problem(n=60, p=48, k=80, seed=3)
+    ref = spams.omp(np.asfortranarray(x.numpy().T), np.asfortranarray(d.numpy().T), L=gamma, numThreads=1)
+    np.testing.assert_allclose(omp(x, d, gamma, selection="ormp").numpy(), ref.toarray().T, atol=1e-6)
+    gram_form = omp_gram(x @ d.T, d @ d.T, gamma, selection="ormp")
+    np.testing.assert_allclose(gram_form.numpy(), ref.toarray().T, atol=1e-6)
+
+
+def test_omp_and_spams_agree_on_first_atom_only():
+    spams = pytest.importorskip("spams")
+    x, d = random_problem(n=60, p=48, k=80, seed=3)
+    ref = spams.omp(np.asfortranarray(x.numpy().T), np.asfortranarray(d.numpy().T), L=1, numThreads=1)
+    np.testing.assert_allclose(omp(x, d, 1).numpy(), ref.toarray().T, atol=1e-10)
+
+
+def test_planted_code_is_recovered_exactly():
+    x, d, w = planted_problem(n=50, p=64, k=100, gamma=3)
+    codes = omp(x, d, 3)
+    torch.testing.assert_close(codes, w, atol=1e-10, rtol=0)
+
+
+def test_planted_against_sklearn_and_spams():
+    linear_model = pytest.importorskip("sklearn.linear_model")
+    spams = pytest.importorskip("spams")
+    x, d, w = planted_problem(n=50, p=64, k=100, gamma=3, seed=4)
+    ours = omp(x, d, 3).numpy()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        sk = linear_model.orthogonal_mp_gram((d @ d.T).numpy(), (x @ d.T).numpy().T, n_nonzero_coefs=3).T
+    sp = spams.omp(np.asfortranarray(x.numpy().T), np.asfortranarray(d.numpy().T), L=3, numThreads=1).toarray().T
+    np.testing.assert_allclose(ours, w.numpy(), atol=1e-10)
+    np.testing.assert_allclose(ours, sk, atol=1e-6)
+    np.testing.assert_allclose(ours, sp, atol=1e-6)
+    np.testing.assert_allclose(omp(x, d, 3, selection="ormp").numpy(), sp, atol=1e-6)
+
+
+@pytest.mark.parametrize("selection", ["omp", "ormp"])
+def test_as_many_atoms_as_dimensions_is_least_squares(selection):
+    x, d = random_problem(n=20, p=16, k=24, seed=5)
+    codes = omp(x, d, 16, selection=selection)
+    torch.testing.assert_close(codes @ d, x, atol=1e-9, rtol=0)
+    # On the chosen support the coefficients are the least-squares solution.
+    for n in range(3):
+        support = codes[n].nonzero().squeeze(1)
+        ls = torch.linalg.lstsq(d[support].T, x[n].unsqueeze(1)).solution.squeeze(1)
+        torch.testing.assert_close(codes[n, support], ls, atol=1e-8, rtol=0)
+
+
+def test_zero_sample_gets_zero_code():
+    x, d = random_problem(n=5)
+    x[2] = 0
+    codes = omp(x, d, 4)
+    assert (codes[2] == 0).all() and (codes[0] != 0).sum() == 4
+
+
+def test_dependent_atom_warns_and_stays_finite():
+    # d2 lies 1e-9 away from d1: picking both would need coefficients ~1e9.
+    d = torch.tensor([[1.0, 0.0, 0.0], [1.0, 1e-9, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    d = torch.nn.functional.normalize(d, dim=1)
+    x = torch.tensor([[0.0, 1.0, 0.0], [0.0, 0.0, 2.0]], dtype=torch.float64)
+    with pytest.warns(NumericalWarning, match="1 of 2 samples"):
+        codes = omp(x, d, 2)
+    assert torch.isfinite(codes).all()
+    assert (codes[0] != 0).sum() == 1
+
+
+def test_chunking_does_not_change_codes():
+    x, d = random_problem(n=37)
+    torch.testing.assert_close(omp(x, d, 6, chunk_size=5), omp(x, d, 6), atol=1e-12, rtol=0)
+
+
+def test_omp_gram_equals_omp():
+    x, d = random_problem()
+    torch.testing.assert_close(omp_gram(x @ d.T, d @ d.T, 6), omp(x, d, 6), atol=1e-12, rtol=0)
+    norms = x.square().sum(1)
+    torch.testing.assert_close(
+        omp_gram(x @ d.T, d @ d.T, 20, norms, tol=10.0), omp(x, d, 20, tol=10.0), atol=1e-12, rtol=0
+    )
+
+
+def test_module_equals_function():
+    x, d = random_problem()
+    module = OMP(4, chunk_size=7)
+    torch.testing.assert_close(module(x, d), omp(x, d, 4))
+    assert "n_nonzero_coefs=4" in repr(module)
+    torch.testing.assert_close(OMP(4, selection="ormp")(x, d), omp(x, d, 4, selection="ormp"))
+
+
+def test_float32_agrees_with_float64():
+    x, d = random_problem(n=50, p=64, k=100)
+    c64 = omp(x, d, 5)
+    c32 = omp(x.float(), d.float(), 5)
+    assert c32.dtype == torch.float32
+    assert ((c32 != 0) == (c64 != 0)).all()
+    torch.testing.assert_close(c32.double(), c64, atol=1e-4, rtol=0)
+
+
+def test_errors():
+    x, d = random_problem()
+    with pytest.raises(ShapeError, match=r"P differs \(32 vs 31\)"):
+        omp(x, d[:, :31], 3)
+    with pytest.raises(ShapeError, match="x must have shape"):
+        omp(x[0], d, 3)
+    with pytest.raises(ShapeError, match="dictionary must have shape"):
+        omp(x, d.unsqueeze(0), 3)
+    with pytest.raises(DTypeError, match="x must be float32 or float64"):
+        omp(x.long(), d, 3)
+    with pytest.raises(DTypeError, match="dictionary has dtype torch.float32"):
+        omp(x, d.float(), 3)
+    with pytest.raises(DeviceError, match="dictionary is on meta"):
+        omp(x, d.to("meta"), 3)
+    with pytest.raises(ConfigError, match="exceeds the number of atoms K = 60"):
+        omp(x, d, 61)
+    with pytest.raises(ConfigError, match="exceeds the patch length P = 32"):
+        omp(x, d, 33)
+    with pytest.raises(ConfigError, match="must be >= 1"):
+        omp(x, d, 0)
+    with pytest.raises(ConfigError, match="must be an int"):
+        omp(x, d, 2.0)
+    with pytest.raises(ConfigError, match="tol must be"):
+        omp(x, d, 2, tol=-1.0)
+    with pytest.raises(ConfigError, match="chunk_size"):
+        omp(x, d, 2, chunk_size=0)
+    with pytest.raises(ConfigError, match="selection must be"):
+        omp(x, d, 2, selection="lars")
+    with pytest.raises(TypeError, match="x must be a torch.Tensor"):
+        omp(x.numpy(), d, 2)
+    bad = x.clone()
+    bad[3, 4] = float("nan")
+    with pytest.raises(ValueError, match="x has 1 NaN/inf"):
+        omp(bad, d, 2)
+    with pytest.raises(ConfigError, match="tol needs norms_sq"):
+        omp_gram(x @ d.T, d @ d.T, 2, tol=1.0)
+    with pytest.raises(ShapeError, match="gram must be"):
+        omp_gram(x @ d.T, (d @ d.T)[:50, :50], 2)
+    with pytest.raises(ConfigError, match="positive int"):
+        OMP(0)
