@@ -44,10 +44,11 @@ DEFAULT_CHUNK = 1 << 16
 
 # A corner counts as inside the other polygon when it is at most this many machine epsilons
 # (times the pair's coordinate scale) outside an edge. It must exceed the rounding error of the
-# signed distances (a few eps * scale) so that corners exactly on an edge (touching, identical
-# or nested rectangles) are kept; the area it can add is this distance times an edge length,
-# i.e. a relative error of order 1e-13 in float64 and 1e-5 in float32.
-_INSIDE_TOL_EPS = 32.0
+# signed distances (about 3 eps * scale, more with fused multiply-adds on GPUs) so that corners
+# exactly on an edge (touching, identical or nested rectangles) are kept. The area it can add is
+# this distance times an edge length: a relative error of order 1e-15 in float64 and, for thin
+# rectangles, up to ~1e-5 in float32.
+_INSIDE_TOL_EPS = 8.0
 
 
 def _cross(u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
@@ -184,13 +185,19 @@ def _intersection_area(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     # boundary of one and inside the other is on the boundary of the intersection, so it adds
     # nothing, and a true crossing dropped this way is one where the two edges are nearly
     # parallel, so the sliver it bounds has area O(eps * size^2).
-    def inside(x, y, vx, vy, ex, ey, elen):  # (C, 16) points against (C, 4) edges -> (C, 16)
-        side = ex[:, None, :] * (y[:, :, None] - vy[:, None, :]) - ey[:, None, :] * (x[:, :, None] - vx[:, None, :])
-        return (side >= -tol * elen[:, None, :]).all(dim=2)
+    # A crossing is checked against the edges it is not on: against its own two edges its
+    # distance is pure rounding, and those checks could only drop it wrongly.
+    k = torch.arange(16, device=a.device)
+    e = torch.arange(4, device=a.device)
+    own_a = (k[:, None] // 4) == e[None, :]  # (16, 4): crossing k = 4 i + j lies on edge i of a
+    own_b = (k[:, None] % 4) == e[None, :]  # ... and on edge j of b
 
-    ea_len, eb_len = torch.hypot(eax, eay), torch.hypot(ebx, eby)
+    def inside(x, y, vx, vy, ex, ey, own):  # (C, 16) points against (C, 4) edges -> (C, 16)
+        side = ex[:, None, :] * (y[:, :, None] - vy[:, None, :]) - ey[:, None, :] * (x[:, :, None] - vx[:, None, :])
+        return ((side >= -tol * torch.hypot(ex, ey)[:, None, :]) | own).all(dim=2)
+
     crossing = crossing.flatten(1)
-    crossing = crossing & inside(px, py, ax, ay, eax, eay, ea_len) & inside(px, py, bx, by, ebx, eby, eb_len)
+    crossing = crossing & inside(px, py, ax, ay, eax, eay, own_a) & inside(px, py, bx, by, ebx, eby, own_b)
 
     cx = torch.cat([ax, bx, px], dim=1)  # (C, 24) candidate vertices
     cy = torch.cat([ay, by, py], dim=1)

@@ -257,8 +257,10 @@ def test_property_nearly_aligned_pairs_are_exact(p, w2, h2, dx, dy, dtheta):
     x, y, theta, w, h = p
     a, b = as_corners(p, (x + dx, y + dy, theta + dtheta, w2, h2)).split(1)
     assert rectangle_iou(a, b).item() == pytest.approx(exact_iou(a[0], b[0]), abs=1e-9)
+    # float32: a corner within the inside tolerance (8 eps * size) of an edge counts as on it,
+    # which for thin rectangles turned by ~1e-6 rad moves the Jaccard index by up to ~1e-5.
     a32, b32 = a.float(), b.float()
-    assert rectangle_iou(a32, b32).item() == pytest.approx(exact_iou(a32[0], b32[0]), abs=1e-5)
+    assert rectangle_iou(a32, b32).item() == pytest.approx(exact_iou(a32[0], b32[0]), abs=1e-4)
 
 
 @PROPS
@@ -379,3 +381,33 @@ def test_a_million_pairs():
     assert iou.shape == (1_000_000,) and bool(torch.isfinite(iou).all())
     idx = torch.arange(0, 1_000_000, 997)
     np.testing.assert_allclose(iou[idx].double().numpy(), shapely_iou(a[idx], b[idx]), atol=1e-5, rtol=0)
+
+
+# --- real data: the Cornell subset ---------------------------------------------------------------
+
+
+def cornell_positives(root) -> list[torch.Tensor]:
+    """Positive rectangles ``(M, 4, 2)`` per image; rectangles with NaN corners are dropped."""
+    out = []
+    for path in sorted(root.glob("*/pcd*cpos.txt")):
+        corners = np.loadtxt(path, dtype=np.float64).reshape(-1, 4, 2)
+        out.append(torch.from_numpy(corners[np.isfinite(corners).all(axis=(1, 2))]))
+    return out
+
+
+def test_cornell_rectangles_self_iou_and_rectangularity(cornell_root):
+    per_image = cornell_positives(cornell_root)
+    rects = torch.cat(per_image)
+    assert len(per_image) > 0 and rects.shape[0] > 100
+    assert rectangularity_error(rects).max() < 0.05  # hand-labelled: a few percent at most
+    torch.testing.assert_close(rectangle_iou(rects, rects), torch.ones(rects.shape[0], dtype=F64), atol=1e-12, rtol=0)
+    torch.testing.assert_close(rectangle_iou(rects.float(), rects.float()), torch.ones(rects.shape[0]), atol=1e-6, rtol=0)
+
+
+def test_cornell_rectangles_pairwise_match_shapely(cornell_root):
+    # Rectangles of one image overlap in every way a labeller makes them: a real-data reference.
+    for truths in cornell_positives(cornell_root)[:20]:
+        m = rectangle_iou_matrix(truths, truths)
+        i, j = torch.meshgrid(torch.arange(len(truths)), torch.arange(len(truths)), indexing="ij")
+        ref = shapely_iou(truths[i.flatten()], truths[j.flatten()]).reshape(m.shape)
+        np.testing.assert_allclose(m.numpy(), ref, atol=1e-6, rtol=0)
