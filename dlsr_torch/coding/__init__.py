@@ -1,6 +1,8 @@
 """Sparse coders: patches ``x (N, P)`` against a dictionary ``(K, P)`` give codes ``(N, K)``."""
 
 from dlsr_torch.coding.kmeans_triangle import KMeansTriangle, kmeans_triangle
+from dlsr_torch.coding.lars import LassoLARS, lars_lasso_gram, lasso_lars
+from dlsr_torch.coding.masked_lars import MaskedLassoLARS, masked_lasso_lars
 from dlsr_torch.coding.masked_omp import MaskedOMP, masked_omp
 from dlsr_torch.coding.omp import OMP, omp, omp_gram
 from dlsr_torch.coding.polarity import PolaritySplit, polarity_split
@@ -8,6 +10,11 @@ from dlsr_torch.coding.soft_threshold import SoftThreshold, soft_threshold
 from dlsr_torch.coding.unrolled_omp import UnrolledOMP, unrolled_omp
 
 __all__ = [
+    "lasso_lars",
+    "lars_lasso_gram",
+    "LassoLARS",
+    "masked_lasso_lars",
+    "MaskedLassoLARS",
     "omp",
     "omp_gram",
     "OMP",

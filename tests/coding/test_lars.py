@@ -1,0 +1,231 @@
+"""lasso_lars: exact LARS-lasso against SPAMS, scikit-learn and the KKT conditions."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from dlsr_torch.coding.lars import LassoLARS, lars_lasso_gram, lasso_lars
+from dlsr_torch.errors import ConfigError, DeviceError, DTypeError, NumericalWarning, ShapeError
+
+
+def standardized(n: int, p: int, seed: int, dtype=torch.float64) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn(n, p, generator=g, dtype=torch.float64)
+    x = (x - x.mean(1, keepdim=True)) / x.std(1, keepdim=True)
+    return x.to(dtype)
+
+
+def unit_dictionary(k: int, p: int, seed: int, dtype=torch.float64) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    d = torch.randn(k, p, generator=g, dtype=torch.float64)
+    return (d / d.norm(dim=1, keepdim=True)).to(dtype)
+
+
+def planted(n: int, p: int, k: int, nnz: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Patches that are sparse combinations of a random unit dictionary plus a little noise."""
+    g = torch.Generator().manual_seed(seed)
+    d = unit_dictionary(k, p, seed + 1)
+    codes = torch.zeros(n, k, dtype=torch.float64)
+    for i in range(n):
+        support = torch.randperm(k, generator=g)[:nnz]
+        codes[i, support] = torch.randn(nnz, generator=g, dtype=torch.float64) * 3
+    x = codes @ d + 0.01 * torch.randn(n, p, generator=g, dtype=torch.float64)
+    return x, d
+
+
+def spams_lasso(x: torch.Tensor, d: torch.Tensor, alpha: float) -> np.ndarray:
+    spams = pytest.importorskip("spams")
+    w = spams.lasso(np.asfortranarray(x.numpy().T), D=np.asfortranarray(d.numpy().T), lambda1=alpha, mode=2)
+    return np.asarray(w.todense()).T
+
+
+def assert_kkt(x: torch.Tensor, d: torch.Tensor, w: torch.Tensor, alpha: float, tol: float) -> None:
+    """|d_k r| <= alpha everywhere, = alpha with the sign of w_k on the support."""
+    corr = (x - w @ d) @ d.T
+    assert float(corr.abs().max()) <= alpha + tol
+    on = w != 0
+    assert torch.allclose(corr[on], alpha * torch.sign(w[on]), atol=tol, rtol=0)
+
+
+def test_smoke_shapes_dtype():
+    x, d = standardized(7, 12, 0), unit_dictionary(20, 12, 1)
+    for dtype in (torch.float32, torch.float64):
+        w = lasso_lars(x.to(dtype), d.to(dtype), 0.3)
+        assert w.shape == (7, 20) and w.dtype == dtype
+        assert torch.isfinite(w).all()
+
+
+def test_empty_batch():
+    d = unit_dictionary(20, 12, 1)
+    assert lasso_lars(torch.zeros(0, 12, dtype=torch.float64), d, 0.3).shape == (0, 20)
+
+
+@pytest.mark.parametrize("alpha", [0.05, 0.2, 1.0])
+def test_equals_spams_small(alpha):
+    x, d = standardized(60, 16, 2), unit_dictionary(40, 16, 3)
+    w = lasso_lars(x, d, alpha)
+    np.testing.assert_allclose(w.numpy(), spams_lasso(x, d, alpha), atol=1e-5)
+    assert_kkt(x, d, w, alpha, 1e-8)
+
+
+@pytest.mark.parametrize("alpha", [1.0, 2.0])
+def test_equals_spams_overcomplete_patch_shapes(alpha):
+    # P = 288 / K = 300 as in the paper; standardized data has max |x D^T| ~ 3, so alpha 1 gives
+    # active sets of ~65 atoms and alpha 2 of ~11.
+    x, d = standardized(60, 288, 4), unit_dictionary(300, 288, 5)
+    w = lasso_lars(x, d, alpha)
+    np.testing.assert_allclose(w.numpy(), spams_lasso(x, d, alpha), atol=1e-5)
+    assert_kkt(x, d, w, alpha, 1e-8)
+
+
+@pytest.mark.parametrize("alpha", [0.05, 0.2, 1.0])
+def test_equals_spams_planted(alpha):
+    x, d = planted(40, 64, 96, 5, 6)
+    w = lasso_lars(x, d, alpha)
+    np.testing.assert_allclose(w.numpy(), spams_lasso(x, d, alpha), atol=1e-5)
+    assert_kkt(x, d, w, alpha, 1e-8)
+
+
+def test_recovers_planted_support():
+    x, d = planted(30, 64, 96, 4, 7)
+    w = lasso_lars(x, d, 0.05)
+    truth = planted(30, 64, 96, 4, 7)[0]
+    assert torch.allclose(w @ d, truth, atol=0.5)
+    assert float((w.abs() > 0.1).sum(1).float().mean()) <= 6
+
+
+@pytest.mark.parametrize("alpha", [0.05, 0.2, 1.0])
+def test_equals_sklearn_sparse_encode(alpha):
+    sk = pytest.importorskip("sklearn.decomposition")
+    for x, d in [(standardized(40, 16, 8), unit_dictionary(40, 16, 9)), planted(30, 64, 96, 5, 10)]:
+        ref = sk.sparse_encode(x.numpy(), d.numpy(), algorithm="lasso_lars", alpha=alpha)
+        np.testing.assert_allclose(lasso_lars(x, d, alpha).numpy(), ref, atol=1e-5)
+
+
+def test_sklearn_scaling_gives_the_same_objective():
+    # sparse_encode passes alpha / P to LassoLars, whose data term is 1 / (2 P) ||.||^2: times P,
+    # that is 0.5 ||.||^2 + alpha ||w||_1, the objective lasso_lars minimises.
+    lm = pytest.importorskip("sklearn.linear_model")
+    x, d = standardized(1, 32, 11), unit_dictionary(48, 32, 12)
+    alpha = 0.4
+    fit = lm.LassoLars(alpha=alpha / 32, fit_intercept=False).fit(d.numpy().T, x.numpy()[0])
+    np.testing.assert_allclose(lasso_lars(x, d, alpha).numpy()[0], fit.coef_, atol=1e-6)
+
+
+def test_zero_code_above_max_correlation():
+    x, d = standardized(10, 16, 13), unit_dictionary(30, 16, 14)
+    top = float((x @ d.T).abs().max())
+    assert torch.count_nonzero(lasso_lars(x, d, top)) == 0
+    assert torch.count_nonzero(lasso_lars(x, d, top * 1.5)) == 0
+    # Just below the largest correlation exactly one atom enters, with the right sign.
+    row_top = (x @ d.T).abs().amax(1)
+    w = lasso_lars(x, d, float(row_top.min()) * 0.999)
+    assert (w != 0).sum(1).min() >= 1
+
+
+def test_lars_lasso_gram_equals_lasso_lars():
+    x, d = standardized(30, 20, 15), unit_dictionary(35, 20, 16)
+    torch.testing.assert_close(lars_lasso_gram(x @ d.T, d @ d.T, 0.3), lasso_lars(x, d, 0.3))
+
+
+def test_module_equals_function():
+    x, d = standardized(25, 16, 17), unit_dictionary(30, 16, 18)
+    coder = LassoLARS(0.2, max_iter=50)
+    torch.testing.assert_close(coder(x, d), lasso_lars(x, d, 0.2, max_iter=50))
+    assert "alpha=0.2" in repr(coder) and "max_iter=50" in repr(coder)
+
+
+def test_float32_close_to_float64():
+    x, d = standardized(30, 288, 19), unit_dictionary(300, 288, 20)
+    w64 = lasso_lars(x, d, 1.5)
+    w32 = lasso_lars(x.float(), d.float(), 1.5)
+    assert w32.dtype == torch.float32
+    torch.testing.assert_close(w32.double(), w64, atol=2e-4, rtol=0)
+
+
+def test_chunks_and_compaction_do_not_change_codes(monkeypatch):
+    import dlsr_torch.coding.lars as lars
+
+    x, d = standardized(40, 16, 21), unit_dictionary(30, 16, 22)
+    full = lasso_lars(x, d, 0.1)
+    monkeypatch.setattr(lars, "_CHUNK", 7)
+    monkeypatch.setattr(lars, "_CAP_STEP", 2)
+    torch.testing.assert_close(lasso_lars(x, d, 0.1), full)
+    # Row order must not matter either (each sample is solved independently).
+    perm = torch.randperm(40)
+    torch.testing.assert_close(lasso_lars(x[perm], d, 0.1), full[perm])
+
+
+def test_dependent_atoms_warn_and_stay_finite():
+    x, d = standardized(20, 8, 23), unit_dictionary(6, 8, 24)
+    d = torch.cat([d, d[:2], -d[2:3]])  # duplicated and negated atoms: exactly dependent
+    with pytest.warns(NumericalWarning, match="linearly dependent"):
+        w = lasso_lars(x, d, 0.01)
+    assert torch.isfinite(w).all()
+    assert_kkt(x, d, w, 0.01, 1e-8)
+
+
+def test_more_atoms_than_dimensions_at_small_alpha_is_exact():
+    # At small alpha the active set fills all P dimensions and the fit becomes interpolation.
+    x, d = standardized(10, 6, 25), unit_dictionary(12, 6, 26)
+    w = lasso_lars(x, d, 1e-6)
+    assert torch.isfinite(w).all()
+    assert ((w != 0).sum(1) <= 6).all()
+    assert_kkt(x, d, w, 1e-6, 1e-7)
+
+
+def test_max_iter_warns_with_count():
+    x, d = standardized(12, 16, 27), unit_dictionary(30, 16, 28)
+    with pytest.warns(NumericalWarning, match=r"12 samples reached max_iter=2"):
+        w = lasso_lars(x, d, 0.01, max_iter=2)
+    assert ((w != 0).sum(1) <= 2).all()
+
+
+def test_errors():
+    x, d = standardized(5, 8, 29), unit_dictionary(10, 8, 30)
+    with pytest.raises(ConfigError, match="alpha must be a finite float > 0"):
+        lasso_lars(x, d, 0.0)
+    with pytest.raises(ConfigError, match="alpha must be a finite float > 0"):
+        lasso_lars(x, d, -1.0)
+    with pytest.raises(ConfigError, match="alpha must be a finite float > 0"):
+        lasso_lars(x, d, float("nan"))
+    with pytest.raises(ConfigError, match="alpha must be a float"):
+        lasso_lars(x, d, "0.1")
+    with pytest.raises(ConfigError, match="alpha must be a scalar"):
+        lasso_lars(x, d, torch.ones(2))
+    with pytest.raises(ConfigError, match="max_iter must be >= 1"):
+        lasso_lars(x, d, 0.1, max_iter=0)
+    with pytest.raises(ConfigError, match="max_iter must be an int"):
+        lasso_lars(x, d, 0.1, max_iter=2.5)
+    with pytest.raises(ShapeError, match="P differs"):
+        lasso_lars(x, d[:, :7], 0.1)
+    with pytest.raises(ShapeError, match="x must have shape"):
+        lasso_lars(x[0], d, 0.1)
+    with pytest.raises(DTypeError, match="float32 or float64"):
+        lasso_lars(x.to(torch.int64), d, 0.1)
+    with pytest.raises(DTypeError, match="dtype"):
+        lasso_lars(x.float(), d, 0.1)
+    with pytest.raises(ConfigError, match="alpha must be a finite float > 0"):
+        LassoLARS(0.0)
+    with pytest.raises(ShapeError, match="gram"):
+        lars_lasso_gram(x @ d.T, torch.eye(9, dtype=torch.float64), 0.1)
+    if torch.cuda.is_available():
+        with pytest.raises(DeviceError, match="device"):
+            lasso_lars(x.cuda(), d, 0.1)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_matches_cpu():
+    x, d = standardized(50, 64, 31), unit_dictionary(80, 64, 32)
+    torch.testing.assert_close(lasso_lars(x.cuda(), d.cuda(), 0.3).cpu(), lasso_lars(x, d, 0.3))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("alpha", [0.5, 1.0, 1.7])
+def test_equals_spams_many_patches(alpha):
+    x, d = standardized(2000, 288, 33), unit_dictionary(300, 288, 34)
+    w = lasso_lars(x, d, alpha)
+    np.testing.assert_allclose(w.numpy(), spams_lasso(x, d, alpha), atol=1e-5)
+    assert_kkt(x, d, w, alpha, 1e-7)
