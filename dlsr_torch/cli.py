@@ -6,7 +6,9 @@ Verbs:
     draw       render an image with its grasp rectangles to PNG
     train      learn a recognition model (dictionary + SVM) on every labelled rectangle of a root
     evaluate   score a trained model on a root (recognition accuracy)
-    cv         nested cross-validated recognition accuracy of a config (Table 1)
+    detect     detect grasps in one RGB-D image, write an overlay and the top-k rectangles
+    cv         cross-validated accuracy of a config: nested recognition CV (Table 1) or
+               detection CV under the rectangle metric (Table 2)
     demo       the main job on the embedded synthetic default
 """
 
@@ -33,12 +35,12 @@ def _write_json(path: str | None, payload: dict) -> None:
 
 
 def _show_warnings() -> None:
-    """Print dlsr_torch's counted warnings once each, as ``warning: <message>`` on stderr."""
+    """Print warnings as ``warning: <message>`` on stderr (counts, no source line)."""
 
-    def _fmt(message, category, filename, lineno, file=None, line=None):  # noqa: ARG001
-        print(f"warning: {message}", file=sys.stderr)
+    def _fmt(message, category, filename, lineno, line=None):  # noqa: ARG001
+        return f"warning: {message}\n"
 
-    warnings.showwarning = _fmt  # type: ignore[assignment]
+    warnings.formatwarning = _fmt  # type: ignore[assignment]
 
 
 # --------------------------------------------------------------------------------------------
@@ -176,8 +178,18 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     from dlsr_torch.io import load_model
     from dlsr_torch.pipeline import labelled_crops
 
-    if args.task != "recognition":
-        raise SystemExit(f"error: --task {args.task} is not available yet; this version evaluates --task recognition")
+    if args.task == "detection":
+        from dlsr_torch.evaluation.detection import evaluate_detection
+
+        model = load_model(args.model)
+        ds = CornellDataset(args.data)
+        result = evaluate_detection(model, ds, detector=args.detector, progress=not args.no_progress, **_detector_kwargs(args))
+        per_image = result.pop("per_image", None)
+        payload = {k: result[k] for k in ("task", "detector", "n_images", "accuracy", "seconds_per_image")}
+        if args.per_image and per_image is not None:
+            payload["per_image"] = per_image
+        _write_json(args.json, payload)
+        return 0
     t0 = time.perf_counter()
     model = load_model(args.model)
     ds = CornellDataset(args.data)
@@ -195,16 +207,66 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _detector_kwargs(args: argparse.Namespace) -> dict:
+    kw = {}
+    if getattr(args, "top_k", None) is not None:
+        kw["top_k"] = args.top_k
+    if getattr(args, "rescore_top", None) and args.detector == "fast":
+        kw["rescore_top"] = args.rescore_top
+    return kw
+
+
+def cmd_detect(args: argparse.Namespace) -> int:
+    from dlsr_torch.data import read_depth_tiff, read_pcd, read_rgb
+    from dlsr_torch.io import load_model
+    from dlsr_torch.viz import draw_grasps, save_png
+
+    model = load_model(args.model)
+    rgb = read_rgb(args.rgb)
+    if str(args.depth).endswith(".txt") or str(args.depth).endswith(".pcd"):
+        depth, mask = read_pcd(args.depth, height=rgb.shape[1], width=rgb.shape[2])
+    else:
+        depth, mask = read_depth_tiff(args.depth)
+    if tuple(depth.shape) != tuple(rgb.shape[1:]):
+        raise SystemExit(f"error: depth {args.depth} is {tuple(depth.shape)} but rgb {args.rgb} is {tuple(rgb.shape[1:])}")
+    if args.detector == "fast":
+        from dlsr_torch.detection.fast import FastDetector as Detector
+    else:
+        from dlsr_torch.detection.exact import ExactDetector as Detector
+    det = Detector(model, **_detector_kwargs(args)).detect_arrays(rgb, depth, mask)
+    labels = [f"{i + 1}: {s:.2f}" for i, s in enumerate(det.scores.tolist())]
+    # draw the best last so it is on top
+    picture = draw_grasps(rgb, det.corners.flip(0), labels=labels[::-1])
+    path = save_png(args.out, picture)
+    payload = {"detector": args.detector, "overlay": str(path), "n_candidates": det.n_candidates, "seconds": det.seconds,
+               "top_k": [{"rank": i + 1, "score": float(s), "rect": r, "corners": c}
+                         for i, (s, r, c) in enumerate(zip(det.scores.tolist(), det.rects.tolist(), det.corners.tolist()))]}
+    _write_json(args.json, payload)
+    return 0
+
+
 def cmd_cv(args: argparse.Namespace) -> int:
     from dlsr_torch.data import CornellDataset
     from dlsr_torch.evaluation.recognition import nested_cross_validation
     from dlsr_torch.pipeline import PipelineConfig
 
-    if args.task != "recognition":
-        raise SystemExit(f"error: --task {args.task} is not available yet; this version cross-validates --task recognition")
     config = PipelineConfig.from_yaml(args.config)
     ds = CornellDataset(args.data)
     checkpoint = args.checkpoint or (str(Path(args.json).with_suffix(".ckpt.json")) if args.json else None)
+    if args.task == "detection":
+        from dlsr_torch.evaluation.detection import detection_cross_validation
+
+        result = detection_cross_validation(
+            ds, config, split=args.split, n_folds=args.folds, detector=args.detector, seed=args.seed,
+            checkpoint=checkpoint, progress=not args.no_progress, max_test_images=args.max_test_images,
+            **_detector_kwargs(args),
+        )
+        result["config_file"] = str(args.config)
+        if not args.verbose:
+            for f in result.get("folds", []):
+                f.pop("per_image", None)
+        _write_json(args.json, result)
+        return 0
     result = nested_cross_validation(
         ds, config, split=args.split, n_folds=args.folds, n_inner_folds=args.inner_folds, seed=args.seed,
         checkpoint=checkpoint, progress=not args.no_progress,
@@ -259,9 +321,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--task", default="recognition", choices=["recognition", "detection"])
     p.add_argument("--model", required=True, help="model folder written by train")
     p.add_argument("--data", required=True, help="Cornell-layout root")
+    p.add_argument("--detector", default="fast", choices=["fast", "exact"], help="with --task detection")
+    p.add_argument("--top-k", type=int, default=None)
+    p.add_argument("--rescore-top", type=int, default=0, help="fast detector: re-score the best K candidates exactly")
+    p.add_argument("--per-image", action="store_true", help="with --task detection: keep per-image results in the JSON")
     p.add_argument("--json", help="write the result to this JSON file")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("detect", help="detect grasps in one RGB-D image and draw the best ones")
+    p.add_argument("--model", required=True, help="model folder written by train")
+    p.add_argument("--rgb", required=True, help="RGB png")
+    p.add_argument("--depth", required=True, help="depth tiff (metres) or Cornell point cloud pcdXXXX.txt")
+    p.add_argument("--detector", default="fast", choices=["fast", "exact"])
+    p.add_argument("--top-k", type=int, default=5)
+    p.add_argument("--rescore-top", type=int, default=0, help="fast detector: re-score the best K candidates exactly")
+    p.add_argument("--out", required=True, help="overlay PNG to write")
+    p.add_argument("--json", help="write the top-k rectangles and scores to this JSON file")
+    p.set_defaults(func=cmd_detect)
 
     p = sub.add_parser("cv", help="nested cross-validated accuracy of a config")
     p.add_argument("--task", default="recognition", choices=["recognition", "detection"])
@@ -273,7 +350,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", help="write the result to this JSON file")
     p.add_argument("--checkpoint", help="resume file (default: OUT.ckpt.json beside --json)")
-    p.add_argument("--verbose", action="store_true", help="keep every inner-fold trial in the JSON")
+    p.add_argument("--verbose", action="store_true", help="keep every inner-fold trial (per-image detections) in the JSON")
+    p.add_argument("--detector", default="fast", choices=["fast", "exact"], help="with --task detection")
+    p.add_argument("--top-k", type=int, default=None)
+    p.add_argument("--rescore-top", type=int, default=0, help="fast detector: re-score the best K candidates exactly")
+    p.add_argument("--max-test-images", type=int, default=None, help="with --task detection: detect on at most this many test images per fold")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_cv)
 
