@@ -1,0 +1,44 @@
+# Trottier et al. 2017 (WACV), Table 1: dictionary NKM (row) x coder mLARS (column), K = 300.
+model:
+  learner: nkm
+  coder: mlars
+  n_components: 300       # paper
+  patch_size: 6           # paper
+  crop_size: 24           # paper
+  n_channels: 8           # paper: R, G, B, gray, depth, Nx, Ny, Nz
+  alpha: 0.5              # not given by the paper (see configs/README.md)
+  n_nonzero_coefs: 5      # not given by the paper
+  tau: 0.0                # not given by the paper
+  C: 0.01                 # not given by the paper
+  zca_eps: 0.1            # not given by the paper (Coates, Lee, Ng 2011)
+  max_train_patches: 200000
+  learner_kwargs: {}
+  chunk_size: 256
+  seed: 0
+data:
+  data_dir: ../shared/cornell
+  split: image
+  n_folds: 5
+  fold: 0
+  seed: 0
+  crop_size: 24
+  batch_size: 64
+  num_workers: 0
+trainer:
+  accelerator: auto
+  devices: 1
+  max_epochs: 4           # 3 + model.dictionary_epochs (default 1)
+  num_sanity_val_steps: 0
+  enable_checkpointing: true
+  logger:
+    class_path: lightning.pytorch.loggers.CSVLogger
+    init_args:
+      save_dir: runs/recognition
+      name: nkm_mlars
+  callbacks:
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        save_last: true
+        save_top_k: 0
+        every_n_epochs: 1
+        save_on_train_epoch_end: true

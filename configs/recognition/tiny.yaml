@@ -1,0 +1,46 @@
+# Tiny end-to-end case for tests and smoke runs: NKM x N with K = 16 on a few synthetic images.
+model:
+  learner: nkm
+  coder: n
+  n_components: 16
+  patch_size: 6
+  crop_size: 24
+  n_channels: 8
+  alpha: 0.5
+  n_nonzero_coefs: 5
+  tau: 0.0
+  C: 0.01
+  zca_eps: 0.1
+  max_train_patches: 20000
+  learner_kwargs: {}
+  chunk_size: 256
+  seed: 0
+data:
+  data_dir: ../shared/cornell
+  split: image
+  n_folds: 4
+  fold: 0
+  seed: 0
+  crop_size: 24
+  batch_size: 32
+  num_workers: 0
+trainer:
+  accelerator: cpu
+  devices: 1
+  max_epochs: 4
+  num_sanity_val_steps: 0
+  log_every_n_steps: 1
+  enable_checkpointing: true
+  enable_model_summary: false
+  logger:
+    class_path: lightning.pytorch.loggers.CSVLogger
+    init_args:
+      save_dir: runs/recognition
+      name: tiny
+  callbacks:
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        save_last: true
+        save_top_k: 0
+        every_n_epochs: 1
+        save_on_train_epoch_end: true

@@ -1,0 +1,306 @@
+"""The DLSR recognition pipeline (Trottier, Giguère, Chaib-draa, WACV 2017) trained by Lightning.
+
+Nothing here is learned by gradient descent: every stage is a streaming statistic, so
+:class:`DLSRRecognitionModule` uses manual optimization with no optimizer and one phase per epoch
+(``max_epochs = 3 + dictionary_epochs``):
+
+====================  ===========================================================================
+epoch                 phase
+====================  ===========================================================================
+0                     ``ChannelStandardizer.partial_fit`` on every patch of every batch
+                      (masked entries excluded); finalized at epoch end.
+1                     ``ZCAWhitening.partial_fit`` on the fully valid standardized patches;
+                      finalized at epoch end.
+2 … 2 + D − 1         ``learner.partial_fit`` on whitened fully valid patches, a seeded random
+                      subsample of each batch so that an epoch offers at most
+                      ``max_train_patches`` patches; the subsample of a batch is cut into steps of
+                      the learner's own ``batch_size`` (ODL's η, k-means' mini-batch).
+3 + D − 1 (last)      features of every batch; the L2-SVM is fitted on all of them (all-gathered
+                      under DDP) once the epoch's batches are done, before validation.
+====================  ===========================================================================
+
+Under ``partial_fit`` the learners are their streaming versions, which differ from the batch
+``fit`` of :meth:`dlsr_torch.pipeline.DLSRFeatures.fit`:
+
+* ``nkm`` / ``gsvq``: mini-batch k-means (Sculley, WWW 2010; per-centre rate ``1 / count``)
+  seeded by k-means++ on the first batch, instead of exact Lloyd passes;
+* ``odl0`` / ``odl1``: Mairal et al. (2010) Algorithm 1, one step per learner batch, several
+  epochs = several passes over (fresh subsamples of) the data;
+* ``rp`` / ``r``: need a single pass; dictionary epochs after the first are no-ops (the random
+  patches' reservoir is not part of the checkpoint, so a second pass could not resume exactly).
+
+Standardization and ZCA use every training patch, while :meth:`DLSRFeatures.fit` fits ZCA on the
+``max_train_patches`` subsample: the dictionaries are therefore close to, not equal to, the batch
+pipeline's.
+
+Resuming: the standardizer's and ZCA's float64 sums, the learner's state (centres, sums, counts,
+ODL's ``A``/``B``, step counters) are registered buffers and land in the checkpoint; every random
+draw comes from a generator seeded by ``(seed, epoch, batch index, rank)``. A run resumed from an
+end-of-epoch checkpoint (``last.ckpt``) therefore ends with the same dictionary, SVM and
+validation accuracy as an uninterrupted one. Mid-epoch checkpoints are not supported.
+
+When training ends the fitted :class:`~dlsr_torch.pipeline.GraspRecognizer` is written with
+:func:`dlsr_torch.io.save_model` to ``<log_dir>/model/`` (beside LightningCLI's ``config.yaml``).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import lightning.pytorch as pl
+import torch
+
+from dlsr_torch.errors import ConfigError
+from dlsr_torch.pipeline import GraspRecognizer, PipelineConfig
+from train.datamodule import mix_seed
+
+__all__ = ["DLSRRecognitionModule", "PHASES"]
+
+PHASES = ("standardize", "whiten", "dictionary", "svm")
+
+# Learners that only need one pass over the data (Coates, Lee, Ng 2011: random baselines).
+_ONE_PASS = ("rp", "r")
+
+
+class DLSRRecognitionModule(pl.LightningModule):
+    """Lightning training of :class:`dlsr_torch.pipeline.GraspRecognizer`, one stage per epoch.
+
+    The arguments are the fields of :class:`dlsr_torch.pipeline.PipelineConfig` (see there) plus
+    ``dictionary_epochs``, the number of ``partial_fit`` passes of the dictionary learner. The
+    trainer must run ``max_epochs = 3 + dictionary_epochs``.
+
+    Batches are ``(crops (B, C, S, S), crop_mask (B, S, S), labels (B,) bool)``.
+
+    Attributes:
+        recognizer: the :class:`GraspRecognizer` being trained (standardizer, ZCA, dictionary,
+            coder, SVM).
+        learner: the dictionary learner (a submodule: its streaming state is checkpointed).
+    """
+
+    def __init__(
+        self,
+        learner: str = "nkm",
+        coder: str = "n",
+        n_components: int = 300,
+        alpha: float = 0.1,
+        n_nonzero_coefs: int = 5,
+        tau: float = 0.0,
+        C: float = 1.0,
+        crop_size: int = 24,
+        patch_size: int = 6,
+        n_channels: int = 8,
+        zca_eps: float = 0.1,
+        max_train_patches: int = 200_000,
+        learner_kwargs: dict[str, Any] | None = None,
+        chunk_size: int = 256,
+        seed: int = 0,
+        dictionary_epochs: int = 1,
+    ):
+        super().__init__()
+        self.save_hyperparameters()
+        self.automatic_optimization = False
+        if isinstance(dictionary_epochs, bool) or not isinstance(dictionary_epochs, int) or dictionary_epochs < 1:
+            raise ConfigError(f"dictionary_epochs must be a positive integer, got {dictionary_epochs!r}")
+        learner_kwargs = dict(learner_kwargs or {})
+        if "seed" in learner_kwargs or "n_components" in learner_kwargs:
+            raise ConfigError("learner_kwargs must not set seed or n_components: they are the model's own options")
+        self.config = PipelineConfig(
+            learner=learner, coder=coder, n_components=n_components, alpha=alpha, n_nonzero_coefs=n_nonzero_coefs,
+            tau=tau, C=C, crop_size=crop_size, patch_size=patch_size, n_channels=n_channels, zca_eps=zca_eps,
+            max_train_patches=max_train_patches, learner_kwargs=learner_kwargs, chunk_size=chunk_size, seed=seed,
+        )
+        self.dictionary_epochs = dictionary_epochs
+        self.recognizer = GraspRecognizer(self.config)
+        self.learner = self._make_learner()
+        self._features: list[torch.Tensor] = []
+        self._labels: list[torch.Tensor] = []
+        self.train_accuracy: float | None = None
+
+    def _make_learner(self) -> torch.nn.Module:
+        from dlsr_torch.dictionaries import make_learner
+
+        cfg = self.config
+        kwargs = dict(cfg.learner_kwargs)
+        if cfg.learner == "odl0":
+            kwargs.setdefault("n_nonzero_coefs", cfg.n_nonzero_coefs)
+        if cfg.learner == "odl1":
+            kwargs.setdefault("alpha", cfg.alpha)
+        # The learner draws from this generator, re-seeded before every partial_fit (see
+        # _reseed), so its draws do not depend on how many batches ran in this process.
+        self._learner_gen = torch.Generator()
+        return make_learner(cfg.learner, n_components=cfg.n_components, seed=self._learner_gen, **kwargs)
+
+    # -- phases ------------------------------------------------------------------------------
+    @property
+    def n_epochs(self) -> int:
+        """The number of epochs a full fit takes: ``3 + dictionary_epochs``."""
+        return 3 + self.dictionary_epochs
+
+    def phase(self, epoch: int | None = None) -> str:
+        """The phase of ``epoch`` (default: the current one), one of :data:`PHASES`."""
+        e = self.current_epoch if epoch is None else epoch
+        if e == 0:
+            return "standardize"
+        if e == 1:
+            return "whiten"
+        if e < 2 + self.dictionary_epochs:
+            return "dictionary"
+        return "svm"
+
+    def configure_optimizers(self) -> None:
+        return None  # statistics only: nothing is trained by gradient descent
+
+    def on_fit_start(self) -> None:
+        if self.trainer.max_epochs != self.n_epochs:
+            raise ConfigError(
+                f"trainer.max_epochs is {self.trainer.max_epochs}, but this model trains in 3 + dictionary_epochs = "
+                f"{self.n_epochs} epochs (standardize, whiten, {self.dictionary_epochs} dictionary pass(es), SVM); "
+                f"set trainer.max_epochs={self.n_epochs} or model.dictionary_epochs={max(self.trainer.max_epochs or 0, 4) - 3}"
+            )
+        dm = getattr(self.trainer, "datamodule", None)
+        if dm is not None and getattr(dm, "crop_size", self.config.crop_size) != self.config.crop_size:
+            raise ConfigError(
+                f"data.crop_size ({dm.crop_size}) differs from model.crop_size ({self.config.crop_size}); set both to the same S"
+            )
+
+    def on_train_epoch_start(self) -> None:
+        phase = self.phase()
+        if phase == "standardize":
+            self.recognizer.features.standardizer.reset()
+        elif phase == "whiten":
+            self.recognizer.features.whitening.reset()
+        elif phase == "svm":
+            self._features, self._labels = [], []
+
+    # -- one step ----------------------------------------------------------------------------
+    def training_step(self, batch: tuple[torch.Tensor, ...], batch_idx: int) -> None:
+        from dlsr_torch.patches import extract_patches
+
+        crops, mask, labels = batch
+        feats = self.recognizer.features
+        phase = self.phase()
+        if phase == "svm":
+            self._features.append(feats(crops, mask).detach())
+            self._labels.append(labels.detach())
+            return None
+        p = self.config.n_features
+        if phase == "standardize":
+            x, m = extract_patches(crops, mask, self.config.patch_size)
+            feats.standardizer.partial_fit(x.reshape(-1, p), m.reshape(-1, p))
+        elif phase == "whiten":
+            x, m = extract_patches(crops, mask, self.config.patch_size)
+            z = feats.standardizer.transform(x, m)
+            feats.whitening.partial_fit(z.reshape(-1, p), m.reshape(-1, p))
+        else:
+            self._dictionary_step(crops, mask, batch_idx)
+        return None
+
+    def _dictionary_step(self, crops: torch.Tensor, mask: torch.Tensor, batch_idx: int) -> None:
+        cfg = self.config
+        if cfg.learner in _ONE_PASS and self.current_epoch > 2:
+            return  # one pass is the whole algorithm
+        w, m = self.recognizer.features.patches(crops, mask)
+        rows = w.reshape(-1, cfg.n_features)[m.reshape(-1, cfg.n_features).all(dim=1)]
+        world = self.trainer.world_size
+        n_batches = self.trainer.num_training_batches
+        # floor: n_batches * world budgets never exceed max_train_patches in one epoch
+        budget = max(1, cfg.max_train_patches // max(1, int(n_batches) * world)) if math.isfinite(n_batches) else cfg.max_train_patches
+        g = torch.Generator().manual_seed(mix_seed(cfg.seed, self.current_epoch, batch_idx, self.global_rank))
+        if rows.shape[0] > budget:
+            rows = rows[torch.randperm(rows.shape[0], generator=g)[:budget].to(rows.device)]
+        if self.learner.components_.dim() != 2:
+            # First step: the whole subsample, so initialisation (k-means++, K data rows) sees
+            # as many rows as possible; learners broadcast rank 0's initial atoms under DDP.
+            self._reseed(batch_idx, -1)
+            self.learner.partial_fit(rows)
+        else:
+            step = getattr(self.learner, "batch_size", budget)
+            # The number of steps depends only on the budget, the same on every rank (each
+            # step is a collective under DDP).
+            n_steps = max(1, math.ceil(min(budget, rows.shape[0] if world == 1 else budget) / step))
+            for j, chunk in enumerate(torch.tensor_split(rows, n_steps)):
+                if chunk.shape[0] == 0:
+                    if world > 1:
+                        raise RuntimeError(
+                            f"rank {self.global_rank} has only {rows.shape[0]} fully valid patches in batch {batch_idx} "
+                            f"for {n_steps} learner steps; raise data.batch_size"
+                        )
+                    continue
+                self._reseed(batch_idx, j)
+                self.learner.partial_fit(chunk)
+
+    def _reseed(self, batch_idx: int, step: int) -> None:
+        self._learner_gen.manual_seed(mix_seed(self.config.seed, 1, self.current_epoch, batch_idx, step))
+
+    # -- epoch ends ---------------------------------------------------------------------------
+    def _reduce_sum(self, *tensors: torch.Tensor) -> None:
+        if self.trainer.world_size > 1:
+            for t in tensors:
+                t.copy_(self.trainer.strategy.reduce(t, reduce_op="sum"))
+
+    def on_train_epoch_end(self) -> None:
+        phase = self.phase()
+        feats = self.recognizer.features
+        if phase == "standardize":
+            s = feats.standardizer
+            self._reduce_sum(s.count_, s.sum_, s.sumsq_)
+            s.finalize()
+        elif phase == "whiten":
+            z = feats.whitening
+            self._reduce_sum(z.sum_, z.outer_, z.count_)
+            z.finalize()
+        elif phase == "dictionary":
+            feats.dictionary = self.learner.components_.detach().to(torch.float32).clone()
+        else:
+            self._fit_svm()
+            if self.train_accuracy is not None:
+                self.log("train_accuracy", self.train_accuracy, sync_dist=False)
+
+    def _fit_svm(self) -> None:
+        """Fit the L2-SVM on the features of the whole last epoch (once)."""
+        if not self._features:
+            return
+        x, y = torch.cat(self._features), torch.cat(self._labels)
+        self._features, self._labels = [], []
+        if self.trainer.world_size > 1:
+            # The DistributedSampler pads every rank to the same count: shapes agree.
+            x = self.all_gather(x).reshape(-1, x.shape[-1])
+            y = self.all_gather(y).reshape(-1)
+        self.recognizer.fit_head(x, y)
+        pred = self.recognizer.svm.decision_function(x.double()) > 0
+        self.train_accuracy = float((pred == y.bool()).double().mean())
+
+    # -- validation ------------------------------------------------------------------------------
+    def on_validation_epoch_start(self) -> None:
+        # Lightning validates after the last training batch but before on_train_epoch_end.
+        if self.trainer.state.fn == "fit" and self.phase() == "svm":
+            self._fit_svm()
+
+    def validation_step(self, batch: tuple[torch.Tensor, ...], batch_idx: int) -> None:
+        if not self.recognizer.is_fitted:
+            return None
+        crops, mask, labels = batch
+        correct = (self.recognizer.predict(crops, mask) == labels.bool()).double()
+        self.log("val_accuracy", correct.mean(), batch_size=labels.shape[0], on_epoch=True, sync_dist=True, prog_bar=True)
+        return None
+
+    # -- results -------------------------------------------------------------------------------
+    def model_dir(self) -> Path:
+        """``<log_dir>/model``: where :meth:`on_train_end` saves the fitted recognizer."""
+        root = self.trainer.log_dir or self.trainer.default_root_dir
+        return Path(root) / "model"
+
+    def on_train_end(self) -> None:
+        from dlsr_torch.io import save_model
+
+        if not self.recognizer.is_fitted or not self.trainer.is_global_zero:
+            return  # interrupted before the SVM phase: nothing to save
+        extra = {"dictionary_epochs": self.dictionary_epochs, "epochs": self.current_epoch + 1}
+        if self.train_accuracy is not None:
+            extra["train_accuracy"] = self.train_accuracy
+        val = self.trainer.callback_metrics.get("val_accuracy")
+        if val is not None:
+            extra["val_accuracy"] = float(val)
+        save_model(self.recognizer, self.model_dir(), extra=extra)
