@@ -180,24 +180,17 @@ def _intersection_area(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     px = (ax[:, :, None] + t * eax_).flatten(1)  # (C, 16)
     py = (ay[:, :, None] + t * eay_).flatten(1)
     # Nearly parallel edges make t and u ill-conditioned (error ~ eps / sin(angle)): a computed
-    # crossing may then slide along its edge past a corner of the other polygon, which would
-    # add area. Keep a crossing only if it lies in both polygons (within tol); a point on the
-    # boundary of one and inside the other is on the boundary of the intersection, so it adds
-    # nothing, and a true crossing dropped this way is one where the two edges are nearly
-    # parallel, so the sliver it bounds has area O(eps * size^2).
-    # A crossing is checked against the edges it is not on: against its own two edges its
-    # distance is pure rounding, and those checks could only drop it wrongly.
-    k = torch.arange(16, device=a.device)
-    e = torch.arange(4, device=a.device)
-    own_a = (k[:, None] // 4) == e[None, :]  # (16, 4): crossing k = 4 i + j lies on edge i of a
-    own_b = (k[:, None] % 4) == e[None, :]  # ... and on edge j of b
-
-    def inside(x, y, vx, vy, ex, ey, own):  # (C, 16) points against (C, 4) edges -> (C, 16)
-        side = ex[:, None, :] * (y[:, :, None] - vy[:, None, :]) - ey[:, None, :] * (x[:, :, None] - vx[:, None, :])
-        return ((side >= -tol * torch.hypot(ex, ey)[:, None, :]) | own).all(dim=2)
-
-    crossing = crossing.flatten(1)
-    crossing = crossing & inside(px, py, ax, ay, eax, eay, own_a) & inside(px, py, bx, by, ebx, eby, own_b)
+    # crossing may then slide along its edge of a past a corner of b, which would add area.
+    # With t in [0, 1] the point p = a_i + t ea_i is on the boundary of a, so it is on the
+    # boundary of the intersection iff it is in b: keep it only then (within tol). A true
+    # crossing dropped this way is one of nearly parallel edges, whose sliver has area
+    # O(eps * size^2). The signed distance of p to edge k of b is linear in t:
+    # cross(eb_k, a_i + t ea_i - b_k) = side_a[i, k] - t_ij * denom[i, k]. Against its own edge
+    # j it is pure rounding, so that one is not checked.
+    side_p = side_a[:, :, None, :] - t[..., None] * denom[:, :, None, :]  # (C, 4i, 4j, 4k)
+    own = torch.eye(4, dtype=torch.bool, device=a.device)[None, None]  # k == j
+    in_b = ((side_p >= -tol[..., None] * torch.hypot(ebx, eby)[:, None, None, :]) | own).all(dim=3)
+    crossing = (crossing & in_b).flatten(1)  # (C, 16)
 
     cx = torch.cat([ax, bx, px], dim=1)  # (C, 24) candidate vertices
     cy = torch.cat([ay, by, py], dim=1)
