@@ -106,7 +106,7 @@ class GainShapeVQ(_AssignUpdateLearner):
 
     def _assign(self, x, state):
         labels, gain = gsvq_assign(x, state)
-        return labels, gain, ((x * x).sum(1) - gain * gain).clamp_min(0.0)
+        return labels, gain, -(gain * gain)
 
     def _update(self, sums, counts):
         norms = sums.norm(dim=1)

@@ -80,9 +80,11 @@ def kmeans_plusplus(x: torch.Tensor, k: int, generator: torch.Generator, n_local
 class _AssignUpdateLearner(DictionaryLearner):
     """Assign / accumulate / update engine shared by k-means and gain-shape VQ.
 
-    Subclasses define ``_assign(x, state) -> (labels, weights, badness)`` (per-sample cluster,
-    weight of the sample in its cluster's sum, how badly it is represented: re-draw candidates),
-    ``_update(sums, counts) -> (state, empty)`` and ``_shift(old, new) -> float``.
+    Subclasses define ``_assign(x, state) -> (labels, weights, partial)`` (per-sample cluster,
+    weight of the sample in its cluster's sum, and ``partial``: how badly the sample is
+    represented minus ``||x||^2``, so that ``(partial + ||x||^2).clamp_min(0)`` is its badness,
+    the re-draw score, and ``sum(partial) + sum ||x||^2`` the inertia without a per-sample
+    ``||x||^2``), ``_update(sums, counts) -> (state, empty)`` and ``_shift(old, new) -> float``.
     """
 
     _state_name = "components_"
@@ -160,13 +162,33 @@ class _AssignUpdateLearner(DictionaryLearner):
         return ddp.broadcast(state.contiguous())
 
     # --- one accumulation -------------------------------------------------------------------
-    def _accumulate(self, x: torch.Tensor, state: torch.Tensor, sums: torch.Tensor, counts: torch.Tensor, cand: TopK) -> float:
-        labels, weights, badness = self._assign(x, state)
+    def _accumulate(self, x: torch.Tensor, state: torch.Tensor, sums: torch.Tensor, counts: torch.Tensor) -> torch.Tensor:
+        """Add a batch's per-cluster sums and counts; returns the float64 sum of ``partial``."""
+        labels, weights, partial = self._assign(x, state)
         wx = x if weights is None else weights[:, None] * x
-        sums.index_add_(0, labels, wx.to(sums.dtype))
-        counts += torch.bincount(labels, minlength=self.n_components).to(counts.dtype)
-        cand.update(badness, x)
-        return float(badness.double().sum())
+        if x.dtype == sums.dtype:
+            sums.index_add_(0, labels, wx)
+        else:
+            # float32 batch sums (a few ulp of error over one batch) added to the float64 total:
+            # converting every batch to float64 for index_add costs more than the matmul.
+            sums += torch.zeros(sums.shape, dtype=x.dtype, device=x.device).index_add_(0, labels, wx)
+        counts += torch.bincount(labels, minlength=self.n_components)
+        return partial.sum(dtype=torch.float64)
+
+    def _badness(self, x: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        return (self._assign(x, state)[2] + (x * x).sum(1)).clamp_min(0.0)
+
+    def _candidates(self, batches: Iterable[torch.Tensor], state: torch.Tensor) -> TopK:
+        """The ``K`` worst-represented samples (re-draw candidates), merged over ranks.
+
+        Only needed when a cluster is empty, so ``fit`` replays the pass for it instead of
+        tracking them in every pass.
+        """
+        cand = TopK(self.n_components)
+        for batch in batches:
+            cand.update(self._badness(batch, state), batch)
+        cand.gather()
+        return cand
 
     def _redraw(self, state: torch.Tensor, empty: torch.Tensor, cand: TopK) -> torch.Tensor:
         n_empty = int(empty.sum())
@@ -206,6 +228,7 @@ class _AssignUpdateLearner(DictionaryLearner):
             fsq = (b * b).sum(0) if fsq is None else fsq + (b * b).sum(0)
         n = torch.tensor(float(offset), dtype=torch.float64, device=fsum.device)
         ddp.all_reduce_sum(fsum, fsq, n)
+        sq_norms = fsq.sum()  # sum_i ||x_i||^2, the part of the inertia no pass changes
         var = (fsq / n - (fsum / n) ** 2).clamp_min(0.0)
         tol = self._tol_scale(var) * self.tol
         state = self._broadcast_init(self._init_from_sample(sample.rows, gen))
@@ -213,15 +236,14 @@ class _AssignUpdateLearner(DictionaryLearner):
         for it in range(self.max_iter):
             sums = torch.zeros(k, p, dtype=torch.float64, device=state.device)
             counts = torch.zeros(k, dtype=torch.float64, device=state.device)
-            inertia = torch.zeros((), dtype=torch.float64, device=state.device)
-            cand = TopK(k)
+            partial = torch.zeros((), dtype=torch.float64, device=state.device)
             for batch in factory():
-                inertia += self._accumulate(batch, state, sums, counts, cand)
-            ddp.all_reduce_sum(sums, counts, inertia)
-            cand.gather()
+                partial += self._accumulate(batch, state, sums, counts)
+            ddp.all_reduce_sum(sums, counts, partial)
             new, empty = self._update(sums, counts)
             new = torch.where(empty[:, None], state, new.to(state.dtype))
-            new = self._redraw(new, empty, cand)
+            if bool(empty.any()):  # same decision on every rank: counts are all-reduced
+                new = self._redraw(new, empty, self._candidates(factory(), state))
             shift = self._shift(state, new)
             state = new
             if shift <= tol:
@@ -229,7 +251,7 @@ class _AssignUpdateLearner(DictionaryLearner):
         self._set_state(state)
         self._buffers["sums_"], self._buffers["counts_"] = sums, counts
         self._buffers["n_iter_"] = torch.tensor(it + 1)
-        self._buffers["inertia_"] = inertia
+        self._buffers["inertia_"] = (partial + sq_norms).clamp_min(0.0)
         self._finish()
         return self
 
@@ -249,17 +271,18 @@ class _AssignUpdateLearner(DictionaryLearner):
         state = self._state()
         sums = torch.zeros_like(self.sums_)
         counts = torch.zeros_like(self.counts_)
-        cand = TopK(self.n_components)
-        inertia = torch.tensor(self._accumulate(x.to(state.dtype), state, sums, counts, cand), dtype=torch.float64)
+        x = x.to(state.dtype)
+        inertia = self._accumulate(x, state, sums, counts) + (x * x).sum(dtype=torch.float64)
         ddp.all_reduce_sum(sums, counts, inertia)
-        cand.gather()
         self.sums_ += sums
         self.counts_ += counts
         new, empty = self._update(self.sums_, self.counts_)
         new = torch.where(empty[:, None], state, new.to(state.dtype))
-        self._set_state(self._redraw(new, empty, cand))
+        if bool(empty.any()):
+            new = self._redraw(new, empty, self._candidates([x], state))
+        self._set_state(new)
         self._buffers["n_iter_"] = self.n_iter_ + 1
-        self._buffers["inertia_"] = inertia
+        self._buffers["inertia_"] = inertia.clamp_min(0.0)
         self._finish()
         return self
 
@@ -312,8 +335,9 @@ class NormalizedKMeans(_AssignUpdateLearner):
         self.register_buffer("cluster_centers_", torch.empty(0))
 
     def _assign(self, x, state):
-        labels, dist = kmeans_assign(x, state)
-        return labels, None, dist
+        # argmin of ||c||^2 - 2 x c^T: ||x||^2 is added only where a distance is needed.
+        best, labels = torch.addmm((state * state).sum(1)[None, :], x, state.T, alpha=-2.0).min(dim=1)
+        return labels, None, best
 
     def _update(self, sums, counts):
         empty = counts <= 0
