@@ -1,0 +1,380 @@
+r"""The fast grasp detector: the trained recognition model run as convolutions over shared maps.
+
+Trottier, Giguère, Chaib-draa (WACV 2017) detect grasps by scoring every candidate rectangle of
+a search grid with the recognition model (:class:`dlsr_torch.detection.exact.ExactDetector`):
+one crop, 361 patches and 361 sparse codes per candidate, minutes per image. Candidates overlap
+heavily, so almost all that work is repeated. This detector does it once per map:
+
+1. For each angle ``θ`` and long side ``L = max(w, h)`` of the grid, the 8 channels and the mask
+   of the search region are resampled (bilinear ``grid_sample``, as :mod:`dlsr_torch.crops`) on
+   a lattice of spacing ``s = L / S`` aligned with ``u = (cos θ, sin θ)`` (columns) and
+   ``v = (-sin θ, cos θ)`` (rows): lattice point ``(b, a)`` is the image point ``a s u + b s v``.
+   A candidate of long side ``L`` at angle ``θ`` whose centre is
+   ``(a₀ + S/2 - ½) s u + (b₀ + S/2 - ½) s v`` sees exactly the ``S x S`` window at ``(b₀, a₀)``
+   of that map: the same samples as its crop. Invalid samples get the standardizer's channel
+   mean, so they standardize to exactly 0 as masked entries do in the exact pipeline.
+2. The folded conv (:func:`~dlsr_torch.detection.folding.whitened_conv`) gives every position's
+   correlations ``(K, H', W')``; the coder runs per position: ST is a soft threshold, KMT the
+   triangle from ``‖y‖² - 2 a + ‖d‖²`` (``‖y‖²`` from the whitening conv), OMP the
+   :class:`~dlsr_torch.coding.UnrolledOMP` layer on the correlations and the Gram; LARS and the
+   masked coders get every position's whitened patch (and mask) through the library coder.
+3. With the SVM folded into per-quadrant weights
+   (:func:`~dlsr_torch.detection.folding.svm_quadrant_weights`), each position gets four scores
+   ``s_q = ω_q · [max(w, 0), max(-w, 0)]``; a position whose patch has no valid pixel gets 0,
+   as the exact pooling skips such patches.
+4. Every candidate's score is ``β`` plus the quadrant-weighted sums of ``s_q`` over its window,
+   from summed-area tables (:func:`~dlsr_torch.detection.integral.quadrant_box_sums`), with the
+   ½-weight centre line of :class:`~dlsr_torch.pooling.QuadrantSumPool`.
+
+Approximations (the only two differences from the exact pipeline):
+
+* **Centre snapping.** A candidate's centre is moved to the nearest lattice centre of its map:
+  at most ``L / (2S)`` pixels along each of ``u`` and ``v`` (≤ 1.9 px for ``L = 90``,
+  ``S = 24``). Candidates whose centres are on the lattice are not moved.
+* **The padding band.** For ``w != h`` the exact crop zeroes (masks) the pixels outside the
+  rectangle, so patches that straddle the band edge are coded with some entries masked. Here a
+  patch is counted when it overlaps the band (the exact pooling's rule: a patch with any valid
+  entry counts), but it is coded with the image content it covers, band or not. For
+  ``w == h`` there is no band and, with the centre on the lattice, the score is the exact one up
+  to rounding.
+
+Cost: ``2 C p² K`` flops per map position for the correlations (``+ 2 C p² P`` for KMT's norms
+and the generic path's patches), positions per map ``≈ (extent / s)²``; summed over all maps,
+the smallest ``L`` dominates (``s = L/S`` is below a pixel). ``info['gflop']`` reports what ran.
+
+Symbols: C = 8 channels, S crop side, p patch side, P = C p², K atoms, M candidates.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from types import SimpleNamespace
+from typing import Any, Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from dlsr_torch.detection.folding import svm_quadrant_weights, whitened_conv, whitening_conv
+from dlsr_torch.detection.integral import integral_image, quadrant_box_sums
+from dlsr_torch.detection.types import Detections
+from dlsr_torch.errors import ConfigError, DTypeError, NotFittedError, check_shape
+
+__all__ = ["FastDetector", "lattice_centres"]
+
+#: bilinear samples of the mask at least this are valid: the rule of dlsr_torch.crops
+#: (MASK_TOLERANCE), so both detectors agree on which samples are valid.
+_MASK_TOLERANCE = 1e-6
+
+
+def lattice_centres(rects: torch.Tensor, size: int = 24) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Snap candidate centres to the lattice of their ``(θ, L)`` map (see the module docstring).
+
+    Args:
+        rects: ``(M, 5)`` centre form ``(x, y, θ, w, h)``.
+        size: ``S``.
+
+    Returns:
+        ``col`` ``(M,)`` and ``row`` ``(M,)`` int64, the lattice index of each candidate's window
+        origin along ``u`` and ``v``, and ``snapped`` ``(M, 5)`` float64, the rectangles with the
+        centre actually scored.
+    """
+    r = rects.double()
+    th, big = r[:, 2], torch.maximum(r[:, 3], r[:, 4])
+    s = big / size
+    cos, sin = torch.cos(th), torch.sin(th)
+    a = r[:, 0] * cos + r[:, 1] * sin  # coordinate along u
+    b = -r[:, 0] * sin + r[:, 1] * cos  # along v
+    col = torch.round(a / s + 0.5 - size / 2).long()
+    row = torch.round(b / s + 0.5 - size / 2).long()
+    ca = (col + size / 2 - 0.5) * s
+    cb = (row + size / 2 - 0.5) * s
+    snapped = r.clone()
+    snapped[:, 0] = ca * cos - cb * sin
+    snapped[:, 1] = ca * sin + cb * cos
+    return col, row, snapped
+
+
+def _band_range(extent: torch.Tensor, big: torch.Tensor, size: int, patch_size: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Window-relative half-open ranges of patch positions that overlap the rectangle's band.
+
+    Crop pixel ``k`` is inside when ``|((k + ½)/S - ½) L| <= extent / 2`` (the float64 rule of
+    :func:`dlsr_torch.crops.rectangle_band`); patch ``r`` overlaps the band when one of its pixels
+    ``r .. r + p - 1`` is inside.
+    """
+    k = (torch.arange(size, dtype=torch.float64, device=extent.device) + 0.5) / size - 0.5
+    inside = (k[None, :] * big[:, None]).abs() <= 0.5 * extent[:, None]  # (M, S)
+    any_in = inside.any(dim=1)
+    first = inside.double().argmax(dim=1)
+    last = size - 1 - inside.flip(1).double().argmax(dim=1)
+    n = size - patch_size + 1
+    lo = (first - patch_size + 1).clamp_min(0)
+    hi = (last + 1).clamp_max(n)
+    zero = torch.zeros_like(lo)
+    return torch.where(any_in, lo, zero), torch.where(any_in, hi, zero)
+
+
+class FastDetector(nn.Module):
+    """Score a grid of grasp candidates with a trained :class:`~dlsr_torch.pipeline.GraspRecognizer`
+    by convolutions over shared feature maps (see the module docstring for the method, its two
+    approximations and its cost).
+
+    Args:
+        model: a fitted GraspRecognizer with 8 channels.
+        stride: candidate centre spacing in pixels (of :func:`candidate_grid`).
+        sizes: candidate widths and heights in pixels.
+        angles_deg: candidate angles in degrees.
+        top_k: how many detections to return.
+        rescore_top: re-score the best ``rescore_top`` candidates exactly with
+            ``model.score_rectangles`` and re-rank them first (0 = off).
+        region_kwargs: keyword arguments of :func:`dlsr_torch.detection.region.search_region`.
+        dtype: dtype of the maps and convolutions (float32; float64 for exactness checks).
+        max_positions: map positions per tile: bounds the memory of one conv to about
+            ``max_positions * (K + P)`` values.
+
+    Raises:
+        NotFittedError: the model is not fitted.
+        ConfigError: the model does not take 8 channels, or bad parameters.
+    """
+
+    def __init__(
+        self,
+        model: Any,
+        *,
+        stride: int = 10,
+        sizes: Sequence[int] = range(10, 91, 10),
+        angles_deg: Sequence[float] = range(0, 166, 15),
+        top_k: int = 5,
+        rescore_top: int = 0,
+        region_kwargs: dict | None = None,
+        dtype: torch.dtype = torch.float32,
+        max_positions: int = 32768,
+    ):
+        super().__init__()
+        if not getattr(model, "is_fitted", False):
+            raise NotFittedError("model is not fitted; call GraspRecognizer.fit(crops, crop_mask, labels) before building a detector")
+        cfg = model.config
+        if cfg.n_channels != 8:
+            raise ConfigError(
+                f"model.config.n_channels must be 8 (R, G, B, gray, depth, Nx, Ny, Nz from rgbd_to_channels), got {cfg.n_channels}; "
+                "train the model on rgbd_to_channels crops"
+            )
+        if dtype not in (torch.float32, torch.float64):
+            raise DTypeError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
+        for name, val in (("top_k", top_k), ("max_positions", max_positions), ("stride", stride)):
+            if isinstance(val, bool) or not isinstance(val, int) or val < 1:
+                raise ConfigError(f"{name} must be a positive integer, got {val!r}")
+        if isinstance(rescore_top, bool) or not isinstance(rescore_top, int) or rescore_top < 0:
+            raise ConfigError(f"rescore_top must be an integer >= 0, got {rescore_top!r}")
+        self.model = model
+        self.stride, self.sizes, self.angles_deg = stride, list(sizes), list(angles_deg)
+        if not self.sizes or not self.angles_deg:
+            raise ConfigError("sizes and angles_deg must not be empty")
+        self.top_k, self.rescore_top = top_k, rescore_top
+        self.region_kwargs = dict(region_kwargs or {})
+        self.dtype, self.max_positions = dtype, max_positions
+        feats = model.features
+        self.size, self.patch_size = cfg.crop_size, cfg.patch_size
+        self.coder_name = feats.coder.name
+        self.corr = whitened_conv(feats, dtype)
+        self.white = whitening_conv(feats, dtype) if self.coder_name not in ("st", "omp") else None
+        w, b = svm_quadrant_weights(model)
+        self.register_buffer("quad_weights", w.to(dtype))  # (4, 2K)
+        self.register_buffer("quad_bias", b.to(dtype))
+        self.register_buffer("channel_mean", feats.standardizer.mean_.to(dtype))  # (C,)
+        d = feats.dictionary.to(dtype)
+        self.register_buffer("dictionary", d)
+        self.register_buffer("atom_sq", d.square().sum(dim=1))
+        self.register_buffer("gram", d @ d.T)
+
+    def extra_repr(self) -> str:
+        return (
+            f"coder={self.coder_name}, stride={self.stride}, sizes={self.sizes}, angles_deg={self.angles_deg}, "
+            f"top_k={self.top_k}, rescore_top={self.rescore_top}, dtype={self.dtype}"
+        )
+
+    # -- per-position coding -------------------------------------------------------------------
+    def _code_tile(self, x: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, float]:
+        """Quadrant score maps ``(4, T, W')`` of one tile ``x (1, C, T + p - 1, W)`` and the flops run."""
+        coder = self.model.features.coder
+        c, p = x.shape[1], self.patch_size
+        k_atoms = self.dictionary.shape[0]
+        corr = self.corr(x)  # (1, K, T, W')
+        n_pos = corr.shape[2] * corr.shape[3]
+        flops = 2.0 * c * p * p * k_atoms * n_pos
+        name = self.coder_name
+        if name == "st":
+            codes = F.softshrink(corr, coder.tau) if coder.tau > 0 else corr
+            flops += 2.0 * k_atoms * n_pos
+        elif name == "omp":
+            from dlsr_torch.coding import unrolled_omp
+
+            codes = unrolled_omp(corr, self.gram, coder.n_nonzero_coefs)
+            g = coder.n_nonzero_coefs
+            # per step: argmax and residual-correlation update over K, Cholesky growth over j atoms
+            flops += n_pos * sum(4.0 * k_atoms * (j + 1) + 2.0 * j * j for j in range(g))
+        else:
+            y = self.white(x)  # (1, P, T, W') whitened patches
+            flops += 2.0 * c * p * p * y.shape[1] * n_pos
+            if name == "kmt":
+                z = (y.square().sum(dim=1, keepdim=True) - 2.0 * corr + self.atom_sq[None, :, None, None]).clamp_min(0.0).sqrt()
+                codes = (z.mean(dim=1, keepdim=True) - z).clamp_min(0.0)
+                flops += 2.0 * y.shape[1] * n_pos + 6.0 * k_atoms * n_pos
+            else:
+                # LARS and the masked coders: the library coder on every position's patch
+                flat = y[0].flatten(1).T.contiguous()  # (N, P)
+                mask = None
+                if coder.uses_mask:
+                    vm = valid[:, None].expand(1, c, *valid.shape[1:]).to(x.dtype)
+                    mask = F.unfold(vm, p)[0].T > 0.5  # (N, P), conv order like extract_patches
+                codes = coder(flat, self.dictionary, mask).T.reshape(1, k_atoms, *corr.shape[2:])
+                # iterative coders (LARS, masked OMP/LARS): their flops are not counted
+        w = self.quad_weights
+        scores = torch.einsum("qk,khw->qhw", w[:, :k_atoms], codes[0].clamp_min(0)) + torch.einsum(
+            "qk,khw->qhw", w[:, k_atoms:], (-codes[0]).clamp_min(0)
+        )
+        flops += 2.0 * 4 * 2 * k_atoms * n_pos
+        any_valid = F.max_pool2d(valid[:, None].to(x.dtype), p, stride=1)[0]  # (1, T, W')
+        return scores * any_valid, flops
+
+    def _score_map(self, channels: torch.Tensor, mask_f: torch.Tensor, theta: float, big: float, row0: int, col0: int, n_rows: int, n_cols: int):
+        """Quadrant score maps ``(4, n_rows - p + 1, n_cols - p + 1)`` of one ``(θ, L)`` lattice
+        patch of ``n_rows x n_cols`` samples starting at lattice index ``(row0, col0)``."""
+        dtype, dev = self.dtype, channels.device
+        s = big / self.size
+        h, w = channels.shape[2], channels.shape[3]
+        cos, sin = math.cos(theta), math.sin(theta)
+        p = self.patch_size
+        out_cols = n_cols - p + 1
+        tile = max(1, self.max_positions // max(out_cols, 1))
+        a = (torch.arange(n_cols, dtype=torch.float64, device=dev) + col0) * s
+        maps, flops = [], 0.0
+        for t0 in range(0, n_rows - p + 1, tile):
+            t1 = min(t0 + tile, n_rows - p + 1)
+            b = (torch.arange(t0, t1 + p - 1, dtype=torch.float64, device=dev) + row0) * s
+            px = a[None, :] * cos - b[:, None] * sin
+            py = a[None, :] * sin + b[:, None] * cos
+            grid = torch.stack([(2 * px + 1) / w - 1, (2 * py + 1) / h - 1], dim=-1)[None].to(dtype)
+            x = F.grid_sample(channels, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+            valid = F.grid_sample(mask_f, grid, mode="bilinear", padding_mode="zeros", align_corners=False)[:, 0] >= 1 - _MASK_TOLERANCE
+            x = torch.where(valid[:, None], x, self.channel_mean[None, :, None, None])
+            sc, fl = self._code_tile(x, valid)
+            maps.append(sc)
+            flops += fl
+        return torch.cat(maps, dim=1), flops
+
+    # -- scoring -------------------------------------------------------------------------------
+    @torch.no_grad()
+    def score_candidates(self, channels: torch.Tensor, mask: torch.Tensor, rects: torch.Tensor) -> tuple[torch.Tensor, dict]:
+        """Fast scores of candidate rectangles of one image.
+
+        Args:
+            channels: ``(1, 8, H, W)`` (from :func:`dlsr_torch.channels.rgbd_to_channels`).
+            mask: ``(1, H, W)`` bool validity.
+            rects: ``(M, 5)`` candidates, centre form.
+
+        Returns:
+            ``scores`` ``(M,)`` float64 and ``info`` (``gflop``, ``n_maps``, ``n_positions``,
+            ``snapped`` ``(M, 5)`` the centres scored).
+        """
+        check_shape(channels, "channels", (1, 8, None, None))
+        check_shape(mask, "mask", (1, channels.shape[2], channels.shape[3]))
+        check_shape(rects, "rects", (None, 5))
+        dev = channels.device
+        channels = channels.to(self.dtype)
+        mask_f = mask[:, None].to(self.dtype)
+        rects = rects.double().to(dev)
+        size, p = self.size, self.patch_size
+        col, row, snapped = lattice_centres(rects, size)
+        big = torch.maximum(rects[:, 3], rects[:, 4])
+        r_lo, r_hi = _band_range(rects[:, 4], big, size, p)
+        c_lo, c_hi = _band_range(rects[:, 3], big, size, p)
+        keys = torch.stack([rects[:, 2], big], dim=1)
+        uniq, group = torch.unique(keys, dim=0, return_inverse=True)
+        scores = torch.empty(rects.shape[0], dtype=torch.float64, device=dev)
+        gflop, n_pos = 0.0, 0
+        # one map per (angle, long side): a loop over maps, each scoring all its candidates at once
+        for g in range(uniq.shape[0]):
+            idx = (group == g).nonzero().flatten()
+            th, L = float(uniq[g, 0]), float(uniq[g, 1])
+            c0, r0 = int(col[idx].min()), int(row[idx].min())
+            n_cols, n_rows = int(col[idx].max()) - c0 + size, int(row[idx].max()) - r0 + size
+            smap, fl = self._score_map(channels, mask_f, th, L, r0, c0, n_rows, n_cols)
+            gflop += fl / 1e9
+            n_pos += smap.shape[1] * smap.shape[2]
+            ii = integral_image(smap[None].double())
+            q = quadrant_box_sums(
+                ii, row[idx] - r0, col[idx] - c0, (r_lo[idx], r_hi[idx]), (c_lo[idx], c_hi[idx]), size=size, patch_size=p, diagonal=True
+            )
+            scores[idx] = q.sum(dim=1) + self.quad_bias.double()
+        return scores, {"gflop": gflop, "n_maps": int(uniq.shape[0]), "n_positions": n_pos, "snapped": snapped}
+
+    # -- detection -----------------------------------------------------------------------------
+    def detect_arrays(self, rgb: torch.Tensor, depth: torch.Tensor, depth_mask: torch.Tensor) -> Detections:
+        """Detect grasps in one RGB-D image.
+
+        Args:
+            rgb: ``(3, H, W)`` uint8 (or float in [0, 1]).
+            depth: ``(H, W)`` float depth in metres.
+            depth_mask: ``(H, W)`` bool, True where depth is valid.
+
+        Returns:
+            :class:`Detections`, best first; ``info`` holds the search region box, ``gflop``,
+            ``n_maps``, ``n_positions``, ``rescored``, ``max_snap_px``.
+
+        Raises:
+            ValueError: the image has no valid depth (from ``search_region``), or no candidate.
+        """
+        from dlsr_torch.channels import rgbd_to_channels
+        from dlsr_torch.detection.candidates import candidate_grid
+        from dlsr_torch.detection.region import search_region
+        from dlsr_torch.geometry import centre_to_corners
+
+        start = time.perf_counter()
+        region = search_region(depth, depth_mask, **self.region_kwargs)
+        rects = candidate_grid(region, stride=self.stride, sizes=self.sizes, angles_deg=self.angles_deg, centre_mask=region.centre_mask)
+        if rects.shape[0] == 0:
+            raise ValueError(f"the search region {region.box} holds no candidate centre; lower stride or enlarge the region")
+        channels, mask = rgbd_to_channels(rgb, depth, depth_mask, dtype=self.dtype)
+        scores, info = self.score_candidates(channels, mask, rects)
+        order = torch.argsort(scores, descending=True)
+        n_rescored = 0
+        if self.rescore_top > 0:
+            n_rescored = min(self.rescore_top, rects.shape[0])
+            best = order[:n_rescored]
+            sample = SimpleNamespace(rgb=rgb, depth=depth, depth_mask=depth_mask)
+            exact = self.model.score_rectangles(sample, centre_to_corners(rects[best].double())).double().to(scores.device)
+            scores = scores.clone()
+            scores[best] = exact
+            order = torch.cat([best[torch.argsort(exact, descending=True)], order[n_rescored:]])
+        top = order[: self.top_k]
+        rects_top = rects[top].double()
+        snap = (info["snapped"][:, :2] - rects.double()[:, :2].to(info["snapped"].device)).norm(dim=1)
+        seconds = time.perf_counter() - start
+        return Detections(
+            rects=rects_top,
+            corners=centre_to_corners(rects_top),
+            scores=scores[top],
+            n_candidates=int(rects.shape[0]),
+            seconds=seconds,
+            info={
+                "detector": "fast",
+                "region_box": tuple(int(v) for v in region.box),
+                "region_fallback": bool(region.fallback),
+                "gflop": info["gflop"],
+                "n_maps": info["n_maps"],
+                "n_positions": info["n_positions"],
+                "rescored": n_rescored,
+                "max_snap_px": float(snap.max()) if snap.numel() else 0.0,
+                "n_candidates": int(rects.shape[0]),
+                "seconds": seconds,
+            },
+        )
+
+    def detect(self, sample: Any) -> Detections:
+        """:meth:`detect_arrays` on a :class:`dlsr_torch.data.GraspSample` (``rgb``, ``depth``, ``depth_mask``)."""
+        return self.detect_arrays(sample.rgb, sample.depth, sample.depth_mask)
+
+    def forward(self, rgb: torch.Tensor, depth: torch.Tensor, depth_mask: torch.Tensor) -> Detections:
+        return self.detect_arrays(rgb, depth, depth_mask)
