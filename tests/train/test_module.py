@@ -1,0 +1,224 @@
+"""End-to-end Lightning training of the recognition pipeline on a tiny synthetic Cornell folder:
+the saved model folder, resuming from ``last.ckpt``, and the documented errors."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+pytest.importorskip("lightning")
+
+import lightning.pytorch as pl  # noqa: E402
+from lightning.pytorch.callbacks import Callback, ModelCheckpoint  # noqa: E402
+from lightning.pytorch.loggers import CSVLogger  # noqa: E402
+
+from dlsr_torch.errors import ConfigError  # noqa: E402
+from dlsr_torch.pipeline import PipelineConfig  # noqa: E402
+from train import CornellDataModule, DLSRRecognitionModule  # noqa: E402
+
+CONFIGS = Path(__file__).resolve().parents[2] / "configs" / "recognition"
+
+
+@pytest.fixture(scope="module")
+def tiny_root(tmp_path_factory) -> Path:
+    from dlsr_torch.data import write_synthetic_dataset
+
+    return write_synthetic_dataset(tmp_path_factory.mktemp("tiny") / "cornell", n_images=8, seed=0)
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tiny_root) -> CornellDataModule:
+    """One data module shared by the runs of this file (its crops are computed once)."""
+    dm = CornellDataModule(str(tiny_root), split="image", n_folds=4, fold=0, seed=0, crop_size=12, batch_size=32)
+    dm.setup("fit")
+    return dm
+
+
+def tiny_model(**changes) -> DLSRRecognitionModule:
+    cfg = PipelineConfig.from_yaml(CONFIGS / "tiny.yaml").to_dict()
+    cfg.update(changes)
+    return DLSRRecognitionModule(**cfg)
+
+
+class StopAfter(Callback):
+    """Stop training cleanly at the end of epoch ``epoch`` (an interruption)."""
+
+    def __init__(self, epoch: int):
+        self.epoch = epoch
+
+    def on_train_epoch_end(self, trainer, pl_module):
+        if trainer.current_epoch == self.epoch:
+            trainer.should_stop = True
+
+
+def make_trainer(root: Path, max_epochs: int, *callbacks: Callback, name: str = "run") -> pl.Trainer:
+    ckpt = ModelCheckpoint(save_last=True, save_top_k=0, every_n_epochs=1, save_on_train_epoch_end=True)
+    return pl.Trainer(
+        accelerator="cpu",
+        devices=1,
+        max_epochs=max_epochs,
+        logger=CSVLogger(str(root), name=name),
+        callbacks=[ckpt, *callbacks],
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        num_sanity_val_steps=0,
+        log_every_n_steps=1,
+    )
+
+
+def fitted_state(model: DLSRRecognitionModule) -> dict[str, torch.Tensor]:
+    keep = ("recognizer.", "learner.")
+    return {k: v.detach().clone() for k, v in model.state_dict().items() if k.startswith(keep)}
+
+
+@pytest.fixture(scope="module")
+def full_run(tiny_data, tmp_path_factory):
+    """An uninterrupted fit with two dictionary epochs (3 + 2 epochs)."""
+    root = tmp_path_factory.mktemp("runs")
+    model = tiny_model(dictionary_epochs=2)
+    trainer = make_trainer(root, 5, name="full")
+    trainer.fit(model, datamodule=tiny_data)
+    return model, trainer
+
+
+def test_fit_saves_a_model_that_loads_and_scores_like_the_trained_one(full_run, tiny_data, tiny_root):
+    from dlsr_torch.data import CornellDataset
+    from dlsr_torch.io import load_model
+
+    model, trainer = full_run
+    assert model.recognizer.is_fitted
+    assert model.recognizer.features.dictionary.shape == (16, 8 * 4 * 4)
+    folder = Path(trainer.log_dir) / "model"
+    assert (folder / "model.json").is_file() and (folder / "model.safetensors").is_file()
+    assert (Path(trainer.log_dir) / "checkpoints" / "last.ckpt").is_file()
+    loaded = load_model(folder)
+    assert loaded.config == model.config
+    sample = CornellDataset(str(tiny_root))[int(tiny_data.val_images[0])]
+    corners = torch.cat([sample.positives, sample.negatives])
+    expected = model.recognizer.cpu().score_rectangles(sample, corners)
+    torch.testing.assert_close(loaded.score_rectangles(sample, corners), expected, rtol=0, atol=0)
+    # the validation accuracy logged is that of the saved model on the held-out crops
+    crops, mask, labels = tiny_data.val_set.tensors
+    acc = (loaded.predict(crops, mask) == labels).double().mean()
+    assert float(trainer.callback_metrics["val_accuracy"]) == pytest.approx(float(acc), abs=1e-6)
+
+
+def test_dictionary_is_the_learner_output_with_unit_rows(full_run):
+    model, _ = full_run
+    d = model.recognizer.features.dictionary
+    torch.testing.assert_close(d, model.learner.components_.float())
+    torch.testing.assert_close(d.norm(dim=1), torch.ones(d.shape[0]))
+    # two mini-batch k-means passes: every batch of both dictionary epochs made a step
+    assert int(model.learner.n_iter_) == 2 * 3
+
+
+@pytest.mark.parametrize("stop_after", [1, 2])
+def test_resume_from_last_ckpt_equals_uninterrupted_run(full_run, tiny_data, tmp_path, stop_after):
+    """Interrupted after the whitening epoch (1) or the first dictionary epoch (2): the resumed run
+    ends with the same standardizer, ZCA, learner state, dictionary, SVM and val accuracy."""
+    reference, ref_trainer = full_run
+    first = tiny_model(dictionary_epochs=2)
+    t1 = make_trainer(tmp_path, 5, StopAfter(stop_after), name="interrupted")
+    t1.fit(first, datamodule=tiny_data)
+    assert first.current_epoch == stop_after + 1 and not first.recognizer.is_fitted
+    ckpt = Path(t1.log_dir) / "checkpoints" / "last.ckpt"
+    assert ckpt.is_file()
+    resumed = tiny_model(dictionary_epochs=2)  # a fresh process would start from a fresh module
+    torch.manual_seed(1234)  # the global RNG must not matter
+    t2 = make_trainer(tmp_path, 5, name="resumed")
+    t2.fit(resumed, datamodule=tiny_data, ckpt_path=str(ckpt))
+    got, want = fitted_state(resumed), fitted_state(reference)
+    assert got.keys() == want.keys()
+    for k in want:
+        torch.testing.assert_close(got[k], want[k].to(got[k].device), rtol=0, atol=0, msg=k)
+    assert float(t2.callback_metrics["val_accuracy"]) == float(ref_trainer.callback_metrics["val_accuracy"])
+
+
+def test_checkpoint_holds_the_streaming_state(full_run):
+    model, trainer = full_run
+    state = torch.load(Path(trainer.log_dir) / "checkpoints" / "last.ckpt", weights_only=False)["state_dict"]
+    for key in (
+        "recognizer.features.standardizer.sumsq_",
+        "recognizer.features.whitening.outer_",
+        "learner.sums_",
+        "learner.counts_",
+        "learner.cluster_centers_",
+        "recognizer.svm.coef_",
+    ):
+        assert key in state and state[key].numel() > 0, key
+
+
+def test_max_epochs_must_be_three_plus_dictionary_epochs(tiny_data, tmp_path):
+    trainer = make_trainer(tmp_path, 4)
+    with pytest.raises(ConfigError, match=r"max_epochs is 4.*3 \+ dictionary_epochs = 5"):
+        trainer.fit(tiny_model(dictionary_epochs=2), datamodule=tiny_data)
+
+
+def test_crop_size_must_match_the_data(tiny_data, tmp_path):
+    trainer = make_trainer(tmp_path, 4)
+    with pytest.raises(ConfigError, match=r"data.crop_size \(12\) differs from model.crop_size \(24\)"):
+        trainer.fit(tiny_model(crop_size=24), datamodule=tiny_data)
+
+
+def test_phases_by_epoch():
+    m = tiny_model(dictionary_epochs=3)
+    assert m.n_epochs == 6
+    assert [m.phase(e) for e in range(6)] == ["standardize", "whiten", "dictionary", "dictionary", "dictionary", "svm"]
+
+
+def test_hyperparameters_are_the_pipeline_config_plus_dictionary_epochs():
+    import dataclasses
+    import inspect
+
+    names = list(inspect.signature(DLSRRecognitionModule.__init__).parameters)[1:]
+    assert names == [f.name for f in dataclasses.fields(PipelineConfig)] + ["dictionary_epochs"]
+    m = tiny_model()
+    assert set(m.hparams) == set(names)
+
+
+@pytest.mark.parametrize(
+    "changes, match",
+    [
+        ({"dictionary_epochs": 0}, "dictionary_epochs must be a positive integer"),
+        ({"learner": "pca"}, "unknown learner 'pca'"),
+        ({"learner_kwargs": {"seed": 3}}, "learner_kwargs must not set seed"),
+    ],
+)
+def test_bad_options(changes, match):
+    with pytest.raises(ConfigError, match=match):
+        tiny_model(**changes)
+
+
+def test_datamodule_folds_and_batches(tiny_root):
+    dm = CornellDataModule(str(tiny_root), n_folds=4, fold=1, crop_size=12, batch_size=5)
+    dm.setup("fit")
+    assert set(dm.train_images.tolist()).isdisjoint(dm.val_images.tolist())
+    assert len(dm.train_images) + len(dm.val_images) == 8
+    crops, mask, labels = next(iter(dm.train_dataloader()))
+    assert crops.shape == (5, 8, 12, 12) and crops.dtype == torch.float32
+    assert mask.shape == (5, 12, 12) and mask.dtype == torch.bool and labels.dtype == torch.bool
+    # the shuffle depends on (seed, epoch) only
+    s = dm.train_dataloader().sampler
+    s.set_epoch(3)
+    order = list(s)
+    s.set_epoch(0), s.set_epoch(3)
+    assert list(s) == order and sorted(order) == list(range(len(dm.train_set)))
+    everything = CornellDataModule(str(tiny_root), n_folds=4, fold=-1, crop_size=12)
+    everything.setup("fit")
+    assert len(everything.train_images) == 8 and everything.val_dataloader() == []
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"split": "scene"}, "split must be 'image' or 'object'"),
+        ({"fold": 5}, r"fold must be -1 .* \[0, n_folds=5\)"),
+        ({"n_folds": 1}, "n_folds must be an integer >= 2"),
+        ({"batch_size": 0}, "batch_size must be an integer >= 1"),
+    ],
+)
+def test_datamodule_errors(kwargs, match):
+    with pytest.raises(ConfigError, match=match):
+        CornellDataModule("nowhere", **kwargs)
