@@ -1,0 +1,180 @@
+r"""The candidate grasp rectangles a detector scores (Trottier, Giguère, Chaib-draa, WACV 2017).
+
+The paper's exhaustive grid over the search region (:mod:`dlsr_torch.detection.region`):
+
+* centres every ``stride`` pixels: columns ``x0, x0 + stride, ... < x1`` and rows
+  ``y0, y0 + stride, ... < y1`` of the region box ``(x0, y0, x1, y1)``; when the region has a
+  ``centre_mask`` (the foreground dilated by the margin) only the centres on it are kept, so no
+  rectangle is centred on bare table far from every object; a fallback region (no mask) keeps
+  every centre of its box. An explicit ``centre_mask`` argument overrides the region's;
+* every ``(w, h)`` pair of ``sizes × sizes`` (``w`` the plate-edge length, ``h`` the opening),
+  10 to 90 pixels in steps of 10 by default;
+* ``theta`` every 15 degrees in ``[0, 165]`` (a rectangle turned by 180 degrees is the same
+  grasp), given in radians **as listed, not wrapped** to ``[-pi/2, pi/2)``: 90-165 degrees are
+  the same grasps as -90 to -15 degrees (:mod:`dlsr_torch.geometry.formats`).
+
+**Ordering** (centre-major): candidate ``m`` is
+
+``m = ((c * A + a) * n_w + i) * n_h + j``
+
+for centre ``c`` (centres row-major: by row ``y``, then column ``x``), angle ``a`` (the order of
+``angles_deg``), width ``sizes[i]`` and height ``sizes[j]``. :func:`grid_shape` gives
+``(n_centres, A, n_w, n_h)`` and :func:`unravel_candidates` decodes indices, so
+``candidate_grid(...)`` equals ``rects.reshape(n_centres, A, n_w, n_h, 5)`` laid flat.
+
+Symbols: ``M`` candidates, ``A`` angles, ``H``, ``W`` image size.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple, Sequence
+
+import torch
+
+from dlsr_torch.errors import ShapeError
+
+__all__ = ["DEFAULT_SIZES", "DEFAULT_ANGLES_DEG", "GridShape", "grid_centres", "grid_shape", "candidate_grid", "unravel_candidates"]
+
+#: rectangle sides (pixels) of the paper's grid: 10 to 90 in steps of 10
+DEFAULT_SIZES = tuple(range(10, 91, 10))
+#: rectangle angles (degrees) of the paper's grid: every 15 degrees in [0, 165]
+DEFAULT_ANGLES_DEG = tuple(range(0, 166, 15))
+
+
+class GridShape(NamedTuple):
+    """The shape ``(n_centres, n_angles, n_widths, n_heights)`` of a candidate grid."""
+
+    n_centres: int
+    n_angles: int
+    n_widths: int
+    n_heights: int
+
+    @property
+    def n_candidates(self) -> int:
+        return self.n_centres * self.n_angles * self.n_widths * self.n_heights
+
+
+def _box_of(region) -> tuple[tuple[int, int, int, int], torch.Tensor | None]:
+    if isinstance(region, (tuple, list)):
+        if len(region) != 4:
+            raise ValueError(f"region must be a SearchRegion or a box (x0, y0, x1, y1), got {region!r}")
+        return tuple(int(v) for v in region), None  # type: ignore[return-value]
+    box = getattr(region, "box", None)
+    if box is None:
+        raise TypeError(f"region must be a SearchRegion or a box (x0, y0, x1, y1), got {type(region).__name__}")
+    return tuple(int(v) for v in box), getattr(region, "centre_mask", None)  # type: ignore[return-value]
+
+
+def _check_values(sizes: Sequence[float], angles_deg: Sequence[float], stride: int) -> None:
+    if isinstance(stride, bool) or not isinstance(stride, int) or stride < 1:
+        raise ValueError(f"stride must be a positive integer (pixels), got {stride!r}")
+    if len(sizes) == 0 or any(not (float(s) > 0 and math.isfinite(float(s))) for s in sizes):
+        raise ValueError(f"sizes must be a non-empty sequence of positive pixel lengths, got {tuple(sizes)!r}")
+    if len(angles_deg) == 0 or any(not math.isfinite(float(a)) for a in angles_deg):
+        raise ValueError(f"angles_deg must be a non-empty sequence of finite angles in degrees, got {tuple(angles_deg)!r}")
+
+
+def grid_centres(region, *, stride: int = 10, centre_mask: torch.Tensor | None = None) -> torch.Tensor:
+    """Candidate centres ``(n_centres, 2)`` float32 ``(x, y)``, row-major (see the module docstring).
+
+    Args:
+        region: a :class:`~dlsr_torch.detection.region.SearchRegion` or a box ``(x0, y0, x1, y1)``.
+        stride: pixels between neighbouring centres.
+        centre_mask: ``(H, W)`` bool; centres where it is False are dropped. Default: the
+            region's ``centre_mask`` (None for a plain box or a fallback region: keep all).
+
+    Raises:
+        ValueError: an empty box or a bad stride.
+        ShapeError: ``centre_mask`` not 2-D or not covering the box.
+    """
+    (x0, y0, x1, y1), own_mask = _box_of(region)
+    if isinstance(stride, bool) or not isinstance(stride, int) or stride < 1:
+        raise ValueError(f"stride must be a positive integer (pixels), got {stride!r}")
+    if x1 <= x0 or y1 <= y0 or x0 < 0 or y0 < 0:
+        raise ValueError(f"the region box (x0, y0, x1, y1) = {(x0, y0, x1, y1)} is empty or negative: no candidate centre")
+    mask = centre_mask if centre_mask is not None else own_mask
+    device = mask.device if mask is not None else None
+    xs = torch.arange(x0, x1, stride, device=device)
+    ys = torch.arange(y0, y1, stride, device=device)
+    yy, xx = torch.meshgrid(ys, xs, indexing="ij")
+    xx, yy = xx.reshape(-1), yy.reshape(-1)
+    if mask is not None:
+        if mask.dim() != 2 or mask.dtype != torch.bool:
+            raise ShapeError(f"centre_mask must be an (H, W) bool tensor, got shape {tuple(mask.shape)} and dtype {mask.dtype}")
+        if mask.shape[0] < y1 or mask.shape[1] < x1:
+            raise ShapeError(f"centre_mask {tuple(mask.shape)} does not cover the box {(x0, y0, x1, y1)}")
+        keep = mask[yy, xx]
+        xx, yy = xx[keep], yy[keep]
+    return torch.stack([xx, yy], dim=1).to(torch.float32)
+
+
+def grid_shape(
+    region,
+    *,
+    stride: int = 10,
+    sizes: Sequence[float] = DEFAULT_SIZES,
+    angles_deg: Sequence[float] = DEFAULT_ANGLES_DEG,
+    centre_mask: torch.Tensor | None = None,
+) -> GridShape:
+    """``(n_centres, n_angles, n_widths, n_heights)`` of :func:`candidate_grid` with the same arguments."""
+    _check_values(sizes, angles_deg, stride)
+    n_c = grid_centres(region, stride=stride, centre_mask=centre_mask).shape[0]
+    return GridShape(n_c, len(angles_deg), len(sizes), len(sizes))
+
+
+def unravel_candidates(index: torch.Tensor, shape: GridShape) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Decode flat candidate indices ``(N,)`` into ``(centre, angle, width, height)`` indices, each ``(N,)``."""
+    index = torch.as_tensor(index)
+    j = index % shape.n_heights
+    rest = index // shape.n_heights
+    i = rest % shape.n_widths
+    rest = rest // shape.n_widths
+    a = rest % shape.n_angles
+    c = rest // shape.n_angles
+    return c, a, i, j
+
+
+def candidate_grid(
+    region,
+    *,
+    stride: int = 10,
+    sizes: Sequence[float] = DEFAULT_SIZES,
+    angles_deg: Sequence[float] = DEFAULT_ANGLES_DEG,
+    centre_mask: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """All candidate rectangles ``(M, 5)`` float32, centre form ``(x, y, theta, w, h)``.
+
+    ``M = n_centres * A * n_w * n_h`` in the centre-major order of the module docstring.
+
+    Args:
+        region: a :class:`~dlsr_torch.detection.region.SearchRegion` or a box ``(x0, y0, x1, y1)``
+            (columns ``x0 <= x < x1``, rows ``y0 <= y < y1``).
+        stride: pixels between neighbouring centres (10).
+        sizes: the rectangle sides, used for both ``w`` and ``h`` (10, 20, ..., 90).
+        angles_deg: the angles in degrees (0, 15, ..., 165), converted to radians unwrapped.
+        centre_mask: ``(H, W)`` bool overriding the region's centre mask.
+
+    Raises:
+        ValueError: empty box, bad stride/sizes/angles, or no centre left (every grid centre
+            off the centre mask): the grid would be empty.
+    """
+    _check_values(sizes, angles_deg, stride)
+    centres = grid_centres(region, stride=stride, centre_mask=centre_mask)
+    n_c = centres.shape[0]
+    if n_c == 0:
+        raise ValueError(
+            f"the candidate grid is empty: no centre of the box {_box_of(region)[0]} at stride {stride} lies on the centre mask; "
+            "use a smaller stride or pass the box alone"
+        )
+    dev = centres.device
+    theta = torch.tensor([math.radians(float(a)) for a in angles_deg], dtype=torch.float32, device=dev)
+    side = torch.tensor([float(s) for s in sizes], dtype=torch.float32, device=dev)
+    n_a, n_s = theta.shape[0], side.shape[0]
+    shape = (n_c, n_a, n_s, n_s)
+    cx = centres[:, 0].view(n_c, 1, 1, 1).expand(shape)
+    cy = centres[:, 1].view(n_c, 1, 1, 1).expand(shape)
+    th = theta.view(1, n_a, 1, 1).expand(shape)
+    w = side.view(1, 1, n_s, 1).expand(shape)
+    h = side.view(1, 1, 1, n_s).expand(shape)
+    return torch.stack([cx, cy, th, w, h], dim=-1).reshape(-1, 5)

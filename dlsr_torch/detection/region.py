@@ -1,0 +1,275 @@
+r"""Where to look for grasps: the objects standing on the table, found from depth alone.
+
+Trottier, Giguère, Chaib-draa (WACV 2017), like Lenz, Lee, Saxena (RSS 2013), search for grasps
+only around the objects rather than over the whole image. No ground truth is used here:
+
+1. the table surface is fitted robustly to the valid depth as a function of the pixel,
+   ``depth(x, y) ~ c0 + c1 u + c2 v + c3 u^2 + c4 uv + c5 v^2`` (``u``, ``v`` the scaled column and
+   row): seeded RANSAC (Fischler & Bolles 1981) for a plane in ``(u, v, depth)`` — a batch of
+   ``n_hypotheses`` planes through random pixel triples, all solved and scored at once — then
+   trimmed least squares of the quadratic on the inliers (:func:`fit_table_surface`). A plane
+   seen by a pinhole camera has a depth that is a smooth, nearly quadratic function of the
+   pixel whether ``depth`` is the range along the ray (the Cornell ``d.tiff``) or ``Z`` (the
+   synthetic scenes), and the fit needs no intrinsics, which a Cornell file does not carry;
+2. ``plane`` reports the 3-D table plane ``n . p + d = 0`` (unit ``n``, camera on the positive
+   side), the total-least-squares plane of the surface inliers back-projected to camera-frame
+   points (:func:`dlsr_torch.channels.depth_to_points`, depth read as range);
+3. the foreground is every valid pixel nearer to the camera than the table surface by more than
+   ``min_height`` metres, cleaned by a small morphological opening (``opening`` × ``opening``,
+   via ``max_pool2d``) that removes isolated noisy pixels;
+4. the search box is the foreground's bounding box dilated by ``margin`` pixels and clipped to the
+   image; ``centre_mask`` is the foreground dilated by the same ``margin`` (a square structuring
+   element), where candidate centres may lie (:func:`dlsr_torch.detection.candidates.candidate_grid`).
+
+Fallback (documented, with a :class:`SearchRegionWarning`): when fewer than ``min_pixels``
+foreground pixels remain (a flat table, an object thinner than ``min_height``, a failed fit), the
+region is the central half of the image (``[W/4, 3W/4) × [H/4, 3H/4)``) with ``fallback=True``,
+``centre_mask=None`` (every centre of the box) and the reason.
+
+Depths below ``MIN_VALID_DEPTH`` (0.2 m, nearer than a Kinect v1 can measure) are ignored: the
+real Cornell ``d.tiff`` files hold a few dozen bogus ~0.03 m values in column 0.
+
+Symbols: ``H``, ``W`` image size.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+from dlsr_torch.errors import DLSRWarning, DTypeError, ShapeError, check_same_device, check_shape
+
+__all__ = ["SearchRegion", "SearchRegionWarning", "search_region", "fit_table_surface", "MIN_VALID_DEPTH"]
+
+#: Depths (metres) below this are treated as invalid: a Kinect v1 measures from ~0.4-0.5 m, and
+#: the real Cornell d.tiff files carry ~33 bogus ~0.03 m pixels in column 0.
+MIN_VALID_DEPTH = 0.2
+
+
+#: pixels (a random subsample of the valid ones) the table surface is fitted on
+N_FIT_PIXELS = 32768
+
+
+class SearchRegionWarning(DLSRWarning):
+    """The foreground was too small: the search region fell back to the central half of the image."""
+
+
+@dataclass
+class SearchRegion:
+    """The part of an image searched for grasps.
+
+    Attributes:
+        mask: ``(H, W)`` bool, the foreground (valid pixels above the table plane, opened);
+            all False on fallback.
+        box: ``(x0, y0, x1, y1)`` ints, columns ``x0 <= x < x1`` and rows ``y0 <= y < y1``.
+        plane: ``(4,)`` float64 ``(nx, ny, nz, d)``, unit normal, camera on the positive side;
+            NaN when no plane could be fitted.
+        fallback: True when the box is the central-half fallback.
+        reason: why the fallback was taken (empty otherwise).
+        centre_mask: ``(H, W)`` bool, the foreground dilated by the margin (where candidate
+            centres may lie), or None for "anywhere in the box" (fallback).
+    """
+
+    mask: torch.Tensor
+    box: tuple[int, int, int, int]
+    plane: torch.Tensor
+    fallback: bool = False
+    reason: str = ""
+    centre_mask: torch.Tensor | None = None
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """``(H, W)`` of the image."""
+        return tuple(self.mask.shape)  # type: ignore[return-value]
+
+    def to_dict(self) -> dict:
+        return {"box": list(self.box), "plane": self.plane.tolist(), "fallback": self.fallback, "reason": self.reason,
+                "n_foreground": int(self.mask.sum())}
+
+
+def _design(height: int, width: int, valid: torch.Tensor) -> torch.Tensor:
+    """Quadratic design matrix ``(V, 6)`` = ``1, u, v, u^2, uv, v^2`` of the valid pixels, with
+    ``u = x / W - 1/2`` and ``v = y / H - 1/2`` (centred and scaled for conditioning)."""
+    dt = torch.float64
+    v, u = torch.meshgrid(torch.arange(height, dtype=dt, device=valid.device) / height - 0.5,
+                          torch.arange(width, dtype=dt, device=valid.device) / width - 0.5, indexing="ij")
+    return torch.stack([torch.ones_like(u), u, v, u * u, u * v, v * v], dim=-1)[valid]
+
+
+def fit_table_surface(
+    design: torch.Tensor,
+    depth: torch.Tensor,
+    *,
+    threshold: float = 0.02,
+    min_threshold: float = 0.005,
+    n_hypotheses: int = 256,
+    n_score: int = 8192,
+    n_refits: int = 4,
+    generator: torch.Generator | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Robust table surface ``depth ~ design @ coef`` (seeded RANSAC, then trimmed least squares).
+
+    RANSAC (Fischler & Bolles 1981): ``n_hypotheses`` planes ``depth = c0 + c1 u + c2 v`` through
+    random pixel triples, solved at once (batched ``lstsq``) and scored at once by their inlier
+    count (``|residual| < threshold``) on ``n_score`` random pixels. The best one seeds
+    ``n_refits`` least-squares fits of the full quadratic on the current inliers, the inlier
+    band shrinking to ``3 sigma`` (``sigma`` = 1.4826 MAD of the inlier residuals), clamped to
+    ``[min_threshold, threshold]``.
+
+    Args:
+        design: ``(V, 6)`` float64 quadratic design matrix (:func:`_design`).
+        depth: ``(V,)`` float64 depths of the same pixels.
+
+    Returns:
+        ``coef (6,)`` and the final inlier mask ``(V,)``.
+    """
+    g = generator if generator is not None else torch.Generator().manual_seed(0)
+    n, dev = depth.shape[0], depth.device
+    idx = torch.randint(0, n, (n_hypotheses, 3), generator=g).to(dev)
+    a3 = design[idx][:, :, :3]  # (T, 3, 3)
+    ok = torch.linalg.det(a3).abs() > 1e-9  # collinear triples give no plane
+    eye = torch.eye(3, dtype=design.dtype, device=dev)
+    sol = torch.linalg.solve(torch.where(ok[:, None, None], a3, eye), depth[idx][:, :, None])[:, :, 0]  # (T, 3)
+    sub = torch.randint(0, n, (min(n_score, n),), generator=g).to(dev)
+    count = ((design[sub][:, :3] @ sol.T - depth[sub][:, None]).abs() < threshold).sum(dim=0).masked_fill(~ok, -1)
+    coef = torch.cat([sol[int(torch.argmax(count))], sol.new_zeros(3)])  # first of equals
+    band = threshold
+    for _ in range(n_refits):
+        inl = (design @ coef - depth).abs() < band
+        if int(inl.sum()) < 6:
+            break
+        coef = torch.linalg.lstsq(design[inl], depth[inl][:, None]).solution[:, 0]
+        r = (design @ coef - depth)[inl]
+        band = min(max(3.0 * 1.4826 * float(r.abs().median()), min_threshold), threshold)
+    return coef, (design @ coef - depth).abs() < band
+
+
+def _least_squares_plane(points: torch.Tensor) -> torch.Tensor:
+    """Total-least-squares plane ``(4,)`` of points ``(V, 3)`` (the smallest principal axis),
+    oriented with the origin (the camera) on its positive side."""
+    centre = points.mean(dim=0)
+    q = points - centre
+    _, vecs = torch.linalg.eigh(q.T @ q)
+    n = vecs[:, 0]
+    plane = torch.cat([n, -(n @ centre)[None]])
+    return -plane if plane[3] < 0 else plane
+
+
+def _dilate(mask: torch.Tensor, radius: int) -> torch.Tensor:
+    if radius <= 0:
+        return mask
+    k = 2 * radius + 1
+    x = mask[None, None].float()
+    # a square structuring element is separable: a row pass then a column pass
+    x = F.max_pool2d(x, (1, k), stride=1, padding=(0, radius))
+    return F.max_pool2d(x, (k, 1), stride=1, padding=(radius, 0))[0, 0] > 0.5
+
+
+def _erode(mask: torch.Tensor, radius: int) -> torch.Tensor:
+    # pixels outside the image count as foreground, so objects touching the border survive
+    return ~_dilate(~mask, radius)
+
+
+def _central_half(height: int, width: int) -> tuple[int, int, int, int]:
+    return (width // 4, height // 4, width - width // 4, height - height // 4)
+
+
+def search_region(
+    depth: torch.Tensor,
+    depth_mask: torch.Tensor,
+    *,
+    intrinsics=None,
+    min_height: float = 0.01,
+    margin: int = 10,
+    min_pixels: int = 50,
+    opening: int = 5,
+    inlier_threshold: float = 0.02,
+    image_id: str | None = None,
+    seed: int = 0,
+) -> SearchRegion:
+    """The search region of one image: objects above the table plane, found from depth alone.
+
+    See the module docstring for the method and the fallback.
+
+    Args:
+        depth: ``(H, W)`` float32/float64 range along the ray in metres (Cornell ``d.tiff``).
+        depth_mask: ``(H, W)`` bool, True where ``depth`` is valid.
+        intrinsics: a :class:`dlsr_torch.channels.CameraIntrinsics` for ``H × W`` images; None
+            for the Kinect v1 default scaled to the image.
+        min_height: metres above the table a pixel must be to count as foreground (1 cm).
+        margin: pixels the foreground's bounding box (and the centre mask) is dilated by.
+        min_pixels: fewer foreground pixels than this means fallback.
+        opening: side of the square structuring element of the opening (odd; 1 = none).
+        inlier_threshold: the largest inlier band of the surface fit in metres (2 cm; the band
+            then shrinks to 3 sigma of the table's residuals, at least 5 mm).
+        image_id: named in errors and warnings.
+        seed: seed of the RANSAC draws.
+
+    Returns:
+        A :class:`SearchRegion`.
+
+    Raises:
+        ShapeError: ``depth`` not 2-D, ``depth_mask`` of another shape.
+        DTypeError: ``depth`` not float32/float64 or ``depth_mask`` not bool.
+        ValueError: no valid depth (>= 0.2 m, finite, in the mask) at all, or bad parameters.
+    """
+    from dlsr_torch.channels.normals import depth_to_points, resolve_intrinsics
+
+    check_shape(depth, "depth", (None, None))
+    if depth.dtype not in (torch.float32, torch.float64):
+        raise DTypeError(f"depth must be float32 or float64 (metres), got {depth.dtype}; convert with depth.float()")
+    if not isinstance(depth_mask, torch.Tensor) or depth_mask.dtype != torch.bool:
+        raise DTypeError(f"depth_mask must be a bool tensor (True where depth is valid), got {getattr(depth_mask, 'dtype', type(depth_mask).__name__)}")
+    if depth_mask.shape != depth.shape:
+        raise ShapeError(f"depth_mask {tuple(depth_mask.shape)} and depth {tuple(depth.shape)} must have the same shape (H, W)")
+    check_same_device(("depth", depth), ("depth_mask", depth_mask))
+    if not min_height > 0:
+        raise ValueError(f"min_height must be > 0 metres, got {min_height}")
+    for name, val in (("margin", margin), ("min_pixels", min_pixels)):
+        if isinstance(val, bool) or not isinstance(val, int) or val < 0:
+            raise ValueError(f"{name} must be an integer >= 0, got {val!r}")
+    if isinstance(opening, bool) or not isinstance(opening, int) or opening < 1 or opening % 2 == 0:
+        raise ValueError(f"opening must be an odd integer >= 1, got {opening!r}")
+    height, width = depth.shape
+    where = f"image {image_id}" if image_id is not None else "the image"
+    d = depth.to(torch.float64)
+    valid = depth_mask & torch.isfinite(d) & (d >= MIN_VALID_DEPTH)
+    if not bool(valid.any()):
+        raise ValueError(f"{where} has no valid depth (no finite depth >= {MIN_VALID_DEPTH} m inside depth_mask); cannot find the table")
+    intr = resolve_intrinsics(intrinsics, height, width)
+    nan_plane = torch.full((4,), float("nan"), dtype=torch.float64, device=depth.device)
+    empty = torch.zeros_like(valid)
+
+    def fallback(reason: str, plane: torch.Tensor, mask: torch.Tensor) -> SearchRegion:
+        warnings.warn(f"{where}: {reason}; searching the central half of the image instead", SearchRegionWarning, stacklevel=3)
+        return SearchRegion(mask=mask, box=_central_half(height, width), plane=plane, fallback=True, reason=reason, centre_mask=None)
+
+    z = d[valid]
+    if z.shape[0] < 6:
+        return fallback(f"only {z.shape[0]} valid depth pixels, too few to fit the table", nan_plane, empty)
+    design = _design(height, width, valid)
+    g = torch.Generator().manual_seed(seed)
+    # the six coefficients are well determined by a random subsample; all pixels are then tested
+    fit_idx = torch.randperm(z.shape[0], generator=g)[:N_FIT_PIXELS].to(z.device)
+    coef, _ = fit_table_surface(design[fit_idx], z[fit_idx], threshold=inlier_threshold, generator=g)
+    resid = design @ coef - z  # > 0: nearer to the camera than the table
+    inl = resid.abs() < min_height
+    points = depth_to_points(torch.where(valid, d, torch.zeros_like(d))[None], intr)[0].permute(1, 2, 0)[valid]  # (V, 3)
+    plane = _least_squares_plane(points[inl]) if int(inl.sum()) >= 3 else nan_plane
+    fg = torch.zeros_like(valid)
+    fg[valid] = resid > min_height
+    r = opening // 2
+    fg = _dilate(_erode(fg, r), r) & valid if r > 0 else fg
+    n_fg = int(fg.sum())
+    if n_fg < min_pixels:
+        return fallback(f"{n_fg} foreground pixels above the table (fewer than min_pixels={min_pixels})", plane, fg)
+    rows = fg.any(dim=1).nonzero().flatten()
+    cols = fg.any(dim=0).nonzero().flatten()
+    x0 = max(int(cols[0]) - margin, 0)
+    x1 = min(int(cols[-1]) + 1 + margin, width)
+    y0 = max(int(rows[0]) - margin, 0)
+    y1 = min(int(rows[-1]) + 1 + margin, height)
+    return SearchRegion(mask=fg, box=(x0, y0, x1, y1), plane=plane, fallback=False, reason="", centre_mask=_dilate(fg, margin))
