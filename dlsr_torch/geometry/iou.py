@@ -230,14 +230,29 @@ def _check_pair_inputs(a: torch.Tensor, b: torch.Tensor, same_n: bool) -> None:
     _check_rectangles(b, "b")
 
 
-def _iou_pairs(a: torch.Tensor, b: torch.Tensor, area_a: torch.Tensor, area_b: torch.Tensor, chunk: int) -> torch.Tensor:
-    """Elementwise IoU of oriented, checked quadrilaterals ``(C, 4, 2)`` with known areas."""
-    out = torch.empty(a.shape[0], dtype=a.dtype, device=a.device)
-    for start in range(0, a.shape[0], chunk):
+def _iou_pairs(
+    a: torch.Tensor,
+    b: torch.Tensor,
+    area_a: torch.Tensor,
+    area_b: torch.Tensor,
+    chunk: int,
+    index_a: torch.Tensor | None = None,
+    index_b: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """IoU of oriented, checked quadrilaterals with known areas: pairs ``(a[k], b[k])``, or
+    ``(a[index_a[k]], b[index_b[k]])`` when indices are given (gathered one chunk at a time, so
+    a large pair list never materialises its corners)."""
+    n = a.shape[0] if index_a is None else index_a.shape[0]
+    out = torch.empty(n, dtype=a.dtype, device=a.device)
+    for start in range(0, n, chunk):
         sl = slice(start, start + chunk)
-        inter = _intersection_area(a[sl], b[sl])
-        union = area_a[sl] + area_b[sl] - inter
-        out[sl] = (inter / union).clamp(0, 1)
+        if index_a is None:
+            ca, cb, sa, sb = a[sl], b[sl], area_a[sl], area_b[sl]
+        else:
+            ia, ib = index_a[sl], index_b[sl]
+            ca, cb, sa, sb = a[ia], b[ib], area_a[ia], area_b[ib]
+        inter = _intersection_area(ca, cb)
+        out[sl] = (inter / (sa + sb - inter)).clamp(0, 1)
     return out
 
 
@@ -306,13 +321,14 @@ def _iou_matrix(a: torch.Tensor, b: torch.Tensor, chunk_size: int = DEFAULT_CHUN
     ra = (a - ca[:, None]).norm(dim=-1).amax(dim=-1)
     rb = (b - cb[:, None]).norm(dim=-1).amax(dim=-1)
     # Circles that only touch give a zero-area intersection, so strict < loses nothing; the
-    # small margin keeps pairs that touch up to rounding on the exact path.
-    reach = (ra[:, None] + rb[None, :]) * (1 + 1e-6)
-    near = torch.cdist(ca, cb) < reach
+    # small margin keeps pairs that touch up to rounding on the exact path. The distances are
+    # taken from coordinate differences (cdist's matmul form loses digits at pixel coordinates).
+    reach = (ra[:, None] + rb[None, :]) * (1 + 64 * torch.finfo(a.dtype).eps)
+    near = (ca[:, None, :] - cb[None, :, :]).norm(dim=-1) < reach
     iou = torch.zeros(a.shape[0], b.shape[0], dtype=a.dtype, device=a.device)
     i, j = near.nonzero(as_tuple=True)
     if i.numel():
-        iou[i, j] = _iou_pairs(a[i], b[j], area_a[i], area_b[j], chunk_size)
+        iou[i, j] = _iou_pairs(a, b, area_a, area_b, chunk_size, index_a=i, index_b=j)
     return iou
 
 
