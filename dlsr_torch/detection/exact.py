@@ -1,0 +1,159 @@
+r"""Exact sliding-window grasp detection (Trottier, Giguère, Chaib-draa, WACV 2017, Section 5).
+
+Every candidate rectangle of the paper's grid (:func:`dlsr_torch.detection.candidates.candidate_grid`)
+over the search region (:func:`dlsr_torch.detection.region.search_region`) is cropped from the
+8 channels and scored by the recognition pipeline itself (:meth:`GraspRecognizer.decision_function`),
+so a detection's score is exactly the recognition score of its rectangle. The channels are
+computed once per image; candidates go through crop + features + SVM in chunks of
+``chunk_size``, so memory stays bounded whatever the grid size.
+
+Angles: candidates are cropped with ``theta`` wrapped to ``[-pi/2, pi/2)`` (the convention of
+:func:`dlsr_torch.geometry.corners_to_centre`, which the recognition pipeline's crops of
+corner-form rectangles go through), so the score of a returned rectangle equals
+``model.score_rectangles(sample, corners)`` of its corners; the returned ``rects`` carry the
+wrapped angle.
+
+Ranking: by decreasing score, ties broken by the smaller candidate index (the order of
+:mod:`dlsr_torch.detection.candidates`).
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any, Sequence
+
+import torch
+
+from dlsr_torch.detection.candidates import DEFAULT_ANGLES_DEG, DEFAULT_SIZES, candidate_grid
+from dlsr_torch.detection.region import search_region
+from dlsr_torch.detection.types import Detections
+from dlsr_torch.errors import ConfigError, NotFittedError
+
+__all__ = ["ExactDetector", "check_detector_model", "rank_candidates"]
+
+
+def check_detector_model(model: Any, crop_size: int | None = None) -> None:
+    """Check that ``model`` is a fitted :class:`GraspRecognizer` on the 8 RGB-D channels.
+
+    Raises:
+        TypeError: not a GraspRecognizer-like model.
+        NotFittedError: the model is not fitted.
+        ConfigError: ``n_channels != 8`` or a ``crop_size`` other than the model's.
+    """
+    from dlsr_torch.channels import CHANNEL_NAMES
+
+    if not hasattr(model, "decision_function") or not hasattr(model, "config"):
+        raise TypeError(f"model must be a GraspRecognizer (see dlsr_torch.io.load_model), got {type(model).__name__}")
+    if not getattr(model, "is_fitted", False):
+        raise NotFittedError("the model is not fitted; train it (dlsr-grasp train) or load a saved one with dlsr_torch.io.load_model")
+    n_ch = model.config.n_channels
+    if n_ch != len(CHANNEL_NAMES):
+        raise ConfigError(
+            f"the model was trained for {n_ch} channels but detection computes the {len(CHANNEL_NAMES)} RGB-D channels "
+            f"{', '.join(CHANNEL_NAMES)}; train the model with n_channels={len(CHANNEL_NAMES)}"
+        )
+    if crop_size is not None and crop_size != model.config.crop_size:
+        raise ConfigError(f"crop_size={crop_size} but the model was trained on {model.config.crop_size}x{model.config.crop_size} crops; leave crop_size unset")
+
+
+def rank_candidates(scores: torch.Tensor, top_k: int) -> torch.Tensor:
+    """Indices ``(min(top_k, M),)`` of the best scores ``(M,)``: decreasing score, ties by index."""
+    order = torch.sort(scores, descending=True, stable=True).indices
+    return order[:top_k]
+
+
+class ExactDetector:
+    """Score every candidate rectangle of an image with the recognition pipeline.
+
+    Args:
+        model: a fitted :class:`dlsr_torch.pipeline.GraspRecognizer` (8 channels).
+        stride, sizes, angles_deg: the candidate grid (:func:`candidate_grid`; the paper's:
+            10 px, 10..90 px, 0..165 degrees every 15).
+        top_k: how many detections to return.
+        chunk_size: candidates cropped and scored at once (bounds memory: the crops of one chunk
+            take ``chunk_size * 8 * S^2`` floats, plus the coder's work space).
+        region_kwargs: keyword arguments of :func:`search_region` (``min_height``, ``margin``, ...).
+        intrinsics: the camera (None: Kinect v1 default), for the normals and the region.
+        crop_size: if given, must equal the model's crop size (a guard for configs).
+        progress: show a tqdm bar over the chunks.
+    """
+
+    def __init__(
+        self,
+        model,
+        *,
+        stride: int = 10,
+        sizes: Sequence[float] = DEFAULT_SIZES,
+        angles_deg: Sequence[float] = DEFAULT_ANGLES_DEG,
+        top_k: int = 5,
+        chunk_size: int = 2048,
+        region_kwargs: dict | None = None,
+        intrinsics=None,
+        crop_size: int | None = None,
+        progress: bool = False,
+    ):
+        check_detector_model(model, crop_size)
+        for name, v in (("top_k", top_k), ("chunk_size", chunk_size)):
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name} must be a positive integer, got {v!r}")
+        self.model = model
+        self.stride = stride
+        self.sizes = tuple(sizes)
+        self.angles_deg = tuple(angles_deg)
+        self.top_k = top_k
+        self.chunk_size = chunk_size
+        self.region_kwargs = dict(region_kwargs or {})
+        self.intrinsics = intrinsics
+        self.progress = progress
+
+    def __repr__(self) -> str:
+        return (f"ExactDetector(stride={self.stride}, sizes={self.sizes}, angles_deg={self.angles_deg}, top_k={self.top_k}, "
+                f"chunk_size={self.chunk_size})")
+
+    def detect(self, sample) -> Detections:
+        """Detections of one :class:`dlsr_torch.data.GraspSample` (``rgb``, ``depth``, ``depth_mask``)."""
+        return self.detect_arrays(sample.rgb, sample.depth, sample.depth_mask, image_id=getattr(sample, "image_id", None))
+
+    @torch.no_grad()
+    def detect_arrays(self, rgb: torch.Tensor, depth: torch.Tensor, depth_mask: torch.Tensor, *, image_id: str | None = None) -> Detections:
+        """Detections of one image.
+
+        Args:
+            rgb: ``(3, H, W)`` uint8 (or float in [0, 1]).
+            depth: ``(H, W)`` float32/float64 metres.
+            depth_mask: ``(H, W)`` bool, True where ``depth`` is valid.
+            image_id: named in errors and warnings.
+
+        Returns:
+            :class:`Detections` with ``min(top_k, M)`` rectangles, best first; ``info`` holds
+            ``box``, ``fallback``, ``reason``, ``n_candidates``, ``seconds`` and ``detector``.
+        """
+        from dlsr_torch.channels import rgbd_to_channels
+        from dlsr_torch.crops import crop_rectangles
+        from dlsr_torch.geometry import centre_to_corners, wrap_angle
+
+        t0 = time.perf_counter()
+        region = search_region(depth, depth_mask, intrinsics=self.intrinsics, image_id=image_id, **self.region_kwargs)
+        rects = candidate_grid(region, stride=self.stride, sizes=self.sizes, angles_deg=self.angles_deg)
+        rects[:, 2] = wrap_angle(rects[:, 2])
+        channels, mask = rgbd_to_channels(rgb, depth, depth_mask, self.intrinsics)
+        rects = rects.to(channels.device)
+        size = self.model.config.crop_size
+        starts = range(0, rects.shape[0], self.chunk_size)
+        if self.progress:
+            from tqdm.auto import tqdm
+
+            starts = tqdm(starts, desc=f"detect {image_id or ''}".strip(), unit="chunk", leave=False)
+        scores = []
+        for s in starts:
+            chunk = rects[s : s + self.chunk_size]
+            crops, crop_mask = crop_rectangles(channels, mask, chunk, None, size=size, chunk_size=self.chunk_size)
+            scores.append(self.model.decision_function(crops, crop_mask))
+        scores = torch.cat(scores)
+        best = rank_candidates(scores, self.top_k)
+        top = rects[best]
+        seconds = time.perf_counter() - t0
+        info = {"detector": "exact", "box": list(region.box), "fallback": region.fallback, "reason": region.reason,
+                "n_candidates": int(rects.shape[0]), "seconds": seconds, "candidate_index": best.tolist()}
+        return Detections(rects=top, corners=centre_to_corners(top.double()), scores=scores[best], n_candidates=int(rects.shape[0]),
+                          seconds=seconds, info=info)

@@ -1,0 +1,226 @@
+r"""Detection accuracy and its cross-validation (Trottier, Giguère, Chaib-draa, WACV 2017, Table 2).
+
+A detection on an image is a **success** when its top-1 rectangle matches one of the image's
+positive (graspable) rectangles under the rectangle metric of Jiang, Moseson, Saxena (ICRA
+2011): angle within 30 degrees and Jaccard index above 25 %
+(:func:`dlsr_torch.geometry.rectangle_metric`). Detection accuracy is the fraction of images
+whose top-1 is a success; an image without positive rectangles counts as a miss.
+
+Cross-validation (image-wise or object-wise, as for recognition): per outer fold a
+:class:`GraspRecognizer` with the config's hyper-parameters (no inner search) is fitted on the
+labelled rectangle crops of the training images, then run as a detector on every test image.
+Each finished fold is written to a checkpoint JSON; a run started again with it skips the
+finished folds. Folds are seeded independently (``seed * 1000 + fold``), so a resumed run ends
+with exactly the result of an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import statistics
+import time
+from pathlib import Path
+from typing import Any, Sequence
+
+import torch
+
+from dlsr_torch.errors import ConfigError
+from dlsr_torch.pipeline import GraspRecognizer, PipelineConfig
+
+__all__ = ["detection_success", "make_detector", "evaluate_detection", "detection_cross_validation", "DETECTORS"]
+
+DETECTORS = ("exact", "fast")
+
+
+def detection_success(detections, truths: torch.Tensor, *, angle_threshold_deg: float = 30.0, iou_threshold: float = 0.25) -> bool:
+    """Is the top-1 rectangle of ``detections`` a correct grasp?
+
+    Args:
+        detections: a :class:`dlsr_torch.detection.types.Detections` (or a ``(4, 2)`` / ``(1, 4, 2)``
+            corners tensor of the top-1 rectangle).
+        truths: ``(M, 4, 2)`` the image's positive rectangles.
+
+    Returns:
+        True when the top-1 matches some truth under the rectangle metric; False when there is no
+        detection or no truth.
+    """
+    from dlsr_torch.geometry import rectangle_metric
+
+    top = detections if isinstance(detections, torch.Tensor) else detections.corners[:1]
+    if top.dim() == 2:
+        top = top[None]
+    if top.shape[0] == 0 or truths.shape[0] == 0:
+        return False
+    return bool(rectangle_metric(top[0].double(), truths.double().to(top.device), angle_threshold_deg=angle_threshold_deg, iou_threshold=iou_threshold))
+
+
+def make_detector(model: GraspRecognizer, detector: str = "exact", **kwargs):
+    """An :class:`~dlsr_torch.detection.exact.ExactDetector` or ``FastDetector`` around ``model``."""
+    if detector == "exact":
+        from dlsr_torch.detection.exact import ExactDetector
+
+        return ExactDetector(model, **kwargs)
+    if detector == "fast":
+        try:
+            from dlsr_torch.detection.fast import FastDetector
+        except ImportError as exc:
+            raise ConfigError(f"detector='fast' needs dlsr_torch.detection.fast.FastDetector, which cannot be imported ({exc}); use detector='exact'") from None
+        return FastDetector(model, **kwargs)
+    raise ConfigError(f"detector must be one of {', '.join(DETECTORS)}, got {detector!r}")
+
+
+def evaluate_detection(
+    model: GraspRecognizer,
+    dataset,
+    detector: str = "exact",
+    indices: Sequence[int] | None = None,
+    progress: bool = True,
+    **detector_kwargs,
+) -> dict[str, Any]:
+    """Detection accuracy of ``model`` on (a subset of) ``dataset``.
+
+    Args:
+        model: a fitted :class:`GraspRecognizer`.
+        dataset: indexable, items :class:`dlsr_torch.data.GraspSample`.
+        detector: ``"exact"`` or ``"fast"``.
+        indices: the images to use (default: all).
+        progress: show a progress bar over images.
+        **detector_kwargs: passed to the detector (``stride``, ``sizes``, ``angles_deg``, ...).
+
+    Returns:
+        ``{"task": "detection", "detector", "n_images", "accuracy", "seconds_per_image",
+        "per_image": [{"image_id", "success", "score", "top1", "seconds"}, ...]}``.
+    """
+    det = make_detector(model, detector, **detector_kwargs)
+    idx = list(range(len(dataset))) if indices is None else [int(i) for i in indices]
+    it = idx
+    if progress:
+        from tqdm.auto import tqdm
+
+        it = tqdm(idx, desc=f"{detector} detection", unit="img")
+    per_image = []
+    for i in it:
+        sample = dataset[i]
+        t = time.perf_counter()
+        d = det.detect(sample)
+        seconds = time.perf_counter() - t
+        per_image.append({
+            "image_id": getattr(sample, "image_id", str(i)), "success": detection_success(d, sample.positives),
+            "score": float(d.scores[0]), "top1": d.corners[0].tolist(), "seconds": seconds,
+        })
+    n = len(per_image)
+    return {
+        "task": "detection",
+        "detector": detector,
+        "n_images": n,
+        "accuracy": sum(p["success"] for p in per_image) / n if n else float("nan"),
+        "seconds_per_image": sum(p["seconds"] for p in per_image) / n if n else float("nan"),
+        "per_image": per_image,
+    }
+
+
+def detection_cross_validation(
+    dataset,
+    config: PipelineConfig,
+    *,
+    split: str = "image",
+    n_folds: int = 5,
+    detector: str = "fast",
+    seed: int = 0,
+    checkpoint: str | os.PathLike | None = None,
+    progress: bool = True,
+    max_test_images: int | None = None,
+    stop_after: int | None = None,
+    detector_kwargs: dict | None = None,
+) -> dict[str, Any]:
+    """Cross-validated detection accuracy of ``config`` on ``dataset`` (see the module docstring).
+
+    Args:
+        dataset: a :class:`~dlsr_torch.data.CornellDataset` (``object_ids`` for object-wise splits).
+        config: the pipeline, hyper-parameters used as given.
+        split: ``"image"`` or ``"object"``.
+        n_folds: K (5 in the paper).
+        detector: ``"fast"`` or ``"exact"``.
+        seed: seeds the folds and each fold's dictionary learning.
+        checkpoint: JSON where each finished fold is recorded; a run started again resumes.
+        progress: show progress bars.
+        max_test_images: detect on at most this many test images per fold (the first ones).
+        stop_after: stop after this many newly computed folds (to test resuming).
+        detector_kwargs: keyword arguments of the detector (grid, top_k, ...).
+
+    Returns:
+        ``{"task": "detection", "detector", "split", "n_folds", "complete", "n_images",
+        "accuracy_mean", "accuracy_std", "folds": [...], "seconds"}``.
+    """
+    from dlsr_torch.evaluation.recognition import _folds, crops_of_dataset
+
+    if detector not in DETECTORS:
+        raise ConfigError(f"detector must be one of {', '.join(DETECTORS)}, got {detector!r}")
+    if max_test_images is not None and (isinstance(max_test_images, bool) or not isinstance(max_test_images, int) or max_test_images < 1):
+        raise ValueError(f"max_test_images must be a positive integer or None, got {max_test_images!r}")
+    detector_kwargs = dict(detector_kwargs or {})
+    t0 = time.perf_counter()
+    object_ids = list(getattr(dataset, "object_ids", None) or []) or None
+    outer = _folds(split, list(range(len(dataset))), object_ids, n_folds, seed)
+    state: dict[str, Any] = {"config": config.to_dict(), "split": split, "n_folds": n_folds, "detector": detector, "seed": seed,
+                             "max_test_images": max_test_images, "detector_kwargs": json.loads(json.dumps(detector_kwargs)), "folds": {}}
+    keys = ("config", "split", "n_folds", "detector", "seed", "max_test_images", "detector_kwargs")
+    ckpt = Path(checkpoint) if checkpoint else None
+    if ckpt is not None and ckpt.is_file():
+        previous = json.loads(ckpt.read_text())
+        if not all(previous.get(k) == state[k] for k in keys):
+            raise ConfigError(f"checkpoint {ckpt} belongs to another run ({', '.join(keys)} differ); remove it or pick another path")
+        state["folds"] = previous["folds"]
+    data = None
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=n_folds, initial=len(state["folds"]), desc=f"{config.learner}-{config.coder} {split}-wise detection CV", unit="fold")
+    computed = 0
+    for k, (train_img, test_img) in enumerate(outer):
+        if str(k) in state["folds"]:
+            continue
+        if stop_after is not None and computed >= stop_after:
+            break
+        tf = time.perf_counter()
+        if data is None:  # crops only when some fold is left to compute
+            data = crops_of_dataset(dataset, size=config.crop_size, progress=progress)
+        train = data.subset(train_img)
+        model = GraspRecognizer(config.replace(seed=seed * 1000 + k))
+        model.fit(train.crops, train.mask, train.labels)
+        test_list = test_img.tolist()[:max_test_images] if max_test_images is not None else test_img.tolist()
+        res = evaluate_detection(model, dataset, detector, indices=test_list, progress=False, **detector_kwargs)
+        state["folds"][str(k)] = {
+            "fold": k, "accuracy": res["accuracy"], "n_train_images": int(len(train_img)), "n_test_images": res["n_images"],
+            "seconds_per_image": res["seconds_per_image"], "seconds": time.perf_counter() - tf,
+            "per_image": [{kk: p[kk] for kk in ("image_id", "success", "score", "top1")} for p in res["per_image"]],
+        }
+        computed += 1
+        if ckpt is not None:
+            ckpt.parent.mkdir(parents=True, exist_ok=True)
+            tmp = ckpt.with_suffix(ckpt.suffix + ".tmp")
+            tmp.write_text(json.dumps(state, indent=1))
+            tmp.replace(ckpt)
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(acc=f"{res['accuracy']:.3f}")
+    if bar is not None:
+        bar.close()
+    folds = [state["folds"][str(k)] for k in range(n_folds) if str(k) in state["folds"]]
+    accs = [f["accuracy"] for f in folds]
+    return {
+        "task": "detection",
+        "detector": detector,
+        "learner": config.learner,
+        "coder": config.coder,
+        "split": split,
+        "n_folds": n_folds,
+        "complete": len(folds) == n_folds,
+        "n_images": len(dataset),
+        "accuracy_mean": statistics.fmean(accs) if accs else float("nan"),
+        "accuracy_std": statistics.pstdev(accs) if len(accs) > 1 else 0.0,
+        "folds": folds,
+        "seconds": time.perf_counter() - t0,
+    }

@@ -1,0 +1,73 @@
+import math
+
+import pytest
+import torch
+
+from dlsr_torch.detection.candidates import (
+    DEFAULT_ANGLES_DEG,
+    DEFAULT_SIZES,
+    candidate_grid,
+    grid_centres,
+    grid_shape,
+    unravel_candidates,
+)
+from dlsr_torch.detection.region import SearchRegion
+from dlsr_torch.errors import ShapeError
+
+
+def test_paper_grid_counts_and_values():
+    rects = candidate_grid((100, 50, 130, 70))
+    assert rects.shape == (3 * 2 * 81 * 12, 5) and rects.dtype == torch.float32
+    assert DEFAULT_SIZES == (10, 20, 30, 40, 50, 60, 70, 80, 90)
+    assert DEFAULT_ANGLES_DEG == tuple(range(0, 166, 15)) and len(DEFAULT_ANGLES_DEG) == 12
+    assert sorted(set(rects[:, 0].tolist())) == [100, 110, 120]
+    assert sorted(set(rects[:, 1].tolist())) == [50, 60]
+    assert torch.equal(torch.unique(rects[:, 3]), torch.tensor(DEFAULT_SIZES, dtype=torch.float32))
+    assert torch.equal(torch.unique(rects[:, 4]), torch.tensor(DEFAULT_SIZES, dtype=torch.float32))
+    want = torch.tensor([math.radians(a) for a in DEFAULT_ANGLES_DEG], dtype=torch.float32)
+    assert torch.equal(torch.unique(rects[:, 2]), want)
+
+
+def test_ordering_and_unravel():
+    sizes, angles = (10, 20, 40), (0, 45)
+    shape = grid_shape((0, 0, 30, 20), stride=10, sizes=sizes, angles_deg=angles)
+    assert tuple(shape) == (6, 2, 3, 3) and shape.n_candidates == 108
+    rects = candidate_grid((0, 0, 30, 20), stride=10, sizes=sizes, angles_deg=angles)
+    centres = grid_centres((0, 0, 30, 20), stride=10)
+    assert centres[:4].tolist() == [[0, 0], [10, 0], [20, 0], [0, 10]]  # row-major
+    c, a, i, j = unravel_candidates(torch.arange(rects.shape[0]), shape)
+    assert torch.equal(rects[:, :2], centres[c])
+    assert torch.allclose(rects[:, 2], torch.tensor([math.radians(x) for x in angles])[a])
+    assert torch.equal(rects[:, 3], torch.tensor(sizes, dtype=torch.float32)[i])
+    assert torch.equal(rects[:, 4], torch.tensor(sizes, dtype=torch.float32)[j])
+    assert torch.equal(rects.reshape(6, 2, 3, 3, 5)[4, 1, 2, 0], rects[((4 * 2 + 1) * 3 + 2) * 3 + 0])
+
+
+def test_centre_mask_of_region_and_override():
+    mask = torch.zeros(40, 50, dtype=torch.bool)
+    mask[10, 20] = True
+    mask[30, 40] = True
+    region = SearchRegion(mask=mask, box=(0, 0, 50, 40), plane=torch.zeros(4), centre_mask=mask)
+    rects = candidate_grid(region, sizes=(10,), angles_deg=(0,))
+    assert rects[:, :2].tolist() == [[20, 10], [40, 30]]
+    assert candidate_grid(region, sizes=(10,), angles_deg=(0,), centre_mask=torch.ones_like(mask)).shape[0] == 20
+    assert candidate_grid((0, 0, 50, 40), sizes=(10,), angles_deg=(0,)).shape[0] == 20
+
+
+def test_errors():
+    with pytest.raises(ValueError, match="empty"):
+        candidate_grid((10, 10, 10, 30))
+    mask = torch.zeros(40, 50, dtype=torch.bool)
+    mask[5, 5] = True  # not on the stride-10 lattice
+    with pytest.raises(ValueError, match="candidate grid is empty"):
+        candidate_grid((0, 0, 50, 40), centre_mask=mask)
+    with pytest.raises(ValueError, match="stride must be a positive integer"):
+        candidate_grid((0, 0, 50, 40), stride=0)
+    with pytest.raises(ValueError, match="sizes must be"):
+        candidate_grid((0, 0, 50, 40), sizes=())
+    with pytest.raises(ValueError, match="angles_deg must be"):
+        candidate_grid((0, 0, 50, 40), angles_deg=())
+    with pytest.raises(ShapeError, match="does not cover"):
+        candidate_grid((0, 0, 50, 40), centre_mask=torch.ones(10, 10, dtype=torch.bool))
+    with pytest.raises(ValueError, match="SearchRegion or a box"):
+        candidate_grid((0, 0, 50))
