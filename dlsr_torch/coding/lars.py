@@ -48,10 +48,10 @@ from dlsr_torch.errors import ConfigError, NumericalWarning
 
 __all__ = ["lasso_lars", "lars_lasso_gram", "LassoLARS"]
 
-# Samples per chunk: the state is a few (n, K) tensors plus G_AA^{-1} (n, cap, cap). 2048 keeps
-# that well inside a CPU's last-level cache for active sets of ~60 while the (n, K) @ (K, K)
-# product per step stays large enough for BLAS to run at full speed.
-_CHUNK = 2048
+# Samples per chunk: the state is a few (n, K) tensors plus G_AA^{-1} (n, cap, cap), ~100 MB in
+# float32 for K = 300 and active sets of ~60. Larger chunks amortise the fixed cost of the ~60
+# tensor ops per step; 4096 was the fastest of 256 ... 8192 on 2 CPU threads (P = 288, K = 300).
+_CHUNK = 4096
 # Slots are added this many at a time when an active set outgrows its storage.
 _CAP_STEP = 16
 
@@ -180,7 +180,7 @@ def _lars_chunk(c0: torch.Tensor, op, alpha: float, max_iter: int, counts: dict)
         z[ar, slot] = -1.0
         z = z * do.unsqueeze(1)
         # G'^{-1} = G^{-1} (padded with a zero row/column at the new slot) + z zᵀ / sigma.
-        st["ginv"].baddbmm_(z.unsqueeze(2), (z * inv_sigma.unsqueeze(1)).unsqueeze(1))
+        st["ginv"].addcmul_(z.unsqueeze(2), (z * inv_sigma.unsqueeze(1)).unsqueeze(1))
         # u' = G'^{-1} s' = u + z (betaᵀ s - s_new) / sigma.
         coef = ((beta * st["sgn"]).sum(dim=1) - s_new) * inv_sigma
         st["u"].add_(z * coef.unsqueeze(1))
@@ -250,13 +250,14 @@ def _lars_chunk(c0: torch.Tensor, op, alpha: float, max_iter: int, counts: dict)
         op.matvec(udense, out=a)  # d c / d gamma = -a
         c, lam = st["c"], st["lam"]
         lam_ = lam.unsqueeze(1)
-        # Joins: c - gamma a = +-(lambda - gamma), solved for gamma >= 0. A root whose
-        # denominator is <= 0 has no crossing; clamping the denominator to `tiny` sends it past
-        # lambda, beyond the stop at lambda - alpha, so it is never chosen.
-        torch.sub(lam_, c, out=t1).clamp_min_(0.0)
+        # Joins: c - gamma a = +-(lambda - gamma), solved for gamma. A root whose denominator is
+        # <= 0 has no crossing; clamping the denominator to `tiny` sends it past lambda, beyond
+        # the stop at lambda - alpha, so it is never chosen. A numerator below zero (|c| above
+        # lambda by roundoff) gives a negative root: that atom joins now (gamma clamped to 0).
+        torch.sub(lam_, c, out=t1)
         torch.sub(1.0, a, out=t2).clamp_min_(tiny)
         t1.div_(t2)
-        torch.add(lam_, c, out=t3).clamp_min_(0.0)
+        torch.add(lam_, c, out=t3)
         torch.add(a, 1.0, out=t4).clamp_min_(tiny)
         t3.div_(t4)
         # The atom that just left sits on the boundary it left from: that root (gamma = 0) is
@@ -271,6 +272,7 @@ def _lars_chunk(c0: torch.Tensor, op, alpha: float, max_iter: int, counts: dict)
             st["drop_atom"][just] = -1
         torch.minimum(t1, t3, out=t1).masked_fill_(st["blocked"], inf)
         gamma_join, atom = t1.min(dim=1)
+        gamma_join.clamp_min_(0.0)
         # Leaves: an active coefficient moving towards zero reaches it.
         beta = st["beta"]
         shrinking = st["valid"] & (beta * u < 0)
