@@ -15,8 +15,9 @@ area, so the result is exact up to rounding whatever the configuration; unlike c
 
 Rounding is handled by two rules: a corner counts as inside when it is at most a few machine
 epsilons (relative to the pair's size) outside, so corners on an edge (touching, nested or
-identical rectangles) are kept; and a computed edge crossing counts only if it lies in both
-polygons, which rejects the unreliable crossings of nearly parallel edges. The error against
+identical rectangles) are kept; and a computed edge crossing counts only if it lies inside the
+other polygon (it is on the boundary of its own by construction), which rejects the unreliable
+crossings of nearly parallel edges. The error against
 exact rational arithmetic is then O(eps) relative to the rectangles' area (tested to 1e-9 in
 float64 on nearly collinear pairs, where shapely/GEOS itself can fail).
 

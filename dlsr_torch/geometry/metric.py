@@ -20,7 +20,9 @@ below any meaningful geometric difference:
 
 To make this independent of the input dtype, the metric evaluates angles and Jaccard indices in
 float64 (float32 corners are converted exactly): a pair therefore gets the same verdict whether
-its corners come as float32 or float64.
+its corners come as float32 or float64. The tolerances apply to the rectangles the corners
+actually represent: float32 rounding of pixel coordinates moves a pair by ~1e-5, far more than
+the tolerances, so "exactly at the edge" is only meaningful for float64 corners.
 
 No truths (``M = 0``): nothing can be matched, so the prediction is **not** correct (``False``),
 the convention that counts such a prediction as a miss.

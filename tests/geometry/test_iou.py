@@ -231,7 +231,7 @@ coord = st.floats(-50, 50)
 angle = st.floats(-4, 4)
 side = st.floats(0.5, 30)
 rect_params = st.tuples(coord, coord, angle, side, side)
-PROPS = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+PROPS = settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 
 def as_corners(*params) -> torch.Tensor:

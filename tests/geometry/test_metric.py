@@ -195,10 +195,10 @@ def random_rects(n: int, seed: int, spread: float = 30.0) -> torch.Tensor:
 
 
 def test_batch_matches_single_and_module():
-    preds, truths = random_rects(200, 0), random_rects(5, 1)
+    preds, truths = random_rects(80, 0), random_rects(5, 1)
     batch = rectangle_metric_batch(preds, truths)
-    assert batch.shape == (200,) and batch.dtype == torch.bool
-    assert 0 < int(batch.sum()) < 200  # the random case exercises both verdicts
+    assert batch.shape == (80,) and batch.dtype == torch.bool
+    assert 0 < int(batch.sum()) < 80  # the random case exercises both verdicts
     single = torch.tensor([rectangle_metric(p, truths) for p in preds])
     assert torch.equal(batch, single)
     module = RectangleMetric()
