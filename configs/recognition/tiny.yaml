@@ -1,10 +1,10 @@
-# Tiny end-to-end case for tests and smoke runs: NKM x N with K = 16 on a few synthetic images.
+# Tiny end-to-end case for tests and smoke runs: NKM x N with K = 16, 12 x 12 crops and 4 x 4 patches (P = 128).
 model:
   learner: nkm
   coder: n
   n_components: 16
-  patch_size: 6
-  crop_size: 24
+  patch_size: 4
+  crop_size: 12
   n_channels: 8
   alpha: 0.5
   n_nonzero_coefs: 5
@@ -21,7 +21,7 @@ data:
   n_folds: 4
   fold: 0
   seed: 0
-  crop_size: 24
+  crop_size: 12
   batch_size: 32
   num_workers: 0
 trainer:

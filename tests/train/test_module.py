@@ -25,7 +25,7 @@ CONFIGS = Path(__file__).resolve().parents[2] / "configs" / "recognition"
 def tiny_root(tmp_path_factory) -> Path:
     from dlsr_torch.data import write_synthetic_dataset
 
-    return write_synthetic_dataset(tmp_path_factory.mktemp("tiny") / "cornell", n_images=8, seed=0)
+    return write_synthetic_dataset(tmp_path_factory.mktemp("tiny") / "cornell", n_images=8, seed=0, height=240, width=320)
 
 
 @pytest.fixture(scope="module")
@@ -114,7 +114,7 @@ def test_dictionary_is_the_learner_output_with_unit_rows(full_run):
     assert int(model.learner.n_iter_) == 2 * 3
 
 
-@pytest.mark.parametrize("stop_after", [1, 2])
+@pytest.mark.parametrize("stop_after", [pytest.param(1, marks=pytest.mark.slow), 2])
 def test_resume_from_last_ckpt_equals_uninterrupted_run(full_run, tiny_data, tmp_path, stop_after):
     """Interrupted after the whitening epoch (1) or the first dictionary epoch (2): the resumed run
     ends with the same standardizer, ZCA, learner state, dictionary, SVM and val accuracy."""
@@ -191,23 +191,32 @@ def test_bad_options(changes, match):
         tiny_model(**changes)
 
 
-def test_datamodule_folds_and_batches(tiny_root):
-    dm = CornellDataModule(str(tiny_root), n_folds=4, fold=1, crop_size=12, batch_size=5)
-    dm.setup("fit")
-    assert set(dm.train_images.tolist()).isdisjoint(dm.val_images.tolist())
-    assert len(dm.train_images) + len(dm.val_images) == 8
+def test_datamodule_folds_and_batches(tiny_data, tiny_root):
+    from dlsr_torch.data import CornellDataset, image_wise_folds
+
+    dm = tiny_data
+    train_idx, val_idx = image_wise_folds(8, n_folds=4, seed=0)[0]
+    assert dm.train_images.tolist() == train_idx.tolist() and dm.val_images.tolist() == val_idx.tolist()
     crops, mask, labels = next(iter(dm.train_dataloader()))
-    assert crops.shape == (5, 8, 12, 12) and crops.dtype == torch.float32
-    assert mask.shape == (5, 12, 12) and mask.dtype == torch.bool and labels.dtype == torch.bool
+    assert crops.shape == (32, 8, 12, 12) and crops.dtype == torch.float32
+    assert mask.shape == (32, 12, 12) and mask.dtype == torch.bool and labels.dtype == torch.bool
+    assert labels.any() and not labels.all()
     # the shuffle depends on (seed, epoch) only
     s = dm.train_dataloader().sampler
     s.set_epoch(3)
     order = list(s)
-    s.set_epoch(0), s.set_epoch(3)
+    s.set_epoch(0)
+    assert list(s) != order
+    s.set_epoch(3)
     assert list(s) == order and sorted(order) == list(range(len(dm.train_set)))
     everything = CornellDataModule(str(tiny_root), n_folds=4, fold=-1, crop_size=12)
-    everything.setup("fit")
-    assert len(everything.train_images) == 8 and everything.val_dataloader() == []
+    train_all, held_out = everything._split(CornellDataset(str(tiny_root)))
+    assert train_all.tolist() == list(range(8)) and held_out.numel() == 0
+    assert everything.val_dataloader() == []
+    objects = CornellDataModule(str(tiny_root), split="object", n_folds=2, fold=1, crop_size=12)
+    ds = CornellDataset(str(tiny_root))
+    tr, te = objects._split(ds)
+    assert {ds.object_ids[i] for i in tr.tolist()}.isdisjoint(ds.object_ids[i] for i in te.tolist())
 
 
 @pytest.mark.parametrize(

@@ -1,0 +1,94 @@
+"""Every recognition config loads through LightningCLI and through PipelineConfig.from_yaml."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+pytest.importorskip("lightning")
+
+from dlsr_torch.coding.natural import LEARNER_NAMES  # noqa: E402
+from dlsr_torch.pipeline import PipelineConfig  # noqa: E402
+from train.cli import main  # noqa: E402
+from lightning.pytorch.callbacks import ModelCheckpoint  # noqa: E402
+
+CONFIGS = Path(__file__).resolve().parents[2] / "configs" / "recognition"
+LEARNERS = ("odl0", "odl1", "gsvq", "nkm", "rp", "r")
+CODERS = ("lars", "mlars", "omp", "momp", "st", "n")
+TABLE1 = [f"{l}_{c}" for l in LEARNERS for c in CODERS]
+
+
+def test_one_config_per_table1_cell():
+    assert set(LEARNERS) == set(LEARNER_NAMES)
+    names = {p.stem for p in CONFIGS.glob("*.yaml")}
+    assert names == set(TABLE1) | {"tiny"}
+
+
+@pytest.mark.parametrize("name", TABLE1)
+def test_config_reads_as_pipeline_config(name):
+    path = CONFIGS / f"{name}.yaml"
+    cfg = PipelineConfig.from_yaml(path)
+    learner, coder = name.split("_")
+    assert (cfg.learner, cfg.coder) == (learner, coder)
+    assert (cfg.n_components, cfg.patch_size, cfg.crop_size, cfg.n_channels) == (300, 6, 24, 8)
+    doc = yaml.safe_load(path.read_text())
+    assert doc["data"]["crop_size"] == cfg.crop_size
+    assert doc["trainer"]["max_epochs"] == 4
+    assert path.read_text().startswith("# Trottier et al. 2017 (WACV), Table 1")
+
+
+@pytest.fixture(autouse=True)
+def _no_pytest_argv(monkeypatch):
+    monkeypatch.setattr(sys, "argv", ["python -m train"])
+
+
+@pytest.fixture(scope="module")
+def cli_parser():
+    """The parser of ``python -m train`` without a subcommand (built once: building costs ~1 s)."""
+    return main(["--config", str(CONFIGS / "tiny.yaml"), "--data.data_dir", "."], run=False).parser
+
+
+@pytest.mark.parametrize("name", TABLE1 + ["tiny"])
+def test_config_parses_and_prints_in_lightning_cli(name, cli_parser, tmp_path):
+    """What ``python -m train fit --config <file> --print_config`` does: parse, dump, and (for
+    ``fit``) instantiate model, data module and trainer."""
+    path = CONFIGS / f"{name}.yaml"
+    cfg = cli_parser.parse_args(["--config", str(path), "--data.data_dir", str(tmp_path)])
+    printed = yaml.safe_load(cli_parser.dump(cfg))
+    assert printed["model"]["learner"] == PipelineConfig.from_yaml(path).learner
+    init = cli_parser.instantiate_classes(cfg)
+    assert init.model.config == PipelineConfig.from_yaml(path)
+    assert init.data.data_dir == str(tmp_path)
+    assert init.trainer.max_epochs == init.model.n_epochs
+    (ckpt,) = [c for c in init.trainer.callbacks if isinstance(c, ModelCheckpoint)]
+    assert ckpt.save_last and ckpt._every_n_epochs == 1
+
+
+def test_print_config_of_the_fit_subcommand():
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out), pytest.raises(SystemExit) as exc:
+        main(["fit", "--config", str(CONFIGS / "nkm_n.yaml"), "--print_config"])
+    assert exc.value.code in (0, None)
+    printed = yaml.safe_load(out.getvalue())
+    assert printed["model"]["learner"] == "nkm" and printed["model"]["n_components"] == 300
+    assert printed["data"]["data_dir"] == "../shared/cornell"
+
+
+def test_ddp_options_are_accepted(tmp_path):
+    cli = main(
+        [
+            "--config", str(CONFIGS / "tiny.yaml"),
+            "--data.data_dir", str(tmp_path),
+            "--trainer.strategy", "ddp",
+            "--trainer.devices", "2",
+            "--trainer.logger.init_args.save_dir", str(tmp_path),
+        ],
+        run=False,
+    )
+    assert type(cli.trainer.strategy).__name__ == "DDPStrategy"
+    assert cli.trainer.num_devices == 2
