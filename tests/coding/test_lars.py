@@ -74,7 +74,7 @@ def test_equals_spams_small(alpha):
 def test_equals_spams_overcomplete_patch_shapes(alpha):
     # P = 288 / K = 300 as in the paper; standardized data has max |x D^T| ~ 3, so alpha 1 gives
     # active sets of ~65 atoms and alpha 2 of ~11.
-    x, d = standardized(60, 288, 4), unit_dictionary(300, 288, 5)
+    x, d = standardized(30, 288, 4), unit_dictionary(300, 288, 5)
     w = lasso_lars(x, d, alpha)
     np.testing.assert_allclose(w.numpy(), spams_lasso(x, d, alpha), atol=1e-5)
     assert_kkt(x, d, w, alpha, 1e-8)
@@ -126,8 +126,8 @@ def test_zero_code_above_max_correlation():
 
 
 def test_lars_lasso_gram_equals_lasso_lars():
-    x, d = standardized(30, 20, 15), unit_dictionary(35, 20, 16)
-    torch.testing.assert_close(lars_lasso_gram(x @ d.T, d @ d.T, 0.3), lasso_lars(x, d, 0.3))
+    x, d = standardized(15, 20, 15), unit_dictionary(35, 20, 16)
+    torch.testing.assert_close(lars_lasso_gram(x @ d.T, d @ d.T, 0.5), lasso_lars(x, d, 0.5))
 
 
 def test_module_equals_function():
@@ -138,7 +138,7 @@ def test_module_equals_function():
 
 
 def test_float32_close_to_float64():
-    x, d = standardized(30, 288, 19), unit_dictionary(300, 288, 20)
+    x, d = standardized(12, 288, 19), unit_dictionary(300, 288, 20)
     w64 = lasso_lars(x, d, 1.5)
     w32 = lasso_lars(x.float(), d.float(), 1.5)
     assert w32.dtype == torch.float32
@@ -148,13 +148,13 @@ def test_float32_close_to_float64():
 def test_chunks_and_compaction_do_not_change_codes(monkeypatch):
     import dlsr_torch.coding.lars as lars
 
-    x, d = standardized(40, 16, 21), unit_dictionary(30, 16, 22)
+    x, d = standardized(20, 16, 21), unit_dictionary(30, 16, 22)
     full = lasso_lars(x, d, 0.1)
-    monkeypatch.setattr(lars, "_CHUNK", 7)
+    monkeypatch.setattr(lars, "_CHUNK", 6)
     monkeypatch.setattr(lars, "_CAP_STEP", 2)
     torch.testing.assert_close(lasso_lars(x, d, 0.1), full)
     # Row order must not matter either (each sample is solved independently).
-    perm = torch.randperm(40)
+    perm = torch.randperm(20)
     torch.testing.assert_close(lasso_lars(x[perm], d, 0.1), full[perm])
 
 

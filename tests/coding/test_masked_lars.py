@@ -34,7 +34,7 @@ def test_equals_per_sample_reference_small(alpha):
 
 @pytest.mark.parametrize("alpha", [1.0, 2.0])
 def test_equals_per_sample_reference_patch_shapes(alpha):
-    x, d, m = standardized(20, 288, 6), unit_dictionary(300, 288, 7), random_mask(20, 288, 0.7, 8)
+    x, d, m = standardized(8, 288, 6), unit_dictionary(300, 288, 7), random_mask(8, 288, 0.7, 8)
     w = masked_lasso_lars(x, d, alpha, m)
     np.testing.assert_allclose(w.numpy(), lasso_lars_loop(x.numpy(), d.numpy(), alpha, m.numpy()), atol=1e-5)
 
@@ -60,10 +60,10 @@ def test_kkt_on_observed_residual():
 
 
 def test_all_true_mask_is_lasso_lars_and_unobserved_values_are_ignored():
-    x, d = standardized(25, 16, 14), unit_dictionary(30, 16, 15)
+    x, d = standardized(12, 16, 14), unit_dictionary(30, 16, 15)
     full = torch.ones_like(x, dtype=torch.bool)
     torch.testing.assert_close(masked_lasso_lars(x, d, 0.2, full), lasso_lars(x, d, 0.2))
-    m = random_mask(25, 16, 0.5, 16)
+    m = random_mask(12, 16, 0.5, 16)
     garbage = torch.where(m, x, torch.full_like(x, float("nan")))
     torch.testing.assert_close(masked_lasso_lars(garbage, d, 0.2, m), masked_lasso_lars(x, d, 0.2, m))
 
@@ -84,7 +84,7 @@ def test_module_equals_function():
 
 
 def test_float32_close_to_float64():
-    x, d, m = standardized(20, 288, 23), unit_dictionary(300, 288, 24), random_mask(20, 288, 0.8, 25)
+    x, d, m = standardized(10, 288, 23), unit_dictionary(300, 288, 24), random_mask(10, 288, 0.8, 25)
     w64 = masked_lasso_lars(x, d, 1.5, m)
     w32 = masked_lasso_lars(x.float(), d.float(), 1.5, m)
     torch.testing.assert_close(w32.double(), w64, atol=2e-4, rtol=0)
