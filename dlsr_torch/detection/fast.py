@@ -59,7 +59,7 @@ from torch import nn
 from dlsr_torch.detection.folding import svm_quadrant_weights, whitened_conv, whitening_conv
 from dlsr_torch.detection.integral import integral_image, quadrant_box_sums
 from dlsr_torch.detection.types import Detections
-from dlsr_torch.errors import ConfigError, DTypeError, NotFittedError, check_shape
+from dlsr_torch.errors import ConfigError, DTypeError, check_shape
 
 __all__ = ["FastDetector", "lattice_centres"]
 
@@ -129,12 +129,16 @@ class FastDetector(nn.Module):
         rescore_top: re-score the best ``rescore_top`` candidates exactly with
             ``model.score_rectangles`` and re-rank them first (0 = off).
         region_kwargs: keyword arguments of :func:`dlsr_torch.detection.region.search_region`.
+        intrinsics: the camera (None: Kinect v1 default), for the normals and the region.
         dtype: dtype of the maps and convolutions (float32; float64 for exactness checks).
         max_positions: map positions per tile: bounds the memory of one conv to about
             ``max_positions * (K + P)`` values.
 
+    Candidates, their order, the wrapped angles and the tie-breaking are those of
+    :class:`~dlsr_torch.detection.exact.ExactDetector`, so the two detectors rank one set.
+
     Raises:
-        NotFittedError: the model is not fitted.
+        TypeError: not a GraspRecognizer. NotFittedError: the model is not fitted.
         ConfigError: the model does not take 8 channels, or bad parameters.
     """
 
@@ -148,18 +152,15 @@ class FastDetector(nn.Module):
         top_k: int = 5,
         rescore_top: int = 0,
         region_kwargs: dict | None = None,
+        intrinsics=None,
         dtype: torch.dtype = torch.float32,
         max_positions: int = 32768,
     ):
         super().__init__()
-        if not getattr(model, "is_fitted", False):
-            raise NotFittedError("model is not fitted; call GraspRecognizer.fit(crops, crop_mask, labels) before building a detector")
+        from dlsr_torch.detection.exact import check_detector_model
+
+        check_detector_model(model)
         cfg = model.config
-        if cfg.n_channels != 8:
-            raise ConfigError(
-                f"model.config.n_channels must be 8 (R, G, B, gray, depth, Nx, Ny, Nz from rgbd_to_channels), got {cfg.n_channels}; "
-                "train the model on rgbd_to_channels crops"
-            )
         if dtype not in (torch.float32, torch.float64):
             raise DTypeError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
         for name, val in (("top_k", top_k), ("max_positions", max_positions), ("stride", stride)):
@@ -173,6 +174,7 @@ class FastDetector(nn.Module):
             raise ConfigError("sizes and angles_deg must not be empty")
         self.top_k, self.rescore_top = top_k, rescore_top
         self.region_kwargs = dict(region_kwargs or {})
+        self.intrinsics = intrinsics
         self.dtype, self.max_positions = dtype, max_positions
         feats = model.features
         self.size, self.patch_size = cfg.crop_size, cfg.patch_size
@@ -311,16 +313,17 @@ class FastDetector(nn.Module):
         return scores, {"gflop": gflop, "n_maps": int(uniq.shape[0]), "n_positions": n_pos, "snapped": snapped}
 
     # -- detection -----------------------------------------------------------------------------
-    def detect_arrays(self, rgb: torch.Tensor, depth: torch.Tensor, depth_mask: torch.Tensor) -> Detections:
+    def detect_arrays(self, rgb: torch.Tensor, depth: torch.Tensor, depth_mask: torch.Tensor, *, image_id: str | None = None) -> Detections:
         """Detect grasps in one RGB-D image.
 
         Args:
             rgb: ``(3, H, W)`` uint8 (or float in [0, 1]).
             depth: ``(H, W)`` float depth in metres.
             depth_mask: ``(H, W)`` bool, True where depth is valid.
+            image_id: named in errors and warnings.
 
         Returns:
-            :class:`Detections`, best first; ``info`` holds the search region box, ``gflop``,
+            :class:`Detections`, best first; ``info`` holds the search region ``box``, ``gflop``,
             ``n_maps``, ``n_positions``, ``rescored``, ``max_snap_px``.
 
         Raises:
@@ -328,17 +331,21 @@ class FastDetector(nn.Module):
         """
         from dlsr_torch.channels import rgbd_to_channels
         from dlsr_torch.detection.candidates import candidate_grid
+        from dlsr_torch.detection.exact import rank_candidates
         from dlsr_torch.detection.region import search_region
-        from dlsr_torch.geometry import centre_to_corners
+        from dlsr_torch.geometry import centre_to_corners, wrap_angle
 
         start = time.perf_counter()
-        region = search_region(depth, depth_mask, **self.region_kwargs)
-        rects = candidate_grid(region, stride=self.stride, sizes=self.sizes, angles_deg=self.angles_deg, centre_mask=region.centre_mask)
+        region = search_region(depth, depth_mask, intrinsics=self.intrinsics, image_id=image_id, **self.region_kwargs)
+        rects = candidate_grid(region, stride=self.stride, sizes=self.sizes, angles_deg=self.angles_deg)
         if rects.shape[0] == 0:
             raise ValueError(f"the search region {region.box} holds no candidate centre; lower stride or enlarge the region")
-        channels, mask = rgbd_to_channels(rgb, depth, depth_mask, dtype=self.dtype)
+        # the exact detector's convention: theta wrapped to [-pi/2, pi/2), as corners_to_centre gives
+        rects[:, 2] = wrap_angle(rects[:, 2])
+        channels, mask = rgbd_to_channels(rgb, depth, depth_mask, self.intrinsics, dtype=self.dtype)
+        rects = rects.to(channels.device)
         scores, info = self.score_candidates(channels, mask, rects)
-        order = torch.argsort(scores, descending=True)
+        order = rank_candidates(scores, rects.shape[0])
         n_rescored = 0
         if self.rescore_top > 0:
             n_rescored = min(self.rescore_top, rects.shape[0])
@@ -347,7 +354,7 @@ class FastDetector(nn.Module):
             exact = self.model.score_rectangles(sample, centre_to_corners(rects[best].double())).double().to(scores.device)
             scores = scores.clone()
             scores[best] = exact
-            order = torch.cat([best[torch.argsort(exact, descending=True)], order[n_rescored:]])
+            order = torch.cat([best[torch.sort(exact, descending=True, stable=True).indices], order[n_rescored:]])
         top = order[: self.top_k]
         rects_top = rects[top].double()
         snap = (info["snapped"][:, :2] - rects.double()[:, :2].to(info["snapped"].device)).norm(dim=1)
@@ -360,8 +367,9 @@ class FastDetector(nn.Module):
             seconds=seconds,
             info={
                 "detector": "fast",
-                "region_box": tuple(int(v) for v in region.box),
-                "region_fallback": bool(region.fallback),
+                "box": list(region.box),
+                "fallback": bool(region.fallback),
+                "reason": region.reason,
                 "gflop": info["gflop"],
                 "n_maps": info["n_maps"],
                 "n_positions": info["n_positions"],
@@ -374,7 +382,7 @@ class FastDetector(nn.Module):
 
     def detect(self, sample: Any) -> Detections:
         """:meth:`detect_arrays` on a :class:`dlsr_torch.data.GraspSample` (``rgb``, ``depth``, ``depth_mask``)."""
-        return self.detect_arrays(sample.rgb, sample.depth, sample.depth_mask)
+        return self.detect_arrays(sample.rgb, sample.depth, sample.depth_mask, image_id=getattr(sample, "image_id", None))
 
     def forward(self, rgb: torch.Tensor, depth: torch.Tensor, depth_mask: torch.Tensor) -> Detections:
         return self.detect_arrays(rgb, depth, depth_mask)
