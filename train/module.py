@@ -114,6 +114,9 @@ class DLSRRecognitionModule(pl.LightningModule):
         self.dictionary_epochs = dictionary_epochs
         self.recognizer = GraspRecognizer(self.config)
         self.learner = self._make_learner()
+        # torch's DistributedDataParallel (which Lightning's "ddp" wraps the module in) refuses a
+        # module without a trainable parameter; this one is never used (no backward ever runs).
+        self.ddp_anchor = torch.nn.Parameter(torch.zeros(1))
         self._features: list[torch.Tensor] = []
         self._labels: list[torch.Tensor] = []
         self.train_accuracy: float | None = None
@@ -256,7 +259,7 @@ class DLSRRecognitionModule(pl.LightningModule):
         else:
             self._fit_svm()
             if self.train_accuracy is not None:
-                self.log("train_accuracy", self.train_accuracy, sync_dist=False)
+                self.log("train_accuracy", self.train_accuracy, sync_dist=True)  # equal on every rank
 
     def _fit_svm(self) -> None:
         """Fit the L2-SVM on the features of the whole last epoch (once)."""
@@ -267,7 +270,7 @@ class DLSRRecognitionModule(pl.LightningModule):
         if self.trainer.world_size > 1:
             # The DistributedSampler pads every rank to the same count: shapes agree.
             x = self.all_gather(x).reshape(-1, x.shape[-1])
-            y = self.all_gather(y).reshape(-1)
+            y = self.all_gather(y.to(torch.uint8)).reshape(-1).bool()  # gloo has no bool collectives
         self.recognizer.fit_head(x, y)
         pred = self.recognizer.svm.decision_function(x.double()) > 0
         self.train_accuracy = float((pred == y.bool()).double().mean())
@@ -295,6 +298,7 @@ class DLSRRecognitionModule(pl.LightningModule):
     def on_train_end(self) -> None:
         from dlsr_torch.io import save_model
 
+        folder = self.model_dir()  # on every rank: trainer.log_dir is a collective under DDP
         if not self.recognizer.is_fitted or not self.trainer.is_global_zero:
             return  # interrupted before the SVM phase: nothing to save
         extra = {"dictionary_epochs": self.dictionary_epochs, "epochs": self.current_epoch + 1}
@@ -303,4 +307,4 @@ class DLSRRecognitionModule(pl.LightningModule):
         val = self.trainer.callback_metrics.get("val_accuracy")
         if val is not None:
             extra["val_accuracy"] = float(val)
-        save_model(self.recognizer, self.model_dir(), extra=extra)
+        save_model(self.recognizer, folder, extra=extra)
