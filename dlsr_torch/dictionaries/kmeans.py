@@ -63,13 +63,14 @@ def kmeans_plusplus(x: torch.Tensor, k: int, generator: torch.Generator, n_local
     m = x.shape[0]
     trials = n_local_trials or 2 + int(math.log(k))
     xx = (x * x).sum(1)
+    xt = x.T.contiguous()  # (P, M): the per-step (trials, P) @ (P, M) product runs twice as fast
     chosen = [int(torch.randint(0, m, (1,), generator=generator))]
     closest = (xx - 2.0 * (x @ x[chosen[0]]) + xx[chosen[0]]).clamp_min(0.0)
     for _ in range(1, k):
         total = closest.sum()
         probs = closest / total if float(total) > 0 else torch.full_like(closest, 1.0 / m)
         cand = torch.multinomial(probs.double().cpu(), trials, replacement=True, generator=generator).to(x.device)
-        d = (xx[None, :] - 2.0 * (x[cand] @ x.T) + xx[cand][:, None]).clamp_min(0.0)
+        d = (xx[None, :] - 2.0 * (x[cand] @ xt) + xx[cand][:, None]).clamp_min(0.0)
         d = torch.minimum(d, closest[None, :])
         best = int(d.sum(1).argmin())
         chosen.append(int(cand[best]))
@@ -165,13 +166,18 @@ class _AssignUpdateLearner(DictionaryLearner):
     def _accumulate(self, x: torch.Tensor, state: torch.Tensor, sums: torch.Tensor, counts: torch.Tensor) -> torch.Tensor:
         """Add a batch's per-cluster sums and counts; returns the float64 sum of ``partial``."""
         labels, weights, partial = self._assign(x, state)
-        wx = x if weights is None else weights[:, None] * x
-        if x.dtype == sums.dtype:
-            sums.index_add_(0, labels, wx)
-        else:
-            # float32 batch sums (a few ulp of error over one batch) added to the float64 total:
-            # converting every batch to float64 for index_add costs more than the matmul.
-            sums += torch.zeros(sums.shape, dtype=x.dtype, device=x.device).index_add_(0, labels, wx)
+        n = x.shape[0]
+        # Per-cluster sums as a sparse one-hot (K, n) times x: a sorted segment sum, several
+        # times faster on CPU than index_add_ (a scatter over a (n, P) index) and, in float64,
+        # the same additions in the same order. A float32 batch's sums (a few ulp over one
+        # batch) go into the float64 total.
+        onehot = torch.sparse_coo_tensor(
+            torch.stack([labels, torch.arange(n, device=x.device)]),
+            torch.ones(n, dtype=x.dtype, device=x.device) if weights is None else weights,
+            (self.n_components, n),
+            check_invariants=False,  # indices are in range by construction
+        )
+        sums += torch.sparse.mm(onehot, x)
         counts += torch.bincount(labels, minlength=self.n_components)
         return partial.sum(dtype=torch.float64)
 
