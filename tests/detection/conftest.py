@@ -6,14 +6,14 @@ import torch
 from dlsr_torch.data import CornellDataset, write_synthetic_dataset
 from dlsr_torch.pipeline import GraspRecognizer, PipelineConfig, labelled_crops
 
-TINY = PipelineConfig(learner="nkm", coder="n", n_components=16, max_train_patches=10000)
-COARSE = {"sizes": (30, 60), "angles_deg": (0, 90), "stride": 20}
+TINY = PipelineConfig(learner="nkm", coder="n", n_components=16, max_train_patches=10000, learner_kwargs={"max_iter": 10})
+COARSE = {"sizes": (20, 40), "angles_deg": (0, 90), "stride": 20}
 
 
 @pytest.fixture(scope="session")
 def tiny_dataset(tmp_path_factory):
     root = tmp_path_factory.mktemp("synthetic_detection")
-    write_synthetic_dataset(root, n_images=8)
+    write_synthetic_dataset(root, n_images=8, height=240, width=320)  # small images keep the tests fast
     return CornellDataset(root)
 
 

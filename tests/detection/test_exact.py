@@ -1,0 +1,61 @@
+import pytest
+import torch
+
+from dlsr_torch.detection.candidates import candidate_grid
+from dlsr_torch.detection.exact import ExactDetector, rank_candidates
+from dlsr_torch.detection.region import search_region
+from dlsr_torch.detection.types import Detections
+from dlsr_torch.errors import ConfigError, NotFittedError
+from dlsr_torch.geometry import wrap_angle
+from dlsr_torch.pipeline import GraspRecognizer, PipelineConfig
+
+from tests.detection.conftest import COARSE
+
+
+def test_exact_scores_equal_recognizer(tiny_model, tiny_dataset):
+    sample = tiny_dataset[5]
+    det = ExactDetector(tiny_model, top_k=4, chunk_size=37, **COARSE)  # chunks that do not divide M
+    d = det.detect(sample)
+    assert isinstance(d, Detections)
+    region = search_region(sample.depth, sample.depth_mask)
+    grid = candidate_grid(region, **COARSE)
+    assert d.n_candidates == grid.shape[0] == d.info["n_candidates"]
+    assert d.info["box"] == list(region.box) and d.info["fallback"] is False
+    assert d.rects.shape == (4, 5) and d.corners.shape == (4, 4, 2) and d.scores.shape == (4,)
+    assert bool((d.scores[:-1] >= d.scores[1:]).all())
+    ref = tiny_model.score_rectangles(sample, d.corners)
+    assert torch.allclose(d.scores, ref, atol=1e-5, rtol=1e-5)
+    # the top-k are the best of all candidates, scored one by one through the recognizer
+    g = grid.clone()
+    g[:, 2] = wrap_angle(g[:, 2])
+    from dlsr_torch.geometry import centre_to_corners
+
+    all_scores = tiny_model.score_rectangles(sample, centre_to_corners(g.double()))
+    assert torch.allclose(d.scores, torch.sort(all_scores, descending=True).values[:4], atol=1e-5, rtol=1e-5)
+    idx = torch.tensor(d.info["candidate_index"])
+    assert torch.equal(d.rects, g[idx])
+    # the same result whatever the chunking
+    d2 = ExactDetector(tiny_model, top_k=4, chunk_size=4096, **COARSE).detect_arrays(sample.rgb, sample.depth, sample.depth_mask)
+    assert torch.equal(d2.rects, d.rects) and torch.allclose(d2.scores, d.scores, atol=1e-9)
+
+
+def test_rank_ties_by_index():
+    scores = torch.tensor([1.0, 3.0, 3.0, 2.0, 3.0], dtype=torch.float64)
+    assert rank_candidates(scores, 4).tolist() == [1, 2, 4, 3]
+    assert rank_candidates(scores, 10).tolist() == [1, 2, 4, 3, 0]
+
+
+def test_errors(tiny_model):
+    with pytest.raises(NotFittedError, match="not fitted"):
+        ExactDetector(GraspRecognizer(PipelineConfig(n_components=4)))
+    other = GraspRecognizer(PipelineConfig(n_channels=4, n_components=4))
+    other.features.dictionary = torch.ones(4, other.config.n_features)
+    other.svm.fit(torch.randn(6, 32, dtype=torch.float64), torch.tensor([True, False] * 3))
+    with pytest.raises(ConfigError, match="trained for 4 channels"):
+        ExactDetector(other)
+    with pytest.raises(ConfigError, match="crop_size=32"):
+        ExactDetector(tiny_model, crop_size=32)
+    with pytest.raises(TypeError, match="GraspRecognizer"):
+        ExactDetector(object())
+    with pytest.raises(ValueError, match="top_k"):
+        ExactDetector(tiny_model, top_k=0)

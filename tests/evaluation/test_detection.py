@@ -1,0 +1,58 @@
+import json
+
+import pytest
+import torch
+
+from dlsr_torch.detection.types import Detections
+from dlsr_torch.errors import ConfigError
+from dlsr_torch.evaluation.detection import detection_cross_validation, detection_success, evaluate_detection
+from dlsr_torch.geometry import centre_to_corners
+
+from tests.detection.conftest import COARSE, TINY, tiny_dataset, tiny_model  # noqa: F401 (fixtures)
+
+
+def _det(rects):
+    rects = torch.tensor(rects, dtype=torch.float64)
+    return Detections(rects=rects, corners=centre_to_corners(rects), scores=torch.zeros(len(rects)), n_candidates=len(rects))
+
+
+def test_detection_success_hand_made():
+    truth = centre_to_corners(torch.tensor([[100.0, 100.0, 0.0, 40.0, 20.0]], dtype=torch.float64))
+    assert detection_success(_det([[100.0, 100.0, 0.0, 40.0, 20.0]]), truth)
+    assert detection_success(_det([[100.0, 100.0, 0.0, 40.0, 20.0]]).corners[0], truth)  # bare corners
+    assert not detection_success(_det([[100.0, 100.0, 0.7853981633974483, 40.0, 20.0]]), truth)  # 45 degrees off
+    assert not detection_success(_det([[300.0, 300.0, 0.0, 40.0, 20.0]]), truth)  # no overlap
+    # only the top-1 counts
+    assert not detection_success(_det([[300.0, 300.0, 0.0, 40.0, 20.0], [100.0, 100.0, 0.0, 40.0, 20.0]]), truth)
+    assert not detection_success(_det([[100.0, 100.0, 0.0, 40.0, 20.0]]), truth[:0])  # no positives
+
+
+def test_evaluate_detection_keys(tiny_model, tiny_dataset):
+    res = evaluate_detection(tiny_model, tiny_dataset, "exact", indices=[5, 6], progress=False, **COARSE)
+    assert set(res) == {"task", "detector", "n_images", "accuracy", "seconds_per_image", "per_image"}
+    assert res["task"] == "detection" and res["detector"] == "exact" and res["n_images"] == 2
+    assert res["accuracy"] == sum(p["success"] for p in res["per_image"]) / 2
+    assert [p["image_id"] for p in res["per_image"]] == [tiny_dataset[5].image_id, tiny_dataset[6].image_id]
+    for p in res["per_image"]:
+        assert set(p) == {"image_id", "success", "score", "top1", "seconds"} and len(p["top1"]) == 4
+    with pytest.raises(ConfigError, match="detector must be one of"):
+        evaluate_detection(tiny_model, tiny_dataset, "slow", indices=[5])
+
+
+@pytest.mark.slow  # 4 dictionary fits + 8 detections: ~2 min on a loaded 2-core machine
+def test_detection_cv_resume_equals_uninterrupted(tiny_dataset, tmp_path):
+    kw = dict(split="image", n_folds=2, detector="exact", seed=0, progress=False, max_test_images=2, detector_kwargs=COARSE)
+    full = detection_cross_validation(tiny_dataset, TINY, **kw)
+    assert full["complete"] and len(full["folds"]) == 2 and full["task"] == "detection"
+    accs = [f["accuracy"] for f in full["folds"]]
+    assert full["accuracy_mean"] == pytest.approx(sum(accs) / 2)
+    assert all(f["n_test_images"] == 2 for f in full["folds"])
+    ckpt = tmp_path / "cv.json"
+    part = detection_cross_validation(tiny_dataset, TINY, checkpoint=ckpt, stop_after=1, **kw)
+    assert not part["complete"] and len(json.loads(ckpt.read_text())["folds"]) == 1
+    resumed = detection_cross_validation(tiny_dataset, TINY, checkpoint=ckpt, **kw)
+    strip = lambda r: [{k: v for k, v in f.items() if k not in ("seconds", "seconds_per_image")} for f in r["folds"]]  # noqa: E731
+    assert strip(resumed) == strip(full)
+    assert resumed["accuracy_mean"] == full["accuracy_mean"]
+    with pytest.raises(ConfigError, match="belongs to another run"):
+        detection_cross_validation(tiny_dataset, TINY.replace(C=0.5), checkpoint=ckpt, **kw)
