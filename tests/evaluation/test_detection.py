@@ -56,3 +56,14 @@ def test_detection_cv_resume_equals_uninterrupted(tiny_dataset, tmp_path):
     assert resumed["accuracy_mean"] == full["accuracy_mean"]
     with pytest.raises(ConfigError, match="belongs to another run"):
         detection_cross_validation(tiny_dataset, TINY.replace(C=0.5), checkpoint=ckpt, **kw)
+
+
+def test_detection_cv_errors_and_no_work(tiny_dataset, tmp_path):
+    with pytest.raises(ConfigError, match="detector must be one of"):
+        detection_cross_validation(tiny_dataset, TINY, detector="slow", progress=False)
+    with pytest.raises(ConfigError, match="split must be"):
+        detection_cross_validation(tiny_dataset, TINY, split="pixel", detector="exact", progress=False)
+    with pytest.raises(ValueError, match="max_test_images"):
+        detection_cross_validation(tiny_dataset, TINY, detector="exact", max_test_images=0, progress=False)
+    res = detection_cross_validation(tiny_dataset, TINY, n_folds=2, detector="exact", stop_after=0, progress=False)
+    assert not res["complete"] and res["folds"] == [] and res["accuracy_mean"] != res["accuracy_mean"]  # NaN
