@@ -1,0 +1,184 @@
+"""The fast convolutional detector against the exact pipeline (float64): exact scores for
+on-lattice square candidates, close rankings for general ones, the ST / KMT / OMP paths, errors."""
+
+import copy
+import math
+
+import pytest
+import torch
+
+from dlsr_torch.channels import rgbd_to_channels
+from dlsr_torch.coding.natural import Coder
+from dlsr_torch.crops import crop_rectangles
+from dlsr_torch.detection.exact import ExactDetector
+from dlsr_torch.detection.fast import FastDetector, lattice_centres
+from dlsr_torch.detection.region import search_region
+from dlsr_torch.errors import ConfigError, DTypeError, NotFittedError, ShapeError
+from dlsr_torch.pipeline import GraspRecognizer
+
+from tests.detection.conftest import COARSE, TINY
+
+
+def _variant(model, coder: str | None = None):
+    """A float64 copy of the model, optionally with another coder (the SVM is kept: the fast
+    detector must reproduce whatever the pipeline computes)."""
+    m = copy.deepcopy(model).double()
+    if coder is not None:
+        m.features.coder = Coder(coder, n_nonzero_coefs=3, tau=0.1)
+    return m
+
+
+@pytest.fixture(scope="module")
+def image(tiny_dataset):
+    s = tiny_dataset[5]  # not a training image
+    ch, mk = rgbd_to_channels(s.rgb, s.depth, s.depth_mask, dtype=torch.float64)
+    return s, ch, mk, search_region(s.depth, s.depth_mask).box
+
+
+def _lattice_squares(box, big: float, theta: float, n: int, seed: int = 0):
+    """``n`` squares of side ``big`` whose centres lie exactly on the lattice of their map."""
+    x0, y0, x1, y1 = box
+    g = torch.Generator().manual_seed(seed)
+    s = big / 24
+    cx = x0 + torch.rand(n, generator=g, dtype=torch.float64) * (x1 - x0)
+    cy = y0 + torch.rand(n, generator=g, dtype=torch.float64) * (y1 - y0)
+    cos, sin = math.cos(theta), math.sin(theta)
+    a = torch.round((cx * cos + cy * sin) / s - 0.5) + 0.5  # half-integer lattice coordinates
+    b = torch.round((-cx * sin + cy * cos) / s - 0.5) + 0.5
+    x, y = (a * cos - b * sin) * s, (a * sin + b * cos) * s
+    return torch.stack([x, y, torch.full_like(x, theta), torch.full_like(x, big), torch.full_like(x, big)], dim=1)
+
+
+def _exact(model, ch, mk, rects):
+    crops, cm = crop_rectangles(ch, mk, rects, size=24)
+    return model.decision_function(crops, cm)
+
+
+@pytest.mark.parametrize("coder", [None, "st", "omp"])  # None: the tiny model's natural KMT
+def test_on_lattice_squares_equal_exact_scores(tiny_model, image, coder):
+    model = _variant(tiny_model, coder)
+    _, ch, mk, box = image
+    det = FastDetector(model, dtype=torch.float64)
+    assert det.coder_name == (coder or "kmt")
+    rects = torch.cat([_lattice_squares(box, 24.0, 0.3, 12, 0), _lattice_squares(box, 40.0, -1.0, 12, 1), _lattice_squares(box, 60.0, 0.0, 12, 2)])
+    scores, info = det.score_candidates(ch, mk, rects)
+    torch.testing.assert_close(info["snapped"], rects, rtol=0, atol=1e-9)  # already on the lattice
+    ref = _exact(model, ch, mk, rects)
+    assert scores.shape == (36,) and scores.dtype == torch.float64
+    torch.testing.assert_close(scores, ref, rtol=0, atol=1e-4)
+    assert info["n_maps"] == 3 and info["gflop"] > 0
+
+
+def test_squares_next_to_holes_and_borders_are_exact(tiny_model, image):
+    """Missing depth and the image border mask samples in both pipelines alike."""
+    model = _variant(tiny_model)
+    _, ch, mk, _ = image
+    mk = mk.clone()
+    mk[:, 100:140, 150:200] = False  # a hole
+    rects = torch.cat([_lattice_squares((130, 80, 220, 160), 30.0, 0.5, 10, 3), _lattice_squares((0, 0, 40, 240), 48.0, 0.0, 10, 4)])
+    crops, cm = crop_rectangles(ch, mk, rects, size=24)
+    assert (~cm).any(dim=(1, 2)).float().mean() > 0.5  # most crops do see masked pixels
+    scores, _ = FastDetector(model, dtype=torch.float64).score_candidates(ch, mk, rects)
+    torch.testing.assert_close(scores, model.decision_function(crops, cm), rtol=0, atol=1e-4)
+
+
+def test_general_candidates_rank_like_exact(tiny_model, image):
+    """Off-lattice centres and w != h (the two documented approximations) on 300 candidates."""
+    model = _variant(tiny_model)
+    _, ch, mk, (x0, y0, x1, y1) = image
+    g = torch.Generator().manual_seed(7)
+    n = 300
+    rects = torch.stack([
+        x0 + torch.rand(n, generator=g, dtype=torch.float64) * (x1 - x0),
+        y0 + torch.rand(n, generator=g, dtype=torch.float64) * (y1 - y0),
+        torch.randint(-6, 6, (n,), generator=g).double() * math.radians(15),
+        torch.randint(1, 7, (n,), generator=g).double() * 10,
+        torch.randint(1, 7, (n,), generator=g).double() * 10,
+    ], dim=1)
+    scores, info = FastDetector(model, dtype=torch.float64).score_candidates(ch, mk, rects)
+    big = torch.maximum(rects[:, 3], rects[:, 4])
+    shift = (info["snapped"][:, :2] - rects[:, :2]).norm(dim=1)
+    assert bool((shift <= big / 48 * math.sqrt(2) + 1e-9).all())  # <= L/(2S) along u and v
+    ref = _exact(model, ch, mk, rects)
+
+    def rank(v):
+        return v.argsort().argsort().double()
+
+    spearman = torch.corrcoef(torch.stack([rank(scores), rank(ref)]))[0, 1].item()
+    top = 30
+    overlap = len(set(scores.argsort(descending=True)[:top].tolist()) & set(ref.argsort(descending=True)[:top].tolist())) / top
+    sq = rects[:, 3] == rects[:, 4]
+    spearman_sq = torch.corrcoef(torch.stack([rank(scores[sq]), rank(ref[sq])]))[0, 1].item()
+    # measured on this seeded model and image: 0.92, 0.90, 0.99
+    assert spearman > 0.8, spearman
+    assert overlap >= 0.6, overlap
+    assert spearman_sq > 0.95, spearman_sq
+
+
+def test_lattice_centres_snap_within_half_spacing():
+    g = torch.Generator().manual_seed(0)
+    rects = torch.stack([torch.rand(500, generator=g) * 300, torch.rand(500, generator=g) * 200, torch.rand(500, generator=g) * 3 - 1.5,
+                         torch.randint(1, 10, (500,), generator=g).float() * 10, torch.randint(1, 10, (500,), generator=g).float() * 10], dim=1)
+    col, row, snapped = lattice_centres(rects)
+    th = rects[:, 2].double()
+    d = snapped[:, :2] - rects[:, :2].double()
+    du = d[:, 0] * torch.cos(th) + d[:, 1] * torch.sin(th)
+    dv = -d[:, 0] * torch.sin(th) + d[:, 1] * torch.cos(th)
+    half = torch.maximum(rects[:, 3], rects[:, 4]).double() / 48
+    assert bool((du.abs() <= half + 1e-9).all() and (dv.abs() <= half + 1e-9).all())
+    assert col.dtype == torch.int64 and row.shape == (500,)
+    col2, row2, snapped2 = lattice_centres(snapped)  # idempotent
+    assert torch.equal(col2, col) and torch.equal(row2, row)
+
+
+def test_detect_matches_exact_detector_grid(tiny_model, image):
+    sample = image[0]
+    fast = FastDetector(tiny_model, top_k=3, **COARSE)
+    exact = ExactDetector(tiny_model, top_k=3, **COARSE)
+    got, ref = fast.detect(sample), exact.detect(sample)
+    assert got.n_candidates == ref.n_candidates > 0
+    assert got.rects.shape == (3, 5) and got.corners.shape == (3, 4, 2) and got.scores.shape == (3,)
+    assert bool((got.scores[:-1] >= got.scores[1:]).all())
+    assert got.info["box"] == ref.info["box"] and got.info["detector"] == "fast"
+    assert got.info["gflop"] > 0 and got.info["n_maps"] == 4 and got.seconds > 0
+    assert float(got.rects[:, 2].abs().max()) <= math.pi / 2  # wrapped as the exact detector's
+    # rescoring the best candidates exactly: their scores are the recognition scores
+    again = FastDetector(tiny_model, top_k=3, rescore_top=10, **COARSE).detect(sample)
+    assert again.info["rescored"] == 10
+    torch.testing.assert_close(again.scores, tiny_model.score_rectangles(sample, again.corners).double(), rtol=1e-5, atol=1e-5)
+    # forward is detect_arrays
+    fwd = fast(sample.rgb, sample.depth, sample.depth_mask)
+    torch.testing.assert_close(fwd.scores, got.scores)
+    assert "coder=kmt" in repr(fast)
+
+
+def test_float32_detector_close_to_float64(tiny_model, image):
+    _, ch, mk, box = image
+    rects = _lattice_squares(box, 30.0, 0.2, 20, 5)
+    s64, _ = FastDetector(_variant(tiny_model), dtype=torch.float64).score_candidates(ch, mk, rects)
+    s32, _ = FastDetector(tiny_model).score_candidates(ch.float(), mk, rects.float())
+    torch.testing.assert_close(s32, s64, rtol=1e-3, atol=1e-3 * s64.abs().max().item())
+
+
+def test_errors(tiny_model, image):
+    with pytest.raises(NotFittedError, match="not fitted"):
+        FastDetector(GraspRecognizer(TINY))
+    four = copy.deepcopy(tiny_model)
+    four.config = four.config.replace(n_channels=4)
+    with pytest.raises(ConfigError, match="8"):
+        FastDetector(four)
+    with pytest.raises(DTypeError, match="float32 or torch.float64"):
+        FastDetector(tiny_model, dtype=torch.float16)
+    with pytest.raises(ConfigError, match="top_k"):
+        FastDetector(tiny_model, top_k=0)
+    with pytest.raises(ConfigError, match="rescore_top"):
+        FastDetector(tiny_model, rescore_top=-1)
+    det = FastDetector(tiny_model, **COARSE)
+    sample, ch, mk, _ = image
+    with pytest.raises(ShapeError, match="channels"):
+        det.score_candidates(ch[:, :4], mk, torch.zeros(1, 5))
+    with pytest.raises(ShapeError, match="rects"):
+        det.score_candidates(ch, mk, torch.zeros(1, 4))
+    no_depth = torch.zeros_like(sample.depth_mask)
+    with pytest.raises(ValueError, match="no valid depth"):
+        det.detect_arrays(sample.rgb, sample.depth, no_depth)
