@@ -108,4 +108,15 @@ def test_errors():
 def test_equals_reference_many_patches():
     x, d, m = standardized(300, 288, 29), unit_dictionary(300, 288, 30), random_mask(300, 288, 0.7, 31)
     w = masked_lasso_lars(x, d, 1.0, m)
-    np.testing.assert_allclose(w.numpy(), lasso_lars_loop(x.numpy(), d.numpy(), 1.0, m.numpy()), atol=1e-5)
+    ref = torch.from_numpy(lasso_lars_loop(x.numpy(), d.numpy(), 1.0, m.numpy()))
+    # scikit-learn's lars_path drifts by up to ~3e-5 on a few of these long (~60 atom) paths
+    # (it also differs from SPAMS by that much on unmasked ones); ours keeps the KKT conditions
+    # to roundoff, so compare loosely and check optimality exactly.
+    torch.testing.assert_close(w, ref, atol=1e-4, rtol=0)
+
+    def objective(codes):
+        return (0.5 * (((x - codes @ d) * m) ** 2).sum(1) + codes.abs().sum(1)).sum()
+
+    assert float(objective(w)) <= float(objective(ref)) + 1e-9
+    corr = ((x - w @ d) * m) @ d.T
+    assert float(corr.abs().max()) <= 1.0 + 1e-8
