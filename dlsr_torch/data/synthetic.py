@@ -190,6 +190,16 @@ def _grid(height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
     return yy, xx
 
 
+def _ray_norm(height: int, width: int) -> np.ndarray:
+    """``(H, W)`` length of each pixel's ray ``((u - cx)/fx, (v - cy)/fy, 1)`` (default camera)."""
+    from dlsr_torch.channels.camera import CameraIntrinsics
+
+    cam = CameraIntrinsics().scaled(height, width)
+    u = (np.arange(width, dtype=np.float32) - cam.cx) / cam.fx
+    v = (np.arange(height, dtype=np.float32) - cam.cy) / cam.fy
+    return np.sqrt(1.0 + u[None, :] ** 2 + v[:, None] ** 2).astype(np.float32)
+
+
 def _noise(rng: np.random.Generator, shape) -> np.ndarray:
     """Zero-mean, unit-variance uniform noise, float32: at 0.1-1 mm on depth it looks like the
     Kinect's (quantised) noise and costs a fraction of ``standard_normal`` on 300k pixels."""
@@ -368,7 +378,9 @@ def generate_scene(
     d0 = rng.uniform(0.7, 0.9)
     gy = rng.uniform(0.04, 0.1) / height  # metres per row: 4-10 cm across the image
     gx = rng.uniform(-0.02, 0.02) / width
-    table = (d0 - gy * (yy - height / 2) + gx * (xx - width / 2)).astype(np.float32)
+    # A true plane in 3-D has 1/z affine in the pixel coordinates (pinhole model); to first order
+    # this is z = d0 - gy (y - H/2) + gx (x - W/2).
+    table = (d0 / (1.0 + (gy * (yy - height / 2) - gx * (xx - width / 2)) / d0)).astype(np.float32)
     depth = table.copy()
     labels = np.full((height, width), -1, dtype=np.int64)
 
@@ -424,6 +436,13 @@ def generate_scene(
     rgb[1] += np.roll(grain, (7, 131), axis=(0, 1))
     rgb[2] += np.roll(grain, (211, 17), axis=(0, 1))
     rgb = np.clip(rgb, 0, 255).astype(np.uint8)
+
+    # The scene was built as z (distance along the optical axis); the Cornell depth images hold
+    # the range along each pixel's ray (see dlsr_torch.data.pcd), so convert with the pinhole
+    # model the channels and the PCD writer use.
+    ray_norm = _ray_norm(height, width)
+    depth = depth * ray_norm
+    table = (table * ray_norm).astype(np.float32)
 
     # Depth noise growing with range (structured light), then missing depth.
     noise_sigma = 0.0012 * (depth / 0.8) ** 2

@@ -44,7 +44,9 @@ def test_shapes_dtypes_and_ranges(scenes):
         assert s.negatives.dtype == torch.float64 and s.negatives.shape[1:] == (4, 2)
         assert 5 <= s.positives.shape[0] <= 13 and 3 <= s.negatives.shape[0] <= 6
         valid = s.depth[s.depth_mask]
-        assert valid.min() > 0.4 and valid.max() < 1.05  # a table at 0.7-0.9 m, objects above it
+        # a table at z = 0.7-0.9 m, objects above it; depth is the range along the ray, up to
+        # 1.21 z in the image corners with the default Kinect intrinsics
+        assert valid.min() > 0.4 and valid.max() < 1.05 * 1.21
         assert torch.all(s.depth[~s.depth_mask] == 0)
         assert 0 < (~s.depth_mask).float().mean() < 0.2  # Kinect-like holes, not too many
         assert s.category == s.objects[0].category and s.object_id >= 0
@@ -170,3 +172,19 @@ def test_written_dataset_reads_back(tmp_path):
             assert s.category == scene.category
     folds = object_wise_folds(by_tiff.object_ids, n_folds=5)
     assert len(folds) == 5
+
+
+def test_depth_is_range_so_the_table_is_a_plane_in_3d(scenes):
+    """The channels read depth as range along the pixel ray; back-projected, the noise-free
+    synthetic table must then be a plane (as a real table is)."""
+    from dlsr_torch.channels.camera import CameraIntrinsics
+
+    s = scenes[0]
+    h, w = s.table_depth.shape
+    cam = CameraIntrinsics().scaled(h, w)
+    rays = cam.rays(h, w, normalize=True).double()
+    pts = (s.table_depth.double()[None] * rays).reshape(3, -1).T
+    a = torch.cat([pts, torch.ones(len(pts), 1, dtype=torch.float64)], dim=1)
+    # the smallest singular value of [P, 1] is ~0 iff the points lie on one plane
+    sv = torch.linalg.svdvals(a[::97])
+    assert sv[-1] / sv[0] < 1e-5  # z linear in the pixel (not a plane) gives ~4e-4
