@@ -7,15 +7,17 @@ only around the objects rather than over the whole image. No ground truth is use
    ``depth(x, y) ~ c0 + c1 u + c2 v + c3 u^2 + c4 uv + c5 v^2`` (``u``, ``v`` the scaled column and
    row): seeded RANSAC (Fischler & Bolles 1981) for a plane in ``(u, v, depth)`` — a batch of
    ``n_hypotheses`` planes through random pixel triples, all solved and scored at once — then
-   trimmed least squares of the quadratic on the inliers (:func:`fit_table_surface`). A plane
-   seen by a pinhole camera has a depth that is a smooth, nearly quadratic function of the
-   pixel whether ``depth`` is the range along the ray (the Cornell ``d.tiff``) or ``Z`` (the
-   synthetic scenes), and the fit needs no intrinsics, which a Cornell file does not carry;
+   trimmed least squares of the quadratic on the inliers (:func:`fit_table_surface`). The
+   depth (the range along the ray, as in the Cornell ``d.tiff`` and the synthetic scenes) is
+   first turned into ``z``, the distance along the optical axis, with the intrinsics: a plane
+   seen by a pinhole camera has ``1/z`` affine in the pixel, which a quadratic in ``z`` matches
+   to under a millimetre at table-top tilts and which absorbs small errors of the assumed
+   intrinsics;
 2. ``plane`` reports the 3-D table plane ``n . p + d = 0`` (unit ``n``, camera on the positive
    side), the total-least-squares plane of the surface inliers back-projected to camera-frame
    points (:func:`dlsr_torch.channels.depth_to_points`, depth read as range);
-3. the foreground is every valid pixel nearer to the camera than the table surface by more than
-   ``min_height`` metres, cleaned by a small morphological opening (``opening`` × ``opening``,
+3. the foreground is every valid pixel nearer to the camera than the table surface (in ``z``) by
+   more than ``min_height`` metres, cleaned by a small morphological opening (``opening`` × ``opening``,
    via ``max_pool2d``) that removes isolated noisy pixels;
 4. the search box is the foreground's bounding box dilated by ``margin`` pixels and clipped to the
    image; ``centre_mask`` is the foreground dilated by the same ``margin`` (a square structuring
@@ -247,7 +249,12 @@ def search_region(
         warnings.warn(f"{where}: {reason}; searching the central half of the image instead", SearchRegionWarning, stacklevel=3)
         return SearchRegion(mask=mask, box=_central_half(height, width), plane=plane, fallback=True, reason=reason, centre_mask=None)
 
-    z = d[valid]
+    # Depth is the range along each pixel's ray; the table is fitted in z (the distance along the
+    # optical axis), where a plane is 1/(affine in the pixel): a quadratic in the pixel matches
+    # it to < 1 mm for the tilts of a table-top camera, while range adds the ray-length term
+    # (up to ~2 cm of quartic curvature in the image corners at 0.8 m).
+    ray_len = intr.rays(height, width, dtype=torch.float64, device=depth.device, normalize=False).norm(dim=0)
+    z = (d / ray_len)[valid]
     if z.shape[0] < 6:
         return fallback(f"only {z.shape[0]} valid depth pixels, too few to fit the table", nan_plane, empty)
     design = _design(height, width, valid)
