@@ -6,6 +6,8 @@ Verbs:
     draw       render an image with its grasp rectangles to PNG
     train      learn a recognition model (dictionary + SVM) on every labelled rectangle of a root
     evaluate   score a trained model on a root (recognition accuracy)
+    table1     Table 1: nested-CV recognition accuracy of every learner x coder
+    fig5       Fig. 5: nested-CV recognition accuracy against the dictionary size
     detect     detect grasps in one RGB-D image, write an overlay and the top-k rectangles
     cv         cross-validated accuracy of a config: nested recognition CV (Table 1) or
                detection CV under the rectangle metric (Table 2)
@@ -245,6 +247,32 @@ def cmd_detect(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_table1(args: argparse.Namespace) -> int:
+    from dlsr_torch.data import CornellDataset
+    from dlsr_torch.evaluation.tables import load_table_configs, run_recognition_table
+
+    ds = CornellDataset(args.data)
+    configs = load_table_configs(args.configs, only=args.only.split(",") if args.only else None)
+    table = run_recognition_table(ds, configs, args.out, split=args.split, n_folds=args.folds, n_inner_folds=args.inner_folds,
+                                  seed=args.seed, progress=not args.no_progress)
+    print((Path(args.out) / f"table_{args.split}.md").read_text())
+    print(f"wrote {Path(args.out) / f'table_{args.split}.json'} in {table['seconds']:.0f} s")
+    return 0
+
+
+def cmd_fig5(args: argparse.Namespace) -> int:
+    from dlsr_torch.data import CornellDataset
+    from dlsr_torch.evaluation.tables import run_dictionary_size_sweep
+    from dlsr_torch.pipeline import PipelineConfig
+
+    ds = CornellDataset(args.data)
+    config = PipelineConfig.from_yaml(args.config)
+    run_dictionary_size_sweep(ds, config, args.sizes, args.out, split=args.split, n_folds=args.folds,
+                              n_inner_folds=args.inner_folds, seed=args.seed, progress=not args.no_progress)
+    print((Path(args.out) / f"fig5_{args.split}.md").read_text())
+    return 0
+
+
 def cmd_cv(args: argparse.Namespace) -> int:
     from dlsr_torch.data import CornellDataset
     from dlsr_torch.evaluation.recognition import nested_cross_validation
@@ -357,6 +385,30 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-test-images", type=int, default=None, help="with --task detection: detect on at most this many test images per fold")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_cv)
+
+    p = sub.add_parser("table1", help="Table 1: nested-CV recognition accuracy of every learner x coder")
+    p.add_argument("--data", required=True)
+    p.add_argument("--configs", default="configs/recognition", help="folder of <learner>_<coder>.yaml")
+    p.add_argument("--only", help="comma-separated combinations, e.g. nkm_n,nkm_lars (default: all 36)")
+    p.add_argument("--split", default="image", choices=["image", "object"])
+    p.add_argument("--folds", type=int, default=5)
+    p.add_argument("--inner-folds", type=int, default=5)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", required=True, help="output folder (JSON, markdown, resume checkpoints)")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=cmd_table1)
+
+    p = sub.add_parser("fig5", help="Fig. 5: nested-CV accuracy against the dictionary size")
+    p.add_argument("--data", required=True)
+    p.add_argument("--config", default="configs/recognition/nkm_n.yaml")
+    p.add_argument("--sizes", type=int, nargs="+", default=[25, 50, 100, 200, 300, 400])
+    p.add_argument("--split", default="image", choices=["image", "object"])
+    p.add_argument("--folds", type=int, default=5)
+    p.add_argument("--inner-folds", type=int, default=5)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", required=True)
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=cmd_fig5)
 
     p = sub.add_parser("demo", help="the main job on the embedded synthetic default")
     p.add_argument("--out", default="demo_out", help="output folder (default: ./demo_out)")

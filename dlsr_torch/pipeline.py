@@ -34,6 +34,9 @@ from dlsr_torch.pooling import QuadrantSumPool
 __all__ = ["PipelineConfig", "DLSRFeatures", "GraspRecognizer", "rectangle_crops", "labelled_crops"]
 
 
+TRAINING_ONLY_OPTIONS = frozenset({"dictionary_epochs"})
+
+
 @dataclass
 class PipelineConfig:
     """Every hyper-parameter of the recognition pipeline.
@@ -138,6 +141,8 @@ class PipelineConfig:
             section = section["init_args"]
         if not isinstance(section, dict):
             raise DataFormatError("the model section must be a mapping of pipeline options", path)
+        # options of the Lightning training module only (train/module.py), not of the pipeline
+        section = {k: v for k, v in section.items() if k not in TRAINING_ONLY_OPTIONS}
         try:
             return cls.from_dict(section)
         except (ConfigError, TypeError) as exc:

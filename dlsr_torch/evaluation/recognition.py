@@ -99,6 +99,18 @@ def default_grid() -> CVGrid:
     return CVGrid()
 
 
+def _learning_key(config: PipelineConfig) -> str:
+    """Everything that determines the fitted standardization, ZCA and dictionary of a fold."""
+    d = config.to_dict()
+    for coder_only in ("coder", "tau", "C", "chunk_size"):
+        d.pop(coder_only)
+    if d["learner"] != "odl1":
+        d.pop("alpha")
+    if d["learner"] != "odl0":
+        d.pop("n_nonzero_coefs")
+    return json.dumps(d, sort_keys=True)
+
+
 def recognition_accuracy(model: GraspRecognizer, data: LabelledCrops) -> float:
     """Fraction of rectangles whose predicted label equals the true one."""
     pred = model.predict(data.crops, data.mask)
@@ -175,6 +187,7 @@ def nested_cross_validation(
     progress: bool = True,
     crops: LabelledCrops | None = None,
     stop_after: int | None = None,
+    dictionary_cache: dict | None = None,
 ) -> dict[str, Any]:
     """Nested cross-validated recognition accuracy of ``config`` on ``dataset``.
 
@@ -191,6 +204,9 @@ def nested_cross_validation(
         progress: show progress bars.
         crops: precomputed :func:`crops_of_dataset` (reused across configs).
         stop_after: stop after this many newly computed folds (to test resuming).
+        dictionary_cache: a dict shared between calls: the fitted standardization, ZCA and
+            dictionary of each (learner settings, fold) are kept there and reused by every
+            coder of the same learner (Table 1 learns each learner's dictionaries once).
 
     Returns:
         ``{"accuracy_mean", "accuracy_std", "folds": [...], "seconds", ...}``.
@@ -226,7 +242,16 @@ def nested_cross_validation(
         train, test = data.subset(train_img), data.subset(test_img)
         fold_cfg = config.replace(seed=seed * 1000 + k)
         model = GraspRecognizer(fold_cfg)
-        model.features.fit(train.crops, train.mask)
+        t_dict = time.perf_counter()
+        key = (_learning_key(fold_cfg), split, n_folds, k)
+        if dictionary_cache is not None and key in dictionary_cache:
+            model.features.load_state_dict(dictionary_cache[key]["state"])
+            dict_seconds, reused = dictionary_cache[key]["seconds"], True
+        else:
+            model.features.fit(train.crops, train.mask)
+            dict_seconds, reused = time.perf_counter() - t_dict, False
+            if dictionary_cache is not None:
+                dictionary_cache[key] = {"state": {k2: v.clone() for k2, v in model.features.state_dict().items()}, "seconds": dict_seconds}
         chosen, inner_acc, trials = _inner_select(model, train, coder_settings, grid, split, object_of_image, n_inner_folds, seed + k)
         final_cfg = fold_cfg.replace(**chosen)
         model.config = final_cfg
@@ -239,6 +264,7 @@ def nested_cross_validation(
         state["folds"][str(k)] = {
             "fold": k, "accuracy": acc, "chosen": chosen, "inner_accuracy": inner_acc, "n_train_images": int(len(train_img)),
             "n_test_images": int(len(test_img)), "n_test_rectangles": int(test.labels.numel()), "seconds": time.perf_counter() - tf,
+            "dictionary_seconds": dict_seconds, "dictionary_reused": reused,
             "trials": trials,
         }
         computed += 1

@@ -56,3 +56,36 @@ def test_object_wise_and_bad_split(ds_and_crops):
     assert res["complete"]
     with pytest.raises(ConfigError, match="split must be"):
         nested_cross_validation(ds, CFG, split="pixel", n_folds=2, crops=crops, progress=False)
+
+
+def test_dictionary_cache_reuses_and_matches(ds_and_crops):
+    ds, crops = ds_and_crops
+    cache = {}
+    a = nested_cross_validation(ds, CFG, n_folds=2, n_inner_folds=2, grid=GRID, crops=crops, progress=False, dictionary_cache=cache)
+    assert len(cache) == 2 and not any(f["dictionary_reused"] for f in a["folds"])
+    # another coder of the same learner reuses the fold dictionaries ...
+    b = nested_cross_validation(ds, CFG.replace(coder="n"), n_folds=2, n_inner_folds=2, grid=GRID, crops=crops, progress=False,
+                                dictionary_cache=cache)
+    assert all(f["dictionary_reused"] for f in b["folds"]) and len(cache) == 2
+    # ... and gets exactly what it gets without the cache
+    c = nested_cross_validation(ds, CFG.replace(coder="n"), n_folds=2, n_inner_folds=2, grid=GRID, crops=crops, progress=False)
+    assert [f["accuracy"] for f in b["folds"]] == [f["accuracy"] for f in c["folds"]]
+
+
+def test_table_and_sweep_write_json_and_markdown(ds_and_crops, tmp_path):
+    from dlsr_torch.evaluation.tables import run_dictionary_size_sweep, run_recognition_table
+
+    ds, _ = ds_and_crops
+    configs = {"nkm_n": CFG.replace(coder="n"), "nkm_st": CFG, "rp_n": CFG.replace(learner="rp", coder="n")}
+    table = run_recognition_table(ds, configs, tmp_path / "t", n_folds=2, n_inner_folds=2, grid=GRID, progress=False)
+    assert set(table["results"]) == set(configs)
+    md = (tmp_path / "t" / "table_image.md").read_text()
+    assert "| NKM |" in md and "| RP |" in md and "ODL-0" not in md
+    assert json.loads((tmp_path / "t" / "table_image.json").read_text())["results"]["nkm_n"]["complete"]
+    # the second NKM combination reused the first one's dictionaries
+    reused = [f["dictionary_reused"] for n in ("nkm_n", "nkm_st") for f in table["results"][n]["folds"]]
+    assert reused.count(True) == 2
+    sweep = run_dictionary_size_sweep(ds, CFG.replace(coder="n"), [8, 16], tmp_path / "f", n_folds=2, n_inner_folds=2,
+                                      grid=CVGrid(C=(0.1,)), progress=False)
+    assert [p["n_components"] for p in sweep["points"]] == [8, 16]
+    assert "| 16 |" in (tmp_path / "f" / "fig5_image.md").read_text()

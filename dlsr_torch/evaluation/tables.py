@@ -1,0 +1,158 @@
+"""Table 1 (recognition accuracy of every learner x coder) and Fig. 5 (accuracy against the
+dictionary size) of Trottier, Giguère, Chaib-draa (WACV 2017), as resumable runs that write a
+JSON and a markdown table.
+
+Every combination is scored by :func:`~dlsr_torch.evaluation.recognition.nested_cross_validation`
+with the same folds. Crops are computed once for the whole table, and each learner's
+dictionaries (one per outer fold) are learned once and shared by its six coders; the wall time
+reported for a combination is its own coding + SVM time plus its learner's dictionary time.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+from typing import Any, Sequence
+
+from dlsr_torch.coding.natural import LEARNER_NAMES
+from dlsr_torch.errors import ConfigError
+from dlsr_torch.evaluation.recognition import CVGrid, crops_of_dataset, nested_cross_validation
+from dlsr_torch.pipeline import PipelineConfig
+
+__all__ = ["TABLE1_CODERS", "PAPER_SELECTED", "load_table_configs", "run_recognition_table", "table_markdown", "run_dictionary_size_sweep"]
+
+TABLE1_CODERS = ("lars", "mlars", "omp", "momp", "st", "n")
+LEARNER_LABELS = {"odl0": "ODL-0", "odl1": "ODL-1", "gsvq": "GSVQ", "nkm": "NKM", "rp": "RP", "r": "R"}
+CODER_LABELS = {"lars": "LARS", "mlars": "mLARS", "omp": "OMP", "momp": "mOMP", "st": "ST", "n": "N"}
+# The five combinations the paper carries into detection (Table 2).
+PAPER_SELECTED = ("nkm_n", "rp_n", "gsvq_st", "nkm_lars", "odl0_n")
+
+
+def load_table_configs(folder: str | os.PathLike, only: Sequence[str] | None = None) -> dict[str, PipelineConfig]:
+    """``{name: config}`` for ``<folder>/<learner>_<coder>.yaml`` (all 36, or the names in ``only``)."""
+    folder = Path(folder)
+    names = [f"{l}_{c}" for l in LEARNER_NAMES for c in TABLE1_CODERS]
+    if only:
+        unknown = sorted(set(only) - set(names))
+        if unknown:
+            raise ConfigError(f"unknown combination(s) {unknown}; names are <learner>_<coder>, e.g. nkm_n, gsvq_st")
+        names = [n for n in names if n in only]
+    out = {}
+    for n in names:
+        path = folder / f"{n}.yaml"
+        if not path.is_file():
+            raise ConfigError(f"missing config {path} (expected one YAML per Table 1 combination)")
+        out[n] = PipelineConfig.from_yaml(path)
+    return out
+
+
+def run_recognition_table(
+    dataset,
+    configs: dict[str, PipelineConfig],
+    out_dir: str | os.PathLike,
+    *,
+    split: str = "image",
+    n_folds: int = 5,
+    n_inner_folds: int = 5,
+    grid: CVGrid | None = None,
+    seed: int = 0,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Nested CV of every config; writes ``table_<split>.json`` and ``table_<split>.md`` in
+    ``out_dir`` (and per-combination checkpoints under ``out_dir/checkpoints``, so an
+    interrupted run resumes)."""
+    out_dir = Path(out_dir)
+    (out_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    first = next(iter(configs.values()))
+    crops = crops_of_dataset(dataset, size=first.crop_size, progress=progress)
+    cache: dict = {}
+    rows: dict[str, Any] = {}
+    # Learners in order, so each learner's dictionaries are reused while still in the cache.
+    for name, cfg in sorted(configs.items(), key=lambda kv: (LEARNER_NAMES.index(kv[1].learner), kv[0])):
+        res = nested_cross_validation(
+            dataset, cfg, split=split, n_folds=n_folds, n_inner_folds=n_inner_folds, grid=grid, seed=seed,
+            checkpoint=out_dir / "checkpoints" / f"{name}_{split}.json", progress=progress, crops=crops, dictionary_cache=cache,
+        )
+        for f in res["folds"]:
+            f.pop("trials", None)
+        # A combination's time: its own folds plus its learner's dictionary learning.
+        res["seconds_combination"] = sum(f["seconds"] for f in res["folds"]) + sum(
+            f["dictionary_seconds"] for f in res["folds"] if f.get("dictionary_reused")
+        )
+        rows[name] = res
+        # drop other learners' dictionaries once a learner is done
+        for key in [k for k in cache if json.loads(k[0])["learner"] != cfg.learner]:
+            del cache[key]
+    table = {
+        "split": split, "n_folds": n_folds, "n_inner_folds": n_inner_folds, "seed": seed, "n_images": len(dataset),
+        "n_rectangles": int(crops.labels.numel()), "grid": (grid or CVGrid()).to_dict(), "seconds": time.perf_counter() - t0,
+        "results": {n: {k: v for k, v in r.items() if k != "folds"} | {"folds": r["folds"]} for n, r in rows.items()},
+    }
+    (out_dir / f"table_{split}.json").write_text(json.dumps(table, indent=1))
+    (out_dir / f"table_{split}.md").write_text(table_markdown(table))
+    return table
+
+
+def table_markdown(table: dict[str, Any]) -> str:
+    """Learners as rows, coders as columns; each cell ``mean ± std`` (in %) and wall time."""
+    res = table["results"]
+    head = "| learner | " + " | ".join(CODER_LABELS[c] for c in TABLE1_CODERS) + " |"
+    lines = [
+        f"Recognition accuracy, {table['split']}-wise nested {table['n_folds']}x{table['n_inner_folds']} CV on "
+        f"{table['n_images']} images ({table['n_rectangles']} rectangles); mean ± std over folds in %, (wall time s).",
+        "",
+        head,
+        "|---|" + "---|" * len(TABLE1_CODERS),
+    ]
+    for l in LEARNER_NAMES:
+        cells = []
+        for c in TABLE1_CODERS:
+            r = res.get(f"{l}_{c}")
+            if r is None:
+                cells.append("–")
+            else:
+                flag = "" if r["complete"] else " (partial)"
+                cells.append(f"{100 * r['accuracy_mean']:.2f} ± {100 * r['accuracy_std']:.2f} ({r['seconds_combination']:.0f} s){flag}")
+        if any(cell != "–" for cell in cells):
+            lines.append(f"| {LEARNER_LABELS[l]} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def run_dictionary_size_sweep(
+    dataset,
+    config: PipelineConfig,
+    sizes: Sequence[int],
+    out_dir: str | os.PathLike,
+    *,
+    split: str = "image",
+    n_folds: int = 5,
+    n_inner_folds: int = 5,
+    grid: CVGrid | None = None,
+    seed: int = 0,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Fig. 5: nested-CV accuracy of ``config`` for each dictionary size d in ``sizes``;
+    writes ``fig5_<split>.json`` and ``fig5_<split>.md``."""
+    out_dir = Path(out_dir)
+    (out_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
+    crops = crops_of_dataset(dataset, size=config.crop_size, progress=progress)
+    points = []
+    for d in sizes:
+        cfg = config.replace(n_components=int(d))
+        r = nested_cross_validation(
+            dataset, cfg, split=split, n_folds=n_folds, n_inner_folds=n_inner_folds, grid=grid, seed=seed,
+            checkpoint=out_dir / "checkpoints" / f"{cfg.learner}_{cfg.coder}_d{d}_{split}.json", progress=progress, crops=crops,
+        )
+        points.append({"n_components": int(d), "accuracy_mean": r["accuracy_mean"], "accuracy_std": r["accuracy_std"],
+                       "complete": r["complete"], "seconds": r["seconds_folds"]})
+    result = {"learner": config.learner, "coder": config.coder, "split": split, "n_folds": n_folds, "n_inner_folds": n_inner_folds,
+              "n_images": len(dataset), "points": points}
+    md = [f"Accuracy against dictionary size d, {config.learner.upper()}-{config.coder.upper()}, {split}-wise nested "
+          f"{n_folds}x{n_inner_folds} CV on {len(dataset)} images.", "", "| d | accuracy % | std % | wall time s |", "|---|---|---|---|"]
+    md += [f"| {p['n_components']} | {100 * p['accuracy_mean']:.2f} | {100 * p['accuracy_std']:.2f} | {p['seconds']:.0f} |" for p in points]
+    (out_dir / f"fig5_{split}.json").write_text(json.dumps(result, indent=1))
+    (out_dir / f"fig5_{split}.md").write_text("\n".join(md) + "\n")
+    return result
