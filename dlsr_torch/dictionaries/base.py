@@ -63,6 +63,11 @@ class BottomK:
         self.rows: torch.Tensor | None = None
 
     def update(self, keys: torch.Tensor, rows: torch.Tensor) -> None:
+        if self.keys is not None and self.keys.shape[0] == self.k:
+            # Once k rows are kept, a row with a larger key than all of them can never enter:
+            # over a long stream almost every batch shrinks to a handful of rows here.
+            keep = torch.nonzero(keys <= self.keys[-1]).flatten()
+            keys, rows = keys[keep], rows[keep]
         if keys.shape[0] > self.k:  # prune the batch first: copy k rows, not the batch
             keys, order = torch.topk(keys, self.k, largest=False, sorted=False)
             rows = rows[order]

@@ -229,9 +229,10 @@ class _AssignUpdateLearner(DictionaryLearner):
             keys = index_keys(torch.arange(offset, offset + batch.shape[0]), seed).to(batch.device)
             sample.update(keys, batch)
             offset += batch.shape[0]
-            b = batch.double()
-            fsum = b.sum(0) if fsum is None else fsum + b.sum(0)
-            fsq = (b * b).sum(0) if fsq is None else fsq + (b * b).sum(0)
+            # float64 sums without a float64 copy of the batch (squares rounded to x's dtype).
+            bs, bq = batch.sum(0, dtype=torch.float64), (batch * batch).sum(0, dtype=torch.float64)
+            fsum = bs if fsum is None else fsum + bs
+            fsq = bq if fsq is None else fsq + bq
         n = torch.tensor(float(offset), dtype=torch.float64, device=fsum.device)
         ddp.all_reduce_sum(fsum, fsq, n)
         sq_norms = fsq.sum()  # sum_i ||x_i||^2, the part of the inertia no pass changes

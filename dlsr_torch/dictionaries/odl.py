@@ -86,11 +86,17 @@ def odl_dictionary_update(
     diag = torch.diagonal(A)
     dead = diag <= _DEAD_REL * diag.max().clamp_min(torch.finfo(A.dtype).tiny)
     live = torch.nonzero(~dead).flatten().tolist()
+    # Sequential by nature: atom j's update uses the atoms updated before it. The loop is
+    # dispatch-bound (a (K,) @ (K, P) product per atom), so it works on pre-cut row views with
+    # out= / in-place ops: the same arithmetic as u = d_j + (b_j - a_j D) / A_jj, half the calls.
+    d_rows, a_rows, b_rows, a_diag = d.unbind(0), A.unbind(0), B.unbind(0), diag.unbind(0)
+    dt = d.T
+    u = torch.empty_like(d[0])
     for _ in range(n_iter):
-        # Sequential by nature: atom j's update uses the atoms updated before it.
         for j in live:
-            u = d[j] + (B[j] - A[j] @ d) / A[j, j]
-            d[j] = u / u.norm().clamp_min(1.0)
+            torch.sub(b_rows[j], torch.mv(dt, a_rows[j]), out=u)
+            u.div_(a_diag[j]).add_(d_rows[j])
+            torch.div(u, u.norm().clamp_min_(1.0), out=d_rows[j])
     norms = d.norm(dim=1, keepdim=True)
     d = torch.where(norms > 0, d / norms.clamp_min(torch.finfo(d.dtype).tiny), dictionary)
     return d, dead

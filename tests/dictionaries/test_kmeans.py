@@ -114,3 +114,19 @@ def test_errors():
 
     with pytest.raises(DTypeError, match="X"):
         NormalizedKMeans(2).fit(torch.zeros(20, 3, dtype=torch.int64))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_one_pass_inertia_sums_and_counts_equal_numpy(dtype):
+    x, _ = planted_clusters(sep=1.0, dtype=dtype)
+    init = x[:5].clone()
+    m = NormalizedKMeans(5, init=init, max_iter=1, batch_size=128).fit(x)
+    xn, cn = x.double().numpy(), init.double().numpy()
+    d = ((xn[:, None] - cn[None]) ** 2).sum(-1)
+    lab = d.argmin(1)
+    rel = 1e-5 if dtype == torch.float32 else 1e-12
+    assert float(m.inertia_) == pytest.approx(d.min(1).sum(), rel=rel)
+    np.testing.assert_array_equal(m.counts_.numpy(), np.bincount(lab, minlength=5))
+    ref = np.stack([xn[lab == j].sum(0) for j in range(5)])
+    np.testing.assert_allclose(m.sums_.numpy(), ref, rtol=rel, atol=rel * np.abs(ref).max())
+    assert m.sums_.dtype == torch.float64
