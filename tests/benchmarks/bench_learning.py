@@ -27,6 +27,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
+from dlsr_torch.coding import lasso_lars  # noqa: E402
 from dlsr_torch.dictionaries import NormalizedKMeans, ODL1, kmeans_plusplus  # noqa: E402
 from dlsr_torch.patches import ChannelStandardizer, ZCAWhitening  # noqa: E402
 from tests.benchmarks._report import markdown_table, write_section  # noqa: E402
@@ -114,6 +115,10 @@ def main() -> None:
     t_sk, _ = timed(lambda: km.fit(x.numpy()))
     seen = args.n * args.kmeans_iter
     rows.append([f"NKM K={args.k}, {args.kmeans_iter} Lloyd passes", f"{t_ours:.2f}", f"{seen / t_ours:,.0f}", "sklearn KMeans (float32)", f"{t_sk:.2f}", f"{t_sk / t_ours:.2f}"])
+    # A Lloyd pass is essentially one (N, P) @ (P, K) matmul: time it in the same run so a
+    # loaded machine shows up as a slow matmul, not as learner overhead.
+    t_mm = min(timed(lambda: x @ init.T)[0] for _ in range(3))
+    rows.append([f"NKM K={args.k}, {args.kmeans_iter} Lloyd passes", f"{t_ours:.2f}", f"{seen / t_ours:,.0f}", f"{args.kmeans_iter} x plain (N, P) @ (P, K) matmul", f"{t_mm * args.kmeans_iter:.2f}", f"{t_mm * args.kmeans_iter / t_ours:.2f}"])
     t_pp, _ = timed(lambda: NormalizedKMeans(args.k, max_iter=args.kmeans_iter, tol=0.0).fit(x))
     rows.append([f"NKM K={args.k}, k-means++ on 10K + {args.kmeans_iter} passes", f"{t_pp:.2f}", f"{seen / t_pp:,.0f}", "-", "-", "-"])
 
@@ -121,7 +126,14 @@ def main() -> None:
     n_odl = args.odl_steps * args.batch_size
     xo = x[:n_odl].double()
     d0 = xo[torch.randperm(n_odl, generator=torch.Generator().manual_seed(0))[: args.k]]
-    odl = ODL1(args.k, alpha=args.alpha, batch_size=args.batch_size, max_iter=1, shuffle=False, dict_init=d0)
+    t_code = [0.0]
+
+    def lasso_timed(xb, d):  # ODL-1's own coder, timed: the learner's overhead is the rest
+        t, out = timed(lambda: lasso_lars(xb, d, args.alpha))
+        t_code[0] += t
+        return out
+
+    odl = ODL1(args.k, alpha=args.alpha, batch_size=args.batch_size, max_iter=1, shuffle=False, dict_init=d0, code_fn=lasso_timed)
     t_odl, _ = timed(lambda: odl.fit(xo))
     seen = n_odl
     refs = []
@@ -144,7 +156,10 @@ def main() -> None:
 
     body = (
         f"{args.n:,} real whitened Cornell patches (P=288; built and whitened in {t_prep:.1f} s), "
-        "float32 for k-means, float64 for ODL. Ratio = reference time / ours (> 1: ours faster).\n\n"
+        "float32 for k-means, float64 for ODL. Ratio = reference time / ours (> 1: ours faster). "
+        f"ODL-1: {t_code[0]:.2f} s of its {t_odl:.2f} s in lasso_lars coding, "
+        f"{t_odl - t_code[0]:.2f} s ({1e3 * (t_odl - t_code[0]) / args.odl_steps:.1f} ms/step) in the learner "
+        "(statistics, Algorithm 2, re-draws).\n\n"
         + markdown_table(["ours", "time (s)", "samples/s", "reference", "ref time (s)", "ratio"], rows)
     )
     if args.quick:
