@@ -13,8 +13,8 @@ heavily, so almost all that work is repeated. This detector does it once per map
    ``(a₀ + S/2 - ½) s u + (b₀ + S/2 - ½) s v`` sees exactly the ``S x S`` window at ``(b₀, a₀)``
    of that map: the same samples as its crop. Invalid samples get the standardizer's channel
    mean, so they standardize to exactly 0 as masked entries do in the exact pipeline.
-2. The folded conv (:func:`~dlsr_torch.detection.folding.whitened_conv`) gives every position's
-   correlations ``(K, H', W')``; the coder runs per position: ST is a soft threshold, KMT the
+2. The folded conv (:func:`~dlsr_torch.detection.folding.whitened_conv`, applied as a matrix to
+   the unfolded patches of the needed positions) gives every position's correlations; the coder runs per position: ST is a soft threshold, KMT the
    triangle from ``‖y‖² - 2 a + ‖d‖²`` (``‖y‖²`` from the whitening conv), OMP the
    :class:`~dlsr_torch.coding.UnrolledOMP` layer on the correlations and the Gram; LARS and the
    masked coders get every position's whitened patch (and mask) through the library coder.
@@ -38,9 +38,13 @@ Approximations (the only two differences from the exact pipeline):
   ``w == h`` there is no band and, with the centre on the lattice, the score is the exact one up
   to rounding.
 
-Cost: ``2 C p² K`` flops per map position for the correlations (``+ 2 C p² P`` for KMT's norms
-and the generic path's patches), positions per map ``≈ (extent / s)²``; summed over all maps,
-the smallest ``L`` dominates (``s = L/S`` is below a pixel). ``info['gflop']`` reports what ran.
+Cost: only the map positions some candidate window covers are computed (the union of the
+windows, block by block; blocks no window touches are skipped), at ``2 P K`` flops per position
+for the correlations (``+ 2 P²`` for KMT's norms and the generic path's patches). Windows of one
+map overlap when ``L`` exceeds the centre stride, so large ``L`` share most of their work, and
+every ``(w, h)`` with the same ``max(w, h)`` shares one map; a map of ``L <= stride`` shares
+nothing across centres (its windows tile the plane), so the smallest ``L`` (spacing ``L/S`` below
+a pixel) dominates the flops. ``info['gflop']`` and ``info['n_positions']`` report what ran.
 
 Symbols: C = 8 channels, S crop side, p patch side, P = C p², K atoms, M candidates.
 """
@@ -131,8 +135,8 @@ class FastDetector(nn.Module):
         region_kwargs: keyword arguments of :func:`dlsr_torch.detection.region.search_region`.
         intrinsics: the camera (None: Kinect v1 default), for the normals and the region.
         dtype: dtype of the maps and convolutions (float32; float64 for exactness checks).
-        max_positions: map positions per tile: bounds the memory of one conv to about
-            ``max_positions * (K + P)`` values.
+        block: map positions per side of a block: bounds the memory of one block's work to
+            about ``block² (K + 2P)`` values; blocks no candidate window touches are skipped.
 
     Candidates, their order, the wrapped angles and the tie-breaking are those of
     :class:`~dlsr_torch.detection.exact.ExactDetector`, so the two detectors rank one set.
@@ -154,7 +158,7 @@ class FastDetector(nn.Module):
         region_kwargs: dict | None = None,
         intrinsics=None,
         dtype: torch.dtype = torch.float32,
-        max_positions: int = 32768,
+        block: int = 64,
     ):
         super().__init__()
         from dlsr_torch.detection.exact import check_detector_model
@@ -163,7 +167,7 @@ class FastDetector(nn.Module):
         cfg = model.config
         if dtype not in (torch.float32, torch.float64):
             raise DTypeError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
-        for name, val in (("top_k", top_k), ("max_positions", max_positions), ("stride", stride)):
+        for name, val in (("top_k", top_k), ("block", block), ("stride", stride)):
             if isinstance(val, bool) or not isinstance(val, int) or val < 1:
                 raise ConfigError(f"{name} must be a positive integer, got {val!r}")
         if isinstance(rescore_top, bool) or not isinstance(rescore_top, int) or rescore_top < 0:
@@ -175,12 +179,17 @@ class FastDetector(nn.Module):
         self.top_k, self.rescore_top = top_k, rescore_top
         self.region_kwargs = dict(region_kwargs or {})
         self.intrinsics = intrinsics
-        self.dtype, self.max_positions = dtype, max_positions
+        self.dtype, self.block = dtype, block
         feats = model.features
         self.size, self.patch_size = cfg.crop_size, cfg.patch_size
         self.coder_name = feats.coder.name
-        self.corr = whitened_conv(feats, dtype)
-        self.white = whitening_conv(feats, dtype) if self.coder_name not in ("st", "omp") else None
+        # the folded conv as a matrix on unfolded patches: correlations (K rows), and for KMT and
+        # the generic path the whitened patch itself (P more rows)
+        convs = [whitened_conv(feats, dtype)]
+        if self.coder_name not in ("st", "omp"):
+            convs.append(whitening_conv(feats, dtype))
+        self.register_buffer("folded_weight", torch.cat([cv.weight.flatten(1) for cv in convs]))  # (K [+ P], P)
+        self.register_buffer("folded_bias", torch.cat([cv.bias for cv in convs]))
         w, b = svm_quadrant_weights(model)
         self.register_buffer("quad_weights", w.to(dtype))  # (4, 2K)
         self.register_buffer("quad_bias", b.to(dtype))
@@ -197,74 +206,80 @@ class FastDetector(nn.Module):
         )
 
     # -- per-position coding -------------------------------------------------------------------
-    def _code_tile(self, x: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, float]:
-        """Quadrant score maps ``(4, T, W')`` of one tile ``x (1, C, T + p - 1, W)`` and the flops run."""
+    def _code_patches(self, x: torch.Tensor, entry_valid: torch.Tensor) -> tuple[torch.Tensor, float]:
+        """Quadrant scores ``(N, 4)`` of raw patches ``x (N, P)`` (invalid entries already at the
+        channel mean) with entry validity ``(N, P)``, and the flops run."""
         coder = self.model.features.coder
-        c, p = x.shape[1], self.patch_size
+        n, p_len = x.shape
         k_atoms = self.dictionary.shape[0]
-        corr = self.corr(x)  # (1, K, T, W')
-        n_pos = corr.shape[2] * corr.shape[3]
-        flops = 2.0 * c * p * p * k_atoms * n_pos
         name = self.coder_name
+        both = torch.addmm(self.folded_bias, x, self.folded_weight.T)  # (N, K [+ P]): the folded conv
+        flops = 2.0 * p_len * both.shape[1] * n
+        corr = both[:, :k_atoms]
         if name == "st":
             codes = F.softshrink(corr, coder.tau) if coder.tau > 0 else corr
-            flops += 2.0 * k_atoms * n_pos
+            flops += 2.0 * k_atoms * n
         elif name == "omp":
             from dlsr_torch.coding import unrolled_omp
 
-            codes = unrolled_omp(corr, self.gram, coder.n_nonzero_coefs)
-            g = coder.n_nonzero_coefs
-            # per step: argmax and residual-correlation update over K, Cholesky growth over j atoms
-            flops += n_pos * sum(4.0 * k_atoms * (j + 1) + 2.0 * j * j for j in range(g))
+            codes = unrolled_omp(corr[:, :, None, None], self.gram, coder.n_nonzero_coefs)[:, :, 0, 0]
+            # per step: argmax and correlation update over K, Cholesky growth over j atoms
+            flops += n * sum(4.0 * k_atoms * (j + 1) + 2.0 * j * j for j in range(coder.n_nonzero_coefs))
+        elif name == "kmt":
+            y_sq = both[:, k_atoms:].square().sum(dim=1, keepdim=True)  # ||whitened patch||^2
+            z = (y_sq - 2.0 * corr + self.atom_sq).clamp_min(0.0).sqrt()
+            codes = (z.mean(dim=1, keepdim=True) - z).clamp_min(0.0)
+            flops += 2.0 * p_len * n + 6.0 * k_atoms * n
         else:
-            y = self.white(x)  # (1, P, T, W') whitened patches
-            flops += 2.0 * c * p * p * y.shape[1] * n_pos
-            if name == "kmt":
-                z = (y.square().sum(dim=1, keepdim=True) - 2.0 * corr + self.atom_sq[None, :, None, None]).clamp_min(0.0).sqrt()
-                codes = (z.mean(dim=1, keepdim=True) - z).clamp_min(0.0)
-                flops += 2.0 * y.shape[1] * n_pos + 6.0 * k_atoms * n_pos
-            else:
-                # LARS and the masked coders: the library coder on every position's patch
-                flat = y[0].flatten(1).T.contiguous()  # (N, P)
-                mask = None
-                if coder.uses_mask:
-                    vm = valid[:, None].expand(1, c, *valid.shape[1:]).to(x.dtype)
-                    mask = F.unfold(vm, p)[0].T > 0.5  # (N, P), conv order like extract_patches
-                codes = coder(flat, self.dictionary, mask).T.reshape(1, k_atoms, *corr.shape[2:])
-                # iterative coders (LARS, masked OMP/LARS): their flops are not counted
+            # LARS and the masked coders: the library coder on every needed position's patch;
+            # their (iterative) flops are not counted
+            y = both[:, k_atoms:]
+            codes = coder(y.contiguous(), self.dictionary, entry_valid if coder.uses_mask else None)
         w = self.quad_weights
-        scores = torch.einsum("qk,khw->qhw", w[:, :k_atoms], codes[0].clamp_min(0)) + torch.einsum(
-            "qk,khw->qhw", w[:, k_atoms:], (-codes[0]).clamp_min(0)
-        )
-        flops += 2.0 * 4 * 2 * k_atoms * n_pos
-        any_valid = F.max_pool2d(valid[:, None].to(x.dtype), p, stride=1)[0]  # (1, T, W')
-        return scores * any_valid, flops
+        scores = codes.clamp_min(0) @ w[:, :k_atoms].T + (-codes).clamp_min(0) @ w[:, k_atoms:].T
+        flops += 2.0 * 4 * 2 * k_atoms * n
+        return scores, flops
 
-    def _score_map(self, channels: torch.Tensor, mask_f: torch.Tensor, theta: float, big: float, row0: int, col0: int, n_rows: int, n_cols: int):
-        """Quadrant score maps ``(4, n_rows - p + 1, n_cols - p + 1)`` of one ``(θ, L)`` lattice
-        patch of ``n_rows x n_cols`` samples starting at lattice index ``(row0, col0)``."""
+    def _score_map(self, channels: torch.Tensor, mask_f: torch.Tensor, theta: float, big: float, row0: int, col0: int, needed: torch.Tensor):
+        """Quadrant score maps ``(4, H', W')`` of one ``(θ, L)`` lattice patch whose position
+        ``(0, 0)`` is lattice index ``(row0, col0)``; only ``needed`` ``(H', W')`` positions (the
+        union of the candidates' windows) are computed, in blocks, the rest stay 0."""
         dtype, dev = self.dtype, channels.device
         s = big / self.size
         h, w = channels.shape[2], channels.shape[3]
         cos, sin = math.cos(theta), math.sin(theta)
         p = self.patch_size
-        out_cols = n_cols - p + 1
-        tile = max(1, self.max_positions // max(out_cols, 1))
-        a = (torch.arange(n_cols, dtype=torch.float64, device=dev) + col0) * s
-        maps, flops = [], 0.0
-        for t0 in range(0, n_rows - p + 1, tile):
-            t1 = min(t0 + tile, n_rows - p + 1)
-            b = (torch.arange(t0, t1 + p - 1, dtype=torch.float64, device=dev) + row0) * s
-            px = a[None, :] * cos - b[:, None] * sin
-            py = a[None, :] * sin + b[:, None] * cos
-            grid = torch.stack([(2 * px + 1) / w - 1, (2 * py + 1) / h - 1], dim=-1)[None].to(dtype)
-            x = F.grid_sample(channels, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
-            valid = F.grid_sample(mask_f, grid, mode="bilinear", padding_mode="zeros", align_corners=False)[:, 0] >= 1 - _MASK_TOLERANCE
-            x = torch.where(valid[:, None], x, self.channel_mean[None, :, None, None])
-            sc, fl = self._code_tile(x, valid)
-            maps.append(sc)
-            flops += fl
-        return torch.cat(maps, dim=1), flops
+        c = channels.shape[1]
+        out_h, out_w = needed.shape
+        smap = torch.zeros(4, out_h, out_w, dtype=dtype, device=dev)
+        blk = self.block
+        flops, n_pos = 0.0, 0
+        # a loop over blocks of the map (bounded memory), never over candidates
+        for by in range(0, out_h, blk):
+            for bx in range(0, out_w, blk):
+                sub = needed[by : by + blk, bx : bx + blk]
+                sel = sub.flatten().nonzero().flatten()
+                if sel.numel() == 0:
+                    continue
+                hb, wb = sub.shape
+                a = (torch.arange(wb + p - 1, dtype=torch.float64, device=dev) + col0 + bx) * s
+                b = (torch.arange(hb + p - 1, dtype=torch.float64, device=dev) + row0 + by) * s
+                px = a[None, :] * cos - b[:, None] * sin
+                py = a[None, :] * sin + b[:, None] * cos
+                grid = torch.stack([(2 * px + 1) / w - 1, (2 * py + 1) / h - 1], dim=-1)[None].to(dtype)
+                x = F.grid_sample(channels, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+                valid = F.grid_sample(mask_f, grid, mode="bilinear", padding_mode="zeros", align_corners=False) >= 1 - _MASK_TOLERANCE
+                x = torch.where(valid, x, self.channel_mean[None, :, None, None])
+                patches = F.unfold(x, p)[0][:, sel].T  # (N, P), conv order
+                entry_valid = F.unfold(valid.expand(1, c, -1, -1).to(dtype), p)[0][:, sel].T > 0.5  # (N, P)
+                scores, fl = self._code_patches(patches.contiguous(), entry_valid)
+                # a patch with no valid entry contributes nothing, as in the exact pooling
+                scores = scores * entry_valid.any(dim=1, keepdim=True).to(dtype)
+                rr, cc = sel // wb + by, sel % wb + bx
+                smap[:, rr, cc] = scores.T
+                flops += fl
+                n_pos += int(sel.numel())
+        return smap, flops, n_pos
 
     # -- scoring -------------------------------------------------------------------------------
     @torch.no_grad()
@@ -288,6 +303,7 @@ class FastDetector(nn.Module):
         mask_f = mask[:, None].to(self.dtype)
         rects = rects.double().to(dev)
         size, p = self.size, self.patch_size
+        n = size - p + 1
         col, row, snapped = lattice_centres(rects, size)
         big = torch.maximum(rects[:, 3], rects[:, 4])
         r_lo, r_hi = _band_range(rects[:, 4], big, size, p)
@@ -301,10 +317,14 @@ class FastDetector(nn.Module):
             idx = (group == g).nonzero().flatten()
             th, L = float(uniq[g, 0]), float(uniq[g, 1])
             c0, r0 = int(col[idx].min()), int(row[idx].min())
-            n_cols, n_rows = int(col[idx].max()) - c0 + size, int(row[idx].max()) - r0 + size
-            smap, fl = self._score_map(channels, mask_f, th, L, r0, c0, n_rows, n_cols)
+            out_w, out_h = int(col[idx].max()) - c0 + n, int(row[idx].max()) - r0 + n
+            # positions some candidate's window covers: window origins dilated by the window
+            starts = torch.zeros(1, 1, out_h, out_w, dtype=torch.float32, device=dev)
+            starts[0, 0, row[idx] - r0, col[idx] - c0] = 1.0
+            needed = F.max_pool2d(F.pad(starts, (n - 1, 0, n - 1, 0)), n, stride=1)[0, 0] > 0
+            smap, fl, npos = self._score_map(channels, mask_f, th, L, r0, c0, needed)
             gflop += fl / 1e9
-            n_pos += smap.shape[1] * smap.shape[2]
+            n_pos += npos
             ii = integral_image(smap[None].double())
             q = quadrant_box_sums(
                 ii, row[idx] - r0, col[idx] - c0, (r_lo[idx], r_hi[idx]), (c_lo[idx], c_hi[idx]), size=size, patch_size=p, diagonal=True
