@@ -13,8 +13,8 @@ heavily, so almost all that work is repeated. This detector does it once per map
    ``(a₀ + S/2 - ½) s u + (b₀ + S/2 - ½) s v`` sees exactly the ``S x S`` window at ``(b₀, a₀)``
    of that map: the same samples as its crop. Invalid samples get the standardizer's channel
    mean, so they standardize to exactly 0 as masked entries do in the exact pipeline.
-2. The folded conv (:func:`~dlsr_torch.detection.folding.whitened_conv`, applied as a matrix to
-   the unfolded patches of the needed positions) gives every position's correlations; the coder runs per position: ST is a soft threshold, KMT the
+2. The folded conv (:func:`~dlsr_torch.detection.folding.whitened_conv`) gives every position's
+   correlations; the coder runs per position: ST is a soft threshold, KMT the
    triangle from ``‖y‖² - 2 a + ‖d‖²`` (``‖y‖²`` from the whitening conv), OMP the
    :class:`~dlsr_torch.coding.UnrolledOMP` layer on the correlations and the Gram; LARS and the
    masked coders get every position's whitened patch (and mask) through the library coder.
@@ -39,7 +39,7 @@ Approximations (the only two differences from the exact pipeline):
   to rounding.
 
 Cost: only the map positions some candidate window covers are computed (the union of the
-windows, block by block; blocks no window touches are skipped), at ``2 P K`` flops per position
+windows, in blocks of ``block x block`` positions; blocks no window touches are skipped), at ``2 P K`` flops per position
 for the correlations (``+ 2 P²`` for KMT's norms and the generic path's patches). Windows of one
 map overlap when ``L`` exceeds the centre stride, so large ``L`` share most of their work, and
 every ``(w, h)`` with the same ``max(w, h)`` shares one map; a map of ``L <= stride`` shares
@@ -119,6 +119,18 @@ def _band_range(extent: torch.Tensor, big: torch.Tensor, size: int, patch_size: 
     return torch.where(any_in, lo, zero), torch.where(any_in, hi, zero)
 
 
+def _window_cover(starts: torch.Tensor, n: int) -> torch.Tensor:
+    """``(H, W)`` bool: positions inside some ``n x n`` window whose origin is marked in
+    ``starts (1, 1, H, W)`` (a box count over the window origins, from a summed-area table)."""
+    ii = integral_image(starts)[0, 0]  # (H + 1, W + 1)
+    h, w = starts.shape[2], starts.shape[3]
+    y1 = torch.arange(1, h + 1, device=starts.device)
+    x1 = torch.arange(1, w + 1, device=starts.device)
+    y0, x0 = (y1 - n).clamp_min(0), (x1 - n).clamp_min(0)
+    count = ii[y1][:, x1] - ii[y0][:, x1] - ii[y1][:, x0] + ii[y0][:, x0]
+    return count > 0.5
+
+
 class FastDetector(nn.Module):
     """Score a grid of grasp candidates with a trained :class:`~dlsr_torch.pipeline.GraspRecognizer`
     by convolutions over shared feature maps (see the module docstring for the method, its two
@@ -136,7 +148,7 @@ class FastDetector(nn.Module):
         intrinsics: the camera (None: Kinect v1 default), for the normals and the region.
         dtype: dtype of the maps and convolutions (float32; float64 for exactness checks).
         block: map positions per side of a block: bounds the memory of one block's work to
-            about ``block² (K + 2P)`` values; blocks no candidate window touches are skipped.
+            about ``block² (K + P)`` values; blocks no candidate window touches are skipped.
 
     Candidates, their order, the wrapped angles and the tie-breaking are those of
     :class:`~dlsr_torch.detection.exact.ExactDetector`, so the two detectors rank one set.
@@ -158,7 +170,7 @@ class FastDetector(nn.Module):
         region_kwargs: dict | None = None,
         intrinsics=None,
         dtype: torch.dtype = torch.float32,
-        block: int = 64,
+        block: int = 32,
     ):
         super().__init__()
         from dlsr_torch.detection.exact import check_detector_model
@@ -188,7 +200,7 @@ class FastDetector(nn.Module):
         convs = [whitened_conv(feats, dtype)]
         if self.coder_name not in ("st", "omp"):
             convs.append(whitening_conv(feats, dtype))
-        self.register_buffer("folded_weight", torch.cat([cv.weight.flatten(1) for cv in convs]))  # (K [+ P], P)
+        self.register_buffer("folded_weight", torch.cat([cv.weight for cv in convs]))  # (K [+ P], C, p, p)
         self.register_buffer("folded_bias", torch.cat([cv.bias for cv in convs]))
         w, b = svm_quadrant_weights(model)
         self.register_buffer("quad_weights", w.to(dtype))  # (4, 2K)
@@ -206,79 +218,83 @@ class FastDetector(nn.Module):
         )
 
     # -- per-position coding -------------------------------------------------------------------
-    def _code_patches(self, x: torch.Tensor, entry_valid: torch.Tensor) -> tuple[torch.Tensor, float]:
-        """Quadrant scores ``(N, 4)`` of raw patches ``x (N, P)`` (invalid entries already at the
-        channel mean) with entry validity ``(N, P)``, and the flops run."""
+    def _code_block(self, x: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, float]:
+        """Quadrant scores ``(4, h, w)`` of every position of one block of samples
+        ``x (1, C, h + p - 1, w + p - 1)`` (invalid samples already at the channel mean) with
+        sample validity ``valid (1, 1, h + p - 1, w + p - 1)``, and the flops run."""
         coder = self.model.features.coder
-        n, p_len = x.shape
+        c, p = x.shape[1], self.patch_size
         k_atoms = self.dictionary.shape[0]
         name = self.coder_name
-        both = torch.addmm(self.folded_bias, x, self.folded_weight.T)  # (N, K [+ P]): the folded conv
-        flops = 2.0 * p_len * both.shape[1] * n
-        corr = both[:, :k_atoms]
+        both = F.conv2d(x, self.folded_weight, self.folded_bias)[0]  # (K [+ P], h, w): the folded conv
+        hb, wb = both.shape[1], both.shape[2]
+        n = hb * wb
+        flops = 2.0 * c * p * p * both.shape[0] * n
+        corr = both[:k_atoms]
         if name == "st":
             codes = F.softshrink(corr, coder.tau) if coder.tau > 0 else corr
             flops += 2.0 * k_atoms * n
         elif name == "omp":
             from dlsr_torch.coding import unrolled_omp
 
-            codes = unrolled_omp(corr[:, :, None, None], self.gram, coder.n_nonzero_coefs)[:, :, 0, 0]
+            codes = unrolled_omp(corr[None], self.gram, coder.n_nonzero_coefs)[0]
             # per step: argmax and correlation update over K, Cholesky growth over j atoms
             flops += n * sum(4.0 * k_atoms * (j + 1) + 2.0 * j * j for j in range(coder.n_nonzero_coefs))
         elif name == "kmt":
-            y_sq = both[:, k_atoms:].square().sum(dim=1, keepdim=True)  # ||whitened patch||^2
-            z = (y_sq - 2.0 * corr + self.atom_sq).clamp_min(0.0).sqrt()
-            codes = (z.mean(dim=1, keepdim=True) - z).clamp_min(0.0)
-            flops += 2.0 * p_len * n + 6.0 * k_atoms * n
+            y = both[k_atoms:]
+            y_sq = torch.einsum("phw,phw->hw", y, y)  # ||whitened patch||^2
+            z = (y_sq[None] - 2.0 * corr + self.atom_sq[:, None, None]).clamp_min_(0.0).sqrt_()
+            codes = (z.mean(dim=0, keepdim=True) - z).clamp_min_(0.0)
+            flops += 2.0 * y.shape[0] * n + 6.0 * k_atoms * n
         else:
-            # LARS and the masked coders: the library coder on every needed position's patch;
-            # their (iterative) flops are not counted
-            y = both[:, k_atoms:]
-            codes = coder(y.contiguous(), self.dictionary, entry_valid if coder.uses_mask else None)
+            # LARS and the masked coders: the library coder on every position's whitened patch
+            # (and its entry mask, conv order); their iterative flops are not counted
+            y = both[k_atoms:].flatten(1).T.contiguous()  # (N, P)
+            mask = None
+            if coder.uses_mask:
+                mask = F.unfold(valid.expand(1, c, -1, -1).to(x.dtype), p)[0].T > 0.5
+            codes = coder(y, self.dictionary, mask).T.reshape(k_atoms, hb, wb)
         w = self.quad_weights
-        scores = codes.clamp_min(0) @ w[:, :k_atoms].T + (-codes).clamp_min(0) @ w[:, k_atoms:].T
+        scores = torch.einsum("qk,khw->qhw", w[:, :k_atoms], codes.clamp_min(0)) + torch.einsum(
+            "qk,khw->qhw", w[:, k_atoms:], (-codes).clamp_min(0)
+        )
         flops += 2.0 * 4 * 2 * k_atoms * n
-        return scores, flops
+        # a patch with no valid sample contributes nothing, as in the exact pooling
+        any_valid = F.max_pool2d(valid[0].to(x.dtype), p, stride=1)  # (1, h, w)
+        return scores * any_valid, flops
 
     def _score_map(self, channels: torch.Tensor, mask_f: torch.Tensor, theta: float, big: float, row0: int, col0: int, needed: torch.Tensor):
         """Quadrant score maps ``(4, H', W')`` of one ``(θ, L)`` lattice patch whose position
-        ``(0, 0)`` is lattice index ``(row0, col0)``; only ``needed`` ``(H', W')`` positions (the
-        union of the candidates' windows) are computed, in blocks, the rest stay 0."""
+        ``(0, 0)`` is lattice index ``(row0, col0)``; only the blocks that hold ``needed``
+        ``(H', W')`` positions (the union of the candidates' windows) are computed."""
         dtype, dev = self.dtype, channels.device
         s = big / self.size
         h, w = channels.shape[2], channels.shape[3]
         cos, sin = math.cos(theta), math.sin(theta)
         p = self.patch_size
-        c = channels.shape[1]
         out_h, out_w = needed.shape
         smap = torch.zeros(4, out_h, out_w, dtype=dtype, device=dev)
         blk = self.block
+        nb_h, nb_w = -(-out_h // blk), -(-out_w // blk)
+        padded = F.pad(needed[None, None].float(), (0, nb_w * blk - out_w, 0, nb_h * blk - out_h))
+        busy = (F.max_pool2d(padded, blk)[0, 0] > 0).nonzero().tolist()  # blocks with needed positions
         flops, n_pos = 0.0, 0
         # a loop over blocks of the map (bounded memory), never over candidates
-        for by in range(0, out_h, blk):
-            for bx in range(0, out_w, blk):
-                sub = needed[by : by + blk, bx : bx + blk]
-                sel = sub.flatten().nonzero().flatten()
-                if sel.numel() == 0:
-                    continue
-                hb, wb = sub.shape
-                a = (torch.arange(wb + p - 1, dtype=torch.float64, device=dev) + col0 + bx) * s
-                b = (torch.arange(hb + p - 1, dtype=torch.float64, device=dev) + row0 + by) * s
-                px = a[None, :] * cos - b[:, None] * sin
-                py = a[None, :] * sin + b[:, None] * cos
-                grid = torch.stack([(2 * px + 1) / w - 1, (2 * py + 1) / h - 1], dim=-1)[None].to(dtype)
-                x = F.grid_sample(channels, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
-                valid = F.grid_sample(mask_f, grid, mode="bilinear", padding_mode="zeros", align_corners=False) >= 1 - _MASK_TOLERANCE
-                x = torch.where(valid, x, self.channel_mean[None, :, None, None])
-                patches = F.unfold(x, p)[0][:, sel].T  # (N, P), conv order
-                entry_valid = F.unfold(valid.expand(1, c, -1, -1).to(dtype), p)[0][:, sel].T > 0.5  # (N, P)
-                scores, fl = self._code_patches(patches.contiguous(), entry_valid)
-                # a patch with no valid entry contributes nothing, as in the exact pooling
-                scores = scores * entry_valid.any(dim=1, keepdim=True).to(dtype)
-                rr, cc = sel // wb + by, sel % wb + bx
-                smap[:, rr, cc] = scores.T
-                flops += fl
-                n_pos += int(sel.numel())
+        for i, j in busy:
+            by, bx = i * blk, j * blk
+            hb, wb = min(blk, out_h - by), min(blk, out_w - bx)
+            a = (torch.arange(wb + p - 1, dtype=torch.float64, device=dev) + col0 + bx) * s
+            b = (torch.arange(hb + p - 1, dtype=torch.float64, device=dev) + row0 + by) * s
+            px = a[None, :] * cos - b[:, None] * sin
+            py = a[None, :] * sin + b[:, None] * cos
+            grid = torch.stack([(2 * px + 1) / w - 1, (2 * py + 1) / h - 1], dim=-1)[None].to(dtype)
+            x = F.grid_sample(channels, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+            valid = F.grid_sample(mask_f, grid, mode="bilinear", padding_mode="zeros", align_corners=False) >= 1 - _MASK_TOLERANCE
+            x = torch.where(valid, x, self.channel_mean[None, :, None, None])
+            scores, fl = self._code_block(x, valid)
+            smap[:, by : by + hb, bx : bx + wb] = scores
+            flops += fl
+            n_pos += hb * wb
         return smap, flops, n_pos
 
     # -- scoring -------------------------------------------------------------------------------
@@ -319,9 +335,9 @@ class FastDetector(nn.Module):
             c0, r0 = int(col[idx].min()), int(row[idx].min())
             out_w, out_h = int(col[idx].max()) - c0 + n, int(row[idx].max()) - r0 + n
             # positions some candidate's window covers: window origins dilated by the window
-            starts = torch.zeros(1, 1, out_h, out_w, dtype=torch.float32, device=dev)
+            starts = torch.zeros(1, 1, out_h, out_w, dtype=torch.float64, device=dev)
             starts[0, 0, row[idx] - r0, col[idx] - c0] = 1.0
-            needed = F.max_pool2d(F.pad(starts, (n - 1, 0, n - 1, 0)), n, stride=1)[0, 0] > 0
+            needed = _window_cover(starts, n)
             smap, fl, npos = self._score_map(channels, mask_f, th, L, r0, c0, needed)
             gflop += fl / 1e9
             n_pos += npos
