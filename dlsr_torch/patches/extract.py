@@ -81,11 +81,26 @@ def extract_patches(
     if mask.dtype != torch.bool:
         raise DTypeError(f"mask must be a bool tensor, got {mask.dtype}; pass mask.bool() (True = valid pixel)")
     check_same_device(("crops", crops), ("mask", mask))
-    patches = F.unfold(crops, kernel_size=patch_size, stride=stride).transpose(1, 2)
-    # Channels share the pixel mask: expand before unfolding so the order matches the patches.
-    m = mask[:, None].expand(n, c, side, side).to(crops.dtype)
-    patch_mask = F.unfold(m, kernel_size=patch_size, stride=stride).transpose(1, 2) > 0.5
-    return patches.contiguous(), patch_mask.contiguous()
+    return _unfold(crops, patch_size, stride), _unfold_mask(mask, c, patch_size, stride)
+
+
+def _unfold(x: torch.Tensor, p: int, stride: int) -> torch.Tensor:
+    """``(N, C, S, S) -> (N, L, C p p)`` in ``F.unfold`` order, through strided views.
+
+    The same values as ``F.unfold(x, p, stride=stride).transpose(1, 2)``; ``F.unfold`` (im2col)
+    is over 10x slower on CPU for these small crops in torch 2.14, so the view is copied once.
+    """
+    n, c = x.shape[:2]
+    v = x.unfold(2, p, stride).unfold(3, p, stride)  # (N, C, L1, L2, p, p)
+    return v.permute(0, 2, 3, 1, 4, 5).reshape(n, -1, c * p * p)
+
+
+def _unfold_mask(mask: torch.Tensor, c: int, p: int, stride: int) -> torch.Tensor:
+    """Pixel mask ``(N, S, S)`` to patch-entry mask ``(N, L, C p p)``; channels share the pixel."""
+    n = mask.shape[0]
+    v = mask.unfold(1, p, stride).unfold(2, p, stride)  # (N, L1, L2, p, p)
+    l = v.shape[1] * v.shape[2]
+    return v.reshape(n, l, 1, p * p).expand(n, l, c, p * p).reshape(n, l, c * p * p)
 
 
 class PatchExtractor(torch.nn.Module):
