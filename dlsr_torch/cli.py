@@ -107,20 +107,57 @@ def cmd_draw(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
+    """Synthesize scenes, train on some, detect grasps on the unseen others, draw and score."""
+    import torch
+
     from dlsr_torch.data import CornellDataset, write_synthetic_dataset
+    from dlsr_torch.evaluation.detection import evaluate_detection
+    from dlsr_torch.io import save_model
+    from dlsr_torch.pipeline import GraspRecognizer, PipelineConfig, labelled_crops
     from dlsr_torch.viz import draw_grasps, save_png
 
+    if args.n - args.test < 2 or args.test < 1:
+        raise SystemExit(f"error: need --test >= 1 and at least 2 training scenes, got --n {args.n} --test {args.test}")
     out = Path(args.out)
     t0 = time.perf_counter()
     root = write_synthetic_dataset(out / "data", n_images=args.n, seed=args.seed, depth_format="tiff")
     ds = CornellDataset(root)
     summary = ds.summary()
-    print(f"synthesized {summary['n_images']} scenes in {root} "
-          f"({summary['n_positive']} positive, {summary['n_negative']} negative rectangles, {summary['n_objects']} objects)")
-    sample = ds[0]
-    picture = draw_grasps(sample.rgb, sample.positives)
-    path = save_png(out / "overlay.png", picture)
-    print(f"wrote {path}; done in {time.perf_counter() - t0:.1f} s")
+    print(f"1/4 synthesized {summary['n_images']} RGB-D scenes in {root} ({summary['n_positive']} positive, "
+          f"{summary['n_negative']} negative rectangles, {summary['n_objects']} objects) [{time.perf_counter() - t0:.1f} s]")
+
+    n_train = args.n - args.test
+    train_idx, test_idx = list(range(n_train)), list(range(n_train, args.n))
+    # random negatives: the detector scores rectangles of every size and angle, most unlike any
+    # labelled one, so the demo model also learns from non-grasps drawn like the detector's grid
+    config = PipelineConfig(learner="nkm", coder="n", n_components=args.n_components, max_train_patches=50_000, C=0.01,
+                            random_negatives=20, seed=args.seed)
+    crops, mask, labels, _ = labelled_crops((ds[i] for i in train_idx), random_negatives=config.random_negatives, seed=args.seed)
+    model = GraspRecognizer(config).fit(crops, mask, labels)
+    save_model(model, out / "model", extra={"demo": {"train_images": [ds.image_ids[i] for i in train_idx]}})
+    t_train = time.perf_counter()
+    print(f"2/4 trained NKM-N (d = {config.n_components}) on {len(labels)} rectangles of {n_train} scenes -> {out / 'model'} "
+          f"[{t_train - t0:.1f} s]")
+
+    tc, tm, tl, _ = labelled_crops(ds[i] for i in test_idx)  # labelled rectangles only
+    rec_acc = float((model.predict(tc, tm) == tl).double().mean())
+    print(f"3/4 recognition accuracy on the {len(tl)} rectangles of {len(test_idx)} unseen scenes: {100 * rec_acc:.1f} %")
+
+    det = evaluate_detection(model, ds, detector="fast", indices=test_idx, progress=False)
+    first = ds[test_idx[0]]
+    from dlsr_torch.detection.fast import FastDetector
+
+    d = FastDetector(model).detect(first)
+    picture = draw_grasps(first.rgb, first.positives, plate_colour=(150, 150, 150), opening_colour=(90, 90, 90), thickness=1)
+    picture = draw_grasps(picture, d.corners[:1], labels=[f"top-1 {float(d.scores[0]):.2f}"], thickness=3)
+    overlay = save_png(out / "overlay.png", picture)
+    print(f"4/4 fast detection on {det['n_images']} unseen scenes: top-1 accuracy {100 * det['accuracy']:.1f} % under the "
+          f"rectangle metric, {det['seconds_per_image']:.2f} s per image; overlay of scene {first.image_id} -> {overlay}")
+    result = {"n_train_images": n_train, "n_test_images": len(test_idx), "recognition_accuracy": rec_acc,
+              "detection_accuracy": det["accuracy"], "detection_seconds_per_image": det["seconds_per_image"],
+              "overlay": str(overlay), "model": str(out / "model"), "seconds": round(time.perf_counter() - t0, 2)}
+    (out / "demo.json").write_text(json.dumps(result, indent=2) + "\n")
+    print(f"done in {result['seconds']:.1f} s; results in {out / 'demo.json'}")
     return 0
 
 
@@ -141,7 +178,8 @@ def train_recognizer(data: str, config, *, progress: bool = True, depth_source: 
     t0 = time.perf_counter()
     ds = CornellDataset(data, depth_source=depth_source)
     samples = (ds[i] for i in range(len(ds)))
-    crops, mask, labels, _ = labelled_crops(samples, size=config.crop_size, progress=_progress(progress, len(ds), "crops"))
+    crops, mask, labels, _ = labelled_crops(samples, size=config.crop_size, progress=_progress(progress, len(ds), "crops"),
+                                            random_negatives=config.random_negatives, seed=config.seed)
     t_crops = time.perf_counter()
     model = GraspRecognizer(config)
     model.features.fit(crops, mask)
@@ -412,7 +450,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("demo", help="the main job on the embedded synthetic default")
     p.add_argument("--out", default="demo_out", help="output folder (default: ./demo_out)")
-    p.add_argument("--n", type=int, default=40, help="number of synthetic scenes")
+    p.add_argument("--n", type=int, default=36, help="number of synthetic scenes")
+    p.add_argument("--test", type=int, default=6, help="how many of them are held out for detection")
+    p.add_argument("--n-components", type=int, default=100, help="dictionary size d of the demo model")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=cmd_demo)
     return parser

@@ -59,6 +59,13 @@ class PipelineConfig:
             into dictionary learning (the statistics of standardization and ZCA use all).
         learner_kwargs: extra keyword arguments of the learner (``max_iter``, ``batch_size``, ...).
         chunk_size: rectangles per chunk when coding, to bound memory.
+        random_negatives: per training image, this many extra negatives drawn at random from the
+            detection grid's distribution (centres within 40 px of a labelled positive, w and h
+            in 10..90 px, angles every 15 degrees) that fail the rectangle metric against every
+            positive (:func:`random_negative_rectangles`). 0, the default, trains on the
+            labelled rectangles only, as the paper's recognition experiments do; detection
+            models benefit from them, since a detector scores many rectangles unlike any
+            labelled one. Recognition accuracy is always measured on labelled rectangles.
         seed: seed of every random draw of ``fit``.
     """
 
@@ -76,6 +83,7 @@ class PipelineConfig:
     max_train_patches: int = 200_000
     learner_kwargs: dict = field(default_factory=dict)
     chunk_size: int = 256
+    random_negatives: int = 0
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -89,6 +97,8 @@ class PipelineConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ConfigError(f"{name} must be a positive integer, got {v!r}")
+        if isinstance(self.random_negatives, bool) or not isinstance(self.random_negatives, int) or self.random_negatives < 0:
+            raise ConfigError(f"random_negatives must be an integer >= 0, got {self.random_negatives!r}")
         if self.patch_size > self.crop_size:
             raise ConfigError(f"patch_size ({self.patch_size}) must not exceed crop_size ({self.crop_size})")
         for name in ("C", "alpha", "zca_eps"):
@@ -175,8 +185,70 @@ def rectangle_crops(sample: Any, corners: torch.Tensor, *, size: int = 24, intri
     return crop_rectangles(channels, mask, rects, None, size=size)
 
 
-def labelled_crops(samples: Iterable[Any], *, size: int = 24, intrinsics=None, progress: Callable | None = None):
+#: the detection grid of Trottier et al. (2017): sides 10..90 px, angles every 15 degrees
+GRID_SIZES = tuple(range(10, 91, 10))
+GRID_ANGLES_DEG = tuple(range(0, 166, 15))
+
+
+def random_negative_rectangles(
+    positives: torch.Tensor,
+    n: int,
+    *,
+    image_size: tuple[int, int],
+    generator: torch.Generator,
+    radius: float = 40.0,
+) -> torch.Tensor:
+    """Up to ``n`` random rectangles that are *not* grasps under the rectangle metric.
+
+    Candidates follow the detection grid's distribution (w, h in ``GRID_SIZES``, angles in
+    ``GRID_ANGLES_DEG``) with centres uniform within ``radius`` px of a random positive's centre
+    and inside the image; those within 30 degrees and above 25 % Jaccard of any positive
+    (:func:`dlsr_torch.geometry.rectangle_metric_batch`) are rejected.
+
+    Args:
+        positives: ``(M, 4, 2)`` corners of the image's grasps (M >= 1).
+        n: how many to return at most.
+        image_size: ``(H, W)``.
+        generator: the source of randomness.
+
+    Returns:
+        ``(n', 4, 2)`` float64 corners, ``n' <= n``.
+    """
+    from dlsr_torch.geometry import centre_to_corners, corners_to_centre, rectangle_metric_batch
+
+    if n == 0 or positives.shape[0] == 0:
+        return torch.zeros(0, 4, 2, dtype=torch.float64)
+    h, w = image_size
+    m = 4 * n + 8  # oversample: most draws are not grasps, a few are rejected
+    centres = corners_to_centre(positives.double())[:, :2]
+    pick = torch.randint(0, centres.shape[0], (m,), generator=generator)
+    offset = (torch.rand(m, 2, generator=generator, dtype=torch.float64) * 2 - 1) * radius
+    xy = centres[pick] + offset
+    xy[:, 0] = xy[:, 0].clamp(0, w - 1)
+    xy[:, 1] = xy[:, 1].clamp(0, h - 1)
+    sizes = torch.tensor(GRID_SIZES, dtype=torch.float64)
+    angles = torch.tensor(GRID_ANGLES_DEG, dtype=torch.float64) * (math.pi / 180)
+    wh = sizes[torch.randint(0, len(GRID_SIZES), (m, 2), generator=generator)]
+    theta = angles[torch.randint(0, len(GRID_ANGLES_DEG), (m,), generator=generator)]
+    cand = centre_to_corners(torch.cat([xy, theta[:, None], wh], dim=1))
+    ok = ~rectangle_metric_batch(cand, positives.double())
+    return cand[ok][:n]
+
+
+def labelled_crops(
+    samples: Iterable[Any],
+    *,
+    size: int = 24,
+    intrinsics=None,
+    progress: Callable | None = None,
+    random_negatives: int = 0,
+    seed: int = 0,
+):
     """Crops of every positive and negative rectangle of ``samples``.
+
+    Args:
+        random_negatives: per image, this many extra negatives from
+            :func:`random_negative_rectangles`, drawn with a generator seeded by ``(seed, i)``.
 
     Returns:
         crops ``(N, C, S, S)``, crop_mask ``(N, S, S)``, labels ``(N,)`` bool (True = grasp),
@@ -186,6 +258,10 @@ def labelled_crops(samples: Iterable[Any], *, size: int = 24, intrinsics=None, p
     it = samples if progress is None else progress(samples)
     for i, s in enumerate(it):
         corners = torch.cat([s.positives.double(), s.negatives.double()])
+        if random_negatives:
+            g = torch.Generator().manual_seed(int(seed) * 1_000_003 + i)
+            extra = random_negative_rectangles(s.positives, random_negatives, image_size=tuple(s.rgb.shape[-2:]), generator=g)
+            corners = torch.cat([corners, extra])
         c, m = rectangle_crops(s, corners, size=size, intrinsics=intrinsics)
         y = torch.zeros(corners.shape[0], dtype=torch.bool)
         y[: s.positives.shape[0]] = True

@@ -125,3 +125,24 @@ def test_load_errors(trained, tmp_path):
     (folder / "model.json").unlink()
     with pytest.raises(DataFormatError, match="missing model.json"):
         load_model(folder)
+
+
+def test_random_negatives_are_not_grasps_and_seeded(synthetic_root):
+    from dlsr_torch.data import CornellDataset
+    from dlsr_torch.geometry import rectangle_metric_batch
+    from dlsr_torch.pipeline import random_negative_rectangles
+
+    s = CornellDataset(synthetic_root)[0]
+    a = random_negative_rectangles(s.positives, 30, image_size=(480, 640), generator=torch.Generator().manual_seed(1))
+    b = random_negative_rectangles(s.positives, 30, image_size=(480, 640), generator=torch.Generator().manual_seed(1))
+    assert a.shape == (30, 4, 2) and torch.equal(a, b)
+    assert not rectangle_metric_batch(a, s.positives).any()
+    # the centres stay near the objects
+    from dlsr_torch.geometry import corners_to_centre
+
+    d = torch.cdist(corners_to_centre(a)[:, :2], corners_to_centre(s.positives)[:, :2]).amin(dim=1)
+    assert float(d.max()) <= 40 * 2**0.5 + 1e-6
+    c, m, y, _ = labelled_crops([s], random_negatives=30, seed=0)
+    assert int(y.sum()) == s.positives.shape[0] and y.numel() == s.positives.shape[0] + s.negatives.shape[0] + 30
+    with pytest.raises(ConfigError, match="random_negatives"):
+        PipelineConfig(random_negatives=-1)

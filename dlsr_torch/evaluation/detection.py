@@ -186,7 +186,8 @@ def detection_cross_validation(
             break
         tf = time.perf_counter()
         if data is None:  # crops only when some fold is left to compute
-            data = crops_of_dataset(dataset, size=config.crop_size, progress=progress)
+            data = crops_of_dataset(dataset, size=config.crop_size, progress=progress,
+                                    random_negatives=config.random_negatives, seed=seed)
         train = data.subset(train_img)
         model = GraspRecognizer(config.replace(seed=seed * 1000 + k))
         model.fit(train.crops, train.mask, train.labels)
