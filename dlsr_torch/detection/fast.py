@@ -283,8 +283,10 @@ class FastDetector(nn.Module):
         for i, j in busy:
             by, bx = i * blk, j * blk
             hb, wb = min(blk, out_h - by), min(blk, out_w - bx)
-            a = (torch.arange(wb + p - 1, dtype=torch.float64, device=dev) + col0 + bx) * s
-            b = (torch.arange(hb + p - 1, dtype=torch.float64, device=dev) + row0 + by) * s
+            # every block has the full size (edge blocks sample a little past the map and are
+            # cropped): one conv shape, so the conv backend plans its kernel once
+            a = (torch.arange(blk + p - 1, dtype=torch.float64, device=dev) + col0 + bx) * s
+            b = (torch.arange(blk + p - 1, dtype=torch.float64, device=dev) + row0 + by) * s
             px = a[None, :] * cos - b[:, None] * sin
             py = a[None, :] * sin + b[:, None] * cos
             grid = torch.stack([(2 * px + 1) / w - 1, (2 * py + 1) / h - 1], dim=-1)[None].to(dtype)
@@ -292,9 +294,9 @@ class FastDetector(nn.Module):
             valid = F.grid_sample(mask_f, grid, mode="bilinear", padding_mode="zeros", align_corners=False) >= 1 - _MASK_TOLERANCE
             x = torch.where(valid, x, self.channel_mean[None, :, None, None])
             scores, fl = self._code_block(x, valid)
-            smap[:, by : by + hb, bx : bx + wb] = scores
+            smap[:, by : by + hb, bx : bx + wb] = scores[:, :hb, :wb]
             flops += fl
-            n_pos += hb * wb
+            n_pos += blk * blk
         return smap, flops, n_pos
 
     # -- scoring -------------------------------------------------------------------------------
