@@ -57,6 +57,7 @@ def main() -> None:
     ap.add_argument("--images", type=int, default=5, help="images timed with the fast detector")
     ap.add_argument("--exact-images", type=int, default=1, help="images timed with the exact detector (slow)")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--rescore", type=int, default=100, help="rescore_top of the fast detector's second variant")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     warnings.simplefilter("ignore")
@@ -81,6 +82,7 @@ def main() -> None:
     print(f"matmul: {gflops:.1f} GFLOP/s (float32, {args.threads} threads)")
 
     fast = FastDetector(model, top_k=5, **grid)
+    fast_rescored = FastDetector(model, top_k=5, rescore_top=args.rescore, **grid)
     exact = ExactDetector(model, top_k=5, **grid)
     test_ids = [len(ds) - 1 - 7 * i for i in range(n_fast)]  # spread over the objects
     rows, fast_s, fast_gf, agree = [], [], [], []
@@ -95,7 +97,7 @@ def main() -> None:
         print(f"fast  {s.image_id}: {det.seconds:.2f} s, {det.n_candidates} candidates, {det.info['n_maps']} maps, "
               f"{det.info['n_positions']} positions, {det.info['gflop']:.1f} GFLOP, box {det.info['box']}, top-1 correct {ok}")
         rows.append([s.image_id, det.n_candidates, det.info["n_positions"], f"{det.info['gflop']:.1f}", f"{det.seconds:.2f}", "", "", "", ok, ""])
-    exact_s = []
+    exact_s, agree_r, rescored_s = [], [], []
     for j, i in enumerate(test_ids[:n_exact]):
         s = ds[i]
         ref = exact.detect(s)
@@ -105,6 +107,10 @@ def main() -> None:
         agree.append(same)
         ok = rectangle_metric(ref.top1.double(), s.positives.double()) if s.positives.shape[0] else False
         exact_of_fast = float(model.score_rectangles(s, det.corners[:1]).item())
+        det_r = fast_rescored.detect(s)
+        rescored_s.append(det_r.seconds)
+        agree_r.append(bool(rectangle_metric(det_r.top1, ref.top1[None].to(det_r.top1.dtype))))
+        print(f"fast + exact re-scoring of its best {args.rescore}: {det_r.seconds:.2f} s, top-1 agree {agree_r[-1]}")
         print(f"exact {s.image_id}: {ref.seconds:.1f} s ({ref.seconds / det.seconds:.0f}x the fast one), top-1 agree {same}, "
               f"exact top-1 score {float(ref.scores[0]):.3f}, exact score of the fast top-1 {exact_of_fast:.3f}, exact top-1 correct {ok}")
         rows[j][5:] = [f"{ref.seconds:.1f}", f"{ref.seconds / det.seconds:.0f}x", same, rows[j][8], ok]
@@ -122,15 +128,22 @@ def main() -> None:
         ratio = mean_exact / (sum(fast_s[: len(exact_s)]) / len(exact_s))
         summary.append(f"- exact detector: **{mean_exact:.1f} s per image** over {len(exact_s)} image(s); fast is **{ratio:.0f}x** faster")
         summary.append(f"- top-1 agreement (rectangle metric, fast vs exact): {sum(agree)}/{len(agree)}")
+        summary.append(
+            f"- fast + exact re-scoring of its best {args.rescore} (`rescore_top={args.rescore}`): "
+            f"{sum(rescored_s) / len(rescored_s):.2f} s per image, top-1 agreement {sum(agree_r)}/{len(agree_r)}"
+        )
     print("\n".join(summary))
     table = markdown_table(
         ["image", "candidates", "map positions", "fast GFLOP", "fast s", "exact s", "ratio", "top-1 agree", "fast top-1 correct", "exact top-1 correct"], rows
     )
     body = "\n".join(summary) + "\n\n" + table + (
-        "\n\nWhere the time goes: the fast detector's work is one folded conv (K + P outputs for KMT: the "
-        "correlations and the whitened patch for its norm) per map position; positions per map are "
-        "(extent / (L/24))^2, so the smallest long side L = 10 px (spacing 0.42 px, ~5.8 positions "
-        "per image pixel) dominates the GFLOP. Its seconds track GFLOP / (matmul GFLOP/s)."
+        "\n\nWhere the time goes: almost all of the fast detector's time is the folded conv (K + P outputs "
+        "for KMT: the correlations and the whitened patch for its norm) over the map positions that some "
+        "candidate window covers; positions per map are about (covered area) / (L/24)^2, so the smallest long "
+        "side (L = 10 px, lattice spacing 0.42 px, ~5.8 positions per image pixel, windows that do not overlap "
+        "at a 10 px stride) dominates the GFLOP, and its seconds track GFLOP / (matmul GFLOP/s). The exact "
+        "detector codes 361 patches for every one of the 81 (w, h) pairs of every centre and angle; the fast "
+        "one shares one map across the (w, h) pairs with the same max(w, h) and across overlapping windows.\n"
     )
     if not args.quick:
         write_section(SECTION, body)
