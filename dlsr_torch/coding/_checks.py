@@ -51,6 +51,10 @@ def check_codes_input(x: torch.Tensor, dictionary: torch.Tensor, mask: torch.Ten
 
 
 def _check_finite(name: str, t: torch.Tensor) -> None:
+    # Fast path: NaN and inf propagate into the sum, which is one cheap reduction; only when the
+    # sum is not finite (a NaN/inf entry, or an overflow of huge values) are entries counted.
+    if bool(torch.isfinite(t.sum())):
+        return
     bad = int((~torch.isfinite(t)).sum())
     if bad:
         raise ValueError(
