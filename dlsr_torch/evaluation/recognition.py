@@ -31,6 +31,7 @@ from typing import Any, Callable, Sequence
 
 import torch
 
+from dlsr_torch.evaluation._checkpoint import write_checkpoint
 from dlsr_torch.errors import ConfigError
 from dlsr_torch.pipeline import GraspRecognizer, PipelineConfig, labelled_crops
 
@@ -271,10 +272,7 @@ def nested_cross_validation(
         }
         computed += 1
         if ckpt is not None:
-            ckpt.parent.mkdir(parents=True, exist_ok=True)
-            tmp = ckpt.with_suffix(ckpt.suffix + ".tmp")
-            tmp.write_text(json.dumps(state, indent=1))
-            tmp.replace(ckpt)
+            write_checkpoint(ckpt, state)
         if bar is not None:
             bar.update(1)
             bar.set_postfix(acc=f"{acc:.3f}")
