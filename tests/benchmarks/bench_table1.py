@@ -1,0 +1,64 @@
+"""Table 1 of Trottier et al. (WACV 2017) on the real Cornell subset, written to BENCHMARKS.md.
+
+    python tests/benchmarks/bench_table1.py --split image [--only nkm_n,rp_n] [--folds 5 --inner-folds 5]
+
+Runs `dlsr_torch.evaluation.tables.run_recognition_table` (the code behind `dlsr-grasp table1`)
+with resumable per-combination checkpoints under results/table1/, then writes the markdown
+table with the paper's reference beside it. The paper reports 96.86 % for NKM-LARS on the full
+885 images (its best); this subset has 80 images.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import warnings
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT))
+
+from tests.benchmarks._report import write_section  # noqa: E402
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--data", default=str(ROOT.parent / "shared" / "cornell"))
+    ap.add_argument("--configs", default=str(ROOT / "configs" / "recognition"))
+    ap.add_argument("--only", help="comma-separated combinations (default: all 36)")
+    ap.add_argument("--split", default="image", choices=["image", "object"])
+    ap.add_argument("--folds", type=int, default=5)
+    ap.add_argument("--inner-folds", type=int, default=5)
+    ap.add_argument("--out", default=str(ROOT / "results" / "table1"))
+    ap.add_argument("--quick", action="store_true", help="2x2 folds, d = 32; no BENCHMARKS.md")
+    args = ap.parse_args()
+    torch.set_num_threads(2)
+    warnings.simplefilter("ignore")
+    from dlsr_torch.data import CornellDataset
+    from dlsr_torch.evaluation.tables import load_table_configs, run_recognition_table
+
+    ds = CornellDataset(args.data)
+    configs = load_table_configs(args.configs, only=args.only.split(",") if args.only else None)
+    if args.quick:
+        configs = {k: v.replace(n_components=32, max_train_patches=20_000) for k, v in configs.items()}
+        args.folds, args.inner_folds, args.out = 2, 2, args.out + "_quick"
+    table = run_recognition_table(ds, configs, args.out, split=args.split, n_folds=args.folds, n_inner_folds=args.inner_folds)
+    md = (Path(args.out) / f"table_{args.split}.md").read_text()
+    n_done = sum(r["complete"] for r in table["results"].values())
+    body = (
+        md
+        + f"\n{n_done} of the 36 combinations measured here. Grid searched on the inner folds: "
+        + f"C in {table['grid']['C']}, LARS lambda in {table['grid']['alpha']}, OMP gamma in {table['grid']['n_nonzero_coefs']}, "
+        + f"ST tau in {table['grid']['tau']} (natural coders keep the learner's own parameter). "
+        + "Paper (full 885 images, image-wise): 96.86 % for NKM-LARS, its best combination."
+    )
+    if args.quick:
+        print(body)
+    else:
+        write_section(f"recognition: Table 1, {args.split}-wise", body)
+
+
+if __name__ == "__main__":
+    main()
