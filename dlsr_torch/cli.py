@@ -143,13 +143,14 @@ def cmd_demo(args: argparse.Namespace) -> int:
     rec_acc = float((model.predict(tc, tm) == tl).double().mean())
     print(f"3/4 recognition accuracy on the {len(tl)} rectangles of {len(test_idx)} unseen scenes: {100 * rec_acc:.1f} %")
 
-    det = evaluate_detection(model, ds, detector="fast", indices=test_idx, progress=False)
-    first = ds[test_idx[0]]
-    from dlsr_torch.detection.fast import FastDetector
-
-    d = FastDetector(model).detect(first)
+    # The paper's grid without its 10 px side: at 10 px a candidate's patches are 0.4 px apart,
+    # and that one size is two thirds of the convolution work (sum over L of (24 / L)^2).
+    grid = {"sizes": tuple(range(20, 91, 10))}
+    det = evaluate_detection(model, ds, detector="fast", indices=test_idx, progress=False, **grid)
+    first, top1 = ds[test_idx[0]], det["per_image"][0]
     picture = draw_grasps(first.rgb, first.positives, plate_colour=(150, 150, 150), opening_colour=(90, 90, 90), thickness=1)
-    picture = draw_grasps(picture, d.corners[:1], labels=[f"top-1 {float(d.scores[0]):.2f}"], thickness=3)
+    verdict = "hit" if top1["success"] else "miss"
+    picture = draw_grasps(picture, torch.tensor([top1["top1"]], dtype=torch.float64), labels=[f"top-1 {top1['score']:.2f} ({verdict})"], thickness=3)
     overlay = save_png(out / "overlay.png", picture)
     print(f"4/4 fast detection on {det['n_images']} unseen scenes: top-1 accuracy {100 * det['accuracy']:.1f} % under the "
           f"rectangle metric, {det['seconds_per_image']:.2f} s per image; overlay of scene {first.image_id} -> {overlay}")
@@ -450,8 +451,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("demo", help="the main job on the embedded synthetic default")
     p.add_argument("--out", default="demo_out", help="output folder (default: ./demo_out)")
-    p.add_argument("--n", type=int, default=36, help="number of synthetic scenes")
-    p.add_argument("--test", type=int, default=6, help="how many of them are held out for detection")
+    p.add_argument("--n", type=int, default=33, help="number of synthetic scenes")
+    p.add_argument("--test", type=int, default=3, help="how many of them are held out for detection")
     p.add_argument("--n-components", type=int, default=100, help="dictionary size d of the demo model")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=cmd_demo)
