@@ -16,9 +16,16 @@ from train.module import DLSRRecognitionModule
 __all__ = ["main"]
 
 
+class DLSRCLI(LightningCLI):
+    """LightningCLI with the options the model and the data must share linked."""
+
+    def add_arguments_to_parser(self, parser) -> None:
+        parser.link_arguments("model.random_negatives", "data.random_negatives")
+
+
 def main(args: list[str] | dict[str, Any] | None = None, run: bool = True) -> LightningCLI:
     """Build (and with ``run=True`` run) the CLI; ``args`` replaces ``sys.argv[1:]`` (tests)."""
-    return LightningCLI(
+    return DLSRCLI(
         DLSRRecognitionModule,
         CornellDataModule,
         save_config_kwargs={"overwrite": True},

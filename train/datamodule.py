@@ -60,6 +60,9 @@ class CornellDataModule(pl.LightningDataModule):
         crop_size: S, side of the rectangle crops (must equal the model's ``crop_size``).
         batch_size: rectangle crops per batch.
         num_workers: DataLoader workers (the crops are in memory: 0 is usually right).
+        random_negatives: per training image, extra random non-grasp rectangles
+            (:func:`dlsr_torch.pipeline.random_negative_rectangles`); the CLI links it to the
+            model's ``random_negatives``. Held-out images keep their labelled rectangles only.
     """
 
     def __init__(
@@ -72,6 +75,7 @@ class CornellDataModule(pl.LightningDataModule):
         crop_size: int = 24,
         batch_size: int = 64,
         num_workers: int = 0,
+        random_negatives: int = 0,
     ):
         super().__init__()
         if split not in ("image", "object"):
@@ -80,12 +84,14 @@ class CornellDataModule(pl.LightningDataModule):
             raise ConfigError(f"n_folds must be an integer >= 2, got {n_folds!r}")
         if not isinstance(fold, int) or not -1 <= fold < n_folds:
             raise ConfigError(f"fold must be -1 (train on everything) or in [0, n_folds={n_folds}), got {fold!r}")
-        for name, v, low in (("crop_size", crop_size, 1), ("batch_size", batch_size, 1), ("num_workers", num_workers, 0)):
+        for name, v, low in (("crop_size", crop_size, 1), ("batch_size", batch_size, 1), ("num_workers", num_workers, 0),
+                             ("random_negatives", random_negatives, 0)):
             if isinstance(v, bool) or not isinstance(v, int) or v < low:
                 raise ConfigError(f"{name} must be an integer >= {low}, got {v!r}")
         self.save_hyperparameters()
         self.data_dir, self.split, self.n_folds, self.fold, self.seed = data_dir, split, n_folds, fold, seed
         self.crop_size, self.batch_size, self.num_workers = crop_size, batch_size, num_workers
+        self.random_negatives = random_negatives
         self.train_set: TensorDataset | None = None
         self.val_set: TensorDataset | None = None
         self.train_images: torch.Tensor | None = None
@@ -103,10 +109,11 @@ class CornellDataModule(pl.LightningDataModule):
             folds = object_wise_folds(dataset.object_ids, n_folds=self.n_folds, seed=self.seed)
         return folds[self.fold]
 
-    def _crops(self, dataset, index: torch.Tensor) -> TensorDataset:
+    def _crops(self, dataset, index: torch.Tensor, random_negatives: int = 0) -> TensorDataset:
         from dlsr_torch.pipeline import labelled_crops
 
-        crops, mask, labels, _ = labelled_crops((dataset[int(i)] for i in index), size=self.crop_size)
+        crops, mask, labels, _ = labelled_crops((dataset[int(i)] for i in index), size=self.crop_size,
+                                                random_negatives=random_negatives, seed=self.seed)
         return TensorDataset(crops, mask, labels)
 
     def setup(self, stage: str | None = None) -> None:
@@ -117,7 +124,7 @@ class CornellDataModule(pl.LightningDataModule):
 
         dataset = CornellDataset(self.data_dir)
         self.train_images, self.val_images = self._split(dataset)
-        self.train_set = self._crops(dataset, self.train_images)
+        self.train_set = self._crops(dataset, self.train_images, self.random_negatives)
         self.val_set = self._crops(dataset, self.val_images) if self.val_images.numel() else None
 
     def train_dataloader(self) -> DataLoader:

@@ -92,3 +92,9 @@ def test_ddp_options_are_accepted(tmp_path):
     )
     assert type(cli.trainer.strategy).__name__ == "DDPStrategy"
     assert cli.trainer.num_devices == 2
+
+
+def test_random_negatives_link_model_and_data(tmp_path):
+    cli = main(["--config", str(CONFIGS / "tiny.yaml"), "--data.data_dir", str(tmp_path), "--model.random_negatives", "7",
+                "--trainer.logger.init_args.save_dir", str(tmp_path)], run=False)
+    assert cli.model.config.random_negatives == 7 and cli.datamodule.random_negatives == 7

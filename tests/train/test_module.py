@@ -217,6 +217,12 @@ def test_datamodule_folds_and_batches(tiny_data, tiny_root):
     ds = CornellDataset(str(tiny_root))
     tr, te = objects._split(ds)
     assert {ds.object_ids[i] for i in tr.tolist()}.isdisjoint(ds.object_ids[i] for i in te.tolist())
+    # random negatives go into the training set only
+    more = CornellDataModule(str(tiny_root), split="image", n_folds=4, fold=0, seed=0, crop_size=12, random_negatives=5)
+    more.setup()
+    assert len(more.train_set) == len(dm.train_set) + 5 * len(dm.train_images)
+    assert int(more.train_set.tensors[2].sum()) == int(dm.train_set.tensors[2].sum())
+    assert len(more.val_set) == len(dm.val_set)
 
 
 @pytest.mark.parametrize(
