@@ -19,16 +19,15 @@ from __future__ import annotations
 
 import math
 import os
-import time
 from pathlib import Path
 from dataclasses import asdict, dataclass, field, fields
-from typing import Any, Callable, Iterable, Iterator, Sequence
+from typing import Any, Callable, Iterable
 
 import torch
 from torch import nn
 
 from dlsr_torch.coding.natural import CODER_NAMES, LEARNER_NAMES, Coder, CoderSpec, resolve_coder
-from dlsr_torch.errors import ConfigError, NotFittedError, ShapeError, check_float, check_shape
+from dlsr_torch.errors import ConfigError, NotFittedError, check_float, check_shape
 from dlsr_torch.pooling import QuadrantSumPool
 
 __all__ = ["PipelineConfig", "DLSRFeatures", "GraspRecognizer", "rectangle_crops", "labelled_crops"]

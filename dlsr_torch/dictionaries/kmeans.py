@@ -24,7 +24,7 @@ from typing import Iterable
 import torch
 
 from dlsr_torch.dictionaries import _distributed as ddp
-from dlsr_torch.dictionaries.base import BottomK, DictionaryLearner, Seed, TopK, index_keys, normalize_rows
+from dlsr_torch.dictionaries.base import BottomK, DictionaryLearner, Seed, TopK, index_keys
 from dlsr_torch.errors import ConfigError, ShapeError, check_float
 
 __all__ = ["NormalizedKMeans", "kmeans_assign", "kmeans_plusplus"]

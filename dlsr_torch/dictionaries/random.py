@@ -9,7 +9,7 @@ from typing import Iterable
 import torch
 
 from dlsr_torch.dictionaries import _distributed as ddp
-from dlsr_torch.dictionaries.base import BottomK, DictionaryLearner, Seed, index_keys, normalize_rows
+from dlsr_torch.dictionaries.base import BottomK, DictionaryLearner, Seed, index_keys
 from dlsr_torch.errors import ConfigError, ShapeError
 
 __all__ = ["RandomPatches", "RandomUniform"]

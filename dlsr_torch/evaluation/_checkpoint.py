@@ -14,3 +14,21 @@ def write_checkpoint(path: Path, state: dict[str, Any]) -> None:
     tmp = path.with_suffix(path.suffix + ".tmp")
     tmp.write_text(json.dumps(state, indent=1))
     tmp.replace(path)
+
+
+def resume_folds(path: Path | None, state: dict[str, Any], keys: tuple[str, ...]) -> dict[str, Any]:
+    """The finished folds recorded in the checkpoint at ``path`` (none if it does not exist).
+
+    Raises:
+        ConfigError: the checkpoint was written by a run whose ``keys`` (config, split, folds,
+            grid, seed, ...) differ from ``state``'s.
+    """
+    from dlsr_torch.errors import ConfigError
+
+    if path is None or not path.is_file():
+        return {}
+    previous = json.loads(path.read_text())
+    differ = [k for k in keys if previous.get(k) != state[k]]
+    if differ:
+        raise ConfigError(f"checkpoint {path} belongs to another run ({', '.join(differ)} differ); remove it or pick another path")
+    return previous["folds"]

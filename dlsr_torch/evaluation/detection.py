@@ -25,7 +25,7 @@ from typing import Any, Sequence
 
 import torch
 
-from dlsr_torch.evaluation._checkpoint import write_checkpoint
+from dlsr_torch.evaluation._checkpoint import resume_folds, write_checkpoint
 from dlsr_torch.errors import ConfigError
 from dlsr_torch.pipeline import GraspRecognizer, PipelineConfig
 
@@ -168,11 +168,7 @@ def detection_cross_validation(
                              "max_test_images": max_test_images, "detector_kwargs": json.loads(json.dumps(detector_kwargs)), "folds": {}}
     keys = ("config", "split", "n_folds", "detector", "seed", "max_test_images", "detector_kwargs")
     ckpt = Path(checkpoint) if checkpoint else None
-    if ckpt is not None and ckpt.is_file():
-        previous = json.loads(ckpt.read_text())
-        if not all(previous.get(k) == state[k] for k in keys):
-            raise ConfigError(f"checkpoint {ckpt} belongs to another run ({', '.join(keys)} differ); remove it or pick another path")
-        state["folds"] = previous["folds"]
+    state["folds"] = resume_folds(ckpt, state, keys)
     data = None
     bar = None
     if progress:

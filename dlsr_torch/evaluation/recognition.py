@@ -25,13 +25,13 @@ import json
 import os
 import statistics
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Sequence
 
 import torch
 
-from dlsr_torch.evaluation._checkpoint import write_checkpoint
+from dlsr_torch.evaluation._checkpoint import resume_folds, write_checkpoint
 from dlsr_torch.errors import ConfigError
 from dlsr_torch.pipeline import GraspRecognizer, PipelineConfig, labelled_crops
 
@@ -72,7 +72,8 @@ def crops_of_dataset(dataset, *, size: int = 24, progress: bool = False, random_
 class CVGrid:
     """Hyper-parameter values searched on the inner folds."""
 
-    C: Sequence[float] = (0.001, 0.01, 0.1, 1.0)
+    # 1e-4 added after the first Cornell runs chose the old lower edge (1e-3) in most folds
+    C: Sequence[float] = (0.0001, 0.001, 0.01, 0.1, 1.0)
     alpha: Sequence[float] = (0.25, 0.5, 1.0)  # LARS lambda, on ZCA-whitened patches
     n_nonzero_coefs: Sequence[int] = (1, 3, 5)  # OMP gamma
     tau: Sequence[float] = (0.0, 0.5, 1.0)  # ST threshold
@@ -223,12 +224,7 @@ def nested_cross_validation(
     state: dict[str, Any] = {"config": config.to_dict(), "split": split, "n_folds": n_folds, "n_inner_folds": n_inner_folds,
                              "grid": grid.to_dict(), "seed": seed, "folds": {}}
     ckpt = Path(checkpoint) if checkpoint else None
-    if ckpt is not None and ckpt.is_file():
-        previous = json.loads(ckpt.read_text())
-        same = all(previous.get(k) == state[k] for k in ("config", "split", "n_folds", "n_inner_folds", "grid", "seed"))
-        if not same:
-            raise ConfigError(f"checkpoint {ckpt} belongs to another run (config, split, folds, grid or seed differ); remove it or pick another path")
-        state["folds"] = previous["folds"]
+    state["folds"] = resume_folds(ckpt, state, ("config", "split", "n_folds", "n_inner_folds", "grid", "seed"))
     coder_settings = grid.coder_values(config)
     bar = None
     if progress:

@@ -27,7 +27,7 @@ import math
 
 import torch
 
-from dlsr_torch.errors import ShapeError, check_shape
+from dlsr_torch.errors import check_shape
 
 __all__ = ["corners_to_centre", "centre_to_corners", "wrap_angle", "rectangularity_error"]
 

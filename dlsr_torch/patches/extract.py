@@ -7,9 +7,8 @@ Trottier, Giguere, Chaib-draa (WACV 2017) describe each 24x24 crop by all its 6x
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 
-from dlsr_torch.errors import ConfigError, DTypeError, ShapeError, check_float, check_same_device, check_shape
+from dlsr_torch.errors import ConfigError, DTypeError, check_float, check_same_device, check_shape
 
 __all__ = ["extract_patches", "patch_grid", "PatchExtractor"]
 

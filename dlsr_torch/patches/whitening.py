@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import torch
 
-from dlsr_torch.errors import ConfigError, NotFittedError, ShapeError, check_float
+from dlsr_torch.errors import ConfigError, NotFittedError, check_float
 from dlsr_torch.patches.standardize import FittedModule, _check_mask, _check_patches
 
 __all__ = ["ZCAWhitening", "zca_whiten", "zca_matrices"]
