@@ -32,3 +32,25 @@ def resume_folds(path: Path | None, state: dict[str, Any], keys: tuple[str, ...]
     if differ:
         raise ConfigError(f"checkpoint {path} belongs to another run ({', '.join(differ)} differ); remove it or pick another path")
     return previous["folds"]
+
+
+def pending_folds(outer, done: dict[str, Any], stop_after: int | None = None):
+    """``(k, train_images, test_images)`` of the outer folds not in ``done`` (a checkpoint's
+    ``folds``), stopping after ``stop_after`` of them (to test resuming)."""
+    computed = 0
+    for k, (train_img, test_img) in enumerate(outer):
+        if str(k) in done:
+            continue
+        if stop_after is not None and computed >= stop_after:
+            return
+        yield k, train_img, test_img
+        computed += 1
+
+
+def fold_bar(enabled: bool, total: int, done: int, desc: str):
+    """A tqdm bar over outer folds that starts at the folds already done, or None."""
+    if not enabled:
+        return None
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, initial=done, desc=desc, unit="fold")

@@ -25,7 +25,7 @@ from typing import Any, Sequence
 
 import torch
 
-from dlsr_torch.evaluation._checkpoint import resume_folds, write_checkpoint
+from dlsr_torch.evaluation._checkpoint import fold_bar, pending_folds, resume_folds, write_checkpoint
 from dlsr_torch.errors import ConfigError
 from dlsr_torch.pipeline import GraspRecognizer, PipelineConfig
 
@@ -170,17 +170,8 @@ def detection_cross_validation(
     ckpt = Path(checkpoint) if checkpoint else None
     state["folds"] = resume_folds(ckpt, state, keys)
     data = None
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=n_folds, initial=len(state["folds"]), desc=f"{config.learner}-{config.coder} {split}-wise detection CV", unit="fold")
-    computed = 0
-    for k, (train_img, test_img) in enumerate(outer):
-        if str(k) in state["folds"]:
-            continue
-        if stop_after is not None and computed >= stop_after:
-            break
+    bar = fold_bar(progress, n_folds, len(state["folds"]), f"{config.learner}-{config.coder} {split}-wise detection CV")
+    for k, train_img, test_img in pending_folds(outer, state["folds"], stop_after):
         tf = time.perf_counter()
         if data is None:  # crops only when some fold is left to compute
             data = crops_of_dataset(dataset, size=config.crop_size, progress=progress,
@@ -195,7 +186,6 @@ def detection_cross_validation(
             "seconds_per_image": res["seconds_per_image"], "seconds": time.perf_counter() - tf,
             "per_image": [{kk: p[kk] for kk in ("image_id", "success", "score", "top1")} for p in res["per_image"]],
         }
-        computed += 1
         if ckpt is not None:
             write_checkpoint(ckpt, state)
         if bar is not None:

@@ -31,7 +31,7 @@ from typing import Any, Sequence
 
 import torch
 
-from dlsr_torch.evaluation._checkpoint import resume_folds, write_checkpoint
+from dlsr_torch.evaluation._checkpoint import fold_bar, pending_folds, resume_folds, write_checkpoint
 from dlsr_torch.errors import ConfigError
 from dlsr_torch.pipeline import GraspRecognizer, PipelineConfig, labelled_crops
 
@@ -146,19 +146,24 @@ def _inner_select(
     object_of_image: dict[int, Any] | None,
     n_inner: int,
     seed: int,
-) -> tuple[dict[str, Any], float, list[dict[str, Any]]]:
-    """Choose (coder setting, C) by mean inner-fold accuracy; the dictionary stays fixed."""
+) -> tuple[dict[str, Any], float, list[dict[str, Any]], torch.Tensor]:
+    """Choose (coder setting, C) by mean inner-fold accuracy; the dictionary stays fixed.
+
+    Returns the choice, its inner accuracy, every trial, and the training features ``(N, 8K)``
+    of the chosen coder setting (so the final SVM fit does not code the patches again)."""
     from dlsr_torch.coding.natural import Coder
 
     images = sorted(set(train.image_index.tolist()))
     objects = [object_of_image[i] for i in images] if object_of_image is not None else None
     inner = _folds(split, images, objects, n_inner, seed)
     trials = []
+    features_of_setting = []
     base_spec = model.config.coder_spec()
     for setting in coder_settings:
         spec = type(base_spec)(**{**base_spec.__dict__, **setting})
         model.features.coder = Coder.from_spec(spec)
         feats = model.features(train.crops, train.mask).double()
+        features_of_setting.append(feats)
         for C in grid.C:
             accs = []
             for tr_img, va_img in inner:
@@ -175,7 +180,8 @@ def _inner_select(
         raise ValueError("no inner fold had both positive and negative rectangles; use fewer folds or more images")
     best = max(trials, key=lambda t: t["inner_accuracy"])  # first of equals: grids run small to large
     chosen = {k: v for k, v in best.items() if k != "inner_accuracy"}
-    return chosen, best["inner_accuracy"], trials
+    setting = coder_settings.index({k: v for k, v in chosen.items() if k != "C"})
+    return chosen, best["inner_accuracy"], trials, features_of_setting[setting]
 
 
 def nested_cross_validation(
@@ -226,17 +232,8 @@ def nested_cross_validation(
     ckpt = Path(checkpoint) if checkpoint else None
     state["folds"] = resume_folds(ckpt, state, ("config", "split", "n_folds", "n_inner_folds", "grid", "seed"))
     coder_settings = grid.coder_values(config)
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=n_folds, initial=len(state["folds"]), desc=f"{config.learner}-{config.coder} {split}-wise CV", unit="fold")
-    computed = 0
-    for k, (train_img, test_img) in enumerate(outer):
-        if str(k) in state["folds"]:
-            continue
-        if stop_after is not None and computed >= stop_after:
-            break
+    bar = fold_bar(progress, n_folds, len(state["folds"]), f"{config.learner}-{config.coder} {split}-wise CV")
+    for k, train_img, test_img in pending_folds(outer, state["folds"], stop_after):
         tf = time.perf_counter()
         train, test = data.subset(train_img), data.subset(test_img)
         fold_cfg = config.replace(seed=seed * 1000 + k)
@@ -251,14 +248,16 @@ def nested_cross_validation(
             dict_seconds, reused = time.perf_counter() - t_dict, False
             if dictionary_cache is not None:
                 dictionary_cache[key] = {"state": {k2: v.clone() for k2, v in model.features.state_dict().items()}, "seconds": dict_seconds}
-        chosen, inner_acc, trials = _inner_select(model, train, coder_settings, grid, split, object_of_image, n_inner_folds, seed + k)
+        chosen, inner_acc, trials, train_features = _inner_select(
+            model, train, coder_settings, grid, split, object_of_image, n_inner_folds, seed + k
+        )
         final_cfg = fold_cfg.replace(**chosen)
         model.config = final_cfg
         from dlsr_torch.coding.natural import Coder
 
         model.features.config = final_cfg
         model.features.coder = Coder.from_spec(final_cfg.coder_spec())
-        model.fit_head(model.features(train.crops, train.mask), train.labels, C=final_cfg.C)
+        model.fit_head(train_features, train.labels, C=final_cfg.C)
         acc = recognition_accuracy(model, test)
         state["folds"][str(k)] = {
             "fold": k, "accuracy": acc, "chosen": chosen, "inner_accuracy": inner_acc, "n_train_images": int(len(train_img)),
@@ -266,7 +265,6 @@ def nested_cross_validation(
             "dictionary_seconds": dict_seconds, "dictionary_reused": reused,
             "trials": trials,
         }
-        computed += 1
         if ckpt is not None:
             write_checkpoint(ckpt, state)
         if bar is not None:
