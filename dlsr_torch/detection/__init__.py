@@ -4,6 +4,7 @@ trained model — the exact per-rectangle detector and the fast convolutional on
 from dlsr_torch.detection.candidates import candidate_grid, grid_shape
 from dlsr_torch.detection.exact import ExactDetector
 from dlsr_torch.detection.region import SearchRegion, search_region
+from dlsr_torch.detection.scorer import QuadrantScoreNet
 from dlsr_torch.detection.types import Detections
 
-__all__ = ["Detections", "ExactDetector", "SearchRegion", "candidate_grid", "grid_shape", "search_region"]
+__all__ = ["Detections", "ExactDetector", "QuadrantScoreNet", "SearchRegion", "candidate_grid", "grid_shape", "search_region"]

@@ -22,6 +22,9 @@ heavily, so almost all that work is repeated. This detector does it once per map
    (:func:`~dlsr_torch.detection.folding.svm_quadrant_weights`), each position gets four scores
    ``s_q = ω_q · [max(w, 0), max(-w, 0)]``; a position whose patch has no valid pixel gets 0,
    as the exact pooling skips such patches.
+   Steps 2 and 3 (with the mean fill of step 1 and the any-valid rule) are one module,
+   :class:`~dlsr_torch.detection.scorer.QuadrantScoreNet` (``self.scorer``): the per-position
+   model, the graph :func:`dlsr_torch.export.export_onnx` writes for ST, KMT and OMP.
 4. Every candidate's score is ``β`` plus the quadrant-weighted sums of ``s_q`` over its window,
    from summed-area tables (:func:`~dlsr_torch.detection.integral.quadrant_box_sums`), with the
    ½-weight centre line of :class:`~dlsr_torch.pooling.QuadrantSumPool`.
@@ -60,7 +63,6 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from dlsr_torch.detection.folding import svm_quadrant_weights, whitened_conv, whitening_conv
 from dlsr_torch.detection.integral import integral_image, quadrant_box_sums
 from dlsr_torch.detection.types import Detections
 from dlsr_torch.errors import ConfigError, DTypeError, check_shape
@@ -192,76 +194,19 @@ class FastDetector(nn.Module):
         self.region_kwargs = dict(region_kwargs or {})
         self.intrinsics = intrinsics
         self.dtype, self.block = dtype, block
-        feats = model.features
+        from dlsr_torch.detection.scorer import QuadrantScoreNet
+
         self.size, self.patch_size = cfg.crop_size, cfg.patch_size
-        self.coder_name = feats.coder.name
-        # the folded conv as a matrix on unfolded patches: correlations (K rows), and for KMT and
-        # the generic path the whitened patch itself (P more rows)
-        convs = [whitened_conv(feats, dtype)]
-        if self.coder_name not in ("st", "omp"):
-            convs.append(whitening_conv(feats, dtype))
-        self.register_buffer("folded_weight", torch.cat([cv.weight for cv in convs]))  # (K [+ P], C, p, p)
-        self.register_buffer("folded_bias", torch.cat([cv.bias for cv in convs]))
-        w, b = svm_quadrant_weights(model)
-        self.register_buffer("quad_weights", w.to(dtype))  # (4, 2K)
-        self.register_buffer("quad_bias", b.to(dtype))
-        self.register_buffer("channel_mean", feats.standardizer.mean_.to(dtype))  # (C,)
-        d = feats.dictionary.to(dtype)
-        self.register_buffer("dictionary", d)
-        self.register_buffer("atom_sq", d.square().sum(dim=1))
-        self.register_buffer("gram", d @ d.T)
+        self.coder_name = model.features.coder.name
+        # the per-position model (folded conv -> coder -> polarity split -> quadrant weights):
+        # the one module dlsr_torch.export.export_onnx writes
+        self.scorer = QuadrantScoreNet.from_recognizer(model, dtype)
 
     def extra_repr(self) -> str:
         return (
             f"coder={self.coder_name}, stride={self.stride}, sizes={self.sizes}, angles_deg={self.angles_deg}, "
             f"top_k={self.top_k}, rescore_top={self.rescore_top}, dtype={self.dtype}"
         )
-
-    # -- per-position coding -------------------------------------------------------------------
-    def _code_block(self, x: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, float]:
-        """Quadrant scores ``(4, h, w)`` of every position of one block of samples
-        ``x (1, C, h + p - 1, w + p - 1)`` (invalid samples already at the channel mean) with
-        sample validity ``valid (1, 1, h + p - 1, w + p - 1)``, and the flops run."""
-        coder = self.model.features.coder
-        c, p = x.shape[1], self.patch_size
-        k_atoms = self.dictionary.shape[0]
-        name = self.coder_name
-        both = F.conv2d(x, self.folded_weight, self.folded_bias)[0]  # (K [+ P], h, w): the folded conv
-        hb, wb = both.shape[1], both.shape[2]
-        n = hb * wb
-        flops = 2.0 * c * p * p * both.shape[0] * n
-        corr = both[:k_atoms]
-        if name == "st":
-            codes = F.softshrink(corr, coder.tau) if coder.tau > 0 else corr
-            flops += 2.0 * k_atoms * n
-        elif name == "omp":
-            from dlsr_torch.coding import unrolled_omp
-
-            codes = unrolled_omp(corr[None], self.gram, coder.n_nonzero_coefs)[0]
-            # per step: argmax and correlation update over K, Cholesky growth over j atoms
-            flops += n * sum(4.0 * k_atoms * (j + 1) + 2.0 * j * j for j in range(coder.n_nonzero_coefs))
-        elif name == "kmt":
-            y = both[k_atoms:]
-            y_sq = torch.einsum("phw,phw->hw", y, y)  # ||whitened patch||^2
-            z = (y_sq[None] - 2.0 * corr + self.atom_sq[:, None, None]).clamp_min_(0.0).sqrt_()
-            codes = (z.mean(dim=0, keepdim=True) - z).clamp_min_(0.0)
-            flops += 2.0 * y.shape[0] * n + 6.0 * k_atoms * n
-        else:
-            # LARS and the masked coders: the library coder on every position's whitened patch
-            # (and its entry mask, conv order); their iterative flops are not counted
-            y = both[k_atoms:].flatten(1).T.contiguous()  # (N, P)
-            mask = None
-            if coder.uses_mask:
-                mask = F.unfold(valid.expand(1, c, -1, -1).to(x.dtype), p)[0].T > 0.5
-            codes = coder(y, self.dictionary, mask).T.reshape(k_atoms, hb, wb)
-        w = self.quad_weights
-        scores = torch.einsum("qk,khw->qhw", w[:, :k_atoms], codes.clamp_min(0)) + torch.einsum(
-            "qk,khw->qhw", w[:, k_atoms:], (-codes).clamp_min(0)
-        )
-        flops += 2.0 * 4 * 2 * k_atoms * n
-        # a patch with no valid sample contributes nothing, as in the exact pooling
-        any_valid = F.max_pool2d(valid[0].to(x.dtype), p, stride=1)  # (1, h, w)
-        return scores * any_valid, flops
 
     def _score_map(self, channels: torch.Tensor, mask_f: torch.Tensor, theta: float, big: float, row0: int, col0: int, needed: torch.Tensor):
         """Quadrant score maps ``(4, H', W')`` of one ``(θ, L)`` lattice patch whose position
@@ -292,10 +237,9 @@ class FastDetector(nn.Module):
             grid = torch.stack([(2 * px + 1) / w - 1, (2 * py + 1) / h - 1], dim=-1)[None].to(dtype)
             x = F.grid_sample(channels, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
             valid = F.grid_sample(mask_f, grid, mode="bilinear", padding_mode="zeros", align_corners=False) >= 1 - _MASK_TOLERANCE
-            x = torch.where(valid, x, self.channel_mean[None, :, None, None])
-            scores, fl = self._code_block(x, valid)
+            scores = self.scorer(x, valid)[0]  # invalid samples are filled with the channel mean inside
             smap[:, by : by + hb, bx : bx + wb] = scores[:, :hb, :wb]
-            flops += fl
+            flops += self.scorer.flops(blk * blk)
             n_pos += blk * blk
         return smap, flops, n_pos
 
@@ -347,7 +291,7 @@ class FastDetector(nn.Module):
             q = quadrant_box_sums(
                 ii, row[idx] - r0, col[idx] - c0, (r_lo[idx], r_hi[idx]), (c_lo[idx], c_hi[idx]), size=size, patch_size=p, diagonal=True
             )
-            scores[idx] = q.sum(dim=1) + self.quad_bias.double()
+            scores[idx] = q.sum(dim=1) + self.scorer.quad_bias.double()
         return scores, {"gflop": gflop, "n_maps": int(uniq.shape[0]), "n_positions": n_pos, "snapped": snapped}
 
     # -- detection -----------------------------------------------------------------------------

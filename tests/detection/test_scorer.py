@@ -1,0 +1,116 @@
+"""QuadrantScoreNet, the fast detector's per-position model, against the pipeline's own pieces
+(standardize, ZCA, the library coder, polarity split, SVM) on every position of a block."""
+
+import copy
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from dlsr_torch.coding import kmeans_triangle
+from dlsr_torch.coding.natural import Coder
+from dlsr_torch.detection.fast import FastDetector
+from dlsr_torch.detection.folding import svm_quadrant_weights
+from dlsr_torch.detection.scorer import EXPORTABLE_CODERS, QuadrantScoreNet, kmeans_triangle_maps, quadrant_scores
+from dlsr_torch.errors import ConfigError, NotFittedError, ShapeError
+from dlsr_torch.pipeline import GraspRecognizer
+
+from tests.detection.conftest import TINY
+
+
+def _variant(model, coder=None):
+    m = copy.deepcopy(model).double()
+    if coder is not None:
+        m.features.coder = Coder(coder, n_nonzero_coefs=3, tau=0.1, alpha=0.05)
+    return m
+
+
+def _block(model, dtype=torch.float64, seed=0, height=11, width=13):
+    """Raw samples with the standardizer's statistics and a validity map with holes."""
+    g = torch.Generator().manual_seed(seed)
+    st = model.features.standardizer
+    x = torch.randn(2, 8, height, width, generator=g, dtype=torch.float64) * st.std_[None, :, None, None] + st.mean_[None, :, None, None]
+    valid = torch.rand(2, 1, height, width, generator=g) > 0.25
+    valid[1, :, :7, :7] = False  # some positions see no valid sample at all
+    return x.to(dtype), valid
+
+
+def _reference(model, x, valid):
+    """Per position: the pipeline's standardize (masked) + ZCA + coder, polarity split, SVM quadrant weights."""
+    feats, p = model.features, model.config.patch_size
+    b, c, h, w = x.shape
+    rows = F.unfold(x, p).transpose(1, 2).reshape(-1, c * p * p)
+    mask = F.unfold(valid.expand(-1, c, -1, -1).double(), p).transpose(1, 2).reshape(-1, c * p * p) > 0.5
+    y = feats.whitening.transform(feats.standardizer.transform(rows, mask))
+    codes = feats.coder(y, feats.dictionary.double(), mask if feats.coder.uses_mask else None)
+    split = torch.cat([codes.clamp_min(0), (-codes).clamp_min(0)], dim=1)
+    qw, _ = svm_quadrant_weights(model)
+    s = (split @ qw.T) * mask.any(dim=1, keepdim=True)
+    return s.reshape(b, h - p + 1, w - p + 1, 4).permute(0, 3, 1, 2)
+
+
+@pytest.mark.parametrize("coder", [None, "st", "omp", "lars", "mlars", "momp"])  # None: natural KMT
+def test_net_equals_pipeline_per_position(tiny_model, coder):
+    model = _variant(tiny_model, coder)
+    net = QuadrantScoreNet.from_recognizer(model, torch.float64)
+    x, valid = _block(model)
+    got = net(x, valid)
+    assert got.shape == (2, 4, 6, 8) and got.dtype == torch.float64
+    ref = _reference(model, x, valid)
+    torch.testing.assert_close(got, ref, rtol=0, atol=1e-7 * ref.abs().max().item())
+    assert bool((got[1, :, :2, :2] == 0).all())  # no valid sample under these patches
+    assert net.exportable == ((coder or "kmt") in EXPORTABLE_CODERS)
+    # float validity (the ONNX input) and bool validity agree; invalid samples may hold anything
+    junk = torch.where(valid, x, torch.full_like(x, 1e6))
+    torch.testing.assert_close(net(junk, valid.double()), got, rtol=0, atol=0)
+
+
+def test_fast_detector_uses_the_net(tiny_model):
+    det = FastDetector(tiny_model)
+    assert isinstance(det.scorer, QuadrantScoreNet)
+    assert "scorer.weight" in det.state_dict() and "coder=kmt" in repr(det.scorer)
+    ref = QuadrantScoreNet.from_recognizer(tiny_model)
+    x, valid = _block(tiny_model, torch.float32)
+    torch.testing.assert_close(det.scorer(x, valid), ref(x, valid), rtol=0, atol=0)
+    assert det.scorer.flops(100) > 2 * 288 * 16 * 100
+
+
+def test_kmeans_triangle_maps_equal_the_coder():
+    g = torch.Generator().manual_seed(0)
+    d = F.normalize(torch.randn(7, 12, generator=g, dtype=torch.float64), dim=1)
+    y = torch.randn(2, 12, 3, 4, generator=g, dtype=torch.float64)
+    corr = torch.einsum("kp,bphw->bkhw", d, y)
+    got = kmeans_triangle_maps(corr, y.square().sum(dim=1, keepdim=True), d.square().sum(dim=1))
+    ref = kmeans_triangle(y.permute(0, 2, 3, 1).reshape(-1, 12), d).reshape(2, 3, 4, 7).permute(0, 3, 1, 2)
+    torch.testing.assert_close(got, ref, rtol=0, atol=1e-12)
+
+
+def test_quadrant_scores_polarity_split():
+    codes = torch.tensor([1.0, -2.0]).reshape(1, 2, 1, 1)
+    w = torch.arange(16.0).reshape(4, 4)  # columns: +c0, +c1, -c0, -c1
+    got = quadrant_scores(codes, torch.ones(1, 1, 1, 1), w)
+    torch.testing.assert_close(got.flatten(), w[:, 0] * 1.0 + w[:, 3] * 2.0)
+    assert bool((quadrant_scores(codes, torch.zeros(1, 1, 1, 1), w) == 0).all())
+
+
+def test_float32_close_to_float64(tiny_model):
+    x, valid = _block(tiny_model)
+    s64 = QuadrantScoreNet.from_recognizer(_variant(tiny_model), torch.float64)(x, valid)
+    s32 = QuadrantScoreNet.from_recognizer(tiny_model)(x.float(), valid)
+    assert s32.dtype == torch.float32
+    # float32 round-off in the KMT distances (||y||² - 2a + ||d||², cancellation): ~2e-4 of the max
+    torch.testing.assert_close(s32.double(), s64, rtol=0, atol=1e-3 * s64.abs().max().item())
+
+
+def test_errors(tiny_model):
+    with pytest.raises(NotFittedError, match="not fitted"):
+        QuadrantScoreNet.from_recognizer(GraspRecognizer(TINY))
+    net = QuadrantScoreNet.from_recognizer(tiny_model)
+    args = dict(weight=net.weight, bias=net.bias, quad_weights=net.quad_weights, quad_bias=net.quad_bias,
+                channel_mean=net.channel_mean, dictionary=net.dictionary)
+    with pytest.raises(ConfigError, match="coder 'st' needs 16"):
+        QuadrantScoreNet(**args, coder=Coder("st"))  # KMT weight has K + P outputs
+    with pytest.raises(ConfigError, match="n_nonzero_coefs = 17 > K = 16"):
+        QuadrantScoreNet(**{**args, "weight": net.weight[:16], "bias": net.bias[:16]}, coder=Coder("omp", n_nonzero_coefs=17))
+    with pytest.raises(ShapeError, match="quad_weights"):
+        QuadrantScoreNet(**{**args, "quad_weights": net.quad_weights[:3]}, coder=Coder("kmt"))
