@@ -42,6 +42,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
+from dlsr_torch._threads import single_threaded
 from dlsr_torch.errors import DLSRWarning, DTypeError, ShapeError, check_same_device, check_shape
 
 __all__ = ["SearchRegion", "SearchRegionWarning", "search_region", "fit_table_surface", "MIN_VALID_DEPTH"]
@@ -101,6 +102,7 @@ def _design(height: int, width: int, valid: torch.Tensor) -> torch.Tensor:
     return torch.stack([torch.ones_like(u), u, v, u * u, u * v, v * v], dim=-1)[valid]
 
 
+@single_threaded()  # small LAPACK calls: see dlsr_torch._threads
 def fit_table_surface(
     design: torch.Tensor,
     depth: torch.Tensor,
@@ -149,6 +151,7 @@ def fit_table_surface(
     return coef, (design @ coef - depth).abs() < band
 
 
+@single_threaded()  # small LAPACK calls: see dlsr_torch._threads
 def _least_squares_plane(points: torch.Tensor) -> torch.Tensor:
     """Total-least-squares plane ``(4,)`` of points ``(V, 3)`` (the smallest principal axis),
     oriented with the origin (the camera) on its positive side."""

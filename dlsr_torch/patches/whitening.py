@@ -20,6 +20,8 @@ from __future__ import annotations
 
 import torch
 
+from dlsr_torch._threads import single_threaded
+
 from dlsr_torch.errors import ConfigError, NotFittedError, check_float
 from dlsr_torch.patches.standardize import FittedModule, _check_mask, _check_patches
 
@@ -44,7 +46,8 @@ def zca_matrices(
     mean = mean_sum / count
     cov = outer_sum / count - torch.outer(mean, mean)
     cov = 0.5 * (cov + cov.T)
-    lam, u = torch.linalg.eigh(cov)
+    with single_threaded():  # see dlsr_torch._threads: multi-threaded eigh is slow here
+        lam, u = torch.linalg.eigh(cov)
     lam = lam.clamp_min(0.0)  # round-off can make null directions slightly negative
     w = (u * (lam + eps).rsqrt()) @ u.T
     winv = (u * (lam + eps).sqrt()) @ u.T
