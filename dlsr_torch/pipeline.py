@@ -328,45 +328,31 @@ class DLSRFeatures(nn.Module):
     def fit(self, crops: torch.Tensor, crop_mask: torch.Tensor, *, generator: torch.Generator | None = None) -> "DLSRFeatures":
         """Fit standardization, ZCA and the dictionary on training crops (labels unused)."""
         from dlsr_torch.dictionaries import make_learner
+        from dlsr_torch.dictionaries.unsupervised import fit_whitened_dictionary
         from dlsr_torch.patches import extract_patches
 
         self._check_crops(crops, crop_mask)
         cfg = self.config
         g = generator if generator is not None else torch.Generator().manual_seed(cfg.seed)
-        chunks = range(0, crops.shape[0], cfg.chunk_size)
-        self.standardizer.reset() if hasattr(self.standardizer, "reset") else None
-        for s in chunks:
-            x, m = extract_patches(crops[s : s + cfg.chunk_size], crop_mask[s : s + cfg.chunk_size], cfg.patch_size)
-            self.standardizer.partial_fit(x.reshape(-1, x.shape[-1]), m.reshape(-1, m.shape[-1]))
-        self.standardizer.finalize()
-        # ZCA and the dictionary are fitted on fully valid patches only (no padding, no hole):
-        # a reservoir of at most max_train_patches of them, drawn uniformly at random.
-        n_valid_total = 0
-        keep: list[torch.Tensor] = []
-        for s in chunks:
-            x, m = extract_patches(crops[s : s + cfg.chunk_size], crop_mask[s : s + cfg.chunk_size], cfg.patch_size)
-            z = self.standardizer.transform(x, m).reshape(-1, x.shape[-1])
-            full = m.reshape(-1, m.shape[-1]).all(dim=1)
-            keep.append(z[full])
-            n_valid_total += int(full.sum())
-        if n_valid_total < cfg.n_components:
-            raise ValueError(
-                f"only {n_valid_total} fully valid training patches for a dictionary of {cfg.n_components} atoms; "
-                "give more rectangles or a smaller n_components"
-            )
-        pool = torch.cat(keep)
-        if pool.shape[0] > cfg.max_train_patches:
-            pool = pool[torch.randperm(pool.shape[0], generator=g)[: cfg.max_train_patches]]
-        self.whitening.fit(pool)
-        white = self.whitening.transform(pool)
+
+        def chunks():
+            for s in range(0, crops.shape[0], cfg.chunk_size):
+                yield extract_patches(crops[s : s + cfg.chunk_size], crop_mask[s : s + cfg.chunk_size], cfg.patch_size)
+
         learner_kwargs = dict(cfg.learner_kwargs)
         if cfg.learner == "odl0":
             learner_kwargs.setdefault("n_nonzero_coefs", cfg.n_nonzero_coefs)
         if cfg.learner == "odl1":
             learner_kwargs.setdefault("alpha", cfg.alpha)
-        learner = make_learner(cfg.learner, n_components=cfg.n_components, seed=int(torch.randint(0, 2**31 - 1, (1,), generator=g)), **learner_kwargs)
-        learner.fit(white)
-        self.dictionary = learner.components_.detach().to(torch.float32).clone()
+        self.dictionary = fit_whitened_dictionary(
+            chunks,
+            self.standardizer,
+            self.whitening,
+            lambda seed: make_learner(cfg.learner, n_components=cfg.n_components, seed=seed, **learner_kwargs),
+            n_components=cfg.n_components,
+            max_train_patches=cfg.max_train_patches,
+            generator=g,
+        )
         return self
 
     # -- features ------------------------------------------------------------------------------

@@ -1,0 +1,74 @@
+r"""The unsupervised stages of a DLSR feature layer, fitted in one pass order on patch chunks.
+
+Trottier, Giguère, Chaib-draa (WACV 2017), after Coates, Lee, Ng (AISTATS 2011): patches are
+standardized per channel, a ZCA whitening is fitted on the standardized patches, and the
+dictionary is learned on the whitened ones. Used by the recognition pipeline's
+:class:`~dlsr_torch.pipeline.DLSRFeatures` (crops of RGB-D rectangles) and by every layer of
+:class:`~dlsr_torch.stacking.StackedDLSR` (the pooled code maps of the layer below), so both fit
+exactly the same way.
+
+Symbols: M maps (crops) per chunk, L patches per map, P patch length, K atoms.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Iterable
+
+import torch
+
+__all__ = ["fit_whitened_dictionary"]
+
+
+def fit_whitened_dictionary(
+    patch_chunks: Callable[[], Iterable[tuple[torch.Tensor, torch.Tensor]]],
+    standardizer,
+    whitening,
+    make_learner: Callable[[int], object],
+    *,
+    n_components: int,
+    max_train_patches: int,
+    generator: torch.Generator,
+) -> torch.Tensor:
+    """Fit ``standardizer`` and ``whitening`` in place and return the learned dictionary.
+
+    1. The per-channel standardization statistics use every valid entry of every patch.
+    2. ZCA and the dictionary see only *fully valid* standardized patches (no padding, no
+       missing depth): a uniform random subset of at most ``max_train_patches`` of them.
+
+    Args:
+        patch_chunks: called twice; each call yields ``(x, mask)`` chunks of patches
+            ``(M, L, P)`` with bool entry masks ``(M, L, P)`` (:func:`dlsr_torch.patches.extract_patches`).
+        standardizer: a :class:`~dlsr_torch.patches.ChannelStandardizer` (reset and fitted here).
+        whitening: a :class:`~dlsr_torch.patches.ZCAWhitening` (fitted here).
+        make_learner: ``seed -> learner`` with ``fit(x (N, P))`` and ``components_ (K, P)``.
+        n_components: K, to check there are enough fully valid patches.
+        max_train_patches: cap of the subset given to ZCA and the learner.
+        generator: the source of the subset draw and of the learner's seed (in that order).
+
+    Returns:
+        the dictionary ``(K, P)`` float32 with unit-norm rows.
+
+    Raises:
+        ValueError: fewer fully valid patches than ``n_components``.
+    """
+    standardizer.reset()
+    for x, m in patch_chunks():
+        standardizer.partial_fit(x.reshape(-1, x.shape[-1]), m.reshape(-1, m.shape[-1]))
+    standardizer.finalize()
+    keep: list[torch.Tensor] = []
+    for x, m in patch_chunks():
+        z = standardizer.transform(x, m).reshape(-1, x.shape[-1])
+        keep.append(z[m.reshape(-1, m.shape[-1]).all(dim=1)])
+    n_valid = sum(int(k.shape[0]) for k in keep)
+    if n_valid < n_components:
+        raise ValueError(
+            f"only {n_valid} fully valid training patches for a dictionary of {n_components} atoms; "
+            "give more rectangles or a smaller n_components"
+        )
+    pool = torch.cat(keep)
+    if pool.shape[0] > max_train_patches:
+        pool = pool[torch.randperm(pool.shape[0], generator=generator)[:max_train_patches]]
+    whitening.fit(pool)
+    learner = make_learner(int(torch.randint(0, 2**31 - 1, (1,), generator=generator)))
+    learner.fit(whitening.transform(pool))
+    return learner.components_.detach().to(torch.float32).clone()
