@@ -23,11 +23,16 @@ from __future__ import annotations
 
 from dlsr_torch.export.conv import load_conv2d, save_conv2d, to_conv2d
 from dlsr_torch.export.safetensors import LoadedLayer, load_safetensors, save_safetensors
+from dlsr_torch.export.torchvision import load_into_torchvision, load_torchvision, save_torchvision, torchvision_model
 
 __all__ = [
     "to_conv2d",
     "save_conv2d",
     "load_conv2d",
+    "load_into_torchvision",
+    "torchvision_model",
+    "save_torchvision",
+    "load_torchvision",
     "save_safetensors",
     "load_safetensors",
     "LoadedLayer",
