@@ -21,11 +21,19 @@ ONNX needs the recognizer (or its ``FastDetector``), since the graph ends in the
 
 from __future__ import annotations
 
+import os
+from pathlib import Path
+from typing import Any
+
+from dlsr_torch.errors import ConfigError
 from dlsr_torch.export.conv import load_conv2d, save_conv2d, to_conv2d
+from dlsr_torch.export.onnx import ONNX_INPUTS, ONNX_OUTPUT, OnnxScorer, export_onnx
 from dlsr_torch.export.safetensors import LoadedLayer, load_safetensors, save_safetensors
 from dlsr_torch.export.torchvision import load_into_torchvision, load_torchvision, save_torchvision, torchvision_model
 
 __all__ = [
+    "FORMATS",
+    "export",
     "to_conv2d",
     "save_conv2d",
     "load_conv2d",
@@ -36,4 +44,46 @@ __all__ = [
     "save_safetensors",
     "load_safetensors",
     "LoadedLayer",
+    "export_onnx",
+    "OnnxScorer",
 ]
+
+FORMATS = ("conv", "torchvision", "safetensors", "onnx")
+
+
+def export(model: Any, format: str, path: str | os.PathLike, **options: Any) -> dict[str, Any]:
+    """Write ``model`` to ``path`` in ``format`` (one of :data:`FORMATS`); what ``dlsr-grasp export`` runs.
+
+    Args:
+        model: a fitted ``GraspRecognizer`` (or a fitted layer, for conv, torchvision, safetensors).
+        format: ``conv``, ``torchvision``, ``safetensors`` or ``onnx``.
+        path: the file to write.
+        options: ``torchvision``: ``arch`` and the keywords of :func:`load_into_torchvision`;
+            ``safetensors``: ``folded``; ``conv``: ``dtype``.
+
+    Returns:
+        a JSON-serialisable summary (``format``, ``out``, and what was written).
+
+    Raises:
+        ConfigError: an unknown format, or the errors of the chosen export.
+    """
+    if format not in FORMATS:
+        raise ConfigError(f"format: unknown export format {format!r}; expected one of {', '.join(FORMATS)}")
+    out: dict[str, Any] = {"format": format, "out": str(Path(path))}
+    if format == "conv":
+        save_conv2d(model, path, **options)
+        conv, _ = load_conv2d(path)
+        out["conv"] = {"in_channels": conv.in_channels, "out_channels": conv.out_channels, "kernel_size": conv.kernel_size[0]}
+    elif format == "torchvision":
+        net, info = torchvision_model(model, **options)
+        save_torchvision(net, info, path, layer=model)
+        out["adaptation"] = info
+    elif format == "safetensors":
+        save_safetensors(model, path, **options)
+        loaded = load_safetensors(path)
+        out["tensors"] = loaded.metadata["tensors"]
+        out["folded"] = loaded.folded
+    else:
+        export_onnx(model, path, **options)
+        out["inputs"], out["output"] = list(ONNX_INPUTS), ONNX_OUTPUT
+    return out

@@ -1,0 +1,148 @@
+"""The fast detector's per-position model in ONNX: onnxruntime reproduces PyTorch for ST, KMT and
+unrolled OMP, on the very blocks the detector scores (synthetic scenes, and real Cornell images
+when ../shared/cornell is there); the whole detector runs with the graph in place of its
+scorer; LARS and the masked coders are refused by name."""
+
+import math
+import warnings
+
+import pytest
+import torch
+
+from dlsr_torch.data import CornellDataset
+from dlsr_torch.detection.fast import FastDetector
+from dlsr_torch.detection.scorer import QuadrantScoreNet
+from dlsr_torch.errors import ConfigError, DataFormatError, NotFittedError
+from dlsr_torch.export import OnnxScorer, export_onnx
+from dlsr_torch.pipeline import GraspRecognizer
+
+from tests.export.conftest import TINY, variant
+
+onnx = pytest.importorskip("onnx")
+ort = pytest.importorskip("onnxruntime")
+
+GRID = {"stride": 20, "sizes": (20, 40, 60), "angles_deg": (0, 45, 90, 135)}
+
+
+class _Enough(Exception):
+    """Stops a detection once enough blocks are captured."""
+
+
+def _blocks(detector, sample, n=8):
+    """The (samples, valid, PyTorch scores) of the first ``n`` blocks the detector scores."""
+    seen = []
+
+    def hook(_module, inputs, output):
+        seen.append((inputs[0].clone(), inputs[1].clone(), output.clone()))
+        if len(seen) == n:
+            raise _Enough
+
+    handle = detector.scorer.register_forward_hook(hook)
+    try:
+        detector.detect(sample)
+    except _Enough:
+        pass
+    finally:
+        handle.remove()
+    return seen
+
+
+def _parity(path, blocks, model):
+    """Max |onnxruntime - PyTorch float32| over the blocks, and the yardstick: PyTorch's own
+    float32 round-off, max |float32 - float64| of the same net on the same blocks."""
+    scorer = OnnxScorer(path)
+    net64 = QuadrantScoreNet.from_recognizer(variant(model), torch.float64)
+    worst, rounding = 0.0, 0.0
+    for x, valid, ref in blocks:
+        got = scorer(x, valid)
+        assert got.shape == ref.shape and got.dtype == ref.dtype
+        worst = max(worst, float((got - ref).abs().max()))
+        rounding = max(rounding, float((ref.double() - net64(x.double(), valid)).abs().max()))
+    return worst, rounding
+
+
+def _assert_parity(worst, rounding):
+    # measured: the ONNX difference is PyTorch's own float32 round-off (ratio 0.9-1.2 for st, kmt
+    # and omp, synthetic and real images); a wrong graph is off by the scores' size (~0.05-5)
+    assert worst <= 3 * rounding + 1e-7, (worst, rounding)
+
+
+@pytest.mark.parametrize("coder", ["kmt", "st", "omp"])
+def test_onnxruntime_equals_pytorch_on_detector_blocks(tiny_model, tiny_dataset, tmp_path, coder):
+    model = variant(tiny_model, None if coder == "kmt" else coder, torch.float32)
+    det = FastDetector(model, **GRID)
+    path = export_onnx(det, tmp_path / f"{coder}.onnx")
+    blocks = _blocks(det, tiny_dataset[5])
+    assert len(blocks) == 8 and blocks[0][0].shape == (1, 8, 37, 37)
+    _assert_parity(*_parity(path, blocks, model))
+    # dynamic batch and size: other blocks, batched
+    x = torch.cat([b[0][:, :, :20, :25] for b in blocks[:3]])
+    v = torch.cat([b[1][:, :, :20, :25] for b in blocks[:3]])
+    ref = det.scorer(x, v)
+    got = OnnxScorer(path)(x, v)
+    assert got.shape == (3, 4, 15, 20)
+    torch.testing.assert_close(got, ref, rtol=0, atol=1e-5 * max(float(ref.abs().max()), 1.0))
+
+
+def test_metadata_and_graph(tiny_model, tmp_path):
+    path = export_onnx(tiny_model, tmp_path / "m.onnx")
+    proto = onnx.load(str(path))
+    onnx.checker.check_model(proto)
+    meta = {p.key: p.value for p in proto.metadata_props}
+    assert meta["coder"] == '{"name": "kmt"}' and meta["patch_size"] == "6" and meta["crop_size"] == "24"
+    assert meta["channel_order"] == '["R", "G", "B", "K", "D", "Nx", "Ny", "Nz"]'
+    assert math.isclose(float(meta["quad_bias"]), float(FastDetector(tiny_model).scorer.quad_bias), rel_tol=1e-7)
+    assert [i.name for i in proto.graph.input] == ["samples", "valid"] and [o.name for o in proto.graph.output] == ["quadrant_scores"]
+    dims = [d.dim_param or d.dim_value for d in proto.graph.input[0].type.tensor_type.shape.dim]
+    assert dims == ["B", 8, "H", "W"]
+
+
+def test_detector_runs_with_the_onnx_graph(tiny_model, tiny_dataset, tmp_path):
+    """The exported graph IS the detector's model: swapped in as its scorer, the detector ranks alike."""
+    det = FastDetector(tiny_model, top_k=5, **GRID)
+    ref = det.detect(tiny_dataset[6])
+    det.scorer = OnnxScorer(export_onnx(det, tmp_path / "d.onnx"))
+    got = det.detect(tiny_dataset[6])
+    assert got.n_candidates == ref.n_candidates and got.info["gflop"] == pytest.approx(ref.info["gflop"])
+    torch.testing.assert_close(got.scores, ref.scores, rtol=0, atol=1e-5 * max(float(ref.scores.abs().max()), 1.0))
+    assert torch.equal(got.rects, ref.rects)
+
+
+def test_float64_detector_exports_float32(tiny_model, tiny_dataset, tmp_path):
+    det = FastDetector(variant(tiny_model), dtype=torch.float64, **GRID)
+    blocks = _blocks(det, tiny_dataset[5], n=2)
+    path = export_onnx(det, tmp_path / "f64.onnx")
+    assert det.scorer.weight.dtype == torch.float64  # the detector's own net is untouched
+    got = OnnxScorer(path)(*blocks[0][:2])
+    ref = blocks[0][2]
+    assert got.dtype == torch.float64
+    torch.testing.assert_close(got, ref, rtol=0, atol=1e-4 * float(ref.abs().max()))
+
+
+def test_real_cornell_image(tiny_model, cornell_root, tmp_path):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the subset's NaN rectangles (counted in test_cli)
+        ds = CornellDataset(cornell_root)
+    for coder in ("kmt", "st"):
+        model = variant(tiny_model, None if coder == "kmt" else coder, torch.float32)
+        det = FastDetector(model, **GRID)
+        blocks = _blocks(det, ds[0], n=6)
+        _assert_parity(*_parity(export_onnx(det, tmp_path / f"{coder}.onnx"), blocks, model))
+
+
+@pytest.mark.parametrize("coder", ["lars", "mlars", "momp"])
+def test_iterative_coders_are_refused(tiny_model, tmp_path, coder):
+    model = variant(tiny_model, coder, torch.float32)
+    for obj in (model, FastDetector(model)):
+        with pytest.raises(ConfigError, match=f"coder '{coder}' is not exportable to ONNX.*exportable coders: st, kmt, omp"):
+            export_onnx(obj, tmp_path / "x.onnx")
+    assert not (tmp_path / "x.onnx").exists()
+
+
+def test_errors(tmp_path):
+    with pytest.raises(NotFittedError, match="not fitted"):
+        export_onnx(GraspRecognizer(TINY), tmp_path / "x.onnx")
+    with pytest.raises(TypeError, match="GraspRecognizer, a FastDetector or a QuadrantScoreNet"):
+        export_onnx(torch.nn.Linear(2, 2), tmp_path / "x.onnx")
+    with pytest.raises(DataFormatError, match="not found"):
+        OnnxScorer(tmp_path / "absent.onnx")
