@@ -1,0 +1,82 @@
+"""GraspNet through Lightning: the two YAML configs parse, a tiny run trains and validates, and
+the DLSR init really puts the stack's dictionaries in the first layers."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+pytest.importorskip("lightning")
+
+from train.graspnet import GraspNetModule, GraspViewDataModule, _flip, main  # noqa: E402
+
+CONFIGS = Path(__file__).resolve().parents[2] / "configs" / "graspnet"
+
+
+@pytest.mark.parametrize("init", ["dlsr", "random"])
+def test_configs_parse(init):
+    cli = main(["--config", str(CONFIGS / f"{init}_init.yaml")], run=False)
+    assert cli.model.hparams.init == init
+    assert cli.datamodule.scale == 0.25 and cli.trainer.max_epochs == 40
+
+
+def test_flips_keep_views_and_targets_aligned():
+    v = torch.randn(4, 8, 8, 8)
+    m = torch.rand(4, 8, 8) > 0.3
+    t = torch.randn(4, 5, 8, 8)
+    g = torch.Generator().manual_seed(0)
+    fv, fm, ft = _flip(v, m, t, g)
+    for i in range(4):
+        for hflip in (False, True):
+            for vflip in (False, True):
+                ev, em, et = v[i].clone(), m[i].clone(), t[i].clone()
+                if hflip:
+                    ev, em, et = ev.flip(2), em.flip(1), et.flip(2)
+                    ev[5], et[2] = -ev[5], -et[2]
+                if vflip:
+                    ev, em, et = ev.flip(1), em.flip(0), et.flip(1)
+                    ev[6], et[2] = -ev[6], -et[2]
+                if torch.equal(fv[i], ev):
+                    assert torch.equal(fm[i], em) and torch.equal(ft[i], et)
+                    break
+            else:
+                continue
+            break
+        else:
+            raise AssertionError(f"view {i} is not a flip of the input")
+
+
+def test_tiny_fit_dlsr_init(synthetic_root, tmp_path):
+    import lightning.pytorch as pl
+
+    dm = GraspViewDataModule(str(synthetic_root), n_folds=2, fold=0, batch_size=4)
+    module = GraspNetModule(init="dlsr", k1=8, k2=8, head_channels=8, stack_windows=200, learner_iter=5)
+    before = module.net.conv1.weight.clone()
+    trainer = pl.Trainer(max_epochs=1, logger=False, enable_checkpointing=False, enable_progress_bar=False,
+                         enable_model_summary=False, num_sanity_val_steps=0, default_root_dir=tmp_path)
+    trainer.fit(module, datamodule=dm)
+    assert bool(module.initialized) and not torch.equal(module.net.conv1.weight, before)
+    assert len(module.history) == 1 and 0.0 <= module.history[0]["val_accuracy"] <= 1.0
+    # the stack learned on the same windows, folded in, gives the same first-layer weights before training
+    fresh = GraspNetModule(init="dlsr", k1=8, k2=8, head_channels=8, stack_windows=200, learner_iter=5)
+    fresh.net.set_input_stats(*dm.input_stats())
+    stack = fresh.learn_stack(dm.views[dm.train_index], dm.masks[dm.train_index])
+    fresh.net.load_stack(stack)
+    again = GraspNetModule(init="dlsr", k1=8, k2=8, head_channels=8, stack_windows=200, learner_iter=5)
+    again.trainer = trainer  # setup reads the data module through the trainer
+    again.initialized.fill_(False)
+    again.setup("fit")
+    assert torch.equal(again.net.conv1.weight, fresh.net.conv1.weight)
+    rects, scores = module.detect_views(dm.views[:2], dm.masks[:2], top_k=3)
+    assert rects.shape == (2, 3, 5) and torch.isfinite(rects).all()
+
+
+def test_bad_options():
+    from dlsr_torch.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="init"):
+        GraspNetModule(init="imagenet")
+    with pytest.raises(ConfigError, match="split"):
+        GraspViewDataModule(split="scene")
