@@ -12,6 +12,19 @@ Verbs:
     cv         cross-validated accuracy of a config: nested recognition CV (Table 1) or
                detection CV under the rectangle metric (Table 2)
     demo       the main job on the embedded synthetic default
+    export     write a trained model as a conv, a torchvision first layer, safetensors or ONNX
+
+export:
+    dlsr-grasp export --model MODEL_DIR --format conv|torchvision|safetensors|onnx --out PATH
+    conv         Conv2d(8, K, 6) with standardization + ZCA folded in (torch.save, weights-only;
+                 dlsr_torch.export.load_conv2d reads it)
+    torchvision  a ResNet (--arch, default resnet18, random init) whose conv1/bn1 hold the atoms;
+                 conv1 takes 3 channels, so --channels replace (an 8-input conv1) or rgb (the
+                 atoms' R, G, B slice) is required; --atoms picks the atoms of the 64 filters
+    safetensors  the folded conv (or, with --unfolded, standardization, ZCA and dictionary) with
+                 shapes and preprocessing in the metadata
+    onnx         the fast detector's per-position model (coders st, kmt, omp; LARS and the
+                 masked coders are refused)
 """
 
 from __future__ import annotations
@@ -346,6 +359,26 @@ def cmd_cv(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_export(args: argparse.Namespace) -> int:
+    from dlsr_torch.export import export
+    from dlsr_torch.io import load_model
+
+    model = load_model(args.model)
+    options: dict = {}
+    if args.format == "torchvision":
+        options = {"arch": args.arch, "channels": args.channels}
+        if args.atoms:
+            try:
+                options["atoms"] = [int(a) for a in args.atoms.split(",")]
+            except ValueError:
+                raise SystemExit(f"error: --atoms must be comma-separated integers, got {args.atoms!r}") from None
+    elif args.format == "safetensors":
+        options = {"folded": not args.unfolded}
+    payload = {"model": str(args.model), **export(model, args.format, args.out, **options)}
+    _write_json(args.json, payload)
+    return 0
+
+
 # --------------------------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="dlsr-grasp", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -456,6 +489,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--n-components", type=int, default=100, help="dictionary size d of the demo model")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("export", help="write a trained model as a conv, a torchvision first layer, safetensors or ONNX")
+    p.add_argument("--model", required=True, help="model folder written by train")
+    p.add_argument("--format", required=True, choices=["conv", "torchvision", "safetensors", "onnx"])
+    p.add_argument("--out", required=True, help="file to write, e.g. conv.pt, resnet18.pt, layer.safetensors, scorer.onnx")
+    p.add_argument("--arch", default="resnet18", help="torchvision: the model whose conv1/bn1 take the atoms")
+    p.add_argument("--channels", choices=["replace", "rgb"], help="torchvision: replace conv1 by an 8-input conv, or keep 3 "
+                   "inputs and use the atoms' R, G, B slice (required: conv1 takes 3 channels, the atoms 8)")
+    p.add_argument("--atoms", help="torchvision: comma-separated atom indices for conv1's filters (default: the first 64)")
+    p.add_argument("--unfolded", action="store_true", help="safetensors: store standardization, ZCA and dictionary, not the folded conv")
+    p.add_argument("--json", help="write the summary to this JSON file")
+    p.set_defaults(func=cmd_export)
     return parser
 
 
