@@ -12,16 +12,28 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import time
 from pathlib import Path
 from typing import Any, Sequence
 
 from dlsr_torch.coding.natural import LEARNER_NAMES
-from dlsr_torch.errors import ConfigError
+from dlsr_torch.errors import ConfigError, DataFormatError
 from dlsr_torch.evaluation.recognition import CVGrid, crops_of_dataset, nested_cross_validation
 from dlsr_torch.pipeline import PipelineConfig
 
-__all__ = ["TABLE1_CODERS", "PAPER_SELECTED", "load_table_configs", "run_recognition_table", "table_markdown", "run_dictionary_size_sweep"]
+__all__ = [
+    "TABLE1_CODERS",
+    "PAPER_SELECTED",
+    "load_table_configs",
+    "run_recognition_table",
+    "table_markdown",
+    "parse_table_markdown",
+    "read_benchmark_tables",
+    "table1_comparison",
+    "comparison_markdown",
+    "run_dictionary_size_sweep",
+]
 
 TABLE1_CODERS = ("lars", "mlars", "omp", "momp", "st", "n")
 LEARNER_LABELS = {"odl0": "ODL-0", "odl1": "ODL-1", "gsvq": "GSVQ", "nkm": "NKM", "rp": "RP", "r": "R"}
@@ -120,6 +132,138 @@ def table_markdown(table: dict[str, Any]) -> str:
             lines.append(f"| {LEARNER_LABELS[l]} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
+
+
+_HEADLINE = re.compile(
+    r"Recognition accuracy, (?P<split>\w+)-wise nested (?P<n_folds>\d+)x(?P<n_inner_folds>\d+) CV on "
+    r"(?P<n_images>\d+) images \((?P<n_rectangles>\d+) rectangles\)"
+)
+_CELL = re.compile(r"^(?P<mean>\d+(?:\.\d+)?) ± (?P<std>\d+(?:\.\d+)?) \((?P<seconds>\d+) s\)(?P<partial> \(partial\))?$")
+
+
+def parse_table_markdown(text: str) -> dict[str, Any]:
+    """Read back a table written by :func:`table_markdown` (also inside a BENCHMARKS.md section).
+
+    Returns:
+        ``{"split", "n_folds", "n_inner_folds", "n_images", "n_rectangles", "results": {name:
+        {"learner", "coder", "accuracy_mean", "accuracy_std", "seconds_combination",
+        "complete"}}}``, accuracies as fractions (rounded to the table's 0.01 %), only the
+        measured cells (a "–" cell is left out).
+
+    Raises:
+        DataFormatError: no headline or no table, an unknown learner or coder label, a cell that
+            is neither "–" nor ``mean ± std (t s)``.
+    """
+    head = _HEADLINE.search(text)
+    if head is None:
+        raise DataFormatError("no 'Recognition accuracy, <split>-wise nested KxK CV on N images (M rectangles)' headline")
+    learner_of = {v: k for k, v in LEARNER_LABELS.items()}
+    coder_of = {v: k for k, v in CODER_LABELS.items()}
+    rows = [line.strip() for line in text.splitlines() if line.strip().startswith("|")]
+    if len(rows) < 2 or not rows[0].startswith("| learner |"):
+        raise DataFormatError("no '| learner | ... |' table after the headline")
+    coders = []
+    for label in (c.strip() for c in rows[0].strip("|").split("|")[1:]):
+        if label not in coder_of:
+            raise DataFormatError(f"unknown coder column {label!r}; expected one of {', '.join(coder_of)}")
+        coders.append(coder_of[label])
+    results: dict[str, Any] = {}
+    for line in rows[2:]:
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        if cells[0] not in learner_of:
+            raise DataFormatError(f"unknown learner row {cells[0]!r}; expected one of {', '.join(learner_of)}")
+        if len(cells) != len(coders) + 1:
+            raise DataFormatError(f"row {cells[0]!r} has {len(cells) - 1} cells for {len(coders)} coder columns")
+        for coder, cell in zip(coders, cells[1:]):
+            if cell in ("–", "-", ""):
+                continue
+            m = _CELL.match(cell)
+            if m is None:
+                raise DataFormatError(f"cell {cell!r} of row {cells[0]!r}, column {CODER_LABELS[coder]!r} is not 'mean ± std (t s)'")
+            learner = learner_of[cells[0]]
+            results[f"{learner}_{coder}"] = {
+                "learner": learner, "coder": coder, "accuracy_mean": round(float(m["mean"]) / 100, 6), "accuracy_std": round(float(m["std"]) / 100, 6),
+                "seconds_combination": float(m["seconds"]), "complete": m["partial"] is None,
+            }
+    return {"split": head["split"], **{k: int(head[k]) for k in ("n_folds", "n_inner_folds", "n_images", "n_rectangles")}, "results": results}
+
+
+def read_benchmark_tables(path: str | os.PathLike) -> dict[str, dict[str, Any]]:
+    """The measured Table 1 sections of a BENCHMARKS.md (``recognition: Table 1, image-wise`` and
+    ``object-wise``), each parsed by :func:`parse_table_markdown`, with its ``date`` and
+    ``command`` lines added.
+
+    Returns:
+        ``{"image": table, "object": table}``; a split without a section is absent.
+
+    Raises:
+        DataFormatError: the file is missing, or a section is malformed (the section named).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise DataFormatError("benchmarks file not found", path)
+    text = path.read_text(encoding="utf-8")
+    out = {}
+    for split in ("image", "object"):
+        title = f"recognition: Table 1, {split}-wise"
+        m = re.search(rf"<!-- begin {re.escape(title)} -->(.*?)<!-- end {re.escape(title)} -->", text, flags=re.S)
+        if m is None:
+            continue
+        body = m.group(1)
+        try:
+            table = parse_table_markdown(body)
+        except DataFormatError as exc:
+            raise DataFormatError(f"section {title!r}: {exc}", path) from None
+        for key in ("date", "command"):
+            meta = re.search(rf"^- {key}: (.+)$", body, flags=re.M)
+            table[key] = meta.group(1).strip().strip("`") if meta else None
+        out[split] = table
+    return out
+
+
+def table1_comparison(measured: dict[str, dict[str, Any]], paper=None) -> list[dict[str, Any]]:
+    """Our measured Table 1 cells beside the paper's published ones.
+
+    Args:
+        measured: ``{split: table}`` as :func:`read_benchmark_tables` (or
+            :func:`run_recognition_table`) gives.
+        paper: published results (default :data:`dlsr_torch.evaluation.paper.PAPER_RESULTS`);
+            only recognition ones are used.
+
+    Returns:
+        One row per measured cell and per published cell, ordered by split, then learner and
+        coder as in Table 1: ``{"split", "combination", "label", "ours_mean", "ours_std",
+        "n_images", "paper", "paper_note"}`` (None where a side has no number).
+    """
+    from dlsr_torch.evaluation.paper import PAPER_RESULTS
+
+    paper = PAPER_RESULTS if paper is None else paper
+    published = {(r.split, r.combination): r for r in paper if r.task == "recognition" and r.combination}
+    keys = {(split, name) for split, t in measured.items() for name in t["results"]} | set(published)
+    order = {f"{l}_{c}": i * len(TABLE1_CODERS) + j for i, l in enumerate(LEARNER_NAMES) for j, c in enumerate(TABLE1_CODERS)}
+    rows = []
+    for split, name in sorted(keys, key=lambda k: (k[0] != "image", k[0], order.get(k[1], len(order)), k[1])):
+        cell = measured.get(split, {}).get("results", {}).get(name)
+        pub = published.get((split, name))
+        learner, coder = name.split("_", 1)
+        rows.append({
+            "split": split, "combination": name, "label": f"{LEARNER_LABELS.get(learner, learner)}-{CODER_LABELS.get(coder, coder)}",
+            "ours_mean": None if cell is None else cell["accuracy_mean"], "ours_std": None if cell is None else cell["accuracy_std"],
+            "n_images": measured[split]["n_images"] if cell is not None else None,
+            "paper": None if pub is None else pub.accuracy, "paper_note": "" if pub is None else pub.note,
+        })
+    return rows
+
+
+def comparison_markdown(rows: list[dict[str, Any]]) -> str:
+    """A markdown table of :func:`table1_comparison` rows (accuracies in %, "–" where unknown)."""
+    lines = ["| split | combination | ours (nested CV) | images | paper |", "|---|---|---|---|---|"]
+    for r in rows:
+        ours = "–" if r["ours_mean"] is None else f"{100 * r['ours_mean']:.2f} ± {100 * r['ours_std']:.2f}"
+        images = "–" if r["n_images"] is None else str(r["n_images"])
+        pub = "–" if r["paper"] is None else f"{100 * r['paper']:.2f} ({r['paper_note']})"
+        lines.append(f"| {r['split']}-wise | {r['label']} | {ours} | {images} | {pub} |")
+    return "\n".join(lines) + "\n"
 
 def run_dictionary_size_sweep(
     dataset,
