@@ -77,6 +77,7 @@ def evaluate_detection(
     detector: str = "exact",
     indices: Sequence[int] | None = None,
     progress: bool = True,
+    keep_detections: bool = False,
     **detector_kwargs,
 ) -> dict[str, Any]:
     """Detection accuracy of ``model`` on (a subset of) ``dataset``.
@@ -87,6 +88,8 @@ def evaluate_detection(
         detector: ``"exact"`` or ``"fast"``.
         indices: the images to use (default: all).
         progress: show a progress bar over images.
+        keep_detections: also keep each image's :class:`~dlsr_torch.detection.types.Detections`
+            (its top-k) under ``"detections"`` in ``per_image``, e.g. to draw them.
         **detector_kwargs: passed to the detector (``stride``, ``sizes``, ``angles_deg``, ...).
 
     Returns:
@@ -110,6 +113,8 @@ def evaluate_detection(
             "image_id": getattr(sample, "image_id", str(i)), "success": detection_success(d, sample.positives),
             "score": float(d.scores[0]), "top1": d.corners[0].tolist(), "seconds": seconds,
         })
+        if keep_detections:
+            per_image[-1]["detections"] = d
     n = len(per_image)
     return {
         "task": "detection",
