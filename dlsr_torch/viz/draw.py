@@ -17,10 +17,12 @@ import torch
 
 from dlsr_torch.errors import DataFormatError, ShapeError, check_shape
 
-__all__ = ["PLATE_COLOUR", "OPENING_COLOUR", "draw_grasps", "save_png"]
+__all__ = ["PLATE_COLOUR", "OPENING_COLOUR", "NEGATIVE_COLOURS", "MISSING_DEPTH_COLOUR", "draw_grasps", "draw_labelled", "depth_picture", "save_png", "encode_png"]
 
 PLATE_COLOUR = (220, 30, 30)  # RGB: the plates, red
 OPENING_COLOUR = (30, 90, 230)  # RGB: the opening, blue
+NEGATIVE_COLOURS = ((160, 160, 160), (90, 90, 90))  # RGB: plates and opening of a non-grasp, grays
+MISSING_DEPTH_COLOUR = (255, 0, 255)  # RGB: magenta, a colour no depth gray takes
 
 
 def _as_hwc_uint8(rgb: torch.Tensor | np.ndarray) -> np.ndarray:
@@ -73,6 +75,54 @@ def draw_grasps(
     return img
 
 
+def draw_labelled(rgb: torch.Tensor | np.ndarray, positives: torch.Tensor, negatives: torch.Tensor | None = None) -> np.ndarray:
+    """An image with its labelled rectangles: negatives thin in grays under the positives in the
+    plate / opening colours (the picture of ``dlsr-grasp draw --which both``).
+
+    Args:
+        rgb: ``(3, H, W)`` or ``(H, W, 3)``.
+        positives: ``(Np, 4, 2)`` corners; negatives: ``(Nn, 4, 2)`` corners or None.
+
+    Returns:
+        ``(H, W, 3)`` uint8 RGB.
+    """
+    picture = _as_hwc_uint8(rgb)
+    if negatives is not None and negatives.shape[0]:
+        picture = draw_grasps(picture, negatives, plate_colour=NEGATIVE_COLOURS[0], opening_colour=NEGATIVE_COLOURS[1], thickness=1)
+    return draw_grasps(picture, positives)
+
+
+def depth_picture(depth: torch.Tensor | np.ndarray, depth_mask: torch.Tensor | np.ndarray | None = None) -> np.ndarray:
+    """A depth map as a gray picture (near = bright), missing pixels in :data:`MISSING_DEPTH_COLOUR`.
+
+    The gray scale spans the 1st to 99th percentile of the valid depths, so a few outliers do not
+    flatten the table and the objects into one gray.
+
+    Args:
+        depth: ``(H, W)`` metres.
+        depth_mask: ``(H, W)`` bool, True where ``depth`` is valid (None: finite and > 0).
+
+    Returns:
+        ``(H, W, 3)`` uint8 RGB.
+    """
+    d = depth.detach().cpu().double().numpy() if isinstance(depth, torch.Tensor) else np.asarray(depth, dtype=np.float64)
+    if d.ndim != 2:
+        raise ShapeError(f"depth must be (H, W), got shape {d.shape}")
+    if depth_mask is None:
+        valid = np.isfinite(d) & (d > 0)
+    else:
+        valid = depth_mask.detach().cpu().numpy() if isinstance(depth_mask, torch.Tensor) else np.asarray(depth_mask)
+        if valid.shape != d.shape:
+            raise ShapeError(f"depth_mask must have the shape of depth {d.shape}, got {valid.shape}")
+        valid = valid.astype(bool) & np.isfinite(d)
+    out = np.empty((*d.shape, 3), dtype=np.uint8)
+    if valid.any():
+        lo, hi = np.percentile(d[valid], [1, 99])
+        gray = 1.0 - np.clip((np.where(valid, d, lo) - lo) / max(hi - lo, 1e-12), 0.0, 1.0)
+        out[:] = np.round(255 * gray)[..., None].astype(np.uint8)
+    out[~valid] = MISSING_DEPTH_COLOUR
+    return out
+
 def save_png(path: str | os.PathLike, picture: np.ndarray) -> Path:
     """Write an ``(H, W, 3)`` uint8 RGB picture to ``path`` as PNG; the folder is created."""
     path = Path(path)
@@ -80,3 +130,14 @@ def save_png(path: str | os.PathLike, picture: np.ndarray) -> Path:
     if not cv2.imwrite(str(path), cv2.cvtColor(np.ascontiguousarray(picture), cv2.COLOR_RGB2BGR)):
         raise DataFormatError("could not write the PNG (is the folder writable, does the name end in .png?)", path)
     return path
+
+
+def encode_png(picture: np.ndarray) -> bytes:
+    """The PNG bytes of an ``(H, W, 3)`` uint8 RGB picture (e.g. for ``IPython.display.Image``)."""
+    arr = np.asarray(picture)
+    if arr.ndim != 3 or arr.shape[2] != 3 or arr.dtype != np.uint8:
+        raise ShapeError(f"picture must be (H, W, 3) uint8 RGB, got shape {arr.shape} and dtype {arr.dtype}")
+    ok, buf = cv2.imencode(".png", cv2.cvtColor(np.ascontiguousarray(arr), cv2.COLOR_RGB2BGR))
+    if not ok:  # pragma: no cover - cv2 encodes any uint8 RGB array
+        raise ValueError("OpenCV could not encode the picture as PNG")
+    return buf.tobytes()
