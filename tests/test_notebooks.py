@@ -1,0 +1,93 @@
+"""The research notebooks (notebooks/*.ipynb) execute top to bottom on their small setting.
+
+Each runs in a fresh kernel with ``DLSR_NOTEBOOK_SMALL=1`` (see :mod:`dlsr_torch.viz.notebook`),
+its working directory ``notebooks/`` as in Jupyter; a cell that raises fails the test with the
+cell's traceback. The Cornell cells run when ``../shared/cornell`` (or ``$DLSR_CORNELL``) is
+there and print a note and skip when it is not; both ways are exercised.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from tests.conftest import PROJECT_ROOT
+
+nbformat = pytest.importorskip("nbformat")
+nbclient = pytest.importorskip("nbclient")
+pytest.importorskip("ipykernel")
+pytest.importorskip("matplotlib")
+
+NOTEBOOK_DIR = PROJECT_ROOT / "notebooks"
+NOTEBOOKS = sorted(NOTEBOOK_DIR.glob("[0-9][0-9]_*.ipynb"))
+CELL_TIMEOUT_S = 300  # a hung cell fails instead of stalling CI
+#: pictures each notebook shows at least (02 shows tables only)
+MIN_PICTURES = {"01_quickstart": 4, "03_detections": 1, "04_fig5": 1, "05_fig6_atoms": 2}
+#: what each notebook's outputs must show besides running (the paper's numbers beside ours)
+EXPECTED = {
+    "02_table1": ["| learner | LARS |", "NKM-LARS | – | – | 96.86"],
+    "03_detections": ["| exact (ours) |", "| fast (ours) |", "89.40 %"],
+    "04_fig5": ["| d | accuracy % |"],
+}
+
+
+def _execute(path, monkeypatch, tmp_path, **env):
+    """Run the notebook at ``path`` on the small setting; returns the executed notebook."""
+    monkeypatch.setenv("DLSR_NOTEBOOK_SMALL", "1")
+    monkeypatch.setenv("DLSR_NOTEBOOK_OUT", str(tmp_path))
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")  # the kernel shares 2 cores with pytest's own process
+    monkeypatch.setenv("MPLBACKEND", "module://matplotlib_inline.backend_inline")
+    for k, v in env.items():
+        monkeypatch.setenv(k, v)
+    nb = nbformat.read(path, as_version=4)
+    client = nbclient.NotebookClient(nb, timeout=CELL_TIMEOUT_S, kernel_name="python3",
+                                     resources={"metadata": {"path": str(NOTEBOOK_DIR)}})
+    client.execute()
+    return nb
+
+
+def _text(nb) -> str:
+    out = []
+    for cell in nb.cells:
+        for o in cell.get("outputs", []):
+            data = o.get("data", {})
+            out.append(o.get("text", "") if o.get("output_type") == "stream" else data.get("text/markdown", "") + data.get("text/plain", ""))
+    return "\n".join(out)
+
+
+def _n_images(nb) -> int:
+    return sum("image/png" in o.get("data", {}) for c in nb.cells for o in c.get("outputs", []))
+
+
+def test_the_notebooks_are_there():
+    names = [p.name for p in NOTEBOOKS]
+    assert names[:5] == ["01_quickstart.ipynb", "02_table1.ipynb", "03_detections.ipynb", "04_fig5.ipynb", "05_fig6_atoms.ipynb"]
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
+def test_notebook_is_committed_without_outputs_and_explains_itself(path):
+    nb = nbformat.read(path, as_version=4)
+    nbformat.validate(nb)
+    assert nb.cells[0].cell_type == "markdown" and nb.cells[0].source.startswith("# "), "the first cell says what the notebook shows"
+    for i, cell in enumerate(nb.cells):
+        if cell.cell_type == "code":
+            assert not cell.outputs and cell.execution_count is None, f"cell {i} has outputs; clear them before committing"
+            assert "import train" not in cell.source and "from tests" not in cell.source, f"cell {i}: notebooks import dlsr_torch only"
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
+def test_notebook_runs_on_the_small_setting(path, monkeypatch, tmp_path):
+    nb = _execute(path, monkeypatch, tmp_path)
+    text = _text(nb)
+    assert "setting: small (CI)" in text
+    assert _n_images(nb) >= MIN_PICTURES.get(path.stem, 0), f"{path.name} shows fewer pictures than it should"
+    if "Cornell absent" in text:
+        assert "note:" in text and "skipped" in text
+    for expected in EXPECTED.get(path.stem, []):
+        assert expected in text, f"{path.name}: {expected!r} not in its outputs"
+
+
+def test_quickstart_skips_cornell_cleanly_without_it(monkeypatch, tmp_path):
+    nb = _execute(NOTEBOOK_DIR / "01_quickstart.ipynb", monkeypatch, tmp_path, DLSR_CORNELL=str(tmp_path / "no_cornell_here"))
+    text = _text(nb)
+    assert "Cornell absent" in text and "note: the Cornell part needs the real Cornell data" in text and "no_cornell_here" in text
+    assert "Cornell: trained on" not in text
