@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from typing import Any, Mapping, Sequence
 
+import cv2
 import numpy as np
 import torch
 
@@ -142,6 +143,7 @@ def detector_comparison(
     *,
     top_k: int = 3,
     zoom: bool = True,
+    height: int | None = 240,
 ) -> np.ndarray:
     """One row per image, one column per detector: :func:`detection_picture` of each.
 
@@ -154,9 +156,12 @@ def detector_comparison(
         image_ids: which images, in order (default: every image of the first result).
         top_k: detections drawn per picture.
         zoom: crop each row to :func:`focus_box` of its truths and detections.
+        height: scale every picture to this many pixels high (None: as drawn), so rows of
+            different zooms line up.
 
     Returns:
-        ``(H, W, 3)`` uint8 RGB; each cell titled ``<detector> <image id>: hit/miss, <seconds> s``.
+        ``(H, W, 3)`` uint8 RGB; each cell titled ``<detector> <image id>: hit`` (or ``miss``);
+        the times are in ``results``, not in the picture (they depend on the machine's load).
     """
     if not results:
         raise ConfigError("results is empty: give at least one detector's evaluate_detection result")
@@ -185,8 +190,12 @@ def detector_comparison(
             box = focus_box([sample.positives] + [d.corners[:top_k] for d in dets.values()], tuple(sample.rgb.shape[-2:]))
         for name, rows in per_detector.items():
             p, d = rows[image_id], dets[name]
-            pictures.append(detection_picture(sample.rgb, sample.positives, d.corners, d.scores, success=p["success"], top_k=top_k, box=box))
-            titles.append(f"{name} {image_id}: {'hit' if p['success'] else 'miss'}, {p['seconds']:.1f} s")
+            picture = detection_picture(sample.rgb, sample.positives, d.corners, d.scores, success=p["success"], top_k=top_k, box=box)
+            if height is not None and picture.shape[0] != height:
+                width = max(1, round(picture.shape[1] * height / picture.shape[0]))
+                picture = cv2.resize(picture, (width, int(height)), interpolation=cv2.INTER_AREA)
+            pictures.append(picture)
+            titles.append(f"{name} {image_id}: {'hit' if p['success'] else 'miss'}")
     return side_by_side(pictures, titles, n_cols=len(per_detector))
 
 

@@ -134,7 +134,8 @@ def side_by_side(
 
     Args:
         pictures: ``(H_i, W_i, 3)`` uint8 RGB (or ``(H_i, W_i)`` / float in [0, 1]); sizes may
-            differ, each cell is as large as the largest picture and the picture sits top-left.
+            differ: a row is as high as its highest picture, a column as wide as its widest, and
+            each picture sits top-left in its cell.
         titles: one per picture, or None for no titles.
         n_cols: pictures per row (default: all in one row).
         gap: white pixels between cells.
@@ -150,12 +151,13 @@ def side_by_side(
     n_cols = len(cells) if n_cols is None else n_cols
     if isinstance(n_cols, bool) or not isinstance(n_cols, int) or n_cols < 1:
         raise ConfigError(f"n_cols must be a positive integer, got {n_cols!r}")
-    ch = max(c.shape[0] for c in cells)
-    cw = max(c.shape[1] for c in cells)
     n_rows = math.ceil(len(cells) / n_cols)
-    out = np.full((n_rows * (ch + gap) - gap, min(n_cols, len(cells)) * (cw + gap) - gap, 3), 255, dtype=np.uint8)
+    heights = [max(c.shape[0] for c in cells[r * n_cols : (r + 1) * n_cols]) for r in range(n_rows)]
+    widths = [max(c.shape[1] for c in cells[k::n_cols]) for k in range(min(n_cols, len(cells)))]
+    ys = np.cumsum([0] + [h + gap for h in heights])
+    xs = np.cumsum([0] + [w + gap for w in widths])
+    out = np.full((int(ys[-1]) - gap, int(xs[-1]) - gap, 3), 255, dtype=np.uint8)
     for i, c in enumerate(cells):
         r, k = divmod(i, n_cols)
-        y, x = r * (ch + gap), k * (cw + gap)
-        out[y : y + c.shape[0], x : x + c.shape[1]] = c
+        out[ys[r] : ys[r] + c.shape[0], xs[k] : xs[k] + c.shape[1]] = c
     return out

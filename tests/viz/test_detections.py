@@ -87,7 +87,7 @@ def test_split_hits_and_failures():
 
 def test_detector_comparison_one_row_per_image_one_column_per_detector():
     ds = [_sample("0100"), _sample("0101")]
-    grid = detector_comparison(ds, _results(), zoom=False)
+    grid = detector_comparison(ds, _results(), zoom=False, height=None)
     # cells: 120 + 22 (title) high, 160 wide, 6 px gaps
     assert grid.shape == (2 * 142 + 6, 2 * 160 + 6, 3)
     assert (grid[22 + 0, 160 + 6] == HIT_COLOUR).all()  # row 1, fast: hit
@@ -95,7 +95,8 @@ def test_detector_comparison_one_row_per_image_one_column_per_detector():
     assert (grid[142 + 6 + 22, 0] == HIT_COLOUR).all()  # row 2, exact: hit
     zoomed = detector_comparison(ds, _results(), ["0101"])
     # one row; both cells cropped to one box round the truth at (80, 60) and the miss at (20, 20)
-    assert zoomed.shape[0] == 142 and zoomed.shape[1] < 2 * 160 + 6
+    assert zoomed.shape[0] == 240 + 22  # scaled to the default row height, plus the title
+    assert zoomed.shape[1] < 2 * round(160 * 240 / 120) + 6  # narrower than the whole image scaled alike
     with pytest.raises(ConfigError, match="keep_detections=True"):
         detector_comparison(ds, {"exact": {"per_image": [{"image_id": "0100", "success": True, "seconds": 0.1}]}})
     with pytest.raises(ConfigError, match="'0999' is not in the dataset"):

@@ -81,12 +81,14 @@ def test_titled_and_side_by_side():
     assert t.shape == (22, 20, 3) and t.dtype == np.uint8 and (t[12:] == 0).all()
     assert (t[:12] < 255).any()  # the title was written
     s = side_by_side([a, b], ["a", "b"], gap=4)
-    cell_h, cell_w = 30 + 22, 20
-    assert s.shape == (cell_h, 2 * cell_w + 4, 3)
+    assert s.shape == (30 + 22, 20 + 4 + 15, 3)  # the row as high as b, each column as wide as its picture
     assert (s[22:52, 24:39] == 255).all()  # b (1.0 -> 255) in the second cell, below its title
     assert (s[22:32, 0:20] == 0).all()
     grid = side_by_side([a, a, a], n_cols=2, gap=2)
     assert grid.shape == (2 * 10 + 2, 2 * 20 + 2, 3)
+    mixed = side_by_side([a, a, b, b], n_cols=2, gap=2)  # row 0 as high as a, row 1 as high as b
+    assert mixed.shape == (10 + 2 + 30, 20 + 2 + 20, 3)
+    assert (mixed[0:10, 0:20] == 0).all() and (mixed[12:42, 0:15] == 255).all() and (mixed[12:42, 22:37] == 255).all()
     with pytest.raises(ShapeError, match="titles has 1 entries but there are 2"):
         side_by_side([a, a], ["one"])
     with pytest.raises(ShapeError, match="empty"):
