@@ -10,13 +10,13 @@ What it does (every setting is written to ``<out>/figures.json`` beside the pict
 3. ``detections.png`` — the exact and the fast detector side by side on held-out images of fold
    0, top-3 grasps over the labelled ones, framed green (top-1 correct under the rectangle
    metric) or red (miss); hits first, then failures. The candidate grid is coarser than the
-   paper's (:data:`FIGURE_GRID`: centres every 20 px, sides 30/50/70 px, angles every 30
+   paper's (:data:`FIGURE_GRID`: centres every 20 px, sides 30 and 60 px, angles every 45
    degrees) so the exact detector takes seconds, not minutes, per image on 2 cores.
 4. ``fig5.png`` — Fig. 5: recognition accuracy against d. Drawn from a measured sweep when one is
    given (``--fig5 results/fig5/fig5_image.json``, written by ``dlsr-grasp fig5``; default: that
    file when it exists); otherwise this command runs a small sweep itself (:data:`QUICK_SWEEP`:
-   NKM-N, d in 25 … 300, image-wise nested 3x2 CV, C in {0.001, 0.01, 0.1}, at most 50,000
-   training patches) and the picture says so. The paper's best cell (NKM-LARS, d = 300, 96.86 %
+   NKM-N, d in 25 … 300, image-wise nested 2x2 CV with C = 0.01, at most 50,000 training
+   patches; its checkpoints under ``<work>/fig5/quick``) and the picture says so. The paper's best cell (NKM-LARS, d = 300, 96.86 %
    on 885 images) is marked for reference.
 
 Without ``--data`` it uses ``$DLSR_CORNELL`` or ``../shared/cornell`` when present, else 33
@@ -40,10 +40,11 @@ __all__ = ["FIGURE_MODEL", "FIGURE_GRID", "QUICK_SWEEP", "SMALL", "fig5_points",
 #: the model behind atoms.png and detections.png (max_train_patches: 100k keeps the fit near 30 s)
 FIGURE_MODEL = dict(learner="nkm", coder="n", n_components=300, C=0.01, random_negatives=20, max_train_patches=100_000)
 #: the detection grid of detections.png: a coarse subset of the paper's (stride 10, sides 10..90
-#: every 10, angles every 15 degrees) so that the exact detector runs in seconds per image
-FIGURE_GRID = dict(stride=20, sizes=(30, 50, 70), angles_deg=tuple(range(0, 166, 30)))
+#: every 10, angles every 15 degrees; about 80x fewer candidates) so that the exact detector
+#: runs in seconds per image on 2 cores; a top-1 is still at most 22.5 degrees off a labelled angle
+FIGURE_GRID = dict(stride=20, sizes=(30, 60), angles_deg=(0, 45, 90, 135))
 #: the sweep fig5.png falls back to when no measured sweep is given
-QUICK_SWEEP = dict(sizes=(25, 50, 100, 200, 300), n_folds=3, n_inner_folds=2, C=(0.001, 0.01, 0.1), max_train_patches=50_000)
+QUICK_SWEEP = dict(sizes=(25, 50, 100, 200, 300), n_folds=2, n_inner_folds=2, C=(0.01,), max_train_patches=50_000)
 #: --small: everything shrunk to seconds (synthetic 240x320 scenes unless --data is given)
 SMALL = dict(
     # the geometry of configs/recognition/tiny.yaml (12x12 crops, 4x4 patches): 20x less work per
@@ -126,7 +127,9 @@ def fig5_points(
     geometry = {k: SMALL["model"][k] for k in ("crop_size", "patch_size")} if small else {}
     config = PipelineConfig(learner="nkm", coder="n", max_train_patches=q["max_train_patches"], seed=seed,
                             learner_kwargs=dict(learner_kwargs or {}), **geometry)
-    sweep = run_dictionary_size_sweep(dataset, config, q["sizes"], Path(work) / "fig5", n_folds=q["n_folds"], n_inner_folds=q["n_inner_folds"],
+    # one checkpoint folder per setting: a sweep resumes only its own folds
+    sweep = run_dictionary_size_sweep(dataset, config, q["sizes"], Path(work) / "fig5" / ("small" if small else "quick"),
+                                      n_folds=q["n_folds"], n_inner_folds=q["n_inner_folds"],
                                       grid=CVGrid(C=q["C"]), seed=seed, progress=progress)
     source = (f"quick sweep run by this command: nested {q['n_folds']}x{q['n_inner_folds']} CV, C in {list(q['C'])}, "
               f"<= {q['max_train_patches']} training patches")
@@ -193,7 +196,7 @@ def make_figures(
         log(f"{det} detector: top-1 correct on {sum(p['success'] for p in results[det]['per_image'])} of {len(test)} held-out images, "
             f"{results[det]['seconds_per_image']:.1f} s per image")
     hits, fails = split_hits_and_failures(results)
-    picture = _fit_width(detector_comparison(ds, results, hits + fails, top_k=3), 900)
+    picture = _fit_width(detector_comparison(ds, results, hits + fails, top_k=3, height=200), 900)  # 200 px rows keep the PNG small
     det_path = save_png(out / "detections.png", picture)
     log(f"wrote {det_path} ({len(hits)} images where both detectors hit, {len(fails)} where one misses)")
 
