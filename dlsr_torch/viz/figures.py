@@ -37,10 +37,10 @@ import numpy as np
 
 __all__ = ["FIGURE_MODEL", "FIGURE_GRID", "QUICK_SWEEP", "SMALL", "fig5_points", "make_figures", "main"]
 
-#: the model behind atoms.png and detections.png (max_train_patches: 100k keeps the fit near 30 s)
+#: the model behind atoms.png and detections.png (half the configs' 200k-patch budget: a shorter fit)
 FIGURE_MODEL = dict(learner="nkm", coder="n", n_components=300, C=0.01, random_negatives=20, max_train_patches=100_000)
 #: the detection grid of detections.png: a coarse subset of the paper's (stride 10, sides 10..90
-#: every 10, angles every 15 degrees; about 80x fewer candidates) so that the exact detector
+#: every 10, angles every 15 degrees; about 240x fewer candidates) so that the exact detector
 #: runs in seconds per image on 2 cores; a top-1 is still at most 22.5 degrees off a labelled angle
 FIGURE_GRID = dict(stride=20, sizes=(30, 60), angles_deg=(0, 45, 90, 135))
 #: the sweep fig5.png falls back to when no measured sweep is given
@@ -55,7 +55,7 @@ SMALL = dict(
     sweep=dict(sizes=(8, 16), n_folds=2, n_inner_folds=2, C=(0.01,), max_train_patches=5_000),
     n_scenes=8, scene_size=(240, 320), detect_images=2, max_train_images=4, max_test_images=2,
 )
-DEFAULT_FIG5 = Path("results/fig5/fig5_image.json")
+DEFAULT_FIG5 = Path("results/fig5/fig5_image.json")  # relative to the working directory, the project root
 
 
 def _fit_width(picture: np.ndarray, width: int) -> np.ndarray:
