@@ -52,6 +52,8 @@ def inference_ms(module, dm) -> tuple[float, float]:
     from dlsr_torch.graspnet import image_view
 
     module.eval()
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)  # the target is per image on 2 CPU cores, whatever the training used
     i = int(dm.val_index[0])
     v, m = dm.views[i : i + 1], dm.masks[i : i + 1]
     net_t, e2e_t = [], []
@@ -68,6 +70,7 @@ def inference_ms(module, dm) -> tuple[float, float]:
             view = image_view(s.rgb, s.depth, s.depth_mask, size=dm.view_size, scale=dm.scale)
             module.detect_views(view.channels[None], view.mask[None])
             e2e_t.append(time.perf_counter() - t)
+    torch.set_num_threads(threads)
     return statistics.median(net_t) * 1e3, statistics.median(e2e_t) * 1e3
 
 
@@ -77,6 +80,7 @@ def main() -> None:
     ap.add_argument("--splits", default="image,object")
     ap.add_argument("--folds", type=int, default=5)
     ap.add_argument("--epochs", type=int, default=40)
+    ap.add_argument("--run-folds", type=int, default=None, help="run only the first N of the --folds folds")
     ap.add_argument("--quick", action="store_true", help="1 fold, 2 epochs; no BENCHMARKS.md")
     args = ap.parse_args()
     warnings.simplefilter("ignore")
@@ -85,7 +89,7 @@ def main() -> None:
     logging.getLogger("lightning.pytorch").setLevel(logging.ERROR)
     from train.graspnet import GraspViewDataModule
 
-    n_run = 1 if args.quick else args.folds
+    n_run = 1 if args.quick else (args.run_folds or args.folds)
     epochs = 2 if args.quick else args.epochs
     rows, per_split, timing = [], {}, None
     base = None
@@ -118,7 +122,7 @@ def main() -> None:
         "from a 2-layer NKM/ST stack learned on 1000 random 24x24 windows of the training views (its learning time is "
         "inside the wall times); `random`: PyTorch's default init. Same head init, data, flips and budget.\n\n"
         + markdown_table(["split", "init", "accuracy %", "per fold", "mean of per-run best epoch %", "s to reach final acc", "s per run"], rows)
-        + f"\n\nInference on 2 CPU threads: network + decoding {timing[0]:.1f} ms per image; end to end from the RGB-D "
+        + f"\n\nTraining ran with {torch.get_num_threads()} torch thread(s). Inference on 2 CPU threads: network + decoding {timing[0]:.1f} ms per image; end to end from the RGB-D "
         f"arrays (channels, normals, search region, view, network, decoding) {timing[1]:.1f} ms per image."
     )
     if args.quick:
