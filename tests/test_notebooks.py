@@ -60,7 +60,8 @@ def _n_images(nb) -> int:
 
 def test_the_notebooks_are_there():
     names = [p.name for p in NOTEBOOKS]
-    assert names[:5] == ["01_quickstart.ipynb", "02_table1.ipynb", "03_detections.ipynb", "04_fig5.ipynb", "05_fig6_atoms.ipynb"]
+    assert names[:6] == ["01_quickstart.ipynb", "02_table1.ipynb", "03_detections.ipynb", "04_fig5.ipynb", "05_fig6_atoms.ipynb",
+                         "06_stacking_export.ipynb"]
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)

@@ -82,6 +82,8 @@ def main() -> None:
     ap.add_argument("--epochs", type=int, default=40)
     ap.add_argument("--run-folds", type=int, default=None, help="run only the first N of the --folds folds")
     ap.add_argument("--quick", action="store_true", help="1 fold, 2 epochs; no BENCHMARKS.md")
+    ap.add_argument("--timing-only", action="store_true",
+                    help="train fold 0 for 1 epoch and write only the inference times (for a quiet machine)")
     args = ap.parse_args()
     warnings.simplefilter("ignore")
     import logging
@@ -89,6 +91,17 @@ def main() -> None:
     logging.getLogger("lightning.pytorch").setLevel(logging.ERROR)
     from train.graspnet import GraspViewDataModule
 
+    if args.timing_only:
+        dm = GraspViewDataModule(args.data, fold=0)
+        dm.setup("fit")
+        module, _ = run_one(dm, "dlsr", 1)
+        torch.set_num_threads(2)
+        net_ms, e2e_ms = inference_ms(module, dm)
+        write_section("graspnet: inference time", (
+            f"GraspNet (k1 = k2 = 32) on one 80x80 view, median over repeated runs on 2 torch threads: network + decoding "
+            f"{net_ms:.1f} ms per image; end to end from the RGB-D arrays (channels, normals, search region, view, network, "
+            f"decoding) {e2e_ms:.1f} ms per image. Target: <= 100 ms per image on 2 CPU cores."))
+        return
     n_run = 1 if args.quick else (args.run_folds or args.folds)
     epochs = 2 if args.quick else args.epochs
     rows, per_split, timing = [], {}, None

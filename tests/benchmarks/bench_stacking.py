@@ -72,7 +72,7 @@ def main() -> None:
         args.folds = 2
     ds = CornellDataset(args.data)
     data = crops_of_dataset(ds, progress=True)
-    objects = ds.object_ids() if args.split == "object" else None
+    objects = ds.object_ids if args.split == "object" else None
     outer = _folds(args.split, list(range(len(ds))), objects, args.folds, 0)
     first = LayerConfig(n_channels=8, patch_size=6, n_components=args.k1, learner="nkm", coder="n", pool_size=3, pool_stride=2)
     second = LayerConfig(n_channels=2 * args.k1, patch_size=2, n_components=args.k2, learner="nkm", coder="n", seed=1)
