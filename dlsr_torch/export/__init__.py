@@ -1,17 +1,15 @@
 """Trained layers and detectors out of dlsr_torch: a conv, a torchvision first layer, a
 self-describing safetensors file, an ONNX graph.
 
-=============  =====================================================  ==========================
-format         what is written                                         read back with
-=============  =====================================================  ==========================
-conv           ``Conv2d(C, K, p)`` with standardization + ZCA folded   :func:`load_conv2d`
-torchvision    a torchvision model (ResNet-18) whose ``conv1``/``bn1``  :func:`load_torchvision`
-               hold the atoms (adaptations: :mod:`.torchvision`)
-safetensors    the folded conv (or the separate steps) with shapes     :func:`load_safetensors`
-               and preprocessing in the metadata
-onnx           the fast detector's per-position model                  onnxruntime,
-               (:class:`~dlsr_torch.detection.scorer.QuadrantScoreNet`) :class:`OnnxScorer`
-=============  =====================================================  ==========================
+* ``conv``: ``Conv2d(C, K, p)`` with standardization and ZCA folded in (:mod:`.conv`;
+  read back with :func:`load_conv2d`);
+* ``torchvision``: a torchvision model (ResNet-18) whose ``conv1`` / ``bn1`` hold the atoms, every
+  adaptation of channels and kernel size stated in :mod:`.torchvision` (:func:`load_torchvision`);
+* ``safetensors``: the folded conv, or the separate steps, with the shapes and the preprocessing
+  in the metadata (:mod:`.safetensors`; :func:`load_safetensors`);
+* ``onnx``: the fast detector's per-position model,
+  :class:`~dlsr_torch.detection.scorer.QuadrantScoreNet` (:mod:`.onnx`; run it with
+  onnxruntime, or inside the detector with :class:`OnnxScorer`).
 
 Every function takes "a fitted layer" — anything with ``standardizer``, ``whitening``,
 ``dictionary`` ``(K, P)``, ``config.n_channels``, ``config.patch_size`` and ``is_fitted`` (a
