@@ -48,23 +48,32 @@ def _blocks(detector, sample, n=8):
 
 
 def _parity(path, blocks, model):
-    """Max |onnxruntime - PyTorch float32| over the blocks, and the yardstick: PyTorch's own
-    float32 round-off, max |float32 - float64| of the same net on the same blocks."""
+    """onnxruntime against PyTorch float32 on the blocks: the max abs difference at the positions
+    that agree to round-off, the share of positions that do not (OMP atom flips), and the
+    yardstick, PyTorch's own float32 round-off (max |float32 - float64| of the same net)."""
     scorer = OnnxScorer(path)
     net64 = QuadrantScoreNet.from_recognizer(variant(model), torch.float64)
-    worst, rounding = 0.0, 0.0
+    worst, rounding, flipped, total = 0.0, 0.0, 0, 0
     for x, valid, ref in blocks:
         got = scorer(x, valid)
         assert got.shape == ref.shape and got.dtype == ref.dtype
-        worst = max(worst, float((got - ref).abs().max()))
+        d = (got - ref).abs().amax(dim=1)  # worst quadrant per position
+        flip = d > 1e-3 * float(ref.abs().max())  # far above round-off: another atom chosen
+        flipped, total = flipped + int(flip.sum()), total + flip.numel()
+        worst = max(worst, float(d[~flip].max()) if bool((~flip).any()) else 0.0)
         rounding = max(rounding, float((ref.double() - net64(x.double(), valid)).abs().max()))
-    return worst, rounding
+    return worst, rounding, flipped / total
 
 
-def _assert_parity(worst, rounding):
-    # measured: the ONNX difference is PyTorch's own float32 round-off (ratio 0.9-1.2 for st, kmt
-    # and omp, synthetic and real images); a wrong graph is off by the scores' size (~0.05-5)
-    assert worst <= 3 * rounding + 1e-7, (worst, rounding)
+def _assert_parity(coder, worst, rounding, flipped):
+    # The two backends sum in other orders, so they differ by float32 round-off: about PyTorch's
+    # own (float32 vs float64) on these blocks, up to 4.3x it for KMT on the K = 300 benchmark model
+    # (its distances sqrt(|y|^2 - 2a + |d|^2) cancel). A wrong graph is off by the scores' size,
+    # ~1e4x more. ST and KMT are continuous, so every position agrees; OMP's argmax may pick another
+    # atom at a near tie (none on these blocks; 65 of 3.0 M positions on the benchmark's 80 Cornell
+    # images, as many as float32 vs float64 in PyTorch: BENCHMARKS.md, "export: ONNX parity").
+    assert worst <= 10 * rounding + 1e-7, (worst, rounding)
+    assert flipped <= (0.01 if coder == "omp" else 0.0), flipped
 
 
 @pytest.mark.parametrize("coder", ["kmt", "st", "omp"])
@@ -74,14 +83,14 @@ def test_onnxruntime_equals_pytorch_on_detector_blocks(tiny_model, tiny_dataset,
     path = export_onnx(det, tmp_path / f"{coder}.onnx")
     blocks = _blocks(det, tiny_dataset[5])
     assert len(blocks) == 8 and blocks[0][0].shape == (1, 8, 37, 37)
-    _assert_parity(*_parity(path, blocks, model))
+    _assert_parity(coder, *_parity(path, blocks, model))
     # dynamic batch and size: other blocks, batched
     x = torch.cat([b[0][:, :, :20, :25] for b in blocks[:3]])
     v = torch.cat([b[1][:, :, :20, :25] for b in blocks[:3]])
     ref = det.scorer(x, v)
     got = OnnxScorer(path)(x, v)
     assert got.shape == (3, 4, 15, 20)
-    torch.testing.assert_close(got, ref, rtol=0, atol=1e-5 * max(float(ref.abs().max()), 1.0))
+    _assert_parity(coder, *_parity(path, [(x, v, ref)], model))
 
 
 def test_metadata_and_graph(tiny_model, tmp_path):
@@ -127,7 +136,7 @@ def test_real_cornell_image(tiny_model, cornell_root, tmp_path):
         model = variant(tiny_model, None if coder == "kmt" else coder, torch.float32)
         det = FastDetector(model, **GRID)
         blocks = _blocks(det, ds[0], n=6)
-        _assert_parity(*_parity(export_onnx(det, tmp_path / f"{coder}.onnx"), blocks, model))
+        _assert_parity(coder, *_parity(export_onnx(det, tmp_path / f"{coder}.onnx"), blocks, model))
 
 
 @pytest.mark.parametrize("coder", ["lars", "mlars", "momp"])
