@@ -102,3 +102,23 @@ def test_bad_stacks(crops):
         stack(c[:, :3], m)
     with pytest.raises(ShapeError, match="square"):
         stack.layers[1].encode(torch.zeros(2, 32, 9, 8))
+
+
+def test_a_stacked_layer_exports_as_a_conv_and_safetensors(crops, tmp_path):
+    """Layer 2 of a stack (on pooled code maps) folds into a Conv2d like the first layer does."""
+    import torch.nn.functional as F
+
+    from dlsr_torch.export import load_safetensors, save_safetensors, to_conv2d
+
+    c, m, _ = crops
+    stack = StackedDLSR(two_layers()).fit(c, m)
+    maps, valid = stack.layers[0](c, m)
+    layer = stack.layers[1]
+    full = valid.all(dim=(1, 2))
+    x = maps[full][:4].double()
+    codes, _ = layer.encode(x)
+    conv = to_conv2d(layer, torch.float64)
+    assert conv.weight.shape == (12, 32, 3, 3)
+    assert torch.allclose(F.softshrink(conv(x), layer.coder.tau), codes, atol=1e-8)
+    loaded = load_safetensors(save_safetensors(layer, tmp_path / "layer2.safetensors"))
+    assert loaded.metadata["n_channels"] == 32 and loaded.metadata["patch_size"] == 3
