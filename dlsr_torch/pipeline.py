@@ -26,7 +26,7 @@ from typing import Any, Callable, Iterable
 import torch
 from torch import nn
 
-from dlsr_torch.coding.natural import CODER_NAMES, LEARNER_NAMES, Coder, CoderSpec, resolve_coder
+from dlsr_torch.coding.natural import Coder, CoderSpec, check_learner_coder, resolve_coder
 from dlsr_torch.errors import ConfigError, NotFittedError, check_float, check_shape
 from dlsr_torch.pooling import QuadrantSumPool
 
@@ -86,12 +86,7 @@ class PipelineConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        self.learner = str(self.learner).lower()
-        self.coder = str(self.coder).lower()
-        if self.learner not in LEARNER_NAMES:
-            raise ConfigError(f"learner: unknown learner {self.learner!r}; expected one of {', '.join(LEARNER_NAMES)}")
-        if self.coder not in CODER_NAMES:
-            raise ConfigError(f"coder: unknown coder {self.coder!r}; expected one of {', '.join(CODER_NAMES)}")
+        self.learner, self.coder = check_learner_coder(self.learner, self.coder)
         for name in ("n_components", "crop_size", "patch_size", "n_channels", "max_train_patches", "chunk_size", "n_nonzero_coefs"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
@@ -328,7 +323,7 @@ class DLSRFeatures(nn.Module):
     def fit(self, crops: torch.Tensor, crop_mask: torch.Tensor, *, generator: torch.Generator | None = None) -> "DLSRFeatures":
         """Fit standardization, ZCA and the dictionary on training crops (labels unused)."""
         from dlsr_torch.dictionaries import make_learner
-        from dlsr_torch.dictionaries.unsupervised import fit_whitened_dictionary
+        from dlsr_torch.dictionaries.unsupervised import fit_whitened_dictionary, learner_options
         from dlsr_torch.patches import extract_patches
 
         self._check_crops(crops, crop_mask)
@@ -339,11 +334,7 @@ class DLSRFeatures(nn.Module):
             for s in range(0, crops.shape[0], cfg.chunk_size):
                 yield extract_patches(crops[s : s + cfg.chunk_size], crop_mask[s : s + cfg.chunk_size], cfg.patch_size)
 
-        learner_kwargs = dict(cfg.learner_kwargs)
-        if cfg.learner == "odl0":
-            learner_kwargs.setdefault("n_nonzero_coefs", cfg.n_nonzero_coefs)
-        if cfg.learner == "odl1":
-            learner_kwargs.setdefault("alpha", cfg.alpha)
+        learner_kwargs = learner_options(cfg.learner, cfg.learner_kwargs, alpha=cfg.alpha, n_nonzero_coefs=cfg.n_nonzero_coefs)
         self.dictionary = fit_whitened_dictionary(
             chunks,
             self.standardizer,

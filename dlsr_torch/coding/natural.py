@@ -30,7 +30,7 @@ from torch import nn
 
 from dlsr_torch.errors import ConfigError
 
-__all__ = ["CODER_NAMES", "LEARNER_NAMES", "Coder", "make_coder", "natural_coder_spec", "resolve_coder"]
+__all__ = ["CODER_NAMES", "LEARNER_NAMES", "Coder", "make_coder", "natural_coder_spec", "resolve_coder", "check_learner_coder"]
 
 CODER_NAMES = ("lars", "mlars", "omp", "momp", "st", "kmt", "n")
 LEARNER_NAMES = ("odl0", "odl1", "gsvq", "nkm", "rp", "r")
@@ -45,6 +45,16 @@ class CoderSpec:
     alpha: float = 0.1
     n_nonzero_coefs: int = 5
     tau: float = 0.0
+
+
+def check_learner_coder(learner: str, coder: str) -> tuple[str, str]:
+    """Lower-cased ``(learner, coder)`` names of Table 1, or a ConfigError naming the valid ones."""
+    learner, coder = str(learner).lower(), str(coder).lower()
+    if learner not in LEARNER_NAMES:
+        raise ConfigError(f"learner: unknown learner {learner!r}; expected one of {', '.join(LEARNER_NAMES)}")
+    if coder not in CODER_NAMES:
+        raise ConfigError(f"coder: unknown coder {coder!r}; expected one of {', '.join(CODER_NAMES)}")
+    return learner, coder
 
 
 def natural_coder_spec(learner: str, *, alpha: float = 0.1, n_nonzero_coefs: int = 5) -> CoderSpec:

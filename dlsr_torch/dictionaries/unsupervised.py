@@ -16,7 +16,18 @@ from typing import Callable, Iterable
 
 import torch
 
-__all__ = ["fit_whitened_dictionary"]
+__all__ = ["fit_whitened_dictionary", "learner_options"]
+
+
+def learner_options(learner: str, learner_kwargs: dict, *, alpha: float, n_nonzero_coefs: int) -> dict:
+    """The learner's keyword arguments: ``learner_kwargs``, with ODL-0 given the config's gamma
+    and ODL-1 its lambda unless ``learner_kwargs`` sets them (the same gamma / lambda then code)."""
+    kwargs = dict(learner_kwargs)
+    if learner == "odl0":
+        kwargs.setdefault("n_nonzero_coefs", n_nonzero_coefs)
+    if learner == "odl1":
+        kwargs.setdefault("alpha", alpha)
+    return kwargs
 
 
 def fit_whitened_dictionary(

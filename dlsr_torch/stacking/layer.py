@@ -35,7 +35,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from dlsr_torch.coding.natural import CODER_NAMES, LEARNER_NAMES, Coder, CoderSpec, resolve_coder
+from dlsr_torch.coding.natural import Coder, CoderSpec, check_learner_coder, resolve_coder
 from dlsr_torch.errors import ConfigError, NotFittedError, ShapeError, check_float, check_shape
 
 __all__ = ["LayerConfig", "DictionaryLayer"]
@@ -83,12 +83,7 @@ class LayerConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        self.learner = str(self.learner).lower()
-        self.coder = str(self.coder).lower()
-        if self.learner not in LEARNER_NAMES:
-            raise ConfigError(f"learner: unknown learner {self.learner!r}; expected one of {', '.join(LEARNER_NAMES)}")
-        if self.coder not in CODER_NAMES:
-            raise ConfigError(f"coder: unknown coder {self.coder!r}; expected one of {', '.join(CODER_NAMES)}")
+        self.learner, self.coder = check_learner_coder(self.learner, self.coder)
         for name in ("n_channels", "patch_size", "n_components", "pool_size", "max_train_patches", "chunk_size", "n_nonzero_coefs"):
             _positive_int(name, getattr(self, name))
         if self.pool_stride is None:
@@ -189,16 +184,12 @@ class DictionaryLayer(nn.Module):
     def fit(self, maps: torch.Tensor, mask: torch.Tensor | None = None, *, generator: torch.Generator | None = None) -> "DictionaryLayer":
         """Learn the standardization, ZCA and dictionary on ``maps (N, C, n, n)`` (no labels)."""
         from dlsr_torch.dictionaries import make_learner
-        from dlsr_torch.dictionaries.unsupervised import fit_whitened_dictionary
+        from dlsr_torch.dictionaries.unsupervised import fit_whitened_dictionary, learner_options
 
         mask = self._check(maps, mask)
         cfg = self.config
         g = generator if generator is not None else torch.Generator().manual_seed(cfg.seed)
-        kwargs = dict(cfg.learner_kwargs)
-        if cfg.learner == "odl0":
-            kwargs.setdefault("n_nonzero_coefs", cfg.n_nonzero_coefs)
-        if cfg.learner == "odl1":
-            kwargs.setdefault("alpha", cfg.alpha)
+        kwargs = learner_options(cfg.learner, cfg.learner_kwargs, alpha=cfg.alpha, n_nonzero_coefs=cfg.n_nonzero_coefs)
         self.dictionary = fit_whitened_dictionary(
             lambda: (xm for _, xm in self._chunks(maps, mask)),
             self.standardizer,
