@@ -322,8 +322,7 @@ class DLSRFeatures(nn.Module):
     # -- unsupervised fit ----------------------------------------------------------------------
     def fit(self, crops: torch.Tensor, crop_mask: torch.Tensor, *, generator: torch.Generator | None = None) -> "DLSRFeatures":
         """Fit standardization, ZCA and the dictionary on training crops (labels unused)."""
-        from dlsr_torch.dictionaries import make_learner
-        from dlsr_torch.dictionaries.unsupervised import fit_whitened_dictionary, learner_options
+        from dlsr_torch.dictionaries.unsupervised import fit_whitened_dictionary
         from dlsr_torch.patches import extract_patches
 
         self._check_crops(crops, crop_mask)
@@ -334,16 +333,7 @@ class DLSRFeatures(nn.Module):
             for s in range(0, crops.shape[0], cfg.chunk_size):
                 yield extract_patches(crops[s : s + cfg.chunk_size], crop_mask[s : s + cfg.chunk_size], cfg.patch_size)
 
-        learner_kwargs = learner_options(cfg.learner, cfg.learner_kwargs, alpha=cfg.alpha, n_nonzero_coefs=cfg.n_nonzero_coefs)
-        self.dictionary = fit_whitened_dictionary(
-            chunks,
-            self.standardizer,
-            self.whitening,
-            lambda seed: make_learner(cfg.learner, n_components=cfg.n_components, seed=seed, **learner_kwargs),
-            n_components=cfg.n_components,
-            max_train_patches=cfg.max_train_patches,
-            generator=g,
-        )
+        self.dictionary = fit_whitened_dictionary(chunks, self.standardizer, self.whitening, cfg, generator=g)
         return self
 
     # -- features ------------------------------------------------------------------------------

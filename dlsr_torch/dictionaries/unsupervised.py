@@ -34,10 +34,8 @@ def fit_whitened_dictionary(
     patch_chunks: Callable[[], Iterable[tuple[torch.Tensor, torch.Tensor]]],
     standardizer,
     whitening,
-    make_learner: Callable[[int], object],
+    config,
     *,
-    n_components: int,
-    max_train_patches: int,
     generator: torch.Generator,
 ) -> torch.Tensor:
     """Fit ``standardizer`` and ``whitening`` in place and return the learned dictionary.
@@ -51,9 +49,11 @@ def fit_whitened_dictionary(
             ``(M, L, P)`` with bool entry masks ``(M, L, P)`` (:func:`dlsr_torch.patches.extract_patches`).
         standardizer: a :class:`~dlsr_torch.patches.ChannelStandardizer` (reset and fitted here).
         whitening: a :class:`~dlsr_torch.patches.ZCAWhitening` (fitted here).
-        make_learner: ``seed -> learner`` with ``fit(x (N, P))`` and ``components_ (K, P)``.
-        n_components: K, to check there are enough fully valid patches.
-        max_train_patches: cap of the subset given to ZCA and the learner.
+        config: the learner's settings, read by name: ``learner``, ``learner_kwargs``,
+            ``n_components`` (K), ``alpha`` / ``n_nonzero_coefs`` (ODL's lambda / gamma, see
+            :func:`learner_options`) and ``max_train_patches`` (cap of the subset given to ZCA
+            and the learner); a :class:`~dlsr_torch.pipeline.PipelineConfig` or a
+            :class:`~dlsr_torch.stacking.LayerConfig`.
         generator: the source of the subset draw and of the learner's seed (in that order).
 
     Returns:
@@ -71,15 +71,19 @@ def fit_whitened_dictionary(
         z = standardizer.transform(x, m).reshape(-1, x.shape[-1])
         keep.append(z[m.reshape(-1, m.shape[-1]).all(dim=1)])
     n_valid = sum(int(k.shape[0]) for k in keep)
-    if n_valid < n_components:
+    if n_valid < config.n_components:
         raise ValueError(
-            f"only {n_valid} fully valid training patches for a dictionary of {n_components} atoms; "
+            f"only {n_valid} fully valid training patches for a dictionary of {config.n_components} atoms; "
             "give more rectangles or a smaller n_components"
         )
     pool = torch.cat(keep)
-    if pool.shape[0] > max_train_patches:
-        pool = pool[torch.randperm(pool.shape[0], generator=generator)[:max_train_patches]]
+    if pool.shape[0] > config.max_train_patches:
+        pool = pool[torch.randperm(pool.shape[0], generator=generator)[: config.max_train_patches]]
     whitening.fit(pool)
-    learner = make_learner(int(torch.randint(0, 2**31 - 1, (1,), generator=generator)))
+    from dlsr_torch.dictionaries import make_learner
+
+    kwargs = learner_options(config.learner, config.learner_kwargs, alpha=config.alpha, n_nonzero_coefs=config.n_nonzero_coefs)
+    seed = int(torch.randint(0, 2**31 - 1, (1,), generator=generator))
+    learner = make_learner(config.learner, n_components=config.n_components, seed=seed, **kwargs)
     learner.fit(whitening.transform(pool))
     return learner.components_.detach().to(torch.float32).clone()

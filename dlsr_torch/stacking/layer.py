@@ -183,22 +183,13 @@ class DictionaryLayer(nn.Module):
     # -- unsupervised fit ----------------------------------------------------------------------
     def fit(self, maps: torch.Tensor, mask: torch.Tensor | None = None, *, generator: torch.Generator | None = None) -> "DictionaryLayer":
         """Learn the standardization, ZCA and dictionary on ``maps (N, C, n, n)`` (no labels)."""
-        from dlsr_torch.dictionaries import make_learner
-        from dlsr_torch.dictionaries.unsupervised import fit_whitened_dictionary, learner_options
+        from dlsr_torch.dictionaries.unsupervised import fit_whitened_dictionary
 
         mask = self._check(maps, mask)
         cfg = self.config
         g = generator if generator is not None else torch.Generator().manual_seed(cfg.seed)
-        kwargs = learner_options(cfg.learner, cfg.learner_kwargs, alpha=cfg.alpha, n_nonzero_coefs=cfg.n_nonzero_coefs)
-        self.dictionary = fit_whitened_dictionary(
-            lambda: (xm for _, xm in self._chunks(maps, mask)),
-            self.standardizer,
-            self.whitening,
-            lambda seed: make_learner(cfg.learner, n_components=cfg.n_components, seed=seed, **kwargs),
-            n_components=cfg.n_components,
-            max_train_patches=cfg.max_train_patches,
-            generator=g,
-        )
+        chunks = lambda: (xm for _, xm in self._chunks(maps, mask))  # noqa: E731
+        self.dictionary = fit_whitened_dictionary(chunks, self.standardizer, self.whitening, cfg, generator=g)
         return self
 
     # -- coding --------------------------------------------------------------------------------
