@@ -133,7 +133,7 @@ class ExactDetector:
         from dlsr_torch.geometry import centre_to_corners, wrap_angle
 
         t0 = time.perf_counter()
-        region = search_region(depth, depth_mask, intrinsics=self.intrinsics, image_id=image_id, **self.region_kwargs)
+        region = search_region(depth, depth_mask, rgb=rgb, intrinsics=self.intrinsics, image_id=image_id, **self.region_kwargs)
         rects = candidate_grid(region, stride=self.stride, sizes=self.sizes, angles_deg=self.angles_deg)
         rects[:, 2] = wrap_angle(rects[:, 2])
         channels, mask = rgbd_to_channels(rgb, depth, depth_mask, self.intrinsics)

@@ -318,7 +318,7 @@ class FastDetector(nn.Module):
         from dlsr_torch.geometry import centre_to_corners, wrap_angle
 
         start = time.perf_counter()
-        region = search_region(depth, depth_mask, intrinsics=self.intrinsics, image_id=image_id, **self.region_kwargs)
+        region = search_region(depth, depth_mask, rgb=rgb, intrinsics=self.intrinsics, image_id=image_id, **self.region_kwargs)
         rects = candidate_grid(region, stride=self.stride, sizes=self.sizes, angles_deg=self.angles_deg)
         if rects.shape[0] == 0:
             raise ValueError(f"the search region {region.box} holds no candidate centre; lower stride or enlarge the region")

@@ -18,7 +18,14 @@ only around the objects rather than over the whole image. No ground truth is use
    points (:func:`dlsr_torch.channels.depth_to_points`, depth read as range);
 3. the foreground is every valid pixel nearer to the camera than the table surface (in ``z``) by
    more than ``min_height`` metres, cleaned by a small morphological opening (``opening`` × ``opening``,
-   via ``max_pool2d``) that removes isolated noisy pixels;
+   via ``max_pool2d``) that removes isolated noisy pixels, and only its connected components
+   that stand on the table are kept: those with at least ``min_support`` of their surrounding
+   ring on the table surface. With the RGB image, table-plane pixels whose colour differs from
+   the table's median colour by more than ``colour_threshold`` join the foreground first: thin
+   objects (a pen, a cable, glasses lying flat) rise less than ``min_height`` and are visible
+   in colour only (32 of the 80 Cornell images here). Extrapolated past the table, the fitted surface also puts the
+   wall behind the table and the table's edges "above" it; on the real Cornell images that
+   made the box the whole image;
 4. the search box is the foreground's bounding box dilated by ``margin`` pixels and clipped to the
    image; ``centre_mask`` is the foreground dilated by the same ``margin`` (a square structuring
    element), where candidate centres may lie (:func:`dlsr_torch.detection.candidates.candidate_grid`).
@@ -51,6 +58,9 @@ __all__ = ["SearchRegion", "SearchRegionWarning", "search_region", "fit_table_su
 #: the real Cornell d.tiff files carry ~33 bogus ~0.03 m pixels in column 0.
 MIN_VALID_DEPTH = 0.2
 
+
+#: a depth step (metres, between 4-neighbours) larger than this is an occluding contour
+DEPTH_EDGE_JUMP = 0.03
 
 #: pixels (a random subsample of the valid ones) the table surface is fitted on
 N_FIT_PIXELS = 32768
@@ -178,6 +188,148 @@ def _erode(mask: torch.Tensor, radius: int) -> torch.Tensor:
     return ~_dilate(~mask, radius)
 
 
+def _supported_components(
+    fg: torch.Tensor, table: torch.Tensor, valid: torch.Tensor, *, ring: int, min_support: float, foot: torch.Tensor | None = None
+) -> torch.Tensor:
+    """The connected components (8-connected) of ``fg`` that stand on the table.
+
+    A component is kept when at least ``min_support`` of the pixels of its ring (its dilation by
+    ``ring`` pixels, square element, minus itself) are table-surface inliers. With ``foot``
+    (``(H, W)`` bool, True where a pixel's orthogonal projection onto the table plane lands on a
+    table pixel), a component that misses ``min_support`` is still kept when it does not touch
+    the image border, at least half of it stands over the table and its ring has half of
+    ``min_support`` (a tall box hides the wall behind it). Ring pixels with no
+    valid depth (the Kinect's shadows beside objects) are left out of the count; pixels past the
+    image border are counted, as unsupported. An object on the table is surrounded by table; the
+    wall behind it, the table's edge and the floor past it are not (they touch the border, the
+    table on one side only).
+    """
+    import cv2
+
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(fg.cpu().numpy().astype("uint8"), connectivity=8)
+    if n <= 1:
+        return fg
+    height, width = fg.shape
+    lab = torch.from_numpy(labels).to(fg.device)
+    tab = table.to(torch.bool)
+    unseen = ~valid  # left out of the ring's count
+    if foot is not None:
+        # share of each component's pixels whose foot on the table plane is table
+        lab_t = torch.from_numpy(labels).flatten().long()
+        counts = torch.bincount(lab_t, minlength=n).double()
+        on = torch.bincount(lab_t, weights=foot.flatten().double().cpu(), minlength=n)
+        foot_share = on / counts.clamp_min(1)
+    keep = torch.zeros(n, dtype=torch.bool)
+    for c in range(1, n):
+        x, y, w, h = (int(v) for v in stats[c, :4])
+        # the component's box grown by the ring, in a frame that extends past the image border
+        x0, y0, x1, y1 = x - ring, y - ring, x + w + ring, y + h + ring
+        comp = torch.zeros(y1 - y0, x1 - x0, dtype=torch.bool, device=fg.device)
+        sup = torch.zeros_like(comp)
+        ign = torch.zeros_like(comp)
+        cx0, cy0, cx1, cy1 = max(x0, 0), max(y0, 0), min(x1, width), min(y1, height)
+        comp[cy0 - y0 : cy1 - y0, cx0 - x0 : cx1 - x0] = lab[cy0:cy1, cx0:cx1] == c
+        sup[cy0 - y0 : cy1 - y0, cx0 - x0 : cx1 - x0] = tab[cy0:cy1, cx0:cx1]
+        ign[cy0 - y0 : cy1 - y0, cx0 - x0 : cx1 - x0] = unseen[cy0:cy1, cx0:cx1]
+        band = _dilate(comp, ring) & ~comp & ~ign
+        n_band = int(band.sum())
+        ring_ok = n_band > 0 and int((band & sup).sum()) >= min_support * n_band
+        if foot is not None and not ring_ok:
+            # a tall object hides the wall behind it, so its ring is half wall: then a component
+            # that stands over the table and does not reach the image border (the wall does)
+            # needs half the ring support
+            inner = x > 0 and y > 0 and x + w < width and y + h < height
+            ring_ok = inner and bool(foot_share[c] >= 0.5) and n_band > 0 and int((band & sup).sum()) >= 0.5 * min_support * n_band
+        keep[c] = ring_ok
+    return keep.to(fg.device)[lab]
+
+
+def _box_mean(x: torch.Tensor, weight: torch.Tensor, radius: int) -> torch.Tensor:
+    """Weighted local mean of ``x (C, H, W)`` over ``(2r+1)²`` windows, weights ``(H, W)``."""
+    k = 2 * radius + 1
+    num = F.avg_pool2d((x * weight)[None], k, stride=1, padding=radius, count_include_pad=False)[0]
+    den = F.avg_pool2d(weight[None, None], k, stride=1, padding=radius, count_include_pad=False)[0]
+    return num / den.clamp_min(1e-12)
+
+
+def _colour_foreground(rgb: torch.Tensor, table: torch.Tensor, threshold: float, radius: int = 40) -> torch.Tensor:
+    """``(H, W)`` bool: table-plane pixels whose colour is farther than ``threshold`` (RGB in
+    [0, 1], Euclidean) from the table's local colour: the mean colour of the table-plane pixels
+    within ``radius`` px, computed at quarter resolution (it follows the shading across the
+    table), where the most distinct tenth of them is left out first, so an object does not tint
+    its own background."""
+    x = rgb.to(torch.float64)
+    if not rgb.dtype.is_floating_point:
+        x = x / 255.0
+    if int(table.sum()) == 0:
+        return torch.zeros_like(table)
+    h, w = table.shape
+    small = F.avg_pool2d(x[None], 4, ceil_mode=True)[0]
+    tab = F.avg_pool2d(table[None, None].to(torch.float64), 4, ceil_mode=True)[0, 0]
+    r = max(radius // 4, 1)
+    local = _box_mean(small, tab, r)
+    dist = (small - local).norm(dim=0)
+    # second pass without the pixels unlike their surroundings (the objects)
+    cut = torch.quantile(dist[tab > 0.5], 0.9) if bool((tab > 0.5).any()) else dist.max()
+    local = _box_mean(small, tab * (dist <= cut), r)
+    local = F.interpolate(local[None], scale_factor=4, mode="bilinear", align_corners=False)[0, :, :h, :w]
+    return table & ((x - local).norm(dim=0) > threshold)
+
+
+def _foot_on_table(points: torch.Tensor, valid: torch.Tensor, plane: torch.Tensor, table: torch.Tensor, intr) -> torch.Tensor | None:
+    """``(H, W)`` bool: valid pixels whose 3-D point, dropped orthogonally onto the table plane
+    and seen by the camera, lands inside the table's outline (:func:`_table_hull`; an object
+    hides the table under it, so its feet land on itself). The wall behind the table stands past
+    the table's far edge, so its feet do not; None when there is no plane."""
+    if not bool(torch.isfinite(plane).all()):
+        return None
+    h, w = valid.shape
+    n, dd = plane[:3], plane[3]
+    feet = points - (points @ n + dd)[:, None] * n[None, :]  # (V, 3)
+    zf = feet[:, 2].clamp_min(1e-6)
+    u = torch.round(intr.fx * feet[:, 0] / zf + intr.cx).long()
+    v = torch.round(intr.fy * feet[:, 1] / zf + intr.cy).long()
+    inside = (feet[:, 2] > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    tab = _table_hull(table)
+    ok = torch.zeros(points.shape[0], dtype=torch.bool, device=valid.device)
+    ok[inside] = tab[v[inside], u[inside]]
+    out = torch.zeros_like(valid)
+    out[valid] = ok
+    return out
+
+
+def _table_hull(table: torch.Tensor) -> torch.Tensor:
+    """``(H, W)`` bool: the convex hull of the largest connected part of the table-surface pixels
+    (after a 5 x 5 opening, which drops the thin lines where the extrapolated surface crosses
+    the wall or the floor). A table top is a convex polygon in 3-D, so in the image too."""
+    import cv2
+    import numpy as np
+
+    opened = _dilate(_erode(table, 2), 2) & table
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(opened.cpu().numpy().astype("uint8"), connectivity=8)
+    out = np.zeros(table.shape, dtype=np.uint8)
+    if n > 1:
+        big = 1 + int(np.argmax(stats[1:, 4]))
+        ys, xs = np.nonzero(labels == big)
+        hull = cv2.convexHull(np.stack([xs, ys], axis=1).astype(np.int32))
+        cv2.fillConvexPoly(out, hull, 1)
+    return torch.from_numpy(out.astype(bool)).to(table.device)
+
+
+def _depth_edges(z: torch.Tensor, valid: torch.Tensor, jump: float) -> torch.Tensor:
+    """``(H, W)`` bool: valid pixels with a 4-neighbour more than ``jump`` metres nearer or
+    farther (an occluding contour: an object in front of the wall)."""
+    zz = torch.where(valid, z, torch.full_like(z, float("nan")))
+    edge = torch.zeros_like(valid)
+    dy = (zz[1:] - zz[:-1]).abs() > jump
+    dx = (zz[:, 1:] - zz[:, :-1]).abs() > jump
+    edge[1:] |= dy
+    edge[:-1] |= dy
+    edge[:, 1:] |= dx
+    edge[:, :-1] |= dx
+    return edge & valid
+
+
 def _central_half(height: int, width: int) -> tuple[int, int, int, int]:
     return (width // 4, height // 4, width - width // 4, height - height // 4)
 
@@ -186,28 +338,42 @@ def search_region(
     depth: torch.Tensor,
     depth_mask: torch.Tensor,
     *,
+    rgb: torch.Tensor | None = None,
     intrinsics=None,
     min_height: float = 0.01,
     margin: int = 10,
     min_pixels: int = 50,
     opening: int = 5,
     inlier_threshold: float = 0.02,
+    min_support: float = 0.5,
+    support_ring: int = 5,
+    colour_threshold: float = 0.15,
     image_id: str | None = None,
     seed: int = 0,
 ) -> SearchRegion:
-    """The search region of one image: objects above the table plane, found from depth alone.
+    """The search region of one image: objects on the table, found from depth (and colour).
 
     See the module docstring for the method and the fallback.
 
     Args:
         depth: ``(H, W)`` float32/float64 range along the ray in metres (Cornell ``d.tiff``).
         depth_mask: ``(H, W)`` bool, True where ``depth`` is valid.
+        rgb: optional ``(3, H, W)`` uint8 (or float in [0, 1]) image: pixels on the table plane
+            whose colour differs from the table's also count as foreground (thin objects: pens,
+            cables, glasses lying flat rise less than ``min_height``). None: depth alone.
         intrinsics: a :class:`dlsr_torch.channels.CameraIntrinsics` for ``H × W`` images; None
             for the Kinect v1 default scaled to the image.
         min_height: metres above the table a pixel must be to count as foreground (1 cm).
         margin: pixels the foreground's bounding box (and the centre mask) is dilated by.
         min_pixels: fewer foreground pixels than this means fallback.
         opening: side of the square structuring element of the opening (odd; 1 = none).
+        min_support: keep only foreground components with at least this share of table pixels
+            around them (their ring of ``support_ring`` pixels; 0 keeps every component). This
+            drops the wall behind the table and the table's edges, which the table surface,
+            extrapolated, also puts "above" the table.
+        support_ring: width in pixels of that ring.
+        colour_threshold: with ``rgb``, the distance in RGB (channels in [0, 1]) from the table's
+            median colour above which a table-plane pixel is foreground.
         inlier_threshold: the largest inlier band of the surface fit in metres (2 cm; the band
             then shrinks to 3 sigma of the table's residuals, at least 5 mm).
         image_id: named in errors and warnings.
@@ -231,8 +397,17 @@ def search_region(
     if depth_mask.shape != depth.shape:
         raise ShapeError(f"depth_mask {tuple(depth_mask.shape)} and depth {tuple(depth.shape)} must have the same shape (H, W)")
     check_same_device(("depth", depth), ("depth_mask", depth_mask))
+    if rgb is not None:
+        check_shape(rgb, "rgb", (3, depth.shape[0], depth.shape[1]))
+        rgb = rgb.to(depth.device)
+    if not colour_threshold > 0:
+        raise ValueError(f"colour_threshold must be > 0, got {colour_threshold}")
     if not min_height > 0:
         raise ValueError(f"min_height must be > 0 metres, got {min_height}")
+    if not 0 <= min_support <= 1:
+        raise ValueError(f"min_support must be in [0, 1], got {min_support}")
+    if isinstance(support_ring, bool) or not isinstance(support_ring, int) or support_ring < 1:
+        raise ValueError(f"support_ring must be an integer >= 1, got {support_ring!r}")
     for name, val in (("margin", margin), ("min_pixels", min_pixels)):
         if isinstance(val, bool) or not isinstance(val, int) or val < 0:
             raise ValueError(f"{name} must be an integer >= 0, got {val!r}")
@@ -257,7 +432,8 @@ def search_region(
     # it to < 1 mm for the tilts of a table-top camera, while range adds the ray-length term
     # (up to ~2 cm of quartic curvature in the image corners at 0.8 m).
     ray_len = intr.rays(height, width, dtype=torch.float64, device=depth.device, normalize=False).norm(dim=0)
-    z = (d / ray_len)[valid]
+    z_all = (d / ray_len)[valid]
+    z = z_all
     if z.shape[0] < 6:
         return fallback(f"only {z.shape[0]} valid depth pixels, too few to fit the table", nan_plane, empty)
     design = _design(height, width, valid)
@@ -271,8 +447,21 @@ def search_region(
     plane = _least_squares_plane(points[inl]) if int(inl.sum()) >= 3 else nan_plane
     fg = torch.zeros_like(valid)
     fg[valid] = resid > min_height
+    table = torch.zeros_like(valid)
+    table[valid] = inl
+    if rgb is not None:
+        fg |= _colour_foreground(rgb, table, colour_threshold)
     r = opening // 2
     fg = _dilate(_erode(fg, r), r) & valid if r > 0 else fg
+    if min_support > 0:
+        # components are cut along occluding contours, so an object in front of the wall is
+        # judged apart from it; the contour pixels next to a kept component are given back
+        zmap = torch.zeros_like(d)
+        zmap[valid] = z_all
+        cut = fg & ~_depth_edges(zmap, valid, DEPTH_EDGE_JUMP)
+        kept = _supported_components(cut, table, valid, ring=support_ring, min_support=min_support,
+                                     foot=_foot_on_table(points, valid, plane, table, intr))
+        fg = kept | (_dilate(kept, 2) & fg)
     n_fg = int(fg.sum())
     if n_fg < min_pixels:
         return fallback(f"{n_fg} foreground pixels above the table (fewer than min_pixels={min_pixels})", plane, fg)

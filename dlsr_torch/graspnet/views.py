@@ -76,7 +76,7 @@ def image_view(rgb: torch.Tensor, depth: torch.Tensor, depth_mask: torch.Tensor,
     side = size * scale
     if size > min(h, w) or size < 1 or abs(side - round(side)) > 1e-9 or side < 1:
         raise ConfigError(f"view size {size} must fit the {h}x{w} image and size * scale ({side}) must be a positive integer")
-    region = search_region(depth, depth_mask, intrinsics=intrinsics, image_id=image_id)
+    region = search_region(depth, depth_mask, rgb=rgb, intrinsics=intrinsics, image_id=image_id)
     x0, y0, x1, y1 = region.box
     cx, cy = (x0 + x1) // 2, (y0 + y1) // 2
     ox = int(min(max(cx - size // 2, 0), w - size))

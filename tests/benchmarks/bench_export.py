@@ -173,7 +173,7 @@ def _candidate_scores(det: FastDetector, sample) -> torch.Tensor:
     from dlsr_torch.detection.region import search_region
     from dlsr_torch.geometry import wrap_angle
 
-    region = search_region(sample.depth, sample.depth_mask)
+    region = search_region(sample.depth, sample.depth_mask, rgb=sample.rgb)
     rects = candidate_grid(region, stride=det.stride, sizes=det.sizes, angles_deg=det.angles_deg)
     rects[:, 2] = wrap_angle(rects[:, 2])
     ch, mk = rgbd_to_channels(sample.rgb, sample.depth, sample.depth_mask)

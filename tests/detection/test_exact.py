@@ -17,7 +17,7 @@ def test_exact_scores_equal_recognizer(tiny_model, tiny_dataset):
     det = ExactDetector(tiny_model, top_k=4, chunk_size=37, **COARSE)  # chunks that do not divide M
     d = det.detect(sample)
     assert isinstance(d, Detections)
-    region = search_region(sample.depth, sample.depth_mask)
+    region = search_region(sample.depth, sample.depth_mask, rgb=sample.rgb)
     grid = candidate_grid(region, **COARSE)
     assert d.n_candidates == grid.shape[0] == d.info["n_candidates"]
     assert d.info["box"] == list(region.box) and d.info["fallback"] is False

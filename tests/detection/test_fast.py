@@ -32,7 +32,7 @@ def _variant(model, coder: str | None = None):
 def image(tiny_dataset):
     s = tiny_dataset[5]  # not a training image
     ch, mk = rgbd_to_channels(s.rgb, s.depth, s.depth_mask, dtype=torch.float64)
-    return s, ch, mk, search_region(s.depth, s.depth_mask).box
+    return s, ch, mk, search_region(s.depth, s.depth_mask, rgb=s.rgb).box
 
 
 def _lattice_squares(box, big: float, theta: float, n: int, seed: int = 0):

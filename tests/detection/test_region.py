@@ -91,3 +91,72 @@ def test_surface_fit_recovers_planted_quadratic_with_outliers():
     est, inl = fit_table_surface(design, z)
     assert torch.allclose(est, coef, atol=2e-3)
     assert float((inl == ~out).double().mean()) > 0.99
+
+
+def test_flat_object_found_by_colour_only():
+    # an object painted on the table (no height): invisible in depth, found with the RGB image
+    sc = generate_scene(0)
+    flat = sc.table_depth.clone()
+    obj = sc.labels >= 0
+    with pytest.warns(SearchRegionWarning, match="fewer than min_pixels"):
+        depth_only = search_region(flat, sc.depth_mask)
+    assert depth_only.fallback
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", SearchRegionWarning)
+        r = search_region(flat, sc.depth_mask, rgb=sc.rgb)
+    assert not r.fallback
+    # the object and a rim of a pixel or two where its edge blends with the table
+    assert float((r.mask & obj).sum()) / float(obj.sum()) > 0.95
+    assert float((r.mask & obj).sum()) / float(r.mask.sum()) > 0.75
+    c = sc.positives.mean(dim=1).round().long()
+    assert bool(r.centre_mask[c[:, 1], c[:, 0]].all())
+
+
+def test_wall_behind_table_is_not_foreground():
+    # a vertical wall rising from the table's far edge and reaching the image border is "above"
+    # the extrapolated table surface, yet it is not an object on the table
+    sc = generate_scene(1)
+    depth, mask = sc.depth.clone(), sc.depth_mask.clone()
+    h, w = depth.shape
+    wall = torch.zeros_like(mask)
+    wall[: h // 6, :] = True
+    depth[wall] = sc.table_depth[h // 6 + 1].min() * 0.8  # much nearer than the table's far part
+    mask[wall] = True
+    with_wall = search_region(depth, mask, rgb=sc.rgb)
+    assert not with_wall.fallback
+    assert not bool((with_wall.mask & wall).any())
+    assert with_wall.box[1] > h // 6  # the box starts below the wall
+    no_filter = search_region(depth, mask, rgb=sc.rgb, min_support=0)
+    assert bool((no_filter.mask & wall).any())  # the filter is what removes it
+
+
+def test_region_parameter_errors():
+    sc = generate_scene(0)
+    with pytest.raises(ValueError, match="min_support"):
+        search_region(sc.depth, sc.depth_mask, min_support=1.5)
+    with pytest.raises(ValueError, match="support_ring"):
+        search_region(sc.depth, sc.depth_mask, support_ring=0)
+    with pytest.raises(ValueError, match="colour_threshold"):
+        search_region(sc.depth, sc.depth_mask, colour_threshold=0)
+    with pytest.raises(ShapeError, match="rgb must have shape"):
+        search_region(sc.depth, sc.depth_mask, rgb=sc.rgb[:, :10])
+
+
+def test_real_cornell_region_holds_the_grasps_and_not_the_wall(cornell_root):
+    # On the real images the wall behind the table and thin objects (pens, glasses) are what a
+    # depth-only foreground got wrong: the box was the whole image on most of them.
+    from dlsr_torch.data import CornellDataset
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ds = CornellDataset(cornell_root)
+        covered, areas = [], []
+        for i in range(0, len(ds), 4):
+            s = ds[i]
+            r = search_region(s.depth, s.depth_mask, rgb=s.rgb, image_id=s.image_id)
+            c = s.positives.mean(dim=1).round().long()
+            m = r.centre_mask if r.centre_mask is not None else torch.ones_like(s.depth_mask)
+            covered.append(float(m[c[:, 1].clamp(0, m.shape[0] - 1), c[:, 0].clamp(0, m.shape[1] - 1)].double().mean()))
+            areas.append(int(m.sum()) / m.numel())
+    assert sum(covered) / len(covered) > 0.97
+    assert sorted(areas)[len(areas) // 2] < 0.15  # the median centre area: a small part of the image
