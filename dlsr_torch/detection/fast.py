@@ -151,6 +151,15 @@ class FastDetector(nn.Module):
         dtype: dtype of the maps and convolutions (float32; float64 for exactness checks).
         block: map positions per side of a block: bounds the memory of one block's work to
             about ``block² (K + P)`` values; blocks no candidate window touches are skipped.
+        precision: of the folded matmul (ST, KMT, OMP): ``"float32"``; ``"bf16"``, float32 in
+            and out with bfloat16 products (oneDNN's float32 math mode; ~5x faster on CPUs with
+            AMX, correlations within ~0.4 % relative); ``"auto"``: bf16 on a CPU with AMX, else
+            float32. float64 maps ignore it.
+        min_spacing: pixels; on maps whose lattice spacing ``L / S`` is below it, only every
+            ``m``-th position along each axis is coded, ``m = floor(min_spacing S / L)``, and
+            each coded position stands for its ``m x m`` cell in the window sums (an
+            approximation of the sum pooling where neighbouring patches are sub-pixel shifts of
+            each other). 0 (default): every position.
 
     Candidates, their order, the wrapped angles and the tie-breaking are those of
     :class:`~dlsr_torch.detection.exact.ExactDetector`, so the two detectors rank one set.
@@ -172,7 +181,9 @@ class FastDetector(nn.Module):
         region_kwargs: dict | None = None,
         intrinsics=None,
         dtype: torch.dtype = torch.float32,
-        block: int = 32,
+        block: int = 64,
+        precision: str = "auto",
+        min_spacing: float = 0.0,
     ):
         super().__init__()
         from dlsr_torch.detection.exact import check_detector_model
@@ -194,18 +205,23 @@ class FastDetector(nn.Module):
         self.region_kwargs = dict(region_kwargs or {})
         self.intrinsics = intrinsics
         self.dtype, self.block = dtype, block
-        from dlsr_torch.detection.scorer import QuadrantScoreNet
+        if isinstance(min_spacing, bool) or not isinstance(min_spacing, (int, float)) or not min_spacing >= 0:
+            raise ConfigError(f"min_spacing must be a number >= 0 (pixels), got {min_spacing!r}")
+        self.min_spacing = float(min_spacing)
+        from dlsr_torch.detection.scorer import QuadrantScoreNet, resolve_precision
 
         self.size, self.patch_size = cfg.crop_size, cfg.patch_size
         self.coder_name = model.features.coder.name
         # the per-position model (folded conv -> coder -> polarity split -> quadrant weights):
         # the one module dlsr_torch.export.export_onnx writes
         self.scorer = QuadrantScoreNet.from_recognizer(model, dtype)
+        self.precision = resolve_precision(precision, model.features.dictionary.device)
 
     def extra_repr(self) -> str:
         return (
             f"coder={self.coder_name}, stride={self.stride}, sizes={self.sizes}, angles_deg={self.angles_deg}, "
-            f"top_k={self.top_k}, rescore_top={self.rescore_top}, dtype={self.dtype}"
+            f"top_k={self.top_k}, rescore_top={self.rescore_top}, dtype={self.dtype}, precision={self.precision}, "
+            f"min_spacing={self.min_spacing}"
         )
 
     def _score_map(self, channels: torch.Tensor, mask_f: torch.Tensor, theta: float, big: float, row0: int, col0: int, needed: torch.Tensor):
@@ -219,7 +235,14 @@ class FastDetector(nn.Module):
         p = self.patch_size
         out_h, out_w = needed.shape
         smap = torch.zeros(4, out_h, out_w, dtype=dtype, device=dev)
+        from dlsr_torch.detection.scorer import EXPORTABLE_CODERS, QuadrantScoreNet
+
+        # the matmul path runs the library's own scorer (not a stand-in such as an ONNX session)
+        rows = isinstance(self.scorer, QuadrantScoreNet) and self.coder_name in EXPORTABLE_CODERS
+        step = max(1, int(math.floor(self.min_spacing / s + 1e-9))) if rows else 1
         blk = self.block
+        step = min(step, blk)
+        blk -= blk % step  # a whole number of cells per block, so cells line up across blocks
         nb_h, nb_w = -(-out_h // blk), -(-out_w // blk)
         padded = F.pad(needed[None, None].float(), (0, nb_w * blk - out_w, 0, nb_h * blk - out_h))
         busy = (F.max_pool2d(padded, blk)[0, 0] > 0).nonzero().tolist()  # blocks with needed positions
@@ -237,10 +260,16 @@ class FastDetector(nn.Module):
             grid = torch.stack([(2 * px + 1) / w - 1, (2 * py + 1) / h - 1], dim=-1)[None].to(dtype)
             x = F.grid_sample(channels, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
             valid = F.grid_sample(mask_f, grid, mode="bilinear", padding_mode="zeros", align_corners=False) >= 1 - _MASK_TOLERANCE
-            scores = self.scorer(x, valid)[0]  # invalid samples are filled with the channel mean inside
+            if rows:
+                scores = self.scorer.score_block(x, valid, step=step, precision=self.precision)
+                if step > 1:  # each coded position stands for its step x step cell
+                    scores = scores.repeat_interleave(step, dim=1).repeat_interleave(step, dim=2)
+            else:
+                scores = self.scorer(x, valid)[0]  # invalid samples are filled with the channel mean inside
             smap[:, by : by + hb, bx : bx + wb] = scores[:, :hb, :wb]
-            flops += self.scorer.flops(blk * blk)
-            n_pos += blk * blk
+            coded = (-(-blk // step)) ** 2
+            flops += self.scorer.flops(coded)
+            n_pos += coded
         return smap, flops, n_pos
 
     # -- scoring -------------------------------------------------------------------------------

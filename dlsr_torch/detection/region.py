@@ -62,6 +62,9 @@ MIN_VALID_DEPTH = 0.2
 #: a depth step (metres, between 4-neighbours) larger than this is an occluding contour
 DEPTH_EDGE_JUMP = 0.03
 
+#: width in pixels of the band along the table's outline where slivers are not objects
+EDGE_BAND = 20
+
 #: pixels (a random subsample of the valid ones) the table surface is fitted on
 N_FIT_PIXELS = 32768
 
@@ -189,7 +192,14 @@ def _erode(mask: torch.Tensor, radius: int) -> torch.Tensor:
 
 
 def _supported_components(
-    fg: torch.Tensor, table: torch.Tensor, valid: torch.Tensor, *, ring: int, min_support: float, foot: torch.Tensor | None = None
+    fg: torch.Tensor,
+    table: torch.Tensor,
+    valid: torch.Tensor,
+    *,
+    ring: int,
+    min_support: float,
+    foot: torch.Tensor | None = None,
+    interior: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """The connected components (8-connected) of ``fg`` that stand on the table.
 
@@ -198,7 +208,9 @@ def _supported_components(
     (``(H, W)`` bool, True where a pixel's orthogonal projection onto the table plane lands on a
     table pixel), a component that misses ``min_support`` is still kept when it does not touch
     the image border, at least half of it stands over the table and its ring has half of
-    ``min_support`` (a tall box hides the wall behind it). Ring pixels with no
+    ``min_support`` (a tall box hides the wall behind it). With ``interior`` (the table's outline
+    less a band of ``EDGE_BAND`` px), at least half of a component must lie in it: slivers along
+    the table's edge (its side face, pixels mixed with the floor) are not objects. Ring pixels with no
     valid depth (the Kinect's shadows beside objects) are left out of the count; pixels past the
     image border are counted, as unsupported. An object on the table is surrounded by table; the
     wall behind it, the table's edge and the floor past it are not (they touch the border, the
@@ -219,6 +231,10 @@ def _supported_components(
         counts = torch.bincount(lab_t, minlength=n).double()
         on = torch.bincount(lab_t, weights=foot.flatten().double().cpu(), minlength=n)
         foot_share = on / counts.clamp_min(1)
+    if interior is not None:
+        lab_t = torch.from_numpy(labels).flatten().long()
+        inside = torch.bincount(lab_t, weights=interior.flatten().double().cpu(), minlength=n)
+        inner_share = inside / torch.bincount(lab_t, minlength=n).double().clamp_min(1)
     keep = torch.zeros(n, dtype=torch.bool)
     for c in range(1, n):
         x, y, w, h = (int(v) for v in stats[c, :4])
@@ -240,6 +256,8 @@ def _supported_components(
             # needs half the ring support
             inner = x > 0 and y > 0 and x + w < width and y + h < height
             ring_ok = inner and bool(foot_share[c] >= 0.5) and n_band > 0 and int((band & sup).sum()) >= 0.5 * min_support * n_band
+        if interior is not None and not bool(inner_share[c] >= 0.5):
+            ring_ok = False  # a sliver along the table's edge (its side face, mixed pixels)
         keep[c] = ring_ok
     return keep.to(fg.device)[lab]
 
@@ -276,7 +294,7 @@ def _colour_foreground(rgb: torch.Tensor, table: torch.Tensor, threshold: float,
     return table & ((x - local).norm(dim=0) > threshold)
 
 
-def _foot_on_table(points: torch.Tensor, valid: torch.Tensor, plane: torch.Tensor, table: torch.Tensor, intr) -> torch.Tensor | None:
+def _foot_on_table(points: torch.Tensor, valid: torch.Tensor, plane: torch.Tensor, hull: torch.Tensor, intr) -> torch.Tensor | None:
     """``(H, W)`` bool: valid pixels whose 3-D point, dropped orthogonally onto the table plane
     and seen by the camera, lands inside the table's outline (:func:`_table_hull`; an object
     hides the table under it, so its feet land on itself). The wall behind the table stands past
@@ -290,7 +308,7 @@ def _foot_on_table(points: torch.Tensor, valid: torch.Tensor, plane: torch.Tenso
     u = torch.round(intr.fx * feet[:, 0] / zf + intr.cx).long()
     v = torch.round(intr.fy * feet[:, 1] / zf + intr.cy).long()
     inside = (feet[:, 2] > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
-    tab = _table_hull(table)
+    tab = hull
     ok = torch.zeros(points.shape[0], dtype=torch.bool, device=valid.device)
     ok[inside] = tab[v[inside], u[inside]]
     out = torch.zeros_like(valid)
@@ -459,8 +477,9 @@ def search_region(
         zmap = torch.zeros_like(d)
         zmap[valid] = z_all
         cut = fg & ~_depth_edges(zmap, valid, DEPTH_EDGE_JUMP)
+        hull = _table_hull(table)
         kept = _supported_components(cut, table, valid, ring=support_ring, min_support=min_support,
-                                     foot=_foot_on_table(points, valid, plane, table, intr))
+                                     foot=_foot_on_table(points, valid, plane, hull, intr), interior=_erode(hull, EDGE_BAND))
         fg = kept | (_dilate(kept, 2) & fg)
     n_fg = int(fg.sum())
     if n_fg < min_pixels:

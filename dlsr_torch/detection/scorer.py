@@ -30,6 +30,7 @@ Symbols: B blocks, C channels, p patch side, P = C p², K atoms, H x W samples p
 
 from __future__ import annotations
 
+import contextlib
 from typing import Any
 
 import torch
@@ -39,10 +40,47 @@ from torch import nn
 from dlsr_torch.coding.natural import Coder
 from dlsr_torch.errors import ConfigError, check_float, check_same_device, check_shape
 
-__all__ = ["EXPORTABLE_CODERS", "QuadrantScoreNet", "kmeans_triangle_maps", "quadrant_scores"]
+__all__ = ["EXPORTABLE_CODERS", "PRECISIONS", "QuadrantScoreNet", "kmeans_triangle_maps", "matmul_precision", "quadrant_scores"]
 
 #: coders whose per-position path is a fixed graph of standard ops (ONNX-exportable)
 EXPORTABLE_CODERS = ("st", "kmt", "omp")
+
+#: precisions of the folded matmul of :meth:`QuadrantScoreNet.score_rows`
+PRECISIONS = ("auto", "float32", "bf16")
+
+
+def _has_bf16_matmul() -> bool:
+    """True when oneDNN can run float32 matmuls on bfloat16 hardware (AMX tiles / AVX512-BF16)."""
+    try:
+        return bool(torch.backends.mkldnn.is_available() and torch._C._cpu._is_amx_tile_supported())
+    except AttributeError:  # an older or non-x86 build
+        return False
+
+
+def resolve_precision(precision: str, device: torch.device) -> str:
+    """``"auto"`` -> ``"bf16"`` on a CPU with AMX, else ``"float32"``; other values as given."""
+    if precision not in PRECISIONS:
+        raise ConfigError(f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
+    if precision == "auto":
+        return "bf16" if device.type == "cpu" and _has_bf16_matmul() else "float32"
+    return precision
+
+
+@contextlib.contextmanager
+def matmul_precision(precision: str):
+    """Run float32 CPU matmuls in ``precision``: ``"bf16"`` sets oneDNN's float32 math mode to
+    bfloat16 (inputs rounded to bfloat16's 8-bit mantissa, products summed in float32; on
+    AMX about 5x the float32 rate here), ``"float32"`` leaves them alone. Restored on exit."""
+    mk = getattr(torch.backends.mkldnn, "matmul", None)
+    if precision != "bf16" or mk is None or not hasattr(mk, "fp32_precision"):
+        yield
+        return
+    previous = mk.fp32_precision
+    mk.fp32_precision = "bf16"
+    try:
+        yield
+    finally:
+        mk.fp32_precision = previous
 
 
 def kmeans_triangle_maps(corr: torch.Tensor, y_sq: torch.Tensor, atom_sq: torch.Tensor) -> torch.Tensor:
@@ -146,6 +184,10 @@ class QuadrantScoreNet(nn.Module):
         self.register_buffer("dictionary", dictionary)
         self.register_buffer("atom_sq", dictionary.square().sum(dim=1))
         self.register_buffer("gram", dictionary @ dictionary.T)
+        # the same folded weights as rows of a matmul: patch entries in conv order (c, i, j)
+        self.register_buffer("weight_rows", weight.reshape(weight.shape[0], -1).T.contiguous(), persistent=False)
+        self.register_buffer("quad_pos", quad_weights[:, :k_atoms].T.contiguous(), persistent=False)  # (K, 4)
+        self.register_buffer("quad_neg", quad_weights[:, k_atoms:].T.contiguous(), persistent=False)
 
     @classmethod
     def from_recognizer(cls, model: Any, dtype: torch.dtype = torch.float32) -> "QuadrantScoreNet":
@@ -234,6 +276,71 @@ class QuadrantScoreNet(nn.Module):
             codes = self._generic_codes(both[:, k:], v)
         any_valid = F.max_pool2d(v, self.patch_size, stride=1)  # (B, 1, h, w)
         return quadrant_scores(codes, any_valid, self.quad_weights)
+
+    # -- the matmul path ----------------------------------------------------------------------
+    def score_rows(self, rows: torch.Tensor, any_valid: torch.Tensor, *, precision: str = "float32", chunk: int = 2048) -> torch.Tensor:
+        """Quadrant scores of positions given as patch rows: the same numbers as :meth:`forward`
+        (up to rounding), computed as one matmul per chunk of positions, with the coder's
+        elementwise steps done in place on the chunk while it is in cache.
+
+        Args:
+            rows: ``(N, P)`` raw patches, entries in conv order ``(c, i, j)``, invalid samples
+                already set to the channel mean.
+            any_valid: ``(N,)`` 1 where the patch has a valid sample, else 0.
+            precision: ``"float32"`` or ``"bf16"`` (see :func:`matmul_precision`).
+            chunk: positions per matmul.
+
+        Returns:
+            ``(N, 4)`` scores. Only for the ST, KMT and OMP coders.
+        """
+        name, k = self.coder.name, self.n_atoms
+        if name not in EXPORTABLE_CODERS:
+            raise ConfigError(f"score_rows runs the st, kmt and omp coders, not {name!r}")
+        out = torch.empty(rows.shape[0], 4, dtype=rows.dtype, device=rows.device)
+        for c0 in range(0, rows.shape[0], chunk):
+            r = rows[c0 : c0 + chunk]
+            with matmul_precision(precision):
+                both = torch.addmm(self.bias, r, self.weight_rows)  # (n, K [+ P])
+            corr = both[:, :k]
+            if name == "st":
+                tau = self.coder.tau
+                pos = (corr - tau).clamp_min_(0.0)
+                neg = corr.neg_().sub_(tau).clamp_min_(0.0)
+                s = pos @ self.quad_pos + neg @ self.quad_neg
+            elif name == "kmt":
+                y = both[:, k:]
+                z = corr.mul_(-2.0).add_(y.square().sum(dim=1, keepdim=True)).add_(self.atom_sq).clamp_min_(0.0).sqrt_()
+                w = z.sub_(z.mean(dim=1, keepdim=True)).neg_().clamp_min_(0.0)  # mean(z) - z_k, >= 0
+                s = w @ self.quad_pos
+            else:
+                from dlsr_torch.coding.unrolled_omp import _unrolled
+
+                codes = _unrolled(corr.T[None, :, :, None], self.gram, self.coder.n_nonzero_coefs)[0, :, :, 0].T
+                s = codes.clamp_min(0.0) @ self.quad_pos + (-codes).clamp_min(0.0) @ self.quad_neg
+            out[c0 : c0 + chunk] = s * any_valid[c0 : c0 + chunk, None]
+        return out
+
+    def score_block(self, samples: torch.Tensor, valid: torch.Tensor, *, step: int = 1, precision: str = "float32") -> torch.Tensor:
+        """:meth:`forward` for one block through :meth:`score_rows`, at every ``step``-th position.
+
+        Args:
+            samples: ``(1, C, H, W)`` raw channel values.
+            valid: ``(1, 1, H, W)`` float, 1 = valid.
+            step: position step along both axes (1 = every position, as :meth:`forward`).
+            precision: see :func:`matmul_precision`.
+
+        Returns:
+            ``(4, h', w')`` scores of positions ``(step i, step j)``,
+            ``h' = ceil((H - p + 1) / step)``.
+        """
+        p = self.patch_size
+        v = valid.to(samples.dtype)
+        x = torch.where(v > 0.5, samples, self.channel_mean[None, :, None, None])[0]
+        patches = x.unfold(1, p, step).unfold(2, p, step)  # (C, h', w', p, p): views, no im2col kernel
+        hh, ww = patches.shape[1], patches.shape[2]
+        rows = patches.permute(1, 2, 0, 3, 4).reshape(hh * ww, -1)
+        any_valid = F.max_pool2d(v, p, stride=step)[0, 0].reshape(-1)
+        return self.score_rows(rows, any_valid, precision=precision).T.reshape(4, hh, ww)
 
     def extra_repr(self) -> str:
         return (

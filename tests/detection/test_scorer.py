@@ -114,3 +114,62 @@ def test_errors(tiny_model):
         QuadrantScoreNet(**{**args, "weight": net.weight[:16], "bias": net.bias[:16]}, coder=Coder("omp", n_nonzero_coefs=17))
     with pytest.raises(ShapeError, match="quad_weights"):
         QuadrantScoreNet(**{**args, "quad_weights": net.quad_weights[:3]}, coder=Coder("kmt"))
+
+
+@pytest.mark.parametrize("coder", [None, "st", "omp"])  # the matmul path's coders (None: KMT)
+def test_matmul_path_equals_conv_path(tiny_model, coder):
+    model = _variant(tiny_model, coder)
+    net = QuadrantScoreNet.from_recognizer(model, torch.float64)
+    x, valid = _block(model, height=17, width=19)
+    conv = net(x[:1], valid[:1])[0]  # (4, 12, 14)
+    # chunks that do not divide the 168 positions
+    rows = net.score_block(x[:1], valid[:1].double(), step=1)
+    torch.testing.assert_close(rows, conv, rtol=0, atol=1e-9 * conv.abs().max().item())
+    for step in (2, 3):  # every step-th position: the same scores at those positions
+        sub = net.score_block(x[:1], valid[:1].double(), step=step)
+        torch.testing.assert_close(sub, conv[:, ::step, ::step], rtol=0, atol=1e-9 * conv.abs().max().item())
+    filled = torch.where(valid[:1], x[:1], net.channel_mean[None, :, None, None])
+    rows_in = F.unfold(filled, 6).transpose(1, 2)[0]  # (168, 288), conv order
+    flat = net.score_rows(rows_in, F.max_pool2d(valid[:1].double(), 6, stride=1).reshape(-1), chunk=50)
+    torch.testing.assert_close(flat.T.reshape(4, 12, 14), conv, rtol=0, atol=1e-9 * conv.abs().max().item())
+
+
+def test_matmul_path_bf16_is_close_and_float32_is_float32(tiny_model):
+    from dlsr_torch.detection.scorer import matmul_precision, resolve_precision
+
+    model = _variant(tiny_model)
+    x, valid = _block(model, height=30, width=30)
+    ref = QuadrantScoreNet.from_recognizer(model, torch.float64)(x[:1], valid[:1])[0]
+    net = QuadrantScoreNet.from_recognizer(model, torch.float32)
+    x32, v32 = x[:1].float(), valid[:1].float()
+    f32 = net.score_block(x32, v32, precision="float32")
+    scale = ref.abs().max().item()
+    assert (f32.double() - ref).abs().max().item() < 1e-3 * scale  # KMT distances cancel: ~1e-4
+    b16 = net.score_block(x32, v32, precision="bf16")
+    # bfloat16 products: a few per mille of the scores' size, never the size itself
+    assert (b16.double() - ref).abs().max().item() < 3e-2 * scale
+    with matmul_precision("bf16"):
+        pass  # restores the previous setting
+    assert (net.score_block(x32, v32, precision="float32") - f32).abs().max().item() == 0
+    assert resolve_precision("float32", torch.device("cpu")) == "float32"
+    assert resolve_precision("auto", torch.device("cpu")) in ("float32", "bf16")
+    with pytest.raises(ConfigError, match="precision"):
+        resolve_precision("fp8", torch.device("cpu"))
+    with pytest.raises(ConfigError, match="precision"):
+        FastDetector(tiny_model, precision="half")
+    with pytest.raises(ConfigError, match="min_spacing"):
+        FastDetector(tiny_model, min_spacing=-1)
+
+
+def test_min_spacing_codes_fewer_positions_and_keeps_the_ranking(tiny_model, tiny_dataset):
+    from tests.detection.conftest import COARSE
+
+    sample = tiny_dataset[5]
+    full = FastDetector(tiny_model, top_k=20, precision="float32", **COARSE).detect(sample)
+    sub = FastDetector(tiny_model, top_k=20, precision="float32", min_spacing=2.0, **COARSE).detect(sample)
+    assert sub.info["n_positions"] < full.info["n_positions"]
+    assert sub.info["gflop"] < full.info["gflop"]
+    # the same candidates, scored from every position vs from a sub-lattice: close, same best few
+    top_full = {tuple(r.tolist()) for r in full.rects[:20]}
+    top_sub = {tuple(r.tolist()) for r in sub.rects[:20]}
+    assert len(top_full & top_sub) >= 10

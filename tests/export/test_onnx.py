@@ -21,7 +21,7 @@ from tests.export.conftest import TINY, variant
 onnx = pytest.importorskip("onnx")
 ort = pytest.importorskip("onnxruntime")
 
-GRID = {"stride": 20, "sizes": (20, 40, 60), "angles_deg": (0, 45, 90, 135)}
+GRID = {"stride": 20, "sizes": (20, 40, 60), "angles_deg": (0, 45, 90, 135), "block": 32}
 
 
 class _Enough(Exception):
@@ -29,21 +29,25 @@ class _Enough(Exception):
 
 
 def _blocks(detector, sample, n=8):
-    """The (samples, valid, PyTorch scores) of the first ``n`` blocks the detector scores."""
+    """The (samples, valid, PyTorch scores) of the first ``n`` blocks the detector scores
+    (its scorer's ``forward``, the graph that is exported, run on each block it codes)."""
     seen = []
+    scorer = detector.scorer
+    inner = scorer.score_block
 
-    def hook(_module, inputs, output):
-        seen.append((inputs[0].clone(), inputs[1].clone(), output.clone()))
+    def record(x, valid, **kwargs):
+        seen.append((x.clone(), valid.clone(), scorer(x, valid)))
         if len(seen) == n:
             raise _Enough
+        return inner(x, valid, **kwargs)
 
-    handle = detector.scorer.register_forward_hook(hook)
+    scorer.score_block = record
     try:
         detector.detect(sample)
     except _Enough:
         pass
     finally:
-        handle.remove()
+        del scorer.score_block
     return seen
 
 
