@@ -339,7 +339,7 @@ def cmd_cv(args: argparse.Namespace) -> int:
         result = detection_cross_validation(
             ds, config, split=args.split, n_folds=args.folds, detector=args.detector, seed=args.seed,
             checkpoint=checkpoint, progress=not args.no_progress, max_test_images=args.max_test_images,
-            **_detector_kwargs(args),
+            hard_negatives=args.hard_negatives, **_detector_kwargs(args),
         )
         result["config_file"] = str(args.config)
         if not args.verbose:
@@ -455,6 +455,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--top-k", type=int, default=None)
     p.add_argument("--rescore-top", type=int, default=0, help="fast detector: re-score the best K candidates exactly")
     p.add_argument("--max-test-images", type=int, default=None, help="with --task detection: detect on at most this many test images per fold")
+    p.add_argument("--hard-negatives", type=int, default=0,
+                   help="with --task detection: per training image, add this many mined non-grasps and refit the SVM")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_cv)
 

@@ -181,7 +181,7 @@ class FastDetector(nn.Module):
         region_kwargs: dict | None = None,
         intrinsics=None,
         dtype: torch.dtype = torch.float32,
-        block: int = 64,
+        block: int = 32,
         precision: str = "auto",
         min_spacing: float = 0.0,
     ):

@@ -31,6 +31,7 @@ Symbols: B blocks, C channels, p patch side, P = C p², K atoms, H x W samples p
 from __future__ import annotations
 
 import contextlib
+import functools
 from typing import Any
 
 import torch
@@ -49,11 +50,22 @@ EXPORTABLE_CODERS = ("st", "kmt", "omp")
 PRECISIONS = ("auto", "float32", "bf16")
 
 
+@functools.lru_cache(maxsize=1)
 def _has_bf16_matmul() -> bool:
-    """True when oneDNN can run float32 matmuls on bfloat16 hardware (AMX tiles / AVX512-BF16)."""
+    """True when oneDNN can run float32 matmuls on bfloat16 hardware (x86 AMX tiles): torch's
+    own AMX probe where the build has it, else the CPU flags of ``/proc/cpuinfo``."""
+    if not torch.backends.mkldnn.is_available():
+        return False
+    probe = getattr(torch._C._cpu, "_init_amx", None)
+    if probe is not None:
+        try:
+            return bool(probe())
+        except RuntimeError:
+            return False
     try:
-        return bool(torch.backends.mkldnn.is_available() and torch._C._cpu._is_amx_tile_supported())
-    except AttributeError:  # an older or non-x86 build
+        with open("/proc/cpuinfo") as fh:
+            return "amx_bf16" in fh.read()
+    except OSError:
         return False
 
 

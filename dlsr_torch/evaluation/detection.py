@@ -139,6 +139,7 @@ def detection_cross_validation(
     max_test_images: int | None = None,
     stop_after: int | None = None,
     detector_kwargs: dict | None = None,
+    hard_negatives: int = 0,
 ) -> dict[str, Any]:
     """Cross-validated detection accuracy of ``config`` on ``dataset`` (see the module docstring).
 
@@ -154,6 +155,9 @@ def detection_cross_validation(
         max_test_images: detect on at most this many test images per fold (the first ones).
         stop_after: stop after this many newly computed folds (to test resuming).
         detector_kwargs: keyword arguments of the detector (grid, top_k, ...).
+        hard_negatives: per training image, this many mined non-grasps (one round of
+            :func:`dlsr_torch.detection.mining.fit_with_hard_negatives` on the fold's training
+            images only) are added before the SVM is refitted; 0: none.
 
     Returns:
         ``{"task": "detection", "detector", "split", "n_folds", "complete", "n_images",
@@ -170,8 +174,9 @@ def detection_cross_validation(
     object_ids = list(getattr(dataset, "object_ids", None) or []) or None
     outer = _folds(split, list(range(len(dataset))), object_ids, n_folds, seed)
     state: dict[str, Any] = {"config": config.to_dict(), "split": split, "n_folds": n_folds, "detector": detector, "seed": seed,
-                             "max_test_images": max_test_images, "detector_kwargs": json.loads(json.dumps(detector_kwargs)), "folds": {}}
-    keys = ("config", "split", "n_folds", "detector", "seed", "max_test_images", "detector_kwargs")
+                             "max_test_images": max_test_images, "detector_kwargs": json.loads(json.dumps(detector_kwargs)),
+                             "hard_negatives": hard_negatives, "folds": {}}
+    keys = ("config", "split", "n_folds", "detector", "seed", "max_test_images", "detector_kwargs", "hard_negatives")
     ckpt = Path(checkpoint) if checkpoint else None
     state["folds"] = resume_folds(ckpt, state, keys)
     data = None
@@ -184,6 +189,11 @@ def detection_cross_validation(
         train = data.subset(train_img)
         model = GraspRecognizer(config.replace(seed=seed * 1000 + k))
         model.fit(train.crops, train.mask, train.labels)
+        if hard_negatives:
+            from dlsr_torch.detection.mining import fit_with_hard_negatives
+
+            fit_with_hard_negatives(model, train.crops, train.mask, train.labels, [dataset[i] for i in train_img.tolist()],
+                                    rounds=1, per_image=hard_negatives, seed=seed * 1000 + k)
         test_list = test_img.tolist()[:max_test_images] if max_test_images is not None else test_img.tolist()
         res = evaluate_detection(model, dataset, detector, indices=test_list, progress=False, **detector_kwargs)
         state["folds"][str(k)] = {

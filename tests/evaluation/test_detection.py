@@ -56,6 +56,8 @@ def test_detection_cv_resume_equals_uninterrupted(tiny_dataset, tmp_path):
     assert resumed["accuracy_mean"] == full["accuracy_mean"]
     with pytest.raises(ConfigError, match="belongs to another run"):
         detection_cross_validation(tiny_dataset, TINY.replace(C=0.5), checkpoint=ckpt, **kw)
+    with pytest.raises(ConfigError, match="belongs to another run"):  # mining is part of the run
+        detection_cross_validation(tiny_dataset, TINY, checkpoint=ckpt, hard_negatives=3, **kw)
 
 
 def test_detection_cv_errors_and_no_work(tiny_dataset, tmp_path):
@@ -67,3 +69,10 @@ def test_detection_cv_errors_and_no_work(tiny_dataset, tmp_path):
         detection_cross_validation(tiny_dataset, TINY, detector="exact", max_test_images=0, progress=False)
     res = detection_cross_validation(tiny_dataset, TINY, n_folds=2, detector="exact", stop_after=0, progress=False)
     assert not res["complete"] and res["folds"] == [] and res["accuracy_mean"] != res["accuracy_mean"]  # NaN
+
+
+def test_detection_cv_with_hard_negatives_runs_one_fold(tiny_dataset, tmp_path):
+    kw = dict(split="image", n_folds=2, detector="fast", seed=0, progress=False, max_test_images=1, detector_kwargs=COARSE)
+    res = detection_cross_validation(tiny_dataset, TINY, stop_after=1, hard_negatives=3, checkpoint=tmp_path / "c.json", **kw)
+    assert len(res["folds"]) == 1 and res["folds"][0]["n_test_images"] == 1
+    assert json.loads((tmp_path / "c.json").read_text())["hard_negatives"] == 3
