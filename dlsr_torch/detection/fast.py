@@ -151,10 +151,13 @@ class FastDetector(nn.Module):
         dtype: dtype of the maps and convolutions (float32; float64 for exactness checks).
         block: map positions per side of a block: bounds the memory of one block's work to
             about ``block² (K + P)`` values; blocks no candidate window touches are skipped.
-        precision: of the folded matmul (ST, KMT, OMP): ``"float32"``; ``"bf16"``, float32 in
-            and out with bfloat16 products (oneDNN's float32 math mode; ~5x faster on CPUs with
-            AMX, correlations within ~0.4 % relative); ``"auto"``: bf16 on a CPU with AMX, else
-            float32. float64 maps ignore it.
+        precision: of the folded matmul (ST, KMT, OMP): ``"float32"`` (default); ``"bf16"``,
+            float32 in and out with bfloat16 products (oneDNN's float32 math mode; the matmul
+            runs ~5x faster on CPUs with AMX, the whole detection ~1.5x here, but candidate
+            scores move by up to ~5 % of the largest score: inputs and weights keep 8 mantissa
+            bits, and the rounding of the weights is the same at every position, so it does not
+            average out); ``"auto"``: bf16 on a CPU with AMX, else float32. float64 maps
+            ignore it.
         min_spacing: pixels; on maps whose lattice spacing ``L / S`` is below it, only every
             ``m``-th position along each axis is coded, ``m = floor(min_spacing S / L)``, and
             each coded position stands for its ``m x m`` cell in the window sums (an
@@ -182,7 +185,7 @@ class FastDetector(nn.Module):
         intrinsics=None,
         dtype: torch.dtype = torch.float32,
         block: int = 32,
-        precision: str = "auto",
+        precision: str = "float32",
         min_spacing: float = 0.0,
     ):
         super().__init__()

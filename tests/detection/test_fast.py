@@ -160,6 +160,9 @@ def test_float32_detector_close_to_float64(tiny_model, image):
     s64, _ = FastDetector(_variant(tiny_model), dtype=torch.float64).score_candidates(ch, mk, rects)
     s32, _ = FastDetector(tiny_model).score_candidates(ch.float(), mk, rects.float())
     torch.testing.assert_close(s32, s64, rtol=1e-3, atol=1e-3 * s64.abs().max().item())
+    # bfloat16 products: off by a few per cent of the largest score, not more
+    s16, _ = FastDetector(tiny_model, precision="bf16").score_candidates(ch.float(), mk, rects.float())
+    assert float((s16 - s64).abs().max()) < 0.1 * s64.abs().max().item()
 
 
 def test_errors(tiny_model, image):
