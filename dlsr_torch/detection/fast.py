@@ -151,12 +151,16 @@ class FastDetector(nn.Module):
         dtype: dtype of the maps and convolutions (float32; float64 for exactness checks).
         block: map positions per side of a block: bounds the memory of one block's work to
             about ``block² (K + P)`` values; blocks no candidate window touches are skipped.
-        precision: of the folded matmul (ST, KMT, OMP): ``"float32"`` (default); ``"bf16"``,
+        precision: of the folded matmul (ST, KMT, OMP): ``"float32"``; ``"bf16"``,
             float32 in and out with bfloat16 products (oneDNN's float32 math mode; the matmul
             runs ~5x faster on CPUs with AMX, the whole detection ~1.5x here, but candidate
             scores move by up to ~5 % of the largest score: inputs and weights keep 8 mantissa
             bits, and the rounding of the weights is the same at every position, so it does not
-            average out); ``"auto"``: bf16 on a CPU with AMX, else float32. float64 maps
+            average out); ``"mixed"``: for KMT, the correlations in float32 and the whitened
+            patch (only its norm ``‖y‖²`` is used, a shift common to all K distances) in bf16:
+            half the float32 flops at near-float32 scores (window sums within ~1e-4 of the
+            float64 ones, against ~7e-3 for bf16 and ~5e-6 for float32 on the K = 300 Cornell
+            model); ``"auto"`` (default): mixed on a CPU with AMX, else float32. float64 maps
             ignore it.
         min_spacing: pixels; on maps whose lattice spacing ``L / S`` is below it, only every
             ``m``-th position along each axis is coded, ``m = floor(min_spacing S / L)``, and
@@ -185,7 +189,7 @@ class FastDetector(nn.Module):
         intrinsics=None,
         dtype: torch.dtype = torch.float32,
         block: int = 32,
-        precision: str = "float32",
+        precision: str = "auto",
         min_spacing: float = 0.0,
     ):
         super().__init__()

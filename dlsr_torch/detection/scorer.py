@@ -47,7 +47,7 @@ __all__ = ["EXPORTABLE_CODERS", "PRECISIONS", "QuadrantScoreNet", "kmeans_triang
 EXPORTABLE_CODERS = ("st", "kmt", "omp")
 
 #: precisions of the folded matmul of :meth:`QuadrantScoreNet.score_rows`
-PRECISIONS = ("auto", "float32", "bf16")
+PRECISIONS = ("auto", "float32", "mixed", "bf16")
 
 
 @functools.lru_cache(maxsize=1)
@@ -70,11 +70,11 @@ def _has_bf16_matmul() -> bool:
 
 
 def resolve_precision(precision: str, device: torch.device) -> str:
-    """``"auto"`` -> ``"bf16"`` on a CPU with AMX, else ``"float32"``; other values as given."""
+    """``"auto"`` -> ``"mixed"`` on a CPU with AMX, else ``"float32"``; other values as given."""
     if precision not in PRECISIONS:
         raise ConfigError(f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
     if precision == "auto":
-        return "bf16" if device.type == "cpu" and _has_bf16_matmul() else "float32"
+        return "mixed" if device.type == "cpu" and _has_bf16_matmul() else "float32"
     return precision
 
 
@@ -299,7 +299,9 @@ class QuadrantScoreNet(nn.Module):
             rows: ``(N, P)`` raw patches, entries in conv order ``(c, i, j)``, invalid samples
                 already set to the channel mean.
             any_valid: ``(N,)`` 1 where the patch has a valid sample, else 0.
-            precision: ``"float32"`` or ``"bf16"`` (see :func:`matmul_precision`).
+            precision: ``"float32"``, ``"bf16"`` (see :func:`matmul_precision`) or
+                ``"mixed"``: KMT's correlations in float32 and its ``‖y‖²`` columns in bf16
+                (other coders: float32).
             chunk: positions per matmul.
 
         Returns:
@@ -311,8 +313,16 @@ class QuadrantScoreNet(nn.Module):
         out = torch.empty(rows.shape[0], 4, dtype=rows.dtype, device=rows.device)
         for c0 in range(0, rows.shape[0], chunk):
             r = rows[c0 : c0 + chunk]
-            with matmul_precision(precision):
-                both = torch.addmm(self.bias, r, self.weight_rows)  # (n, K [+ P])
+            if precision == "mixed" and name == "kmt":
+                # correlations in float32; the whitened patch, needed only for ||y||^2 (a shift
+                # common to all K distances, which mean(z) - z_k mostly cancels), in bf16
+                both = torch.empty(r.shape[0], self.weight_rows.shape[1], dtype=r.dtype, device=r.device)
+                torch.addmm(self.bias[:k], r, self.weight_rows[:, :k], out=both[:, :k])
+                with matmul_precision("bf16"):
+                    both[:, k:] = torch.addmm(self.bias[k:], r, self.weight_rows[:, k:])
+            else:
+                with matmul_precision("bf16" if precision == "bf16" else "float32"):
+                    both = torch.addmm(self.bias, r, self.weight_rows)  # (n, K [+ P])
             corr = both[:, :k]
             if name == "st":
                 tau = self.coder.tau

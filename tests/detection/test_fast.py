@@ -158,8 +158,11 @@ def test_float32_detector_close_to_float64(tiny_model, image):
     _, ch, mk, box = image
     rects = _lattice_squares(box, 30.0, 0.2, 20, 5)
     s64, _ = FastDetector(_variant(tiny_model), dtype=torch.float64).score_candidates(ch, mk, rects)
-    s32, _ = FastDetector(tiny_model).score_candidates(ch.float(), mk, rects.float())
+    s32, _ = FastDetector(tiny_model, precision="float32").score_candidates(ch.float(), mk, rects.float())
     torch.testing.assert_close(s32, s64, rtol=1e-3, atol=1e-3 * s64.abs().max().item())
+    # KMT's norms in bf16, its correlations in float32: close to float32
+    mixed, _ = FastDetector(tiny_model, precision="mixed").score_candidates(ch.float(), mk, rects.float())
+    torch.testing.assert_close(mixed, s64, rtol=1e-2, atol=1e-2 * s64.abs().max().item())
     # bfloat16 products: off by a few per cent of the largest score, not more
     s16, _ = FastDetector(tiny_model, precision="bf16").score_candidates(ch.float(), mk, rects.float())
     assert float((s16 - s64).abs().max()) < 0.1 * s64.abs().max().item()

@@ -152,7 +152,7 @@ def test_matmul_path_bf16_is_close_and_float32_is_float32(tiny_model):
         pass  # restores the previous setting
     assert (net.score_block(x32, v32, precision="float32") - f32).abs().max().item() == 0
     assert resolve_precision("float32", torch.device("cpu")) == "float32"
-    assert resolve_precision("auto", torch.device("cpu")) in ("float32", "bf16")
+    assert resolve_precision("auto", torch.device("cpu")) in ("float32", "mixed")
     with pytest.raises(ConfigError, match="precision"):
         resolve_precision("fp8", torch.device("cpu"))
     with pytest.raises(ConfigError, match="precision"):

@@ -112,7 +112,7 @@ def test_metadata_and_graph(tiny_model, tmp_path):
 
 def test_detector_runs_with_the_onnx_graph(tiny_model, tiny_dataset, tmp_path):
     """The exported graph IS the detector's model: swapped in as its scorer, the detector ranks alike."""
-    det = FastDetector(tiny_model, top_k=5, **GRID)
+    det = FastDetector(tiny_model, top_k=5, precision="float32", **GRID)  # the graph is float32
     ref = det.detect(tiny_dataset[6])
     det.scorer = OnnxScorer(export_onnx(det, tmp_path / "d.onnx"))
     got = det.detect(tiny_dataset[6])
