@@ -1,0 +1,98 @@
+"""Benchmark: Table 2 of Trottier et al. (WACV 2017), detection under the rectangle metric.
+
+5-fold cross-validation (image-wise or object-wise) on the real Cornell images
+(``../shared/cornell``): per fold, a model of the combination (``configs/recognition/<name>.yaml``,
+with ``--random-negatives`` random non-grasps per training image) is trained on the training
+images only, ``--hard-negatives`` mined non-grasps per training image are added
+(:func:`dlsr_torch.detection.mining.fit_with_hard_negatives`, one round, SVM refit), and the
+fast detector (paper grid: stride 10 px, sides 10..90 px, angles every 15 deg) finds the top-1
+of every test image. Each run checkpoints per fold in ``results/table2/`` and resumes.
+
+Combinations coded by LARS would run the library's LARS solver at every map position
+(2-4 M per image, ~2k patches/s): they are listed as not run.
+
+    python tests/benchmarks/bench_table2.py --split image
+    python tests/benchmarks/bench_table2.py --split object --only nkm_n
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT))
+
+from dlsr_torch.data import CornellDataset  # noqa: E402
+from dlsr_torch.evaluation.detection import detection_cross_validation  # noqa: E402
+from dlsr_torch.pipeline import PipelineConfig  # noqa: E402
+from tests.benchmarks._report import markdown_table, write_section  # noqa: E402
+
+SELECTED = ("nkm_n", "rp_n", "gsvq_st", "nkm_lars", "odl0_n")
+PAPER = {"image": 89.40, "object": 88.79}
+NOT_FAST = ("lars", "mlars", "momp")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--root", default=str(ROOT.parent / "shared" / "cornell"))
+    ap.add_argument("--split", default="image", choices=["image", "object"])
+    ap.add_argument("--only", default=",".join(SELECTED), help="comma-separated combinations")
+    ap.add_argument("--folds", type=int, default=5)
+    ap.add_argument("--random-negatives", type=int, default=20)
+    ap.add_argument("--hard-negatives", type=int, default=20)
+    ap.add_argument("--out", default=str(ROOT / "results" / "table2"))
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--dry-run", action="store_true", help="print the section instead of writing it")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    warnings.simplefilter("ignore")
+    ds = CornellDataset(args.root)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    rows, notes = [], []
+    for name in args.only.split(","):
+        config = PipelineConfig.from_yaml(ROOT / "configs" / "recognition" / f"{name}.yaml").replace(random_negatives=args.random_negatives)
+        label = f"{config.learner.upper()}-{config.coder.upper()}"
+        if config.coder in NOT_FAST:
+            rows.append([label, "not run", "", "", ""])
+            notes.append(f"{label}: the fast detector would run the {config.coder} solver at every map position (2-4 M per image)")
+            continue
+        t = time.perf_counter()
+        res = detection_cross_validation(
+            ds, config, split=args.split, n_folds=args.folds, detector="fast", seed=0,
+            checkpoint=out / f"{name}_{args.split}.json", progress=True, hard_negatives=args.hard_negatives,
+        )
+        accs = [100 * f["accuracy"] for f in res["folds"]]
+        spi = statistics.fmean(f["seconds_per_image"] for f in res["folds"])
+        wall = sum(f["seconds"] for f in res["folds"])
+        rows.append([
+            label,
+            f"{100 * res['accuracy_mean']:.2f} ± {100 * res['accuracy_std']:.2f}" + ("" if res["complete"] else f" ({len(accs)} of {args.folds} folds)"),
+            " ".join(f"{a:.1f}" for a in accs),
+            f"{spi:.1f}",
+            f"{wall:.0f}",
+        ])
+        print(label, rows[-1], f"[{time.perf_counter() - t:.0f} s this call]", flush=True)
+    body = (
+        f"Top-1 detection accuracy, {args.split}-wise {args.folds}-fold CV on {len(ds)} real Cornell images, fast detector "
+        "(paper grid: stride 10 px, w and h 10..90 px, angles 0..165 deg every 15; search region from depth and colour, "
+        f"no ground truth); per fold a model trained on the training images only, with {args.random_negatives} random and "
+        f"{args.hard_negatives} mined non-grasps per training image. Paper ({args.split}-wise, 885 images): {PAPER[args.split]:.2f} %.\n\n"
+        + markdown_table(["combination", "accuracy %", "per fold", "s per image (fast)", "wall s (train + mine + detect)"], rows)
+        + ("\n\n" + "\n".join(f"- {n}" for n in notes) if notes else "")
+    )
+    if args.dry_run:
+        print(body)
+    else:
+        write_section(f"detection: Table 2, {args.split}-wise", body)
+
+
+if __name__ == "__main__":
+    main()
