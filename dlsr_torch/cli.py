@@ -147,7 +147,10 @@ def cmd_demo(args: argparse.Namespace) -> int:
                             random_negatives=20, seed=args.seed)
     crops, mask, labels, _ = labelled_crops((ds[i] for i in train_idx), random_negatives=config.random_negatives, seed=args.seed)
     model = GraspRecognizer(config).fit(crops, mask, labels)
-    save_model(model, out / "model", extra={"demo": {"train_images": [ds.image_ids[i] for i in train_idx]}})
+    from dlsr_torch.detection.prior import SizePrior
+
+    prior = SizePrior.fit(ds.rectangles(i)[0] for i in train_idx)  # the detectors' (w, h) prior, training labels only
+    save_model(model, out / "model", extra={"demo": {"train_images": [ds.image_ids[i] for i in train_idx]}, "size_prior": prior.to_dict()})
     t_train = time.perf_counter()
     print(f"2/4 trained NKM-N (d = {config.n_components}) on {len(labels)} rectangles of {n_train} scenes -> {out / 'model'} "
           f"[{t_train - t0:.1f} s]")
@@ -158,7 +161,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
     # The paper's grid without its 10 px side: at 10 px a candidate's patches are 0.4 px apart,
     # and that one size is two thirds of the convolution work (sum over L of (24 / L)^2).
-    grid = {"sizes": tuple(range(20, 91, 10))}
+    grid = {"sizes": tuple(range(20, 91, 10)), "size_prior": prior}
     det = evaluate_detection(model, ds, detector="fast", indices=test_idx, progress=False, **grid)
     first, top1 = ds[test_idx[0]], det["per_image"][0]
     picture = draw_grasps(first.rgb, first.positives, plate_colour=(150, 150, 150), opening_colour=(90, 90, 90), thickness=1)
@@ -202,6 +205,10 @@ def train_recognizer(data: str, config, *, progress: bool = True, depth_source: 
     model.fit_head(feats, labels)
     t_end = time.perf_counter()
     train_acc = float(((model.svm.decision_function(feats.double()) > 0) == labels).double().mean())
+    from dlsr_torch.detection.prior import SizePrior
+
+    # the detectors' size prior, from the same training labels (stored beside the model)
+    prior = SizePrior.fit(ds.rectangles(i)[0] for i in range(len(ds))).to_dict()
     info = {
         "data": str(Path(data).resolve()),
         "n_images": len(ds),
@@ -209,6 +216,7 @@ def train_recognizer(data: str, config, *, progress: bool = True, depth_source: 
         "n_positive": int(labels.sum()),
         "train_accuracy": train_acc,
         "seconds": {"crops": t_crops - t0, "dictionary": t_dict - t_crops, "features_and_svm": t_end - t_dict, "total": t_end - t0},
+        "size_prior": prior,
     }
     return model, info
 
@@ -222,7 +230,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         config = config.replace(n_components=args.n_components)
     model, info = train_recognizer(args.data, config, progress=not args.no_progress)
     info["config_file"] = str(args.config)
-    save_model(model, args.out, extra={"training": info})
+    prior = info.pop("size_prior")
+    save_model(model, args.out, extra={"training": info, "size_prior": prior})
     _write_json(args.json, {"model": str(args.out), **info})
     return 0
 
@@ -261,8 +270,28 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _model_size_prior(folder, weight: float):
+    """The size prior stored beside a trained model (``dlsr-grasp train``), at ``weight``; None
+    when the weight is 0 or the folder holds none (a warning then: scores are the SVM's alone)."""
+    from dlsr_torch.detection.prior import SizePrior
+    from dlsr_torch.io import CONFIG_FILE
+
+    if not weight:
+        return None
+    meta = json.loads((Path(folder) / CONFIG_FILE).read_text())
+    stored = (meta.get("extra") or {}).get("size_prior")
+    if stored is None:
+        print(f"note: {folder} holds no size prior (trained before it was stored); ranking by SVM score alone", file=sys.stderr)
+        return None
+    return SizePrior.from_dict(stored).with_weight(weight)
+
+
 def _detector_kwargs(args: argparse.Namespace) -> dict:
     kw = {}
+    if getattr(args, "model", None) is not None and getattr(args, "size_prior", None) is not None:
+        prior = _model_size_prior(args.model, args.size_prior)
+        if prior is not None:
+            kw["size_prior"] = prior
     if getattr(args, "top_k", None) is not None:
         kw["top_k"] = args.top_k
     if getattr(args, "rescore_top", None) and args.detector == "fast":
@@ -339,7 +368,7 @@ def cmd_cv(args: argparse.Namespace) -> int:
         result = detection_cross_validation(
             ds, config, split=args.split, n_folds=args.folds, detector=args.detector, seed=args.seed,
             checkpoint=checkpoint, progress=not args.no_progress, max_test_images=args.max_test_images,
-            hard_negatives=args.hard_negatives, **_detector_kwargs(args),
+            hard_negatives=args.hard_negatives, size_prior=args.size_prior, **_detector_kwargs(args),
         )
         result["config_file"] = str(args.config)
         if not args.verbose:
@@ -424,6 +453,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--detector", default="fast", choices=["fast", "exact"], help="with --task detection")
     p.add_argument("--top-k", type=int, default=None)
     p.add_argument("--rescore-top", type=int, default=0, help="fast detector: re-score the best K candidates exactly")
+    p.add_argument("--size-prior", type=float, default=1.0,
+                   help="detection: weight of the (w, h) prior stored with the model by `train` (0: SVM score alone)")
     p.add_argument("--per-image", action="store_true", help="with --task detection: keep per-image results in the JSON")
     p.add_argument("--json", help="write the result to this JSON file")
     p.add_argument("--no-progress", action="store_true")
@@ -436,6 +467,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--detector", default="fast", choices=["fast", "exact"])
     p.add_argument("--top-k", type=int, default=5)
     p.add_argument("--rescore-top", type=int, default=0, help="fast detector: re-score the best K candidates exactly")
+    p.add_argument("--size-prior", type=float, default=1.0,
+                   help="detection: weight of the (w, h) prior stored with the model by `train` (0: SVM score alone)")
     p.add_argument("--out", required=True, help="overlay PNG to write")
     p.add_argument("--json", help="write the top-k rectangles and scores to this JSON file")
     p.set_defaults(func=cmd_detect)
@@ -455,6 +488,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--top-k", type=int, default=None)
     p.add_argument("--rescore-top", type=int, default=0, help="fast detector: re-score the best K candidates exactly")
     p.add_argument("--max-test-images", type=int, default=None, help="with --task detection: detect on at most this many test images per fold")
+    p.add_argument("--size-prior", type=float, default=1.0,
+                   help="with --task detection: weight of the (w, h) prior fitted on each fold's training grasps (0: SVM score alone)")
     p.add_argument("--hard-negatives", type=int, default=0,
                    help="with --task detection: per training image, add this many mined non-grasps and refit the SVM")
     p.add_argument("--no-progress", action="store_true")

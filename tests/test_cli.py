@@ -3,6 +3,7 @@
 import json
 
 import pytest
+import torch
 
 from dlsr_torch.cli import main
 
@@ -46,6 +47,15 @@ def test_train_evaluate_cv(synthetic_root, tmp_path, capsys):
     cfg.write_text("model:\n  learner: nkm\n  coder: n\n  n_components: 16\n  max_train_patches: 10000\n")
     rc, _, _ = _run(["train", "--data", synthetic_root, "--config", cfg, "--out", tmp_path / "m", "--no-progress"], capsys)
     assert rc == 0 and (tmp_path / "m" / "model.safetensors").is_file()
+    # the detectors' size prior is stored beside the model, fitted on the same labels
+    from dlsr_torch.detection.prior import SizePrior
+
+    stored = SizePrior.from_dict(json.loads((tmp_path / "m" / "model.json").read_text())["extra"]["size_prior"])
+    assert stored.sizes == tuple(range(10, 91, 10)) and float(stored.log_ratio.max()) > 0
+    from dlsr_torch.cli import _model_size_prior
+
+    assert _model_size_prior(tmp_path / "m", 0.0) is None
+    assert torch.equal(_model_size_prior(tmp_path / "m", 2.0).log_ratio, stored.log_ratio)
     rc, _, _ = _run(["evaluate", "--task", "recognition", "--model", tmp_path / "m", "--data", synthetic_root,
                      "--json", tmp_path / "e.json", "--no-progress"], capsys)
     e = json.loads((tmp_path / "e.json").read_text())

@@ -76,6 +76,8 @@ class ExactDetector:
         intrinsics: the camera (None: Kinect v1 default), for the normals and the region.
         crop_size: if given, must equal the model's crop size (a guard for configs).
         progress: show a tqdm bar over the chunks.
+        size_prior: a :class:`~dlsr_torch.detection.prior.SizePrior` added to every candidate's
+            SVM score before ranking (None: the SVM score alone, as the paper).
     """
 
     def __init__(
@@ -91,6 +93,7 @@ class ExactDetector:
         intrinsics=None,
         crop_size: int | None = None,
         progress: bool = False,
+        size_prior=None,
     ):
         check_detector_model(model, crop_size)
         for name, v in (("top_k", top_k), ("chunk_size", chunk_size)):
@@ -105,6 +108,7 @@ class ExactDetector:
         self.region_kwargs = dict(region_kwargs or {})
         self.intrinsics = intrinsics
         self.progress = progress
+        self.size_prior = size_prior
 
     def __repr__(self) -> str:
         return (f"ExactDetector(stride={self.stride}, sizes={self.sizes}, angles_deg={self.angles_deg}, top_k={self.top_k}, "
@@ -150,6 +154,8 @@ class ExactDetector:
             crops, crop_mask = crop_rectangles(channels, mask, chunk, None, size=size, chunk_size=self.chunk_size)
             scores.append(self.model.decision_function(crops, crop_mask))
         scores = torch.cat(scores)
+        if self.size_prior is not None:
+            scores = scores.double() + self.size_prior(rects).to(scores.device)
         best = rank_candidates(scores, self.top_k)
         top = rects[best]
         seconds = time.perf_counter() - t0

@@ -24,7 +24,11 @@ heavily, so almost all that work is repeated. This detector does it once per map
    as the exact pooling skips such patches.
    Steps 2 and 3 (with the mean fill of step 1 and the any-valid rule) are one module,
    :class:`~dlsr_torch.detection.scorer.QuadrantScoreNet` (``self.scorer``): the per-position
-   model, the graph :func:`dlsr_torch.export.export_onnx` writes for ST, KMT and OMP.
+   model, the graph :func:`dlsr_torch.export.export_onnx` writes for ST, KMT and OMP. The
+   detector runs the same numbers as one matmul per chunk of positions
+   (:meth:`~dlsr_torch.detection.scorer.QuadrantScoreNet.score_block`: patches as strided
+   views, the coder in place while the chunk is in cache), in ``precision`` (float32, or on
+   AMX CPUs KMT's patch norms in bf16).
 4. Every candidate's score is ``β`` plus the quadrant-weighted sums of ``s_q`` over its window,
    from summed-area tables (:func:`~dlsr_torch.detection.integral.quadrant_box_sums`), with the
    ½-weight centre line of :class:`~dlsr_torch.pooling.QuadrantSumPool`.
@@ -167,6 +171,8 @@ class FastDetector(nn.Module):
             each coded position stands for its ``m x m`` cell in the window sums (an
             approximation of the sum pooling where neighbouring patches are sub-pixel shifts of
             each other). 0 (default): every position.
+        size_prior: a :class:`~dlsr_torch.detection.prior.SizePrior` added to every candidate's
+            score (fast and re-scored alike) before ranking; None: the SVM score alone.
 
     Candidates, their order, the wrapped angles and the tie-breaking are those of
     :class:`~dlsr_torch.detection.exact.ExactDetector`, so the two detectors rank one set.
@@ -191,6 +197,7 @@ class FastDetector(nn.Module):
         block: int = 32,
         precision: str = "auto",
         min_spacing: float = 0.0,
+        size_prior=None,
     ):
         super().__init__()
         from dlsr_torch.detection.exact import check_detector_model
@@ -215,6 +222,7 @@ class FastDetector(nn.Module):
         if isinstance(min_spacing, bool) or not isinstance(min_spacing, (int, float)) or not min_spacing >= 0:
             raise ConfigError(f"min_spacing must be a number >= 0 (pixels), got {min_spacing!r}")
         self.min_spacing = float(min_spacing)
+        self.size_prior = size_prior
         from dlsr_torch.detection.scorer import QuadrantScoreNet, resolve_precision
 
         self.size, self.patch_size = cfg.crop_size, cfg.patch_size
@@ -363,13 +371,15 @@ class FastDetector(nn.Module):
         channels, mask = rgbd_to_channels(rgb, depth, depth_mask, self.intrinsics, dtype=self.dtype)
         rects = rects.to(channels.device)
         scores, info = self.score_candidates(channels, mask, rects)
+        prior = self.size_prior(rects).to(scores.device) if self.size_prior is not None else torch.zeros_like(scores)
+        scores = scores + prior
         order = rank_candidates(scores, rects.shape[0])
         n_rescored = 0
         if self.rescore_top > 0:
             n_rescored = min(self.rescore_top, rects.shape[0])
             best = order[:n_rescored]
             sample = SimpleNamespace(rgb=rgb, depth=depth, depth_mask=depth_mask)
-            exact = self.model.score_rectangles(sample, centre_to_corners(rects[best].double())).double().to(scores.device)
+            exact = self.model.score_rectangles(sample, centre_to_corners(rects[best].double())).double().to(scores.device) + prior[best]
             scores = scores.clone()
             scores[best] = exact
             order = torch.cat([best[torch.sort(exact, descending=True, stable=True).indices], order[n_rescored:]])

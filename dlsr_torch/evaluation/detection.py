@@ -56,6 +56,13 @@ def detection_success(detections, truths: torch.Tensor, *, angle_threshold_deg: 
     return bool(rectangle_metric(top[0].double(), truths.double().to(top.device), angle_threshold_deg=angle_threshold_deg, iou_threshold=iou_threshold))
 
 
+def _positives(dataset, i: int) -> torch.Tensor:
+    """Image ``i``'s grasp corners, from the parsed labels when the dataset keeps them."""
+    if hasattr(dataset, "rectangles"):
+        return dataset.rectangles(i)[0]
+    return dataset[i].positives
+
+
 def make_detector(model: GraspRecognizer, detector: str = "exact", **kwargs):
     """An :class:`~dlsr_torch.detection.exact.ExactDetector` or ``FastDetector`` around ``model``."""
     if detector == "exact":
@@ -140,6 +147,7 @@ def detection_cross_validation(
     stop_after: int | None = None,
     detector_kwargs: dict | None = None,
     hard_negatives: int = 0,
+    size_prior: float = 1.0,
 ) -> dict[str, Any]:
     """Cross-validated detection accuracy of ``config`` on ``dataset`` (see the module docstring).
 
@@ -158,6 +166,9 @@ def detection_cross_validation(
         hard_negatives: per training image, this many mined non-grasps (one round of
             :func:`dlsr_torch.detection.mining.fit_with_hard_negatives` on the fold's training
             images only) are added before the SVM is refitted; 0: none.
+        size_prior: weight of a :class:`~dlsr_torch.detection.prior.SizePrior` fitted on the
+            fold's training grasps and added to the detector's scores (default 1); 0: none, the SVM
+            score alone as in the paper.
 
     Returns:
         ``{"task": "detection", "detector", "split", "n_folds", "complete", "n_images",
@@ -175,8 +186,8 @@ def detection_cross_validation(
     outer = _folds(split, list(range(len(dataset))), object_ids, n_folds, seed)
     state: dict[str, Any] = {"config": config.to_dict(), "split": split, "n_folds": n_folds, "detector": detector, "seed": seed,
                              "max_test_images": max_test_images, "detector_kwargs": json.loads(json.dumps(detector_kwargs)),
-                             "hard_negatives": hard_negatives, "folds": {}}
-    keys = ("config", "split", "n_folds", "detector", "seed", "max_test_images", "detector_kwargs", "hard_negatives")
+                             "hard_negatives": hard_negatives, "size_prior": size_prior, "folds": {}}
+    keys = ("config", "split", "n_folds", "detector", "seed", "max_test_images", "detector_kwargs", "hard_negatives", "size_prior")
     ckpt = Path(checkpoint) if checkpoint else None
     state["folds"] = resume_folds(ckpt, state, keys)
     data = None
@@ -195,7 +206,13 @@ def detection_cross_validation(
             fit_with_hard_negatives(model, train.crops, train.mask, train.labels, [dataset[i] for i in train_img.tolist()],
                                     rounds=1, per_image=hard_negatives, seed=seed * 1000 + k)
         test_list = test_img.tolist()[:max_test_images] if max_test_images is not None else test_img.tolist()
-        res = evaluate_detection(model, dataset, detector, indices=test_list, progress=False, **detector_kwargs)
+        kwargs = dict(detector_kwargs)
+        if size_prior:
+            from dlsr_torch.detection.prior import SizePrior
+
+            kwargs["size_prior"] = SizePrior.fit((_positives(dataset, i) for i in train_img.tolist()),
+                                                 sizes=kwargs.get("sizes", range(10, 91, 10)), weight=size_prior)
+        res = evaluate_detection(model, dataset, detector, indices=test_list, progress=False, **kwargs)
         state["folds"][str(k)] = {
             "fold": k, "accuracy": res["accuracy"], "n_train_images": int(len(train_img)), "n_test_images": res["n_images"],
             "seconds_per_image": res["seconds_per_image"], "seconds": time.perf_counter() - tf,

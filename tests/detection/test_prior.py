@@ -1,0 +1,61 @@
+import math
+
+import pytest
+import torch
+
+from dlsr_torch.detection.prior import SizePrior
+from dlsr_torch.errors import ConfigError
+from dlsr_torch.geometry import centre_to_corners
+
+
+def _corners(rows):
+    return centre_to_corners(torch.tensor(rows, dtype=torch.float64))
+
+
+def test_prior_is_the_smoothed_log_ratio_of_the_training_sizes():
+    # 3 grasps of about 60 x 20 and 1 of 30 x 30 on a 3-size grid
+    pos = [_corners([[100, 100, 0.3, 58, 21], [50, 60, 1.0, 61, 19]]), _corners([[10, 10, 0, 62, 18], [0, 0, 0, 31, 29]])]
+    prior = SizePrior.fit(pos, sizes=(20, 30, 60), smoothing=1.0)
+    counts = torch.ones(3, 3, dtype=torch.float64)
+    counts[2, 0] += 3  # w ~ 60, h ~ 20
+    counts[1, 1] += 1
+    expect = (counts / counts.sum()).log() - math.log(1 / 9)
+    torch.testing.assert_close(prior.log_ratio, expect)
+    rects = torch.tensor([[5, 5, 0, 60, 20], [5, 5, 0, 20, 60], [5, 5, 2.0, 29, 31], [5, 5, 0, 10, 10]], dtype=torch.float64)
+    got = prior(rects)
+    torch.testing.assert_close(got, torch.stack([expect[2, 0], expect[0, 2], expect[1, 1], expect[0, 0]]))
+    assert got[0] > got[2] > got[1]  # the labelled shape first; w and h are not interchangeable
+    # the weight scales it, 0 removes it; a round trip through a dict keeps it
+    assert torch.equal(prior.with_weight(0.5)(rects), 0.5 * got)
+    assert bool((prior.with_weight(0)(rects) == 0).all())
+    back = SizePrior.from_dict(prior.to_dict())
+    assert back.sizes == prior.sizes and torch.equal(back(rects), got)
+
+
+def test_prior_errors():
+    with pytest.raises(ConfigError, match="at least one labelled grasp"):
+        SizePrior.fit([torch.zeros(0, 4, 2)])
+    with pytest.raises(ConfigError, match="smoothing"):
+        SizePrior.fit([_corners([[0, 0, 0, 20, 20]])], smoothing=0)
+    with pytest.raises(ConfigError, match="weight"):
+        SizePrior.fit([_corners([[0, 0, 0, 20, 20]])], weight=-1)
+    with pytest.raises(ConfigError, match="not a size prior"):
+        SizePrior.from_dict({"sizes": [10]})
+
+
+def test_detectors_add_the_prior_to_their_scores(tiny_model, tiny_dataset):
+    from dlsr_torch.detection.exact import ExactDetector
+    from dlsr_torch.detection.fast import FastDetector
+    from tests.detection.conftest import COARSE
+
+    sample = tiny_dataset[5]
+    prior = SizePrior.fit([tiny_dataset.rectangles(i)[0] for i in range(5)], sizes=COARSE["sizes"], weight=2.0)
+    for cls in (ExactDetector, FastDetector):
+        plain = cls(tiny_model, top_k=1000, **COARSE).detect(sample)
+        with_prior = cls(tiny_model, top_k=1000, size_prior=prior, **COARSE).detect(sample)
+        # same candidates; each score moved by exactly its prior
+        key = lambda d: {tuple(r.tolist()): float(s) for r, s in zip(d.rects, d.scores)}  # noqa: E731
+        a, b = key(plain), key(with_prior)
+        assert a.keys() == b.keys()
+        for r, s in a.items():
+            assert b[r] == pytest.approx(s + float(prior(torch.tensor([r], dtype=torch.float64))[0]), abs=1e-6)
