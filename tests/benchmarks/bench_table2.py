@@ -82,6 +82,16 @@ def main() -> None:
             f"{wall:.0f}",
         ])
         print(label, rows[-1], f"[{time.perf_counter() - t:.0f} s this call]", flush=True)
+        ablation = out / f"{name}_{args.split}_noprior.json"
+        if args.size_prior and ablation.is_file():  # the same run without the prior, as far as it went
+            import json
+
+            folds = [f for _, f in sorted(json.loads(ablation.read_text())["folds"].items())]
+            if folds:
+                a = [100 * f["accuracy"] for f in folds]
+                rows.append([f"{label}, no size prior ({len(a)} of {args.folds} folds)", f"{statistics.fmean(a):.2f}",
+                             " ".join(f"{x:.1f}" for x in a), f"{statistics.fmean(f['seconds_per_image'] for f in folds):.1f}",
+                             f"{sum(f['seconds'] for f in folds):.0f}"])
     body = (
         f"Top-1 detection accuracy, {args.split}-wise {args.folds}-fold CV on {len(ds)} real Cornell images, fast detector "
         "(paper grid: stride 10 px, w and h 10..90 px, angles 0..165 deg every 15; search region from depth and colour, "
