@@ -57,8 +57,12 @@ def command() -> str:
     return " ".join(shlex.quote(a) for a in argv)
 
 
-def write_section(name: str, body: str, cmd: str | None = None) -> None:
-    """Replace (or append) the section ``name`` of BENCHMARKS.md with ``body`` (markdown)."""
+def write_section(name: str, body: str, cmd: str | None = None, *, dry_run: bool = False) -> None:
+    """Replace (or append) the section ``name`` of BENCHMARKS.md with ``body`` (markdown);
+    with ``dry_run`` (a script's ``--quick`` smoke run) only print ``body``."""
+    if dry_run:
+        print(body)
+        return
     start, end = f"<!-- begin {name} -->", f"<!-- end {name} -->"
     stamp = _dt.datetime.now().strftime("%Y-%m-%d %H:%M")
     section = (

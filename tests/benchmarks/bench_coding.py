@@ -203,10 +203,7 @@ def main() -> None:
             st_line,
         ]
     )
-    if args.quick:
-        print(body)
-    else:
-        write_section(SECTION, body)
+    write_section(SECTION, body, dry_run=args.quick)
 
 
 if __name__ == "__main__":

@@ -159,10 +159,7 @@ def main(argv=None):
             f"(OpenCV rounds positions to 1/32 px), masks equal on {100 * mask_agree:.2f} % of pixels.",
         ]
     )
-    if args.quick:
-        print(body)
-    else:
-        write_section(SECTION, body)
+    write_section(SECTION, body, dry_run=args.quick)
 
 
 if __name__ == "__main__":

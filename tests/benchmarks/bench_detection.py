@@ -137,7 +137,7 @@ def main() -> None:
         ["image", "candidates", "map positions", "fast GFLOP", "fast s", "exact s", "ratio", "top-1 agree", "fast top-1 correct", "exact top-1 correct"], rows
     )
     body = "\n".join(summary) + "\n\n" + table + (
-        "\n\nWhere the time goes: almost all of the fast detector's time is the folded conv (K + P outputs "
+        "\n\nWhere the time goes: almost all of the fast detector's time is the folded conv, run as a matmul (K + P outputs "
         "for KMT: the correlations and the whitened patch for its norm) over the map positions that some "
         "candidate window covers; positions per map are about (covered area) / (L/24)^2, so the smallest long "
         "side (L = 10 px, lattice spacing 0.42 px, ~5.8 positions per image pixel, windows that do not overlap "
@@ -145,10 +145,7 @@ def main() -> None:
         "detector codes 361 patches for every one of the 81 (w, h) pairs of every centre and angle; the fast "
         "one shares one map across the (w, h) pairs with the same max(w, h) and across overlapping windows.\n"
     )
-    if not args.quick:
-        write_section(SECTION, body)
-    else:
-        print("(quick run: BENCHMARKS.md not written)")
+    write_section(SECTION, body, dry_run=args.quick)
 
 
 if __name__ == "__main__":

@@ -159,11 +159,7 @@ def main() -> None:
         "is not round-off: for OMP, a near tie of the argmax picks another atom in the two backends (float64 against "
         "float32 can do the same), which changes that position's code by about an atom's coefficient."
     )
-    if args.quick:
-        print(body)
-        print("(quick run: BENCHMARKS.md not written)")
-    else:
-        write_section(SECTION, body)
+    write_section(SECTION, body, dry_run=args.quick)
 
 
 def _candidate_scores(det: FastDetector, sample) -> torch.Tensor:

@@ -135,10 +135,7 @@ def main() -> None:
     )
     if "dlsr_torch rectangle_iou, cuda, float32" in results:
         body += f" CUDA float32 over the shapely loop: {results['dlsr_torch rectangle_iou, cuda, float32'] / loop_rate:.0f}x."
-    if args.quick:
-        print(body)
-    else:
-        write_section(SECTION, body)
+    write_section(SECTION, body, dry_run=args.quick)
 
 
 if __name__ == "__main__":

@@ -138,10 +138,7 @@ def main() -> None:
         + f"\n\nTraining ran with {torch.get_num_threads()} torch thread(s). Inference on 2 CPU threads: network + decoding {timing[0]:.1f} ms per image; end to end from the RGB-D "
         f"arrays (channels, normals, search region, view, network, decoding) {timing[1]:.1f} ms per image."
     )
-    if args.quick:
-        print(body)
-    else:
-        write_section("graspnet: DLSR init vs random init", body)
+    write_section("graspnet: DLSR init vs random init", body, dry_run=args.quick)
 
 
 if __name__ == "__main__":

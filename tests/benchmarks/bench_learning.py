@@ -162,10 +162,7 @@ def main() -> None:
         "(statistics, Algorithm 2, re-draws).\n\n"
         + markdown_table(["ours", "time (s)", "samples/s", "reference", "ref time (s)", "ratio"], rows)
     )
-    if args.quick:
-        print(body)
-    else:
-        write_section(SECTION, body)
+    write_section(SECTION, body, dry_run=args.quick)
 
 
 if __name__ == "__main__":

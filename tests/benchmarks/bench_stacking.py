@@ -109,10 +109,7 @@ def main() -> None:
         + markdown_table(["features", "accuracy %", "per fold", "C per fold"], rows)
         + f"\n\nLearning time summed over folds: layer 1 {seconds['layer 1']:.0f} s, layer 2 {seconds['layer 2']:.0f} s."
     )
-    if args.quick:
-        print(body)
-    else:
-        write_section(f"stacking: 1 vs 2 layers, {args.split}-wise", body)
+    write_section(f"stacking: 1 vs 2 layers, {args.split}-wise", body, dry_run=args.quick)
 
 
 if __name__ == "__main__":

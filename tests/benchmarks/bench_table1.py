@@ -54,10 +54,7 @@ def main() -> None:
         + f"ST tau in {table['grid']['tau']} (natural coders keep the learner's own parameter). "
         + "Paper (full 885 images, image-wise): 96.86 % for NKM-LARS, its best combination."
     )
-    if args.quick:
-        print(body)
-    else:
-        write_section(f"recognition: Table 1, {args.split}-wise", body)
+    write_section(f"recognition: Table 1, {args.split}-wise", body, dry_run=args.quick)
 
 
 if __name__ == "__main__":

@@ -101,10 +101,7 @@ def main() -> None:
         + markdown_table(["combination", "accuracy %", "per fold", "s per image (fast)", "wall s (train + mine + detect)"], rows)
         + ("\n\n" + "\n".join(f"- {n}" for n in notes) if notes else "")
     )
-    if args.dry_run:
-        print(body)
-    else:
-        write_section(f"detection: Table 2, {args.split}-wise", body)
+    write_section(f"detection: Table 2, {args.split}-wise", body, dry_run=args.dry_run)
 
 
 if __name__ == "__main__":

@@ -79,10 +79,7 @@ def main() -> None:
         + (f"\n\nNKM dictionary time / scikit-learn KMeans time on the same patches: "
            f"{sec['dictionary'] / float(ref_row[0][1]):.2f} (ours includes standardization and ZCA)." if ref_row else "")
     )
-    if args.quick:
-        print(body)
-    else:
-        write_section("recognition: training time", body)
+    write_section("recognition: training time", body, dry_run=args.quick)
 
 
 if __name__ == "__main__":
