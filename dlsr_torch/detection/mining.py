@@ -52,11 +52,9 @@ def hard_negative_crops(
 
     h, w = sample.depth.shape
     cand = random_negative_rectangles(sample.positives, n_candidates, image_size=(h, w), generator=generator, radius=radius)
-    size = model.config.crop_size
+    crops, mask = rectangle_crops(sample, cand, size=model.config.crop_size)
     if cand.shape[0] == 0:
-        crops, mask = rectangle_crops(sample, cand, size=size)
         return crops, mask, 0
-    crops, mask = rectangle_crops(sample, cand, size=size)
     scores = model.decision_function(crops, mask)
     top = torch.sort(scores, descending=True, stable=True).indices[:per_image]
     return crops[top], mask[top], int((scores[top] > 0).sum())
@@ -94,8 +92,9 @@ def fit_with_hard_negatives(
         ConfigError: bad ``rounds``, ``n_candidates`` or ``per_image``.
     """
     for name, val in (("rounds", rounds), ("n_candidates", n_candidates), ("per_image", per_image)):
-        if isinstance(val, bool) or not isinstance(val, int) or val < (0 if name == "rounds" else 1):
-            raise ConfigError(f"{name} must be a positive integer, got {val!r}")
+        least = 0 if name == "rounds" else 1
+        if isinstance(val, bool) or not isinstance(val, int) or val < least:
+            raise ConfigError(f"{name} must be an integer >= {least}, got {val!r}")
     if not model.is_fitted:
         model.fit(crops, crop_mask, labels)
     samples = list(samples)

@@ -20,12 +20,13 @@ only around the objects rather than over the whole image. No ground truth is use
    more than ``min_height`` metres, cleaned by a small morphological opening (``opening`` × ``opening``,
    via ``max_pool2d``) that removes isolated noisy pixels, and only its connected components
    that stand on the table are kept: those with at least ``min_support`` of their surrounding
-   ring on the table surface. With the RGB image, table-plane pixels whose colour differs from
-   the table's median colour by more than ``colour_threshold`` join the foreground first: thin
-   objects (a pen, a cable, glasses lying flat) rise less than ``min_height`` and are visible
-   in colour only (32 of the 80 Cornell images here). Extrapolated past the table, the fitted surface also puts the
-   wall behind the table and the table's edges "above" it; on the real Cornell images that
-   made the box the whole image;
+   ring on the table surface, inside the table's outline, cut from the wall along occluding
+   contours (:func:`_supported_components`). With the RGB image, table-plane pixels whose
+   colour differs from the table's local colour by more than ``colour_threshold`` join the
+   foreground first: thin objects (a pen, a cable, glasses lying flat) rise less than
+   ``min_height`` and are visible in colour only (32 of the 80 Cornell images here).
+   Extrapolated past the table, the fitted surface also puts the wall behind the table and the
+   table's edges "above" it; with depth alone that made the box the whole real Cornell image;
 4. the search box is the foreground's bounding box dilated by ``margin`` pixels and clipped to the
    image; ``centre_mask`` is the foreground dilated by the same ``margin`` (a square structuring
    element), where candidate centres may lie (:func:`dlsr_torch.detection.candidates.candidate_grid`).
@@ -225,16 +226,14 @@ def _supported_components(
     lab = torch.from_numpy(labels).to(fg.device)
     tab = table.to(torch.bool)
     unseen = ~valid  # left out of the ring's count
-    if foot is not None:
-        # share of each component's pixels whose foot on the table plane is table
-        lab_t = torch.from_numpy(labels).flatten().long()
-        counts = torch.bincount(lab_t, minlength=n).double()
-        on = torch.bincount(lab_t, weights=foot.flatten().double().cpu(), minlength=n)
-        foot_share = on / counts.clamp_min(1)
-    if interior is not None:
-        lab_t = torch.from_numpy(labels).flatten().long()
-        inside = torch.bincount(lab_t, weights=interior.flatten().double().cpu(), minlength=n)
-        inner_share = inside / torch.bincount(lab_t, minlength=n).double().clamp_min(1)
+    lab_t = torch.from_numpy(labels).flatten().long()
+    area = torch.bincount(lab_t, minlength=n).double().clamp_min(1)
+
+    def share(where: torch.Tensor) -> torch.Tensor:  # per component, the share of its pixels in ``where``
+        return torch.bincount(lab_t, weights=where.flatten().double().cpu(), minlength=n) / area
+
+    foot_share = share(foot) if foot is not None else None  # standing over the table
+    inner_share = share(interior) if interior is not None else None
     keep = torch.zeros(n, dtype=torch.bool)
     for c in range(1, n):
         x, y, w, h = (int(v) for v in stats[c, :4])
@@ -308,9 +307,8 @@ def _foot_on_table(points: torch.Tensor, valid: torch.Tensor, plane: torch.Tenso
     u = torch.round(intr.fx * feet[:, 0] / zf + intr.cx).long()
     v = torch.round(intr.fy * feet[:, 1] / zf + intr.cy).long()
     inside = (feet[:, 2] > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
-    tab = hull
     ok = torch.zeros(points.shape[0], dtype=torch.bool, device=valid.device)
-    ok[inside] = tab[v[inside], u[inside]]
+    ok[inside] = hull[v[inside], u[inside]]
     out = torch.zeros_like(valid)
     out[valid] = ok
     return out
