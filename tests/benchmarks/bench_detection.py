@@ -58,6 +58,7 @@ def main() -> None:
     ap.add_argument("--exact-images", type=int, default=1, help="images timed with the exact detector (slow)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--rescore", type=int, default=100, help="rescore_top of the fast detector's second variant")
+    ap.add_argument("--size-prior", type=float, default=1.0, help="weight of the (w, h) prior of the training grasps (0: none)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     warnings.simplefilter("ignore")
@@ -81,6 +82,10 @@ def main() -> None:
     gflops = matmul_gflops(cfg.n_components)
     print(f"matmul: {gflops:.1f} GFLOP/s (float32, {args.threads} threads)")
 
+    if args.size_prior:
+        from dlsr_torch.detection.prior import SizePrior
+
+        grid["size_prior"] = SizePrior.fit((ds.rectangles(i)[0] for i in train_ids), sizes=grid["sizes"], weight=args.size_prior)
     fast = FastDetector(model, top_k=5, **grid)
     fast_rescored = FastDetector(model, top_k=5, rescore_top=args.rescore, **grid)
     exact = ExactDetector(model, top_k=5, **grid)
@@ -119,6 +124,7 @@ def main() -> None:
     summary = [
         f"- model: {cfg.learner}-{cfg.coder}, K = {cfg.n_components}, trained on {crops.shape[0]} rectangles of {len(train_ids)} images",
         f"- grid: stride {grid['stride']} px, sizes {list(grid['sizes'])}, angles {list(grid['angles_deg'])} deg",
+        f"- ranking: SVM score" + (f" + {args.size_prior:g} x the (w, h) log prior of the training grasps" if args.size_prior else " alone"),
         f"- matmul throughput (float32, ({8192}, 288) @ (288, {cfg.n_components})): **{gflops:.1f} GFLOP/s**",
         f"- fast detector: **{mean_fast:.2f} s per image**, {mean_gf:.1f} GFLOP per image "
         f"(= {mean_gf / gflops:.2f} s at the measured matmul rate) over {len(fast_s)} images",
