@@ -149,7 +149,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     model = GraspRecognizer(config).fit(crops, mask, labels)
     from dlsr_torch.detection.prior import SizePrior
 
-    prior = SizePrior.fit(ds.rectangles(i)[0] for i in train_idx)  # the detectors' (w, h) prior, training labels only
+    prior = SizePrior.from_dataset(ds, train_idx)  # the detectors' (w, h) prior, training labels only
     save_model(model, out / "model", extra={"demo": {"train_images": [ds.image_ids[i] for i in train_idx]}, "size_prior": prior.to_dict()})
     t_train = time.perf_counter()
     print(f"2/4 trained NKM-N (d = {config.n_components}) on {len(labels)} rectangles of {n_train} scenes -> {out / 'model'} "
@@ -208,7 +208,7 @@ def train_recognizer(data: str, config, *, progress: bool = True, depth_source: 
     from dlsr_torch.detection.prior import SizePrior
 
     # the detectors' size prior, from the same training labels (stored beside the model)
-    prior = SizePrior.fit(ds.rectangles(i)[0] for i in range(len(ds))).to_dict()
+    prior = SizePrior.from_dataset(ds).to_dict()
     info = {
         "data": str(Path(data).resolve()),
         "n_images": len(ds),

@@ -92,6 +92,16 @@ class SizePrior:
         log_ratio = (counts / counts.sum()).log() - math.log(1.0 / (n * n))
         return cls(tuple(int(s) for s in grid.tolist()), log_ratio, float(weight))
 
+    @classmethod
+    def from_dataset(cls, dataset, indices: Iterable[int] | None = None, **kwargs) -> "SizePrior":
+        """:meth:`fit` on the grasps of images ``indices`` (all when None) of a dataset: from its
+        parsed labels (:meth:`CornellDataset.rectangles`) when it keeps them, else from each
+        sample's ``positives``. ``kwargs`` go to :meth:`fit`."""
+        idx = range(len(dataset)) if indices is None else indices
+        if hasattr(dataset, "rectangles"):
+            return cls.fit((dataset.rectangles(i)[0] for i in idx), **kwargs)
+        return cls.fit((dataset[i].positives for i in idx), **kwargs)
+
     def __call__(self, rects: torch.Tensor) -> torch.Tensor:
         """``(M,)`` float64 additive scores of rectangles ``(M, 5)`` (centre form)."""
         check_shape(rects, "rects", (None, 5))

@@ -56,13 +56,6 @@ def detection_success(detections, truths: torch.Tensor, *, angle_threshold_deg: 
     return bool(rectangle_metric(top[0].double(), truths.double().to(top.device), angle_threshold_deg=angle_threshold_deg, iou_threshold=iou_threshold))
 
 
-def _positives(dataset, i: int) -> torch.Tensor:
-    """Image ``i``'s grasp corners, from the parsed labels when the dataset keeps them."""
-    if hasattr(dataset, "rectangles"):
-        return dataset.rectangles(i)[0]
-    return dataset[i].positives
-
-
 def make_detector(model: GraspRecognizer, detector: str = "exact", **kwargs):
     """An :class:`~dlsr_torch.detection.exact.ExactDetector` or ``FastDetector`` around ``model``."""
     if detector == "exact":
@@ -210,7 +203,7 @@ def detection_cross_validation(
         if size_prior:
             from dlsr_torch.detection.prior import SizePrior
 
-            kwargs["size_prior"] = SizePrior.fit((_positives(dataset, i) for i in train_img.tolist()),
+            kwargs["size_prior"] = SizePrior.from_dataset(dataset, train_img.tolist(),
                                                  sizes=kwargs.get("sizes", range(10, 91, 10)), weight=size_prior)
         res = evaluate_detection(model, dataset, detector, indices=test_list, progress=False, **kwargs)
         state["folds"][str(k)] = {

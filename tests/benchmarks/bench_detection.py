@@ -85,7 +85,7 @@ def main() -> None:
     if args.size_prior:
         from dlsr_torch.detection.prior import SizePrior
 
-        grid["size_prior"] = SizePrior.fit((ds.rectangles(i)[0] for i in train_ids), sizes=grid["sizes"], weight=args.size_prior)
+        grid["size_prior"] = SizePrior.from_dataset(ds, train_ids, sizes=grid["sizes"], weight=args.size_prior)
     fast = FastDetector(model, top_k=5, **grid)
     fast_rescored = FastDetector(model, top_k=5, rescore_top=args.rescore, **grid)
     exact = ExactDetector(model, top_k=5, **grid)

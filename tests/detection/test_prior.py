@@ -59,3 +59,23 @@ def test_detectors_add_the_prior_to_their_scores(tiny_model, tiny_dataset):
         assert a.keys() == b.keys()
         for r, s in a.items():
             assert b[r] == pytest.approx(s + float(prior(torch.tensor([r], dtype=torch.float64))[0]), abs=1e-6)
+
+
+def test_prior_from_dataset_reads_the_labels_either_way(tiny_dataset):
+    want = SizePrior.fit([tiny_dataset.rectangles(i)[0] for i in (1, 3, 4)])
+    got = SizePrior.from_dataset(tiny_dataset, [1, 3, 4])
+    assert torch.equal(got.log_ratio, want.log_ratio)
+
+    class Samples:  # a dataset without parsed labels: the samples' positives are read
+        def __init__(self, ds):
+            self.ds = ds
+
+        def __len__(self):
+            return len(self.ds)
+
+        def __getitem__(self, i):
+            return self.ds[i]
+
+    assert torch.equal(SizePrior.from_dataset(Samples(tiny_dataset), [1, 3, 4]).log_ratio, want.log_ratio)
+    everything = SizePrior.fit([tiny_dataset.rectangles(i)[0] for i in range(len(tiny_dataset))], weight=0.5)
+    assert torch.equal(SizePrior.from_dataset(tiny_dataset, weight=0.5).log_ratio, everything.log_ratio)
