@@ -152,6 +152,7 @@ def _inner_select(
     Returns the choice, its inner accuracy, every trial, and the training features ``(N, 8K)``
     of the chosen coder setting (so the final SVM fit does not code the patches again)."""
     from dlsr_torch.coding.natural import Coder
+    from dlsr_torch.heads import LinearSVM
 
     images = sorted(set(train.image_index.tolist()))
     objects = [object_of_image[i] for i in images] if object_of_image is not None else None
@@ -164,15 +165,17 @@ def _inner_select(
         model.features.coder = Coder.from_spec(spec)
         feats = model.features(train.crops, train.mask).double()
         features_of_setting.append(feats)
-        for C in grid.C:
+        previous: dict[int, Any] = {}  # inner fold -> SVM of the previous C (warm start)
+        for C in sorted(grid.C):
             accs = []
-            for tr_img, va_img in inner:
+            for j, (tr_img, va_img) in enumerate(inner):
                 tr = torch.isin(train.image_index, tr_img)
                 va = torch.isin(train.image_index, va_img)
                 if train.labels[tr].all() or not train.labels[tr].any():
                     continue  # an inner fold with one class only cannot train an SVM
-                model.fit_head(feats[tr], train.labels[tr], C=C)
-                pred = model.svm.decision_function(feats[va]) > 0
+                svm = LinearSVM(C=C).fit(feats[tr], train.labels[tr], warm_start=previous.get(j))
+                previous[j] = svm
+                pred = svm.decision_function(feats[va]) > 0
                 accs.append(float((pred == train.labels[va]).double().mean()))
             if accs:
                 trials.append({**setting, "C": C, "inner_accuracy": statistics.fmean(accs)})

@@ -176,6 +176,7 @@ def fit_l2svm(
     tol: float = 1e-6,
     penalize_intercept: bool = False,
     dtype: torch.dtype | None = torch.float64,
+    init: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, dict[str, Any]]:
     """Minimise the L2-SVM primal objective with L-BFGS (strong-Wolfe line search).
 
@@ -201,6 +202,10 @@ def fit_l2svm(
         penalize_intercept: add ``1/2 b^2`` to the objective (liblinear's convention).
         dtype: dtype the optimisation runs in; float64 by default because the relative gradient
             tolerance is often below float32 resolution. ``None`` runs in the dtype of ``x``.
+        init: ``(w (F,), b ())`` to start from instead of zero (a warm start, e.g. the solution
+            for the previous C of a grid). The objective is convex, so the minimum is the same;
+            the stopping rule stays relative to ``||grad f(0)||_inf``, so a warm-started fit
+            meets exactly the tolerance of a cold one.
 
     Returns:
         ``(w, b, info)``: ``w`` ``(F,)`` and ``b`` ``()`` in the dtype and on the device of ``x``;
@@ -224,18 +229,35 @@ def fit_l2svm(
     _check_solver(max_iter, tol)
     if dtype is not None and dtype not in (torch.float32, torch.float64):
         raise ConfigError(f"dtype must be torch.float32, torch.float64 or None, got {dtype}")
-    return _fit_l2svm(x, signed, float(C), max_iter, float(tol), penalize_intercept, dtype or x.dtype)
+    if init is not None:
+        _check_init(init, x)
+    return _fit_l2svm(x, signed, float(C), max_iter, float(tol), penalize_intercept, dtype or x.dtype, init)
 
 
-def _fit_l2svm(x, signed, C: float, max_iter: int, tol: float, penalize_intercept: bool, dtype: torch.dtype):
-    """L-BFGS on checked inputs; ``signed`` is ``(N,)`` in {-1, +1}."""
+def _check_init(init, x: torch.Tensor) -> None:
+    if not (isinstance(init, tuple) and len(init) == 2 and all(isinstance(t, torch.Tensor) for t in init)):
+        raise TypeError(f"init must be a tuple (w, b) of tensors, got {type(init).__name__}")
+    check_shape(init[0], "init w", (x.shape[1],))
+    check_shape(init[1], "init b", ())
+    check_same_device(("x", x), ("init w", init[0]), ("init b", init[1]))
+    if not (bool(torch.isfinite(init[0]).all()) and bool(torch.isfinite(init[1]))):
+        raise ValueError("init (w, b) holds NaN or inf")
+
+
+def _fit_l2svm(x, signed, C: float, max_iter: int, tol: float, penalize_intercept: bool, dtype: torch.dtype, init=None):
+    """L-BFGS on checked inputs; ``signed`` is ``(N,)`` in {-1, +1}; ``init`` an optional ``(w, b)``."""
     xc = x.to(dtype)
     yc = signed.to(dtype)
     n, f = xc.shape
-    theta = torch.zeros(f + 1, dtype=dtype, device=x.device, requires_grad=True)
-
-    loss0, grad0 = _objective_and_grad(theta.detach(), xc, yc, C, penalize_intercept)
+    theta = torch.zeros(f + 1, dtype=dtype, device=x.device)
+    # the tolerance is relative to the gradient at zero, warm start or not
+    loss0, grad0 = _objective_and_grad(theta, xc, yc, C, penalize_intercept)
     grad_tol = tol * float(grad0.abs().max())
+    if init is not None:
+        theta[:-1] = init[0].to(dtype)
+        theta[-1] = init[1].to(dtype)
+        loss0, _ = _objective_and_grad(theta, xc, yc, C, penalize_intercept)
+    theta.requires_grad_(True)
     eps = torch.finfo(dtype).eps
 
     optimizer = torch.optim.LBFGS(
@@ -366,12 +388,15 @@ class LinearSVM(nn.Module):
         self._check_fitted()
         return self.coef_.shape[0]
 
-    def fit(self, x: torch.Tensor, y: torch.Tensor) -> "LinearSVM":
+    def fit(self, x: torch.Tensor, y: torch.Tensor, warm_start: "LinearSVM | None" = None) -> "LinearSVM":
         """Fit the scaler (when ``standardize``) and the L2-SVM.
 
         Args:
             x: ``(N, F)`` float32/float64 features, finite.
             y: ``(N,)`` labels: bool, {0, 1} or {-1, +1}; both classes present.
+            warm_start: a fitted LinearSVM with the same ``F`` (typically fitted on the same
+                ``x`` with a neighbouring C) whose weights start L-BFGS; see ``init`` of
+                :func:`fit_l2svm`. Same minimum, fewer iterations.
 
         Returns:
             self; ``coef_`` and ``intercept_`` take the dtype and device of ``x``.
@@ -383,8 +408,16 @@ class LinearSVM(nn.Module):
             NumericalWarning: L-BFGS stopped before the gradient tolerance.
         """
         signed = _check_xy(x, y)
+        init = None
+        if warm_start is not None:
+            if not isinstance(warm_start, LinearSVM) or not warm_start.is_fitted:
+                raise TypeError("warm_start must be a fitted LinearSVM")
+            if warm_start.standardize != self.standardize:
+                raise ConfigError("warm_start must standardize its features as this LinearSVM does")
+            init = (warm_start.coef_.to(x.device), warm_start.intercept_.to(x.device))
+            _check_init(init, x)
         z = self.scaler.fit_transform(x) if self.scaler is not None else x
-        w, b, info = _fit_l2svm(z, signed, self.C, self.max_iter, self.tol, self.penalize_intercept, torch.float64)
+        w, b, info = _fit_l2svm(z, signed, self.C, self.max_iter, self.tol, self.penalize_intercept, torch.float64, init)
         self.coef_ = w
         self.intercept_ = b
         self.fit_info_ = info

@@ -396,3 +396,48 @@ def test_cuda_matches_cpu():
     moved.load_state_dict(cpu.state_dict())
     moved.cuda()
     torch.testing.assert_close(moved(x.cuda()).cpu(), cpu(x))
+
+
+# ------------------------------------------------------------------------------------------------
+# warm start (the C grid of nested cross-validation)
+
+
+def test_warm_start_reaches_the_cold_optimum_in_fewer_iterations():
+    raw, y = _pooled_like(300, 600, seed=11)
+    x = FeatureScaler().fit_transform(raw)
+    signed = (2 * y - 1).double()
+    prev = None
+    cold_iters = warm_iters = 0
+    for C in (0.001, 0.01, 0.1):
+        w_c, b_c, info_c = fit_l2svm(x, y, C, tol=1e-7, max_iter=5000)
+        w_w, b_w, info_w = fit_l2svm(x, y, C, tol=1e-7, max_iter=5000, init=prev)
+        assert info_c["converged"] and info_w["converged"]
+        assert info_w["grad_tol"] == info_c["grad_tol"]  # same stopping rule, relative to grad f(0)
+        f_c = float(squared_hinge_objective(w_c, b_c, x, signed, C))
+        f_w = float(squared_hinge_objective(w_w, b_w, x, signed, C))
+        assert f_w == pytest.approx(f_c, rel=1e-7)
+        assert torch.equal((x @ w_w + b_w) > 0, (x @ w_c + b_c) > 0)
+        cold_iters += info_c["n_iter"]
+        warm_iters += info_w["n_iter"]
+        prev = (w_w, b_w)
+    assert warm_iters < cold_iters
+
+
+def test_module_warm_start_and_errors():
+    raw, y = _pooled_like(200, 100, seed=12)
+    first = LinearSVM(C=0.01).fit(raw, y)
+    cold = LinearSVM(C=0.1).fit(raw, y)
+    warm = LinearSVM(C=0.1).fit(raw, y, warm_start=first)
+    torch.testing.assert_close(warm.decision_function(raw), cold.decision_function(raw), rtol=1e-4, atol=1e-4)
+    with pytest.raises(TypeError, match="fitted LinearSVM"):
+        LinearSVM(C=0.1).fit(raw, y, warm_start=LinearSVM())
+    with pytest.raises(ConfigError, match="standardize"):
+        LinearSVM(C=0.1, standardize=False).fit(raw, y, warm_start=first)
+    with pytest.raises(ShapeError, match="init w"):
+        LinearSVM(C=0.1).fit(raw[:, :50], y, warm_start=first)
+    with pytest.raises(ShapeError, match="init w"):
+        fit_l2svm(raw, y, 0.1, init=(torch.zeros(3, dtype=torch.float64), torch.tensor(0.0, dtype=torch.float64)))
+    with pytest.raises(ValueError, match="NaN"):
+        fit_l2svm(raw, y, 0.1, init=(torch.full((100,), float("nan"), dtype=torch.float64), torch.tensor(0.0, dtype=torch.float64)))
+    with pytest.raises(TypeError, match="tuple"):
+        fit_l2svm(raw, y, 0.1, init=torch.zeros(101))
