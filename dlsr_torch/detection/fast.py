@@ -25,10 +25,10 @@ heavily, so almost all that work is repeated. This detector does it once per map
    Steps 2 and 3 (with the mean fill of step 1 and the any-valid rule) are one module,
    :class:`~dlsr_torch.detection.scorer.QuadrantScoreNet` (``self.scorer``): the per-position
    model, the graph :func:`dlsr_torch.export.export_onnx` writes for ST, KMT and OMP. The
-   detector runs the same numbers as one matmul per chunk of positions
-   (:meth:`~dlsr_torch.detection.scorer.QuadrantScoreNet.score_block`: patches as strided
-   views, the coder in place while the chunk is in cache), in ``precision`` (float32, or on
-   AMX CPUs KMT's patch norms in bf16).
+   detector runs the same numbers as matmuls over the positions it needs
+   (:meth:`~dlsr_torch.detection.scorer.QuadrantScoreNet.score_positions`: each patch gathered
+   from a channel-last map into a row, the coder in place while a chunk of rows is in cache),
+   in ``precision`` (float32, or on AMX CPUs ``bf16x3``: bfloat16 matmuls of split operands).
 4. Every candidate's score is ``β`` plus the quadrant-weighted sums of ``s_q`` over its window,
    from summed-area tables (:func:`~dlsr_torch.detection.integral.quadrant_box_sums`), with the
    ½-weight centre line of :class:`~dlsr_torch.pooling.QuadrantSumPool`.
@@ -45,13 +45,13 @@ Approximations (the only two differences from the exact pipeline):
   ``w == h`` there is no band and, with the centre on the lattice, the score is the exact one up
   to rounding.
 
-Cost: only the map positions some candidate window covers are computed (the union of the
-windows, in blocks of ``block x block`` positions; blocks no window touches are skipped), at ``2 P K`` flops per position
-for the correlations (``+ 2 P²`` for KMT's norms and the generic path's patches). Windows of one
-map overlap when ``L`` exceeds the centre stride, so large ``L`` share most of their work, and
-every ``(w, h)`` with the same ``max(w, h)`` shares one map; a map of ``L <= stride`` shares
-nothing across centres (its windows tile the plane), so the smallest ``L`` (spacing ``L/S`` below
-a pixel) dominates the flops. ``info['gflop']`` and ``info['n_positions']`` report what ran.
+Cost: only the map positions some candidate window covers are coded (the union of the
+windows, row band by row band), at ``2 P K`` flops per position for the correlations (``+ 2 P²``
+for KMT's norms; x3 in bf16x3). Windows of one map overlap when ``L`` exceeds the centre
+stride, so large ``L`` share most of their work, and every ``(w, h)`` with the same
+``max(w, h)`` shares one map; a map of ``L <= stride`` shares nothing across centres (its
+windows tile the plane), so the smallest ``L`` (spacing ``L/S`` below a pixel) dominates the
+flops. ``info['gflop']`` and ``info['n_positions']`` report what ran.
 
 Symbols: C = 8 channels, S crop side, p patch side, P = C p², K atoms, M candidates.
 """
@@ -153,19 +153,23 @@ class FastDetector(nn.Module):
         region_kwargs: keyword arguments of :func:`dlsr_torch.detection.region.search_region`.
         intrinsics: the camera (None: Kinect v1 default), for the normals and the region.
         dtype: dtype of the maps and convolutions (float32; float64 for exactness checks).
-        block: map positions per side of a block: bounds the memory of one block's work to
-            about ``block² (K + P)`` values; blocks no candidate window touches are skipped.
-        precision: of the folded matmul (ST, KMT, OMP): ``"float32"``; ``"bf16"``,
-            float32 in and out with bfloat16 products (oneDNN's float32 math mode; the matmul
-            runs ~5x faster on CPUs with AMX, the whole detection ~1.5x here, but candidate
-            scores move by up to ~5 % of the largest score: inputs and weights keep 8 mantissa
-            bits, and the rounding of the weights is the same at every position, so it does not
-            average out); ``"mixed"``: for KMT, the correlations in float32 and the whitened
-            patch (only its norm ``‖y‖²`` is used, a shift common to all K distances) in bf16:
-            half the float32 flops at near-float32 scores (window sums within ~1e-4 of the
-            float64 ones, against ~7e-3 for bf16 and ~5e-6 for float32 on the K = 300 Cornell
-            model); ``"auto"`` (default): mixed on a CPU with AMX, else float32. float64 maps
-            ignore it.
+        block: for the coders without a matmul path (LARS, masked) and a swapped-in scorer
+            (ONNX): positions per side of the square blocks run through the scorer's
+            ``forward`` (memory about ``block² (K + P)`` values); blocks no window touches are
+            skipped.
+        band: map rows per band of the matmul path (ST, KMT, OMP), which codes only the
+            positions some candidate window covers, in chunks of 1024 rows; a band's samples
+            take about ``(band + p) x (map width) x 20 C`` bytes.
+        precision: of the folded matmul (ST, KMT, OMP): ``"float32"``; ``"bf16x3"``: bfloat16
+            matmuls of split operands, ``x_hi W_hi + x_hi W_lo + x_lo W_hi`` (see
+            :meth:`~dlsr_torch.detection.scorer.QuadrantScoreNet.score_positions`): on CPUs with
+            AMX about 3x the float32 rate, window sums within ~1e-4 of the float64 ones on the
+            K = 300 Cornell model (float32: ~1e-7); ``"bf16"``: float32 in and out with bfloat16
+            products (oneDNN's float32 math mode): scores move by up to ~5 % of the largest,
+            because the whitened filters' large weights cancel and their rounding does not;
+            ``"mixed"``: for KMT, the correlations in float32 and the whitened patch (only its
+            norm ``‖y‖²`` is used) in bf16; ``"auto"`` (default): bf16x3 on a CPU with AMX, else
+            float32. float64 maps ignore it.
         min_spacing: pixels; on maps whose lattice spacing ``L / S`` is below it, only every
             ``m``-th position along each axis is coded, ``m = floor(min_spacing S / L)``, and
             each coded position stands for its ``m x m`` cell in the window sums (an
@@ -195,6 +199,7 @@ class FastDetector(nn.Module):
         intrinsics=None,
         dtype: torch.dtype = torch.float32,
         block: int = 32,
+        band: int = 128,
         precision: str = "auto",
         min_spacing: float = 0.0,
         size_prior=None,
@@ -206,7 +211,7 @@ class FastDetector(nn.Module):
         cfg = model.config
         if dtype not in (torch.float32, torch.float64):
             raise DTypeError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
-        for name, val in (("top_k", top_k), ("block", block), ("stride", stride)):
+        for name, val in (("top_k", top_k), ("block", block), ("band", band), ("stride", stride)):
             if isinstance(val, bool) or not isinstance(val, int) or val < 1:
                 raise ConfigError(f"{name} must be a positive integer, got {val!r}")
         if isinstance(rescore_top, bool) or not isinstance(rescore_top, int) or rescore_top < 0:
@@ -218,7 +223,7 @@ class FastDetector(nn.Module):
         self.top_k, self.rescore_top = top_k, rescore_top
         self.region_kwargs = dict(region_kwargs or {})
         self.intrinsics = intrinsics
-        self.dtype, self.block = dtype, block
+        self.dtype, self.block, self.band = dtype, block, band
         if isinstance(min_spacing, bool) or not isinstance(min_spacing, (int, float)) or not min_spacing >= 0:
             raise ConfigError(f"min_spacing must be a number >= 0 (pixels), got {min_spacing!r}")
         self.min_spacing = float(min_spacing)
@@ -235,57 +240,82 @@ class FastDetector(nn.Module):
     def extra_repr(self) -> str:
         return (
             f"coder={self.coder_name}, stride={self.stride}, sizes={self.sizes}, angles_deg={self.angles_deg}, "
-            f"top_k={self.top_k}, rescore_top={self.rescore_top}, dtype={self.dtype}, precision={self.precision}, "
+            f"top_k={self.top_k}, rescore_top={self.rescore_top}, dtype={self.dtype}, precision={self.precision}, band={self.band}, "
             f"min_spacing={self.min_spacing}"
         )
 
+    def _lattice_samples(self, channels, mask_f, cos, sin, s, r0: int, n_rows: int, c0: int, n_cols: int):
+        """Bilinear samples ``(1, C, n_rows, n_cols)`` and validity ``(1, 1, n_rows, n_cols)`` of
+        lattice rows ``r0 ..`` and columns ``c0 ..`` of a ``(θ, L)`` map (spacing ``s``)."""
+        dtype, dev = self.dtype, channels.device
+        h, w = channels.shape[2], channels.shape[3]
+        a = (torch.arange(n_cols, dtype=torch.float64, device=dev) + c0) * s
+        b = (torch.arange(n_rows, dtype=torch.float64, device=dev) + r0) * s
+        px = a[None, :] * cos - b[:, None] * sin
+        py = a[None, :] * sin + b[:, None] * cos
+        grid = torch.stack([(2 * px + 1) / w - 1, (2 * py + 1) / h - 1], dim=-1)[None].to(dtype)
+        x = F.grid_sample(channels, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+        valid = F.grid_sample(mask_f, grid, mode="bilinear", padding_mode="zeros", align_corners=False) >= 1 - _MASK_TOLERANCE
+        return x, valid
+
     def _score_map(self, channels: torch.Tensor, mask_f: torch.Tensor, theta: float, big: float, row0: int, col0: int, needed: torch.Tensor):
         """Quadrant score maps ``(4, H', W')`` of one ``(θ, L)`` lattice patch whose position
-        ``(0, 0)`` is lattice index ``(row0, col0)``; only the blocks that hold ``needed``
-        ``(H', W')`` positions (the union of the candidates' windows) are computed."""
-        dtype, dev = self.dtype, channels.device
+        ``(0, 0)`` is lattice index ``(row0, col0)``; only the ``needed`` ``(H', W')`` positions
+        (the union of the candidates' windows) get scores, the others stay 0."""
         s = big / self.size
-        h, w = channels.shape[2], channels.shape[3]
         cos, sin = math.cos(theta), math.sin(theta)
         p = self.patch_size
         out_h, out_w = needed.shape
-        smap = torch.zeros(4, out_h, out_w, dtype=dtype, device=dev)
+        smap = torch.zeros(4, out_h, out_w, dtype=self.dtype, device=channels.device)
         from dlsr_torch.detection.scorer import EXPORTABLE_CODERS, QuadrantScoreNet
 
         # the matmul path runs the library's own scorer (not a stand-in such as an ONNX session)
-        rows = isinstance(self.scorer, QuadrantScoreNet) and self.coder_name in EXPORTABLE_CODERS
-        step = max(1, int(math.floor(self.min_spacing / s + 1e-9))) if rows else 1
-        blk = self.block
-        step = min(step, blk)
-        blk -= blk % step  # a whole number of cells per block, so cells line up across blocks
+        if not (isinstance(self.scorer, QuadrantScoreNet) and self.coder_name in EXPORTABLE_CODERS):
+            return self._score_map_conv(channels, mask_f, cos, sin, s, row0, col0, needed, smap)
+        step = max(1, int(math.floor(self.min_spacing / s + 1e-9)))
+        band = max(step, self.band - self.band % step)  # bands start on multiples of step
+        precision = self.precision if self.dtype == torch.float32 else "float32"
+        flops, n_pos = 0.0, 0
+        # a loop over bands of map rows (bounded memory), never over candidates; in each band only
+        # the positions some window covers are coded (with step > 1: one per step x step cell)
+        for by in range(0, out_h, band):
+            rr, cc = needed[by : by + band].nonzero(as_tuple=True)
+            if rr.numel() == 0:
+                continue
+            if step > 1:
+                cells, inverse = torch.unique((rr // step) * out_w + cc // step, return_inverse=True)
+                code_r, code_c = (cells // out_w) * step, (cells % out_w) * step
+            else:
+                code_r, code_c = rr, cc
+            lo, hi = int(code_c.min()), int(code_c.max()) + 1
+            n_rows = int(code_r.max()) + p
+            x, valid = self._lattice_samples(channels, mask_f, cos, sin, s, row0 + by, n_rows, col0 + lo, hi - lo + p - 1)
+            scores = self.scorer.score_positions(x, valid, code_r, code_c - lo, precision=precision)  # (n, 4)
+            if step > 1:
+                scores = scores[inverse]
+            smap[:, by + rr, cc] = scores.T
+            flops += self.scorer.flops(code_r.numel())
+            n_pos += code_r.numel()
+        return smap, flops, n_pos
+
+    def _score_map_conv(self, channels, mask_f, cos, sin, s, row0: int, col0: int, needed: torch.Tensor, smap: torch.Tensor):
+        """The scorer's ``forward`` (the exported graph, or the generic coders) on full blocks of
+        ``block x block`` positions; blocks no window touches are skipped."""
+        p, blk = self.patch_size, self.block
+        out_h, out_w = needed.shape
         nb_h, nb_w = -(-out_h // blk), -(-out_w // blk)
         padded = F.pad(needed[None, None].float(), (0, nb_w * blk - out_w, 0, nb_h * blk - out_h))
         busy = (F.max_pool2d(padded, blk)[0, 0] > 0).nonzero().tolist()  # blocks with needed positions
-        flops, n_pos = 0.0, 0
-        # a loop over blocks of the map (bounded memory), never over candidates
         for i, j in busy:
             by, bx = i * blk, j * blk
             hb, wb = min(blk, out_h - by), min(blk, out_w - bx)
             # every block has the full size (edge blocks sample a little past the map and are
             # cropped): one conv shape, so the conv backend plans its kernel once
-            a = (torch.arange(blk + p - 1, dtype=torch.float64, device=dev) + col0 + bx) * s
-            b = (torch.arange(blk + p - 1, dtype=torch.float64, device=dev) + row0 + by) * s
-            px = a[None, :] * cos - b[:, None] * sin
-            py = a[None, :] * sin + b[:, None] * cos
-            grid = torch.stack([(2 * px + 1) / w - 1, (2 * py + 1) / h - 1], dim=-1)[None].to(dtype)
-            x = F.grid_sample(channels, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
-            valid = F.grid_sample(mask_f, grid, mode="bilinear", padding_mode="zeros", align_corners=False) >= 1 - _MASK_TOLERANCE
-            if rows:
-                scores = self.scorer.score_block(x, valid, step=step, precision=self.precision)
-                if step > 1:  # each coded position stands for its step x step cell
-                    scores = scores.repeat_interleave(step, dim=1).repeat_interleave(step, dim=2)
-            else:
-                scores = self.scorer(x, valid)[0]  # invalid samples are filled with the channel mean inside
+            x, valid = self._lattice_samples(channels, mask_f, cos, sin, s, row0 + by, blk + p - 1, col0 + bx, blk + p - 1)
+            scores = self.scorer(x, valid)[0]  # invalid samples are filled with the channel mean inside
             smap[:, by : by + hb, bx : bx + wb] = scores[:, :hb, :wb]
-            coded = (-(-blk // step)) ** 2
-            flops += self.scorer.flops(coded)
-            n_pos += coded
-        return smap, flops, n_pos
+        n_pos = len(busy) * blk * blk
+        return smap, self.scorer.flops(n_pos), n_pos
 
     # -- scoring -------------------------------------------------------------------------------
     @torch.no_grad()

@@ -46,8 +46,11 @@ __all__ = ["EXPORTABLE_CODERS", "PRECISIONS", "QuadrantScoreNet", "kmeans_triang
 #: coders whose per-position path is a fixed graph of standard ops (ONNX-exportable)
 EXPORTABLE_CODERS = ("st", "kmt", "omp")
 
-#: precisions of the folded matmul of :meth:`QuadrantScoreNet.score_rows`
-PRECISIONS = ("auto", "float32", "mixed", "bf16")
+#: row counts of the matmul path's chunks are rounded up to a multiple of this
+_ROW_QUANTUM = 128
+
+#: precisions of the folded matmul of :meth:`QuadrantScoreNet.score_positions`
+PRECISIONS = ("auto", "float32", "bf16x3", "mixed", "bf16")
 
 
 @functools.lru_cache(maxsize=1)
@@ -70,11 +73,11 @@ def _has_bf16_matmul() -> bool:
 
 
 def resolve_precision(precision: str, device: torch.device) -> str:
-    """``"auto"`` -> ``"mixed"`` on a CPU with AMX, else ``"float32"``; other values as given."""
+    """``"auto"`` -> ``"bf16x3"`` on a CPU with AMX, else ``"float32"``; other values as given."""
     if precision not in PRECISIONS:
         raise ConfigError(f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
     if precision == "auto":
-        return "mixed" if device.type == "cpu" and _has_bf16_matmul() else "float32"
+        return "bf16x3" if device.type == "cpu" and _has_bf16_matmul() else "float32"
     return precision
 
 
@@ -290,79 +293,172 @@ class QuadrantScoreNet(nn.Module):
         return quadrant_scores(codes, any_valid, self.quad_weights)
 
     # -- the matmul path ----------------------------------------------------------------------
-    def score_rows(self, rows: torch.Tensor, any_valid: torch.Tensor, *, precision: str = "float32", chunk: int = 2048) -> torch.Tensor:
-        """Quadrant scores of positions given as patch rows: the same numbers as :meth:`forward`
-        (up to rounding), computed as one matmul per chunk of positions, with the coder's
-        elementwise steps done in place on the chunk while it is in cache.
+    def _row_weights(self, precision: str) -> tuple[torch.Tensor, torch.Tensor]:
+        """Bias and weights ``(P', K [+ P])`` of the folded matmul for patch rows gathered from a
+        centred, channel-last map (entry order ``(i, j, c)``): ``a = (x - μ) W + (b + μ W)``.
+
+        Centred samples are small (invalid ones are exactly 0), so rounding them to bfloat16 keeps
+        their detail (a raw depth of 0.7 m in bfloat16 is only good to 2 mm). For ``"bf16x3"`` the
+        rows hold ``[x_hi, x_hi, x_lo]`` per pixel (``3C`` channels) and the weights
+        ``[W_hi, W_lo, W_hi]``, ``P' = 3P``; otherwise ``P' = P``. For KMT the correlation
+        columns give ``‖d_k‖² - 2 a_k`` directly (weights scaled by -2, ``‖d_k‖²`` in the bias),
+        so the distances need one add of ``‖y‖²``."""
+        key = (precision == "bf16x3", self.weight_rows.data_ptr(), self.weight_rows.dtype, self.weight_rows.device)
+        cache = self.__dict__.setdefault("_row_weight_cache", {})
+        if key not in cache:
+            c, p, k = self.n_channels, self.patch_size, self.n_atoms
+            w = self.weight_rows.clone()  # (P, K'), conv order (c, i, j)
+            bias = self.bias + self.channel_mean.repeat_interleave(p * p) @ w
+            if self.coder.name == "kmt":
+                w[:, :k] *= -2.0
+                bias[:k] = self.atom_sq - 2.0 * bias[:k]
+            w = w.reshape(c, p, p, -1)
+            if precision == "bf16x3":
+                # zero columns up to a multiple of 32 outputs: AMX tiles are 32 bf16 wide, and
+                # ragged widths run ~1.3x slower (zero outputs add nothing to ||y||^2)
+                pad = -w.shape[-1] % 32
+                w, bias = F.pad(w, (0, pad)), F.pad(bias, (0, pad))
+                hi = w.to(torch.bfloat16)
+                lo = (w - hi.to(w.dtype)).to(torch.bfloat16)
+                w = torch.cat([hi, lo, hi])  # (3C, p, p, K'): channels [x_hi | x_hi | x_lo]
+            cache.clear()
+            cache[key] = (bias, w.permute(1, 2, 0, 3).reshape(-1, w.shape[-1]).contiguous())
+        return cache[key]
+
+    def _folded(self, rows: torch.Tensor, precision: str) -> torch.Tensor:
+        """``x W + b`` ``(n, K [+ P])``, float32/64, of gathered rows (see :meth:`_row_weights`)."""
+        bias, w = self._row_weights(precision)
+        k = self.n_atoms
+        if precision == "bf16x3":
+            return (rows @ w).float().add_(bias)
+        if precision == "mixed" and self.coder.name == "kmt":
+            # correlations in float32; the whitened patch, needed only for ||y||^2 (a shift
+            # common to all K distances, which mean(z) - z_k mostly cancels), in bf16
+            both = torch.empty(rows.shape[0], w.shape[1], dtype=rows.dtype, device=rows.device)
+            torch.addmm(bias[:k], rows, w[:, :k], out=both[:, :k])
+            with matmul_precision("bf16"):
+                both[:, k:] = torch.addmm(bias[k:], rows, w[:, k:])
+            return both
+        with matmul_precision("bf16" if precision == "bf16" else "float32"):
+            return torch.addmm(bias, rows, w)
+
+    def _scores_of(self, both: torch.Tensor) -> torch.Tensor:
+        """Coder, polarity split and quadrant weights on the :meth:`_folded` output, in place: ``(n, 4)``."""
+        name, k = self.coder.name, self.n_atoms
+        corr = both[:, :k]
+        if name == "st":
+            tau = self.coder.tau
+            pos = (corr - tau).clamp_min_(0.0)
+            neg = corr.neg_().sub_(tau).clamp_min_(0.0)
+            return pos @ self.quad_pos + neg @ self.quad_neg
+        if name == "kmt":
+            y_sq = torch.linalg.vector_norm(both[:, k:], dim=1, keepdim=True).square_()
+            z = corr.add_(y_sq).clamp_min_(0.0).sqrt_()  # corr holds ||d||^2 - 2a: z = ||y - d_k||
+            w = torch.sub(z.mean(dim=1, keepdim=True), z, out=z).clamp_min_(0.0)  # mean(z) - z_k, >= 0
+            return w @ self.quad_pos
+        from dlsr_torch.coding.unrolled_omp import _unrolled
+
+        codes = _unrolled(corr.T[None, :, :, None], self.gram, self.coder.n_nonzero_coefs)[0, :, :, 0].T
+        return codes.clamp_min(0.0) @ self.quad_pos + (-codes).clamp_min(0.0) @ self.quad_neg
+
+    def score_positions(
+        self,
+        samples: torch.Tensor,
+        valid: torch.Tensor,
+        rows: torch.Tensor,
+        cols: torch.Tensor,
+        *,
+        precision: str = "float32",
+        chunk: int = 1024,
+    ) -> torch.Tensor:
+        """Quadrant scores of chosen positions of a block: ``forward(samples, valid)[0, :, rows, cols].T``
+        (up to rounding), coding only those positions: the fast detector's matmul path.
+
+        The samples are filled (invalid -> ``μ_c``), centred (``- μ_c``) and made channel-last
+        once per block, so each patch is ``p`` contiguous runs of ``p C`` values, gathered
+        straight into the rows of a chunk; the rows go through one folded matmul per ``chunk``
+        and the coder's elementwise steps run in place on it while it is in cache.
+
+        ``precision``:
+
+        * ``"float32"``: float32 matmul;
+        * ``"bf16x3"``: the map is split once into bfloat16 ``hi`` and ``lo = bf16(x - hi)``, the
+          weights likewise, and the product ``x_hi W_hi + x_hi W_lo + x_lo W_hi`` is one bfloat16
+          matmul of three times the depth, products exact and summed in float32, the result
+          rounded to bfloat16 once: on AMX CPUs about 3x the float32 rate, window sums within
+          ~1e-4 of float64 on Cornell models (plain bfloat16: ~1e-3 to 1e-2, because the whitened
+          filters' large weights cancel and their rounding does not);
+        * ``"bf16"``: oneDNN's float32 math mode (see :func:`matmul_precision`);
+        * ``"mixed"``: KMT's correlations in float32 and its ``‖y‖²`` columns in bf16 (other
+          coders: float32).
 
         Args:
-            rows: ``(N, P)`` raw patches, entries in conv order ``(c, i, j)``, invalid samples
-                already set to the channel mean.
-            any_valid: ``(N,)`` 1 where the patch has a valid sample, else 0.
-            precision: ``"float32"``, ``"bf16"`` (see :func:`matmul_precision`) or
-                ``"mixed"``: KMT's correlations in float32 and its ``‖y‖²`` columns in bf16
-                (other coders: float32).
+            samples: ``(1, C, H, W)`` raw channel values.
+            valid: ``(1, 1, H, W)`` float or bool, 1 = valid.
+            rows, cols: ``(N,)`` int64 top-left sample of each position, ``0 <= rows <= H - p``,
+                ``0 <= cols <= W - p``.
+            precision: see above (``"auto"`` is resolved by the detector).
             chunk: positions per matmul.
 
         Returns:
-            ``(N, 4)`` scores. Only for the ST, KMT and OMP coders.
-        """
-        name, k = self.coder.name, self.n_atoms
-        if name not in EXPORTABLE_CODERS:
-            raise ConfigError(f"score_rows runs the st, kmt and omp coders, not {name!r}")
-        out = torch.empty(rows.shape[0], 4, dtype=rows.dtype, device=rows.device)
-        for c0 in range(0, rows.shape[0], chunk):
-            r = rows[c0 : c0 + chunk]
-            if precision == "mixed" and name == "kmt":
-                # correlations in float32; the whitened patch, needed only for ||y||^2 (a shift
-                # common to all K distances, which mean(z) - z_k mostly cancels), in bf16
-                both = torch.empty(r.shape[0], self.weight_rows.shape[1], dtype=r.dtype, device=r.device)
-                torch.addmm(self.bias[:k], r, self.weight_rows[:, :k], out=both[:, :k])
-                with matmul_precision("bf16"):
-                    both[:, k:] = torch.addmm(self.bias[k:], r, self.weight_rows[:, k:])
-            else:
-                with matmul_precision("bf16" if precision == "bf16" else "float32"):
-                    both = torch.addmm(self.bias, r, self.weight_rows)  # (n, K [+ P])
-            corr = both[:, :k]
-            if name == "st":
-                tau = self.coder.tau
-                pos = (corr - tau).clamp_min_(0.0)
-                neg = corr.neg_().sub_(tau).clamp_min_(0.0)
-                s = pos @ self.quad_pos + neg @ self.quad_neg
-            elif name == "kmt":
-                y = both[:, k:]
-                z = corr.mul_(-2.0).add_(y.square().sum(dim=1, keepdim=True)).add_(self.atom_sq).clamp_min_(0.0).sqrt_()
-                w = z.sub_(z.mean(dim=1, keepdim=True)).neg_().clamp_min_(0.0)  # mean(z) - z_k, >= 0
-                s = w @ self.quad_pos
-            else:
-                from dlsr_torch.coding.unrolled_omp import _unrolled
+            ``(N, 4)`` scores in the dtype of ``samples`` (0 where the patch has no valid sample).
 
-                codes = _unrolled(corr.T[None, :, :, None], self.gram, self.coder.n_nonzero_coefs)[0, :, :, 0].T
-                s = codes.clamp_min(0.0) @ self.quad_pos + (-codes).clamp_min(0.0) @ self.quad_neg
-            out[c0 : c0 + chunk] = s * any_valid[c0 : c0 + chunk, None]
+        Raises:
+            ConfigError: a coder other than ST, KMT, OMP, or an unknown precision.
+        """
+        if self.coder.name not in EXPORTABLE_CODERS:
+            raise ConfigError(f"the matmul path runs the st, kmt and omp coders, not {self.coder.name!r}")
+        if precision not in PRECISIONS or precision == "auto":
+            raise ConfigError(f"precision must be one of {', '.join(q for q in PRECISIONS if q != 'auto')}, got {precision!r}")
+        p = self.patch_size
+        h, w = samples.shape[2], samples.shape[3]
+        v = valid.to(samples.dtype)
+        mean = self.channel_mean.to(samples.dtype)[:, None, None]
+        x = torch.where(v[0] > 0.5, samples[0], mean).sub_(mean)  # (C, H, W), centred; invalid -> 0
+        if precision == "bf16x3":
+            hi = x.to(torch.bfloat16)
+            x = torch.cat([hi, hi, (x - hi.to(x.dtype)).to(torch.bfloat16)])  # (3C, H, W)
+        flat = x.permute(1, 2, 0).contiguous().reshape(-1)  # channel-last (H, W, C')
+        c3 = x.shape[0]
+        run = p * c3  # one patch row: p pixels x C' channels, contiguous
+        n_start = (h - p) * w + (w - p) + 1  # flat offsets r W + c of possible top-left samples
+        slabs = [flat[i * w * c3 :].as_strided((n_start, run), (c3, 1)) for i in range(p)]  # overlapping views
+        base = rows * w + cols
+        any_valid = F.max_pool2d(v, p, stride=1)[0, 0][rows, cols]
+        out = torch.empty(rows.shape[0], 4, dtype=samples.dtype, device=samples.device)
+        for c0 in range(0, rows.shape[0], chunk):
+            b = base[c0 : c0 + chunk]
+            n = b.shape[0]
+            # rows padded to a multiple of _ROW_QUANTUM (repeating the first position): oneDNN
+            # compiles a kernel per matmul shape (~10 ms each), so few distinct shapes, once each
+            n_pad = -(-n // _ROW_QUANTUM) * _ROW_QUANTUM
+            if n_pad > n:
+                b = torch.cat([b, b[:1].expand(n_pad - n)])
+            buf = torch.empty(n_pad, p * run, dtype=x.dtype, device=x.device)
+            for i, slab in enumerate(slabs):
+                torch.index_select(slab, 0, b, out=buf[:, i * run : (i + 1) * run])
+            out[c0 : c0 + n] = self._scores_of(self._folded(buf, precision))[:n].to(out.dtype) * any_valid[c0 : c0 + n, None]
         return out
 
     def score_block(self, samples: torch.Tensor, valid: torch.Tensor, *, step: int = 1, precision: str = "float32") -> torch.Tensor:
-        """:meth:`forward` for one block through :meth:`score_rows`, at every ``step``-th position.
+        """:meth:`forward` for one block through the matmul path, at every ``step``-th position.
 
         Args:
             samples: ``(1, C, H, W)`` raw channel values.
             valid: ``(1, 1, H, W)`` float, 1 = valid.
             step: position step along both axes (1 = every position, as :meth:`forward`).
-            precision: see :func:`matmul_precision`.
+            precision: see :meth:`score_positions`.
 
         Returns:
             ``(4, h', w')`` scores of positions ``(step i, step j)``,
             ``h' = ceil((H - p + 1) / step)``.
         """
         p = self.patch_size
-        v = valid.to(samples.dtype)
-        x = torch.where(v > 0.5, samples, self.channel_mean[None, :, None, None])[0]
-        patches = x.unfold(1, p, step).unfold(2, p, step)  # (C, h', w', p, p): views, no im2col kernel
-        hh, ww = patches.shape[1], patches.shape[2]
-        rows = patches.permute(1, 2, 0, 3, 4).reshape(hh * ww, -1)
-        any_valid = F.max_pool2d(v, p, stride=step)[0, 0].reshape(-1)
-        return self.score_rows(rows, any_valid, precision=precision).T.reshape(4, hh, ww)
+        r = torch.arange(0, samples.shape[2] - p + 1, step, device=samples.device)
+        c = torch.arange(0, samples.shape[3] - p + 1, step, device=samples.device)
+        rr, cc = torch.meshgrid(r, c, indexing="ij")
+        s = self.score_positions(samples, valid, rr.reshape(-1), cc.reshape(-1), precision=precision)
+        return s.T.reshape(4, r.shape[0], c.shape[0])
 
     def extra_repr(self) -> str:
         return (

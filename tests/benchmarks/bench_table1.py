@@ -1,6 +1,6 @@
 """Table 1 of Trottier et al. (WACV 2017) on the real Cornell subset, written to BENCHMARKS.md.
 
-    python tests/benchmarks/bench_table1.py --split image [--only nkm_n,rp_n] [--folds 5 --inner-folds 5]
+    python tests/benchmarks/bench_table1.py --split image [--only nkm_n,rp_n] [--folds 5 --inner-folds 5] [--threads 1]
 
 Runs `dlsr_torch.evaluation.tables.run_recognition_table` (the code behind `dlsr-grasp table1`)
 with resumable per-combination checkpoints under results/table1/, then writes the markdown
@@ -32,9 +32,10 @@ def main() -> None:
     ap.add_argument("--folds", type=int, default=5)
     ap.add_argument("--inner-folds", type=int, default=5)
     ap.add_argument("--out", default=str(ROOT / "results" / "table1"))
+    ap.add_argument("--threads", type=int, default=2, help="torch threads (1 for a background run beside other work)")
     ap.add_argument("--quick", action="store_true", help="2x2 folds, d = 32; no BENCHMARKS.md")
     args = ap.parse_args()
-    torch.set_num_threads(2)
+    torch.set_num_threads(args.threads)
     warnings.simplefilter("ignore")
     from dlsr_torch.data import CornellDataset
     from dlsr_torch.evaluation.tables import load_table_configs, run_recognition_table

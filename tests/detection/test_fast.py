@@ -163,6 +163,9 @@ def test_float32_detector_close_to_float64(tiny_model, image):
     # KMT's norms in bf16, its correlations in float32: close to float32
     mixed, _ = FastDetector(tiny_model, precision="mixed").score_candidates(ch.float(), mk, rects.float())
     torch.testing.assert_close(mixed, s64, rtol=1e-2, atol=1e-2 * s64.abs().max().item())
+    # split bfloat16 operands (the default on AMX CPUs): as close as float32's own tolerance here
+    x3, _ = FastDetector(tiny_model, precision="bf16x3").score_candidates(ch.float(), mk, rects.float())
+    torch.testing.assert_close(x3, s64, rtol=1e-3, atol=1e-3 * s64.abs().max().item())
     # bfloat16 products: off by a few per cent of the largest score, not more
     s16, _ = FastDetector(tiny_model, precision="bf16").score_candidates(ch.float(), mk, rects.float())
     assert float((s16 - s64).abs().max()) < 0.1 * s64.abs().max().item()

@@ -128,10 +128,22 @@ def test_matmul_path_equals_conv_path(tiny_model, coder):
     for step in (2, 3):  # every step-th position: the same scores at those positions
         sub = net.score_block(x[:1], valid[:1].double(), step=step)
         torch.testing.assert_close(sub, conv[:, ::step, ::step], rtol=0, atol=1e-9 * conv.abs().max().item())
-    filled = torch.where(valid[:1], x[:1], net.channel_mean[None, :, None, None])
-    rows_in = F.unfold(filled, 6).transpose(1, 2)[0]  # (168, 288), conv order
-    flat = net.score_rows(rows_in, F.max_pool2d(valid[:1].double(), 6, stride=1).reshape(-1), chunk=50)
-    torch.testing.assert_close(flat.T.reshape(4, 12, 14), conv, rtol=0, atol=1e-9 * conv.abs().max().item())
+
+
+@pytest.mark.parametrize("coder", [None, "st", "omp"])
+def test_score_positions_codes_only_the_chosen_positions(tiny_model, coder):
+    model = _variant(tiny_model, coder)
+    net = QuadrantScoreNet.from_recognizer(model, torch.float64)
+    x, valid = _block(model, height=20, width=23)
+    conv = net(x[:1], valid[:1])[0]  # (4, 15, 18)
+    g = torch.Generator().manual_seed(3)
+    pick = torch.randperm(15 * 18, generator=g)[:37]
+    rows, cols = pick // 18, pick % 18
+    got = net.score_positions(x[:1], valid[:1].double(), rows, cols, chunk=10)
+    assert got.shape == (37, 4)
+    torch.testing.assert_close(got, conv[:, rows, cols].T, rtol=0, atol=1e-9 * conv.abs().max().item())
+    with pytest.raises(ConfigError, match="matmul path"):
+        QuadrantScoreNet.from_recognizer(_variant(tiny_model, "lars")).score_positions(x[:1].float(), valid[:1], rows, cols)
 
 
 def test_matmul_path_bf16_is_close_and_float32_is_float32(tiny_model):
@@ -152,7 +164,14 @@ def test_matmul_path_bf16_is_close_and_float32_is_float32(tiny_model):
         pass  # restores the previous setting
     assert (net.score_block(x32, v32, precision="float32") - f32).abs().max().item() == 0
     assert resolve_precision("float32", torch.device("cpu")) == "float32"
-    assert resolve_precision("auto", torch.device("cpu")) in ("float32", "mixed")
+    assert resolve_precision("auto", torch.device("cpu")) in ("float32", "bf16x3")
+    # split bfloat16 operands: the products are float32-exact, the output is rounded to bfloat16
+    # once (on these random samples that rounding is all the error; see the Cornell test below)
+    b16x3 = net.score_block(x32, v32, precision="bf16x3")
+    assert b16x3.dtype == torch.float32
+    assert (b16x3.double() - ref).abs().max().item() < 1e-2 * scale
+    with pytest.raises(ConfigError, match="precision"):
+        net.score_block(x32, v32, precision="auto")
     with pytest.raises(ConfigError, match="precision"):
         resolve_precision("fp8", torch.device("cpu"))
     with pytest.raises(ConfigError, match="precision"):
@@ -173,3 +192,32 @@ def test_min_spacing_codes_fewer_positions_and_keeps_the_ranking(tiny_model, tin
     top_full = {tuple(r.tolist()) for r in full.rects[:20]}
     top_sub = {tuple(r.tolist()) for r in sub.rects[:20]}
     assert len(top_full & top_sub) >= 10
+
+
+def test_bf16x3_beats_bf16_on_real_cornell_filters(cornell_root):
+    """The whitened filters of a model trained on real patches have large weights that cancel:
+    rounding them to bfloat16 moves window sums by ~1e-3 of the largest, splitting them into
+    hi + lo parts (bf16x3) by ~1e-4, against float64."""
+    from dlsr_torch.channels import rgbd_to_channels
+    from dlsr_torch.data import CornellDataset
+    from dlsr_torch.pipeline import PipelineConfig, labelled_crops
+
+    ds = CornellDataset(cornell_root)
+    crops, mask, labels, _ = labelled_crops(ds[i] for i in range(0, len(ds), max(1, len(ds) // 5)))
+    cfg = PipelineConfig(learner="nkm", coder="n", n_components=32, max_train_patches=10000)
+    model = GraspRecognizer(cfg).fit(crops, mask, labels)
+    s = ds[3]
+    ch, mk = rgbd_to_channels(s.rgb, s.depth, s.depth_mask)
+    x, v = ch[:, :, 200:260, 280:340], mk[:, None, 200:260, 280:340]  # the table's middle: the object
+    ref = QuadrantScoreNet.from_recognizer(model.double(), torch.float64)(x.double(), v.double())[0]
+    net = QuadrantScoreNet.from_recognizer(model, torch.float32)
+
+    def window_error(precision):
+        got = net.score_block(x.float(), v.float(), precision=precision).double()
+        wins = F.avg_pool2d(torch.stack([got, ref]), 19, stride=1) * 361  # the 24 x 24 crops' sums
+        return float((wins[0] - wins[1]).abs().max() / wins[1].abs().max())
+
+    split, plain = window_error("bf16x3"), window_error("bf16")
+    assert split < 1e-3
+    assert split < 0.25 * plain
+    assert window_error("float32") < 1e-5

@@ -21,7 +21,7 @@ from tests.export.conftest import TINY, variant
 onnx = pytest.importorskip("onnx")
 ort = pytest.importorskip("onnxruntime")
 
-GRID = {"stride": 20, "sizes": (20, 40, 60), "angles_deg": (0, 45, 90, 135), "block": 32}
+GRID = {"stride": 20, "sizes": (20, 40, 60), "angles_deg": (0, 45, 90, 135), "block": 32, "band": 32}
 
 
 class _Enough(Exception):
@@ -29,25 +29,25 @@ class _Enough(Exception):
 
 
 def _blocks(detector, sample, n=8):
-    """The (samples, valid, PyTorch scores) of the first ``n`` blocks the detector scores
+    """The (samples, valid, PyTorch scores) of the first ``n`` bands the detector scores
     (its scorer's ``forward``, the graph that is exported, run on each block it codes)."""
     seen = []
     scorer = detector.scorer
-    inner = scorer.score_block
+    inner = scorer.score_positions
 
-    def record(x, valid, **kwargs):
+    def record(x, valid, *positions, **kwargs):
         seen.append((x.clone(), valid.clone(), scorer(x, valid)))
         if len(seen) == n:
             raise _Enough
-        return inner(x, valid, **kwargs)
+        return inner(x, valid, *positions, **kwargs)
 
-    scorer.score_block = record
+    scorer.score_positions = record
     try:
         detector.detect(sample)
     except _Enough:
         pass
     finally:
-        del scorer.score_block
+        del scorer.score_positions
     return seen
 
 
@@ -86,7 +86,8 @@ def test_onnxruntime_equals_pytorch_on_detector_blocks(tiny_model, tiny_dataset,
     det = FastDetector(model, **GRID)
     path = export_onnx(det, tmp_path / f"{coder}.onnx")
     blocks = _blocks(det, tiny_dataset[5])
-    assert len(blocks) == 8 and blocks[0][0].shape == (1, 8, 37, 37)
+    # bands of GRID's band rows (+ p - 1 samples), as wide as the windows they hold
+    assert len(blocks) == 8 and blocks[0][0].shape[:2] == (1, 8) and blocks[0][0].shape[2] <= GRID["band"] + 5
     _assert_parity(coder, *_parity(path, blocks, model))
     # dynamic batch and size: other blocks, batched
     x = torch.cat([b[0][:, :, :20, :25] for b in blocks[:3]])
@@ -116,7 +117,9 @@ def test_detector_runs_with_the_onnx_graph(tiny_model, tiny_dataset, tmp_path):
     ref = det.detect(tiny_dataset[6])
     det.scorer = OnnxScorer(export_onnx(det, tmp_path / "d.onnx"))
     got = det.detect(tiny_dataset[6])
-    assert got.n_candidates == ref.n_candidates and got.info["gflop"] == pytest.approx(ref.info["gflop"])
+    assert got.n_candidates == ref.n_candidates
+    # the graph runs on whole blocks; the detector's own matmul path codes only covered positions
+    assert got.info["n_positions"] > ref.info["n_positions"]
     torch.testing.assert_close(got.scores, ref.scores, rtol=0, atol=1e-5 * max(float(ref.scores.abs().max()), 1.0))
     assert torch.equal(got.rects, ref.rects)
 
