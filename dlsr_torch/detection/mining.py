@@ -8,9 +8,15 @@ PAMI 2010) is applied here: score many candidates of the *training* images, keep
 highest-scoring ones that are not grasps under the rectangle metric, add them as negatives and
 refit the SVM (the dictionary and the whitening are kept: they are unsupervised).
 
-Only training images and their labels are used; the candidates are drawn like the grid
-(:func:`dlsr_torch.pipeline.random_negative_rectangles`, centres within ``radius`` px of a
-labelled grasp) and scored exactly (:meth:`GraspRecognizer.score_rectangles`).
+Only training images and their labels are used. Two sources of candidates:
+
+* ``"random"``: drawn like the grid (:func:`dlsr_torch.pipeline.random_negative_rectangles`,
+  centres within ``radius`` px of a labelled grasp) and scored exactly
+  (:meth:`GraspRecognizer.score_rectangles`);
+* ``"detector"``: the fast detector's own best candidates on the training image (the whole
+  grid over the search region, ranked as at test time, size prior included), those that fail
+  the rectangle metric against the image's grasps: the detector's false positives, "bootstrapping"
+  in Felzenszwalb et al.'s sense. They are cropped and coded exactly like every training rectangle.
 """
 
 from __future__ import annotations
@@ -21,7 +27,10 @@ import torch
 
 from dlsr_torch.errors import ConfigError
 
-__all__ = ["hard_negative_crops", "fit_with_hard_negatives"]
+__all__ = ["hard_negative_crops", "detector_negative_crops", "fit_with_hard_negatives", "MINING_SOURCES"]
+
+#: where :func:`fit_with_hard_negatives` draws its candidates from
+MINING_SOURCES = ("random", "detector")
 
 
 def hard_negative_crops(
@@ -60,6 +69,30 @@ def hard_negative_crops(
     return crops[top], mask[top], int((scores[top] > 0).sum())
 
 
+def detector_negative_crops(detector: Any, sample: Any, *, per_image: int = 10) -> tuple[torch.Tensor, torch.Tensor, int]:
+    """The detector's ``per_image`` best candidates on ``sample`` that are not grasps.
+
+    Args:
+        detector: a :class:`~dlsr_torch.detection.fast.FastDetector` (or ExactDetector) whose
+            ``top_k`` bounds the pool searched (a few times ``per_image``).
+        sample: a training image (``rgb``, ``depth``, ``depth_mask``, ``positives``).
+        per_image: how many false positives to keep, best first.
+
+    Returns:
+        ``crops (n, C, S, S)``, ``crop_mask (n, S, S)`` (exact crops of the grid rectangles) and
+        how many of them the detector scored above 0, ``n <= per_image``.
+    """
+    from dlsr_torch.geometry import rectangle_metric_batch
+    from dlsr_torch.pipeline import rectangle_crops
+
+    det = detector.detect(sample)
+    corners = det.corners.double()
+    wrong = ~rectangle_metric_batch(corners, sample.positives.double()) if sample.positives.shape[0] else torch.ones(corners.shape[0], dtype=torch.bool)
+    keep = wrong.nonzero().flatten()[:per_image]
+    crops, mask = rectangle_crops(sample, corners[keep].to(sample.positives.dtype), size=detector.model.config.crop_size)
+    return crops, mask, int((det.scores[keep] > 0).sum())
+
+
 def fit_with_hard_negatives(
     model: Any,
     crops: torch.Tensor,
@@ -72,6 +105,9 @@ def fit_with_hard_negatives(
     per_image: int = 10,
     seed: int = 0,
     radius: float = 60.0,
+    source: str = "random",
+    detector_kwargs: dict | None = None,
+    features: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> dict:
     """Fit ``model`` on the crops, then mine hard negatives on ``samples`` and refit its SVM.
 
@@ -81,33 +117,58 @@ def fit_with_hard_negatives(
         crops, crop_mask, labels: the training rectangles ``(N, C, S, S)``, ``(N, S, S)``, ``(N,)``.
         samples: the training images the crops come from (a sequence: read once per round).
         rounds: mining rounds; each adds up to ``per_image`` negatives per image.
-        n_candidates, per_image, radius: see :func:`hard_negative_crops`.
+        n_candidates, per_image, radius: see :func:`hard_negative_crops` (``n_candidates`` and
+            ``radius``: random source only).
         seed: seeds the candidate draws.
+        source: ``"random"`` (:func:`hard_negative_crops`) or ``"detector"``
+            (:func:`detector_negative_crops`, with a :class:`~dlsr_torch.detection.fast.FastDetector`
+            of the current model per round, built with ``detector_kwargs``; its ``top_k`` is
+            ``5 per_image`` unless given).
+        detector_kwargs: the detector's keyword arguments (grid, size prior, ...), as at test time.
+        features: ``(F (N', 8K), labels (N',))`` training features to start from instead of
+            coding ``crops`` (the ``"features"`` of a previous call, to mine once more from
+            another source); the model must then be fitted.
 
     Returns:
-        ``{"rounds", "mined": [per round], "false_positives": [per round: mined ones the model
-        of that round scored > 0], "n_train"}``; the model is refitted in place.
+        ``{"rounds", "source", "mined": [per round], "false_positives": [per round: mined ones the
+        model of that round scored > 0], "n_train", "features": (F, labels)}``; the model is
+        refitted in place.
 
     Raises:
-        ConfigError: bad ``rounds``, ``n_candidates`` or ``per_image``.
+        ConfigError: bad ``rounds``, ``n_candidates``, ``per_image`` or ``source``.
     """
+    if source not in MINING_SOURCES:
+        raise ConfigError(f"source must be one of {', '.join(MINING_SOURCES)}, got {source!r}")
     for name, val in (("rounds", rounds), ("n_candidates", n_candidates), ("per_image", per_image)):
         least = 0 if name == "rounds" else 1
         if isinstance(val, bool) or not isinstance(val, int) or val < least:
             raise ConfigError(f"{name} must be an integer >= {least}, got {val!r}")
-    if not model.is_fitted:
-        model.fit(crops, crop_mask, labels)
+    if features is not None:
+        if not model.is_fitted:
+            raise ConfigError("features= continues a previous mining run: the model must be fitted")
+        feats, y = features
+    else:
+        if not model.is_fitted:
+            model.fit(crops, crop_mask, labels)
+        feats = model.features(crops, crop_mask)
+        y = labels.clone()
     samples = list(samples)
-    feats = model.features(crops, crop_mask)
-    y = labels.clone()
     g = torch.Generator().manual_seed(seed)
     mined, fps = [], []
     for _ in range(rounds):
         new_f, n_fp = [], 0
+        detector = None
+        if source == "detector":
+            from dlsr_torch.detection.fast import FastDetector
+
+            detector = FastDetector(model, **{"top_k": 5 * per_image, **(detector_kwargs or {})})  # folds this round's SVM
         for s in samples:
             if s.positives.shape[0] == 0:
                 continue
-            c, m, fp = hard_negative_crops(model, s, n_candidates=n_candidates, per_image=per_image, generator=g, radius=radius)
+            if detector is not None:
+                c, m, fp = detector_negative_crops(detector, s, per_image=per_image)
+            else:
+                c, m, fp = hard_negative_crops(model, s, n_candidates=n_candidates, per_image=per_image, generator=g, radius=radius)
             if c.shape[0]:
                 new_f.append(model.features(c, m))
             n_fp += fp
@@ -119,4 +180,5 @@ def fit_with_hard_negatives(
         model.fit_head(feats, y)
         mined.append(int(extra.shape[0]))
         fps.append(n_fp)
-    return {"rounds": len(mined), "mined": mined, "false_positives": fps, "n_train": int(y.shape[0])}
+    return {"rounds": len(mined), "source": source, "mined": mined, "false_positives": fps, "n_train": int(y.shape[0]),
+            "features": (feats, y)}

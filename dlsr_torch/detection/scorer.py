@@ -424,7 +424,8 @@ class QuadrantScoreNet(nn.Module):
         n_start = (h - p) * w + (w - p) + 1  # flat offsets r W + c of possible top-left samples
         slabs = [flat[i * w * c3 :].as_strided((n_start, run), (c3, 1)) for i in range(p)]  # overlapping views
         base = rows * w + cols
-        any_valid = F.max_pool2d(v, p, stride=1)[0, 0][rows, cols]
+        # max over p x p as two 1-D max pools (p + p comparisons per position, not p²)
+        any_valid = F.max_pool2d(F.max_pool2d(v, (p, 1), stride=1), (1, p), stride=1)[0, 0][rows, cols]
         out = torch.empty(rows.shape[0], 4, dtype=samples.dtype, device=samples.device)
         for c0 in range(0, rows.shape[0], chunk):
             b = base[c0 : c0 + chunk]

@@ -141,6 +141,7 @@ def detection_cross_validation(
     detector_kwargs: dict | None = None,
     hard_negatives: int = 0,
     size_prior: float = 1.0,
+    detector_negatives: int = 0,
 ) -> dict[str, Any]:
     """Cross-validated detection accuracy of ``config`` on ``dataset`` (see the module docstring).
 
@@ -159,6 +160,10 @@ def detection_cross_validation(
         hard_negatives: per training image, this many mined non-grasps (one round of
             :func:`dlsr_torch.detection.mining.fit_with_hard_negatives` on the fold's training
             images only) are added before the SVM is refitted; 0: none.
+        detector_negatives: per training image, this many of the fold's own fast detector's
+            false positives on its training images (after the random mining, if any; see
+            :func:`~dlsr_torch.detection.mining.fit_with_hard_negatives`, ``source="detector"``)
+            are added before the SVM is refitted once more; 0: none.
         size_prior: weight of a :class:`~dlsr_torch.detection.prior.SizePrior` fitted on the
             fold's training grasps and added to the detector's scores (default 1); 0: none, the SVM
             score alone as in the paper.
@@ -181,6 +186,9 @@ def detection_cross_validation(
                              "max_test_images": max_test_images, "detector_kwargs": json.loads(json.dumps(detector_kwargs)),
                              "hard_negatives": hard_negatives, "size_prior": size_prior, "folds": {}}
     keys = ("config", "split", "n_folds", "detector", "seed", "max_test_images", "detector_kwargs", "hard_negatives", "size_prior")
+    if detector_negatives:  # only in the key when used: checkpoints written before it still resume
+        state["detector_negatives"] = detector_negatives
+        keys += ("detector_negatives",)
     ckpt = Path(checkpoint) if checkpoint else None
     state["folds"] = resume_folds(ckpt, state, keys)
     data = None
@@ -193,22 +201,33 @@ def detection_cross_validation(
         train = data.subset(train_img)
         model = GraspRecognizer(config.replace(seed=seed * 1000 + k))
         model.fit(train.crops, train.mask, train.labels)
-        if hard_negatives:
-            from dlsr_torch.detection.mining import fit_with_hard_negatives
-
-            fit_with_hard_negatives(model, train.crops, train.mask, train.labels, [dataset[i] for i in train_img.tolist()],
-                                    rounds=1, per_image=hard_negatives, seed=seed * 1000 + k)
-        test_list = test_img.tolist()[:max_test_images] if max_test_images is not None else test_img.tolist()
         kwargs = dict(detector_kwargs)
         if size_prior:
             from dlsr_torch.detection.prior import SizePrior
 
             kwargs["size_prior"] = SizePrior.from_dataset(dataset, train_img.tolist(),
                                                  sizes=kwargs.get("sizes", range(10, 91, 10)), weight=size_prior)
+        mined = {}
+        if hard_negatives or detector_negatives:
+            from dlsr_torch.detection.mining import fit_with_hard_negatives
+
+            train_samples = [dataset[i] for i in train_img.tolist()]
+            start = None
+            for source, per_image in (("random", hard_negatives), ("detector", detector_negatives)):
+                if per_image:
+                    info = fit_with_hard_negatives(
+                        model, train.crops, train.mask, train.labels, train_samples, rounds=1, per_image=per_image,
+                        seed=seed * 1000 + k, source=source, features=start,
+                        detector_kwargs={k2: v for k2, v in kwargs.items() if k2 != "top_k"},
+                    )
+                    start = info.pop("features")
+                    mined[source] = info
+        test_list = test_img.tolist()[:max_test_images] if max_test_images is not None else test_img.tolist()
         res = evaluate_detection(model, dataset, detector, indices=test_list, progress=False, **kwargs)
         state["folds"][str(k)] = {
             "fold": k, "accuracy": res["accuracy"], "n_train_images": int(len(train_img)), "n_test_images": res["n_images"],
             "seconds_per_image": res["seconds_per_image"], "seconds": time.perf_counter() - tf,
+            **({"mined": mined} if mined else {}),
             "per_image": [{kk: p[kk] for kk in ("image_id", "success", "score", "top1")} for p in res["per_image"]],
         }
         if ckpt is not None:

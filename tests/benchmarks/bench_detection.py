@@ -8,8 +8,8 @@ of all 80 images, then
   angles 0..165 deg) over ``--images`` images, with its GFLOP per image (the conv and coding
   flops it runs) and the share of the time spent outside the per-map work (region, channels);
 * seconds per image of :class:`ExactDetector` on ``--exact-images`` of them (it is slow);
-* the ratio, the machine's matmul GFLOP/s measured in the same run (float32, the shapes of the
-  folded conv: positions x P @ P x K), and top-1 agreement: the fast detector's best rectangle
+* the ratio, the machine's matmul GFLOP/s measured in the same run (float32 and bfloat16, the
+  shapes of the folded conv: positions x P @ P x K, and 3P for bf16x3), and top-1 agreement: the fast detector's best rectangle
   against the exact one's under the rectangle metric (angle <= 30 deg, IoU > 0.25), and whether
   each is a correct grasp against the image's ground truth.
 
@@ -40,9 +40,10 @@ from tests.benchmarks._report import markdown_table, write_section  # noqa: E402
 SECTION = "detection: fast vs exact"
 
 
-def matmul_gflops(k: int, p: int = 288, n: int = 8192, repeats: int = 10) -> float:
-    """float32 GFLOP/s of ``(n, p) @ (p, k)``, the shape of the folded conv's work."""
-    a, b = torch.randn(n, p), torch.randn(p, k)
+def matmul_gflops(k: int, p: int = 288, n: int = 8192, repeats: int = 10, dtype: torch.dtype = torch.float32) -> float:
+    """GFLOP/s of ``(n, p) @ (p, k)`` in ``dtype``, the shape of the folded conv's work (for
+    bf16x3: ``p = 3 P`` and ``k`` padded to a multiple of 32)."""
+    a, b = torch.randn(n, p).to(dtype), torch.randn(p, k).to(dtype)
     a @ b  # warm-up
     t = time.perf_counter()
     for _ in range(repeats):
@@ -79,8 +80,10 @@ def main() -> None:
     crops, mask, labels, _ = labelled_crops(ds[i] for i in train_ids)
     model = GraspRecognizer(cfg).fit(crops, mask, labels)
     print(f"trained {cfg.learner}-{cfg.coder} K={cfg.n_components} on {crops.shape[0]} rectangles in {time.perf_counter() - t:.1f} s")
-    gflops = matmul_gflops(cfg.n_components)
-    print(f"matmul: {gflops:.1f} GFLOP/s (float32, {args.threads} threads)")
+    k_out = FastDetector(model).scorer.weight.shape[0]  # K (+ P for KMT) outputs of the folded conv
+    gflops = matmul_gflops(k_out)
+    gflops_bf16 = matmul_gflops(k_out + (-k_out % 32), p=3 * 288, dtype=torch.bfloat16)
+    print(f"matmul: {gflops:.1f} GFLOP/s float32, {gflops_bf16:.1f} GFLOP/s bfloat16 ({args.threads} threads)")
 
     if args.size_prior:
         from dlsr_torch.detection.prior import SizePrior
@@ -125,9 +128,12 @@ def main() -> None:
         f"- model: {cfg.learner}-{cfg.coder}, K = {cfg.n_components}, trained on {crops.shape[0]} rectangles of {len(train_ids)} images",
         f"- grid: stride {grid['stride']} px, sizes {list(grid['sizes'])}, angles {list(grid['angles_deg'])} deg",
         f"- ranking: SVM score" + (f" + {args.size_prior:g} x the (w, h) log prior of the training grasps" if args.size_prior else " alone"),
-        f"- matmul throughput (float32, ({8192}, 288) @ (288, {cfg.n_components})): **{gflops:.1f} GFLOP/s**",
-        f"- fast detector: **{mean_fast:.2f} s per image**, {mean_gf:.1f} GFLOP per image "
-        f"(= {mean_gf / gflops:.2f} s at the measured matmul rate) over {len(fast_s)} images",
+        f"- matmul throughput: float32 (8192, 288) @ (288, {k_out}): **{gflops:.1f} GFLOP/s**; bfloat16 "
+        f"(8192, 864) @ (864, {k_out + (-k_out % 32)}), the bf16x3 shape: **{gflops_bf16:.1f} GFLOP/s**",
+        f"- fast detector (precision {fast.precision}): **{mean_fast:.2f} s per image**, {mean_gf:.1f} GFLOP per image "
+        f"(= {mean_gf / gflops:.2f} s at the float32 matmul rate"
+        + (f"; bf16x3 runs 3x that in bfloat16: {3 * mean_gf / gflops_bf16:.2f} s at the bfloat16 rate" if fast.precision == "bf16x3" else "")
+        + f") over {len(fast_s)} images",
     ]
     if exact_s:
         mean_exact = sum(exact_s) / len(exact_s)

@@ -39,6 +39,11 @@ PAPER = {"image": 89.40, "object": 88.79}
 NOT_FAST = ("lars", "mlars", "momp")
 
 
+def _det(args) -> str:
+    """Checkpoint suffix of runs with detector-mined negatives."""
+    return f"_det{args.detector_negatives}" if args.detector_negatives else ""
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--root", default=str(ROOT.parent / "shared" / "cornell"))
@@ -47,6 +52,7 @@ def main() -> None:
     ap.add_argument("--folds", type=int, default=5)
     ap.add_argument("--random-negatives", type=int, default=20)
     ap.add_argument("--hard-negatives", type=int, default=20)
+    ap.add_argument("--detector-negatives", type=int, default=0, help="then the fold detector's N best false positives per training image")
     ap.add_argument("--size-prior", type=float, default=1.0, help="weight of the (w, h) prior from the fold's training grasps")
     ap.add_argument("--out", default=str(ROOT / "results" / "table2"))
     ap.add_argument("--threads", type=int, default=2)
@@ -68,8 +74,8 @@ def main() -> None:
         t = time.perf_counter()
         res = detection_cross_validation(
             ds, config, split=args.split, n_folds=args.folds, detector="fast", seed=0,
-            checkpoint=out / f"{name}_{args.split}{'' if args.size_prior else '_noprior'}.json", progress=True,
-            hard_negatives=args.hard_negatives, size_prior=args.size_prior,
+            checkpoint=out / f"{name}_{args.split}{'' if args.size_prior else '_noprior'}{_det(args)}.json", progress=True,
+            hard_negatives=args.hard_negatives, size_prior=args.size_prior, detector_negatives=args.detector_negatives,
         )
         accs = [100 * f["accuracy"] for f in res["folds"]]
         spi = statistics.fmean(f["seconds_per_image"] for f in res["folds"])
@@ -82,7 +88,7 @@ def main() -> None:
             f"{wall:.0f}",
         ])
         print(label, rows[-1], f"[{time.perf_counter() - t:.0f} s this call]", flush=True)
-        ablation = out / f"{name}_{args.split}_noprior.json"
+        ablation = out / f"{name}_{args.split}_noprior{_det(args)}.json"
         if args.size_prior and ablation.is_file():  # the same run without the prior, as far as it went
             import json
 
@@ -96,7 +102,9 @@ def main() -> None:
         f"Top-1 detection accuracy, {args.split}-wise {args.folds}-fold CV on {len(ds)} real Cornell images, fast detector "
         "(paper grid: stride 10 px, w and h 10..90 px, angles 0..165 deg every 15; search region from depth and colour, "
         f"no ground truth); per fold a model trained on the training images only, with {args.random_negatives} random and "
-        f"{args.hard_negatives} mined non-grasps per training image, candidates ranked by SVM score + "
+        f"{args.hard_negatives} mined non-grasps per training image"
+        + (f", then the fold detector's {args.detector_negatives} best false positives per training image (one more SVM refit)" if args.detector_negatives else "")
+        + ", candidates ranked by SVM score + "
         f"{args.size_prior:g} x the log (w, h) prior of the fold's training grasps (`dlsr_torch.detection.prior`). Paper ({args.split}-wise, 885 images): {PAPER[args.split]:.2f} %.\n\n"
         + markdown_table(["combination", "accuracy %", "per fold", "s per image (fast)", "wall s (train + mine + detect)"], rows)
         + ("\n\n" + "\n".join(f"- {n}" for n in notes) if notes else "")

@@ -3,11 +3,11 @@ import copy
 import pytest
 import torch
 
-from dlsr_torch.detection.mining import fit_with_hard_negatives, hard_negative_crops
+from dlsr_torch.detection.mining import detector_negative_crops, fit_with_hard_negatives, hard_negative_crops
 from dlsr_torch.errors import ConfigError
 from dlsr_torch.pipeline import GraspRecognizer, labelled_crops
 
-from tests.detection.conftest import TINY
+from tests.detection.conftest import COARSE, TINY
 
 
 def test_mined_negatives_are_the_best_scoring_non_grasps(tiny_model, tiny_dataset):
@@ -52,3 +52,44 @@ def test_mining_parameter_errors(tiny_model, tiny_dataset):
         fit_with_hard_negatives(tiny_model, None, None, None, [], per_image=0)
     with pytest.raises(ConfigError, match="rounds"):
         fit_with_hard_negatives(tiny_model, None, None, None, [], rounds=-1)
+    with pytest.raises(ConfigError, match="source"):
+        fit_with_hard_negatives(tiny_model, None, None, None, [], source="gt")
+    with pytest.raises(ConfigError, match="must be fitted"):
+        fit_with_hard_negatives(GraspRecognizer(TINY), None, None, None, [], features=(torch.zeros(1, 2), torch.zeros(1)))
+
+
+def test_detector_negatives_are_its_best_false_positives(tiny_model, tiny_dataset):
+    from dlsr_torch.detection.fast import FastDetector
+    from dlsr_torch.geometry import rectangle_metric_batch
+    from dlsr_torch.pipeline import rectangle_crops
+
+    s = tiny_dataset[0]
+    det = FastDetector(tiny_model, top_k=30, precision="float32", **COARSE)
+    crops, mask, n_fp = detector_negative_crops(det, s, per_image=4)
+    ranked = det.detect(s)
+    wrong = ~rectangle_metric_batch(ranked.corners.double(), s.positives.double())
+    assert 0 < crops.shape[0] <= 4 and crops.shape[1:] == (8, 24, 24)
+    first = ranked.corners[wrong][: crops.shape[0]]  # the detector's best non-grasps, in its order
+    ref_crops, ref_mask = rectangle_crops(s, first.to(s.positives.dtype))
+    torch.testing.assert_close(crops, ref_crops)
+    assert torch.equal(mask, ref_mask)
+    assert n_fp == int((ranked.scores[wrong][: crops.shape[0]] > 0).sum())
+
+
+def test_detector_mining_continues_from_random_mining(tiny_dataset):
+    samples = [tiny_dataset[i] for i in range(4)]
+    crops, mask, labels, _ = labelled_crops(samples)
+    model = GraspRecognizer(TINY).fit(crops, mask, labels)
+    first = fit_with_hard_negatives(model, crops, mask, labels, samples, rounds=1, n_candidates=50, per_image=3, seed=0)
+    feats, y = first["features"]
+    assert feats.shape[0] == y.shape[0] == first["n_train"] == labels.shape[0] + first["mined"][0]
+    kwargs = {**COARSE, "precision": "float32"}
+    before = copy.deepcopy(model)
+    second = fit_with_hard_negatives(model, None, None, None, samples, per_image=5, source="detector", detector_kwargs=kwargs,
+                                     features=first["features"])
+    assert second["source"] == "detector" and second["rounds"] == 1
+    assert second["n_train"] == first["n_train"] + second["mined"][0] and second["mined"][0] > 0
+    new_feats, new_y = second["features"][0][first["n_train"]:], second["features"][1][first["n_train"]:]
+    assert int(new_y.sum()) == 0  # all labelled non-grasps
+    # the refitted SVM scores what the detector mined lower than the model that mined it
+    assert float(model.svm.decision_function(new_feats.double()).mean()) < float(before.svm.decision_function(new_feats.double()).mean())
