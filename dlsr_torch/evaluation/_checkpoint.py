@@ -16,8 +16,10 @@ def write_checkpoint(path: Path, state: dict[str, Any]) -> None:
     tmp.replace(path)
 
 
-def resume_folds(path: Path | None, state: dict[str, Any], keys: tuple[str, ...]) -> dict[str, Any]:
+def resume_folds(path: Path | None, state: dict[str, Any], keys: tuple[str, ...], defaults: dict[str, Any] | None = None) -> dict[str, Any]:
     """The finished folds recorded in the checkpoint at ``path`` (none if it does not exist).
+
+    ``defaults``: the value a key had before it existed, for checkpoints written without it.
 
     Raises:
         ConfigError: the checkpoint was written by a run whose ``keys`` (config, split, folds,
@@ -28,7 +30,8 @@ def resume_folds(path: Path | None, state: dict[str, Any], keys: tuple[str, ...]
     if path is None or not path.is_file():
         return {}
     previous = json.loads(path.read_text())
-    differ = [k for k in keys if previous.get(k) != state[k]]
+    defaults = defaults or {}
+    differ = [k for k in keys if previous.get(k, defaults.get(k)) != state[k]]
     if differ:
         raise ConfigError(f"checkpoint {path} belongs to another run ({', '.join(differ)} differ); remove it or pick another path")
     return previous["folds"]

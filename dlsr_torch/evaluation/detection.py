@@ -185,12 +185,12 @@ def detection_cross_validation(
     state: dict[str, Any] = {"config": config.to_dict(), "split": split, "n_folds": n_folds, "detector": detector, "seed": seed,
                              "max_test_images": max_test_images, "detector_kwargs": json.loads(json.dumps(detector_kwargs)),
                              "hard_negatives": hard_negatives, "size_prior": size_prior, "folds": {}}
-    keys = ("config", "split", "n_folds", "detector", "seed", "max_test_images", "detector_kwargs", "hard_negatives", "size_prior")
-    if detector_negatives:  # only in the key when used: checkpoints written before it still resume
-        state["detector_negatives"] = detector_negatives
-        keys += ("detector_negatives",)
+    state["detector_negatives"] = detector_negatives
+    keys = ("config", "split", "n_folds", "detector", "seed", "max_test_images", "detector_kwargs", "hard_negatives", "size_prior",
+            "detector_negatives")
     ckpt = Path(checkpoint) if checkpoint else None
-    state["folds"] = resume_folds(ckpt, state, keys)
+    # checkpoints written before detector mining existed had none
+    state["folds"] = resume_folds(ckpt, state, keys, defaults={"detector_negatives": 0})
     data = None
     bar = fold_bar(progress, n_folds, len(state["folds"]), f"{config.learner}-{config.coder} {split}-wise detection CV")
     for k, train_img, test_img in pending_folds(outer, state["folds"], stop_after):

@@ -76,3 +76,13 @@ def test_detection_cv_with_hard_negatives_runs_one_fold(tiny_dataset, tmp_path):
     res = detection_cross_validation(tiny_dataset, TINY, stop_after=1, hard_negatives=3, checkpoint=tmp_path / "c.json", **kw)
     assert len(res["folds"]) == 1 and res["folds"][0]["n_test_images"] == 1
     assert json.loads((tmp_path / "c.json").read_text())["hard_negatives"] == 3
+    assert res["folds"][0]["mined"]["random"]["mined"][0] > 0 and "detector" not in res["folds"][0]["mined"]
+    # then the fold detector's own false positives: a run of its own (checkpoint key), both sources recorded
+    both = detection_cross_validation(tiny_dataset, TINY, stop_after=1, hard_negatives=3, detector_negatives=2,
+                                      checkpoint=tmp_path / "d.json", **kw)
+    mined = both["folds"][0]["mined"]
+    assert mined["random"]["n_train"] + mined["detector"]["mined"][0] == mined["detector"]["n_train"]
+    assert 0 < mined["detector"]["mined"][0] <= 2 * both["folds"][0]["n_train_images"]
+    assert json.loads((tmp_path / "d.json").read_text())["detector_negatives"] == 2
+    with pytest.raises(ConfigError, match="belongs to another run"):
+        detection_cross_validation(tiny_dataset, TINY, stop_after=1, hard_negatives=3, checkpoint=tmp_path / "d.json", **kw)
