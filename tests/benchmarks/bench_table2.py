@@ -88,14 +88,25 @@ def main() -> None:
             f"{wall:.0f}",
         ])
         print(label, rows[-1], f"[{time.perf_counter() - t:.0f} s this call]", flush=True)
-        ablation = out / f"{name}_{args.split}_noprior{_det(args)}.json"
-        if args.size_prior and ablation.is_file():  # the same run without the prior, as far as it went
+        # the same combination's other runs (with or without the prior, the detector negatives), as far as they went
+        main_run = (bool(args.size_prior), args.detector_negatives)
+        ablations = []
+        for prior, det in sorted({(p, d) for p in (True, False) for d in (args.detector_negatives, 0)} - {main_run}, reverse=True):
+            what = []
+            if prior != main_run[0]:
+                what.append("with the size prior" if prior else "no size prior")
+            if det != main_run[1]:
+                what.append(f"with {det} detector negatives" if det else "no detector negatives")
+            ablations.append((", ".join(what), out / f"{name}_{args.split}{'' if prior else '_noprior'}{f'_det{det}' if det else ''}.json"))
+        for what, path in ablations:
+            if not path.is_file():
+                continue
             import json
 
-            folds = [f for _, f in sorted(json.loads(ablation.read_text())["folds"].items())]
+            folds = [f for _, f in sorted(json.loads(path.read_text())["folds"].items())]
             if folds:
                 a = [100 * f["accuracy"] for f in folds]
-                rows.append([f"{label}, no size prior ({len(a)} of {args.folds} folds)", f"{statistics.fmean(a):.2f}",
+                rows.append([f"{label}, {what} ({len(a)} of {args.folds} folds)", f"{statistics.fmean(a):.2f}",
                              " ".join(f"{x:.1f}" for x in a), f"{statistics.fmean(f['seconds_per_image'] for f in folds):.1f}",
                              f"{sum(f['seconds'] for f in folds):.0f}"])
     body = (
