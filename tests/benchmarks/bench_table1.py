@@ -53,7 +53,11 @@ def main() -> None:
         + f"\n{n_done} of the 36 combinations measured here. Grid searched on the inner folds: "
         + f"C in {table['grid']['C']}, LARS lambda in {table['grid']['alpha']}, OMP gamma in {table['grid']['n_nonzero_coefs']}, "
         + f"ST tau in {table['grid']['tau']} (natural coders keep the learner's own parameter). "
-        + "Paper (full 885 images, image-wise): 96.86 % for NKM-LARS, its best combination."
+        + "Paper (full 885 images, image-wise): 96.86 % for NKM-LARS, its best combination. "
+        + "Each inner fold's SVMs are fitted along the C grid from small to large, each L-BFGS run warm-started from "
+        + "the previous C's solution (the same optimum and stopping rule, `fit_l2svm(init=)`); each learner's "
+        + "dictionaries are learned once per outer fold and shared by its coders, and a combination's wall time "
+        + "includes them."
     )
     write_section(f"recognition: Table 1, {args.split}-wise", body, dry_run=args.quick)
 
