@@ -199,10 +199,6 @@ class QuadrantScoreNet(nn.Module):
         self.register_buffer("dictionary", dictionary)
         self.register_buffer("atom_sq", dictionary.square().sum(dim=1))
         self.register_buffer("gram", dictionary @ dictionary.T)
-        # the same folded weights as rows of a matmul: patch entries in conv order (c, i, j)
-        self.register_buffer("weight_rows", weight.reshape(weight.shape[0], -1).T.contiguous(), persistent=False)
-        self.register_buffer("quad_pos", quad_weights[:, :k_atoms].T.contiguous(), persistent=False)  # (K, 4)
-        self.register_buffer("quad_neg", quad_weights[:, k_atoms:].T.contiguous(), persistent=False)
 
     @classmethod
     def from_recognizer(cls, model: Any, dtype: torch.dtype = torch.float32) -> "QuadrantScoreNet":
@@ -293,21 +289,24 @@ class QuadrantScoreNet(nn.Module):
         return quadrant_scores(codes, any_valid, self.quad_weights)
 
     # -- the matmul path ----------------------------------------------------------------------
-    def _row_weights(self, precision: str) -> tuple[torch.Tensor, torch.Tensor]:
+    def _row_weights(self, precision: str) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """Bias and weights ``(P', K [+ P])`` of the folded matmul for patch rows gathered from a
-        centred, channel-last map (entry order ``(i, j, c)``): ``a = (x - μ) W + (b + μ W)``.
+        centred, channel-last map (entry order ``(i, j, c)``): ``a = (x - μ) W + (b + μ W)``,
+        and the quadrant weights of the positive and negative codes ``(K, 4)`` each.
 
         Centred samples are small (invalid ones are exactly 0), so rounding them to bfloat16 keeps
         their detail (a raw depth of 0.7 m in bfloat16 is only good to 2 mm). For ``"bf16x3"`` the
         rows hold ``[x_hi, x_hi, x_lo]`` per pixel (``3C`` channels) and the weights
         ``[W_hi, W_lo, W_hi]``, ``P' = 3P``; otherwise ``P' = P``. For KMT the correlation
         columns give ``‖d_k‖² - 2 a_k`` directly (weights scaled by -2, ``‖d_k‖²`` in the bias),
-        so the distances need one add of ``‖y‖²``."""
-        key = (precision == "bf16x3", self.weight_rows.data_ptr(), self.weight_rows.dtype, self.weight_rows.device)
+        so the distances need one add of ``‖y‖²``. Derived from the buffers on first use and
+        again whenever one of them changed (``load_state_dict``, ``.to``)."""
+        sources = (self.weight, self.bias, self.quad_weights, self.channel_mean, self.atom_sq)
+        key = (precision == "bf16x3",) + tuple((t.data_ptr(), t._version, t.dtype, t.device) for t in sources)
         cache = self.__dict__.setdefault("_row_weight_cache", {})
         if key not in cache:
             c, p, k = self.n_channels, self.patch_size, self.n_atoms
-            w = self.weight_rows.clone()  # (P, K'), conv order (c, i, j)
+            w = self.weight.reshape(self.weight.shape[0], -1).T.clone()  # (P, K'), conv order (c, i, j)
             bias = self.bias + self.channel_mean.repeat_interleave(p * p) @ w
             if self.coder.name == "kmt":
                 w[:, :k] *= -2.0
@@ -321,13 +320,15 @@ class QuadrantScoreNet(nn.Module):
                 hi = w.to(torch.bfloat16)
                 lo = (w - hi.to(w.dtype)).to(torch.bfloat16)
                 w = torch.cat([hi, lo, hi])  # (3C, p, p, K'): channels [x_hi | x_hi | x_lo]
+            quad = self.quad_weights
             cache.clear()
-            cache[key] = (bias, w.permute(1, 2, 0, 3).reshape(-1, w.shape[-1]).contiguous())
+            cache[key] = (bias, w.permute(1, 2, 0, 3).reshape(-1, w.shape[-1]).contiguous(),
+                          quad[:, :k].T.contiguous(), quad[:, k:].T.contiguous())
         return cache[key]
 
     def _folded(self, rows: torch.Tensor, precision: str) -> torch.Tensor:
         """``x W + b`` ``(n, K [+ P])``, float32/64, of gathered rows (see :meth:`_row_weights`)."""
-        bias, w = self._row_weights(precision)
+        bias, w, _, _ = self._row_weights(precision)
         k = self.n_atoms
         if precision == "bf16x3":
             return (rows @ w).float().add_(bias)
@@ -342,24 +343,25 @@ class QuadrantScoreNet(nn.Module):
         with matmul_precision("bf16" if precision == "bf16" else "float32"):
             return torch.addmm(bias, rows, w)
 
-    def _scores_of(self, both: torch.Tensor) -> torch.Tensor:
+    def _scores_of(self, both: torch.Tensor, precision: str) -> torch.Tensor:
         """Coder, polarity split and quadrant weights on the :meth:`_folded` output, in place: ``(n, 4)``."""
         name, k = self.coder.name, self.n_atoms
+        _, _, quad_pos, quad_neg = self._row_weights(precision)
         corr = both[:, :k]
         if name == "st":
             tau = self.coder.tau
             pos = (corr - tau).clamp_min_(0.0)
             neg = corr.neg_().sub_(tau).clamp_min_(0.0)
-            return pos @ self.quad_pos + neg @ self.quad_neg
+            return pos @ quad_pos + neg @ quad_neg
         if name == "kmt":
             y_sq = torch.linalg.vector_norm(both[:, k:], dim=1, keepdim=True).square_()
             z = corr.add_(y_sq).clamp_min_(0.0).sqrt_()  # corr holds ||d||^2 - 2a: z = ||y - d_k||
             w = torch.sub(z.mean(dim=1, keepdim=True), z, out=z).clamp_min_(0.0)  # mean(z) - z_k, >= 0
-            return w @ self.quad_pos
+            return w @ quad_pos
         from dlsr_torch.coding.unrolled_omp import _unrolled
 
         codes = _unrolled(corr.T[None, :, :, None], self.gram, self.coder.n_nonzero_coefs)[0, :, :, 0].T
-        return codes.clamp_min(0.0) @ self.quad_pos + (-codes).clamp_min(0.0) @ self.quad_neg
+        return codes.clamp_min(0.0) @ quad_pos + (-codes).clamp_min(0.0) @ quad_neg
 
     def score_positions(
         self,
@@ -438,7 +440,7 @@ class QuadrantScoreNet(nn.Module):
             buf = torch.empty(n_pad, p * run, dtype=x.dtype, device=x.device)
             for i, slab in enumerate(slabs):
                 torch.index_select(slab, 0, b, out=buf[:, i * run : (i + 1) * run])
-            out[c0 : c0 + n] = self._scores_of(self._folded(buf, precision))[:n].to(out.dtype) * any_valid[c0 : c0 + n, None]
+            out[c0 : c0 + n] = self._scores_of(self._folded(buf, precision), precision)[:n].to(out.dtype) * any_valid[c0 : c0 + n, None]
         return out
 
     def score_block(self, samples: torch.Tensor, valid: torch.Tensor, *, step: int = 1, precision: str = "float32") -> torch.Tensor:

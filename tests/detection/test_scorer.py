@@ -146,6 +146,23 @@ def test_score_positions_codes_only_the_chosen_positions(tiny_model, coder):
         QuadrantScoreNet.from_recognizer(_variant(tiny_model, "lars")).score_positions(x[:1].float(), valid[:1], rows, cols)
 
 
+def test_matmul_path_follows_loaded_buffers(tiny_model):
+    """The matmul path derives its weights from the buffers: a net that loads another's state
+    scores as that one, also after it has scored with its own."""
+    model = _variant(tiny_model)
+    other = _variant(tiny_model, "st")
+    other.features.coder = model.features.coder  # same coder, another SVM: shift its weights
+    other.svm.coef_ = other.svm.coef_ * 0.5 + 0.1
+    net = QuadrantScoreNet.from_recognizer(model, torch.float64)
+    ref = QuadrantScoreNet.from_recognizer(other, torch.float64)
+    x, valid = _block(model, height=14, width=15)
+    before = net.score_block(x[:1], valid[:1].double())
+    net.load_state_dict(ref.state_dict())
+    after = net.score_block(x[:1], valid[:1].double())
+    torch.testing.assert_close(after, ref.score_block(x[:1], valid[:1].double()), rtol=0, atol=1e-12)
+    assert not torch.allclose(before, after)
+
+
 def test_matmul_path_bf16_is_close_and_float32_is_float32(tiny_model):
     from dlsr_torch.detection.scorer import matmul_precision, resolve_precision
 
