@@ -34,6 +34,7 @@ def main() -> None:
     ap.add_argument("--out", default=str(ROOT / "results" / "table1"))
     ap.add_argument("--threads", type=int, default=2, help="torch threads (1 for a background run beside other work)")
     ap.add_argument("--quick", action="store_true", help="2x2 folds, d = 32; no BENCHMARKS.md")
+    ap.add_argument("--dry-run", action="store_true", help="print the section instead of writing it")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     warnings.simplefilter("ignore")
@@ -59,7 +60,7 @@ def main() -> None:
         + "dictionaries are learned once per outer fold and shared by its coders, and a combination's wall time "
         + "includes them."
     )
-    write_section(f"recognition: Table 1, {args.split}-wise", body, dry_run=args.quick)
+    write_section(f"recognition: Table 1, {args.split}-wise", body, dry_run=args.quick or args.dry_run)
 
 
 if __name__ == "__main__":
