@@ -57,6 +57,8 @@ def main() -> None:
     ap.add_argument("--out", default=str(ROOT / "results" / "table2"))
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--dry-run", action="store_true", help="print the section instead of writing it")
+    ap.add_argument("--report-only", action="store_true",
+                    help="compute nothing: the table from the checkpoints as far as they went (missing runs: 'not run')")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     warnings.simplefilter("ignore")
@@ -72,21 +74,28 @@ def main() -> None:
             notes.append(f"{label}: the fast detector would run the {config.coder} solver at every map position (2-4 M per image)")
             continue
         t = time.perf_counter()
-        res = detection_cross_validation(
-            ds, config, split=args.split, n_folds=args.folds, detector="fast", seed=0,
-            checkpoint=out / f"{name}_{args.split}{'' if args.size_prior else '_noprior'}{_det(args)}.json", progress=True,
-            hard_negatives=args.hard_negatives, size_prior=args.size_prior, detector_negatives=args.detector_negatives,
-        )
-        accs = [100 * f["accuracy"] for f in res["folds"]]
-        spi = statistics.fmean(f["seconds_per_image"] for f in res["folds"])
-        wall = sum(f["seconds"] for f in res["folds"])
-        rows.append([
-            label,
-            f"{100 * res['accuracy_mean']:.2f} ± {100 * res['accuracy_std']:.2f}" + ("" if res["complete"] else f" ({len(accs)} of {args.folds} folds)"),
-            " ".join(f"{a:.1f}" for a in accs),
-            f"{spi:.1f}",
-            f"{wall:.0f}",
-        ])
+        ckpt = out / f"{name}_{args.split}{'' if args.size_prior else '_noprior'}{_det(args)}.json"
+        if args.report_only:
+            import json
+
+            folds = [f for _, f in sorted(json.loads(ckpt.read_text())["folds"].items())] if ckpt.is_file() else []
+        else:
+            folds = detection_cross_validation(
+                ds, config, split=args.split, n_folds=args.folds, detector="fast", seed=0, checkpoint=ckpt, progress=True,
+                hard_negatives=args.hard_negatives, size_prior=args.size_prior, detector_negatives=args.detector_negatives,
+            )["folds"]
+        if not folds:
+            rows.append([label, "not run", "", "", ""])
+        else:
+            accs = [100 * f["accuracy"] for f in folds]
+            rows.append([
+                label,
+                f"{statistics.fmean(accs):.2f} ± {statistics.pstdev(accs) if len(accs) > 1 else 0.0:.2f}"
+                + ("" if len(accs) == args.folds else f" ({len(accs)} of {args.folds} folds)"),
+                " ".join(f"{a:.1f}" for a in accs),
+                f"{statistics.fmean(f['seconds_per_image'] for f in folds):.1f}",
+                f"{sum(f['seconds'] for f in folds):.0f}",
+            ])
         print(label, rows[-1], f"[{time.perf_counter() - t:.0f} s this call]", flush=True)
         # the same combination's other runs (with or without the prior, the detector negatives), as far as they went
         main_run = (bool(args.size_prior), args.detector_negatives)
