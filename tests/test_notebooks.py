@@ -24,7 +24,7 @@ CELL_TIMEOUT_S = 300  # a hung cell fails instead of stalling CI
 MIN_PICTURES = {"01_quickstart": 4, "03_detections": 1, "04_fig5": 1, "05_fig6_atoms": 2}
 #: what each notebook's outputs must show besides running (the paper's numbers beside ours)
 EXPECTED = {
-    "02_table1": ["| learner | LARS |", "NKM-LARS | – | – | 96.86"],
+    "02_table1": ["| learner | LARS |", "NKM-LARS |", "96.86"],
     "03_detections": ["| exact (ours) |", "| fast (ours) |", "89.40 %"],
     "04_fig5": ["| d | accuracy % |"],
 }

@@ -71,10 +71,12 @@ def run_recognition_table(
     grid: CVGrid | None = None,
     seed: int = 0,
     progress: bool = True,
+    stop_after: int | None = None,
 ) -> dict[str, Any]:
     """Nested CV of every config; writes ``table_<split>.json`` and ``table_<split>.md`` in
     ``out_dir`` (and per-combination checkpoints under ``out_dir/checkpoints``, so an
-    interrupted run resumes)."""
+    interrupted run resumes). ``stop_after``: compute at most this many new outer folds per
+    combination (0: only report what the checkpoints hold; unfinished cells are marked partial)."""
     out_dir = Path(out_dir)
     (out_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -87,6 +89,7 @@ def run_recognition_table(
         res = nested_cross_validation(
             dataset, cfg, split=split, n_folds=n_folds, n_inner_folds=n_inner_folds, grid=grid, seed=seed,
             checkpoint=out_dir / "checkpoints" / f"{name}_{split}.json", progress=progress, crops=crops, dictionary_cache=cache,
+            stop_after=stop_after,
         )
         for f in res["folds"]:
             f.pop("trials", None)
@@ -123,7 +126,7 @@ def table_markdown(table: dict[str, Any]) -> str:
         cells = []
         for c in TABLE1_CODERS:
             r = res.get(f"{l}_{c}")
-            if r is None:
+            if r is None or not r.get("folds", [None]):  # not run, or no fold finished yet
                 cells.append("–")
             else:
                 flag = "" if r["complete"] else " (partial)"

@@ -35,6 +35,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2, help="torch threads (1 for a background run beside other work)")
     ap.add_argument("--quick", action="store_true", help="2x2 folds, d = 32; no BENCHMARKS.md")
     ap.add_argument("--dry-run", action="store_true", help="print the section instead of writing it")
+    ap.add_argument("--report-only", action="store_true", help="compute nothing: the table from the checkpoints (unfinished cells partial)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     warnings.simplefilter("ignore")
@@ -46,9 +47,11 @@ def main() -> None:
     if args.quick:
         configs = {k: v.replace(n_components=32, max_train_patches=20_000) for k, v in configs.items()}
         args.folds, args.inner_folds, args.out = 2, 2, args.out + "_quick"
-    table = run_recognition_table(ds, configs, args.out, split=args.split, n_folds=args.folds, n_inner_folds=args.inner_folds)
+    table = run_recognition_table(ds, configs, args.out, split=args.split, n_folds=args.folds, n_inner_folds=args.inner_folds,
+                                  stop_after=0 if args.report_only else None)
     md = (Path(args.out) / f"table_{args.split}.md").read_text()
     n_done = sum(r["complete"] for r in table["results"].values())
+    partial = [f"{n} ({len(r['folds'])} of {args.folds} outer folds)" for n, r in table["results"].items() if not r["complete"] and r["folds"]]
     body = (
         md
         + f"\n{n_done} of the 36 combinations measured here. Grid searched on the inner folds: "
@@ -59,6 +62,7 @@ def main() -> None:
         + "the previous C's solution (the same optimum and stopping rule, `fit_l2svm(init=)`); each learner's "
         + "dictionaries are learned once per outer fold and shared by its coders, and a combination's wall time "
         + "includes them."
+        + (f" Partial cells (the run was stopped): {', '.join(partial)}." if partial else "")
     )
     write_section(f"recognition: Table 1, {args.split}-wise", body, dry_run=args.quick or args.dry_run)
 

@@ -85,6 +85,12 @@ def test_table_and_sweep_write_json_and_markdown(ds_and_crops, tmp_path):
     # the second NKM combination reused the first one's dictionaries
     reused = [f["dictionary_reused"] for n in ("nkm_n", "nkm_st") for f in table["results"][n]["folds"]]
     assert reused.count(True) == 2
+    # stop_after=0 reports the checkpoints and computes nothing: a new combination stays empty
+    again = run_recognition_table(ds, {"nkm_n": configs["nkm_n"], "r_n": CFG.replace(learner="r", coder="n")}, tmp_path / "t",
+                                  n_folds=2, n_inner_folds=2, grid=GRID, progress=False, stop_after=0)
+    assert again["results"]["nkm_n"]["accuracy_mean"] == table["results"]["nkm_n"]["accuracy_mean"]
+    assert again["results"]["nkm_n"]["complete"] and again["results"]["r_n"]["folds"] == []
+    assert "| R |" not in (tmp_path / "t" / "table_image.md").read_text()  # a cell with no fold is "–"
     sweep = run_dictionary_size_sweep(ds, CFG.replace(coder="n"), [8, 16], tmp_path / "f", n_folds=2, n_inner_folds=2,
                                       grid=CVGrid(C=(0.1,)), progress=False)
     assert [p["n_components"] for p in sweep["points"]] == [8, 16]
