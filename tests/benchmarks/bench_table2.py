@@ -57,6 +57,7 @@ def main() -> None:
     ap.add_argument("--out", default=str(ROOT / "results" / "table2"))
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--dry-run", action="store_true", help="print the section instead of writing it")
+    ap.add_argument("--note", default="", help="a sentence on how the runs were made, appended to the section")
     ap.add_argument("--report-only", action="store_true",
                     help="compute nothing: the table from the checkpoints as far as they went (missing runs: 'not run')")
     args = ap.parse_args()
@@ -128,6 +129,7 @@ def main() -> None:
         f"{args.size_prior:g} x the log (w, h) prior of the fold's training grasps (`dlsr_torch.detection.prior`). Paper ({args.split}-wise, 885 images): {PAPER[args.split]:.2f} %.\n\n"
         + markdown_table(["combination", "accuracy %", "per fold", "s per image (fast)", "wall s (train + mine + detect)"], rows)
         + ("\n\n" + "\n".join(f"- {n}" for n in notes) if notes else "")
+        + (f"\n\n{args.note}\n" if args.note else "")
     )
     write_section(f"detection: Table 2, {args.split}-wise", body, dry_run=args.dry_run)
 
