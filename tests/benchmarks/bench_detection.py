@@ -157,7 +157,8 @@ def main() -> None:
         "detector codes 361 patches for every one of the 81 (w, h) pairs of every centre and angle; the fast "
         "one shares one map across the (w, h) pairs with the same max(w, h) and across overlapping windows.\n"
     )
-    write_section(SECTION, body, dry_run=args.quick)
+    # a run without the exact detector has no ratio: its own section, so the last ratio stays
+    write_section(SECTION if n_exact else "detection: fast detector alone", body, dry_run=args.quick)
 
 
 if __name__ == "__main__":
