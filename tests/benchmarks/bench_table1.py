@@ -63,6 +63,8 @@ def main() -> None:
         + "dictionaries are learned once per outer fold and shared by its coders, and a combination's wall time "
         + "includes them."
         + (f" Partial cells (the run was stopped): {', '.join(partial)}." if partial else "")
+        + (" Reported from the checkpoints of earlier runs of this script (same grid, folds and seed; their threads as "
+           "on the machine line)." if args.report_only else "")
     )
     write_section(f"recognition: Table 1, {args.split}-wise", body, dry_run=args.quick or args.dry_run)
 
