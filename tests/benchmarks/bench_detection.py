@@ -149,12 +149,13 @@ def main() -> None:
         ["image", "candidates", "map positions", "fast GFLOP", "fast s", "exact s", "ratio", "top-1 agree", "fast top-1 correct", "exact top-1 correct"], rows
     )
     body = "\n".join(summary) + "\n\n" + table + (
-        "\n\nWhere the time goes: almost all of the fast detector's time is the folded conv, run as a matmul (K + P outputs "
-        "for KMT: the correlations and the whitened patch for its norm) over the map positions that some "
-        "candidate window covers; positions per map are about (covered area) / (L/24)^2, so the smallest long "
-        "side (L = 10 px, lattice spacing 0.42 px, ~5.8 positions per image pixel, windows that do not overlap "
-        "at a 10 px stride) dominates the GFLOP, and its seconds track GFLOP / (matmul GFLOP/s). The exact "
-        "detector codes 361 patches for every one of the 81 (w, h) pairs of every centre and angle; the fast "
+        "\n\nWhere the time goes: the fast detector codes the map positions that some candidate window covers; "
+        "positions per map are about (covered area) / (L/24)^2, so the smallest long side (L = 10 px, lattice spacing "
+        "0.42 px, ~5.8 positions per image pixel, windows that do not overlap at a 10 px stride) dominates. Per coded "
+        "position it runs the folded matmul (K + P outputs for KMT; GFLOP / matmul rate is its floor, 3x the GFLOP in "
+        "bfloat16 for bf16x3), the patch gather, and the coder's elementwise steps (distances, square roots, means); "
+        "per map, the summed-area tables and the window sums. With bf16x3 the matmul is no longer most of the time. "
+        "The exact detector codes 361 patches for every one of the 81 (w, h) pairs of every centre and angle; the fast "
         "one shares one map across the (w, h) pairs with the same max(w, h) and across overlapping windows.\n"
     )
     # a run without the exact detector has no ratio: its own section, so the last ratio stays
