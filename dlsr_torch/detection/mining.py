@@ -87,7 +87,7 @@ def detector_negative_crops(detector: Any, sample: Any, *, per_image: int = 10) 
 
     det = detector.detect(sample)
     corners = det.corners.double()
-    wrong = ~rectangle_metric_batch(corners, sample.positives.double()) if sample.positives.shape[0] else torch.ones(corners.shape[0], dtype=torch.bool)
+    wrong = ~rectangle_metric_batch(corners, sample.positives.double())  # no truths: every candidate is wrong
     keep = wrong.nonzero().flatten()[:per_image]
     crops, mask = rectangle_crops(sample, corners[keep].to(sample.positives.dtype), size=detector.model.config.crop_size)
     return crops, mask, int((det.scores[keep] > 0).sum())
