@@ -339,6 +339,19 @@ class DLSRFeatures(nn.Module):
     # -- features ------------------------------------------------------------------------------
     def forward(self, crops: torch.Tensor, crop_mask: torch.Tensor) -> torch.Tensor:
         """Features ``(N, 8K)`` of crops ``(N, C, S, S)`` with masks ``(N, S, S)``."""
+        coder = self.coder
+        return self._features(crops, crop_mask, lambda x, d, m: coder(x, d, m if coder.uses_mask else None).unsqueeze(0), 1)[0]
+
+    def forward_alphas(self, crops: torch.Tensor, crop_mask: torch.Tensor, alphas) -> torch.Tensor:
+        """Features ``(A, N, 8K)`` of a LARS or masked-LARS coder at each lambda of ``alphas``,
+        from one homotopy path per patch (:meth:`Coder.forward_alphas`); ``[a]`` equals
+        ``forward`` with the coder's alpha set to ``alphas[a]``."""
+        coder = self.coder
+        return self._features(crops, crop_mask, lambda x, d, m: coder.forward_alphas(x, d, m, alphas), len(alphas))
+
+    def _features(self, crops: torch.Tensor, crop_mask: torch.Tensor, code, n_sets: int) -> torch.Tensor:
+        """Patches, codes ``code(x (L, P), dictionary, mask (L, P)) -> (A, L, K)``, polarity split
+        and quadrant pooling, chunk by chunk: ``(A, N, 8K)``."""
         if not self.is_fitted:
             raise NotFittedError("DLSRFeatures is not fitted; call fit(crops, crop_mask) on training crops first")
         self._check_crops(crops, crop_mask)
@@ -348,13 +361,12 @@ class DLSRFeatures(nn.Module):
         for s in range(0, crops.shape[0], cfg.chunk_size):
             w, m = self.patches(crops[s : s + cfg.chunk_size], crop_mask[s : s + cfg.chunk_size])
             n, l, p = w.shape
-            flat_m = m.reshape(n * l, p)
-            codes = self.coder(w.reshape(n * l, p), dictionary, flat_m if self.coder.uses_mask else None)
-            split = torch.cat([codes.clamp_min(0), (-codes).clamp_min(0)], dim=1).reshape(n, l, -1)
-            out.append(self.pool(split, m.any(dim=2)))
+            codes = code(w.reshape(n * l, p), dictionary, m.reshape(n * l, p))
+            split = torch.cat([codes.clamp_min(0), (-codes).clamp_min(0)], dim=2).reshape(codes.shape[0] * n, l, -1)
+            out.append(self.pool(split, m.any(dim=2).repeat(codes.shape[0], 1)).reshape(codes.shape[0], n, -1))
         if not out:
-            return crops.new_zeros(0, self.n_output_features)
-        return torch.cat(out)
+            return crops.new_zeros(n_sets, 0, self.n_output_features)
+        return torch.cat(out, dim=1)
 
     def extra_repr(self) -> str:
         c = self.config

@@ -92,6 +92,24 @@ def test_every_coder_runs(coder, crops):
     assert f.shape == (8, 8 * 24) and torch.isfinite(f).all()
 
 
+@pytest.mark.parametrize("coder", ["lars", "mlars"])
+def test_forward_alphas_equals_forward_at_each_alpha(coder, crops):
+    from dlsr_torch.coding.natural import Coder
+
+    c, m, y, _ = crops
+    cfg = PipelineConfig(learner="rp", coder=coder, alpha=0.5, **SMALL)
+    feats = DLSRFeatures(cfg).fit(c[:40], m[:40])
+    alphas = [1.0, 0.25]
+    path = feats.forward_alphas(c[:12], m[:12], alphas)
+    assert path.shape == (2, 12, 8 * 24)
+    for a, f in zip(alphas, path):
+        feats.coder = Coder(coder, alpha=a)
+        torch.testing.assert_close(f, feats(c[:12], m[:12]), atol=1e-3, rtol=1e-4)
+    assert not torch.allclose(path[0], path[1])
+    with pytest.raises(ConfigError, match="needs a LARS coder"):
+        DLSRFeatures(PipelineConfig(learner="rp", coder="omp", **SMALL)).fit(c[:40], m[:40]).forward_alphas(c[:2], m[:2], alphas)
+
+
 def test_save_load_round_trip(trained, crops, tmp_path):
     c, m, _, _ = crops
     save_model(trained, tmp_path / "model")

@@ -46,7 +46,7 @@ from torch import nn
 from dlsr_torch.coding._checks import check_codes_input, check_gram_input
 from dlsr_torch.errors import ConfigError, NumericalWarning
 
-__all__ = ["lasso_lars", "lars_lasso_gram", "LassoLARS"]
+__all__ = ["lasso_lars", "lasso_lars_path", "lars_lasso_gram", "LassoLARS"]
 
 # Samples per chunk: the state is a few (n, K) tensors plus G_AA^{-1} (n, cap, cap), ~100 MB in
 # float32 for K = 300 and active sets of ~60. Larger chunks amortise the fixed cost of the ~60
@@ -104,9 +104,11 @@ def _check_max_iter(max_iter: int | None, n_atoms: int) -> int:
     return max_iter
 
 
-def _lars_chunk(c0: torch.Tensor, op, alpha: float, max_iter: int, counts: dict) -> torch.Tensor:
-    """LARS-lasso for one chunk. ``c0 (n, K)`` correlations ``x Dᵀ``; returns codes ``(n, K)``."""
+def _lars_chunk(c0: torch.Tensor, op, alphas: torch.Tensor, max_iter: int, counts: dict) -> torch.Tensor:
+    """LARS-lasso for one chunk. ``c0 (n, K)`` correlations ``x Dᵀ``, ``alphas (S,)`` strictly
+    decreasing; returns codes ``(S, n, K)``, the solution at each alpha of one homotopy path."""
     n, k = c0.shape
+    n_stages = alphas.numel()
     dtype, device = c0.dtype, c0.device
     eps = torch.finfo(dtype).eps
     # A joining atom whose Schur complement 1 - R^2 (relative to its own squared norm) is below
@@ -116,9 +118,11 @@ def _lars_chunk(c0: torch.Tensor, op, alpha: float, max_iter: int, counts: dict)
     inf = float("inf")
     tiny = torch.finfo(dtype).tiny
 
-    out = torch.zeros(n, k, dtype=dtype, device=device)
+    out = torch.zeros(n_stages, n, k, dtype=dtype, device=device)
     lam = c0.abs().amax(dim=1) if k > 0 else torch.zeros(n, dtype=dtype, device=device)
-    live = torch.nonzero(lam > alpha).squeeze(1)  # alpha >= max |x Dᵀ|: the zero code is optimal
+    # alpha >= max |x Dᵀ|: the zero code is optimal. A sample starts at the first alpha below its
+    # lambda_0 (the earlier stages keep the zero code).
+    live = torch.nonzero(lam > alphas[-1]).squeeze(1)
     if live.numel() == 0:
         return out
 
@@ -140,6 +144,7 @@ def _lars_chunk(c0: torch.Tensor, op, alpha: float, max_iter: int, counts: dict)
         "drop_sign": torch.zeros(m, dtype=dtype, device=device),
         "iters": torch.zeros(m, dtype=torch.long, device=device),
         "frozen": torch.zeros(m, dtype=torch.bool, device=device),
+        "stage": (alphas.unsqueeze(0) >= lam[live].unsqueeze(1)).sum(dim=1),  # index of the next alpha
     }
     op = op.subset(live)
     ar = torch.arange(m, device=device)
@@ -216,8 +221,11 @@ def _lars_chunk(c0: torch.Tensor, op, alpha: float, max_iter: int, counts: dict)
         st["idx"][rows, sl] = 0
         st["blocked"][rows, at] = False
 
-    def finish(st: dict, op, keep: torch.Tensor) -> None:
-        """Write the codes of the samples ``keep`` (indices into the batch), recomputed exactly."""
+    def record(st: dict, op, keep: torch.Tensor, through_last: bool = False) -> None:
+        """Write the codes of the samples ``keep`` (indices into the batch) at their current stage
+        (and, with ``through_last``, at every later one too), recomputed exactly."""
+        if keep.numel() == 0:
+            return
         sub_op = op.subset(keep)
         ginv = st["ginv"][keep]
         idx = st["idx"][keep]
@@ -233,7 +241,14 @@ def _lars_chunk(c0: torch.Tensor, op, alpha: float, max_iter: int, counts: dict)
         w = w + torch.bmm(ginv, resid.unsqueeze(2)).squeeze(2)
         dense = torch.zeros(keep.numel(), k, dtype=dtype, device=device)
         dense.scatter_add_(1, idx, w * valid)
-        out[st["row"][keep]] = dense
+        rows, stage = st["row"][keep], st["stage"][keep]
+        if not through_last:
+            out[stage, rows] = dense
+            return
+        for s_ in range(n_stages):
+            later = stage <= s_
+            if bool(later.any()):
+                out[s_, rows[later]] = dense[later]
 
     # First event: the most correlated atom joins at lambda_0 = max |c0|.
     first = st["c"].abs().argmax(dim=1)
@@ -278,7 +293,7 @@ def _lars_chunk(c0: torch.Tensor, op, alpha: float, max_iter: int, counts: dict)
         shrinking = st["valid"] & (beta * u < 0)
         g_drop = torch.where(shrinking, -beta / torch.where(shrinking, u, torch.ones_like(u)), inf)
         gamma_drop, slot = g_drop.min(dim=1)
-        gamma_stop = lam - alpha
+        gamma_stop = lam - alphas[st["stage"].clamp_max(n_stages - 1)]
         frozen = st["frozen"]
         reached = ~frozen & (gamma_stop <= torch.minimum(gamma_join, gamma_drop))
         stop = reached | frozen
@@ -291,23 +306,30 @@ def _lars_chunk(c0: torch.Tensor, op, alpha: float, max_iter: int, counts: dict)
         # Only inactive correlations are read again (active ones are lambda s by construction).
         c.addcmul_(a, gamma.unsqueeze(1), value=-1.0)
         lam.sub_(gamma)
-        lam[reached] = alpha
         st["iters"] += 1
+        if bool(reached.any()):
+            # The path reached the next alpha: cut it there exactly and record the codes; the
+            # sample goes on towards the next alpha (no event happened, the direction stays).
+            r = torch.nonzero(reached).squeeze(1)
+            lam[r] = alphas[st["stage"][r]]
+            record(st, op, r)
+            st["stage"][r] += 1
         if bool(is_drop.any()):
             drop(st, ar, is_drop, slot)
         if bool(is_join.any()):
             add(st, op, ar, is_join, atom)
-        exhausted = ~stop & (st["iters"] >= max_iter)
-        counts["max_iter"] += int(exhausted.sum())
-        done = stop | exhausted
+        exhausted = ~frozen & ~reached & (st["iters"] >= max_iter)
+        n_exhausted = int(exhausted.sum())
+        if n_exhausted:
+            counts["max_iter"] += n_exhausted
+            record(st, op, torch.nonzero(exhausted).squeeze(1), through_last=True)
+        done = frozen | exhausted | (st["stage"] >= n_stages)
         n_done = int(done.sum())
         m = done.numel()
         if n_done == m:
-            finish(st, op, ar)
             break
         if n_done * 8 >= m or (n_done and m - n_done < 64):
-            # Compact: finished samples leave the batch.
-            finish(st, op, torch.nonzero(done).squeeze(1))
+            # Compact: finished samples (already recorded) leave the batch.
             keep = torch.nonzero(~done).squeeze(1)
             st = {name: t[keep] for name, t in st.items()}
             op = op.subset(keep)
@@ -317,22 +339,41 @@ def _lars_chunk(c0: torch.Tensor, op, alpha: float, max_iter: int, counts: dict)
             # Freeze them until the next compaction: no direction, no event.
             st["frozen"] = done
             st["u"][done] = 0.0
-    bad = ~torch.isfinite(out).all(dim=1)
+    bad = ~torch.isfinite(out).all(dim=2)
     if bool(bad.any()):
         counts["nonfinite"] += int(bad.sum())
         out[bad] = 0.0
     return out
 
 
-def _run_chunks(c0: torch.Tensor, op, alpha: float, max_iter: int, chunk_size: int, where: str) -> torch.Tensor:
-    """Run the core over chunks of samples and emit one counted warning for all of them."""
+def _check_alphas(alphas) -> list[float]:
+    """A non-empty sequence of distinct alphas (each as :func:`_check_alpha`)."""
+    if isinstance(alphas, torch.Tensor):
+        alphas = alphas.reshape(-1).tolist()
+    if isinstance(alphas, (int, float)) or not hasattr(alphas, "__len__"):
+        raise ConfigError(f"alphas must be a sequence of floats, got {type(alphas).__name__}")
+    values = [_check_alpha(a) for a in alphas]
+    if not values:
+        raise ConfigError("alphas must not be empty")
+    if len(set(values)) != len(values):
+        raise ConfigError(f"alphas must be distinct, got {values}")
+    return values
+
+
+def _run_chunks(c0: torch.Tensor, op, alphas: list[float], max_iter: int, chunk_size: int, where: str) -> torch.Tensor:
+    """Run the core over chunks of samples and emit one counted warning for all of them.
+
+    Returns ``(S, N, K)``: the codes at ``alphas[s]``, in the order given."""
     counts = {"dependent": 0, "max_iter": 0, "nonfinite": 0}
     n, k = c0.shape
-    out = torch.empty(n, k, dtype=c0.dtype, device=c0.device)
+    order = sorted(range(len(alphas)), key=lambda i: -alphas[i])  # the path runs down from lambda_0
+    desc = torch.tensor([alphas[i] for i in order], dtype=c0.dtype, device=c0.device)
+    out = torch.empty(len(alphas), n, k, dtype=c0.dtype, device=c0.device)
+    where_in_out = torch.as_tensor(order, device=c0.device)
     for start in range(0, n, chunk_size):
         stop = min(start + chunk_size, n)
         rows = torch.arange(start, stop, device=c0.device)
-        out[start:stop] = _lars_chunk(c0[start:stop], op.subset(rows), alpha, max_iter, counts)
+        out[where_in_out, start:stop] = _lars_chunk(c0[start:stop], op.subset(rows), desc, max_iter, counts)
     notes = []
     if counts["dependent"]:
         notes.append(f"{counts['dependent']} joining atoms were linearly dependent on the active ones and skipped")
@@ -375,7 +416,7 @@ def lars_lasso_gram(
     check_gram_input(correlations, gram)
     alpha = _check_alpha(alpha)
     max_iter = _check_max_iter(max_iter, gram.shape[0])
-    return _run_chunks(correlations, _SharedGram(gram), alpha, max_iter, _CHUNK, "lars_lasso_gram")
+    return _run_chunks(correlations, _SharedGram(gram), [alpha], max_iter, _CHUNK, "lars_lasso_gram")[0]
 
 
 def lasso_lars(x: torch.Tensor, dictionary: torch.Tensor, alpha: float, *, max_iter: int | None = None) -> torch.Tensor:
@@ -411,12 +452,40 @@ def lasso_lars(x: torch.Tensor, dictionary: torch.Tensor, alpha: float, *, max_i
         NumericalWarning: with counts, for linearly dependent atoms (skipped), samples that
             reached ``max_iter``, and non-finite codes (set to zero).
     """
+    return lasso_lars_path(x, dictionary, [alpha], max_iter=max_iter)[0]
+
+
+def lasso_lars_path(x: torch.Tensor, dictionary: torch.Tensor, alphas, *, max_iter: int | None = None) -> torch.Tensor:
+    """Lasso codes at several ``alphas`` from one LARS homotopy per sample (Efron et al. 2004).
+
+    The LARS-lasso path is piecewise linear in lambda and passes through the lasso solution of
+    every lambda on its way down from ``max_k |x_n d_kᵀ|``, so one run to the smallest alpha gives
+    them all: the path is cut exactly at each alpha and the codes recomputed there, as in
+    :func:`lasso_lars`. This costs about as much as :func:`lasso_lars` at ``min(alphas)`` alone
+    (the nested cross-validation codes its lambda grid this way).
+
+    Args:
+        x: ``(N, P)`` patches, float32 or float64.
+        dictionary: ``(K, P)`` atoms as rows.
+        alphas: ``S`` distinct l1 weights, each a finite float > 0, in any order.
+        max_iter: largest number of path events per sample for the whole path (to the smallest
+            alpha); ``None`` means ``4 K + 10``. A sample that runs out keeps its last codes for
+            the alphas it did not reach (counted in the warning).
+
+    Returns:
+        ``(S, N, K)`` codes; ``[s]`` is ``lasso_lars(x, dictionary, alphas[s])``.
+
+    Raises:
+        ShapeError, DTypeError, DeviceError: bad tensors, as :func:`lasso_lars`.
+        ConfigError: an alpha that is not a finite float > 0, repeated alphas, no alphas, or a
+            bad ``max_iter``.
+    """
     check_codes_input(x, dictionary)
-    alpha = _check_alpha(alpha)
+    alphas = _check_alphas(alphas)
     max_iter = _check_max_iter(max_iter, dictionary.shape[0])
     correlations = x @ dictionary.T
     gram = dictionary @ dictionary.T
-    return _run_chunks(correlations, _SharedGram(gram), alpha, max_iter, _CHUNK, "lasso_lars")
+    return _run_chunks(correlations, _SharedGram(gram), alphas, max_iter, _CHUNK, "lasso_lars")
 
 
 class LassoLARS(nn.Module):

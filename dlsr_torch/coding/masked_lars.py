@@ -22,9 +22,9 @@ import torch
 from torch import nn
 
 from dlsr_torch.coding._checks import check_codes_input
-from dlsr_torch.coding.lars import _CHUNK, _check_alpha, _check_max_iter, _run_chunks
+from dlsr_torch.coding.lars import _CHUNK, _check_alpha, _check_alphas, _check_max_iter, _run_chunks, _SharedGram
 
-__all__ = ["masked_lasso_lars", "MaskedLassoLARS"]
+__all__ = ["masked_lasso_lars", "masked_lasso_lars_path", "MaskedLassoLARS"]
 
 
 class _MaskedGram:
@@ -44,8 +44,10 @@ class _MaskedGram:
     def column_at(self, j: torch.Tensor, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Entries ``G_n[j_n, idx_n]`` ``(n, cap)`` and the diagonal ``G_n[j_n, j_n]`` ``(n,)``."""
         dj = self.dictionary[j] * self.mask  # (n, P)
-        entries = torch.bmm(self.dictionary[idx], dj.unsqueeze(2)).squeeze(2)
-        return entries, (dj * self.dictionary[j]).sum(dim=1)
+        # The whole row (d_j * m_n) Dᵀ by one matmul, then gathered: gathering the active atoms
+        # D[idx] instead would move n * cap * P values per event.
+        row = dj @ self.dictionary.T  # (n, K)
+        return row.gather(1, idx), row.gather(1, j.unsqueeze(1)).squeeze(1)
 
 
 def masked_lasso_lars(
@@ -80,13 +82,45 @@ def masked_lasso_lars(
         NumericalWarning: with counts, for dependent atoms (a mask with few observed entries
             makes atoms dependent sooner), samples that reached ``max_iter``, non-finite codes.
     """
+    return masked_lasso_lars_path(x, dictionary, [_check_alpha(alpha)], mask, max_iter=max_iter)[0]
+
+
+def masked_lasso_lars_path(
+    x: torch.Tensor, dictionary: torch.Tensor, alphas, mask: torch.Tensor, *, max_iter: int | None = None
+) -> torch.Tensor:
+    """Masked lasso codes at several ``alphas`` from one LARS homotopy per sample.
+
+    As :func:`dlsr_torch.coding.lars.lasso_lars_path`, with each sample's masked objective
+    (:func:`masked_lasso_lars`). Samples whose mask is all True are solved with the shared Gram
+    ``D Dᵀ`` (their objective is the plain lasso), samples with no observed entry get zero codes,
+    and only the partly observed ones pay for the per-sample Gram operator.
+
+    Args:
+        x: ``(N, P)`` patches; entries where ``mask`` is False are ignored.
+        dictionary: ``(K, P)`` atoms as rows.
+        alphas: ``S`` distinct l1 weights, each a finite float > 0, in any order.
+        mask: ``(N, P)`` bool, ``True`` where an entry of ``x`` is observed.
+        max_iter: largest number of path events per sample; ``None`` means ``4 K + 10``.
+
+    Returns:
+        ``(S, N, K)`` codes; ``[s]`` is ``masked_lasso_lars(x, dictionary, alphas[s], mask)``.
+    """
     check_codes_input(x, dictionary, mask)
-    alpha = _check_alpha(alpha)
+    alphas = _check_alphas(alphas)
     max_iter = _check_max_iter(max_iter, dictionary.shape[0])
-    maskf = mask.to(x.dtype)
     # Zero-fill through where, so unobserved entries (even NaN) never reach the correlations.
-    correlations = torch.where(mask, x, torch.zeros((), dtype=x.dtype, device=x.device)) @ dictionary.T
-    return _run_chunks(correlations, _MaskedGram(dictionary, maskf), alpha, max_iter, _CHUNK, "masked_lasso_lars")
+    x0 = torch.where(mask, x, torch.zeros((), dtype=x.dtype, device=x.device))
+    out = torch.zeros(len(alphas), x.shape[0], dictionary.shape[0], dtype=x.dtype, device=x.device)
+    observed = mask.sum(dim=1)
+    full = torch.nonzero(observed == mask.shape[1]).squeeze(1)
+    part = torch.nonzero((observed > 0) & (observed < mask.shape[1])).squeeze(1)
+    if full.numel():
+        gram = _SharedGram(dictionary @ dictionary.T)
+        out[:, full] = _run_chunks(x0[full] @ dictionary.T, gram, alphas, max_iter, _CHUNK, "masked_lasso_lars")
+    if part.numel():
+        op = _MaskedGram(dictionary, mask[part].to(x.dtype))
+        out[:, part] = _run_chunks(x0[part] @ dictionary.T, op, alphas, max_iter, _CHUNK, "masked_lasso_lars")
+    return out
 
 
 class MaskedLassoLARS(nn.Module):

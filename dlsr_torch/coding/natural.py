@@ -128,6 +128,20 @@ class Coder(nn.Module):
             return C.masked_omp(x, dictionary, self.n_nonzero_coefs, mask)
         return C.masked_lasso_lars(x, dictionary, self.alpha, mask)
 
+    def forward_alphas(self, x: torch.Tensor, dictionary: torch.Tensor, mask: torch.Tensor | None, alphas) -> torch.Tensor:
+        """Codes ``(A, N, K)`` of a LARS or masked-LARS coder at each lambda of ``alphas``, from
+        one homotopy path per sample (:func:`~dlsr_torch.coding.lasso_lars_path`); the coder's
+        own ``alpha`` is not used."""
+        from dlsr_torch import coding as C
+
+        if self.name == "lars":
+            return C.lasso_lars_path(x, dictionary, alphas)
+        if self.name == "mlars":
+            if mask is None:
+                mask = torch.ones_like(x, dtype=torch.bool)
+            return C.masked_lasso_lars_path(x, dictionary, alphas, mask)
+        raise ConfigError(f"forward_alphas needs a LARS coder (lars or mlars), not {self.name!r}")
+
     def extra_repr(self) -> str:
         if self.name in ("lars", "mlars"):
             return f"{self.name}, alpha={self.alpha}"

@@ -160,10 +160,18 @@ def _inner_select(
     trials = []
     features_of_setting = []
     base_spec = model.config.coder_spec()
-    for setting in coder_settings:
-        spec = type(base_spec)(**{**base_spec.__dict__, **setting})
-        model.features.coder = Coder.from_spec(spec)
-        feats = model.features(train.crops, train.mask).double()
+    path = None
+    if base_spec.name in ("lars", "mlars") and len(coder_settings) > 1 and all(set(c) == {"alpha"} for c in coder_settings):
+        # One LARS homotopy per patch gives the codes at every lambda of the grid.
+        model.features.coder = Coder.from_spec(base_spec)
+        path = model.features.forward_alphas(train.crops, train.mask, [c["alpha"] for c in coder_settings]).double()
+    for i, setting in enumerate(coder_settings):
+        if path is not None:
+            feats = path[i]
+        else:
+            spec = type(base_spec)(**{**base_spec.__dict__, **setting})
+            model.features.coder = Coder.from_spec(spec)
+            feats = model.features(train.crops, train.mask).double()
         features_of_setting.append(feats)
         previous: dict[int, Any] = {}  # inner fold -> SVM of the previous C (warm start)
         for C in sorted(grid.C):

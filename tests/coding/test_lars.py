@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from dlsr_torch.coding.lars import LassoLARS, lars_lasso_gram, lasso_lars
+from dlsr_torch.coding.lars import LassoLARS, lars_lasso_gram, lasso_lars, lasso_lars_path
 from dlsr_torch.errors import ConfigError, DeviceError, DTypeError, NumericalWarning, ShapeError
 
 
@@ -229,3 +229,50 @@ def test_equals_spams_many_patches(alpha):
     w = lasso_lars(x, d, alpha)
     np.testing.assert_allclose(w.numpy(), spams_lasso(x, d, alpha), atol=1e-5)
     assert_kkt(x, d, w, alpha, 1e-7)
+
+
+@pytest.mark.filterwarnings("ignore:.*linearly dependent")  # 60 atoms in 24 dimensions, float32
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_path_equals_one_run_per_alpha(dtype):
+    # Includes alphas above some samples' max correlation (zero codes at the first stages), and
+    # an order that is not sorted: the result follows the order given.
+    x, d = standardized(80, 24, 20, dtype), unit_dictionary(60, 24, 21, dtype)
+    alphas = [0.5, 3.0, 0.05, 1.2]
+    path = lasso_lars_path(x, d, alphas)
+    assert path.shape == (4, 80, 60) and path.dtype == dtype
+    tol = 1e-10 if dtype == torch.float64 else 2e-4
+    for a, codes in zip(alphas, path):
+        torch.testing.assert_close(codes, lasso_lars(x, d, a), atol=tol, rtol=0)
+    assert (path[1] == 0).all(dim=1).any()  # alpha 3 is above some samples' lambda_0
+    assert_kkt(x.double(), d.double(), path[2].double(), 0.05, 1e-8 if dtype == torch.float64 else 1e-3)
+
+
+def test_path_equals_spams_at_each_alpha():
+    x, d = planted(40, 48, 64, 4, 22)
+    for a, codes in zip([0.5, 0.1], lasso_lars_path(x, d, [0.5, 0.1])):
+        np.testing.assert_allclose(codes.numpy(), spams_lasso(x, d, a), atol=1e-5)
+
+
+def test_path_through_chunks_and_max_iter(monkeypatch):
+    import dlsr_torch.coding.lars as lars
+
+    x, d = standardized(50, 16, 23), unit_dictionary(40, 16, 24)
+    full = lasso_lars_path(x, d, [0.2, 1.0])
+    monkeypatch.setattr(lars, "_CHUNK", 7)
+    torch.testing.assert_close(lasso_lars_path(x, d, [0.2, 1.0]), full, atol=1e-10, rtol=0)
+    # Too few events to reach the small alpha: a counted warning, and codes at every alpha.
+    with pytest.warns(NumericalWarning, match="reached max_iter=2"):
+        short = lasso_lars_path(x, d, [0.01, 1.0], max_iter=2)
+    assert torch.isfinite(short).all() and (short[0] != 0).sum(dim=1).max() <= 2
+
+
+def test_path_errors():
+    x, d = standardized(5, 12, 0), unit_dictionary(20, 12, 1)
+    with pytest.raises(ConfigError, match="distinct"):
+        lasso_lars_path(x, d, [0.1, 0.1])
+    with pytest.raises(ConfigError, match="empty"):
+        lasso_lars_path(x, d, [])
+    with pytest.raises(ConfigError, match="sequence"):
+        lasso_lars_path(x, d, 0.1)
+    with pytest.raises(ConfigError, match="finite float > 0"):
+        lasso_lars_path(x, d, [0.1, -1.0])

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from dlsr_torch.coding.lars import lasso_lars
-from dlsr_torch.coding.masked_lars import MaskedLassoLARS, masked_lasso_lars
+from dlsr_torch.coding.masked_lars import MaskedLassoLARS, masked_lasso_lars, masked_lasso_lars_path
 from dlsr_torch.errors import ConfigError, DTypeError, ShapeError
 from tests._reference.lars_loop import lasso_lars_loop
 from tests.coding.test_lars import planted, standardized, unit_dictionary
@@ -120,3 +120,18 @@ def test_equals_reference_many_patches():
     assert float(objective(w)) <= float(objective(ref)) + 1e-9
     corr = ((x - w @ d) * m) @ d.T
     assert float(corr.abs().max()) <= 1.0 + 1e-8
+
+
+def test_path_equals_one_run_per_alpha_with_full_partial_and_empty_masks():
+    x, d = standardized(60, 24, 30), unit_dictionary(50, 24, 31)
+    m = random_mask(60, 24, 0.6, 32)
+    m[:20] = True  # plain-lasso rows (shared Gram)
+    m[20:25] = False  # no observed entry: zero codes
+    alphas = [0.1, 0.6]
+    path = masked_lasso_lars_path(x, d, alphas, m)
+    assert path.shape == (2, 60, 50)
+    for a, codes in zip(alphas, path):
+        ref = lasso_lars_loop(x.numpy(), d.numpy(), a, m.numpy())
+        np.testing.assert_allclose(codes.numpy(), ref, atol=1e-5)
+        torch.testing.assert_close(codes[:20], lasso_lars(x[:20], d, a), atol=1e-10, rtol=0)
+    assert (path[:, 20:25] == 0).all()
