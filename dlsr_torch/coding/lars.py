@@ -30,6 +30,12 @@ refinement, so roundoff does not accumulate along the path. Samples that are don
 compacted out of the batch, so the cost follows the total number of events rather than the
 longest path.
 
+Several alphas (:func:`lasso_lars_path`): the path passes through the solution of every lambda
+below ``lambda_0``, so one run down to the smallest alpha is cut exactly at each of them in turn
+(each sample carries the index of its next alpha; reaching one records the codes, recomputed
+from the active set as above, and the path goes on with the same direction). The nested
+cross-validation codes its lambda grid this way.
+
 The core (:func:`lars_lasso_gram`) only talks to the Gram matrix through a small operator, which
 lets :mod:`dlsr_torch.coding.masked_lars` reuse it with per-sample Grams ``D diag(m_n) Dᵀ``
 that are never formed.
