@@ -36,6 +36,7 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="2x2 folds, d = 32; no BENCHMARKS.md")
     ap.add_argument("--dry-run", action="store_true", help="print the section instead of writing it")
     ap.add_argument("--report-only", action="store_true", help="compute nothing: the table from the checkpoints (unfinished cells partial)")
+    ap.add_argument("--note", default="", help="a sentence on the runs' conditions, appended to the section")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     warnings.simplefilter("ignore")
@@ -65,6 +66,7 @@ def main() -> None:
         + (f" Partial cells (the run was stopped): {', '.join(partial)}." if partial else "")
         + (" Reported from the checkpoints of earlier runs of this script (same grid, folds and seed; their threads as "
            "on the machine line)." if args.report_only else "")
+        + (f" {args.note}" if args.note else "")
     )
     write_section(f"recognition: Table 1, {args.split}-wise", body, dry_run=args.quick or args.dry_run)
 
