@@ -366,11 +366,15 @@ def _check_alphas(alphas) -> list[float]:
     return values
 
 
-def _run_chunks(c0: torch.Tensor, op, alphas: list[float], max_iter: int, chunk_size: int, where: str) -> torch.Tensor:
-    """Run the core over chunks of samples and emit one counted warning for all of them.
+def _run_chunks(
+    c0: torch.Tensor, op, alphas: list[float], max_iter: int, chunk_size: int, where: str, counts: dict | None = None
+) -> torch.Tensor:
+    """Run the core over chunks of samples and emit one counted warning for all of them (or,
+    given ``counts``, add to it and leave the warning to the caller: :func:`_warn_counts`).
 
     Returns ``(S, N, K)``: the codes at ``alphas[s]``, in the order given."""
-    counts = {"dependent": 0, "max_iter": 0, "nonfinite": 0}
+    own = counts is None
+    counts = {"dependent": 0, "max_iter": 0, "nonfinite": 0} if own else counts
     n, k = c0.shape
     order = sorted(range(len(alphas)), key=lambda i: -alphas[i])  # the path runs down from lambda_0
     desc = torch.tensor([alphas[i] for i in order], dtype=c0.dtype, device=c0.device)
@@ -380,6 +384,13 @@ def _run_chunks(c0: torch.Tensor, op, alphas: list[float], max_iter: int, chunk_
         stop = min(start + chunk_size, n)
         rows = torch.arange(start, stop, device=c0.device)
         out[where_in_out, start:stop] = _lars_chunk(c0[start:stop], op.subset(rows), desc, max_iter, counts)
+    if own:
+        _warn_counts(counts, max_iter, where, stacklevel=4)
+    return out
+
+
+def _warn_counts(counts: dict, max_iter: int, where: str, stacklevel: int = 3) -> None:
+    """One :class:`NumericalWarning` with the counts of :func:`_run_chunks`, if any is non-zero."""
     notes = []
     if counts["dependent"]:
         notes.append(f"{counts['dependent']} joining atoms were linearly dependent on the active ones and skipped")
@@ -388,8 +399,7 @@ def _run_chunks(c0: torch.Tensor, op, alphas: list[float], max_iter: int, chunk_
     if counts["nonfinite"]:
         notes.append(f"{counts['nonfinite']} samples gave non-finite codes and were set to zero")
     if notes:
-        warnings.warn(f"{where}: " + "; ".join(notes), NumericalWarning, stacklevel=3)
-    return out
+        warnings.warn(f"{where}: " + "; ".join(notes), NumericalWarning, stacklevel=stacklevel)
 
 
 def lars_lasso_gram(

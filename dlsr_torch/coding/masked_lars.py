@@ -22,7 +22,7 @@ import torch
 from torch import nn
 
 from dlsr_torch.coding._checks import check_codes_input
-from dlsr_torch.coding.lars import _CHUNK, _check_alpha, _check_alphas, _check_max_iter, _run_chunks, _SharedGram
+from dlsr_torch.coding.lars import _CHUNK, _check_alpha, _check_alphas, _check_max_iter, _run_chunks, _SharedGram, _warn_counts
 
 __all__ = ["masked_lasso_lars", "masked_lasso_lars_path", "MaskedLassoLARS"]
 
@@ -114,12 +114,14 @@ def masked_lasso_lars_path(
     observed = mask.sum(dim=1)
     full = torch.nonzero(observed == mask.shape[1]).squeeze(1)
     part = torch.nonzero((observed > 0) & (observed < mask.shape[1])).squeeze(1)
+    counts = {"dependent": 0, "max_iter": 0, "nonfinite": 0}  # one warning for both groups
     if full.numel():
         gram = _SharedGram(dictionary @ dictionary.T)
-        out[:, full] = _run_chunks(x0[full] @ dictionary.T, gram, alphas, max_iter, _CHUNK, "masked_lasso_lars")
+        out[:, full] = _run_chunks(x0[full] @ dictionary.T, gram, alphas, max_iter, _CHUNK, "", counts)
     if part.numel():
         op = _MaskedGram(dictionary, mask[part].to(x.dtype))
-        out[:, part] = _run_chunks(x0[part] @ dictionary.T, op, alphas, max_iter, _CHUNK, "masked_lasso_lars")
+        out[:, part] = _run_chunks(x0[part] @ dictionary.T, op, alphas, max_iter, _CHUNK, "", counts)
+    _warn_counts(counts, max_iter, "masked_lasso_lars")
     return out
 
 

@@ -135,3 +135,18 @@ def test_path_equals_one_run_per_alpha_with_full_partial_and_empty_masks():
         np.testing.assert_allclose(codes.numpy(), ref, atol=1e-5)
         torch.testing.assert_close(codes[:20], lasso_lars(x[:20], d, a), atol=1e-10, rtol=0)
     assert (path[:, 20:25] == 0).all()
+
+
+def test_one_counted_warning_for_fully_and_partly_observed_samples():
+    import warnings
+
+    from dlsr_torch.errors import NumericalWarning
+
+    x, d = standardized(50, 16, 23), unit_dictionary(40, 16, 24)
+    m = random_mask(50, 16, 0.7, 25)
+    m[:10] = True  # these go through the shared Gram, the rest through the per-sample one
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        masked_lasso_lars(x, d, 0.01, m, max_iter=2)
+    ours = [w for w in caught if issubclass(w.category, NumericalWarning)]
+    assert len(ours) == 1 and "50 samples reached max_iter=2" in str(ours[0].message)
