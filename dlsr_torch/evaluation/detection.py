@@ -189,8 +189,8 @@ def detection_cross_validation(
     keys = ("config", "split", "n_folds", "detector", "seed", "max_test_images", "detector_kwargs", "hard_negatives", "size_prior",
             "detector_negatives")
     ckpt = Path(checkpoint) if checkpoint else None
-    # checkpoints written before detector mining existed had none
-    state["folds"] = resume_folds(ckpt, state, keys, defaults={"detector_negatives": 0})
+    # checkpoints written before detector mining (or the size prior) existed had none
+    state["folds"] = resume_folds(ckpt, state, keys, defaults={"detector_negatives": 0, "size_prior": 0.0})
     data = None
     bar = fold_bar(progress, n_folds, len(state["folds"]), f"{config.learner}-{config.coder} {split}-wise detection CV")
     for k, train_img, test_img in pending_folds(outer, state["folds"], stop_after):

@@ -44,6 +44,16 @@ def _det(args) -> str:
     return f"_det{args.detector_negatives}" if args.detector_negatives else ""
 
 
+def _cv_folds(ds, config, args, ckpt: Path, *, size_prior: float, detector_negatives: int, compute: bool) -> list[dict]:
+    """The run's finished folds: computed (resuming from ``ckpt``), or with ``compute=False``
+    only read back from ``ckpt`` (``stop_after=0``), whose settings must match the run's."""
+    return detection_cross_validation(
+        ds, config, split=args.split, n_folds=args.folds, detector="fast", seed=0, checkpoint=ckpt, progress=compute,
+        hard_negatives=args.hard_negatives, size_prior=size_prior, detector_negatives=detector_negatives,
+        stop_after=None if compute else 0,
+    )["folds"]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--root", default=str(ROOT.parent / "shared" / "cornell"))
@@ -76,15 +86,8 @@ def main() -> None:
             continue
         t = time.perf_counter()
         ckpt = out / f"{name}_{args.split}{'' if args.size_prior else '_noprior'}{_det(args)}.json"
-        if args.report_only:
-            import json
-
-            folds = [f for _, f in sorted(json.loads(ckpt.read_text())["folds"].items())] if ckpt.is_file() else []
-        else:
-            folds = detection_cross_validation(
-                ds, config, split=args.split, n_folds=args.folds, detector="fast", seed=0, checkpoint=ckpt, progress=True,
-                hard_negatives=args.hard_negatives, size_prior=args.size_prior, detector_negatives=args.detector_negatives,
-            )["folds"]
+        folds = _cv_folds(ds, config, args, ckpt, size_prior=args.size_prior, detector_negatives=args.detector_negatives,
+                          compute=not args.report_only)
         if not folds:
             rows.append([label, "not run", "", "", ""])
         else:
@@ -107,13 +110,10 @@ def main() -> None:
                 what.append("with the size prior" if prior else "no size prior")
             if det != main_run[1]:
                 what.append(f"with {det} detector negatives" if det else "no detector negatives")
-            ablations.append((", ".join(what), out / f"{name}_{args.split}{'' if prior else '_noprior'}{f'_det{det}' if det else ''}.json"))
-        for what, path in ablations:
-            if not path.is_file():
-                continue
-            import json
-
-            folds = [f for _, f in sorted(json.loads(path.read_text())["folds"].items())]
+            ablations.append((", ".join(what), prior, det, out / f"{name}_{args.split}{'' if prior else '_noprior'}{f'_det{det}' if det else ''}.json"))
+        for what, prior, det, path in ablations:
+            folds = _cv_folds(ds, config, args, path, size_prior=(args.size_prior or 1.0) if prior else 0.0,
+                              detector_negatives=det, compute=False)
             if folds:
                 a = [100 * f["accuracy"] for f in folds]
                 rows.append([f"{label}, {what} ({len(a)} of {args.folds} folds)", f"{statistics.fmean(a):.2f}",
