@@ -7,6 +7,7 @@ from dlsr_torch.geometry.metric import (
     angle_difference,
     rectangle_metric,
     rectangle_metric_batch,
+    rectangle_metric_matrix,
 )
 
 __all__ = [
@@ -21,5 +22,6 @@ __all__ = [
     "angle_difference",
     "rectangle_metric",
     "rectangle_metric_batch",
+    "rectangle_metric_matrix",
     "RectangleMetric",
 ]

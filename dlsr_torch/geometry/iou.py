@@ -314,8 +314,9 @@ def rectangle_iou_matrix(a: torch.Tensor, b: torch.Tensor, chunk_size: int = DEF
     return _iou_matrix(a, b, chunk_size)
 
 
-def _iou_matrix(a: torch.Tensor, b: torch.Tensor, chunk_size: int = DEFAULT_CHUNK) -> torch.Tensor:
-    """:func:`rectangle_iou_matrix` on inputs already checked by the caller."""
+def _iou_matrix(a: torch.Tensor, b: torch.Tensor, chunk_size: int = DEFAULT_CHUNK, where: torch.Tensor | None = None) -> torch.Tensor:
+    """:func:`rectangle_iou_matrix` on inputs already checked by the caller; with ``where``
+    (``(N, M)`` bool), only those pairs are computed and the others are 0."""
     a, b = _orient(a), _orient(b)
     area_a, area_b = _signed_area(a), _signed_area(b)
     ca, cb = a.mean(dim=1), b.mean(dim=1)
@@ -326,6 +327,8 @@ def _iou_matrix(a: torch.Tensor, b: torch.Tensor, chunk_size: int = DEFAULT_CHUN
     # taken from coordinate differences (cdist's matmul form loses digits at pixel coordinates).
     reach = (ra[:, None] + rb[None, :]) * (1 + 64 * torch.finfo(a.dtype).eps)
     near = (ca[:, None, :] - cb[None, :, :]).norm(dim=-1) < reach
+    if where is not None:
+        near &= where
     iou = torch.zeros(a.shape[0], b.shape[0], dtype=a.dtype, device=a.device)
     i, j = near.nonzero(as_tuple=True)
     if i.numel():

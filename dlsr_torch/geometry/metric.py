@@ -39,7 +39,7 @@ from torch import nn
 
 from dlsr_torch.errors import ConfigError, check_float, check_same_device, check_shape
 from dlsr_torch.geometry.formats import corners_to_centre
-from dlsr_torch.geometry.iou import _check_rectangles, _iou_matrix
+from dlsr_torch.geometry.iou import _check_rectangles, _iou_matrix, polygon_area
 
 __all__ = [
     "ANGLE_TOL",
@@ -47,6 +47,7 @@ __all__ = [
     "angle_difference",
     "rectangle_metric",
     "rectangle_metric_batch",
+    "rectangle_metric_matrix",
     "RectangleMetric",
 ]
 
@@ -87,9 +88,14 @@ def _check_thresholds(angle_threshold_deg: float, iou_threshold: float) -> None:
 def _metric_matrix(preds: torch.Tensor, truths: torch.Tensor, angle_threshold_deg: float, iou_threshold: float) -> torch.Tensor:
     """``(N, M)`` bool: prediction i is correct with respect to truth j. Inputs checked."""
     preds, truths = preds.double(), truths.double()
-    dtheta = angle_difference(corners_to_centre(preds)[:, 2, None], corners_to_centre(truths)[None, :, 2])
+    cp, ct = corners_to_centre(preds), corners_to_centre(truths)
+    dtheta = angle_difference(cp[:, 2, None], ct[None, :, 2])
     close = dtheta <= math.radians(angle_threshold_deg) + ANGLE_TOL
-    overlap = _iou_matrix(preds, truths) > iou_threshold + IOU_TOL
+    # the Jaccard index is at most min(area) / max(area): pairs of too different areas fail
+    # without their intersection (a necessary condition only, so no verdict changes)
+    area_p, area_t = polygon_area(preds), polygon_area(truths)
+    possible = torch.minimum(area_p[:, None], area_t[None, :]) > iou_threshold * torch.maximum(area_p[:, None], area_t[None, :])
+    overlap = _iou_matrix(preds, truths, where=close & possible) > iou_threshold + IOU_TOL
     return close & overlap
 
 
@@ -128,6 +134,38 @@ def rectangle_metric_batch(
     if truths.shape[0] == 0 or preds.shape[0] == 0:
         return torch.zeros(preds.shape[0], dtype=torch.bool, device=preds.device)
     return _metric_matrix(preds, truths, angle_threshold_deg, iou_threshold).any(dim=1)
+
+
+def rectangle_metric_matrix(
+    preds: torch.Tensor,
+    truths: torch.Tensor,
+    angle_threshold_deg: float = 30.0,
+    iou_threshold: float = 0.25,
+) -> torch.Tensor:
+    """The rectangle metric of every prediction against every truth, ``-> (N, M)`` bool.
+
+    ``[i, j]`` is True when prediction ``i`` passes against truth ``j`` alone (the module
+    docstring's criterion and edge semantics); :func:`rectangle_metric_batch` is its ``any`` over
+    ``j``. Both arguments may be the same set (the metric is symmetric).
+
+    Args:
+        preds: ``(N, 4, 2)`` float32/float64 corners.
+        truths: ``(M, 4, 2)`` corners, same dtype and device.
+        angle_threshold_deg, iou_threshold: as :func:`rectangle_metric_batch`.
+
+    Raises:
+        As :func:`rectangle_metric_batch`.
+    """
+    check_shape(preds, "preds", (None, 4, 2))
+    check_shape(truths, "truths", (None, 4, 2))
+    check_float(("preds", preds), ("truths", truths))
+    _check_thresholds(angle_threshold_deg, iou_threshold)
+    check_same_device(("preds", preds), ("truths", truths))
+    _check_rectangles(preds, "preds")
+    _check_rectangles(truths, "truths")
+    if truths.shape[0] == 0 or preds.shape[0] == 0:
+        return torch.zeros(preds.shape[0], truths.shape[0], dtype=torch.bool, device=preds.device)
+    return _metric_matrix(preds, truths, angle_threshold_deg, iou_threshold)
 
 
 def rectangle_metric(

@@ -13,9 +13,12 @@ from dlsr_torch.geometry import (
     RectangleMetric,
     angle_difference,
     centre_to_corners,
+    corners_to_centre,
     rectangle_iou,
+    rectangle_iou_matrix,
     rectangle_metric,
     rectangle_metric_batch,
+    rectangle_metric_matrix,
 )
 from dlsr_torch.geometry.metric import ANGLE_TOL, IOU_TOL
 
@@ -257,3 +260,29 @@ def test_errors():
         rectangle_metric(good[0], good, angle_threshold_deg=100.0)
     with pytest.raises(ConfigError, match="iou_threshold"):
         RectangleMetric(iou_threshold=1.5)
+
+
+def test_matrix_is_every_pair_and_matches_a_brute_force():
+    g = torch.Generator().manual_seed(3)
+    centre = torch.rand(120, 5, dtype=F64, generator=g) * torch.tensor([60, 60, 3, 60, 60], dtype=F64) + torch.tensor([0, 0, -1.5, 8, 8], dtype=F64)
+    a = centre_to_corners(centre)
+    b = a[:40] + torch.randn(40, 4, 2, dtype=F64, generator=g) * 0.3  # labelled rectangles are not exact rectangles
+    m = rectangle_metric_matrix(a, b)
+    assert m.shape == (120, 40) and 0 < int(m.sum()) < m.numel()
+    # the definition, with no shortcut: angle and Jaccard index of every pair
+    ca, cb = corners_to_centre(a), corners_to_centre(b)
+    close = angle_difference(ca[:, 2, None], cb[None, :, 2]) <= 30 * DEG + ANGLE_TOL
+    assert (m == (close & (rectangle_iou_matrix(a, b) > 0.25 + IOU_TOL))).all()
+    for i in range(0, 120, 7):  # the verdict of each pair alone
+        assert m[i].tolist() == [rectangle_metric(a[i], b[j : j + 1]) for j in range(40)]
+    assert (m.any(dim=1) == rectangle_metric_batch(a, b)).all()
+    assert (rectangle_metric_matrix(a, a) == rectangle_metric_matrix(a, a).T).all()
+    assert rectangle_metric_matrix(a, b[:0]).shape == (120, 0)
+
+
+def test_matrix_area_ratio_edge():
+    # a 20 x 10 rectangle centred in a 40 x 20 one: Jaccard exactly 1/4 (the area ratio), not correct;
+    # a hair larger passes: the area-ratio shortcut of the matrix must not decide either
+    truth = rect(50.0, 50.0, 0.0, 40.0, 20.0)[None]
+    at = rectangle_metric_matrix(torch.stack([rect(50.0, 50.0, 0.0, 20.0, 10.0), rect(50.0, 50.0, 0.0, 20.0, 10.0001)]), truth)
+    assert at[:, 0].tolist() == [False, True]
