@@ -296,7 +296,18 @@ def _detector_kwargs(args: argparse.Namespace) -> dict:
         kw["top_k"] = args.top_k
     if getattr(args, "rescore_top", None) and args.detector == "fast":
         kw["rescore_top"] = args.rescore_top
+    if getattr(args, "consensus", 0) and getattr(args, "task", "detection") == "detection":
+        kw["consensus"], kw["consensus_temperature"] = args.consensus, args.consensus_temperature
     return kw
+
+
+def _add_consensus_args(p: argparse.ArgumentParser) -> None:
+    from dlsr_torch.detection.consensus import DEFAULT_CONSENSUS_TOP, DEFAULT_TEMPERATURE
+
+    p.add_argument("--consensus", type=int, default=DEFAULT_CONSENSUS_TOP,
+                   help="detection: re-rank the best N candidates by expected rectangle-metric success (0: by score alone)")
+    p.add_argument("--consensus-temperature", type=float, default=DEFAULT_TEMPERATURE,
+                   help="detection: temperature T of the consensus weights exp((s - s_max) / T) (inf: equal weights)")
 
 
 def cmd_detect(args: argparse.Namespace) -> int:
@@ -369,7 +380,9 @@ def cmd_cv(args: argparse.Namespace) -> int:
             ds, config, split=args.split, n_folds=args.folds, detector=args.detector, seed=args.seed,
             checkpoint=checkpoint, progress=not args.no_progress, max_test_images=args.max_test_images,
             hard_negatives=args.hard_negatives, size_prior=args.size_prior, detector_negatives=args.detector_negatives,
-            detector_positives=args.detector_positives, **_detector_kwargs(args),
+            detector_positives=args.detector_positives,
+            **{k: v for k, v in _detector_kwargs(args).items() if not k.startswith("consensus")},
+            consensus=args.consensus, consensus_temperature=args.consensus_temperature,
         )
         result["config_file"] = str(args.config)
         if not args.verbose:
@@ -456,6 +469,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rescore-top", type=int, default=0, help="fast detector: re-score the best K candidates exactly")
     p.add_argument("--size-prior", type=float, default=1.0,
                    help="detection: weight of the (w, h) prior stored with the model by `train` (0: SVM score alone)")
+    _add_consensus_args(p)
     p.add_argument("--per-image", action="store_true", help="with --task detection: keep per-image results in the JSON")
     p.add_argument("--json", help="write the result to this JSON file")
     p.add_argument("--no-progress", action="store_true")
@@ -470,6 +484,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rescore-top", type=int, default=0, help="fast detector: re-score the best K candidates exactly")
     p.add_argument("--size-prior", type=float, default=1.0,
                    help="detection: weight of the (w, h) prior stored with the model by `train` (0: SVM score alone)")
+    _add_consensus_args(p)
     p.add_argument("--out", required=True, help="overlay PNG to write")
     p.add_argument("--json", help="write the top-k rectangles and scores to this JSON file")
     p.set_defaults(func=cmd_detect)
@@ -497,6 +512,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --task detection: then add the fold's fast detector's N best false positives per training image and refit")
     p.add_argument("--detector-positives", type=int, default=0,
                    help="with --detector-negatives: also that detector's N best correct candidates (rectangle metric) per training image, as positives")
+    _add_consensus_args(p)
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_cv)
 

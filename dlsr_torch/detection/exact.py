@@ -14,7 +14,9 @@ corner-form rectangles go through), so the score of a returned rectangle equals
 wrapped angle.
 
 Ranking: by decreasing score, ties broken by the smaller candidate index (the order of
-:mod:`dlsr_torch.detection.candidates`).
+:mod:`dlsr_torch.detection.candidates`); with ``consensus = n`` the best ``n`` are then
+re-ranked by their expected success under the rectangle metric
+(:mod:`dlsr_torch.detection.consensus`).
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from typing import Any, Sequence
 import torch
 
 from dlsr_torch.detection.candidates import DEFAULT_ANGLES_DEG, DEFAULT_SIZES, candidate_grid
+from dlsr_torch.detection.consensus import DEFAULT_TEMPERATURE, check_consensus, rank_with_consensus
 from dlsr_torch.detection.region import search_region
 from dlsr_torch.detection.types import Detections
 from dlsr_torch.errors import ConfigError, NotFittedError
@@ -78,6 +81,10 @@ class ExactDetector:
         progress: show a tqdm bar over the chunks.
         size_prior: a :class:`~dlsr_torch.detection.prior.SizePrior` added to every candidate's
             SVM score before ranking (None: the SVM score alone, as the paper).
+        consensus: the best this many candidates are re-ranked by their expected success under
+            the rectangle metric (:mod:`dlsr_torch.detection.consensus`); 0 (default): by score,
+            as the paper.
+        consensus_temperature: ``T`` of the consensus weights ``exp((s - s_max) / T)``.
     """
 
     def __init__(
@@ -94,8 +101,11 @@ class ExactDetector:
         crop_size: int | None = None,
         progress: bool = False,
         size_prior=None,
+        consensus: int = 0,
+        consensus_temperature: float = DEFAULT_TEMPERATURE,
     ):
         check_detector_model(model, crop_size)
+        check_consensus(consensus, consensus_temperature)
         for name, v in (("top_k", top_k), ("chunk_size", chunk_size)):
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name} must be a positive integer, got {v!r}")
@@ -109,10 +119,11 @@ class ExactDetector:
         self.intrinsics = intrinsics
         self.progress = progress
         self.size_prior = size_prior
+        self.consensus, self.consensus_temperature = consensus, float(consensus_temperature)
 
     def __repr__(self) -> str:
         return (f"ExactDetector(stride={self.stride}, sizes={self.sizes}, angles_deg={self.angles_deg}, top_k={self.top_k}, "
-                f"chunk_size={self.chunk_size})")
+                f"chunk_size={self.chunk_size}, consensus={self.consensus})")
 
     def detect(self, sample) -> Detections:
         """Detections of one :class:`dlsr_torch.data.GraspSample` (``rgb``, ``depth``, ``depth_mask``)."""
@@ -156,10 +167,14 @@ class ExactDetector:
         scores = torch.cat(scores)
         if self.size_prior is not None:
             scores = scores.double() + self.size_prior(rects).to(scores.device)
-        best = rank_candidates(scores, self.top_k)
+        order, consensus = rank_with_consensus(rank_candidates(scores, rects.shape[0]), scores, rects, n=self.consensus,
+                                               temperature=self.consensus_temperature, top_k=self.top_k)
+        best = order[: self.top_k]
         top = rects[best]
         seconds = time.perf_counter() - t0
         info = {"detector": "exact", "box": list(region.box), "fallback": region.fallback, "reason": region.reason,
                 "n_candidates": int(rects.shape[0]), "seconds": seconds, "candidate_index": best.tolist()}
+        if consensus is not None:
+            info["consensus"] = consensus
         return Detections(rects=top, corners=centre_to_corners(top.double()), scores=scores[best], n_candidates=int(rects.shape[0]),
                           seconds=seconds, info=info)

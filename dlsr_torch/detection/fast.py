@@ -67,6 +67,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from dlsr_torch.detection.consensus import DEFAULT_TEMPERATURE, check_consensus, rank_with_consensus
 from dlsr_torch.detection.integral import integral_image, quadrant_box_sums
 from dlsr_torch.detection.types import Detections
 from dlsr_torch.errors import ConfigError, DTypeError, check_shape
@@ -177,6 +178,8 @@ class FastDetector(nn.Module):
             each other). 0 (default): every position.
         size_prior: a :class:`~dlsr_torch.detection.prior.SizePrior` added to every candidate's
             score (fast and re-scored alike) before ranking; None: the SVM score alone.
+        consensus, consensus_temperature: as :class:`~dlsr_torch.detection.exact.ExactDetector`,
+            applied to the final ranking (after any re-scoring).
 
     Candidates, their order, the wrapped angles and the tie-breaking are those of
     :class:`~dlsr_torch.detection.exact.ExactDetector`, so the two detectors rank one set.
@@ -203,11 +206,15 @@ class FastDetector(nn.Module):
         precision: str = "auto",
         min_spacing: float = 0.0,
         size_prior=None,
+        consensus: int = 0,
+        consensus_temperature: float = DEFAULT_TEMPERATURE,
     ):
         super().__init__()
         from dlsr_torch.detection.exact import check_detector_model
 
         check_detector_model(model)
+        check_consensus(consensus, consensus_temperature)
+        self.consensus, self.consensus_temperature = consensus, float(consensus_temperature)
         cfg = model.config
         if dtype not in (torch.float32, torch.float64):
             raise DTypeError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
@@ -241,7 +248,7 @@ class FastDetector(nn.Module):
         return (
             f"coder={self.coder_name}, stride={self.stride}, sizes={self.sizes}, angles_deg={self.angles_deg}, "
             f"top_k={self.top_k}, rescore_top={self.rescore_top}, dtype={self.dtype}, precision={self.precision}, band={self.band}, "
-            f"min_spacing={self.min_spacing}"
+            f"min_spacing={self.min_spacing}, consensus={self.consensus}"
         )
 
     def _lattice_samples(self, channels, mask_f, cos, sin, s, r0: int, n_rows: int, c0: int, n_cols: int):
@@ -413,6 +420,8 @@ class FastDetector(nn.Module):
             scores = scores.clone()
             scores[best] = exact
             order = torch.cat([best[torch.sort(exact, descending=True, stable=True).indices], order[n_rescored:]])
+        order, consensus = rank_with_consensus(order, scores, rects, n=self.consensus, temperature=self.consensus_temperature,
+                                               top_k=self.top_k)
         top = order[: self.top_k]
         rects_top = rects[top].double()
         snap = (info["snapped"][:, :2] - rects.double()[:, :2].to(info["snapped"].device)).norm(dim=1)
@@ -435,6 +444,7 @@ class FastDetector(nn.Module):
                 "max_snap_px": float(snap.max()) if snap.numel() else 0.0,
                 "n_candidates": int(rects.shape[0]),
                 "seconds": seconds,
+                **({"consensus": consensus} if consensus is not None else {}),
             },
         )
 

@@ -94,7 +94,9 @@ def evaluate_detection(
 
     Returns:
         ``{"task": "detection", "detector", "n_images", "accuracy", "seconds_per_image",
-        "per_image": [{"image_id", "success", "score", "top1", "seconds"}, ...]}``.
+        "per_image": [{"image_id", "success", "score", "top1", "seconds"}, ...]}``; with a
+        detector's ``consensus``, also ``accuracy_score_top1`` and each image's
+        ``success_score_top1``: those of the highest-scoring candidate of the same run.
     """
     det = make_detector(model, detector, **detector_kwargs)
     idx = list(range(len(dataset))) if indices is None else [int(i) for i in indices]
@@ -113,10 +115,16 @@ def evaluate_detection(
             "image_id": getattr(sample, "image_id", str(i)), "success": detection_success(d, sample.positives),
             "score": float(d.scores[0]), "top1": d.corners[0].tolist(), "seconds": seconds,
         })
+        consensus = d.info.get("consensus")
+        if consensus is not None:  # the same run's highest-score top-1, for the comparison
+            from dlsr_torch.geometry import centre_to_corners
+
+            plain = centre_to_corners(torch.tensor([consensus["score_top1"]], dtype=torch.float64))
+            per_image[-1]["success_score_top1"] = detection_success(plain, sample.positives)
         if keep_detections:
             per_image[-1]["detections"] = d
     n = len(per_image)
-    return {
+    out = {
         "task": "detection",
         "detector": detector,
         "n_images": n,
@@ -124,6 +132,9 @@ def evaluate_detection(
         "seconds_per_image": sum(p["seconds"] for p in per_image) / n if n else float("nan"),
         "per_image": per_image,
     }
+    if n and all("success_score_top1" in p for p in per_image):
+        out["accuracy_score_top1"] = sum(p["success_score_top1"] for p in per_image) / n
+    return out
 
 
 def detection_cross_validation(
@@ -143,6 +154,8 @@ def detection_cross_validation(
     size_prior: float = 1.0,
     detector_negatives: int = 0,
     detector_positives: int = 0,
+    consensus: int = 0,
+    consensus_temperature: float = 1.0,
 ) -> dict[str, Any]:
     """Cross-validated detection accuracy of ``config`` on ``dataset`` (see the module docstring).
 
@@ -171,6 +184,11 @@ def detection_cross_validation(
         size_prior: weight of a :class:`~dlsr_torch.detection.prior.SizePrior` fitted on the
             fold's training grasps and added to the detector's scores (default 1); 0: none, the SVM
             score alone as in the paper.
+        consensus, consensus_temperature: the test detector re-ranks its best ``consensus``
+            candidates by expected rectangle-metric success
+            (:mod:`dlsr_torch.detection.consensus`); each fold then also records the accuracy of
+            its highest-score top-1 (``accuracy_score_top1``). 0: off. The mining passes over the
+            training images rank by score alone.
 
     Returns:
         ``{"task": "detection", "detector", "split", "n_folds", "complete", "n_images",
@@ -185,6 +203,9 @@ def detection_cross_validation(
     if detector_positives and not detector_negatives:
         raise ConfigError("detector_positives needs detector_negatives >= 1: both come from one pass of the fold's detector "
                           "over its training images")
+    from dlsr_torch.detection.consensus import check_consensus
+
+    check_consensus(consensus, consensus_temperature)
     detector_kwargs = dict(detector_kwargs or {})
     t0 = time.perf_counter()
     object_ids = list(getattr(dataset, "object_ids", None) or []) or None
@@ -194,11 +215,13 @@ def detection_cross_validation(
                              "hard_negatives": hard_negatives, "size_prior": size_prior, "folds": {}}
     state["detector_negatives"] = detector_negatives
     state["detector_positives"] = detector_positives
+    state["consensus"], state["consensus_temperature"] = consensus, float(consensus_temperature)
     keys = ("config", "split", "n_folds", "detector", "seed", "max_test_images", "detector_kwargs", "hard_negatives", "size_prior",
-            "detector_negatives", "detector_positives")
+            "detector_negatives", "detector_positives", "consensus", "consensus_temperature")
     ckpt = Path(checkpoint) if checkpoint else None
     # checkpoints written before detector mining (or the size prior) existed had none
-    state["folds"] = resume_folds(ckpt, state, keys, defaults={"detector_negatives": 0, "size_prior": 0.0, "detector_positives": 0})
+    state["folds"] = resume_folds(ckpt, state, keys, defaults={"detector_negatives": 0, "size_prior": 0.0, "detector_positives": 0,
+                                                                 "consensus": 0, "consensus_temperature": 1.0})
     data = None
     bar = fold_bar(progress, n_folds, len(state["folds"]), f"{config.learner}-{config.coder} {split}-wise detection CV")
     for k, train_img, test_img in pending_folds(outer, state["folds"], stop_after):
@@ -232,12 +255,16 @@ def detection_cross_validation(
                     start = info.pop("features")
                     mined[source] = info
         test_list = test_img.tolist()[:max_test_images] if max_test_images is not None else test_img.tolist()
+        if consensus:
+            kwargs.update(consensus=consensus, consensus_temperature=consensus_temperature)
         res = evaluate_detection(model, dataset, detector, indices=test_list, progress=False, **kwargs)
         state["folds"][str(k)] = {
             "fold": k, "accuracy": res["accuracy"], "n_train_images": int(len(train_img)), "n_test_images": res["n_images"],
             "seconds_per_image": res["seconds_per_image"], "seconds": time.perf_counter() - tf,
             **({"mined": mined} if mined else {}),
-            "per_image": [{kk: p[kk] for kk in ("image_id", "success", "score", "top1")} for p in res["per_image"]],
+            **({"accuracy_score_top1": res["accuracy_score_top1"]} if "accuracy_score_top1" in res else {}),
+            "per_image": [{kk: p[kk] for kk in ("image_id", "success", "score", "top1", "success_score_top1") if kk in p}
+                          for p in res["per_image"]],
         }
         if ckpt is not None:
             write_checkpoint(ckpt, state)

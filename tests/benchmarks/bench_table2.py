@@ -40,21 +40,31 @@ PAPER = {"image": 89.40, "object": 88.79}
 NOT_FAST = ("lars", "mlars", "momp")
 
 
-def _ckpt(out: Path, name: str, split: str, prior: bool, det: int, pos: int) -> Path:
+def _ckpt(out: Path, name: str, split: str, prior: bool, det: int, pos: int, cons: int = 0, temp: float = 1.0) -> Path:
     """Checkpoint of one run: ``_noprior`` without the size prior, ``_det{N}`` with detector-mined
-    negatives, ``_pos{N}`` with detector-mined positives."""
-    return out / f"{name}_{split}{'' if prior else '_noprior'}{f'_det{det}' if det else ''}{f'_pos{pos}' if pos else ''}.json"
+    negatives, ``_pos{N}`` with detector-mined positives, ``_c{N}`` with consensus over the best N
+    (``_T{t}`` at a temperature other than 1)."""
+    tail = f"_c{cons}" + (f"_T{temp:g}" if temp != 1.0 else "") if cons else ""
+    return out / f"{name}_{split}{'' if prior else '_noprior'}{f'_det{det}' if det else ''}{f'_pos{pos}' if pos else ''}{tail}.json"
 
 
 def _cv_folds(ds, config, args, ckpt: Path, *, size_prior: float, detector_negatives: int, compute: bool,
-              detector_positives: int = 0) -> list[dict]:
+              detector_positives: int = 0, consensus: int = 0) -> list[dict]:
     """The run's finished folds: computed (resuming from ``ckpt``), or with ``compute=False``
     only read back from ``ckpt`` (``stop_after=0``), whose settings must match the run's."""
     return detection_cross_validation(
         ds, config, split=args.split, n_folds=args.folds, detector="fast", seed=0, checkpoint=ckpt, progress=compute,
         hard_negatives=args.hard_negatives, size_prior=size_prior, detector_negatives=detector_negatives,
         detector_positives=detector_positives, stop_after=None if compute else 0,
+        consensus=consensus, consensus_temperature=args.consensus_temperature if consensus else 1.0,
     )["folds"]
+
+
+def _score_top1(folds: list[dict]) -> str:
+    """Mean accuracy of the runs' highest-score top-1 (consensus runs record it), else empty."""
+    if not folds or any("accuracy_score_top1" not in f for f in folds):
+        return ""
+    return f"{statistics.fmean(100 * f['accuracy_score_top1'] for f in folds):.2f}"
 
 
 def main() -> None:
@@ -71,6 +81,10 @@ def main() -> None:
     ap.add_argument("--compare-positives", type=int, default=0,
                     help="also report, as other rows, the runs with N detector positives (as far as their checkpoints went)")
     ap.add_argument("--size-prior", type=float, default=1.0, help="weight of the (w, h) prior from the fold's training grasps")
+    ap.add_argument("--consensus", type=int, default=0,
+                    help="re-rank the best N candidates by expected rectangle-metric success (dlsr_torch.detection.consensus); "
+                         "the same run also records its highest-score top-1")
+    ap.add_argument("--consensus-temperature", type=float, default=1.0)
     ap.add_argument("--out", default=str(ROOT / "results" / "table2"))
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--dry-run", action="store_true", help="print the section instead of writing it")
@@ -88,15 +102,16 @@ def main() -> None:
         config = PipelineConfig.from_yaml(ROOT / "configs" / "recognition" / f"{name}.yaml").replace(random_negatives=args.random_negatives)
         label = f"{LEARNER_LABELS[config.learner]}-{CODER_LABELS[config.coder]}"  # Table 1's names: ODL-0-N, NKM-LARS
         if config.coder in NOT_FAST:
-            rows.append([label, "not run", "", "", ""])
+            rows.append([label, "not run", "", "", "", ""])
             notes.append(f"{label}: the fast detector would run the {config.coder} solver at every map position (2-4 M per image)")
             continue
         t = time.perf_counter()
-        ckpt = _ckpt(out, name, args.split, bool(args.size_prior), args.detector_negatives, args.detector_positives)
+        ckpt = _ckpt(out, name, args.split, bool(args.size_prior), args.detector_negatives, args.detector_positives,
+                     args.consensus, args.consensus_temperature)
         folds = _cv_folds(ds, config, args, ckpt, size_prior=args.size_prior, detector_negatives=args.detector_negatives,
-                          detector_positives=args.detector_positives, compute=not args.report_only)
+                          detector_positives=args.detector_positives, consensus=args.consensus, compute=not args.report_only)
         if not folds:
-            rows.append([label, "not run", "", "", ""])
+            rows.append([label, "not run", "", "", "", ""])
         else:
             accs = [100 * f["accuracy"] for f in folds]
             rows.append([
@@ -104,16 +119,18 @@ def main() -> None:
                 f"{statistics.fmean(accs):.2f} ± {statistics.pstdev(accs) if len(accs) > 1 else 0.0:.2f}"
                 + ("" if len(accs) == args.folds else f" ({len(accs)} of {args.folds} folds)"),
                 " ".join(f"{a:.1f}" for a in accs),
+                _score_top1(folds),
                 f"{statistics.fmean(f['seconds_per_image'] for f in folds):.1f}",
                 f"{sum(f['seconds'] for f in folds):.0f}",
             ])
         print(label, rows[-1], f"[{time.perf_counter() - t:.0f} s this call]", flush=True)
         # the same combination's other runs (with or without the prior, the detector negatives and
         # positives), as far as they went
-        main_run = (bool(args.size_prior), args.detector_negatives, args.detector_positives)
-        runs = {(p, d, q) for p in (True, False) for d in (args.detector_negatives, 0) for q in {args.detector_positives, args.compare_positives, 0} if d or not q}
+        main_run = (bool(args.size_prior), args.detector_negatives, args.detector_positives, args.consensus)
+        runs = {(p, d, q, c) for p in (True, False) for d in (args.detector_negatives, 0)
+                for q in {args.detector_positives, args.compare_positives, 0} for c in {args.consensus, 0} if d or not q}
         ablations = []
-        for prior, det, pos in sorted(runs - {main_run}, reverse=True):
+        for prior, det, pos, cons in sorted(runs - {main_run}, reverse=True):
             what = []
             if prior != main_run[0]:
                 what.append("with the size prior" if prior else "no size prior")
@@ -121,14 +138,18 @@ def main() -> None:
                 what.append(f"with {det} detector negatives" if det else "no detector negatives")
             if pos != main_run[2] and det:
                 what.append(f"with {pos} detector positives" if pos else "no detector positives")
-            ablations.append((", ".join(what), prior, det, pos, _ckpt(out, name, args.split, prior, det, pos)))
-        for what, prior, det, pos, path in ablations:
+            if cons != main_run[3]:
+                what.append(f"consensus over {cons}" if cons else "no consensus")
+            ablations.append((", ".join(what), prior, det, pos, cons,
+                              _ckpt(out, name, args.split, prior, det, pos, cons, args.consensus_temperature)))
+        for what, prior, det, pos, cons, path in ablations:
             folds = _cv_folds(ds, config, args, path, size_prior=(args.size_prior or 1.0) if prior else 0.0,
-                              detector_negatives=det, detector_positives=pos, compute=False)
+                              detector_negatives=det, detector_positives=pos, consensus=cons, compute=False)
             if folds:
                 a = [100 * f["accuracy"] for f in folds]
                 rows.append([f"{label}, {what} ({len(a)} of {args.folds} folds)", f"{statistics.fmean(a):.2f}",
-                             " ".join(f"{x:.1f}" for x in a), f"{statistics.fmean(f['seconds_per_image'] for f in folds):.1f}",
+                             " ".join(f"{x:.1f}" for x in a), _score_top1(folds),
+                             f"{statistics.fmean(f['seconds_per_image'] for f in folds):.1f}",
                              f"{sum(f['seconds'] for f in folds):.0f}"])
     body = (
         f"Top-1 detection accuracy, {args.split}-wise {args.folds}-fold CV on {len(ds)} real Cornell images, fast detector "
@@ -139,8 +160,13 @@ def main() -> None:
         + (f" and its {args.detector_positives} best correct candidates (rectangle metric) as positives" if args.detector_positives else "")
         + (" (one more SVM refit)" if args.detector_negatives else "")
         + ", candidates ranked by SVM score + "
-        f"{args.size_prior:g} x the log (w, h) prior of the fold's training grasps (`dlsr_torch.detection.prior`). Paper ({args.split}-wise, 885 images): {PAPER[args.split]:.2f} %.\n\n"
-        + markdown_table(["combination", "accuracy %", "per fold", "s per image (fast)", "wall s (train + mine + detect)"], rows)
+        f"{args.size_prior:g} x the log (w, h) prior of the fold's training grasps (`dlsr_torch.detection.prior`)"
+        + (f"; then the best {args.consensus} re-ranked by expected rectangle-metric success (consensus, T = "
+           f"{args.consensus_temperature:g}, `dlsr_torch.detection.consensus`)" if args.consensus else "")
+        + f". Paper ({args.split}-wise, 885 images): {PAPER[args.split]:.2f} %. The column 'highest score' is the accuracy of the "
+        "same run's highest-ranked candidate before consensus (same models; runs without consensus leave it empty).\n\n"
+        + markdown_table(["combination", "accuracy %", "per fold", "highest score %", "s per image (fast)",
+                          "wall s (train + mine + detect)"], rows)
         + ("\n\n" + "\n".join(f"- {n}" for n in notes) if notes else "")
         + (f"\n\n{args.note}\n" if args.note else "")
     )

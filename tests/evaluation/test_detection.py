@@ -98,3 +98,34 @@ def test_detection_cv_with_hard_negatives_runs_one_fold(tiny_dataset, tmp_path):
     assert json.loads((tmp_path / "p.json").read_text())["detector_positives"] == 2
     with pytest.raises(ConfigError, match="detector_positives needs detector_negatives"):
         detection_cross_validation(tiny_dataset, TINY, detector_positives=2, **kw)
+
+
+def test_detection_cv_with_consensus_records_both_top1s(tiny_dataset, tmp_path):
+    kw = dict(split="image", n_folds=2, detector="fast", seed=0, progress=False, max_test_images=2, detector_kwargs=COARSE,
+              stop_after=1)
+    res = detection_cross_validation(tiny_dataset, TINY, consensus=50, checkpoint=tmp_path / "c.json", **kw)
+    fold = res["folds"][0]
+    assert fold["accuracy"] == sum(p["success"] for p in fold["per_image"]) / 2
+    assert fold["accuracy_score_top1"] == sum(p["success_score_top1"] for p in fold["per_image"]) / 2
+    saved = json.loads((tmp_path / "c.json").read_text())
+    assert saved["consensus"] == 50 and saved["consensus_temperature"] == 1.0
+    with pytest.raises(ConfigError, match="belongs to another run"):  # consensus is part of the run
+        detection_cross_validation(tiny_dataset, TINY, checkpoint=tmp_path / "c.json", **kw)
+    # a checkpoint written before consensus existed resumes as consensus = 0
+    plain = detection_cross_validation(tiny_dataset, TINY, checkpoint=tmp_path / "p.json", **kw)
+    old = json.loads((tmp_path / "p.json").read_text())
+    del old["consensus"], old["consensus_temperature"]
+    (tmp_path / "p.json").write_text(json.dumps(old))
+    again = detection_cross_validation(tiny_dataset, TINY, checkpoint=tmp_path / "p.json", **{**kw, "stop_after": 0})
+    assert again["folds"] == plain["folds"] and "accuracy_score_top1" not in plain["folds"][0]
+    # the same models: the highest-score top-1 of the consensus run is the plain run's top-1
+    assert [p["success_score_top1"] for p in fold["per_image"]] == [p["success"] for p in plain["folds"][0]["per_image"]]
+    with pytest.raises(ConfigError, match="temperature"):
+        detection_cross_validation(tiny_dataset, TINY, consensus=5, consensus_temperature=-1.0, **kw)
+
+
+def test_evaluate_detection_with_consensus(tiny_model, tiny_dataset):
+    res = evaluate_detection(tiny_model, tiny_dataset, "fast", indices=[5, 6], progress=False, consensus=40, **COARSE)
+    plain = evaluate_detection(tiny_model, tiny_dataset, "fast", indices=[5, 6], progress=False, **COARSE)
+    assert res["accuracy_score_top1"] == plain["accuracy"]
+    assert [p["success_score_top1"] for p in res["per_image"]] == [p["success"] for p in plain["per_image"]]
