@@ -161,7 +161,10 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
     # The paper's grid without its 10 px side: at 10 px a candidate's patches are 0.4 px apart,
     # and that one size is two thirds of the convolution work (sum over L of (24 / L)^2).
-    grid = {"sizes": tuple(range(20, 91, 10)), "size_prior": prior}
+    # the top-1 by expected rectangle-metric success among the best 300 (dlsr_torch.detection.consensus)
+    from dlsr_torch.detection.consensus import DEFAULT_CONSENSUS_TOP
+
+    grid = {"sizes": tuple(range(20, 91, 10)), "size_prior": prior, "consensus": DEFAULT_CONSENSUS_TOP}
     det = evaluate_detection(model, ds, detector="fast", indices=test_idx, progress=False, **grid)
     first, top1 = ds[test_idx[0]], det["per_image"][0]
     picture = draw_grasps(first.rgb, first.positives, plate_colour=(150, 150, 150), opening_colour=(90, 90, 90), thickness=1)
@@ -296,13 +299,30 @@ def _detector_kwargs(args: argparse.Namespace) -> dict:
         kw["top_k"] = args.top_k
     if getattr(args, "rescore_top", None) and args.detector == "fast":
         kw["rescore_top"] = args.rescore_top
+    for name in ("stride", "sizes", "angles_deg"):
+        if getattr(args, name, None) is not None:
+            kw[name] = args.__dict__[name]
     if getattr(args, "consensus", 0) and getattr(args, "task", "detection") == "detection":
         kw["consensus"], kw["consensus_temperature"] = args.consensus, args.consensus_temperature
     return kw
 
 
-def _add_consensus_args(p: argparse.ArgumentParser) -> None:
+def _int_list(text: str) -> tuple[int, ...]:
+    try:
+        values = tuple(int(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+    return values  # the detectors check the values
+
+
+def _add_detection_args(p: argparse.ArgumentParser) -> None:
+    """The candidate grid (default: the paper's) and the consensus of the detection verbs."""
     from dlsr_torch.detection.consensus import DEFAULT_CONSENSUS_TOP, DEFAULT_TEMPERATURE
+
+    p.add_argument("--stride", type=int, default=None, help="detection: pixels between candidate centres (default 10)")
+    p.add_argument("--sizes", type=_int_list, default=None, help="detection: candidate sides in pixels, e.g. 20,40,60 (default 10,20,...,90)")
+    p.add_argument("--angles", dest="angles_deg", type=_int_list, default=None,
+                   help="detection: candidate angles in degrees, e.g. 0,45,90,135 (default 0,15,...,165)")
 
     p.add_argument("--consensus", type=int, default=DEFAULT_CONSENSUS_TOP,
                    help="detection: re-rank the best N candidates by expected rectangle-metric success (0: by score alone)")
@@ -335,6 +355,8 @@ def cmd_detect(args: argparse.Namespace) -> int:
     payload = {"detector": args.detector, "overlay": str(path), "n_candidates": det.n_candidates, "seconds": det.seconds,
                "top_k": [{"rank": i + 1, "score": float(s), "rect": r, "corners": c}
                          for i, (s, r, c) in enumerate(zip(det.scores.tolist(), det.rects.tolist(), det.corners.tolist()))]}
+    if "consensus" in det.info:
+        payload["consensus"] = det.info["consensus"]
     _write_json(args.json, payload)
     return 0
 
@@ -381,7 +403,7 @@ def cmd_cv(args: argparse.Namespace) -> int:
             checkpoint=checkpoint, progress=not args.no_progress, max_test_images=args.max_test_images,
             hard_negatives=args.hard_negatives, size_prior=args.size_prior, detector_negatives=args.detector_negatives,
             detector_positives=args.detector_positives,
-            **{k: v for k, v in _detector_kwargs(args).items() if not k.startswith("consensus")},
+            detector_kwargs={k: v for k, v in _detector_kwargs(args).items() if not k.startswith("consensus")},
             consensus=args.consensus, consensus_temperature=args.consensus_temperature,
         )
         result["config_file"] = str(args.config)
@@ -469,7 +491,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rescore-top", type=int, default=0, help="fast detector: re-score the best K candidates exactly")
     p.add_argument("--size-prior", type=float, default=1.0,
                    help="detection: weight of the (w, h) prior stored with the model by `train` (0: SVM score alone)")
-    _add_consensus_args(p)
+    _add_detection_args(p)
     p.add_argument("--per-image", action="store_true", help="with --task detection: keep per-image results in the JSON")
     p.add_argument("--json", help="write the result to this JSON file")
     p.add_argument("--no-progress", action="store_true")
@@ -484,7 +506,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rescore-top", type=int, default=0, help="fast detector: re-score the best K candidates exactly")
     p.add_argument("--size-prior", type=float, default=1.0,
                    help="detection: weight of the (w, h) prior stored with the model by `train` (0: SVM score alone)")
-    _add_consensus_args(p)
+    _add_detection_args(p)
     p.add_argument("--out", required=True, help="overlay PNG to write")
     p.add_argument("--json", help="write the top-k rectangles and scores to this JSON file")
     p.set_defaults(func=cmd_detect)
@@ -512,7 +534,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --task detection: then add the fold's fast detector's N best false positives per training image and refit")
     p.add_argument("--detector-positives", type=int, default=0,
                    help="with --detector-negatives: also that detector's N best correct candidates (rectangle metric) per training image, as positives")
-    _add_consensus_args(p)
+    _add_detection_args(p)
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_cv)
 

@@ -74,3 +74,57 @@ def test_errors_are_reported(tmp_path, capsys):
     bad.write_text("model:\n  learner: nkm\n  C: -1\n")
     rc, _, err = _run(["train", "--data", tmp_path, "--config", bad, "--out", tmp_path / "m"], capsys)
     assert rc == 2 and "C must be" in err
+
+
+def test_detection_verbs_keep_their_contract(tmp_path, capsys):
+    """evaluate --task detection, detect and cv --task detection, as the README documents them,
+    on small synthetic scenes; consensus (the default) and --consensus 0 on the same model."""
+    from dlsr_torch.data import write_synthetic_dataset
+
+    root = write_synthetic_dataset(tmp_path / "s", n_images=4, seed=5, height=240, width=320)
+    grid = ["--sizes", "20,40", "--angles", "0,45,90,135", "--stride", 20]
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("model:\n  learner: nkm\n  coder: n\n  n_components: 16\n  max_train_patches: 10000\n  random_negatives: 5\n")
+    rc, _, _ = _run(["train", "--data", root, "--config", cfg, "--out", tmp_path / "m", "--no-progress"], capsys)
+    assert rc == 0
+    rc, _, _ = _run(["evaluate", "--task", "detection", "--model", tmp_path / "m", "--data", root, "--detector", "fast",
+                     "--json", tmp_path / "e.json", "--no-progress", "--per-image", *grid], capsys)
+    e = json.loads((tmp_path / "e.json").read_text())
+    assert rc == 0 and set(e) == {"task", "detector", "n_images", "accuracy", "seconds_per_image", "per_image"}
+    assert e["task"] == "detection" and e["detector"] == "fast" and e["n_images"] == 4 and 0 <= e["accuracy"] <= 1
+    rc, _, _ = _run(["evaluate", "--task", "detection", "--model", tmp_path / "m", "--data", root, "--detector", "fast",
+                     "--json", tmp_path / "e0.json", "--no-progress", "--per-image", "--consensus", 0, *grid], capsys)
+    e0 = json.loads((tmp_path / "e0.json").read_text())
+    # the consensus run's highest-score top-1 is what --consensus 0 returns
+    assert [p["success_score_top1"] for p in e["per_image"]] == [p["success"] for p in e0["per_image"]]
+    assert all("success_score_top1" not in p for p in e0["per_image"])
+    d = root / "01"
+    rc, _, _ = _run(["detect", "--model", tmp_path / "m", "--rgb", d / "pcd0100r.png", "--depth", d / "pcd0100d.tiff",
+                     "--out", tmp_path / "o.png", "--json", tmp_path / "d.json", "--top-k", 3, *grid], capsys)
+    det = json.loads((tmp_path / "d.json").read_text())
+    assert rc == 0 and (tmp_path / "o.png").is_file() and len(det["top_k"]) == 3
+    assert det["top_k"][0]["corners"] == e["per_image"][0]["top1"]  # the same top-1 as evaluate's
+    assert len(det["consensus"]["utility"]) == 3
+    rc, _, _ = _run(["cv", "--task", "detection", "--data", root, "--config", cfg, "--split", "image", "--folds", 2,
+                     "--detector", "fast", "--max-test-images", 1, "--json", tmp_path / "cv.json", "--no-progress", "--top-k", 2, *grid],
+                    capsys)
+    cv = json.loads((tmp_path / "cv.json").read_text())
+    assert rc == 0 and cv["task"] == "detection" and cv["complete"] and len(cv["folds"]) == 2
+    assert all("accuracy_score_top1" in f for f in cv["folds"])
+    saved = json.loads((tmp_path / "cv.ckpt.json").read_text())
+    assert saved["consensus"] == 300 and saved["detector_kwargs"] == {"top_k": 2, "stride": 20, "sizes": [20, 40], "angles_deg": [0, 45, 90, 135]}
+    rc, _, err = _run(["evaluate", "--task", "detection", "--model", tmp_path / "m", "--data", root, "--no-progress",
+                       "--sizes", "0,20"], capsys)
+    assert rc == 2 and "sizes must be" in err
+
+
+def test_demo_runs_end_to_end_small(tmp_path, capsys):
+    """The README's main job, with fewer and smaller parts: scenes, training, detection, overlay, JSON."""
+    rc, out, _ = _run(["demo", "--out", tmp_path / "d", "--n", 4, "--test", 1, "--n-components", 16], capsys)
+    assert rc == 0 and "4/4 fast detection on 1 unseen scenes" in out
+    result = json.loads((tmp_path / "d" / "demo.json").read_text())
+    assert result["n_train_images"] == 3 and result["n_test_images"] == 1
+    assert 0 <= result["recognition_accuracy"] <= 1 and result["detection_accuracy"] in (0.0, 1.0)
+    assert (tmp_path / "d" / "overlay.png").is_file() and (tmp_path / "d" / "model" / "model.safetensors").is_file()
+    with pytest.raises(SystemExit, match="need --test >= 1 and at least 2 training scenes"):
+        main(["demo", "--out", str(tmp_path / "e"), "--n", "2", "--test", "1"])

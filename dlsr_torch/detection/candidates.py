@@ -32,7 +32,7 @@ from typing import NamedTuple, Sequence
 
 import torch
 
-from dlsr_torch.errors import ShapeError
+from dlsr_torch.errors import ConfigError, ShapeError
 
 __all__ = ["DEFAULT_SIZES", "DEFAULT_ANGLES_DEG", "GridShape", "grid_centres", "grid_shape", "candidate_grid", "unravel_candidates"]
 
@@ -68,11 +68,11 @@ def _box_of(region) -> tuple[tuple[int, int, int, int], torch.Tensor | None]:
 
 def _check_values(sizes: Sequence[float], angles_deg: Sequence[float], stride: int) -> None:
     if isinstance(stride, bool) or not isinstance(stride, int) or stride < 1:
-        raise ValueError(f"stride must be a positive integer (pixels), got {stride!r}")
+        raise ConfigError(f"stride must be a positive integer (pixels), got {stride!r}")
     if len(sizes) == 0 or any(not (float(s) > 0 and math.isfinite(float(s))) for s in sizes):
-        raise ValueError(f"sizes must be a non-empty sequence of positive pixel lengths, got {tuple(sizes)!r}")
+        raise ConfigError(f"sizes must be a non-empty sequence of positive pixel lengths, got {tuple(sizes)!r}")
     if len(angles_deg) == 0 or any(not math.isfinite(float(a)) for a in angles_deg):
-        raise ValueError(f"angles_deg must be a non-empty sequence of finite angles in degrees, got {tuple(angles_deg)!r}")
+        raise ConfigError(f"angles_deg must be a non-empty sequence of finite angles in degrees, got {tuple(angles_deg)!r}")
 
 
 def grid_centres(region, *, stride: int = 10, centre_mask: torch.Tensor | None = None) -> torch.Tensor:
@@ -90,7 +90,7 @@ def grid_centres(region, *, stride: int = 10, centre_mask: torch.Tensor | None =
     """
     (x0, y0, x1, y1), own_mask = _box_of(region)
     if isinstance(stride, bool) or not isinstance(stride, int) or stride < 1:
-        raise ValueError(f"stride must be a positive integer (pixels), got {stride!r}")
+        raise ConfigError(f"stride must be a positive integer (pixels), got {stride!r}")
     if x1 <= x0 or y1 <= y0 or x0 < 0 or y0 < 0:
         raise ValueError(f"the region box (x0, y0, x1, y1) = {(x0, y0, x1, y1)} is empty or negative: no candidate centre")
     mask = centre_mask if centre_mask is not None else own_mask
