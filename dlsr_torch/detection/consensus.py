@@ -29,8 +29,10 @@ detector's own order. Defaults ``n = 300``, ``T = 1`` (score units: SVM margins 
 the size prior). They were fixed on the test images of one fold (image-wise fold 0, NKM-N), before
 the other four folds were looked at; BENCHMARKS.md gives the sensitivity.
 
-Cost: one ``n x n`` rectangle-metric matrix per image (exact polygon Jaccard on the pairs whose
-circumscribed circles meet), about 0.1 s for n = 300 on a CPU core.
+Cost: one ``n x n`` rectangle-metric matrix per image (the exact polygon Jaccard index only for
+the pairs whose angles, area ratio and circumscribed circles allow a pass): 0.12-0.68 s, median
+0.21 s, for n = 300 on 10 Cornell images (one core, beside other jobs), against ~5 s for the fast
+detector's scoring.
 
 Symbols: ``M`` candidates, ``n`` candidates in the consensus.
 """
