@@ -124,16 +124,7 @@ def rectangle_metric_batch(
         ValueError: NaN/inf, zero-area or non-convex rectangles (naming the argument and indices).
         ConfigError: thresholds out of range.
     """
-    check_shape(preds, "preds", (None, 4, 2))
-    check_shape(truths, "truths", (None, 4, 2))
-    check_float(("preds", preds), ("truths", truths))
-    _check_thresholds(angle_threshold_deg, iou_threshold)
-    check_same_device(("preds", preds), ("truths", truths))
-    _check_rectangles(preds, "preds")
-    _check_rectangles(truths, "truths")
-    if truths.shape[0] == 0 or preds.shape[0] == 0:
-        return torch.zeros(preds.shape[0], dtype=torch.bool, device=preds.device)
-    return _metric_matrix(preds, truths, angle_threshold_deg, iou_threshold).any(dim=1)
+    return rectangle_metric_matrix(preds, truths, angle_threshold_deg, iou_threshold).any(dim=1)
 
 
 def rectangle_metric_matrix(
