@@ -249,7 +249,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
         model = load_model(args.model)
         ds = CornellDataset(args.data)
-        result = evaluate_detection(model, ds, detector=args.detector, progress=not args.no_progress, **_detector_kwargs(args))
+        result = evaluate_detection(model, ds, detector=args.detector, progress=not args.no_progress, **_detector_kwargs(args),
+                                    **_consensus_kwargs(args))
         per_image = result.pop("per_image", None)
         payload = {k: result[k] for k in ("task", "detector", "n_images", "accuracy", "seconds_per_image")}
         if args.per_image and per_image is not None:
@@ -301,10 +302,13 @@ def _detector_kwargs(args: argparse.Namespace) -> dict:
         kw["rescore_top"] = args.rescore_top
     for name in ("stride", "sizes", "angles_deg"):
         if getattr(args, name, None) is not None:
-            kw[name] = args.__dict__[name]
-    if getattr(args, "consensus", 0) and getattr(args, "task", "detection") == "detection":
-        kw["consensus"], kw["consensus_temperature"] = args.consensus, args.consensus_temperature
+            kw[name] = getattr(args, name)
     return kw
+
+
+def _consensus_kwargs(args: argparse.Namespace) -> dict:
+    """The detector's consensus arguments (none with ``--consensus 0``)."""
+    return {"consensus": args.consensus, "consensus_temperature": args.consensus_temperature} if args.consensus else {}
 
 
 def _int_list(text: str) -> tuple[int, ...]:
@@ -347,7 +351,7 @@ def cmd_detect(args: argparse.Namespace) -> int:
         from dlsr_torch.detection.fast import FastDetector as Detector
     else:
         from dlsr_torch.detection.exact import ExactDetector as Detector
-    det = Detector(model, **_detector_kwargs(args)).detect_arrays(rgb, depth, mask)
+    det = Detector(model, **_detector_kwargs(args), **_consensus_kwargs(args)).detect_arrays(rgb, depth, mask)
     labels = [f"{i + 1}: {s:.2f}" for i, s in enumerate(det.scores.tolist())]
     # draw the best last so it is on top
     picture = draw_grasps(rgb, det.corners.flip(0), labels=labels[::-1])
@@ -403,8 +407,7 @@ def cmd_cv(args: argparse.Namespace) -> int:
             checkpoint=checkpoint, progress=not args.no_progress, max_test_images=args.max_test_images,
             hard_negatives=args.hard_negatives, size_prior=args.size_prior, detector_negatives=args.detector_negatives,
             detector_positives=args.detector_positives,
-            detector_kwargs={k: v for k, v in _detector_kwargs(args).items() if not k.startswith("consensus")},
-            consensus=args.consensus, consensus_temperature=args.consensus_temperature,
+            detector_kwargs=_detector_kwargs(args), consensus=args.consensus, consensus_temperature=args.consensus_temperature,
         )
         result["config_file"] = str(args.config)
         if not args.verbose:

@@ -27,6 +27,7 @@ import torch
 
 from dlsr_torch.evaluation._checkpoint import fold_bar, pending_folds, resume_folds, write_checkpoint
 from dlsr_torch.errors import ConfigError
+from dlsr_torch.geometry import centre_to_corners
 from dlsr_torch.pipeline import GraspRecognizer, PipelineConfig
 
 __all__ = ["detection_success", "make_detector", "evaluate_detection", "detection_cross_validation", "DETECTORS"]
@@ -117,8 +118,6 @@ def evaluate_detection(
         })
         consensus = d.info.get("consensus")
         if consensus is not None:  # the same run's highest-score top-1, for the comparison
-            from dlsr_torch.geometry import centre_to_corners
-
             plain = centre_to_corners(torch.tensor([consensus["score_top1"]], dtype=torch.float64))
             per_image[-1]["success_score_top1"] = detection_success(plain, sample.positives)
         if keep_detections:
