@@ -6,7 +6,7 @@ import torch
 from dlsr_torch.detection.consensus import consensus_order, rank_with_consensus
 from dlsr_torch.detection.exact import ExactDetector
 from dlsr_torch.detection.fast import FastDetector
-from dlsr_torch.errors import ConfigError
+from dlsr_torch.errors import ConfigError, ShapeError
 from dlsr_torch.geometry import centre_to_corners, rectangle_metric_matrix
 
 from tests.detection.conftest import COARSE, tiny_dataset, tiny_model  # noqa: F401 (fixtures)
@@ -90,7 +90,7 @@ def test_bad_arguments():
         consensus_order(ORDER, SCORES, RECTS, n=0)
     with pytest.raises(ValueError, match="NaN scores"):
         consensus_order(ORDER, torch.tensor([float("nan"), 1, 1, 1, 1], dtype=torch.float64), RECTS)
-    with pytest.raises(Exception, match="rects"):
+    with pytest.raises(ShapeError, match="rects"):
         consensus_order(ORDER, SCORES, RECTS[:3])
 
 @pytest.mark.parametrize("cls", [ExactDetector, FastDetector])
