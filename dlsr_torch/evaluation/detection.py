@@ -30,7 +30,7 @@ from dlsr_torch.errors import ConfigError
 from dlsr_torch.geometry import centre_to_corners
 from dlsr_torch.pipeline import GraspRecognizer, PipelineConfig
 
-__all__ = ["detection_success", "make_detector", "evaluate_detection", "detection_cross_validation", "DETECTORS"]
+__all__ = ["detection_success", "make_detector", "evaluate_detection", "fit_detection_model", "detection_cross_validation", "DETECTORS"]
 
 DETECTORS = ("exact", "fast")
 
@@ -136,6 +136,66 @@ def evaluate_detection(
     return out
 
 
+def fit_detection_model(
+    dataset,
+    config: PipelineConfig,
+    train,
+    train_indices: Sequence[int],
+    *,
+    seed: int = 0,
+    detector_kwargs: dict | None = None,
+    hard_negatives: int = 0,
+    detector_negatives: int = 0,
+    detector_positives: int = 0,
+    size_prior: float = 1.0,
+) -> tuple[GraspRecognizer, dict, dict]:
+    """One fold's detection model, as :func:`detection_cross_validation` trains it.
+
+    A :class:`GraspRecognizer` is fitted on the labelled crops of the training images, then
+    refitted with mined non-grasps (random, then the fold detector's false positives) when asked;
+    the size prior is fitted on the training grasps. Only the training images are read.
+
+    Args:
+        dataset: the :class:`~dlsr_torch.data.CornellDataset`.
+        config: the pipeline; its ``seed`` is replaced by ``seed``.
+        train: the training images' crops (``crops_of_dataset(...).subset(train_indices)``).
+        train_indices: the training images' indices in ``dataset``.
+        seed: seeds the dictionary learning and the mining.
+        detector_kwargs, hard_negatives, detector_negatives, detector_positives, size_prior: as
+            in :func:`detection_cross_validation`.
+
+    Returns:
+        ``(model, detector_kwargs, mined)``: the fitted model, the detector's keyword arguments
+        with the fitted ``size_prior`` added, and each mining source's record.
+    """
+    model = GraspRecognizer(config.replace(seed=seed))
+    model.fit(train.crops, train.mask, train.labels)
+    kwargs = dict(detector_kwargs or {})
+    train_indices = [int(i) for i in train_indices]
+    if size_prior:
+        from dlsr_torch.detection.prior import SizePrior
+
+        kwargs["size_prior"] = SizePrior.from_dataset(dataset, train_indices, sizes=kwargs.get("sizes", range(10, 91, 10)),
+                                                      weight=size_prior)
+    mined = {}
+    if hard_negatives or detector_negatives:
+        from dlsr_torch.detection.mining import fit_with_hard_negatives
+
+        train_samples = [dataset[i] for i in train_indices]
+        start = None
+        for source, per_image in (("random", hard_negatives), ("detector", detector_negatives)):
+            if per_image:
+                info = fit_with_hard_negatives(
+                    model, train.crops, train.mask, train.labels, train_samples, rounds=1, per_image=per_image,
+                    seed=seed, source=source, features=start,
+                    detector_kwargs={k: v for k, v in kwargs.items() if k != "top_k"},
+                    positives_per_image=detector_positives if source == "detector" else 0,
+                )
+                start = info.pop("features")
+                mined[source] = info
+    return model, kwargs, mined
+
+
 def detection_cross_validation(
     dataset,
     config: PipelineConfig,
@@ -228,31 +288,11 @@ def detection_cross_validation(
         if data is None:  # crops only when some fold is left to compute
             data = crops_of_dataset(dataset, size=config.crop_size, progress=progress,
                                     random_negatives=config.random_negatives, seed=seed)
-        train = data.subset(train_img)
-        model = GraspRecognizer(config.replace(seed=seed * 1000 + k))
-        model.fit(train.crops, train.mask, train.labels)
-        kwargs = dict(detector_kwargs)
-        if size_prior:
-            from dlsr_torch.detection.prior import SizePrior
-
-            kwargs["size_prior"] = SizePrior.from_dataset(dataset, train_img.tolist(),
-                                                 sizes=kwargs.get("sizes", range(10, 91, 10)), weight=size_prior)
-        mined = {}
-        if hard_negatives or detector_negatives:
-            from dlsr_torch.detection.mining import fit_with_hard_negatives
-
-            train_samples = [dataset[i] for i in train_img.tolist()]
-            start = None
-            for source, per_image in (("random", hard_negatives), ("detector", detector_negatives)):
-                if per_image:
-                    info = fit_with_hard_negatives(
-                        model, train.crops, train.mask, train.labels, train_samples, rounds=1, per_image=per_image,
-                        seed=seed * 1000 + k, source=source, features=start,
-                        detector_kwargs={k2: v for k2, v in kwargs.items() if k2 != "top_k"},
-                        positives_per_image=detector_positives if source == "detector" else 0,
-                    )
-                    start = info.pop("features")
-                    mined[source] = info
+        model, kwargs, mined = fit_detection_model(
+            dataset, config, data.subset(train_img), train_img.tolist(), seed=seed * 1000 + k, detector_kwargs=detector_kwargs,
+            hard_negatives=hard_negatives, detector_negatives=detector_negatives, detector_positives=detector_positives,
+            size_prior=size_prior,
+        )
         test_list = test_img.tolist()[:max_test_images] if max_test_images is not None else test_img.tolist()
         if consensus:
             kwargs.update(consensus=consensus, consensus_temperature=consensus_temperature)

@@ -1,19 +1,22 @@
 """Benchmark: the fast convolutional detector against the exact (crop-every-candidate) detector.
 
-On real Cornell images (``../shared/cornell``): a model with the NKM-N configuration
-(``learner="nkm", coder="n"`` = k-means triangle, K = 300) is trained on the labelled rectangles
-of all 80 images, then
+On real Cornell images (``../shared/cornell``), one model and two detectors: the model of one
+Table 2 fold (``--split``, ``--fold``; the combination's config, trained on that fold's training
+images only, with the same random, mined and detector-mined negatives and size prior as
+``bench_table2.py``), then on that fold's held-out test images
 
 * seconds per 640x480 image of :class:`FastDetector` (paper grid: stride 10 px, sizes 10..90 px,
-  angles 0..165 deg) over ``--images`` images, with its GFLOP per image (the conv and coding
-  flops it runs) and the share of the time spent outside the per-map work (region, channels);
-* seconds per image of :class:`ExactDetector` on ``--exact-images`` of them (it is slow);
+  angles 0..165 deg) over ``--images`` test images, with its GFLOP per image (the conv and coding
+  flops it runs);
+* seconds per image of :class:`ExactDetector` on the first ``--exact-images`` of them (it is slow);
 * the ratio, the machine's matmul GFLOP/s measured in the same run (float32 and bfloat16, the
-  shapes of the folded conv: positions x P @ P x K, and 3P for bf16x3), and top-1 agreement: the fast detector's best rectangle
-  against the exact one's under the rectangle metric (angle <= 30 deg, IoU > 0.25), and whether
-  each is a correct grasp against the image's ground truth.
+  shapes of the folded conv: positions x P @ P x K, and 3P for bf16x3), and the top-1 agreement
+  (the fast detector's top-1 against the exact one's under the rectangle metric: angle <= 30 deg,
+  IoU > 0.25), with and without consensus, and each detector's success rate against the image's
+  ground truth on the same images.
 
-    python tests/benchmarks/bench_detection.py            # full run, writes BENCHMARKS.md
+    python tests/benchmarks/bench_detection.py --exact-images 8 --threads 1   # writes BENCHMARKS.md
+    python tests/benchmarks/bench_detection.py --exact-images 0               # fast detector alone
     python tests/benchmarks/bench_detection.py --quick    # smoke run (K=32, coarse grid), prints only
 """
 
@@ -33,8 +36,11 @@ sys.path.insert(0, str(ROOT))
 from dlsr_torch.data import CornellDataset  # noqa: E402
 from dlsr_torch.detection.exact import ExactDetector  # noqa: E402
 from dlsr_torch.detection.fast import FastDetector  # noqa: E402
+from dlsr_torch.evaluation.detection import detection_success, fit_detection_model  # noqa: E402
+from dlsr_torch.evaluation.recognition import _folds, crops_of_dataset  # noqa: E402
+from dlsr_torch.geometry import centre_to_corners  # noqa: E402
 from dlsr_torch.geometry.metric import rectangle_metric  # noqa: E402
-from dlsr_torch.pipeline import GraspRecognizer, PipelineConfig, labelled_crops  # noqa: E402
+from dlsr_torch.pipeline import PipelineConfig  # noqa: E402
 from tests.benchmarks._report import markdown_table, write_section  # noqa: E402
 
 SECTION = "detection: fast vs exact"
@@ -51,99 +57,130 @@ def matmul_gflops(k: int, p: int = 288, n: int = 8192, repeats: int = 10, dtype:
     return 2.0 * n * p * k * repeats / (time.perf_counter() - t) / 1e9
 
 
+def _agree(a, b) -> bool:
+    """Do two top-1 rectangles (corners ``(4, 2)``) match under the rectangle metric?"""
+    return bool(rectangle_metric(a.double(), b.double()[None]))
+
+
+def _score_top1(det) -> torch.Tensor:
+    """The highest-scoring candidate's corners (the top-1 before consensus)."""
+    c = det.info.get("consensus")
+    return centre_to_corners(torch.tensor([c["score_top1"]], dtype=torch.float64))[0] if c else det.corners[0].double()
+
+
+def _pct(xs) -> str:
+    return f"{100 * sum(xs) / len(xs):.1f} % ({sum(xs)}/{len(xs)})" if xs else "–"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="small model and coarse grid; prints only")
     ap.add_argument("--root", default=str(ROOT.parent / "shared" / "cornell"))
-    ap.add_argument("--images", type=int, default=5, help="images timed with the fast detector")
-    ap.add_argument("--exact-images", type=int, default=1, help="images timed with the exact detector (slow)")
+    ap.add_argument("--config", default="nkm_n", help="a configs/recognition/<name>.yaml combination")
+    ap.add_argument("--split", default="image", choices=["image", "object"])
+    ap.add_argument("--fold", type=int, default=0, help="the outer fold (of 5) whose model and test images are used")
+    ap.add_argument("--images", type=int, default=16, help="test images timed with the fast detector (at most the fold's)")
+    ap.add_argument("--exact-images", type=int, default=1, help="of them, images run with the exact detector too (slow)")
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--rescore", type=int, default=100, help="rescore_top of the fast detector's second variant")
+    ap.add_argument("--rescore", type=int, default=100, help="rescore_top of the fast detector's second variant (0: none)")
+    ap.add_argument("--random-negatives", type=int, default=20)
+    ap.add_argument("--hard-negatives", type=int, default=20)
+    ap.add_argument("--detector-negatives", type=int, default=20)
     ap.add_argument("--size-prior", type=float, default=1.0, help="weight of the (w, h) prior of the training grasps (0: none)")
+    ap.add_argument("--consensus", type=int, default=300, help="both detectors re-rank their best N by expected success (0: off)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     warnings.simplefilter("ignore")
 
     ds = CornellDataset(args.root)
+    cfg = PipelineConfig.from_yaml(ROOT / "configs" / "recognition" / f"{args.config}.yaml").replace(random_negatives=args.random_negatives)
+    grid = {"stride": 10, "sizes": tuple(range(10, 91, 10)), "angles_deg": tuple(range(0, 166, 15))}
     if args.quick:
-        cfg = PipelineConfig(learner="nkm", coder="n", n_components=32, max_train_patches=20000)
-        train_ids = range(0, len(ds), 4)
+        cfg = cfg.replace(n_components=32, max_train_patches=20000)
         grid = {"stride": 20, "sizes": (20, 40, 60), "angles_deg": (0, 45, 90, 135)}
-        n_fast, n_exact = min(args.images, 2), min(args.exact_images, 1)
-    else:
-        cfg = PipelineConfig(learner="nkm", coder="n", n_components=300)
-        train_ids = range(len(ds))
-        grid = {"stride": 10, "sizes": tuple(range(10, 91, 10)), "angles_deg": tuple(range(0, 166, 15))}
-        n_fast, n_exact = args.images, args.exact_images
+        args.images, args.exact_images, args.detector_negatives = min(args.images, 2), min(args.exact_images, 1), 0
+    object_ids = list(getattr(ds, "object_ids", None) or []) or None
+    train_img, test_img = _folds(args.split, list(range(len(ds))), object_ids, 5, 0)[args.fold]
+    test_ids = test_img.tolist()[: args.images]
+    n_exact = min(args.exact_images, len(test_ids))
 
     t = time.perf_counter()
-    crops, mask, labels, _ = labelled_crops(ds[i] for i in train_ids)
-    model = GraspRecognizer(cfg).fit(crops, mask, labels)
-    print(f"trained {cfg.learner}-{cfg.coder} K={cfg.n_components} on {crops.shape[0]} rectangles in {time.perf_counter() - t:.1f} s")
+    data = crops_of_dataset(ds, size=cfg.crop_size, progress=False, random_negatives=cfg.random_negatives, seed=0)
+    model, kwargs, _ = fit_detection_model(
+        ds, cfg, data.subset(train_img), train_img.tolist(), seed=args.fold, detector_kwargs=grid,
+        hard_negatives=args.hard_negatives, detector_negatives=args.detector_negatives, size_prior=args.size_prior,
+    )
+    train_s = time.perf_counter() - t
+    n_train = int(data.subset(train_img).labels.numel())
+    print(f"trained {cfg.learner}-{cfg.coder} K={cfg.n_components} on {len(train_img)} images ({n_train} rectangles + mined) in {train_s:.1f} s")
     k_out = FastDetector(model).scorer.weight.shape[0]  # K (+ P for KMT) outputs of the folded conv
     gflops = matmul_gflops(k_out)
     gflops_bf16 = matmul_gflops(k_out + (-k_out % 32), p=3 * 288, dtype=torch.bfloat16)
     print(f"matmul: {gflops:.1f} GFLOP/s float32, {gflops_bf16:.1f} GFLOP/s bfloat16 ({args.threads} threads)")
 
-    if args.size_prior:
-        from dlsr_torch.detection.prior import SizePrior
-
-        grid["size_prior"] = SizePrior.from_dataset(ds, train_ids, sizes=grid["sizes"], weight=args.size_prior)
-    fast = FastDetector(model, top_k=5, **grid)
-    fast_rescored = FastDetector(model, top_k=5, rescore_top=args.rescore, **grid)
-    exact = ExactDetector(model, top_k=5, **grid)
-    test_ids = [len(ds) - 1 - 7 * i for i in range(n_fast)]  # spread over the objects
-    rows, fast_s, fast_gf, agree = [], [], [], []
-    fast_dets = {}
-    for i in test_ids:
+    cons = {"consensus": args.consensus} if args.consensus else {}
+    fast = FastDetector(model, top_k=5, **kwargs, **cons)
+    fast_rescored = FastDetector(model, top_k=5, rescore_top=args.rescore, **kwargs, **cons) if args.rescore else None
+    exact = ExactDetector(model, top_k=5, **kwargs, **cons)
+    rows, fast_s, fast_gf, fast_ok, fast_ok_score = [], [], [], [], []
+    exact_s, exact_ok, exact_ok_score, agree, agree_score, agree_r, rescored_s = [], [], [], [], [], [], []
+    for j, i in enumerate(test_ids):
         s = ds[i]
         det = fast.detect(s)
-        fast_dets[i] = det
         fast_s.append(det.seconds)
         fast_gf.append(det.info["gflop"])
-        ok = rectangle_metric(det.top1, s.positives.to(det.top1.dtype)) if s.positives.shape[0] else False
+        fast_ok.append(detection_success(det, s.positives))
+        fast_ok_score.append(detection_success(_score_top1(det)[None], s.positives))
         print(f"fast  {s.image_id}: {det.seconds:.2f} s, {det.n_candidates} candidates, {det.info['n_maps']} maps, "
-              f"{det.info['n_positions']} positions, {det.info['gflop']:.1f} GFLOP, box {det.info['box']}, top-1 correct {ok}")
-        rows.append([s.image_id, det.n_candidates, det.info["n_positions"], f"{det.info['gflop']:.1f}", f"{det.seconds:.2f}", "", "", "", ok, ""])
-    exact_s, agree_r, rescored_s = [], [], []
-    for j, i in enumerate(test_ids[:n_exact]):
-        s = ds[i]
-        ref = exact.detect(s)
-        exact_s.append(ref.seconds)
-        det = fast_dets[i]
-        same = bool(rectangle_metric(det.top1, ref.top1[None].to(det.top1.dtype)))
-        agree.append(same)
-        ok = rectangle_metric(ref.top1.double(), s.positives.double()) if s.positives.shape[0] else False
-        exact_of_fast = float(model.score_rectangles(s, det.corners[:1]).item())
-        det_r = fast_rescored.detect(s)
-        rescored_s.append(det_r.seconds)
-        agree_r.append(bool(rectangle_metric(det_r.top1, ref.top1[None].to(det_r.top1.dtype))))
-        print(f"fast + exact re-scoring of its best {args.rescore}: {det_r.seconds:.2f} s, top-1 agree {agree_r[-1]}")
-        print(f"exact {s.image_id}: {ref.seconds:.1f} s ({ref.seconds / det.seconds:.0f}x the fast one), top-1 agree {same}, "
-              f"exact top-1 score {float(ref.scores[0]):.3f}, exact score of the fast top-1 {exact_of_fast:.3f}, exact top-1 correct {ok}")
-        rows[j][5:] = [f"{ref.seconds:.1f}", f"{ref.seconds / det.seconds:.0f}x", same, rows[j][8], ok]
+              f"{det.info['n_positions']} positions, {det.info['gflop']:.1f} GFLOP, top-1 correct {fast_ok[-1]}", flush=True)
+        row = [s.image_id, det.n_candidates, det.info["n_positions"], f"{det.info['gflop']:.1f}", f"{det.seconds:.2f}", "", "", "", fast_ok[-1], ""]
+        if j < n_exact:
+            ref = exact.detect(s)
+            exact_s.append(ref.seconds)
+            exact_ok.append(detection_success(ref, s.positives))
+            exact_ok_score.append(detection_success(_score_top1(ref)[None], s.positives))
+            agree.append(_agree(det.corners[0], ref.corners[0]))
+            agree_score.append(_agree(_score_top1(det), _score_top1(ref)))
+            if fast_rescored is not None:
+                det_r = fast_rescored.detect(s)
+                rescored_s.append(det_r.seconds)
+                agree_r.append(_agree(det_r.corners[0], ref.corners[0]))
+            print(f"exact {s.image_id}: {ref.seconds:.1f} s ({ref.seconds / det.seconds:.0f}x the fast one), top-1 agree {agree[-1]} "
+                  f"(by score alone {agree_score[-1]}), exact top-1 correct {exact_ok[-1]}", flush=True)
+            row[5:] = [f"{ref.seconds:.1f}", f"{ref.seconds / det.seconds:.0f}x", agree[-1], fast_ok[-1], exact_ok[-1]]
+        rows.append(row)
     mean_fast = sum(fast_s) / len(fast_s)
     mean_gf = sum(fast_gf) / len(fast_gf)
+    top1 = f"consensus over the best {args.consensus}" if args.consensus else "highest score"
     summary = [
-        f"- model: {cfg.learner}-{cfg.coder}, K = {cfg.n_components}, trained on {crops.shape[0]} rectangles of {len(train_ids)} images",
+        f"- model: {cfg.learner}-{cfg.coder}, K = {cfg.n_components}, {args.split}-wise fold {args.fold} of 5 (as in Table 2): trained on its "
+        f"{len(train_img)} training images only ({n_train} labelled rectangles, with {args.random_negatives} random, "
+        f"{args.hard_negatives} mined and {args.detector_negatives} detector-mined non-grasps per image) in {train_s:.0f} s; "
+        f"tested on its first {len(test_ids)} held-out images",
         f"- grid: stride {grid['stride']} px, sizes {list(grid['sizes'])}, angles {list(grid['angles_deg'])} deg",
-        f"- ranking: SVM score" + (f" + {args.size_prior:g} x the (w, h) log prior of the training grasps" if args.size_prior else " alone"),
+        "- ranking: SVM score" + (f" + {args.size_prior:g} x the (w, h) log prior of the training grasps" if args.size_prior else " alone")
+        + f"; top-1 by {top1}",
         f"- matmul throughput: float32 (8192, 288) @ (288, {k_out}): **{gflops:.1f} GFLOP/s**; bfloat16 "
         f"(8192, 864) @ (864, {k_out + (-k_out % 32)}), the bf16x3 shape: **{gflops_bf16:.1f} GFLOP/s**",
         f"- fast detector (precision {fast.precision}): **{mean_fast:.2f} s per image**, {mean_gf:.1f} GFLOP per image "
         f"(= {mean_gf / gflops:.2f} s at the float32 matmul rate"
         + (f"; bf16x3 runs 3x that in bfloat16: {3 * mean_gf / gflops_bf16:.2f} s at the bfloat16 rate" if fast.precision == "bf16x3" else "")
-        + f") over {len(fast_s)} images",
+        + f") over {len(fast_s)} images; top-1 correct on {_pct(fast_ok)} (by highest score: {_pct(fast_ok_score)})",
     ]
     if exact_s:
         mean_exact = sum(exact_s) / len(exact_s)
         ratio = mean_exact / (sum(fast_s[: len(exact_s)]) / len(exact_s))
-        summary.append(f"- exact detector: **{mean_exact:.1f} s per image** over {len(exact_s)} image(s); fast is **{ratio:.0f}x** faster")
-        summary.append(f"- top-1 agreement (rectangle metric, fast vs exact): {sum(agree)}/{len(agree)}")
-        summary.append(
-            f"- fast + exact re-scoring of its best {args.rescore} (`rescore_top={args.rescore}`): "
-            f"{sum(rescored_s) / len(rescored_s):.2f} s per image, top-1 agreement {sum(agree_r)}/{len(agree_r)}"
-        )
+        summary += [
+            f"- exact detector: **{mean_exact:.1f} s per image** over the first {len(exact_s)} of these images; fast is **{ratio:.0f}x** faster",
+            f"- on those {len(exact_s)} images: top-1 correct, fast {_pct(fast_ok[:n_exact])}, exact {_pct(exact_ok)}; "
+            f"by highest score, fast {_pct(fast_ok_score[:n_exact])}, exact {_pct(exact_ok_score)}",
+            f"- top-1 agreement (rectangle metric, fast vs exact): **{_pct(agree)}**; by highest score: {_pct(agree_score)}",
+        ]
+        if rescored_s:
+            summary.append(
+                f"- fast + exact re-scoring of its best {args.rescore} (`rescore_top={args.rescore}`): "
+                f"{sum(rescored_s) / len(rescored_s):.2f} s per image, top-1 agreement {_pct(agree_r)}"
+            )
     print("\n".join(summary))
     table = markdown_table(
         ["image", "candidates", "map positions", "fast GFLOP", "fast s", "exact s", "ratio", "top-1 agree", "fast top-1 correct", "exact top-1 correct"], rows
