@@ -37,11 +37,14 @@ def main() -> None:
     ap.add_argument("--dry-run", action="store_true", help="print the section instead of writing it")
     ap.add_argument("--report-only", action="store_true", help="compute nothing: the table from the checkpoints (unfinished cells partial)")
     ap.add_argument("--note", default="", help="a sentence on the runs' conditions, appended to the section")
+    ap.add_argument("--keep-measured", action="store_true",
+                    help="cells with no finished fold in the checkpoints keep their value from this split's section of BENCHMARKS.md "
+                         "(e.g. on a machine without the earlier runs' checkpoints); the note names them")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     warnings.simplefilter("ignore")
     from dlsr_torch.data import CornellDataset
-    from dlsr_torch.evaluation.tables import load_table_configs, run_recognition_table
+    from dlsr_torch.evaluation.tables import load_table_configs, read_benchmark_tables, run_recognition_table, table_markdown
 
     ds = CornellDataset(args.data)
     configs = load_table_configs(args.configs, only=args.only.split(",") if args.only else None)
@@ -50,9 +53,19 @@ def main() -> None:
         args.folds, args.inner_folds, args.out = 2, 2, args.out + "_quick"
     table = run_recognition_table(ds, configs, args.out, split=args.split, n_folds=args.folds, n_inner_folds=args.inner_folds,
                                   stop_after=0 if args.report_only else None)
-    md = (Path(args.out) / f"table_{args.split}.md").read_text()
+    kept = ""
+    if args.keep_measured:
+        earlier = read_benchmark_tables(ROOT / "BENCHMARKS.md").get(args.split)
+        if earlier is None:
+            raise SystemExit(f"--keep-measured: BENCHMARKS.md has no Table 1 {args.split}-wise section")
+        carried = sorted(n for n, r in earlier["results"].items() if n in configs and not table["results"].get(n, {}).get("folds"))
+        table["results"].update({n: earlier["results"][n] for n in carried})
+        ran = sorted(n for n, r in table["results"].items() if n not in carried and r.get("folds"))
+        kept = (f" {'The cells other than ' + ', '.join(ran) + ' are' if ran else 'All cells are'} kept from this section as written on {earlier['date']} "
+                "(their runs' checkpoints were not on this machine; that section's command and note are in git history).")
+    md = table_markdown(table)
     n_done = sum(r["complete"] for r in table["results"].values())
-    partial = [f"{n} ({len(r['folds'])} of {args.folds} outer folds)" for n, r in table["results"].items() if not r["complete"] and r["folds"]]
+    partial = [f"{n} ({len(r['folds'])} of {args.folds} outer folds)" for n, r in table["results"].items() if not r["complete"] and r.get("folds")]
     body = (
         md
         + f"\n{n_done} of the 36 combinations measured here. Grid searched on the inner folds: "
@@ -66,6 +79,7 @@ def main() -> None:
         + (f" Partial cells (the run was stopped): {', '.join(partial)}." if partial else "")
         + (" Reported from the checkpoints of earlier runs of this script (same grid, folds and seed; their threads as "
            "on the machine line)." if args.report_only else "")
+        + kept
         + (f" {args.note}" if args.note else "")
     )
     write_section(f"recognition: Table 1, {args.split}-wise", body, dry_run=args.quick or args.dry_run)
