@@ -83,6 +83,7 @@ class PipelineConfig:
     learner_kwargs: dict = field(default_factory=dict)
     chunk_size: int = 256
     random_negatives: int = 0
+    rotated_negatives: int = 0
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -93,6 +94,8 @@ class PipelineConfig:
                 raise ConfigError(f"{name} must be a positive integer, got {v!r}")
         if isinstance(self.random_negatives, bool) or not isinstance(self.random_negatives, int) or self.random_negatives < 0:
             raise ConfigError(f"random_negatives must be an integer >= 0, got {self.random_negatives!r}")
+        if isinstance(self.rotated_negatives, bool) or not isinstance(self.rotated_negatives, int) or not 0 <= self.rotated_negatives <= 3:
+            raise ConfigError(f"rotated_negatives must be an integer in 0..3, got {self.rotated_negatives!r}")
         if self.patch_size > self.crop_size:
             raise ConfigError(f"patch_size ({self.patch_size}) must not exceed crop_size ({self.crop_size})")
         for name in ("C", "alpha", "zca_eps"):
@@ -229,6 +232,41 @@ def random_negative_rectangles(
     return cand[ok][:n]
 
 
+#: the turns of :func:`rotated_negative_rectangles`, in the order ``rotated_negatives`` takes them
+ROTATED_NEGATIVE_TURNS_DEG = (90.0, 45.0, 135.0)
+
+
+def rotated_negative_rectangles(positives: torch.Tensor, n: int = 3) -> torch.Tensor:
+    """Each positive turned about its centre by the first ``n`` of
+    :data:`ROTATED_NEGATIVE_TURNS_DEG`, kept where the turned rectangle fails the rectangle
+    metric (angle within 30 degrees and Jaccard above 25 %) against every positive.
+
+    A grasp turned by 45 degrees or more is the wrong closing direction at the right place: these
+    negatives teach the SVM the angle, which the detector's top-1 most often gets wrong. A turn
+    that lands on another labelled grasp (a round object's grasps at every angle) is dropped.
+
+    Args:
+        positives: ``(M, 4, 2)`` corners of the image's grasps.
+        n: turns per positive, 0 to 3.
+
+    Returns:
+        ``(M', 4, 2)`` float64 corners, ``M' <= n M``, positive-major (all turns of the first
+        positive first).
+    """
+    from dlsr_torch.geometry import centre_to_corners, corners_to_centre, rectangle_metric_batch
+
+    if not 0 <= n <= len(ROTATED_NEGATIVE_TURNS_DEG):
+        raise ValueError(f"n must be in 0..{len(ROTATED_NEGATIVE_TURNS_DEG)}, got {n!r}")
+    if n == 0 or positives.shape[0] == 0:
+        return torch.zeros(0, 4, 2, dtype=torch.float64)
+    centre = corners_to_centre(positives.double())  # (M, 5): x, y, theta (rad), w, h
+    turns = torch.tensor(ROTATED_NEGATIVE_TURNS_DEG[:n], dtype=torch.float64) * (math.pi / 180)
+    turned = centre[:, None, :].repeat(1, n, 1)
+    turned[..., 2] += turns
+    cand = centre_to_corners(turned.reshape(-1, 5))
+    return cand[~rectangle_metric_batch(cand, positives.double())]
+
+
 def labelled_crops(
     samples: Iterable[Any],
     *,
@@ -237,12 +275,15 @@ def labelled_crops(
     progress: Callable | None = None,
     random_negatives: int = 0,
     seed: int = 0,
+    rotated_negatives: int = 0,
 ):
     """Crops of every positive and negative rectangle of ``samples``.
 
     Args:
         random_negatives: per image, this many extra negatives from
             :func:`random_negative_rectangles`, drawn with a generator seeded by ``(seed, i)``.
+        rotated_negatives: per positive, this many turned copies as negatives
+            (:func:`rotated_negative_rectangles`), after the random ones.
 
     Returns:
         crops ``(N, C, S, S)``, crop_mask ``(N, S, S)``, labels ``(N,)`` bool (True = grasp),
@@ -256,6 +297,8 @@ def labelled_crops(
             g = torch.Generator().manual_seed(int(seed) * 1_000_003 + i)
             extra = random_negative_rectangles(s.positives, random_negatives, image_size=tuple(s.rgb.shape[-2:]), generator=g)
             corners = torch.cat([corners, extra])
+        if rotated_negatives:
+            corners = torch.cat([corners, rotated_negative_rectangles(s.positives, rotated_negatives)])
         c, m = rectangle_crops(s, corners, size=size, intrinsics=intrinsics)
         y = torch.zeros(corners.shape[0], dtype=torch.bool)
         y[: s.positives.shape[0]] = True

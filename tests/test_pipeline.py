@@ -164,3 +164,41 @@ def test_random_negatives_are_not_grasps_and_seeded(synthetic_root):
     assert int(y.sum()) == s.positives.shape[0] and y.numel() == s.positives.shape[0] + s.negatives.shape[0] + 30
     with pytest.raises(ConfigError, match="random_negatives"):
         PipelineConfig(random_negatives=-1)
+
+
+def test_rotated_negatives_turn_each_positive_and_drop_grasps():
+    from dlsr_torch.geometry import centre_to_corners, corners_to_centre, rectangle_metric_batch
+    from dlsr_torch.pipeline import rotated_negative_rectangles
+
+    # two grasps on one spot, 90 degrees apart (a round object), and one elsewhere
+    pos = centre_to_corners(torch.tensor([[100.0, 100.0, 0.0, 40.0, 20.0], [100.0, 100.0, torch.pi / 2, 40.0, 20.0],
+                                          [300.0, 200.0, 0.3, 50.0, 25.0]], dtype=torch.float64))
+    got = rotated_negative_rectangles(pos, 3)
+    assert not rectangle_metric_batch(got, pos).any()
+    # the 90-degree turns of the first two land on each other and are dropped: 9 - 2 remain
+    assert got.shape == (7, 4, 2) and got.dtype == torch.float64
+    c = corners_to_centre(got)
+    # the third grasp's turns keep its centre and sides, at +90, +45, +135 degrees
+    third = c[-3:]
+    assert torch.allclose(third[:, :2], torch.tensor([[300.0, 200.0]] * 3, dtype=torch.float64), atol=1e-9)
+    assert torch.allclose(third[:, 3:].sort(dim=1).values, torch.tensor([[25.0, 50.0]] * 3, dtype=torch.float64), atol=1e-9)
+    turn = torch.rad2deg(third[:, 2] - 0.3).remainder(180.0)
+    assert torch.allclose(turn.sort().values, torch.tensor([45.0, 90.0, 135.0], dtype=torch.float64), atol=1e-6)
+    assert rotated_negative_rectangles(pos, 1).shape == (1, 4, 2)  # only the third grasp's 90-degree turn survives
+    assert rotated_negative_rectangles(pos, 0).shape == (0, 4, 2)
+    with pytest.raises(ValueError, match="n must be in 0..3"):
+        rotated_negative_rectangles(pos, 4)
+
+
+def test_labelled_crops_add_rotated_negatives(synthetic_root):
+    from dlsr_torch.data import CornellDataset
+    from dlsr_torch.pipeline import rotated_negative_rectangles
+
+    s = CornellDataset(synthetic_root)[0]
+    n_turned = rotated_negative_rectangles(s.positives, 2).shape[0]
+    assert n_turned > 0
+    _, _, y, _ = labelled_crops([s], rotated_negatives=2)
+    assert int(y.sum()) == s.positives.shape[0] and y.numel() == s.positives.shape[0] + s.negatives.shape[0] + n_turned
+    for bad in (-1, 4, True, 1.0):
+        with pytest.raises(ConfigError, match="rotated_negatives must be an integer in 0..3"):
+            PipelineConfig(rotated_negatives=bad)

@@ -286,8 +286,8 @@ def detection_cross_validation(
     for k, train_img, test_img in pending_folds(outer, state["folds"], stop_after):
         tf = time.perf_counter()
         if data is None:  # crops only when some fold is left to compute
-            data = crops_of_dataset(dataset, size=config.crop_size, progress=progress,
-                                    random_negatives=config.random_negatives, seed=seed)
+            data = crops_of_dataset(dataset, size=config.crop_size, progress=progress, random_negatives=config.random_negatives,
+                                    seed=seed, rotated_negatives=config.rotated_negatives)
         model, kwargs, mined = fit_detection_model(
             dataset, config, data.subset(train_img), train_img.tolist(), seed=seed * 1000 + k, detector_kwargs=detector_kwargs,
             hard_negatives=hard_negatives, detector_negatives=detector_negatives, detector_positives=detector_positives,

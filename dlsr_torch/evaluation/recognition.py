@@ -54,17 +54,20 @@ class LabelledCrops:
         return LabelledCrops(self.crops[keep], self.mask[keep], self.labels[keep], self.image_index[keep], len(images))
 
 
-def crops_of_dataset(dataset, *, size: int = 24, progress: bool = False, random_negatives: int = 0, seed: int = 0) -> LabelledCrops:
+def crops_of_dataset(dataset, *, size: int = 24, progress: bool = False, random_negatives: int = 0, seed: int = 0,
+                     rotated_negatives: int = 0) -> LabelledCrops:
     """Crop every positive and negative rectangle of every image of ``dataset`` (plus
     ``random_negatives`` random non-grasps per image, see
-    :func:`dlsr_torch.pipeline.random_negative_rectangles`)."""
+    :func:`dlsr_torch.pipeline.random_negative_rectangles`, and ``rotated_negatives`` turned
+    copies of each positive, see :func:`dlsr_torch.pipeline.rotated_negative_rectangles`)."""
     prog = None
     if progress:
         from tqdm.auto import tqdm
 
         prog = lambda it: tqdm(it, total=len(dataset), desc="crops", unit="img", leave=False)  # noqa: E731
     samples = (dataset[i] for i in range(len(dataset)))
-    crops, mask, labels, index = labelled_crops(samples, size=size, progress=prog, random_negatives=random_negatives, seed=seed)
+    crops, mask, labels, index = labelled_crops(samples, size=size, progress=prog, random_negatives=random_negatives, seed=seed,
+                                                 rotated_negatives=rotated_negatives)
     return LabelledCrops(crops, mask, labels, index, len(dataset))
 
 

@@ -32,7 +32,7 @@ sys.path.insert(0, str(ROOT))
 from dlsr_torch.data import CornellDataset  # noqa: E402
 from dlsr_torch.evaluation.detection import detection_cross_validation  # noqa: E402
 from dlsr_torch.evaluation.tables import CODER_LABELS, LEARNER_LABELS  # noqa: E402
-from dlsr_torch.pipeline import PipelineConfig  # noqa: E402
+from dlsr_torch.pipeline import ROTATED_NEGATIVE_TURNS_DEG, PipelineConfig  # noqa: E402
 from tests.benchmarks._report import markdown_table, write_section  # noqa: E402
 
 SELECTED = ("nkm_n", "rp_n", "gsvq_st", "nkm_lars", "odl0_n")
@@ -40,12 +40,14 @@ PAPER = {"image": 89.40, "object": 88.79}
 NOT_FAST = ("lars", "mlars", "momp")
 
 
-def _ckpt(out: Path, name: str, split: str, prior: bool, det: int, pos: int, cons: int = 0, temp: float = 1.0) -> Path:
+def _ckpt(out: Path, name: str, split: str, prior: bool, det: int, pos: int, cons: int = 0, temp: float = 1.0, rot: int = 0) -> Path:
     """Checkpoint of one run: ``_noprior`` without the size prior, ``_det{N}`` with detector-mined
-    negatives, ``_pos{N}`` with detector-mined positives, ``_c{N}`` with consensus over the best N
-    (``_T{t}`` at a temperature other than 1)."""
+    negatives, ``_pos{N}`` with detector-mined positives, ``_rot{N}`` with N turned copies of each
+    positive as negatives, ``_c{N}`` with consensus over the best N (``_T{t}`` at a temperature
+    other than 1)."""
     tail = f"_c{cons}" + (f"_T{temp:g}" if temp != 1.0 else "") if cons else ""
-    return out / f"{name}_{split}{'' if prior else '_noprior'}{f'_det{det}' if det else ''}{f'_pos{pos}' if pos else ''}{tail}.json"
+    return out / (f"{name}_{split}{'' if prior else '_noprior'}{f'_det{det}' if det else ''}{f'_pos{pos}' if pos else ''}"
+                  f"{f'_rot{rot}' if rot else ''}{tail}.json")
 
 
 def _cv_folds(ds, config, args, ckpt: Path, *, size_prior: float, detector_negatives: int, compute: bool,
@@ -67,6 +69,39 @@ def _score_top1(folds: list[dict]) -> str:
     return f"{statistics.fmean(100 * f['accuracy_score_top1'] for f in folds):.2f}"
 
 
+def _keep_measured(rows: list[list], head: str, benchmarks: Path, title: str) -> tuple[list[list], list[str]]:
+    """Merge the rows of ``title``'s section of ``benchmarks`` into ``rows``: a row that this run
+    could not fill ("not run", or absent because its checkpoint is missing) takes the section's
+    value. The section must describe the same main run (the same paragraph ``head``), since the
+    rows' labels are relative to it. Returns the merged rows and the kept rows' labels."""
+    import re
+
+    text = benchmarks.read_text(encoding="utf-8")
+    m = re.search(rf"<!-- begin {re.escape(title)} -->(.*?)<!-- end {re.escape(title)} -->", text, flags=re.S)
+    if m is None:
+        raise SystemExit(f"--keep-measured: {benchmarks} has no section {title!r}")
+    if head not in m.group(1):
+        raise SystemExit(f"--keep-measured: the section {title!r} describes another main run; run with its settings")
+    lines = [ln for ln in m.group(1).splitlines() if ln.startswith("| ")]
+    old = [[c.strip() for c in ln.strip().strip("|").split("|")] for ln in lines[1:]]  # skip the header
+    old = [r for r in old if not set(r[0]) <= set("-")]
+    new_labels = {r[0] for r in rows if r[1] != "not run"}
+    old_by_label = {r[0]: r for r in old}
+    kept = [label for label, r in old_by_label.items() if label not in new_labels and r[1] != "not run"]
+    merged, done = [], set()
+    for r in rows:  # each combination's main row, then its other runs, kept ones after its own
+        label = r[0]
+        if label in done:
+            continue
+        if "," not in label:  # a combination's main row
+            merged.append(old_by_label[label] if label in kept else r)
+            merged += [o for o in old if o[0].startswith(label + ", ") and o[0] in kept and o[0] not in {x[0] for x in rows}]
+        else:
+            merged.append(r)
+        done.add(label)
+    return merged, [k for k in kept if k in {x[0] for x in merged}]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--root", default=str(ROOT.parent / "shared" / "cornell"))
@@ -85,6 +120,13 @@ def main() -> None:
                     help="re-rank the best N candidates by expected rectangle-metric success (dlsr_torch.detection.consensus); "
                          "the same run also records its highest-score top-1")
     ap.add_argument("--consensus-temperature", type=float, default=1.0)
+    ap.add_argument("--rotated-negatives", type=int, default=0,
+                    help="per labelled grasp, this many copies turned by 90, 45, 135 deg as non-grasps (PipelineConfig.rotated_negatives)")
+    ap.add_argument("--compare-rotated", type=int, default=0,
+                    help="also report, as other rows, the runs with N turned negatives (as far as their checkpoints went)")
+    ap.add_argument("--keep-measured", action="store_true",
+                    help="rows whose checkpoints are not here keep their values from this split's section of BENCHMARKS.md, "
+                         "which must describe the same main run; the section says which rows were kept")
     ap.add_argument("--out", default=str(ROOT / "results" / "table2"))
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--dry-run", action="store_true", help="print the section instead of writing it")
@@ -100,6 +142,8 @@ def main() -> None:
     rows, notes = [], []
     for name in args.only.split(","):
         config = PipelineConfig.from_yaml(ROOT / "configs" / "recognition" / f"{name}.yaml").replace(random_negatives=args.random_negatives)
+        configs = {rot: config.replace(rotated_negatives=rot) for rot in {args.rotated_negatives, args.compare_rotated, 0}}
+        config = configs[args.rotated_negatives]
         label = f"{LEARNER_LABELS[config.learner]}-{CODER_LABELS[config.coder]}"  # Table 1's names: ODL-0-N, NKM-LARS
         if config.coder in NOT_FAST:
             rows.append([label, "not run", "", "", "", ""])
@@ -107,7 +151,7 @@ def main() -> None:
             continue
         t = time.perf_counter()
         ckpt = _ckpt(out, name, args.split, bool(args.size_prior), args.detector_negatives, args.detector_positives,
-                     args.consensus, args.consensus_temperature)
+                     args.consensus, args.consensus_temperature, args.rotated_negatives)
         folds = _cv_folds(ds, config, args, ckpt, size_prior=args.size_prior, detector_negatives=args.detector_negatives,
                           detector_positives=args.detector_positives, consensus=args.consensus, compute=not args.report_only)
         if not folds:
@@ -126,11 +170,12 @@ def main() -> None:
         print(label, rows[-1], f"[{time.perf_counter() - t:.0f} s this call]", flush=True)
         # the same combination's other runs (with or without the prior, the detector negatives and
         # positives), as far as they went
-        main_run = (bool(args.size_prior), args.detector_negatives, args.detector_positives, args.consensus)
-        runs = {(p, d, q, c) for p in (True, False) for d in (args.detector_negatives, 0)
-                for q in {args.detector_positives, args.compare_positives, 0} for c in {args.consensus, 0} if d or not q}
+        main_run = (bool(args.size_prior), args.detector_negatives, args.detector_positives, args.consensus, args.rotated_negatives)
+        runs = {(p, d, q, c, r) for p in (True, False) for d in (args.detector_negatives, 0)
+                for q in {args.detector_positives, args.compare_positives, 0} for c in {args.consensus, 0}
+                for r in {args.rotated_negatives, args.compare_rotated, 0} if d or not q}
         ablations = []
-        for prior, det, pos, cons in sorted(runs - {main_run}, reverse=True):
+        for prior, det, pos, cons, rot in sorted(runs - {main_run}, reverse=True):
             what = []
             if prior != main_run[0]:
                 what.append("with the size prior" if prior else "no size prior")
@@ -138,12 +183,14 @@ def main() -> None:
                 what.append(f"with {det} detector negatives" if det else "no detector negatives")
             if pos != main_run[2] and det:
                 what.append(f"with {pos} detector positives" if pos else "no detector positives")
+            if rot != main_run[4]:
+                what.append(f"with {rot} turned copies of each positive as negatives" if rot else "no turned negatives")
             if cons != main_run[3]:
                 what.append(f"consensus over {cons}" if cons else "no consensus")
-            ablations.append((", ".join(what), prior, det, pos, cons,
-                              _ckpt(out, name, args.split, prior, det, pos, cons, args.consensus_temperature)))
-        for what, prior, det, pos, cons, path in ablations:
-            folds = _cv_folds(ds, config, args, path, size_prior=(args.size_prior or 1.0) if prior else 0.0,
+            ablations.append((", ".join(what), prior, det, pos, cons, rot,
+                              _ckpt(out, name, args.split, prior, det, pos, cons, args.consensus_temperature, rot)))
+        for what, prior, det, pos, cons, rot, path in ablations:
+            folds = _cv_folds(ds, configs[rot], args, path, size_prior=(args.size_prior or 1.0) if prior else 0.0,
                               detector_negatives=det, detector_positives=pos, consensus=cons, compute=False)
             if folds:
                 a = [100 * f["accuracy"] for f in folds]
@@ -151,7 +198,7 @@ def main() -> None:
                              " ".join(f"{x:.1f}" for x in a), _score_top1(folds),
                              f"{statistics.fmean(f['seconds_per_image'] for f in folds):.1f}",
                              f"{sum(f['seconds'] for f in folds):.0f}"])
-    body = (
+    head = (
         f"Top-1 detection accuracy, {args.split}-wise {args.folds}-fold CV on {len(ds)} real Cornell images, fast detector "
         "(paper grid: stride 10 px, w and h 10..90 px, angles 0..165 deg every 15; search region from depth and colour, "
         f"no ground truth); per fold a model trained on the training images only, with {args.random_negatives} random and "
@@ -159,15 +206,27 @@ def main() -> None:
         + (f", then the fold detector's {args.detector_negatives} best false positives per training image" if args.detector_negatives else "")
         + (f" and its {args.detector_positives} best correct candidates (rectangle metric) as positives" if args.detector_positives else "")
         + (" (one more SVM refit)" if args.detector_negatives else "")
+        + (f", and each labelled grasp turned about its centre by {', '.join(f'{a:g}' for a in ROTATED_NEGATIVE_TURNS_DEG[:args.rotated_negatives])} "
+           "deg as a non-grasp where it fails the rectangle metric (`rotated_negatives`)" if args.rotated_negatives else "")
         + ", candidates ranked by SVM score + "
         f"{args.size_prior:g} x the log (w, h) prior of the fold's training grasps (`dlsr_torch.detection.prior`)"
         + (f"; then the best {args.consensus} re-ranked by expected rectangle-metric success (consensus, T = "
            f"{args.consensus_temperature:g}, `dlsr_torch.detection.consensus`)" if args.consensus else "")
         + f". Paper ({args.split}-wise, 885 images): {PAPER[args.split]:.2f} %. The column 'highest score' is the accuracy of the "
-        "same run's highest-ranked candidate before consensus (same models; runs without consensus leave it empty).\n\n"
+        "same run's highest-ranked candidate before consensus (same models; runs without consensus leave it empty)."
+    )
+    kept = ""
+    if args.keep_measured:
+        rows, kept_labels = _keep_measured(rows, head, ROOT / "BENCHMARKS.md", f"detection: Table 2, {args.split}-wise")
+        if kept_labels:
+            kept = ("\n\nRows kept from this section as it was before this run (their checkpoints were not on this machine; "
+                    f"their commands and dates are in the git history of BENCHMARKS.md): {'; '.join(kept_labels)}.")
+    body = (
+        head + "\n\n"
         + markdown_table(["combination", "accuracy %", "per fold", "highest score %", "s per image (fast)",
                           "wall s (train + mine + detect)"], rows)
         + ("\n\n" + "\n".join(f"- {n}" for n in notes) if notes else "")
+        + kept
         + (f"\n\n{args.note}\n" if args.note else "")
     )
     write_section(f"detection: Table 2, {args.split}-wise", body, dry_run=args.dry_run)
