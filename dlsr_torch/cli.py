@@ -145,7 +145,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     # labelled one, so the demo model also learns from non-grasps drawn like the detector's grid
     config = PipelineConfig(learner="nkm", coder="n", n_components=args.n_components, max_train_patches=50_000, C=0.01,
                             random_negatives=20, seed=args.seed)
-    crops, mask, labels, _ = labelled_crops((ds[i] for i in train_idx), random_negatives=config.random_negatives, seed=args.seed)
+    crops, mask, labels, _ = labelled_crops((ds[i] for i in train_idx), random_negatives=config.random_negatives, seed=args.seed,
+                                            rotated_negatives=config.rotated_negatives)
     model = GraspRecognizer(config).fit(crops, mask, labels)
     from dlsr_torch.detection.prior import SizePrior
 
@@ -199,7 +200,8 @@ def train_recognizer(data: str, config, *, progress: bool = True, depth_source: 
     ds = CornellDataset(data, depth_source=depth_source)
     samples = (ds[i] for i in range(len(ds)))
     crops, mask, labels, _ = labelled_crops(samples, size=config.crop_size, progress=_progress(progress, len(ds), "crops"),
-                                            random_negatives=config.random_negatives, seed=config.seed)
+                                            random_negatives=config.random_negatives, seed=config.seed,
+                                            rotated_negatives=config.rotated_negatives)
     t_crops = time.perf_counter()
     model = GraspRecognizer(config)
     model.features.fit(crops, mask)

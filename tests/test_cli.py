@@ -67,6 +67,21 @@ def test_train_evaluate_cv(synthetic_root, tmp_path, capsys):
     assert cv["complete"] and len(cv["folds"]) == 2 and 0 <= cv["accuracy_mean"] <= 1
 
 
+def test_train_honours_the_configs_negatives(synthetic_root):
+    """train adds a config's random and turned negatives to the labelled rectangles."""
+    from dlsr_torch.cli import train_recognizer
+    from dlsr_torch.data import CornellDataset
+    from dlsr_torch.pipeline import PipelineConfig, rotated_negative_rectangles
+
+    ds = CornellDataset(synthetic_root)
+    n_labelled = sum(ds[i].positives.shape[0] + ds[i].negatives.shape[0] for i in range(len(ds)))
+    n_turned = sum(rotated_negative_rectangles(ds[i].positives, 2).shape[0] for i in range(len(ds)))
+    config = PipelineConfig(learner="nkm", coder="n", n_components=8, max_train_patches=5000, rotated_negatives=2)
+    _, info = train_recognizer(synthetic_root, config, progress=False)
+    assert n_turned > 0 and info["n_rectangles"] == n_labelled + n_turned
+    assert info["n_positive"] == sum(ds[i].positives.shape[0] for i in range(len(ds)))
+
+
 def test_errors_are_reported(tmp_path, capsys):
     rc, _, err = _run(["data-info", "--data", tmp_path / "empty"], capsys)
     assert rc == 2 and "error:" in err

@@ -63,6 +63,9 @@ class CornellDataModule(pl.LightningDataModule):
         random_negatives: per training image, extra random non-grasp rectangles
             (:func:`dlsr_torch.pipeline.random_negative_rectangles`); the CLI links it to the
             model's ``random_negatives``. Held-out images keep their labelled rectangles only.
+        rotated_negatives: per training grasp, this many turned copies as non-grasps
+            (:func:`dlsr_torch.pipeline.rotated_negative_rectangles`, 0 to 3); linked to the
+            model's ``rotated_negatives`` like ``random_negatives``.
     """
 
     def __init__(
@@ -76,6 +79,7 @@ class CornellDataModule(pl.LightningDataModule):
         batch_size: int = 64,
         num_workers: int = 0,
         random_negatives: int = 0,
+        rotated_negatives: int = 0,
     ):
         super().__init__()
         if split not in ("image", "object"):
@@ -88,10 +92,12 @@ class CornellDataModule(pl.LightningDataModule):
                              ("random_negatives", random_negatives, 0)):
             if isinstance(v, bool) or not isinstance(v, int) or v < low:
                 raise ConfigError(f"{name} must be an integer >= {low}, got {v!r}")
+        if isinstance(rotated_negatives, bool) or not isinstance(rotated_negatives, int) or not 0 <= rotated_negatives <= 3:
+            raise ConfigError(f"rotated_negatives must be an integer in 0..3, got {rotated_negatives!r}")
         self.save_hyperparameters()
         self.data_dir, self.split, self.n_folds, self.fold, self.seed = data_dir, split, n_folds, fold, seed
         self.crop_size, self.batch_size, self.num_workers = crop_size, batch_size, num_workers
-        self.random_negatives = random_negatives
+        self.random_negatives, self.rotated_negatives = random_negatives, rotated_negatives
         self.train_set: TensorDataset | None = None
         self.val_set: TensorDataset | None = None
         self.train_images: torch.Tensor | None = None
@@ -109,11 +115,12 @@ class CornellDataModule(pl.LightningDataModule):
             folds = object_wise_folds(dataset.object_ids, n_folds=self.n_folds, seed=self.seed)
         return folds[self.fold]
 
-    def _crops(self, dataset, index: torch.Tensor, random_negatives: int = 0) -> TensorDataset:
+    def _crops(self, dataset, index: torch.Tensor, random_negatives: int = 0, rotated_negatives: int = 0) -> TensorDataset:
         from dlsr_torch.pipeline import labelled_crops
 
         crops, mask, labels, _ = labelled_crops((dataset[int(i)] for i in index), size=self.crop_size,
-                                                random_negatives=random_negatives, seed=self.seed)
+                                                random_negatives=random_negatives, seed=self.seed,
+                                                rotated_negatives=rotated_negatives)
         return TensorDataset(crops, mask, labels)
 
     def setup(self, stage: str | None = None) -> None:
@@ -124,7 +131,7 @@ class CornellDataModule(pl.LightningDataModule):
 
         dataset = CornellDataset(self.data_dir)
         self.train_images, self.val_images = self._split(dataset)
-        self.train_set = self._crops(dataset, self.train_images, self.random_negatives)
+        self.train_set = self._crops(dataset, self.train_images, self.random_negatives, self.rotated_negatives)
         self.val_set = self._crops(dataset, self.val_images) if self.val_images.numel() else None
 
     def train_dataloader(self) -> DataLoader:

@@ -78,7 +78,8 @@ def fit_on_holdout(
     if max_train_images is not None:
         train = train[: int(max_train_images)]
     crops, mask, labels, _ = labelled_crops((dataset[i] for i in train), size=config.crop_size,
-                                            random_negatives=config.random_negatives, seed=config.seed)
+                                            random_negatives=config.random_negatives, seed=config.seed,
+                                            rotated_negatives=config.rotated_negatives)
     model = GraspRecognizer(config).fit(crops, mask, labels)
     train_acc = float((model.predict(crops, mask) == labels).double().mean())
     scored = test if max_test_images is None else test[: int(max_test_images)]

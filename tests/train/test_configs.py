@@ -98,3 +98,6 @@ def test_random_negatives_link_model_and_data(tmp_path):
     cli = main(["--config", str(CONFIGS / "tiny.yaml"), "--data.data_dir", str(tmp_path), "--model.random_negatives", "7",
                 "--trainer.logger.init_args.save_dir", str(tmp_path)], run=False)
     assert cli.model.config.random_negatives == 7 and cli.datamodule.random_negatives == 7
+    cli = main(["--config", str(CONFIGS / "tiny.yaml"), "--data.data_dir", str(tmp_path), "--model.rotated_negatives", "2",
+                "--trainer.logger.init_args.save_dir", str(tmp_path)], run=False)
+    assert cli.model.config.rotated_negatives == 2 and cli.datamodule.rotated_negatives == 2

@@ -223,6 +223,15 @@ def test_datamodule_folds_and_batches(tiny_data, tiny_root):
     assert len(more.train_set) == len(dm.train_set) + 5 * len(dm.train_images)
     assert int(more.train_set.tensors[2].sum()) == int(dm.train_set.tensors[2].sum())
     assert len(more.val_set) == len(dm.val_set)
+    # so do the turned copies of the training grasps
+    from dlsr_torch.pipeline import rotated_negative_rectangles
+
+    turned = CornellDataModule(str(tiny_root), split="image", n_folds=4, fold=0, seed=0, crop_size=12, rotated_negatives=3)
+    turned.setup()
+    n_turned = sum(rotated_negative_rectangles(ds[int(i)].positives, 3).shape[0] for i in turned.train_images)
+    assert n_turned > 0 and len(turned.train_set) == len(dm.train_set) + n_turned
+    assert int(turned.train_set.tensors[2].sum()) == int(dm.train_set.tensors[2].sum())
+    assert len(turned.val_set) == len(dm.val_set)
 
 
 @pytest.mark.parametrize(
@@ -232,6 +241,7 @@ def test_datamodule_folds_and_batches(tiny_data, tiny_root):
         ({"fold": 5}, r"fold must be -1 .* \[0, n_folds=5\)"),
         ({"n_folds": 1}, "n_folds must be an integer >= 2"),
         ({"batch_size": 0}, "batch_size must be an integer >= 1"),
+        ({"rotated_negatives": 4}, "rotated_negatives must be an integer in 0..3"),
     ],
 )
 def test_datamodule_errors(kwargs, match):
