@@ -20,6 +20,9 @@ def resume_folds(path: Path | None, state: dict[str, Any], keys: tuple[str, ...]
     """The finished folds recorded in the checkpoint at ``path`` (none if it does not exist).
 
     ``defaults``: the value a key had before it existed, for checkpoints written without it.
+    Likewise a ``config`` (a :class:`~dlsr_torch.pipeline.PipelineConfig` dict) written before
+    some pipeline option existed reads as having that option's default, since a new option's
+    default keeps the behaviour from before it.
 
     Raises:
         ConfigError: the checkpoint was written by a run whose ``keys`` (config, split, folds,
@@ -31,6 +34,11 @@ def resume_folds(path: Path | None, state: dict[str, Any], keys: tuple[str, ...]
         return {}
     previous = json.loads(path.read_text())
     defaults = defaults or {}
+    if "config" in keys and isinstance(previous.get("config"), dict):
+        from dlsr_torch.pipeline import PipelineConfig
+
+        base = PipelineConfig().to_dict()
+        previous["config"] = {**{k: v for k, v in base.items() if k not in previous["config"]}, **previous["config"]}
     differ = [k for k in keys if previous.get(k, defaults.get(k)) != state[k]]
     if differ:
         raise ConfigError(f"checkpoint {path} belongs to another run ({', '.join(differ)} differ); remove it or pick another path")

@@ -47,6 +47,17 @@ def test_resume_gives_the_uninterrupted_result(ds_and_crops, tmp_path):
     with pytest.raises(ConfigError, match="belongs to another run"):
         nested_cross_validation(ds, CFG.replace(n_components=8), n_folds=2, n_inner_folds=2, grid=GRID, crops=crops,
                                 progress=False, checkpoint=ckpt)
+    # a checkpoint from before a pipeline option existed reads as that option's default ...
+    state = json.loads(ckpt.read_text())
+    del state["config"]["rotated_negatives"]
+    ckpt.write_text(json.dumps(state))
+    again = nested_cross_validation(ds, CFG, n_folds=2, n_inner_folds=2, grid=GRID, crops=crops, progress=False,
+                                    checkpoint=ckpt, stop_after=0)
+    assert [f["accuracy"] for f in again["folds"]] == [f["accuracy"] for f in full["folds"]]
+    # ... and does not match a run that sets it otherwise
+    with pytest.raises(ConfigError, match="config differ"):
+        nested_cross_validation(ds, CFG.replace(rotated_negatives=1), n_folds=2, n_inner_folds=2, grid=GRID, crops=crops,
+                                progress=False, checkpoint=ckpt)
 
 
 def test_object_wise_and_bad_split(ds_and_crops):
