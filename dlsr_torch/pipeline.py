@@ -94,8 +94,7 @@ class PipelineConfig:
                 raise ConfigError(f"{name} must be a positive integer, got {v!r}")
         if isinstance(self.random_negatives, bool) or not isinstance(self.random_negatives, int) or self.random_negatives < 0:
             raise ConfigError(f"random_negatives must be an integer >= 0, got {self.random_negatives!r}")
-        if isinstance(self.rotated_negatives, bool) or not isinstance(self.rotated_negatives, int) or not 0 <= self.rotated_negatives <= 3:
-            raise ConfigError(f"rotated_negatives must be an integer in 0..3, got {self.rotated_negatives!r}")
+        check_rotated_negatives(self.rotated_negatives)
         if self.patch_size > self.crop_size:
             raise ConfigError(f"patch_size ({self.patch_size}) must not exceed crop_size ({self.crop_size})")
         for name in ("C", "alpha", "zca_eps"):
@@ -234,6 +233,13 @@ def random_negative_rectangles(
 
 #: the turns of :func:`rotated_negative_rectangles`, in the order ``rotated_negatives`` takes them
 ROTATED_NEGATIVE_TURNS_DEG = (90.0, 45.0, 135.0)
+
+
+def check_rotated_negatives(n: Any) -> None:
+    """Raise :class:`ConfigError` unless ``n`` is a valid ``rotated_negatives`` (an integer in
+    ``0 .. len(ROTATED_NEGATIVE_TURNS_DEG)``)."""
+    if isinstance(n, bool) or not isinstance(n, int) or not 0 <= n <= len(ROTATED_NEGATIVE_TURNS_DEG):
+        raise ConfigError(f"rotated_negatives must be an integer in 0..{len(ROTATED_NEGATIVE_TURNS_DEG)}, got {n!r}")
 
 
 def rotated_negative_rectangles(positives: torch.Tensor, n: int = 3) -> torch.Tensor:

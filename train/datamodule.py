@@ -19,6 +19,7 @@ import torch
 from torch.utils.data import DataLoader, Sampler, TensorDataset
 
 from dlsr_torch.errors import ConfigError
+from dlsr_torch.pipeline import check_rotated_negatives
 
 __all__ = ["CornellDataModule", "EpochSeededSampler", "mix_seed"]
 
@@ -92,8 +93,7 @@ class CornellDataModule(pl.LightningDataModule):
                              ("random_negatives", random_negatives, 0)):
             if isinstance(v, bool) or not isinstance(v, int) or v < low:
                 raise ConfigError(f"{name} must be an integer >= {low}, got {v!r}")
-        if isinstance(rotated_negatives, bool) or not isinstance(rotated_negatives, int) or not 0 <= rotated_negatives <= 3:
-            raise ConfigError(f"rotated_negatives must be an integer in 0..3, got {rotated_negatives!r}")
+        check_rotated_negatives(rotated_negatives)
         self.save_hyperparameters()
         self.data_dir, self.split, self.n_folds, self.fold, self.seed = data_dir, split, n_folds, fold, seed
         self.crop_size, self.batch_size, self.num_workers = crop_size, batch_size, num_workers

@@ -57,6 +57,16 @@ def command() -> str:
     return " ".join(shlex.quote(a) for a in argv)
 
 
+def _section_pattern(name: str) -> re.Pattern:
+    return re.compile(re.escape(f"<!-- begin {name} -->") + r"(.*?)" + re.escape(f"<!-- end {name} -->"), re.S)
+
+
+def read_section(name: str) -> str | None:
+    """The current text of the section ``name`` of BENCHMARKS.md (between its markers), or None."""
+    m = _section_pattern(name).search(BENCHMARKS.read_text(encoding="utf-8")) if BENCHMARKS.exists() else None
+    return m.group(1) if m else None
+
+
 def write_section(name: str, body: str, cmd: str | None = None, *, dry_run: bool = False) -> None:
     """Replace (or append) the section ``name`` of BENCHMARKS.md with ``body`` (markdown);
     with ``dry_run`` (a script's ``--quick`` smoke run) only print ``body``."""
@@ -71,7 +81,7 @@ def write_section(name: str, body: str, cmd: str | None = None, *, dry_run: bool
         f"{body.strip()}\n{end}"
     )
     text = BENCHMARKS.read_text() if BENCHMARKS.exists() else HEADER
-    pattern = re.compile(re.escape(start) + r".*?" + re.escape(end), re.S)
+    pattern = _section_pattern(name)
     if pattern.search(text):
         text = pattern.sub(lambda _m: section, text)
     else:

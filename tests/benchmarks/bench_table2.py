@@ -33,7 +33,7 @@ from dlsr_torch.data import CornellDataset  # noqa: E402
 from dlsr_torch.evaluation.detection import detection_cross_validation  # noqa: E402
 from dlsr_torch.evaluation.tables import CODER_LABELS, LEARNER_LABELS  # noqa: E402
 from dlsr_torch.pipeline import ROTATED_NEGATIVE_TURNS_DEG, PipelineConfig  # noqa: E402
-from tests.benchmarks._report import markdown_table, write_section  # noqa: E402
+from tests.benchmarks._report import markdown_table, read_section, write_section  # noqa: E402
 
 SELECTED = ("nkm_n", "rp_n", "gsvq_st", "nkm_lars", "odl0_n")
 PAPER = {"image": 89.40, "object": 88.79}
@@ -69,20 +69,17 @@ def _score_top1(folds: list[dict]) -> str:
     return f"{statistics.fmean(100 * f['accuracy_score_top1'] for f in folds):.2f}"
 
 
-def _keep_measured(rows: list[list], head: str, benchmarks: Path, title: str) -> tuple[list[list], list[str]]:
-    """Merge the rows of ``title``'s section of ``benchmarks`` into ``rows``: a row that this run
+def _keep_measured(rows: list[list], head: str, title: str) -> tuple[list[list], list[str]]:
+    """Merge the rows of BENCHMARKS.md's section ``title`` into ``rows``: a row that this run
     could not fill ("not run", or absent because its checkpoint is missing) takes the section's
     value. The section must describe the same main run (the same paragraph ``head``), since the
     rows' labels are relative to it. Returns the merged rows and the kept rows' labels."""
-    import re
-
-    text = benchmarks.read_text(encoding="utf-8")
-    m = re.search(rf"<!-- begin {re.escape(title)} -->(.*?)<!-- end {re.escape(title)} -->", text, flags=re.S)
-    if m is None:
-        raise SystemExit(f"--keep-measured: {benchmarks} has no section {title!r}")
-    if head not in m.group(1):
+    section = read_section(title)
+    if section is None:
+        raise SystemExit(f"--keep-measured: BENCHMARKS.md has no section {title!r}")
+    if head not in section:
         raise SystemExit(f"--keep-measured: the section {title!r} describes another main run; run with its settings")
-    lines = [ln for ln in m.group(1).splitlines() if ln.startswith("| ")]
+    lines = [ln for ln in section.splitlines() if ln.startswith("| ")]
     old = [[c.strip() for c in ln.strip().strip("|").split("|")] for ln in lines[1:]]  # skip the header
     old = [r for r in old if not set(r[0]) <= set("-")]
     new_labels = {r[0] for r in rows if r[1] != "not run"}
@@ -217,7 +214,7 @@ def main() -> None:
     )
     kept = ""
     if args.keep_measured:
-        rows, kept_labels = _keep_measured(rows, head, ROOT / "BENCHMARKS.md", f"detection: Table 2, {args.split}-wise")
+        rows, kept_labels = _keep_measured(rows, head, f"detection: Table 2, {args.split}-wise")
         if kept_labels:
             kept = ("\n\nRows kept from this section as it was before this run (their checkpoints were not on this machine; "
                     f"their commands and dates are in the git history of BENCHMARKS.md): {'; '.join(kept_labels)}.")
