@@ -44,7 +44,8 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     warnings.simplefilter("ignore")
     from dlsr_torch.data import CornellDataset
-    from dlsr_torch.evaluation.tables import load_table_configs, read_benchmark_tables, run_recognition_table, table_markdown
+    from dlsr_torch.evaluation.tables import (CODER_LABELS, LEARNER_LABELS, load_table_configs, read_benchmark_tables,
+                                              run_recognition_table, table_markdown)
 
     ds = CornellDataset(args.data)
     configs = load_table_configs(args.configs, only=args.only.split(",") if args.only else None)
@@ -60,9 +61,11 @@ def main() -> None:
             raise SystemExit(f"--keep-measured: BENCHMARKS.md has no Table 1 {args.split}-wise section")
         carried = sorted(n for n, r in earlier["results"].items() if n in configs and not table["results"].get(n, {}).get("folds"))
         table["results"].update({n: earlier["results"][n] for n in carried})
-        ran = sorted(n for n, r in table["results"].items() if n not in carried and r.get("folds"))
-        kept = (f" {'The cells other than ' + ', '.join(ran) + ' are' if ran else 'All cells are'} kept from this section as written on {earlier['date']} "
-                "(their runs' checkpoints were not on this machine; that section's command and note are in git history).")
+        ran = [f"{LEARNER_LABELS[configs[n].learner]}-{CODER_LABELS[configs[n].coder]}"  # Table 1's names: R-mLARS
+               for n, r in sorted(table["results"].items()) if n not in carried and r.get("folds")]
+        kept = (f" {'The cells other than ' + ', '.join(ran) + ' are' if ran else 'All cells are'} kept from this section as it was "
+                "before this run (their runs' checkpoints were not on this machine; when they ran is in the note and the git "
+                "history of BENCHMARKS.md).")
     md = table_markdown(table)
     n_done = sum(r["complete"] for r in table["results"].values())
     partial = [f"{n} ({len(r['folds'])} of {args.folds} outer folds)" for n, r in table["results"].items() if not r["complete"] and r.get("folds")]
