@@ -45,7 +45,7 @@ import torch
 
 from dlsr_torch.errors import ConfigError, check_shape
 
-__all__ = ["DEFAULT_CONSENSUS_TOP", "DEFAULT_TEMPERATURE", "check_consensus", "consensus_order"]
+__all__ = ["DEFAULT_CONSENSUS_TOP", "DEFAULT_TEMPERATURE", "check_consensus", "consensus_order", "score_top1_corners"]
 
 #: how many of the best candidates take part (0 turns consensus off)
 DEFAULT_CONSENSUS_TOP = 300
@@ -139,3 +139,14 @@ def rank_with_consensus(
         "score_top1": rects[order[0]].double().tolist(),
         "moved": bool(new[0] != order[0]),
     }
+
+
+def score_top1_corners(detections) -> torch.Tensor:
+    """The highest-scoring candidate of a detection, ``(4, 2)`` float64 corners: the one its
+    ``info["consensus"]`` record names, or its own top-1 when it ran without consensus."""
+    from dlsr_torch.geometry import centre_to_corners
+
+    record = detections.info.get("consensus")
+    if record is None:
+        return detections.corners[0].double()
+    return centre_to_corners(torch.tensor([record["score_top1"]], dtype=torch.float64))[0]

@@ -27,7 +27,6 @@ import torch
 
 from dlsr_torch.evaluation._checkpoint import fold_bar, pending_folds, resume_folds, write_checkpoint
 from dlsr_torch.errors import ConfigError
-from dlsr_torch.geometry import centre_to_corners
 from dlsr_torch.pipeline import GraspRecognizer, PipelineConfig
 
 __all__ = ["detection_success", "make_detector", "evaluate_detection", "fit_detection_model", "detection_cross_validation", "DETECTORS"]
@@ -99,6 +98,8 @@ def evaluate_detection(
         detector's ``consensus``, also ``accuracy_score_top1`` and each image's
         ``success_score_top1``: those of the highest-scoring candidate of the same run.
     """
+    from dlsr_torch.detection.consensus import score_top1_corners
+
     det = make_detector(model, detector, **detector_kwargs)
     idx = list(range(len(dataset))) if indices is None else [int(i) for i in indices]
     it = idx
@@ -116,10 +117,8 @@ def evaluate_detection(
             "image_id": getattr(sample, "image_id", str(i)), "success": detection_success(d, sample.positives),
             "score": float(d.scores[0]), "top1": d.corners[0].tolist(), "seconds": seconds,
         })
-        consensus = d.info.get("consensus")
-        if consensus is not None:  # the same run's highest-score top-1, for the comparison
-            plain = centre_to_corners(torch.tensor([consensus["score_top1"]], dtype=torch.float64))
-            per_image[-1]["success_score_top1"] = detection_success(plain, sample.positives)
+        if "consensus" in d.info:  # the same run's highest-score top-1, for the comparison
+            per_image[-1]["success_score_top1"] = detection_success(score_top1_corners(d), sample.positives)
         if keep_detections:
             per_image[-1]["detections"] = d
     n = len(per_image)

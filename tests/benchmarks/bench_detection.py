@@ -34,11 +34,11 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
 from dlsr_torch.data import CornellDataset  # noqa: E402
+from dlsr_torch.detection.consensus import score_top1_corners  # noqa: E402
 from dlsr_torch.detection.exact import ExactDetector  # noqa: E402
 from dlsr_torch.detection.fast import FastDetector  # noqa: E402
 from dlsr_torch.evaluation.detection import detection_success, fit_detection_model  # noqa: E402
 from dlsr_torch.evaluation.recognition import _folds, crops_of_dataset  # noqa: E402
-from dlsr_torch.geometry import centre_to_corners  # noqa: E402
 from dlsr_torch.geometry.metric import rectangle_metric  # noqa: E402
 from dlsr_torch.pipeline import PipelineConfig  # noqa: E402
 from tests.benchmarks._report import markdown_table, write_section  # noqa: E402
@@ -60,12 +60,6 @@ def matmul_gflops(k: int, p: int = 288, n: int = 8192, repeats: int = 10, dtype:
 def _agree(a, b) -> bool:
     """Do two top-1 rectangles (corners ``(4, 2)``) match under the rectangle metric?"""
     return bool(rectangle_metric(a.double(), b.double()[None]))
-
-
-def _score_top1(det) -> torch.Tensor:
-    """The highest-scoring candidate's corners (the top-1 before consensus)."""
-    c = det.info.get("consensus")
-    return centre_to_corners(torch.tensor([c["score_top1"]], dtype=torch.float64))[0] if c else det.corners[0].double()
 
 
 def _pct(xs) -> str:
@@ -130,7 +124,7 @@ def main() -> None:
         fast_s.append(det.seconds)
         fast_gf.append(det.info["gflop"])
         fast_ok.append(detection_success(det, s.positives))
-        fast_ok_score.append(detection_success(_score_top1(det)[None], s.positives))
+        fast_ok_score.append(detection_success(score_top1_corners(det)[None], s.positives))
         print(f"fast  {s.image_id}: {det.seconds:.2f} s, {det.n_candidates} candidates, {det.info['n_maps']} maps, "
               f"{det.info['n_positions']} positions, {det.info['gflop']:.1f} GFLOP, top-1 correct {fast_ok[-1]}", flush=True)
         row = [s.image_id, det.n_candidates, det.info["n_positions"], f"{det.info['gflop']:.1f}", f"{det.seconds:.2f}", "", "", "", fast_ok[-1], ""]
@@ -138,9 +132,9 @@ def main() -> None:
             ref = exact.detect(s)
             exact_s.append(ref.seconds)
             exact_ok.append(detection_success(ref, s.positives))
-            exact_ok_score.append(detection_success(_score_top1(ref)[None], s.positives))
+            exact_ok_score.append(detection_success(score_top1_corners(ref)[None], s.positives))
             agree.append(_agree(det.corners[0], ref.corners[0]))
-            agree_score.append(_agree(_score_top1(det), _score_top1(ref)))
+            agree_score.append(_agree(score_top1_corners(det), score_top1_corners(ref)))
             if fast_rescored is not None:
                 det_r = fast_rescored.detect(s)
                 rescored_s.append(det_r.seconds)

@@ -3,7 +3,7 @@ import math
 import pytest
 import torch
 
-from dlsr_torch.detection.consensus import consensus_order, rank_with_consensus
+from dlsr_torch.detection.consensus import consensus_order, rank_with_consensus, score_top1_corners
 from dlsr_torch.detection.exact import ExactDetector
 from dlsr_torch.detection.fast import FastDetector
 from dlsr_torch.errors import ConfigError, ShapeError
@@ -100,6 +100,8 @@ def test_detectors_rerank_their_own_ranking(cls, tiny_model, tiny_dataset):
     det = cls(tiny_model, top_k=3, consensus=300, **COARSE).detect(sample)
     rec = det.info["consensus"]
     assert rec["score_top1"] == plain.rects[0].double().tolist()
+    assert torch.allclose(score_top1_corners(det), plain.corners[0].double())
+    assert torch.equal(score_top1_corners(plain), plain.corners[0].double())  # no consensus: its own top-1
     # the same re-ranking as consensus_order on the plain detector's ranking
     n = rec["n"]
     rects = plain.rects.double()
