@@ -146,7 +146,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     config = PipelineConfig(learner="nkm", coder="n", n_components=args.n_components, max_train_patches=50_000, C=0.01,
                             random_negatives=20, seed=args.seed)
     crops, mask, labels, _ = labelled_crops((ds[i] for i in train_idx), random_negatives=config.random_negatives, seed=args.seed,
-                                            rotated_negatives=config.rotated_negatives)
+                                            rotated_negatives=config.rotated_negatives, augment=config.augment)
     model = GraspRecognizer(config).fit(crops, mask, labels)
     from dlsr_torch.detection.prior import SizePrior
 
@@ -194,6 +194,7 @@ def train_recognizer(data: str, config, *, progress: bool = True, depth_source: 
     """Train a GraspRecognizer on every labelled rectangle of the root ``data``; returns
     (model, info dict)."""
     from dlsr_torch.data import CornellDataset
+    from dlsr_torch.crops import n_copies
     from dlsr_torch.pipeline import GraspRecognizer, labelled_crops
 
     t0 = time.perf_counter()
@@ -201,7 +202,7 @@ def train_recognizer(data: str, config, *, progress: bool = True, depth_source: 
     samples = (ds[i] for i in range(len(ds)))
     crops, mask, labels, _ = labelled_crops(samples, size=config.crop_size, progress=_progress(progress, len(ds), "crops"),
                                             random_negatives=config.random_negatives, seed=config.seed,
-                                            rotated_negatives=config.rotated_negatives)
+                                            rotated_negatives=config.rotated_negatives, augment=config.augment)
     t_crops = time.perf_counter()
     model = GraspRecognizer(config)
     model.features.fit(crops, mask)
@@ -217,8 +218,10 @@ def train_recognizer(data: str, config, *, progress: bool = True, depth_source: 
     info = {
         "data": str(Path(data).resolve()),
         "n_images": len(ds),
-        "n_rectangles": int(labels.numel()),
-        "n_positive": int(labels.sum()),
+        # rectangles, not crops: with symmetry copies (config.augment) each rectangle gives n_copies crops
+        "n_rectangles": int(labels.numel()) // n_copies(config.augment),
+        "n_positive": int(labels.sum()) // n_copies(config.augment),
+        "n_training_crops": int(labels.numel()),
         "train_accuracy": train_acc,
         "seconds": {"crops": t_crops - t0, "dictionary": t_dict - t_crops, "features_and_svm": t_end - t_dict, "total": t_end - t0},
         "size_prior": prior,

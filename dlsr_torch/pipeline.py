@@ -27,6 +27,7 @@ import torch
 from torch import nn
 
 from dlsr_torch.coding.natural import Coder, CoderSpec, check_learner_coder, resolve_coder
+from dlsr_torch.crops.symmetry import check_augment, symmetry_copies
 from dlsr_torch.errors import ConfigError, NotFittedError, check_float, check_shape
 from dlsr_torch.pooling import QuadrantSumPool
 
@@ -65,6 +66,15 @@ class PipelineConfig:
             labelled rectangles only, as the paper's recognition experiments do; detection
             models benefit from them, since a detector scores many rectangles unlike any
             labelled one. Recognition accuracy is always measured on labelled rectangles.
+        rotated_negatives: per positive, this many turned copies as negatives
+            (:func:`rotated_negative_rectangles`, 0 to 3).
+        augment: symmetry copies of every training crop, from ``["turn", "mirror"]``
+            (:mod:`dlsr_torch.crops.symmetry`): the grasp turned by 180 degrees, and the grasp
+            mirrored (normals reflected). ``[]``, the default, trains on the crops as the paper
+            does. The copies are made where training crops are built (:func:`labelled_crops`
+            with ``augment=``, the cross-validations, the mining, the CLI and Lightning
+            training); ``GraspRecognizer.fit`` trains on the crops it is given. Test crops are
+            never copied.
         seed: seed of every random draw of ``fit``.
     """
 
@@ -84,6 +94,7 @@ class PipelineConfig:
     chunk_size: int = 256
     random_negatives: int = 0
     rotated_negatives: int = 0
+    augment: list = field(default_factory=list)
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -95,6 +106,7 @@ class PipelineConfig:
         if isinstance(self.random_negatives, bool) or not isinstance(self.random_negatives, int) or self.random_negatives < 0:
             raise ConfigError(f"random_negatives must be an integer >= 0, got {self.random_negatives!r}")
         check_rotated_negatives(self.rotated_negatives)
+        self.augment = check_augment(self.augment)
         if self.patch_size > self.crop_size:
             raise ConfigError(f"patch_size ({self.patch_size}) must not exceed crop_size ({self.crop_size})")
         for name in ("C", "alpha", "zca_eps"):
@@ -282,6 +294,8 @@ def labelled_crops(
     random_negatives: int = 0,
     seed: int = 0,
     rotated_negatives: int = 0,
+    augment: list | tuple = (),
+    return_angles: bool = False,
 ):
     """Crops of every positive and negative rectangle of ``samples``.
 
@@ -290,12 +304,20 @@ def labelled_crops(
             :func:`random_negative_rectangles`, drawn with a generator seeded by ``(seed, i)``.
         rotated_negatives: per positive, this many turned copies as negatives
             (:func:`rotated_negative_rectangles`), after the random ones.
+        augment: symmetry copies of every crop (:func:`dlsr_torch.crops.symmetry_copies`), for
+            training sets: the result is the ``N`` crops, then each copy of all of them.
+        return_angles: also return each crop's rectangle angle (for copies made later).
 
     Returns:
         crops ``(N, C, S, S)``, crop_mask ``(N, S, S)``, labels ``(N,)`` bool (True = grasp),
-        image_index ``(N,)`` int64 (position of the sample in the iteration).
+        image_index ``(N,)`` int64 (position of the sample in the iteration), and with
+        ``return_angles`` theta ``(N,)`` float64 (radians, wrapped to ``[-π/2, π/2)``); ``N``
+        counts the copies.
     """
-    all_c, all_m, all_y, all_i = [], [], [], []
+    from dlsr_torch.geometry import corners_to_centre
+
+    augment = check_augment(augment)
+    all_c, all_m, all_y, all_i, all_t = [], [], [], [], []
     it = samples if progress is None else progress(samples)
     for i, s in enumerate(it):
         corners = torch.cat([s.positives.double(), s.negatives.double()])
@@ -309,9 +331,14 @@ def labelled_crops(
         y = torch.zeros(corners.shape[0], dtype=torch.bool)
         y[: s.positives.shape[0]] = True
         all_c.append(c), all_m.append(m), all_y.append(y), all_i.append(torch.full((corners.shape[0],), i, dtype=torch.long))
+        all_t.append(corners_to_centre(corners)[:, 2] if corners.shape[0] else torch.zeros(0, dtype=torch.float64))
     if not all_c:
         raise ValueError("samples is empty: no image to take rectangles from")
-    return torch.cat(all_c), torch.cat(all_m), torch.cat(all_y), torch.cat(all_i)
+    crops, mask, labels, index, theta = (torch.cat(t) for t in (all_c, all_m, all_y, all_i, all_t))
+    if augment:
+        crops, mask, source = symmetry_copies(crops, mask, theta, augment)
+        labels, index, theta = labels[source], index[source], theta[source]
+    return (crops, mask, labels, index, theta) if return_angles else (crops, mask, labels, index)
 
 
 # ------------------------------------------------------------------------------------------------

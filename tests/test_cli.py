@@ -80,6 +80,10 @@ def test_train_honours_the_configs_negatives(synthetic_root):
     _, info = train_recognizer(synthetic_root, config, progress=False)
     assert n_turned > 0 and info["n_rectangles"] == n_labelled + n_turned
     assert info["n_positive"] == sum(ds[i].positives.shape[0] for i in range(len(ds)))
+    copied = config.replace(rotated_negatives=0, augment=["turn", "mirror"])
+    _, info = train_recognizer(synthetic_root, copied, progress=False)
+    assert info["n_rectangles"] == n_labelled and info["n_training_crops"] == 4 * n_labelled
+    assert info["n_positive"] == sum(ds[i].positives.shape[0] for i in range(len(ds)))
 
 
 def test_errors_are_reported(tmp_path, capsys):

@@ -202,3 +202,45 @@ def test_labelled_crops_add_rotated_negatives(synthetic_root):
     for bad in (-1, 4, True, 1.0):
         with pytest.raises(ConfigError, match="rotated_negatives must be an integer in 0..3"):
             PipelineConfig(rotated_negatives=bad)
+
+
+def test_labelled_crops_with_symmetry_copies(synthetic_root):
+    from dlsr_torch.crops import mirror_crops, turn_crops
+    from dlsr_torch.data import CornellDataset
+    from dlsr_torch.geometry import corners_to_centre
+
+    ds = CornellDataset(synthetic_root)
+    samples = [ds[0], ds[1]]
+    c, m, y, i, th = labelled_crops(samples, return_angles=True)
+    rects = torch.cat([torch.cat([s.positives, s.negatives]).double() for s in samples])
+    torch.testing.assert_close(th, corners_to_centre(rects)[:, 2])
+    ac, am, ay, ai, ath = labelled_crops(samples, augment=["turn", "mirror"], return_angles=True)
+    n = y.numel()
+    assert ac.shape[0] == 4 * n and torch.equal(ay, y.repeat(4)) and torch.equal(ai, i.repeat(4)) and torch.equal(ath, th.repeat(4))
+    assert torch.equal(ac[:n], c) and torch.equal(ac[n:2 * n], turn_crops(c, m)[0])
+    assert torch.equal(ac[2 * n:3 * n], mirror_crops(c, m, th)[0]) and torch.equal(am[2 * n:3 * n], m.flip(-1))
+    assert len(labelled_crops(samples, augment=["turn"])) == 4  # the default return has no angles
+
+
+def test_config_augment_is_checked_canonical_and_saved(tmp_path, synthetic_root):
+    from dlsr_torch.io import load_model, save_model
+
+    cfg = PipelineConfig(augment=["mirror", "turn"])
+    assert cfg.augment == ["turn", "mirror"] and PipelineConfig().augment == []
+    assert PipelineConfig.from_dict(cfg.to_dict()) == cfg
+    for bad, match in (("turn", "augment must be a list"), (["flip"], "unknown augment"), (["turn", "turn"], "twice")):
+        with pytest.raises(ConfigError, match=match):
+            PipelineConfig(augment=bad)
+    path = tmp_path / "cfg.yaml"
+    path.write_text("learner: nkm\ncoder: n\naugment: [mirror]\n")
+    assert PipelineConfig.from_yaml(path).augment == ["mirror"]
+    from dlsr_torch.data import CornellDataset
+
+    ds = CornellDataset(synthetic_root)
+    small = PipelineConfig(learner="nkm", coder="n", n_components=8, max_train_patches=5000, augment=["turn", "mirror"])
+    crops, mask, labels, _ = labelled_crops([ds[0], ds[1]], augment=small.augment)
+    model = GraspRecognizer(small).fit(crops, mask, labels)
+    save_model(model, tmp_path / "m")
+    back = load_model(tmp_path / "m")
+    assert back.config.augment == ["turn", "mirror"]
+    torch.testing.assert_close(back.decision_function(crops[:5], mask[:5]), model.decision_function(crops[:5], mask[:5]), atol=0, rtol=0)

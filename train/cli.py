@@ -22,6 +22,7 @@ class DLSRCLI(LightningCLI):
     def add_arguments_to_parser(self, parser) -> None:
         parser.link_arguments("model.random_negatives", "data.random_negatives")
         parser.link_arguments("model.rotated_negatives", "data.rotated_negatives")
+        parser.link_arguments("model.augment", "data.augment")
 
 
 def main(args: list[str] | dict[str, Any] | None = None, run: bool = True) -> LightningCLI:

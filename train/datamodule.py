@@ -19,6 +19,7 @@ import torch
 from torch.utils.data import DataLoader, Sampler, TensorDataset
 
 from dlsr_torch.errors import ConfigError
+from dlsr_torch.crops import check_augment
 from dlsr_torch.pipeline import check_rotated_negatives
 
 __all__ = ["CornellDataModule", "EpochSeededSampler", "mix_seed"]
@@ -67,6 +68,9 @@ class CornellDataModule(pl.LightningDataModule):
         rotated_negatives: per training grasp, this many turned copies as non-grasps
             (:func:`dlsr_torch.pipeline.rotated_negative_rectangles`, 0 to 3); linked to the
             model's ``rotated_negatives`` like ``random_negatives``.
+        augment: symmetry copies of every training crop (``["turn", "mirror"]``,
+            :mod:`dlsr_torch.crops.symmetry`); linked to the model's ``augment``. Held-out crops
+            are never copied.
     """
 
     def __init__(
@@ -81,6 +85,7 @@ class CornellDataModule(pl.LightningDataModule):
         num_workers: int = 0,
         random_negatives: int = 0,
         rotated_negatives: int = 0,
+        augment: list[str] = [],  # noqa: B006 (never mutated: check_augment copies it)
     ):
         super().__init__()
         if split not in ("image", "object"):
@@ -94,6 +99,7 @@ class CornellDataModule(pl.LightningDataModule):
             if isinstance(v, bool) or not isinstance(v, int) or v < low:
                 raise ConfigError(f"{name} must be an integer >= {low}, got {v!r}")
         check_rotated_negatives(rotated_negatives)
+        self.augment = check_augment(augment or [])
         self.save_hyperparameters()
         self.data_dir, self.split, self.n_folds, self.fold, self.seed = data_dir, split, n_folds, fold, seed
         self.crop_size, self.batch_size, self.num_workers = crop_size, batch_size, num_workers
@@ -115,12 +121,13 @@ class CornellDataModule(pl.LightningDataModule):
             folds = object_wise_folds(dataset.object_ids, n_folds=self.n_folds, seed=self.seed)
         return folds[self.fold]
 
-    def _crops(self, dataset, index: torch.Tensor, random_negatives: int = 0, rotated_negatives: int = 0) -> TensorDataset:
+    def _crops(self, dataset, index: torch.Tensor, random_negatives: int = 0, rotated_negatives: int = 0,
+               augment: list[str] | tuple = ()) -> TensorDataset:
         from dlsr_torch.pipeline import labelled_crops
 
         crops, mask, labels, _ = labelled_crops((dataset[int(i)] for i in index), size=self.crop_size,
                                                 random_negatives=random_negatives, seed=self.seed,
-                                                rotated_negatives=rotated_negatives)
+                                                rotated_negatives=rotated_negatives, augment=augment)
         return TensorDataset(crops, mask, labels)
 
     def setup(self, stage: str | None = None) -> None:
@@ -131,7 +138,7 @@ class CornellDataModule(pl.LightningDataModule):
 
         dataset = CornellDataset(self.data_dir)
         self.train_images, self.val_images = self._split(dataset)
-        self.train_set = self._crops(dataset, self.train_images, self.random_negatives, self.rotated_negatives)
+        self.train_set = self._crops(dataset, self.train_images, self.random_negatives, self.rotated_negatives, self.augment)
         self.val_set = self._crops(dataset, self.val_images) if self.val_images.numel() else None
 
     def train_dataloader(self) -> DataLoader:

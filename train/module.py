@@ -97,6 +97,7 @@ class DLSRRecognitionModule(pl.LightningModule):
         chunk_size: int = 256,
         random_negatives: int = 0,
         rotated_negatives: int = 0,
+        augment: list[str] = [],  # noqa: B006 (never mutated: check_augment copies it)
         seed: int = 0,
         dictionary_epochs: int = 1,
     ):
@@ -112,7 +113,8 @@ class DLSRRecognitionModule(pl.LightningModule):
             learner=learner, coder=coder, n_components=n_components, alpha=alpha, n_nonzero_coefs=n_nonzero_coefs,
             tau=tau, C=C, crop_size=crop_size, patch_size=patch_size, n_channels=n_channels, zca_eps=zca_eps,
             max_train_patches=max_train_patches, learner_kwargs=learner_kwargs, chunk_size=chunk_size,
-            random_negatives=random_negatives, rotated_negatives=rotated_negatives, seed=seed,
+            random_negatives=random_negatives, rotated_negatives=rotated_negatives, augment=augment or [],
+            seed=seed,
         )
         self.dictionary_epochs = dictionary_epochs
         self.recognizer = GraspRecognizer(self.config)

@@ -30,6 +30,7 @@ from typing import Any, Iterable
 
 import torch
 
+from dlsr_torch.crops.symmetry import n_copies
 from dlsr_torch.errors import ConfigError
 
 __all__ = ["hard_negative_crops", "detector_negative_crops", "detector_crops", "fit_with_hard_negatives", "MINING_SOURCES"]
@@ -46,6 +47,7 @@ def hard_negative_crops(
     per_image: int = 10,
     generator: torch.Generator,
     radius: float = 60.0,
+    augment: list | tuple = (),
 ) -> tuple[torch.Tensor, torch.Tensor, int]:
     """The ``per_image`` best-scoring non-grasps among ``n_candidates`` random candidates.
 
@@ -57,10 +59,11 @@ def hard_negative_crops(
         per_image: how many of them to keep.
         generator: the source of randomness.
         radius: candidate centres lie within this many pixels of a labelled grasp's centre.
+        augment: symmetry copies of the kept crops, appended (:func:`_with_copies`).
 
     Returns:
         ``crops (n, C, S, S)``, ``crop_mask (n, S, S)`` and the number of kept candidates that
-        the model scored as grasps (score > 0), ``n <= per_image``.
+        the model scored as grasps (score > 0), ``n <= per_image`` (times the copies).
     """
     from dlsr_torch.pipeline import random_negative_rectangles, rectangle_crops
 
@@ -71,7 +74,21 @@ def hard_negative_crops(
         return crops, mask, 0
     scores = model.decision_function(crops, mask)
     top = torch.sort(scores, descending=True, stable=True).indices[:per_image]
-    return crops[top], mask[top], int((scores[top] > 0).sum())
+    crops, mask, _ = _with_copies(crops[top], mask[top], cand[top], augment)
+    return crops, mask, int((scores[top] > 0).sum())
+
+
+def _with_copies(crops: torch.Tensor, mask: torch.Tensor, corners: torch.Tensor, augment) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The crops of ``corners (n, 4, 2)`` and their symmetry copies
+    (:func:`dlsr_torch.crops.symmetry_copies`, ``augment`` as ``PipelineConfig.augment``), and the
+    source index of each row."""
+    from dlsr_torch.crops import symmetry_copies
+    from dlsr_torch.geometry import corners_to_centre
+
+    if not augment:
+        return crops, mask, torch.arange(crops.shape[0])
+    theta = corners_to_centre(corners.double())[:, 2] if corners.shape[0] else torch.zeros(0, dtype=torch.float64)
+    return symmetry_copies(crops, mask, theta, augment)
 
 
 def detector_negative_crops(detector: Any, sample: Any, *, per_image: int = 10) -> tuple[torch.Tensor, torch.Tensor, int]:
@@ -91,7 +108,8 @@ def detector_negative_crops(detector: Any, sample: Any, *, per_image: int = 10) 
     return crops, mask, n_fp
 
 
-def detector_crops(detector: Any, sample: Any, *, negatives: int = 10, positives: int = 0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, int]:
+def detector_crops(detector: Any, sample: Any, *, negatives: int = 10, positives: int = 0,
+                   augment: list | tuple = ()) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, int]:
     """The detector's best candidates on ``sample``, labelled by the rectangle metric.
 
     The ``negatives`` best candidates that fail the metric against the image's grasps (false
@@ -104,10 +122,12 @@ def detector_crops(detector: Any, sample: Any, *, negatives: int = 10, positives
         detector: a detector whose ``top_k`` bounds the pool searched.
         sample: a training image (``rgb``, ``depth``, ``depth_mask``, ``positives``).
         negatives, positives: how many of each to keep, best first.
+        augment: symmetry copies of the kept crops, appended with their labels.
 
     Returns:
         ``crops (n, C, S, S)``, ``crop_mask (n, S, S)``, ``labels (n,)`` bool (the negatives
-        first) and how many of the negatives the detector scored above 0.
+        first, then each copy in the same order) and how many of the negatives the detector
+        scored above 0.
     """
     from dlsr_torch.geometry import rectangle_metric_batch
     from dlsr_torch.pipeline import rectangle_crops
@@ -118,9 +138,11 @@ def detector_crops(detector: Any, sample: Any, *, negatives: int = 10, positives
     neg = (~correct).nonzero().flatten()[:negatives]
     pos = correct.nonzero().flatten()[:positives]
     keep = torch.cat([neg, pos])
-    crops, mask = rectangle_crops(sample, corners[keep].to(sample.positives.dtype), size=detector.model.config.crop_size)
+    kept = corners[keep].to(sample.positives.dtype)
+    crops, mask = rectangle_crops(sample, kept, size=detector.model.config.crop_size)
     labels = torch.cat([torch.zeros(neg.numel(), dtype=torch.bool), torch.ones(pos.numel(), dtype=torch.bool)])
-    return crops, mask, labels, int((det.scores[neg] > 0).sum())
+    crops, mask, src = _with_copies(crops, mask, kept, augment)
+    return crops, mask, labels[src], int((det.scores[neg] > 0).sum())
 
 
 def fit_with_hard_negatives(
@@ -206,10 +228,13 @@ def fit_with_hard_negatives(
         for s in samples:
             if s.positives.shape[0] == 0:
                 continue
+            # the mined crops get the symmetry copies the training crops have (config.augment)
             if detector is not None:
-                c, m, lab, fp = detector_crops(detector, s, negatives=per_image, positives=positives_per_image)
+                c, m, lab, fp = detector_crops(detector, s, negatives=per_image, positives=positives_per_image,
+                                               augment=model.config.augment)
             else:
-                c, m, fp = hard_negative_crops(model, s, n_candidates=n_candidates, per_image=per_image, generator=g, radius=radius)
+                c, m, fp = hard_negative_crops(model, s, n_candidates=n_candidates, per_image=per_image, generator=g, radius=radius,
+                                               augment=model.config.augment)
                 lab = torch.zeros(c.shape[0], dtype=torch.bool)
             if c.shape[0]:
                 new_f.append(model.features(c, m))
@@ -221,8 +246,9 @@ def fit_with_hard_negatives(
         feats = torch.cat([feats, extra])
         y = torch.cat([y, extra_y.to(y.dtype)])
         model.fit_head(feats, y)
-        mined.append(int((~extra_y).sum()))
-        mined_pos.append(int(extra_y.sum()))
+        copies = n_copies(model.config.augment)  # the records count mined rectangles, not their copies
+        mined.append(int((~extra_y).sum()) // copies)
+        mined_pos.append(int(extra_y.sum()) // copies)
         fps.append(n_fp)
     out = {"rounds": len(mined), "source": source, "mined": mined, "false_positives": fps, "n_train": int(y.shape[0]),
            "features": (feats, y)}

@@ -157,7 +157,8 @@ def fit_detection_model(
     Args:
         dataset: the :class:`~dlsr_torch.data.CornellDataset`.
         config: the pipeline; its ``seed`` is replaced by ``seed``.
-        train: the training images' crops (``crops_of_dataset(...).subset(train_indices)``).
+        train: the training images' crops (``crops_of_dataset(...).subset(train_indices)``),
+            without symmetry copies: ``config.augment``'s are made here.
         train_indices: the training images' indices in ``dataset``.
         seed: seeds the dictionary learning and the mining.
         detector_kwargs, hard_negatives, detector_negatives, detector_positives, size_prior: as
@@ -167,6 +168,7 @@ def fit_detection_model(
         ``(model, detector_kwargs, mined)``: the fitted model, the detector's keyword arguments
         with the fitted ``size_prior`` added, and each mining source's record.
     """
+    train = train.augmented(config.augment)  # symmetry copies of the training crops (PipelineConfig.augment)
     model = GraspRecognizer(config.replace(seed=seed))
     model.fit(train.crops, train.mask, train.labels)
     kwargs = dict(detector_kwargs or {})

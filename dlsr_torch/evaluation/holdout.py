@@ -79,7 +79,7 @@ def fit_on_holdout(
         train = train[: int(max_train_images)]
     crops, mask, labels, _ = labelled_crops((dataset[i] for i in train), size=config.crop_size,
                                             random_negatives=config.random_negatives, seed=config.seed,
-                                            rotated_negatives=config.rotated_negatives)
+                                            rotated_negatives=config.rotated_negatives, augment=config.augment)
     model = GraspRecognizer(config).fit(crops, mask, labels)
     train_acc = float((model.predict(crops, mask) == labels).double().mean())
     scored = test if max_test_images is None else test[: int(max_test_images)]

@@ -47,11 +47,24 @@ class LabelledCrops:
     labels: torch.Tensor  # (N,) bool
     image_index: torch.Tensor  # (N,) long, index of the image in the dataset
     n_images: int
+    theta: torch.Tensor | None = None  # (N,) float64, the rectangles' angles (for symmetry copies)
 
     def subset(self, images: Sequence[int] | torch.Tensor) -> "LabelledCrops":
         images = torch.as_tensor(images, dtype=torch.long)
         keep = torch.isin(self.image_index, images)
-        return LabelledCrops(self.crops[keep], self.mask[keep], self.labels[keep], self.image_index[keep], len(images))
+        theta = None if self.theta is None else self.theta[keep]
+        return LabelledCrops(self.crops[keep], self.mask[keep], self.labels[keep], self.image_index[keep], len(images), theta)
+
+    def augmented(self, augment: Sequence[str]) -> "LabelledCrops":
+        """These crops and their symmetry copies (:func:`dlsr_torch.crops.symmetry_copies`), for
+        a training set; each copy keeps its crop's label and image. ``[]``: ``self``."""
+        from dlsr_torch.crops import symmetry_copies
+
+        if not augment:
+            return self
+        crops, mask, src = symmetry_copies(self.crops, self.mask, self.theta, augment)
+        theta = None if self.theta is None else self.theta[src]
+        return LabelledCrops(crops, mask, self.labels[src], self.image_index[src], self.n_images, theta)
 
 
 def crops_of_dataset(dataset, *, size: int = 24, progress: bool = False, random_negatives: int = 0, seed: int = 0,
@@ -66,9 +79,9 @@ def crops_of_dataset(dataset, *, size: int = 24, progress: bool = False, random_
 
         prog = lambda it: tqdm(it, total=len(dataset), desc="crops", unit="img", leave=False)  # noqa: E731
     samples = (dataset[i] for i in range(len(dataset)))
-    crops, mask, labels, index = labelled_crops(samples, size=size, progress=prog, random_negatives=random_negatives, seed=seed,
-                                                 rotated_negatives=rotated_negatives)
-    return LabelledCrops(crops, mask, labels, index, len(dataset))
+    crops, mask, labels, index, theta = labelled_crops(samples, size=size, progress=prog, random_negatives=random_negatives, seed=seed,
+                                                        rotated_negatives=rotated_negatives, return_angles=True)
+    return LabelledCrops(crops, mask, labels, index, len(dataset), theta)
 
 
 @dataclass
@@ -249,7 +262,8 @@ def nested_cross_validation(
     bar = fold_bar(progress, n_folds, len(state["folds"]), f"{config.learner}-{config.coder} {split}-wise CV")
     for k, train_img, test_img in pending_folds(outer, state["folds"], stop_after):
         tf = time.perf_counter()
-        train, test = data.subset(train_img), data.subset(test_img)
+        # symmetry copies (config.augment) of the training part only; the test crops stay as labelled
+        train, test = data.subset(train_img).augmented(config.augment), data.subset(test_img)
         fold_cfg = config.replace(seed=seed * 1000 + k)
         model = GraspRecognizer(fold_cfg)
         t_dict = time.perf_counter()

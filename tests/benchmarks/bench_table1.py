@@ -37,6 +37,9 @@ def main() -> None:
     ap.add_argument("--dry-run", action="store_true", help="print the section instead of writing it")
     ap.add_argument("--report-only", action="store_true", help="compute nothing: the table from the checkpoints (unfinished cells partial)")
     ap.add_argument("--note", default="", help="a sentence on the runs' conditions, appended to the section")
+    ap.add_argument("--augment", default="",
+                    help="comma-separated symmetry copies of the training crops (turn,mirror; PipelineConfig.augment): "
+                         "checkpoints under <out>_<copies>, and a section of its own")
     ap.add_argument("--keep-measured", action="store_true",
                     help="cells with no finished fold in the checkpoints keep their value from this split's section of BENCHMARKS.md "
                          "(e.g. on a machine without the earlier runs' checkpoints); the note names them")
@@ -49,12 +52,18 @@ def main() -> None:
 
     ds = CornellDataset(args.data)
     configs = load_table_configs(args.configs, only=args.only.split(",") if args.only else None)
+    augment = [a for a in args.augment.split(",") if a]
+    if augment:
+        configs = {k: v.replace(augment=augment) for k, v in configs.items()}
+        args.out += "_" + "_".join(configs[next(iter(configs))].augment)
     if args.quick:
         configs = {k: v.replace(n_components=32, max_train_patches=20_000) for k, v in configs.items()}
         args.folds, args.inner_folds, args.out = 2, 2, args.out + "_quick"
     table = run_recognition_table(ds, configs, args.out, split=args.split, n_folds=args.folds, n_inner_folds=args.inner_folds,
                                   stop_after=0 if args.report_only else None)
     kept = ""
+    if args.keep_measured and augment:
+        raise SystemExit("--keep-measured keeps cells of the main Table 1 sections, not of the --augment ones")
     if args.keep_measured:
         earlier = read_benchmark_tables(ROOT / "BENCHMARKS.md").get(args.split)
         if earlier is None:
@@ -79,13 +88,18 @@ def main() -> None:
         + "the previous C's solution (the same optimum and stopping rule, `fit_l2svm(init=)`); each learner's "
         + "dictionaries are learned once per outer fold and shared by its coders, and a combination's wall time "
         + "includes them."
+        + (f" Every training crop (inner and outer folds) is used with its symmetry copies ({' and '.join(augment)}; "
+           "`PipelineConfig.augment`, `dlsr_torch.crops.symmetry`): the 180-degree turn and the mirror image with the normals "
+           "reflected, 4 crops per training rectangle with both; the test rectangles are scored as labelled. The paper trains "
+           "on the labelled rectangles only, so the main Table 1 sections do too." if augment else "")
         + (f" Partial cells (the run was stopped): {', '.join(partial)}." if partial else "")
         + (" Reported from the checkpoints of earlier runs of this script (same grid, folds and seed; their threads as "
            "on the machine line)." if args.report_only else "")
         + kept
         + (f" {args.note}" if args.note else "")
     )
-    write_section(f"recognition: Table 1, {args.split}-wise", body, dry_run=args.quick or args.dry_run)
+    title = f"recognition: Table 1, {args.split}-wise" + (", with symmetry copies" if augment else "")
+    write_section(title, body, dry_run=args.quick or args.dry_run)
 
 
 if __name__ == "__main__":

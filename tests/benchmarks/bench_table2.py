@@ -40,14 +40,15 @@ PAPER = {"image": 89.40, "object": 88.79}
 NOT_FAST = ("lars", "mlars", "momp")
 
 
-def _ckpt(out: Path, name: str, split: str, prior: bool, det: int, pos: int, cons: int = 0, temp: float = 1.0, rot: int = 0) -> Path:
+def _ckpt(out: Path, name: str, split: str, prior: bool, det: int, pos: int, cons: int = 0, temp: float = 1.0, rot: int = 0,
+          aug: tuple = ()) -> Path:
     """Checkpoint of one run: ``_noprior`` without the size prior, ``_det{N}`` with detector-mined
     negatives, ``_pos{N}`` with detector-mined positives, ``_rot{N}`` with N turned copies of each
-    positive as negatives, ``_c{N}`` with consensus over the best N (``_T{t}`` at a temperature
-    other than 1)."""
+    positive as negatives, ``_aug-turn-mirror`` with symmetry copies of the training crops,
+    ``_c{N}`` with consensus over the best N (``_T{t}`` at a temperature other than 1)."""
     tail = f"_c{cons}" + (f"_T{temp:g}" if temp != 1.0 else "") if cons else ""
     return out / (f"{name}_{split}{'' if prior else '_noprior'}{f'_det{det}' if det else ''}{f'_pos{pos}' if pos else ''}"
-                  f"{f'_rot{rot}' if rot else ''}{tail}.json")
+                  f"{f'_rot{rot}' if rot else ''}{'_aug-' + '-'.join(aug) if aug else ''}{tail}.json")
 
 
 def _cv_folds(ds, config, args, ckpt: Path, *, size_prior: float, detector_negatives: int, compute: bool,
@@ -121,6 +122,10 @@ def main() -> None:
                     help="per labelled grasp, this many copies turned by 90, 45, 135 deg as non-grasps (PipelineConfig.rotated_negatives)")
     ap.add_argument("--compare-rotated", type=int, default=0,
                     help="also report, as other rows, the runs with N turned negatives (as far as their checkpoints went)")
+    ap.add_argument("--augment", default="",
+                    help="comma-separated symmetry copies of every training crop (turn,mirror; PipelineConfig.augment)")
+    ap.add_argument("--compare-augment", action="store_true",
+                    help="also report, as other rows, the runs without (or with) the --augment copies (as far as their checkpoints went)")
     ap.add_argument("--keep-measured", action="store_true",
                     help="rows whose checkpoints are not here keep their values from this split's section of BENCHMARKS.md, "
                          "which must describe the same main run; the section says which rows were kept")
@@ -137,10 +142,15 @@ def main() -> None:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     rows, notes = [], []
+    from dlsr_torch.crops import check_augment
+
+    augment = tuple(check_augment([a for a in args.augment.split(",") if a]))
+    augments = {augment, ()} if args.compare_augment else {augment}
     for name in args.only.split(","):
         config = PipelineConfig.from_yaml(ROOT / "configs" / "recognition" / f"{name}.yaml").replace(random_negatives=args.random_negatives)
-        configs = {rot: config.replace(rotated_negatives=rot) for rot in {args.rotated_negatives, args.compare_rotated, 0}}
-        config = configs[args.rotated_negatives]
+        configs = {(rot, aug): config.replace(rotated_negatives=rot, augment=list(aug))
+                   for rot in {args.rotated_negatives, args.compare_rotated, 0} for aug in augments}
+        config = configs[args.rotated_negatives, augment]
         label = f"{LEARNER_LABELS[config.learner]}-{CODER_LABELS[config.coder]}"  # Table 1's names: ODL-0-N, NKM-LARS
         if config.coder in NOT_FAST:
             rows.append([label, "not run", "", "", "", ""])
@@ -148,7 +158,7 @@ def main() -> None:
             continue
         t = time.perf_counter()
         ckpt = _ckpt(out, name, args.split, bool(args.size_prior), args.detector_negatives, args.detector_positives,
-                     args.consensus, args.consensus_temperature, args.rotated_negatives)
+                     args.consensus, args.consensus_temperature, args.rotated_negatives, augment)
         folds = _cv_folds(ds, config, args, ckpt, size_prior=args.size_prior, detector_negatives=args.detector_negatives,
                           detector_positives=args.detector_positives, consensus=args.consensus, compute=not args.report_only)
         if not folds:
@@ -167,12 +177,13 @@ def main() -> None:
         print(label, rows[-1], f"[{time.perf_counter() - t:.0f} s this call]", flush=True)
         # the same combination's other runs (with or without the prior, the detector negatives and
         # positives), as far as they went
-        main_run = (bool(args.size_prior), args.detector_negatives, args.detector_positives, args.consensus, args.rotated_negatives)
-        runs = {(p, d, q, c, r) for p in (True, False) for d in (args.detector_negatives, 0)
+        main_run = (bool(args.size_prior), args.detector_negatives, args.detector_positives, args.consensus, args.rotated_negatives,
+                    augment)
+        runs = {(p, d, q, c, r, a) for p in (True, False) for d in (args.detector_negatives, 0)
                 for q in {args.detector_positives, args.compare_positives, 0} for c in {args.consensus, 0}
-                for r in {args.rotated_negatives, args.compare_rotated, 0} if d or not q}
+                for r in {args.rotated_negatives, args.compare_rotated, 0} for a in augments if d or not q}
         ablations = []
-        for prior, det, pos, cons, rot in sorted(runs - {main_run}, reverse=True):
+        for prior, det, pos, cons, rot, aug in sorted(runs - {main_run}, reverse=True):
             what = []
             if prior != main_run[0]:
                 what.append("with the size prior" if prior else "no size prior")
@@ -182,12 +193,14 @@ def main() -> None:
                 what.append(f"with {pos} detector positives" if pos else "no detector positives")
             if rot != main_run[4]:
                 what.append(f"with {rot} turned copies of each positive as negatives" if rot else "no turned negatives")
+            if aug != main_run[5]:
+                what.append(f"with {' and '.join(aug)} copies of the training crops" if aug else "no symmetry copies")
             if cons != main_run[3]:
                 what.append(f"consensus over {cons}" if cons else "no consensus")
-            ablations.append((", ".join(what), prior, det, pos, cons, rot,
-                              _ckpt(out, name, args.split, prior, det, pos, cons, args.consensus_temperature, rot)))
-        for what, prior, det, pos, cons, rot, path in ablations:
-            folds = _cv_folds(ds, configs[rot], args, path, size_prior=(args.size_prior or 1.0) if prior else 0.0,
+            ablations.append((", ".join(what), prior, det, pos, cons, rot, aug,
+                              _ckpt(out, name, args.split, prior, det, pos, cons, args.consensus_temperature, rot, aug)))
+        for what, prior, det, pos, cons, rot, aug, path in ablations:
+            folds = _cv_folds(ds, configs[rot, aug], args, path, size_prior=(args.size_prior or 1.0) if prior else 0.0,
                               detector_negatives=det, detector_positives=pos, consensus=cons, compute=False)
             if folds:
                 a = [100 * f["accuracy"] for f in folds]
@@ -205,6 +218,8 @@ def main() -> None:
         + (" (one more SVM refit)" if args.detector_negatives else "")
         + (f", and each labelled grasp turned about its centre by {', '.join(f'{a:g}' for a in ROTATED_NEGATIVE_TURNS_DEG[:args.rotated_negatives])} "
            "deg as a non-grasp where it fails the rectangle metric (`rotated_negatives`)" if args.rotated_negatives else "")
+        + (f", every training crop (labelled, random and mined) with its {' and '.join(augment)} copies (`PipelineConfig.augment`, "
+           "`dlsr_torch.crops.symmetry`: the 180-degree turn, and the mirror image with the normals reflected)" if augment else "")
         + ", candidates ranked by SVM score + "
         f"{args.size_prior:g} x the log (w, h) prior of the fold's training grasps (`dlsr_torch.detection.prior`)"
         + (f"; then the best {args.consensus} re-ranked by expected rectangle-metric success (consensus, T = "
@@ -213,8 +228,10 @@ def main() -> None:
         "same run's highest-ranked candidate before consensus (same models; runs without consensus leave it empty)."
     )
     kept = ""
+    # runs with symmetry copies get a section of their own: the main sections' rows are relative to their main run
+    title = f"detection: Table 2, {args.split}-wise" + (", with symmetry copies" if augment else "")
     if args.keep_measured:
-        rows, kept_labels = _keep_measured(rows, head, f"detection: Table 2, {args.split}-wise")
+        rows, kept_labels = _keep_measured(rows, head, title)
         if kept_labels:
             kept = ("\n\nRows kept from this section as it was before this run (their checkpoints were not on this machine; "
                     f"their commands and dates are in the git history of BENCHMARKS.md): {'; '.join(kept_labels)}.")
@@ -226,7 +243,7 @@ def main() -> None:
         + kept
         + (f"\n\n{args.note}\n" if args.note else "")
     )
-    write_section(f"detection: Table 2, {args.split}-wise", body, dry_run=args.dry_run)
+    write_section(title, body, dry_run=args.dry_run)
 
 
 if __name__ == "__main__":

@@ -142,3 +142,38 @@ def test_detector_positives_are_added_as_positives(tiny_dataset):
     # the refit raises the mined positives' scores and lowers the mined negatives' scores
     after_s, before_s = model.svm.decision_function(new_feats.double()), before.svm.decision_function(new_feats.double())
     assert float((after_s - before_s)[pos].mean()) > float((after_s - before_s)[~pos].mean())
+
+
+def test_mined_crops_get_the_models_symmetry_copies(tiny_model, tiny_dataset):
+    from dlsr_torch.crops import symmetry_copies
+    from dlsr_torch.detection.fast import FastDetector
+    from dlsr_torch.geometry import corners_to_centre
+
+    s = tiny_dataset[0]
+    g0, g1 = torch.Generator().manual_seed(0), torch.Generator().manual_seed(0)
+    plain, plain_mask, fp = hard_negative_crops(tiny_model, s, n_candidates=60, per_image=5, generator=g0)
+    copied, copied_mask, fp4 = hard_negative_crops(tiny_model, s, n_candidates=60, per_image=5, generator=g1, augment=["turn"])
+    assert fp4 == fp and torch.equal(copied[:5], plain) and torch.equal(copied[5:], plain.flip(-2, -1))
+    det = FastDetector(tiny_model, top_k=60, precision="float32", **COARSE)
+    crops, mask, labels, n_fp = detector_crops(det, s, negatives=4, positives=3)
+    ac, am, al, an = detector_crops(det, s, negatives=4, positives=3, augment=["turn", "mirror"])
+    assert an == n_fp and torch.equal(al, labels.repeat(4)) and ac.shape[0] == 4 * crops.shape[0]
+    ranked = det.detect(s)
+    assert torch.equal(ac[: crops.shape[0]], crops)
+    # the mirror copies reflect the normals along each candidate's own plate edge
+    from dlsr_torch.geometry import rectangle_metric_batch
+
+    correct = rectangle_metric_batch(ranked.corners.double(), s.positives.double())
+    kept = torch.cat([ranked.corners[~correct][:4], ranked.corners[correct][:3]])
+    want, _, _ = symmetry_copies(crops, mask, corners_to_centre(kept.double())[:, 2], ["turn", "mirror"])
+    torch.testing.assert_close(ac, want)
+
+
+def test_mining_records_count_rectangles_not_copies(tiny_dataset):
+    samples = [tiny_dataset[i] for i in range(3)]
+    cfg = TINY.replace(augment=["turn", "mirror"])
+    crops, mask, labels, _ = labelled_crops(samples, augment=cfg.augment)
+    model = GraspRecognizer(cfg).fit(crops, mask, labels)
+    info = fit_with_hard_negatives(model, crops, mask, labels, samples, rounds=1, n_candidates=60, per_image=4, seed=0)
+    n_new = info["n_train"] - labels.shape[0]
+    assert info["mined"] == [n_new // 4] and n_new == 4 * info["mined"][0] > 0

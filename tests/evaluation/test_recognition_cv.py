@@ -106,3 +106,28 @@ def test_table_and_sweep_write_json_and_markdown(ds_and_crops, tmp_path):
                                       grid=CVGrid(C=(0.1,)), progress=False)
     assert [p["n_components"] for p in sweep["points"]] == [8, 16]
     assert "| 16 |" in (tmp_path / "f" / "fig5_image.md").read_text()
+
+
+def test_nested_cv_copies_the_training_part_only(ds_and_crops, monkeypatch):
+    """With ``augment`` every fold's dictionary, inner folds and final SVM see the training
+    crops and their symmetry copies; the test rectangles are scored as labelled."""
+    from dlsr_torch.pipeline import GraspRecognizer
+
+    ds, crops = ds_and_crops
+    seen = []
+    fit_head = GraspRecognizer.fit_head
+
+    def spy(self, features, labels, C=None):
+        seen.append(int(labels.numel()))
+        return fit_head(self, features, labels, C=C)
+
+    monkeypatch.setattr(GraspRecognizer, "fit_head", spy)
+    grid = CVGrid(C=(0.01,), tau=(0.0,))
+    plain = nested_cross_validation(ds, CFG, n_folds=2, n_inner_folds=2, grid=grid, crops=crops, progress=False)
+    n_plain = list(seen)
+    seen.clear()
+    copied = nested_cross_validation(ds, CFG.replace(augment=["turn", "mirror"]), n_folds=2, n_inner_folds=2, grid=grid,
+                                     crops=crops, progress=False)
+    assert seen == [4 * n for n in n_plain]
+    assert [f["n_test_rectangles"] for f in copied["folds"]] == [f["n_test_rectangles"] for f in plain["folds"]]
+    assert copied["n_rectangles"] == plain["n_rectangles"] == crops.labels.numel()

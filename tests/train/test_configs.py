@@ -101,3 +101,6 @@ def test_random_negatives_link_model_and_data(tmp_path):
     cli = main(["--config", str(CONFIGS / "tiny.yaml"), "--data.data_dir", str(tmp_path), "--model.rotated_negatives", "2",
                 "--trainer.logger.init_args.save_dir", str(tmp_path)], run=False)
     assert cli.model.config.rotated_negatives == 2 and cli.datamodule.rotated_negatives == 2
+    cli = main(["--config", str(CONFIGS / "tiny.yaml"), "--data.data_dir", str(tmp_path), "--model.augment", "[turn, mirror]",
+                "--trainer.logger.init_args.save_dir", str(tmp_path)], run=False)
+    assert cli.model.config.augment == ["turn", "mirror"] and cli.datamodule.augment == ["turn", "mirror"]

@@ -232,6 +232,13 @@ def test_datamodule_folds_and_batches(tiny_data, tiny_root):
     assert n_turned > 0 and len(turned.train_set) == len(dm.train_set) + n_turned
     assert int(turned.train_set.tensors[2].sum()) == int(dm.train_set.tensors[2].sum())
     assert len(turned.val_set) == len(dm.val_set)
+    # and the symmetry copies of the training crops
+    copied = CornellDataModule(str(tiny_root), split="image", n_folds=4, fold=0, seed=0, crop_size=12, augment=["mirror", "turn"])
+    copied.setup()
+    assert copied.augment == ["turn", "mirror"] and len(copied.train_set) == 4 * len(dm.train_set)
+    assert torch.equal(copied.train_set.tensors[2], dm.train_set.tensors[2].repeat(4))
+    assert torch.equal(copied.train_set.tensors[0][: len(dm.train_set)], dm.train_set.tensors[0])
+    assert len(copied.val_set) == len(dm.val_set)
 
 
 @pytest.mark.parametrize(
@@ -242,6 +249,7 @@ def test_datamodule_folds_and_batches(tiny_data, tiny_root):
         ({"n_folds": 1}, "n_folds must be an integer >= 2"),
         ({"batch_size": 0}, "batch_size must be an integer >= 1"),
         ({"rotated_negatives": 4}, "rotated_negatives must be an integer in 0..3"),
+        ({"augment": ["flip"]}, r"unknown augment \['flip'\]"),
     ],
 )
 def test_datamodule_errors(kwargs, match):
