@@ -236,6 +236,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     config = PipelineConfig.from_yaml(args.config)
     if args.n_components is not None:
         config = config.replace(n_components=args.n_components)
+    config = _with_augment(config, args.augment)
     model, info = train_recognizer(args.data, config, progress=not args.no_progress)
     info["config_file"] = str(args.config)
     prior = info.pop("size_prior")
@@ -396,12 +397,23 @@ def cmd_fig5(args: argparse.Namespace) -> int:
     return 0
 
 
+def _with_augment(config, augment: str | None):
+    """``config`` with ``--augment turn,mirror`` (``none``: no copies) replacing its ``augment``."""
+    if augment is None:
+        return config
+    return config.replace(augment=[] if augment == "none" else [a for a in augment.split(",") if a])
+
+
+_AUGMENT_HELP = ("symmetry copies of every training crop, replacing the config's augment: turn, mirror, turn,mirror or none "
+                 "(dlsr_torch.crops.symmetry)")
+
+
 def cmd_cv(args: argparse.Namespace) -> int:
     from dlsr_torch.data import CornellDataset
     from dlsr_torch.evaluation.recognition import nested_cross_validation
     from dlsr_torch.pipeline import PipelineConfig
 
-    config = PipelineConfig.from_yaml(args.config)
+    config = _with_augment(PipelineConfig.from_yaml(args.config), args.augment)
     ds = CornellDataset(args.data)
     checkpoint = args.checkpoint or (str(Path(args.json).with_suffix(".ckpt.json")) if args.json else None)
     if args.task == "detection":
@@ -486,6 +498,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", required=True, help="YAML config, e.g. configs/recognition/nkm_n.yaml")
     p.add_argument("--out", required=True, help="model folder to write")
     p.add_argument("--n-components", type=int, help="override the dictionary size d")
+    p.add_argument("--augment", help=_AUGMENT_HELP)
     p.add_argument("--json", help="write the training summary to this JSON file")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_train)
@@ -526,6 +539,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--split", default="image", choices=["image", "object"])
     p.add_argument("--folds", type=int, default=5, help="outer folds")
     p.add_argument("--inner-folds", type=int, default=5, help="inner folds for hyper-parameter choice")
+    p.add_argument("--augment", help=_AUGMENT_HELP)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", help="write the result to this JSON file")
     p.add_argument("--checkpoint", help="resume file (default: OUT.ckpt.json beside --json)")

@@ -147,3 +147,23 @@ def test_demo_runs_end_to_end_small(tmp_path, capsys):
     assert (tmp_path / "d" / "overlay.png").is_file() and (tmp_path / "d" / "model" / "model.safetensors").is_file()
     with pytest.raises(SystemExit, match="need --test >= 1 and at least 2 training scenes"):
         main(["demo", "--out", str(tmp_path / "e"), "--n", "2", "--test", "1"])
+
+
+def test_augment_flag_of_train_and_cv(synthetic_root, tmp_path, capsys):
+    """--augment replaces the config's symmetry copies; the model records them."""
+    from dlsr_torch.cli import _with_augment
+    from dlsr_torch.pipeline import PipelineConfig
+
+    base = PipelineConfig(augment=["turn"])
+    assert _with_augment(base, None).augment == ["turn"] and _with_augment(base, "none").augment == []
+    assert _with_augment(base, "mirror,turn").augment == ["turn", "mirror"]
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("model:\n  learner: nkm\n  coder: n\n  n_components: 8\n  max_train_patches: 5000\n")
+    rc, _, _ = _run(["train", "--data", synthetic_root, "--config", cfg, "--out", tmp_path / "m", "--no-progress", "--augment",
+                     "turn,mirror", "--json", tmp_path / "t.json"], capsys)
+    meta = json.loads((tmp_path / "m" / "model.json").read_text())
+    t = json.loads((tmp_path / "t.json").read_text())
+    assert rc == 0 and meta["config"]["augment"] == ["turn", "mirror"] and t["n_training_crops"] == 4 * t["n_rectangles"]
+    rc, _, err = _run(["cv", "--task", "recognition", "--data", synthetic_root, "--config", cfg, "--folds", 2, "--inner-folds", 2,
+                       "--augment", "flip", "--no-progress"], capsys)
+    assert rc == 2 and "unknown augment ['flip']" in err
