@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import torch
 
+from dlsr_torch.crops import n_copies
 from dlsr_torch.errors import ConfigError
 from dlsr_torch.pipeline import GraspRecognizer, PipelineConfig, labelled_crops
 
@@ -28,7 +29,8 @@ class Holdout:
         test: dataset indices of the held-out images.
         scored: the held-out images ``test_accuracy`` is measured on (all of ``test`` unless
             ``max_test_images`` cut it).
-        n_rectangles: training rectangles (labelled plus random negatives).
+        n_rectangles: training rectangles (labelled plus random and turned negatives), without
+            their symmetry copies (``config.augment``).
         train_accuracy: recognition accuracy on the training rectangles.
         test_accuracy: recognition accuracy on the labelled rectangles of the held-out images
             (the first ``max_test_images`` of them when that is given).
@@ -85,4 +87,4 @@ def fit_on_holdout(
     scored = test if max_test_images is None else test[: int(max_test_images)]
     tc, tm, tl, _ = labelled_crops((dataset[i] for i in scored), size=config.crop_size)
     test_acc = float((model.predict(tc, tm) == tl).double().mean()) if tl.numel() else float("nan")
-    return Holdout(model, train, test, scored, int(labels.numel()), train_acc, test_acc)
+    return Holdout(model, train, test, scored, int(labels.numel()) // n_copies(config.augment), train_acc, test_acc)

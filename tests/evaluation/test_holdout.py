@@ -40,3 +40,14 @@ def test_fit_on_holdout_scores_unseen_images(tiny_dataset):
     assert one.scored == one.test[:1] and len(one.test) == 2
     c, m, y, _ = labelled_crops([tiny_dataset[one.test[0]]])
     assert one.test_accuracy == pytest.approx(float((one.model.predict(c, m) == y).double().mean()))
+
+
+def test_fit_on_holdout_trains_on_symmetry_copies(tiny_dataset, monkeypatch):
+    from dlsr_torch.pipeline import GraspRecognizer
+
+    seen = []
+    fit = GraspRecognizer.fit
+    monkeypatch.setattr(GraspRecognizer, "fit", lambda self, c, m, y: (seen.append(int(y.numel())), fit(self, c, m, y))[1])
+    h = fit_on_holdout(tiny_dataset, TINY.replace(augment=["turn", "mirror"]), n_folds=4, fold=0, max_train_images=3)
+    n_labelled = sum(tiny_dataset[i].positives.shape[0] + tiny_dataset[i].negatives.shape[0] for i in h.train)
+    assert h.n_rectangles == n_labelled and seen == [4 * n_labelled]
