@@ -128,14 +128,13 @@ def _band_range(extent: torch.Tensor, big: torch.Tensor, size: int, patch_size: 
 
 def _window_cover(starts: torch.Tensor, n: int) -> torch.Tensor:
     """``(H, W)`` bool: positions inside some ``n x n`` window whose origin is marked in
-    ``starts (1, 1, H, W)`` (a box count over the window origins, from a summed-area table)."""
-    ii = integral_image(starts)[0, 0]  # (H + 1, W + 1)
-    h, w = starts.shape[2], starts.shape[3]
-    y1 = torch.arange(1, h + 1, device=starts.device)
-    x1 = torch.arange(1, w + 1, device=starts.device)
-    y0, x0 = (y1 - n).clamp_min(0), (x1 - n).clamp_min(0)
-    count = ii[y1][:, x1] - ii[y0][:, x1] - ii[y1][:, x0] + ii[y0][:, x0]
-    return count > 0.5
+    ``starts (H, W)`` (int32, 1 = an origin): a box count over the window origins, as two 1-D
+    running sums (exact in integers; slices, no gathers)."""
+    rows = starts.cumsum(0, dtype=torch.int32)
+    rows[n:] -= rows[:-n].clone()  # origins in rows y - n + 1 .. y
+    count = rows.cumsum(1, dtype=torch.int32)
+    count[:, n:] -= count[:, :-n].clone()  # and in columns x - n + 1 .. x
+    return count > 0
 
 
 class FastDetector(nn.Module):
@@ -362,8 +361,8 @@ class FastDetector(nn.Module):
             c0, r0 = int(col[idx].min()), int(row[idx].min())
             out_w, out_h = int(col[idx].max()) - c0 + n, int(row[idx].max()) - r0 + n
             # positions some candidate's window covers: window origins dilated by the window
-            starts = torch.zeros(1, 1, out_h, out_w, dtype=torch.float64, device=dev)
-            starts[0, 0, row[idx] - r0, col[idx] - c0] = 1.0
+            starts = torch.zeros(out_h, out_w, dtype=torch.int32, device=dev)
+            starts[row[idx] - r0, col[idx] - c0] = 1
             needed = _window_cover(starts, n)
             smap, fl, npos = self._score_map(channels, mask_f, th, L, r0, c0, needed)
             gflop += fl / 1e9

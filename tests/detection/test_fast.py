@@ -193,3 +193,15 @@ def test_errors(tiny_model, image):
     no_depth = torch.zeros_like(sample.depth_mask)
     with pytest.raises(ValueError, match="no valid depth"):
         det.detect_arrays(sample.rgb, sample.depth, no_depth)
+
+
+def test_window_cover_is_the_dilation_of_the_window_origins():
+    import torch.nn.functional as F
+
+    from dlsr_torch.detection.fast import _window_cover
+
+    g = torch.Generator().manual_seed(0)
+    for h, w, n, p in ((50, 40, 19, 0.01), (7, 9, 19, 0.2), (100, 120, 5, 0.05), (30, 30, 1, 0.1)):
+        starts = (torch.rand(h, w, generator=g) < p).int()
+        want = F.max_pool2d(F.pad(starts[None, None].float(), (n - 1, 0, n - 1, 0)), n, stride=1)[0, 0] > 0
+        assert torch.equal(_window_cover(starts, n), want), (h, w, n)
