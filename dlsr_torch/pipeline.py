@@ -311,8 +311,8 @@ def labelled_crops(
     Returns:
         crops ``(N, C, S, S)``, crop_mask ``(N, S, S)``, labels ``(N,)`` bool (True = grasp),
         image_index ``(N,)`` int64 (position of the sample in the iteration), and with
-        ``return_angles`` theta ``(N,)`` float64 (radians, wrapped to ``[-π/2, π/2)``); ``N``
-        counts the copies.
+        ``return_angles`` theta ``(N,)`` float64 (radians, wrapped to ``[-π/2, π/2)``; a copy
+        carries its rectangle's angle); ``N`` counts the copies.
     """
     from dlsr_torch.geometry import corners_to_centre
 
