@@ -19,8 +19,10 @@ does not see:
 
 Training on the copies (``PipelineConfig.augment``) is data augmentation as in Krizhevsky et al.
 (NIPS 2012) and the grasp CNNs after Lenz et al. (RSS 2013); Trottier et al. (WACV 2017) train
-on the labelled rectangles only. On the 80 Cornell images both copies raise NKM-N's image-wise
-recognition accuracy from 92.68 to 96.02 % (BENCHMARKS.md). Test crops are never copied.
+on the labelled rectangles only. Test crops are never copied. On the 80 Cornell images
+(BENCHMARKS.md, 2026-12-16), both copies raise NKM-N's image-wise recognition accuracy from
+92.68 to 95.86 %, but lower it object-wise from 95.20 to 92.50 %, and lower its detection top-1;
+so ``augment`` is off by default.
 
 Symbols: N crops, C channels (8: R, G, B, K, D, Nx, Ny, Nz), S crop side.
 """
