@@ -105,7 +105,7 @@ def symmetry_copies(crops: torch.Tensor, mask: torch.Tensor, theta: torch.Tensor
     """The crops and their symmetry copies, stacked copy-major.
 
     With ``augment = ["turn", "mirror"]`` the result is ``[crops, turned, mirrored, mirrored
-    turned]`` (``4N`` crops); each copy of copy ``j`` of crop ``i`` is row ``j N + i``.
+    turned]`` (``4N`` crops): copy ``j`` of crop ``i`` is row ``j N + i``.
 
     Args:
         crops: ``(N, C, S, S)``; mask: ``(N, S, S)``.
