@@ -158,7 +158,7 @@ class FastDetector(nn.Module):
             ``forward`` (memory about ``block² (K + P)`` values); blocks no window touches are
             skipped.
         band: map rows per band of the matmul path (ST, KMT, OMP), which codes only the
-            positions some candidate window covers, in chunks of 1024 rows; a band's samples
+            positions some candidate window covers, in chunks of 4096 rows; a band's samples
             take about ``(band + p) x (map width) x 20 C`` bytes.
         precision: of the folded matmul (ST, KMT, OMP): ``"float32"``; ``"bf16x3"``: bfloat16
             matmuls of split operands, ``x_hi W_hi + x_hi W_lo + x_lo W_hi`` (see

@@ -377,7 +377,7 @@ class QuadrantScoreNet(nn.Module):
         cols: torch.Tensor,
         *,
         precision: str = "float32",
-        chunk: int = 1024,
+        chunk: int = 4096,
     ) -> torch.Tensor:
         """Quadrant scores of chosen positions of a block: ``forward(samples, valid)[0, :, rows, cols].T``
         (up to rounding), coding only those positions: the fast detector's matmul path.
@@ -406,7 +406,9 @@ class QuadrantScoreNet(nn.Module):
             rows, cols: ``(N,)`` int64 top-left sample of each position, ``0 <= rows <= H - p``,
                 ``0 <= cols <= W - p``.
             precision: see above (``"auto"`` is resolved by the detector).
-            chunk: positions per matmul.
+            chunk: positions per matmul. 4096: on 2 threads the bf16x3 matmul runs at about
+                half its rate with 1024 rows (1.4 against 2.8 TFLOP/s here), and a detection
+                took 18 % less time (2026-12-16, 4 Cornell images).
 
         Returns:
             ``(N, 4)`` scores in the dtype of ``samples`` (0 where the patch has no valid sample).
