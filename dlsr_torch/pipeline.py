@@ -331,7 +331,7 @@ def labelled_crops(
         y = torch.zeros(corners.shape[0], dtype=torch.bool)
         y[: s.positives.shape[0]] = True
         all_c.append(c), all_m.append(m), all_y.append(y), all_i.append(torch.full((corners.shape[0],), i, dtype=torch.long))
-        all_t.append(corners_to_centre(corners)[:, 2] if corners.shape[0] else torch.zeros(0, dtype=torch.float64))
+        all_t.append(corners_to_centre(corners)[:, 2])  # (0,) for an image without rectangles
     if not all_c:
         raise ValueError("samples is empty: no image to take rectangles from")
     crops, mask, labels, index, theta = (torch.cat(t) for t in (all_c, all_m, all_y, all_i, all_t))

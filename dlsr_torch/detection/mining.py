@@ -87,8 +87,7 @@ def _with_copies(crops: torch.Tensor, mask: torch.Tensor, corners: torch.Tensor,
 
     if not augment:
         return crops, mask, torch.arange(crops.shape[0])
-    theta = corners_to_centre(corners.double())[:, 2] if corners.shape[0] else torch.zeros(0, dtype=torch.float64)
-    return symmetry_copies(crops, mask, theta, augment)
+    return symmetry_copies(crops, mask, corners_to_centre(corners.double())[:, 2], augment)
 
 
 def detector_negative_crops(detector: Any, sample: Any, *, per_image: int = 10) -> tuple[torch.Tensor, torch.Tensor, int]:
