@@ -14,6 +14,10 @@ comes out exactly by averaging two boxes: with ``n₁`` positions strictly in th
 ``e = 1`` if one lies on the line, the first-half weight is
 ``½ (1[0, n₁) + 1[0, n₁ + e))`` and the second-half weight is ``½ (1[n₁, n) + 1[n₁ + e, n))``.
 
+:func:`box_any` is the same idea on masks, in integers: "does this box hold a True?" is a box
+count above 0, from two 1-D running sums. It is the dilation by a rectangle (a max filter) at a
+cost per pixel that does not grow with the box, where ``max_pool2d`` costs ``kh + kw`` or more.
+
 Symbols: ``B`` maps, ``C`` channels, ``H``, ``W`` map size, ``N`` boxes (windows).
 """
 
@@ -23,7 +27,38 @@ import torch
 
 from dlsr_torch.errors import ConfigError, DTypeError, ShapeError, check_float, check_same_device, check_shape
 
-__all__ = ["integral_image", "box_sum", "quadrant_box_sums", "half_split"]
+__all__ = ["box_any", "integral_image", "box_sum", "quadrant_box_sums", "half_split"]
+
+
+def box_any(mask: torch.Tensor, kh: int, kw: int) -> torch.Tensor:
+    """Whether each ``kh x kw`` box of a mask holds a True: ``out[..., y, x] = mask[..., y : y + kh, x : x + kw].any()``.
+
+    The "valid" max filter (``max_pool2d`` with stride 1 and no padding), computed as a box
+    count from two int32 running sums, exact, at a cost independent of the box size. Pad the mask
+    first (``F.pad``) for a centred dilation or other anchors.
+
+    Args:
+        mask: ``(..., H, W)`` bool (or integer, non-zero = True).
+        kh, kw: box height and width, ``1 <= kh <= H``, ``1 <= kw <= W``.
+
+    Returns:
+        ``(..., H - kh + 1, W - kw + 1)`` bool.
+
+    Raises:
+        ShapeError: ``mask`` has fewer than 2 dimensions. DTypeError: a float mask.
+        ConfigError: a box larger than the mask, or not positive.
+    """
+    if mask.dim() < 2:
+        raise ShapeError(f"mask must be (..., H, W), got {tuple(mask.shape)}")
+    if mask.is_floating_point() or mask.is_complex():
+        raise DTypeError(f"mask must be bool or integer, got {mask.dtype}; threshold it first")
+    h, w = mask.shape[-2:]
+    if not (1 <= kh <= h and 1 <= kw <= w):
+        raise ConfigError(f"box {kh} x {kw} must be positive and fit the mask of {h} x {w}")
+    c = (mask != 0).to(torch.int32).cumsum(-2, dtype=torch.int32)
+    rows = torch.cat([c[..., kh - 1 : kh, :], c[..., kh:, :] - c[..., :-kh, :]], dim=-2)  # counts over rows y .. y + kh - 1
+    c = rows.cumsum(-1, dtype=torch.int32)
+    return torch.cat([c[..., kw - 1 : kw], c[..., kw:] - c[..., :-kw]], dim=-1) > 0
 
 
 def integral_image(x: torch.Tensor) -> torch.Tensor:

@@ -18,7 +18,7 @@ only around the objects rather than over the whole image. No ground truth is use
    points (:func:`dlsr_torch.channels.depth_to_points`, depth read as range);
 3. the foreground is every valid pixel nearer to the camera than the table surface (in ``z``) by
    more than ``min_height`` metres, cleaned by a small morphological opening (``opening`` × ``opening``,
-   via ``max_pool2d``) that removes isolated noisy pixels, and only its connected components
+   as box counts) that removes isolated noisy pixels, and only its connected components
    that stand on the table are kept: those with at least ``min_support`` of their surrounding
    ring on the table surface, inside the table's outline, cut from the wall along occluding
    contours (:func:`_supported_components`). With the RGB image, table-plane pixels whose
@@ -51,6 +51,7 @@ import torch
 import torch.nn.functional as F
 
 from dlsr_torch._threads import single_threaded
+from dlsr_torch.detection.integral import box_any
 from dlsr_torch.errors import DLSRWarning, DTypeError, ShapeError, check_same_device, check_shape
 
 __all__ = ["SearchRegion", "SearchRegionWarning", "search_region", "fit_table_surface", "MIN_VALID_DEPTH"]
@@ -178,13 +179,12 @@ def _least_squares_plane(points: torch.Tensor) -> torch.Tensor:
 
 
 def _dilate(mask: torch.Tensor, radius: int) -> torch.Tensor:
+    """Dilation by the ``(2 radius + 1)²`` square; pixels past the border count as background."""
     if radius <= 0:
         return mask
     k = 2 * radius + 1
-    x = mask[None, None].float()
-    # a square structuring element is separable: a row pass then a column pass
-    x = F.max_pool2d(x, (1, k), stride=1, padding=(0, radius))
-    return F.max_pool2d(x, (k, 1), stride=1, padding=(radius, 0))[0, 0] > 0.5
+    # a box count (two running sums): ~10-20x faster than a pair of max_pool2d for these radii
+    return box_any(F.pad(mask, (radius, radius, radius, radius)), k, k)
 
 
 def _erode(mask: torch.Tensor, radius: int) -> torch.Tensor:
@@ -261,6 +261,12 @@ def _supported_components(
     return keep.to(fg.device)[lab]
 
 
+def _channel_norm(x: torch.Tensor) -> torch.Tensor:
+    """Euclidean norm over the channels of ``(C, H, W)``: ``(H, W)``. ``x.norm(dim=0)`` reduces
+    across the strided leading dimension, ~50x slower on a CPU for a 3 x 480 x 640 image."""
+    return x.square().sum(dim=0).sqrt()
+
+
 def _box_mean(x: torch.Tensor, weight: torch.Tensor, radius: int) -> torch.Tensor:
     """Weighted local mean of ``x (C, H, W)`` over ``(2r+1)²`` windows, weights ``(H, W)``."""
     k = 2 * radius + 1
@@ -285,12 +291,12 @@ def _colour_foreground(rgb: torch.Tensor, table: torch.Tensor, threshold: float,
     tab = F.avg_pool2d(table[None, None].to(torch.float64), 4, ceil_mode=True)[0, 0]
     r = max(radius // 4, 1)
     local = _box_mean(small, tab, r)
-    dist = (small - local).norm(dim=0)
+    dist = _channel_norm(small - local)
     # second pass without the pixels unlike their surroundings (the objects)
     cut = torch.quantile(dist[tab > 0.5], 0.9) if bool((tab > 0.5).any()) else dist.max()
     local = _box_mean(small, tab * (dist <= cut), r)
     local = F.interpolate(local[None], scale_factor=4, mode="bilinear", align_corners=False)[0, :, :h, :w]
-    return table & ((x - local).norm(dim=0) > threshold)
+    return table & (_channel_norm(x - local) > threshold)
 
 
 def _foot_on_table(points: torch.Tensor, valid: torch.Tensor, plane: torch.Tensor, hull: torch.Tensor, intr) -> torch.Tensor | None:
@@ -447,7 +453,7 @@ def search_region(
     # optical axis), where a plane is 1/(affine in the pixel): a quadratic in the pixel matches
     # it to < 1 mm for the tilts of a table-top camera, while range adds the ray-length term
     # (up to ~2 cm of quartic curvature in the image corners at 0.8 m).
-    ray_len = intr.rays(height, width, dtype=torch.float64, device=depth.device, normalize=False).norm(dim=0)
+    ray_len = _channel_norm(intr.rays(height, width, dtype=torch.float64, device=depth.device, normalize=False))
     z_all = (d / ray_len)[valid]
     z = z_all
     if z.shape[0] < 6:

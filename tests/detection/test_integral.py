@@ -4,9 +4,33 @@ dlsr_torch.pooling.quadrant_sum_pool."""
 import pytest
 import torch
 
-from dlsr_torch.detection.integral import box_sum, half_split, integral_image, quadrant_box_sums
+from dlsr_torch.detection.integral import box_any, box_sum, half_split, integral_image, quadrant_box_sums
 from dlsr_torch.errors import ConfigError, DTypeError, ShapeError
 from dlsr_torch.pooling import quadrant_sum_pool, quadrant_weights
+
+
+def test_box_any_is_the_valid_max_filter():
+    import torch.nn.functional as F
+
+    g = torch.Generator().manual_seed(0)
+    for h, w, kh, kw, p in ((20, 30, 6, 6, 0.02), (7, 9, 7, 1, 0.1), (40, 25, 3, 11, 0.01), (5, 5, 1, 1, 0.5), (9, 12, 9, 12, 0.01)):
+        m = torch.rand(3, h, w, generator=g) < p
+        want = F.max_pool2d(m[:, None].float(), (kh, kw), stride=1)[:, 0] > 0
+        got = box_any(m, kh, kw)
+        assert got.dtype == torch.bool and torch.equal(got, want), (h, w, kh, kw)
+        assert torch.equal(box_any(m.int() * 3, kh, kw), want)  # integers: non-zero is True
+        assert torch.equal(box_any(m[0], kh, kw), want[0])  # no batch dimension
+    assert not box_any(torch.zeros(4, 4, dtype=torch.bool), 2, 2).any()
+
+
+def test_box_any_errors():
+    with pytest.raises(DTypeError, match="bool or integer"):
+        box_any(torch.zeros(4, 4), 2, 2)
+    with pytest.raises(ShapeError, match=r"\(\.\.\., H, W\)"):
+        box_any(torch.zeros(4, dtype=torch.bool), 2, 2)
+    for kh, kw in ((5, 1), (1, 5), (0, 1)):
+        with pytest.raises(ConfigError, match="must be positive and fit"):
+            box_any(torch.zeros(4, 4, dtype=torch.bool), kh, kw)
 
 
 def test_integral_image_shape_and_values():

@@ -160,3 +160,22 @@ def test_real_cornell_region_holds_the_grasps_and_not_the_wall(cornell_root):
             areas.append(int(m.sum()) / m.numel())
     assert sum(covered) / len(covered) > 0.97
     assert sorted(areas)[len(areas) // 2] < 0.15  # the median centre area: a small part of the image
+
+
+def test_dilate_and_erode_are_the_square_max_and_min_filters():
+    import torch.nn.functional as F
+
+    from dlsr_torch.detection.region import _channel_norm, _dilate, _erode
+
+    g = torch.Generator().manual_seed(0)
+    m = torch.rand(37, 53, generator=g) < 0.03
+    for r in (0, 1, 2, 5, 10):
+        k = 2 * r + 1
+        want = F.max_pool2d(m[None, None].float(), k, stride=1, padding=r)[0, 0] > 0  # the border is background
+        assert torch.equal(_dilate(m, r), want), r
+        full = ~(torch.rand(37, 53, generator=g) < 0.03)
+        # erosion: pixels past the border count as foreground, so a full mask stays full
+        want = -F.max_pool2d(-full[None, None].float(), k, stride=1, padding=r)[0, 0] > 0
+        assert torch.equal(_erode(full, r), want), r
+    x = torch.randn(3, 5, 7, dtype=torch.float64, generator=g)
+    torch.testing.assert_close(_channel_norm(x), x.norm(dim=0))
