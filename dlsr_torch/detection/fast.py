@@ -30,7 +30,7 @@ heavily, so almost all that work is repeated. This detector does it once per map
    from a channel-last map into a row, the coder in place while a chunk of rows is in cache),
    in ``precision`` (float32, or on AMX CPUs ``bf16x3``: bfloat16 matmuls of split operands).
 4. Every candidate's score is ``β`` plus the quadrant-weighted sums of ``s_q`` over its window,
-   from summed-area tables (:func:`~dlsr_torch.detection.integral.quadrant_box_sums`), with the
+   from summed-area tables (:func:`~dlsr_torch.detection.integral.quadrant_window_sums`), with the
    ½-weight centre line of :class:`~dlsr_torch.pooling.QuadrantSumPool`.
 
 Approximations (the only two differences from the exact pipeline):
@@ -68,7 +68,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from dlsr_torch.detection.consensus import DEFAULT_TEMPERATURE, check_consensus, rank_with_consensus
-from dlsr_torch.detection.integral import integral_image, quadrant_box_sums
+from dlsr_torch.detection.integral import box_any, quadrant_window_sums
 from dlsr_torch.detection.types import Detections
 from dlsr_torch.errors import ConfigError, DTypeError, check_shape
 
@@ -128,13 +128,19 @@ def _band_range(extent: torch.Tensor, big: torch.Tensor, size: int, patch_size: 
 
 def _window_cover(starts: torch.Tensor, n: int) -> torch.Tensor:
     """``(H, W)`` bool: positions inside some ``n x n`` window whose origin is marked in
-    ``starts (H, W)`` (int32, 1 = an origin): a box count over the window origins, as two 1-D
-    running sums (exact in integers; slices, no gathers)."""
-    rows = starts.cumsum(0, dtype=torch.int32)
-    rows[n:] -= rows[:-n].clone()  # origins in rows y - n + 1 .. y
-    count = rows.cumsum(1, dtype=torch.int32)
-    count[:, n:] -= count[:, :-n].clone()  # and in columns x - n + 1 .. x
-    return count > 0
+    ``starts (H, W)`` (bool, or integer with non-zero = an origin): a box count over the origins
+    in rows ``y - n + 1 .. y`` and columns ``x - n + 1 .. x`` (:func:`box_any`)."""
+    return box_any(F.pad(starts, (n - 1, 0, n - 1, 0)), n, n)
+
+
+def _map_keys(theta: torch.Tensor, big: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The distinct ``(θ, L)`` pairs ``(G, 2)`` in lexicographic order and each candidate's pair
+    index ``(M,)``: ``torch.unique(stack([theta, big], 1), dim=0, return_inverse=True)`` from
+    1-D uniques (``unique(dim=0)`` compares rows one by one: ~0.1 s per Cornell image)."""
+    th, th_i = torch.unique(theta, return_inverse=True)
+    ls, l_i = torch.unique(big, return_inverse=True)
+    keys, group = torch.unique(th_i * ls.numel() + l_i, return_inverse=True)
+    return torch.stack([th[keys // ls.numel()], ls[keys % ls.numel()]], dim=1), group
 
 
 class FastDetector(nn.Module):
@@ -265,14 +271,15 @@ class FastDetector(nn.Module):
         return x, valid
 
     def _score_map(self, channels: torch.Tensor, mask_f: torch.Tensor, theta: float, big: float, row0: int, col0: int, needed: torch.Tensor):
-        """Quadrant score maps ``(4, H', W')`` of one ``(θ, L)`` lattice patch whose position
-        ``(0, 0)`` is lattice index ``(row0, col0)``; only the ``needed`` ``(H', W')`` positions
-        (the union of the candidates' windows) get scores, the others stay 0."""
+        """Quadrant score maps ``(H', W', 4)``, channel-last, of one ``(θ, L)`` lattice patch
+        whose position ``(0, 0)`` is lattice index ``(row0, col0)``; only the ``needed``
+        ``(H', W')`` positions (the union of the candidates' windows) get scores, the others
+        stay 0."""
         s = big / self.size
         cos, sin = math.cos(theta), math.sin(theta)
         p = self.patch_size
         out_h, out_w = needed.shape
-        smap = torch.zeros(4, out_h, out_w, dtype=self.dtype, device=channels.device)
+        smap = torch.zeros(out_h, out_w, 4, dtype=self.dtype, device=channels.device)
         from dlsr_torch.detection.scorer import EXPORTABLE_CODERS, QuadrantScoreNet
 
         # the matmul path runs the library's own scorer (not a stand-in such as an ONNX session)
@@ -299,7 +306,7 @@ class FastDetector(nn.Module):
             scores = self.scorer.score_positions(x, valid, code_r, code_c - lo, precision=precision)  # (n, 4)
             if step > 1:
                 scores = scores[inverse]
-            smap[:, by + rr, cc] = scores.T
+            smap[by + rr, cc] = scores
             flops += self.scorer.flops(code_r.numel())
             n_pos += code_r.numel()
         return smap, flops, n_pos
@@ -319,7 +326,7 @@ class FastDetector(nn.Module):
             # cropped): one conv shape, so the conv backend plans its kernel once
             x, valid = self._lattice_samples(channels, mask_f, cos, sin, s, row0 + by, blk + p - 1, col0 + bx, blk + p - 1)
             scores = self.scorer(x, valid)[0]  # invalid samples are filled with the channel mean inside
-            smap[:, by : by + hb, bx : bx + wb] = scores[:, :hb, :wb]
+            smap[by : by + hb, bx : bx + wb] = scores[:, :hb, :wb].permute(1, 2, 0)
         n_pos = len(busy) * blk * blk
         return smap, self.scorer.flops(n_pos), n_pos
 
@@ -350,8 +357,7 @@ class FastDetector(nn.Module):
         big = torch.maximum(rects[:, 3], rects[:, 4])
         r_lo, r_hi = _band_range(rects[:, 4], big, size, p)
         c_lo, c_hi = _band_range(rects[:, 3], big, size, p)
-        keys = torch.stack([rects[:, 2], big], dim=1)
-        uniq, group = torch.unique(keys, dim=0, return_inverse=True)
+        uniq, group = _map_keys(rects[:, 2], big)
         scores = torch.empty(rects.shape[0], dtype=torch.float64, device=dev)
         gflop, n_pos = 0.0, 0
         # one map per (angle, long side): a loop over maps, each scoring all its candidates at once
@@ -361,16 +367,16 @@ class FastDetector(nn.Module):
             c0, r0 = int(col[idx].min()), int(row[idx].min())
             out_w, out_h = int(col[idx].max()) - c0 + n, int(row[idx].max()) - r0 + n
             # positions some candidate's window covers: window origins dilated by the window
-            starts = torch.zeros(out_h, out_w, dtype=torch.int32, device=dev)
-            starts[row[idx] - r0, col[idx] - c0] = 1
+            starts = torch.zeros(out_h, out_w, dtype=torch.bool, device=dev)
+            starts[row[idx] - r0, col[idx] - c0] = True
             needed = _window_cover(starts, n)
             smap, fl, npos = self._score_map(channels, mask_f, th, L, r0, c0, needed)
             gflop += fl / 1e9
             n_pos += npos
-            ii = integral_image(smap[None].double())
-            q = quadrant_box_sums(
-                ii, row[idx] - r0, col[idx] - c0, (r_lo[idx], r_hi[idx]), (c_lo[idx], c_hi[idx]), size=size, patch_size=p, diagonal=True
-            )
+            # the summed-area table, channel-last and in float64 (large maps' sums cancel)
+            table = smap.new_zeros(out_h + 1, out_w + 1, 4, dtype=torch.float64)
+            table[1:, 1:] = smap.cumsum(0, dtype=torch.float64).cumsum_(1)
+            q = quadrant_window_sums(table, row[idx] - r0, col[idx] - c0, (r_lo[idx], r_hi[idx]), (c_lo[idx], c_hi[idx]), size=size, patch_size=p)
             scores[idx] = q.sum(dim=1) + self.scorer.quad_bias.double()
         return scores, {"gflop": gflop, "n_maps": int(uniq.shape[0]), "n_positions": n_pos, "snapped": snapped}
 

@@ -27,7 +27,7 @@ import torch
 
 from dlsr_torch.errors import ConfigError, DTypeError, ShapeError, check_float, check_same_device, check_shape
 
-__all__ = ["box_any", "integral_image", "box_sum", "quadrant_box_sums", "half_split"]
+__all__ = ["box_any", "integral_image", "box_sum", "quadrant_box_sums", "quadrant_window_sums", "half_split"]
 
 
 def box_any(mask: torch.Tensor, kh: int, kw: int) -> torch.Tensor:
@@ -214,3 +214,67 @@ def quadrant_box_sums(
     if diagonal:
         res = res.diagonal(dim1=1, dim2=2)
     return res
+
+
+def quadrant_window_sums(
+    table: torch.Tensor,
+    top: torch.Tensor,
+    left: torch.Tensor,
+    row_range: tuple[torch.Tensor, torch.Tensor],
+    col_range: tuple[torch.Tensor, torch.Tensor],
+    *,
+    size: int = 24,
+    patch_size: int = 6,
+) -> torch.Tensor:
+    """:func:`quadrant_box_sums` with ``diagonal=True`` on one channel-last table of four
+    per-quadrant maps, in a single gather: the fast detector's window sums.
+
+    The 16 boxes (four per quadrant, the ½-weight centre line as the mean of two intervals) of
+    all ``N`` windows are read with one ``take`` of ``N x 64`` corners, and no copy of the table
+    is made, where :func:`quadrant_box_sums` gathers every channel of every box and makes the
+    table channel-last first.
+
+    Args:
+        table: ``(H + 1, W + 1, 4)`` summed-area table, leading zero row and column, channel
+            ``q`` the map of quadrant ``q`` (top-left, top-right, bottom-left, bottom-right):
+            ``integral_image(maps[None])[0].permute(1, 2, 0)``, built channel-last.
+        top, left: ``(N,)`` integer window origins; every window must lie inside the map
+            (``top + n <= H``, ``left + n <= W``, ``n = size - patch_size + 1``).
+        row_range, col_range: ``(lo, hi)``, each ``(N,)`` integer, window-relative half-open
+            ranges of valid positions (clamped to ``[0, n]``).
+        size, patch_size: ``S`` and ``p``.
+
+    Returns:
+        ``(N, 4)`` quadrant sums, dtype of ``table``.
+
+    Raises:
+        ShapeError, DTypeError: bad tensors. ValueError: a window outside the map.
+        ConfigError: bad ``size`` / ``patch_size``.
+    """
+    check_shape(table, "table", ("H1", "W1", 4))
+    check_float(("table", table))
+    r_lo, r_hi = row_range
+    c_lo, c_hi = col_range
+    _check_boxes(table[None], {"top": top, "left": left, "row_lo": r_lo, "row_hi": r_hi, "col_lo": c_lo, "col_hi": c_hi}, None)
+    n, n1, e = half_split(size, patch_size)
+    h1, w1 = table.shape[0], table.shape[1]
+    top, left = top.long(), left.long()
+    if top.numel() and (int(top.min()) < 0 or int(left.min()) < 0 or int(top.max()) + n >= h1 or int(left.max()) + n >= w1):
+        raise ValueError(f"windows of {n} positions must lie inside the {h1 - 1} x {w1 - 1} map")
+    dev = table.device
+    # the four intervals of each axis: first half (two, for the centre line), then second half
+    a = torch.tensor([0, 0, n1, n1 + e], device=dev)
+    b = torch.tensor([n1, n1 + e, n, n], device=dev)
+
+    def ends(origin, lo, hi):  # (N, 4, 2): start and end of each interval, empty rather than negative
+        lo, hi = lo.long().clamp(0, n)[:, None], hi.long().clamp(0, n)[:, None]
+        start = torch.maximum(lo, a)
+        return origin[:, None, None] + torch.stack([start, torch.maximum(torch.minimum(hi, b), start)], dim=-1)
+
+    ys, xs = ends(top, r_lo, r_hi), ends(left, c_lo, c_hi)
+    quadrant = (2 * (torch.arange(4, device=dev) // 2)[:, None] + torch.arange(4, device=dev)[None, :] // 2)  # (4 row, 4 col) intervals
+    idx = (ys[:, :, None, :, None] * w1 + xs[:, None, :, None, :]) * 4 + quadrant[None, :, :, None, None]  # (N, 4, 4, 2, 2)
+    corners = table.reshape(-1).take(idx) if table.is_contiguous() else table.contiguous().reshape(-1).take(idx)
+    # box = T[y1, x1] - T[y0, x1] - T[y1, x0] + T[y0, x0]
+    boxes = corners[..., 1, 1] - corners[..., 0, 1] - corners[..., 1, 0] + corners[..., 0, 0]  # (N, 4, 4)
+    return 0.25 * boxes.reshape(-1, 2, 2, 2, 2).sum(dim=(2, 4)).reshape(-1, 4)

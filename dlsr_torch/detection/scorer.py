@@ -39,6 +39,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from dlsr_torch.coding.natural import Coder
+from dlsr_torch.detection.integral import box_any
 from dlsr_torch.errors import ConfigError, check_float, check_same_device, check_shape
 
 __all__ = ["EXPORTABLE_CODERS", "PRECISIONS", "QuadrantScoreNet", "kmeans_triangle_maps", "matmul_precision", "quadrant_scores"]
@@ -434,8 +435,8 @@ class QuadrantScoreNet(nn.Module):
         n_start = (h - p) * w + (w - p) + 1  # flat offsets r W + c of possible top-left samples
         slabs = [flat[i * w * c3 :].as_strided((n_start, run), (c3, 1)) for i in range(p)]  # overlapping views
         base = rows * w + cols
-        # max over p x p as two 1-D max pools (p + p comparisons per position, not p²)
-        any_valid = F.max_pool2d(F.max_pool2d(v, (p, 1), stride=1), (1, p), stride=1)[0, 0][rows, cols]
+        # any valid sample in the p x p patch: a box count (two running sums), read at the positions
+        any_valid = box_any(v[0, 0] > 0.5, p, p)[rows, cols].to(samples.dtype)
         out = torch.empty(rows.shape[0], 4, dtype=samples.dtype, device=samples.device)
         for c0 in range(0, rows.shape[0], chunk):
             b = base[c0 : c0 + chunk]

@@ -4,7 +4,7 @@ dlsr_torch.pooling.quadrant_sum_pool."""
 import pytest
 import torch
 
-from dlsr_torch.detection.integral import box_any, box_sum, half_split, integral_image, quadrant_box_sums
+from dlsr_torch.detection.integral import box_any, box_sum, half_split, integral_image, quadrant_box_sums, quadrant_window_sums
 from dlsr_torch.errors import ConfigError, DTypeError, ShapeError
 from dlsr_torch.pooling import quadrant_sum_pool, quadrant_weights
 
@@ -101,6 +101,45 @@ def test_quadrant_box_sums_equal_quadrant_sum_pool(size, p):
     full = quadrant_box_sums(integral_image(maps[:, :3].repeat(1, 2, 1, 1)[:, :4]), top, left, (r_lo, r_hi), (c_lo, c_hi),
                              size=size, patch_size=p, batch_index=b)
     torch.testing.assert_close(diag, full.diagonal(dim1=1, dim2=2))
+
+
+@pytest.mark.parametrize("size,p", [(24, 6), (23, 6), (10, 3)])
+def test_quadrant_window_sums_is_the_diagonal_quadrant_box_sums(size, p):
+    g = torch.Generator().manual_seed(1)
+    n = size - p + 1
+    maps = torch.randn(1, 4, n + 9, n + 6, dtype=torch.float64, generator=g)
+    m = 60
+    top = torch.randint(0, 10, (m,), generator=g)
+    left = torch.randint(0, 7, (m,), generator=g)
+    r_lo = torch.randint(0, n, (m,), generator=g)
+    r_hi = r_lo + torch.randint(0, n + 1, (m,), generator=g)  # may exceed n: clipped
+    c_lo = torch.randint(-2, n, (m,), generator=g)
+    c_hi = c_lo + torch.randint(0, n + 1, (m,), generator=g)
+    r_lo[:5], r_hi[:5], c_lo[:5], c_hi[:5] = 0, n, 0, n  # a few full windows
+    r_hi[5:8] = r_lo[5:8]  # and empty ones
+    ii = integral_image(maps)
+    want = quadrant_box_sums(ii, top, left, (r_lo, r_hi), (c_lo, c_hi), size=size, patch_size=p, diagonal=True)
+    table = ii[0].permute(1, 2, 0).contiguous()
+    got = quadrant_window_sums(table, top, left, (r_lo, r_hi), (c_lo, c_hi), size=size, patch_size=p)
+    assert got.shape == (m, 4) and got.dtype == torch.float64
+    torch.testing.assert_close(got, want, rtol=0, atol=1e-12)
+    assert torch.all(got[5:8] == 0)
+    # a non-contiguous table gives the same sums
+    torch.testing.assert_close(quadrant_window_sums(ii[0].permute(1, 2, 0), top, left, (r_lo, r_hi), (c_lo, c_hi), size=size, patch_size=p), got)
+
+
+def test_quadrant_window_sums_errors():
+    table = torch.zeros(21, 21, 4, dtype=torch.float64)
+    i = torch.zeros(2, dtype=torch.long)
+    full = (i, i + 19)
+    with pytest.raises(ShapeError, match="table must have shape"):
+        quadrant_window_sums(torch.zeros(21, 21, 3), i, i, full, full)
+    with pytest.raises(DTypeError, match="integer tensor"):
+        quadrant_window_sums(table, i.float(), i, full, full)
+    with pytest.raises(ValueError, match="inside the 20 x 20 map"):
+        quadrant_window_sums(table, i + 2, i, full, full)
+    with pytest.raises(ValueError, match="inside"):
+        quadrant_window_sums(table, i, i - 1, full, full)
 
 
 def test_float32_matches_float64():
