@@ -328,11 +328,13 @@ class QuadrantScoreNet(nn.Module):
         return cache[key]
 
     def _folded(self, rows: torch.Tensor, precision: str) -> torch.Tensor:
-        """``x W + b`` ``(n, K [+ P])``, float32/64, of gathered rows (see :meth:`_row_weights`)."""
+        """``x W + b`` ``(n, K [+ P])``, float32/64, of gathered rows (see :meth:`_row_weights`);
+        for ``"bf16x3"`` the bfloat16 product ``x W`` alone: :meth:`_scores_of` adds ``b`` to
+        the column blocks it reads as it converts them to float32 (one pass each)."""
         bias, w, _, _ = self._row_weights(precision)
         k = self.n_atoms
         if precision == "bf16x3":
-            return (rows @ w).float().add_(bias)
+            return rows @ w
         if precision == "mixed" and self.coder.name == "kmt":
             # correlations in float32; the whitened patch, needed only for ||y||^2 (a shift
             # common to all K distances, which mean(z) - z_k mostly cancels), in bf16
@@ -347,19 +349,22 @@ class QuadrantScoreNet(nn.Module):
     def _scores_of(self, both: torch.Tensor, precision: str) -> torch.Tensor:
         """Coder, polarity split and quadrant weights on the :meth:`_folded` output: ``(n, 4)``."""
         name, k = self.coder.name, self.n_atoms
-        _, _, quad_pos, quad_neg = self._row_weights(precision)
+        bias, _, quad_pos, quad_neg = self._row_weights(precision)
         # ``both[:, :k]`` is a strided view (the rows are K [+ P] + padding wide): each step below
         # writes a fresh contiguous (n, K) first, because in-place unary ops such as ``sqrt_`` on
         # a strided view take a slow path (7x slower on 2 CPU threads, K = 300)
-        corr = both[:, :k]
+        fresh = both.dtype == torch.bfloat16  # bf16x3: add the bias block by block, in float32
+        corr = both[:, :k].float().add_(bias[:k]) if fresh else both[:, :k]
         if name == "st":
             tau = self.coder.tau
             pos = (corr - tau).clamp_min_(0.0)
             neg = torch.neg(corr).sub_(tau).clamp_min_(0.0)
             return pos @ quad_pos + neg @ quad_neg
         if name == "kmt":
-            y_sq = torch.linalg.vector_norm(both[:, k:], dim=1, keepdim=True).square_()
-            z = torch.add(corr, y_sq).clamp_min_(0.0).sqrt_()  # corr holds ||d||^2 - 2a: z = ||y - d_k||
+            y = both[:, k:].float().add_(bias[k:]) if fresh else both[:, k:]
+            y_sq = torch.linalg.vector_norm(y, dim=1, keepdim=True).square_()
+            # corr holds ||d||^2 - 2a: z = ||y - d_k||
+            z = (corr.add_(y_sq) if fresh else torch.add(corr, y_sq)).clamp_min_(0.0).sqrt_()
             w = torch.sub(z.mean(dim=1, keepdim=True), z, out=z).clamp_min_(0.0)  # mean(z) - z_k, >= 0
             return w @ quad_pos
         from dlsr_torch.coding.omp import _gram_rows, _omp_kernel
