@@ -256,21 +256,22 @@ class FastDetector(nn.Module):
             f"min_spacing={self.min_spacing}, consensus={self.consensus}"
         )
 
-    def _lattice_samples(self, channels, mask_f, cos, sin, s, r0: int, n_rows: int, c0: int, n_cols: int):
+    def _lattice_samples(self, image, cos, sin, s, r0: int, n_rows: int, c0: int, n_cols: int):
         """Bilinear samples ``(1, C, n_rows, n_cols)`` and validity ``(1, 1, n_rows, n_cols)`` of
-        lattice rows ``r0 ..`` and columns ``c0 ..`` of a ``(θ, L)`` map (spacing ``s``)."""
-        dtype, dev = self.dtype, channels.device
-        h, w = channels.shape[2], channels.shape[3]
+        lattice rows ``r0 ..`` and columns ``c0 ..`` of a ``(θ, L)`` map (spacing ``s``), from
+        ``image`` ``(1, C + 1, H, W)``: the channels, then the validity mask as a float channel
+        (one ``grid_sample`` for both)."""
+        dtype, dev = self.dtype, image.device
+        h, w = image.shape[2], image.shape[3]
         a = (torch.arange(n_cols, dtype=torch.float64, device=dev) + c0) * s
         b = (torch.arange(n_rows, dtype=torch.float64, device=dev) + r0) * s
         px = a[None, :] * cos - b[:, None] * sin
         py = a[None, :] * sin + b[:, None] * cos
         grid = torch.stack([(2 * px + 1) / w - 1, (2 * py + 1) / h - 1], dim=-1)[None].to(dtype)
-        x = F.grid_sample(channels, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
-        valid = F.grid_sample(mask_f, grid, mode="bilinear", padding_mode="zeros", align_corners=False) >= 1 - _MASK_TOLERANCE
-        return x, valid
+        out = F.grid_sample(image, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+        return out[:, :-1], out[:, -1:] >= 1 - _MASK_TOLERANCE
 
-    def _score_map(self, channels: torch.Tensor, mask_f: torch.Tensor, theta: float, big: float, row0: int, col0: int, needed: torch.Tensor):
+    def _score_map(self, image: torch.Tensor, theta: float, big: float, row0: int, col0: int, needed: torch.Tensor):
         """Quadrant score maps ``(H', W', 4)``, channel-last, of one ``(θ, L)`` lattice patch
         whose position ``(0, 0)`` is lattice index ``(row0, col0)``; only the ``needed``
         ``(H', W')`` positions (the union of the candidates' windows) get scores, the others
@@ -279,12 +280,12 @@ class FastDetector(nn.Module):
         cos, sin = math.cos(theta), math.sin(theta)
         p = self.patch_size
         out_h, out_w = needed.shape
-        smap = torch.zeros(out_h, out_w, 4, dtype=self.dtype, device=channels.device)
+        smap = torch.zeros(out_h, out_w, 4, dtype=self.dtype, device=image.device)
         from dlsr_torch.detection.scorer import EXPORTABLE_CODERS, QuadrantScoreNet
 
         # the matmul path runs the library's own scorer (not a stand-in such as an ONNX session)
         if not (isinstance(self.scorer, QuadrantScoreNet) and self.coder_name in EXPORTABLE_CODERS):
-            return self._score_map_conv(channels, mask_f, cos, sin, s, row0, col0, needed, smap)
+            return self._score_map_conv(image, cos, sin, s, row0, col0, needed, smap)
         step = max(1, int(math.floor(self.min_spacing / s + 1e-9)))
         band = max(step, self.band - self.band % step)  # bands start on multiples of step
         precision = self.precision if self.dtype == torch.float32 else "float32"
@@ -302,7 +303,7 @@ class FastDetector(nn.Module):
                 code_r, code_c = rr, cc
             lo, hi = int(code_c.min()), int(code_c.max()) + 1
             n_rows = int(code_r.max()) + p
-            x, valid = self._lattice_samples(channels, mask_f, cos, sin, s, row0 + by, n_rows, col0 + lo, hi - lo + p - 1)
+            x, valid = self._lattice_samples(image, cos, sin, s, row0 + by, n_rows, col0 + lo, hi - lo + p - 1)
             scores = self.scorer.score_positions(x, valid, code_r, code_c - lo, precision=precision)  # (n, 4)
             if step > 1:
                 scores = scores[inverse]
@@ -311,7 +312,7 @@ class FastDetector(nn.Module):
             n_pos += code_r.numel()
         return smap, flops, n_pos
 
-    def _score_map_conv(self, channels, mask_f, cos, sin, s, row0: int, col0: int, needed: torch.Tensor, smap: torch.Tensor):
+    def _score_map_conv(self, image, cos, sin, s, row0: int, col0: int, needed: torch.Tensor, smap: torch.Tensor):
         """The scorer's ``forward`` (the exported graph, or the generic coders) on full blocks of
         ``block x block`` positions; blocks no window touches are skipped."""
         p, blk = self.patch_size, self.block
@@ -324,7 +325,7 @@ class FastDetector(nn.Module):
             hb, wb = min(blk, out_h - by), min(blk, out_w - bx)
             # every block has the full size (edge blocks sample a little past the map and are
             # cropped): one conv shape, so the conv backend plans its kernel once
-            x, valid = self._lattice_samples(channels, mask_f, cos, sin, s, row0 + by, blk + p - 1, col0 + bx, blk + p - 1)
+            x, valid = self._lattice_samples(image, cos, sin, s, row0 + by, blk + p - 1, col0 + bx, blk + p - 1)
             scores = self.scorer(x, valid)[0]  # invalid samples are filled with the channel mean inside
             smap[by : by + hb, bx : bx + wb] = scores[:, :hb, :wb].permute(1, 2, 0)
         n_pos = len(busy) * blk * blk
@@ -349,7 +350,7 @@ class FastDetector(nn.Module):
         check_shape(rects, "rects", (None, 5))
         dev = channels.device
         channels = channels.to(self.dtype)
-        mask_f = mask[:, None].to(self.dtype)
+        image = torch.cat([channels, mask[:, None].to(self.dtype)], dim=1)  # the mask sampled with the channels
         rects = rects.double().to(dev)
         size, p = self.size, self.patch_size
         n = size - p + 1
@@ -370,7 +371,7 @@ class FastDetector(nn.Module):
             starts = torch.zeros(out_h, out_w, dtype=torch.bool, device=dev)
             starts[row[idx] - r0, col[idx] - c0] = True
             needed = _window_cover(starts, n)
-            smap, fl, npos = self._score_map(channels, mask_f, th, L, r0, c0, needed)
+            smap, fl, npos = self._score_map(image, th, L, r0, c0, needed)
             gflop += fl / 1e9
             n_pos += npos
             # the summed-area table, channel-last and in float64 (large maps' sums cancel)
