@@ -77,6 +77,8 @@ def main() -> None:
     ap.add_argument("--exact-images", type=int, default=1, help="of them, images run with the exact detector too (slow)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--rescore", type=int, default=100, help="rescore_top of the fast detector's second variant (0: none)")
+    ap.add_argument("--min-spacing", type=float, default=1.0,
+                    help="min_spacing (px) of the fast detector's third variant, which codes every m-th position of sub-pixel lattices (0: none)")
     ap.add_argument("--random-negatives", type=int, default=20)
     ap.add_argument("--hard-negatives", type=int, default=20)
     ap.add_argument("--detector-negatives", type=int, default=20)
@@ -115,7 +117,9 @@ def main() -> None:
     cons = {"consensus": args.consensus} if args.consensus else {}
     fast = FastDetector(model, top_k=5, **kwargs, **cons)
     fast_rescored = FastDetector(model, top_k=5, rescore_top=args.rescore, **kwargs, **cons) if args.rescore else None
+    fast_coarse = FastDetector(model, top_k=5, min_spacing=args.min_spacing, **kwargs, **cons) if args.min_spacing else None
     exact = ExactDetector(model, top_k=5, **kwargs, **cons)
+    coarse_s, coarse_ok, coarse_same, coarse_agree = [], [], [], []
     rows, fast_s, fast_gf, fast_ok, fast_ok_score = [], [], [], [], []
     exact_s, exact_ok, exact_ok_score, agree, agree_score, agree_r, rescored_s = [], [], [], [], [], [], []
     for j, i in enumerate(test_ids):
@@ -127,6 +131,11 @@ def main() -> None:
         fast_ok_score.append(detection_success(score_top1_corners(det)[None], s.positives))
         print(f"fast  {s.image_id}: {det.seconds:.2f} s, {det.n_candidates} candidates, {det.info['n_maps']} maps, "
               f"{det.info['n_positions']} positions, {det.info['gflop']:.1f} GFLOP, top-1 correct {fast_ok[-1]}", flush=True)
+        if fast_coarse is not None:
+            det_c = fast_coarse.detect(s)
+            coarse_s.append(det_c.seconds)
+            coarse_ok.append(detection_success(det_c, s.positives))
+            coarse_same.append(_agree(det_c.corners[0], det.corners[0]))
         row = [s.image_id, det.n_candidates, det.info["n_positions"], f"{det.info['gflop']:.1f}", f"{det.seconds:.2f}", "", "", "", fast_ok[-1], ""]
         if j < n_exact:
             ref = exact.detect(s)
@@ -135,6 +144,8 @@ def main() -> None:
             exact_ok_score.append(detection_success(score_top1_corners(ref)[None], s.positives))
             agree.append(_agree(det.corners[0], ref.corners[0]))
             agree_score.append(_agree(score_top1_corners(det), score_top1_corners(ref)))
+            if fast_coarse is not None:
+                coarse_agree.append(_agree(det_c.corners[0], ref.corners[0]))
             if fast_rescored is not None:
                 det_r = fast_rescored.detect(s)
                 rescored_s.append(det_r.seconds)
@@ -161,6 +172,13 @@ def main() -> None:
         + (f"; bf16x3 runs 3x that in bfloat16: {3 * mean_gf / gflops_bf16:.2f} s at the bfloat16 rate" if fast.precision == "bf16x3" else "")
         + f") over {len(fast_s)} images; top-1 correct on {_pct(fast_ok)} (by highest score: {_pct(fast_ok_score)})",
     ]
+    if coarse_s:
+        summary.append(
+            f"- fast with `min_spacing={args.min_spacing:g}` (an approximation: on lattices finer than {args.min_spacing:g} px, only "
+            f"every m-th position along each axis is coded and stands for its m x m cell): {sum(coarse_s) / len(coarse_s):.2f} s per image; "
+            f"top-1 correct on {_pct(coarse_ok)}; same top-1 as the fast detector (rectangle metric) on {_pct(coarse_same)}"
+            + (f"; top-1 agreement with the exact detector {_pct(coarse_agree)}" if coarse_agree else "")
+        )
     if exact_s:
         mean_exact = sum(exact_s) / len(exact_s)
         ratio = mean_exact / (sum(fast_s[: len(exact_s)]) / len(exact_s))
