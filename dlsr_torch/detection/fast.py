@@ -181,6 +181,12 @@ class FastDetector(nn.Module):
             each coded position stands for its ``m x m`` cell in the window sums (an
             approximation of the sum pooling where neighbouring patches are sub-pixel shifts of
             each other). 0 (default): every position.
+        compile: run the ST / KMT steps after each matmul through ``torch.compile``
+            (:func:`~dlsr_torch.detection.scorer.compiled_coder_scores`: ~11 % off a Cornell
+            detection on 2 CPU threads, scores equal to float32 rounding; the first detection
+            compiles, a few seconds, cached on disk by inductor); falls back to eager with a
+            warning when compiling fails. None (default): on for CPU models unless
+            ``DLSR_COMPILE=0`` is set.
         size_prior: a :class:`~dlsr_torch.detection.prior.SizePrior` added to every candidate's
             score (fast and re-scored alike) before ranking; None: the SVM score alone.
         consensus, consensus_temperature: as :class:`~dlsr_torch.detection.exact.ExactDetector`,
@@ -210,6 +216,7 @@ class FastDetector(nn.Module):
         band: int = 128,
         precision: str = "auto",
         min_spacing: float = 0.0,
+        compile: bool | None = None,
         size_prior=None,
         consensus: int = 0,
         consensus_temperature: float = DEFAULT_TEMPERATURE,
@@ -240,7 +247,12 @@ class FastDetector(nn.Module):
             raise ConfigError(f"min_spacing must be a number >= 0 (pixels), got {min_spacing!r}")
         self.min_spacing = float(min_spacing)
         self.size_prior = size_prior
-        from dlsr_torch.detection.scorer import QuadrantScoreNet, resolve_precision
+        from dlsr_torch.detection.scorer import QuadrantScoreNet, compile_enabled, resolve_precision
+
+        if compile is not None and not isinstance(compile, bool):
+            raise ConfigError(f"compile must be True, False or None, got {compile!r}")
+        device = model.features.dictionary.device
+        self.compile = (compile_enabled() and device.type == "cpu") if compile is None else compile
 
         self.size, self.patch_size = cfg.crop_size, cfg.patch_size
         self.coder_name = model.features.coder.name
@@ -253,7 +265,7 @@ class FastDetector(nn.Module):
         return (
             f"coder={self.coder_name}, stride={self.stride}, sizes={self.sizes}, angles_deg={self.angles_deg}, "
             f"top_k={self.top_k}, rescore_top={self.rescore_top}, dtype={self.dtype}, precision={self.precision}, band={self.band}, "
-            f"min_spacing={self.min_spacing}, consensus={self.consensus}"
+            f"min_spacing={self.min_spacing}, compile={self.compile}, consensus={self.consensus}"
         )
 
     def _lattice_samples(self, image, cos, sin, s, r0: int, n_rows: int, c0: int, n_cols: int):
@@ -304,7 +316,7 @@ class FastDetector(nn.Module):
             lo, hi = int(code_c.min()), int(code_c.max()) + 1
             n_rows = int(code_r.max()) + p
             x, valid = self._lattice_samples(image, cos, sin, s, row0 + by, n_rows, col0 + lo, hi - lo + p - 1)
-            scores = self.scorer.score_positions(x, valid, code_r, code_c - lo, precision=precision)  # (n, 4)
+            scores = self.scorer.score_positions(x, valid, code_r, code_c - lo, precision=precision, compiled=self.compile)  # (n, 4)
             if step > 1:
                 scores = scores[inverse]
             smap[by + rr, cc] = scores

@@ -133,6 +133,102 @@ def quadrant_scores(codes: torch.Tensor, any_valid: torch.Tensor, quad_weights: 
     return F.conv2d(split, quad_weights[:, :, None, None]) * any_valid
 
 
+def _coder_scores(
+    both: torch.Tensor, bias: torch.Tensor, quad_pos: torch.Tensor, quad_neg: torch.Tensor, name: str, k: int, tau: float
+) -> torch.Tensor:
+    """ST or KMT scores ``(n, 4)`` of one chunk's folded product (:meth:`QuadrantScoreNet._folded`).
+
+    ``both`` ``(n, K [+ P] + pad)``: float32/64 with the bias added, or (bf16x3) the bfloat16
+    product, whose bias is added block by block here as it is converted to float32. ``bias``
+    ``(K [+ P] + pad)``; ``quad_pos``, ``quad_neg`` ``(K, 4)``. For KMT the first ``K`` columns
+    hold ``‖d_k‖² - 2 a_k``. The steps run in place on fresh tensors (eager), and the same code
+    is what :func:`compiled_coder_scores` compiles.
+    """
+    # ``both[:, :k]`` is a strided view (the rows are K [+ P] + padding wide): each step below
+    # writes a fresh contiguous (n, K) first, because in-place unary ops such as ``sqrt_`` on
+    # a strided view take a slow path (7x slower on 2 CPU threads, K = 300)
+    fresh = both.dtype == torch.bfloat16  # bf16x3: add the bias block by block, in float32
+    corr = both[:, :k].float().add_(bias[:k]) if fresh else both[:, :k]
+    if name == "st":
+        pos = (corr - tau).clamp_min_(0.0)
+        neg = torch.neg(corr).sub_(tau).clamp_min_(0.0)
+        return pos @ quad_pos + neg @ quad_neg
+    y = both[:, k:].float().add_(bias[k:]) if fresh else both[:, k:]
+    y_sq = torch.linalg.vector_norm(y, dim=1, keepdim=True).square_()
+    # corr holds ||d||^2 - 2a: z = ||y - d_k||
+    z = (corr.add_(y_sq) if fresh else torch.add(corr, y_sq)).clamp_min_(0.0).sqrt_()
+    w = torch.sub(z.mean(dim=1, keepdim=True), z, out=z).clamp_min_(0.0)  # mean(z) - z_k, >= 0
+    return w @ quad_pos
+
+
+def _coder_scores_functional(
+    both: torch.Tensor, bias: torch.Tensor, quad_pos: torch.Tensor, quad_neg: torch.Tensor, name: str, k: int, tau: float
+) -> torch.Tensor:
+    """:func:`_coder_scores` written without in-place ops or ``out=``, the form
+    ``torch.compile`` fuses best (the in-place one compiles to about half the gain)."""
+    f = both.float() + bias if both.dtype == torch.bfloat16 else both
+    corr = f[:, :k]
+    if name == "st":
+        return (corr - tau).clamp_min(0.0) @ quad_pos + (-corr - tau).clamp_min(0.0) @ quad_neg
+    y_sq = f[:, k:].square().sum(dim=1, keepdim=True)
+    z = (corr + y_sq).clamp_min(0.0).sqrt()
+    return (z.mean(dim=1, keepdim=True) - z).clamp_min(0.0) @ quad_pos
+
+
+#: set when torch.compile failed here once (no C++ compiler, say): later calls run eager
+_COMPILE_STATE: dict[str, Any] = {}
+
+
+def compile_enabled() -> bool:
+    """The default of ``FastDetector(compile=None)``: on unless the environment variable
+    ``DLSR_COMPILE`` is ``0`` (the test suite sets it, so its many small models run eager) or
+    compiling already failed in this process."""
+    import os
+
+    return os.environ.get("DLSR_COMPILE", "1") != "0" and "failed" not in _COMPILE_STATE
+
+
+def compiled_coder_scores():
+    """:func:`_coder_scores` through ``torch.compile`` (inductor, dynamic shapes: one kernel per
+    coder and dtype, not per chunk size), built on first use; None once compiling has failed.
+
+    The elementwise steps (bias, ‖y‖², distances, square roots, mean, clamps) fuse into a few
+    loops over the chunk instead of a dozen passes: on 2 CPU threads the ST/KMT post-matmul work
+    takes about half the time (0.84 against 1.8 ms per 4096 rows, K = 300) and a Cornell
+    detection about 11 % less. The sums are reordered, so scores move at float32 rounding
+    level (~1e-6 relative)."""
+    if "failed" in _COMPILE_STATE:
+        return None
+    if "fn" not in _COMPILE_STATE:
+        compiled = torch.compile(_coder_scores_functional, dynamic=True)
+
+        def first_call(*args):
+            # inductor's import of cpp_extension logs "No CUDA runtime is found" on CPU-only
+            # machines, which is noise here: quiet that logger for the call that compiles
+            import logging
+
+            log = logging.getLogger("torch.utils.cpp_extension")
+            level = log.level
+            log.setLevel(logging.ERROR)
+            try:
+                out = compiled(*args)
+            finally:
+                log.setLevel(level)
+            _COMPILE_STATE["fn"] = compiled
+            return out
+
+        _COMPILE_STATE["fn"] = first_call
+    return _COMPILE_STATE["fn"]
+
+
+def _compile_failed(err: Exception) -> None:
+    import warnings
+
+    _COMPILE_STATE["failed"] = repr(err)
+    warnings.warn(f"torch.compile of the fast detector's coder failed ({type(err).__name__}: {err}); "
+                  "running it eagerly from now on (same scores, slower)", RuntimeWarning, stacklevel=3)
+
+
 class QuadrantScoreNet(nn.Module):
     """Samples of a block ``(B, C, H, W)`` and their validity to quadrant score maps
     ``(B, 4, H - p + 1, W - p + 1)`` (see the module docstring for the five steps).
@@ -346,27 +442,21 @@ class QuadrantScoreNet(nn.Module):
         with matmul_precision("bf16" if precision == "bf16" else "float32"):
             return torch.addmm(bias, rows, w)
 
-    def _scores_of(self, both: torch.Tensor, precision: str) -> torch.Tensor:
-        """Coder, polarity split and quadrant weights on the :meth:`_folded` output: ``(n, 4)``."""
+    def _scores_of(self, both: torch.Tensor, precision: str, compiled: bool = False) -> torch.Tensor:
+        """Coder, polarity split and quadrant weights on the :meth:`_folded` output: ``(n, 4)``;
+        ST and KMT through :func:`_coder_scores` (compiled when ``compiled``, see
+        :func:`compiled_coder_scores`)."""
         name, k = self.coder.name, self.n_atoms
         bias, _, quad_pos, quad_neg = self._row_weights(precision)
-        # ``both[:, :k]`` is a strided view (the rows are K [+ P] + padding wide): each step below
-        # writes a fresh contiguous (n, K) first, because in-place unary ops such as ``sqrt_`` on
-        # a strided view take a slow path (7x slower on 2 CPU threads, K = 300)
-        fresh = both.dtype == torch.bfloat16  # bf16x3: add the bias block by block, in float32
-        corr = both[:, :k].float().add_(bias[:k]) if fresh else both[:, :k]
-        if name == "st":
-            tau = self.coder.tau
-            pos = (corr - tau).clamp_min_(0.0)
-            neg = torch.neg(corr).sub_(tau).clamp_min_(0.0)
-            return pos @ quad_pos + neg @ quad_neg
-        if name == "kmt":
-            y = both[:, k:].float().add_(bias[k:]) if fresh else both[:, k:]
-            y_sq = torch.linalg.vector_norm(y, dim=1, keepdim=True).square_()
-            # corr holds ||d||^2 - 2a: z = ||y - d_k||
-            z = (corr.add_(y_sq) if fresh else torch.add(corr, y_sq)).clamp_min_(0.0).sqrt_()
-            w = torch.sub(z.mean(dim=1, keepdim=True), z, out=z).clamp_min_(0.0)  # mean(z) - z_k, >= 0
-            return w @ quad_pos
+        if name in ("st", "kmt"):
+            fn = compiled_coder_scores() if compiled else None
+            if fn is not None:
+                try:
+                    return fn(both, bias, quad_pos, quad_neg, name, k, float(self.coder.tau))
+                except Exception as err:  # noqa: BLE001 - no working compiler: warn once, then eager
+                    _compile_failed(err)
+            return _coder_scores(both, bias, quad_pos, quad_neg, name, k, float(self.coder.tau))
+        corr = both[:, :k].float().add_(bias[:k]) if both.dtype == torch.bfloat16 else both[:, :k]
         from dlsr_torch.coding.omp import _gram_rows, _omp_kernel
 
         # the γ chosen atoms' quadrant weights, gathered: no dense (n, K) codes. A sample's atoms
@@ -384,6 +474,7 @@ class QuadrantScoreNet(nn.Module):
         *,
         precision: str = "float32",
         chunk: int = 4096,
+        compiled: bool = False,
     ) -> torch.Tensor:
         """Quadrant scores of chosen positions of a block: ``forward(samples, valid)[0, :, rows, cols].T``
         (up to rounding), coding only those positions: the fast detector's matmul path.
@@ -412,6 +503,9 @@ class QuadrantScoreNet(nn.Module):
             rows, cols: ``(N,)`` int64 top-left sample of each position, ``0 <= rows <= H - p``,
                 ``0 <= cols <= W - p``.
             precision: see above (``"auto"`` is resolved by the detector).
+            compiled: run the ST / KMT steps after the matmul through ``torch.compile``
+                (:func:`compiled_coder_scores`); falls back to eager with a warning when
+                compiling fails.
             chunk: positions per matmul. 4096: on 2 threads the bf16x3 matmul runs at about
                 half its rate with 1024 rows (1.4 against 2.8 TFLOP/s here), and a detection
                 took 18 % less time (2026-12-16, 4 Cornell images).
@@ -454,7 +548,7 @@ class QuadrantScoreNet(nn.Module):
             buf = torch.empty(n_pad, p * run, dtype=x.dtype, device=x.device)
             for i, slab in enumerate(slabs):
                 torch.index_select(slab, 0, b, out=buf[:, i * run : (i + 1) * run])
-            out[c0 : c0 + n] = self._scores_of(self._folded(buf, precision), precision)[:n].to(out.dtype) * any_valid[c0 : c0 + n, None]
+            out[c0 : c0 + n] = self._scores_of(self._folded(buf, precision), precision, compiled)[:n].to(out.dtype) * any_valid[c0 : c0 + n, None]
         return out
 
     def score_block(self, samples: torch.Tensor, valid: torch.Tensor, *, step: int = 1, precision: str = "float32") -> torch.Tensor:

@@ -205,3 +205,16 @@ def test_window_cover_is_the_dilation_of_the_window_origins():
         starts = (torch.rand(h, w, generator=g) < p).int()
         want = F.max_pool2d(F.pad(starts[None, None].float(), (n - 1, 0, n - 1, 0)), n, stride=1)[0, 0] > 0
         assert torch.equal(_window_cover(starts, n), want), (h, w, n)
+
+
+def test_map_keys_are_the_row_uniques_of_angle_and_long_side():
+    from dlsr_torch.detection.fast import _map_keys
+
+    g = torch.Generator().manual_seed(0)
+    theta = torch.tensor([-1.309, 0.0, 0.2618, 1.309], dtype=torch.float64)[torch.randint(0, 4, (500,), generator=g)]
+    big = torch.arange(10.0, 91.0, 10.0, dtype=torch.float64)[torch.randint(0, 9, (500,), generator=g)]
+    want, want_group = torch.unique(torch.stack([theta, big], dim=1), dim=0, return_inverse=True)
+    got, group = _map_keys(theta, big)
+    assert torch.equal(got, want) and torch.equal(group, want_group)
+    empty, empty_group = _map_keys(theta[:0], big[:0])
+    assert empty.shape == (0, 2) and empty_group.shape == (0,)

@@ -238,3 +238,61 @@ def test_bf16x3_beats_bf16_on_real_cornell_filters(cornell_root):
     assert split < 1e-3
     assert split < 0.25 * plain
     assert window_error("float32") < 1e-5
+
+
+@pytest.mark.parametrize("coder", [None, "st"])  # None: natural KMT
+def test_compiled_coder_equals_eager(tiny_model, coder):
+    """``compiled=True`` (torch.compile of the ST / KMT steps) gives the eager scores to float32
+    rounding, in float32 and bf16x3, for chunk sizes that differ (dynamic shapes)."""
+    from dlsr_torch.detection import scorer
+
+    if "failed" in scorer._COMPILE_STATE:
+        pytest.skip(f"torch.compile failed earlier in this process: {scorer._COMPILE_STATE['failed']}")
+    model = _variant(tiny_model, coder)
+    net = QuadrantScoreNet.from_recognizer(model, torch.float32)
+    x, valid = _block(model, height=24, width=25)
+    x32, v32 = x[:1].float(), valid[:1].float()
+    n = 19 * 20
+    rows, cols = torch.arange(n) // 20, torch.arange(n) % 20
+    for precision in ("float32", "bf16x3"):
+        eager = net.score_positions(x32, v32, rows, cols, precision=precision, chunk=150)
+        with torch.no_grad():
+            got = net.score_positions(x32, v32, rows, cols, precision=precision, chunk=150, compiled=True)
+        assert "failed" not in scorer._COMPILE_STATE, scorer._COMPILE_STATE.get("failed")
+        assert got.dtype == torch.float32 and got.shape == (n, 4)
+        ref = QuadrantScoreNet.from_recognizer(model, torch.float64).score_positions(x[:1], valid[:1].double(), rows, cols)
+        scale = ref.abs().max().item()
+        # KMT's distances cancel, so float32 reorderings show at ~1e-4 of the scores' size: the
+        # compiled error against float64 is of the eager one's size, and both are small
+        err_eager = (eager.double() - ref).abs().max().item()
+        err_compiled = (got.double() - ref).abs().max().item()
+        # (bounds of the eager paths' own test above: bf16x3's output rounding on random samples)
+        bound = {"float32": 1e-3, "bf16x3": 1e-2}[precision]
+        assert err_compiled < bound * scale and err_compiled < 3 * err_eager + 1e-6 * scale, (precision, err_compiled, err_eager)
+        assert (got - eager).abs().max().item() < 5e-4 * scale
+
+
+def test_compile_failure_falls_back_to_eager_with_a_warning(tiny_model, monkeypatch):
+    from dlsr_torch.detection import scorer
+
+    def broken(*args):
+        raise RuntimeError("no C++ compiler")
+
+    monkeypatch.setattr(scorer, "_COMPILE_STATE", {"fn": broken})
+    net = QuadrantScoreNet.from_recognizer(_variant(tiny_model), torch.float32)
+    x, valid = _block(tiny_model, height=14, width=15)
+    rows, cols = torch.arange(9), torch.arange(9)
+    eager = net.score_positions(x[:1].float(), valid[:1].float(), rows, cols)
+    with pytest.warns(RuntimeWarning, match="torch.compile .* failed .*no C\\+\\+ compiler.*eagerly"):
+        got = net.score_positions(x[:1].float(), valid[:1].float(), rows, cols, compiled=True)
+    assert torch.equal(got, eager)
+    assert scorer.compiled_coder_scores() is None and not scorer.compile_enabled()
+    # and the detector's default follows: off once compiling has failed, off with DLSR_COMPILE=0
+    assert FastDetector(tiny_model).compile is False
+    monkeypatch.setattr(scorer, "_COMPILE_STATE", {})
+    monkeypatch.setenv("DLSR_COMPILE", "1")
+    assert FastDetector(tiny_model).compile is True and FastDetector(tiny_model, compile=False).compile is False
+    monkeypatch.setenv("DLSR_COMPILE", "0")
+    assert FastDetector(tiny_model).compile is False
+    with pytest.raises(ConfigError, match="compile must be"):
+        FastDetector(tiny_model, compile="yes")
