@@ -6,7 +6,7 @@ images only, with the same random, mined and detector-mined negatives and size p
 ``bench_table2.py``), then on that fold's held-out test images
 
 * seconds per 640x480 image of :class:`FastDetector` (paper grid: stride 10 px, sizes 10..90 px,
-  angles 0..165 deg) over ``--images`` test images, with its GFLOP per image (the conv and coding
+  angles 0..165 deg) over ``--images`` test images, after one untimed warm-up detection, with its GFLOP per image (the conv and coding
   flops it runs);
 * seconds per image of :class:`ExactDetector` on the first ``--exact-images`` of them (it is slow);
 * the ratio, the machine's matmul GFLOP/s measured in the same run (float32 and bfloat16, the
@@ -120,6 +120,11 @@ def main() -> None:
     fast_coarse = FastDetector(model, top_k=5, min_spacing=args.min_spacing, **kwargs, **cons) if args.min_spacing else None
     exact = ExactDetector(model, top_k=5, **kwargs, **cons)
     coarse_s, coarse_ok, coarse_same, coarse_agree = [], [], [], []
+    # one untimed detection per fast variant first: oneDNN plans a kernel per matmul shape and
+    # torch.compile compiles the coder on first use, once per process, not per image
+    for det in (fast, fast_rescored, fast_coarse):
+        if det is not None:
+            det.detect(ds[test_ids[0]])
     rows, fast_s, fast_gf, fast_ok, fast_ok_score = [], [], [], [], []
     exact_s, exact_ok, exact_ok_score, agree, agree_score, agree_r, rescored_s = [], [], [], [], [], [], []
     for j, i in enumerate(test_ids):
@@ -167,7 +172,7 @@ def main() -> None:
         + f"; top-1 by {top1}",
         f"- matmul throughput: float32 (8192, 288) @ (288, {k_out}): **{gflops:.1f} GFLOP/s**; bfloat16 "
         f"(8192, 864) @ (864, {k_out + (-k_out % 32)}), the bf16x3 shape: **{gflops_bf16:.1f} GFLOP/s**",
-        f"- fast detector (precision {fast.precision}): **{mean_fast:.2f} s per image**, {mean_gf:.1f} GFLOP per image "
+        f"- fast detector (precision {fast.precision}, compiled coder {fast.compile}; timed after one untimed warm-up detection): **{mean_fast:.2f} s per image**, {mean_gf:.1f} GFLOP per image "
         f"(= {mean_gf / gflops:.2f} s at the float32 matmul rate"
         + (f"; bf16x3 runs 3x that in bfloat16: {3 * mean_gf / gflops_bf16:.2f} s at the bfloat16 rate" if fast.precision == "bf16x3" else "")
         + f") over {len(fast_s)} images; top-1 correct on {_pct(fast_ok)} (by highest score: {_pct(fast_ok_score)})",
