@@ -9,9 +9,10 @@ from pathlib import Path
 import pytest
 import torch
 
-# the fast detector's coder runs eagerly in the test suite (torch.compile would compile once per
-# process and coder, seconds each); tests/detection/test_scorer.py checks the compiled path
-os.environ.setdefault("DLSR_COMPILE", "0")
+# the fast detector's coder runs eagerly in the test suite, whatever the caller's environment
+# (torch.compile would compile once per process and coder, seconds each);
+# tests/detection/test_scorer.py checks the compiled path
+os.environ["DLSR_COMPILE"] = "0"
 
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
 

@@ -182,11 +182,12 @@ class FastDetector(nn.Module):
             approximation of the sum pooling where neighbouring patches are sub-pixel shifts of
             each other). 0 (default): every position.
         compile: run the ST / KMT steps after each matmul through ``torch.compile``
-            (:func:`~dlsr_torch.detection.scorer.compiled_coder_scores`: ~11 % off a Cornell
+            (:func:`~dlsr_torch.detection.scorer.compiled_coder_scores`: 10-15 % off a Cornell
             detection on 2 CPU threads, scores equal to float32 rounding; the first detection
-            compiles, a few seconds, cached on disk by inductor); falls back to eager with a
-            warning when compiling fails. None (default): on for CPU models unless
-            ``DLSR_COMPILE=0`` is set.
+            compiles: about 8 s with a cold cache, 1-2 s from inductor's disk cache); falls
+            back to eager with a warning when compiling fails. None (default): on for CPU
+            models when the environment sets ``DLSR_COMPILE=1``, else off (for a few images
+            the compile costs more than it saves).
         size_prior: a :class:`~dlsr_torch.detection.prior.SizePrior` added to every candidate's
             score (fast and re-scored alike) before ranking; None: the SVM score alone.
         consensus, consensus_temperature: as :class:`~dlsr_torch.detection.exact.ExactDetector`,

@@ -180,12 +180,13 @@ _COMPILE_STATE: dict[str, Any] = {}
 
 
 def compile_enabled() -> bool:
-    """The default of ``FastDetector(compile=None)``: on unless the environment variable
-    ``DLSR_COMPILE`` is ``0`` (the test suite sets it, so its many small models run eager) or
-    compiling already failed in this process."""
+    """The default of ``FastDetector(compile=None)``: on when the environment variable
+    ``DLSR_COMPILE`` is ``1`` and compiling has not failed in this process; off otherwise. Off
+    by default because the first detection of a process compiles (about 8 s with a cold cache,
+    1-2 s from inductor's disk cache), more than the 10-15 % it saves on a few images."""
     import os
 
-    return os.environ.get("DLSR_COMPILE", "1") != "0" and "failed" not in _COMPILE_STATE
+    return os.environ.get("DLSR_COMPILE", "0") == "1" and "failed" not in _COMPILE_STATE
 
 
 def compiled_coder_scores():

@@ -77,6 +77,8 @@ def main() -> None:
     ap.add_argument("--exact-images", type=int, default=1, help="of them, images run with the exact detector too (slow)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--rescore", type=int, default=100, help="rescore_top of the fast detector's second variant (0: none)")
+    ap.add_argument("--no-compile", dest="compile", action="store_false",
+                    help="run the fast detectors' coder eagerly (default: compiled, FastDetector(compile=True))")
     ap.add_argument("--min-spacing", type=float, default=1.0,
                     help="min_spacing (px) of the fast detector's third variant, which codes every m-th position of sub-pixel lattices (0: none)")
     ap.add_argument("--random-negatives", type=int, default=20)
@@ -115,9 +117,9 @@ def main() -> None:
     print(f"matmul: {gflops:.1f} GFLOP/s float32, {gflops_bf16:.1f} GFLOP/s bfloat16 ({args.threads} threads)")
 
     cons = {"consensus": args.consensus} if args.consensus else {}
-    fast = FastDetector(model, top_k=5, **kwargs, **cons)
-    fast_rescored = FastDetector(model, top_k=5, rescore_top=args.rescore, **kwargs, **cons) if args.rescore else None
-    fast_coarse = FastDetector(model, top_k=5, min_spacing=args.min_spacing, **kwargs, **cons) if args.min_spacing else None
+    fast = FastDetector(model, top_k=5, compile=args.compile, **kwargs, **cons)
+    fast_rescored = FastDetector(model, top_k=5, rescore_top=args.rescore, compile=args.compile, **kwargs, **cons) if args.rescore else None
+    fast_coarse = FastDetector(model, top_k=5, min_spacing=args.min_spacing, compile=args.compile, **kwargs, **cons) if args.min_spacing else None
     exact = ExactDetector(model, top_k=5, **kwargs, **cons)
     coarse_s, coarse_ok, coarse_same, coarse_agree = [], [], [], []
     # one untimed detection per fast variant first: oneDNN plans a kernel per matmul shape and

@@ -287,12 +287,15 @@ def test_compile_failure_falls_back_to_eager_with_a_warning(tiny_model, monkeypa
         got = net.score_positions(x[:1].float(), valid[:1].float(), rows, cols, compiled=True)
     assert torch.equal(got, eager)
     assert scorer.compiled_coder_scores() is None and not scorer.compile_enabled()
-    # and the detector's default follows: off once compiling has failed, off with DLSR_COMPILE=0
+    # and the detector's default follows: off once compiling has failed, even with DLSR_COMPILE=1
+    monkeypatch.setenv("DLSR_COMPILE", "1")
     assert FastDetector(tiny_model).compile is False
     monkeypatch.setattr(scorer, "_COMPILE_STATE", {})
-    monkeypatch.setenv("DLSR_COMPILE", "1")
     assert FastDetector(tiny_model).compile is True and FastDetector(tiny_model, compile=False).compile is False
-    monkeypatch.setenv("DLSR_COMPILE", "0")
+    for unset in ("0", ""):  # off unless DLSR_COMPILE=1
+        monkeypatch.setenv("DLSR_COMPILE", unset)
+        assert FastDetector(tiny_model).compile is False and FastDetector(tiny_model, compile=True).compile is True
+    monkeypatch.delenv("DLSR_COMPILE")
     assert FastDetector(tiny_model).compile is False
     with pytest.raises(ConfigError, match="compile must be"):
         FastDetector(tiny_model, compile="yes")
