@@ -133,6 +133,14 @@ def quadrant_scores(codes: torch.Tensor, any_valid: torch.Tensor, quad_weights: 
     return F.conv2d(split, quad_weights[:, :, None, None]) * any_valid
 
 
+def _biased_block(both: torch.Tensor, bias: torch.Tensor, lo: int, hi: int) -> torch.Tensor:
+    """Columns ``lo:hi`` of a chunk's folded product with the bias: for the bfloat16 product of
+    bf16x3, ``float32(both) + bias`` (a fresh tensor); otherwise the biased view itself."""
+    if both.dtype == torch.bfloat16:
+        return both[:, lo:hi].float().add_(bias[lo:hi])
+    return both[:, lo:hi]
+
+
 def _coder_scores(
     both: torch.Tensor, bias: torch.Tensor, quad_pos: torch.Tensor, quad_neg: torch.Tensor, name: str, k: int, tau: float
 ) -> torch.Tensor:
@@ -141,19 +149,19 @@ def _coder_scores(
     ``both`` ``(n, K [+ P] + pad)``: float32/64 with the bias added, or (bf16x3) the bfloat16
     product, whose bias is added block by block here as it is converted to float32. ``bias``
     ``(K [+ P] + pad)``; ``quad_pos``, ``quad_neg`` ``(K, 4)``. For KMT the first ``K`` columns
-    hold ``‖d_k‖² - 2 a_k``. The steps run in place on fresh tensors (eager), and the same code
-    is what :func:`compiled_coder_scores` compiles.
+    hold ``‖d_k‖² - 2 a_k``. The steps run in place on fresh tensors (eager);
+    :func:`_coder_scores_functional` is the same math for ``torch.compile``.
     """
     # ``both[:, :k]`` is a strided view (the rows are K [+ P] + padding wide): each step below
     # writes a fresh contiguous (n, K) first, because in-place unary ops such as ``sqrt_`` on
     # a strided view take a slow path (7x slower on 2 CPU threads, K = 300)
     fresh = both.dtype == torch.bfloat16  # bf16x3: add the bias block by block, in float32
-    corr = both[:, :k].float().add_(bias[:k]) if fresh else both[:, :k]
+    corr = _biased_block(both, bias, 0, k)
     if name == "st":
         pos = (corr - tau).clamp_min_(0.0)
         neg = torch.neg(corr).sub_(tau).clamp_min_(0.0)
         return pos @ quad_pos + neg @ quad_neg
-    y = both[:, k:].float().add_(bias[k:]) if fresh else both[:, k:]
+    y = _biased_block(both, bias, k, both.shape[1])
     y_sq = torch.linalg.vector_norm(y, dim=1, keepdim=True).square_()
     # corr holds ||d||^2 - 2a: z = ||y - d_k||
     z = (corr.add_(y_sq) if fresh else torch.add(corr, y_sq)).clamp_min_(0.0).sqrt_()
@@ -190,13 +198,14 @@ def compile_enabled() -> bool:
 
 
 def compiled_coder_scores():
-    """:func:`_coder_scores` through ``torch.compile`` (inductor, dynamic shapes: one kernel per
-    coder and dtype, not per chunk size), built on first use; None once compiling has failed.
+    """:func:`_coder_scores_functional` through ``torch.compile`` (inductor, dynamic shapes: one
+    kernel per coder and dtype, not per chunk size), built on first use; None once compiling
+    has failed.
 
     The elementwise steps (bias, ‖y‖², distances, square roots, mean, clamps) fuse into a few
     loops over the chunk instead of a dozen passes: on 2 CPU threads the ST/KMT post-matmul work
     takes about half the time (0.84 against 1.8 ms per 4096 rows, K = 300) and a Cornell
-    detection about 11 % less. The sums are reordered, so scores move at float32 rounding
+    detection 10-15 % less. The sums are reordered, so scores move at float32 rounding
     level (~1e-6 relative)."""
     if "failed" in _COMPILE_STATE:
         return None
@@ -457,7 +466,7 @@ class QuadrantScoreNet(nn.Module):
                 except Exception as err:  # noqa: BLE001 - no working compiler: warn once, then eager
                     _compile_failed(err)
             return _coder_scores(both, bias, quad_pos, quad_neg, name, k, float(self.coder.tau))
-        corr = both[:, :k].float().add_(bias[:k]) if both.dtype == torch.bfloat16 else both[:, :k]
+        corr = _biased_block(both, bias, 0, k)
         from dlsr_torch.coding.omp import _gram_rows, _omp_kernel
 
         # the γ chosen atoms' quadrant weights, gathered: no dense (n, K) codes. A sample's atoms
