@@ -13,6 +13,12 @@ heavily, so almost all that work is repeated. This detector does it once per map
    ``(a₀ + S/2 - ½) s u + (b₀ + S/2 - ½) s v`` sees exactly the ``S x S`` window at ``(b₀, a₀)``
    of that map: the same samples as its crop. Invalid samples get the standardizer's channel
    mean, so they standardize to exactly 0 as masked entries do in the exact pipeline.
+
+   The ``(θ - 90°, L)`` map has ``u' = -v`` and ``v' = u``: the same lattice points, its
+   ``(b, a)`` being this map's ``(-a, b)``, and each of its patches is one of this map's patches
+   turned a quarter turn (its entry ``(i, j)`` is entry ``(p - 1 - j, i)``). So the two maps are
+   sampled and gathered once and coded by one matmul with the weights and their turned copy
+   (``quarter_turns``; the paper's angles 0°..165° form six such pairs per ``L``).
 2. The folded conv (:func:`~dlsr_torch.detection.folding.whitened_conv`) gives every position's
    correlations; the coder runs per position: ST is a soft threshold, KMT the
    triangle from ``‖y‖² - 2 a + ‖d‖²`` (``‖y‖²`` from the whitening conv), OMP the
@@ -188,6 +194,11 @@ class FastDetector(nn.Module):
             back to eager with a warning when compiling fails. None (default): on for CPU
             models when the environment sets ``DLSR_COMPILE=1``, else off (for a few images
             the compile costs more than it saves).
+        quarter_turns: score each ``(θ, L)`` map with ``θ >= 0`` and its ``(θ - 90°, L)``
+            partner from one set of samples and patch rows (both lattices are the same points; a
+            patch of one is a patch of the other turned a quarter turn, scored by the same matmul
+            with the turned weights): half the sampling and gathers, the same scores up to
+            float32 rounding. The matmul path only (ST, KMT, OMP); False: every map on its own.
         size_prior: a :class:`~dlsr_torch.detection.prior.SizePrior` added to every candidate's
             score (fast and re-scored alike) before ranking; None: the SVM score alone.
         consensus, consensus_temperature: as :class:`~dlsr_torch.detection.exact.ExactDetector`,
@@ -218,6 +229,7 @@ class FastDetector(nn.Module):
         precision: str = "auto",
         min_spacing: float = 0.0,
         compile: bool | None = None,
+        quarter_turns: bool = True,
         size_prior=None,
         consensus: int = 0,
         consensus_temperature: float = DEFAULT_TEMPERATURE,
@@ -254,6 +266,9 @@ class FastDetector(nn.Module):
             raise ConfigError(f"compile must be True, False or None, got {compile!r}")
         device = model.features.dictionary.device
         self.compile = (compile_enabled() and device.type == "cpu") if compile is None else compile
+        if not isinstance(quarter_turns, bool):
+            raise ConfigError(f"quarter_turns must be True or False, got {quarter_turns!r}")
+        self.quarter_turns = quarter_turns
 
         self.size, self.patch_size = cfg.crop_size, cfg.patch_size
         self.coder_name = model.features.coder.name
@@ -266,7 +281,7 @@ class FastDetector(nn.Module):
         return (
             f"coder={self.coder_name}, stride={self.stride}, sizes={self.sizes}, angles_deg={self.angles_deg}, "
             f"top_k={self.top_k}, rescore_top={self.rescore_top}, dtype={self.dtype}, precision={self.precision}, band={self.band}, "
-            f"min_spacing={self.min_spacing}, compile={self.compile}, consensus={self.consensus}"
+            f"min_spacing={self.min_spacing}, compile={self.compile}, quarter_turns={self.quarter_turns}, consensus={self.consensus}"
         )
 
     def _lattice_samples(self, image, cos, sin, s, r0: int, n_rows: int, c0: int, n_cols: int):
@@ -284,22 +299,32 @@ class FastDetector(nn.Module):
         out = F.grid_sample(image, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
         return out[:, :-1], out[:, -1:] >= 1 - _MASK_TOLERANCE
 
-    def _score_map(self, image: torch.Tensor, theta: float, big: float, row0: int, col0: int, needed: torch.Tensor):
+    def _matmul_path(self) -> bool:
+        """True when maps are scored by the matmul path (the library's own scorer with ST, KMT or
+        OMP), not by the scorer's ``forward`` on blocks."""
+        from dlsr_torch.detection.scorer import EXPORTABLE_CODERS, QuadrantScoreNet
+
+        # the matmul path runs the library's own scorer (not a stand-in such as an ONNX session)
+        return isinstance(self.scorer, QuadrantScoreNet) and self.coder_name in EXPORTABLE_CODERS
+
+    def _score_map(self, image: torch.Tensor, theta: float, big: float, row0: int, col0: int, needed: torch.Tensor,
+                   turned: bool = False):
         """Quadrant score maps ``(H', W', 4)``, channel-last, of one ``(θ, L)`` lattice patch
         whose position ``(0, 0)`` is lattice index ``(row0, col0)``; only the ``needed``
         ``(H', W')`` positions (the union of the candidates' windows) get scores, the others
-        stay 0."""
+        stay 0. ``turned`` (matmul path only): ``(H', W', 8)``, then the scores of each position's
+        patch turned a quarter turn (those of the ``(θ - 90°, L)`` map, see
+        :meth:`score_candidates`)."""
         s = big / self.size
         cos, sin = math.cos(theta), math.sin(theta)
         p = self.patch_size
         out_h, out_w = needed.shape
-        smap = torch.zeros(out_h, out_w, 4, dtype=self.dtype, device=image.device)
-        from dlsr_torch.detection.scorer import EXPORTABLE_CODERS, QuadrantScoreNet
-
-        # the matmul path runs the library's own scorer (not a stand-in such as an ONNX session)
-        if not (isinstance(self.scorer, QuadrantScoreNet) and self.coder_name in EXPORTABLE_CODERS):
+        smap = torch.zeros(out_h, out_w, 8 if turned else 4, dtype=self.dtype, device=image.device)
+        if not self._matmul_path():
+            if turned:
+                raise ConfigError("turned maps need the matmul path (a QuadrantScoreNet with st, kmt or omp)")
             return self._score_map_conv(image, cos, sin, s, row0, col0, needed, smap)
-        step = max(1, int(math.floor(self.min_spacing / s + 1e-9)))
+        step = self._step(big)
         band = max(step, self.band - self.band % step)  # bands start on multiples of step
         precision = self.precision if self.dtype == torch.float32 else "float32"
         flops, n_pos = 0.0, 0
@@ -317,12 +342,14 @@ class FastDetector(nn.Module):
             lo, hi = int(code_c.min()), int(code_c.max()) + 1
             n_rows = int(code_r.max()) + p
             x, valid = self._lattice_samples(image, cos, sin, s, row0 + by, n_rows, col0 + lo, hi - lo + p - 1)
-            scores = self.scorer.score_positions(x, valid, code_r, code_c - lo, precision=precision, compiled=self.compile)  # (n, 4)
+            scores = self.scorer.score_positions(x, valid, code_r, code_c - lo, precision=precision, compiled=self.compile,
+                                                 turned=turned)  # (n, 4 or 8)
             if step > 1:
                 scores = scores[inverse]
             smap[by + rr, cc] = scores
-            flops += self.scorer.flops(code_r.numel())
-            n_pos += code_r.numel()
+            n_coded = code_r.numel() * (2 if turned else 1)  # a turned patch counts as a position of its own map
+            flops += self.scorer.flops(n_coded)
+            n_pos += n_coded
         return smap, flops, n_pos
 
     def _score_map_conv(self, image, cos, sin, s, row0: int, col0: int, needed: torch.Tensor, smap: torch.Tensor):
@@ -344,6 +371,32 @@ class FastDetector(nn.Module):
         n_pos = len(busy) * blk * blk
         return smap, self.scorer.flops(n_pos), n_pos
 
+    def _step(self, big: float) -> int:
+        """``m``: every ``m``-th position of a map of long side ``big`` is coded (``min_spacing``)."""
+        return max(1, int(math.floor(self.min_spacing / (big / self.size) + 1e-9)))
+
+    def _map_pairs(self, keys: torch.Tensor) -> list[tuple[int, int | None]]:
+        """The maps to score, as ``(g, partner)`` indices into the ``(θ, L)`` keys ``(G, 2)``:
+        each map with ``θ >= 0`` and a ``(θ - 90°, L)`` map (within 1e-6 rad) is paired with it
+        when ``quarter_turns`` is on, maps run the matmul path and ``min_spacing`` codes every
+        position of the map (the sub-lattice cells of ``min_spacing`` are anchored in each map's
+        own lattice, so a pair would code other positions); every other map has
+        ``partner = None``."""
+        g_all = list(range(keys.shape[0]))
+        if not (self.quarter_turns and self._matmul_path()):
+            return [(g, None) for g in g_all]
+        th, ls = keys[:, 0].tolist(), keys[:, 1].tolist()
+        taken, pairs = set(), []
+        for g in g_all:
+            if g in taken or th[g] < 0 or self._step(ls[g]) > 1:
+                continue
+            for h in g_all:
+                if h not in taken and h != g and ls[h] == ls[g] and abs(th[h] - (th[g] - math.pi / 2)) < 1e-6:
+                    pairs.append((g, h))
+                    taken.update((g, h))
+                    break
+        return pairs + [(g, None) for g in g_all if g not in taken]
+
     # -- scoring -------------------------------------------------------------------------------
     @torch.no_grad()
     def score_candidates(self, channels: torch.Tensor, mask: torch.Tensor, rects: torch.Tensor) -> tuple[torch.Tensor, dict]:
@@ -355,7 +408,8 @@ class FastDetector(nn.Module):
             rects: ``(M, 5)`` candidates, centre form.
 
         Returns:
-            ``scores`` ``(M,)`` float64 and ``info`` (``gflop``, ``n_maps``, ``n_positions``,
+            ``scores`` ``(M,)`` float64 and ``info`` (``gflop``, ``n_maps``, ``n_pairs`` the map
+            pairs scored from one set of samples (``quarter_turns``), ``n_positions``,
             ``snapped`` ``(M, 5)`` the centres scored).
         """
         check_shape(channels, "channels", (1, 8, None, None))
@@ -373,30 +427,52 @@ class FastDetector(nn.Module):
         c_lo, c_hi = _band_range(rects[:, 3], big, size, p)
         uniq, group = _map_keys(rects[:, 2], big)
         scores = torch.empty(rects.shape[0], dtype=torch.float64, device=dev)
-        gflop, n_pos = 0.0, 0
-        # one map per (angle, long side): a loop over maps, each scoring all its candidates at once
-        for g in range(uniq.shape[0]):
-            idx = (group == g).nonzero().flatten()
-            th, L = float(uniq[g, 0]), float(uniq[g, 1])
-            c0, r0 = int(col[idx].min()), int(row[idx].min())
-            out_w, out_h = int(col[idx].max()) - c0 + n, int(row[idx].max()) - r0 + n
-            # positions some candidate's window covers: window origins dilated by the window
-            starts = torch.zeros(out_h, out_w, dtype=torch.bool, device=dev)
-            starts[row[idx] - r0, col[idx] - c0] = True
-            needed = _window_cover(starts, n)
-            smap, fl, npos = self._score_map(image, th, L, r0, c0, needed)
-            gflop += fl / 1e9
-            n_pos += npos
-            # the summed-area table, channel-last and in float64 (large maps' sums cancel)
+        gflop, n_pos, n_pairs = 0.0, 0, 0
+
+        def window_scores(smap, idx, rows, cols):
+            """``scores[idx]``: β plus the quadrant-weighted window sums of ``smap`` (H', W', 4)
+            at window origins ``(rows, cols)``, from a float64 summed-area table."""
+            out_h, out_w = smap.shape[0], smap.shape[1]
             table = smap.new_empty(out_h + 1, out_w + 1, 4, dtype=torch.float64)
             table[0], table[:, 0] = 0.0, 0.0
             body = table[1:, 1:]
             body.copy_(smap)  # in-place running sums in the table (2-3x faster than cumsum into new tensors)
             body.cumsum_(0)
             body.cumsum_(1)
-            q = quadrant_window_sums(table, row[idx] - r0, col[idx] - c0, (r_lo[idx], r_hi[idx]), (c_lo[idx], c_hi[idx]), size=size, patch_size=p)
+            q = quadrant_window_sums(table, rows, cols, (r_lo[idx], r_hi[idx]), (c_lo[idx], c_hi[idx]), size=size, patch_size=p)
             scores[idx] = q.sum(dim=1) + self.scorer.quad_bias.double()
-        return scores, {"gflop": gflop, "n_maps": int(uniq.shape[0]), "n_positions": n_pos, "snapped": snapped}
+
+        # one map per (angle, long side), each scoring all its candidates at once; a map and its
+        # (θ - 90°, L) partner are one set of samples (the partner's patches are the turned ones)
+        for g, partner in self._map_pairs(uniq):
+            idx = (group == g).nonzero().flatten()
+            th, L = float(uniq[g, 0]), float(uniq[g, 1])
+            # window origins on this map's lattice: its own candidates', then the partner's; the
+            # partner's position (r, c) is this lattice's (-c - p + 1, r), so its n x n window at
+            # (row, col) is this lattice's n x n window at (-col - n - p + 2, row)
+            if partner is None:
+                idx_t = idx[:0]
+            else:
+                idx_t = (group == partner).nonzero().flatten()
+                n_pairs += 1
+            rows = torch.cat([row[idx], -col[idx_t] - n - p + 2])
+            cols = torch.cat([col[idx], row[idx_t]])
+            r0, c0 = int(rows.min()), int(cols.min())
+            out_h, out_w = int(rows.max()) - r0 + n, int(cols.max()) - c0 + n
+            # positions some candidate's window covers: window origins dilated by the window
+            starts = torch.zeros(out_h, out_w, dtype=torch.bool, device=dev)
+            starts[rows - r0, cols - c0] = True
+            needed = _window_cover(starts, n)
+            smap, fl, npos = self._score_map(image, th, L, r0, c0, needed, turned=partner is not None)
+            gflop += fl / 1e9
+            n_pos += npos
+            window_scores(smap[..., :4], idx, row[idx] - r0, col[idx] - c0)
+            if partner is not None:
+                # the partner's map in its own lattice: its (r, c) is this map's (-c - p + 1, r), so
+                # its local (r - c0, c + r0 + H' + p - 2) is this map's local (c', H' - 1 - r')
+                turned_map = smap[..., 4:].transpose(0, 1).flip(1)
+                window_scores(turned_map, idx_t, row[idx_t] - c0, col[idx_t] + r0 + out_h + p - 2)
+        return scores, {"gflop": gflop, "n_maps": int(uniq.shape[0]), "n_pairs": n_pairs, "n_positions": n_pos, "snapped": snapped}
 
     # -- detection -----------------------------------------------------------------------------
     def detect_arrays(self, rgb: torch.Tensor, depth: torch.Tensor, depth_mask: torch.Tensor, *, image_id: str | None = None) -> Detections:

@@ -396,7 +396,7 @@ class QuadrantScoreNet(nn.Module):
         return quadrant_scores(codes, any_valid, self.quad_weights)
 
     # -- the matmul path ----------------------------------------------------------------------
-    def _row_weights(self, precision: str) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    def _row_weights(self, precision: str, turned: bool = False) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """Bias and weights ``(P', K [+ P])`` of the folded matmul for patch rows gathered from a
         centred, channel-last map (entry order ``(i, j, c)``): ``a = (x - μ) W + (b + μ W)``,
         and the quadrant weights of the positive and negative codes ``(K, 4)`` each.
@@ -406,11 +406,20 @@ class QuadrantScoreNet(nn.Module):
         rows hold ``[x_hi, x_hi, x_lo]`` per pixel (``3C`` channels) and the weights
         ``[W_hi, W_lo, W_hi]``, ``P' = 3P``; otherwise ``P' = P``. For KMT the correlation
         columns give ``‖d_k‖² - 2 a_k`` directly (weights scaled by -2, ``‖d_k‖²`` in the bias),
-        so the distances need one add of ``‖y‖²``. Derived from the buffers on first use and
-        again whenever one of them changed (``load_state_dict``, ``.to``)."""
+        so the distances need one add of ``‖y‖²``.
+
+        ``turned``: the weights (and bias) twice side by side, ``[W | W_t]``, ``W_t`` the weights
+        of the patch turned a quarter turn (:meth:`score_positions`): ``W_t[i, j] = W[j, p-1-i]``.
+
+        Derived from the buffers on first use and again whenever one of them changed
+        (``load_state_dict``, ``.to``)."""
         sources = (self.weight, self.bias, self.quad_weights, self.channel_mean, self.atom_sq)
-        key = (precision == "bf16x3",) + tuple((t.data_ptr(), t._version, t.dtype, t.device) for t in sources)
+        version = tuple((t.data_ptr(), t._version, t.dtype, t.device) for t in sources)
         cache = self.__dict__.setdefault("_row_weight_cache", {})
+        if cache.get("version") != version:
+            cache.clear()
+            cache["version"] = version
+        key = (precision == "bf16x3", turned)
         if key not in cache:
             c, p, k = self.n_channels, self.patch_size, self.n_atoms
             w = self.weight.reshape(self.weight.shape[0], -1).T.clone()  # (P, K'), conv order (c, i, j)
@@ -427,17 +436,20 @@ class QuadrantScoreNet(nn.Module):
                 hi = w.to(torch.bfloat16)
                 lo = (w - hi.to(w.dtype)).to(torch.bfloat16)
                 w = torch.cat([hi, lo, hi])  # (3C, p, p, K'): channels [x_hi | x_hi | x_lo]
+            w = w.permute(1, 2, 0, 3)  # (p, p, C', K'): entry order (i, j, c)
+            if turned:
+                w = torch.cat([w, w.flip(1).transpose(0, 1)], dim=-1)  # [W | W_t]
+                bias = torch.cat([bias, bias])
             quad = self.quad_weights
-            cache.clear()
-            cache[key] = (bias, w.permute(1, 2, 0, 3).reshape(-1, w.shape[-1]).contiguous(),
-                          quad[:, :k].T.contiguous(), quad[:, k:].T.contiguous())
+            cache[key] = (bias, w.reshape(-1, w.shape[-1]).contiguous(), quad[:, :k].T.contiguous(), quad[:, k:].T.contiguous())
         return cache[key]
 
-    def _folded(self, rows: torch.Tensor, precision: str) -> torch.Tensor:
-        """``x W + b`` ``(n, K [+ P])``, float32/64, of gathered rows (see :meth:`_row_weights`);
-        for ``"bf16x3"`` the bfloat16 product ``x W`` alone: :meth:`_scores_of` adds ``b`` to
-        the column blocks it reads as it converts them to float32 (one pass each)."""
-        bias, w, _, _ = self._row_weights(precision)
+    def _folded(self, rows: torch.Tensor, precision: str, turned: bool = False) -> torch.Tensor:
+        """``x W + b`` ``(n, K [+ P])`` (``turned``: ``(n, 2 (K [+ P]))``, the patch then the
+        patch turned), float32/64, of gathered rows (see :meth:`_row_weights`); for ``"bf16x3"``
+        the bfloat16 product ``x W`` alone: :meth:`_scores_of` adds ``b`` to the column blocks it
+        reads as it converts them to float32 (one pass each)."""
+        bias, w, _, _ = self._row_weights(precision, turned)
         k = self.n_atoms
         if precision == "bf16x3":
             return rows @ w
@@ -445,19 +457,32 @@ class QuadrantScoreNet(nn.Module):
             # correlations in float32; the whitened patch, needed only for ||y||^2 (a shift
             # common to all K distances, which mean(z) - z_k mostly cancels), in bf16
             both = torch.empty(rows.shape[0], w.shape[1], dtype=rows.dtype, device=rows.device)
-            torch.addmm(bias[:k], rows, w[:, :k], out=both[:, :k])
-            with matmul_precision("bf16"):
-                both[:, k:] = torch.addmm(bias[k:], rows, w[:, k:])
+            width = w.shape[1] // 2 if turned else w.shape[1]
+            for lo in range(0, w.shape[1], width):
+                corr, y = slice(lo, lo + k), slice(lo + k, lo + width)
+                torch.addmm(bias[corr], rows, w[:, corr], out=both[:, corr])
+                with matmul_precision("bf16"):
+                    both[:, y] = torch.addmm(bias[y], rows, w[:, y])
             return both
         with matmul_precision("bf16" if precision == "bf16" else "float32"):
             return torch.addmm(bias, rows, w)
 
-    def _scores_of(self, both: torch.Tensor, precision: str, compiled: bool = False) -> torch.Tensor:
-        """Coder, polarity split and quadrant weights on the :meth:`_folded` output: ``(n, 4)``;
-        ST and KMT through :func:`_coder_scores` (compiled when ``compiled``, see
-        :func:`compiled_coder_scores`)."""
+    def _scores_of(self, both: torch.Tensor, precision: str, compiled: bool = False, turned: bool = False) -> torch.Tensor:
+        """Coder, polarity split and quadrant weights on the :meth:`_folded` output: ``(n, 4)``
+        (``turned``: ``(n, 8)``, one half of the columns after the other); ST and KMT through
+        :func:`_coder_scores` (compiled when ``compiled``, see :func:`compiled_coder_scores`)."""
+        if turned:
+            bias = self._row_weights(precision, True)[0]
+            half = both.shape[1] // 2
+            return torch.cat([self._half_scores(both[:, :half], bias[:half], precision, compiled),
+                              self._half_scores(both[:, half:], bias[half:], precision, compiled)], dim=1)
+        return self._half_scores(both, self._row_weights(precision)[0], precision, compiled)
+
+    def _half_scores(self, both: torch.Tensor, bias: torch.Tensor, precision: str, compiled: bool) -> torch.Tensor:
+        """:meth:`_scores_of` of one patch orientation: ``both`` ``(n, K [+ P] + pad)`` and its
+        ``bias``."""
         name, k = self.coder.name, self.n_atoms
-        bias, _, quad_pos, quad_neg = self._row_weights(precision)
+        _, _, quad_pos, quad_neg = self._row_weights(precision)
         if name in ("st", "kmt"):
             fn = compiled_coder_scores() if compiled else None
             if fn is not None:
@@ -485,9 +510,17 @@ class QuadrantScoreNet(nn.Module):
         precision: str = "float32",
         chunk: int = 4096,
         compiled: bool = False,
+        turned: bool = False,
     ) -> torch.Tensor:
         """Quadrant scores of chosen positions of a block: ``forward(samples, valid)[0, :, rows, cols].T``
         (up to rounding), coding only those positions: the fast detector's matmul path.
+
+        With ``turned``, each patch is also scored turned a quarter turn: the patch whose entry
+        ``(i, j)`` is this one's entry ``(p - 1 - j, i)``, from the same gathered rows and one
+        matmul with the weights ``[W | W_t]``. A ``(θ, L)`` map and the ``(θ - 90°, L)`` map
+        sample the same lattice points, and this is how each of their patches reads the other's
+        (:class:`~dlsr_torch.detection.fast.FastDetector` scores the two maps from one set of
+        samples).
 
         The samples are filled (invalid -> ``μ_c``), centred (``- μ_c``) and made channel-last
         once per block, so each patch is ``p`` contiguous runs of ``p C`` values, gathered
@@ -516,12 +549,14 @@ class QuadrantScoreNet(nn.Module):
             compiled: run the ST / KMT steps after the matmul through ``torch.compile``
                 (:func:`compiled_coder_scores`); falls back to eager with a warning when
                 compiling fails.
+            turned: also score every patch turned a quarter turn (see above).
             chunk: positions per matmul. 4096: on 2 threads the bf16x3 matmul runs at about
                 half its rate with 1024 rows (1.4 against 2.8 TFLOP/s here), and a detection
                 took 18 % less time (2026-12-16, 4 Cornell images).
 
         Returns:
-            ``(N, 4)`` scores in the dtype of ``samples`` (0 where the patch has no valid sample).
+            ``(N, 4)`` scores in the dtype of ``samples`` (0 where the patch has no valid
+            sample); ``turned``: ``(N, 8)``, the patches' scores then the turned patches'.
 
         Raises:
             ConfigError: a coder other than ST, KMT, OMP, or an unknown precision.
@@ -546,7 +581,7 @@ class QuadrantScoreNet(nn.Module):
         base = rows * w + cols
         # any valid sample in the p x p patch: a box count (two running sums), read at the positions
         any_valid = box_any(v[0, 0] > 0.5, p, p)[rows, cols].to(samples.dtype)
-        out = torch.empty(rows.shape[0], 4, dtype=samples.dtype, device=samples.device)
+        out = torch.empty(rows.shape[0], 8 if turned else 4, dtype=samples.dtype, device=samples.device)
         for c0 in range(0, rows.shape[0], chunk):
             b = base[c0 : c0 + chunk]
             n = b.shape[0]
@@ -558,7 +593,8 @@ class QuadrantScoreNet(nn.Module):
             buf = torch.empty(n_pad, p * run, dtype=x.dtype, device=x.device)
             for i, slab in enumerate(slabs):
                 torch.index_select(slab, 0, b, out=buf[:, i * run : (i + 1) * run])
-            out[c0 : c0 + n] = self._scores_of(self._folded(buf, precision), precision, compiled)[:n].to(out.dtype) * any_valid[c0 : c0 + n, None]
+            scores = self._scores_of(self._folded(buf, precision, turned), precision, compiled, turned)
+            out[c0 : c0 + n] = scores[:n].to(out.dtype) * any_valid[c0 : c0 + n, None]
         return out
 
     def score_block(self, samples: torch.Tensor, valid: torch.Tensor, *, step: int = 1, precision: str = "float32") -> torch.Tensor:

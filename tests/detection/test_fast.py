@@ -195,6 +195,44 @@ def test_errors(tiny_model, image):
         det.detect_arrays(sample.rgb, sample.depth, no_depth)
 
 
+def _grid(box, sizes, thetas, step=14.0):
+    """Every (w, h) of ``sizes`` at every angle of ``thetas`` on centres ``step`` px apart in
+    ``box``: float64, angles as given (no float32 rounding)."""
+    x0, y0, x1, y1 = box
+    xs = torch.arange(x0 + 5.0, x1 - 5.0, step, dtype=torch.float64)
+    ys = torch.arange(y0 + 5.0, y1 - 5.0, step, dtype=torch.float64)
+    cy, cx = torch.meshgrid(ys, xs, indexing="ij")
+    out = [torch.stack([cx.flatten(), cy.flatten(), torch.full_like(cx.flatten(), th), torch.full_like(cx.flatten(), float(w)),
+                        torch.full_like(cx.flatten(), float(h))], dim=1) for th in thetas for w in sizes for h in sizes]
+    return torch.cat(out)
+
+
+@pytest.mark.parametrize("coder", [None, "st", "omp"])
+def test_quarter_turn_pairs_score_as_maps_on_their_own(tiny_model, image, coder):
+    """A (θ, L) map and its (θ - 90°, L) partner scored from one set of samples (the partner's
+    patches are the turned ones) give the scores of the two maps scored on their own."""
+    _, ch, mk, box = image
+    model = _variant(tiny_model, coder)
+    thetas = [0.3, 0.3 - math.pi / 2, 1.1, 1.1 - math.pi / 2, 0.7, -0.4]  # two pairs and two maps without a partner
+    rects = _grid(box, (20, 30), thetas)
+    for min_spacing, n_pairs in ((0.0, 4), (2.0, 2)):  # min_spacing 2: L = 20 codes every 2nd position, unpaired
+        kw = dict(dtype=torch.float64, min_spacing=min_spacing)
+        paired, info = FastDetector(model, **kw).score_candidates(ch, mk, rects)
+        alone, info_alone = FastDetector(model, quarter_turns=False, **kw).score_candidates(ch, mk, rects)
+        assert info["n_pairs"] == n_pairs and info_alone["n_pairs"] == 0 and info["n_maps"] == info_alone["n_maps"] == 12
+        torch.testing.assert_close(paired, alone, rtol=0, atol=1e-9 * alone.abs().max().item())
+    # the paper's grid pairs every angle: 0/-90, 15/-75, ..., 75/-15 at every long side
+    det = FastDetector(model)
+    keys = torch.tensor([[math.radians(a if a < 90 else a - 180), float(L)] for a in range(0, 166, 15) for L in (10, 50)],
+                        dtype=torch.float64)
+    pairs = det._map_pairs(keys)
+    assert len(pairs) == 12 and all(h is not None and keys[g, 1] == keys[h, 1] for g, h in pairs)
+    # maps scored by the scorer's forward (generic coders) are never paired
+    assert all(h is None for _, h in FastDetector(_variant(tiny_model, "lars"))._map_pairs(keys))
+    with pytest.raises(ConfigError, match="quarter_turns"):
+        FastDetector(model, quarter_turns=1)
+
+
 def test_window_cover_is_the_dilation_of_the_window_origins():
     import torch.nn.functional as F
 

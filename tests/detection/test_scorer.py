@@ -146,6 +146,36 @@ def test_score_positions_codes_only_the_chosen_positions(tiny_model, coder):
         QuadrantScoreNet.from_recognizer(_variant(tiny_model, "lars")).score_positions(x[:1].float(), valid[:1], rows, cols)
 
 
+@pytest.mark.parametrize("coder", [None, "st", "omp"])
+def test_turned_scores_are_those_of_the_turned_patches(tiny_model, coder):
+    """``turned=True``: the first four columns are the plain scores, the last four those of each
+    patch turned a quarter turn (entry ``(i, j)`` = entry ``(p - 1 - j, i)``), i.e. the scores of
+    the turned block at the turned position."""
+    model = _variant(tiny_model, coder)
+    net = QuadrantScoreNet.from_recognizer(model, torch.float64)
+    h, w = 17, 19
+    x, valid = _block(model, height=h, width=w)
+    x, v = x[:1], valid[:1].double()
+    p = net.patch_size
+    g = torch.Generator().manual_seed(4)
+    rows, cols = torch.randint(0, h - p + 1, (40,), generator=g), torch.randint(0, w - p + 1, (40,), generator=g)
+    both = net.score_positions(x, v, rows, cols, turned=True, chunk=16)
+    assert both.shape == (40, 8)
+    scale = both.abs().max().item()
+    assert scale > 0
+    torch.testing.assert_close(both[:, :4], net.score_positions(x, v, rows, cols), rtol=0, atol=1e-12 * scale)
+    # the turned block xt[a, b] = x[H - 1 - b, a]: the turned patch at (r, c) is xt's patch at (c, H - p - r)
+    xt, vt = x.flip(2).transpose(2, 3).contiguous(), v.flip(2).transpose(2, 3).contiguous()
+    ref = net(xt, vt)[0][:, cols, h - p - rows].T
+    torch.testing.assert_close(both[:, 4:], ref, rtol=0, atol=1e-9 * scale)
+    assert not torch.allclose(both[:, 4:], both[:, :4])  # the coder and the SVM see orientation
+    # float32 and bf16x3 (the detector's precisions): the turned columns within the plain paths' bounds
+    net32 = QuadrantScoreNet.from_recognizer(_variant(tiny_model, coder).float(), torch.float32)
+    for precision, bound in (("float32", 1e-3), ("bf16x3", 1e-2)):  # the bounds of the plain paths (below)
+        got = net32.score_positions(x.float(), v.float(), rows, cols, turned=True, precision=precision).double()
+        assert (got[:, 4:] - ref).abs().max().item() < bound * scale
+
+
 def test_matmul_path_follows_loaded_buffers(tiny_model):
     """The matmul path derives its weights from the buffers: a net that loads another's state
     scores as that one, also after it has scored with its own."""
