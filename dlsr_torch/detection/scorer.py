@@ -471,12 +471,13 @@ class QuadrantScoreNet(nn.Module):
         """Coder, polarity split and quadrant weights on the :meth:`_folded` output: ``(n, 4)``
         (``turned``: ``(n, 8)``, one half of the columns after the other); ST and KMT through
         :func:`_coder_scores` (compiled when ``compiled``, see :func:`compiled_coder_scores`)."""
+        bias = self._row_weights(precision)[0]
         if turned:
-            bias = self._row_weights(precision, True)[0]
-            half = both.shape[1] // 2
-            return torch.cat([self._half_scores(both[:, :half], bias[:half], precision, compiled),
-                              self._half_scores(both[:, half:], bias[half:], precision, compiled)], dim=1)
-        return self._half_scores(both, self._row_weights(precision)[0], precision, compiled)
+            # each row is [patch | turned patch] with the same bias: as (2 n, K [+ P]) rows, one
+            # contiguous pass (two strided halves run ~20 % slower)
+            n = both.shape[0]
+            return self._half_scores(both.reshape(2 * n, -1), bias, precision, compiled).reshape(n, 8)
+        return self._half_scores(both, bias, precision, compiled)
 
     def _half_scores(self, both: torch.Tensor, bias: torch.Tensor, precision: str, compiled: bool) -> torch.Tensor:
         """:meth:`_scores_of` of one patch orientation: ``both`` ``(n, K [+ P] + pad)`` and its
