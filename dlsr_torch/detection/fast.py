@@ -57,7 +57,8 @@ for KMT's norms; x3 in bf16x3). Windows of one map overlap when ``L`` exceeds th
 stride, so large ``L`` share most of their work, and every ``(w, h)`` with the same
 ``max(w, h)`` shares one map; a map of ``L <= stride`` shares nothing across centres (its
 windows tile the plane), so the smallest ``L`` (spacing ``L/S`` below a pixel) dominates the
-flops. ``info['gflop']`` and ``info['n_positions']`` report what ran.
+flops. A quarter-turn pair (``quarter_turns``) costs the flops of its two maps but one grid
+sampling and one patch gather. ``info['gflop']`` and ``info['n_positions']`` report what ran.
 
 Symbols: C = 8 channels, S crop side, p patch side, P = C p², K atoms, M candidates.
 """
