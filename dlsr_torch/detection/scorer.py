@@ -476,12 +476,12 @@ class QuadrantScoreNet(nn.Module):
             # each row is [patch | turned patch] with the same bias: as (2 n, K [+ P]) rows, one
             # contiguous pass (two strided halves run ~20 % slower)
             n = both.shape[0]
-            return self._half_scores(both.reshape(2 * n, -1), bias, precision, compiled).reshape(n, 8)
-        return self._half_scores(both, bias, precision, compiled)
+            return self._orientation_scores(both.reshape(2 * n, -1), bias, precision, compiled).reshape(n, 8)
+        return self._orientation_scores(both, bias, precision, compiled)
 
-    def _half_scores(self, both: torch.Tensor, bias: torch.Tensor, precision: str, compiled: bool) -> torch.Tensor:
-        """:meth:`_scores_of` of one patch orientation: ``both`` ``(n, K [+ P] + pad)`` and its
-        ``bias``."""
+    def _orientation_scores(self, both: torch.Tensor, bias: torch.Tensor, precision: str, compiled: bool) -> torch.Tensor:
+        """:meth:`_scores_of` of rows of one patch orientation each: ``both`` ``(n, K [+ P] + pad)``
+        and its ``bias``."""
         name, k = self.coder.name, self.n_atoms
         _, _, quad_pos, quad_neg = self._row_weights(precision)
         if name in ("st", "kmt"):
