@@ -432,7 +432,8 @@ class FastDetector(nn.Module):
 
         def window_scores(smap, idx, rows, cols):
             """``scores[idx]``: β plus the quadrant-weighted window sums of ``smap`` (H', W', 4)
-            at window origins ``(rows, cols)``, from a float64 summed-area table."""
+            at window origins ``(rows, cols)``, from a summed-area table, channel-last and in
+            float64 (large maps' sums cancel)."""
             out_h, out_w = smap.shape[0], smap.shape[1]
             table = smap.new_empty(out_h + 1, out_w + 1, 4, dtype=torch.float64)
             table[0], table[:, 0] = 0.0, 0.0
@@ -469,8 +470,8 @@ class FastDetector(nn.Module):
             n_pos += npos
             window_scores(smap[..., :4], idx, row[idx] - r0, col[idx] - c0)
             if partner is not None:
-                # the partner's map in its own lattice: its (r, c) is this map's (-c - p + 1, r), so
-                # its local (r - c0, c + r0 + H' + p - 2) is this map's local (c', H' - 1 - r')
+                # the partner's map in its own lattice: turned_map[x, y] = smap[H' - 1 - y, x], so its
+                # position (r, c), this map's (R, C) = (-c - p + 1, r), is turned_map[r - c0, c + r0 + H' + p - 2]
                 turned_map = smap[..., 4:].transpose(0, 1).flip(1)
                 window_scores(turned_map, idx_t, row[idx_t] - c0, col[idx_t] + r0 + out_h + p - 2)
         return scores, {"gflop": gflop, "n_maps": int(uniq.shape[0]), "n_pairs": n_pairs, "n_positions": n_pos, "snapped": snapped}
