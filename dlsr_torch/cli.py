@@ -406,6 +406,15 @@ _AUGMENT_HELP = ("symmetry copies of every training crop, replacing the config's
                  "(dlsr_torch.crops.symmetry)")
 
 
+def _cv_grid(args: argparse.Namespace):
+    """The inner-fold grid of ``cv --task recognition``: the default one, plus the ZCA
+    regularizers and symmetry copies given by ``--grid-zca-eps`` / ``--grid-augment``."""
+    from dlsr_torch.evaluation.recognition import CVGrid
+
+    augment = [[] if a == "none" else [x for x in a.split(",") if x] for a in (args.grid_augment or [])]
+    return CVGrid(zca_eps=tuple(args.grid_zca_eps or ()), augment=tuple(augment))
+
+
 def cmd_cv(args: argparse.Namespace) -> int:
     from dlsr_torch.data import CornellDataset
     from dlsr_torch.evaluation.recognition import nested_cross_validation
@@ -416,6 +425,9 @@ def cmd_cv(args: argparse.Namespace) -> int:
     checkpoint = args.checkpoint or (str(Path(args.json).with_suffix(".ckpt.json")) if args.json else None)
     if args.task == "detection":
         from dlsr_torch.evaluation.detection import detection_cross_validation
+
+        if args.grid_zca_eps or args.grid_augment:
+            raise SystemExit("error: --grid-zca-eps and --grid-augment apply to --task recognition only")
 
         result = detection_cross_validation(
             ds, config, split=args.split, n_folds=args.folds, detector=args.detector, seed=args.seed,
@@ -432,7 +444,7 @@ def cmd_cv(args: argparse.Namespace) -> int:
         return 0
     result = nested_cross_validation(
         ds, config, split=args.split, n_folds=args.folds, n_inner_folds=args.inner_folds, seed=args.seed,
-        checkpoint=checkpoint, progress=not args.no_progress,
+        checkpoint=checkpoint, progress=not args.no_progress, grid=_cv_grid(args),
     )
     result["config_file"] = str(args.config)
     if not args.verbose:
@@ -538,6 +550,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--folds", type=int, default=5, help="outer folds")
     p.add_argument("--inner-folds", type=int, default=5, help="inner folds for hyper-parameter choice")
     p.add_argument("--augment", help=_AUGMENT_HELP)
+    p.add_argument("--grid-zca-eps", type=float, nargs="+", metavar="EPS",
+                   help="with --task recognition: also choose zca_eps among these on the inner folds (one dictionary each)")
+    p.add_argument("--grid-augment", action="append", metavar="COPIES",
+                   help="with --task recognition: also choose the symmetry copies on the inner folds, one option per setting "
+                        "(e.g. --grid-augment none --grid-augment turn,mirror; one dictionary each)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", help="write the result to this JSON file")
     p.add_argument("--checkpoint", help="resume file (default: OUT.ckpt.json beside --json)")

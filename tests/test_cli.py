@@ -167,3 +167,19 @@ def test_augment_flag_of_train_and_cv(synthetic_root, tmp_path, capsys):
     rc, _, err = _run(["cv", "--task", "recognition", "--data", synthetic_root, "--config", cfg, "--folds", 2, "--inner-folds", 2,
                        "--augment", "flip", "--no-progress"], capsys)
     assert rc == 2 and "unknown augment ['flip']" in err
+
+
+def test_cv_grid_flags_search_zca_eps_and_copies(synthetic_root, tmp_path, capsys):
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("model:\n  learner: nkm\n  coder: n\n  n_components: 8\n  max_train_patches: 5000\n")
+    rc, _, _ = _run(["cv", "--task", "recognition", "--data", synthetic_root, "--config", cfg, "--folds", 2, "--inner-folds", 2,
+                     "--grid-zca-eps", 0.01, 0.1, "--grid-augment", "none", "--grid-augment", "turn", "--json", tmp_path / "cv.json",
+                     "--no-progress"], capsys)
+    cv = json.loads((tmp_path / "cv.json").read_text())
+    assert rc == 0 and cv["grid"]["zca_eps"] == [0.01, 0.1] and cv["grid"]["augment"] == [[], ["turn"]]
+    assert all(f["chosen"]["zca_eps"] in (0.01, 0.1) and f["chosen"]["augment"] in ([], ["turn"]) for f in cv["folds"])
+    rc, _, err = _run(["cv", "--task", "recognition", "--data", synthetic_root, "--config", cfg, "--folds", 2,
+                       "--grid-zca-eps", -1, "--no-progress"], capsys)
+    assert rc == 2 and "zca_eps values must be finite numbers > 0" in err
+    with pytest.raises(SystemExit, match="apply to --task recognition only"):
+        main(["cv", "--task", "detection", "--data", str(synthetic_root), "--config", str(cfg), "--grid-zca-eps", "0.01"])

@@ -6,7 +6,10 @@ Nested K x K' cross-validation over images (image-wise) or objects (object-wise)
   the outer training part only;
 * the hyper-parameters — the SVM's C and the coder's own (lambda for LARS, gamma for OMP, tau for
   ST) — are chosen by the mean accuracy over K' inner folds of the outer training part, the
-  inner folds being made the same way (image- or object-wise) inside it;
+  inner folds being made the same way (image- or object-wise) inside it; optionally (beyond the
+  paper) also the ZCA regularizer and the training crops' symmetry copies, each of their
+  settings with its own dictionary (:class:`CVGrid`). An inner fold's accuracy is measured on
+  its labelled crops only, never on symmetry copies, as the outer test part is;
 * the model with the chosen hyper-parameters is refitted on the whole outer training part and
   scored on the outer test part.
 
@@ -22,6 +25,7 @@ of an uninterrupted one.
 from __future__ import annotations
 
 import json
+import math
 import os
 import statistics
 import time
@@ -32,6 +36,7 @@ from typing import Any, Sequence
 import torch
 
 from dlsr_torch.evaluation._checkpoint import fold_bar, pending_folds, resume_folds, write_checkpoint
+from dlsr_torch.crops.symmetry import check_augment
 from dlsr_torch.errors import ConfigError
 from dlsr_torch.pipeline import GraspRecognizer, PipelineConfig, labelled_crops
 
@@ -48,23 +53,35 @@ class LabelledCrops:
     image_index: torch.Tensor  # (N,) long, index of the image in the dataset
     n_images: int
     theta: torch.Tensor | None = None  # (N,) float64, the rectangles' angles (for symmetry copies)
+    original: torch.Tensor | None = None  # (N,) bool, False for symmetry copies; None: all are labelled crops
+
+    def is_original(self) -> torch.Tensor:
+        """``(N,)`` bool: True for the labelled crops, False for their symmetry copies."""
+        if self.original is None:
+            return torch.ones(self.labels.shape[0], dtype=torch.bool, device=self.labels.device)
+        return self.original
 
     def subset(self, images: Sequence[int] | torch.Tensor) -> "LabelledCrops":
         images = torch.as_tensor(images, dtype=torch.long)
         keep = torch.isin(self.image_index, images)
         theta = None if self.theta is None else self.theta[keep]
-        return LabelledCrops(self.crops[keep], self.mask[keep], self.labels[keep], self.image_index[keep], len(images), theta)
+        original = None if self.original is None else self.original[keep]
+        return LabelledCrops(self.crops[keep], self.mask[keep], self.labels[keep], self.image_index[keep], len(images), theta,
+                             original)
 
     def augmented(self, augment: Sequence[str]) -> "LabelledCrops":
         """These crops and their symmetry copies (:func:`dlsr_torch.crops.symmetry_copies`), for
-        a training set; each copy keeps its crop's label and image. ``[]``: ``self``."""
+        a training set; each copy keeps its crop's label and image, and is marked as a copy
+        (:meth:`is_original`). ``[]``: ``self``."""
         from dlsr_torch.crops import symmetry_copies
 
         if not augment:
             return self
         crops, mask, src = symmetry_copies(self.crops, self.mask, self.theta, augment)
         theta = None if self.theta is None else self.theta[src]
-        return LabelledCrops(crops, mask, self.labels[src], self.image_index[src], self.n_images, theta)
+        # copy-major: the first N rows are the crops themselves
+        original = self.is_original()[src] & (torch.arange(src.shape[0], device=src.device) < self.labels.shape[0])
+        return LabelledCrops(crops, mask, self.labels[src], self.image_index[src], self.n_images, theta, original)
 
 
 def crops_of_dataset(dataset, *, size: int = 24, progress: bool = False, random_negatives: int = 0, seed: int = 0,
@@ -86,13 +103,46 @@ def crops_of_dataset(dataset, *, size: int = 24, progress: bool = False, random_
 
 @dataclass
 class CVGrid:
-    """Hyper-parameter values searched on the inner folds."""
+    """Hyper-parameter values searched on the inner folds.
+
+    ``C`` and the coder's parameter are searched on one dictionary per outer fold. ``zca_eps``
+    and ``augment`` change what the dictionary is learned from, so each of their settings
+    (every pair, when both are given) learns its own standardization, ZCA and dictionary on
+    the outer training part, and is searched with every ``C`` and coder setting; empty (the
+    default) keeps the config's value and learns one dictionary per outer fold, as the paper.
+    """
 
     # 1e-4 added after the first Cornell runs chose the old lower edge (1e-3) in most folds
     C: Sequence[float] = (0.0001, 0.001, 0.01, 0.1, 1.0)
     alpha: Sequence[float] = (0.25, 0.5, 1.0)  # LARS lambda, on ZCA-whitened patches
     n_nonzero_coefs: Sequence[int] = (1, 3, 5)  # OMP gamma
     tau: Sequence[float] = (0.0, 0.5, 1.0)  # ST threshold
+    zca_eps: Sequence[float] = ()  # ZCA regularizer (PipelineConfig.zca_eps)
+    augment: Sequence[Sequence[str]] = ()  # symmetry copies of the training crops, e.g. ([], ["turn", "mirror"])
+
+    def __post_init__(self) -> None:
+        for name in ("C", "alpha", "n_nonzero_coefs", "tau", "zca_eps", "augment"):
+            if isinstance(getattr(self, name), (str, bytes)):
+                raise ConfigError(f"CVGrid.{name} must be a sequence of values, got the string {getattr(self, name)!r}")
+        for name in ("C", "alpha", "zca_eps"):
+            bad = [v for v in getattr(self, name) if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0]
+            if bad:
+                raise ConfigError(f"CVGrid.{name} values must be finite numbers > 0, got {bad}")
+        if not self.C:
+            raise ConfigError("CVGrid.C needs at least one value")
+        self.zca_eps = tuple(float(e) for e in self.zca_eps)
+        self.augment = tuple(tuple(check_augment(a)) for a in self.augment)
+        for name in ("zca_eps", "augment"):
+            values = getattr(self, name)
+            if len(set(values)) != len(values):
+                raise ConfigError(f"CVGrid.{name} lists a value twice: {list(values)}")
+
+    def learning_values(self) -> list[dict[str, Any]]:
+        """The settings that each learn a dictionary per outer fold: ``[{}]`` when neither
+        ``zca_eps`` nor ``augment`` is searched, else every combination of the searched ones."""
+        eps = [{"zca_eps": e} for e in self.zca_eps] or [{}]
+        aug = [{"augment": list(a)} for a in self.augment] or [{}]
+        return [{**e, **a} for a in aug for e in eps]
 
     def coder_values(self, config: PipelineConfig) -> list[dict[str, Any]]:
         """The coder hyper-parameter settings to try for ``config``'s (resolved) coder.
@@ -112,7 +162,13 @@ class CVGrid:
         return [{}]
 
     def to_dict(self) -> dict[str, list]:
-        return {"C": list(self.C), "alpha": list(self.alpha), "n_nonzero_coefs": list(self.n_nonzero_coefs), "tau": list(self.tau)}
+        d = {"C": list(self.C), "alpha": list(self.alpha), "n_nonzero_coefs": list(self.n_nonzero_coefs), "tau": list(self.tau)}
+        # only when searched, so the checkpoints of runs without them still resume
+        if self.zca_eps:
+            d["zca_eps"] = list(self.zca_eps)
+        if self.augment:
+            d["augment"] = [list(a) for a in self.augment]
+        return d
 
 
 def default_grid() -> CVGrid:
@@ -175,6 +231,7 @@ def _inner_select(
     inner = _folds(split, images, objects, n_inner, seed)
     trials = []
     features_of_setting = []
+    labelled = train.is_original()
     base_spec = model.config.coder_spec()
     path = None
     if base_spec.name in ("lars", "mlars") and len(coder_settings) > 1 and all(set(c) == {"alpha"} for c in coder_settings):
@@ -194,7 +251,7 @@ def _inner_select(
             accs = []
             for j, (tr_img, va_img) in enumerate(inner):
                 tr = torch.isin(train.image_index, tr_img)
-                va = torch.isin(train.image_index, va_img)
+                va = torch.isin(train.image_index, va_img) & labelled  # scored as the test part is: no copies
                 if train.labels[tr].all() or not train.labels[tr].any():
                     continue  # an inner fold with one class only cannot train an SVM
                 svm = LinearSVM(C=C).fit(feats[tr], train.labels[tr], warm_start=previous.get(j))
@@ -209,6 +266,20 @@ def _inner_select(
     chosen = {k: v for k, v in best.items() if k != "inner_accuracy"}
     setting = coder_settings.index({k: v for k, v in chosen.items() if k != "C"})
     return chosen, best["inner_accuracy"], trials, features_of_setting[setting]
+
+
+def _fit_fold_features(model: GraspRecognizer, train: LabelledCrops, key: tuple, cache: dict | None) -> tuple[float, bool]:
+    """Fit ``model``'s standardization, ZCA and dictionary on ``train`` or take them from
+    ``cache[key]``; returns (seconds of the fit, whether it was reused)."""
+    if cache is not None and key in cache:
+        model.features.load_state_dict(cache[key]["state"])
+        return cache[key]["seconds"], True
+    t = time.perf_counter()
+    model.features.fit(train.crops, train.mask)
+    seconds = time.perf_counter() - t
+    if cache is not None:
+        cache[key] = {"state": {name: v.clone() for name, v in model.features.state_dict().items()}, "seconds": seconds}
+    return seconds, False
 
 
 def nested_cross_validation(
@@ -231,7 +302,8 @@ def nested_cross_validation(
     Args:
         dataset: a :class:`~dlsr_torch.data.CornellDataset` (or anything with ``len``,
             ``__getitem__`` giving samples, and ``object_ids`` for object-wise splits).
-        config: the pipeline; its ``C`` and coder hyper-parameter are searched over ``grid``.
+        config: the pipeline; its ``C`` and coder hyper-parameter (and, where ``grid`` lists
+            them, its ``zca_eps`` and ``augment``) are searched over ``grid``.
         split: ``"image"`` or ``"object"``.
         n_folds, n_inner_folds: K and K' (5 and 5 in the paper).
         grid: the values searched on the inner folds (:func:`default_grid`).
@@ -262,23 +334,22 @@ def nested_cross_validation(
     bar = fold_bar(progress, n_folds, len(state["folds"]), f"{config.learner}-{config.coder} {split}-wise CV")
     for k, train_img, test_img in pending_folds(outer, state["folds"], stop_after):
         tf = time.perf_counter()
-        # symmetry copies (config.augment) of the training part only; the test crops stay as labelled
-        train, test = data.subset(train_img).augmented(config.augment), data.subset(test_img)
-        fold_cfg = config.replace(seed=seed * 1000 + k)
-        model = GraspRecognizer(fold_cfg)
-        t_dict = time.perf_counter()
-        key = (_learning_key(fold_cfg), split, n_folds, k)
-        if dictionary_cache is not None and key in dictionary_cache:
-            model.features.load_state_dict(dictionary_cache[key]["state"])
-            dict_seconds, reused = dictionary_cache[key]["seconds"], True
-        else:
-            model.features.fit(train.crops, train.mask)
-            dict_seconds, reused = time.perf_counter() - t_dict, False
-            if dictionary_cache is not None:
-                dictionary_cache[key] = {"state": {k2: v.clone() for k2, v in model.features.state_dict().items()}, "seconds": dict_seconds}
-        chosen, inner_acc, trials, train_features = _inner_select(
-            model, train, coder_settings, grid, split, object_of_image, n_inner_folds, seed + k
-        )
+        outer_train, test = data.subset(train_img), data.subset(test_img)
+        best, trials, dict_seconds, reused = None, [], 0.0, True
+        for learning in grid.learning_values():
+            fold_cfg = config.replace(seed=seed * 1000 + k, **learning)
+            # symmetry copies (augment) of the training part only; the test crops stay as labelled
+            train = outer_train.augmented(fold_cfg.augment)
+            model = GraspRecognizer(fold_cfg)
+            seconds, was_reused = _fit_fold_features(model, train, (_learning_key(fold_cfg), split, n_folds, k), dictionary_cache)
+            dict_seconds, reused = dict_seconds + seconds, reused and was_reused
+            chosen, inner_acc, setting_trials, train_features = _inner_select(
+                model, train, coder_settings, grid, split, object_of_image, n_inner_folds, seed + k
+            )
+            trials += [{**learning, **t} for t in setting_trials]
+            if best is None or inner_acc > best[1]:  # first of equals, in grid order
+                best = ({**learning, **chosen}, inner_acc, model, train, train_features, fold_cfg)
+        chosen, inner_acc, model, train, train_features, fold_cfg = best
         final_cfg = fold_cfg.replace(**chosen)
         model.config = final_cfg
         from dlsr_torch.coding.natural import Coder
@@ -309,6 +380,7 @@ def nested_cross_validation(
         "split": split,
         "n_folds": n_folds,
         "n_inner_folds": n_inner_folds,
+        "grid": grid.to_dict(),
         "complete": len(folds) == n_folds,
         "n_images": len(dataset),
         "n_rectangles": int(data.labels.numel()),

@@ -40,6 +40,12 @@ def main() -> None:
     ap.add_argument("--augment", default="",
                     help="comma-separated symmetry copies of the training crops (turn,mirror; PipelineConfig.augment): "
                          "checkpoints under <out>_<copies>, and a section of its own")
+    ap.add_argument("--grid-zca-eps", type=float, nargs="+", metavar="EPS",
+                    help="also choose zca_eps among these on the inner folds (CVGrid.zca_eps; one dictionary each): "
+                         "checkpoints under <out>_grid, and a section of its own")
+    ap.add_argument("--grid-augment", action="append", metavar="COPIES",
+                    help="also choose the symmetry copies on the inner folds, one option per setting (none, turn, mirror, "
+                         "turn,mirror; CVGrid.augment; one dictionary each): as --grid-zca-eps")
     ap.add_argument("--keep-measured", action="store_true",
                     help="cells with no finished fold in the checkpoints keep their value from this split's section of BENCHMARKS.md "
                          "(e.g. on a machine without the earlier runs' checkpoints); the note names them")
@@ -56,14 +62,21 @@ def main() -> None:
     if augment:
         configs = {k: v.replace(augment=augment) for k, v in configs.items()}
         args.out += "_" + "_".join(configs[next(iter(configs))].augment)
+    from dlsr_torch.evaluation.recognition import CVGrid
+
+    grid = CVGrid(zca_eps=tuple(args.grid_zca_eps or ()),
+                  augment=tuple([] if a == "none" else [x for x in a.split(",") if x] for a in (args.grid_augment or [])))
+    searched = [name for name in ("zca_eps", "augment") if getattr(grid, name)]
+    if searched:
+        args.out += "_grid"
     if args.quick:
         configs = {k: v.replace(n_components=32, max_train_patches=20_000) for k, v in configs.items()}
         args.folds, args.inner_folds, args.out = 2, 2, args.out + "_quick"
+    if args.keep_measured and (augment or searched):
+        raise SystemExit("--keep-measured keeps cells of the main Table 1 sections, not of the --augment or --grid-* ones")
     table = run_recognition_table(ds, configs, args.out, split=args.split, n_folds=args.folds, n_inner_folds=args.inner_folds,
-                                  stop_after=0 if args.report_only else None)
+                                  grid=grid, stop_after=0 if args.report_only else None)
     kept = ""
-    if args.keep_measured and augment:
-        raise SystemExit("--keep-measured keeps cells of the main Table 1 sections, not of the --augment ones")
     if args.keep_measured:
         earlier = read_benchmark_tables(ROOT / "BENCHMARKS.md").get(args.split)
         if earlier is None:
@@ -92,14 +105,32 @@ def main() -> None:
            "`PipelineConfig.augment`, `dlsr_torch.crops.symmetry`): the 180-degree turn and the mirror image with the normals "
            "reflected, 4 crops per training rectangle with both; the test rectangles are scored as labelled. The paper trains "
            "on the labelled rectangles only, so the main Table 1 sections do too." if augment else "")
+        + (" Beyond the paper, the inner folds also choose "
+           + " and ".join(f"{name} in {table['grid'][name]}" for name in searched)
+           + (" (every pair)" if len(searched) == 2 else "")
+           + ": each setting learns its own standardization, ZCA and dictionary on the outer training part and is searched "
+           "with every C and coder setting (`CVGrid`, `dlsr-grasp cv --grid-zca-eps / --grid-augment`); inner folds are "
+           "scored on their labelled crops only, never on symmetry copies. The chosen settings per outer fold: "
+           + "; ".join(f"{n}: " + ", ".join(_chosen_text(f["chosen"], searched) for f in r["folds"]) for n, r in sorted(table["results"].items()))
+           + "." if searched else "")
         + (f" Partial cells (the run was stopped): {', '.join(partial)}." if partial else "")
         + (" Reported from the checkpoints of earlier runs of this script (same grid, folds and seed; their threads as "
            "on the machine line)." if args.report_only else "")
         + kept
         + (f" {args.note}" if args.note else "")
     )
-    title = f"recognition: Table 1, {args.split}-wise" + (", with symmetry copies" if augment else "")
+    title = (f"recognition: Table 1, {args.split}-wise" + (", with symmetry copies" if augment else "")
+             + (", " + " and ".join("copies" if n == "augment" else n for n in searched) + " chosen on the inner folds" if searched else ""))
     write_section(title, body, dry_run=args.quick or args.dry_run)
+
+
+def _chosen_text(chosen: dict, searched: list[str]) -> str:
+    """One fold's chosen learning settings, e.g. ``zca_eps 0.01 / turn+mirror``."""
+    parts = []
+    for name in searched:
+        v = chosen[name]
+        parts.append(f"zca_eps {v:g}" if name == "zca_eps" else ("+".join(v) or "no copies"))
+    return " / ".join(parts)
 
 
 if __name__ == "__main__":

@@ -131,3 +131,82 @@ def test_nested_cv_copies_the_training_part_only(ds_and_crops, monkeypatch):
     assert seen == [4 * n for n in n_plain]
     assert [f["n_test_rectangles"] for f in copied["folds"]] == [f["n_test_rectangles"] for f in plain["folds"]]
     assert copied["n_rectangles"] == plain["n_rectangles"] == crops.labels.numel()
+
+
+def test_augmented_crops_mark_their_copies(ds_and_crops):
+    _, crops = ds_and_crops
+    part = crops.subset([0, 1])
+    copied = part.augmented(["turn", "mirror"])
+    n = part.labels.numel()
+    assert part.is_original().all() and copied.labels.numel() == 4 * n
+    assert copied.is_original()[:n].all() and not copied.is_original()[n:].any()
+    again = copied.subset([1])  # the marks follow the rows
+    assert int(again.is_original().sum()) == int((part.image_index == 1).sum())
+    assert again.labels.numel() == 4 * int((part.image_index == 1).sum())
+
+
+def test_inner_folds_score_the_labelled_crops_only(ds_and_crops, monkeypatch):
+    """Inner-fold accuracy, like the outer test accuracy, is measured on the labelled
+    rectangles: every labelled crop is scored once per C (in its inner validation fold) and once
+    as a test crop, whatever the training copies."""
+    from dlsr_torch.heads import LinearSVM
+
+    ds, crops = ds_and_crops
+    scored = []
+    decision = LinearSVM.decision_function
+
+    def spy(self, x):
+        scored.append(int(x.shape[0]))
+        return decision(self, x)
+
+    monkeypatch.setattr(LinearSVM, "decision_function", spy)
+    grid = CVGrid(C=(0.01,), tau=(0.0,))
+    for augment in ([], ["turn", "mirror"]):
+        scored.clear()
+        nested_cross_validation(ds, CFG.replace(augment=augment), n_folds=2, n_inner_folds=2, grid=grid, crops=crops, progress=False)
+        assert sum(scored) == 2 * crops.labels.numel(), augment
+
+
+def test_grid_chooses_zca_eps_and_copies_on_the_inner_folds(ds_and_crops):
+    """Each searched (zca_eps, augment) setting learns its own dictionary per outer fold; the
+    fold keeps the setting with the best inner accuracy, and its test accuracy is then that of
+    a plain run with the chosen setting in the config (same seeds, same dictionary)."""
+    ds, crops = ds_and_crops
+    eps, copies = (0.01, 0.1), ((), ("turn",))
+    grid = CVGrid(C=GRID.C, tau=GRID.tau, zca_eps=eps, augment=copies)
+    res = nested_cross_validation(ds, CFG, n_folds=2, n_inner_folds=2, grid=grid, crops=crops, progress=False)
+    assert res["grid"]["zca_eps"] == [0.01, 0.1] and res["grid"]["augment"] == [[], ["turn"]]
+    plain = {}
+    for f in res["folds"]:
+        assert len(f["trials"]) == len(eps) * len(copies) * len(GRID.C) * len(GRID.tau)
+        assert {(t["zca_eps"], tuple(t["augment"])) for t in f["trials"]} == {(e, a) for e in eps for a in copies}
+        best = max(f["trials"], key=lambda t: t["inner_accuracy"])
+        assert f["inner_accuracy"] == best["inner_accuracy"]
+        chosen = f["chosen"]
+        assert chosen["zca_eps"] in eps and tuple(chosen["augment"]) in copies
+        setting = (chosen["zca_eps"], tuple(chosen["augment"]))
+        if setting not in plain:
+            cfg = CFG.replace(zca_eps=chosen["zca_eps"], augment=list(chosen["augment"]))
+            plain[setting] = nested_cross_validation(ds, cfg, n_folds=2, n_inner_folds=2, grid=GRID, crops=crops, progress=False)
+        same = plain[setting]["folds"][f["fold"]]
+        assert f["accuracy"] == same["accuracy"] and f["inner_accuracy"] == same["inner_accuracy"]
+        assert {k: v for k, v in chosen.items() if k not in ("zca_eps", "augment")} == same["chosen"]
+
+
+def test_grid_without_learning_settings_keeps_the_old_checkpoint_key():
+    assert set(CVGrid().to_dict()) == {"C", "alpha", "n_nonzero_coefs", "tau"}
+    assert CVGrid().learning_values() == [{}]
+    assert CVGrid(zca_eps=(0.1,)).learning_values() == [{"zca_eps": 0.1}]
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"zca_eps": (0.0,)}, "zca_eps values must be finite numbers > 0"),
+    ({"zca_eps": (0.1, 0.1)}, "lists a value twice"),
+    ({"C": ()}, "at least one value"),
+    ({"C": (-1.0,)}, "C values must be"),
+    ({"augment": (["flip"],)}, "unknown augment"),
+    ({"augment": "turn"}, "must be a sequence of values"),
+])
+def test_bad_grid(kwargs, match):
+    with pytest.raises(ConfigError, match=match):
+        CVGrid(**kwargs)
