@@ -376,7 +376,7 @@ def cmd_table1(args: argparse.Namespace) -> int:
     ds = CornellDataset(args.data)
     configs = load_table_configs(args.configs, only=args.only.split(",") if args.only else None)
     table = run_recognition_table(ds, configs, args.out, split=args.split, n_folds=args.folds, n_inner_folds=args.inner_folds,
-                                  seed=args.seed, progress=not args.no_progress)
+                                  grid=_cv_grid(args), seed=args.seed, progress=not args.no_progress)
     print((Path(args.out) / f"table_{args.split}.md").read_text())
     print(f"wrote {Path(args.out) / f'table_{args.split}.json'} in {table['seconds']:.0f} s")
     return 0
@@ -404,6 +404,15 @@ def _with_augment(config, augment: str | None):
 
 _AUGMENT_HELP = ("symmetry copies of every training crop, replacing the config's augment: turn, mirror, turn,mirror or none "
                  "(dlsr_torch.crops.symmetry)")
+
+
+def _add_grid_args(p: argparse.ArgumentParser, scope: str = "") -> None:
+    """``--grid-zca-eps`` and ``--grid-augment``: learning settings the nested CV also chooses."""
+    p.add_argument("--grid-zca-eps", type=float, nargs="+", metavar="EPS",
+                   help=f"{scope}also choose zca_eps among these on the inner folds (one dictionary each)")
+    p.add_argument("--grid-augment", action="append", metavar="COPIES",
+                   help=f"{scope}also choose the symmetry copies on the inner folds, one option per setting "
+                        "(e.g. --grid-augment none --grid-augment turn,mirror; one dictionary each)")
 
 
 def _cv_grid(args: argparse.Namespace):
@@ -550,11 +559,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--folds", type=int, default=5, help="outer folds")
     p.add_argument("--inner-folds", type=int, default=5, help="inner folds for hyper-parameter choice")
     p.add_argument("--augment", help=_AUGMENT_HELP)
-    p.add_argument("--grid-zca-eps", type=float, nargs="+", metavar="EPS",
-                   help="with --task recognition: also choose zca_eps among these on the inner folds (one dictionary each)")
-    p.add_argument("--grid-augment", action="append", metavar="COPIES",
-                   help="with --task recognition: also choose the symmetry copies on the inner folds, one option per setting "
-                        "(e.g. --grid-augment none --grid-augment turn,mirror; one dictionary each)")
+    _add_grid_args(p, "with --task recognition: ")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", help="write the result to this JSON file")
     p.add_argument("--checkpoint", help="resume file (default: OUT.ckpt.json beside --json)")
@@ -584,6 +589,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--inner-folds", type=int, default=5)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="output folder (JSON, markdown, resume checkpoints)")
+    _add_grid_args(p)
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_table1)
 

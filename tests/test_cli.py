@@ -183,3 +183,14 @@ def test_cv_grid_flags_search_zca_eps_and_copies(synthetic_root, tmp_path, capsy
     assert rc == 2 and "zca_eps values must be finite numbers > 0" in err
     with pytest.raises(SystemExit, match="apply to --task recognition only"):
         main(["cv", "--task", "detection", "--data", str(synthetic_root), "--config", str(cfg), "--grid-zca-eps", "0.01"])
+
+
+def test_table1_with_a_grid(synthetic_root, tmp_path, capsys):
+    configs = tmp_path / "configs"
+    configs.mkdir()
+    (configs / "nkm_n.yaml").write_text("model:\n  learner: nkm\n  coder: n\n  n_components: 8\n  max_train_patches: 5000\n")
+    rc, out, _ = _run(["table1", "--data", synthetic_root, "--configs", configs, "--only", "nkm_n", "--folds", 2, "--inner-folds", 2,
+                       "--grid-zca-eps", 0.01, 0.1, "--out", tmp_path / "t", "--no-progress"], capsys)
+    table = json.loads((tmp_path / "t" / "table_image.json").read_text())
+    assert rc == 0 and "| NKM |" in out and table["grid"]["zca_eps"] == [0.01, 0.1]
+    assert all(f["chosen"]["zca_eps"] in (0.01, 0.1) for f in table["results"]["nkm_n"]["folds"])
