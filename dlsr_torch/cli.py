@@ -376,7 +376,7 @@ def cmd_table1(args: argparse.Namespace) -> int:
     ds = CornellDataset(args.data)
     configs = load_table_configs(args.configs, only=args.only.split(",") if args.only else None)
     table = run_recognition_table(ds, configs, args.out, split=args.split, n_folds=args.folds, n_inner_folds=args.inner_folds,
-                                  grid=_cv_grid(args), seed=args.seed, progress=not args.no_progress)
+                                  grid=grid_from_arguments(args), seed=args.seed, progress=not args.no_progress)
     print((Path(args.out) / f"table_{args.split}.md").read_text())
     print(f"wrote {Path(args.out) / f'table_{args.split}.json'} in {table['seconds']:.0f} s")
     return 0
@@ -399,14 +399,20 @@ def _with_augment(config, augment: str | None):
     """``config`` with ``--augment turn,mirror`` (``none``: no copies) replacing its ``augment``."""
     if augment is None:
         return config
-    return config.replace(augment=[] if augment == "none" else [a for a in augment.split(",") if a])
+    return config.replace(augment=parse_copies(augment))
+
+
+def parse_copies(text: str) -> list[str]:
+    """``"turn,mirror"`` -> ``["turn", "mirror"]``; ``"none"`` -> ``[]`` (the ``--augment`` and
+    ``--grid-augment`` syntax; the names are checked where they are used)."""
+    return [] if text == "none" else [a for a in text.split(",") if a]
 
 
 _AUGMENT_HELP = ("symmetry copies of every training crop, replacing the config's augment: turn, mirror, turn,mirror or none "
                  "(dlsr_torch.crops.symmetry)")
 
 
-def _add_grid_args(p: argparse.ArgumentParser, scope: str = "") -> None:
+def add_grid_arguments(p: argparse.ArgumentParser, scope: str = "") -> None:
     """``--grid-zca-eps`` and ``--grid-augment``: learning settings the nested CV also chooses."""
     p.add_argument("--grid-zca-eps", type=float, nargs="+", metavar="EPS",
                    help=f"{scope}also choose zca_eps among these on the inner folds (one dictionary each)")
@@ -415,13 +421,14 @@ def _add_grid_args(p: argparse.ArgumentParser, scope: str = "") -> None:
                         "(e.g. --grid-augment none --grid-augment turn,mirror; one dictionary each)")
 
 
-def _cv_grid(args: argparse.Namespace):
-    """The inner-fold grid of ``cv --task recognition``: the default one, plus the ZCA
-    regularizers and symmetry copies given by ``--grid-zca-eps`` / ``--grid-augment``."""
+def grid_from_arguments(args: argparse.Namespace):
+    """The inner-fold grid of ``cv --task recognition`` and ``table1``: the default one, plus the
+    ZCA regularizers and symmetry copies given by ``--grid-zca-eps`` / ``--grid-augment``
+    (:func:`add_grid_arguments`)."""
     from dlsr_torch.evaluation.recognition import CVGrid
 
-    augment = [[] if a == "none" else [x for x in a.split(",") if x] for a in (args.grid_augment or [])]
-    return CVGrid(zca_eps=tuple(args.grid_zca_eps or ()), augment=tuple(augment))
+    augment = tuple(parse_copies(a) for a in (args.grid_augment or []))
+    return CVGrid(zca_eps=tuple(args.grid_zca_eps or ()), augment=augment)
 
 
 def cmd_cv(args: argparse.Namespace) -> int:
@@ -453,7 +460,7 @@ def cmd_cv(args: argparse.Namespace) -> int:
         return 0
     result = nested_cross_validation(
         ds, config, split=args.split, n_folds=args.folds, n_inner_folds=args.inner_folds, seed=args.seed,
-        checkpoint=checkpoint, progress=not args.no_progress, grid=_cv_grid(args),
+        checkpoint=checkpoint, progress=not args.no_progress, grid=grid_from_arguments(args),
     )
     result["config_file"] = str(args.config)
     if not args.verbose:
@@ -559,7 +566,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--folds", type=int, default=5, help="outer folds")
     p.add_argument("--inner-folds", type=int, default=5, help="inner folds for hyper-parameter choice")
     p.add_argument("--augment", help=_AUGMENT_HELP)
-    _add_grid_args(p, "with --task recognition: ")
+    add_grid_arguments(p, "with --task recognition: ")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", help="write the result to this JSON file")
     p.add_argument("--checkpoint", help="resume file (default: OUT.ckpt.json beside --json)")
@@ -589,7 +596,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--inner-folds", type=int, default=5)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="output folder (JSON, markdown, resume checkpoints)")
-    _add_grid_args(p)
+    add_grid_arguments(p)
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_table1)
 

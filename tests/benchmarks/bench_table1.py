@@ -21,6 +21,7 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
 from tests.benchmarks._report import write_section  # noqa: E402
+from dlsr_torch.cli import add_grid_arguments, grid_from_arguments  # noqa: E402
 
 
 def main() -> None:
@@ -40,12 +41,7 @@ def main() -> None:
     ap.add_argument("--augment", default="",
                     help="comma-separated symmetry copies of the training crops (turn,mirror; PipelineConfig.augment): "
                          "checkpoints under <out>_<copies>, and a section of its own")
-    ap.add_argument("--grid-zca-eps", type=float, nargs="+", metavar="EPS",
-                    help="also choose zca_eps among these on the inner folds (CVGrid.zca_eps; one dictionary each): "
-                         "checkpoints under <out>_grid, and a section of its own")
-    ap.add_argument("--grid-augment", action="append", metavar="COPIES",
-                    help="also choose the symmetry copies on the inner folds, one option per setting (none, turn, mirror, "
-                         "turn,mirror; CVGrid.augment; one dictionary each): as --grid-zca-eps")
+    add_grid_arguments(ap, "checkpoints under <out>_grid, and a section of its own: ")  # as `dlsr-grasp cv`
     ap.add_argument("--keep-measured", action="store_true",
                     help="cells with no finished fold in the checkpoints keep their value from this split's section of BENCHMARKS.md "
                          "(e.g. on a machine without the earlier runs' checkpoints); the note names them")
@@ -62,10 +58,7 @@ def main() -> None:
     if augment:
         configs = {k: v.replace(augment=augment) for k, v in configs.items()}
         args.out += "_" + "_".join(configs[next(iter(configs))].augment)
-    from dlsr_torch.evaluation.recognition import CVGrid
-
-    grid = CVGrid(zca_eps=tuple(args.grid_zca_eps or ()),
-                  augment=tuple([] if a == "none" else [x for x in a.split(",") if x] for a in (args.grid_augment or [])))
+    grid = grid_from_arguments(args)
     searched = [name for name in ("zca_eps", "augment") if getattr(grid, name)]
     if searched:
         args.out += "_grid"
