@@ -188,14 +188,23 @@ def _coder_scores_functional(
     both: torch.Tensor, bias: torch.Tensor, quad_pos: torch.Tensor, quad_neg: torch.Tensor, name: str, k: int, tau: float
 ) -> torch.Tensor:
     """:func:`_coder_scores` written without in-place ops or ``out=``, the form
-    ``torch.compile`` fuses best (the in-place one compiles to about half the gain)."""
+    ``torch.compile`` fuses best (the in-place one compiles to about half the gain).
+
+    The four quadrant scores are four weighted row sums, not a product with the ``(K, 4)``
+    weights: inductor then fuses them into the loop that makes the codes, and the ``(n, K)``
+    codes are never written out. A product this thin is a slow matmul that reads them back
+    (2026-12-17, 1 thread, 8192 rows, K = 300: KMT 2.5 against 3.1 ms on a quiet core, 2.9
+    against 7.9 ms beside two other jobs)."""
     f = both.float() + bias if both.dtype == torch.bfloat16 else both
     corr = f[:, :k]
+    quads = range(quad_pos.shape[1])
     if name == "st":
-        return (corr - tau).clamp_min(0.0) @ quad_pos + (-corr - tau).clamp_min(0.0) @ quad_neg
+        pos, neg = (corr - tau).clamp_min(0.0), (-corr - tau).clamp_min(0.0)
+        return torch.stack([(pos * quad_pos[:, q] + neg * quad_neg[:, q]).sum(dim=1) for q in quads], dim=1)
     y_sq = f[:, k:].square().sum(dim=1, keepdim=True)
     z = (corr + y_sq).clamp_min(0.0).sqrt()
-    return (z.mean(dim=1, keepdim=True) - z).clamp_min(0.0) @ quad_pos
+    w = (z.mean(dim=1, keepdim=True) - z).clamp_min(0.0)
+    return torch.stack([(w * quad_pos[:, q]).sum(dim=1) for q in quads], dim=1)
 
 
 #: set when torch.compile failed here once (no C++ compiler, say): later calls run eager
