@@ -299,6 +299,34 @@ def normalized_rows(xs: torch.Tensor, vs: torch.Tensor, base: torch.Tensor, offs
     return d.reshape(d.shape[0], -1)
 
 
+def standardized_rows(rows: torch.Tensor, inv_var: torch.Tensor, eps: float, split: bool) -> torch.Tensor:
+    """:func:`normalized_rows` with ``standardize`` for patches whose samples are all valid, from
+    their gathered rows: each channel minus its patch mean, divided by
+    ``sqrt(v / σ² + eps)``.
+
+    With every sample valid there is no mask to gather or apply, and the rows come from the
+    same contiguous slab gather as a plain model's: about half the time of
+    :func:`normalized_rows` (2026-12-17, 1 thread beside two other jobs, 4096 rows, compiled:
+    4.8-8.8 against 9.4-12.5 ms).
+
+    Args:
+        rows: ``(n, p² C)`` centred samples ``x - μ``, entry order ``(i, j, c)``.
+        inv_var: ``(C,)`` ``1 / σ²``.
+        eps: the variance regularizer.
+        split: bfloat16 rows ``[hi, hi, lo]`` per sample (bf16x3), else rows in ``rows``'s dtype.
+
+    Returns:
+        ``(n, p² C)`` (``split``: ``(n, 3 p² C)`` bfloat16), entry order ``(i, j, c)``.
+    """
+    r = rows.reshape(rows.shape[0], -1, inv_var.shape[0])  # (n, p p, C)
+    d = r - r.mean(dim=1, keepdim=True)
+    d = d * (d.square().mean(dim=1, keepdim=True) * inv_var + eps).rsqrt()
+    if split:
+        top = d.to(torch.bfloat16)
+        d = torch.cat([top, top, (d - top.to(d.dtype)).to(torch.bfloat16)], dim=2)
+    return d.reshape(d.shape[0], -1)
+
+
 def _compile_failed(err: Exception) -> None:
     import warnings
 
@@ -682,17 +710,19 @@ class QuadrantScoreNet(nn.Module):
         count = box_count(v[0, 0] > 0.5, p, p)[rows, cols]  # valid samples per patch
         rebuild = self._row_builder(x, count, v, p, compiled) if self.patch_norm != "none" else None
         split = precision == "bf16x3"
-        c3 = 3 * x.shape[0] if split else x.shape[0]  # row channels: [hi | hi | lo] for bf16x3
+        # "standardize" gathers full-precision rows and standardizes them per row (each row its
+        # own scale, so the bf16x3 split comes after); the others gather rows ready for the matmul
+        standardize = self.patch_norm == "standardize"
+        c3 = 3 * x.shape[0] if split and not standardize else x.shape[0]  # map channels: [hi | hi | lo] for bf16x3
         row_dtype = torch.bfloat16 if split else x.dtype
         run = p * c3  # one patch row: p pixels x C' channels, contiguous
-        slabs = []
-        if self.patch_norm != "standardize":  # "standardize" rebuilds every row: nothing to gather from the map
-            if split:
-                hi = x.to(torch.bfloat16)
-                x = torch.cat([hi, hi, (x - hi.to(x.dtype)).to(torch.bfloat16)])  # (3C, H, W)
-            flat = x.permute(1, 2, 0).contiguous().reshape(-1)  # channel-last (H, W, C')
-            n_start = (h - p) * w + (w - p) + 1  # flat offsets r W + c of possible top-left samples
-            slabs = [flat[i * w * c3 :].as_strided((n_start, run), (c3, 1)) for i in range(p)]  # overlapping views
+        std_rows = self._std_rows(compiled) if standardize else None
+        if split and not standardize:
+            hi = x.to(torch.bfloat16)
+            x = torch.cat([hi, hi, (x - hi.to(x.dtype)).to(torch.bfloat16)])  # (3C, H, W)
+        flat = x.permute(1, 2, 0).contiguous().reshape(-1)  # channel-last (H, W, C')
+        n_start = (h - p) * w + (w - p) + 1  # flat offsets r W + c of possible top-left samples
+        slabs = [flat[i * w * c3 :].as_strided((n_start, run), (c3, 1)) for i in range(p)]  # overlapping views
         base = rows * w + cols
         # any valid sample in the p x p patch: a box count (two running sums), read at the positions
         any_valid = (count > 0).to(samples.dtype)
@@ -705,9 +735,11 @@ class QuadrantScoreNet(nn.Module):
             n_pad = -(-n // _ROW_QUANTUM) * _ROW_QUANTUM
             if n_pad > n:
                 b = torch.cat([b, b[:1].expand(n_pad - n)])
-            buf = torch.empty(n_pad, p * run, dtype=row_dtype, device=x.device)
+            buf = torch.empty(n_pad, p * run, dtype=x.dtype if standardize else row_dtype, device=x.device)
             for i, slab in enumerate(slabs):
                 torch.index_select(slab, 0, b, out=buf[:, i * run : (i + 1) * run])
+            if standardize:
+                buf = std_rows(buf, split)  # exact for fully valid patches; rebuild() redoes the others
             if rebuild is not None:
                 rebuild(buf, b, c0, n, split)
             scores = self._scores_of(self._folded(buf, precision, turned), precision, compiled, turned)
@@ -718,17 +750,18 @@ class QuadrantScoreNet(nn.Module):
         """For a ``patch_norm``: a function ``build(buf, base, c0, n, split)`` that writes the
         rows of a chunk's patches as the normalized patch ``valid ⊙ (x̃ - ν) / s`` (module
         docstring; ``s = 1`` for ``"center"``; :func:`normalized_rows`, compiled with
-        ``compiled``), which the ``Π``-folded weights map exactly: for ``"center"`` the rows of
-        patches with ``0 < n < p²`` valid samples (the others are exact as gathered), for
-        ``"standardize"`` every row (padding rows included). ``x`` ``(C, H, W)`` centred
-        samples (invalid 0), ``count`` ``(N,)`` valid samples per position, ``v``
-        ``(1, 1, H, W)`` validity. ``split``: write bf16x3 rows ``[hi, hi, lo]``."""
+        ``compiled``), which the ``Π``-folded weights map exactly: the rows of patches with
+        ``0 < n < p²`` valid samples. The others are exact as gathered (``"center"``) or as
+        :meth:`_std_rows` made them (``"standardize"``); a patch with no valid sample scores 0
+        whatever its row. ``x`` ``(C, H, W)`` centred samples (invalid 0), ``count`` ``(N,)``
+        valid samples per position, ``v`` ``(1, 1, H, W)`` validity. ``split``: write bf16x3
+        rows ``[hi, hi, lo]``."""
         c, h, w = x.shape
         xs = x.permute(1, 2, 0).reshape(h * w, c).contiguous()  # channel-last, full precision
         vs = (v[0, 0] > 0.5).to(x.dtype).reshape(-1).contiguous()
         offsets = (torch.arange(p, device=x.device)[:, None] * w + torch.arange(p, device=x.device)[None, :]).reshape(-1)
         standardize = self.patch_norm == "standardize"
-        todo = None if standardize else ((count > 0) & (count < p * p)).nonzero().squeeze(1)
+        todo = ((count > 0) & (count < p * p)).nonzero().squeeze(1)
         inv_var = self.channel_std.to(x.dtype).square().reciprocal()
         eps = self.patch_eps
 
@@ -742,15 +775,30 @@ class QuadrantScoreNet(nn.Module):
             return normalized_rows(xs, vs, b, offsets, inv_var, eps, standardize, split)
 
         def build(buf: torch.Tensor, base: torch.Tensor, c0: int, n: int, split: bool) -> None:
-            if standardize:
-                buf.copy_(rows_of(base, split))  # every row of the chunk, padding included
-                return
             lo, hi = torch.searchsorted(todo, torch.tensor([c0, c0 + n], device=todo.device)).tolist()
             if hi > lo:
                 local = todo[lo:hi] - c0  # rows of this chunk
                 buf[local] = rows_of(base[local], split).to(buf.dtype)
 
         return build
+
+    def _std_rows(self, compiled: bool):
+        """``rows_of(rows, split)``: :func:`standardized_rows` of a chunk's gathered rows with this
+        model's ``σ`` and ``eps`` (compiled with ``compiled``, eager once compiling failed)."""
+        inv_var = self.channel_std.square().reciprocal()
+        eps = self.patch_eps
+
+        def rows_of(rows: torch.Tensor, split: bool) -> torch.Tensor:
+            iv = inv_var.to(rows.dtype)
+            fn = _compiled("std_rows", standardized_rows) if compiled else None
+            if fn is not None:
+                try:
+                    return fn(rows, iv, eps, split)
+                except Exception as err:  # noqa: BLE001 - no working compiler: warn once, then eager
+                    _compile_failed(err)
+            return standardized_rows(rows, iv, eps, split)
+
+        return rows_of
 
     def score_block(self, samples: torch.Tensor, valid: torch.Tensor, *, step: int = 1, precision: str = "float32") -> torch.Tensor:
         """:meth:`forward` for one block through the matmul path, at every ``step``-th position.

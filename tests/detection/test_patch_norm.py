@@ -92,12 +92,15 @@ def test_matmul_path_rebuilds_the_partial_patches(tiny_normed_model, coder):
     model = _variant(tiny_normed_model, coder)
     net = QuadrantScoreNet.from_recognizer(model, torch.float64)
     x, valid = _block(model, height=20, width=23)
+    valid[0, :, :11, :13] = True  # fully valid patches too, beside the partial ones
     x, v = x[:1], valid[:1].double()
     conv = net(x, v)[0]  # (4, 15, 18)
     scale = conv.abs().max().item()
     g = torch.Generator().manual_seed(3)
     pick = torch.randperm(15 * 18, generator=g)[:61]
     rows, cols = pick // 18, pick % 18
+    full = F.avg_pool2d(v, 6, stride=1)[0, 0][rows, cols] == 1
+    assert 5 <= int(full.sum()) < len(rows)
     got = net.score_positions(x, v, rows, cols, chunk=10)  # partial rows in several chunks
     torch.testing.assert_close(got, conv[:, rows, cols].T, rtol=0, atol=1e-9 * scale)
     # turned patches: the turned block's centred scores
@@ -156,3 +159,33 @@ def test_compiled_rows_equal_eager(tiny_normed_model):
         assert (got.double() - ref).abs().max().item() < bound * scale and (eager.double() - ref).abs().max().item() < bound * scale
         if precision == "float32":
             assert (got - eager).abs().max().item() < 5e-4 * scale
+
+
+@pytest.mark.parametrize("split", [False, True])
+def test_standardized_rows_equal_normalized_rows_on_full_patches(split):
+    """The fast rows of fully valid patches (gathered rows, no mask) are the masked rows'."""
+    from dlsr_torch.detection.scorer import normalized_rows, standardized_rows
+
+    g = torch.Generator().manual_seed(0)
+    h, w, c, p = 9, 11, 3, 4
+    xs = torch.randn(h * w, c, generator=g, dtype=torch.float64) * torch.tensor([1.0, 5.0, 0.01], dtype=torch.float64)
+    vs = torch.ones(h * w, dtype=torch.float64)
+    base = torch.tensor([0, 5, 3 * w + 2, (h - p) * w + (w - p)])
+    offsets = (torch.arange(p)[:, None] * w + torch.arange(p)[None, :]).reshape(-1)
+    inv_var = torch.tensor([1.0, 0.04, 1e4], dtype=torch.float64)
+    dt = torch.float32 if split else torch.float64  # bf16x3 rows are split from float32
+    ref = normalized_rows(xs.to(dt), vs.to(dt), base, offsets, inv_var.to(dt), 0.1, True, split)
+    rows = xs[base[:, None] + offsets[None, :]].reshape(len(base), -1).to(dt)  # the slab gather's rows
+    got = standardized_rows(rows, inv_var.to(dt), 0.1, split)
+    assert got.shape == ref.shape and got.dtype == ref.dtype
+    if split:  # hi + lo carries the value; the two roundings may split it apart by an ulp of hi
+        def value(r):
+            r = r.float().reshape(len(base), p * p, 3, c)
+            return r[:, :, 0] + r[:, :, 2]
+        torch.testing.assert_close(value(got), value(ref), rtol=0, atol=1e-6)
+    else:
+        torch.testing.assert_close(got, ref, rtol=0, atol=1e-12)
+    # a hole: the masked rows differ, which is why score_positions rebuilds partial patches
+    vs[base[1] + 1] = 0.0
+    assert not torch.allclose(normalized_rows(xs, vs, base, offsets, inv_var, 0.1, True, False)[1],
+                              standardized_rows(xs[base[:, None] + offsets[None, :]].reshape(len(base), -1), inv_var, 0.1, False)[1])
