@@ -270,8 +270,8 @@ def normalized_rows(xs: torch.Tensor, vs: torch.Tensor, base: torch.Tensor, offs
     (``ν``, ``v`` the per-channel mean and variance of its valid samples; see the module
     docstring): one gather and a few reductions. ``torch.compile`` (:func:`_compiled`) only
     partly fuses them: 7.3 ms per 4096 rows on 1 thread, against 9.5 ms eager and 0.74 ms for
-    the plain models' gather (2026-12-17, scratch microbenchmark), so a standardized model's
-    detection takes about 1.36x as long.
+    the plain models' gather (2026-12-17, scratch microbenchmark). The matmul path therefore
+    runs it only on patches with invalid samples, and :func:`standardized_rows` on the others.
 
     Args:
         xs: ``(H W, C)`` centred samples ``x - μ`` (invalid ones 0), channel-last.
