@@ -194,7 +194,8 @@ class FastDetector(nn.Module):
             compiles: about 8 s with a cold cache, 1-2 s from inductor's disk cache); falls
             back to eager with a warning when compiling fails. None (default): on for CPU
             models when the environment sets ``DLSR_COMPILE=1``, else off (for a few images
-            the compile costs more than it saves).
+            the compile costs more than it saves); the evaluation helpers turn it on for runs
+            over 8 images or more (:func:`~dlsr_torch.detection.scorer.compile_enabled`).
         quarter_turns: score each ``(θ, L)`` map with ``θ >= 0`` and its ``(θ - 90°, L)``
             partner from one set of samples and patch rows (both lattices are the same points; a
             patch of one is a patch of the other turned a quarter turn, scored by the same matmul
@@ -261,12 +262,12 @@ class FastDetector(nn.Module):
             raise ConfigError(f"min_spacing must be a number >= 0 (pixels), got {min_spacing!r}")
         self.min_spacing = float(min_spacing)
         self.size_prior = size_prior
-        from dlsr_torch.detection.scorer import QuadrantScoreNet, compile_enabled, resolve_precision
+        from dlsr_torch.detection.scorer import QuadrantScoreNet, default_compile, resolve_precision
 
         if compile is not None and not isinstance(compile, bool):
             raise ConfigError(f"compile must be True, False or None, got {compile!r}")
         device = model.features.dictionary.device
-        self.compile = (compile_enabled() and device.type == "cpu") if compile is None else compile
+        self.compile = default_compile(device) if compile is None else compile
         if not isinstance(quarter_turns, bool):
             raise ConfigError(f"quarter_turns must be True or False, got {quarter_turns!r}")
         self.quarter_turns = quarter_turns

@@ -222,8 +222,13 @@ def fit_with_hard_negatives(
         if source == "detector":
             from dlsr_torch.detection.fast import FastDetector
 
+            from dlsr_torch.detection.scorer import default_compile
+
             top_k = 5 * (per_image + positives_per_image)
-            detector = FastDetector(model, **{"top_k": top_k, **(detector_kwargs or {})})  # folds this round's SVM
+            kw = {"top_k": top_k, **(detector_kwargs or {})}
+            if kw.get("compile") is None:  # a run over many images compiles the coder: scorer.compile_enabled
+                kw["compile"] = default_compile(model.features.dictionary.device, len(samples))
+            detector = FastDetector(model, **kw)  # folds this round's SVM
         for s in samples:
             if s.positives.shape[0] == 0:
                 continue

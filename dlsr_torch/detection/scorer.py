@@ -211,14 +211,36 @@ def _coder_scores_functional(
 _COMPILE_STATE: dict[str, Any] = {}
 
 
-def compile_enabled() -> bool:
-    """The default of ``FastDetector(compile=None)``: on when the environment variable
-    ``DLSR_COMPILE`` is ``1`` and compiling has not failed in this process; off otherwise. Off
-    by default because the first detection of a process compiles (about 8 s with a cold cache,
-    1-2 s from inductor's disk cache), more than the 10-15 % it saves on a few images."""
+#: runs over at least this many images compile the fast detector's coder by default
+COMPILE_MIN_IMAGES = 8
+
+
+def compile_enabled(n_images: int | None = None) -> bool:
+    """Whether the fast detector compiles its coder by default (``FastDetector(compile=None)``;
+    :func:`default_compile`).
+
+    The environment variable ``DLSR_COMPILE`` decides: ``1`` on, ``0`` off; unset (or ``auto``)
+    on for a run over ``n_images >= COMPILE_MIN_IMAGES`` images (``evaluate_detection``,
+    ``detection_cross_validation`` and the hard-negative mining say how many they will detect
+    on), off for single detections (``n_images`` None). Always off once compiling has failed in
+    this process. The first detection of a process compiles (about 8 s with a cold cache, 1-2 s
+    from inductor's disk cache, more than a few images gain), and a compiled Cornell detection
+    then takes about 0.7x the eager time (2026-12-17, 6 images, 1 thread beside two other jobs:
+    3.28 against 4.70 s)."""
     import os
 
-    return os.environ.get("DLSR_COMPILE", "0") == "1" and "failed" not in _COMPILE_STATE
+    if "failed" in _COMPILE_STATE:
+        return False
+    mode = os.environ.get("DLSR_COMPILE", "").strip().lower() or "auto"
+    if mode == "auto":
+        return n_images is not None and n_images >= COMPILE_MIN_IMAGES
+    return mode == "1"
+
+
+def default_compile(device: torch.device, n_images: int | None = None) -> bool:
+    """:func:`compile_enabled` for a model on ``device``: CPU models only (inductor's CPU
+    kernels are what was measured)."""
+    return torch.device(device).type == "cpu" and compile_enabled(n_images)
 
 
 def _compiled(key: str, fn):

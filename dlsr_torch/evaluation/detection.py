@@ -128,7 +128,9 @@ def evaluate_detection(
         progress: show a progress bar over images.
         keep_detections: also keep each image's :class:`~dlsr_torch.detection.types.Detections`
             (its top-k) under ``"detections"`` in ``per_image``, e.g. to draw them.
-        **detector_kwargs: passed to the detector (``stride``, ``sizes``, ``angles_deg``, ...).
+        **detector_kwargs: passed to the detector (``stride``, ``sizes``, ``angles_deg``, ...). The
+            fast detector's ``compile`` defaults to on for 8 images or more
+            (:func:`dlsr_torch.detection.scorer.compile_enabled`; ``DLSR_COMPILE=0`` turns it off).
 
     Returns:
         ``{"task": "detection", "detector", "n_images", "accuracy", "seconds_per_image",
@@ -138,8 +140,13 @@ def evaluate_detection(
     """
     from dlsr_torch.detection.consensus import score_top1_corners
 
-    det = make_detector(model, detector, **detector_kwargs)
     idx = list(range(len(dataset))) if indices is None else [int(i) for i in indices]
+    if detector == "fast" and detector_kwargs.get("compile") is None:
+        from dlsr_torch.detection.scorer import default_compile
+
+        # a run over many images compiles the coder (unless DLSR_COMPILE=0): scorer.compile_enabled
+        detector_kwargs = {**detector_kwargs, "compile": default_compile(model.features.dictionary.device, len(idx))}
+    det = make_detector(model, detector, **detector_kwargs)
     it = idx
     if progress:
         from tqdm.auto import tqdm

@@ -329,3 +329,43 @@ def test_compile_failure_falls_back_to_eager_with_a_warning(tiny_model, monkeypa
     assert FastDetector(tiny_model).compile is False
     with pytest.raises(ConfigError, match="compile must be"):
         FastDetector(tiny_model, compile="yes")
+
+
+def test_runs_over_many_images_compile_by_default(tiny_model, tiny_dataset, monkeypatch):
+    """Unset (or ``auto``), ``DLSR_COMPILE`` compiles for runs of ``COMPILE_MIN_IMAGES`` images or
+    more; ``0`` and ``1`` force it; evaluate_detection passes its image count."""
+    from dlsr_torch.detection import scorer
+    from dlsr_torch.evaluation import detection as evaluation
+
+    monkeypatch.setattr(scorer, "_COMPILE_STATE", {})
+    n = scorer.COMPILE_MIN_IMAGES
+    for mode in (None, "auto", "AUTO", ""):
+        if mode is None:
+            monkeypatch.delenv("DLSR_COMPILE", raising=False)
+        else:
+            monkeypatch.setenv("DLSR_COMPILE", mode)
+        assert scorer.compile_enabled(n) and not scorer.compile_enabled(n - 1) and not scorer.compile_enabled()
+        assert scorer.default_compile(torch.device("cpu"), n) and not scorer.default_compile(torch.device("meta"), n)
+    monkeypatch.setenv("DLSR_COMPILE", "0")
+    assert not scorer.compile_enabled(10 * n)
+    monkeypatch.setenv("DLSR_COMPILE", "1")
+    assert scorer.compile_enabled() and scorer.compile_enabled(1)
+    monkeypatch.setattr(scorer, "_COMPILE_STATE", {"failed": "no compiler"})
+    assert not scorer.compile_enabled(10 * n)
+
+    monkeypatch.setattr(scorer, "_COMPILE_STATE", {})
+    monkeypatch.delenv("DLSR_COMPILE")
+    seen = []
+
+    def spy(model, detector="exact", **kwargs):
+        seen.append(kwargs.get("compile"))
+        raise RuntimeError("stop")  # the choice is all this test needs
+
+    monkeypatch.setattr(evaluation, "make_detector", spy)
+    for count, want in ((n, True), (n - 1, False)):
+        with pytest.raises(RuntimeError, match="stop"):
+            evaluation.evaluate_detection(tiny_model, [tiny_dataset[0]] * count, "fast", progress=False)
+        assert seen[-1] is want
+    with pytest.raises(RuntimeError, match="stop"):  # an explicit choice is kept
+        evaluation.evaluate_detection(tiny_model, [tiny_dataset[0]] * n, "fast", progress=False, compile=False)
+    assert seen[-1] is False
