@@ -52,6 +52,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from dlsr_torch.channels.rgbd import BT601
 from dlsr_torch.coding.natural import Coder
 from dlsr_torch.detection.integral import box_count
 from dlsr_torch.errors import ConfigError, check_float, check_same_device, check_shape
@@ -67,6 +68,9 @@ _ROW_QUANTUM = 128
 
 #: precisions of the folded matmul of :meth:`QuadrantScoreNet.score_positions`
 PRECISIONS = ("auto", "float32", "bf16x3", "mixed", "bf16")
+
+#: channel 3 (gray) of the paper's 8 channels is this mix of channels 0-2 (R, G, B)
+_GRAY_WEIGHTS = BT601
 
 
 @functools.lru_cache(maxsize=1)
@@ -554,7 +558,21 @@ class QuadrantScoreNet(nn.Module):
         return quadrant_scores(codes, any_valid, self.quad_weights)
 
     # -- the matmul path ----------------------------------------------------------------------
-    def _row_weights(self, precision: str, turned: bool = False) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    def _gray_folds(self, x: torch.Tensor) -> bool:
+        """True when the gray channel of the centred samples ``x`` ``(C, H, W)`` is the BT.601
+        mix of their R, G, B channels to ``x``'s rounding, as it is for the samples of
+        :func:`dlsr_torch.channels.rgbd_to_channels`: the matmul can then drop that channel and
+        add its weights to those of R, G and B (:meth:`_row_weights` with ``gray``), one eighth
+        less depth for the same product. Samples that break the identity (other channels, or
+        rounding worse than 16 ulp of the largest value) keep all of them."""
+        if self.n_channels != 8 or x.shape[0] != 8 or self.patch_norm == "standardize":
+            return False  # a standardized patch divides each channel by its own spread: no mix
+        g = _GRAY_WEIGHTS
+        gap = (x[3] - (g[0] * x[0] + g[1] * x[1] + g[2] * x[2])).abs().max()
+        tol = 16 * torch.finfo(x.dtype).eps * max(1.0, float(x[:4].abs().max()))
+        return bool(gap <= tol)
+
+    def _row_weights(self, precision: str, turned: bool = False, gray: bool = False) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """Bias and weights ``(P', K [+ P])`` of the folded matmul for patch rows gathered from a
         centred, channel-last map (entry order ``(i, j, c)``): ``a = (x - μ) W + (b + μ W)``,
         and the quadrant weights of the positive and negative codes ``(K, 4)`` each.
@@ -569,6 +587,9 @@ class QuadrantScoreNet(nn.Module):
         ``turned``: the weights (and bias) twice side by side, ``[W | W_t]``, ``W_t`` the weights
         of the patch turned a quarter turn (:meth:`score_positions`): ``W_t[i, j] = W[j, p-1-i]``.
 
+        ``gray``: for rows without the gray channel (channel 3; :meth:`_gray_folds`): its
+        weights are added to R, G and B's times the BT.601 weights, ``C - 1`` channels left.
+
         Derived from the buffers on first use and again whenever one of them changed
         (``load_state_dict``, ``.to``)."""
         sources = (self.weight, self.bias, self.quad_weights, self.channel_mean, self.atom_sq)
@@ -577,7 +598,7 @@ class QuadrantScoreNet(nn.Module):
         if cache.get("version") != version:
             cache.clear()
             cache["version"] = version
-        key = (precision == "bf16x3", turned)
+        key = (precision == "bf16x3", turned, gray)
         if key not in cache:
             c, p, k = self.n_channels, self.patch_size, self.n_atoms
             w = self.weight.reshape(self.weight.shape[0], -1).T.clone()  # (P, K'), conv order (c, i, j)
@@ -586,6 +607,8 @@ class QuadrantScoreNet(nn.Module):
                 w[:, :k] *= -2.0
                 bias[:k] = self.atom_sq - 2.0 * bias[:k]
             w = w.reshape(c, p, p, -1)
+            if gray:  # x_gray = Σ g_c x_c: its weights move onto R, G, B
+                w = torch.cat([w[:3] + torch.tensor(_GRAY_WEIGHTS, dtype=w.dtype, device=w.device)[:, None, None, None] * w[3], w[4:]])
             if precision == "bf16x3":
                 # zero columns up to a multiple of 32 outputs: AMX tiles are 32 bf16 wide, and
                 # ragged widths run ~1.3x slower (zero outputs add nothing to ||y||^2)
@@ -602,12 +625,12 @@ class QuadrantScoreNet(nn.Module):
             cache[key] = (bias, w.reshape(-1, w.shape[-1]).contiguous(), quad[:, :k].T.contiguous(), quad[:, k:].T.contiguous())
         return cache[key]
 
-    def _folded(self, rows: torch.Tensor, precision: str, turned: bool = False) -> torch.Tensor:
+    def _folded(self, rows: torch.Tensor, precision: str, turned: bool = False, gray: bool = False) -> torch.Tensor:
         """``x W + b`` ``(n, K [+ P])`` (``turned``: ``(n, 2 (K [+ P]))``, the patch then the
         patch turned), float32/64, of gathered rows (see :meth:`_row_weights`); for ``"bf16x3"``
         the bfloat16 product ``x W`` alone: :meth:`_scores_of` adds ``b`` to the column blocks it
         reads as it converts them to float32 (one pass each)."""
-        bias, w, _, _ = self._row_weights(precision, turned)
+        bias, w, _, _ = self._row_weights(precision, turned, gray)
         k = self.n_atoms
         if precision == "bf16x3":
             return rows @ w
@@ -681,8 +704,10 @@ class QuadrantScoreNet(nn.Module):
         (:class:`~dlsr_torch.detection.fast.FastDetector` scores the two maps from one set of
         samples).
 
-        The samples are filled (invalid -> ``μ_c``), centred (``- μ_c``) and made channel-last
-        once per block, so each patch is ``p`` contiguous runs of ``p C`` values, gathered
+        The samples are filled (invalid -> ``μ_c``), centred (``- μ_c``), stripped of the gray
+        channel when it is the BT.601 mix of R, G, B to their rounding (:meth:`_gray_folds`;
+        its weights then act through R, G, B: one eighth less matmul depth, about 3 % of a
+        Cornell detection) and made channel-last once per block, so each patch is ``p`` contiguous runs of ``p C`` values, gathered
         straight into the rows of a chunk; the rows go through one folded matmul per ``chunk``
         and the coder's elementwise steps run in place on it while it is in cache.
 
@@ -730,6 +755,9 @@ class QuadrantScoreNet(nn.Module):
         mean = self.channel_mean.to(samples.dtype)[:, None, None]
         x = torch.where(v[0] > 0.5, samples[0], mean).sub_(mean)  # (C, H, W), centred; invalid -> 0
         count = box_count(v[0, 0] > 0.5, p, p)[rows, cols]  # valid samples per patch
+        gray = self._gray_folds(x)
+        if gray:
+            x = torch.cat([x[:3], x[4:]])  # the gray channel's weights are on R, G, B (_row_weights)
         rebuild = self._row_builder(x, count, v, p, compiled) if self.patch_norm != "none" else None
         split = precision == "bf16x3"
         # "standardize" gathers full-precision rows and standardizes them per row (each row its
@@ -764,7 +792,7 @@ class QuadrantScoreNet(nn.Module):
                 buf = std_rows(buf, split)  # exact for fully valid patches; rebuild() redoes the others
             if rebuild is not None:
                 rebuild(buf, b, c0, n, split)
-            scores = self._scores_of(self._folded(buf, precision, turned), precision, compiled, turned)
+            scores = self._scores_of(self._folded(buf, precision, turned, gray), precision, compiled, turned)
             out[c0 : c0 + n] = scores[:n].to(out.dtype) * any_valid[c0 : c0 + n, None]
         return out
 

@@ -369,3 +369,42 @@ def test_runs_over_many_images_compile_by_default(tiny_model, tiny_dataset, monk
     with pytest.raises(RuntimeError, match="stop"):  # an explicit choice is kept
         evaluation.evaluate_detection(tiny_model, [tiny_dataset[0]] * n, "fast", progress=False, compile=False)
     assert seen[-1] is False
+
+
+def test_gray_channel_folds_into_rgb_when_it_is_their_mix(tiny_model, tiny_dataset, monkeypatch):
+    """Samples from rgbd_to_channels have gray = BT.601 mix of R, G, B: the matmul path drops
+    the channel (weights moved onto R, G, B) with the same scores; samples that break the
+    identity keep all eight channels."""
+    from dlsr_torch.channels import rgbd_to_channels
+    from dlsr_torch.channels.rgbd import BT601
+
+    s = tiny_dataset[5]
+    ch, mk = rgbd_to_channels(s.rgb, s.depth, s.depth_mask, dtype=torch.float64)
+    x, v = ch[:, :, 40:70, 60:95], mk[:, None, 40:70, 60:95].double()
+    net = QuadrantScoreNet.from_recognizer(_variant(tiny_model), torch.float64)
+    # centred gray = mix of centred R, G, B needs mu_gray = the mix of their means; a float32
+    # standardizer is ~1e-9 off, under float32 rounding (that model folds float32 samples) but
+    # not float64's: set it exactly here
+    with torch.no_grad():
+        net.channel_mean[3] = (torch.tensor(BT601, dtype=torch.float64) * net.channel_mean[:3]).sum()
+    ref = net(x, v)[0]  # the conv path: all 8 channels
+    centred = (torch.where(v[0] > 0.5, x[0], net.channel_mean[:, None, None]) - net.channel_mean[:, None, None])
+    assert net._gray_folds(centred)
+    rows, cols = torch.meshgrid(torch.arange(ref.shape[1]), torch.arange(ref.shape[2]), indexing="ij")
+    rows, cols = rows.reshape(-1), cols.reshape(-1)
+    folded = net.score_positions(x, v, rows, cols, turned=True)
+    scale = ref.abs().max().item()
+    torch.testing.assert_close(folded[:, :4], ref[:, rows, cols].T, rtol=0, atol=1e-10 * scale)
+    monkeypatch.setattr(QuadrantScoreNet, "_gray_folds", lambda self, x: False)
+    torch.testing.assert_close(net.score_positions(x, v, rows, cols, turned=True), folded, rtol=0, atol=1e-10 * scale)
+    monkeypatch.undo()
+    # a gray channel that is not the mix: no fold, and still the conv's scores
+    bent = x.clone()
+    bent[:, 3] += 1e-3 * torch.randn(bent[:, 3].shape, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    assert not net._gray_folds(torch.where(v[0] > 0.5, bent[0], net.channel_mean[:, None, None]) - net.channel_mean[:, None, None])
+    torch.testing.assert_close(net.score_positions(bent, v, rows, cols), net(bent, v)[0][:, rows, cols].T, rtol=0, atol=1e-10 * scale)
+    # float32 samples from float32 channels fold with the model's own means (to float32 rounding)
+    net32 = QuadrantScoreNet.from_recognizer(tiny_model, torch.float32)
+    ch32, _ = rgbd_to_channels(s.rgb, s.depth, s.depth_mask)
+    mu = net32.channel_mean[:, None, None]
+    assert net32._gray_folds(torch.where(mk[0], ch32[0], mu) - mu)
