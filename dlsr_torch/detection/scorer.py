@@ -353,6 +353,18 @@ def standardized_rows(rows: torch.Tensor, inv_var: torch.Tensor, eps: float, spl
     return d.reshape(d.shape[0], -1)
 
 
+def _call(key: str, fn, compiled: bool, *args):
+    """``fn(*args)``, through ``torch.compile`` (:func:`_compiled` under ``key``) when
+    ``compiled``; eager when it is not, or once compiling has failed (with one warning)."""
+    cfn = _compiled(key, fn) if compiled else None
+    if cfn is not None:
+        try:
+            return cfn(*args)
+        except Exception as err:  # noqa: BLE001 - no working compiler: warn once, then eager
+            _compile_failed(err)
+    return fn(*args)
+
+
 def _compile_failed(err: Exception) -> None:
     import warnings
 
@@ -707,8 +719,8 @@ class QuadrantScoreNet(nn.Module):
         The samples are filled (invalid -> ``μ_c``), centred (``- μ_c``), stripped of the gray
         channel when it is the BT.601 mix of R, G, B to their rounding (:meth:`_gray_folds`;
         its weights then act through R, G, B: one eighth less matmul depth, about 3 % of a
-        Cornell detection) and made channel-last once per block, so each patch is ``p`` contiguous runs of ``p C`` values, gathered
-        straight into the rows of a chunk; the rows go through one folded matmul per ``chunk``
+        Cornell detection) and made channel-last once per block, so each patch is ``p``
+        contiguous runs of ``p C`` values, gathered straight into the rows of a chunk; the rows go through one folded matmul per ``chunk``
         and the coder's elementwise steps run in place on it while it is in cache.
 
         ``precision``:
@@ -816,13 +828,7 @@ class QuadrantScoreNet(nn.Module):
         eps = self.patch_eps
 
         def rows_of(b: torch.Tensor, split: bool) -> torch.Tensor:
-            fn = _compiled("rows", normalized_rows) if compiled else None
-            if fn is not None:
-                try:
-                    return fn(xs, vs, b, offsets, inv_var, eps, standardize, split)
-                except Exception as err:  # noqa: BLE001 - no working compiler: warn once, then eager
-                    _compile_failed(err)
-            return normalized_rows(xs, vs, b, offsets, inv_var, eps, standardize, split)
+            return _call("rows", normalized_rows, compiled, xs, vs, b, offsets, inv_var, eps, standardize, split)
 
         def build(buf: torch.Tensor, base: torch.Tensor, c0: int, n: int, split: bool) -> None:
             lo, hi = torch.searchsorted(todo, torch.tensor([c0, c0 + n], device=todo.device)).tolist()
@@ -839,14 +845,7 @@ class QuadrantScoreNet(nn.Module):
         eps = self.patch_eps
 
         def rows_of(rows: torch.Tensor, split: bool) -> torch.Tensor:
-            iv = inv_var.to(rows.dtype)
-            fn = _compiled("std_rows", standardized_rows) if compiled else None
-            if fn is not None:
-                try:
-                    return fn(rows, iv, eps, split)
-                except Exception as err:  # noqa: BLE001 - no working compiler: warn once, then eager
-                    _compile_failed(err)
-            return standardized_rows(rows, iv, eps, split)
+            return _call("std_rows", standardized_rows, compiled, rows, inv_var.to(rows.dtype), eps, split)
 
         return rows_of
 
