@@ -30,9 +30,10 @@ correlated with the validity map). ``"standardize"`` also divides channel ``c`` 
 ``s_c = sqrt(v_c / σ_c² + ε)`` (``v_c`` the variance of its valid samples, ``σ_c`` the global
 standard deviation): the output is ``Σ_c ((W_c ⋆ x̃) - ν_c (W_c ⋆ valid)) / s_c`` plus the bias.
 ``forward`` computes these with per-channel convs and box means (the correction vanishes where
-all samples are valid); :meth:`QuadrantScoreNet.score_positions` rebuilds the rows it needs
-(for ``"center"`` those of the partial patches, for ``"standardize"`` all) as the normalized
-patch ``valid ⊙ (x̃ - ν) / s`` before its matmul.
+all samples are valid); :meth:`QuadrantScoreNet.score_positions` rebuilds the rows of the
+partial patches as the normalized patch ``valid ⊙ (x̃ - ν) / s`` before its matmul, and with
+``"standardize"`` divides the gathered rows of the others by their ``s``
+(:func:`standardized_rows`).
 
 The ST, KMT and OMP paths use convs, elementwise ops, max-pooling, argmax and gathers only, with
 no data-dependent control flow, so :class:`QuadrantScoreNet` exports to ONNX as it is
