@@ -221,7 +221,6 @@ def fit_with_hard_negatives(
         detector = None
         if source == "detector":
             from dlsr_torch.detection.fast import FastDetector
-
             from dlsr_torch.detection.scorer import default_compile
 
             top_k = 5 * (per_image + positives_per_image)
