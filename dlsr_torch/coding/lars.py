@@ -110,9 +110,49 @@ def _check_max_iter(max_iter: int | None, n_atoms: int) -> int:
     return max_iter
 
 
-def _lars_chunk(c0: torch.Tensor, op, alphas: torch.Tensor, max_iter: int, counts: dict) -> torch.Tensor:
+class _Slabs:
+    """Two flat buffers that hold ``G_AA^{-1} (n, cap, cap)`` in turn.
+
+    Compacting the batch or adding slots copies the inverses from one buffer into the other, so
+    after the first chunk (and the first pass through each size) no new memory is touched. A
+    fresh allocation of this size (tens of MB) is mapped page by page on first write, which made
+    a compaction copy about 3x slower than the copy itself (CPU, 1 thread)."""
+
+    def __init__(self):
+        self.flat: list[torch.Tensor | None] = [None, None]
+        self.cur = 0
+
+    def spare(self, shape: tuple[int, int, int], like: torch.Tensor) -> torch.Tensor:
+        """A ``shape`` view of the buffer not in use; the caller then makes it current (:meth:`swap`)."""
+        i = 1 - self.cur
+        numel = shape[0] * shape[1] * shape[2]
+        buf = self.flat[i]
+        if buf is None or buf.numel() < numel or buf.dtype != like.dtype or buf.device != like.device:
+            buf = self.flat[i] = torch.empty(numel, dtype=like.dtype, device=like.device)
+        return buf[:numel].view(shape)
+
+    def swap(self) -> None:
+        self.cur = 1 - self.cur
+
+    def zeros(self, shape: tuple[int, int, int], like: torch.Tensor) -> torch.Tensor:
+        out = self.spare(shape, like).zero_()
+        self.swap()
+        return out
+
+
+def _matvec_sym(ginv: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """``G_AA^{-1} v`` for ``ginv (n, cap, cap)`` symmetric and ``v (n, cap)``, computed as
+    ``vᵀ G_AA^{-1}``: the row-vector product streams each matrix by rows, about 2x faster than
+    ``bmm(ginv, v)`` on CPU (same values up to roundoff, the matrices being symmetric)."""
+    return torch.bmm(v.unsqueeze(1), ginv).squeeze(1)
+
+
+def _lars_chunk(
+    c0: torch.Tensor, op, alphas: torch.Tensor, max_iter: int, counts: dict, slabs: _Slabs | None = None
+) -> torch.Tensor:
     """LARS-lasso for one chunk. ``c0 (n, K)`` correlations ``x Dᵀ``, ``alphas (S,)`` strictly
-    decreasing; returns codes ``(S, n, K)``, the solution at each alpha of one homotopy path."""
+    decreasing; returns codes ``(S, n, K)``, the solution at each alpha of one homotopy path.
+    ``slabs`` (reused across chunks) holds the inverses."""
     n, k = c0.shape
     n_stages = alphas.numel()
     dtype, device = c0.dtype, c0.device
@@ -134,6 +174,7 @@ def _lars_chunk(c0: torch.Tensor, op, alphas: torch.Tensor, max_iter: int, count
 
     cap = min(_CAP_STEP, k)
     m = live.numel()
+    slabs = _Slabs() if slabs is None else slabs
     st = {
         "row": live,
         "c0": c0[live],
@@ -144,7 +185,7 @@ def _lars_chunk(c0: torch.Tensor, op, alphas: torch.Tensor, max_iter: int, count
         "sgn": torch.zeros(m, cap, dtype=dtype, device=device),
         "beta": torch.zeros(m, cap, dtype=dtype, device=device),
         "u": torch.zeros(m, cap, dtype=dtype, device=device),
-        "ginv": torch.zeros(m, cap, cap, dtype=dtype, device=device),
+        "ginv": slabs.zeros((m, cap, cap), c0),
         "blocked": torch.zeros(m, k, dtype=torch.bool, device=device),  # active or dependent
         "drop_atom": torch.full((m,), -1, dtype=torch.long, device=device),
         "drop_sign": torch.zeros(m, dtype=dtype, device=device),
@@ -161,7 +202,14 @@ def _lars_chunk(c0: torch.Tensor, op, alphas: torch.Tensor, max_iter: int, count
         st["valid"] = torch.nn.functional.pad(st["valid"], pad2)
         for name in ("sgn", "beta", "u"):
             st[name] = torch.nn.functional.pad(st[name], pad2)
-        st["ginv"] = torch.nn.functional.pad(st["ginv"], (0, extra, 0, extra))
+        ginv = st["ginv"]
+        n_, c_ = ginv.shape[0], ginv.shape[1]
+        grown = slabs.spare((n_, c_ + extra, c_ + extra), ginv)
+        grown[:, c_:].zero_()
+        grown[:, :c_, c_:].zero_()
+        grown[:, :c_, :c_].copy_(ginv)
+        slabs.swap()
+        st["ginv"] = grown
 
     def add(st: dict, op, ar: torch.Tensor, do: torch.Tensor, atom: torch.Tensor) -> None:
         """Join ``atom (n,)`` where ``do (n,)``: bordering update of G_AA^{-1} and u."""
@@ -174,7 +222,7 @@ def _lars_chunk(c0: torch.Tensor, op, alphas: torch.Tensor, max_iter: int, count
                 cap += extra
         b, gjj = op.column_at(atom, st["idx"])
         b = b * st["valid"]
-        beta = torch.bmm(st["ginv"], b.unsqueeze(2)).squeeze(2)
+        beta = _matvec_sym(st["ginv"], b)
         sigma = gjj - (b * beta).sum(dim=1)
         free = ~st["valid"]
         has_slot = free.any(dim=1)
@@ -190,8 +238,10 @@ def _lars_chunk(c0: torch.Tensor, op, alphas: torch.Tensor, max_iter: int, count
         z = beta.clone()
         z[ar, slot] = -1.0
         z = z * do.unsqueeze(1)
-        # G'^{-1} = G^{-1} (padded with a zero row/column at the new slot) + z zᵀ / sigma.
-        st["ginv"].addcmul_(z.unsqueeze(2), (z * inv_sigma.unsqueeze(1)).unsqueeze(1))
+        # G'^{-1} = G^{-1} (padded with a zero row/column at the new slot) + z zᵀ / sigma, as
+        # y yᵀ with y = z / sqrt(sigma) so that it stays exactly symmetric (`_matvec_sym`).
+        y = z * inv_sigma.sqrt().unsqueeze(1)
+        st["ginv"].addcmul_(y.unsqueeze(2), y.unsqueeze(1))
         # u' = G'^{-1} s' = u + z (betaᵀ s - s_new) / sigma.
         coef = ((beta * st["sgn"]).sum(dim=1) - s_new) * inv_sigma
         st["u"].add_(z * coef.unsqueeze(1))
@@ -213,7 +263,10 @@ def _lars_chunk(c0: torch.Tensor, op, alphas: torch.Tensor, max_iter: int, count
         g = ginv[rows, :, sl]  # (d, cap) column of the dropped slot
         gpp = g[torch.arange(rows.numel(), device=device), sl]
         up = st["u"][rows, sl]
-        ginv[rows] -= g.unsqueeze(2) * (g / gpp.unsqueeze(1)).unsqueeze(1)
+        # minus g gᵀ / g_pp, as h hᵀ with h = g / sqrt(g_pp) (g_pp > 0: a diagonal entry of the
+        # inverse of a positive definite block), exactly symmetric
+        h = g * gpp.rsqrt().unsqueeze(1)
+        ginv[rows] -= h.unsqueeze(2) * h.unsqueeze(1)
         st["u"][rows] -= g * (up / gpp).unsqueeze(1)
         ginv[rows, sl, :] = 0.0
         ginv[rows, :, sl] = 0.0
@@ -239,12 +292,12 @@ def _lars_chunk(c0: torch.Tensor, op, alphas: torch.Tensor, max_iter: int, count
         sgn = st["sgn"][keep]
         c0 = st["c0"][keep]
         target = (c0.gather(1, idx) - st["lam"][keep].unsqueeze(1) * sgn) * valid
-        w = torch.bmm(ginv, target.unsqueeze(2)).squeeze(2)
+        w = _matvec_sym(ginv, target)
         dense = torch.zeros(keep.numel(), k, dtype=dtype, device=device)
         dense.scatter_add_(1, idx, w * valid)
         # One step of iterative refinement: G_AA w = target up to roundoff in G_AA^{-1}.
         resid = (target - sub_op.matvec(dense).gather(1, idx)) * valid
-        w = w + torch.bmm(ginv, resid.unsqueeze(2)).squeeze(2)
+        w = w + _matvec_sym(ginv, resid)
         dense = torch.zeros(keep.numel(), k, dtype=dtype, device=device)
         dense.scatter_add_(1, idx, w * valid)
         rows, stage = st["row"][keep], st["stage"][keep]
@@ -337,7 +390,10 @@ def _lars_chunk(c0: torch.Tensor, op, alphas: torch.Tensor, max_iter: int, count
         if n_done * 8 >= m or (n_done and m - n_done < 64):
             # Compact: finished samples (already recorded) leave the batch.
             keep = torch.nonzero(~done).squeeze(1)
+            ginv = st.pop("ginv")
             st = {name: t[keep] for name, t in st.items()}
+            st["ginv"] = torch.index_select(ginv, 0, keep, out=slabs.spare((keep.numel(),) + ginv.shape[1:], ginv))
+            slabs.swap()
             op = op.subset(keep)
             ar = torch.arange(keep.numel(), device=device)
             udense, a, t1, t2, t3, t4 = buffers(keep.numel())
@@ -380,10 +436,11 @@ def _run_chunks(
     desc = torch.tensor([alphas[i] for i in order], dtype=c0.dtype, device=c0.device)
     out = torch.empty(len(alphas), n, k, dtype=c0.dtype, device=c0.device)
     where_in_out = torch.as_tensor(order, device=c0.device)
+    slabs = _Slabs()
     for start in range(0, n, chunk_size):
         stop = min(start + chunk_size, n)
         rows = torch.arange(start, stop, device=c0.device)
-        out[where_in_out, start:stop] = _lars_chunk(c0[start:stop], op.subset(rows), desc, max_iter, counts)
+        out[where_in_out, start:stop] = _lars_chunk(c0[start:stop], op.subset(rows), desc, max_iter, counts, slabs)
     if own:
         _warn_counts(counts, max_iter, where, stacklevel=4)
     return out

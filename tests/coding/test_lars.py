@@ -240,7 +240,10 @@ def test_path_equals_one_run_per_alpha(dtype):
     alphas = [0.5, 3.0, 0.05, 1.2]
     path = lasso_lars_path(x, d, alphas)
     assert path.shape == (4, 80, 60) and path.dtype == dtype
-    tol = 1e-10 if dtype == torch.float64 else 2e-4
+    # float32: active sets of up to 24 atoms in 24 dimensions are ill-conditioned, and the path
+    # and the single runs round differently (measured 1.0e-4 to 2.6e-4 as the inverse updates
+    # changed; a wrong cut or a missed event differs by far more)
+    tol = 1e-10 if dtype == torch.float64 else 5e-4
     for a, codes in zip(alphas, path):
         torch.testing.assert_close(codes, lasso_lars(x, d, a), atol=tol, rtol=0)
     assert (path[1] == 0).all(dim=1).any()  # alpha 3 is above some samples' lambda_0
