@@ -78,7 +78,7 @@ class _SharedGram:
 
     def column_at(self, j: torch.Tensor, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Entries ``G[j_n, idx_n]`` ``(n, cap)`` and the diagonal ``G[j_n, j_n]`` ``(n,)``."""
-        return self.gram[j.unsqueeze(1), idx], self.diag[j]
+        return self.gram.index_select(0, j).gather(1, idx), self.diag[j]
 
 
 def _check_alpha(alpha: float) -> float:
@@ -259,17 +259,21 @@ def _lars_chunk(
         """Leave slot ``slot (n,)`` where ``do (n,)``: Schur-complement deletion from G_AA^{-1}."""
         rows = ar[do]
         sl = slot[do]
-        ginv = st["ginv"]
-        g = ginv[rows, :, sl]  # (d, cap) column of the dropped slot
-        gpp = g[torch.arange(rows.numel(), device=device), sl]
+        rd = torch.arange(rows.numel(), device=device)
+        # The samples' inverses are copied out, updated and copied back (index_select and
+        # index_copy_ are about 2x faster than indexing the batch in place).
+        sub = st["ginv"].index_select(0, rows)
+        g = sub[rd, sl]  # (d, cap) row (= column) of the dropped slot
+        gpp = g[rd, sl]
         up = st["u"][rows, sl]
         # minus g gᵀ / g_pp, as h hᵀ with h = g / sqrt(g_pp) (g_pp > 0: a diagonal entry of the
         # inverse of a positive definite block), exactly symmetric
         h = g * gpp.rsqrt().unsqueeze(1)
-        ginv[rows] -= h.unsqueeze(2) * h.unsqueeze(1)
         st["u"][rows] -= g * (up / gpp).unsqueeze(1)
-        ginv[rows, sl, :] = 0.0
-        ginv[rows, :, sl] = 0.0
+        sub.addcmul_(h.unsqueeze(2), h.unsqueeze(1), value=-1.0)
+        sub[rd, sl, :] = 0.0
+        sub[rd, :, sl] = 0.0
+        st["ginv"].index_copy_(0, rows, sub)
         st["u"][rows, sl] = 0.0
         at = st["idx"][rows, sl]
         st["drop_atom"][rows] = at
