@@ -51,6 +51,10 @@ Approximations (the only two differences from the exact pipeline):
   ``w == h`` there is no band and, with the centre on the lattice, the score is the exact one up
   to rounding.
 
+A third one is opt-in: for LARS, masked LARS and masked OMP models, whose solvers have no
+matmul path, ``proxy=True`` ranks the candidates with a stand-in coder on the same weights
+(soft thresholding at λ, unmasked OMP) and re-scores only the best ``rescore_top`` exactly.
+
 Cost: only the map positions some candidate window covers are coded (the union of the
 windows, row band by row band), at ``2 P K`` flops per position for the correlations (``+ 2 P²``
 for KMT's norms; x3 in bf16x3). Windows of one map overlap when ``L`` exceeds the centre
