@@ -294,11 +294,6 @@ def _model_size_prior(folder, weight: float):
     return SizePrior.from_dict(stored).with_weight(weight)
 
 
-_PROXY_HELP = ("fast detector, for LARS, masked LARS and masked OMP models: rank by a stand-in coder (soft threshold at "
-               "lambda, or unmasked OMP) and re-score the best --rescore-top candidates exactly (default: the consensus N, "
-               "or the top-k); without it such a model runs its solver at every map position")
-
-
 def _detector_kwargs(args: argparse.Namespace) -> dict:
     kw = {}
     if getattr(args, "model", None) is not None and getattr(args, "size_prior", None) is not None:
@@ -309,10 +304,6 @@ def _detector_kwargs(args: argparse.Namespace) -> dict:
         kw["top_k"] = args.top_k
     if getattr(args, "rescore_top", None) and args.detector == "fast":
         kw["rescore_top"] = args.rescore_top
-    if getattr(args, "proxy", False) and args.detector == "fast":
-        kw["proxy"] = True
-        if not kw.get("rescore_top"):  # the consensus's candidates (or the top-k) get exact scores
-            kw["rescore_top"] = max(getattr(args, "consensus", 0) or 0, kw.get("top_k") or 5)
     for name in ("stride", "sizes", "angles_deg"):
         if getattr(args, name, None) is not None:
             kw[name] = getattr(args, name)
@@ -372,8 +363,6 @@ def cmd_detect(args: argparse.Namespace) -> int:
     payload = {"detector": args.detector, "overlay": str(path), "n_candidates": det.n_candidates, "seconds": det.seconds,
                "top_k": [{"rank": i + 1, "score": float(s), "rect": r, "corners": c}
                          for i, (s, r, c) in enumerate(zip(det.scores.tolist(), det.rects.tolist(), det.corners.tolist()))]}
-    if det.info.get("proxy"):  # ranked by a stand-in coder, the best re-scored with the model's own
-        payload.update(proxy=det.info["proxy"], rescored=det.info["rescored"])
     if "consensus" in det.info:
         payload["consensus"] = det.info["consensus"]
     _write_json(args.json, payload)
@@ -561,7 +550,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--detector", default="fast", choices=["fast", "exact"], help="with --task detection")
     p.add_argument("--top-k", type=int, default=None)
     p.add_argument("--rescore-top", type=int, default=0, help="fast detector: re-score the best K candidates exactly")
-    p.add_argument("--proxy", action="store_true", help=_PROXY_HELP)
     p.add_argument("--size-prior", type=float, default=1.0,
                    help="detection: weight of the (w, h) prior stored with the model by `train` (0: SVM score alone)")
     _add_detection_args(p)
@@ -577,7 +565,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--detector", default="fast", choices=["fast", "exact"])
     p.add_argument("--top-k", type=int, default=5)
     p.add_argument("--rescore-top", type=int, default=0, help="fast detector: re-score the best K candidates exactly")
-    p.add_argument("--proxy", action="store_true", help=_PROXY_HELP)
     p.add_argument("--size-prior", type=float, default=1.0,
                    help="detection: weight of the (w, h) prior stored with the model by `train` (0: SVM score alone)")
     _add_detection_args(p)
@@ -602,7 +589,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--detector", default="fast", choices=["fast", "exact"], help="with --task detection")
     p.add_argument("--top-k", type=int, default=None)
     p.add_argument("--rescore-top", type=int, default=0, help="fast detector: re-score the best K candidates exactly")
-    p.add_argument("--proxy", action="store_true", help=_PROXY_HELP)
     p.add_argument("--max-test-images", type=int, default=None, help="with --task detection: detect on at most this many test images per fold")
     p.add_argument("--size-prior", type=float, default=1.0,
                    help="with --task detection: weight of the (w, h) prior fitted on each fold's training grasps (0: SVM score alone)")

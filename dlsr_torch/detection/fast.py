@@ -51,10 +51,6 @@ Approximations (the only two differences from the exact pipeline):
   ``w == h`` there is no band and, with the centre on the lattice, the score is the exact one up
   to rounding.
 
-A third one is opt-in: for LARS, masked LARS and masked OMP models, whose solvers have no
-matmul path, ``proxy=True`` ranks the candidates with a stand-in coder on the same weights
-(soft thresholding at λ, unmasked OMP) and re-scores only the best ``rescore_top`` exactly.
-
 Cost: only the map positions some candidate window covers are coded (the union of the
 windows, row band by row band), at ``2 P K`` flops per position for the correlations (``+ 2 P²``
 for KMT's norms; x3 in bf16x3). Windows of one map overlap when ``L`` exceeds the centre
@@ -209,15 +205,6 @@ class FastDetector(nn.Module):
             score (fast and re-scored alike) before ranking; None: the SVM score alone.
         consensus, consensus_temperature: as :class:`~dlsr_torch.detection.exact.ExactDetector`,
             applied to the final ranking (after any re-scoring).
-        proxy: for a model whose coder has no matmul path (LARS, masked LARS, masked OMP), rank
-            the candidates with a stand-in coder on the same dictionary, whitening and SVM
-            weights (:data:`~dlsr_torch.detection.scorer.PROXY_CODERS`: soft thresholding at
-            the model's lambda, or unmasked OMP with its gamma), then re-score the best
-            ``rescore_top`` exactly with the model's own coder, which must be >= 1 (at least
-            ``consensus``, so that the consensus sees exact scores only). Without it such a
-            model runs its solver at every map position (2-4 M per Cornell image, about 25 min
-            for LARS on 2 cores). This is a third approximation: a candidate the proxy ranks
-            below ``rescore_top`` is never scored exactly. Ignored (False) for ST, KMT and OMP.
 
     Candidates, their order, the wrapped angles and the tie-breaking are those of
     :class:`~dlsr_torch.detection.exact.ExactDetector`, so the two detectors rank one set.
@@ -248,7 +235,6 @@ class FastDetector(nn.Module):
         size_prior=None,
         consensus: int = 0,
         consensus_temperature: float = DEFAULT_TEMPERATURE,
-        proxy: bool = False,
     ):
         super().__init__()
         from dlsr_torch.detection.exact import check_detector_model
@@ -287,19 +273,10 @@ class FastDetector(nn.Module):
         self.quarter_turns = quarter_turns
 
         self.size, self.patch_size = cfg.crop_size, cfg.patch_size
-        from dlsr_torch.detection.scorer import PROXY_CODERS
-
-        if not isinstance(proxy, bool):
-            raise ConfigError(f"proxy must be True or False, got {proxy!r}")
-        own = model.features.coder
-        self.proxy = proxy and own.name in PROXY_CODERS
-        if self.proxy and rescore_top < 1:
-            raise ConfigError(f"proxy=True ranks by a stand-in for the {own.name} coder: set rescore_top >= 1 (at least "
-                              f"consensus={consensus}) so that the best candidates get the model's own scores")
+        self.coder_name = model.features.coder.name
         # the per-position model (folded conv -> coder -> polarity split -> quadrant weights):
-        # the one module dlsr_torch.export.export_onnx writes; with a proxy, its stand-in coder
-        self.scorer = QuadrantScoreNet.from_recognizer(model, dtype, coder=PROXY_CODERS[own.name](own) if self.proxy else None)
-        self.coder_name = self.scorer.coder.name
+        # the one module dlsr_torch.export.export_onnx writes
+        self.scorer = QuadrantScoreNet.from_recognizer(model, dtype)
         self.precision = resolve_precision(precision, model.features.dictionary.device)
 
     def extra_repr(self) -> str:
@@ -307,7 +284,6 @@ class FastDetector(nn.Module):
             f"coder={self.coder_name}, stride={self.stride}, sizes={self.sizes}, angles_deg={self.angles_deg}, "
             f"top_k={self.top_k}, rescore_top={self.rescore_top}, dtype={self.dtype}, precision={self.precision}, band={self.band}, "
             f"min_spacing={self.min_spacing}, compile={self.compile}, quarter_turns={self.quarter_turns}, consensus={self.consensus}"
-            + (f", proxy for {self.model.features.coder.name}" if self.proxy else "")
         )
 
     def _lattice_samples(self, image, cos, sin, s, r0: int, n_rows: int, c0: int, n_cols: int):
@@ -567,7 +543,6 @@ class FastDetector(nn.Module):
                 "n_maps": info["n_maps"],
                 "n_positions": info["n_positions"],
                 "rescored": n_rescored,
-                "proxy": self.coder_name if self.proxy else None,
                 "max_snap_px": float(snap.max()) if snap.numel() else 0.0,
                 "n_candidates": int(rects.shape[0]),
                 "seconds": seconds,

@@ -59,20 +59,10 @@ from dlsr_torch.detection.integral import box_count
 from dlsr_torch.errors import ConfigError, check_float, check_same_device, check_shape
 from dlsr_torch.patches.standardize import check_patch_norm
 
-__all__ = ["EXPORTABLE_CODERS", "PRECISIONS", "PROXY_CODERS", "QuadrantScoreNet", "kmeans_triangle_maps", "matmul_precision", "quadrant_scores"]
+__all__ = ["EXPORTABLE_CODERS", "PRECISIONS", "QuadrantScoreNet", "kmeans_triangle_maps", "matmul_precision", "quadrant_scores"]
 
 #: coders whose per-position path is a fixed graph of standard ops (ONNX-exportable)
 EXPORTABLE_CODERS = ("st", "kmt", "omp")
-
-#: for the coders without a matmul path, the matmul-path coder of the fast detector's proxy
-#: ranking (``FastDetector(proxy=True)``) and how it is set from the model's coder: LARS and
-#: masked LARS by soft thresholding at their lambda (the lasso's solution when the atoms are
-#: orthogonal; Donoho and Johnstone 1994), masked OMP by OMP with its gamma, unmasked
-PROXY_CODERS = {
-    "lars": lambda c: Coder("st", tau=c.alpha),
-    "mlars": lambda c: Coder("st", tau=c.alpha),
-    "momp": lambda c: Coder("omp", n_nonzero_coefs=c.n_nonzero_coefs),
-}
 
 #: row counts of the matmul path's chunks are rounded up to a multiple of this
 _ROW_QUANTUM = 128
@@ -468,12 +458,9 @@ class QuadrantScoreNet(nn.Module):
         self.register_buffer("gram", dictionary @ dictionary.T)
 
     @classmethod
-    def from_recognizer(cls, model: Any, dtype: torch.dtype = torch.float32, coder: Coder | None = None) -> "QuadrantScoreNet":
+    def from_recognizer(cls, model: Any, dtype: torch.dtype = torch.float32) -> "QuadrantScoreNet":
         """The net of a fitted :class:`~dlsr_torch.pipeline.GraspRecognizer` (folding done in
         float64, buffers in ``dtype``).
-
-        ``coder`` replaces the model's own coder (same dictionary, whitening and SVM weights):
-        the fast detector's proxy ranking for coders without a matmul path (:data:`PROXY_CODERS`).
 
         Raises:
             NotFittedError: the model is not fitted.
@@ -482,8 +469,7 @@ class QuadrantScoreNet(nn.Module):
 
         w, b = svm_quadrant_weights(model)  # checks that the model is fitted
         feats = model.features
-        if coder is None:
-            coder = Coder(feats.coder.name, alpha=feats.coder.alpha, n_nonzero_coefs=feats.coder.n_nonzero_coefs, tau=feats.coder.tau)
+        coder = Coder(feats.coder.name, alpha=feats.coder.alpha, n_nonzero_coefs=feats.coder.n_nonzero_coefs, tau=feats.coder.tau)
         convs = [whitened_conv(feats, dtype)]
         if coder.name not in ("st", "omp"):
             convs.append(whitening_conv(feats, dtype))

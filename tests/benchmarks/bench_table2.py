@@ -54,13 +54,9 @@ def _ckpt(out: Path, name: str, split: str, prior: bool, det: int, pos: int, con
 def _cv_folds(ds, config, args, ckpt: Path, *, size_prior: float, detector_negatives: int, compute: bool,
               detector_positives: int = 0, consensus: int = 0) -> list[dict]:
     """The run's finished folds: computed (resuming from ``ckpt``), or with ``compute=False``
-    only read back from ``ckpt`` (``stop_after=0``), whose settings must match the run's. A
-    coder without a matmul path runs with ``--proxy`` only: ranked by its stand-in, the
-    consensus's candidates (or the best 300) re-scored exactly."""
-    proxy = {"proxy": True, "rescore_top": max(consensus, 300)} if config.coder in NOT_FAST else None
+    only read back from ``ckpt`` (``stop_after=0``), whose settings must match the run's."""
     return detection_cross_validation(
         ds, config, split=args.split, n_folds=args.folds, detector="fast", seed=0, checkpoint=ckpt, progress=compute,
-        detector_kwargs=proxy,
         hard_negatives=args.hard_negatives, size_prior=size_prior, detector_negatives=detector_negatives,
         detector_positives=detector_positives, stop_after=None if compute else 0,
         consensus=consensus, consensus_temperature=args.consensus_temperature if consensus else 1.0,
@@ -133,9 +129,6 @@ def main() -> None:
     ap.add_argument("--patch-norm", choices=["center", "standardize"],
                     help="normalize each patch on its own before ZCA (PipelineConfig.patch_norm): checkpoints under "
                          "<out>_<mode>, and a section of its own")
-    ap.add_argument("--proxy", action="store_true",
-                    help="run the LARS / masked coders too: ranked by a stand-in coder, the best max(consensus, 300) "
-                         "re-scored exactly (FastDetector(proxy=True)); their checkpoints end in _proxy")
     ap.add_argument("--keep-measured", action="store_true",
                     help="rows whose checkpoints are not here keep their values from this split's section of BENCHMARKS.md, "
                          "which must describe the same main run; the section says which rows were kept")
@@ -166,16 +159,13 @@ def main() -> None:
                    for rot in {args.rotated_negatives, args.compare_rotated, 0} for aug in augments}
         config = configs[args.rotated_negatives, augment]
         label = f"{LEARNER_LABELS[config.learner]}-{CODER_LABELS[config.coder]}"  # Table 1's names: ODL-0-N, NKM-LARS
-        if config.coder in NOT_FAST and not args.proxy:
+        if config.coder in NOT_FAST:
             rows.append([label, "not run", "", "", "", ""])
-            notes.append(f"{label}: the fast detector would run the {config.coder} solver at every map position (2-4 M per image); "
-                         "with --proxy it ranks by a stand-in coder and re-scores the best 300 exactly")
+            notes.append(f"{label}: the fast detector would run the {config.coder} solver at every map position (2-4 M per image)")
             continue
         t = time.perf_counter()
         ckpt = _ckpt(out, name, args.split, bool(args.size_prior), args.detector_negatives, args.detector_positives,
                      args.consensus, args.consensus_temperature, args.rotated_negatives, augment)
-        if config.coder in NOT_FAST:
-            ckpt = ckpt.with_name(ckpt.stem + "_proxy.json")
         folds = _cv_folds(ds, config, args, ckpt, size_prior=args.size_prior, detector_negatives=args.detector_negatives,
                           detector_positives=args.detector_positives, consensus=args.consensus, compute=not args.report_only)
         if not folds:

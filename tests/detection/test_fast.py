@@ -154,41 +154,6 @@ def test_detect_matches_exact_detector_grid(tiny_model, image):
     assert "coder=kmt" in repr(fast)
 
 
-@pytest.mark.parametrize("coder", ["lars", "momp"])
-def test_proxy_ranks_by_a_stand_in_and_rescores_with_the_model(tiny_model, image, coder, tmp_path):
-    """A coder without a matmul path: the fast pass uses its stand-in (ST at lambda, unmasked
-    OMP with gamma) on the same weights; the best ``rescore_top`` get the model's own scores."""
-    sample = image[0]
-    model = copy.deepcopy(tiny_model)
-    model.features.coder = Coder(coder, alpha=0.3, n_nonzero_coefs=3)
-    det = FastDetector(model, top_k=3, rescore_top=12, proxy=True, **COARSE)
-    assert det.proxy and det.coder_name == ("st" if coder == "lars" else "omp")
-    assert (det.scorer.coder.tau, det.scorer.coder.n_nonzero_coefs) == ((0.3, 5) if coder == "lars" else (0.0, 3))
-    assert f"proxy for {coder}" in repr(det)
-    got = det.detect(sample)
-    assert got.info["rescored"] == 12 and got.info["proxy"] == det.coder_name
-    torch.testing.assert_close(got.scores, model.score_rectangles(sample, got.corners).double(), rtol=1e-5, atol=1e-5)
-    # the proxy's own ranking: the same weights through the stand-in coder, so its first
-    # candidates are those of a detector whose model codes with the stand-in
-    stand_in = copy.deepcopy(tiny_model)
-    stand_in.features.coder = det.scorer.coder
-    ref = FastDetector(stand_in, top_k=12, **COARSE).detect(sample)
-    exact = model.score_rectangles(sample, ref.corners).double()
-    assert set(map(tuple, got.rects.tolist())) <= set(map(tuple, ref.rects.tolist()))
-    torch.testing.assert_close(got.scores, exact.sort(descending=True).values[:3], rtol=1e-5, atol=1e-5)
-    with pytest.raises(ConfigError, match="rescore_top >= 1"):
-        FastDetector(model, proxy=True, **COARSE)
-    with pytest.raises(ConfigError, match="proxy"):
-        FastDetector(model, proxy="st", rescore_top=5, **COARSE)
-    from dlsr_torch.export import export_onnx
-
-    with pytest.raises(ConfigError, match="not exportable"):  # its scorer is the stand-in
-        export_onnx(det, tmp_path / "proxy.onnx")
-    # a coder with a matmul path ignores it
-    plain = FastDetector(tiny_model, proxy=True, **COARSE)
-    assert not plain.proxy and plain.coder_name == "kmt"
-
-
 def test_float32_detector_close_to_float64(tiny_model, image):
     _, ch, mk, box = image
     rects = _lattice_squares(box, 30.0, 0.2, 20, 5)
