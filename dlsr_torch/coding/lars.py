@@ -57,8 +57,8 @@ __all__ = ["lasso_lars", "lasso_lars_path", "lars_lasso_gram", "LassoLARS"]
 # Samples per chunk: the state is a few (n, K) tensors plus G_AA^{-1} (n, cap, cap), ~100 MB in
 # float32 for K = 300 and active sets of ~60, held in two buffers (`_Slabs`), so about twice that.
 # Larger chunks amortise the fixed cost of the ~60 tensor ops per step; 4096 was the fastest of
-# 256 ... 8192 on 2 CPU threads (P = 288, K = 300), and of 2048 ... 8192 at 1 thread after the
-# buffers (2026-12-17).
+# 256 ... 8192 on 2 CPU threads (P = 288, K = 300); at 1 thread, after the buffers, 2048, 4096
+# and 8192 were within the noise (5.7-6.5 CPU s for 8192 patches, 2026-12-17).
 _CHUNK = 4096
 # Slots are added this many at a time when an active set outgrows its storage.
 _CAP_STEP = 16
