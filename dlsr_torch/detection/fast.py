@@ -51,6 +51,10 @@ Approximations (the only two differences from the exact pipeline):
   ``w == h`` there is no band and, with the centre on the lattice, the score is the exact one up
   to rounding.
 
+A third one is opt-in: a model whose coder has no matmul path (LARS, masked LARS, masked OMP)
+can be run as a cascade, ``proposals`` ranking the grid and only the best ``rescore_top``
+candidates scored by the model (:mod:`dlsr_torch.detection.cascade`).
+
 Cost: only the map positions some candidate window covers are coded (the union of the
 windows, row band by row band), at ``2 P K`` flops per position for the correlations (``+ 2 P²``
 for KMT's norms; x3 in bf16x3). Windows of one map overlap when ``L`` exceeds the centre
@@ -150,6 +154,23 @@ def _map_keys(theta: torch.Tensor, big: torch.Tensor) -> tuple[torch.Tensor, tor
     return torch.stack([th[keys // ls.numel()], ls[keys % ls.numel()]], dim=1), group
 
 
+def _check_proposals(model: Any, proposals: Any, rescore_top: int, consensus: int) -> None:
+    """A proposal model fits ``model``'s crops and channels, has a matmul path, and is followed
+    by re-scoring."""
+    from dlsr_torch.detection.exact import check_detector_model
+    from dlsr_torch.detection.scorer import EXPORTABLE_CODERS
+
+    check_detector_model(proposals)
+    for key in ("crop_size", "patch_size", "n_channels"):
+        if getattr(proposals.config, key) != getattr(model.config, key):
+            raise ConfigError(f"proposals have {key} = {getattr(proposals.config, key)}, the model {getattr(model.config, key)}")
+    if proposals.features.coder.name not in EXPORTABLE_CODERS:
+        raise ConfigError(f"proposals must code with {', '.join(EXPORTABLE_CODERS)} (a matmul path), got {proposals.features.coder.name!r}")
+    if rescore_top < 1:
+        raise ConfigError(f"proposals rank the grid for the model: set rescore_top >= 1 (at least consensus = {consensus}) "
+                          "so that the best candidates get the model's own scores")
+
+
 class FastDetector(nn.Module):
     """Score a grid of grasp candidates with a trained :class:`~dlsr_torch.pipeline.GraspRecognizer`
     by convolutions over shared feature maps (see the module docstring for the method, its two
@@ -205,6 +226,11 @@ class FastDetector(nn.Module):
             score (fast and re-scored alike) before ranking; None: the SVM score alone.
         consensus, consensus_temperature: as :class:`~dlsr_torch.detection.exact.ExactDetector`,
             applied to the final ranking (after any re-scoring).
+        proposals: a proposal model (:func:`~dlsr_torch.detection.cascade.fit_proposal_model`)
+            that scores the grid in ``model``'s place, for a model whose coder has no matmul path
+            (LARS, masked LARS, masked OMP): a two-stage cascade. Its best ``rescore_top``
+            candidates (then >= 1; at least ``consensus``, so that the consensus sees ``model``'s
+            scores only) are re-scored with ``model``. None: ``model`` scores the grid itself.
 
     Candidates, their order, the wrapped angles and the tie-breaking are those of
     :class:`~dlsr_torch.detection.exact.ExactDetector`, so the two detectors rank one set.
@@ -235,6 +261,7 @@ class FastDetector(nn.Module):
         size_prior=None,
         consensus: int = 0,
         consensus_temperature: float = DEFAULT_TEMPERATURE,
+        proposals: Any = None,
     ):
         super().__init__()
         from dlsr_torch.detection.exact import check_detector_model
@@ -273,10 +300,13 @@ class FastDetector(nn.Module):
         self.quarter_turns = quarter_turns
 
         self.size, self.patch_size = cfg.crop_size, cfg.patch_size
-        self.coder_name = model.features.coder.name
+        if proposals is not None:
+            _check_proposals(model, proposals, rescore_top, consensus)
+        self.proposals = proposals
         # the per-position model (folded conv -> coder -> polarity split -> quadrant weights):
-        # the one module dlsr_torch.export.export_onnx writes
-        self.scorer = QuadrantScoreNet.from_recognizer(model, dtype)
+        # the one module dlsr_torch.export.export_onnx writes; the proposal model's in a cascade
+        self.scorer = QuadrantScoreNet.from_recognizer(model if proposals is None else proposals, dtype)
+        self.coder_name = self.scorer.coder.name
         self.precision = resolve_precision(precision, model.features.dictionary.device)
 
     def extra_repr(self) -> str:
@@ -284,6 +314,7 @@ class FastDetector(nn.Module):
             f"coder={self.coder_name}, stride={self.stride}, sizes={self.sizes}, angles_deg={self.angles_deg}, "
             f"top_k={self.top_k}, rescore_top={self.rescore_top}, dtype={self.dtype}, precision={self.precision}, band={self.band}, "
             f"min_spacing={self.min_spacing}, compile={self.compile}, quarter_turns={self.quarter_turns}, consensus={self.consensus}"
+            + (f", proposals for {self.model.features.coder.name}" if self.proposals is not None else "")
         )
 
     def _lattice_samples(self, image, cos, sin, s, r0: int, n_rows: int, c0: int, n_cols: int):
@@ -543,6 +574,7 @@ class FastDetector(nn.Module):
                 "n_maps": info["n_maps"],
                 "n_positions": info["n_positions"],
                 "rescored": n_rescored,
+                "proposals": self.coder_name if self.proposals is not None else None,
                 "max_snap_px": float(snap.max()) if snap.numel() else 0.0,
                 "n_candidates": int(rects.shape[0]),
                 "seconds": seconds,

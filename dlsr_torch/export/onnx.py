@@ -55,6 +55,8 @@ def _scorer_of(obj: Any) -> tuple[QuadrantScoreNet, dict[str, Any]]:
     if isinstance(obj, QuadrantScoreNet):
         return obj, {}
     if isinstance(getattr(obj, "scorer", None), QuadrantScoreNet):  # a FastDetector
+        if getattr(obj, "proposals", None) is not None:
+            _check_exportable(obj.model.features.coder.name)  # its scorer is the proposal model's: refused
         return obj.scorer, {"crop_size": obj.size}
     if hasattr(obj, "features") and hasattr(obj, "svm"):  # a GraspRecognizer
         name = obj.features.coder.name

@@ -154,6 +154,46 @@ def test_detect_matches_exact_detector_grid(tiny_model, image):
     assert "coder=kmt" in repr(fast)
 
 
+@pytest.mark.parametrize("coder", ["lars", "momp"])
+def test_cascade_ranks_with_proposals_and_rescores_with_the_model(tiny_dataset, tiny_model, image, coder, tmp_path):
+    """A coder without a matmul path: the proposal model (same weights up to the SVM, ST at
+    lambda or unmasked OMP with gamma) ranks the grid; its best ``rescore_top`` get the model's
+    own scores, and the result is the model's best among them."""
+    from dlsr_torch.detection.cascade import fit_proposal_model
+    from dlsr_torch.export import export_onnx
+    from dlsr_torch.pipeline import labelled_crops
+
+    crops, mask, labels, _ = labelled_crops(tiny_dataset[i] for i in range(4))
+    model = copy.deepcopy(tiny_model)
+    model.features.coder = Coder(coder, alpha=0.3, n_nonzero_coefs=3)
+    model.fit_head(model.features(crops, mask), labels)
+    proposals = fit_proposal_model(model, crops, mask, labels)
+    assert proposals.features.coder.name == ("st" if coder == "lars" else "omp") and proposals.config.coder == proposals.features.coder.name
+    assert (proposals.features.coder.tau, proposals.features.coder.n_nonzero_coefs) == ((0.3, 5) if coder == "lars" else (0.0, 3))
+    assert torch.equal(proposals.features.dictionary, model.features.dictionary)
+    assert not torch.equal(proposals.svm.coef_, model.svm.coef_)  # its own head
+    assert model.features.coder.name == coder  # the model is not changed
+    sample = image[0]
+    det = FastDetector(model, top_k=3, rescore_top=12, proposals=proposals, **COARSE)
+    assert det.coder_name == proposals.features.coder.name and f"proposals for {coder}" in repr(det)
+    got = det.detect(sample)
+    assert got.info["rescored"] == 12 and got.info["proposals"] == det.coder_name
+    torch.testing.assert_close(got.scores, model.score_rectangles(sample, got.corners).double(), rtol=1e-5, atol=1e-5)
+    # the model's best 3 among the proposal model's own best 12
+    ranked = FastDetector(proposals, top_k=12, **COARSE).detect(sample)
+    exact = model.score_rectangles(sample, ranked.corners).double()
+    assert set(map(tuple, got.rects.tolist())) <= set(map(tuple, ranked.rects.tolist()))
+    torch.testing.assert_close(got.scores, exact.sort(descending=True).values[:3], rtol=1e-5, atol=1e-5)
+    with pytest.raises(ConfigError, match="rescore_top >= 1"):
+        FastDetector(model, proposals=proposals, **COARSE)
+    with pytest.raises(ConfigError, match="matmul path"):
+        FastDetector(model, rescore_top=5, proposals=model, **COARSE)
+    with pytest.raises(ConfigError, match="no proposal model is needed"):
+        fit_proposal_model(tiny_model, crops, mask, labels)
+    with pytest.raises(ConfigError, match="not exportable"):  # its scorer is the proposal model's
+        export_onnx(det, tmp_path / "cascade.onnx")
+
+
 def test_float32_detector_close_to_float64(tiny_model, image):
     _, ch, mk, box = image
     rects = _lattice_squares(box, 30.0, 0.2, 20, 5)
