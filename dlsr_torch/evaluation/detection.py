@@ -192,6 +192,7 @@ def fit_detection_model(
     detector_negatives: int = 0,
     detector_positives: int = 0,
     size_prior: float = 1.0,
+    proposals: int = 0,
 ) -> tuple[GraspRecognizer, dict, dict]:
     """One fold's detection model, as :func:`detection_cross_validation` trains it.
 
@@ -206,8 +207,8 @@ def fit_detection_model(
             without symmetry copies: ``config.augment``'s are made here.
         train_indices: the training images' indices in ``dataset``.
         seed: seeds the dictionary learning and the mining.
-        detector_kwargs, hard_negatives, detector_negatives, detector_positives, size_prior: as
-            in :func:`detection_cross_validation`.
+        detector_kwargs, hard_negatives, detector_negatives, detector_positives, size_prior,
+            proposals: as in :func:`detection_cross_validation`.
 
     Returns:
         ``(model, detector_kwargs, mined)``: the fitted model, the detector's keyword arguments
@@ -239,6 +240,13 @@ def fit_detection_model(
                 )
                 start = info.pop("features")
                 mined[source] = info
+    if proposals:
+        from dlsr_torch.detection.cascade import PROPOSAL_CODERS, fit_proposal_model
+
+        if model.features.coder.name in PROPOSAL_CODERS:  # the others have a matmul path: no cascade
+            # on the labelled (and random non-grasp) crops: the mined ones are not kept
+            kwargs["proposals"] = fit_proposal_model(model, train.crops, train.mask, train.labels)
+            kwargs["rescore_top"] = max(int(proposals), int(kwargs.get("rescore_top", 0)))
     return model, kwargs, mined
 
 
@@ -261,6 +269,7 @@ def detection_cross_validation(
     detector_positives: int = 0,
     consensus: int = 0,
     consensus_temperature: float = 1.0,
+    proposals: int = 0,
 ) -> dict[str, Any]:
     """Cross-validated detection accuracy of ``config`` on ``dataset`` (see the module docstring).
 
@@ -294,6 +303,12 @@ def detection_cross_validation(
             (:mod:`dlsr_torch.detection.consensus`); each fold then also records the accuracy of
             its highest-score top-1 (``accuracy_score_top1``). 0: off. The mining passes over the
             training images rank by score alone.
+        proposals: with the fast detector and a coder without a matmul path (LARS, masked LARS,
+            masked OMP), each fold's model is run as a cascade
+            (:mod:`dlsr_torch.detection.cascade`): a proposal model fitted on the fold's training
+            crops (labelled and random non-grasps, not the mined ones) ranks the grid, and its
+            best ``proposals`` candidates (at least ``consensus``) are re-scored with the
+            model. 0: off (such a model then runs its solver at every map position).
 
     Returns:
         ``{"task": "detection", "detector", "split", "n_folds", "complete", "n_images",
@@ -311,6 +326,13 @@ def detection_cross_validation(
     from dlsr_torch.detection.consensus import check_consensus
 
     check_consensus(consensus, consensus_temperature)
+    if isinstance(proposals, bool) or not isinstance(proposals, int) or proposals < 0:
+        raise ConfigError(f"proposals must be an integer >= 0, got {proposals!r}")
+    if proposals and consensus > proposals:
+        raise ConfigError(f"proposals = {proposals} re-scores fewer candidates than the consensus reads ({consensus}): "
+                          "the consensus would mix proposal and model scores")
+    if proposals and detector != "fast":
+        raise ConfigError("proposals rank the grid for the fast detector; the exact detector scores every candidate itself")
     detector_kwargs = dict(detector_kwargs or {})
     t0 = time.perf_counter()
     object_ids = list(getattr(dataset, "object_ids", None) or []) or None
@@ -321,12 +343,13 @@ def detection_cross_validation(
     state["detector_negatives"] = detector_negatives
     state["detector_positives"] = detector_positives
     state["consensus"], state["consensus_temperature"] = consensus, float(consensus_temperature)
+    state["proposals"] = proposals
     keys = ("config", "split", "n_folds", "detector", "seed", "max_test_images", "detector_kwargs", "hard_negatives", "size_prior",
-            "detector_negatives", "detector_positives", "consensus", "consensus_temperature")
+            "detector_negatives", "detector_positives", "consensus", "consensus_temperature", "proposals")
     ckpt = Path(checkpoint) if checkpoint else None
     # checkpoints written before detector mining (or the size prior) existed had none
     state["folds"] = resume_folds(ckpt, state, keys, defaults={"detector_negatives": 0, "size_prior": 0.0, "detector_positives": 0,
-                                                                 "consensus": 0, "consensus_temperature": 1.0})
+                                                                 "consensus": 0, "consensus_temperature": 1.0, "proposals": 0})
     data = None
     bar = fold_bar(progress, n_folds, len(state["folds"]), f"{config.learner}-{config.coder} {split}-wise detection CV")
     for k, train_img, test_img in pending_folds(outer, state["folds"], stop_after):
@@ -337,7 +360,7 @@ def detection_cross_validation(
         model, kwargs, mined = fit_detection_model(
             dataset, config, data.subset(train_img), train_img.tolist(), seed=seed * 1000 + k, detector_kwargs=detector_kwargs,
             hard_negatives=hard_negatives, detector_negatives=detector_negatives, detector_positives=detector_positives,
-            size_prior=size_prior,
+            size_prior=size_prior, proposals=proposals,
         )
         test_list = test_img.tolist()[:max_test_images] if max_test_images is not None else test_img.tolist()
         if consensus:

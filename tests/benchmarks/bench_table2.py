@@ -57,6 +57,7 @@ def _cv_folds(ds, config, args, ckpt: Path, *, size_prior: float, detector_negat
     only read back from ``ckpt`` (``stop_after=0``), whose settings must match the run's."""
     return detection_cross_validation(
         ds, config, split=args.split, n_folds=args.folds, detector="fast", seed=0, checkpoint=ckpt, progress=compute,
+        proposals=args.proposals if config.coder in NOT_FAST else 0,
         hard_negatives=args.hard_negatives, size_prior=size_prior, detector_negatives=detector_negatives,
         detector_positives=detector_positives, stop_after=None if compute else 0,
         consensus=consensus, consensus_temperature=args.consensus_temperature if consensus else 1.0,
@@ -129,6 +130,9 @@ def main() -> None:
     ap.add_argument("--patch-norm", choices=["center", "standardize"],
                     help="normalize each patch on its own before ZCA (PipelineConfig.patch_norm): checkpoints under "
                          "<out>_<mode>, and a section of its own")
+    ap.add_argument("--proposals", type=int, default=0,
+                    help="run the LARS / masked rows as a cascade: a proposal model ranks the grid, the model re-scores its "
+                         "best N (at least --consensus); checkpoints end in _prop<N>")
     ap.add_argument("--keep-measured", action="store_true",
                     help="rows whose checkpoints are not here keep their values from this split's section of BENCHMARKS.md, "
                          "which must describe the same main run; the section says which rows were kept")
@@ -159,13 +163,19 @@ def main() -> None:
                    for rot in {args.rotated_negatives, args.compare_rotated, 0} for aug in augments}
         config = configs[args.rotated_negatives, augment]
         label = f"{LEARNER_LABELS[config.learner]}-{CODER_LABELS[config.coder]}"  # Table 1's names: ODL-0-N, NKM-LARS
-        if config.coder in NOT_FAST:
+        if config.coder in NOT_FAST and not args.proposals:
             rows.append([label, "not run", "", "", "", ""])
-            notes.append(f"{label}: the fast detector would run the {config.coder} solver at every map position (2-4 M per image)")
+            notes.append(f"{label}: the fast detector would run the {config.coder} solver at every map position (2-4 M per image); "
+                         "--proposals N runs it as a cascade (dlsr_torch.detection.cascade)")
             continue
+        if config.coder in NOT_FAST:
+            notes.append(f"{label}: a cascade, a proposal model per fold (the same dictionary, soft thresholding or OMP and its "
+                         f"own SVM, dlsr_torch.detection.cascade) ranking the grid and the model re-scoring its best {args.proposals}")
         t = time.perf_counter()
         ckpt = _ckpt(out, name, args.split, bool(args.size_prior), args.detector_negatives, args.detector_positives,
                      args.consensus, args.consensus_temperature, args.rotated_negatives, augment)
+        if config.coder in NOT_FAST:
+            ckpt = ckpt.with_name(f"{ckpt.stem}_prop{args.proposals}.json")
         folds = _cv_folds(ds, config, args, ckpt, size_prior=args.size_prior, detector_negatives=args.detector_negatives,
                           detector_positives=args.detector_positives, consensus=args.consensus, compute=not args.report_only)
         if not folds:

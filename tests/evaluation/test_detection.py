@@ -155,3 +155,30 @@ def test_detection_ranking_is_the_cli_ranking(tiny_model, tiny_dataset):
         detection_ranking(tiny_dataset, train, consensus=-1)
     with pytest.raises(ConfigError, match="size_prior"):
         detection_ranking(tiny_dataset, train, size_prior=-1.0)
+
+
+def test_detection_cv_runs_a_lars_model_as_a_cascade(tiny_dataset, tmp_path):
+    """proposals=N: each fold's LARS model gets a proposal model (ST at lambda, its own SVM)
+    and re-scores its best N; N is part of the run, and must cover the consensus."""
+    from dlsr_torch.evaluation.detection import fit_detection_model
+    from dlsr_torch.evaluation.recognition import crops_of_dataset
+
+    lars = TINY.replace(coder="lars", alpha=0.3)
+    data = crops_of_dataset(tiny_dataset, size=lars.crop_size, progress=False).subset(torch.arange(4))
+    model, kwargs, _ = fit_detection_model(tiny_dataset, lars, data, range(4), detector_kwargs=COARSE, proposals=30)
+    prop = kwargs["proposals"]
+    assert model.features.coder.name == "lars" and prop.features.coder.name == "st" and kwargs["rescore_top"] == 30
+    assert torch.equal(prop.features.dictionary, model.features.dictionary)
+    _, plain, _ = fit_detection_model(tiny_dataset, TINY, data, range(4), detector_kwargs=COARSE, proposals=30)
+    assert "proposals" not in plain and "rescore_top" not in plain  # KMT has a matmul path: no cascade
+    kw = dict(split="image", n_folds=2, detector="fast", seed=0, progress=False, max_test_images=1, detector_kwargs=COARSE,
+              stop_after=1, consensus=20)
+    res = detection_cross_validation(tiny_dataset, lars, proposals=30, checkpoint=tmp_path / "c.json", **kw)
+    assert len(res["folds"]) == 1 and 0.0 <= res["folds"][0]["accuracy"] <= 1.0
+    assert json.loads((tmp_path / "c.json").read_text())["proposals"] == 30
+    with pytest.raises(ConfigError, match="belongs to another run"):
+        detection_cross_validation(tiny_dataset, lars, proposals=40, checkpoint=tmp_path / "c.json", **kw)
+    with pytest.raises(ConfigError, match="fewer candidates than the consensus"):
+        detection_cross_validation(tiny_dataset, lars, proposals=10, **kw)
+    with pytest.raises(ConfigError, match="exact detector"):
+        detection_cross_validation(tiny_dataset, lars, proposals=30, **{**kw, "detector": "exact"})
