@@ -18,11 +18,13 @@ The returned top-1 is ``model``'s best among the proposals' best ``N``: an appro
 a candidate the proposal model ranks lower is never scored by ``model``.
 
 Its own head matters. With an NKM-LARS model of image-wise fold 0 (Table 1 config, 64 training
-images) on two held-out Cornell images, the soft-threshold coder under the LARS model's SVM
-weights ranks poorly: 1 and 5 of 300 random other candidates score above the best of its top
-300 under the LARS model (Spearman 0.31 and 0.41). With its own SVM (this module) none of the
-300 does, and the best of its top 300 scores 5.78 and 7.76 against 4.58 and 4.35 (2026-12-17,
-scratch script, 1 thread).
+images) on three held-out Cornell images, the soft-threshold coder under the LARS model's SVM
+weights ranks poorly: 1, 5 and 3 of 300 random other candidates score above the best of its
+top 300 under the LARS model (Spearman 0.31-0.47). With its own SVM (this module) 0, 0 and 1
+of the 300 do, and the best of its top 300 scores 5.78, 7.76 and 2.18 against 4.58, 4.35 and
+2.18 (2026-12-17, scratch script, 1 thread). Its scores are still only loosely rank-correlated
+with the model's (Spearman 0.22-0.33 over random candidates): the cascade finds candidates the
+model scores highly, not the model's own ranking.
 """
 
 from __future__ import annotations
