@@ -224,6 +224,12 @@ def train_recognizer(data: str, config, *, progress: bool = True, depth_source: 
         "seconds": {"crops": t_crops - t0, "dictionary": t_dict - t_crops, "features_and_svm": t_end - t_dict, "total": t_end - t0},
         "size_prior": prior,
     }
+    from dlsr_torch.detection.cascade import PROPOSAL_CODERS, fit_proposal_model
+
+    if model.features.coder.name in PROPOSAL_CODERS:
+        # the fast detector's first stage for a coder without a matmul path (detection.cascade)
+        info["proposals"] = fit_proposal_model(model, crops, mask, labels)
+        info["seconds"]["proposals"] = time.perf_counter() - t_end
     return model, info
 
 
@@ -238,7 +244,11 @@ def cmd_train(args: argparse.Namespace) -> int:
     model, info = train_recognizer(args.data, config, progress=not args.no_progress)
     info["config_file"] = str(args.config)
     prior = info.pop("size_prior")
+    proposals = info.pop("proposals", None)
     save_model(model, args.out, extra={"training": info, "size_prior": prior})
+    if proposals is not None:  # read back by the fast detection verbs
+        save_model(proposals, Path(args.out) / PROPOSALS_DIR, extra={"proposals_for": str(args.out)})
+        info["proposals"] = str(Path(args.out) / PROPOSALS_DIR)
     _write_json(args.json, {"model": str(args.out), **info})
     return 0
 
@@ -294,15 +304,29 @@ def _model_size_prior(folder, weight: float):
     return SizePrior.from_dict(stored).with_weight(weight)
 
 
+#: the folder inside a model folder where `train` stores the proposal model of a LARS, masked
+#: LARS or masked OMP model (dlsr_torch.detection.cascade)
+PROPOSALS_DIR = "proposals"
+
+
 def _detector_kwargs(args: argparse.Namespace) -> dict:
     kw = {}
+    folder = getattr(args, "model", None)
+    if folder is not None and getattr(args, "detector", None) == "fast" and (Path(folder) / PROPOSALS_DIR).is_dir():
+        from dlsr_torch.io import load_model
+
+        # a cascade: the proposal model ranks the grid, the model re-scores the consensus's candidates
+        kw["proposals"] = load_model(Path(folder) / PROPOSALS_DIR)
+        kw["rescore_top"] = max(getattr(args, "rescore_top", 0) or 0, getattr(args, "consensus", 0) or 0, getattr(args, "top_k", None) or 5)
+        print(f"note: {folder} has a proposal model: ranking by it, re-scoring the best {kw['rescore_top']} with the model",
+              file=sys.stderr)
     if getattr(args, "model", None) is not None and getattr(args, "size_prior", None) is not None:
         prior = _model_size_prior(args.model, args.size_prior)
         if prior is not None:
             kw["size_prior"] = prior
     if getattr(args, "top_k", None) is not None:
         kw["top_k"] = args.top_k
-    if getattr(args, "rescore_top", None) and args.detector == "fast":
+    if getattr(args, "rescore_top", None) and args.detector == "fast" and "proposals" not in kw:
         kw["rescore_top"] = args.rescore_top
     for name in ("stride", "sizes", "angles_deg"):
         if getattr(args, name, None) is not None:
@@ -363,6 +387,8 @@ def cmd_detect(args: argparse.Namespace) -> int:
     payload = {"detector": args.detector, "overlay": str(path), "n_candidates": det.n_candidates, "seconds": det.seconds,
                "top_k": [{"rank": i + 1, "score": float(s), "rect": r, "corners": c}
                          for i, (s, r, c) in enumerate(zip(det.scores.tolist(), det.rects.tolist(), det.corners.tolist()))]}
+    if det.info.get("proposals"):  # a cascade: ranked by the proposal model, the best re-scored with the model
+        payload.update(proposals=det.info["proposals"], rescored=det.info["rescored"])
     if "consensus" in det.info:
         payload["consensus"] = det.info["consensus"]
     _write_json(args.json, payload)

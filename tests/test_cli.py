@@ -137,6 +137,33 @@ def test_detection_verbs_keep_their_contract(tmp_path, capsys):
     assert rc == 2 and "sizes must be" in err
 
 
+def test_a_lars_model_detects_through_its_stored_proposals(tmp_path, capsys):
+    """train stores a LARS model's proposal model; detect then ranks with it and re-scores the
+    consensus's candidates with the model: the JSON scores are the model's own (plus the prior)."""
+    from dlsr_torch.cli import _model_size_prior
+    from dlsr_torch.data import CornellDataset, write_synthetic_dataset
+    from dlsr_torch.io import load_model
+
+    root = write_synthetic_dataset(tmp_path / "s", n_images=3, seed=6, height=240, width=320)
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("model:\n  learner: nkm\n  coder: lars\n  alpha: 0.5\n  n_components: 16\n  max_train_patches: 10000\n")
+    rc, _, _ = _run(["train", "--data", root, "--config", cfg, "--out", tmp_path / "m", "--no-progress"], capsys)
+    assert rc == 0
+    proposals = load_model(tmp_path / "m" / "proposals")
+    model = load_model(tmp_path / "m")
+    assert model.features.coder.name == "lars" and proposals.features.coder.name == "st" and proposals.features.coder.tau == 0.5
+    d = root / "01"
+    rc, _, err = _run(["detect", "--model", tmp_path / "m", "--rgb", d / "pcd0100r.png", "--depth", d / "pcd0100d.tiff",
+                       "--out", tmp_path / "o.png", "--json", tmp_path / "d.json", "--top-k", 3, "--sizes", "20,40",
+                       "--angles", "0,90", "--stride", 20, "--consensus", 50], capsys)
+    det = json.loads((tmp_path / "d.json").read_text())
+    assert rc == 0 and "proposal model" in err and det["proposals"] == "st" and det["rescored"] == 50
+    corners = torch.tensor([t["corners"] for t in det["top_k"]], dtype=torch.float64)
+    rects = torch.tensor([t["rect"] for t in det["top_k"]], dtype=torch.float64)
+    want = model.score_rectangles(CornellDataset(root)[0], corners).double() + _model_size_prior(tmp_path / "m", 1.0)(rects).double()
+    torch.testing.assert_close(torch.tensor([t["score"] for t in det["top_k"]], dtype=torch.float64), want, rtol=1e-5, atol=1e-5)
+
+
 def test_demo_runs_end_to_end_small(tmp_path, capsys):
     """The README's main job, with fewer and smaller parts: scenes, training, detection, overlay, JSON."""
     rc, out, _ = _run(["demo", "--out", tmp_path / "d", "--n", 4, "--test", 1, "--n-components", 16], capsys)
