@@ -2,7 +2,7 @@
 
 LARS, masked LARS and masked OMP codes come from solvers whose steps depend on the data, so the
 fast detector has no matmul path for them and would run the solver at every map position (2-4 M
-per Cornell image; about 25 min per image for LARS on 2 cores). A cascade (Viola and Jones, CVPR
+per Cornell image; for LARS about 25 min per image on 2 cores at the coding benchmark's rate, an estimate, not run). A cascade (Viola and Jones, CVPR
 2001; Felzenszwalb, Girshick and McAllester, "Cascade object detection with deformable part
 models", CVPR 2010) ranks every candidate with a cheap model and gives only the best ones to the
 expensive one:
