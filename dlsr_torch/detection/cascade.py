@@ -2,10 +2,10 @@
 
 LARS, masked LARS and masked OMP codes come from solvers whose steps depend on the data, so the
 fast detector has no matmul path for them and would run the solver at every map position (2-4 M
-per Cornell image; for LARS about 25 min per image on 2 cores at the coding benchmark's rate, an estimate, not run). A cascade (Viola and Jones, CVPR
-2001; Felzenszwalb, Girshick and McAllester, "Cascade object detection with deformable part
-models", CVPR 2010) ranks every candidate with a cheap model and gives only the best ones to the
-expensive one:
+per Cornell image; for LARS about 25 min per image on 2 cores at the coding benchmark's rate, an
+estimate, not run). A cascade (Viola and Jones, CVPR 2001; Felzenszwalb, Girshick and
+McAllester, "Cascade object detection with deformable part models", CVPR 2010) ranks every
+candidate with a cheap model and gives only the best ones to the expensive one:
 
 1. the proposal model (:func:`fit_proposal_model`) is a copy of the trained model, same
    standardization, whitening and dictionary, with a coder that has a matmul path and its own
