@@ -190,7 +190,9 @@ def _progress(enabled: bool, total: int, desc: str):
 
 def train_recognizer(data: str, config, *, progress: bool = True, depth_source: str = "auto"):
     """Train a GraspRecognizer on every labelled rectangle of the root ``data``; returns
-    (model, info dict)."""
+    (model, info dict). For a coder without a matmul path (LARS, masked LARS, masked OMP),
+    ``info["proposals"]`` holds its proposal model (:mod:`dlsr_torch.detection.cascade`), fitted
+    here because the training crops are; :func:`cmd_train` saves it and puts its folder there."""
     from dlsr_torch.data import CornellDataset
     from dlsr_torch.crops import n_copies
     from dlsr_torch.pipeline import GraspRecognizer, labelled_crops
