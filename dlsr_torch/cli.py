@@ -527,6 +527,11 @@ def cmd_export(args: argparse.Namespace) -> int:
                 raise SystemExit(f"error: --atoms must be comma-separated integers, got {args.atoms!r}") from None
     elif args.format == "safetensors":
         options = {"folded": not args.unfolded}
+    if args.without_patch_norm:
+        if args.format == "onnx":
+            raise SystemExit("error: --without-patch-norm applies to conv, torchvision and safetensors; "
+                             "the onnx graph normalizes each patch itself")
+        options["without_patch_norm"] = True
     payload = {"model": str(args.model), **export(model, args.format, args.out, **options)}
     _write_json(args.json, payload)
     return 0
@@ -677,6 +682,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "inputs and use the atoms' R, G, B slice (required: conv1 takes 3 channels, the atoms 8)")
     p.add_argument("--atoms", help="torchvision: comma-separated atom indices for conv1's filters (default: the first 64)")
     p.add_argument("--unfolded", action="store_true", help="safetensors: store standardization, ZCA and dictionary, not the folded conv")
+    p.add_argument("--without-patch-norm", action="store_true",
+                   help="conv, torchvision, safetensors: export a model that normalizes each patch (patch_norm, as the "
+                        "configs/recognition models do) all the same; the conv is then its map on patches already normalized "
+                        "(the metadata says so); onnx keeps the normalization and needs no flag")
     p.add_argument("--json", help="write the summary to this JSON file")
     p.set_defaults(func=cmd_export)
     return parser

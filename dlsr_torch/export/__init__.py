@@ -57,7 +57,9 @@ def export(model: Any, format: str, path: str | os.PathLike, **options: Any) -> 
         format: ``conv``, ``torchvision``, ``safetensors`` or ``onnx``.
         path: the file to write.
         options: ``torchvision``: ``arch`` and the keywords of :func:`load_into_torchvision`;
-            ``safetensors``: ``folded``; ``conv``: ``dtype``.
+            ``safetensors``: ``folded``; ``conv``: ``dtype``; conv, torchvision and safetensors:
+            ``without_patch_norm`` (export a model that normalizes each patch all the same; see
+            :func:`to_conv2d`).
 
     Returns:
         a JSON-serialisable summary (``format``, ``out``, and what was written).

@@ -16,7 +16,7 @@ from typing import Any
 
 from dlsr_torch.errors import ConfigError, NotFittedError
 
-__all__ = ["LAYER_ATTRIBUTES", "as_layer", "channel_names", "coder_info", "layer_metadata"]
+__all__ = ["LAYER_ATTRIBUTES", "as_layer", "channel_names", "coder_info", "layer_metadata", "patch_norm_of"]
 
 LAYER_ATTRIBUTES = ("standardizer", "whitening", "dictionary", "config.n_channels", "config.patch_size", "is_fitted")
 
@@ -33,13 +33,29 @@ def _missing(obj: Any) -> list[str]:
     return out
 
 
-def as_layer(obj: Any, name: str = "layer") -> Any:
+def patch_norm_of(layer: Any) -> str:
+    """The layer's per-patch normalization (``"none"``, ``"center"`` or ``"standardize"``)."""
+    return str(getattr(layer.standardizer, "patch_norm", "none"))
+
+
+def as_layer(obj: Any, name: str = "layer", *, without_patch_norm: bool = False) -> Any:
     """The fitted layer behind ``obj`` (``obj`` itself, or a recognizer's ``features``).
+
+    Args:
+        obj: a fitted layer or a ``GraspRecognizer``.
+        name: what error messages call it.
+        without_patch_norm: accept a layer that normalizes each patch (``patch_norm``). The
+            exports then hold its folded filters, ``D (Π W)ᵀ diag(1/σ)``
+            (:func:`dlsr_torch.detection.folding.folded_affine`): the layer's map on patches that
+            are already normalized, and for ``"center"`` on every patch with no missing pixel.
+            On raw patches the per-patch division by the channels' spread
+            (``"standardize"``) is left out. The metadata records the mode.
 
     Raises:
         TypeError: ``obj`` has none of the layer attributes (naming the missing ones).
         NotFittedError: the layer is not fitted.
-        ConfigError: the layer normalizes each patch (``patch_norm``), which one conv cannot.
+        ConfigError: the layer normalizes each patch and ``without_patch_norm`` is False: one
+            conv cannot.
     """
     layer = obj
     if _missing(obj) and hasattr(obj, "features") and not _missing(obj.features):
@@ -57,12 +73,14 @@ def as_layer(obj: Any, name: str = "layer") -> Any:
         )
     if not layer.is_fitted:
         raise NotFittedError(f"{name} ({type(layer).__name__}) is not fitted; fit it (or train a model with `dlsr-grasp train`) before exporting")
-    norm = getattr(layer.standardizer, "patch_norm", "none")
-    if norm != "none":
+    norm = patch_norm_of(layer)
+    if norm != "none" and not without_patch_norm:
         raise ConfigError(
             f"{name} normalizes each patch (patch_norm={norm!r}): one Conv2d cannot do that (a per-position mean"
             f"{' and scale' if norm == 'standardize' else ' over the valid pixels'}), so it is not exported as one; "
-            "the fast detector and export_onnx (QuadrantScoreNet) run it with the patches normalized"
+            "the fast detector and export_onnx (QuadrantScoreNet) run it with the patches normalized. To export its "
+            "filters all the same (exact on patches already normalized), pass without_patch_norm=True "
+            "(`dlsr-grasp export --without-patch-norm`)"
         )
     return layer
 
@@ -128,7 +146,23 @@ def layer_metadata(layer: Any, *, folded: bool, coder_source: Any = None) -> dic
             "folded": bool(folded),
         },
         "whitening": {"kind": "zca", "eps": None if eps is None else float(eps), "folded": bool(folded)},
+        "patch_norm": _patch_norm_metadata(layer, folded),
         "missing_pixels": "set invalid pixels to the channel mean (standardized 0, as the pipeline's masked entries)",
         "conv": {"stride": 1, "padding": 0, "dilation": 1,
                  "output": "out[k, i, j] = whiten(standardize(patch with top-left pixel (i, j))) . d_k"},
+    }
+
+
+def _patch_norm_metadata(layer: Any, folded: bool) -> dict[str, Any]:
+    """The ``patch_norm`` entry of :func:`layer_metadata`: the mode, its eps, and what the file holds of it."""
+    norm = patch_norm_of(layer)
+    if norm == "none":
+        return {"mode": "none"}
+    eps = getattr(layer.standardizer, "patch_eps", None)
+    return {
+        "mode": norm,
+        "eps": None if eps is None else float(eps),
+        "in_file": ("no: normalize each standardized patch per channel over its valid pixels before the whitening"
+                    if not folded else
+                    "no: the conv is the layer's map on patches already normalized (exported with without_patch_norm)"),
     }

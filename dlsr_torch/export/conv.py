@@ -48,13 +48,16 @@ def _check_dtype(dtype: torch.dtype | None) -> torch.dtype:
     return dtype
 
 
-def to_conv2d(layer: Any, dtype: torch.dtype | None = None) -> nn.Conv2d:
+def to_conv2d(layer: Any, dtype: torch.dtype | None = None, *, without_patch_norm: bool = False) -> nn.Conv2d:
     """The fitted layer as ``Conv2d(C, K, p)``: whitened-patch correlations with every atom.
 
     Args:
         layer: a fitted layer (``DLSRFeatures``, a stacked ``DictionaryLayer``, the layer of an
             unfolded safetensors file) or a ``GraspRecognizer`` (its ``features``).
         dtype: parameter dtype, float32 (default) or float64; the folding runs in float64.
+        without_patch_norm: export a layer that normalizes each patch all the same (see
+            :func:`~dlsr_torch.export._layer.as_layer`: the conv is its map on patches already
+            normalized).
 
     Returns:
         a frozen ``nn.Conv2d`` (``requires_grad=False``; call ``requires_grad_()`` to fine-tune)
@@ -62,24 +65,26 @@ def to_conv2d(layer: Any, dtype: torch.dtype | None = None) -> nn.Conv2d:
 
     Raises:
         TypeError: ``layer`` is not a layer. NotFittedError: not fitted. DTypeError: bad dtype.
+        ConfigError: the layer normalizes each patch and ``without_patch_norm`` is False.
     """
     from dlsr_torch.detection.folding import whitened_conv
 
-    return whitened_conv(as_layer(layer), _check_dtype(dtype))
+    return whitened_conv(as_layer(layer, without_patch_norm=without_patch_norm), _check_dtype(dtype))
 
 
-def save_conv2d(layer: Any, path: str | os.PathLike, *, dtype: torch.dtype | None = None) -> Path:
+def save_conv2d(layer: Any, path: str | os.PathLike, *, dtype: torch.dtype | None = None, without_patch_norm: bool = False) -> Path:
     """Write :func:`to_conv2d` of ``layer`` to ``path`` (``torch.save``, weights-only loadable).
 
     The file holds ``weight``, ``bias``, ``channel_mean`` ``(C,)`` (the fill value of missing
     pixels), the conv's sizes and the layer metadata of :func:`layer_metadata` (channel order,
-    patch layout, coder, standardization values marked folded, library version).
+    patch layout, coder, standardization values marked folded, ``patch_norm``, library version).
+    ``without_patch_norm`` as in :func:`to_conv2d`.
 
     Returns:
         ``path``.
     """
-    layer = as_layer(layer)
-    conv = to_conv2d(layer, dtype)
+    layer = as_layer(layer, without_patch_norm=without_patch_norm)
+    conv = to_conv2d(layer, dtype, without_patch_norm=without_patch_norm)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     payload = {

@@ -44,7 +44,8 @@ _FOLDED = ("weight", "bias", "channel_mean")
 _UNFOLDED = ("standardizer.mean", "standardizer.std", "whitening.mean", "whitening.matrix", "dictionary")
 
 
-def save_safetensors(layer: Any, path: str | os.PathLike, *, folded: bool = True, dtype: torch.dtype | None = None) -> Path:
+def save_safetensors(layer: Any, path: str | os.PathLike, *, folded: bool = True, dtype: torch.dtype | None = None,
+                     without_patch_norm: bool = False) -> Path:
     """Write a fitted layer to ``path`` with its description in the metadata.
 
     Args:
@@ -53,20 +54,25 @@ def save_safetensors(layer: Any, path: str | os.PathLike, *, folded: bool = True
         folded: write the folded conv (True) or the separate steps (False).
         dtype: with ``folded``, the dtype of the conv tensors (float32 by default); the unfolded
             layout keeps every tensor in its own dtype, so it reloads bit-identical.
+        without_patch_norm: write a layer that normalizes each patch all the same. Folded, the
+            conv is its map on patches already normalized (:func:`dlsr_torch.export.to_conv2d`);
+            unfolded, the steps are exact and the metadata's ``patch_norm`` says how to
+            normalize each patch between them (the loaded layer keeps it).
 
     Returns:
         ``path``.
 
     Raises:
         TypeError: not a layer. NotFittedError: not fitted. DTypeError: bad dtype.
+        ConfigError: the layer normalizes each patch and ``without_patch_norm`` is False.
     """
     from safetensors.torch import save_file
 
     from dlsr_torch.export.conv import to_conv2d
 
-    layer = as_layer(layer)
+    layer = as_layer(layer, without_patch_norm=without_patch_norm)
     if folded:
-        conv = to_conv2d(layer, dtype)
+        conv = to_conv2d(layer, dtype, without_patch_norm=without_patch_norm)
         tensors = {
             "weight": conv.weight.detach(),
             "bias": conv.bias.detach(),
@@ -207,7 +213,9 @@ def load_safetensors(path: str | os.PathLike) -> LoadedLayer:
     if meta.get("coder"):
         out.coder = SimpleNamespace(**{"alpha": 0.1, "n_nonzero_coefs": 5, "tau": 0.0, **meta["coder"]})
     if not folded:
-        out.standardizer = _Standardizer(mean_=tensors["standardizer.mean"], std_=tensors["standardizer.std"], patch_size=p)
+        norm = meta.get("patch_norm") or {"mode": "none"}
+        out.standardizer = _Standardizer(mean_=tensors["standardizer.mean"], std_=tensors["standardizer.std"], patch_size=p,
+                                         patch_norm=norm["mode"], patch_eps=norm.get("eps"))
         eps = meta.get("whitening", {}).get("eps")
         out.whitening = SimpleNamespace(mean_=tensors["whitening.mean"], whitening_=tensors["whitening.matrix"], eps=eps)
         out.dictionary = tensors["dictionary"]

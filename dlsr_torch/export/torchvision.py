@@ -61,7 +61,7 @@ import torch
 from torch import nn
 
 from dlsr_torch.errors import ConfigError, DataFormatError
-from dlsr_torch.export._layer import as_layer, channel_names, layer_metadata
+from dlsr_torch.export._layer import as_layer, channel_names, layer_metadata, patch_norm_of
 
 __all__ = ["load_into_torchvision", "torchvision_model", "save_torchvision", "load_torchvision", "TORCHVISION_FORMAT"]
 
@@ -135,6 +135,7 @@ def load_into_torchvision(
     channels: str | Sequence[int] | None = None,
     input_mean: Sequence[float] | None = None,
     input_std: Sequence[float] | None = None,
+    without_patch_norm: bool = False,
 ) -> dict[str, Any]:
     """Write a fitted layer's folded filters into ``model``'s first conv, in place (see the
     module docstring for every adaptation and its consequence).
@@ -150,6 +151,9 @@ def load_into_torchvision(
         channels: None (the conv must take the layer's ``C`` channels), ``"replace"``, ``"rgb"``,
             or the indices of the layer channels the conv's inputs are.
         input_mean, input_std: the normalization of the model's input, one value per conv input.
+        without_patch_norm: load a layer that normalizes each patch all the same: the filters are
+            then its map on patches already normalized (:func:`dlsr_torch.export.to_conv2d`), a
+            start for fine-tuning rather than the layer's features.
 
     Returns:
         the adaptation: ``conv``, ``bn``, ``atoms``, ``channels`` (mode), ``channel_indices``,
@@ -163,7 +167,7 @@ def load_into_torchvision(
     """
     from dlsr_torch.export.conv import to_conv2d
 
-    layer = as_layer(layer)
+    layer = as_layer(layer, without_patch_norm=without_patch_norm)
     names = channel_names(layer)
     target = _submodule(model, conv, nn.Conv2d, "conv")
     norm = _submodule(model, bn, nn.BatchNorm2d, "bn") if bn is not None else None
@@ -180,7 +184,7 @@ def load_into_torchvision(
         raise ConfigError(f"{bn} keeps no running statistics (track_running_stats=False), so it cannot hold the folded bias")
     if norm is None and target.bias is None:
         raise ConfigError(f"{conv} has no bias and bn=None: nowhere to put the folded bias; name the BatchNorm after it (bn='bn1')")
-    folded = to_conv2d(layer, torch.float64)
+    folded = to_conv2d(layer, torch.float64, without_patch_norm=without_patch_norm)
     w, b = folded.weight, folded.bias  # (K, C, p, p), (K,)
     k_atoms = w.shape[0]
     chosen = list(range(min(k_atoms, out))) if atoms is None else [int(a) for a in atoms]
@@ -240,6 +244,7 @@ def load_into_torchvision(
         "padding": list(target.padding) if not isinstance(target.padding, str) else target.padding,
         "input_mean": mean_in.tolist(),
         "input_std": std_in.tolist(),
+        "without_patch_norm": patch_norm_of(layer) if patch_norm_of(layer) != "none" else None,
     }
 
 
@@ -272,7 +277,8 @@ def save_torchvision(model: nn.Module, adaptation: dict[str, Any], path: str | o
         "format": TORCHVISION_FORMAT,
         "format_version": _VERSION,
         "adaptation": adaptation,
-        "metadata": layer_metadata(as_layer(layer), folded=True) if layer is not None else None,
+        "metadata": layer_metadata(as_layer(layer, without_patch_norm=bool(adaptation.get("without_patch_norm"))), folded=True)
+        if layer is not None else None,
         "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
     }
     torch.save(payload, path)
