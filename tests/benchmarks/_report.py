@@ -96,3 +96,22 @@ def markdown_table(header: list[str], rows: list[list[object]]) -> str:
     for r in rows:
         out.append("| " + " | ".join(str(c) for c in r) + " |")
     return "\n".join(out)
+
+
+PATCH_NORM_CHOICES = ("none", "center", "standardize")
+
+
+def patch_norm_of(configs, override: str | None = None) -> str | None:
+    """The per-patch normalization a run uses: ``override``, else the configs' own ``patch_norm``.
+
+    Sections and checkpoint folders are named after it (None for ``"none"``, the paper's setting:
+    the main sections), so a section says what ran whatever the configs' defaults are.
+
+    Raises:
+        SystemExit: the configs disagree and no ``override`` is given.
+    """
+    modes = {override} if override else {c.patch_norm for c in configs}
+    if len(modes) != 1:
+        raise SystemExit(f"the configs mix patch_norm settings {sorted(modes)}; pass --patch-norm to run them with one")
+    mode = modes.pop()
+    return None if mode == "none" else mode

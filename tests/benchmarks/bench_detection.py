@@ -44,7 +44,7 @@ from dlsr_torch.evaluation.detection import detection_success, fit_detection_mod
 from dlsr_torch.evaluation.recognition import _folds, crops_of_dataset  # noqa: E402
 from dlsr_torch.geometry.metric import rectangle_metric  # noqa: E402
 from dlsr_torch.pipeline import PipelineConfig  # noqa: E402
-from tests.benchmarks._report import markdown_table, write_section  # noqa: E402
+from tests.benchmarks._report import PATCH_NORM_CHOICES, markdown_table, patch_norm_of, write_section  # noqa: E402
 
 SECTION = "detection: fast vs exact"
 
@@ -84,8 +84,9 @@ def main() -> None:
                     help="run the fast detectors' coder eagerly (default: compiled, FastDetector(compile=True))")
     ap.add_argument("--min-spacing", type=float, default=1.0,
                     help="min_spacing (px) of the fast detector's third variant, which codes every m-th position of sub-pixel lattices (0: none)")
-    ap.add_argument("--patch-norm", choices=["center", "standardize"],
-                    help="normalize each patch on its own before ZCA (PipelineConfig.patch_norm); a section of its own")
+    ap.add_argument("--patch-norm", choices=PATCH_NORM_CHOICES,
+                    help="per-patch normalization before ZCA (PipelineConfig.patch_norm), replacing the config's own (default: "
+                         "its own); one other than none gets a section of its own")
     ap.add_argument("--random-negatives", type=int, default=20)
     ap.add_argument("--hard-negatives", type=int, default=20)
     ap.add_argument("--detector-negatives", type=int, default=20)
@@ -97,8 +98,8 @@ def main() -> None:
 
     ds = CornellDataset(args.root)
     cfg = PipelineConfig.from_yaml(ROOT / "configs" / "recognition" / f"{args.config}.yaml").replace(random_negatives=args.random_negatives)
-    if args.patch_norm:
-        cfg = cfg.replace(patch_norm=args.patch_norm)
+    args.patch_norm = patch_norm_of([cfg], args.patch_norm)  # from here on: None for the paper's setting
+    cfg = cfg.replace(patch_norm=args.patch_norm or "none")
     grid = {"stride": 10, "sizes": tuple(range(10, 91, 10)), "angles_deg": tuple(range(0, 166, 15))}
     if args.quick:
         cfg = cfg.replace(n_components=32, max_train_patches=20000)

@@ -48,7 +48,7 @@ def main() -> None:
     body = md + (
         f"\nBest: d = {best['n_components']} ({100 * best['accuracy_mean']:.2f} %). Grid searched on the inner folds as in "
         "Table 1 (C only: the natural coder keeps the learner's parameter). The paper's best Table 1 cell, for reference: "
-        "96.86 % (NKM-LARS, d = 300, 885 images).\n"
+        f"96.86 % (NKM-LARS, d = 300, 885 images). Config: `{Path(args.config).name}` (patch_norm {config.patch_norm}).\n"
     )
     write_section(f"recognition: Fig. 5, {args.split}-wise", body, dry_run=args.dry_run)
 

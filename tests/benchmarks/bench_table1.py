@@ -20,7 +20,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
-from tests.benchmarks._report import write_section  # noqa: E402
+from tests.benchmarks._report import PATCH_NORM_CHOICES, patch_norm_of, write_section  # noqa: E402
 from dlsr_torch.cli import add_grid_arguments, grid_from_arguments  # noqa: E402
 
 
@@ -41,9 +41,8 @@ def main() -> None:
     ap.add_argument("--augment", default="",
                     help="comma-separated symmetry copies of the training crops (turn,mirror; PipelineConfig.augment): "
                          "checkpoints under <out>_<copies>, and a section of its own")
-    ap.add_argument("--patch-norm", choices=["center", "standardize"],
-                    help="normalize each patch on its own before ZCA (PipelineConfig.patch_norm): checkpoints under "
-                         "<out>_<mode>, and a section of its own")
+    ap.add_argument("--patch-norm", choices=PATCH_NORM_CHOICES,
+                    help="per-patch normalization before ZCA (PipelineConfig.patch_norm), replacing the configs' own (default: theirs); runs with one other than none get checkpoints under <out>_<mode> and a section of their own")
     add_grid_arguments(ap, "checkpoints under <out>_grid, and a section of its own: ")  # as `dlsr-grasp cv`
     ap.add_argument("--keep-measured", action="store_true",
                     help="cells with no finished fold in the checkpoints keep their value from this split's section of BENCHMARKS.md "
@@ -63,6 +62,8 @@ def main() -> None:
         args.out += "_" + "_".join(configs[next(iter(configs))].augment)
     if args.patch_norm:
         configs = {k: v.replace(patch_norm=args.patch_norm) for k, v in configs.items()}
+    args.patch_norm = patch_norm_of(configs.values())  # from here on: None for the paper's setting
+    if args.patch_norm:
         args.out += "_" + args.patch_norm
     grid = grid_from_arguments(args)
     searched = [name for name in ("zca_eps", "augment") if getattr(grid, name)]

@@ -33,7 +33,7 @@ from dlsr_torch.data import CornellDataset  # noqa: E402
 from dlsr_torch.evaluation.detection import detection_cross_validation  # noqa: E402
 from dlsr_torch.evaluation.tables import CODER_LABELS, LEARNER_LABELS  # noqa: E402
 from dlsr_torch.pipeline import ROTATED_NEGATIVE_TURNS_DEG, PipelineConfig  # noqa: E402
-from tests.benchmarks._report import markdown_table, read_section, write_section  # noqa: E402
+from tests.benchmarks._report import PATCH_NORM_CHOICES, markdown_table, patch_norm_of, read_section, write_section  # noqa: E402
 
 SELECTED = ("nkm_n", "rp_n", "gsvq_st", "nkm_lars", "odl0_n")
 PAPER = {"image": 89.40, "object": 88.79}
@@ -127,9 +127,8 @@ def main() -> None:
                     help="comma-separated symmetry copies of every training crop (turn,mirror; PipelineConfig.augment)")
     ap.add_argument("--compare-augment", action="store_true",
                     help="also report, as other rows, the runs without (or with) the --augment copies (as far as their checkpoints went)")
-    ap.add_argument("--patch-norm", choices=["center", "standardize"],
-                    help="normalize each patch on its own before ZCA (PipelineConfig.patch_norm): checkpoints under "
-                         "<out>_<mode>, and a section of its own")
+    ap.add_argument("--patch-norm", choices=PATCH_NORM_CHOICES,
+                    help="per-patch normalization before ZCA (PipelineConfig.patch_norm), replacing the configs' own (default: theirs); runs with one other than none get checkpoints under <out>_<mode> and a section of their own")
     ap.add_argument("--proposals", type=int, default=0,
                     help="run the LARS / masked rows as a cascade: a proposal model ranks the grid, the model re-scores its "
                          "best N (at least --consensus); checkpoints end in _prop<N>")
@@ -146,6 +145,9 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     warnings.simplefilter("ignore")
     ds = CornellDataset(args.root)
+    names = args.only.split(",")
+    base = {name: PipelineConfig.from_yaml(ROOT / "configs" / "recognition" / f"{name}.yaml") for name in names}
+    args.patch_norm = patch_norm_of(base.values(), args.patch_norm)  # from here on: None for the paper's setting
     if args.keep_measured and args.patch_norm:
         raise SystemExit("--keep-measured keeps rows of the main Table 2 sections, not of the --patch-norm ones")
     out = Path(args.out + (f"_{args.patch_norm}" if args.patch_norm else ""))
@@ -155,10 +157,8 @@ def main() -> None:
 
     augment = tuple(check_augment([a for a in args.augment.split(",") if a]))
     augments = {augment, ()} if args.compare_augment else {augment}
-    for name in args.only.split(","):
-        config = PipelineConfig.from_yaml(ROOT / "configs" / "recognition" / f"{name}.yaml").replace(random_negatives=args.random_negatives)
-        if args.patch_norm:
-            config = config.replace(patch_norm=args.patch_norm)
+    for name in names:
+        config = base[name].replace(random_negatives=args.random_negatives, patch_norm=args.patch_norm or "none")
         configs = {(rot, aug): config.replace(rotated_negatives=rot, augment=list(aug))
                    for rot in {args.rotated_negatives, args.compare_rotated, 0} for aug in augments}
         config = configs[args.rotated_negatives, augment]

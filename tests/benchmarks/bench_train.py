@@ -74,7 +74,7 @@ def main() -> None:
     ] + ref_row
     body = (
         f"`dlsr-grasp train` with `{Path(args.config).relative_to(ROOT) if Path(args.config).is_absolute() else args.config}` "
-        f"(learner {config.learner}, coder {config.coder}) on the {info['n_images']} real Cornell images.\n\n"
+        f"(learner {config.learner}, coder {config.coder}, patch_norm {config.patch_norm}) on the {info['n_images']} real Cornell images.\n\n"
         + markdown_table(["phase", "seconds", "notes"], rows)
         + (f"\n\nNKM dictionary time / scikit-learn KMeans time on the same patches: "
            f"{sec['dictionary'] / float(ref_row[0][1]):.2f} (ours includes standardization and ZCA)." if ref_row else "")
