@@ -315,11 +315,12 @@ def _detector_kwargs(args: argparse.Namespace) -> dict:
     kw = {}
     folder = getattr(args, "model", None)
     if folder is not None and getattr(args, "detector", None) == "fast" and (Path(folder) / PROPOSALS_DIR).is_dir():
+        from dlsr_torch.detection.candidates import DEFAULT_TOP_K
         from dlsr_torch.io import load_model
 
         # a cascade: the proposal model ranks the grid, the model re-scores the consensus's candidates
         kw["proposals"] = load_model(Path(folder) / PROPOSALS_DIR)
-        kw["rescore_top"] = max(getattr(args, "rescore_top", 0) or 0, getattr(args, "consensus", 0) or 0, getattr(args, "top_k", None) or 5)
+        kw["rescore_top"] = max(getattr(args, "rescore_top", 0) or 0, getattr(args, "consensus", 0) or 0, getattr(args, "top_k", None) or DEFAULT_TOP_K)
         print(f"note: {folder} has a proposal model: ranking by it, re-scoring the best {kw['rescore_top']} with the model",
               file=sys.stderr)
     if getattr(args, "model", None) is not None and getattr(args, "size_prior", None) is not None:
@@ -597,7 +598,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rgb", required=True, help="RGB png")
     p.add_argument("--depth", required=True, help="depth tiff (metres) or Cornell point cloud pcdXXXX.txt")
     p.add_argument("--detector", default="fast", choices=["fast", "exact"])
-    p.add_argument("--top-k", type=int, default=5)
+    p.add_argument("--top-k", type=int, default=None, help="how many rectangles to return and draw (default: the detector's, 5)")
     p.add_argument("--rescore-top", type=int, default=0, help="fast detector: re-score the best K candidates exactly")
     p.add_argument("--size-prior", type=float, default=1.0,
                    help="detection: weight of the (w, h) prior stored with the model by `train` (0: SVM score alone)")

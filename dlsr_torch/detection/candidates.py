@@ -34,12 +34,14 @@ import torch
 
 from dlsr_torch.errors import ConfigError, ShapeError
 
-__all__ = ["DEFAULT_SIZES", "DEFAULT_ANGLES_DEG", "GridShape", "grid_centres", "grid_shape", "candidate_grid", "unravel_candidates"]
+__all__ = ["DEFAULT_SIZES", "DEFAULT_ANGLES_DEG", "DEFAULT_TOP_K", "GridShape", "grid_centres", "grid_shape", "candidate_grid", "unravel_candidates"]
 
 #: rectangle sides (pixels) of the paper's grid: 10 to 90 in steps of 10
 DEFAULT_SIZES = tuple(range(10, 91, 10))
 #: rectangle angles (degrees) of the paper's grid: every 15 degrees in [0, 165]
 DEFAULT_ANGLES_DEG = tuple(range(0, 166, 15))
+#: how many rectangles the detectors return, best first
+DEFAULT_TOP_K = 5
 
 
 class GridShape(NamedTuple):

@@ -26,7 +26,7 @@ from typing import Any, Sequence
 
 import torch
 
-from dlsr_torch.detection.candidates import DEFAULT_ANGLES_DEG, DEFAULT_SIZES, candidate_grid
+from dlsr_torch.detection.candidates import DEFAULT_ANGLES_DEG, DEFAULT_SIZES, DEFAULT_TOP_K, candidate_grid
 from dlsr_torch.detection.consensus import DEFAULT_TEMPERATURE, check_consensus, rank_with_consensus
 from dlsr_torch.detection.region import search_region
 from dlsr_torch.detection.types import Detections
@@ -94,7 +94,7 @@ class ExactDetector:
         stride: int = 10,
         sizes: Sequence[float] = DEFAULT_SIZES,
         angles_deg: Sequence[float] = DEFAULT_ANGLES_DEG,
-        top_k: int = 5,
+        top_k: int = DEFAULT_TOP_K,
         chunk_size: int = 2048,
         region_kwargs: dict | None = None,
         intrinsics=None,

@@ -78,6 +78,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from dlsr_torch.detection.candidates import DEFAULT_TOP_K
 from dlsr_torch.detection.consensus import DEFAULT_TEMPERATURE, check_consensus, rank_with_consensus
 from dlsr_torch.detection.integral import box_any, quadrant_window_sums
 from dlsr_torch.detection.types import Detections
@@ -247,7 +248,7 @@ class FastDetector(nn.Module):
         stride: int = 10,
         sizes: Sequence[int] = range(10, 91, 10),
         angles_deg: Sequence[float] = range(0, 166, 15),
-        top_k: int = 5,
+        top_k: int = DEFAULT_TOP_K,
         rescore_top: int = 0,
         region_kwargs: dict | None = None,
         intrinsics=None,
