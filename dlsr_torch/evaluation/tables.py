@@ -191,24 +191,36 @@ def parse_table_markdown(text: str) -> dict[str, Any]:
     return {"split": head["split"], **{k: int(head[k]) for k in ("n_folds", "n_inner_folds", "n_images", "n_rectangles")}, "results": results}
 
 
-def read_benchmark_tables(path: str | os.PathLike) -> dict[str, dict[str, Any]]:
+def read_benchmark_tables(path: str | os.PathLike, patch_norm: str = "none") -> dict[str, dict[str, Any]]:
     """The measured Table 1 sections of a BENCHMARKS.md (``recognition: Table 1, image-wise`` and
     ``object-wise``), each parsed by :func:`parse_table_markdown`, with its ``date`` and
     ``command`` lines added.
+
+    Args:
+        path: the BENCHMARKS.md.
+        patch_norm: the sections of runs with this per-patch normalization: ``"none"`` (the
+            paper's setting, the main sections), ``"center"`` or ``"standardize"`` (the
+            sections ending ", patches centred / standardized one by one"; the
+            ``configs/recognition`` files set ``standardize``).
 
     Returns:
         ``{"image": table, "object": table}``; a split without a section is absent.
 
     Raises:
         DataFormatError: the file is missing, or a section is malformed (the section named).
+        ConfigError: an unknown ``patch_norm``.
     """
+    from dlsr_torch.patches.standardize import check_patch_norm
+
+    check_patch_norm(patch_norm, 0.1)
+    suffix = {"none": "", "center": ", patches centred one by one", "standardize": ", patches standardized one by one"}[patch_norm]
     path = Path(path)
     if not path.is_file():
         raise DataFormatError("benchmarks file not found", path)
     text = path.read_text(encoding="utf-8")
     out = {}
     for split in ("image", "object"):
-        title = f"recognition: Table 1, {split}-wise"
+        title = f"recognition: Table 1, {split}-wise{suffix}"
         m = re.search(rf"<!-- begin {re.escape(title)} -->(.*?)<!-- end {re.escape(title)} -->", text, flags=re.S)
         if m is None:
             continue

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from dlsr_torch.errors import DataFormatError
+from dlsr_torch.errors import ConfigError, DataFormatError
 from dlsr_torch.evaluation.paper import PAPER_DETECTION, PAPER_TABLE1_BEST, paper_result
 from dlsr_torch.evaluation.tables import (
     comparison_markdown,
@@ -53,10 +53,10 @@ def test_parse_errors_name_the_problem():
         parse_table_markdown(good.replace("| ST |", "| SC |"))
 
 
-def _benchmarks(tmp_path, sections):
+def _benchmarks(tmp_path, sections, suffix=""):
     body = ["# Benchmarks", "", "<!-- begin core: other -->", "## core: other", "| a | b |", "<!-- end core: other -->", ""]
     for split, table in sections.items():
-        title = f"recognition: Table 1, {split}-wise"
+        title = f"recognition: Table 1, {split}-wise{suffix}"
         body += [f"<!-- begin {title} -->", f"## {title}", "", "- date: 2026-01-02 03:04",
                  f"- command: `python tests/benchmarks/bench_table1.py --split {split}`", "", table_markdown(table),
                  "Paper: 96.86 %.", f"<!-- end {title} -->", ""]
@@ -76,6 +76,14 @@ def test_read_benchmark_tables_finds_both_splits(tmp_path):
     assert set(only_image) == {"image"}
 
 
+def test_read_benchmark_tables_picks_the_patch_norm_sections(tmp_path):
+    path = _benchmarks(tmp_path, {"image": _table()}, suffix=", patches standardized one by one")
+    assert read_benchmark_tables(path) == {}  # the main sections are the paper's setting
+    assert set(read_benchmark_tables(path, patch_norm="standardize")) == {"image"}
+    with pytest.raises(ConfigError, match="patch_norm must be one of"):
+        read_benchmark_tables(path, patch_norm="whiten")
+
+
 def test_read_benchmark_tables_errors(tmp_path):
     with pytest.raises(DataFormatError, match="not found"):
         read_benchmark_tables(tmp_path / "missing.md")
@@ -88,7 +96,9 @@ def test_read_benchmark_tables_errors(tmp_path):
 def test_the_repository_benchmarks_parse():
     """The committed BENCHMARKS.md (what notebook 02 reads) parses, and every cell is a rate."""
     tables = read_benchmark_tables(PROJECT_ROOT / "BENCHMARKS.md")
-    for table in tables.values():
+    normed = read_benchmark_tables(PROJECT_ROOT / "BENCHMARKS.md", patch_norm="standardize")
+    assert set(tables) == set(normed) == {"image", "object"}
+    for table in [*tables.values(), *normed.values()]:
         assert table["results"], "a Table 1 section without any measured cell"
         for cell in table["results"].values():
             assert 0.0 <= cell["accuracy_mean"] <= 1.0
