@@ -685,8 +685,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--unfolded", action="store_true", help="safetensors: store standardization, ZCA and dictionary, not the folded conv")
     p.add_argument("--without-patch-norm", action="store_true",
                    help="conv, torchvision, safetensors: export a model that normalizes each patch (patch_norm, as the "
-                        "configs/recognition models do) all the same; the conv is then its map on patches already normalized "
-                        "(the metadata says so); onnx keeps the normalization and needs no flag")
+                        "configs/recognition models do) all the same; the conv is then its map with each patch centred, not divided "
+                        "by its spread (the metadata says so); onnx keeps the normalization and needs no flag")
     p.add_argument("--json", help="write the summary to this JSON file")
     p.set_defaults(func=cmd_export)
     return parser

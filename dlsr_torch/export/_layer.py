@@ -46,10 +46,10 @@ def as_layer(obj: Any, name: str = "layer", *, without_patch_norm: bool = False)
         name: what error messages call it.
         without_patch_norm: accept a layer that normalizes each patch (``patch_norm``). The
             exports then hold its folded filters, ``D (Π W)ᵀ diag(1/σ)``
-            (:func:`dlsr_torch.detection.folding.folded_affine`): the layer's map on patches that
-            are already normalized, and for ``"center"`` on every patch with no missing pixel.
-            On raw patches the per-patch division by the channels' spread
-            (``"standardize"``) is left out. The metadata records the mode.
+            (:func:`dlsr_torch.detection.folding.folded_affine`): the layer's map with each
+            patch centred per channel but not divided by its spread. For ``"center"`` that is the
+            layer's own map on every patch with no missing pixel; for ``"standardize"`` the
+            per-patch division is left out. The metadata records the mode.
 
     Raises:
         TypeError: ``obj`` has none of the layer attributes (naming the missing ones).
@@ -79,7 +79,7 @@ def as_layer(obj: Any, name: str = "layer", *, without_patch_norm: bool = False)
             f"{name} normalizes each patch (patch_norm={norm!r}): one Conv2d cannot do that (a per-position mean"
             f"{' and scale' if norm == 'standardize' else ' over the valid pixels'}), so it is not exported as one; "
             "the fast detector and export_onnx (QuadrantScoreNet) run it with the patches normalized. To export its "
-            "filters all the same (exact on patches already normalized), pass without_patch_norm=True "
+            "filters all the same (each patch centred, not divided by its spread), pass without_patch_norm=True "
             "(`dlsr-grasp export --without-patch-norm`)"
         )
     return layer
@@ -164,5 +164,6 @@ def _patch_norm_metadata(layer: Any, folded: bool) -> dict[str, Any]:
         "eps": None if eps is None else float(eps),
         "in_file": ("no: normalize each standardized patch per channel over its valid pixels before the whitening"
                     if not folded else
-                    "no: the conv is the layer's map on patches already normalized (exported with without_patch_norm)"),
+                    "no: the conv is the layer's map with each patch centred per channel, not divided by its spread "
+                    "(exported with without_patch_norm)"),
     }

@@ -56,8 +56,8 @@ def to_conv2d(layer: Any, dtype: torch.dtype | None = None, *, without_patch_nor
             unfolded safetensors file) or a ``GraspRecognizer`` (its ``features``).
         dtype: parameter dtype, float32 (default) or float64; the folding runs in float64.
         without_patch_norm: export a layer that normalizes each patch all the same (see
-            :func:`~dlsr_torch.export._layer.as_layer`: the conv is its map on patches already
-            normalized).
+            :func:`~dlsr_torch.export._layer.as_layer`: the conv is its map with each patch
+            centred per channel, not divided by its spread).
 
     Returns:
         a frozen ``nn.Conv2d`` (``requires_grad=False``; call ``requires_grad_()`` to fine-tune)

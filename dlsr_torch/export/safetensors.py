@@ -55,7 +55,8 @@ def save_safetensors(layer: Any, path: str | os.PathLike, *, folded: bool = True
         dtype: with ``folded``, the dtype of the conv tensors (float32 by default); the unfolded
             layout keeps every tensor in its own dtype, so it reloads bit-identical.
         without_patch_norm: write a layer that normalizes each patch all the same. Folded, the
-            conv is its map on patches already normalized (:func:`dlsr_torch.export.to_conv2d`);
+            conv is its map with each patch centred, not divided by its spread
+            (:func:`dlsr_torch.export.to_conv2d`);
             unfolded, the steps are exact and the metadata's ``patch_norm`` says how to
             normalize each patch between them (the loaded layer keeps it).
 

@@ -152,8 +152,9 @@ def load_into_torchvision(
             or the indices of the layer channels the conv's inputs are.
         input_mean, input_std: the normalization of the model's input, one value per conv input.
         without_patch_norm: load a layer that normalizes each patch all the same: the filters are
-            then its map on patches already normalized (:func:`dlsr_torch.export.to_conv2d`), a
-            start for fine-tuning rather than the layer's features.
+            then its map with each patch centred but not divided by its spread
+            (:func:`dlsr_torch.export.to_conv2d`), a start for fine-tuning rather than the
+            layer's features.
 
     Returns:
         the adaptation: ``conv``, ``bn``, ``atoms``, ``channels`` (mode), ``channel_indices``,
