@@ -235,6 +235,11 @@ def test_patch_norm_flag_of_train_cv_and_table1(synthetic_root, tmp_path, capsys
                      "standardize"], capsys)
     meta = json.loads((tmp_path / "m" / "model.json").read_text())
     assert rc == 0 and meta["config"]["patch_norm"] == "standardize"
+    normed = tmp_path / "normed.yaml"  # as configs/recognition/*.yaml: --patch-norm none gives the paper's setting
+    normed.write_text(cfg.read_text() + "  patch_norm: standardize\n")
+    rc, _, _ = _run(["train", "--data", synthetic_root, "--config", normed, "--out", tmp_path / "p", "--no-progress", "--patch-norm",
+                     "none"], capsys)
+    assert rc == 0 and json.loads((tmp_path / "p" / "model.json").read_text())["config"]["patch_norm"] == "none"
     rc, _, _ = _run(["cv", "--task", "recognition", "--data", synthetic_root, "--config", cfg, "--folds", 2, "--inner-folds", 2,
                      "--patch-norm", "center", "--json", tmp_path / "cv.json", "--no-progress"], capsys)
     assert rc == 0 and json.loads((tmp_path / "cv.json").read_text())["config"]["patch_norm"] == "center"

@@ -11,6 +11,8 @@ model:
   tau: 0.0                # not given by the paper
   C: 0.01                 # not given by the paper
   zca_eps: 0.1            # not given by the paper (Coates, Lee, Ng 2011)
+  patch_norm: standardize # not given by the paper: each patch standardized on its own before ZCA (configs/README.md)
+  patch_norm_eps: 0.1     # not given by the paper
   max_train_patches: 200000
   learner_kwargs: {}
   chunk_size: 256

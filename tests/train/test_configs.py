@@ -36,6 +36,8 @@ def test_config_reads_as_pipeline_config(name):
     learner, coder = name.split("_")
     assert (cfg.learner, cfg.coder) == (learner, coder)
     assert (cfg.n_components, cfg.patch_size, cfg.crop_size, cfg.n_channels) == (300, 6, 24, 8)
+    # not the paper's: each patch standardized on its own (BENCHMARKS.md, Table 1 with and without it)
+    assert (cfg.patch_norm, cfg.patch_norm_eps) == ("standardize", 0.1)
     doc = yaml.safe_load(path.read_text())
     assert doc["data"]["crop_size"] == cfg.crop_size
     assert doc["trainer"]["max_epochs"] == 4
