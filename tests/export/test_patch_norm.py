@@ -10,7 +10,8 @@ import torch
 
 from dlsr_torch.cli import main
 from dlsr_torch.errors import ConfigError
-from dlsr_torch.export import load_conv2d, load_safetensors, save_conv2d, save_safetensors, to_conv2d, torchvision_model
+from dlsr_torch.export import (load_conv2d, load_safetensors, load_torchvision, save_conv2d, save_safetensors, to_conv2d,
+                               torchvision_model)
 from dlsr_torch.io import save_model
 from dlsr_torch.patches import extract_patches
 
@@ -97,5 +98,13 @@ def test_cli_flag(tiny_normed_model, tmp_path, capsys):
     rc = main(["export", "--model", str(model_dir), "--format", "conv", "--out", str(tmp_path / "c.pt"), "--without-patch-norm"])
     assert rc == 0 and json.loads(capsys.readouterr().out)["conv"]["out_channels"] == 16
     assert torch.equal(load_conv2d(tmp_path / "c.pt")[0].weight, to_conv2d(tiny_normed_model, without_patch_norm=True).weight)
+    rc = main(["export", "--model", str(model_dir), "--format", "torchvision", "--channels", "rgb", "--out", str(tmp_path / "r.pt"),
+               "--without-patch-norm"])
+    assert rc == 0 and json.loads(capsys.readouterr().out)["adaptation"]["without_patch_norm"] == tiny_normed_model.config.patch_norm
+    assert load_torchvision(tmp_path / "r.pt")[1]["metadata"]["patch_norm"]["mode"] == tiny_normed_model.config.patch_norm
+    rc = main(["export", "--model", str(model_dir), "--format", "safetensors", "--unfolded", "--out", str(tmp_path / "l.safetensors"),
+               "--without-patch-norm"])
+    assert rc == 0 and load_safetensors(tmp_path / "l.safetensors").standardizer.patch_norm == tiny_normed_model.config.patch_norm
+    capsys.readouterr()
     with pytest.raises(SystemExit, match="onnx graph normalizes each patch itself"):
         main(["export", "--model", str(model_dir), "--format", "onnx", "--out", str(tmp_path / "s.onnx"), "--without-patch-norm"])
