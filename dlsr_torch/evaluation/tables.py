@@ -191,6 +191,23 @@ def parse_table_markdown(text: str) -> dict[str, Any]:
     return {"split": head["split"], **{k: int(head[k]) for k in ("n_folds", "n_inner_folds", "n_images", "n_rectangles")}, "results": results}
 
 
+#: what BENCHMARKS.md section titles add for runs with a per-patch normalization (the main
+#: sections are the paper's setting, ``"none"``)
+PATCH_NORM_SUFFIXES = {"none": "", "center": ", patches centred one by one", "standardize": ", patches standardized one by one"}
+
+
+def patch_norm_suffix(patch_norm: str | None) -> str:
+    """The section-title suffix of :data:`PATCH_NORM_SUFFIXES` for ``patch_norm`` (None: ``"none"``).
+
+    Raises:
+        ConfigError: an unknown ``patch_norm``.
+    """
+    mode = patch_norm or "none"
+    if mode not in PATCH_NORM_SUFFIXES:
+        raise ConfigError(f"patch_norm must be one of {', '.join(PATCH_NORM_SUFFIXES)}, got {patch_norm!r}")
+    return PATCH_NORM_SUFFIXES[mode]
+
+
 def read_benchmark_tables(path: str | os.PathLike, patch_norm: str = "none") -> dict[str, dict[str, Any]]:
     """The measured Table 1 sections of a BENCHMARKS.md (``recognition: Table 1, image-wise`` and
     ``object-wise``), each parsed by :func:`parse_table_markdown`, with its ``date`` and
@@ -210,10 +227,7 @@ def read_benchmark_tables(path: str | os.PathLike, patch_norm: str = "none") -> 
         DataFormatError: the file is missing, or a section is malformed (the section named).
         ConfigError: an unknown ``patch_norm``.
     """
-    from dlsr_torch.patches.standardize import check_patch_norm
-
-    check_patch_norm(patch_norm, 0.1)
-    suffix = {"none": "", "center": ", patches centred one by one", "standardize": ", patches standardized one by one"}[patch_norm]
+    suffix = patch_norm_suffix(patch_norm)
     path = Path(path)
     if not path.is_file():
         raise DataFormatError("benchmarks file not found", path)

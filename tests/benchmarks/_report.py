@@ -98,9 +98,6 @@ def markdown_table(header: list[str], rows: list[list[object]]) -> str:
     return "\n".join(out)
 
 
-PATCH_NORM_CHOICES = ("none", "center", "standardize")
-
-
 def patch_norm_of(configs, override: str | None = None) -> str | None:
     """The per-patch normalization a run uses: ``override``, else the configs' own ``patch_norm``.
 

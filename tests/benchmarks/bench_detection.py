@@ -43,8 +43,10 @@ from dlsr_torch.detection.fast import FastDetector  # noqa: E402
 from dlsr_torch.evaluation.detection import detection_success, fit_detection_model  # noqa: E402
 from dlsr_torch.evaluation.recognition import _folds, crops_of_dataset  # noqa: E402
 from dlsr_torch.geometry.metric import rectangle_metric  # noqa: E402
+from dlsr_torch.evaluation.tables import patch_norm_suffix  # noqa: E402
+from dlsr_torch.patches import PATCH_NORMS  # noqa: E402
 from dlsr_torch.pipeline import PipelineConfig  # noqa: E402
-from tests.benchmarks._report import PATCH_NORM_CHOICES, markdown_table, patch_norm_of, write_section  # noqa: E402
+from tests.benchmarks._report import markdown_table, patch_norm_of, write_section  # noqa: E402
 
 SECTION = "detection: fast vs exact"
 
@@ -84,7 +86,7 @@ def main() -> None:
                     help="run the fast detectors' coder eagerly (default: compiled, FastDetector(compile=True))")
     ap.add_argument("--min-spacing", type=float, default=1.0,
                     help="min_spacing (px) of the fast detector's third variant, which codes every m-th position of sub-pixel lattices (0: none)")
-    ap.add_argument("--patch-norm", choices=PATCH_NORM_CHOICES,
+    ap.add_argument("--patch-norm", choices=PATCH_NORMS,
                     help="per-patch normalization before ZCA (PipelineConfig.patch_norm), replacing the config's own (default: "
                          "its own); one other than none gets a section of its own")
     ap.add_argument("--random-negatives", type=int, default=20)
@@ -230,8 +232,7 @@ def main() -> None:
     name = SECTION if n_exact else "detection: fast detector alone"
     if (args.split, args.fold) != ("image", 0):
         name += f", {args.split}-wise fold {args.fold}"
-    if args.patch_norm:
-        name += f", patches {'centred' if args.patch_norm == 'center' else 'standardized'} one by one"
+    name += patch_norm_suffix(args.patch_norm)
     write_section(name, body, dry_run=args.quick)
 
 

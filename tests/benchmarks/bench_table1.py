@@ -20,8 +20,10 @@ import torch
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
-from tests.benchmarks._report import PATCH_NORM_CHOICES, patch_norm_of, write_section  # noqa: E402
+from tests.benchmarks._report import patch_norm_of, write_section  # noqa: E402
 from dlsr_torch.cli import add_grid_arguments, grid_from_arguments  # noqa: E402
+from dlsr_torch.evaluation.tables import patch_norm_suffix  # noqa: E402
+from dlsr_torch.patches import PATCH_NORMS  # noqa: E402
 
 
 def main() -> None:
@@ -41,7 +43,7 @@ def main() -> None:
     ap.add_argument("--augment", default="",
                     help="comma-separated symmetry copies of the training crops (turn,mirror; PipelineConfig.augment): "
                          "checkpoints under <out>_<copies>, and a section of its own")
-    ap.add_argument("--patch-norm", choices=PATCH_NORM_CHOICES,
+    ap.add_argument("--patch-norm", choices=PATCH_NORMS,
                     help="per-patch normalization before ZCA (PipelineConfig.patch_norm), replacing the configs' own (default: theirs); runs with one other than none get checkpoints under <out>_<mode> and a section of their own")
     add_grid_arguments(ap, "checkpoints under <out>_grid, and a section of its own: ")  # as `dlsr-grasp cv`
     ap.add_argument("--keep-measured", action="store_true",
@@ -121,7 +123,7 @@ def main() -> None:
         + (f" {args.note}" if args.note else "")
     )
     title = (f"recognition: Table 1, {args.split}-wise" + (", with symmetry copies" if augment else "")
-             + (f", patches {'centred' if args.patch_norm == 'center' else 'standardized'} one by one" if args.patch_norm else "")
+             + patch_norm_suffix(args.patch_norm)
              + (", " + " and ".join("copies" if n == "augment" else n for n in searched) + " chosen on the inner folds" if searched else ""))
     write_section(title, body, dry_run=args.quick or args.dry_run)
 

@@ -31,9 +31,10 @@ sys.path.insert(0, str(ROOT))
 
 from dlsr_torch.data import CornellDataset  # noqa: E402
 from dlsr_torch.evaluation.detection import detection_cross_validation  # noqa: E402
-from dlsr_torch.evaluation.tables import CODER_LABELS, LEARNER_LABELS  # noqa: E402
+from dlsr_torch.evaluation.tables import CODER_LABELS, LEARNER_LABELS, patch_norm_suffix  # noqa: E402
+from dlsr_torch.patches import PATCH_NORMS  # noqa: E402
 from dlsr_torch.pipeline import ROTATED_NEGATIVE_TURNS_DEG, PipelineConfig  # noqa: E402
-from tests.benchmarks._report import PATCH_NORM_CHOICES, markdown_table, patch_norm_of, read_section, write_section  # noqa: E402
+from tests.benchmarks._report import markdown_table, patch_norm_of, read_section, write_section  # noqa: E402
 
 SELECTED = ("nkm_n", "rp_n", "gsvq_st", "nkm_lars", "odl0_n")
 PAPER = {"image": 89.40, "object": 88.79}
@@ -127,7 +128,7 @@ def main() -> None:
                     help="comma-separated symmetry copies of every training crop (turn,mirror; PipelineConfig.augment)")
     ap.add_argument("--compare-augment", action="store_true",
                     help="also report, as other rows, the runs without (or with) the --augment copies (as far as their checkpoints went)")
-    ap.add_argument("--patch-norm", choices=PATCH_NORM_CHOICES,
+    ap.add_argument("--patch-norm", choices=PATCH_NORMS,
                     help="per-patch normalization before ZCA (PipelineConfig.patch_norm), replacing the configs' own (default: theirs); runs with one other than none get checkpoints under <out>_<mode> and a section of their own")
     ap.add_argument("--proposals", type=int, default=0,
                     help="run the LARS / masked rows as a cascade: a proposal model ranks the grid, the model re-scores its "
@@ -250,7 +251,7 @@ def main() -> None:
     kept = ""
     # runs with symmetry copies get a section of their own: the main sections' rows are relative to their main run
     title = (f"detection: Table 2, {args.split}-wise" + (", with symmetry copies" if augment else "")
-             + (f", patches {'centred' if args.patch_norm == 'center' else 'standardized'} one by one" if args.patch_norm else ""))
+             + patch_norm_suffix(args.patch_norm))
     if args.keep_measured:
         rows, kept_labels = _keep_measured(rows, head, title)
         if kept_labels:
