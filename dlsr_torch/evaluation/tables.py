@@ -30,6 +30,8 @@ __all__ = [
     "table_markdown",
     "parse_table_markdown",
     "read_benchmark_tables",
+    "PATCH_NORM_SUFFIXES",
+    "patch_norm_suffix",
     "table1_comparison",
     "comparison_markdown",
     "run_dictionary_size_sweep",
