@@ -169,6 +169,7 @@ def load_into_torchvision(
     from dlsr_torch.export.conv import to_conv2d
 
     layer = as_layer(layer, without_patch_norm=without_patch_norm)
+    mode_of_patches = patch_norm_of(layer)
     names = channel_names(layer)
     target = _submodule(model, conv, nn.Conv2d, "conv")
     norm = _submodule(model, bn, nn.BatchNorm2d, "bn") if bn is not None else None
@@ -245,7 +246,7 @@ def load_into_torchvision(
         "padding": list(target.padding) if not isinstance(target.padding, str) else target.padding,
         "input_mean": mean_in.tolist(),
         "input_std": std_in.tolist(),
-        "without_patch_norm": patch_norm_of(layer) if patch_norm_of(layer) != "none" else None,
+        "without_patch_norm": None if mode_of_patches == "none" else mode_of_patches,
     }
 
 

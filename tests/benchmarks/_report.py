@@ -98,7 +98,7 @@ def markdown_table(header: list[str], rows: list[list[object]]) -> str:
     return "\n".join(out)
 
 
-def patch_norm_of(configs, override: str | None = None) -> str | None:
+def section_patch_norm(configs, override: str | None = None) -> str | None:
     """The per-patch normalization a run uses: ``override``, else the configs' own ``patch_norm``.
 
     Sections and checkpoint folders are named after it (None for ``"none"``, the paper's setting:

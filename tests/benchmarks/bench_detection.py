@@ -46,7 +46,7 @@ from dlsr_torch.geometry.metric import rectangle_metric  # noqa: E402
 from dlsr_torch.evaluation.tables import patch_norm_suffix  # noqa: E402
 from dlsr_torch.patches import PATCH_NORMS  # noqa: E402
 from dlsr_torch.pipeline import PipelineConfig  # noqa: E402
-from tests.benchmarks._report import markdown_table, patch_norm_of, write_section  # noqa: E402
+from tests.benchmarks._report import markdown_table, section_patch_norm, write_section  # noqa: E402
 
 SECTION = "detection: fast vs exact"
 
@@ -100,7 +100,7 @@ def main() -> None:
 
     ds = CornellDataset(args.root)
     cfg = PipelineConfig.from_yaml(ROOT / "configs" / "recognition" / f"{args.config}.yaml").replace(random_negatives=args.random_negatives)
-    args.patch_norm = patch_norm_of([cfg], args.patch_norm)  # from here on: None for the paper's setting
+    args.patch_norm = section_patch_norm([cfg], args.patch_norm)  # from here on: None for the paper's setting
     cfg = cfg.replace(patch_norm=args.patch_norm or "none")
     grid = {"stride": 10, "sizes": tuple(range(10, 91, 10)), "angles_deg": tuple(range(0, 166, 15))}
     if args.quick:

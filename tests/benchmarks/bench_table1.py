@@ -20,7 +20,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
-from tests.benchmarks._report import patch_norm_of, write_section  # noqa: E402
+from tests.benchmarks._report import section_patch_norm, write_section  # noqa: E402
 from dlsr_torch.cli import add_grid_arguments, grid_from_arguments  # noqa: E402
 from dlsr_torch.evaluation.tables import patch_norm_suffix  # noqa: E402
 from dlsr_torch.patches import PATCH_NORMS  # noqa: E402
@@ -64,7 +64,7 @@ def main() -> None:
         args.out += "_" + "_".join(configs[next(iter(configs))].augment)
     if args.patch_norm:
         configs = {k: v.replace(patch_norm=args.patch_norm) for k, v in configs.items()}
-    args.patch_norm = patch_norm_of(configs.values())  # from here on: None for the paper's setting
+    args.patch_norm = section_patch_norm(configs.values())  # from here on: None for the paper's setting
     if args.patch_norm:
         args.out += "_" + args.patch_norm
     grid = grid_from_arguments(args)

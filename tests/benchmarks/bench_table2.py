@@ -34,7 +34,7 @@ from dlsr_torch.evaluation.detection import detection_cross_validation  # noqa: 
 from dlsr_torch.evaluation.tables import CODER_LABELS, LEARNER_LABELS, patch_norm_suffix  # noqa: E402
 from dlsr_torch.patches import PATCH_NORMS  # noqa: E402
 from dlsr_torch.pipeline import ROTATED_NEGATIVE_TURNS_DEG, PipelineConfig  # noqa: E402
-from tests.benchmarks._report import markdown_table, patch_norm_of, read_section, write_section  # noqa: E402
+from tests.benchmarks._report import markdown_table, read_section, section_patch_norm, write_section  # noqa: E402
 
 SELECTED = ("nkm_n", "rp_n", "gsvq_st", "nkm_lars", "odl0_n")
 PAPER = {"image": 89.40, "object": 88.79}
@@ -148,7 +148,7 @@ def main() -> None:
     ds = CornellDataset(args.root)
     names = args.only.split(",")
     base = {name: PipelineConfig.from_yaml(ROOT / "configs" / "recognition" / f"{name}.yaml") for name in names}
-    args.patch_norm = patch_norm_of(base.values(), args.patch_norm)  # from here on: None for the paper's setting
+    args.patch_norm = section_patch_norm(base.values(), args.patch_norm)  # from here on: None for the paper's setting
     if args.keep_measured and args.patch_norm:
         raise SystemExit("--keep-measured keeps rows of the main Table 2 sections, not of the --patch-norm ones")
     out = Path(args.out + (f"_{args.patch_norm}" if args.patch_norm else ""))
