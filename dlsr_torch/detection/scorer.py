@@ -189,8 +189,42 @@ def _coder_scores(
     return w @ quad_pos
 
 
+def _norm_columns(w: torch.Tensor, bias: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """KMT's whitened-patch columns, as few as the rows' rank: the same ``‖y‖²`` from fewer outputs.
+
+    KMT reads the whitened patch ``y = x W_y + b_y`` only through ``‖y‖²``. When the rows ``x``
+    are shorter than ``y`` (``D < P``: the gray channel folded onto R, G, B leaves ``D = 7 p²``
+    of ``P = 8 p²``), the thin QR ``W_yᵀ = Q R`` (``Q`` ``(P, D)`` orthonormal columns) gives
+    ``‖y‖² = ‖x Rᵀ + Qᵀ b_y‖² + ‖b_y - Q Qᵀ b_y‖²``: ``D`` columns ``Rᵀ`` with bias ``Qᵀ b_y``,
+    and the constant moved into the correlation columns' bias (they hold ``‖d_k‖² - 2 a_k``, to
+    which ``‖y‖²`` is added). Done in float64.
+
+    Args:
+        w: ``(C', p, p, K + P)`` weights in conv order (KMT: the first ``K`` columns the
+            correlations, the rest ``W_y``).
+        bias: ``(K + P,)``.
+        k: ``K``.
+
+    Returns:
+        ``(C', p, p, K + D')`` weights and ``(K + D',)`` bias, ``D' = min(D, P)``; unchanged when
+        ``D >= P``.
+    """
+    shape = w.shape
+    d_in = shape[0] * shape[1] * shape[2]
+    if shape[-1] - k <= d_in:
+        return w, bias
+    w_y = w[..., k:].reshape(d_in, -1).double()  # (D, P)
+    q, r = torch.linalg.qr(w_y.T)  # (P, D), (D, D)
+    b_y = bias[k:].double()
+    qb = q.T @ b_y
+    rest = (b_y - q @ qb).square().sum()  # the part of b_y that no row reaches
+    w = torch.cat([w[..., :k], r.T.reshape(*shape[:3], d_in).to(w.dtype)], dim=-1)
+    return w, torch.cat([bias[:k] + rest.to(bias.dtype), qb.to(bias.dtype)])
+
+
 def _coder_scores_functional(
-    both: torch.Tensor, bias: torch.Tensor, quad_pos: torch.Tensor, quad_neg: torch.Tensor, name: str, k: int, tau: float
+    both: torch.Tensor, bias: torch.Tensor, quad_pos: torch.Tensor, quad_neg: torch.Tensor, name: str, k: int, tau: float,
+    biased: bool = True,
 ) -> torch.Tensor:
     """:func:`_coder_scores` written without in-place ops or ``out=``, the form
     ``torch.compile`` fuses best (the in-place one compiles to about half the gain).
@@ -199,8 +233,13 @@ def _coder_scores_functional(
     weights: inductor then fuses them into the loop that makes the codes, and the ``(n, K)``
     codes are never written out. A product this thin is a slow matmul that reads them back
     (2026-12-17, 1 thread, 8192 rows, K = 300: KMT 2.5 against 3.1 ms on a quiet core, 2.9
-    against 7.9 ms beside two other jobs)."""
-    f = both.float() + bias if both.dtype == torch.bfloat16 else both
+    against 7.9 ms beside two other jobs).
+
+    ``biased=False``: ``both`` is a float32/64 product without its bias, added here in the same
+    fused loop (the float32 path then runs ``rows @ W`` instead of ``addmm``, which first
+    copies the bias into every row of the ``(n, K [+ P])`` output: one pass less; eager, the
+    bias is one in-place pass before :func:`_coder_scores`)."""
+    f = both.float() + bias if biased is False or both.dtype == torch.bfloat16 else both
     corr = f[:, :k]
     quads = range(quad_pos.shape[1])
     if name == "st":
@@ -602,6 +641,8 @@ class QuadrantScoreNet(nn.Module):
 
         ``gray``: for rows without the gray channel (channel 3; :meth:`_gray_folds`): its
         weights are added to R, G and B's times the BT.601 weights, ``C - 1`` channels left.
+        For KMT the ``P`` columns of the whitened patch then give way to ``(C - 1) p²`` that
+        give the same ``‖y‖²`` (:func:`_norm_columns`).
 
         Derived from the buffers on first use and again whenever one of them changed
         (``load_state_dict``, ``.to``)."""
@@ -622,6 +663,8 @@ class QuadrantScoreNet(nn.Module):
             w = w.reshape(c, p, p, -1)
             if gray:  # x_gray = Σ g_c x_c: its weights move onto R, G, B
                 w = torch.cat([w[:3] + torch.tensor(_GRAY_WEIGHTS, dtype=w.dtype, device=w.device)[:, None, None, None] * w[3], w[4:]])
+                if self.coder.name == "kmt":
+                    w, bias = _norm_columns(w, bias, k)
             if precision == "bf16x3":
                 # zero columns up to a multiple of 32 outputs: AMX tiles are 32 bf16 wide, and
                 # ragged widths run ~1.3x slower (zero outputs add nothing to ||y||^2)
@@ -638,15 +681,19 @@ class QuadrantScoreNet(nn.Module):
             cache[key] = (bias, w.reshape(-1, w.shape[-1]).contiguous(), quad[:, :k].T.contiguous(), quad[:, k:].T.contiguous())
         return cache[key]
 
-    def _folded(self, rows: torch.Tensor, precision: str, turned: bool = False, gray: bool = False) -> torch.Tensor:
+    def _folded(self, rows: torch.Tensor, precision: str, turned: bool = False, gray: bool = False, biased: bool = True) -> torch.Tensor:
         """``x W + b`` ``(n, K [+ P])`` (``turned``: ``(n, 2 (K [+ P]))``, the patch then the
         patch turned), float32/64, of gathered rows (see :meth:`_row_weights`); for ``"bf16x3"``
         the bfloat16 product ``x W`` alone: :meth:`_scores_of` adds ``b`` to the column blocks it
-        reads as it converts them to float32 (one pass each)."""
+        reads as it converts them to float32 (one pass each). ``biased=False`` (``"float32"``,
+        ``"bf16"``): ``x W`` alone too, for the coder to add ``b`` (:meth:`_orientation_scores`)."""
         bias, w, _, _ = self._row_weights(precision, turned, gray)
         k = self.n_atoms
         if precision == "bf16x3":
             return rows @ w
+        if not biased and precision in ("float32", "bf16"):
+            with matmul_precision(precision):
+                return rows @ w
         if precision == "mixed" and self.coder.name == "kmt":
             # correlations in float32; the whitened patch, needed only for ||y||^2 (a shift
             # common to all K distances, which mean(z) - z_k mostly cancels), in bf16
@@ -661,31 +708,38 @@ class QuadrantScoreNet(nn.Module):
         with matmul_precision("bf16" if precision == "bf16" else "float32"):
             return torch.addmm(bias, rows, w)
 
-    def _scores_of(self, both: torch.Tensor, precision: str, compiled: bool = False, turned: bool = False) -> torch.Tensor:
-        """Coder, polarity split and quadrant weights on the :meth:`_folded` output: ``(n, 4)``
-        (``turned``: ``(n, 8)``, one half of the columns after the other); ST and KMT through
-        :func:`_coder_scores` (compiled when ``compiled``, see :func:`compiled_coder_scores`)."""
-        bias = self._row_weights(precision)[0]
+    def _scores_of(self, both: torch.Tensor, precision: str, compiled: bool = False, turned: bool = False,
+                   gray: bool = False, biased: bool = True) -> torch.Tensor:
+        """Coder, polarity split and quadrant weights on the :meth:`_folded` output (of rows with
+        ``gray`` folded or not, ``biased`` or not): ``(n, 4)`` (``turned``: ``(n, 8)``, one half of
+        the columns after the other); ST and KMT through :func:`_coder_scores` (compiled when
+        ``compiled``, see :func:`compiled_coder_scores`)."""
+        bias = self._row_weights(precision, False, gray)[0]
         if turned:
             # each row is [patch | turned patch] with the same bias: as (2 n, K [+ P]) rows, one
             # contiguous pass (two strided halves run ~20 % slower)
             n = both.shape[0]
-            return self._orientation_scores(both.reshape(2 * n, -1), bias, precision, compiled).reshape(n, 8)
-        return self._orientation_scores(both, bias, precision, compiled)
+            return self._orientation_scores(both.reshape(2 * n, -1), bias, precision, compiled, biased).reshape(n, 8)
+        return self._orientation_scores(both, bias, precision, compiled, biased)
 
-    def _orientation_scores(self, both: torch.Tensor, bias: torch.Tensor, precision: str, compiled: bool) -> torch.Tensor:
+    def _orientation_scores(self, both: torch.Tensor, bias: torch.Tensor, precision: str, compiled: bool,
+                            biased: bool = True) -> torch.Tensor:
         """:meth:`_scores_of` of rows of one patch orientation each: ``both`` ``(n, K [+ P] + pad)``
-        and its ``bias``."""
+        and its ``bias`` (not yet added when ``biased`` is False)."""
         name, k = self.coder.name, self.n_atoms
         _, _, quad_pos, quad_neg = self._row_weights(precision)
         if name in ("st", "kmt"):
             fn = compiled_coder_scores() if compiled else None
             if fn is not None:
                 try:
-                    return fn(both, bias, quad_pos, quad_neg, name, k, float(self.coder.tau))
+                    return fn(both, bias, quad_pos, quad_neg, name, k, float(self.coder.tau), biased)
                 except Exception as err:  # noqa: BLE001 - no working compiler: warn once, then eager
                     _compile_failed(err)
+            if not biased and both.dtype != torch.bfloat16:
+                both = both.add_(bias)
             return _coder_scores(both, bias, quad_pos, quad_neg, name, k, float(self.coder.tau))
+        if not biased and both.dtype != torch.bfloat16:
+            both = both.add_(bias)
         corr = _biased_block(both, bias, 0, k)
         from dlsr_torch.coding.omp import _gram_rows, _omp_kernel
 
@@ -790,6 +844,9 @@ class QuadrantScoreNet(nn.Module):
         # any valid sample in the p x p patch: a box count (two running sums), read at the positions
         any_valid = (count > 0).to(samples.dtype)
         out = torch.empty(rows.shape[0], 8 if turned else 4, dtype=samples.dtype, device=samples.device)
+        # ST / KMT add the bias after a plain matmul: fused into the compiled loop, or one
+        # in-place pass when eager (the same numbers whether compiling works or fell back)
+        fuse_bias = self.coder.name in ("st", "kmt") and precision in ("float32", "bf16")
         for c0 in range(0, rows.shape[0], chunk):
             b = base[c0 : c0 + chunk]
             n = b.shape[0]
@@ -805,7 +862,8 @@ class QuadrantScoreNet(nn.Module):
                 buf = std_rows(buf, split)  # exact for fully valid patches; rebuild() redoes the others
             if rebuild is not None:
                 rebuild(buf, b, c0, n, split)
-            scores = self._scores_of(self._folded(buf, precision, turned, gray), precision, compiled, turned)
+            both = self._folded(buf, precision, turned, gray, biased=not fuse_bias)
+            scores = self._scores_of(both, precision, compiled, turned, gray, biased=not fuse_bias)
             out[c0 : c0 + n] = scores[:n].to(out.dtype) * any_valid[c0 : c0 + n, None]
         return out
 

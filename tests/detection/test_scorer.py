@@ -11,7 +11,7 @@ from dlsr_torch.coding import kmeans_triangle
 from dlsr_torch.coding.natural import Coder
 from dlsr_torch.detection.fast import FastDetector
 from dlsr_torch.detection.folding import svm_quadrant_weights
-from dlsr_torch.detection.scorer import EXPORTABLE_CODERS, QuadrantScoreNet, kmeans_triangle_maps, quadrant_scores
+from dlsr_torch.detection.scorer import EXPORTABLE_CODERS, QuadrantScoreNet, _has_bf16_matmul, kmeans_triangle_maps, quadrant_scores
 from dlsr_torch.errors import ConfigError, NotFittedError, ShapeError
 from dlsr_torch.pipeline import GraspRecognizer
 
@@ -264,9 +264,10 @@ def test_bf16x3_beats_bf16_on_real_cornell_filters(cornell_root):
         wins = F.avg_pool2d(torch.stack([got, ref]), 19, stride=1) * 361  # the 24 x 24 crops' sums
         return float((wins[0] - wins[1]).abs().max() / wins[1].abs().max())
 
-    split, plain = window_error("bf16x3"), window_error("bf16")
+    split = window_error("bf16x3")
     assert split < 1e-3
-    assert split < 0.25 * plain
+    if _has_bf16_matmul():  # elsewhere oneDNN's bfloat16 math mode runs float32 (AVX2 CPUs)
+        assert split < 0.25 * window_error("bf16")
     assert window_error("float32") < 1e-5
 
 
@@ -371,6 +372,27 @@ def test_runs_over_many_images_compile_by_default(tiny_model, tiny_dataset, monk
     assert seen[-1] is False
 
 
+def test_norm_columns_keep_the_norm_with_fewer_outputs():
+    """KMT's whitened-patch columns for rows of rank D < P: D columns and a constant give the
+    same ||y||^2, and the correlation columns are untouched but for that constant."""
+    from dlsr_torch.detection.scorer import _norm_columns
+
+    g = torch.Generator().manual_seed(0)
+    k, c, p, n_out = 5, 3, 2, 17  # D = 12 rows' entries, P = 17 whitened entries
+    w = torch.randn(c, p, p, k + n_out, generator=g, dtype=torch.float64)
+    bias = torch.randn(k + n_out, generator=g, dtype=torch.float64)
+    x = torch.randn(50, c * p * p, generator=g, dtype=torch.float64)
+    w2, b2 = _norm_columns(w, bias, k)
+    assert w2.shape == (c, p, p, k + c * p * p) and b2.shape == (k + c * p * p,)
+    before, after = x @ w.reshape(-1, k + n_out) + bias, x @ w2.reshape(-1, w2.shape[-1]) + b2
+    torch.testing.assert_close(after[:, :k] + after[:, k:].square().sum(1, keepdim=True),
+                               before[:, :k] + before[:, k:].square().sum(1, keepdim=True), rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(w2[..., :k], w[..., :k], rtol=0, atol=0)
+    # rows as long as y: nothing to gain, unchanged
+    same, same_b = _norm_columns(w[..., : k + c * p * p], bias[: k + c * p * p], k)
+    assert torch.equal(same, w[..., : k + c * p * p]) and torch.equal(same_b, bias[: k + c * p * p])
+
+
 def test_gray_channel_folds_into_rgb_when_it_is_their_mix(tiny_model, tiny_dataset, monkeypatch):
     """Samples from rgbd_to_channels have gray = BT.601 mix of R, G, B: the matmul path drops
     the channel (weights moved onto R, G, B) with the same scores; samples that break the
@@ -393,6 +415,8 @@ def test_gray_channel_folds_into_rgb_when_it_is_their_mix(tiny_model, tiny_datas
     rows, cols = torch.meshgrid(torch.arange(ref.shape[1]), torch.arange(ref.shape[2]), indexing="ij")
     rows, cols = rows.reshape(-1), cols.reshape(-1)
     folded = net.score_positions(x, v, rows, cols, turned=True)
+    # KMT: the norm columns shrink to the folded rows' 7 p^2 entries (_norm_columns)
+    assert net._row_weights("float32", gray=True)[1].shape == (7 * 36, net.n_atoms + 7 * 36)
     scale = ref.abs().max().item()
     torch.testing.assert_close(folded[:, :4], ref[:, rows, cols].T, rtol=0, atol=1e-10 * scale)
     monkeypatch.setattr(QuadrantScoreNet, "_gray_folds", lambda self, x: False)
