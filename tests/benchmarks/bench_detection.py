@@ -20,7 +20,9 @@ images only, with the same random, mined and detector-mined negatives and size p
     python tests/benchmarks/bench_detection.py --quick    # smoke run (K=32, coarse grid), prints only
 
 A run on another fold (``--fold 1``, ``--split object``) writes a section of its own, named after
-the fold, so the sections of several folds' runs stand side by side.
+the fold, so the sections of several folds' runs stand side by side; so does a run whose fast
+detector takes a matmul path other than bf16x3 (a CPU without AMX: ``float32``), since the two
+paths' speeds are not comparable.
 """
 
 from __future__ import annotations
@@ -221,7 +223,8 @@ def main() -> None:
         "0.42 px, ~5.8 positions per image pixel, windows that do not overlap at a 10 px stride) dominates. Per coded "
         "position it runs the folded matmul (K + P outputs for KMT; GFLOP / matmul rate is its floor, 3x the GFLOP in "
         "bfloat16 for bf16x3; the GFLOP count all 8 channels, and on Cornell samples the matmul leaves the gray channel "
-        "out, 7/8 of the conv's depth, since gray is the BT.601 mix of R, G, B), the patch gather, and the coder's "
+        "out, 7/8 of the conv's depth, since gray is the BT.601 mix of R, G, B, and KMT's norm columns then shrink from "
+        "P to 7 p^2), the patch gather, and the coder's "
         "elementwise steps (distances, square roots, means); "
         "per map, the summed-area tables and the window sums. With bf16x3 the matmul is no longer most of the time. "
         "The exact detector codes 361 patches for every one of the 81 (w, h) pairs of every centre and angle; the fast "
@@ -232,6 +235,9 @@ def main() -> None:
     name = SECTION if n_exact else "detection: fast detector alone"
     if (args.split, args.fold) != ("image", 0):
         name += f", {args.split}-wise fold {args.fold}"
+    # the matmul path differs by CPU (bf16x3 with AMX, float32 without): each its own section
+    if fast.precision != "bf16x3":
+        name += f", {fast.precision} matmul"
     name += patch_norm_suffix(args.patch_norm)
     write_section(name, body, dry_run=args.quick)
 
