@@ -248,9 +248,10 @@ def quadrant_window_sums(
     """:func:`quadrant_box_sums` with ``diagonal=True`` on one channel-last table of four
     per-quadrant maps, in a single gather: the fast detector's window sums.
 
-    The 16 boxes (four per quadrant, the ½-weight centre line as the mean of two intervals) of
-    all ``N`` windows are read with one ``take`` of ``N x 64`` corners, and no copy of the table
-    is made, where :func:`quadrant_box_sums` gathers every channel of every box and makes the
+    The four boxes of each quadrant (the ½-weight centre line as the mean of two intervals per
+    axis) share their corners: each quadrant is a signed sum of ``3 x 3`` table entries, so all
+    ``N`` windows are read with one ``take`` of ``N x 36`` entries, and no copy of the table is
+    made, where :func:`quadrant_box_sums` gathers every channel of every box and makes the
     table channel-last first.
 
     Args:
@@ -281,19 +282,25 @@ def quadrant_window_sums(
     if top.numel() and (int(top.min()) < 0 or int(left.min()) < 0 or int(top.max()) + n >= h1 or int(left.max()) + n >= w1):
         raise ValueError(f"windows of {n} positions must lie inside the {h1 - 1} x {w1 - 1} map")
     dev = table.device
-    # the four intervals of each axis: first half (two, for the centre line), then second half
-    a = torch.tensor([0, 0, n1, n1 + e], device=dev)
-    b = torch.tensor([n1, n1 + e, n, n], device=dev)
+    # each axis has four boundaries, 0, n1, n1 + e and n (window-relative), clamped to the valid
+    # range: the first half is the mean of [b0, b1) and [b0, b2), the second of [b1, b3) and
+    # [b2, b3). Summed over its two intervals, a half reads the table at three boundaries with
+    # the signs u = (-2, 1, 1) (first half, b0 b1 b2) or (-1, -1, 2) (second half, b1 b2 b3),
+    # so a quadrant is 1/4 of a 3 x 3 corner sum weighted u_row u_col: 36 reads per window
+    cuts = torch.tensor([0, n1, n1 + e, n], device=dev)
 
-    def ends(origin, lo, hi):  # (N, 4, 2): start and end of each interval, empty rather than negative
+    def bounds(origin, lo, hi):  # (N, 3, 2): each half's three boundaries, as table indices
         lo, hi = lo.long().clamp(0, n)[:, None], hi.long().clamp(0, n)[:, None]
-        start = torch.maximum(lo, a)
-        return origin[:, None, None] + torch.stack([start, torch.maximum(torch.minimum(hi, b), start)], dim=-1)
+        b = origin[:, None] + torch.minimum(torch.maximum(cuts, lo), hi)
+        return torch.stack([b[:, :3], b[:, 1:]], dim=2)
 
-    ys, xs = ends(top, r_lo, r_hi), ends(left, c_lo, c_hi)
-    quadrant = (2 * (torch.arange(4, device=dev) // 2)[:, None] + torch.arange(4, device=dev)[None, :] // 2)  # (4 row, 4 col) intervals
-    idx = (ys[:, :, None, :, None] * w1 + xs[:, None, :, None, :]) * 4 + quadrant[None, :, :, None, None]  # (N, 4, 4, 2, 2)
+    ys, xs = bounds(top, r_lo, r_hi), bounds(left, c_lo, c_hi)
+    quadrant = torch.arange(4, device=dev).reshape(2, 2)  # (row half, col half)
+    idx = (ys[:, :, None, :, None] * w1 + xs[:, None, :, None, :]) * 4 + quadrant  # (N, 3 row, 3 col, 2, 2)
     corners = table.reshape(-1).take(idx) if table.is_contiguous() else table.contiguous().reshape(-1).take(idx)
-    # box = T[y1, x1] - T[y0, x1] - T[y1, x0] + T[y0, x0]
-    boxes = corners[..., 1, 1] - corners[..., 0, 1] - corners[..., 1, 0] + corners[..., 0, 0]  # (N, 4, 4)
-    return 0.25 * boxes.reshape(-1, 2, 2, 2, 2).sum(dim=(2, 4)).reshape(-1, 4)
+    u = torch.tensor([[-2.0, -1.0], [1.0, -1.0], [1.0, 2.0]], dtype=table.dtype, device=dev)  # (boundary, half)
+    # rows first, then columns, each left to right: an empty range (equal boundaries) sums to
+    # exactly 0 ((-2a + a) + a, (-a - a) + 2a)
+    ur, uc = u[:, :, None], u[:, None, :]
+    by_col = corners[:, 0] * ur[0] + corners[:, 1] * ur[1] + corners[:, 2] * ur[2]  # (N, 3 col, 2, 2)
+    return (0.25 * (by_col[:, 0] * uc[0] + by_col[:, 1] * uc[1] + by_col[:, 2] * uc[2])).reshape(-1, 4)
