@@ -681,19 +681,23 @@ class QuadrantScoreNet(nn.Module):
             cache[key] = (bias, w.reshape(-1, w.shape[-1]).contiguous(), quad[:, :k].T.contiguous(), quad[:, k:].T.contiguous())
         return cache[key]
 
-    def _folded(self, rows: torch.Tensor, precision: str, turned: bool = False, gray: bool = False, biased: bool = True) -> torch.Tensor:
+    def _folded(self, rows: torch.Tensor, precision: str, turned: bool = False, gray: bool = False, biased: bool = True,
+                out: torch.Tensor | None = None) -> torch.Tensor:
         """``x W + b`` ``(n, K [+ P])`` (``turned``: ``(n, 2 (K [+ P]))``, the patch then the
         patch turned), float32/64, of gathered rows (see :meth:`_row_weights`); for ``"bf16x3"``
         the bfloat16 product ``x W`` alone: :meth:`_scores_of` adds ``b`` to the column blocks it
         reads as it converts them to float32 (one pass each). ``biased=False`` (``"float32"``,
-        ``"bf16"``): ``x W`` alone too, for the coder to add ``b`` (:meth:`_orientation_scores`)."""
+        ``"bf16"``): ``x W`` alone too, for the coder to add ``b`` (:meth:`_orientation_scores`).
+        ``out``: a buffer of the product's shape and dtype to write it into (``"mixed"`` ignores
+        it), which :meth:`score_positions` reuses for all its chunks: a fresh output of several
+        MB per matmul is paged in by the matmul itself, 5-13 % of its time (AVX2, 2 threads)."""
         bias, w, _, _ = self._row_weights(precision, turned, gray)
         k = self.n_atoms
         if precision == "bf16x3":
-            return rows @ w
+            return torch.mm(rows, w, out=out) if out is not None else rows @ w
         if not biased and precision in ("float32", "bf16"):
             with matmul_precision(precision):
-                return rows @ w
+                return torch.mm(rows, w, out=out) if out is not None else rows @ w
         if precision == "mixed" and self.coder.name == "kmt":
             # correlations in float32; the whitened patch, needed only for ||y||^2 (a shift
             # common to all K distances, which mean(z) - z_k mostly cancels), in bf16
@@ -706,7 +710,7 @@ class QuadrantScoreNet(nn.Module):
                     both[:, y] = torch.addmm(bias[y], rows, w[:, y])
             return both
         with matmul_precision("bf16" if precision == "bf16" else "float32"):
-            return torch.addmm(bias, rows, w)
+            return torch.addmm(bias, rows, w, out=out) if out is not None else torch.addmm(bias, rows, w)
 
     def _scores_of(self, both: torch.Tensor, precision: str, compiled: bool = False, turned: bool = False,
                    gray: bool = False, biased: bool = True) -> torch.Tensor:
@@ -847,6 +851,11 @@ class QuadrantScoreNet(nn.Module):
         # ST / KMT add the bias after a plain matmul: fused into the compiled loop, or one
         # in-place pass when eager (the same numbers whether compiling works or fell back)
         fuse_bias = self.coder.name in ("st", "kmt") and precision in ("float32", "bf16")
+        # one rows buffer and one product buffer for all chunks (the first chunk is the largest)
+        n_max = -(-min(chunk, rows.shape[0]) // _ROW_QUANTUM) * _ROW_QUANTUM
+        rows_all = torch.empty(n_max, p * run, dtype=x.dtype if standardize else row_dtype, device=x.device)
+        width = self._row_weights(precision, turned, gray)[1].shape[1]
+        prod_all = None if precision == "mixed" else torch.empty(n_max, width, dtype=row_dtype, device=x.device)
         for c0 in range(0, rows.shape[0], chunk):
             b = base[c0 : c0 + chunk]
             n = b.shape[0]
@@ -855,14 +864,15 @@ class QuadrantScoreNet(nn.Module):
             n_pad = -(-n // _ROW_QUANTUM) * _ROW_QUANTUM
             if n_pad > n:
                 b = torch.cat([b, b[:1].expand(n_pad - n)])
-            buf = torch.empty(n_pad, p * run, dtype=x.dtype if standardize else row_dtype, device=x.device)
+            buf = rows_all[:n_pad]
             for i, slab in enumerate(slabs):
                 torch.index_select(slab, 0, b, out=buf[:, i * run : (i + 1) * run])
             if standardize:
                 buf = std_rows(buf, split)  # exact for fully valid patches; rebuild() redoes the others
             if rebuild is not None:
                 rebuild(buf, b, c0, n, split)
-            both = self._folded(buf, precision, turned, gray, biased=not fuse_bias)
+            both = self._folded(buf, precision, turned, gray, biased=not fuse_bias,
+                                out=None if prod_all is None else prod_all[:n_pad])
             scores = self._scores_of(both, precision, compiled, turned, gray, biased=not fuse_bias)
             out[c0 : c0 + n] = scores[:n].to(out.dtype) * any_valid[c0 : c0 + n, None]
         return out
