@@ -223,8 +223,7 @@ def _norm_columns(w: torch.Tensor, bias: torch.Tensor, k: int) -> tuple[torch.Te
 
 
 def _coder_scores_functional(
-    both: torch.Tensor, bias: torch.Tensor, quad_pos: torch.Tensor, quad_neg: torch.Tensor, name: str, k: int, tau: float,
-    biased: bool = True,
+    both: torch.Tensor, bias: torch.Tensor, quad_pos: torch.Tensor, quad_neg: torch.Tensor, name: str, k: int, tau: float
 ) -> torch.Tensor:
     """:func:`_coder_scores` written without in-place ops or ``out=``, the form
     ``torch.compile`` fuses best (the in-place one compiles to about half the gain).
@@ -235,11 +234,10 @@ def _coder_scores_functional(
     (2026-12-17, 1 thread, 8192 rows, K = 300: KMT 2.5 against 3.1 ms on a quiet core, 2.9
     against 7.9 ms beside two other jobs).
 
-    ``biased=False``: ``both`` is a float32/64 product without its bias, added here in the same
-    fused loop (the float32 path then runs ``rows @ W`` instead of ``addmm``, which first
-    copies the bias into every row of the ``(n, K [+ P])`` output: one pass less; eager, the
-    bias is one in-place pass before :func:`_coder_scores`)."""
-    f = both.float() + bias if biased is False or both.dtype == torch.bfloat16 else both
+    The float32 product comes with its bias (``addmm``): adding it here instead, after a plain
+    ``mm``, was slower on an AVX2 CPU (2 threads, 4096 rows: 21.9 against 20.3 ms for matmul
+    and coder together), as ``mm`` ran slower than ``addmm`` into the same buffer."""
+    f = both.float() + bias if both.dtype == torch.bfloat16 else both
     corr = f[:, :k]
     quads = range(quad_pos.shape[1])
     if name == "st":
@@ -681,23 +679,18 @@ class QuadrantScoreNet(nn.Module):
             cache[key] = (bias, w.reshape(-1, w.shape[-1]).contiguous(), quad[:, :k].T.contiguous(), quad[:, k:].T.contiguous())
         return cache[key]
 
-    def _folded(self, rows: torch.Tensor, precision: str, turned: bool = False, gray: bool = False, biased: bool = True,
+    def _folded(self, rows: torch.Tensor, precision: str, turned: bool = False, gray: bool = False,
                 out: torch.Tensor | None = None) -> torch.Tensor:
         """``x W + b`` ``(n, K [+ P])`` (``turned``: ``(n, 2 (K [+ P]))``, the patch then the
         patch turned), float32/64, of gathered rows (see :meth:`_row_weights`); for ``"bf16x3"``
         the bfloat16 product ``x W`` alone: :meth:`_scores_of` adds ``b`` to the column blocks it
-        reads as it converts them to float32 (one pass each). ``biased=False`` (``"float32"``,
-        ``"bf16"``): ``x W`` alone too, for the coder to add ``b`` (:meth:`_orientation_scores`).
-        ``out``: a buffer of the product's shape and dtype to write it into (``"mixed"`` ignores
+        reads as it converts them to float32 (one pass each). ``out``: a buffer of the product's shape and dtype to write it into (``"mixed"`` ignores
         it), which :meth:`score_positions` reuses for all its chunks: a fresh output of several
         MB per matmul is paged in by the matmul itself, 5-13 % of its time (AVX2, 2 threads)."""
         bias, w, _, _ = self._row_weights(precision, turned, gray)
         k = self.n_atoms
         if precision == "bf16x3":
             return torch.mm(rows, w, out=out) if out is not None else rows @ w
-        if not biased and precision in ("float32", "bf16"):
-            with matmul_precision(precision):
-                return torch.mm(rows, w, out=out) if out is not None else rows @ w
         if precision == "mixed" and self.coder.name == "kmt":
             # correlations in float32; the whitened patch, needed only for ||y||^2 (a shift
             # common to all K distances, which mean(z) - z_k mostly cancels), in bf16
@@ -713,9 +706,9 @@ class QuadrantScoreNet(nn.Module):
             return torch.addmm(bias, rows, w, out=out) if out is not None else torch.addmm(bias, rows, w)
 
     def _scores_of(self, both: torch.Tensor, precision: str, compiled: bool = False, turned: bool = False,
-                   gray: bool = False, biased: bool = True) -> torch.Tensor:
+                   gray: bool = False) -> torch.Tensor:
         """Coder, polarity split and quadrant weights on the :meth:`_folded` output (of rows with
-        ``gray`` folded or not, ``biased`` or not): ``(n, 4)`` (``turned``: ``(n, 8)``, one half of
+        ``gray`` folded or not): ``(n, 4)`` (``turned``: ``(n, 8)``, one half of
         the columns after the other); ST and KMT through :func:`_coder_scores` (compiled when
         ``compiled``, see :func:`compiled_coder_scores`)."""
         bias = self._row_weights(precision, False, gray)[0]
@@ -723,27 +716,22 @@ class QuadrantScoreNet(nn.Module):
             # each row is [patch | turned patch] with the same bias: as (2 n, K [+ P]) rows, one
             # contiguous pass (two strided halves run ~20 % slower)
             n = both.shape[0]
-            return self._orientation_scores(both.reshape(2 * n, -1), bias, precision, compiled, biased).reshape(n, 8)
-        return self._orientation_scores(both, bias, precision, compiled, biased)
+            return self._orientation_scores(both.reshape(2 * n, -1), bias, precision, compiled).reshape(n, 8)
+        return self._orientation_scores(both, bias, precision, compiled)
 
-    def _orientation_scores(self, both: torch.Tensor, bias: torch.Tensor, precision: str, compiled: bool,
-                            biased: bool = True) -> torch.Tensor:
+    def _orientation_scores(self, both: torch.Tensor, bias: torch.Tensor, precision: str, compiled: bool) -> torch.Tensor:
         """:meth:`_scores_of` of rows of one patch orientation each: ``both`` ``(n, K [+ P] + pad)``
-        and its ``bias`` (not yet added when ``biased`` is False)."""
+        and its ``bias``."""
         name, k = self.coder.name, self.n_atoms
         _, _, quad_pos, quad_neg = self._row_weights(precision)
         if name in ("st", "kmt"):
             fn = compiled_coder_scores() if compiled else None
             if fn is not None:
                 try:
-                    return fn(both, bias, quad_pos, quad_neg, name, k, float(self.coder.tau), biased)
+                    return fn(both, bias, quad_pos, quad_neg, name, k, float(self.coder.tau))
                 except Exception as err:  # noqa: BLE001 - no working compiler: warn once, then eager
                     _compile_failed(err)
-            if not biased and both.dtype != torch.bfloat16:
-                both = both.add_(bias)
             return _coder_scores(both, bias, quad_pos, quad_neg, name, k, float(self.coder.tau))
-        if not biased and both.dtype != torch.bfloat16:
-            both = both.add_(bias)
         corr = _biased_block(both, bias, 0, k)
         from dlsr_torch.coding.omp import _gram_rows, _omp_kernel
 
@@ -848,9 +836,6 @@ class QuadrantScoreNet(nn.Module):
         # any valid sample in the p x p patch: a box count (two running sums), read at the positions
         any_valid = (count > 0).to(samples.dtype)
         out = torch.empty(rows.shape[0], 8 if turned else 4, dtype=samples.dtype, device=samples.device)
-        # ST / KMT add the bias after a plain matmul: fused into the compiled loop, or one
-        # in-place pass when eager (the same numbers whether compiling works or fell back)
-        fuse_bias = self.coder.name in ("st", "kmt") and precision in ("float32", "bf16")
         # one rows buffer and one product buffer for all chunks (the first chunk is the largest)
         n_max = -(-min(chunk, rows.shape[0]) // _ROW_QUANTUM) * _ROW_QUANTUM
         rows_all = torch.empty(n_max, p * run, dtype=x.dtype if standardize else row_dtype, device=x.device)
@@ -871,9 +856,8 @@ class QuadrantScoreNet(nn.Module):
                 buf = std_rows(buf, split)  # exact for fully valid patches; rebuild() redoes the others
             if rebuild is not None:
                 rebuild(buf, b, c0, n, split)
-            both = self._folded(buf, precision, turned, gray, biased=not fuse_bias,
-                                out=None if prod_all is None else prod_all[:n_pad])
-            scores = self._scores_of(both, precision, compiled, turned, gray, biased=not fuse_bias)
+            both = self._folded(buf, precision, turned, gray, out=None if prod_all is None else prod_all[:n_pad])
+            scores = self._scores_of(both, precision, compiled, turned, gray)
             out[c0 : c0 + n] = scores[:n].to(out.dtype) * any_valid[c0 : c0 + n, None]
         return out
 
