@@ -684,9 +684,13 @@ class QuadrantScoreNet(nn.Module):
         """``x W + b`` ``(n, K [+ P])`` (``turned``: ``(n, 2 (K [+ P]))``, the patch then the
         patch turned), float32/64, of gathered rows (see :meth:`_row_weights`); for ``"bf16x3"``
         the bfloat16 product ``x W`` alone: :meth:`_scores_of` adds ``b`` to the column blocks it
-        reads as it converts them to float32 (one pass each). ``out``: a buffer of the product's shape and dtype to write it into (``"mixed"`` ignores
-        it), which :meth:`score_positions` reuses for all its chunks: a fresh output of several
-        MB per matmul is paged in by the matmul itself, 5-13 % of its time (AVX2, 2 threads)."""
+        reads as it converts them to float32 (one pass each).
+
+        ``out``: a buffer of the product's shape and dtype to write it into (``"mixed"`` ignores
+        it), which :meth:`score_positions` reuses for all its chunks. A plain ``mm`` (bf16x3)
+        pages in a fresh output of several MB itself: into a reused buffer it took 0.75-0.94x
+        the time (float32 shapes of the path, AVX2, 2 threads); ``addmm`` pages its output in
+        while it copies the bias there."""
         bias, w, _, _ = self._row_weights(precision, turned, gray)
         k = self.n_atoms
         if precision == "bf16x3":
