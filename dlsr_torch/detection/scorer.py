@@ -688,7 +688,7 @@ class QuadrantScoreNet(nn.Module):
 
         ``out``: a buffer of the product's shape and dtype to write it into (``"mixed"`` ignores
         it), which :meth:`score_positions` reuses for all its chunks. A plain ``mm`` (bf16x3)
-        pages in a fresh output of several MB itself: into a reused buffer it took 0.75-0.94x
+        pages in a fresh output of several MB itself: into a reused buffer it took 0.87-0.94x
         the time (float32 shapes of the path, AVX2, 2 threads); ``addmm`` pages its output in
         while it copies the bias there."""
         bias, w, _, _ = self._row_weights(precision, turned, gray)
