@@ -263,6 +263,7 @@ class FastDetector(nn.Module):
         consensus: int = 0,
         consensus_temperature: float = DEFAULT_TEMPERATURE,
         proposals: Any = None,
+        exact_band: bool = False,
     ):
         super().__init__()
         from dlsr_torch.detection.exact import check_detector_model
@@ -299,6 +300,9 @@ class FastDetector(nn.Module):
         if not isinstance(quarter_turns, bool):
             raise ConfigError(f"quarter_turns must be True or False, got {quarter_turns!r}")
         self.quarter_turns = quarter_turns
+        if not isinstance(exact_band, bool):
+            raise ConfigError(f"exact_band must be True or False, got {exact_band!r}")
+        self.exact_band = exact_band
 
         self.size, self.patch_size = cfg.crop_size, cfg.patch_size
         if proposals is not None:
@@ -405,6 +409,133 @@ class FastDetector(nn.Module):
         n_pos = len(busy) * blk * blk
         return smap, self.scorer.flops(n_pos), n_pos
 
+    def _band_corrections(self, image: torch.Tensor, theta: float, big: float, tmap: torch.Tensor, r0: int, c0: int,
+                          top: torch.Tensor, left: torch.Tensor, w: torch.Tensor, h: torch.Tensor) -> tuple[torch.Tensor, int]:
+        """What the window sums of ``tmap`` miss at the edge of the candidates' padding bands.
+
+        For ``w != h`` the exact crop masks the padding band, so a patch that straddles the
+        band's edge is coded with its entries outside the band masked; ``tmap`` holds the code
+        of each patch with all its entries. Along the band's axis, the window-relative patch
+        line ``r`` of a candidate has ``k1 = max(0, e0 - r)`` lines before the band's first
+        line ``e0`` and ``k2 = max(0, r + p - 1 - e1)`` after its last line ``e1``; with
+        ``0 < k1 + k2 < p`` the line straddles the edge. Each distinct ``(axis, k1, k2)`` is a
+        variant: its patches are scored once per map position that some straddling line of some
+        window covers (:meth:`QuadrantScoreNet.score_positions` with an ``entry_mask``), and a
+        line's correction is the quadrant-weighted sum of ``variant - tmap`` along it, from
+        prefix sums.
+
+        Args:
+            image: ``(1, C + 1, H, W)`` channels and mask.
+            theta, big: the candidates' own ``(θ, L)``.
+            tmap: ``(H', W', 4)`` quadrant scores in the candidates' own lattice orientation,
+                its ``(i, j)`` the patch at lattice index ``(r0 + i, c0 + j)``.
+            top, left: ``(M,)`` window origins in ``tmap``.
+            w, h: ``(M,)`` the candidates' sides along the lattice's columns and rows.
+
+        Returns:
+            ``corrections`` ``(M,)`` float64, to add to the window sums, and the number of
+            patches coded.
+        """
+        from dlsr_torch.detection.integral import half_split
+
+        size, p = self.size, self.patch_size
+        n, n1, e = half_split(size, p)
+        dev = tmap.device
+        out = torch.zeros(top.shape[0], dtype=torch.float64, device=dev)
+        k = (torch.arange(size, dtype=torch.float64, device=dev) + 0.5) / size - 0.5
+        line = torch.arange(n, device=dev)
+        # (candidate, window line, axis, k1, k2) of every straddling line; axis 0: a band of rows
+        # (h < L), the line is a row of positions; axis 1: a band of columns (w < L)
+        ent = []
+        for axis, ext in ((0, h), (1, w)):
+            sel = (ext < big).nonzero().squeeze(1)
+            if sel.numel() == 0:
+                continue
+            inside = (k[None, :] * big).abs() <= 0.5 * ext[sel, None]  # the rule of _band_range
+            first = inside.double().argmax(dim=1)
+            last = size - 1 - inside.flip(1).double().argmax(dim=1)
+            k1 = (first[:, None] - line[None, :]).clamp_min(0)
+            k2 = (line[None, :] + p - 1 - last[:, None]).clamp_min(0)
+            straddle = (k1 + k2 > 0) & (k1 + k2 < p) & inside.any(dim=1)[:, None]
+            ci, r = straddle.nonzero(as_tuple=True)
+            ent.append((axis, sel[ci], r, k1[ci, r], k2[ci, r]))
+        if not ent:
+            return out, 0
+        hh, ww = tmap.shape[0], tmap.shape[1]
+        variants = torch.cat([(axis * p + a) * p + b for axis, _, _, a, b in ent])
+        uniq, var = torch.unique(variants, return_inverse=True)
+        n_var = uniq.shape[0]
+        # each straddling line as a run of n positions: (variant, row, col) of its first one
+        cand = torch.cat([c for _, c, _, _, _ in ent])
+        axis_of = torch.cat([torch.full_like(c, axis) for axis, c, _, _, _ in ent])
+        lines = torch.cat([r for _, _, r, _, _ in ent])
+        row0 = top[cand] + torch.where(axis_of == 0, lines, 0)
+        col0 = left[cand] + torch.where(axis_of == 1, lines, 0)
+        # the positions to code: each variant's runs, marked at their starts and dilated along
+        # the run's axis (running sums over the variant's map)
+        starts = torch.zeros(n_var, hh + n, ww + n, dtype=torch.int32, device=dev)
+        starts.index_put_((var, row0 + n, col0 + n), torch.ones_like(var, dtype=torch.int32), accumulate=True)
+        horizontal = (uniq // (p * p)) == 0  # (V,) variant of a row band: its runs go along columns
+        cum_c = starts.cumsum(2)
+        cum_r = starts.cumsum(1)
+        run_c = cum_c[:, n:, n:] - cum_c[:, n:, :-n]  # run starts in columns j - n + 1 .. j
+        run_r = cum_r[:, n:, n:] - cum_r[:, :-n, n:]
+        need = torch.where(horizontal[:, None, None], run_c, run_r) > 0  # (V, H', W')
+        vv, ii, jj = need.nonzero(as_tuple=True)  # sorted by (variant, row, col)
+        del starts, cum_c, cum_r, run_c, run_r
+        # entry masks of the variants: axis 0 drops patch rows, axis 1 patch columns
+        code = uniq % (p * p)
+        a, b = code // p, code % p
+        idx = torch.arange(p, device=dev)
+        keep_line = (idx[None, :] >= a[:, None]) & (idx[None, :] < p - b[:, None])  # (V, p)
+        masks = torch.where(horizontal[:, None, None], keep_line[:, :, None].expand(-1, p, p), keep_line[:, None, :].expand(-1, p, p))
+        # the variants' scores minus the full patches', one sampling of the box the positions span
+        i_lo, j_lo = int(ii.min()), int(jj.min())
+        n_rows, n_cols = int(ii.max()) - i_lo + p, int(jj.max()) - j_lo + p
+        s = big / size
+        x, valid = self._lattice_samples(image, math.cos(theta), math.sin(theta), s, r0 + i_lo, n_rows, c0 + j_lo, n_cols)
+        precision = self.precision if self.dtype == torch.float32 else "float32"
+        scores = self.scorer.score_positions(x, valid, ii - i_lo, jj - j_lo, precision=precision, compiled=self.compile,
+                                             entry_mask=masks[vv])
+        delta = scores.double() - tmap[ii, jj].double()  # (N, 4)
+        # prefix sums along each run's axis: the coded positions are sorted by (variant, row,
+        # col), so a horizontal run is consecutive entries; vertical runs read a column-sorted copy
+        index = torch.full((n_var, hh, ww), -1, dtype=torch.int64, device=dev)
+        order_r = torch.argsort((vv * ww + jj) * hh + ii)  # by (variant, col, row)
+        pos = torch.arange(vv.shape[0], device=dev)
+        index[vv, ii, jj] = pos
+        index_t = torch.full_like(index, -1)
+        index_t[vv[order_r], ii[order_r], jj[order_r]] = pos
+        pre = torch.zeros(vv.shape[0] + 1, 4, dtype=torch.float64, device=dev)
+        pre[1:] = delta.cumsum(0)
+        pre_t = torch.zeros_like(pre)
+        pre_t[1:] = delta[order_r].cumsum(0)
+        # per straddling line: sums of its thirds [0, n1), [n1, n1 + e), [n1 + e, n) along the run
+        hor = axis_of == 0
+        cuts = [0, n1, n1 + e, n]
+        thirds = torch.zeros(3, cand.shape[0], 4, dtype=torch.float64, device=dev)
+        for sub, idx_map, table, along_cols in ((hor, index, pre, True), (~hor, index_t, pre_t, False)):
+            sv, sr, sc = var[sub], row0[sub], col0[sub]
+            for t, (lo, hi) in enumerate(zip(cuts[:-1], cuts[1:])):
+                if hi > lo:
+                    ia = idx_map[sv, sr, sc + lo] if along_cols else idx_map[sv, sr + lo, sc]
+                    ib = idx_map[sv, sr, sc + hi - 1] if along_cols else idx_map[sv, sr + hi - 1, sc]
+                    thirds[t, sub] = table[ib + 1] - table[ia]
+        first_half = thirds[0] + 0.5 * thirds[1]  # along the run: its first half, the centre line at 1/2
+        second_half = thirds[2] + 0.5 * thirds[1]
+        # the line's own half weights across the run
+        h0 = torch.where(lines < n1, 1.0, torch.where(lines < n1 + e, 0.5, 0.0)).double()
+        h1 = 1.0 - h0
+        # quadrant q = 2 (row half) + (col half): a horizontal run sums over column halves, a
+        # vertical one over row halves
+        along_0 = torch.where(hor[:, None], torch.stack([first_half[:, 0], first_half[:, 2]], 1),
+                              torch.stack([first_half[:, 0], first_half[:, 1]], 1))
+        along_1 = torch.where(hor[:, None], torch.stack([second_half[:, 1], second_half[:, 3]], 1),
+                              torch.stack([second_half[:, 2], second_half[:, 3]], 1))
+        corr = h0 * (along_0[:, 0] + along_1[:, 0]) + h1 * (along_0[:, 1] + along_1[:, 1])
+        out.index_add_(0, cand, corr)
+        return out, int(vv.shape[0])
+
     def _step(self, big: float) -> int:
         """``m``: every ``m``-th position of a map of long side ``big`` is coded (``min_spacing``)."""
         return max(1, int(math.floor(self.min_spacing / (big / self.size) + 1e-9)))
@@ -463,10 +594,15 @@ class FastDetector(nn.Module):
         scores = torch.empty(rects.shape[0], dtype=torch.float64, device=dev)
         gflop, n_pos, n_pairs = 0.0, 0, 0
 
-        def window_scores(smap, idx, rows, cols):
+        band_exact = self.exact_band and self._matmul_path()
+
+        def window_scores(smap, idx, rows, cols, theta, lat_r0, lat_c0):
             """``scores[idx]``: β plus the quadrant-weighted window sums of ``smap`` (H', W', 4)
             at window origins ``(rows, cols)``, from a summed-area table, channel-last and in
-            float64 (large maps' sums cancel)."""
+            float64 (large maps' sums cancel); with ``exact_band``, plus the corrections of the
+            patches that straddle a padding band's edge (``smap``'s ``(i, j)`` is the patch at
+            lattice index ``(lat_r0 + i, lat_c0 + j)`` of the candidates' own ``(theta, L)``)."""
+            nonlocal gflop, n_pos
             out_h, out_w = smap.shape[0], smap.shape[1]
             table = smap.new_empty(out_h + 1, out_w + 1, 4, dtype=torch.float64)
             table[0], table[:, 0] = 0.0, 0.0
@@ -476,6 +612,11 @@ class FastDetector(nn.Module):
             body.cumsum_(1)
             q = quadrant_window_sums(table, rows, cols, (r_lo[idx], r_hi[idx]), (c_lo[idx], c_hi[idx]), size=size, patch_size=p)
             scores[idx] = q.sum(dim=1) + self.scorer.quad_bias.double()
+            if band_exact:
+                fix, n_band = self._band_corrections(image, theta, L, smap, lat_r0, lat_c0, rows, cols, rects[idx, 3], rects[idx, 4])
+                scores[idx] += fix
+                gflop += self.scorer.flops(n_band) / 1e9
+                n_pos += n_band
 
         # one map per (angle, long side), each scoring all its candidates at once; a map and its
         # (θ - 90°, L) partner are one set of samples (the partner's patches are the turned ones)
@@ -501,12 +642,13 @@ class FastDetector(nn.Module):
             smap, fl, npos = self._score_map(image, th, L, r0, c0, needed, turned=partner is not None)
             gflop += fl / 1e9
             n_pos += npos
-            window_scores(smap[..., :4], idx, row[idx] - r0, col[idx] - c0)
+            window_scores(smap[..., :4], idx, row[idx] - r0, col[idx] - c0, th, r0, c0)
             if partner is not None:
                 # the partner's map in its own lattice: turned_map[x, y] = smap[H' - 1 - y, x], so its
                 # position (r, c), this map's (R, C) = (-c - p + 1, r), is turned_map[r - c0, c + r0 + H' + p - 2]
                 turned_map = smap[..., 4:].transpose(0, 1).flip(1)
-                window_scores(turned_map, idx_t, row[idx_t] - c0, col[idx_t] + r0 + out_h + p - 2)
+                window_scores(turned_map, idx_t, row[idx_t] - c0, col[idx_t] + r0 + out_h + p - 2, float(uniq[partner, 0]),
+                              c0, -(r0 + out_h + p - 2))
         return scores, {"gflop": gflop, "n_maps": int(uniq.shape[0]), "n_pairs": n_pairs, "n_positions": n_pos, "snapped": snapped}
 
     # -- detection -----------------------------------------------------------------------------

@@ -326,7 +326,7 @@ def compiled_coder_scores():
 
 
 def normalized_rows(xs: torch.Tensor, vs: torch.Tensor, base: torch.Tensor, offsets: torch.Tensor, inv_var: torch.Tensor,
-                    eps: float, standardize: bool, split: bool) -> torch.Tensor:
+                    eps: float, standardize: bool, split: bool, keep: torch.Tensor | None = None) -> torch.Tensor:
     """The matmul rows of patches normalized per channel over their valid samples (``patch_norm``).
 
     Row ``r`` is the patch whose samples are the pixels ``base[r] + offsets`` of the channel-last
@@ -346,13 +346,18 @@ def normalized_rows(xs: torch.Tensor, vs: torch.Tensor, base: torch.Tensor, offs
         eps: the variance regularizer.
         standardize: divide by the spread (else only centre).
         split: bfloat16 rows ``[hi, hi, lo]`` per sample (bf16x3), else rows in ``xs``'s dtype.
+        keep: ``(n, p²)`` float, 1.0 for the entries each patch keeps: the others count as
+            invalid (the padding band of :meth:`QuadrantScoreNet.score_positions`'s
+            ``entry_mask``); None: all.
 
     Returns:
         ``(n, p² C)`` (``split``: ``(n, 3 p² C)`` bfloat16), entry order ``(i, j, c)``.
     """
     idx = base[:, None] + offsets[None, :]  # (n, p p)
     patch = xs[idx]  # (n, p p, C)
-    valid = vs[idx].unsqueeze(2)
+    valid = (vs[idx] if keep is None else vs[idx] * keep).unsqueeze(2)
+    if keep is not None:
+        patch = patch * valid  # dropped entries hold image values (invalid ones are 0 already)
     n_valid = valid.sum(dim=1, keepdim=True).clamp_min(1.0)
     d = (patch - patch.sum(dim=1, keepdim=True) / n_valid) * valid
     if standardize:
@@ -756,6 +761,7 @@ class QuadrantScoreNet(nn.Module):
         chunk: int = 4096,
         compiled: bool = False,
         turned: bool = False,
+        entry_mask: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Quadrant scores of chosen positions of a block: ``forward(samples, valid)[0, :, rows, cols].T``
         (up to rounding), coding only those positions: the fast detector's matmul path.
@@ -797,6 +803,11 @@ class QuadrantScoreNet(nn.Module):
                 (:func:`compiled_coder_scores`); falls back to eager with a warning when
                 compiling fails.
             turned: also score every patch turned a quarter turn (see above).
+            entry_mask: ``(N, p, p)`` bool, the entries of each patch that count; the others
+                are treated as invalid samples (set to ``μ_c``, left out of a ``patch_norm``'s
+                statistics and of the any-valid rule). The fast detector scores the patches that
+                straddle the edge of a candidate's padding band this way, as the exact crop
+                masks the band. None: every entry.
             chunk: positions per matmul. 4096: on 2 threads the bf16x3 matmul runs at about
                 half its rate with 1024 rows (1.4 against 2.8 TFLOP/s here), and a detection
                 took 18 % less time (2026-12-16, 4 Cornell images).
@@ -817,11 +828,18 @@ class QuadrantScoreNet(nn.Module):
         v = valid.to(samples.dtype)
         mean = self.channel_mean.to(samples.dtype)[:, None, None]
         x = torch.where(v[0] > 0.5, samples[0], mean).sub_(mean)  # (C, H, W), centred; invalid -> 0
-        count = box_count(v[0, 0] > 0.5, p, p)[rows, cols]  # valid samples per patch
+        if entry_mask is None:
+            count = box_count(v[0, 0] > 0.5, p, p)[rows, cols]  # valid samples per patch
+            keep = None
+        else:
+            check_shape(entry_mask, "entry_mask", (rows.shape[0], p, p))
+            keep = entry_mask.reshape(-1, p * p)
+            offsets = (torch.arange(p, device=rows.device)[:, None] * w + torch.arange(p, device=rows.device)[None, :]).reshape(-1)
+            count = ((v[0, 0] > 0.5).reshape(-1)[(rows * w + cols)[:, None] + offsets] & keep).sum(dim=1)
         gray = self._gray_folds(x)
         if gray:
             x = torch.cat([x[:3], x[4:]])  # the gray channel's weights are on R, G, B (_row_weights)
-        rebuild = self._row_builder(x, count, v, p, compiled) if self.patch_norm != "none" else None
+        rebuild = self._row_builder(x, count, v, p, compiled, keep) if self.patch_norm != "none" else None
         split = precision == "bf16x3"
         # "standardize" gathers full-precision rows and standardizes them per row (each row its
         # own scale, so the bf16x3 split comes after); the others gather rows ready for the matmul
@@ -856,6 +874,8 @@ class QuadrantScoreNet(nn.Module):
             buf = rows_all[:n_pad]
             for i, slab in enumerate(slabs):
                 torch.index_select(slab, 0, b, out=buf[:, i * run : (i + 1) * run])
+            if keep is not None:  # the dropped entries as invalid samples: 0 once centred
+                buf[:n].view(n, p * p, -1).mul_(keep[c0 : c0 + n, :, None].to(buf.dtype))
             if standardize:
                 buf = std_rows(buf, split)  # exact for fully valid patches; rebuild() redoes the others
             if rebuild is not None:
@@ -865,7 +885,8 @@ class QuadrantScoreNet(nn.Module):
             out[c0 : c0 + n] = scores[:n].to(out.dtype) * any_valid[c0 : c0 + n, None]
         return out
 
-    def _row_builder(self, x: torch.Tensor, count: torch.Tensor, v: torch.Tensor, p: int, compiled: bool):
+    def _row_builder(self, x: torch.Tensor, count: torch.Tensor, v: torch.Tensor, p: int, compiled: bool,
+                     keep: torch.Tensor | None = None):
         """For a ``patch_norm``: a function ``build(buf, base, c0, n, split)`` that writes the
         rows of a chunk's patches as the normalized patch ``valid ⊙ (x̃ - ν) / s`` (module
         docstring; ``s = 1`` for ``"center"``; :func:`normalized_rows`, compiled with
@@ -873,7 +894,8 @@ class QuadrantScoreNet(nn.Module):
         ``0 < n < p²`` valid samples. The others are exact as gathered (``"center"``) or as
         :meth:`_std_rows` made them (``"standardize"``); a patch with no valid sample scores 0
         whatever its row. ``x`` ``(C, H, W)`` centred samples (invalid 0), ``count`` ``(N,)``
-        valid samples per position, ``v`` ``(1, 1, H, W)`` validity. ``split``: write bf16x3
+        valid samples per position, ``v`` ``(1, 1, H, W)`` validity, ``keep`` ``(N, p²)`` bool
+        the entries each position keeps (``entry_mask``) or None. ``split``: write bf16x3
         rows ``[hi, hi, lo]``."""
         c, h, w = x.shape
         xs = x.permute(1, 2, 0).reshape(h * w, c).contiguous()  # channel-last, full precision
@@ -884,14 +906,17 @@ class QuadrantScoreNet(nn.Module):
         inv_var = self.channel_std.to(x.dtype).square().reciprocal()
         eps = self.patch_eps
 
-        def rows_of(b: torch.Tensor, split: bool) -> torch.Tensor:
-            return _call("rows", normalized_rows, compiled, xs, vs, b, offsets, inv_var, eps, standardize, split)
+        def rows_of(b: torch.Tensor, split: bool, kp: torch.Tensor | None) -> torch.Tensor:
+            if kp is None:
+                return _call("rows", normalized_rows, compiled, xs, vs, b, offsets, inv_var, eps, standardize, split)
+            return _call("rows_kept", normalized_rows, compiled, xs, vs, b, offsets, inv_var, eps, standardize, split, kp)
 
         def build(buf: torch.Tensor, base: torch.Tensor, c0: int, n: int, split: bool) -> None:
             lo, hi = torch.searchsorted(todo, torch.tensor([c0, c0 + n], device=todo.device)).tolist()
             if hi > lo:
                 local = todo[lo:hi] - c0  # rows of this chunk
-                buf[local] = rows_of(base[local], split).to(buf.dtype)
+                kp = None if keep is None else keep[todo[lo:hi]].to(x.dtype)
+                buf[local] = rows_of(base[local], split, kp).to(buf.dtype)
 
         return build
 

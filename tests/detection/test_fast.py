@@ -296,3 +296,42 @@ def test_map_keys_are_the_row_uniques_of_angle_and_long_side():
     assert torch.equal(got, want) and torch.equal(group, want_group)
     empty, empty_group = _map_keys(theta[:0], big[:0])
     assert empty.shape == (0, 2) and empty_group.shape == (0,)
+
+
+def _lattice_bands(box, big: float, theta: float, n: int, seed: int):
+    """On-lattice candidates of long side ``big`` with a padding band: half with ``h < big``
+    (a band of rows), half with ``w < big`` (columns), short sides from 10 px (a band narrower
+    than a patch, so patches lose lines on both sides) up."""
+    r = _lattice_squares(box, big, theta, n, seed)
+    short = torch.tensor([10.0, 20.0, big - 10.0])[torch.arange(n) % 3]
+    r[0::2, 4] = short[0::2]
+    r[1::2, 3] = short[1::2]
+    return r
+
+
+@pytest.mark.parametrize("coder", [None, "st", "omp"])
+def test_exact_band_equals_exact_scores_for_rectangles(tiny_model, image, coder):
+    """``exact_band``: patches on a padding band's edge are coded with their band entries masked,
+    so on-lattice w != h candidates get the exact scores, in maps scored alone and in
+    quarter-turn pairs (θ and θ - 90°), next to a hole; without it they do not."""
+    model = _variant(tiny_model, coder)
+    _, ch, mk, box = image
+    mk = mk.clone()
+    mk[:, 100:140, 150:200] = False  # a hole
+    rects = torch.cat([_lattice_bands(box, 40.0, 0.3, 12, 0), _lattice_bands(box, 40.0, 0.3 - math.pi / 2, 12, 5),
+                       _lattice_bands((130, 80, 220, 160), 60.0, -1.0, 12, 1), _lattice_bands(box, 30.0, 0.0, 9, 2)])
+    ref = _exact(model, ch, mk, rects)
+    det = FastDetector(model, dtype=torch.float64, exact_band=True)
+    scores, info = det.score_candidates(ch, mk, rects)
+    torch.testing.assert_close(info["snapped"], rects, rtol=0, atol=1e-9)
+    assert info["n_pairs"] == 1  # the two 40 px maps are scored from one set of samples
+    torch.testing.assert_close(scores, ref, rtol=0, atol=1e-4)
+    approx, info0 = FastDetector(model, dtype=torch.float64).score_candidates(ch, mk, rects)
+    assert (approx - ref).abs().max().item() > 1e-2  # the band approximation of the default
+    assert info["n_positions"] > info0["n_positions"] and info["gflop"] > info0["gflop"]
+    # squares need no band: the same scores either way
+    sq = _lattice_squares(box, 40.0, 0.3, 8, 3)
+    torch.testing.assert_close(det.score_candidates(ch, mk, sq)[0], FastDetector(model, dtype=torch.float64).score_candidates(ch, mk, sq)[0],
+                               rtol=0, atol=1e-12)
+    with pytest.raises(ConfigError, match="exact_band"):
+        FastDetector(model, exact_band=1)

@@ -189,3 +189,15 @@ def test_standardized_rows_equal_normalized_rows_on_full_patches(split):
     vs[base[1] + 1] = 0.0
     assert not torch.allclose(normalized_rows(xs, vs, base, offsets, inv_var, 0.1, True, False)[1],
                               standardized_rows(xs[base[:, None] + offsets[None, :]].reshape(len(base), -1), inv_var, 0.1, False)[1])
+
+
+def test_exact_band_equals_exact_with_patch_norm(tiny_normed_model, image):  # noqa: F811
+    """The band's masked entries leave the patch statistics as the exact crop's mask does."""
+    from tests.detection.test_fast import _lattice_bands
+
+    model = _variant(tiny_normed_model)
+    _, ch, mk, box = image
+    rects = torch.cat([_lattice_bands(box, 40.0, 0.3, 9, 0), _lattice_bands(box, 60.0, -1.0, 9, 1)])
+    crops, cm = crop_rectangles(ch, mk, rects, size=24)
+    scores, _ = FastDetector(model, dtype=torch.float64, exact_band=True).score_candidates(ch, mk, rects)
+    torch.testing.assert_close(scores, model.decision_function(crops, cm), rtol=0, atol=1e-4)

@@ -432,3 +432,38 @@ def test_gray_channel_folds_into_rgb_when_it_is_their_mix(tiny_model, tiny_datas
     ch32, _ = rgbd_to_channels(s.rgb, s.depth, s.depth_mask)
     mu = net32.channel_mean[:, None, None]
     assert net32._gray_folds(torch.where(mk[0], ch32[0], mu) - mu)
+
+
+@pytest.mark.parametrize("coder", [None, "st", "omp"])  # None: natural KMT
+def test_entry_mask_scores_the_patch_with_those_entries_invalid(tiny_model, coder):
+    """A dropped entry counts as an invalid sample of that patch alone (the padding band of a
+    crop): each position's score equals the pipeline's on the block whose samples under the
+    dropped entries are marked invalid, for that position."""
+    model = _variant(tiny_model, coder)
+    net = QuadrantScoreNet.from_recognizer(model, torch.float64)
+    x, valid = _block(model, height=20, width=23)
+    x, valid = x[:1], valid[:1]
+    p = net.patch_size
+    g = torch.Generator().manual_seed(5)
+    pick = torch.randperm(15 * 18, generator=g)[:12]
+    rows, cols = pick // 18, pick % 18
+    lines = torch.arange(p)
+    masks = []
+    for t in range(len(rows)):  # drop the first / last lines or columns, as band edges do
+        a, b = t % 3, (t // 3) % 3
+        keep = (lines >= a) & (lines < p - b) if a + b else lines >= 1
+        masks.append(keep[:, None].expand(p, p) if t % 2 else keep[None, :].expand(p, p))
+    masks = torch.stack(masks)
+    masks[0] = False  # no entry kept: scores 0, as a patch with no valid sample
+    got = net.score_positions(x, valid.double(), rows, cols, chunk=5, entry_mask=masks)
+    for t in range(len(rows)):
+        v = valid.clone()
+        r, c = int(rows[t]), int(cols[t])
+        v[0, 0, r : r + p, c : c + p] &= masks[t]
+        ref = _reference(model, x, v)[0, :, r, c]
+        torch.testing.assert_close(got[t], ref, rtol=0, atol=1e-9 * max(1.0, ref.abs().max().item()))
+    assert bool((got[0] == 0).all())
+    plain = net.score_positions(x, valid.double(), rows, cols)
+    assert (got - plain).abs().max().item() > 1e-3  # the masks do change the scores
+    with pytest.raises(ShapeError, match="entry_mask"):
+        net.score_positions(x, valid.double(), rows, cols, entry_mask=masks[:, :3])
