@@ -88,6 +88,8 @@ def main() -> None:
                     help="run the fast detectors' coder eagerly (default: compiled, FastDetector(compile=True))")
     ap.add_argument("--min-spacing", type=float, default=1.0,
                     help="min_spacing (px) of the fast detector's third variant, which codes every m-th position of sub-pixel lattices (0: none)")
+    ap.add_argument("--no-exact-band", dest="exact_band", action="store_false",
+                    help="skip the fast detector's fourth variant, exact_band=True (patches on a padding band's edge coded with the band masked)")
     ap.add_argument("--patch-norm", choices=PATCH_NORMS,
                     help="per-patch normalization before ZCA (PipelineConfig.patch_norm), replacing the config's own (default: "
                          "its own); one other than none gets a section of its own")
@@ -132,11 +134,13 @@ def main() -> None:
     fast = FastDetector(model, top_k=5, compile=args.compile, **kwargs, **cons)
     fast_rescored = FastDetector(model, top_k=5, rescore_top=args.rescore, compile=args.compile, **kwargs, **cons) if args.rescore else None
     fast_coarse = FastDetector(model, top_k=5, min_spacing=args.min_spacing, compile=args.compile, **kwargs, **cons) if args.min_spacing else None
+    fast_band = FastDetector(model, top_k=5, exact_band=True, compile=args.compile, **kwargs, **cons) if args.exact_band else None
     exact = ExactDetector(model, top_k=5, **kwargs, **cons)
     coarse_s, coarse_ok, coarse_same, coarse_agree = [], [], [], []
+    band_s, band_gf, band_ok, band_same, band_agree = [], [], [], [], []
     # one untimed detection per fast variant first: oneDNN plans a kernel per matmul shape and
     # torch.compile compiles the coder on first use, once per process, not per image
-    for det in (fast, fast_rescored, fast_coarse):
+    for det in (fast, fast_rescored, fast_coarse, fast_band):
         if det is not None:
             det.detect(ds[test_ids[0]])
     rows, fast_s, fast_gf, fast_ok, fast_ok_score = [], [], [], [], []
@@ -155,7 +159,18 @@ def main() -> None:
             coarse_s.append(det_c.seconds)
             coarse_ok.append(detection_success(det_c, s.positives))
             coarse_same.append(_agree(det_c.corners[0], det.corners[0]))
-        row = [s.image_id, det.n_candidates, det.info["n_positions"], f"{det.info['gflop']:.1f}", f"{det.seconds:.2f}", "", "", "", fast_ok[-1], ""]
+        band_cells = ["", "", ""]
+        if fast_band is not None:
+            det_b = fast_band.detect(s)
+            band_s.append(det_b.seconds)
+            band_gf.append(det_b.info["gflop"])
+            band_ok.append(detection_success(det_b, s.positives))
+            band_same.append(_agree(det_b.corners[0], det.corners[0]))
+            band_cells = [f"{det_b.seconds:.2f}", band_ok[-1], ""]
+            print(f"band  {s.image_id}: {det_b.seconds:.2f} s, {det_b.info['n_positions']} positions, top-1 correct {band_ok[-1]}, "
+                  f"same top-1 as fast {band_same[-1]}", flush=True)
+        row = [s.image_id, det.n_candidates, det.info["n_positions"], f"{det.info['gflop']:.1f}", f"{det.seconds:.2f}", "", "", "", fast_ok[-1], "",
+               *band_cells]
         if j < n_exact:
             ref = exact.detect(s)
             exact_s.append(ref.seconds)
@@ -171,7 +186,10 @@ def main() -> None:
                 agree_r.append(_agree(det_r.corners[0], ref.corners[0]))
             print(f"exact {s.image_id}: {ref.seconds:.1f} s ({ref.seconds / det.seconds:.0f}x the fast one), top-1 agree {agree[-1]} "
                   f"(by score alone {agree_score[-1]}), exact top-1 correct {exact_ok[-1]}", flush=True)
-            row[5:] = [f"{ref.seconds:.1f}", f"{ref.seconds / det.seconds:.0f}x", agree[-1], fast_ok[-1], exact_ok[-1]]
+            row[5:10] = [f"{ref.seconds:.1f}", f"{ref.seconds / det.seconds:.0f}x", agree[-1], fast_ok[-1], exact_ok[-1]]
+            if fast_band is not None:
+                band_agree.append(_agree(det_b.corners[0], ref.corners[0]))
+                row[12] = band_agree[-1]
         rows.append(row)
     mean_fast = sum(fast_s) / len(fast_s)
     mean_gf = sum(fast_gf) / len(fast_gf)
@@ -199,6 +217,15 @@ def main() -> None:
             f"top-1 correct on {_pct(coarse_ok)}; same top-1 as the fast detector (rectangle metric) on {_pct(coarse_same)}"
             + (f"; top-1 agreement with the exact detector {_pct(coarse_agree)}" if coarse_agree else "")
         )
+    if band_s:
+        summary.append(
+            f"- fast with `exact_band=True` (patches on the edge of a candidate's padding band coded with the band masked, as "
+            f"the exact crop masks it; the scores then differ from the exact pipeline's by centre snapping alone): "
+            f"{sum(band_s) / len(band_s):.2f} s per image ({sum(band_s) / sum(fast_s[: len(band_s)]):.1f}x the fast detector's), "
+            f"{sum(band_gf) / len(band_gf):.1f} GFLOP per image; top-1 correct on {_pct(band_ok)}; same top-1 as the fast "
+            f"detector on {_pct(band_same)}"
+            + (f"; top-1 agreement with the exact detector {_pct(band_agree)}" if band_agree else "")
+        )
     if exact_s:
         mean_exact = sum(exact_s) / len(exact_s)
         ratio = mean_exact / (sum(fast_s[: len(exact_s)]) / len(exact_s))
@@ -215,7 +242,8 @@ def main() -> None:
             )
     print("\n".join(summary))
     table = markdown_table(
-        ["image", "candidates", "map positions", "fast GFLOP", "fast s", "exact s", "ratio", "top-1 agree", "fast top-1 correct", "exact top-1 correct"], rows
+        ["image", "candidates", "map positions", "fast GFLOP", "fast s", "exact s", "ratio", "top-1 agree", "fast top-1 correct", "exact top-1 correct",
+         "exact-band s", "exact-band top-1 correct", "exact-band agrees with exact"], rows
     )
     body = "\n".join(summary) + "\n\n" + table + (
         "\n\nWhere the time goes: the fast detector codes the map positions that some candidate window covers; "
