@@ -334,6 +334,10 @@ def _detector_kwargs(args: argparse.Namespace) -> dict:
     for name in ("stride", "sizes", "angles_deg"):
         if getattr(args, name, None) is not None:
             kw[name] = getattr(args, name)
+    if getattr(args, "exact_band", False):
+        if args.detector != "fast":
+            raise SystemExit("--exact-band is an option of the fast detector (--detector fast); the exact detector masks the band itself")
+        kw["exact_band"] = True
     return kw
 
 
@@ -359,6 +363,9 @@ def _add_detection_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--angles", dest="angles_deg", type=_int_list, default=None,
                    help="detection: candidate angles in degrees, e.g. 0,45,90,135 (default 0,15,...,165)")
 
+    p.add_argument("--exact-band", action="store_true",
+                   help="fast detector: code the patches on the edge of a candidate's padding band with the band masked, as "
+                        "the exact crop does (the exact scores at the snapped centres; about 5x the positions coded)")
     p.add_argument("--consensus", type=int, default=DEFAULT_CONSENSUS_TOP,
                    help="detection: re-rank the best N candidates by expected rectangle-metric success (0: by score alone)")
     p.add_argument("--consensus-temperature", type=float, default=DEFAULT_TEMPERATURE,
@@ -390,6 +397,8 @@ def cmd_detect(args: argparse.Namespace) -> int:
     payload = {"detector": args.detector, "overlay": str(path), "n_candidates": det.n_candidates, "seconds": det.seconds,
                "top_k": [{"rank": i + 1, "score": float(s), "rect": r, "corners": c}
                          for i, (s, r, c) in enumerate(zip(det.scores.tolist(), det.rects.tolist(), det.corners.tolist()))]}
+    if args.detector == "fast":  # what the fast detector coded
+        payload.update(exact_band=det.info["exact_band"], n_positions=det.info["n_positions"], gflop=det.info["gflop"])
     if det.info.get("proposals"):  # a cascade: ranked by the proposal model, the best re-scored with the model
         payload.update(proposals=det.info["proposals"], rescored=det.info["rescored"])
     if "consensus" in det.info:

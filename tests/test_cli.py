@@ -123,7 +123,14 @@ def test_detection_verbs_keep_their_contract(tmp_path, capsys):
     det = json.loads((tmp_path / "d.json").read_text())
     assert rc == 0 and (tmp_path / "o.png").is_file() and len(det["top_k"]) == 3
     assert det["top_k"][0]["corners"] == e["per_image"][0]["top1"]  # the same top-1 as evaluate's
-    assert len(det["consensus"]["utility"]) == 3
+    assert len(det["consensus"]["utility"]) == 3 and det["exact_band"] is False
+    rc, _, _ = _run(["detect", "--model", tmp_path / "m", "--rgb", d / "pcd0100r.png", "--depth", d / "pcd0100d.tiff",
+                     "--out", tmp_path / "ob.png", "--json", tmp_path / "db.json", "--top-k", 3, "--exact-band", *grid], capsys)
+    band = json.loads((tmp_path / "db.json").read_text())
+    assert rc == 0 and band["exact_band"] is True and band["n_positions"] > det["n_positions"]
+    with pytest.raises(SystemExit, match="--exact-band is an option of the fast detector"):
+        _run(["detect", "--model", tmp_path / "m", "--rgb", d / "pcd0100r.png", "--depth", d / "pcd0100d.tiff",
+              "--out", tmp_path / "ob.png", "--detector", "exact", "--exact-band", *grid], capsys)
     rc, _, _ = _run(["cv", "--task", "detection", "--data", root, "--config", cfg, "--split", "image", "--folds", 2,
                      "--detector", "fast", "--max-test-images", 1, "--json", tmp_path / "cv.json", "--no-progress", "--top-k", 2, *grid],
                     capsys)

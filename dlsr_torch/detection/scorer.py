@@ -684,8 +684,18 @@ class QuadrantScoreNet(nn.Module):
             cache[key] = (bias, w.reshape(-1, w.shape[-1]).contiguous(), quad[:, :k].T.contiguous(), quad[:, k:].T.contiguous())
         return cache[key]
 
+    def _kept_weights(self, precision: str, turned: bool, gray: bool, kept: torch.Tensor) -> torch.Tensor:
+        """The rows ``kept`` of :meth:`_row_weights`'s weights: the matmul of rows that hold only
+        the kept entries of their patches (their other entries are 0), cached per ``kept``."""
+        w = self._row_weights(precision, turned, gray)[1]
+        cache = self.__dict__["_row_weight_cache"]  # cleared with the weights (_row_weights)
+        key = ("kept", precision == "bf16x3", turned, gray, tuple(kept.tolist()))
+        if key not in cache:
+            cache[key] = w[kept].contiguous()
+        return cache[key]
+
     def _folded(self, rows: torch.Tensor, precision: str, turned: bool = False, gray: bool = False,
-                out: torch.Tensor | None = None) -> torch.Tensor:
+                out: torch.Tensor | None = None, kept: torch.Tensor | None = None) -> torch.Tensor:
         """``x W + b`` ``(n, K [+ P])`` (``turned``: ``(n, 2 (K [+ P]))``, the patch then the
         patch turned), float32/64, of gathered rows (see :meth:`_row_weights`); for ``"bf16x3"``
         the bfloat16 product ``x W`` alone: :meth:`_scores_of` adds ``b`` to the column blocks it
@@ -695,8 +705,13 @@ class QuadrantScoreNet(nn.Module):
         it), which :meth:`score_positions` reuses for all its chunks. A plain ``mm`` (bf16x3)
         pages in a fresh output of several MB itself: into a reused buffer it took 0.87-0.94x
         the time (float32 shapes of the path, AVX2, 2 threads); ``addmm`` pages its output in
-        while it copies the bias there."""
+        while it copies the bias there.
+
+        ``kept``: the entries (row-layout indices) the rows hold; the weights' other rows are
+        left out (:meth:`_kept_weights`)."""
         bias, w, _, _ = self._row_weights(precision, turned, gray)
+        if kept is not None:
+            w = self._kept_weights(precision, turned, gray, kept)
         k = self.n_atoms
         if precision == "bf16x3":
             return torch.mm(rows, w, out=out) if out is not None else rows @ w
@@ -828,11 +843,31 @@ class QuadrantScoreNet(nn.Module):
         v = valid.to(samples.dtype)
         mean = self.channel_mean.to(samples.dtype)[:, None, None]
         x = torch.where(v[0] > 0.5, samples[0], mean).sub_(mean)  # (C, H, W), centred; invalid -> 0
+        n_all = rows.shape[0]
+        groups = [(0, n_all, None)]  # (start, end, kept block (i0, i1, j0, j1) or None)
+        order = None
         if entry_mask is None:
             count = box_count(v[0, 0] > 0.5, p, p)[rows, cols]  # valid samples per patch
             keep = None
         else:
             check_shape(entry_mask, "entry_mask", (rows.shape[0], p, p))
+            # positions sorted by their mask: each run of one mask whose kept entries form a
+            # block of lines and columns multiplies only those entries by their weights' rows
+            # each mask as the integer of its p² bits (unique over rows, dim=0, is ~50x slower)
+            bits = entry_mask.reshape(-1, p * p).long() << torch.arange(p * p, device=rows.device)
+            codes, mask_id = torch.unique(bits.sum(dim=1), return_inverse=True)
+            masks = (codes[:, None] >> torch.arange(p * p, device=rows.device)) & 1 == 1
+            order = torch.argsort(mask_id, stable=True)
+            rows, cols, entry_mask = rows[order], cols[order], entry_mask[order]
+            ends = torch.bincount(mask_id, minlength=masks.shape[0]).cumsum(0).tolist()
+            groups = []
+            for g, (g0, g1) in enumerate(zip([0] + ends[:-1], ends)):
+                m = masks[g].reshape(p, p)
+                li, lj = m.any(dim=1).nonzero().flatten(), m.any(dim=0).nonzero().flatten()
+                block = None
+                if li.numel() and int(m.sum()) == li.numel() * lj.numel() and bool(m[li[0] : li[-1] + 1, lj[0] : lj[-1] + 1].all()):
+                    block = (int(li[0]), int(li[-1]) + 1, int(lj[0]), int(lj[-1]) + 1)
+                groups.append((g0, g1, block))
             keep = entry_mask.reshape(-1, p * p)
             offsets = (torch.arange(p, device=rows.device)[:, None] * w + torch.arange(p, device=rows.device)[None, :]).reshape(-1)
             count = ((v[0, 0] > 0.5).reshape(-1)[(rows * w + cols)[:, None] + offsets] & keep).sum(dim=1)
@@ -863,26 +898,48 @@ class QuadrantScoreNet(nn.Module):
         rows_all = torch.empty(n_max, p * run, dtype=x.dtype if standardize else row_dtype, device=x.device)
         width = self._row_weights(precision, turned, gray)[1].shape[1]
         prod_all = None if precision == "mixed" else torch.empty(n_max, width, dtype=row_dtype, device=x.device)
-        for c0 in range(0, rows.shape[0], chunk):
-            b = base[c0 : c0 + chunk]
-            n = b.shape[0]
-            # rows padded to a multiple of _ROW_QUANTUM (repeating the first position): oneDNN
-            # compiles a kernel per matmul shape (~10 ms each), so few distinct shapes, once each
-            n_pad = -(-n // _ROW_QUANTUM) * _ROW_QUANTUM
-            if n_pad > n:
-                b = torch.cat([b, b[:1].expand(n_pad - n)])
-            buf = rows_all[:n_pad]
-            for i, slab in enumerate(slabs):
-                torch.index_select(slab, 0, b, out=buf[:, i * run : (i + 1) * run])
-            if keep is not None:  # the dropped entries as invalid samples: 0 once centred
-                buf[:n].view(n, p * p, -1).mul_(keep[c0 : c0 + n, :, None].to(buf.dtype))
-            if standardize:
-                buf = std_rows(buf, split)  # exact for fully valid patches; rebuild() redoes the others
-            if rebuild is not None:
-                rebuild(buf, b, c0, n, split)
-            both = self._folded(buf, precision, turned, gray, out=None if prod_all is None else prod_all[:n_pad])
-            scores = self._scores_of(both, precision, compiled, turned, gray)
-            out[c0 : c0 + n] = scores[:n].to(out.dtype) * any_valid[c0 : c0 + n, None]
+        for g0, g1, block in groups:
+            kept = sub = None
+            if block is not None:
+                i0, i1, j0, j1 = block
+                # the block's entries in the final row layout (cpix values per pixel), and for
+                # rows gathered ready for the matmul, the sub-runs of its lines
+                cpix = 3 * c3 if split and standardize else c3
+                pix = (torch.arange(i0, i1, device=x.device)[:, None] * p + torch.arange(j0, j1, device=x.device)[None, :]).reshape(-1)
+                kept = (pix[:, None] * cpix + torch.arange(cpix, device=x.device)[None, :]).reshape(-1)
+                if rebuild is None and not standardize:
+                    sub = [flat[i * w * c3 + j0 * c3 :].as_strided((n_start, (j1 - j0) * c3), (c3, 1)) for i in range(i0, i1)]
+            for c0 in range(g0, g1, chunk):
+                b = base[c0 : min(c0 + chunk, g1)]
+                n = b.shape[0]
+                # rows padded to a multiple of _ROW_QUANTUM (repeating the first position): oneDNN
+                # compiles a kernel per matmul shape (~10 ms each), so few distinct shapes, once each
+                n_pad = -(-n // _ROW_QUANTUM) * _ROW_QUANTUM
+                if n_pad > n:
+                    b = torch.cat([b, b[:1].expand(n_pad - n)])
+                if sub is not None:  # only the kept entries: no zeros to multiply
+                    run_k = sub[0].shape[1]
+                    buf = rows_all.view(-1)[: n_pad * run_k * len(sub)].view(n_pad, run_k * len(sub))
+                    for i, slab in enumerate(sub):
+                        torch.index_select(slab, 0, b, out=buf[:, i * run_k : (i + 1) * run_k])
+                    both = self._folded(buf, precision, turned, gray, out=None if prod_all is None else prod_all[:n_pad], kept=kept)
+                else:
+                    buf = rows_all[:n_pad]
+                    for i, slab in enumerate(slabs):
+                        torch.index_select(slab, 0, b, out=buf[:, i * run : (i + 1) * run])
+                    if keep is not None:  # the dropped entries as invalid samples: 0 once centred
+                        buf[:n].view(n, p * p, -1).mul_(keep[c0 : c0 + n, :, None].to(buf.dtype))
+                    if standardize:
+                        buf = std_rows(buf, split)  # exact for fully valid patches; rebuild() redoes the others
+                    if rebuild is not None:
+                        rebuild(buf, b, c0, n, split)
+                    if kept is not None:
+                        buf = buf[:, kept]  # the rebuilt rows are 0 off the block
+                    both = self._folded(buf, precision, turned, gray, out=None if prod_all is None else prod_all[:n_pad], kept=kept)
+                scores = self._scores_of(both, precision, compiled, turned, gray)
+                out[c0 : c0 + n] = scores[:n].to(out.dtype) * any_valid[c0 : c0 + n, None]
+        if order is not None:
+            out = torch.empty_like(out).index_copy_(0, order, out)
         return out
 
     def _row_builder(self, x: torch.Tensor, count: torch.Tensor, v: torch.Tensor, p: int, compiled: bool,

@@ -201,3 +201,12 @@ def test_exact_band_equals_exact_with_patch_norm(tiny_normed_model, image):  # n
     crops, cm = crop_rectangles(ch, mk, rects, size=24)
     scores, _ = FastDetector(model, dtype=torch.float64, exact_band=True).score_candidates(ch, mk, rects)
     torch.testing.assert_close(scores, model.decision_function(crops, cm), rtol=0, atol=1e-4)
+
+
+@pytest.mark.parametrize("coder", [None, "st"])
+def test_entry_mask_with_patch_norm(tiny_normed_model, coder):
+    """Dropped entries are left out of the patch statistics (the rebuilt rows), in float64,
+    float32 and bf16x3."""
+    from tests.detection.test_scorer import check_entry_mask
+
+    check_entry_mask(tiny_normed_model, coder)

@@ -439,6 +439,11 @@ def test_entry_mask_scores_the_patch_with_those_entries_invalid(tiny_model, code
     """A dropped entry counts as an invalid sample of that patch alone (the padding band of a
     crop): each position's score equals the pipeline's on the block whose samples under the
     dropped entries are marked invalid, for that position."""
+    check_entry_mask(tiny_model, coder)
+
+
+def check_entry_mask(tiny_model, coder):
+    """The body of the entry-mask test, for the plain and the patch-normalized models."""
     model = _variant(tiny_model, coder)
     net = QuadrantScoreNet.from_recognizer(model, torch.float64)
     x, valid = _block(model, height=20, width=23)
@@ -463,6 +468,12 @@ def test_entry_mask_scores_the_patch_with_those_entries_invalid(tiny_model, code
         ref = _reference(model, x, v)[0, :, r, c]
         torch.testing.assert_close(got[t], ref, rtol=0, atol=1e-9 * max(1.0, ref.abs().max().item()))
     assert bool((got[0] == 0).all())
+    # float32 and bf16x3 rows of the kept entries only: within the plain paths' bounds
+    net32 = QuadrantScoreNet.from_recognizer(_variant(tiny_model, coder).float(), torch.float32)
+    scale = got.abs().max().item()
+    for precision, bound in (("float32", 1e-3), ("bf16x3", 1e-2)):
+        low = net32.score_positions(x.float(), valid.float(), rows, cols, precision=precision, entry_mask=masks).double()
+        assert (low - got).abs().max().item() < bound * scale, precision
     plain = net.score_positions(x, valid.double(), rows, cols)
     assert (got - plain).abs().max().item() > 1e-3  # the masks do change the scores
     with pytest.raises(ShapeError, match="entry_mask"):
