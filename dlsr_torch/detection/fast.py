@@ -449,8 +449,9 @@ class FastDetector(nn.Module):
             w, h: ``(M,)`` the candidates' sides along the lattice's columns and rows.
 
         Returns:
-            ``corrections`` ``(M,)`` float64, to add to the window sums, and the number of
-            patches coded.
+            ``corrections`` ``(M,)`` float64, to add to the window sums, the number of patches
+            coded, and that number weighted by each patch's share of kept entries (the matmul
+            multiplies only those: :meth:`QuadrantScoreNet.score_positions`), for the flops.
         """
         from dlsr_torch.detection.integral import half_split
 
@@ -476,7 +477,7 @@ class FastDetector(nn.Module):
             ci, r = straddle.nonzero(as_tuple=True)
             ent.append((axis, sel[ci], r, k1[ci, r], k2[ci, r]))
         if not ent:
-            return out, 0
+            return out, 0, 0.0
         hh, ww = tmap.shape[0], tmap.shape[1]
         variants = torch.cat([(axis * p + a) * p + b for axis, _, _, a, b in ent])
         uniq, var = torch.unique(variants, return_inverse=True)
@@ -550,7 +551,8 @@ class FastDetector(nn.Module):
                               torch.stack([second_half[:, 2], second_half[:, 3]], 1))
         corr = h0 * (along_0[:, 0] + along_1[:, 0]) + h1 * (along_0[:, 1] + along_1[:, 1])
         out.index_add_(0, cand, corr)
-        return out, int(vv.shape[0])
+        share = masks.reshape(n_var, -1).sum(dim=1).double() / (p * p)
+        return out, int(vv.shape[0]), float(share[vv].sum())
 
     def _step(self, big: float) -> int:
         """``m``: every ``m``-th position of a map of long side ``big`` is coded (``min_spacing``)."""
@@ -629,9 +631,10 @@ class FastDetector(nn.Module):
             q = quadrant_window_sums(table, rows, cols, (r_lo[idx], r_hi[idx]), (c_lo[idx], c_hi[idx]), size=size, patch_size=p)
             scores[idx] = q.sum(dim=1) + self.scorer.quad_bias.double()
             if band_exact:
-                fix, n_band = self._band_corrections(image, theta, L, smap, lat_r0, lat_c0, rows, cols, rects[idx, 3], rects[idx, 4])
+                fix, n_band, n_full = self._band_corrections(image, theta, L, smap, lat_r0, lat_c0, rows, cols, rects[idx, 3],
+                                                             rects[idx, 4])
                 scores[idx] += fix
-                gflop += self.scorer.flops(n_band) / 1e9
+                gflop += self.scorer.flops(1) * n_full / 1e9  # a masked patch multiplies its kept entries only
                 n_pos += n_band
 
         # one map per (angle, long side), each scoring all its candidates at once; a map and its

@@ -851,9 +851,9 @@ class QuadrantScoreNet(nn.Module):
             keep = None
         else:
             check_shape(entry_mask, "entry_mask", (rows.shape[0], p, p))
-            # positions sorted by their mask: each run of one mask whose kept entries form a
+            # positions sorted by their mask (each mask as the integer of its p² bits: unique
+            # over rows, dim=0, is ~50x slower): each run of one mask whose kept entries form a
             # block of lines and columns multiplies only those entries by their weights' rows
-            # each mask as the integer of its p² bits (unique over rows, dim=0, is ~50x slower)
             bits = entry_mask.reshape(-1, p * p).long() << torch.arange(p * p, device=rows.device)
             codes, mask_id = torch.unique(bits.sum(dim=1), return_inverse=True)
             masks = (codes[:, None] >> torch.arange(p * p, device=rows.device)) & 1 == 1
