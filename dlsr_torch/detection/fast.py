@@ -426,7 +426,7 @@ class FastDetector(nn.Module):
         return smap, self.scorer.flops(n_pos), n_pos
 
     def _band_corrections(self, image: torch.Tensor, theta: float, big: float, tmap: torch.Tensor, r0: int, c0: int,
-                          top: torch.Tensor, left: torch.Tensor, w: torch.Tensor, h: torch.Tensor) -> tuple[torch.Tensor, int]:
+                          top: torch.Tensor, left: torch.Tensor, w: torch.Tensor, h: torch.Tensor) -> tuple[torch.Tensor, int, float]:
         """What the window sums of ``tmap`` miss at the edge of the candidates' padding bands.
 
         For ``w != h`` the exact crop masks the padding band, so a patch that straddles the
