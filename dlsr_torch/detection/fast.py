@@ -130,18 +130,21 @@ def lattice_centres(rects: torch.Tensor, size: int = 24) -> tuple[torch.Tensor, 
     return col, row, snapped
 
 
-def _band_range(extent: torch.Tensor, big: torch.Tensor, size: int, patch_size: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Window-relative half-open ranges of patch positions that overlap the rectangle's band.
-
-    Crop pixel ``k`` is inside when ``|((k + ½)/S - ½) L| <= extent / 2`` (the float64 rule of
-    :func:`dlsr_torch.crops.rectangle_band`); patch ``r`` overlaps the band when one of its pixels
-    ``r .. r + p - 1`` is inside.
-    """
+def _band_edges(extent: torch.Tensor, big: torch.Tensor | float, size: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(any_in, first, last)`` ``(M,)`` each: whether some crop line of the rectangle's band is
+    inside it, and the first and last such line. Crop pixel ``k`` is inside when
+    ``|((k + ½)/S - ½) L| <= extent / 2`` (the float64 rule of :func:`dlsr_torch.crops.rectangle_band`)."""
     k = (torch.arange(size, dtype=torch.float64, device=extent.device) + 0.5) / size - 0.5
-    inside = (k[None, :] * big[:, None]).abs() <= 0.5 * extent[:, None]  # (M, S)
-    any_in = inside.any(dim=1)
-    first = inside.double().argmax(dim=1)
-    last = size - 1 - inside.flip(1).double().argmax(dim=1)
+    big = big[:, None] if isinstance(big, torch.Tensor) else big
+    inside = (k[None, :] * big).abs() <= 0.5 * extent[:, None]  # (M, S)
+    return inside.any(dim=1), inside.double().argmax(dim=1), size - 1 - inside.flip(1).double().argmax(dim=1)
+
+
+def _band_range(extent: torch.Tensor, big: torch.Tensor, size: int, patch_size: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Window-relative half-open ranges of patch positions that overlap the rectangle's band
+    (:func:`_band_edges`): patch ``r`` overlaps it when one of its pixels ``r .. r + p - 1`` is
+    inside."""
+    any_in, first, last = _band_edges(extent, big, size)
     n = size - patch_size + 1
     lo = (first - patch_size + 1).clamp_min(0)
     hi = (last + 1).clamp_max(n)
@@ -459,7 +462,6 @@ class FastDetector(nn.Module):
         n, n1, e = half_split(size, p)
         dev = tmap.device
         out = torch.zeros(top.shape[0], dtype=torch.float64, device=dev)
-        k = (torch.arange(size, dtype=torch.float64, device=dev) + 0.5) / size - 0.5
         line = torch.arange(n, device=dev)
         # (candidate, window line, axis, k1, k2) of every straddling line; axis 0: a band of rows
         # (h < L), the line is a row of positions; axis 1: a band of columns (w < L)
@@ -468,12 +470,10 @@ class FastDetector(nn.Module):
             sel = (ext < big).nonzero().squeeze(1)
             if sel.numel() == 0:
                 continue
-            inside = (k[None, :] * big).abs() <= 0.5 * ext[sel, None]  # the rule of _band_range
-            first = inside.double().argmax(dim=1)
-            last = size - 1 - inside.flip(1).double().argmax(dim=1)
+            any_in, first, last = _band_edges(ext[sel], big, size)
             k1 = (first[:, None] - line[None, :]).clamp_min(0)
             k2 = (line[None, :] + p - 1 - last[:, None]).clamp_min(0)
-            straddle = (k1 + k2 > 0) & (k1 + k2 < p) & inside.any(dim=1)[:, None]
+            straddle = (k1 + k2 > 0) & (k1 + k2 < p) & any_in[:, None]
             ci, r = straddle.nonzero(as_tuple=True)
             ent.append((axis, sel[ci], r, k1[ci, r], k2[ci, r]))
         if not ent:
