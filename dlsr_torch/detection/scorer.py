@@ -325,6 +325,11 @@ def compiled_coder_scores():
     return _compiled("fn", _coder_scores_functional)
 
 
+def _patch_offsets(p: int, width: int, device: torch.device) -> torch.Tensor:
+    """``(p²,)`` flat offsets, row-major, of a ``p x p`` patch's samples in a map ``width`` wide."""
+    return (torch.arange(p, device=device)[:, None] * width + torch.arange(p, device=device)[None, :]).reshape(-1)
+
+
 def normalized_rows(xs: torch.Tensor, vs: torch.Tensor, base: torch.Tensor, offsets: torch.Tensor, inv_var: torch.Tensor,
                     eps: float, standardize: bool, split: bool, keep: torch.Tensor | None = None) -> torch.Tensor:
     """The matmul rows of patches normalized per channel over their valid samples (``patch_norm``).
@@ -869,7 +874,7 @@ class QuadrantScoreNet(nn.Module):
                     block = (int(li[0]), int(li[-1]) + 1, int(lj[0]), int(lj[-1]) + 1)
                 groups.append((g0, g1, block))
             keep = entry_mask.reshape(-1, p * p)
-            offsets = (torch.arange(p, device=rows.device)[:, None] * w + torch.arange(p, device=rows.device)[None, :]).reshape(-1)
+            offsets = _patch_offsets(p, w, rows.device)
             count = ((v[0, 0] > 0.5).reshape(-1)[(rows * w + cols)[:, None] + offsets] & keep).sum(dim=1)
         gray = self._gray_folds(x)
         if gray:
@@ -957,7 +962,7 @@ class QuadrantScoreNet(nn.Module):
         c, h, w = x.shape
         xs = x.permute(1, 2, 0).reshape(h * w, c).contiguous()  # channel-last, full precision
         vs = (v[0, 0] > 0.5).to(x.dtype).reshape(-1).contiguous()
-        offsets = (torch.arange(p, device=x.device)[:, None] * w + torch.arange(p, device=x.device)[None, :]).reshape(-1)
+        offsets = _patch_offsets(p, w, x.device)
         standardize = self.patch_norm == "standardize"
         todo = ((count > 0) & (count < p * p)).nonzero().squeeze(1)
         inv_var = self.channel_std.to(x.dtype).square().reciprocal()
