@@ -8,6 +8,10 @@ images only, ``--hard-negatives`` mined non-grasps per training image are added
 fast detector (paper grid: stride 10 px, sides 10..90 px, angles every 15 deg) finds the top-1
 of every test image. Each run checkpoints per fold in ``results/table2/`` and resumes.
 
+With ``--exact-band`` the fast detector codes the patches on the edge of each candidate's padding
+band with the band masked (``FastDetector(exact_band=True)``), in checkpoints and a section of
+their own.
+
 Combinations coded by LARS would run the library's LARS solver at every map position
 (2-4 M per image, ~2k patches/s): they are listed as not run.
 
@@ -62,6 +66,7 @@ def _cv_folds(ds, config, args, ckpt: Path, *, size_prior: float, detector_negat
         hard_negatives=args.hard_negatives, size_prior=size_prior, detector_negatives=detector_negatives,
         detector_positives=detector_positives, stop_after=None if compute else 0,
         consensus=consensus, consensus_temperature=args.consensus_temperature if consensus else 1.0,
+        detector_kwargs={"exact_band": True} if args.exact_band else None,
     )["folds"]
 
 
@@ -130,6 +135,10 @@ def main() -> None:
                     help="also report, as other rows, the runs without (or with) the --augment copies (as far as their checkpoints went)")
     ap.add_argument("--patch-norm", choices=PATCH_NORMS,
                     help="per-patch normalization before ZCA (PipelineConfig.patch_norm), replacing the configs' own (default: theirs); runs with one other than none get checkpoints under <out>_<mode> and a section of their own")
+    ap.add_argument("--exact-band", action="store_true",
+                    help="the fast detector codes the patches on the edge of a candidate's padding band with the band masked, as "
+                         "the exact crop does (FastDetector(exact_band=True), 4-5x the detection time); checkpoints end in _band "
+                         "and the section is one of its own")
     ap.add_argument("--proposals", type=int, default=0,
                     help="run the LARS / masked rows as a cascade: a proposal model ranks the grid, the model re-scores its "
                          "best N (at least --consensus); checkpoints end in _prop<N>")
@@ -149,8 +158,8 @@ def main() -> None:
     names = args.only.split(",")
     base = {name: PipelineConfig.from_yaml(ROOT / "configs" / "recognition" / f"{name}.yaml") for name in names}
     args.patch_norm = section_patch_norm(base.values(), args.patch_norm)  # from here on: None for the paper's setting
-    if args.keep_measured and args.patch_norm:
-        raise SystemExit("--keep-measured keeps rows of the main Table 2 sections, not of the --patch-norm ones")
+    if args.keep_measured and (args.patch_norm or args.exact_band):
+        raise SystemExit("--keep-measured keeps rows of the main Table 2 sections, not of the --patch-norm or --exact-band ones")
     out = Path(args.out + (f"_{args.patch_norm}" if args.patch_norm else ""))
     out.mkdir(parents=True, exist_ok=True)
     rows, notes = [], []
@@ -177,6 +186,8 @@ def main() -> None:
                      args.consensus, args.consensus_temperature, args.rotated_negatives, augment)
         if config.coder in NOT_FAST:
             ckpt = ckpt.with_name(f"{ckpt.stem}_prop{args.proposals}.json")
+        if args.exact_band:
+            ckpt = ckpt.with_name(f"{ckpt.stem}_band.json")
         folds = _cv_folds(ds, config, args, ckpt, size_prior=args.size_prior, detector_negatives=args.detector_negatives,
                           detector_positives=args.detector_positives, consensus=args.consensus, compute=not args.report_only)
         if not folds:
@@ -215,8 +226,9 @@ def main() -> None:
                 what.append(f"with {' and '.join(aug)} copies of the training crops" if aug else "no symmetry copies")
             if cons != main_run[3]:
                 what.append(f"consensus over {cons}" if cons else "no consensus")
+            path = _ckpt(out, name, args.split, prior, det, pos, cons, args.consensus_temperature, rot, aug)
             ablations.append((", ".join(what), prior, det, pos, cons, rot, aug,
-                              _ckpt(out, name, args.split, prior, det, pos, cons, args.consensus_temperature, rot, aug)))
+                              path.with_name(f"{path.stem}_band.json") if args.exact_band else path))
         for what, prior, det, pos, cons, rot, aug, path in ablations:
             folds = _cv_folds(ds, configs[rot, aug], args, path, size_prior=(args.size_prior or 1.0) if prior else 0.0,
                               detector_negatives=det, detector_positives=pos, consensus=cons, compute=False)
@@ -228,7 +240,9 @@ def main() -> None:
                              f"{sum(f['seconds'] for f in folds):.0f}"])
     head = (
         f"Top-1 detection accuracy, {args.split}-wise {args.folds}-fold CV on {len(ds)} real Cornell images, fast detector "
-        "(paper grid: stride 10 px, w and h 10..90 px, angles 0..165 deg every 15; search region from depth and colour, "
+        + ("with `exact_band=True` (the patches on the edge of a candidate's padding band coded with the band masked, as the "
+           "exact crop masks it, so its scores differ from the exact pipeline's by centre snapping alone) " if args.exact_band else "")
+        + "(paper grid: stride 10 px, w and h 10..90 px, angles 0..165 deg every 15; search region from depth and colour, "
         f"no ground truth); per fold a model trained on the training images only, with {args.random_negatives} random and "
         f"{args.hard_negatives} mined non-grasps per training image"
         + (f", then the fold detector's {args.detector_negatives} best false positives per training image" if args.detector_negatives else "")
@@ -251,7 +265,7 @@ def main() -> None:
     kept = ""
     # runs with symmetry copies get a section of their own: the main sections' rows are relative to their main run
     title = (f"detection: Table 2, {args.split}-wise" + (", with symmetry copies" if augment else "")
-             + patch_norm_suffix(args.patch_norm))
+             + patch_norm_suffix(args.patch_norm) + (", exact band" if args.exact_band else ""))
     if args.keep_measured:
         rows, kept_labels = _keep_measured(rows, head, title)
         if kept_labels:
