@@ -513,7 +513,7 @@ class FastDetector(nn.Module):
         x, valid = self._lattice_samples(image, math.cos(theta), math.sin(theta), s, r0 + i_lo, n_rows, c0 + j_lo, n_cols)
         precision = self.precision if self.dtype == torch.float32 else "float32"
         scores = self.scorer.score_positions(x, valid, ii - i_lo, jj - j_lo, precision=precision, compiled=self.compile,
-                                             entry_mask=masks[vv])
+                                             entry_mask=masks, mask_index=vv)
         delta = scores.double() - tmap[ii, jj].double()  # (N, 4)
         # prefix sums along each run's axis: the coded positions are sorted by (variant, row,
         # col), so a horizontal run is consecutive entries; vertical runs read a column-sorted copy

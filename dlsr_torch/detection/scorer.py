@@ -56,7 +56,7 @@ from torch import nn
 from dlsr_torch.channels.rgbd import BT601
 from dlsr_torch.coding.natural import Coder
 from dlsr_torch.detection.integral import box_count
-from dlsr_torch.errors import ConfigError, check_float, check_same_device, check_shape
+from dlsr_torch.errors import ConfigError, DTypeError, check_float, check_same_device, check_shape
 from dlsr_torch.patches.standardize import check_patch_norm
 
 __all__ = ["EXPORTABLE_CODERS", "PRECISIONS", "QuadrantScoreNet", "kmeans_triangle_maps", "matmul_precision", "quadrant_scores"]
@@ -328,6 +328,60 @@ def compiled_coder_scores():
 def _patch_offsets(p: int, width: int, device: torch.device) -> torch.Tensor:
     """``(p²,)`` flat offsets, row-major, of a ``p x p`` patch's samples in a map ``width`` wide."""
     return (torch.arange(p, device=device)[:, None] * width + torch.arange(p, device=device)[None, :]).reshape(-1)
+
+
+def _mask_variants(entry_mask: torch.Tensor, mask_index: torch.Tensor | None, n: int, p: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The distinct masks ``(V, p²)`` bool of :meth:`QuadrantScoreNet.score_positions`'s
+    ``entry_mask`` and each position's ``(N,)`` index into them: given (``mask_index``), or found
+    by reading each ``(N, p, p)`` mask as the integer of its ``p²`` bits (``unique`` over rows,
+    ``dim=0``, is ~50x slower)."""
+    if entry_mask.dtype != torch.bool:
+        raise DTypeError(f"entry_mask must be bool, got {entry_mask.dtype}")
+    if mask_index is None:
+        check_shape(entry_mask, "entry_mask", (n, p, p))
+        bits = entry_mask.reshape(-1, p * p).long() << torch.arange(p * p, device=entry_mask.device)
+        codes, mask_id = torch.unique(bits.sum(dim=1), return_inverse=True)
+        return (codes[:, None] >> torch.arange(p * p, device=entry_mask.device)) & 1 == 1, mask_id
+    check_shape(entry_mask, "entry_mask", ("V", p, p))
+    check_shape(mask_index, "mask_index", (n,))
+    if mask_index.dtype != torch.int64:
+        raise DTypeError(f"mask_index must be int64, got {mask_index.dtype}")
+    if n and (int(mask_index.min()) < 0 or int(mask_index.max()) >= entry_mask.shape[0]):
+        raise ConfigError(f"mask_index must lie in [0, {entry_mask.shape[0]}), got [{int(mask_index.min())}, {int(mask_index.max())}]")
+    return entry_mask.reshape(-1, p * p), mask_index
+
+
+def _mask_block(m: torch.Tensor) -> tuple[int, int, int, int] | None:
+    """``(i0, i1, j0, j1)`` when the kept entries of the ``(p, p)`` mask ``m`` are exactly the block
+    ``m[i0:i1, j0:j1]``, else None (a mask that keeps nothing included)."""
+    li, lj = m.any(dim=1).nonzero().flatten(), m.any(dim=0).nonzero().flatten()
+    if li.numel() and int(m.sum()) == li.numel() * lj.numel() and bool(m[li[0] : li[-1] + 1, lj[0] : lj[-1] + 1].all()):
+        return int(li[0]), int(li[-1]) + 1, int(lj[0]), int(lj[-1]) + 1
+    return None
+
+
+def _kept_valid_count(valid: torch.Tensor, rows: torch.Tensor, cols: torch.Tensor, mask_id: torch.Tensor, keep: torch.Tensor,
+                      blocks: list, p: int) -> torch.Tensor:
+    """``(N,)`` the valid samples among each patch's kept entries: for masks that keep a block,
+    four reads of the validity's summed-area table (an ``(N, p²)`` gather of the samples took
+    ~1 s per million positions on 1 thread); for the others, that gather.
+
+    Args:
+        valid: ``(H, W)`` bool. rows, cols: ``(N,)`` top-left samples. mask_id: ``(N,)`` each
+        position's mask; keep: ``(N, p²)`` bool its entries; blocks: per mask,
+        :func:`_mask_block`."""
+    h, w = valid.shape
+    sat = F.pad(valid.to(torch.int32).cumsum(0, dtype=torch.int32).cumsum(1, dtype=torch.int32), (1, 0, 1, 0)).reshape(-1)
+    box = torch.tensor([b if b is not None else (0, 0, 0, 0) for b in blocks], dtype=torch.int64, device=rows.device).reshape(-1, 4)
+    i0, i1, j0, j1 = box[mask_id].unbind(1)
+    w1 = w + 1
+    count = sat[(rows + i1) * w1 + cols + j1] - sat[(rows + i0) * w1 + cols + j1] - sat[(rows + i1) * w1 + cols + j0] + sat[(rows + i0) * w1 + cols + j0]
+    other = torch.tensor([b is None for b in blocks], dtype=torch.bool, device=rows.device)[mask_id].nonzero().squeeze(1)
+    if other.numel():
+        offsets = _patch_offsets(p, w, rows.device)
+        gathered = valid.reshape(-1)[(rows[other] * w + cols[other])[:, None] + offsets] & keep[other]
+        count[other] = gathered.sum(dim=1, dtype=torch.int32)
+    return count
 
 
 def normalized_rows(xs: torch.Tensor, vs: torch.Tensor, base: torch.Tensor, offsets: torch.Tensor, inv_var: torch.Tensor,
@@ -782,6 +836,7 @@ class QuadrantScoreNet(nn.Module):
         compiled: bool = False,
         turned: bool = False,
         entry_mask: torch.Tensor | None = None,
+        mask_index: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Quadrant scores of chosen positions of a block: ``forward(samples, valid)[0, :, rows, cols].T``
         (up to rounding), coding only those positions: the fast detector's matmul path.
@@ -828,6 +883,11 @@ class QuadrantScoreNet(nn.Module):
                 statistics and of the any-valid rule). The fast detector scores the patches that
                 straddle the edge of a candidate's padding band this way, as the exact crop
                 masks the band. None: every entry.
+            mask_index: ``(N,)`` int64: ``entry_mask`` is then ``(V, p, p)``, one mask per
+                variant, and position ``i`` keeps the entries of ``entry_mask[mask_index[i]]``.
+                The same as passing ``entry_mask[mask_index]``, without sorting the ``N`` masks
+                into variants first (about 1 s per million positions); positions sorted by
+                ``mask_index`` need no reordering either.
             chunk: positions per matmul. 4096: on 2 threads the bf16x3 matmul runs at about
                 half its rate with 1024 rows (1.4 against 2.8 TFLOP/s here), and a detection
                 took 18 % less time (2026-12-16, 4 Cornell images).
@@ -851,35 +911,29 @@ class QuadrantScoreNet(nn.Module):
         n_all = rows.shape[0]
         groups = [(0, n_all, None)]  # (start, end, kept block (i0, i1, j0, j1) or None)
         order = None
+        if entry_mask is None and mask_index is not None:
+            raise ConfigError("mask_index picks rows of an entry_mask (V, p, p); entry_mask is None")
         if entry_mask is None:
             count = box_count(v[0, 0] > 0.5, p, p)[rows, cols]  # valid samples per patch
             keep = None
         else:
-            check_shape(entry_mask, "entry_mask", (rows.shape[0], p, p))
-            # positions sorted by their mask (each mask as the integer of its p² bits: unique
-            # over rows, dim=0, is ~50x slower): each run of one mask whose kept entries form a
+            masks, mask_id = _mask_variants(entry_mask, mask_index, n_all, p)
+            # positions sorted by their mask: each run of one mask whose kept entries form a
             # block of lines and columns multiplies only those entries by their weights' rows
-            bits = entry_mask.reshape(-1, p * p).long() << torch.arange(p * p, device=rows.device)
-            codes, mask_id = torch.unique(bits.sum(dim=1), return_inverse=True)
-            masks = (codes[:, None] >> torch.arange(p * p, device=rows.device)) & 1 == 1
-            order = torch.argsort(mask_id, stable=True)
-            rows, cols, entry_mask = rows[order], cols[order], entry_mask[order]
+            if n_all > 1 and not bool((mask_id[1:] >= mask_id[:-1]).all()):
+                order = torch.argsort(mask_id, stable=True)
+                rows, cols, mask_id = rows[order], cols[order], mask_id[order]
             ends = torch.bincount(mask_id, minlength=masks.shape[0]).cumsum(0).tolist()
-            groups = []
-            for g, (g0, g1) in enumerate(zip([0] + ends[:-1], ends)):
-                m = masks[g].reshape(p, p)
-                li, lj = m.any(dim=1).nonzero().flatten(), m.any(dim=0).nonzero().flatten()
-                block = None
-                if li.numel() and int(m.sum()) == li.numel() * lj.numel() and bool(m[li[0] : li[-1] + 1, lj[0] : lj[-1] + 1].all()):
-                    block = (int(li[0]), int(li[-1]) + 1, int(lj[0]), int(lj[-1]) + 1)
-                groups.append((g0, g1, block))
-            keep = entry_mask.reshape(-1, p * p)
-            offsets = _patch_offsets(p, w, rows.device)
-            count = ((v[0, 0] > 0.5).reshape(-1)[(rows * w + cols)[:, None] + offsets] & keep).sum(dim=1)
+            blocks = [_mask_block(m.reshape(p, p)) for m in masks]
+            groups = [(g0, g1, blocks[g]) for g, (g0, g1) in enumerate(zip([0] + ends[:-1], ends)) if g1 > g0]
+            keep = masks[mask_id]  # (N, p²)
+            count = _kept_valid_count(v[0, 0] > 0.5, rows, cols, mask_id, keep, blocks, p)
         gray = self._gray_folds(x)
         if gray:
             x = torch.cat([x[:3], x[4:]])  # the gray channel's weights are on R, G, B (_row_weights)
         rebuild = self._row_builder(x, count, v, p, compiled, keep) if self.patch_norm != "none" else None
+        # patches with 0 < count < p² valid samples: the rows rebuild() writes, counted up to each position
+        partial = F.pad(((count > 0) & (count < p * p)).cumsum(0), (1, 0)).tolist() if rebuild is not None else None
         split = precision == "bf16x3"
         # "standardize" gathers full-precision rows and standardizes them per row (each row its
         # own scale, so the bf16x3 split comes after); the others gather rows ready for the matmul
@@ -930,12 +984,20 @@ class QuadrantScoreNet(nn.Module):
                     both = self._folded(buf, precision, turned, gray, out=None if prod_all is None else prod_all[:n_pad], kept=kept)
                 else:
                     buf = rows_all[:n_pad]
-                    for i, slab in enumerate(slabs):
-                        torch.index_select(slab, 0, b, out=buf[:, i * run : (i + 1) * run])
-                    if keep is not None:  # the dropped entries as invalid samples: 0 once centred
-                        buf[:n].view(n, p * p, -1).mul_(keep[c0 : c0 + n, :, None].to(buf.dtype))
-                    if standardize:
-                        buf = std_rows(buf, split)  # exact for fully valid patches; rebuild() redoes the others
+                    if rebuild is not None and partial[c0 + n] - partial[c0] == n:
+                        # rebuild() writes every row of this chunk (patches with some entry
+                        # invalid or dropped, as on a band's edge): nothing to gather first
+                        if standardize and split:  # the rows std_rows() would have made: bf16 [hi, hi, lo]
+                            buf = torch.zeros(n_pad, 3 * buf.shape[1], dtype=torch.bfloat16, device=buf.device)
+                        else:
+                            buf.zero_()
+                    else:
+                        for i, slab in enumerate(slabs):
+                            torch.index_select(slab, 0, b, out=buf[:, i * run : (i + 1) * run])
+                        if keep is not None:  # the dropped entries as invalid samples: 0 once centred
+                            buf[:n].view(n, p * p, -1).mul_(keep[c0 : c0 + n, :, None].to(buf.dtype))
+                        if standardize:
+                            buf = std_rows(buf, split)  # exact for fully valid patches; rebuild() redoes the others
                     if rebuild is not None:
                         rebuild(buf, b, c0, n, split)
                     if kept is not None:

@@ -12,7 +12,7 @@ from dlsr_torch.coding.natural import Coder
 from dlsr_torch.detection.fast import FastDetector
 from dlsr_torch.detection.folding import svm_quadrant_weights
 from dlsr_torch.detection.scorer import EXPORTABLE_CODERS, QuadrantScoreNet, _has_bf16_matmul, kmeans_triangle_maps, quadrant_scores
-from dlsr_torch.errors import ConfigError, NotFittedError, ShapeError
+from dlsr_torch.errors import ConfigError, DTypeError, NotFittedError, ShapeError
 from dlsr_torch.pipeline import GraspRecognizer
 
 from tests.detection.conftest import TINY
@@ -460,6 +460,7 @@ def check_entry_mask(tiny_model, coder):
         masks.append(keep[:, None].expand(p, p) if t % 2 else keep[None, :].expand(p, p))
     masks = torch.stack(masks)
     masks[0] = False  # no entry kept: scores 0, as a patch with no valid sample
+    masks[1] = (lines[:, None] + lines[None, :]) % 2 == 0  # not a block: the rows keep every entry, the others 0
     got = net.score_positions(x, valid.double(), rows, cols, chunk=5, entry_mask=masks)
     for t in range(len(rows)):
         v = valid.clone()
@@ -476,5 +477,22 @@ def check_entry_mask(tiny_model, coder):
         assert (low - got).abs().max().item() < bound * scale, precision
     plain = net.score_positions(x, valid.double(), rows, cols)
     assert (got - plain).abs().max().item() > 1e-3  # the masks do change the scores
+    # one mask per variant and each position's index into them, in any order: the same scores
+    uniq, index = torch.unique(masks.reshape(len(rows), -1), dim=0, return_inverse=True)
+    perm = torch.randperm(len(rows), generator=g)
+    for order in (perm, torch.argsort(index)):  # shuffled, and sorted by variant (no reordering)
+        by_index = net.score_positions(x, valid.double(), rows[order], cols[order], chunk=5, entry_mask=uniq.reshape(-1, p, p),
+                                       mask_index=index[order])
+        torch.testing.assert_close(by_index, got[order], rtol=0, atol=1e-12 * max(1.0, scale))
     with pytest.raises(ShapeError, match="entry_mask"):
         net.score_positions(x, valid.double(), rows, cols, entry_mask=masks[:, :3])
+    with pytest.raises(DTypeError, match="entry_mask must be bool"):
+        net.score_positions(x, valid.double(), rows, cols, entry_mask=masks.double())
+    with pytest.raises(ShapeError, match="mask_index"):
+        net.score_positions(x, valid.double(), rows, cols, entry_mask=uniq.reshape(-1, p, p), mask_index=index[:3])
+    with pytest.raises(DTypeError, match="mask_index must be int64"):
+        net.score_positions(x, valid.double(), rows, cols, entry_mask=uniq.reshape(-1, p, p), mask_index=index.int())
+    with pytest.raises(ConfigError, match=r"mask_index must lie in \[0, "):
+        net.score_positions(x, valid.double(), rows, cols, entry_mask=uniq.reshape(-1, p, p), mask_index=index + uniq.shape[0])
+    with pytest.raises(ConfigError, match="entry_mask is None"):
+        net.score_positions(x, valid.double(), rows, cols, mask_index=index)
