@@ -57,17 +57,36 @@ def _ckpt(out: Path, name: str, split: str, prior: bool, det: int, pos: int, con
 
 
 def _cv_folds(ds, config, args, ckpt: Path, *, size_prior: float, detector_negatives: int, compute: bool,
-              detector_positives: int = 0, consensus: int = 0) -> list[dict]:
+              detector_positives: int = 0, consensus: int = 0, exact_band: bool | None = None) -> list[dict]:
     """The run's finished folds: computed (resuming from ``ckpt``), or with ``compute=False``
-    only read back from ``ckpt`` (``stop_after=0``), whose settings must match the run's."""
+    only read back from ``ckpt`` (``stop_after=0``), whose settings must match the run's.
+    ``exact_band``: the fast detector's option (default: ``--exact-band``'s)."""
+    exact_band = args.exact_band if exact_band is None else exact_band
     return detection_cross_validation(
         ds, config, split=args.split, n_folds=args.folds, detector="fast", seed=0, checkpoint=ckpt, progress=compute,
         proposals=args.proposals if config.coder in NOT_FAST else 0,
         hard_negatives=args.hard_negatives, size_prior=size_prior, detector_negatives=detector_negatives,
         detector_positives=detector_positives, stop_after=None if compute else 0,
         consensus=consensus, consensus_temperature=args.consensus_temperature if consensus else 1.0,
-        detector_kwargs={"exact_band": True} if args.exact_band else None,
+        detector_kwargs={"exact_band": True} if exact_band else None,
     )["folds"]
+
+
+def _paired(band: list[dict], plain: list[dict]) -> str:
+    """Image by image, the top-1 of ``band`` (``--exact-band``) against ``plain`` (the default
+    band approximation), over the folds both runs finished."""
+    right = {}
+    for run, folds in (("band", band), ("plain", plain)):
+        for f in folds:
+            for p in f["per_image"]:
+                right.setdefault((f["fold"], p["image_id"]), {})[run] = bool(p["success"])
+    both = [r for r in right.values() if len(r) == 2]
+    n_band, n_plain = sum(r["band"] for r in both), sum(r["plain"] for r in both)
+    only_band = sum(r["band"] and not r["plain"] for r in both)
+    only_plain = sum(r["plain"] and not r["band"] for r in both)
+    return (f"on the {len(both)} test images both runs detected on, top-1 right {n_band} times with exact_band and {n_plain} "
+            f"with the default band approximation; right only with exact_band on {only_band}, only with the default on "
+            f"{only_plain}")
 
 
 def _score_top1(folds: list[dict]) -> str:
@@ -190,6 +209,7 @@ def main() -> None:
             ckpt = ckpt.with_name(f"{ckpt.stem}_band.json")
         folds = _cv_folds(ds, config, args, ckpt, size_prior=args.size_prior, detector_negatives=args.detector_negatives,
                           detector_positives=args.detector_positives, consensus=args.consensus, compute=not args.report_only)
+        main_folds = folds
         if not folds:
             rows.append([label, "not run", "", "", "", ""])
         else:
@@ -238,6 +258,21 @@ def main() -> None:
                              " ".join(f"{x:.1f}" for x in a), _score_top1(folds),
                              f"{statistics.fmean(f['seconds_per_image'] for f in folds):.1f}",
                              f"{sum(f['seconds'] for f in folds):.0f}"])
+        if args.exact_band and main_folds:
+            # the same run with the default band approximation, as far as its checkpoint went
+            # (--report-only reads it): the same models, since the detector takes no part in the
+            # training (hard negatives are mined by the model's own crop scores), so the images
+            # compare one by one
+            plain = _cv_folds(ds, config, args, ckpt.with_name(ckpt.name.replace("_band.json", ".json")),
+                              size_prior=args.size_prior, detector_negatives=args.detector_negatives,
+                              detector_positives=args.detector_positives, consensus=args.consensus, compute=False, exact_band=False)
+            if plain:
+                a = [100 * f["accuracy"] for f in plain]
+                rows.append([f"{label}, the default band approximation ({len(a)} of {args.folds} folds)", f"{statistics.fmean(a):.2f}",
+                             " ".join(f"{x:.1f}" for x in a), _score_top1(plain),
+                             f"{statistics.fmean(f['seconds_per_image'] for f in plain):.1f}",
+                             f"{sum(f['seconds'] for f in plain):.0f}"])
+                notes.append(f"{label}: {_paired(main_folds, plain)}")
     head = (
         f"Top-1 detection accuracy, {args.split}-wise {args.folds}-fold CV on {len(ds)} real Cornell images, fast detector "
         + ("with `exact_band=True` (the patches on the edge of a candidate's padding band coded with the band masked, as the "
