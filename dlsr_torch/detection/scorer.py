@@ -367,9 +367,16 @@ def _kept_valid_count(valid: torch.Tensor, rows: torch.Tensor, cols: torch.Tenso
     ~1 s per million positions on 1 thread); for the others, that gather.
 
     Args:
-        valid: ``(H, W)`` bool. rows, cols: ``(N,)`` top-left samples. mask_id: ``(N,)`` each
-        position's mask; keep: ``(N, p²)`` bool its entries; blocks: per mask,
-        :func:`_mask_block`."""
+        valid: ``(H, W)`` bool.
+        rows, cols: ``(N,)`` top-left samples.
+        mask_id: ``(N,)`` each position's mask.
+        keep: ``(N, p²)`` bool, each position's kept entries.
+        blocks: per mask, :func:`_mask_block`.
+        p: patch side.
+
+    Returns:
+        ``(N,)`` int32.
+    """
     h, w = valid.shape
     sat = F.pad(valid.to(torch.int32).cumsum(0, dtype=torch.int32).cumsum(1, dtype=torch.int32), (1, 0, 1, 0)).reshape(-1)
     box = torch.tensor([b if b is not None else (0, 0, 0, 0) for b in blocks], dtype=torch.int64, device=rows.device).reshape(-1, 4)
