@@ -72,6 +72,13 @@ def _cv_folds(ds, config, args, ckpt: Path, *, size_prior: float, detector_negat
     )["folds"]
 
 
+def _other_row(what: str, folds: list[dict], n_folds: int) -> list[str]:
+    """The table row of a combination's other run (``what``), as far as its ``folds`` went."""
+    a = [100 * f["accuracy"] for f in folds]
+    return [f"{what} ({len(a)} of {n_folds} folds)", f"{statistics.fmean(a):.2f}", " ".join(f"{x:.1f}" for x in a), _score_top1(folds),
+            f"{statistics.fmean(f['seconds_per_image'] for f in folds):.1f}", f"{sum(f['seconds'] for f in folds):.0f}"]
+
+
 def _paired(band: list[dict], plain: list[dict]) -> str:
     """Image by image, the top-1 of ``band`` (``--exact-band``) against ``plain`` (the default
     band approximation), over the folds both runs finished."""
@@ -253,11 +260,7 @@ def main() -> None:
             folds = _cv_folds(ds, configs[rot, aug], args, path, size_prior=(args.size_prior or 1.0) if prior else 0.0,
                               detector_negatives=det, detector_positives=pos, consensus=cons, compute=False)
             if folds:
-                a = [100 * f["accuracy"] for f in folds]
-                rows.append([f"{label}, {what} ({len(a)} of {args.folds} folds)", f"{statistics.fmean(a):.2f}",
-                             " ".join(f"{x:.1f}" for x in a), _score_top1(folds),
-                             f"{statistics.fmean(f['seconds_per_image'] for f in folds):.1f}",
-                             f"{sum(f['seconds'] for f in folds):.0f}"])
+                rows.append(_other_row(f"{label}, {what}", folds, args.folds))
         if args.exact_band and main_folds:
             # the same run with the default band approximation, as far as its checkpoint went
             # (--report-only reads it): the same models, since the detector takes no part in the
@@ -267,11 +270,7 @@ def main() -> None:
                               size_prior=args.size_prior, detector_negatives=args.detector_negatives,
                               detector_positives=args.detector_positives, consensus=args.consensus, compute=False, exact_band=False)
             if plain:
-                a = [100 * f["accuracy"] for f in plain]
-                rows.append([f"{label}, the default band approximation ({len(a)} of {args.folds} folds)", f"{statistics.fmean(a):.2f}",
-                             " ".join(f"{x:.1f}" for x in a), _score_top1(plain),
-                             f"{statistics.fmean(f['seconds_per_image'] for f in plain):.1f}",
-                             f"{sum(f['seconds'] for f in plain):.0f}"])
+                rows.append(_other_row(f"{label}, the default band approximation", plain, args.folds))
                 notes.append(f"{label}: {_paired(main_folds, plain)}")
     head = (
         f"Top-1 detection accuracy, {args.split}-wise {args.folds}-fold CV on {len(ds)} real Cornell images, fast detector "
