@@ -940,7 +940,7 @@ class QuadrantScoreNet(nn.Module):
             x = torch.cat([x[:3], x[4:]])  # the gray channel's weights are on R, G, B (_row_weights)
         rebuild = self._row_builder(x, count, v, p, compiled, keep) if self.patch_norm != "none" else None
         # patches with 0 < count < p² valid samples: the rows rebuild() writes, counted up to each position
-        partial = F.pad(((count > 0) & (count < p * p)).cumsum(0), (1, 0)).tolist() if rebuild is not None else None
+        partial = F.pad(((count > 0) & (count < p * p)).cumsum(0), (1, 0)) if rebuild is not None else None
         split = precision == "bf16x3"
         # "standardize" gathers full-precision rows and standardizes them per row (each row its
         # own scale, so the bf16x3 split comes after); the others gather rows ready for the matmul
@@ -991,7 +991,7 @@ class QuadrantScoreNet(nn.Module):
                     both = self._folded(buf, precision, turned, gray, out=None if prod_all is None else prod_all[:n_pad], kept=kept)
                 else:
                     buf = rows_all[:n_pad]
-                    if rebuild is not None and partial[c0 + n] - partial[c0] == n:
+                    if rebuild is not None and int(partial[c0 + n] - partial[c0]) == n:
                         # rebuild() writes every row of this chunk (patches with some entry
                         # invalid or dropped, as on a band's edge): nothing to gather first
                         if standardize and split:  # the rows std_rows() would have made: bf16 [hi, hi, lo]
