@@ -55,7 +55,7 @@ from torch import nn
 
 from dlsr_torch.channels.rgbd import BT601
 from dlsr_torch.coding.natural import Coder
-from dlsr_torch.detection.integral import box_count
+from dlsr_torch.detection.integral import box_count, box_sum, integral_image
 from dlsr_torch.errors import ConfigError, DTypeError, check_float, check_same_device, check_shape
 from dlsr_torch.patches.standardize import check_patch_norm
 
@@ -377,12 +377,11 @@ def _kept_valid_count(valid: torch.Tensor, rows: torch.Tensor, cols: torch.Tenso
     Returns:
         ``(N,)`` int32.
     """
-    h, w = valid.shape
-    sat = F.pad(valid.to(torch.int32).cumsum(0, dtype=torch.int32).cumsum(1, dtype=torch.int32), (1, 0, 1, 0)).reshape(-1)
+    w = valid.shape[1]
     box = torch.tensor([b if b is not None else (0, 0, 0, 0) for b in blocks], dtype=torch.int64, device=rows.device).reshape(-1, 4)
     i0, i1, j0, j1 = box[mask_id].unbind(1)
-    w1 = w + 1
-    count = sat[(rows + i1) * w1 + cols + j1] - sat[(rows + i0) * w1 + cols + j1] - sat[(rows + i1) * w1 + cols + j0] + sat[(rows + i0) * w1 + cols + j0]
+    table = integral_image(valid[None, None].double())  # counts, exact in float64
+    count = box_sum(table, rows + i0, cols + j0, rows + i1, cols + j1)[:, 0].round().to(torch.int32)
     other = torch.tensor([b is None for b in blocks], dtype=torch.bool, device=rows.device)[mask_id].nonzero().squeeze(1)
     if other.numel():
         offsets = _patch_offsets(p, w, rows.device)

@@ -461,6 +461,8 @@ def check_entry_mask(tiny_model, coder):
     masks = torch.stack(masks)
     masks[0] = False  # no entry kept: scores 0, as a patch with no valid sample
     masks[1] = (lines[:, None] + lines[None, :]) % 2 == 0  # not a block: the rows keep every entry, the others 0
+    masks[2] = (lines == p - 1)[:, None].expand(p, p)  # one line or column kept: a box one short would count none
+    masks[3] = (lines == p - 1)[None, :].expand(p, p)
     got = net.score_positions(x, valid.double(), rows, cols, chunk=5, entry_mask=masks)
     for t in range(len(rows)):
         v = valid.clone()
