@@ -17,10 +17,11 @@ import math
 from typing import Any
 
 import torch
+import torch.nn.functional as F
 
-from dlsr_torch.errors import ConfigError, DTypeError, NotFittedError, ShapeError, check_float, check_same_device
+from dlsr_torch.errors import ConfigError, DTypeError, NotFittedError, ShapeError, check_float, check_same_device, check_shape
 
-__all__ = ["ChannelStandardizer", "PATCH_NORMS", "standardize", "channel_sums", "normalize_patches"]
+__all__ = ["ChannelStandardizer", "PATCH_NORMS", "standardize", "channel_sums", "normalize_patches", "standardized_crop_patches"]
 
 #: per-patch normalizations of :func:`normalize_patches`
 PATCH_NORMS = ("none", "center", "standardize")
@@ -153,6 +154,76 @@ def normalize_patches(z: torch.Tensor, mask: torch.Tensor | None, n_channels: in
     return d.reshape(z.shape)
 
 
+def standardized_crop_patches(
+    crops: torch.Tensor,
+    crop_mask: torch.Tensor,
+    mean: torch.Tensor,
+    std: torch.Tensor,
+    patch_size: int,
+    mode: str = "none",
+    eps: float = 0.1,
+    *,
+    stride: int = 1,
+    with_mask: bool = False,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """All patches of crops, standardized per channel and normalized per patch, in one pass.
+
+    The values of ``normalize_patches(standardize(x, mean_p, std_p, m), m, C, mode, eps)`` for
+    ``x, m = extract_patches(crops, crop_mask, patch_size, stride)`` (``mean_p``, ``std_p`` the
+    ``(C,)`` statistics broadcast to ``(P,)``), without the ``(N, L, P)`` intermediates of that
+    chain:
+
+    * the per-channel standardization runs on the crops, before the patches are cut
+      (elementwise, so the same values);
+    * each patch's valid count and per-channel sum and sum of squares come from box sums over
+      the crops, in float64 (``var = Σz²/n − ν²``, which float64 keeps exact to ~1e-15 for
+      standardized values; :func:`normalize_patches` takes the two-pass ``Σ(z − ν)²/n``);
+    * the patch tensor is then written once and normalized in place: ``(z − ν m) / sqrt(var + eps)``,
+      which is 0 at masked entries because ``z`` is.
+
+    So the result equals the chain's to float roundoff (the divisor and mean differ in the last
+    bits), and a patch with no valid entry is all 0, as there.
+
+    Args:
+        crops: ``(N, C, S, S)`` float32/float64.
+        crop_mask: ``(N, S, S)`` bool, True where valid.
+        mean, std: ``(C,)`` per-channel statistics (:class:`ChannelStandardizer`).
+        patch_size: p.
+        mode: one of :data:`PATCH_NORMS`.
+        eps: the variance regularizer of ``"standardize"``.
+        stride: step between patches.
+        with_mask: also return the ``(N, L, P)`` entry mask (for coders that take one).
+
+    Returns:
+        patches ``(N, L, P)`` in the dtype of ``crops``; counts ``(N, L)`` float64, the valid
+        pixels of each patch; the entry mask ``(N, L, P)`` bool, or None.
+    """
+    from dlsr_torch.patches.extract import _unfold, _unfold_mask
+
+    check_patch_norm(mode, eps)
+    n, c = crops.shape[:2]
+    p2 = patch_size * patch_size
+    m = crop_mask[:, None]
+    z = torch.where(m, (crops - mean.to(crops.dtype)[:, None, None]) / std.to(crops.dtype)[:, None, None],
+                    torch.zeros((), dtype=crops.dtype, device=crops.device))
+    box = lambda t: F.avg_pool2d(t, patch_size, stride, divisor_override=1).flatten(2).transpose(1, 2)  # (N, L, C')
+    counts = box(m.double())[..., 0]  # (N, L)
+    x = _unfold(z, patch_size, stride)  # (N, L, P)
+    entry_mask = _unfold_mask(crop_mask, c, patch_size, stride) if with_mask else None
+    if mode == "none":
+        return x, counts, entry_mask
+    z64 = z.double()
+    cnt = counts.clamp_min(1.0)[..., None]  # (N, L, 1)
+    nu = box(z64) / cnt  # (N, L, C)
+    v = x.view(n, -1, c, p2)
+    pix = crop_mask.unfold(1, patch_size, stride).unfold(2, patch_size, stride).reshape(n, -1, 1, p2).to(crops.dtype)
+    v.addcmul_(nu.to(crops.dtype)[..., None], pix, value=-1.0)
+    if mode == "standardize":
+        var = (box(z64 * z64) / cnt - nu * nu).clamp_min(0.0)
+        v.mul_((var + eps).rsqrt().to(crops.dtype)[..., None])
+    return x, counts, entry_mask
+
+
 class ChannelStandardizer(FittedModule):
     """Per-channel mean / std over valid entries; ``transform`` standardizes and zeroes masked entries.
 
@@ -258,6 +329,22 @@ class ChannelStandardizer(FittedModule):
         std = self.std_features().to(device=x.device, dtype=dtype)
         z = standardize(x, mean, std, mask)
         return normalize_patches(z, mask, self.n_channels, self.patch_norm, self.patch_eps)
+
+    def transform_crops(
+        self, crops: torch.Tensor, crop_mask: torch.Tensor, *, stride: int = 1, with_mask: bool = False
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """The patches of crops ``(N, C, S, S)`` with masks ``(N, S, S)``, transformed: equal to
+        ``transform(*extract_patches(crops, crop_mask, patch_size, stride))`` to float roundoff,
+        in one pass (:func:`standardized_crop_patches`, which gives the returns)."""
+        check_shape(crops, "crops", ("N", self.n_channels, "S", "S"))
+        dtype = check_float(("crops", crops))
+        check_shape(crop_mask, "crop_mask", (crops.shape[0], crops.shape[2], crops.shape[3]))
+        if crop_mask.dtype != torch.bool:
+            raise DTypeError(f"crop_mask must be bool (True = valid), got {crop_mask.dtype}")
+        check_same_device(("crops", crops), ("crop_mask", crop_mask))
+        self._ready()
+        return standardized_crop_patches(crops, crop_mask, self.mean_.to(crops.device, dtype), self.std_.to(crops.device, dtype),
+                                         self.patch_size, self.patch_norm, self.patch_eps, stride=stride, with_mask=with_mask)
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
         return self.transform(x, mask)

@@ -122,3 +122,56 @@ def test_normalize_patches_per_channel_over_the_valid_entries(mode):
         ChannelStandardizer(3, 2, patch_norm="local")
     with pytest.raises(ConfigError, match="patch_norm_eps"):
         normalize_patches(z, mask, 3, mode, 0.0)
+
+
+def _crops(dtype, n=6, c=3, s=9, seed=1):
+    g = torch.Generator().manual_seed(seed)
+    crops = (torch.randn(n, c, s, s, generator=g) * 2 + 7).to(dtype)
+    crops[:, 1] = 50 + 1e-3 * crops[:, 1]  # a channel with a large offset and a small spread
+    mask = torch.rand(n, s, s, generator=g) > 0.25
+    mask[0] = False  # a crop with no valid pixel
+    mask[1, :5] = False  # patches with no valid pixel, next to partial ones
+    mask[2] = True  # a fully valid crop
+    return crops, mask
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("mode", ["none", "center", "standardize"])
+def test_transform_crops_equals_extract_then_transform(mode, dtype):
+    from dlsr_torch.patches import extract_patches, standardized_crop_patches
+
+    crops, mask = _crops(dtype)
+    x, m = extract_patches(crops, mask, 3)
+    st = ChannelStandardizer(3, 3, patch_norm=mode, patch_eps=1e-3).fit(x, m)
+    want = st.transform(x, m)
+    got, counts, got_m = st.transform_crops(crops, mask, with_mask=True)
+    assert got.dtype == dtype and got.shape == want.shape == (6, 49, 27)
+    tol = dict(rtol=1e-4, atol=1e-4) if dtype == torch.float32 else dict(rtol=1e-10, atol=1e-10)
+    torch.testing.assert_close(got, want, **tol)
+    assert torch.equal(got_m, m) and (got[~m] == 0).all()
+    assert torch.equal(counts, m.reshape(6, 49, 3, 9)[:, :, 0].sum(-1).double())
+    assert (counts[0] == 0).all() and (got[0] == 0).all() and (counts[2] == 9).all()
+    # without the entry mask, and a stride of 2
+    x2, m2 = extract_patches(crops, mask, 3, 2)
+    got2, counts2, none = standardized_crop_patches(crops, mask, st.mean_.to(dtype), st.std_.to(dtype), 3, mode, 1e-3, stride=2)
+    assert none is None and got2.shape == (6, 16, 27)
+    torch.testing.assert_close(got2, st.transform(x2, m2), **tol)
+    assert torch.equal(counts2 > 0, m2.any(dim=2))
+
+
+def test_transform_crops_errors():
+    from dlsr_torch.patches import extract_patches
+
+    crops, mask = _crops(torch.float64)
+    x, m = extract_patches(crops, mask, 3)
+    st = ChannelStandardizer(3, 3).fit(x, m)
+    with pytest.raises(ShapeError, match="crops"):
+        st.transform_crops(crops[:, :2], mask)
+    with pytest.raises(ShapeError, match="crop_mask"):
+        st.transform_crops(crops, mask[:, :5])
+    with pytest.raises(DTypeError, match="crop_mask must be bool"):
+        st.transform_crops(crops, mask.double())
+    with pytest.raises(DTypeError):
+        st.transform_crops(crops.long(), mask)
+    with pytest.raises(NotFittedError):
+        ChannelStandardizer(3, 3).transform_crops(crops, mask)
