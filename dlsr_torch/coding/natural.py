@@ -111,6 +111,12 @@ class Coder(nn.Module):
     def uses_mask(self) -> bool:
         return self.name in MASKED
 
+    @property
+    def nonnegative(self) -> bool:
+        """True when every code is ``>= 0`` by construction (k-means triangle's ``max(0, .)``),
+        so the negative half of the polarity split is 0."""
+        return self.name == "kmt"
+
     def forward(self, x: torch.Tensor, dictionary: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
         from dlsr_torch import coding as C
 

@@ -1,5 +1,5 @@
 """Pooling of patch codes into rectangle features."""
 
-from dlsr_torch.pooling.quadrants import QuadrantSumPool, quadrant_sum_pool, quadrant_weights
+from dlsr_torch.pooling.quadrants import QuadrantSumPool, polarity_quadrant_pool, quadrant_sum_pool, quadrant_weights
 
-__all__ = ["QuadrantSumPool", "quadrant_sum_pool", "quadrant_weights"]
+__all__ = ["QuadrantSumPool", "polarity_quadrant_pool", "quadrant_sum_pool", "quadrant_weights"]

@@ -23,7 +23,7 @@ from torch import nn
 
 from dlsr_torch.errors import ConfigError, ShapeError, check_shape
 
-__all__ = ["quadrant_weights", "quadrant_sum_pool", "QuadrantSumPool"]
+__all__ = ["quadrant_weights", "quadrant_sum_pool", "polarity_quadrant_pool", "QuadrantSumPool"]
 
 
 def _half_weights(size: int, patch_size: int, stride: int, dtype, device) -> torch.Tensor:
@@ -71,6 +71,41 @@ def quadrant_sum_pool(codes: torch.Tensor, weights: torch.Tensor, valid: torch.T
     return pooled.reshape(codes.shape[0], -1)
 
 
+def polarity_quadrant_pool(
+    codes: torch.Tensor, weights: torch.Tensor, valid: torch.Tensor | None = None, *, nonnegative: bool = False
+) -> torch.Tensor:
+    """Polarity split then quadrant sum pooling, without the ``(N, L, 2F)`` split tensor.
+
+    The same values as ``quadrant_sum_pool(cat([max(c, 0), max(-c, 0)], dim=2), weights, valid)``
+    (Coates, Ng 2011's split of Trottier et al., WACV 2017): each half is pooled on its own,
+    the negative one as ``-(weights @ min(c, 0))``, and the halves are interleaved per quadrant.
+
+    Args:
+        codes: ``(N, L, F)``.
+        weights: ``(4, L)`` from :func:`quadrant_weights`.
+        valid: optional ``(N, L)`` bool (False patches contribute nothing).
+        nonnegative: the caller guarantees ``codes >= 0`` (k-means triangle codes): the
+            positive half is pooled as is and the negative half is 0, the same values without
+            the two clamps.
+
+    Returns:
+        ``(N, 4 * 2F)``: per quadrant, the pooled positive parts then the pooled negative parts.
+    """
+    check_shape(codes, "codes", (None, None, None))
+    check_shape(weights, "weights", (4, codes.shape[1]))
+    w = weights.to(codes.dtype)[None].expand(codes.shape[0], -1, -1)  # (N, 4, L)
+    if valid is not None:
+        check_shape(valid, "valid", (codes.shape[0], codes.shape[1]))
+        w = w * valid.to(codes.dtype)[:, None, :]
+    if nonnegative:
+        pos = torch.bmm(w, codes)  # (N, 4, F)
+        neg = torch.zeros_like(pos)
+    else:
+        pos = torch.bmm(w, codes.clamp_min(0.0))
+        neg = torch.bmm(w, codes.clamp_max(0.0)).neg_()
+    return torch.cat([pos, neg], dim=2).reshape(codes.shape[0], -1)
+
+
 class QuadrantSumPool(nn.Module):
     """Module around :func:`quadrant_sum_pool` holding the weights of one crop geometry."""
 
@@ -80,12 +115,21 @@ class QuadrantSumPool(nn.Module):
         self.register_buffer("weights", quadrant_weights(size, patch_size, stride, dtype=torch.float64), persistent=False)
 
     def forward(self, codes: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
+        """:func:`quadrant_sum_pool`: codes ``(N, L, F)`` -> ``(N, 4F)``."""
+        return quadrant_sum_pool(codes, self._weights_for(codes), valid)
+
+    def forward_split(self, codes: torch.Tensor, valid: torch.Tensor | None = None, *, nonnegative: bool = False) -> torch.Tensor:
+        """:func:`polarity_quadrant_pool`: codes ``(N, L, F)`` -> ``(N, 8F)``, the pooling of the
+        polarity-split codes ``[max(c, 0), max(-c, 0)]``."""
+        return polarity_quadrant_pool(codes, self._weights_for(codes), valid, nonnegative=nonnegative)
+
+    def _weights_for(self, codes: torch.Tensor) -> torch.Tensor:
         if codes.dim() != 3 or codes.shape[1] != self.weights.shape[1]:
             raise ShapeError(
                 f"codes must be (N, {self.weights.shape[1]}, F) for {self.size}x{self.size} crops of "
                 f"{self.patch_size}x{self.patch_size} patches, got {tuple(codes.shape)}"
             )
-        return quadrant_sum_pool(codes, self.weights, valid)
+        return self.weights
 
     def extra_repr(self) -> str:
         return f"size={self.size}, patch_size={self.patch_size}, stride={self.stride}"

@@ -58,3 +58,23 @@ def test_errors():
         quadrant_sum_pool(torch.randn(2, 10, 4), quadrant_weights(24, 6))
     with pytest.raises(ConfigError, match="patch_size"):
         quadrant_weights(4, 6)
+
+
+def test_polarity_pool_equals_split_then_pool():
+    from dlsr_torch.pooling import polarity_quadrant_pool
+
+    g = torch.Generator().manual_seed(0)
+    codes = torch.randn(5, 361, 7, generator=g, dtype=torch.float64)
+    valid = torch.rand(5, 361, generator=g) > 0.3
+    w = quadrant_weights(24, 6, dtype=torch.float64)
+    split = torch.cat([codes.clamp_min(0), (-codes).clamp_min(0)], dim=2)
+    for v in (valid, None):
+        want = quadrant_sum_pool(split, w, v)
+        torch.testing.assert_close(polarity_quadrant_pool(codes, w, v), want, rtol=1e-12, atol=1e-12)
+        torch.testing.assert_close(QuadrantSumPool(24, 6).forward_split(codes, v), want, rtol=1e-12, atol=1e-12)
+    pos = codes.abs()  # non-negative codes: the shortcut gives the same pools
+    want = quadrant_sum_pool(torch.cat([pos, torch.zeros_like(pos)], dim=2), w, valid)
+    torch.testing.assert_close(polarity_quadrant_pool(pos, w, valid, nonnegative=True), want, rtol=1e-12, atol=1e-12)
+    assert not torch.allclose(polarity_quadrant_pool(codes, w, valid, nonnegative=True), quadrant_sum_pool(split, w, valid))
+    with pytest.raises(ShapeError, match="codes must be"):
+        QuadrantSumPool(24, 6).forward_split(codes[:, :100], None)
