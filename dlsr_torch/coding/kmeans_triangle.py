@@ -33,7 +33,7 @@ def kmeans_triangle(x: torch.Tensor, dictionary: torch.Tensor) -> torch.Tensor:
         ShapeError, DTypeError, DeviceError: bad tensors.
     """
     check_codes_input(x, dictionary)
-    x_sq = x.square().sum(dim=1, keepdim=True)
+    x_sq = torch.linalg.vector_norm(x, dim=1, keepdim=True).square_()  # a fused reduction: no (N, P) square
     d_sq = dictionary.square().sum(dim=1)
     z = torch.addmm(d_sq.unsqueeze(0), x, dictionary.T, beta=1.0, alpha=-2.0)
     z = z.add_(x_sq).clamp_min_(0.0).sqrt_()
