@@ -399,13 +399,21 @@ class DLSRFeatures(nn.Module):
 
     def patches(self, crops: torch.Tensor, crop_mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Standardized-then-whitened patches ``(N, L, P)`` and their mask ``(N, L, P)``."""
-        from dlsr_torch.patches import extract_patches
-
-        x, m = extract_patches(crops, crop_mask, self.config.patch_size)
-        z = self.standardizer.transform(x, m)
-        n, l, p = z.shape
-        w = self.whitening.transform(z.reshape(n * l, p)).reshape(n, l, p)
+        w, _, m = self._whitened(crops, crop_mask, with_mask=True)
         return w, m
+
+    def _whitened(self, crops: torch.Tensor, crop_mask: torch.Tensor, *, with_mask: bool):
+        """Whitened patches ``(N, L, P)``, which patches have a valid pixel ``(N, L)`` and,
+        with ``with_mask``, the entry mask ``(N, L, P)`` (else None).
+
+        The patches are cut from crops standardized per channel, and normalized per patch from
+        box sums (:meth:`ChannelStandardizer.transform_crops`): the values of
+        ``extract_patches`` then ``standardizer.transform``, in one pass over the patches.
+        """
+        x, counts, m = self.standardizer.transform_crops(crops, crop_mask, with_mask=with_mask)
+        n, l, p = x.shape
+        w = self.whitening.transform(x.reshape(n * l, p)).reshape(n, l, p)
+        return w, counts > 0, m
 
     # -- unsupervised fit ----------------------------------------------------------------------
     def fit(self, crops: torch.Tensor, crop_mask: torch.Tensor, *, generator: torch.Generator | None = None) -> "DLSRFeatures":
@@ -446,12 +454,14 @@ class DLSRFeatures(nn.Module):
         cfg = self.config
         dictionary = self.dictionary.to(device=crops.device, dtype=crops.dtype)
         out = []
+        with_mask = self.coder.uses_mask
         for s in range(0, crops.shape[0], cfg.chunk_size):
-            w, m = self.patches(crops[s : s + cfg.chunk_size], crop_mask[s : s + cfg.chunk_size])
+            w, valid, m = self._whitened(crops[s : s + cfg.chunk_size], crop_mask[s : s + cfg.chunk_size], with_mask=with_mask)
             n, l, p = w.shape
-            codes = code(w.reshape(n * l, p), dictionary, m.reshape(n * l, p))
-            split = torch.cat([codes.clamp_min(0), (-codes).clamp_min(0)], dim=2).reshape(codes.shape[0] * n, l, -1)
-            out.append(self.pool(split, m.any(dim=2).repeat(codes.shape[0], 1)).reshape(codes.shape[0], n, -1))
+            codes = code(w.reshape(n * l, p), dictionary, m.reshape(n * l, p) if with_mask else None)
+            a = codes.shape[0]
+            pooled = self.pool.forward_split(codes.reshape(a * n, l, -1), valid.repeat(a, 1), nonnegative=self.coder.nonnegative)
+            out.append(pooled.reshape(a, n, -1))
         if not out:
             return crops.new_zeros(n_sets, 0, self.n_output_features)
         return torch.cat(out, dim=1)

@@ -244,3 +244,30 @@ def test_config_augment_is_checked_canonical_and_saved(tmp_path, synthetic_root)
     back = load_model(tmp_path / "m")
     assert back.config.augment == ["turn", "mirror"]
     torch.testing.assert_close(back.decision_function(crops[:5], mask[:5]), model.decision_function(crops[:5], mask[:5]), atol=0, rtol=0)
+
+
+@pytest.mark.parametrize("coder,patch_norm", [("kmt", "standardize"), ("kmt", "none"), ("momp", "center"), ("st", "standardize")])
+def test_features_equal_the_step_by_step_chain(coder, patch_norm, crops):
+    """The features cut standardized patches in one pass and pool the split codes without the
+    split tensor (transform_crops, forward_split); they equal the paper's chain step by step."""
+    from dlsr_torch.patches import extract_patches
+    from dlsr_torch.pooling import quadrant_sum_pool
+
+    c, m, y, _ = crops
+    cfg = PipelineConfig(learner="rp", coder=coder, n_nonzero_coefs=3, tau=0.1, patch_norm=patch_norm, **SMALL)
+    feats = DLSRFeatures(cfg).fit(c[:40], m[:40])
+    c, m = c[:16].clone(), m[:16].clone()
+    m[0, :, :12] = False  # half a crop without depth, so some patches are empty and some partial
+    x, pm = extract_patches(c, m, cfg.patch_size)
+    n, l, p = x.shape
+    w = feats.whitening.transform(feats.standardizer.transform(x, pm).reshape(n * l, p))
+    codes = feats.coder(w, feats.dictionary, pm.reshape(n * l, p) if feats.coder.uses_mask else None).reshape(n, l, -1)
+    split = torch.cat([codes.clamp_min(0), (-codes).clamp_min(0)], dim=2)
+    want = quadrant_sum_pool(split, feats.pool.weights.float(), pm.any(dim=2))
+    got = feats(c, m)
+    torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-4 * float(want.abs().max()))
+    assert torch.equal(feats.patches(c, m)[1], pm)
+    if coder == "kmt":
+        assert feats.coder.nonnegative and (codes >= 0).all()
+    else:
+        assert not feats.coder.nonnegative and (codes < 0).any()

@@ -208,13 +208,14 @@ class DictionaryLayer(nn.Module):
         d = self.dictionary.to(device=maps.device, dtype=maps.dtype)
         codes = maps.new_zeros(maps.shape[0], k, m_side, m_side)
         valid = torch.zeros(maps.shape[0], m_side, m_side, dtype=torch.bool, device=maps.device)
-        for s, (x, m) in self._chunks(maps, mask):
-            n, l, p = x.shape
-            z = self.standardizer.transform(x, m)
+        step, with_mask = cfg.chunk_size, self.coder.uses_mask
+        for s in range(0, maps.shape[0], step):
+            # standardized and per-patch normalized patches in one pass (transform_crops)
+            z, counts, m = self.standardizer.transform_crops(maps[s : s + step], mask[s : s + step], with_mask=with_mask)
+            n, l, p = z.shape
             w = self.whitening.transform(z.reshape(n * l, p))
-            flat_m = m.reshape(n * l, p)
-            c = self.coder(w, d, flat_m if self.coder.uses_mask else None)  # (n L, K)
-            ok = m.any(dim=2)  # (n, L)
+            c = self.coder(w, d, m.reshape(n * l, p) if with_mask else None)  # (n L, K)
+            ok = counts > 0  # (n, L): a patch with a valid entry
             c = c.reshape(n, l, k) * ok[..., None].to(c.dtype)
             codes[s : s + n] = c.permute(0, 2, 1).reshape(n, k, m_side, m_side)
             valid[s : s + n] = ok.reshape(n, m_side, m_side)
