@@ -8,6 +8,12 @@ r"""The DLSR grasp-recognition pipeline of Trottier, Giguère, Chaib-draa (WACV 
       -> quadrant sum pooling (N, 4 * 2K)        dlsr_torch.pooling
       -> standardized features, L2-SVM score      dlsr_torch.heads.LinearSVM
 
+The first two steps run as one pass over the patches
+(:meth:`~dlsr_torch.patches.ChannelStandardizer.transform_crops`: the crops are standardized
+before the patches are cut, each patch's statistics come from box sums), and the split and the
+pooling as one (:meth:`~dlsr_torch.pooling.QuadrantSumPool.forward_split`), for the same
+features as the chain above to float roundoff.
+
 :class:`DLSRFeatures` is the feature extractor (one Module, used per rectangle here and by the
 detectors); :class:`GraspRecognizer` adds the SVM head and the unsupervised + supervised ``fit``.
 :class:`PipelineConfig` holds every hyper-parameter, validated once.

@@ -206,7 +206,11 @@ def standardized_crop_patches(
     m = crop_mask[:, None]
     z = torch.where(m, (crops - mean.to(crops.dtype)[:, None, None]) / std.to(crops.dtype)[:, None, None],
                     torch.zeros((), dtype=crops.dtype, device=crops.device))
-    box = lambda t: F.avg_pool2d(t, patch_size, stride, divisor_override=1).flatten(2).transpose(1, 2)  # (N, L, C')
+
+    def box(t: torch.Tensor) -> torch.Tensor:
+        """Window sums ``(N, C', S, S) -> (N, L, C')``, the patches' order."""
+        return F.avg_pool2d(t, patch_size, stride, divisor_override=1).flatten(2).transpose(1, 2)
+
     counts = box(m.double())[..., 0]  # (N, L)
     x = _unfold(z, patch_size, stride)  # (N, L, P)
     entry_mask = _unfold_mask(crop_mask, c, patch_size, stride) if with_mask else None

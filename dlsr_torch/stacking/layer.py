@@ -10,7 +10,7 @@ one-layer pipeline:
 
     maps (N, C, n, n) + mask (N, n, n)
       -> p x p patches (N, L, P), P = C p p      dlsr_torch.patches.extract_patches
-      -> per-channel standardization, ZCA        dlsr_torch.patches
+      -> per-channel standardization, ZCA        dlsr_torch.patches (coding: in one pass, transform_crops)
       -> codes (N, K, m, m), m = n - p + 1       a Table-1 coder (dlsr_torch.coding.natural)
       -> polarity split (N, 2K, m, m)            Coates & Ng 2011
       -> max pool (q x q, stride t)              Bo, Ren, Fox 2011
