@@ -82,6 +82,9 @@ def main() -> None:
     ap.add_argument("--fold", type=int, default=0, help="the outer fold (of 5) whose model and test images are used")
     ap.add_argument("--images", type=int, default=16, help="test images timed with the fast detector (at most the fold's)")
     ap.add_argument("--exact-images", type=int, default=1, help="of them, images run with the exact detector too (slow)")
+    ap.add_argument("--exact-from", type=int, default=0,
+                    help="the exact detector's images start at this index of the test images (0: the first ones)")
+    ap.add_argument("--dry-run", action="store_true", help="print the section instead of writing it")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--rescore", type=int, default=100, help="rescore_top of the fast detector's second variant (0: none)")
     ap.add_argument("--no-compile", dest="compile", action="store_false",
@@ -114,7 +117,10 @@ def main() -> None:
     object_ids = list(getattr(ds, "object_ids", None) or []) or None
     train_img, test_img = _folds(args.split, list(range(len(ds))), object_ids, 5, 0)[args.fold]
     test_ids = test_img.tolist()[: args.images]
-    n_exact = min(args.exact_images, len(test_ids))
+    if args.exact_from < 0:
+        ap.error("--exact-from must be >= 0")
+    exact_js = list(range(len(test_ids)))[args.exact_from : args.exact_from + args.exact_images]  # test images run exactly too
+    n_exact = len(exact_js)
 
     t = time.perf_counter()
     data = crops_of_dataset(ds, size=cfg.crop_size, progress=False, random_negatives=cfg.random_negatives, seed=0)
@@ -171,7 +177,7 @@ def main() -> None:
                   f"same top-1 as fast {band_same[-1]}", flush=True)
         row = [s.image_id, det.n_candidates, det.info["n_positions"], f"{det.info['gflop']:.1f}", f"{det.seconds:.2f}", "", "", "", fast_ok[-1], "",
                *band_cells]
-        if j < n_exact:
+        if j in exact_js:
             ref = exact.detect(s)
             exact_s.append(ref.seconds)
             exact_ok.append(detection_success(ref, s.positives))
@@ -228,11 +234,12 @@ def main() -> None:
         )
     if exact_s:
         mean_exact = sum(exact_s) / len(exact_s)
-        ratio = mean_exact / (sum(fast_s[: len(exact_s)]) / len(exact_s))
+        ratio = mean_exact / (sum(fast_s[j] for j in exact_js) / len(exact_s))
+        which = f"the first {n_exact}" if not args.exact_from else f"images {args.exact_from + 1}-{args.exact_from + n_exact}"
         summary += [
-            f"- exact detector: **{mean_exact:.1f} s per image** over the first {len(exact_s)} of these images; fast is **{ratio:.0f}x** faster",
-            f"- on those {len(exact_s)} images: top-1 correct, fast {_pct(fast_ok[:n_exact])}, exact {_pct(exact_ok)}; "
-            f"by highest score, fast {_pct(fast_ok_score[:n_exact])}, exact {_pct(exact_ok_score)}",
+            f"- exact detector: **{mean_exact:.1f} s per image** over {which} of these images; fast is **{ratio:.0f}x** faster",
+            f"- on those {len(exact_s)} images: top-1 correct, fast {_pct([fast_ok[j] for j in exact_js])}, exact {_pct(exact_ok)}; "
+            f"by highest score, fast {_pct([fast_ok_score[j] for j in exact_js])}, exact {_pct(exact_ok_score)}",
             f"- top-1 agreement (rectangle metric, fast vs exact): **{_pct(agree)}**; by highest score: {_pct(agree_score)}",
         ]
         if rescored_s:
@@ -268,7 +275,7 @@ def main() -> None:
     if fast.precision != "bf16x3":
         name += f", {fast.precision} matmul"
     name += patch_norm_suffix(args.patch_norm)
-    write_section(name, body, dry_run=args.quick)
+    write_section(name, body, dry_run=args.quick or args.dry_run)
 
 
 if __name__ == "__main__":
