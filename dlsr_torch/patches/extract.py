@@ -94,12 +94,18 @@ def _unfold(x: torch.Tensor, p: int, stride: int) -> torch.Tensor:
     return v.permute(0, 2, 3, 1, 4, 5).reshape(n, -1, c * p * p)
 
 
-def _unfold_mask(mask: torch.Tensor, c: int, p: int, stride: int) -> torch.Tensor:
-    """Pixel mask ``(N, S, S)`` to patch-entry mask ``(N, L, C p p)``; channels share the pixel."""
+def _unfold_pixels(mask: torch.Tensor, p: int, stride: int) -> torch.Tensor:
+    """Pixel mask ``(N, S, S)`` to each patch's pixels ``(N, L, p p)``, row-major (a copy)."""
     n = mask.shape[0]
     v = mask.unfold(1, p, stride).unfold(2, p, stride)  # (N, L1, L2, p, p)
-    l = v.shape[1] * v.shape[2]
-    return v.reshape(n, l, 1, p * p).expand(n, l, c, p * p).reshape(n, l, c * p * p)
+    return v.reshape(n, v.shape[1] * v.shape[2], p * p)
+
+
+def _unfold_mask(mask: torch.Tensor, c: int, p: int, stride: int) -> torch.Tensor:
+    """Pixel mask ``(N, S, S)`` to patch-entry mask ``(N, L, C p p)``; channels share the pixel."""
+    v = _unfold_pixels(mask, p, stride)
+    n, l = v.shape[:2]
+    return v[:, :, None].expand(n, l, c, p * p).reshape(n, l, c * p * p)
 
 
 class PatchExtractor(torch.nn.Module):

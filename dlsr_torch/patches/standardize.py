@@ -198,7 +198,7 @@ def standardized_crop_patches(
         patches ``(N, L, P)`` in the dtype of ``crops``; counts ``(N, L)`` float64, the valid
         pixels of each patch; the entry mask ``(N, L, P)`` bool, or None.
     """
-    from dlsr_torch.patches.extract import _unfold, _unfold_mask
+    from dlsr_torch.patches.extract import _unfold, _unfold_pixels
 
     check_patch_norm(mode, eps)
     n, c = crops.shape[:2]
@@ -213,15 +213,15 @@ def standardized_crop_patches(
 
     counts = box(m.double())[..., 0]  # (N, L)
     x = _unfold(z, patch_size, stride)  # (N, L, P)
-    entry_mask = _unfold_mask(crop_mask, c, patch_size, stride) if with_mask else None
+    pixels = _unfold_pixels(crop_mask, patch_size, stride)[:, :, None]  # (N, L, 1, p²): each patch's pixel mask
+    entry_mask = pixels.expand(-1, -1, c, -1).reshape(n, -1, c * p2) if with_mask else None
     if mode == "none":
         return x, counts, entry_mask
     z64 = z.double()
     cnt = counts.clamp_min(1.0)[..., None]  # (N, L, 1)
     nu = box(z64) / cnt  # (N, L, C)
     v = x.view(n, -1, c, p2)
-    pix = crop_mask.unfold(1, patch_size, stride).unfold(2, patch_size, stride).reshape(n, -1, 1, p2).to(crops.dtype)
-    v.addcmul_(nu.to(crops.dtype)[..., None], pix, value=-1.0)
+    v.addcmul_(nu.to(crops.dtype)[..., None], pixels.to(crops.dtype), value=-1.0)
     if mode == "standardize":
         var = (box(z64 * z64) / cnt - nu * nu).clamp_min(0.0)
         v.mul_((var + eps).rsqrt().to(crops.dtype)[..., None])
