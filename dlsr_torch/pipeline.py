@@ -408,15 +408,20 @@ class DLSRFeatures(nn.Module):
         w, _, m = self._whitened(crops, crop_mask, with_mask=True)
         return w, m
 
-    def _whitened(self, crops: torch.Tensor, crop_mask: torch.Tensor, *, with_mask: bool):
+    def _whitened(self, crops: torch.Tensor, crop_mask: torch.Tensor, *, with_mask: bool, positions: torch.Tensor | None = None):
         """Whitened patches ``(N, L, P)``, which patches have a valid pixel ``(N, L)`` and,
         with ``with_mask``, the entry mask ``(N, L, P)`` (else None).
 
         The patches are cut from crops standardized per channel, and normalized per patch from
         box sums (:meth:`ChannelStandardizer.transform_crops`): the values of
         ``extract_patches`` then ``standardizer.transform``, in one pass over the patches.
+        ``positions`` ``(L',)`` int64: only those patches (row-major indices) are whitened and
+        returned, ``L = L'``.
         """
         x, counts, m = self.standardizer.transform_crops(crops, crop_mask, with_mask=with_mask)
+        if positions is not None:
+            x, counts = x[:, positions], counts[:, positions]
+            m = None if m is None else m[:, positions]
         n, l, p = x.shape
         w = self.whitening.transform(x.reshape(n * l, p)).reshape(n, l, p)
         return w, counts > 0, m
@@ -471,6 +476,55 @@ class DLSRFeatures(nn.Module):
         if not out:
             return crops.new_zeros(n_sets, 0, self.n_output_features)
         return torch.cat(out, dim=1)
+
+    def patch_scores(self, crops: torch.Tensor, crop_mask: torch.Tensor, weights: torch.Tensor,
+                     positions: torch.Tensor | None = None) -> torch.Tensor:
+        """Each patch's share of a linear score of the pooled features: ``(N, L)`` float64.
+
+        A linear function ``ω · f`` of the features ``f = forward(crops, crop_mask)``, with
+        ``ω`` ``(4, 2K)`` one weight vector per quadrant (quadrant-major, as ``f``: an SVM with
+        its feature scaling folded in, :func:`dlsr_torch.detection.folding.svm_quadrant_weights`),
+        is a sum over patches, because the pooling is: patch ``l`` with code ``c_l`` adds
+        ``Σ_q a_ql (ω_q⁺ · max(c_l, 0) + ω_q⁻ · max(-c_l, 0))`` (``a_ql`` its quadrant
+        weights, :func:`~dlsr_torch.pooling.quadrant_weights`), and 0 if it has no valid entry.
+        So ``patch_scores(crops, crop_mask, ω).sum(1)`` equals ``forward(crops, crop_mask) @
+        ω.reshape(-1)`` to float roundoff.
+
+        Patches are coded one by one, so a patch's share depends only on its own entries and
+        entry mask: rectangles that share a crop up to the padding band share the shares of
+        the patches the band does not cut (:class:`~dlsr_torch.detection.exact.ExactDetector`).
+
+        Args:
+            crops, crop_mask: ``(N, C, S, S)`` and ``(N, S, S)`` bool.
+            weights: ``(4, 2K)`` float64.
+            positions: ``(L',)`` int64 row-major patch indices: only those patches are coded,
+                and the result is ``(N, L')``. None: all ``L``.
+        """
+        if not self.is_fitted:
+            raise NotFittedError("DLSRFeatures is not fitted; call fit(crops, crop_mask) on training crops first")
+        self._check_crops(crops, crop_mask)
+        k = self.config.n_components
+        check_shape(weights, "weights", (4, 2 * k))
+        qw = self.pool.weights.to(crops.device)
+        if positions is not None:
+            qw = qw[:, positions]
+        omega = (qw.T @ weights.to(device=crops.device, dtype=torch.float64)).to(crops.dtype)  # (L', 2K)
+        w_pos, w_neg = omega[:, :k], omega[:, k:]
+        dictionary = self.dictionary.to(device=crops.device, dtype=crops.dtype)
+        coder, with_mask = self.coder, self.coder.uses_mask
+        out = []
+        for s in range(0, crops.shape[0], self.config.chunk_size):
+            w, valid, m = self._whitened(crops[s : s + self.config.chunk_size], crop_mask[s : s + self.config.chunk_size],
+                                         with_mask=with_mask, positions=positions)
+            n, l, p = w.shape
+            codes = coder(w.reshape(n * l, p), dictionary, m.reshape(n * l, p) if with_mask else None).reshape(n, l, k)
+            share = (codes.clamp_min(0.0) * w_pos).sum(dim=2)
+            if not coder.nonnegative:
+                share -= (codes.clamp_max(0.0) * w_neg).sum(dim=2)
+            out.append(share.double() * valid)
+        if not out:
+            return crops.new_zeros(0, qw.shape[1], dtype=torch.float64)
+        return torch.cat(out)
 
     def extra_repr(self) -> str:
         c = self.config

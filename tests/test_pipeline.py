@@ -271,3 +271,28 @@ def test_features_equal_the_step_by_step_chain(coder, patch_norm, crops):
         assert feats.coder.nonnegative and (codes >= 0).all()
     else:
         assert not feats.coder.nonnegative and (codes < 0).any()
+
+
+@pytest.mark.parametrize("coder,patch_norm", [("kmt", "standardize"), ("st", "none"), ("momp", "center"), ("lars", "none")])
+def test_patch_scores_sum_to_the_linear_score(coder, patch_norm, crops):
+    """A linear score of the pooled features is the sum of the patches' shares (patch_scores),
+    and a share depends only on its own patch: positions= gives the same columns."""
+    c, m, y, _ = crops
+    cfg = PipelineConfig(learner="rp", coder=coder, n_nonzero_coefs=3, tau=0.1, alpha=0.5, patch_norm=patch_norm, **SMALL)
+    feats = DLSRFeatures(cfg).fit(c[:40], m[:40])
+    c, m = c[:12].clone(), m[:12].clone()
+    m[0, :, :12] = False  # empty and partial patches
+    g = torch.Generator().manual_seed(3)
+    weights = torch.randn(4, 2 * cfg.n_components, generator=g, dtype=torch.float64)
+    shares = feats.patch_scores(c, m, weights)
+    assert shares.shape == (12, 19 * 19) and shares.dtype == torch.float64
+    want = feats(c, m).double() @ weights.reshape(-1)
+    torch.testing.assert_close(shares.sum(dim=1), want, rtol=1e-4, atol=1e-4 * float(want.abs().max()))
+    empty = ~m[0].unfold(0, 6, 1).unfold(1, 6, 1).reshape(-1, 36).any(dim=1)
+    assert empty.any() and bool((shares[0, empty] == 0).all())  # a patch without a valid pixel adds nothing
+    pos = torch.tensor([0, 7, 180, 200, 360])
+    torch.testing.assert_close(feats.patch_scores(c, m, weights, positions=pos), shares[:, pos], rtol=1e-5, atol=1e-6)
+    with pytest.raises(ShapeError, match="weights"):
+        feats.patch_scores(c, m, weights[:, :-1])
+    with pytest.raises(NotFittedError):
+        DLSRFeatures(cfg).patch_scores(c, m, weights)

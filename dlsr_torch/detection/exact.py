@@ -13,6 +13,17 @@ corner-form rectangles go through), so the score of a returned rectangle equals
 ``model.score_rectangles(sample, corners)`` of its corners; the returned ``rects`` carry the
 wrapped angle.
 
+Shared crops (``share_crops=True``, the default): a crop depends on the centre, the angle and
+the long side ``L = max(w, h)`` only; ``w`` and ``h`` set its padding band
+(:mod:`dlsr_torch.crops.rectangles`). So the grid's 81 ``(w, h)`` of a centre and angle take
+their crops from 9 squares ``L x L``. The SVM being linear in the pooled codes, a candidate's
+score is a sum of per-patch shares (:meth:`DLSRFeatures.patch_scores`); a patch the band leaves
+whole has the same entries and entry mask as in the square crop, one the band covers has no
+valid entry and adds 0, and only the patches the band's edge cuts are coded again, with the band
+masked. The same scores as cropping and scoring each candidate (``share_crops=False``), to
+float roundoff, from about half the patch codes (14,459 instead of 29,241 per centre and angle
+on the paper's grid).
+
 Ranking: by decreasing score, ties broken by the smaller candidate index (the order of
 :mod:`dlsr_torch.detection.candidates`); with ``consensus = n`` the best ``n`` are then
 re-ranked by their expected success under the rectangle metric
@@ -85,6 +96,11 @@ class ExactDetector:
             the rectangle metric (:mod:`dlsr_torch.detection.consensus`); 0 (default): by score,
             as the paper.
         consensus_temperature: ``T`` of the consensus weights ``exp((s - s_max) / T)``.
+        share_crops: score the candidates of a centre and angle from the crops of their long
+            sides (module docstring): the same scores, about 2x faster. False: crop and score
+            each candidate on its own (:meth:`GraspRecognizer.decision_function`). Models
+            whose features are not :class:`~dlsr_torch.pipeline.DLSRFeatures` (a stacked
+            network) always take the per-candidate path.
     """
 
     def __init__(
@@ -103,6 +119,7 @@ class ExactDetector:
         size_prior=None,
         consensus: int = 0,
         consensus_temperature: float = DEFAULT_TEMPERATURE,
+        share_crops: bool = True,
     ):
         check_detector_model(model, crop_size)
         check_consensus(consensus, consensus_temperature)
@@ -120,10 +137,11 @@ class ExactDetector:
         self.progress = progress
         self.size_prior = size_prior
         self.consensus, self.consensus_temperature = consensus, float(consensus_temperature)
+        self.share_crops = bool(share_crops)
 
     def __repr__(self) -> str:
         return (f"ExactDetector(stride={self.stride}, sizes={self.sizes}, angles_deg={self.angles_deg}, top_k={self.top_k}, "
-                f"chunk_size={self.chunk_size}, consensus={self.consensus})")
+                f"chunk_size={self.chunk_size}, consensus={self.consensus}, share_crops={self.share_crops})")
 
     def detect(self, sample) -> Detections:
         """Detections of one :class:`dlsr_torch.data.GraspSample` (``rgb``, ``depth``, ``depth_mask``)."""
@@ -144,8 +162,8 @@ class ExactDetector:
             ``box``, ``fallback``, ``reason``, ``n_candidates``, ``seconds`` and ``detector``.
         """
         from dlsr_torch.channels import rgbd_to_channels
-        from dlsr_torch.crops import crop_rectangles
         from dlsr_torch.geometry import centre_to_corners, wrap_angle
+        from dlsr_torch.pipeline import DLSRFeatures
 
         t0 = time.perf_counter()
         region = search_region(depth, depth_mask, rgb=rgb, intrinsics=self.intrinsics, image_id=image_id, **self.region_kwargs)
@@ -153,18 +171,8 @@ class ExactDetector:
         rects[:, 2] = wrap_angle(rects[:, 2])
         channels, mask = rgbd_to_channels(rgb, depth, depth_mask, self.intrinsics)
         rects = rects.to(channels.device)
-        size = self.model.config.crop_size
-        starts = range(0, rects.shape[0], self.chunk_size)
-        if self.progress:
-            from tqdm.auto import tqdm
-
-            starts = tqdm(starts, desc=f"detect {image_id or ''}".strip(), unit="chunk", leave=False)
-        scores = []
-        for s in starts:
-            chunk = rects[s : s + self.chunk_size]
-            crops, crop_mask = crop_rectangles(channels, mask, chunk, None, size=size, chunk_size=self.chunk_size)
-            scores.append(self.model.decision_function(crops, crop_mask))
-        scores = torch.cat(scores)
+        shared = self.share_crops and isinstance(self.model.features, DLSRFeatures)
+        scores = (self._shared_scores if shared else self._scores)(channels, mask, rects, image_id)
         if self.size_prior is not None:
             scores = scores.double() + self.size_prior(rects).to(scores.device)
         order, consensus = rank_with_consensus(rank_candidates(scores, rects.shape[0]), scores, rects, n=self.consensus,
@@ -173,8 +181,79 @@ class ExactDetector:
         top = rects[best]
         seconds = time.perf_counter() - t0
         info = {"detector": "exact", "box": list(region.box), "fallback": region.fallback, "reason": region.reason,
-                "n_candidates": int(rects.shape[0]), "seconds": seconds, "candidate_index": best.tolist()}
+                "n_candidates": int(rects.shape[0]), "seconds": seconds, "candidate_index": best.tolist(), "shared_crops": shared}
         if consensus is not None:
             info["consensus"] = consensus
         return Detections(rects=top, corners=centre_to_corners(top.double()), scores=scores[best], n_candidates=int(rects.shape[0]),
                           seconds=seconds, info=info)
+
+    def _chunks(self, n: int, step: int, image_id: str | None):
+        """``range(0, n, step)``, under a progress bar with ``progress``."""
+        starts = range(0, n, step)
+        if self.progress:
+            from tqdm.auto import tqdm
+
+            starts = tqdm(starts, desc=f"detect {image_id or ''}".strip(), unit="chunk", leave=False)
+        return starts
+
+    def _scores(self, channels: torch.Tensor, mask: torch.Tensor, rects: torch.Tensor, image_id: str | None) -> torch.Tensor:
+        """``(M,)`` float64 scores of ``rects`` ``(M, 5)``, each candidate cropped and scored on its own."""
+        from dlsr_torch.crops import crop_rectangles
+
+        size = self.model.config.crop_size
+        scores = [torch.zeros(0, dtype=torch.float64, device=rects.device)]
+        for s in self._chunks(rects.shape[0], self.chunk_size, image_id):
+            chunk = rects[s : s + self.chunk_size]
+            crops, crop_mask = crop_rectangles(channels, mask, chunk, None, size=size, chunk_size=self.chunk_size)
+            scores.append(self.model.decision_function(crops, crop_mask))
+        return torch.cat(scores)
+
+    def _shared_scores(self, channels: torch.Tensor, mask: torch.Tensor, rects: torch.Tensor, image_id: str | None) -> torch.Tensor:
+        """The scores of :meth:`_scores` from the crops of the candidates' long sides (module docstring).
+
+        Candidates are grouped by ``(L, x, y, θ)``; a chunk holds ``chunk_size // 8`` groups
+        (about ``chunk_size`` candidates on the paper's grid), sorted by ``L`` so that a chunk
+        has few ``(w, h)``. Per chunk: the square crops and every patch's share
+        (:meth:`DLSRFeatures.patch_scores`), then per ``(w, h)`` the shares of the patches its
+        band leaves whole, plus those of the patches its band's edge cuts, coded again from
+        the square crops with the band masked (as :func:`crop_rectangles` masks it)."""
+        import torch.nn.functional as F
+
+        from dlsr_torch.crops import crop_rectangles
+        from dlsr_torch.crops.rectangles import rectangle_band
+        from dlsr_torch.detection.folding import svm_quadrant_weights
+
+        features = self.model.features
+        size, p = self.model.config.crop_size, self.model.config.patch_size
+        weights, bias = svm_quadrant_weights(self.model)
+        m = rects.shape[0]
+        big = torch.maximum(rects[:, 3], rects[:, 4])
+        squares, group = torch.unique(torch.stack([big, rects[:, 0], rects[:, 1], rects[:, 2]], dim=1), dim=0, return_inverse=True)
+        shapes, kind = torch.unique(rects[:, 3:5], dim=0, return_inverse=True)
+        bands = rectangle_band(torch.cat([shapes.new_zeros(shapes.shape[0], 3), shapes], dim=1), size)  # (T, S, S)
+        cover = F.avg_pool2d(bands[:, None].double(), p, 1, divisor_override=1).flatten(1)  # (T, L): band pixels per patch
+        whole = (cover == p * p).double()  # patches the band leaves whole
+        cut = [((c > 0) & (c < p * p)).nonzero().squeeze(1) for c in cover]  # patches its edge cuts
+        order = torch.argsort(group, stable=True)
+        bounds = torch.searchsorted(group[order], torch.arange(0, squares.shape[0] + 1, device=group.device)).tolist()
+        scores = torch.empty(m, dtype=torch.float64, device=rects.device)
+        per_chunk = max(1, self.chunk_size // 8)
+        for g0 in self._chunks(squares.shape[0], per_chunk, image_id):
+            g1 = min(g0 + per_chunk, squares.shape[0])
+            cand = order[bounds[g0] : bounds[g1]]
+            sq = squares[g0:g1]
+            sq = torch.stack([sq[:, 1], sq[:, 2], sq[:, 3], sq[:, 0], sq[:, 0]], dim=1)  # (x, y, θ, L, L)
+            crops, crop_mask = crop_rectangles(channels, mask, sq, None, size=size, chunk_size=self.chunk_size)
+            shares = features.patch_scores(crops, crop_mask, weights)  # (g, L)
+            local, kinds = group[cand] - g0, kind[cand]
+            total = (shares[local] * whole[kinds]).sum(dim=1)
+            for t in torch.unique(kinds).tolist():
+                if cut[t].numel() == 0:
+                    continue
+                sel = (kinds == t).nonzero().squeeze(1)
+                src = local[sel]
+                band = bands[t]
+                total[sel] += features.patch_scores(crops[src] * band.to(crops.dtype), crop_mask[src] & band, weights,
+                                                    positions=cut[t]).sum(dim=1)
+            scores[cand] = total + bias.to(total.device)
+        return scores

@@ -39,6 +39,41 @@ def test_exact_scores_equal_recognizer(tiny_model, tiny_dataset):
     assert torch.equal(d2.rects, d.rects) and torch.allclose(d2.scores, d.scores, atol=1e-9)
 
 
+@pytest.mark.parametrize("coder,patch_norm", [("n", "none"), ("n", "standardize"), ("st", "center"), ("momp", "none"), ("lars", "standardize")])
+def test_shared_crops_equal_each_candidate_scored_alone(coder, patch_norm, tiny_dataset):
+    """share_crops scores a centre and angle's (w, h) from the crops of their long sides, coding
+    again only the patches a band's edge cuts: the same scores as cropping every candidate.
+    Sizes 10..50 give bands whose edges fall between crop pixels (24 * 30 / 50 = 14.4), and the
+    image has missing depth, so some patches are partial before any band cuts them."""
+    from dlsr_torch.channels import rgbd_to_channels
+    from dlsr_torch.pipeline import labelled_crops
+
+    from tests.detection.conftest import TINY
+
+    crops, mask, labels, _ = labelled_crops(tiny_dataset[i] for i in range(3))
+    model = GraspRecognizer(TINY.replace(coder=coder, patch_norm=patch_norm, tau=0.05, alpha=0.5, n_nonzero_coefs=3)).fit(crops, mask, labels)
+    sample = tiny_dataset[6]
+    depth_mask = sample.depth_mask.clone()
+    depth_mask[100:140, 120:200] = False  # a hole in the depth inside the search region
+    region = search_region(sample.depth, sample.depth_mask, rgb=sample.rgb)
+    grid = candidate_grid(region, sizes=(10, 20, 30, 50), angles_deg=(0, 45), stride=20)
+    grid[:, 2] = wrap_angle(grid[:, 2])
+    grid = grid[:600]
+    channels, cmask = rgbd_to_channels(sample.rgb, sample.depth, depth_mask)
+    assert not bool(cmask.all())
+    det = ExactDetector(model, chunk_size=200, sizes=(10, 20, 30, 50), angles_deg=(0, 45), stride=20)
+    want = det._scores(channels, cmask, grid, None)
+    got = det._shared_scores(channels, cmask, grid, None)
+    assert got.dtype == torch.float64 and got.shape == want.shape
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5 * float(want.abs().max()))
+    # and through detect(): the same ranking either way
+    a = ExactDetector(model, top_k=5, **COARSE).detect(sample)
+    b = ExactDetector(model, top_k=5, share_crops=False, **COARSE).detect(sample)
+    assert a.info["shared_crops"] and not b.info["shared_crops"]
+    assert torch.equal(a.rects, b.rects)
+    torch.testing.assert_close(a.scores, b.scores, rtol=1e-5, atol=1e-6)
+
+
 def test_rank_ties_by_index():
     scores = torch.tensor([1.0, 3.0, 3.0, 2.0, 3.0], dtype=torch.float64)
     assert rank_candidates(scores, 4).tolist() == [1, 2, 4, 3]
