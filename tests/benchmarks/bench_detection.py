@@ -84,6 +84,9 @@ def main() -> None:
     ap.add_argument("--exact-images", type=int, default=1, help="of them, images run with the exact detector too (slow)")
     ap.add_argument("--exact-from", type=int, default=0,
                     help="the exact detector's images start at this index of the test images (0: the first ones)")
+    ap.add_argument("--exact-reference", action="store_true",
+                    help="also run the exact detector's per-candidate path (ExactDetector(share_crops=False), each candidate "
+                         "cropped and scored alone) on the exact images: its time, and whether its top-5 equal the shared path's")
     ap.add_argument("--dry-run", action="store_true", help="print the section instead of writing it")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--rescore", type=int, default=100, help="rescore_top of the fast detector's second variant (0: none)")
@@ -142,6 +145,8 @@ def main() -> None:
     fast_coarse = FastDetector(model, top_k=5, min_spacing=args.min_spacing, compile=args.compile, **kwargs, **cons) if args.min_spacing else None
     fast_band = FastDetector(model, top_k=5, exact_band=True, compile=args.compile, **kwargs, **cons) if args.exact_band else None
     exact = ExactDetector(model, top_k=5, **kwargs, **cons)
+    exact_ref = ExactDetector(model, top_k=5, share_crops=False, **kwargs, **cons) if args.exact_reference else None
+    ref_s, ref_same, ref_diff = [], [], []
     coarse_s, coarse_ok, coarse_same, coarse_agree = [], [], [], []
     band_s, band_gf, band_ok, band_same, band_agree = [], [], [], [], []
     # one untimed detection per fast variant first: oneDNN plans a kernel per matmul shape and
@@ -193,6 +198,14 @@ def main() -> None:
             print(f"exact {s.image_id}: {ref.seconds:.1f} s ({ref.seconds / det.seconds:.0f}x the fast one), top-1 agree {agree[-1]} "
                   f"(by score alone {agree_score[-1]}), exact top-1 correct {exact_ok[-1]}", flush=True)
             row[5:10] = [f"{ref.seconds:.1f}", f"{ref.seconds / det.seconds:.0f}x", agree[-1], fast_ok[-1], exact_ok[-1]]
+            if exact_ref is not None:
+                alone = exact_ref.detect(s)
+                ref_s.append(alone.seconds)
+                ref_same.append(bool(torch.equal(alone.rects, ref.rects)))
+                ref_diff.append(float((alone.scores - ref.scores).abs().max()))
+                row.append(f"{alone.seconds:.1f}")
+                print(f"exact per-candidate {s.image_id}: {alone.seconds:.1f} s ({alone.seconds / ref.seconds:.2f}x the shared crops'), "
+                      f"same top-5 {ref_same[-1]}, top-5 scores within {ref_diff[-1]:.1e}", flush=True)
             if fast_band is not None:
                 band_agree.append(_agree(det_b.corners[0], ref.corners[0]))
                 row[12] = band_agree[-1]
@@ -242,6 +255,14 @@ def main() -> None:
             f"by highest score, fast {_pct([fast_ok_score[j] for j in exact_js])}, exact {_pct(exact_ok_score)}",
             f"- top-1 agreement (rectangle metric, fast vs exact): **{_pct(agree)}**; by highest score: {_pct(agree_score)}",
         ]
+        if ref_s:
+            summary.append(
+                f"- the exact detector shares each centre and angle's crops across its (w, h) (`ExactDetector(share_crops=True)`, the "
+                f"default); its per-candidate path (`share_crops=False`: every candidate cropped and scored alone, "
+                f"`GraspRecognizer.decision_function`) took **{sum(ref_s) / len(ref_s):.1f} s per image** on the same images, "
+                f"{sum(ref_s) / sum(exact_s):.2f}x the shared path's, with the same top-5 rectangles on {_pct(ref_same)} and "
+                f"their scores within {max(ref_diff):.1e}; fast is {sum(ref_s) / sum(fast_s[j] for j in exact_js):.0f}x faster than it"
+            )
         if rescored_s:
             summary.append(
                 f"- fast + exact re-scoring of its best {args.rescore} (`rescore_top={args.rescore}`): "
@@ -250,7 +271,8 @@ def main() -> None:
     print("\n".join(summary))
     table = markdown_table(
         ["image", "candidates", "map positions", "fast GFLOP", "fast s", "exact s", "ratio", "top-1 agree", "fast top-1 correct", "exact top-1 correct",
-         "exact-band s", "exact-band top-1 correct", "exact-band agrees with exact"], rows
+         "exact-band s", "exact-band top-1 correct", "exact-band agrees with exact"] + (["exact per-candidate s"] if ref_s else []),
+        [r + [""] * (14 - len(r)) if ref_s else r for r in rows]
     )
     body = "\n".join(summary) + "\n\n" + table + (
         "\n\nWhere the time goes: the fast detector codes the map positions that some candidate window covers; "
@@ -263,8 +285,10 @@ def main() -> None:
         "patch gather, and the coder's "
         "elementwise steps (distances, square roots, means); "
         "per map, the summed-area tables and the window sums. With bf16x3 the matmul is no longer most of the time. "
-        "The exact detector codes 361 patches for every one of the 81 (w, h) pairs of every centre and angle; the fast "
-        "one shares one map across the (w, h) pairs with the same max(w, h) and across overlapping windows.\n"
+        "The exact detector crops each centre and angle once per long side L = max(w, h) (9 squares) and codes their 361 "
+        "patches, then, per (w, h), again only the patches its padding band's edge cuts: 14,459 patch codes per centre and "
+        "angle, against 81 x 361 = 29,241 when every candidate is cropped alone; the fast detector shares one map across "
+        "the (w, h) pairs with the same max(w, h) and across overlapping windows.\n"
     )
     # a run without the exact detector has no ratio: its own section, so the last ratio stays; a
     # fold other than image-wise fold 0 gets its own section too, so the folds' runs add up
