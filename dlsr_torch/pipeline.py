@@ -418,10 +418,7 @@ class DLSRFeatures(nn.Module):
         ``positions`` ``(L',)`` int64: only those patches (row-major indices) are whitened and
         returned, ``L = L'``.
         """
-        x, counts, m = self.standardizer.transform_crops(crops, crop_mask, with_mask=with_mask)
-        if positions is not None:
-            x, counts = x[:, positions], counts[:, positions]
-            m = None if m is None else m[:, positions]
+        x, counts, m = self.standardizer.transform_crops(crops, crop_mask, with_mask=with_mask, positions=positions)
         n, l, p = x.shape
         w = self.whitening.transform(x.reshape(n * l, p)).reshape(n, l, p)
         return w, counts > 0, m
@@ -518,9 +515,10 @@ class DLSRFeatures(nn.Module):
                                          with_mask=with_mask, positions=positions)
             n, l, p = w.shape
             codes = coder(w.reshape(n * l, p), dictionary, m.reshape(n * l, p) if with_mask else None).reshape(n, l, k)
-            share = (codes.clamp_min(0.0) * w_pos).sum(dim=2)
-            if not coder.nonnegative:
-                share -= (codes.clamp_max(0.0) * w_neg).sum(dim=2)
+            if coder.nonnegative:  # k-means triangle codes are >= 0: no negative half
+                share = (codes * w_pos).sum(dim=2)
+            else:
+                share = (codes.clamp_min(0.0) * w_pos).sum(dim=2) - (codes.clamp_max(0.0) * w_neg).sum(dim=2)
             out.append(share.double() * valid)
         if not out:
             return crops.new_zeros(0, qw.shape[1], dtype=torch.float64)

@@ -83,22 +83,29 @@ def extract_patches(
     return _unfold(crops, patch_size, stride), _unfold_mask(mask, c, patch_size, stride)
 
 
-def _unfold(x: torch.Tensor, p: int, stride: int) -> torch.Tensor:
+def _unfold(x: torch.Tensor, p: int, stride: int, positions: torch.Tensor | None = None) -> torch.Tensor:
     """``(N, C, S, S) -> (N, L, C p p)`` in ``F.unfold`` order, through strided views.
 
     The same values as ``F.unfold(x, p, stride=stride).transpose(1, 2)``; ``F.unfold`` (im2col)
     is over 10x slower on CPU for these small crops in torch 2.14, so the view is copied once.
+    ``positions`` ``(L',)`` int64 row-major patch indices: only those patches are copied,
+    ``(N, L', C p p)``.
     """
     n, c = x.shape[:2]
-    v = x.unfold(2, p, stride).unfold(3, p, stride)  # (N, C, L1, L2, p, p)
-    return v.permute(0, 2, 3, 1, 4, 5).reshape(n, -1, c * p * p)
+    v = x.unfold(2, p, stride).unfold(3, p, stride).permute(0, 2, 3, 1, 4, 5)  # (N, L1, L2, C, p, p)
+    if positions is not None:
+        v = v[:, positions // v.shape[2], positions % v.shape[2]]  # (N, L', C, p, p)
+    return v.reshape(n, -1, c * p * p)
 
 
-def _unfold_pixels(mask: torch.Tensor, p: int, stride: int) -> torch.Tensor:
-    """Pixel mask ``(N, S, S)`` to each patch's pixels ``(N, L, p p)``, row-major (a copy)."""
+def _unfold_pixels(mask: torch.Tensor, p: int, stride: int, positions: torch.Tensor | None = None) -> torch.Tensor:
+    """Pixel mask ``(N, S, S)`` to each patch's pixels ``(N, L, p p)``, row-major (a copy);
+    only the patches ``positions`` (as :func:`_unfold`) when given."""
     n = mask.shape[0]
     v = mask.unfold(1, p, stride).unfold(2, p, stride)  # (N, L1, L2, p, p)
-    return v.reshape(n, v.shape[1] * v.shape[2], p * p)
+    if positions is not None:
+        v = v[:, positions // v.shape[2], positions % v.shape[2]]
+    return v.reshape(n, -1, p * p)
 
 
 def _unfold_mask(mask: torch.Tensor, c: int, p: int, stride: int) -> torch.Tensor:

@@ -165,6 +165,7 @@ def standardized_crop_patches(
     *,
     stride: int = 1,
     with_mask: bool = False,
+    positions: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
     """All patches of crops, standardized per channel and normalized per patch, in one pass.
 
@@ -193,6 +194,9 @@ def standardized_crop_patches(
         eps: the variance regularizer of ``"standardize"``.
         stride: step between patches.
         with_mask: also return the ``(N, L, P)`` entry mask (for coders that take one).
+        positions: ``(L',)`` int64 row-major patch indices: only those patches are cut, and
+            every return has ``L'`` in place of ``L`` (the same values as indexing the full
+            returns).
 
     Returns:
         patches ``(N, L, P)`` in the dtype of ``crops``; counts ``(N, L)`` float64, the valid
@@ -209,11 +213,12 @@ def standardized_crop_patches(
 
     def box(t: torch.Tensor) -> torch.Tensor:
         """Window sums ``(N, C', S, S) -> (N, L, C')``, the patches' order."""
-        return F.avg_pool2d(t, patch_size, stride, divisor_override=1).flatten(2).transpose(1, 2)
+        sums = F.avg_pool2d(t, patch_size, stride, divisor_override=1).flatten(2).transpose(1, 2)
+        return sums if positions is None else sums[:, positions]
 
     counts = box(m.double())[..., 0]  # (N, L)
-    x = _unfold(z, patch_size, stride)  # (N, L, P)
-    pixels = _unfold_pixels(crop_mask, patch_size, stride)[:, :, None]  # (N, L, 1, p²): each patch's pixel mask
+    x = _unfold(z, patch_size, stride, positions)  # (N, L, P)
+    pixels = _unfold_pixels(crop_mask, patch_size, stride, positions)[:, :, None]  # (N, L, 1, p²): each patch's pixel mask
     entry_mask = pixels.expand(-1, -1, c, -1).reshape(n, -1, c * p2) if with_mask else None
     if mode == "none":
         return x, counts, entry_mask
@@ -335,11 +340,13 @@ class ChannelStandardizer(FittedModule):
         return normalize_patches(z, mask, self.n_channels, self.patch_norm, self.patch_eps)
 
     def transform_crops(
-        self, crops: torch.Tensor, crop_mask: torch.Tensor, *, stride: int = 1, with_mask: bool = False
+        self, crops: torch.Tensor, crop_mask: torch.Tensor, *, stride: int = 1, with_mask: bool = False,
+        positions: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
         """The patches of crops ``(N, C, S, S)`` with masks ``(N, S, S)``, transformed: equal to
         ``transform(*extract_patches(crops, crop_mask, patch_size, stride))`` to float roundoff,
-        in one pass (:func:`standardized_crop_patches`, which gives the returns)."""
+        in one pass (:func:`standardized_crop_patches`, which gives the returns; ``positions``:
+        only those patches)."""
         check_shape(crops, "crops", ("N", self.n_channels, "S", "S"))
         dtype = check_float(("crops", crops))
         check_shape(crop_mask, "crop_mask", (crops.shape[0], crops.shape[2], crops.shape[3]))
@@ -348,7 +355,8 @@ class ChannelStandardizer(FittedModule):
         check_same_device(("crops", crops), ("crop_mask", crop_mask))
         self._ready()
         return standardized_crop_patches(crops, crop_mask, self.mean_.to(crops.device, dtype), self.std_.to(crops.device, dtype),
-                                         self.patch_size, self.patch_norm, self.patch_eps, stride=stride, with_mask=with_mask)
+                                         self.patch_size, self.patch_norm, self.patch_eps, stride=stride, with_mask=with_mask,
+                                         positions=positions)
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
         return self.transform(x, mask)

@@ -157,6 +157,14 @@ def test_transform_crops_equals_extract_then_transform(mode, dtype):
     assert none is None and got2.shape == (6, 16, 27)
     torch.testing.assert_close(got2, st.transform(x2, m2), **tol)
     assert torch.equal(counts2 > 0, m2.any(dim=2))
+    # only some patches, in any order: the same values as indexing the full returns
+    pos = torch.tensor([48, 0, 7, 30, 31])
+    got3, counts3, m3 = st.transform_crops(crops, mask, with_mask=True, positions=pos)
+    assert got3.shape == (6, 5, 27)
+    assert torch.equal(got3, got[:, pos]) and torch.equal(counts3, counts[:, pos]) and torch.equal(m3, got_m[:, pos])
+    pos2 = torch.tensor([15, 1])
+    got4 = standardized_crop_patches(crops, mask, st.mean_.to(dtype), st.std_.to(dtype), 3, mode, 1e-3, stride=2, positions=pos2)[0]
+    assert torch.equal(got4, got2[:, pos2])
 
 
 def test_transform_crops_errors():
