@@ -172,7 +172,7 @@ class ExactDetector:
         channels, mask = rgbd_to_channels(rgb, depth, depth_mask, self.intrinsics)
         rects = rects.to(channels.device)
         shared = self.share_crops and isinstance(self.model.features, DLSRFeatures)
-        scores = (self._shared_scores if shared else self._scores)(channels, mask, rects, image_id)
+        scores, n_codes = (self._shared_scores if shared else self._scores)(channels, mask, rects, image_id)
         if self.size_prior is not None:
             scores = scores.double() + self.size_prior(rects).to(scores.device)
         order, consensus = rank_with_consensus(rank_candidates(scores, rects.shape[0]), scores, rects, n=self.consensus,
@@ -181,7 +181,8 @@ class ExactDetector:
         top = rects[best]
         seconds = time.perf_counter() - t0
         info = {"detector": "exact", "box": list(region.box), "fallback": region.fallback, "reason": region.reason,
-                "n_candidates": int(rects.shape[0]), "seconds": seconds, "candidate_index": best.tolist(), "shared_crops": shared}
+                "n_candidates": int(rects.shape[0]), "seconds": seconds, "candidate_index": best.tolist(), "shared_crops": shared,
+                "n_codes": n_codes, "gflop": n_codes * self._flops_per_code() / 1e9}
         if consensus is not None:
             info["consensus"] = consensus
         return Detections(rects=top, corners=centre_to_corners(top.double()), scores=scores[best], n_candidates=int(rects.shape[0]),
@@ -196,8 +197,15 @@ class ExactDetector:
             starts = tqdm(starts, desc=f"detect {image_id or ''}".strip(), unit="chunk", leave=False)
         return starts
 
-    def _scores(self, channels: torch.Tensor, mask: torch.Tensor, rects: torch.Tensor, image_id: str | None) -> torch.Tensor:
-        """``(M,)`` float64 scores of ``rects`` ``(M, 5)``, each candidate cropped and scored on its own."""
+    def _flops_per_code(self) -> float:
+        """The two matmuls of one patch code, ZCA ``(P, P)`` and the atoms' correlations ``(K, P)``:
+        ``2 P (P + K)`` (the coder's other steps, and LARS's or OMP's iterations, not counted)."""
+        cfg = self.model.config
+        return 2.0 * cfg.n_features * (cfg.n_features + cfg.n_components)
+
+    def _scores(self, channels: torch.Tensor, mask: torch.Tensor, rects: torch.Tensor, image_id: str | None) -> tuple[torch.Tensor, int]:
+        """``(M,)`` float64 scores of ``rects`` ``(M, 5)``, each candidate cropped and scored on
+        its own, and the number of patches coded."""
         from dlsr_torch.crops import crop_rectangles
 
         size = self.model.config.crop_size
@@ -206,10 +214,12 @@ class ExactDetector:
             chunk = rects[s : s + self.chunk_size]
             crops, crop_mask = crop_rectangles(channels, mask, chunk, None, size=size, chunk_size=self.chunk_size)
             scores.append(self.model.decision_function(crops, crop_mask))
-        return torch.cat(scores)
+        n_side = (self.model.config.crop_size - self.model.config.patch_size) + 1
+        return torch.cat(scores), rects.shape[0] * n_side * n_side
 
-    def _shared_scores(self, channels: torch.Tensor, mask: torch.Tensor, rects: torch.Tensor, image_id: str | None) -> torch.Tensor:
-        """The scores of :meth:`_scores` from the crops of the candidates' long sides (module docstring).
+    def _shared_scores(self, channels: torch.Tensor, mask: torch.Tensor, rects: torch.Tensor, image_id: str | None) -> tuple[torch.Tensor, int]:
+        """The scores of :meth:`_scores` from the crops of the candidates' long sides (module
+        docstring), and the number of patches coded.
 
         Candidates are grouped by ``(L, x, y, θ)``; a chunk holds ``chunk_size // 8`` groups
         (about ``chunk_size`` candidates on the paper's grid), sorted by ``L`` so that a chunk
@@ -237,6 +247,8 @@ class ExactDetector:
         order = torch.argsort(group, stable=True)
         bounds = torch.searchsorted(group[order], torch.arange(0, squares.shape[0] + 1, device=group.device)).tolist()
         scores = torch.empty(m, dtype=torch.float64, device=rects.device)
+        per_kind = torch.bincount(kind, minlength=len(cut)).tolist()
+        n_codes = squares.shape[0] * cover.shape[1] + sum(int(c.numel()) * k for c, k in zip(cut, per_kind))  # squares, then cut patches
         per_chunk = max(1, self.chunk_size // 8)
         for g0 in self._chunks(squares.shape[0], per_chunk, image_id):
             g1 = min(g0 + per_chunk, squares.shape[0])
@@ -256,4 +268,4 @@ class ExactDetector:
                 total[sel] += features.patch_scores(crops[src] * band.to(crops.dtype), crop_mask[src] & band, weights,
                                                     positions=cut[t]).sum(dim=1)
             scores[cand] = total + bias.to(total.device)
-        return scores
+        return scores, n_codes

@@ -156,6 +156,7 @@ def main() -> None:
             det.detect(ds[test_ids[0]])
     rows, fast_s, fast_gf, fast_ok, fast_ok_score = [], [], [], [], []
     exact_s, exact_ok, exact_ok_score, agree, agree_score, agree_r, rescored_s = [], [], [], [], [], [], []
+    exact_gf, ref_gf = [], []
     for j, i in enumerate(test_ids):
         s = ds[i]
         det = fast.detect(s)
@@ -185,6 +186,7 @@ def main() -> None:
         if j in exact_js:
             ref = exact.detect(s)
             exact_s.append(ref.seconds)
+            exact_gf.append(ref.info["gflop"])
             exact_ok.append(detection_success(ref, s.positives))
             exact_ok_score.append(detection_success(score_top1_corners(ref)[None], s.positives))
             agree.append(_agree(det.corners[0], ref.corners[0]))
@@ -201,6 +203,7 @@ def main() -> None:
             if exact_ref is not None:
                 alone = exact_ref.detect(s)
                 ref_s.append(alone.seconds)
+                ref_gf.append(alone.info["gflop"])
                 ref_same.append(bool(torch.equal(alone.rects, ref.rects)))
                 ref_diff.append(float((alone.scores - ref.scores).abs().max()))
                 row.append(f"{alone.seconds:.1f}")
@@ -250,7 +253,9 @@ def main() -> None:
         ratio = mean_exact / (sum(fast_s[j] for j in exact_js) / len(exact_s))
         which = f"the first {n_exact}" if not args.exact_from else f"images {args.exact_from + 1}-{args.exact_from + n_exact}"
         summary += [
-            f"- exact detector: **{mean_exact:.1f} s per image** over {which} of these images; fast is **{ratio:.0f}x** faster",
+            f"- exact detector: **{mean_exact:.1f} s per image** over {which} of these images, {sum(exact_gf) / len(exact_gf):.1f} GFLOP "
+            f"per image (its patch codes' ZCA and atom products, 2 P (P + K) each; {sum(exact_gf) / len(exact_gf) / gflops:.2f} s at "
+            f"the float32 matmul rate); fast is **{ratio:.0f}x** faster",
             f"- on those {len(exact_s)} images: top-1 correct, fast {_pct([fast_ok[j] for j in exact_js])}, exact {_pct(exact_ok)}; "
             f"by highest score, fast {_pct([fast_ok_score[j] for j in exact_js])}, exact {_pct(exact_ok_score)}",
             f"- top-1 agreement (rectangle metric, fast vs exact): **{_pct(agree)}**; by highest score: {_pct(agree_score)}",
@@ -259,7 +264,7 @@ def main() -> None:
             summary.append(
                 f"- the exact detector shares each centre and angle's crops across its (w, h) (`ExactDetector(share_crops=True)`, the "
                 f"default); its per-candidate path (`share_crops=False`: every candidate cropped and scored alone, "
-                f"`GraspRecognizer.decision_function`) took **{sum(ref_s) / len(ref_s):.1f} s per image** on the same images, "
+                f"`GraspRecognizer.decision_function`) took **{sum(ref_s) / len(ref_s):.1f} s per image** on the same images ({sum(ref_gf) / len(ref_gf):.1f} GFLOP), "
                 f"{sum(ref_s) / sum(exact_s):.2f}x the shared path's, with the same top-5 rectangles on {_pct(ref_same)} and "
                 f"their scores within {max(ref_diff):.1e}; fast is {sum(ref_s) / sum(fast_s[j] for j in exact_js):.0f}x faster than it"
             )

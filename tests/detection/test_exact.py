@@ -62,14 +62,16 @@ def test_shared_crops_equal_each_candidate_scored_alone(coder, patch_norm, tiny_
     channels, cmask = rgbd_to_channels(sample.rgb, sample.depth, depth_mask)
     assert not bool(cmask.all())
     det = ExactDetector(model, chunk_size=200, sizes=(10, 20, 30, 50), angles_deg=(0, 45), stride=20)
-    want = det._scores(channels, cmask, grid, None)
-    got = det._shared_scores(channels, cmask, grid, None)
+    want, n_alone = det._scores(channels, cmask, grid, None)
+    got, n_shared = det._shared_scores(channels, cmask, grid, None)
     assert got.dtype == torch.float64 and got.shape == want.shape
+    assert n_alone == 361 * grid.shape[0] and n_shared < 0.8 * n_alone
     torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5 * float(want.abs().max()))
     # and through detect(): the same ranking either way
     a = ExactDetector(model, top_k=5, **COARSE).detect(sample)
     b = ExactDetector(model, top_k=5, share_crops=False, **COARSE).detect(sample)
     assert a.info["shared_crops"] and not b.info["shared_crops"]
+    assert b.info["n_codes"] == 361 * b.n_candidates and 0 < a.info["gflop"] < b.info["gflop"]
     assert torch.equal(a.rects, b.rects)
     torch.testing.assert_close(a.scores, b.scores, rtol=1e-5, atol=1e-6)
 
