@@ -22,7 +22,8 @@ whole has the same entries and entry mask as in the square crop, one the band co
 valid entry and adds 0, and only the patches the band's edge cuts are coded again, with the band
 masked. The same scores as cropping and scoring each candidate (``share_crops=False``), to
 float roundoff, from about half the patch codes (14,459 instead of 29,241 per centre and angle
-on the paper's grid).
+on the paper's grid): 2.12x faster on two Cornell images, the same top-5 with scores within
+1.3e-7 (2026-12-18, ``bench_detection.py --exact-reference``).
 
 Ranking: by decreasing score, ties broken by the smaller candidate index (the order of
 :mod:`dlsr_torch.detection.candidates`); with ``consensus = n`` the best ``n`` are then
@@ -97,7 +98,8 @@ class ExactDetector:
             as the paper.
         consensus_temperature: ``T`` of the consensus weights ``exp((s - s_max) / T)``.
         share_crops: score the candidates of a centre and angle from the crops of their long
-            sides (module docstring): the same scores, about 2x faster. False: crop and score
+            sides (module docstring): the same scores, 2.1x faster on Cornell images (two
+            images, BENCHMARKS.md). False: crop and score
             each candidate on its own (:meth:`GraspRecognizer.decision_function`). Models
             whose features are not :class:`~dlsr_torch.pipeline.DLSRFeatures` (a stacked
             network) always take the per-candidate path.
