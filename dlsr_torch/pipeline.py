@@ -453,21 +453,28 @@ class DLSRFeatures(nn.Module):
         coder = self.coder
         return self._features(crops, crop_mask, lambda x, d, m: coder.forward_alphas(x, d, m, alphas), len(alphas))
 
-    def _features(self, crops: torch.Tensor, crop_mask: torch.Tensor, code, n_sets: int) -> torch.Tensor:
-        """Patches, codes ``code(x (L, P), dictionary, mask (L, P)) -> (A, L, K)``, polarity split
-        and quadrant pooling, chunk by chunk: ``(A, N, 8K)``."""
+    def _coded(self, crops: torch.Tensor, crop_mask: torch.Tensor, code, positions: torch.Tensor | None = None):
+        """Chunk by chunk of ``config.chunk_size`` crops: the codes ``(A, n, L, K)`` of the
+        patches, from ``code(x (n L, P), dictionary, mask (n L, P) or None) -> (A, n L, K)``, and
+        which patches have a valid pixel ``(n, L)`` (``positions``: only those patches)."""
         if not self.is_fitted:
             raise NotFittedError("DLSRFeatures is not fitted; call fit(crops, crop_mask) on training crops first")
         self._check_crops(crops, crop_mask)
-        cfg = self.config
+        step = self.config.chunk_size
         dictionary = self.dictionary.to(device=crops.device, dtype=crops.dtype)
-        out = []
         with_mask = self.coder.uses_mask
-        for s in range(0, crops.shape[0], cfg.chunk_size):
-            w, valid, m = self._whitened(crops[s : s + cfg.chunk_size], crop_mask[s : s + cfg.chunk_size], with_mask=with_mask)
+        for s in range(0, crops.shape[0], step):
+            w, valid, m = self._whitened(crops[s : s + step], crop_mask[s : s + step], with_mask=with_mask, positions=positions)
             n, l, p = w.shape
             codes = code(w.reshape(n * l, p), dictionary, m.reshape(n * l, p) if with_mask else None)
-            a = codes.shape[0]
+            yield codes.reshape(codes.shape[0], n, l, -1), valid
+
+    def _features(self, crops: torch.Tensor, crop_mask: torch.Tensor, code, n_sets: int) -> torch.Tensor:
+        """Patches, codes ``code(x (L, P), dictionary, mask (L, P)) -> (A, L, K)``, polarity split
+        and quadrant pooling, chunk by chunk: ``(A, N, 8K)``."""
+        out = []
+        for codes, valid in self._coded(crops, crop_mask, code):
+            a, n, l = codes.shape[:3]
             pooled = self.pool.forward_split(codes.reshape(a * n, l, -1), valid.repeat(a, 1), nonnegative=self.coder.nonnegative)
             out.append(pooled.reshape(a, n, -1))
         if not out:
@@ -497,9 +504,6 @@ class DLSRFeatures(nn.Module):
             positions: ``(L',)`` int64 row-major patch indices: only those patches are coded,
                 and the result is ``(N, L')``. None: all ``L``.
         """
-        if not self.is_fitted:
-            raise NotFittedError("DLSRFeatures is not fitted; call fit(crops, crop_mask) on training crops first")
-        self._check_crops(crops, crop_mask)
         k = self.config.n_components
         check_shape(weights, "weights", (4, 2 * k))
         qw = self.pool.weights.to(crops.device)
@@ -507,14 +511,10 @@ class DLSRFeatures(nn.Module):
             qw = qw[:, positions]
         omega = (qw.T @ weights.to(device=crops.device, dtype=torch.float64)).to(crops.dtype)  # (L', 2K)
         w_pos, w_neg = omega[:, :k], omega[:, k:]
-        dictionary = self.dictionary.to(device=crops.device, dtype=crops.dtype)
-        coder, with_mask = self.coder, self.coder.uses_mask
+        coder = self.coder
         out = []
-        for s in range(0, crops.shape[0], self.config.chunk_size):
-            w, valid, m = self._whitened(crops[s : s + self.config.chunk_size], crop_mask[s : s + self.config.chunk_size],
-                                         with_mask=with_mask, positions=positions)
-            n, l, p = w.shape
-            codes = coder(w.reshape(n * l, p), dictionary, m.reshape(n * l, p) if with_mask else None).reshape(n, l, k)
+        for codes, valid in self._coded(crops, crop_mask, lambda x, d, m: coder(x, d, m).unsqueeze(0), positions):
+            codes = codes[0]  # (n, L', K)
             if coder.nonnegative:  # k-means triangle codes are >= 0: no negative half
                 share = (codes * w_pos).sum(dim=2)
             else:
