@@ -937,9 +937,13 @@ class QuadrantScoreNet(nn.Module):
         gray = self._gray_folds(x)
         if gray:
             x = torch.cat([x[:3], x[4:]])  # the gray channel's weights are on R, G, B (_row_weights)
-        rebuild = self._row_builder(x, count, v, p, compiled, keep) if self.patch_norm != "none" else None
-        # patches with 0 < count < p² valid samples: the rows rebuild() writes, counted up to each position
-        partial = F.pad(((count > 0) & (count < p * p)).cumsum(0), (1, 0)) if rebuild is not None else None
+        rebuild = partial = None
+        if self.patch_norm != "none":
+            # patches with 0 < count < p² valid samples: the rows rebuild() writes, and how many
+            # of them precede each position
+            some = (count > 0) & (count < p * p)
+            rebuild = self._row_builder(x, some.nonzero().squeeze(1), v, p, compiled, keep)
+            partial = F.pad(some.cumsum(0), (1, 0))
         split = precision == "bf16x3"
         # "standardize" gathers full-precision rows and standardizes them per row (each row its
         # own scale, so the bf16x3 split comes after); the others gather rows ready for the matmul
@@ -1015,24 +1019,22 @@ class QuadrantScoreNet(nn.Module):
             out = torch.empty_like(out).index_copy_(0, order, out)
         return out
 
-    def _row_builder(self, x: torch.Tensor, count: torch.Tensor, v: torch.Tensor, p: int, compiled: bool,
+    def _row_builder(self, x: torch.Tensor, todo: torch.Tensor, v: torch.Tensor, p: int, compiled: bool,
                      keep: torch.Tensor | None = None):
         """For a ``patch_norm``: a function ``build(buf, base, c0, n, split)`` that writes the
         rows of a chunk's patches as the normalized patch ``valid ⊙ (x̃ - ν) / s`` (module
         docstring; ``s = 1`` for ``"center"``; :func:`normalized_rows`, compiled with
-        ``compiled``), which the ``Π``-folded weights map exactly: the rows of patches with
-        ``0 < n < p²`` valid samples. The others are exact as gathered (``"center"``) or as
-        :meth:`_std_rows` made them (``"standardize"``); a patch with no valid sample scores 0
-        whatever its row. ``x`` ``(C, H, W)`` centred samples (invalid 0), ``count`` ``(N,)``
-        valid samples per position, ``v`` ``(1, 1, H, W)`` validity, ``keep`` ``(N, p²)`` bool
-        the entries each position keeps (``entry_mask``) or None. ``split``: write bf16x3
-        rows ``[hi, hi, lo]``."""
+        ``compiled``), which the ``Π``-folded weights map exactly: the rows ``todo`` (sorted
+        positions), the patches with ``0 < n < p²`` valid samples. The others are exact as
+        gathered (``"center"``) or as :meth:`_std_rows` made them (``"standardize"``); a patch
+        with no valid sample scores 0 whatever its row. ``x`` ``(C, H, W)`` centred samples
+        (invalid 0), ``v`` ``(1, 1, H, W)`` validity, ``keep`` ``(N, p²)`` bool the entries each
+        position keeps (``entry_mask``) or None. ``split``: write bf16x3 rows ``[hi, hi, lo]``."""
         c, h, w = x.shape
         xs = x.permute(1, 2, 0).reshape(h * w, c).contiguous()  # channel-last, full precision
         vs = (v[0, 0] > 0.5).to(x.dtype).reshape(-1).contiguous()
         offsets = _patch_offsets(p, w, x.device)
         standardize = self.patch_norm == "standardize"
-        todo = ((count > 0) & (count < p * p)).nonzero().squeeze(1)
         inv_var = self.channel_std.to(x.dtype).square().reciprocal()
         eps = self.patch_eps
 
