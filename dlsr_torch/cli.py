@@ -502,7 +502,7 @@ def cmd_cv(args: argparse.Namespace) -> int:
             hard_negatives=args.hard_negatives, size_prior=args.size_prior, detector_negatives=args.detector_negatives,
             detector_positives=args.detector_positives,
             detector_kwargs=_detector_kwargs(args), consensus=args.consensus, consensus_temperature=args.consensus_temperature,
-            proposals=args.proposals,
+            proposals=args.proposals, mine_top=args.mine_top,
         )
         result["config_file"] = str(args.config)
         if not args.verbose:
@@ -636,6 +636,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--proposals", type=int, default=0,
                    help="with --task detection --detector fast, for LARS, masked LARS and masked OMP configs: a cascade, a "
                         "proposal model per fold ranking the grid and the model re-scoring its best N (at least --consensus)")
+    p.add_argument("--mine-top", type=int, default=0,
+                   help="with --proposals and --hard-negatives: the mining runs the cascade too, the proposal model ranking each "
+                        "training image's random candidates and the model scoring its best N (0: the model scores them all)")
     p.add_argument("--max-test-images", type=int, default=None, help="with --task detection: detect on at most this many test images per fold")
     p.add_argument("--size-prior", type=float, default=1.0,
                    help="with --task detection: weight of the (w, h) prior fitted on each fold's training grasps (0: SVM score alone)")

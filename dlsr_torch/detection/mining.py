@@ -48,6 +48,8 @@ def hard_negative_crops(
     generator: torch.Generator,
     radius: float = 60.0,
     augment: list | tuple = (),
+    proposals: Any = None,
+    rescore_top: int = 0,
 ) -> tuple[torch.Tensor, torch.Tensor, int]:
     """The ``per_image`` best-scoring non-grasps among ``n_candidates`` random candidates.
 
@@ -60,22 +62,63 @@ def hard_negative_crops(
         generator: the source of randomness.
         radius: candidate centres lie within this many pixels of a labelled grasp's centre.
         augment: symmetry copies of the kept crops, appended (:func:`_with_copies`).
+        proposals: a proposal model (:func:`dlsr_torch.detection.cascade.fit_proposal_model`)
+            that ranks the candidates first, as the cascade detector ranks its grid: only its
+            best ``rescore_top`` are scored by ``model``, and the ``per_image`` kept are
+            ``model``'s best among them. None: ``model`` scores every candidate.
+        rescore_top: with ``proposals``, how many candidates ``model`` scores (at least
+            ``per_image``).
 
     Returns:
         ``crops (n, C, S, S)``, ``crop_mask (n, S, S)`` and the number of kept candidates that
         the model scored as grasps (score > 0), ``n <= per_image`` (times the copies).
+
+    Raises:
+        ConfigError: ``rescore_top`` below ``per_image`` with ``proposals``, or proposals whose
+            crops differ from the model's.
     """
+    crops, mask, _, n_fp = _random_negatives(model, sample, n_candidates=n_candidates, per_image=per_image, generator=generator,
+                                             radius=radius, augment=augment, proposals=proposals, rescore_top=rescore_top)
+    return crops, mask, n_fp
+
+
+def _check_mining_proposals(model: Any, proposals: Any, rescore_top: int, per_image: int) -> None:
+    if proposals is None:
+        if rescore_top:
+            raise ConfigError(f"rescore_top = {rescore_top} re-scores the proposals' best candidates: give proposals too")
+        return
+    if isinstance(rescore_top, bool) or not isinstance(rescore_top, int) or rescore_top < per_image:
+        raise ConfigError(f"with proposals, rescore_top must be an integer >= per_image = {per_image} (the model's candidates "
+                          f"to keep from), got {rescore_top!r}")
+    for key in ("crop_size", "patch_size", "n_channels"):
+        if getattr(proposals.config, key) != getattr(model.config, key):
+            raise ConfigError(f"proposals have {key} = {getattr(proposals.config, key)}, the model {getattr(model.config, key)}")
+
+
+def _random_negatives(model: Any, sample: Any, *, n_candidates: int, per_image: int, generator: torch.Generator, radius: float,
+                      augment, proposals: Any, rescore_top: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, int]:
+    """:func:`hard_negative_crops`, plus the model's features ``(n, F)`` of the kept crops when
+    ``augment`` adds no copies (else None): the features the scores were computed from, so the
+    refit does not code them again."""
+    from dlsr_torch.errors import NotFittedError
     from dlsr_torch.pipeline import random_negative_rectangles, rectangle_crops
 
+    if not model.is_fitted:
+        raise NotFittedError("hard negative mining needs a fitted GraspRecognizer")
+    _check_mining_proposals(model, proposals, rescore_top, per_image)
     h, w = sample.depth.shape
     cand = random_negative_rectangles(sample.positives, n_candidates, image_size=(h, w), generator=generator, radius=radius)
     crops, mask = rectangle_crops(sample, cand, size=model.config.crop_size)
     if cand.shape[0] == 0:
-        return crops, mask, 0
-    scores = model.decision_function(crops, mask)
+        return crops, mask, None, 0
+    if proposals is not None:  # the cascade: the proposals' best, then the model's best of them
+        first = torch.sort(proposals.decision_function(crops, mask), descending=True, stable=True).indices[:rescore_top]
+        crops, mask, cand = crops[first], mask[first], cand[first]
+    feats = model.features(crops, mask)
+    scores = model.svm.decision_function(feats.double())
     top = torch.sort(scores, descending=True, stable=True).indices[:per_image]
-    crops, mask, _ = _with_copies(crops[top], mask[top], cand[top], augment)
-    return crops, mask, int((scores[top] > 0).sum())
+    kept, kept_mask, _ = _with_copies(crops[top], mask[top], cand[top], augment)
+    return kept, kept_mask, None if augment else feats[top], int((scores[top] > 0).sum())
 
 
 def _with_copies(crops: torch.Tensor, mask: torch.Tensor, corners: torch.Tensor, augment) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -160,6 +203,8 @@ def fit_with_hard_negatives(
     detector_kwargs: dict | None = None,
     features: tuple[torch.Tensor, torch.Tensor] | None = None,
     positives_per_image: int = 0,
+    proposals: Any = None,
+    rescore_top: int = 0,
 ) -> dict:
     """Fit ``model`` on the crops, then mine hard negatives on ``samples`` and refit its SVM.
 
@@ -183,6 +228,11 @@ def fit_with_hard_negatives(
         positives_per_image: ``"detector"`` source only: also this many of the detector's best
             candidates that pass the rectangle metric, added as positives
             (:func:`detector_crops`); 0: none.
+        proposals, rescore_top: ``"random"`` source only: a proposal model ranks the random
+            candidates and ``model`` scores its best ``rescore_top`` (:func:`hard_negative_crops`),
+            the cascade's own mining for a model whose coder is slow (LARS: each candidate is
+            361 solver runs). None: ``model`` scores them all. (The ``"detector"`` source runs
+            the cascade when ``detector_kwargs`` hold ``proposals`` and ``rescore_top``.)
 
     Returns:
         ``{"rounds", "source", "mined": [per round], "false_positives": [per round: mined ones the
@@ -204,6 +254,11 @@ def fit_with_hard_negatives(
         raise ConfigError(f"positives_per_image must be an integer >= 0, got {positives_per_image!r}")
     if positives_per_image and source != "detector":
         raise ConfigError(f"positives_per_image needs source='detector' (the detector's correct candidates), got source={source!r}")
+    if proposals is not None and source != "random":
+        raise ConfigError("proposals= ranks the random source's candidates; for source='detector' put proposals and "
+                          "rescore_top in detector_kwargs")
+    if proposals is not None or rescore_top:
+        _check_mining_proposals(model, proposals, rescore_top, per_image)
     if features is not None:
         if not model.is_fitted:
             raise ConfigError("features= continues a previous mining run: the model must be fitted")
@@ -232,15 +287,16 @@ def fit_with_hard_negatives(
             if s.positives.shape[0] == 0:
                 continue
             # the mined crops get the symmetry copies the training crops have (config.augment)
+            f = None
             if detector is not None:
                 c, m, lab, fp = detector_crops(detector, s, negatives=per_image, positives=positives_per_image,
                                                augment=model.config.augment)
             else:
-                c, m, fp = hard_negative_crops(model, s, n_candidates=n_candidates, per_image=per_image, generator=g, radius=radius,
-                                               augment=model.config.augment)
+                c, m, f, fp = _random_negatives(model, s, n_candidates=n_candidates, per_image=per_image, generator=g, radius=radius,
+                                                augment=model.config.augment, proposals=proposals, rescore_top=rescore_top)
                 lab = torch.zeros(c.shape[0], dtype=torch.bool)
             if c.shape[0]:
-                new_f.append(model.features(c, m))
+                new_f.append(model.features(c, m) if f is None else f)  # the random source's scores were computed from f
                 new_y.append(lab)
             n_fp += fp
         if not new_f:

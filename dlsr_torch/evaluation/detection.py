@@ -193,6 +193,7 @@ def fit_detection_model(
     detector_positives: int = 0,
     size_prior: float = 1.0,
     proposals: int = 0,
+    mine_top: int = 0,
 ) -> tuple[GraspRecognizer, dict, dict]:
     """One fold's detection model, as :func:`detection_cross_validation` trains it.
 
@@ -208,7 +209,7 @@ def fit_detection_model(
         train_indices: the training images' indices in ``dataset``.
         seed: seeds the dictionary learning and the mining.
         detector_kwargs, hard_negatives, detector_negatives, detector_positives, size_prior,
-            proposals: as in :func:`detection_cross_validation`.
+            proposals, mine_top: as in :func:`detection_cross_validation`.
 
     Returns:
         ``(model, detector_kwargs, mined)``: the fitted model, the detector's keyword arguments
@@ -216,7 +217,11 @@ def fit_detection_model(
     """
     train = train.augmented(config.augment)  # symmetry copies of the training crops (PipelineConfig.augment)
     model = GraspRecognizer(config.replace(seed=seed))
-    model.fit(train.crops, train.mask, train.labels)
+    # GraspRecognizer.fit, keeping the training features for the mining's refits (a LARS model
+    # codes 361 patches per crop: coding them once more would double its training time)
+    model.features.fit(train.crops, train.mask)
+    start = (model.features(train.crops, train.mask), train.labels.clone())
+    model.fit_head(start[0], train.labels)
     kwargs = dict(detector_kwargs or {})
     train_indices = [int(i) for i in train_indices]
     if size_prior:
@@ -224,29 +229,36 @@ def fit_detection_model(
 
         kwargs["size_prior"] = SizePrior.from_dataset(dataset, train_indices, sizes=kwargs.get("sizes", range(10, 91, 10)),
                                                       weight=size_prior)
+    cascade = {}
+    if proposals:
+        from dlsr_torch.detection.cascade import PROPOSAL_CODERS, fit_proposal_model
+
+        if model.features.coder.name in PROPOSAL_CODERS:  # the others have a matmul path: no cascade
+            # on the labelled (and random non-grasp) crops, before mining: the mined ones are not
+            # kept, and the mining passes run the cascade too (mine_top)
+            cascade = {"proposals": fit_proposal_model(model, train.crops, train.mask, train.labels),
+                       "rescore_top": max(int(proposals), int(kwargs.get("rescore_top", 0)))}
     mined = {}
     if hard_negatives or detector_negatives:
         from dlsr_torch.detection.mining import fit_with_hard_negatives
 
         train_samples = [dataset[i] for i in train_indices]
-        start = None
         for source, per_image in (("random", hard_negatives), ("detector", detector_negatives)):
             if per_image:
+                det_kw = {k: v for k, v in kwargs.items() if k != "top_k"}
+                random_cascade = {}
+                if cascade and source == "detector":
+                    det_kw.update(cascade)
+                elif cascade and mine_top:  # the random candidates ranked by the proposals, the best mine_top scored
+                    random_cascade = {"proposals": cascade["proposals"], "rescore_top": max(int(mine_top), per_image)}
                 info = fit_with_hard_negatives(
                     model, train.crops, train.mask, train.labels, train_samples, rounds=1, per_image=per_image,
-                    seed=seed, source=source, features=start,
-                    detector_kwargs={k: v for k, v in kwargs.items() if k != "top_k"},
-                    positives_per_image=detector_positives if source == "detector" else 0,
+                    seed=seed, source=source, features=start, detector_kwargs=det_kw,
+                    positives_per_image=detector_positives if source == "detector" else 0, **random_cascade,
                 )
                 start = info.pop("features")
                 mined[source] = info
-    if proposals:
-        from dlsr_torch.detection.cascade import PROPOSAL_CODERS, fit_proposal_model
-
-        if model.features.coder.name in PROPOSAL_CODERS:  # the others have a matmul path: no cascade
-            # on the labelled (and random non-grasp) crops: the mined ones are not kept
-            kwargs["proposals"] = fit_proposal_model(model, train.crops, train.mask, train.labels)
-            kwargs["rescore_top"] = max(int(proposals), int(kwargs.get("rescore_top", 0)))
+    kwargs.update(cascade)
     return model, kwargs, mined
 
 
@@ -270,6 +282,7 @@ def detection_cross_validation(
     consensus: int = 0,
     consensus_temperature: float = 1.0,
     proposals: int = 0,
+    mine_top: int = 0,
 ) -> dict[str, Any]:
     """Cross-validated detection accuracy of ``config`` on ``dataset`` (see the module docstring).
 
@@ -308,7 +321,14 @@ def detection_cross_validation(
             (:mod:`dlsr_torch.detection.cascade`): a proposal model fitted on the fold's training
             crops (labelled and random non-grasps, not the mined ones) ranks the grid, and its
             best ``proposals`` candidates (at least ``consensus``) are re-scored with the
-            model. 0: off (such a model then runs its solver at every map position).
+            model. 0: off (such a model then runs its solver at every map position). The
+            detector-source mining runs the same cascade.
+        mine_top: with ``proposals`` (and a cascade coder), the random-source mining runs the
+            cascade too: the proposal model ranks each training image's random candidates and
+            the model scores only its best ``mine_top`` (at least ``hard_negatives``), of which
+            the ``hard_negatives`` best are kept
+            (:func:`~dlsr_torch.detection.mining.hard_negative_crops`). 0: the model scores
+            every candidate (for LARS, 300 candidates x 361 patches per training image).
 
     Returns:
         ``{"task": "detection", "detector", "split", "n_folds", "complete", "n_images",
@@ -333,6 +353,13 @@ def detection_cross_validation(
                           "the consensus would mix proposal and model scores")
     if proposals and detector != "fast":
         raise ConfigError("proposals rank the grid for the fast detector; the exact detector scores every candidate itself")
+    if isinstance(mine_top, bool) or not isinstance(mine_top, int) or mine_top < 0:
+        raise ConfigError(f"mine_top must be an integer >= 0, got {mine_top!r}")
+    if mine_top and not (proposals and hard_negatives):
+        raise ConfigError(f"mine_top = {mine_top} re-scores the proposals' best random candidates in hard-negative mining: "
+                          "it needs proposals >= 1 and hard_negatives >= 1")
+    if mine_top and mine_top < hard_negatives:
+        raise ConfigError(f"mine_top = {mine_top} scores fewer candidates than the hard_negatives = {hard_negatives} kept")
     detector_kwargs = dict(detector_kwargs or {})
     t0 = time.perf_counter()
     object_ids = list(getattr(dataset, "object_ids", None) or []) or None
@@ -343,13 +370,14 @@ def detection_cross_validation(
     state["detector_negatives"] = detector_negatives
     state["detector_positives"] = detector_positives
     state["consensus"], state["consensus_temperature"] = consensus, float(consensus_temperature)
-    state["proposals"] = proposals
+    state["proposals"], state["mine_top"] = proposals, mine_top
     keys = ("config", "split", "n_folds", "detector", "seed", "max_test_images", "detector_kwargs", "hard_negatives", "size_prior",
-            "detector_negatives", "detector_positives", "consensus", "consensus_temperature", "proposals")
+            "detector_negatives", "detector_positives", "consensus", "consensus_temperature", "proposals", "mine_top")
     ckpt = Path(checkpoint) if checkpoint else None
     # checkpoints written before detector mining (or the size prior) existed had none
     state["folds"] = resume_folds(ckpt, state, keys, defaults={"detector_negatives": 0, "size_prior": 0.0, "detector_positives": 0,
-                                                                 "consensus": 0, "consensus_temperature": 1.0, "proposals": 0})
+                                                                 "consensus": 0, "consensus_temperature": 1.0, "proposals": 0,
+                                                                 "mine_top": 0})
     data = None
     bar = fold_bar(progress, n_folds, len(state["folds"]), f"{config.learner}-{config.coder} {split}-wise detection CV")
     for k, train_img, test_img in pending_folds(outer, state["folds"], stop_after):
@@ -360,7 +388,7 @@ def detection_cross_validation(
         model, kwargs, mined = fit_detection_model(
             dataset, config, data.subset(train_img), train_img.tolist(), seed=seed * 1000 + k, detector_kwargs=detector_kwargs,
             hard_negatives=hard_negatives, detector_negatives=detector_negatives, detector_positives=detector_positives,
-            size_prior=size_prior, proposals=proposals,
+            size_prior=size_prior, proposals=proposals, mine_top=mine_top,
         )
         test_list = test_img.tolist()[:max_test_images] if max_test_images is not None else test_img.tolist()
         if consensus:

@@ -65,6 +65,7 @@ def _cv_folds(ds, config, args, ckpt: Path, *, size_prior: float, detector_negat
     return detection_cross_validation(
         ds, config, split=args.split, n_folds=args.folds, detector="fast", seed=0, checkpoint=ckpt, progress=compute,
         proposals=args.proposals if config.coder in NOT_FAST else 0,
+        mine_top=args.mine_top if config.coder in NOT_FAST else 0,
         hard_negatives=args.hard_negatives, size_prior=size_prior, detector_negatives=detector_negatives,
         detector_positives=detector_positives, stop_after=None if compute else 0,
         consensus=consensus, consensus_temperature=args.consensus_temperature if consensus else 1.0,
@@ -168,6 +169,10 @@ def main() -> None:
     ap.add_argument("--proposals", type=int, default=0,
                     help="run the LARS / masked rows as a cascade: a proposal model ranks the grid, the model re-scores its "
                          "best N (at least --consensus); checkpoints end in _prop<N>")
+    ap.add_argument("--mine-top", type=int, default=0,
+                    help="with --proposals, the cascade rows' hard-negative mining runs the cascade too: the proposal model ranks "
+                         "each training image's random candidates and the model scores its best N (0: all of them); "
+                         "checkpoints end in _mine<N>")
     ap.add_argument("--keep-measured", action="store_true",
                     help="rows whose checkpoints are not here keep their values from this split's section of BENCHMARKS.md, "
                          "which must describe the same main run; the section says which rows were kept")
@@ -206,12 +211,14 @@ def main() -> None:
             continue
         if config.coder in NOT_FAST:
             notes.append(f"{label}: a cascade, a proposal model per fold (the same dictionary, soft thresholding or OMP and its "
-                         f"own SVM, dlsr_torch.detection.cascade) ranking the grid and the model re-scoring its best {args.proposals}")
+                         f"own SVM, dlsr_torch.detection.cascade) ranking the grid and the model re-scoring its best {args.proposals}"
+                         + (f"; its hard negatives mined the same way, the model scoring the proposals' best {args.mine_top} of each "
+                            "training image's random candidates" if args.mine_top else ""))
         t = time.perf_counter()
         ckpt = _ckpt(out, name, args.split, bool(args.size_prior), args.detector_negatives, args.detector_positives,
                      args.consensus, args.consensus_temperature, args.rotated_negatives, augment)
         if config.coder in NOT_FAST:
-            ckpt = ckpt.with_name(f"{ckpt.stem}_prop{args.proposals}.json")
+            ckpt = ckpt.with_name(f"{ckpt.stem}_prop{args.proposals}{f'_mine{args.mine_top}' if args.mine_top else ''}.json")
         if args.exact_band:
             ckpt = ckpt.with_name(f"{ckpt.stem}_band.json")
         folds = _cv_folds(ds, config, args, ckpt, size_prior=args.size_prior, detector_negatives=args.detector_negatives,

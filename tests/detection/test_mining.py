@@ -177,3 +177,47 @@ def test_mining_records_count_rectangles_not_copies(tiny_dataset):
     info = fit_with_hard_negatives(model, crops, mask, labels, samples, rounds=1, n_candidates=60, per_image=4, seed=0)
     n_new = info["n_train"] - labels.shape[0]
     assert info["mined"] == [n_new // 4] and n_new == 4 * info["mined"][0] > 0
+
+
+def test_cascade_mining_keeps_the_models_best_of_the_proposals_best(tiny_dataset):
+    """proposals=, rescore_top=R: the proposal model ranks the random candidates, the model
+    scores its best R and the kept ones are the model's best of those, the same draws."""
+    from dlsr_torch.detection.cascade import fit_proposal_model
+    from dlsr_torch.pipeline import random_negative_rectangles, rectangle_crops
+
+    samples = [tiny_dataset[i] for i in range(4)]
+    crops, mask, labels, _ = labelled_crops(samples)
+    model = GraspRecognizer(TINY.replace(coder="lars", alpha=0.3)).fit(crops, mask, labels)
+    # a proposal model that ranks against the model (its head fitted on flipped labels), so the
+    # cascade's picks must differ from the model's own best of all the candidates
+    prop = fit_proposal_model(model, crops, mask, ~labels)
+    s = tiny_dataset[0]
+    got, got_mask, n_fp = hard_negative_crops(model, s, n_candidates=60, per_image=5, generator=torch.Generator().manual_seed(0),
+                                              proposals=prop, rescore_top=6)
+    cand = random_negative_rectangles(s.positives, 60, image_size=tuple(s.depth.shape), generator=torch.Generator().manual_seed(0), radius=60.0)
+    c, m = rectangle_crops(s, cand)
+    first = torch.sort(prop.decision_function(c, m), descending=True, stable=True).indices[:6]
+    scores = model.decision_function(c[first], m[first])
+    want = torch.sort(scores, descending=True).values[:5]
+    torch.testing.assert_close(model.decision_function(got, got_mask), want)
+    assert n_fp == int((want > 0).sum())
+    # other rectangles than the model's best of all 60
+    assert not torch.allclose(want, torch.sort(model.decision_function(c, m), descending=True).values[:5])
+    # fit_with_hard_negatives mines the same way, and reuses the scored features for the refit
+    before = copy.deepcopy(model)
+    info = fit_with_hard_negatives(model, crops, mask, labels, samples, n_candidates=60, per_image=5, seed=0, proposals=prop,
+                                   rescore_top=6)
+    g = torch.Generator().manual_seed(0)
+    mined = [hard_negative_crops(before, x, n_candidates=60, per_image=5, generator=g, proposals=prop, rescore_top=6) for x in samples]
+    feats, y = info["features"]
+    assert info["mined"] == [sum(x[0].shape[0] for x in mined)] and y.shape[0] == labels.shape[0] + info["mined"][0]
+    mc, mm = torch.cat([x[0] for x in mined]), torch.cat([x[1] for x in mined])
+    torch.testing.assert_close(feats[labels.shape[0]:], before.features(mc, mm))
+    with pytest.raises(ConfigError, match="rescore_top must be"):
+        hard_negative_crops(model, s, n_candidates=60, per_image=5, generator=g, proposals=prop, rescore_top=4)
+    with pytest.raises(ConfigError, match="give proposals"):
+        hard_negative_crops(model, s, n_candidates=60, per_image=5, generator=g, rescore_top=6)
+    with pytest.raises(ConfigError, match="detector_kwargs"):
+        fit_with_hard_negatives(model, crops, mask, labels, samples, per_image=5, source="detector", proposals=prop, rescore_top=6)
+    with pytest.raises(ConfigError, match="crop_size"):
+        hard_negative_crops(model, s, per_image=5, generator=g, proposals=GraspRecognizer(TINY.replace(crop_size=30)), rescore_top=6)

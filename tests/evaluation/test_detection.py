@@ -182,3 +182,44 @@ def test_detection_cv_runs_a_lars_model_as_a_cascade(tiny_dataset, tmp_path):
         detection_cross_validation(tiny_dataset, lars, proposals=10, **kw)
     with pytest.raises(ConfigError, match="exact detector"):
         detection_cross_validation(tiny_dataset, lars, proposals=30, **{**kw, "detector": "exact"})
+
+
+def test_detection_cv_mines_a_lars_model_through_its_cascade(tiny_dataset, monkeypatch):
+    """mine_top=R: the fold's proposal model is fitted before the mining, ranks each training
+    image's random candidates, and the model scores its best R: the same model as mining by hand
+    with fit_with_hard_negatives(proposals=, rescore_top=R)."""
+    from dlsr_torch.detection.cascade import fit_proposal_model
+    from dlsr_torch.detection.mining import fit_with_hard_negatives
+    from dlsr_torch.evaluation.detection import fit_detection_model
+    from dlsr_torch.evaluation.recognition import crops_of_dataset
+    from dlsr_torch.pipeline import GraspRecognizer
+
+    from dlsr_torch.pipeline import DLSRFeatures
+
+    lars = TINY.replace(coder="lars", alpha=0.3)
+    data = crops_of_dataset(tiny_dataset, size=lars.crop_size, progress=False).subset(torch.arange(4))
+    coded, forward = [], DLSRFeatures.forward
+    monkeypatch.setattr(DLSRFeatures, "forward", lambda self, c, m: coded.append((self.coder.name, c.shape[0])) or forward(self, c, m))
+    model, kwargs, mined = fit_detection_model(tiny_dataset, lars, data, range(4), detector_kwargs=COARSE, proposals=30,
+                                               hard_negatives=3, mine_top=6, size_prior=0.0)
+    monkeypatch.undo()
+    assert mined["random"]["mined"] == [12] and kwargs["rescore_top"] == 30
+    # LARS coded the training crops, then 6 candidates per training image; ST ranked 300 of each
+    assert [n for name, n in coded if name == "lars"] == [data.crops.shape[0]] + [6] * 4
+    assert [n for name, n in coded if name == "st"] == [data.crops.shape[0]] + [300] * 4
+    by_hand = GraspRecognizer(lars.replace(seed=0))
+    by_hand.features.fit(data.crops, data.mask)
+    feats = by_hand.features(data.crops, data.mask)
+    by_hand.fit_head(feats, data.labels)
+    prop = fit_proposal_model(by_hand, data.crops, data.mask, data.labels)
+    torch.testing.assert_close(kwargs["proposals"].svm.coef_, prop.svm.coef_)
+    fit_with_hard_negatives(by_hand, None, None, None, [tiny_dataset[i] for i in range(4)], per_image=3, seed=0,
+                            features=(feats, data.labels.clone()), proposals=prop, rescore_top=6)
+    torch.testing.assert_close(model.svm.coef_, by_hand.svm.coef_)
+    kw = dict(split="image", n_folds=2, detector="fast", seed=0, progress=False, max_test_images=1, detector_kwargs=COARSE)
+    with pytest.raises(ConfigError, match="needs proposals"):
+        detection_cross_validation(tiny_dataset, lars, hard_negatives=3, mine_top=6, **kw)
+    with pytest.raises(ConfigError, match="fewer candidates than the hard_negatives"):
+        detection_cross_validation(tiny_dataset, lars, proposals=30, hard_negatives=8, mine_top=6, **kw)
+    with pytest.raises(ConfigError, match="mine_top must be"):
+        detection_cross_validation(tiny_dataset, lars, proposals=30, hard_negatives=3, mine_top=-1, **kw)
