@@ -17,6 +17,12 @@ candidate with a cheap model and gives only the best ones to the expensive one:
 The returned top-1 is ``model``'s best among the proposals' best ``N``: an approximation, since
 a candidate the proposal model ranks lower is never scored by ``model``.
 
+Hard-negative mining can run the same cascade
+(:func:`dlsr_torch.detection.mining.hard_negative_crops` with ``proposals`` and ``rescore_top``;
+``detection_cross_validation(mine_top=R)``): the proposal model ranks a training image's random
+candidates and ``model`` scores its best ``R``, so the negatives kept are ``model``'s best of
+those, at ``R / 300`` of the solver runs.
+
 Its own head matters. With an NKM-LARS model of image-wise fold 0 (Table 1 config, 64 training
 images) on three held-out Cornell images, the soft-threshold coder under the LARS model's SVM
 weights ranks poorly: 1, 5 and 3 of 300 random other candidates score above the best of its
