@@ -12,7 +12,9 @@ Only training images and their labels are used. Two sources of candidates:
 
 * ``"random"``: drawn like the grid (:func:`dlsr_torch.pipeline.random_negative_rectangles`,
   centres within ``radius`` px of a labelled grasp) and scored exactly
-  (:meth:`GraspRecognizer.score_rectangles`);
+  (:meth:`GraspRecognizer.score_rectangles`), or, for a model with a slow coder (LARS), through
+  its cascade (:mod:`dlsr_torch.detection.cascade`): a proposal model ranks them and the model
+  scores only the best ``rescore_top``;
 * ``"detector"``: the fast detector's own best candidates on the training image (the whole
   grid over the search region, ranked as at test time, size prior included), those that fail
   the rectangle metric against the image's grasps: the detector's false positives, "bootstrapping"
