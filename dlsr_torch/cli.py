@@ -680,8 +680,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("demo", help="the main job on the embedded synthetic default")
     p.add_argument("--out", default="demo_out", help="output folder (default: ./demo_out)")
-    p.add_argument("--n", type=int, default=33, help="number of synthetic scenes")
-    p.add_argument("--test", type=int, default=3, help="how many of them are held out for detection")
+    p.add_argument("--n", type=int, default=36, help="number of synthetic scenes")
+    p.add_argument("--test", type=int, default=6, help="how many of them are held out for detection")
     p.add_argument("--n-components", type=int, default=100, help="dictionary size d of the demo model")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=cmd_demo)
