@@ -174,8 +174,9 @@ def main() -> None:
                          "each training image's random candidates and the model scores its best N (0: all of them); "
                          "checkpoints end in _mine<N>")
     ap.add_argument("--keep-measured", action="store_true",
-                    help="rows whose checkpoints are not here keep their values from this split's section of BENCHMARKS.md, "
-                         "which must describe the same main run; the section says which rows were kept")
+                    help="rows whose checkpoints are not here keep their values from the run's section of BENCHMARKS.md "
+                         "(this split's, with its --patch-norm, --exact-band or --augment), which must describe the same main "
+                         "run; the section says which rows were kept")
     ap.add_argument("--out", default=str(ROOT / "results" / "table2"))
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--dry-run", action="store_true", help="print the section instead of writing it")
@@ -189,8 +190,6 @@ def main() -> None:
     names = args.only.split(",")
     base = {name: PipelineConfig.from_yaml(ROOT / "configs" / "recognition" / f"{name}.yaml") for name in names}
     args.patch_norm = section_patch_norm(base.values(), args.patch_norm)  # from here on: None for the paper's setting
-    if args.keep_measured and (args.patch_norm or args.exact_band):
-        raise SystemExit("--keep-measured keeps rows of the main Table 2 sections, not of the --patch-norm or --exact-band ones")
     out = Path(args.out + (f"_{args.patch_norm}" if args.patch_norm else ""))
     out.mkdir(parents=True, exist_ok=True)
     rows, notes = [], []
