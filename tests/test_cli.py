@@ -217,6 +217,10 @@ def test_cv_grid_flags_search_zca_eps_and_copies(synthetic_root, tmp_path, capsy
     assert rc == 2 and "zca_eps values must be finite numbers > 0" in err
     with pytest.raises(SystemExit, match="apply to --task recognition only"):
         main(["cv", "--task", "detection", "--data", str(synthetic_root), "--config", str(cfg), "--grid-zca-eps", "0.01"])
+    # --mine-top reaches detection_cross_validation, which refuses it without a cascade to mine through
+    rc, _, err = _run(["cv", "--task", "detection", "--data", synthetic_root, "--config", cfg, "--folds", 2, "--hard-negatives", 3,
+                       "--mine-top", 6, "--no-progress"], capsys)
+    assert rc == 2 and "mine_top = 6" in err and "needs proposals" in err
 
 
 def test_table1_with_a_grid(synthetic_root, tmp_path, capsys):
