@@ -79,6 +79,7 @@ def hard_negative_crops(
         ConfigError: ``rescore_top`` below ``per_image`` with ``proposals``, or proposals whose
             crops differ from the model's.
     """
+    _check_mining_proposals(model, proposals, rescore_top, per_image)
     crops, mask, _, n_fp = _random_negatives(model, sample, n_candidates=n_candidates, per_image=per_image, generator=generator,
                                              radius=radius, augment=augment, proposals=proposals, rescore_top=rescore_top)
     return crops, mask, n_fp
@@ -99,7 +100,7 @@ def _check_mining_proposals(model: Any, proposals: Any, rescore_top: int, per_im
 
 def _random_negatives(model: Any, sample: Any, *, n_candidates: int, per_image: int, generator: torch.Generator, radius: float,
                       augment, proposals: Any, rescore_top: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, int]:
-    """:func:`hard_negative_crops`, plus the model's features ``(n, F)`` of the kept crops when
+    """:func:`hard_negative_crops` (its arguments checked by the caller), plus the model's features ``(n, F)`` of the kept crops when
     ``augment`` adds no copies (else None): the features the scores were computed from, so the
     refit does not code them again."""
     from dlsr_torch.errors import NotFittedError
@@ -107,7 +108,6 @@ def _random_negatives(model: Any, sample: Any, *, n_candidates: int, per_image: 
 
     if not model.is_fitted:
         raise NotFittedError("hard negative mining needs a fitted GraspRecognizer")
-    _check_mining_proposals(model, proposals, rescore_top, per_image)
     h, w = sample.depth.shape
     cand = random_negative_rectangles(sample.positives, n_candidates, image_size=(h, w), generator=generator, radius=radius)
     crops, mask = rectangle_crops(sample, cand, size=model.config.crop_size)
