@@ -100,9 +100,9 @@ def _check_mining_proposals(model: Any, proposals: Any, rescore_top: int, per_im
 
 def _random_negatives(model: Any, sample: Any, *, n_candidates: int, per_image: int, generator: torch.Generator, radius: float,
                       augment, proposals: Any, rescore_top: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, int]:
-    """:func:`hard_negative_crops` (its arguments checked by the caller), plus the model's features ``(n, F)`` of the kept crops when
-    ``augment`` adds no copies (else None): the features the scores were computed from, so the
-    refit does not code them again."""
+    """:func:`hard_negative_crops` (its arguments checked by the caller), plus the model's
+    features ``(n, F)`` of the kept crops when ``augment`` adds no copies (else None): the
+    features the scores were computed from, so the refit does not code them again."""
     from dlsr_torch.errors import NotFittedError
     from dlsr_torch.pipeline import random_negative_rectangles, rectangle_crops
 
