@@ -69,9 +69,9 @@ def read_section(name: str) -> str | None:
 
 def write_section(name: str, body: str, cmd: str | None = None, *, dry_run: bool = False) -> None:
     """Replace (or append) the section ``name`` of BENCHMARKS.md with ``body`` (markdown);
-    with ``dry_run`` (a script's ``--quick`` smoke run) only print ``body``."""
+    with ``dry_run`` (a script's ``--quick`` smoke run) only print the heading and ``body``."""
     if dry_run:
-        print(body)
+        print(f"## {name}\n\n{body}")
         return
     start, end = f"<!-- begin {name} -->", f"<!-- end {name} -->"
     stamp = _dt.datetime.now().strftime("%Y-%m-%d %H:%M")

@@ -19,10 +19,10 @@ images only, with the same random, mined and detector-mined negatives and size p
     python tests/benchmarks/bench_detection.py --exact-images 0               # fast detector alone
     python tests/benchmarks/bench_detection.py --quick    # smoke run (K=32, coarse grid), prints only
 
-A run on another fold (``--fold 1``, ``--split object``) writes a section of its own, named after
-the fold, so the sections of several folds' runs stand side by side; so does a run whose fast
-detector takes a matmul path other than bf16x3 (a CPU without AMX: ``float32``), since the two
-paths' speeds are not comparable.
+A run on another fold (``--fold 1``, ``--split object``) or of another combination (``--config
+gsvq_st``) writes a section of its own, named after them, so the sections of several runs stand
+side by side; so does a run whose fast detector takes a matmul path other than bf16x3 (a CPU
+without AMX: ``float32``), since the two paths' speeds are not comparable.
 """
 
 from __future__ import annotations
@@ -45,7 +45,7 @@ from dlsr_torch.detection.fast import FastDetector  # noqa: E402
 from dlsr_torch.evaluation.detection import detection_success, fit_detection_model  # noqa: E402
 from dlsr_torch.evaluation.recognition import _folds, crops_of_dataset  # noqa: E402
 from dlsr_torch.geometry.metric import rectangle_metric  # noqa: E402
-from dlsr_torch.evaluation.tables import patch_norm_suffix  # noqa: E402
+from dlsr_torch.evaluation.tables import CODER_LABELS, LEARNER_LABELS, patch_norm_suffix  # noqa: E402
 from dlsr_torch.patches import PATCH_NORMS  # noqa: E402
 from dlsr_torch.pipeline import PipelineConfig  # noqa: E402
 from tests.benchmarks._report import markdown_table, section_patch_norm, write_section  # noqa: E402
@@ -298,6 +298,9 @@ def main() -> None:
     # a run without the exact detector has no ratio: its own section, so the last ratio stays; a
     # fold other than image-wise fold 0 gets its own section too, so the folds' runs add up
     name = SECTION if n_exact else "detection: fast detector alone"
+    # a combination other than NKM-N (the sections' first) gets its own section too
+    if args.config != "nkm_n":
+        name += f", {LEARNER_LABELS.get(cfg.learner, cfg.learner)}-{CODER_LABELS.get(cfg.coder, cfg.coder)}"
     if (args.split, args.fold) != ("image", 0):
         name += f", {args.split}-wise fold {args.fold}"
     # the matmul path differs by CPU (bf16x3 with AMX, float32 without): each its own section
