@@ -34,12 +34,20 @@ __all__ = [
     "patch_norm_suffix",
     "table1_comparison",
     "comparison_markdown",
+    "combination_label",
     "run_dictionary_size_sweep",
 ]
 
 TABLE1_CODERS = ("lars", "mlars", "omp", "momp", "st", "n")
 LEARNER_LABELS = {"odl0": "ODL-0", "odl1": "ODL-1", "gsvq": "GSVQ", "nkm": "NKM", "rp": "RP", "r": "R"}
 CODER_LABELS = {"lars": "LARS", "mlars": "mLARS", "omp": "OMP", "momp": "mOMP", "st": "ST", "n": "N"}
+
+
+def combination_label(learner: str, coder: str) -> str:
+    """Table 1's name of a learner and coder: ``("nkm", "lars") -> "NKM-LARS"`` (a name not in
+    :data:`LEARNER_LABELS` / :data:`CODER_LABELS` is kept as it is)."""
+    return f"{LEARNER_LABELS.get(learner, learner)}-{CODER_LABELS.get(coder, coder)}"
+
 # The five combinations the paper carries into detection (Table 2).
 PAPER_SELECTED = ("nkm_n", "rp_n", "gsvq_st", "nkm_lars", "odl0_n")
 
@@ -278,7 +286,7 @@ def table1_comparison(measured: dict[str, dict[str, Any]], paper=None) -> list[d
         pub = published.get((split, name))
         learner, coder = name.split("_", 1)
         rows.append({
-            "split": split, "combination": name, "label": f"{LEARNER_LABELS.get(learner, learner)}-{CODER_LABELS.get(coder, coder)}",
+            "split": split, "combination": name, "label": combination_label(learner, coder),
             "ours_mean": None if cell is None else cell["accuracy_mean"], "ours_std": None if cell is None else cell["accuracy_std"],
             "n_images": measured[split]["n_images"] if cell is not None else None,
             "paper": None if pub is None else pub.accuracy, "paper_note": "" if pub is None else pub.note,

@@ -45,7 +45,7 @@ from dlsr_torch.detection.fast import FastDetector  # noqa: E402
 from dlsr_torch.evaluation.detection import detection_success, fit_detection_model  # noqa: E402
 from dlsr_torch.evaluation.recognition import _folds, crops_of_dataset  # noqa: E402
 from dlsr_torch.geometry.metric import rectangle_metric  # noqa: E402
-from dlsr_torch.evaluation.tables import CODER_LABELS, LEARNER_LABELS, patch_norm_suffix  # noqa: E402
+from dlsr_torch.evaluation.tables import combination_label, patch_norm_suffix  # noqa: E402
 from dlsr_torch.patches import PATCH_NORMS  # noqa: E402
 from dlsr_torch.pipeline import PipelineConfig  # noqa: E402
 from tests.benchmarks._report import markdown_table, section_patch_norm, write_section  # noqa: E402
@@ -300,7 +300,7 @@ def main() -> None:
     name = SECTION if n_exact else "detection: fast detector alone"
     # a combination other than NKM-N (the sections' first) gets its own section too
     if args.config != "nkm_n":
-        name += f", {LEARNER_LABELS.get(cfg.learner, cfg.learner)}-{CODER_LABELS.get(cfg.coder, cfg.coder)}"
+        name += f", {combination_label(cfg.learner, cfg.coder)}"
     if (args.split, args.fold) != ("image", 0):
         name += f", {args.split}-wise fold {args.fold}"
     # the matmul path differs by CPU (bf16x3 with AMX, float32 without): each its own section

@@ -53,7 +53,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     warnings.simplefilter("ignore")
     from dlsr_torch.data import CornellDataset
-    from dlsr_torch.evaluation.tables import (CODER_LABELS, LEARNER_LABELS, load_table_configs, read_benchmark_tables,
+    from dlsr_torch.evaluation.tables import (combination_label, load_table_configs, read_benchmark_tables,
                                               run_recognition_table, table_markdown)
 
     ds = CornellDataset(args.data)
@@ -85,7 +85,7 @@ def main() -> None:
             raise SystemExit(f"--keep-measured: BENCHMARKS.md has no Table 1 {args.split}-wise section")
         carried = sorted(n for n, r in earlier["results"].items() if n in configs and not table["results"].get(n, {}).get("folds"))
         table["results"].update({n: earlier["results"][n] for n in carried})
-        ran = [f"{LEARNER_LABELS[configs[n].learner]}-{CODER_LABELS[configs[n].coder]}"  # Table 1's names: R-mLARS
+        ran = [combination_label(configs[n].learner, configs[n].coder)  # Table 1's names: R-mLARS
                for n, r in sorted(table["results"].items()) if n not in carried and r.get("folds")]
         kept = (f" {'The cells other than ' + ', '.join(ran) + ' are' if ran else 'All cells are'} kept from this section as it was "
                 "before this run (their runs' checkpoints were not on this machine; when they ran is in the note and the git "

@@ -35,7 +35,7 @@ sys.path.insert(0, str(ROOT))
 
 from dlsr_torch.data import CornellDataset  # noqa: E402
 from dlsr_torch.evaluation.detection import detection_cross_validation  # noqa: E402
-from dlsr_torch.evaluation.tables import CODER_LABELS, LEARNER_LABELS, patch_norm_suffix  # noqa: E402
+from dlsr_torch.evaluation.tables import combination_label, patch_norm_suffix  # noqa: E402
 from dlsr_torch.patches import PATCH_NORMS  # noqa: E402
 from dlsr_torch.pipeline import ROTATED_NEGATIVE_TURNS_DEG, PipelineConfig  # noqa: E402
 from tests.benchmarks._report import markdown_table, read_section, section_patch_norm, write_section  # noqa: E402
@@ -202,7 +202,7 @@ def main() -> None:
         configs = {(rot, aug): config.replace(rotated_negatives=rot, augment=list(aug))
                    for rot in {args.rotated_negatives, args.compare_rotated, 0} for aug in augments}
         config = configs[args.rotated_negatives, augment]
-        label = f"{LEARNER_LABELS[config.learner]}-{CODER_LABELS[config.coder]}"  # Table 1's names: ODL-0-N, NKM-LARS
+        label = combination_label(config.learner, config.coder)  # Table 1's names: ODL-0-N, NKM-LARS
         if config.coder in NOT_FAST and not args.proposals:
             rows.append([label, "not run", "", "", "", ""])
             notes.append(f"{label}: the fast detector would run the {config.coder} solver at every map position (2-4 M per image); "

@@ -7,6 +7,7 @@ import pytest
 from dlsr_torch.errors import ConfigError, DataFormatError
 from dlsr_torch.evaluation.paper import PAPER_DETECTION, PAPER_TABLE1_BEST, paper_result
 from dlsr_torch.evaluation.tables import (
+    combination_label,
     comparison_markdown,
     parse_table_markdown,
     read_benchmark_tables,
@@ -118,6 +119,12 @@ def test_comparison_sets_ours_beside_the_paper():
     md = comparison_markdown(rows)
     assert "| image-wise | NKM-LARS | – | – | 96.86" in md
     assert "| image-wise | NKM-N | 92.68 ± 1.67 | 80 | – |" in md
+
+
+def test_combination_label_is_table1s_name():
+    assert [combination_label(*c) for c in [("nkm", "lars"), ("odl0", "n"), ("rp", "mlars"), ("gsvq", "st")]] == [
+        "NKM-LARS", "ODL-0-N", "RP-mLARS", "GSVQ-ST"]
+    assert combination_label("pca", "n") == "pca-N"  # an unknown learner keeps its own name
 
 
 def test_paper_numbers():
