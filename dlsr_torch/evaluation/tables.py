@@ -42,14 +42,14 @@ TABLE1_CODERS = ("lars", "mlars", "omp", "momp", "st", "n")
 LEARNER_LABELS = {"odl0": "ODL-0", "odl1": "ODL-1", "gsvq": "GSVQ", "nkm": "NKM", "rp": "RP", "r": "R"}
 CODER_LABELS = {"lars": "LARS", "mlars": "mLARS", "omp": "OMP", "momp": "mOMP", "st": "ST", "n": "N"}
 
+# The five combinations the paper carries into detection (Table 2).
+PAPER_SELECTED = ("nkm_n", "rp_n", "gsvq_st", "nkm_lars", "odl0_n")
+
 
 def combination_label(learner: str, coder: str) -> str:
     """Table 1's name of a learner and coder: ``("nkm", "lars") -> "NKM-LARS"`` (a name not in
     :data:`LEARNER_LABELS` / :data:`CODER_LABELS` is kept as it is)."""
     return f"{LEARNER_LABELS.get(learner, learner)}-{CODER_LABELS.get(coder, coder)}"
-
-# The five combinations the paper carries into detection (Table 2).
-PAPER_SELECTED = ("nkm_n", "rp_n", "gsvq_st", "nkm_lars", "odl0_n")
 
 
 def load_table_configs(folder: str | os.PathLike, only: Sequence[str] | None = None) -> dict[str, PipelineConfig]:
