@@ -26,7 +26,17 @@ only around the objects rather than over the whole image. No ground truth is use
    foreground first: thin objects (a pen, a cable, glasses lying flat) rise less than
    ``min_height`` and are visible in colour only (32 of the 80 Cornell images here).
    Extrapolated past the table, the fitted surface also puts the wall behind the table and the
-   table's edges "above" it; with depth alone that made the box the whole real Cornell image;
+   table's edges "above" it; with depth alone that made the box the whole real Cornell image.
+   Last, fragments are dropped (:func:`_drop_fragments`): components smaller than
+   ``min_fragment`` pixels farther than ``fragment_reach`` pixels from every larger one. On the
+   real Cornell images these are specks along the table's right edge, where its side face meets
+   the carpet, too far inside the table's outline for the band rule (``EDGE_BAND``).
+   Measured on the 80 Cornell images (2026-12-18): with a 20 px band and no fragment rule, 44
+   images had foreground at x >= 480 px (no grasp centre there is past x = 368) and the
+   mean search box was 57 466 px², drawing some top-1 detections to the table's edge; with
+   both rules none has, the box is 11 734 px² and the centre mask 17 % smaller (8 858
+   against 10 654 px), and the share of grasp centres inside the centre mask is unchanged
+   (99.39 %);
 4. the search box is the foreground's bounding box dilated by ``margin`` pixels and clipped to the
    image; ``centre_mask`` is the foreground dilated by the same ``margin`` (a square structuring
    element), where candidate centres may lie (:func:`dlsr_torch.detection.candidates.candidate_grid`).
@@ -64,8 +74,12 @@ MIN_VALID_DEPTH = 0.2
 #: a depth step (metres, between 4-neighbours) larger than this is an occluding contour
 DEPTH_EDGE_JUMP = 0.03
 
-#: width in pixels of the band along the table's outline where slivers are not objects
-EDGE_BAND = 20
+#: width in pixels of the band along the table's outline where slivers are not objects. On the
+#: real Cornell images the table's right edge (its side face and the carpet past it, x ~ 520-590
+#: px) leaves slivers up to ~40 px inside the outline: images with foreground at x >= 480 px
+#: (no grasp centre there is past x = 368), out of 80, were 44 / 17 / 8 with a 20 / 30 / 40 px
+#: band, and 15 / 6 / 0 with the fragment rule of search_region as well (2026-12-18)
+EDGE_BAND = 40
 
 #: pixels (a random subsample of the valid ones) the table surface is fitted on
 N_FIT_PIXELS = 32768
@@ -261,6 +275,34 @@ def _supported_components(
     return keep.to(fg.device)[lab]
 
 
+def _drop_fragments(fg: torch.Tensor, min_area: int, reach: float) -> torch.Tensor:
+    """``fg`` without its fragments: the connected components (8-connected) of fewer than
+    ``min_area`` pixels whose every pixel lies farther than ``reach`` pixels (Euclidean,
+    ``cv2.distanceTransform``) from all components of at least ``min_area`` pixels. Unchanged
+    when no component is that large (a small object alone is kept) or ``min_area <= 1``.
+
+    An object broken into pieces (a pair of glasses, a cable, colour and depth each finding a
+    part) keeps its small pieces: they lie within a few tens of pixels of its large ones."""
+    import cv2
+    import numpy as np
+
+    if min_area <= 1:
+        return fg
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(fg.cpu().numpy().astype("uint8"), connectivity=8)
+    area = stats[:, cv2.CC_STAT_AREA]
+    large = np.zeros(n, dtype=bool)
+    large[1:] = area[1:] >= min_area
+    if n <= 2 or not large.any() or large[1:].all():
+        return fg
+    far = (~large[labels]).astype("uint8")  # 0 on the large components
+    dist = cv2.distanceTransform(far, cv2.DIST_L2, 5)
+    nearest = np.full(n, np.inf, dtype=np.float64)
+    np.minimum.at(nearest, labels.ravel(), dist.ravel().astype(np.float64))
+    keep = large | (nearest <= reach)
+    keep[0] = False
+    return torch.from_numpy(keep).to(fg.device)[torch.from_numpy(labels).long().to(fg.device)]
+
+
 def _channel_norm(x: torch.Tensor) -> torch.Tensor:
     """Euclidean norm over the channels of ``(C, H, W)``: ``(H, W)``. ``x.norm(dim=0)`` reduces
     across the strided leading dimension, ~50x slower on a CPU for a 3 x 480 x 640 image."""
@@ -370,6 +412,8 @@ def search_region(
     min_support: float = 0.5,
     support_ring: int = 5,
     colour_threshold: float = 0.15,
+    min_fragment: int = 150,
+    fragment_reach: float = 80.0,
     image_id: str | None = None,
     seed: int = 0,
 ) -> SearchRegion:
@@ -396,6 +440,13 @@ def search_region(
         support_ring: width in pixels of that ring.
         colour_threshold: with ``rgb``, the distance in RGB (channels in [0, 1]) from the table's
             median colour above which a table-plane pixel is foreground.
+        min_fragment: components of the foreground smaller than this (pixels) are dropped when
+            they lie farther than ``fragment_reach`` pixels from every component at least this
+            large (0 or 1 keeps them all). 150 px is a 12 x 12 blob; the smallest Cornell
+            objects cover several hundred.
+        fragment_reach: that distance in pixels. Pieces of one object (glasses, a cable) lie
+            within ~50 px of each other on the Cornell images (the farthest kept piece near a
+            grasp centre: 45 px); the table-edge specks it drops lie 83-335 px from the objects.
         inlier_threshold: the largest inlier band of the surface fit in metres (2 cm; the band
             then shrinks to 3 sigma of the table's residuals, at least 5 mm).
         image_id: named in errors and warnings.
@@ -433,6 +484,10 @@ def search_region(
     for name, val in (("margin", margin), ("min_pixels", min_pixels)):
         if isinstance(val, bool) or not isinstance(val, int) or val < 0:
             raise ValueError(f"{name} must be an integer >= 0, got {val!r}")
+    if isinstance(min_fragment, bool) or not isinstance(min_fragment, int) or min_fragment < 0:
+        raise ValueError(f"min_fragment must be an integer >= 0 (pixels), got {min_fragment!r}")
+    if not fragment_reach >= 0:
+        raise ValueError(f"fragment_reach must be >= 0 pixels, got {fragment_reach!r}")
     if isinstance(opening, bool) or not isinstance(opening, int) or opening < 1 or opening % 2 == 0:
         raise ValueError(f"opening must be an odd integer >= 1, got {opening!r}")
     height, width = depth.shape
@@ -485,6 +540,7 @@ def search_region(
         kept = _supported_components(cut, table, valid, ring=support_ring, min_support=min_support,
                                      foot=_foot_on_table(points, valid, plane, hull, intr), interior=_erode(hull, EDGE_BAND))
         fg = kept | (_dilate(kept, 2) & fg)
+    fg = _drop_fragments(fg, min_fragment, fragment_reach)
     n_fg = int(fg.sum())
     if n_fg < min_pixels:
         return fallback(f"{n_fg} foreground pixels above the table (fewer than min_pixels={min_pixels})", plane, fg)

@@ -130,8 +130,61 @@ def test_wall_behind_table_is_not_foreground():
     assert bool((no_filter.mask & wall).any())  # the filter is what removes it
 
 
+def test_drop_fragments_keeps_pieces_near_large_components():
+    from dlsr_torch.detection.region import _drop_fragments
+
+    fg = torch.zeros(200, 300, dtype=torch.bool)
+    fg[50:80, 50:90] = True  # 1200 px: large
+    fg[85:90, 95:100] = True  # 25 px, ~7 px from it: a piece of the same object
+    fg[150:155, 250:255] = True  # 25 px, ~180 px away: a fragment
+    out = _drop_fragments(fg, 150, 80.0)
+    assert bool(out[50:80, 50:90].all()) and bool(out[85:90, 95:100].all())
+    assert not bool(out[150:155, 250:255].any())
+    assert int(out.sum()) == 1225
+    assert torch.equal(_drop_fragments(fg, 150, 200.0), fg)  # within reach: kept
+    assert torch.equal(_drop_fragments(fg, 0, 80.0), fg)  # the rule off
+    small = torch.zeros_like(fg)
+    small[10:15, 10:15] = small[150:155, 250:255] = True
+    assert torch.equal(_drop_fragments(small, 150, 80.0), small)  # no large component: all kept
+    # the distance is to a large component's nearest pixel, not to its centre
+    bar = torch.zeros_like(fg)
+    bar[20:22, 20:200] = True  # 360 px, a thin large component
+    bar[26:31, 205:210] = True  # 25 px, ~7 px past the bar's end, ~90 px from its centre
+    bar[120:125, 205:210] = True  # 25 px, ~100 px below the bar's end
+    out = _drop_fragments(bar, 150, 80.0)
+    assert bool(out[26:31, 205:210].all()) and not bool(out[120:125, 205:210].any())
+
+
+def test_region_drops_a_speck_far_from_the_objects():
+    # a small raised speck alone on the table, far from the objects, is not an object: it is
+    # dropped by the fragment rule, and kept without it
+    sc = generate_scene(0)
+    obj = sc.labels >= 0
+    h, w = sc.depth.shape
+    ys, xs = torch.nonzero(obj, as_tuple=True)
+    # the table pixel farthest from every object pixel, away from the image border
+    yy, xx = torch.meshgrid(torch.arange(40, h - 40, 4), torch.arange(40, w - 40, 4), indexing="ij")
+    d = ((yy.reshape(-1, 1) - ys[None]) ** 2 + (xx.reshape(-1, 1) - xs[None]) ** 2).min(dim=1).values
+    k = int(d.argmax())
+    y, x = int(yy.reshape(-1)[k]), int(xx.reshape(-1)[k])
+    assert float(d[k]) ** 0.5 > 100
+    depth = sc.depth.clone()
+    depth[y - 4 : y + 4, x - 4 : x + 4] -= 0.03  # 64 px, 3 cm nearer than the table
+    speck = torch.zeros_like(obj)
+    speck[y - 4 : y + 4, x - 4 : x + 4] = True
+    off = search_region(depth, sc.depth_mask, rgb=sc.rgb, min_fragment=0)
+    assert bool((off.mask & speck).any())
+    on = search_region(depth, sc.depth_mask, rgb=sc.rgb)
+    assert not bool((on.mask & speck).any())
+    assert torch.equal(on.mask, search_region(sc.depth, sc.depth_mask, rgb=sc.rgb).mask)
+
+
 def test_region_parameter_errors():
     sc = generate_scene(0)
+    with pytest.raises(ValueError, match="min_fragment"):
+        search_region(sc.depth, sc.depth_mask, min_fragment=-1)
+    with pytest.raises(ValueError, match="fragment_reach"):
+        search_region(sc.depth, sc.depth_mask, fragment_reach=float("nan"))
     with pytest.raises(ValueError, match="min_support"):
         search_region(sc.depth, sc.depth_mask, min_support=1.5)
     with pytest.raises(ValueError, match="support_ring"):
@@ -150,7 +203,7 @@ def test_real_cornell_region_holds_the_grasps_and_not_the_wall(cornell_root):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         ds = CornellDataset(cornell_root)
-        covered, areas = [], []
+        covered, areas, right_edge = [], [], []
         for i in range(0, len(ds), 4):
             s = ds[i]
             r = search_region(s.depth, s.depth_mask, rgb=s.rgb, image_id=s.image_id)
@@ -158,8 +211,12 @@ def test_real_cornell_region_holds_the_grasps_and_not_the_wall(cornell_root):
             m = r.centre_mask if r.centre_mask is not None else torch.ones_like(s.depth_mask)
             covered.append(float(m[c[:, 1].clamp(0, m.shape[0] - 1), c[:, 0].clamp(0, m.shape[1] - 1)].double().mean()))
             areas.append(int(m.sum()) / m.numel())
+            # the table's right edge (x ~ 520-590 px here) is no object: no grasp lies past x = 368
+            if bool(r.mask[:, 480:].any()):
+                right_edge.append(s.image_id)
     assert sum(covered) / len(covered) > 0.97
     assert sorted(areas)[len(areas) // 2] < 0.15  # the median centre area: a small part of the image
+    assert right_edge == []  # 14 of these 20 images had slivers there with a 20 px band and no fragment rule
 
 
 def test_dilate_and_erode_are_the_square_max_and_min_filters():
