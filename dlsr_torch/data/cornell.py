@@ -191,7 +191,7 @@ class CornellDataset(Dataset):
 
         Returns:
             ``n_images``, ``n_positive``, ``n_negative`` (kept rectangles), ``n_dropped``
-            (rectangles with NaN corners) and ``n_objects`` (distinct object ids; None without a
+            (rectangles with NaN corners, or no convex quadrilateral) and ``n_objects`` (distinct object ids; None without a
             mapping). Rectangles kept although not rectangular are counted by
             :meth:`rectangle_stats`.
         """
@@ -200,7 +200,7 @@ class CornellDataset(Dataset):
             "n_images": len(self._ids),
             "n_positive": sum(int(p.shape[0]) for p in self._positives),
             "n_negative": sum(int(n.shape[0]) for n in self._negatives),
-            "n_dropped": sum(s.n_nan for s in self._stats),
+            "n_dropped": sum(s.n_nan + s.n_unscorable for s in self._stats),
             "n_objects": len({o for o, _ in self._objects}) if has_mapping else None,
         }
 

@@ -9,10 +9,14 @@ Policy for imperfect rows, chosen so that nothing is read as a number it is not:
 * a rectangle with any ``NaN`` coordinate is **dropped** as a whole and counted
   (the real subset has 3 such rectangles, e.g. rows ``NaN NaN`` / ``300 305`` / ``321 305`` /
   ``NaN NaN``: two corners known, the rectangle is not);
-* a rectangle whose corners are far from a rectangle (:func:`rectangularity_error` above
+* a rectangle that is no convex quadrilateral (zero area, as four equal corners or corners on
+  a line; corners so large that its area overflows; corners out of order, as a bow-tie) is
+  **dropped** and counted: nothing can crop or score it
+  (:func:`dlsr_torch.geometry.iou.unscorable_quadrilaterals`, the rule of the rectangle metric);
+* a convex rectangle whose corners are far from a rectangle (:func:`rectangularity_error` above
   :data:`RECTANGULARITY_TOLERANCE`) is **kept** (it is still a labelled grasp polygon, and the
-  rectangle metric works on polygons) but counted as "not rectangular" in the warning, so a user
-  sees a labelling problem rather than silently losing labels;
+  rectangle metric works on convex polygons) but counted as "not rectangular" in the warning, so
+  a user sees a labelling problem rather than silently losing labels;
 * anything else that is not two floats per line, or a line count that is not a multiple of 4,
   is a :class:`~dlsr_torch.errors.DataFormatError` naming the file and line.
 """
@@ -30,6 +34,7 @@ import torch
 
 from dlsr_torch.errors import DataFormatError, DroppedRectangleWarning, ShapeError
 from dlsr_torch.geometry.formats import rectangularity_error
+from dlsr_torch.geometry.iou import unscorable_quadrilaterals
 
 __all__ = [
     "RECTANGULARITY_TOLERANCE",
@@ -55,12 +60,17 @@ class RectangleStats:
         n_kept: rectangles returned.
         n_nan: rectangles dropped because a coordinate is NaN.
         n_not_rectangular: kept rectangles whose rectangularity error exceeds the tolerance.
+        n_unscorable: rectangles dropped because they are no convex quadrilateral (zero or
+            overflowing area, corners out of order).
+        unscorable_lines: the first line of each of those rectangles in the file.
     """
 
     path: str
     n_kept: int = 0
     n_nan: int = 0
     n_not_rectangular: int = 0
+    n_unscorable: int = 0
+    unscorable_lines: tuple[int, ...] = ()
 
 
 def _parse_float(token: str) -> float | None:
@@ -126,17 +136,22 @@ def read_rectangles(
         )
     corners = torch.tensor(values, dtype=torch.float64).reshape(-1, 4, 2)
     finite = ~torch.isnan(corners).flatten(1).any(dim=1)
-    kept = corners[finite]
-    stats = RectangleStats(path=str(path), n_kept=int(kept.shape[0]), n_nan=int((~finite).sum()))
+    degenerate, concave = unscorable_quadrilaterals(corners)
+    unscorable = degenerate | concave
+    kept = corners[finite & ~unscorable]
+    first_lines = line_numbers[::4]
+    stats = RectangleStats(path=str(path), n_kept=int(kept.shape[0]), n_nan=int((~finite).sum()),
+                           n_unscorable=int(unscorable.sum()),
+                           unscorable_lines=tuple(first_lines[i] for i in unscorable.nonzero().flatten().tolist()))
     if kept.shape[0]:
         stats.n_not_rectangular = int((rectangularity_error(kept) > tolerance).sum())
-    if warn and (stats.n_nan or stats.n_not_rectangular):
+    if warn and (stats.n_nan or stats.n_not_rectangular or stats.n_unscorable):
         warnings.warn(dropped_rectangles_message([stats], tolerance), DroppedRectangleWarning, stacklevel=2)
     return kept, stats
 
 
 def dropped_rectangles_message(stats: list[RectangleStats], tolerance: float = RECTANGULARITY_TOLERANCE) -> str:
-    """One line summarising NaN drops and non-rectangular rectangles over many files.
+    """One line summarising NaN drops, unscorable drops and non-rectangular rectangles over many files.
 
     Example: ``"3 rectangles with NaN corners dropped (pcd0132cpos.txt: 2, pcd0165cpos.txt: 1)"``.
     Returns ``""`` when there is nothing to report.
@@ -147,6 +162,14 @@ def dropped_rectangles_message(stats: list[RectangleStats], tolerance: float = R
         total = sum(n for _, n in nan)
         listing = ", ".join(f"{name}: {n}" for name, n in nan)
         parts.append(f"{total} rectangle{'s' if total != 1 else ''} with NaN corners dropped ({listing})")
+    gone = [(Path(s.path).name, s.unscorable_lines) for s in stats if s.n_unscorable]
+    if gone:
+        total = sum(len(lines) for _, lines in gone)
+        listing = ", ".join(f"{name} line{'s' if len(lines) > 1 else ''} {', '.join(map(str, lines))}" for name, lines in gone)
+        parts.append(
+            f"{total} rectangle{'s' if total != 1 else ''} dropped: no convex quadrilateral (zero or "
+            f"overflowing area, or corners out of order; {listing})"
+        )
     bad = [(Path(s.path).name, s.n_not_rectangular) for s in stats if s.n_not_rectangular]
     if bad:
         total = sum(n for _, n in bad)

@@ -37,7 +37,7 @@ from torch import nn
 
 from dlsr_torch.errors import ShapeError, check_float, check_same_device, check_shape
 
-__all__ = ["polygon_area", "rectangle_iou", "rectangle_iou_matrix", "RectangleIoU"]
+__all__ = ["polygon_area", "rectangle_iou", "rectangle_iou_matrix", "RectangleIoU", "unscorable_quadrilaterals"]
 
 # Pairs per kernel call: bounds the working memory (about 3 KiB per float64 pair, so ~200 MiB)
 # while keeping each call large enough to amortise the Python overhead.
@@ -98,6 +98,25 @@ def _orient(corners: torch.Tensor) -> torch.Tensor:
     return torch.where(flip[:, None, None], corners[:, [0, 3, 2, 1]], corners)
 
 
+def unscorable_quadrilaterals(corners: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Which finite quadrilaterals ``(N, 4, 2)`` the exact IoU cannot score: ``degenerate``
+    ``(N,)`` bool (zero area relative to their size, or an area that overflows) and
+    ``concave`` ``(N,)`` bool (not convex with the corners in order round the shape: a bow-tie,
+    a dart). Rows with non-finite corners are neither (test those with ``isfinite``)."""
+    edges = torch.roll(corners, shifts=-1, dims=1) - corners
+    perimeter = edges.norm(dim=-1).sum(dim=-1)
+    area = _signed_area(corners)
+    eps = torch.finfo(corners.dtype).eps
+    finite = torch.isfinite(corners).all(dim=-1).all(dim=-1)
+    # Zero area relative to the size: a square's area is perimeter^2 / 16, a needle's is ~0.
+    degenerate = finite & ((area.abs() <= eps * perimeter.square()) | ~torch.isfinite(perimeter.square()))
+    # Convex with the corners in order round the shape: every turn has the sign of the area.
+    turns = _cross(edges, torch.roll(edges, shifts=-1, dims=1)) * area.sign()[:, None]
+    scale = edges.norm(dim=-1).amax(dim=-1)
+    concave = finite & ~degenerate & (turns < -16 * eps * scale.square()[:, None]).any(dim=-1)
+    return degenerate, concave
+
+
 def _check_rectangles(corners: torch.Tensor, name: str) -> None:
     """Raise ValueError naming ``name`` and the indices of non-finite, zero-area or non-convex
     quadrilaterals ``(N, 4, 2)``."""
@@ -114,21 +133,13 @@ def _check_rectangles(corners: torch.Tensor, name: str) -> None:
             f"{name} has non-finite (NaN or inf) corners at indices {listed(~finite)}; "
             "drop such rectangles when reading the data (Cornell marks them with NaN rows)"
         )
-    edges = torch.roll(corners, shifts=-1, dims=1) - corners
-    perimeter = edges.norm(dim=-1).sum(dim=-1)
-    area = _signed_area(corners)
-    eps = torch.finfo(corners.dtype).eps
-    # Zero area relative to the size: a square's area is perimeter^2 / 16, a needle's is ~0.
-    degenerate = area.abs() <= eps * perimeter.square()
+    degenerate, concave = unscorable_quadrilaterals(corners)
     if bool(degenerate.any()):
         raise ValueError(
-            f"{name} has zero-area (degenerate) rectangles at indices {listed(degenerate)}; "
+            f"{name} has zero-area (degenerate) rectangles, or corners so large their area "
+            f"overflows, at indices {listed(degenerate)}; "
             "all four corners must span a rectangle of positive width and height"
         )
-    # Convex with the corners in order round the shape: every turn has the sign of the area.
-    turns = _cross(edges, torch.roll(edges, shifts=-1, dims=1)) * area.sign()[:, None]
-    scale = edges.norm(dim=-1).amax(dim=-1)
-    concave = (turns < -16 * eps * scale.square()[:, None]).any(dim=-1)
     if bool(concave.any()):
         raise ValueError(
             f"{name} has quadrilaterals that are not convex at indices {listed(concave)}; "

@@ -55,6 +55,29 @@ def test_read_rectangles_nan_and_blank_lines(tmp_path):
         read_rectangles(f, warn=False)
 
 
+def test_read_rectangles_drops_unscorable_quadrilaterals(tmp_path):
+    # rectangles nothing can crop or score: four equal corners, corners on a line, a bow-tie
+    # (corners out of order), coordinates whose area overflows; each dropped, named by its line
+    good = "1 1\n5 1\n5 3\n1 3\n"
+    bad = {
+        "zero": "300 300\n300 300\n300 300\n300 300\n",
+        "line": "300 300\n340 300\n340 300\n300 300\n",
+        "bowtie": "300 300\n340 300\n300 330\n350 320\n",
+        "overflow": "1e300 1e300\n-1e300 1e300\n-1e300 -1e300\n1e300 -1e300\n",
+    }
+    for name, rows in bad.items():
+        f = tmp_path / f"pcd0001{name}.txt"
+        f.write_text(good + rows + good)
+        with pytest.warns(DroppedRectangleWarning, match=rf"1 rectangle dropped: no convex quadrilateral .*pcd0001{name}.txt line 5\)"):
+            corners, stats = read_rectangles(f)
+        assert corners.shape == (2, 4, 2), name
+        assert stats.n_unscorable == 1 and stats.unscorable_lines == (5,) and stats.n_kept == 2, name
+    # what is kept can be scored by the rectangle metric: no error there
+    from dlsr_torch.geometry import rectangle_iou_matrix
+
+    assert rectangle_iou_matrix(corners, corners).diagonal().allclose(torch.ones(2, dtype=torch.float64))
+
+
 @pytest.mark.parametrize(
     "text, line, match",
     [
@@ -79,10 +102,16 @@ def test_read_rectangles_missing_file(tmp_path):
 
 def test_read_rectangles_not_rectangular_kept_and_counted(tmp_path):
     f = tmp_path / "pcd0002cneg.txt"
-    f.write_text("0 0\n10 0\n0 10\n10 10\n")  # bow tie: corners out of order
+    f.write_text("0 0\n40 0\n30 10\n10 10\n")  # a trapezoid: convex, far from a rectangle
     with pytest.warns(DroppedRectangleWarning, match=r"1 rectangle kept although not rectangular"):
         corners, stats = read_rectangles(f)
     assert corners.shape == (1, 4, 2) and stats.n_not_rectangular == 1 and stats.n_nan == 0
+    assert stats.n_unscorable == 0
+    # a bow tie (corners out of order) cannot be scored: dropped, not kept
+    f.write_text("0 0\n10 0\n0 10\n10 10\n")
+    with pytest.warns(DroppedRectangleWarning, match=r"1 rectangle dropped: no convex quadrilateral"):
+        corners, stats = read_rectangles(f)
+    assert corners.shape == (0, 4, 2) and stats.n_unscorable == 1 and stats.n_not_rectangular == 0
 
 
 def test_write_read_rectangles_round_trip(tmp_path):
