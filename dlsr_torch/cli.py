@@ -373,7 +373,7 @@ def _add_detection_args(p: argparse.ArgumentParser) -> None:
 
 
 def cmd_detect(args: argparse.Namespace) -> int:
-    from dlsr_torch.data import read_depth_tiff, read_pcd, read_rgb
+    from dlsr_torch.data import check_depth_values, read_depth_tiff, read_pcd, read_rgb
     from dlsr_torch.io import load_model
     from dlsr_torch.viz import draw_grasps, save_png
 
@@ -385,6 +385,7 @@ def cmd_detect(args: argparse.Namespace) -> int:
         depth, mask = read_depth_tiff(args.depth)
     if tuple(depth.shape) != tuple(rgb.shape[1:]):
         raise SystemExit(f"error: depth {args.depth} is {tuple(depth.shape)} but rgb {args.rgb} is {tuple(rgb.shape[1:])}")
+    check_depth_values(depth, mask, args.depth)
     if args.detector == "fast":
         from dlsr_torch.detection.fast import FastDetector as Detector
     else:

@@ -24,7 +24,7 @@ from typing import Literal
 import torch
 from torch.utils.data import Dataset
 
-from dlsr_torch.data.images import read_depth_tiff, read_rgb
+from dlsr_torch.data.images import check_depth_values, read_depth_tiff, read_rgb
 from dlsr_torch.data.mapping import find_mapping_file, read_object_mapping
 from dlsr_torch.data.pcd import read_pcd
 from dlsr_torch.data.rectangles_io import (
@@ -252,6 +252,7 @@ class CornellDataset(Dataset):
                 f"{height}x{width}; the two must be registered pixel to pixel",
                 depth_path,
             )
+        check_depth_values(depth, mask, depth_path)
         object_id, category = self._objects[i]
         return GraspSample(
             image_id=self._ids[i],

@@ -71,6 +71,46 @@ def depth_from_array(depth: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
     return torch.from_numpy(np.ascontiguousarray(depth)), torch.from_numpy(mask)
 
 
+#: The median valid depth of an RGB-D table-top image lies in this range (metres): a Kinect
+#: measures from ~0.4 to ~8 m, Cornell's tables are 0.6-0.9 m away. Outside it the values are
+#: almost surely in other units (millimetres stored as float, metres stored as uint16).
+PLAUSIBLE_MEDIAN_DEPTH = (0.1, 20.0)
+
+
+def check_depth_values(depth: torch.Tensor, mask: torch.Tensor, path: str | os.PathLike | None = None) -> None:
+    """Refuse a depth image that holds no valid depth, or whose units cannot be metres.
+
+    Args:
+        depth: ``(H, W)`` float depth (metres expected).
+        mask: ``(H, W)`` bool, True where valid.
+        path: the file, named in the error (None for arrays).
+
+    Raises:
+        DataFormatError: no valid pixel (every one 0, negative, NaN or inf), or a median valid
+            depth outside :data:`PLAUSIBLE_MEDIAN_DEPTH` (the message gives it and the likely
+            unit mistake).
+    """
+    what = "depth" if path is None else "depth file"
+    valid = mask & torch.isfinite(depth) & (depth > 0)
+    n = int(valid.sum())
+    if n == 0:
+        raise DataFormatError(f"{what} has no valid pixel: every value is 0, negative, NaN or inf (or masked out)", path)
+    median = float(depth[valid].float().median())
+    lo, hi = PLAUSIBLE_MEDIAN_DEPTH
+    if median > hi:
+        raise DataFormatError(
+            f"{what} has a median valid depth of {median:g}, implausible in metres (expected {lo:g}-{hi:g}); "
+            "float depth must be in metres (millimetres belong in a uint16 image)",
+            path,
+        )
+    if median < lo:
+        raise DataFormatError(
+            f"{what} has a median valid depth of {median:g} m, too near for a depth camera (expected {lo:g}-{hi:g}); "
+            "is it in other units? (float images are read as metres, uint16 as millimetres)",
+            path,
+        )
+
+
 def read_depth_tiff(path: str | os.PathLike) -> tuple[torch.Tensor, torch.Tensor]:
     """Read a depth image (``pcdXXXXd.tiff``).
 

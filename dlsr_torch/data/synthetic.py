@@ -38,6 +38,7 @@ from __future__ import annotations
 import functools
 import math
 import os
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal, Sequence
@@ -524,6 +525,31 @@ def synthetic_image_ids(n_images: int) -> list[str]:
     return [f"{i:04d}" for i in ids[:n_images]]
 
 
+def _check_nothing_left_behind(root: Path, ids: list[str], depth_format: str) -> None:
+    """Refuse to write into a folder that holds Cornell files this write would not replace:
+    the result would mix two datasets (images of another run beside a new object mapping, a
+    depth file of another seed beside a new RGB). Writing the same ids and depth format again
+    (a re-run) replaces every file and is allowed."""
+    if not root.is_dir():
+        return
+    names = {"r.png", "cpos.txt", "cneg.txt"}
+    names |= {"d.tiff"} if depth_format in ("tiff", "both") else set()
+    names |= {".txt"} if depth_format in ("pcd", "both") else set()
+    written = {f"pcd{i}{suffix}" for i in ids for suffix in names}
+    stale = []
+    for folder in [root, *sorted(p for p in root.iterdir() if p.is_dir())]:
+        for entry in sorted(folder.iterdir()):
+            if re.match(r"^pcd\d{4}(r\.png|cpos\.txt|cneg\.txt|d\.tiff|\.txt)$", entry.name) and entry.name not in written:
+                stale.append(entry)
+    if stale:
+        shown = ", ".join(str(p.relative_to(root)) for p in stale[:5]) + (" ..." if len(stale) > 5 else "")
+        raise ConfigError(
+            f"{root} already holds {len(stale)} Cornell file(s) this write of {len(ids)} image(s) "
+            f"(depth {depth_format}) would not replace ({shown}); the folder would mix two datasets. "
+            "Write into an empty folder, or remove the old one first"
+        )
+
+
 def write_synthetic_dataset(
     out: str | os.PathLike,
     n_images: int,
@@ -547,8 +573,12 @@ def write_synthetic_dataset(
 
     Writing a PCD costs about a second per image (ASCII text of ~250k points); tiff is fast.
 
+    Writing again into the same folder with the same ids and depth format replaces every file
+    (the demo and the notebooks do); a folder holding other Cornell files is refused.
+
     Raises:
-        ConfigError: unknown ``depth_format``, bad ``n_images`` or ``n_objects``.
+        ConfigError: unknown ``depth_format``, bad ``n_images`` or ``n_objects``, or ``out``
+            holds Cornell files (other ids, the other depth format) this write would not replace.
     """
     if depth_format not in ("tiff", "pcd", "both"):
         raise ConfigError(f"depth_format must be 'tiff', 'pcd' or 'both', got {depth_format!r}")
@@ -558,6 +588,7 @@ def write_synthetic_dataset(
     if not 1 <= n_objects <= n_images:
         raise ConfigError(f"n_objects must be between 1 and n_images={n_images}, got {n_objects}")
     root = Path(out)
+    _check_nothing_left_behind(root, ids, depth_format)
     root.mkdir(parents=True, exist_ok=True)
     entries: dict[str, tuple[int, str, str]] = {}
     for i, image_id in enumerate(ids):

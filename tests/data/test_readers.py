@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from dlsr_torch.data import (
+    check_depth_values,
     read_depth_tiff,
     read_object_mapping,
     read_pcd,
@@ -294,3 +295,32 @@ def test_mapping_repeats_allowed(tmp_path):
     f = tmp_path / "m.txt"
     f.write_text("0100 26 Remote pcdb_0002\n0100 26 Remote pcdb_0002\n\n101 3 Cup pcdb_0001\n")
     assert read_object_mapping(f) == {"0100": (26, "Remote"), "0101": (3, "Cup")}
+
+
+# ---------------------------------------------------------------- depth values
+def test_check_depth_values_refuses_no_depth_and_other_units(tmp_path):
+    depth = torch.full((48, 64), 0.75)
+    mask = torch.ones(48, 64, dtype=torch.bool)
+    check_depth_values(depth, mask, tmp_path / "pcd0001d.tiff")  # metres: fine
+    with pytest.raises(DataFormatError, match=r"pcd0001d.tiff: depth file has no valid pixel"):
+        check_depth_values(torch.zeros(48, 64), torch.zeros(48, 64, dtype=torch.bool), tmp_path / "pcd0001d.tiff")
+    with pytest.raises(DataFormatError, match=r"median valid depth of 750, implausible in metres"):
+        check_depth_values(depth * 1000, mask, tmp_path / "pcd0001d.tiff")  # millimetres as float
+    with pytest.raises(DataFormatError, match=r"median valid depth of 0.001 m, too near"):
+        check_depth_values(torch.full((48, 64), 0.001), mask)  # metres written as uint16, read as mm
+    with pytest.raises(DataFormatError, match="no valid pixel"):
+        check_depth_values(torch.full((48, 64), float("nan")), mask)
+
+
+def test_dataset_refuses_an_image_without_valid_depth(tmp_path):
+    from dlsr_torch.data import CornellDataset, write_synthetic_dataset
+
+    ds = CornellDataset(write_synthetic_dataset(tmp_path, 2, seed=0, height=240, width=320))
+    path = ds.paths(1)["tiff"]
+    write_depth_tiff(path, torch.zeros(ds[1].depth.shape))
+    ds[0]
+    with pytest.raises(DataFormatError, match=rf"{path.name}: depth file has no valid pixel"):
+        ds[1]
+    write_depth_tiff(path, ds[0].depth * 1000)
+    with pytest.raises(DataFormatError, match="implausible in metres"):
+        ds[1]

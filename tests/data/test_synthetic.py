@@ -149,6 +149,23 @@ def test_errors(tmp_path):
         generate_scene(0, n_objects=4)
 
 
+def test_writing_over_another_dataset_is_refused(tmp_path):
+    root = write_synthetic_dataset(tmp_path / "s", 4, seed=0, height=240, width=320)
+    first = (root / "01" / "pcd0100r.png").read_bytes()
+    write_synthetic_dataset(root, 4, seed=0, height=240, width=320)  # a re-run replaces every file
+    assert CornellDataset(root).summary()["n_images"] == 4
+    with pytest.raises(ConfigError, match=r"already holds 8 Cornell file\(s\).*01/pcd0102cneg.txt"):
+        write_synthetic_dataset(root, 2, seed=1, height=240, width=320)  # fewer ids: 0102-0103 (4 files each) would stay
+    with pytest.raises(ConfigError, match="already holds 4 Cornell file"):
+        write_synthetic_dataset(root, 4, seed=1, depth_format="pcd", height=240, width=320)  # the tiffs would stay
+    # refused before anything was written: the first dataset is intact
+    assert (root / "01" / "pcd0100r.png").read_bytes() == first
+    ds = CornellDataset(root)
+    assert ds.summary()["n_images"] == 4 and ds.summary()["n_objects"] is not None
+    write_synthetic_dataset(root, 6, seed=0, height=240, width=320)  # more ids: every old file replaced
+    assert CornellDataset(root).summary()["n_images"] == 6
+
+
 def test_written_dataset_reads_back(tmp_path):
     root = write_synthetic_dataset(tmp_path / "synth", 6, seed=5, depth_format="both", height=240, width=320)
     assert sorted(p.name for p in root.iterdir()) == ["01", "cgd_objects.txt"]
