@@ -16,24 +16,61 @@ def write_checkpoint(path: Path, state: dict[str, Any]) -> None:
     tmp.replace(path)
 
 
+def data_fingerprint(dataset) -> dict[str, Any]:
+    """What a checkpoint records of the data it was computed on: ``n_images`` and a SHA-1 of the
+    image ids and every labelled rectangle (:meth:`~dlsr_torch.data.CornellDataset.rectangles`,
+    read without decoding an image; other datasets: their samples' ids and rectangles). A run
+    resumed on other data (another root, an edited label file) is then refused instead of
+    reporting the old folds as its own."""
+    import hashlib
+
+    h = hashlib.sha1()
+    n = len(dataset)
+    ids = getattr(dataset, "image_ids", None)
+    for i in range(n):
+        if hasattr(dataset, "rectangles"):
+            pos, neg = dataset.rectangles(i)
+            image_id = ids[i] if ids is not None else str(i)
+        else:
+            sample = dataset[i]
+            pos, neg, image_id = sample.positives, sample.negatives, getattr(sample, "image_id", str(i))
+        h.update(str(image_id).encode())
+        for r in (pos, neg):
+            h.update(str(tuple(r.shape)).encode())
+            h.update(r.detach().to("cpu").double().contiguous().numpy().tobytes())
+    return {"n_images": n, "sha1": h.hexdigest()}
+
+
 def resume_folds(path: Path | None, state: dict[str, Any], keys: tuple[str, ...], defaults: dict[str, Any] | None = None) -> dict[str, Any]:
     """The finished folds recorded in the checkpoint at ``path`` (none if it does not exist).
 
     ``defaults``: the value a key had before it existed, for checkpoints written without it.
     Likewise a ``config`` (a :class:`~dlsr_torch.pipeline.PipelineConfig` dict) written before
     some pipeline option existed reads as having that option's default, since a new option's
-    default keeps the behaviour from before it.
+    default keeps the behaviour from before it. A ``data`` key (:func:`data_fingerprint`)
+    absent from an older checkpoint is not checked.
 
     Raises:
         ConfigError: the checkpoint was written by a run whose ``keys`` (config, split, folds,
-            grid, seed, ...) differ from ``state``'s.
+            grid, seed, data, ...) differ from ``state``'s.
+        DataFormatError: the checkpoint is not a readable JSON object with ``folds``.
     """
-    from dlsr_torch.errors import ConfigError
+    from dlsr_torch.errors import ConfigError, DataFormatError
 
     if path is None or not path.is_file():
         return {}
-    previous = json.loads(path.read_text())
-    defaults = defaults or {}
+    try:
+        previous = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise DataFormatError(f"cannot read this checkpoint ({exc.__class__.__name__}: {exc}); remove it to start the run afresh", path) from exc
+    if not isinstance(previous, dict) or not isinstance(previous.get("folds"), dict):
+        raise DataFormatError("not a cross-validation checkpoint (a JSON object with 'folds'); remove it to start the run afresh", path)
+    broken = [k for k, f in previous["folds"].items() if not isinstance(f, dict) or not isinstance(f.get("accuracy"), (int, float))]
+    if broken:
+        raise DataFormatError(f"fold(s) {', '.join(broken)} of this checkpoint have no accuracy; remove it to start the run afresh", path)
+    defaults = dict(defaults or {})
+    if "data" in keys:
+        defaults.setdefault("data", state["data"])
     if "config" in keys and isinstance(previous.get("config"), dict):
         from dlsr_torch.pipeline import PipelineConfig
 

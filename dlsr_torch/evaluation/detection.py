@@ -25,7 +25,7 @@ from typing import Any, Sequence
 
 import torch
 
-from dlsr_torch.evaluation._checkpoint import fold_bar, pending_folds, resume_folds, write_checkpoint
+from dlsr_torch.evaluation._checkpoint import data_fingerprint, fold_bar, pending_folds, resume_folds, write_checkpoint
 from dlsr_torch.errors import ConfigError
 from dlsr_torch.pipeline import GraspRecognizer, PipelineConfig
 
@@ -371,8 +371,9 @@ def detection_cross_validation(
     state["detector_positives"] = detector_positives
     state["consensus"], state["consensus_temperature"] = consensus, float(consensus_temperature)
     state["proposals"], state["mine_top"] = proposals, mine_top
+    state["data"] = data_fingerprint(dataset)
     keys = ("config", "split", "n_folds", "detector", "seed", "max_test_images", "detector_kwargs", "hard_negatives", "size_prior",
-            "detector_negatives", "detector_positives", "consensus", "consensus_temperature", "proposals", "mine_top")
+            "detector_negatives", "detector_positives", "consensus", "consensus_temperature", "proposals", "mine_top", "data")
     ckpt = Path(checkpoint) if checkpoint else None
     # checkpoints written before detector mining (or the size prior) existed had none
     state["folds"] = resume_folds(ckpt, state, keys, defaults={"detector_negatives": 0, "size_prior": 0.0, "detector_positives": 0,

@@ -35,7 +35,7 @@ from typing import Any, Sequence
 
 import torch
 
-from dlsr_torch.evaluation._checkpoint import fold_bar, pending_folds, resume_folds, write_checkpoint
+from dlsr_torch.evaluation._checkpoint import data_fingerprint, fold_bar, pending_folds, resume_folds, write_checkpoint
 from dlsr_torch.crops.symmetry import check_augment
 from dlsr_torch.errors import ConfigError
 from dlsr_torch.pipeline import GraspRecognizer, PipelineConfig, labelled_crops
@@ -327,9 +327,9 @@ def nested_cross_validation(
     object_of_image = dict(enumerate(object_ids)) if object_ids is not None else None
     outer = _folds(split, list(range(len(dataset))), object_ids, n_folds, seed)
     state: dict[str, Any] = {"config": config.to_dict(), "split": split, "n_folds": n_folds, "n_inner_folds": n_inner_folds,
-                             "grid": grid.to_dict(), "seed": seed, "folds": {}}
+                             "grid": grid.to_dict(), "seed": seed, "data": data_fingerprint(dataset), "folds": {}}
     ckpt = Path(checkpoint) if checkpoint else None
-    state["folds"] = resume_folds(ckpt, state, ("config", "split", "n_folds", "n_inner_folds", "grid", "seed"))
+    state["folds"] = resume_folds(ckpt, state, ("config", "split", "n_folds", "n_inner_folds", "grid", "seed", "data"))
     coder_settings = grid.coder_values(config)
     bar = fold_bar(progress, n_folds, len(state["folds"]), f"{config.learner}-{config.coder} {split}-wise CV")
     for k, train_img, test_img in pending_folds(outer, state["folds"], stop_after):

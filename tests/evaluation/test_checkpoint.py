@@ -17,3 +17,42 @@ def test_resume_folds_with_a_key_older_checkpoints_lack(tmp_path):
         resume_folds(path, state, ("seed", "mining"))
     assert resume_folds(tmp_path / "none.json", state, ("seed",)) == {}
     assert not (tmp_path / "cv.json.tmp").exists() and json.loads(path.read_text())["seed"] == 0
+
+
+def test_data_fingerprint_tells_datasets_apart(tmp_path):
+    from dlsr_torch.data import CornellDataset, write_synthetic_dataset
+    from dlsr_torch.evaluation._checkpoint import data_fingerprint
+
+    a = write_synthetic_dataset(tmp_path / "a", 3, seed=0, height=240, width=320)
+    b = write_synthetic_dataset(tmp_path / "b", 3, seed=1, height=240, width=320)
+    fa, fb = data_fingerprint(CornellDataset(a)), data_fingerprint(CornellDataset(b))
+    assert fa["n_images"] == fb["n_images"] == 3 and fa != fb
+    assert data_fingerprint(CornellDataset(a)) == fa  # the same data, read again
+    ds = CornellDataset(a)
+    assert data_fingerprint([ds[i] for i in range(3)]) == fa  # samples in memory: the same fingerprint
+    lines = (a / "01" / "pcd0101cpos.txt").read_text().splitlines()
+    (a / "01" / "pcd0101cpos.txt").write_text("\n".join(lines[:-4]) + "\n")  # one label fewer
+    assert data_fingerprint(CornellDataset(a)) != fa
+    # a run resumed on other data is refused; a checkpoint from before the key existed is not checked
+    path = tmp_path / "cv.json"
+    write_checkpoint(path, {"seed": 0, "data": fa, "folds": {"0": {"accuracy": 0.5}}})
+    with pytest.raises(ConfigError, match="data differ"):
+        resume_folds(path, {"seed": 0, "data": fb, "folds": {}}, ("seed", "data"))
+    write_checkpoint(path, {"seed": 0, "folds": {"0": {"accuracy": 0.5}}})
+    assert resume_folds(path, {"seed": 0, "data": fb, "folds": {}}, ("seed", "data")) == {"0": {"accuracy": 0.5}}
+
+
+def test_corrupt_checkpoints_are_named(tmp_path):
+    from dlsr_torch.errors import DataFormatError
+
+    path = tmp_path / "cv.json"
+    write_checkpoint(path, {"seed": 0, "folds": {"0": {"accuracy": 0.5}}})
+    path.write_text(path.read_text()[:20])  # cut mid-file
+    with pytest.raises(DataFormatError, match=r"cv.json: cannot read this checkpoint \(JSONDecodeError"):
+        resume_folds(path, {"seed": 0, "folds": {}}, ("seed",))
+    path.write_text("[1, 2]")
+    with pytest.raises(DataFormatError, match="not a cross-validation checkpoint"):
+        resume_folds(path, {"seed": 0, "folds": {}}, ("seed",))
+    write_checkpoint(path, {"seed": 0, "folds": {"0": {"accuracy": 0.5}, "1": {"acc": 0.5}}})
+    with pytest.raises(DataFormatError, match=r"fold\(s\) 1 of this checkpoint have no accuracy"):
+        resume_folds(path, {"seed": 0, "folds": {}}, ("seed",))
