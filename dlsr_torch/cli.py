@@ -61,9 +61,22 @@ def _show_warnings() -> None:
 # --------------------------------------------------------------------------------------------
 def cmd_data_info(args: argparse.Namespace) -> int:
     from dlsr_torch.data import CornellDataset
+    from dlsr_torch.errors import DataWarning
 
     ds = CornellDataset(args.data, depth_source=args.depth_source)
-    _write_json(args.json, ds.summary())
+    info: dict = ds.summary()
+    stats = ds.rectangle_stats()
+    info["rectangles"] = {"n_nan": sum(s.n_nan for s in stats), "n_unscorable": sum(s.n_unscorable for s in stats),
+                          "n_not_rectangular": sum(s.n_not_rectangular for s in stats),
+                          "missing_files": [Path(s.path).name for s in stats if s.missing]}
+    info["skipped_ids"] = list(ds.skipped_ids)
+    depth = ds.depth_files()
+    info["depth"] = depth
+    if depth["without_depth"]:
+        ids = depth["without_depth"]
+        warnings.warn(f"{len(ids)} image(s) have no depth file that depth_source={depth['depth_source']!r} reads "
+                      f"({', '.join(ids[:10])}{' ...' if len(ids) > 10 else ''}); reading them will fail", DataWarning)
+    _write_json(args.json, info)
     return 0
 
 

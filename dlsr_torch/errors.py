@@ -20,6 +20,7 @@ __all__ = [
     "NotFittedError",
     "ConfigError",
     "DLSRWarning",
+    "DataWarning",
     "DroppedRectangleWarning",
     "NumericalWarning",
     "check_shape",
@@ -69,6 +70,11 @@ class ConfigError(DLSRError, ValueError):
 
 class DLSRWarning(UserWarning):
     """Base class of dlsr_torch's warnings."""
+
+
+class DataWarning(DLSRWarning):
+    """Files of a dataset were skipped or read as empty (a missing label file, files without an
+    RGB image); the message counts and names them."""
 
 
 class DroppedRectangleWarning(DLSRWarning):

@@ -19,7 +19,15 @@ def test_data_info_on_cornell(cornell_root, tmp_path, capsys):
         rc, out, err = _run(["data-info", "--data", cornell_root, "--json", tmp_path / "i.json"], capsys)
     assert rc == 0
     info = json.loads((tmp_path / "i.json").read_text())
-    assert info == {"n_images": 80, "n_positive": 381, "n_negative": 234, "n_dropped": 3, "n_objects": 21}
+    assert info == {"n_images": 80, "n_positive": 381, "n_negative": 234, "n_dropped": 3, "n_objects": 21,
+                    "rectangles": {"n_nan": 3, "n_unscorable": 0, "n_not_rectangular": 0, "missing_files": []},
+                    "skipped_ids": [], "depth": {"depth_source": "auto", "n_tiff": 80, "n_pcd": 0, "without_depth": []}}
+    # the shared subset has no point clouds: asking for them is reported up front, per image
+    from dlsr_torch.errors import DataWarning
+
+    with pytest.warns(DataWarning, match=r"80 image\(s\) have no depth file that depth_source='pcd' reads \(0100, 0101"):
+        rc, _, _ = _run(["data-info", "--data", cornell_root, "--depth-source", "pcd", "--json", tmp_path / "p.json"], capsys)
+    assert rc == 0 and len(json.loads((tmp_path / "p.json").read_text())["depth"]["without_depth"]) == 80
 
 
 def test_synth_then_data_info_and_draw(tmp_path, capsys):
@@ -28,6 +36,7 @@ def test_synth_then_data_info_and_draw(tmp_path, capsys):
     rc, _, _ = _run(["data-info", "--data", tmp_path / "s", "--json", tmp_path / "i.json"], capsys)
     info = json.loads((tmp_path / "i.json").read_text())
     assert info["n_images"] == 3 and info["n_positive"] > 0 and info["n_dropped"] == 0
+    assert info["depth"] == {"depth_source": "auto", "n_tiff": 0, "n_pcd": 3, "without_depth": []}
     rc, out, _ = _run(["draw", "--data", tmp_path / "s", "--out", tmp_path / "d.png"], capsys)
     assert rc == 0 and (tmp_path / "d.png").stat().st_size > 1000
 

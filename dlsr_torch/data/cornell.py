@@ -19,7 +19,7 @@ import re
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import torch
 from torch.utils.data import Dataset
@@ -33,12 +33,13 @@ from dlsr_torch.data.rectangles_io import (
     dropped_rectangles_message,
     read_rectangles,
 )
-from dlsr_torch.errors import ConfigError, DataFormatError, DroppedRectangleWarning
+from dlsr_torch.errors import ConfigError, DataFormatError, DataWarning, DroppedRectangleWarning
 
 __all__ = ["GraspSample", "CornellDataset", "DepthSource"]
 
 DepthSource = Literal["auto", "tiff", "pcd"]
 _RGB_NAME = re.compile(r"^pcd(\d{4})r\.png$")
+_OTHER_NAME = re.compile(r"^pcd(\d{4})(?:cpos\.txt|cneg\.txt|d\.tiff|\.txt)$")
 
 
 @dataclass
@@ -87,8 +88,14 @@ class CornellDataset(Dataset):
             (it is kept).
 
     Raises:
-        DataFormatError: no ``pcdXXXXr.png`` under ``root``; a rectangle file missing or
-            malformed; an id present twice; an image id the mapping file does not list.
+        DataFormatError: no ``pcdXXXXr.png`` under ``root``; a rectangle file malformed; an id
+            present twice; an image id the mapping file does not list.
+
+    Warns:
+        DataWarning: a ``cpos`` / ``cneg`` file is missing (read as no rectangles of that kind,
+            counted); files of an image id without its ``pcdXXXXr.png`` (skipped, counted; the
+            ids are in ``skipped_ids``).
+        DroppedRectangleWarning: rectangles dropped or not rectangular, counted per file.
         ConfigError: unknown ``depth_source``.
     """
 
@@ -107,10 +114,14 @@ class CornellDataset(Dataset):
             raise DataFormatError("dataset root is not a folder", self.root)
 
         found: dict[str, Path] = {}
+        others: dict[str, Path] = {}  # an image's other files, to find those without an RGB image
         for folder in [self.root, *sorted(p for p in self.root.iterdir() if p.is_dir())]:
             for entry in folder.iterdir():
                 match = _RGB_NAME.match(entry.name)
                 if match is None:
+                    other = _OTHER_NAME.match(entry.name)
+                    if other is not None:
+                        others.setdefault(other.group(1), entry)
                     continue
                 image_id = match.group(1)
                 if image_id in found:
@@ -124,19 +135,39 @@ class CornellDataset(Dataset):
             )
         self._ids = sorted(found)
         self._folders = [found[i].parent for i in self._ids]
+        orphans = sorted(set(others) - set(found))
+        if orphans:
+            shown = ", ".join(str(others[i].relative_to(self.root)) for i in orphans[:5]) + (" ..." if len(orphans) > 5 else "")
+            warnings.warn(
+                f"{self.root}: {len(orphans)} image id(s) have files but no RGB image pcdXXXXr.png and are skipped ({shown})",
+                DataWarning,
+                stacklevel=2,
+            )
+        self.skipped_ids = orphans
 
         stats: list[RectangleStats] = []
         self._positives: list[torch.Tensor] = []
         self._negatives: list[torch.Tensor] = []
+        missing: list[str] = []
         for image_id, folder in zip(self._ids, self._folders):
             for kind, store in (("cpos", self._positives), ("cneg", self._negatives)):
-                rects, s = read_rectangles(folder / f"pcd{image_id}{kind}.txt", tolerance=tolerance, warn=False)
+                path = folder / f"pcd{image_id}{kind}.txt"
+                if not path.exists():  # no labels of this kind: counted, read as none
+                    missing.append(path.name)
+                    store.append(torch.zeros(0, 4, 2, dtype=torch.float64))
+                    stats.append(RectangleStats(path=str(path), missing=True))
+                    continue
+                rects, s = read_rectangles(path, tolerance=tolerance, warn=False)
                 store.append(rects)
                 stats.append(s)
         self._stats = stats
         message = dropped_rectangles_message(stats, tolerance)
         if message:
             warnings.warn(f"{self.root}: {message}", DroppedRectangleWarning, stacklevel=2)
+        if missing:
+            shown = ", ".join(missing[:5]) + (" ..." if len(missing) > 5 else "")
+            warnings.warn(f"{self.root}: {len(missing)} rectangle file(s) missing, read as no rectangles ({shown})",
+                          DataWarning, stacklevel=2)
 
         self.mapping_path = Path(mapping_path) if mapping_path is not None else find_mapping_file(self.root)
         self._objects: list[tuple[int, str] | tuple[None, None]]
@@ -203,6 +234,22 @@ class CornellDataset(Dataset):
             "n_dropped": sum(s.n_nan + s.n_unscorable for s in self._stats),
             "n_objects": len({o for o, _ in self._objects}) if has_mapping else None,
         }
+
+    def depth_files(self) -> dict[str, Any]:
+        """Which depth file each image has, without reading one: ``n_tiff``, ``n_pcd`` (images
+        with a ``d.tiff`` / a point cloud ``.txt``; an image may have both) and ``without_depth``,
+        the ids whose depth this dataset's ``depth_source`` cannot read (reading them raises)."""
+        n_tiff = n_pcd = 0
+        without: list[str] = []
+        for i, image_id in enumerate(self._ids):
+            paths = self.paths(i)
+            tiff, pcd = paths["tiff"].is_file(), paths["pcd"].is_file()
+            n_tiff += tiff
+            n_pcd += pcd
+            usable = {"tiff": tiff, "pcd": pcd, "auto": tiff or pcd}[self.depth_source]
+            if not usable:
+                without.append(image_id)
+        return {"depth_source": self.depth_source, "n_tiff": n_tiff, "n_pcd": n_pcd, "without_depth": without}
 
     def rectangle_stats(self) -> list[RectangleStats]:
         """What reading each rectangle file found (kept, NaN-dropped, not rectangular), in

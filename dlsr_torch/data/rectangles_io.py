@@ -63,6 +63,8 @@ class RectangleStats:
         n_unscorable: rectangles dropped because they are no convex quadrilateral (zero or
             overflowing area, corners out of order).
         unscorable_lines: the first line of each of those rectangles in the file.
+        missing: the file does not exist (:class:`~dlsr_torch.data.CornellDataset` reads it as
+            no rectangles).
     """
 
     path: str
@@ -71,6 +73,7 @@ class RectangleStats:
     n_not_rectangular: int = 0
     n_unscorable: int = 0
     unscorable_lines: tuple[int, ...] = ()
+    missing: bool = False
 
 
 def _parse_float(token: str) -> float | None:

@@ -132,11 +132,32 @@ def test_errors(tmp_path):
         CornellDataset(tmp_path, depth_source="png")
 
 
-def test_missing_rectangle_file(tmp_path):
+def test_missing_rectangle_file_reads_as_none_and_is_counted(tmp_path):
+    from dlsr_torch.errors import DataWarning
+
     root = make_root(tmp_path)
+    n_pos, n_neg = (int(r.shape[0]) for r in CornellDataset(root).rectangles(1))
+    assert n_neg > 0
     (root / "01" / "pcd0101cneg.txt").unlink()
+    with pytest.warns(DataWarning, match=r"1 rectangle file\(s\) missing, read as no rectangles \(pcd0101cneg.txt\)"):
+        ds = CornellDataset(root)
+    pos, neg = ds.rectangles(1)
+    assert pos.shape[0] == n_pos and neg.shape == (0, 4, 2)
+    assert [s.missing for s in ds.rectangle_stats()].count(True) == 1
+    (root / "01" / "pcd0101cneg.txt").mkdir()  # there, but unreadable: still an error naming it
     with pytest.raises(DataFormatError, match=r"pcd0101cneg.txt: cannot read rectangle file"):
         CornellDataset(root)
+
+
+def test_files_without_an_rgb_image_are_counted(tmp_path):
+    from dlsr_torch.errors import DataWarning
+
+    root = make_root(tmp_path)
+    n = len(CornellDataset(root))
+    (root / "01" / "pcd0101r.png").unlink()
+    with pytest.warns(DataWarning, match=r"1 image id\(s\) have files but no RGB image pcdXXXXr.png and are skipped \(01/pcd0101"):
+        ds = CornellDataset(root)
+    assert len(ds) == n - 1 and ds.skipped_ids == ["0101"] and "0101" not in ds.image_ids
 
 
 def test_malformed_rectangle_line_names_file_and_line(tmp_path):
