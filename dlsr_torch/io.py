@@ -35,6 +35,12 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
+def _config_sha256(config: dict) -> str:
+    """SHA-256 of a config dict in a canonical JSON form (sorted keys): the weights were learned
+    with exactly this pipeline, so an edit of ``model.json``'s ``config`` is caught at load."""
+    return hashlib.sha256(json.dumps(config, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
 def save_model(model: torch.nn.Module, folder: str | os.PathLike, *, extra: dict[str, Any] | None = None) -> Path:
     """Save a fitted :class:`~dlsr_torch.pipeline.GraspRecognizer` to ``folder``.
 
@@ -67,6 +73,7 @@ def save_model(model: torch.nn.Module, folder: str | os.PathLike, *, extra: dict
         "config": model.config.to_dict(),
         "tensors": {k: {"shape": list(v.shape), "dtype": str(v.dtype).removeprefix("torch.")} for k, v in tensors.items()},
         "weights_sha256": _sha256(weights),
+        "config_sha256": _config_sha256(model.config.to_dict()),
         "extra": extra or {},
     }
     (folder / CONFIG_FILE).write_text(json.dumps(meta, indent=2) + "\n")
@@ -78,7 +85,9 @@ def load_model(folder: str | os.PathLike, *, map_location: str | torch.device = 
 
     Raises:
         DataFormatError: naming the file, when the folder, ``model.json`` or the weights are
-            missing, unreadable, corrupt (checksum), truncated, or do not match the config.
+            missing, unreadable, corrupt (checksum), truncated, or do not match the config, or
+            when the config was edited after saving (its own checksum; folders saved before
+            it existed have none and are not checked).
     """
     from safetensors import SafetensorError
     from safetensors.torch import load_file
@@ -114,9 +123,17 @@ def load_model(folder: str | os.PathLike, *, map_location: str | torch.device = 
             f"weights hold tensors {sorted(set(tensors) ^ set(manifest))} that model.json does not list (or the reverse)", weights
         )
     for k, spec in manifest.items():
+        if not isinstance(spec, dict) or not {"shape", "dtype"} <= set(spec):
+            raise DataFormatError(f"tensor manifest entry {k!r} is {spec!r}, not {{'shape': [...], 'dtype': ...}}", cfg_path)
         t = tensors[k]
         if list(t.shape) != spec["shape"] or str(t.dtype).removeprefix("torch.") != spec["dtype"]:
             raise DataFormatError(f"tensor {k!r} is {tuple(t.shape)} {t.dtype}, model.json says {spec}", weights)
+    if "config_sha256" in meta and (not isinstance(meta.get("config"), dict) or _config_sha256(meta["config"]) != meta["config_sha256"]):
+        raise DataFormatError(
+            "the config does not match its checksum: model.json was edited after training, and the weights were "
+            "learned with another pipeline (coder, crop size, ...); train a model with the config you want",
+            cfg_path,
+        )
     try:
         config = PipelineConfig.from_dict(meta["config"])
     except (TypeError, KeyError, ValueError) as exc:

@@ -132,10 +132,27 @@ def test_load_errors(trained, tmp_path):
     with pytest.raises(DataFormatError, match="checksum"):
         load_model(folder)
     weights.write_bytes(data)
-    meta = json.loads((folder / "model.json").read_text())
+    original = json.loads((folder / "model.json").read_text())
+    # an edited config (another coder or crop size than the weights were learned with) is refused
+    for key, value in (("coder", "st" if original["config"]["coder"] != "st" else "omp"), ("crop_size", 30), ("n_components", 25)):
+        meta = json.loads(json.dumps(original))
+        meta["config"][key] = value
+        (folder / "model.json").write_text(json.dumps(meta))
+        with pytest.raises(DataFormatError, match="model.json: the config does not match its checksum"):
+            load_model(folder)
+    # a folder saved before the config checksum existed is still checked against the weights
+    meta = json.loads(json.dumps(original))
+    del meta["config_sha256"]
+    (folder / "model.json").write_text(json.dumps(meta))
+    load_model(folder)
     meta["config"]["n_components"] = 25
     (folder / "model.json").write_text(json.dumps(meta))
     with pytest.raises(DataFormatError, match="do not fit the model"):
+        load_model(folder)
+    meta = json.loads(json.dumps(original))
+    meta["tensors"][next(iter(meta["tensors"]))] = "garbage"
+    (folder / "model.json").write_text(json.dumps(meta))
+    with pytest.raises(DataFormatError, match="tensor manifest entry"):
         load_model(folder)
     (folder / "model.json").write_text("{not json")
     with pytest.raises(DataFormatError, match="not valid JSON"):
