@@ -210,8 +210,16 @@ def train_recognizer(data: str, config, *, progress: bool = True, depth_source: 
     from dlsr_torch.crops import n_copies
     from dlsr_torch.pipeline import GraspRecognizer, labelled_crops
 
+    from dlsr_torch.errors import DataFormatError
+
     t0 = time.perf_counter()
     ds = CornellDataset(data, depth_source=depth_source)
+    counts = ds.summary()
+    if counts["n_positive"] == 0:
+        raise DataFormatError("no grasp rectangle (pcdXXXXcpos.txt) to learn from: every cpos file is empty or missing", ds.root)
+    if counts["n_negative"] == 0 and not config.random_negatives and not config.rotated_negatives:
+        raise DataFormatError("no non-grasp rectangle (pcdXXXXcneg.txt) to learn from, and the config makes none "
+                              "(random_negatives: 0, rotated_negatives: 0)", ds.root)
     samples = (ds[i] for i in range(len(ds)))
     crops, mask, labels, _ = labelled_crops(samples, size=config.crop_size, progress=_progress(progress, len(ds), "crops"),
                                             random_negatives=config.random_negatives, seed=config.seed,
@@ -270,6 +278,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from dlsr_torch.data import CornellDataset
+    from dlsr_torch.errors import DataFormatError, DataWarning
     from dlsr_torch.io import load_model
     from dlsr_torch.pipeline import labelled_crops
 
@@ -278,6 +287,12 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
         model = load_model(args.model)
         ds = CornellDataset(args.data)
+        unlabelled = [ds.image_ids[i] for i in range(len(ds)) if ds.rectangles(i)[0].shape[0] == 0]
+        if len(unlabelled) == len(ds):
+            raise DataFormatError("no image has a grasp rectangle (pcdXXXXcpos.txt): detection accuracy is undefined", ds.root)
+        if unlabelled:
+            warnings.warn(f"{len(unlabelled)} image(s) have no grasp rectangle and count as misses "
+                          f"({', '.join(unlabelled[:10])}{' ...' if len(unlabelled) > 10 else ''})", DataWarning)
         result = evaluate_detection(model, ds, detector=args.detector, progress=not args.no_progress, **_detector_kwargs(args),
                                     **_consensus_kwargs(args))
         per_image = result.pop("per_image", None)
@@ -289,6 +304,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     model = load_model(args.model)
     ds = CornellDataset(args.data)
+    counts = ds.summary()
+    if counts["n_positive"] + counts["n_negative"] == 0:
+        raise DataFormatError("no labelled rectangle (pcdXXXXcpos.txt / cneg.txt) to score: recognition accuracy is undefined", ds.root)
     samples = (ds[i] for i in range(len(ds)))
     crops, mask, labels, _ = labelled_crops(samples, size=model.config.crop_size, progress=_progress(not args.no_progress, len(ds), "crops"))
     pred = model.predict(crops, mask)
@@ -390,6 +408,10 @@ def cmd_detect(args: argparse.Namespace) -> int:
     from dlsr_torch.io import load_model
     from dlsr_torch.viz import draw_grasps, save_png
 
+    from dlsr_torch.errors import ConfigError
+
+    if Path(args.out).suffix.lower() != ".png" or Path(args.out).is_dir():
+        raise ConfigError(f"--out {args.out}: the overlay is written as PNG; name a file ending in .png")
     model = load_model(args.model)
     rgb = read_rgb(args.rgb)
     if str(args.depth).endswith(".txt") or str(args.depth).endswith(".pcd"):
@@ -556,6 +578,10 @@ def cmd_export(args: argparse.Namespace) -> int:
             raise SystemExit("error: --without-patch-norm applies to conv, torchvision and safetensors; "
                              "the onnx graph normalizes each patch itself")
         options["without_patch_norm"] = True
+    from dlsr_torch.errors import ConfigError
+
+    if Path(args.out).is_dir():
+        raise ConfigError(f"--out {args.out} is a folder; name the file to write (e.g. {Path(args.out) / ('model.' + args.format)})")
     payload = {"model": str(args.model), **export(model, args.format, args.out, **options)}
     _write_json(args.json, payload)
     return 0

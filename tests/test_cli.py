@@ -151,6 +151,46 @@ def test_detection_verbs_keep_their_contract(tmp_path, capsys):
     rc, _, err = _run(["evaluate", "--task", "detection", "--model", tmp_path / "m", "--data", root, "--no-progress",
                        "--sizes", "0,20"], capsys)
     assert rc == 2 and "sizes must be" in err
+    # bad values and paths: a one-line error before any work, no traceback
+    src = ["--model", tmp_path / "m", "--rgb", d / "pcd0100r.png", "--depth", d / "pcd0100d.tiff"]
+    for argv, message in (
+        (["detect", *src, "--out", tmp_path, *grid], "the overlay is written as PNG"),
+        (["detect", *src, "--out", tmp_path / "o.jpeg", *grid], "the overlay is written as PNG"),
+        (["detect", *src, "--out", tmp_path / "o.png", "--sizes", "20", "--angles", "0", "--stride", 10000], "candidate grid is empty"),
+        (["detect", *src, "--out", tmp_path / "o.png", "--detector", "exact", "--top-k", 0, *grid], "top_k must be"),
+        (["cv", "--task", "detection", "--data", root, "--config", cfg, "--folds", 2, "--max-test-images", 0, "--no-progress", *grid],
+         "max_test_images must be"),
+        (["cv", "--task", "detection", "--data", root, "--config", cfg, "--folds", 2, "--hard-negatives", -3, "--no-progress",
+          "--json", tmp_path / "hn.json", *grid], "hard_negatives must be"),
+        (["export", "--model", tmp_path / "m", "--format", "onnx", "--out", tmp_path], "is a folder"),
+    ):
+        rc, _, err = _run(argv, capsys)
+        assert rc == 2 and message in err, (argv, err)
+    from dlsr_torch.data import write_depth_tiff
+
+    write_depth_tiff(tmp_path / "zero.tiff", torch.zeros(240, 320))
+    rc, _, err = _run(["detect", *src[:4], "--depth", tmp_path / "zero.tiff", "--out", tmp_path / "z.png", *grid], capsys)
+    assert rc == 2 and "zero.tiff: depth file has no valid pixel" in err
+
+
+def test_train_and_evaluate_refuse_data_without_labels(tmp_path, capsys):
+    from dlsr_torch.data import write_synthetic_dataset
+
+    root = write_synthetic_dataset(tmp_path / "s", n_images=2, seed=5, height=240, width=320)
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("model:\n  learner: nkm\n  coder: n\n  n_components: 16\n  max_train_patches: 10000\n")
+    rc, _, _ = _run(["train", "--data", root, "--config", cfg, "--out", tmp_path / "m", "--no-progress"], capsys)
+    assert rc == 0
+    for f in (root / "01").glob("*cpos.txt"):
+        f.write_text("")
+    rc, _, err = _run(["train", "--data", root, "--config", cfg, "--out", tmp_path / "m2", "--no-progress"], capsys)
+    assert rc == 2 and "no grasp rectangle (pcdXXXXcpos.txt) to learn from" in err
+    rc, _, err = _run(["evaluate", "--task", "detection", "--model", tmp_path / "m", "--data", root, "--no-progress"], capsys)
+    assert rc == 2 and "no image has a grasp rectangle" in err
+    for f in (root / "01").glob("*cneg.txt"):
+        f.write_text("")
+    rc, _, err = _run(["evaluate", "--model", tmp_path / "m", "--data", root, "--no-progress"], capsys)
+    assert rc == 2 and "no labelled rectangle" in err  # not an accuracy of NaN
 
 
 def test_a_lars_model_detects_through_its_stored_proposals(tmp_path, capsys):

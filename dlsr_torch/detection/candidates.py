@@ -94,7 +94,7 @@ def grid_centres(region, *, stride: int = 10, centre_mask: torch.Tensor | None =
     if isinstance(stride, bool) or not isinstance(stride, int) or stride < 1:
         raise ConfigError(f"stride must be a positive integer (pixels), got {stride!r}")
     if x1 <= x0 or y1 <= y0 or x0 < 0 or y0 < 0:
-        raise ValueError(f"the region box (x0, y0, x1, y1) = {(x0, y0, x1, y1)} is empty or negative: no candidate centre")
+        raise ConfigError(f"the region box (x0, y0, x1, y1) = {(x0, y0, x1, y1)} is empty or negative: no candidate centre")
     mask = centre_mask if centre_mask is not None else own_mask
     device = mask.device if mask is not None else None
     xs = torch.arange(x0, x1, stride, device=device)
@@ -165,7 +165,7 @@ def candidate_grid(
     centres = grid_centres(region, stride=stride, centre_mask=centre_mask)
     n_c = centres.shape[0]
     if n_c == 0:
-        raise ValueError(
+        raise ConfigError(
             f"the candidate grid is empty: no centre of the box {_box_of(region)[0]} at stride {stride} lies on the centre mask; "
             "use a smaller stride or pass the box alone"
         )

@@ -127,7 +127,7 @@ class ExactDetector:
         check_consensus(consensus, consensus_temperature)
         for name, v in (("top_k", top_k), ("chunk_size", chunk_size)):
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"{name} must be a positive integer, got {v!r}")
+                raise ConfigError(f"{name} must be a positive integer, got {v!r}")
         self.model = model
         self.stride = stride
         self.sizes = tuple(sizes)

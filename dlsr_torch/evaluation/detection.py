@@ -339,7 +339,11 @@ def detection_cross_validation(
     if detector not in DETECTORS:
         raise ConfigError(f"detector must be one of {', '.join(DETECTORS)}, got {detector!r}")
     if max_test_images is not None and (isinstance(max_test_images, bool) or not isinstance(max_test_images, int) or max_test_images < 1):
-        raise ValueError(f"max_test_images must be a positive integer or None, got {max_test_images!r}")
+        raise ConfigError(f"max_test_images must be a positive integer or None, got {max_test_images!r}")
+    for name, val in (("hard_negatives", hard_negatives), ("detector_negatives", detector_negatives),
+                      ("detector_positives", detector_positives)):
+        if isinstance(val, bool) or not isinstance(val, int) or val < 0:
+            raise ConfigError(f"{name} must be an integer >= 0 (per training image; 0: none), got {val!r}")
     if detector_positives and not detector_negatives:
         raise ConfigError("detector_positives needs detector_negatives >= 1: both come from one pass of the fold's detector "
                           "over its training images")
