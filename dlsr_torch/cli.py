@@ -110,7 +110,7 @@ def cmd_draw(args: argparse.Namespace) -> int:
     if args.data:
         from dlsr_torch.data import CornellDataset
 
-        ds = CornellDataset(args.data)
+        ds = CornellDataset(args.data, depth_source=args.depth_source)
         sample = ds[_find_image(ds, args.id)]
         rgb, pos, neg = sample.rgb, sample.positives, sample.negatives
     elif args.rgb:
@@ -264,7 +264,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     if args.n_components is not None:
         config = config.replace(n_components=args.n_components)
     config = _with_patch_norm(_with_augment(config, args.augment), args.patch_norm)
-    model, info = train_recognizer(args.data, config, progress=not args.no_progress)
+    model, info = train_recognizer(args.data, config, progress=not args.no_progress, depth_source=args.depth_source)
     info["config_file"] = str(args.config)
     prior = info.pop("size_prior")
     proposals = info.pop("proposals", None)
@@ -286,7 +286,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         from dlsr_torch.evaluation.detection import evaluate_detection
 
         model = load_model(args.model)
-        ds = CornellDataset(args.data)
+        ds = CornellDataset(args.data, depth_source=args.depth_source)
         unlabelled = [ds.image_ids[i] for i in range(len(ds)) if ds.rectangles(i)[0].shape[0] == 0]
         if len(unlabelled) == len(ds):
             raise DataFormatError("no image has a grasp rectangle (pcdXXXXcpos.txt): detection accuracy is undefined", ds.root)
@@ -303,7 +303,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         return 0
     t0 = time.perf_counter()
     model = load_model(args.model)
-    ds = CornellDataset(args.data)
+    ds = CornellDataset(args.data, depth_source=args.depth_source)
     counts = ds.summary()
     if counts["n_positive"] + counts["n_negative"] == 0:
         raise DataFormatError("no labelled rectangle (pcdXXXXcpos.txt / cneg.txt) to score: recognition accuracy is undefined", ds.root)
@@ -447,7 +447,7 @@ def cmd_table1(args: argparse.Namespace) -> int:
     from dlsr_torch.data import CornellDataset
     from dlsr_torch.evaluation.tables import load_table_configs, run_recognition_table
 
-    ds = CornellDataset(args.data)
+    ds = CornellDataset(args.data, depth_source=args.depth_source)
     configs = load_table_configs(args.configs, only=args.only.split(",") if args.only else None)
     configs = {name: _with_patch_norm(c, args.patch_norm) for name, c in configs.items()}
     table = run_recognition_table(ds, configs, args.out, split=args.split, n_folds=args.folds, n_inner_folds=args.inner_folds,
@@ -462,7 +462,7 @@ def cmd_fig5(args: argparse.Namespace) -> int:
     from dlsr_torch.evaluation.tables import run_dictionary_size_sweep
     from dlsr_torch.pipeline import PipelineConfig
 
-    ds = CornellDataset(args.data)
+    ds = CornellDataset(args.data, depth_source=args.depth_source)
     config = PipelineConfig.from_yaml(args.config)
     run_dictionary_size_sweep(ds, config, args.sizes, args.out, split=args.split, n_folds=args.folds,
                               n_inner_folds=args.inner_folds, seed=args.seed, progress=not args.no_progress)
@@ -524,7 +524,7 @@ def cmd_cv(args: argparse.Namespace) -> int:
     from dlsr_torch.pipeline import PipelineConfig
 
     config = _with_patch_norm(_with_augment(PipelineConfig.from_yaml(args.config), args.augment), args.patch_norm)
-    ds = CornellDataset(args.data)
+    ds = CornellDataset(args.data, depth_source=args.depth_source)
     checkpoint = args.checkpoint or (str(Path(args.json).with_suffix(".ckpt.json")) if args.json else None)
     if args.task == "detection":
         from dlsr_torch.evaluation.detection import detection_cross_validation
@@ -595,7 +595,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("data-info", help="count images, rectangles and objects of a Cornell-layout root")
     p.add_argument("--data", required=True, help="Cornell-layout root (folders 01/..10/ or flat)")
     p.add_argument("--json", help="write the counts to this JSON file")
-    p.add_argument("--depth-source", default="auto", choices=["auto", "tiff", "pcd"])
+    _add_depth_source(p)
     p.set_defaults(func=cmd_data_info)
 
     p = sub.add_parser("synth", help="write a synthetic RGB-D grasp dataset in the Cornell layout")
@@ -607,6 +607,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_synth)
 
     p = sub.add_parser("draw", help="render an image with its grasp rectangles to PNG")
+    _add_depth_source(p)
     p.add_argument("--data", help="Cornell-layout root")
     p.add_argument("--id", help="image id, e.g. 0100 (default: the first image)")
     p.add_argument("--rgb", help="an RGB png, instead of --data")
@@ -617,6 +618,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_draw)
 
     p = sub.add_parser("train", help="learn a recognition model on every labelled rectangle of a root")
+    _add_depth_source(p)
     p.add_argument("--data", required=True, help="Cornell-layout root")
     p.add_argument("--config", required=True, help="YAML config, e.g. configs/recognition/nkm_n.yaml")
     p.add_argument("--out", required=True, help="model folder to write")
@@ -628,6 +630,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("evaluate", help="score a trained model on a root")
+    _add_depth_source(p)
     p.add_argument("--task", default="recognition", choices=["recognition", "detection"])
     p.add_argument("--model", required=True, help="model folder written by train")
     p.add_argument("--data", required=True, help="Cornell-layout root")
@@ -657,6 +660,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_detect)
 
     p = sub.add_parser("cv", help="nested cross-validated accuracy of a config")
+    _add_depth_source(p)
     p.add_argument("--task", default="recognition", choices=["recognition", "detection"])
     p.add_argument("--data", required=True)
     p.add_argument("--config", required=True)
@@ -693,6 +697,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_cv)
 
     p = sub.add_parser("table1", help="Table 1: nested-CV recognition accuracy of every learner x coder")
+    _add_depth_source(p)
     p.add_argument("--data", required=True)
     p.add_argument("--configs", default="configs/recognition", help="folder of <learner>_<coder>.yaml")
     p.add_argument("--only", help="comma-separated combinations, e.g. nkm_n,nkm_lars (default: all 36)")
@@ -707,6 +712,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_table1)
 
     p = sub.add_parser("fig5", help="Fig. 5: nested-CV accuracy against the dictionary size")
+    _add_depth_source(p)
     p.add_argument("--data", required=True)
     p.add_argument("--config", default="configs/recognition/nkm_n.yaml")
     p.add_argument("--sizes", type=int, nargs="+", default=[25, 50, 100, 200, 300, 400])
@@ -742,6 +748,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", help="write the summary to this JSON file")
     p.set_defaults(func=cmd_export)
     return parser
+
+
+def _add_depth_source(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--depth-source", default="auto", choices=["auto", "tiff", "pcd"],
+                   help="which depth each image is read from: auto (the d.tiff when present, else the point cloud pcdXXXX.txt), tiff, or pcd (the cloud: pixels without a point stay masked, where the tiff may be filled in)")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

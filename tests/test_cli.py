@@ -39,6 +39,11 @@ def test_synth_then_data_info_and_draw(tmp_path, capsys):
     assert info["depth"] == {"depth_source": "auto", "n_tiff": 0, "n_pcd": 3, "without_depth": []}
     rc, out, _ = _run(["draw", "--data", tmp_path / "s", "--out", tmp_path / "d.png"], capsys)
     assert rc == 0 and (tmp_path / "d.png").stat().st_size > 1000
+    # the dataset verbs read the depth source asked for: this root has point clouds only
+    rc, _, err = _run(["draw", "--data", tmp_path / "s", "--depth-source", "tiff", "--out", tmp_path / "t.png"], capsys)
+    assert rc == 2 and "pcd0100d.tiff" in err
+    rc, _, _ = _run(["draw", "--data", tmp_path / "s", "--depth-source", "pcd", "--out", tmp_path / "p.png"], capsys)
+    assert rc == 0
 
 
 def test_draw_from_files(cornell_root, tmp_path, capsys):

@@ -18,7 +18,9 @@ The files look like::
 :math:`\sqrt{x^2 + y^2 + z^2} / 1000` in metres placed at each point's pixel: this is how the
 ``d.tiff`` files that popular open-source grasp code ships were derived (before their holes were
 inpainted; the shipped subset's tiffs lie between about 0.75 m and 2.04 m, the Kinect's working
-range). Pixels that no point covers are missing: the mask says False there, the depth is 0.
+range, apart from 1-38 bogus pixels per image down to 0.03 m, which the search region ignores,
+:data:`dlsr_torch.detection.region.MIN_VALID_DEPTH`). Pixels that no point covers are missing:
+the mask says False there, the depth is 0.
 
 :func:`write_pcd` back-projects a depth image with a pinhole camera (``X`` right, ``Y`` down,
 ``Z`` forward; :class:`~dlsr_torch.channels.camera.CameraIntrinsics`, Kinect v1 defaults

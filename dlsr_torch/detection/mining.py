@@ -270,7 +270,8 @@ def fit_with_hard_negatives(
             model.fit(crops, crop_mask, labels)
         feats = model.features(crops, crop_mask)
         y = labels.clone()
-    samples = list(samples)
+    if not (hasattr(samples, "__len__") and hasattr(samples, "__getitem__")):
+        samples = list(samples)  # a sequence is kept as it is: a lazy one reads an image at a time
     g = torch.Generator().manual_seed(seed)
     mined, fps, mined_pos = [], [], []
     for _ in range(rounds):

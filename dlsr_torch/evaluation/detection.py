@@ -242,7 +242,9 @@ def fit_detection_model(
     if hard_negatives or detector_negatives:
         from dlsr_torch.detection.mining import fit_with_hard_negatives
 
-        train_samples = [dataset[i] for i in train_indices]
+        # read on access, one image at a time: a list of all of them would hold ~2.4 MB per
+        # 640 x 480 image (1.7 GB for the training part of the full 885-image set) every fold
+        train_samples = _LazySamples(dataset, train_indices)
         for source, per_image in (("random", hard_negatives), ("detector", detector_negatives)):
             if per_image:
                 det_kw = {k: v for k, v in kwargs.items() if k != "top_k"}
@@ -260,6 +262,21 @@ def fit_detection_model(
                 mined[source] = info
     kwargs.update(cascade)
     return model, kwargs, mined
+
+
+class _LazySamples(Sequence):
+    """``dataset[indices[i]]`` on access: a sequence of samples read one at a time."""
+
+    def __init__(self, dataset, indices):
+        self.dataset, self.indices = dataset, [int(i) for i in indices]
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def __getitem__(self, i):
+        if isinstance(i, slice):
+            return [self.dataset[j] for j in self.indices[i]]
+        return self.dataset[self.indices[i]]
 
 
 def detection_cross_validation(

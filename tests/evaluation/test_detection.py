@@ -223,3 +223,19 @@ def test_detection_cv_mines_a_lars_model_through_its_cascade(tiny_dataset, monke
         detection_cross_validation(tiny_dataset, lars, proposals=30, hard_negatives=8, mine_top=6, **kw)
     with pytest.raises(ConfigError, match="mine_top must be"):
         detection_cross_validation(tiny_dataset, lars, proposals=30, hard_negatives=3, mine_top=-1, **kw)
+
+
+def test_training_samples_for_mining_are_read_one_at_a_time():
+    from dlsr_torch.evaluation.detection import _LazySamples
+
+    class Counting:
+        reads = 0
+
+        def __getitem__(self, i):
+            Counting.reads += 1
+            return f"sample {i}"
+
+    seq = _LazySamples(Counting(), [4, 2, 7])
+    assert len(seq) == 3 and Counting.reads == 0  # nothing read up front
+    assert list(seq) == ["sample 4", "sample 2", "sample 7"] and Counting.reads == 3
+    assert seq[1] == "sample 2" and seq[1:] == ["sample 2", "sample 7"]
