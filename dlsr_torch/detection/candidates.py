@@ -75,6 +75,17 @@ def _check_values(sizes: Sequence[float], angles_deg: Sequence[float], stride: i
         raise ConfigError(f"sizes must be a non-empty sequence of positive pixel lengths, got {tuple(sizes)!r}")
     if len(angles_deg) == 0 or any(not math.isfinite(float(a)) for a in angles_deg):
         raise ConfigError(f"angles_deg must be a non-empty sequence of finite angles in degrees, got {tuple(angles_deg)!r}")
+    # a grasp at θ and θ + 180° is one rectangle: listed twice it would be scored twice and count
+    # twice in the consensus
+    seen: dict[float, float] = {}
+    for a in angles_deg:
+        t = round(float(a) % 180.0, 9) % 180.0
+        if t in seen:
+            raise ConfigError(f"angles_deg lists one grasp orientation twice ({seen[t]:g} and {float(a):g} deg are equal "
+                              f"modulo 180), got {tuple(angles_deg)!r}")
+        seen[t] = float(a)
+    if len(set(float(s) for s in sizes)) < len(sizes):
+        raise ConfigError(f"sizes lists a size twice, got {tuple(sizes)!r}")
 
 
 def grid_centres(region, *, stride: int = 10, centre_mask: torch.Tensor | None = None) -> torch.Tensor:

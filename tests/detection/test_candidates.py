@@ -12,7 +12,7 @@ from dlsr_torch.detection.candidates import (
     unravel_candidates,
 )
 from dlsr_torch.detection.region import SearchRegion
-from dlsr_torch.errors import ShapeError
+from dlsr_torch.errors import ConfigError, ShapeError
 
 
 def test_paper_grid_counts_and_values():
@@ -67,6 +67,14 @@ def test_errors():
         candidate_grid((0, 0, 50, 40), sizes=())
     with pytest.raises(ValueError, match="angles_deg must be"):
         candidate_grid((0, 0, 50, 40), angles_deg=())
+    # one orientation twice (θ and θ + 180° are one grasp) or one size twice: scored and counted twice
+    with pytest.raises(ConfigError, match=r"orientation twice \(15 and 195 deg"):
+        candidate_grid((0, 0, 50, 40), angles_deg=(0, 15, 195))
+    with pytest.raises(ConfigError, match="orientation twice"):
+        candidate_grid((0, 0, 50, 40), angles_deg=(0, 0))
+    with pytest.raises(ConfigError, match="sizes lists a size twice"):
+        candidate_grid((0, 0, 50, 40), sizes=(10, 20, 10))
+    assert candidate_grid((0, 0, 50, 40), angles_deg=(0, 90, 179.5)).shape[0] > 0
     with pytest.raises(ShapeError, match="does not cover"):
         candidate_grid((0, 0, 50, 40), centre_mask=torch.ones(10, 10, dtype=torch.bool))
     with pytest.raises(ValueError, match="SearchRegion or a box"):
