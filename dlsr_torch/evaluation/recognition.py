@@ -228,7 +228,11 @@ def _inner_select(
 
     images = sorted(set(train.image_index.tolist()))
     objects = [object_of_image[i] for i in images] if object_of_image is not None else None
-    inner = _folds(split, images, objects, n_inner, seed)
+    try:
+        inner = _folds(split, images, objects, n_inner, seed)
+    except ConfigError as exc:  # name the inner folds: the outer ones were fine
+        raise ConfigError(f"n_inner_folds={n_inner} does not fit an outer fold's training part "
+                          f"({len(images)} images): {exc}") from None
     trials = []
     features_of_setting = []
     labelled = train.is_original()
@@ -321,6 +325,9 @@ def nested_cross_validation(
         ``{"accuracy_mean", "accuracy_std", "folds": [...], "seconds", ...}``.
     """
     grid = grid or default_grid()
+    if isinstance(n_inner_folds, bool) or not isinstance(n_inner_folds, int) or n_inner_folds < 2:
+        raise ConfigError(f"n_inner_folds must be an integer >= 2 (the inner folds that choose C and the coder's parameter), "
+                          f"got {n_inner_folds!r}")
     t0 = time.perf_counter()
     data = crops if crops is not None else crops_of_dataset(dataset, size=config.crop_size, progress=progress)
     object_ids = list(getattr(dataset, "object_ids", None) or []) or None

@@ -67,6 +67,11 @@ def test_object_wise_and_bad_split(ds_and_crops):
     assert res["complete"]
     with pytest.raises(ConfigError, match="split must be"):
         nested_cross_validation(ds, CFG, split="pixel", n_folds=2, crops=crops, progress=False)
+    # the inner folds are named as such, not as the outer n_folds
+    with pytest.raises(ConfigError, match="n_inner_folds must be an integer >= 2"):
+        nested_cross_validation(ds, CFG, n_folds=2, n_inner_folds=1, crops=crops, progress=False)
+    with pytest.raises(ConfigError, match=r"n_inner_folds=9 does not fit an outer fold's training part \(5 images\)"):
+        nested_cross_validation(ds, CFG, n_folds=2, n_inner_folds=9, grid=CVGrid(C=(0.1,)), crops=crops, progress=False)
 
 
 def test_dictionary_cache_reuses_and_matches(ds_and_crops):
