@@ -180,7 +180,8 @@ class CornellDataset(Dataset):
                 shown = ", ".join(unknown[:10]) + (" ..." if len(unknown) > 10 else "")
                 raise DataFormatError(
                     f"unknown mapping id: {len(unknown)} image id(s) are not in the mapping file ({shown}); "
-                    "pass the mapping of this dataset with mapping_path=",
+                    "the mapping file found (cgd_objects.txt or processedData/z.txt, in the root or its parent) is not "
+                    "this dataset's: replace it, or pass the right one with CornellDataset(mapping_path=...)",
                     self.mapping_path,
                 )
             self._objects = [mapping[i] for i in self._ids]
