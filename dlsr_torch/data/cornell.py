@@ -90,13 +90,13 @@ class CornellDataset(Dataset):
     Raises:
         DataFormatError: no ``pcdXXXXr.png`` under ``root``; a rectangle file malformed; an id
             present twice; an image id the mapping file does not list.
+        ConfigError: unknown ``depth_source``.
 
     Warns:
         DataWarning: a ``cpos`` / ``cneg`` file is missing (read as no rectangles of that kind,
             counted); files of an image id without its ``pcdXXXXr.png`` (skipped, counted; the
             ids are in ``skipped_ids``).
         DroppedRectangleWarning: rectangles dropped or not rectangular, counted per file.
-        ConfigError: unknown ``depth_source``.
     """
 
     def __init__(
