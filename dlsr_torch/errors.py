@@ -7,7 +7,7 @@ Inner kernels do not re-check: the public function that calls them checks once.
 from __future__ import annotations
 
 import os
-from typing import Sequence
+from typing import Any, Sequence
 
 import torch
 
@@ -26,6 +26,7 @@ __all__ = [
     "check_shape",
     "check_float",
     "check_same_device",
+    "check_sample",
 ]
 
 
@@ -137,3 +138,14 @@ def check_same_device(*named: tuple[str, torch.Tensor]) -> torch.device:
         if t.device != first.device:
             raise DeviceError(f"{name} is on {t.device} but {first_name} is on {first.device}; move them to one device")
     return first.device
+
+
+def check_sample(sample: Any, name: str = "sample") -> None:
+    """Check that ``sample`` has the RGB-D fields ``rgb``, ``depth`` and ``depth_mask`` (a
+    :class:`dlsr_torch.data.GraspSample`), raising a TypeError that names the missing ones."""
+    missing = [f for f in ("rgb", "depth", "depth_mask") if not hasattr(sample, f)]
+    if missing:
+        raise TypeError(
+            f"{name} must be an RGB-D sample with rgb, depth and depth_mask (a dlsr_torch.data.GraspSample, e.g. "
+            f"CornellDataset(...)[i]); {type(sample).__name__} has no {', '.join(missing)}"
+        )

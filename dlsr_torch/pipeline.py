@@ -199,8 +199,13 @@ def rectangle_crops(sample: Any, corners: torch.Tensor, *, size: int = 24, intri
     """
     from dlsr_torch.channels import rgbd_to_channels
     from dlsr_torch.crops import crop_rectangles
+    from dlsr_torch.errors import check_sample
     from dlsr_torch.geometry import corners_to_centre
 
+    check_sample(sample)
+    if not isinstance(corners, torch.Tensor):
+        raise TypeError(f"corners must be a torch.Tensor (N, 4, 2), got {type(corners).__name__}")
+    check_shape(corners, "corners", (None, 4, 2))
     channels, mask = rgbd_to_channels(sample.rgb, sample.depth, sample.depth_mask, intrinsics)
     if channels.dim() == 3:
         channels, mask = channels[None], mask[None]

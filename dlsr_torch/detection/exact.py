@@ -147,6 +147,9 @@ class ExactDetector:
 
     def detect(self, sample) -> Detections:
         """Detections of one :class:`dlsr_torch.data.GraspSample` (``rgb``, ``depth``, ``depth_mask``)."""
+        from dlsr_torch.errors import check_sample
+
+        check_sample(sample)
         return self.detect_arrays(sample.rgb, sample.depth, sample.depth_mask, image_id=getattr(sample, "image_id", None))
 
     @torch.no_grad()

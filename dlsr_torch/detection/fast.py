@@ -748,6 +748,9 @@ class FastDetector(nn.Module):
 
     def detect(self, sample: Any) -> Detections:
         """:meth:`detect_arrays` on a :class:`dlsr_torch.data.GraspSample` (``rgb``, ``depth``, ``depth_mask``)."""
+        from dlsr_torch.errors import check_sample
+
+        check_sample(sample)
         return self.detect_arrays(sample.rgb, sample.depth, sample.depth_mask, image_id=getattr(sample, "image_id", None))
 
     def forward(self, rgb: torch.Tensor, depth: torch.Tensor, depth_mask: torch.Tensor) -> Detections:

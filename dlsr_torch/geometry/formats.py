@@ -34,6 +34,9 @@ __all__ = ["corners_to_centre", "centre_to_corners", "wrap_angle", "rectangulari
 
 def wrap_angle(theta: torch.Tensor) -> torch.Tensor:
     """Wrap grasp angles (radians) to ``[-pi/2, pi/2)``; grasps are symmetric under a turn by pi."""
+    if not isinstance(theta, torch.Tensor):
+        raise TypeError(f"theta must be a torch.Tensor of angles in radians, got {type(theta).__name__}; "
+                        "wrap a number with torch.tensor(theta)")
     wrapped = torch.remainder(theta + math.pi / 2, math.pi) - math.pi / 2
     # remainder of a tiny negative number rounds up to pi itself (theta just below -pi/2), which
     # would give pi/2, outside the half-open range.

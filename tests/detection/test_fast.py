@@ -233,6 +233,12 @@ def test_errors(tiny_model, image):
     no_depth = torch.zeros_like(sample.depth_mask)
     with pytest.raises(ValueError, match="no valid depth"):
         det.detect_arrays(sample.rgb, sample.depth, no_depth)
+    with pytest.raises(ValueError, match="median valid depth of 7.*implausible in metres"):
+        det.detect_arrays(sample.rgb, sample.depth * 1000, sample.depth_mask)  # millimetres
+    with pytest.raises(TypeError, match="dict has no rgb, depth, depth_mask"):
+        det.detect({"rgb": sample.rgb})
+    with pytest.raises(TypeError, match="corners must be a torch.Tensor"):
+        tiny_model.score_rectangles(sample, sample.positives.tolist())
 
 
 def _grid(box, sizes, thetas, step=14.0):

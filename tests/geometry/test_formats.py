@@ -160,3 +160,8 @@ def test_float32_matches_float64():
     assert (c32.double() - c64).abs().max() < 1e-3  # pixel coordinates up to ~650
     back = corners_to_centre(c32).double()
     assert np.allclose(back[:, [0, 1, 3, 4]].numpy(), rects[:, [0, 1, 3, 4]].numpy(), atol=1e-3)
+
+
+def test_wrap_angle_names_a_non_tensor():
+    with pytest.raises(TypeError, match="theta must be a torch.Tensor of angles in radians, got float"):
+        wrap_angle(3.0)
