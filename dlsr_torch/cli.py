@@ -278,7 +278,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from dlsr_torch.data import CornellDataset
-    from dlsr_torch.errors import DataFormatError, DataWarning
+    from dlsr_torch.errors import DataFormatError
     from dlsr_torch.io import load_model
     from dlsr_torch.pipeline import labelled_crops
 
@@ -287,12 +287,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
         model = load_model(args.model)
         ds = CornellDataset(args.data, depth_source=args.depth_source)
-        unlabelled = [ds.image_ids[i] for i in range(len(ds)) if ds.rectangles(i)[0].shape[0] == 0]
-        if len(unlabelled) == len(ds):
+        if all(ds.rectangles(i)[0].shape[0] == 0 for i in range(len(ds))):
             raise DataFormatError("no image has a grasp rectangle (pcdXXXXcpos.txt): detection accuracy is undefined", ds.root)
-        if unlabelled:
-            warnings.warn(f"{len(unlabelled)} image(s) have no grasp rectangle and count as misses "
-                          f"({', '.join(unlabelled[:10])}{' ...' if len(unlabelled) > 10 else ''})", DataWarning)
         result = evaluate_detection(model, ds, detector=args.detector, progress=not args.no_progress, **_detector_kwargs(args),
                                     **_consensus_kwargs(args))
         per_image = result.pop("per_image", None)

@@ -136,7 +136,9 @@ def evaluate_detection(
         ``{"task": "detection", "detector", "n_images", "accuracy", "seconds_per_image",
         "per_image": [{"image_id", "success", "score", "top1", "seconds"}, ...]}``; with a
         detector's ``consensus``, also ``accuracy_score_top1`` and each image's
-        ``success_score_top1``: those of the highest-scoring candidate of the same run.
+        ``success_score_top1``: those of the highest-scoring candidate of the same run. An image
+        without a grasp rectangle counts as a miss, and a :class:`~dlsr_torch.errors.DataWarning`
+        counts them.
     """
     from dlsr_torch.detection.consensus import score_top1_corners
 
@@ -153,8 +155,11 @@ def evaluate_detection(
 
         it = tqdm(idx, desc=f"{detector} detection", unit="img")
     per_image = []
+    unlabelled = []
     for i in it:
         sample = dataset[i]
+        if sample.positives.shape[0] == 0:
+            unlabelled.append(getattr(sample, "image_id", str(i)))
         t = time.perf_counter()
         d = det.detect(sample)
         seconds = time.perf_counter() - t
@@ -166,6 +171,13 @@ def evaluate_detection(
             per_image[-1]["success_score_top1"] = detection_success(score_top1_corners(d), sample.positives)
         if keep_detections:
             per_image[-1]["detections"] = d
+    if unlabelled:
+        import warnings
+
+        from dlsr_torch.errors import DataWarning
+
+        warnings.warn(f"{len(unlabelled)} of {len(per_image)} image(s) have no grasp rectangle and count as misses "
+                      f"({', '.join(unlabelled[:10])}{' ...' if len(unlabelled) > 10 else ''})", DataWarning, stacklevel=2)
     n = len(per_image)
     out = {
         "task": "detection",

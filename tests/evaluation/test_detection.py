@@ -39,6 +39,18 @@ def test_evaluate_detection_keys(tiny_model, tiny_dataset):
         evaluate_detection(tiny_model, tiny_dataset, "slow", indices=[5])
 
 
+def test_images_without_grasps_count_as_misses_and_are_counted(tiny_model, tiny_dataset):
+    import dataclasses
+
+    from dlsr_torch.errors import DataWarning
+
+    s = tiny_dataset[5]
+    samples = [dataclasses.replace(s, positives=s.positives[:0]), tiny_dataset[6]]
+    with pytest.warns(DataWarning, match=rf"1 of 2 image\(s\) have no grasp rectangle and count as misses \({s.image_id}\)"):
+        res = evaluate_detection(tiny_model, samples, "fast", progress=False, **COARSE)
+    assert res["per_image"][0]["success"] is False and res["n_images"] == 2
+
+
 @pytest.mark.slow  # 4 dictionary fits + 8 detections: ~2 min on a loaded 2-core machine
 def test_detection_cv_resume_equals_uninterrupted(tiny_dataset, tmp_path):
     kw = dict(split="image", n_folds=2, detector="exact", seed=0, progress=False, max_test_images=2, detector_kwargs=COARSE)
