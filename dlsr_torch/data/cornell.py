@@ -73,6 +73,19 @@ class GraspSample:
     negatives_path: Path
 
 
+def _png_size(path: Path) -> tuple[int, int] | None:
+    """``(width, height)`` from a PNG's IHDR chunk (the first 24 bytes), without decoding it;
+    None when the file is not a readable PNG (reading the image then raises, naming it)."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(24)
+    except OSError:
+        return None
+    if len(head) < 24 or head[:8] != b"\x89PNG\r\n\x1a\n" or head[12:16] != b"IHDR":
+        return None
+    return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+
+
 class CornellDataset(Dataset):
     """Lazy dataset over a Cornell-layout folder; items are :class:`GraspSample`.
 
@@ -158,6 +171,15 @@ class CornellDataset(Dataset):
                     stats.append(RectangleStats(path=str(path), missing=True))
                     continue
                 rects, s = read_rectangles(path, tolerance=tolerance, warn=False)
+                size = _png_size(folder / f"pcd{image_id}r.png")
+                if size is not None and rects.shape[0]:
+                    # a rectangle whose centre is off the image crops padding alone: dropped, counted
+                    c = rects.mean(dim=1)
+                    inside = (c[:, 0] >= 0) & (c[:, 0] < size[0]) & (c[:, 1] >= 0) & (c[:, 1] < size[1])
+                    if not bool(inside.all()):
+                        s.n_outside = int((~inside).sum())
+                        s.n_kept -= s.n_outside
+                        rects = rects[inside]
                 store.append(rects)
                 stats.append(s)
         self._stats = stats
@@ -223,7 +245,7 @@ class CornellDataset(Dataset):
 
         Returns:
             ``n_images``, ``n_positive``, ``n_negative`` (kept rectangles), ``n_dropped``
-            (rectangles with NaN corners, or no convex quadrilateral) and ``n_objects`` (distinct object ids; None without a
+            (rectangles with NaN corners, no convex quadrilateral, or the centre off the image) and ``n_objects`` (distinct object ids; None without a
             mapping). Rectangles kept although not rectangular are counted by
             :meth:`rectangle_stats`.
         """
@@ -232,7 +254,7 @@ class CornellDataset(Dataset):
             "n_images": len(self._ids),
             "n_positive": sum(int(p.shape[0]) for p in self._positives),
             "n_negative": sum(int(n.shape[0]) for n in self._negatives),
-            "n_dropped": sum(s.n_nan + s.n_unscorable for s in self._stats),
+            "n_dropped": sum(s.n_nan + s.n_unscorable + s.n_outside for s in self._stats),
             "n_objects": len({o for o, _ in self._objects}) if has_mapping else None,
         }
 

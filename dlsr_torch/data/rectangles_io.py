@@ -65,6 +65,8 @@ class RectangleStats:
         unscorable_lines: the first line of each of those rectangles in the file.
         missing: the file does not exist (:class:`~dlsr_torch.data.CornellDataset` reads it as
             no rectangles).
+        n_outside: rectangles :class:`~dlsr_torch.data.CornellDataset` dropped because their
+            centre lies off the image (they would crop padding alone).
     """
 
     path: str
@@ -74,6 +76,7 @@ class RectangleStats:
     n_unscorable: int = 0
     unscorable_lines: tuple[int, ...] = ()
     missing: bool = False
+    n_outside: int = 0
 
 
 def _parse_float(token: str) -> float | None:
@@ -173,6 +176,11 @@ def dropped_rectangles_message(stats: list[RectangleStats], tolerance: float = R
             f"{total} rectangle{'s' if total != 1 else ''} dropped: no convex quadrilateral (zero or "
             f"overflowing area, or corners out of order; {listing})"
         )
+    off = [(Path(s.path).name, s.n_outside) for s in stats if s.n_outside]
+    if off:
+        total = sum(n for _, n in off)
+        listing = ", ".join(f"{name}: {n}" for name, n in off)
+        parts.append(f"{total} rectangle{'s' if total != 1 else ''} with the centre off the image dropped ({listing})")
     bad = [(Path(s.path).name, s.n_not_rectangular) for s in stats if s.n_not_rectangular]
     if bad:
         total = sum(n for _, n in bad)

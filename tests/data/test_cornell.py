@@ -213,3 +213,13 @@ def test_index_errors(tmp_path):
     with pytest.raises(KeyError, match="'0999' is not in the dataset"):
         ds.index_of("0999")
     assert ds.index_of("0101") == 1
+
+
+def test_rectangles_off_the_image_are_dropped_and_counted(tmp_path):
+    root = make_root(tmp_path)
+    before = CornellDataset(root).rectangles(1)[0]
+    f = root / "01" / "pcd0101cpos.txt"
+    f.write_text(f.read_text() + "-300 -300\n-260 -300\n-260 -280\n-300 -280\n")  # wholly off the image
+    with pytest.warns(DroppedRectangleWarning, match=r"1 rectangle with the centre off the image dropped \(pcd0101cpos.txt: 1\)"):
+        ds = CornellDataset(root)
+    assert torch.equal(ds.rectangles(1)[0], before) and ds.summary()["n_dropped"] == 1
