@@ -136,9 +136,9 @@ def _check_rectangles(corners: torch.Tensor, name: str) -> None:
     degenerate, concave = unscorable_quadrilaterals(corners)
     if bool(degenerate.any()):
         raise ValueError(
-            f"{name} has zero-area (degenerate) rectangles, or corners so large their area "
-            f"overflows, at indices {listed(degenerate)}; "
-            "all four corners must span a rectangle of positive width and height"
+            f"{name} has zero-area (degenerate) rectangles at indices {listed(degenerate)} (corners "
+            "repeated or on a line, a symmetric bow-tie whose corners are out of order, or corners so "
+            "large their area overflows); all four corners must span a rectangle of positive width and height"
         )
     if bool(concave.any()):
         raise ValueError(
