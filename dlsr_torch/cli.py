@@ -208,9 +208,8 @@ def train_recognizer(data: str, config, *, progress: bool = True, depth_source: 
     here because the training crops are; :func:`cmd_train` saves it and puts its folder there."""
     from dlsr_torch.data import CornellDataset
     from dlsr_torch.crops import n_copies
-    from dlsr_torch.pipeline import GraspRecognizer, labelled_crops
-
     from dlsr_torch.errors import DataFormatError
+    from dlsr_torch.pipeline import GraspRecognizer, labelled_crops
 
     t0 = time.perf_counter()
     ds = CornellDataset(data, depth_source=depth_source)
@@ -401,10 +400,9 @@ def _add_detection_args(p: argparse.ArgumentParser) -> None:
 
 def cmd_detect(args: argparse.Namespace) -> int:
     from dlsr_torch.data import check_depth_values, read_depth_tiff, read_pcd, read_rgb
+    from dlsr_torch.errors import ConfigError
     from dlsr_torch.io import load_model
     from dlsr_torch.viz import draw_grasps, save_png
-
-    from dlsr_torch.errors import ConfigError
 
     if Path(args.out).suffix.lower() != ".png" or Path(args.out).is_dir():
         raise ConfigError(f"--out {args.out}: the overlay is written as PNG; name a file ending in .png")

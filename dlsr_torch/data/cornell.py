@@ -38,8 +38,9 @@ from dlsr_torch.errors import ConfigError, DataFormatError, DataWarning, Dropped
 __all__ = ["GraspSample", "CornellDataset", "DepthSource"]
 
 DepthSource = Literal["auto", "tiff", "pcd"]
-_RGB_NAME = re.compile(r"^pcd(\d{4})r\.png$")
-_OTHER_NAME = re.compile(r"^pcd(\d{4})(?:cpos\.txt|cneg\.txt|d\.tiff|\.txt)$")
+#: the files of one Cornell image: ``pcdXXXX`` + ``r.png`` (RGB), ``cpos.txt`` / ``cneg.txt``
+#: (rectangles), ``d.tiff`` (depth) or ``.txt`` (point cloud); group 1 the id, group 2 the kind
+CORNELL_FILE_NAME = re.compile(r"^pcd(\d{4})(r\.png|cpos\.txt|cneg\.txt|d\.tiff|\.txt)$")
 
 
 @dataclass
@@ -130,11 +131,11 @@ class CornellDataset(Dataset):
         others: dict[str, Path] = {}  # an image's other files, to find those without an RGB image
         for folder in [self.root, *sorted(p for p in self.root.iterdir() if p.is_dir())]:
             for entry in folder.iterdir():
-                match = _RGB_NAME.match(entry.name)
+                match = CORNELL_FILE_NAME.match(entry.name)
                 if match is None:
-                    other = _OTHER_NAME.match(entry.name)
-                    if other is not None:
-                        others.setdefault(other.group(1), entry)
+                    continue
+                if match.group(2) != "r.png":
+                    others.setdefault(match.group(1), entry)
                     continue
                 image_id = match.group(1)
                 if image_id in found:

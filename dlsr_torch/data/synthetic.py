@@ -38,7 +38,6 @@ from __future__ import annotations
 import functools
 import math
 import os
-import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal, Sequence
@@ -47,6 +46,7 @@ import cv2
 import numpy as np
 import torch
 
+from dlsr_torch.data.cornell import CORNELL_FILE_NAME
 from dlsr_torch.data.images import write_depth_tiff, write_rgb
 from dlsr_torch.data.mapping import write_object_mapping
 from dlsr_torch.data.pcd import write_pcd
@@ -539,7 +539,7 @@ def _check_nothing_left_behind(root: Path, ids: list[str], depth_format: str) ->
     stale = []
     for folder in [root, *sorted(p for p in root.iterdir() if p.is_dir())]:
         for entry in sorted(folder.iterdir()):
-            if re.match(r"^pcd\d{4}(r\.png|cpos\.txt|cneg\.txt|d\.tiff|\.txt)$", entry.name) and entry.name not in written:
+            if CORNELL_FILE_NAME.match(entry.name) and entry.name not in written:
                 stale.append(entry)
     if stale:
         shown = ", ".join(str(p.relative_to(root)) for p in stale[:5]) + (" ..." if len(stale) > 5 else "")
