@@ -77,20 +77,23 @@ def depth_from_array(depth: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
 PLAUSIBLE_MEDIAN_DEPTH = (0.1, 20.0)
 
 
-def check_depth_values(depth: torch.Tensor, mask: torch.Tensor, path: str | os.PathLike | None = None) -> None:
+def check_depth_values(depth: torch.Tensor, mask: torch.Tensor, path: str | os.PathLike | None = None, *,
+                       name: str | None = None) -> None:
     """Refuse a depth image that holds no valid depth, or whose units cannot be metres.
 
     Args:
         depth: ``(H, W)`` float depth (metres expected).
         mask: ``(H, W)`` bool, True where valid.
         path: the file, named in the error (None for arrays).
+        name: what the message calls the depth (default ``"depth file"``, or ``"depth"``
+            without ``path``), e.g. ``"image 0101's depth"``.
 
     Raises:
         DataFormatError: no valid pixel (every one 0, negative, NaN or inf), or a median valid
             depth outside :data:`PLAUSIBLE_MEDIAN_DEPTH` (the message gives it and the likely
             unit mistake).
     """
-    what = "depth" if path is None else "depth file"
+    what = name or ("depth" if path is None else "depth file")
     valid = mask & torch.isfinite(depth) & (depth > 0)
     n = int(valid.sum())
     if n == 0:

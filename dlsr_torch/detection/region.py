@@ -61,7 +61,7 @@ import torch
 import torch.nn.functional as F
 
 from dlsr_torch._threads import single_threaded
-from dlsr_torch.data.images import PLAUSIBLE_MEDIAN_DEPTH
+from dlsr_torch.data.images import check_depth_values
 from dlsr_torch.detection.integral import box_any
 from dlsr_torch.errors import DLSRWarning, DTypeError, ShapeError, check_same_device, check_shape
 
@@ -460,8 +460,8 @@ def search_region(
         ShapeError: ``depth`` not 2-D, ``depth_mask`` of another shape.
         DTypeError: ``depth`` not float32/float64 or ``depth_mask`` not bool.
         ValueError: no valid depth (>= 0.2 m, finite, in the mask) at all, a median valid depth
-            that cannot be metres (:data:`dlsr_torch.data.images.PLAUSIBLE_MEDIAN_DEPTH`), or bad
-            parameters.
+            that cannot be metres (:func:`dlsr_torch.data.images.check_depth_values`, a
+            DataFormatError), or bad parameters.
     """
     from dlsr_torch.channels.normals import depth_to_points, resolve_intrinsics
 
@@ -499,12 +499,7 @@ def search_region(
     valid = depth_mask & torch.isfinite(d) & (d >= MIN_VALID_DEPTH)
     if not bool(valid.any()):
         raise ValueError(f"{where} has no valid depth (no finite depth >= {MIN_VALID_DEPTH} m inside depth_mask); cannot find the table")
-    median = float(d[valid].median())
-    if not PLAUSIBLE_MEDIAN_DEPTH[0] <= median <= PLAUSIBLE_MEDIAN_DEPTH[1]:
-        raise ValueError(
-            f"{where} has a median valid depth of {median:g}, implausible in metres (expected "
-            f"{PLAUSIBLE_MEDIAN_DEPTH[0]:g}-{PLAUSIBLE_MEDIAN_DEPTH[1]:g}); depth must be in metres"
-        )
+    check_depth_values(d, valid, name=f"the depth of {where}")  # units: metres, or a clear error
     intr = resolve_intrinsics(intrinsics, height, width)
     nan_plane = torch.full((4,), float("nan"), dtype=torch.float64, device=depth.device)
     empty = torch.zeros_like(valid)
