@@ -286,7 +286,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
         model = load_model(args.model)
         ds = CornellDataset(args.data, depth_source=args.depth_source)
-        if all(ds.rectangles(i)[0].shape[0] == 0 for i in range(len(ds))):
+        if ds.summary()["n_positive"] == 0:
             raise DataFormatError("no image has a grasp rectangle (pcdXXXXcpos.txt): detection accuracy is undefined", ds.root)
         result = evaluate_detection(model, ds, detector=args.detector, progress=not args.no_progress, **_detector_kwargs(args),
                                     **_consensus_kwargs(args))

@@ -164,6 +164,7 @@ class CornellDataset(Dataset):
         self._negatives: list[torch.Tensor] = []
         missing: list[str] = []
         for image_id, folder in zip(self._ids, self._folders):
+            size = _png_size(found[image_id])  # (W, H) from the header, once per image
             for kind, store in (("cpos", self._positives), ("cneg", self._negatives)):
                 path = folder / f"pcd{image_id}{kind}.txt"
                 if not path.exists():  # no labels of this kind: counted, read as none
@@ -172,7 +173,6 @@ class CornellDataset(Dataset):
                     stats.append(RectangleStats(path=str(path), missing=True))
                     continue
                 rects, s = read_rectangles(path, tolerance=tolerance, warn=False)
-                size = _png_size(folder / f"pcd{image_id}r.png")
                 if size is not None and rects.shape[0]:
                     # a rectangle whose centre is off the image crops padding alone: dropped, counted
                     c = rects.mean(dim=1)
