@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 import torch
+from torch.utils.data import Subset
 
 from dlsr_torch.evaluation._checkpoint import data_fingerprint, fold_bar, pending_folds, resume_folds, write_checkpoint
 from dlsr_torch.errors import ConfigError
@@ -256,7 +257,7 @@ def fit_detection_model(
 
         # read on access, one image at a time: a list of all of them would hold ~2.4 MB per
         # 640 x 480 image (1.7 GB for the training part of the full 885-image set) every fold
-        train_samples = _LazySamples(dataset, train_indices)
+        train_samples = Subset(dataset, [int(i) for i in train_indices])
         for source, per_image in (("random", hard_negatives), ("detector", detector_negatives)):
             if per_image:
                 det_kw = {k: v for k, v in kwargs.items() if k != "top_k"}
@@ -274,21 +275,6 @@ def fit_detection_model(
                 mined[source] = info
     kwargs.update(cascade)
     return model, kwargs, mined
-
-
-class _LazySamples(Sequence):
-    """``dataset[indices[i]]`` on access: a sequence of samples read one at a time."""
-
-    def __init__(self, dataset, indices):
-        self.dataset, self.indices = dataset, [int(i) for i in indices]
-
-    def __len__(self) -> int:
-        return len(self.indices)
-
-    def __getitem__(self, i):
-        if isinstance(i, slice):
-            return [self.dataset[j] for j in self.indices[i]]
-        return self.dataset[self.indices[i]]
 
 
 def detection_cross_validation(

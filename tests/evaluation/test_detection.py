@@ -237,17 +237,34 @@ def test_detection_cv_mines_a_lars_model_through_its_cascade(tiny_dataset, monke
         detection_cross_validation(tiny_dataset, lars, proposals=30, hard_negatives=3, mine_top=-1, **kw)
 
 
-def test_training_samples_for_mining_are_read_one_at_a_time():
-    from dlsr_torch.evaluation.detection import _LazySamples
+def test_mining_reads_a_sequence_of_samples_one_at_a_time(tiny_model, tiny_dataset):
+    # detection CV hands the mining a Subset of the dataset: it must read each image when it
+    # gets to it, not copy them all into a list first (~2.4 MB per 640 x 480 image)
+    import copy
+    import gc
+    import weakref
 
-    class Counting:
-        reads = 0
+    from torch.utils.data import Subset
+
+    from dlsr_torch.detection.mining import fit_with_hard_negatives
+    from dlsr_torch.pipeline import labelled_crops
+
+    class Tracked:
+        def __init__(self):
+            self.refs, self.most_alive = [], 0
+
+        def __len__(self):
+            return len(tiny_dataset)
 
         def __getitem__(self, i):
-            Counting.reads += 1
-            return f"sample {i}"
+            gc.collect()
+            self.most_alive = max(self.most_alive, sum(r() is not None for r in self.refs))
+            sample = copy.copy(tiny_dataset[i])
+            self.refs.append(weakref.ref(sample))
+            return sample
 
-    seq = _LazySamples(Counting(), [4, 2, 7])
-    assert len(seq) == 3 and Counting.reads == 0  # nothing read up front
-    assert list(seq) == ["sample 4", "sample 2", "sample 7"] and Counting.reads == 3
-    assert seq[1] == "sample 2" and seq[1:] == ["sample 2", "sample 7"]
+    data = Tracked()
+    crops, mask, labels, _ = labelled_crops(tiny_dataset[i] for i in range(4))
+    fit_with_hard_negatives(copy.deepcopy(tiny_model), crops, mask, labels, Subset(data, [0, 1, 2, 3]), per_image=2)
+    assert len(data.refs) == 4  # every image read once
+    assert data.most_alive <= 1  # and at most the one before still held while the next is read
