@@ -92,6 +92,7 @@ from torch import nn
 from dlsr_torch.detection.candidates import DEFAULT_TOP_K
 from dlsr_torch.detection.consensus import DEFAULT_TEMPERATURE, check_consensus, rank_with_consensus
 from dlsr_torch.detection.integral import box_any, quadrant_window_sums
+from dlsr_torch.detection.prior import check_size_prior
 from dlsr_torch.detection.types import Detections
 from dlsr_torch.errors import ConfigError, DTypeError, check_shape
 
@@ -310,6 +311,7 @@ class FastDetector(nn.Module):
             raise ConfigError(f"min_spacing must be a number >= 0 (pixels), got {min_spacing!r}")
         self.min_spacing = float(min_spacing)
         self.size_prior = size_prior
+        check_size_prior(size_prior, self.sizes)
         from dlsr_torch.detection.scorer import QuadrantScoreNet, default_compile, resolve_precision
 
         if compile is not None and not isinstance(compile, bool):

@@ -27,7 +27,7 @@ import torch
 
 from dlsr_torch.errors import ConfigError, check_shape
 
-__all__ = ["SizePrior"]
+__all__ = ["SizePrior", "check_size_prior"]
 
 
 @dataclass
@@ -110,6 +110,31 @@ class SizePrior:
         table = self.log_ratio.to(rects.device)
         return self.weight * table[_nearest(grid, r[:, 3]), _nearest(grid, r[:, 4])]
 
+    def check_sizes(self, sizes: Sequence[float]) -> None:
+        """Refuse candidate sides the prior cannot speak for.
+
+        :meth:`__call__` gives a side the value of the nearest fitted one, which is right within
+        half a grid step of the fitted range and meaningless beyond it (a 5000 px side would get
+        the 90 px value). So every side must lie within half a step of ``[sizes[0], sizes[-1]]``
+        (the end gaps; half the side itself for a one-size prior).
+
+        Raises:
+            ConfigError: a side outside that range (names it and the fitted sides).
+        """
+        lo, hi = float(self.sizes[0]), float(self.sizes[-1])
+        if len(self.sizes) > 1:
+            lo_gap, hi_gap = float(self.sizes[1]) - lo, hi - float(self.sizes[-2])
+        else:
+            lo_gap = hi_gap = lo
+        outside = [s for s in sizes if not (lo - 0.5 * lo_gap <= float(s) <= hi + 0.5 * hi_gap)]
+        if outside:
+            raise ConfigError(
+                f"candidate side(s) {', '.join(f'{float(s):g}' for s in outside)} px lie outside the size prior's "
+                f"fitted sides {list(self.sizes)} (beyond half a step of {lo:g}..{hi:g} px, where it would "
+                "only repeat its end values); fit the prior on this grid (SizePrior.fit(..., sizes=...)) "
+                "or detect without it"
+            )
+
     def to_dict(self) -> dict:
         return {"sizes": list(self.sizes), "log_ratio": self.log_ratio.tolist(), "weight": self.weight}
 
@@ -122,6 +147,13 @@ class SizePrior:
 
     def with_weight(self, weight: float) -> "SizePrior":
         return SizePrior(self.sizes, self.log_ratio, float(weight))
+
+
+def check_size_prior(size_prior, sizes: Sequence[float]) -> None:
+    """A detector's check of its ``size_prior`` against its grid's ``sizes``
+    (:meth:`SizePrior.check_sizes`); None, or a prior of another kind, is not checked."""
+    if size_prior is not None and hasattr(size_prior, "check_sizes"):
+        size_prior.check_sizes(sizes)
 
 
 def _nearest(grid: torch.Tensor, values: torch.Tensor) -> torch.Tensor:

@@ -61,6 +61,26 @@ def test_detectors_add_the_prior_to_their_scores(tiny_model, tiny_dataset):
             assert b[r] == pytest.approx(s + float(prior(torch.tensor([r], dtype=torch.float64))[0]), abs=1e-6)
 
 
+def test_detectors_refuse_sides_the_prior_was_not_fitted_for(tiny_model):
+    from dlsr_torch.detection.exact import ExactDetector
+    from dlsr_torch.detection.fast import FastDetector
+
+    prior = SizePrior.fit([_corners([[0, 0, 0, 30, 20]])], sizes=range(10, 91, 10))
+    prior.check_sizes([5, 10, 50, 90, 95])  # within half a step of 10..90: the end values are right
+    for bad in ([4.9, 20], [20, 95.5], [5000]):
+        with pytest.raises(ConfigError, match=f"{bad[-1] if bad[-1] > 90 else bad[0]:g} px lie outside the size prior"):
+            prior.check_sizes(bad)
+    one = SizePrior.fit([_corners([[0, 0, 0, 40, 40]])], sizes=[40])
+    one.check_sizes([20, 60])
+    with pytest.raises(ConfigError, match="61 px"):
+        one.check_sizes([61])
+    for cls in (ExactDetector, FastDetector):
+        with pytest.raises(ConfigError, match="5000 px lie outside"):
+            cls(tiny_model, sizes=[20, 5000], size_prior=prior)
+        cls(tiny_model, sizes=[20, 5000])  # no prior: any side
+        cls(tiny_model, sizes=[20, 90], size_prior=prior)
+
+
 def test_prior_from_dataset_reads_the_labels_either_way(tiny_dataset):
     want = SizePrior.fit([tiny_dataset.rectangles(i)[0] for i in (1, 3, 4)])
     got = SizePrior.from_dataset(tiny_dataset, [1, 3, 4])
