@@ -5,6 +5,8 @@ Each public coder calls these once; the kernels behind them do not re-check.
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from dlsr_torch.errors import ConfigError, DTypeError, ShapeError, check_float, check_same_device, check_shape
@@ -51,15 +53,24 @@ def check_codes_input(x: torch.Tensor, dictionary: torch.Tensor, mask: torch.Ten
 
 
 def _check_finite(name: str, t: torch.Tensor) -> None:
-    # Fast path: NaN and inf propagate into the sum, which is one cheap reduction; only when the
-    # sum is not finite (a NaN/inf entry, or an overflow of huge values) are entries counted.
-    if bool(torch.isfinite(t.sum())):
+    # One reduction: NaN and inf propagate into the largest magnitude; only when it is not
+    # finite are the bad entries counted. Finite entries so large that a squared norm of a row
+    # overflows (about 1e17 in float32 for P = 288, 1e152 in float64) are refused as well: every
+    # coder forms x·d and ‖x‖², which would turn them into inf and NaN codes.
+    if t.numel() == 0:
         return
-    bad = int((~torch.isfinite(t)).sum())
-    if bad:
+    top = float(t.abs().amax())
+    if not math.isfinite(top):
+        bad = int((~torch.isfinite(t)).sum())
         raise ValueError(
             f"{name} has {bad} NaN/inf entries; missing values must come as a mask "
             "(use masked_omp with mask=False there), never as NaN"
+        )
+    limit = math.sqrt(torch.finfo(t.dtype).max / (16.0 * max(t.shape[-1], 1)))
+    if top > limit:
+        raise ValueError(
+            f"{name} has entries as large as {top:.3g}, beyond {limit:.3g}, where its squared row norms overflow "
+            f"{t.dtype}; standardize the patches first (the pipeline's patches are whitened, of order 1)"
         )
 
 
