@@ -132,7 +132,7 @@ class SizePrior:
                 f"candidate side(s) {', '.join(f'{float(s):g}' for s in outside)} px lie outside the size prior's "
                 f"fitted sides {list(self.sizes)} (beyond half a step of {lo:g}..{hi:g} px, where it would "
                 "only repeat its end values); fit the prior on this grid (SizePrior.fit(..., sizes=...)) "
-                "or detect without it"
+                "or detect without it (size_prior=None; on the command line, --size-prior 0)"
             )
 
     def to_dict(self) -> dict:
