@@ -364,6 +364,10 @@ def _detector_kwargs(args: argparse.Namespace) -> dict:
         if args.detector != "fast":
             raise SystemExit("--exact-band is an option of the fast detector (--detector fast); the exact detector masks the band itself")
         kw["exact_band"] = True
+    if getattr(args, "min_spacing", None):
+        if args.detector != "fast":
+            raise SystemExit("--min-spacing is an option of the fast detector (--detector fast); the exact detector codes every patch")
+        kw["min_spacing"] = args.min_spacing
     return kw
 
 
@@ -392,6 +396,9 @@ def _add_detection_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--exact-band", action="store_true",
                    help="fast detector: code the patches on the edge of a candidate's padding band with the band masked, as "
                         "the exact crop does (the exact scores at the snapped centres; about 5x the positions coded)")
+    p.add_argument("--min-spacing", type=float, default=None,
+                   help="fast detector: on lattices finer than this many pixels (the small sides' maps), code only every "
+                        "m-th position along each axis, standing for its m x m cell (an approximation; default 0: every position)")
     p.add_argument("--consensus", type=int, default=DEFAULT_CONSENSUS_TOP,
                    help="detection: re-rank the best N candidates by expected rectangle-metric success (0: by score alone)")
     p.add_argument("--consensus-temperature", type=float, default=DEFAULT_TEMPERATURE,
@@ -428,7 +435,7 @@ def cmd_detect(args: argparse.Namespace) -> int:
                "top_k": [{"rank": i + 1, "score": float(s), "rect": r, "corners": c}
                          for i, (s, r, c) in enumerate(zip(det.scores.tolist(), det.rects.tolist(), det.corners.tolist()))]}
     if args.detector == "fast":  # what the fast detector coded
-        payload.update(exact_band=det.info["exact_band"], n_positions=det.info["n_positions"], gflop=det.info["gflop"])
+        payload.update(exact_band=det.info["exact_band"], min_spacing=det.info["min_spacing"], n_positions=det.info["n_positions"], gflop=det.info["gflop"])
     if det.info.get("proposals"):  # a cascade: ranked by the proposal model, the best re-scored with the model
         payload.update(proposals=det.info["proposals"], rescored=det.info["rescored"])
     if "consensus" in det.info:

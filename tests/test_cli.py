@@ -145,6 +145,15 @@ def test_detection_verbs_keep_their_contract(tmp_path, capsys):
     with pytest.raises(SystemExit, match="--exact-band is an option of the fast detector"):
         _run(["detect", "--model", tmp_path / "m", "--rgb", d / "pcd0100r.png", "--depth", d / "pcd0100d.tiff",
               "--out", tmp_path / "ob.png", "--detector", "exact", "--exact-band", *grid], capsys)
+    # 20 px sides: lattices of 0.83 px, so --min-spacing 2 codes every 2nd position along each axis
+    rc, _, _ = _run(["detect", "--model", tmp_path / "m", "--rgb", d / "pcd0100r.png", "--depth", d / "pcd0100d.tiff",
+                     "--out", tmp_path / "om.png", "--json", tmp_path / "dm.json", "--top-k", 3, "--min-spacing", 2, *grid], capsys)
+    coarse = json.loads((tmp_path / "dm.json").read_text())
+    assert rc == 0 and coarse["min_spacing"] == 2.0 and det["min_spacing"] == 0.0
+    assert coarse["n_positions"] < det["n_positions"] and coarse["n_candidates"] == det["n_candidates"]
+    with pytest.raises(SystemExit, match="--min-spacing is an option of the fast detector"):
+        _run(["detect", "--model", tmp_path / "m", "--rgb", d / "pcd0100r.png", "--depth", d / "pcd0100d.tiff",
+              "--out", tmp_path / "om.png", "--detector", "exact", "--min-spacing", 2, *grid], capsys)
     rc, _, _ = _run(["cv", "--task", "detection", "--data", root, "--config", cfg, "--split", "image", "--folds", 2,
                      "--detector", "fast", "--max-test-images", 1, "--json", tmp_path / "cv.json", "--no-progress", "--top-k", 2, *grid],
                     capsys)

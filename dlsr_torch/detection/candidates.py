@@ -34,7 +34,7 @@ import torch
 
 from dlsr_torch.errors import ConfigError, ShapeError
 
-__all__ = ["DEFAULT_SIZES", "DEFAULT_ANGLES_DEG", "DEFAULT_TOP_K", "GridShape", "grid_centres", "grid_shape", "candidate_grid", "unravel_candidates"]
+__all__ = ["DEFAULT_SIZES", "DEFAULT_ANGLES_DEG", "DEFAULT_TOP_K", "GridShape", "check_grid_values", "grid_centres", "grid_shape", "candidate_grid", "unravel_candidates"]
 
 #: rectangle sides (pixels) of the paper's grid: 10 to 90 in steps of 10
 DEFAULT_SIZES = tuple(range(10, 91, 10))
@@ -68,7 +68,13 @@ def _box_of(region) -> tuple[tuple[int, int, int, int], torch.Tensor | None]:
     return tuple(int(v) for v in box), getattr(region, "centre_mask", None)  # type: ignore[return-value]
 
 
-def _check_values(sizes: Sequence[float], angles_deg: Sequence[float], stride: int) -> None:
+def check_grid_values(sizes: Sequence[float], angles_deg: Sequence[float], stride: int) -> None:
+    """Check a candidate grid's values (the detectors call it when built, before anything reads them).
+
+    Raises:
+        ConfigError: a stride that is not a positive int; no sizes, or one not a positive finite
+            length, or listed twice; no angles, or one not finite, or two equal modulo 180 deg.
+    """
     if isinstance(stride, bool) or not isinstance(stride, int) or stride < 1:
         raise ConfigError(f"stride must be a positive integer (pixels), got {stride!r}")
     if len(sizes) == 0 or any(not (float(s) > 0 and math.isfinite(float(s))) for s in sizes):
@@ -131,7 +137,7 @@ def grid_shape(
     centre_mask: torch.Tensor | None = None,
 ) -> GridShape:
     """``(n_centres, n_angles, n_widths, n_heights)`` of :func:`candidate_grid` with the same arguments."""
-    _check_values(sizes, angles_deg, stride)
+    check_grid_values(sizes, angles_deg, stride)
     n_c = grid_centres(region, stride=stride, centre_mask=centre_mask).shape[0]
     return GridShape(n_c, len(angles_deg), len(sizes), len(sizes))
 
@@ -172,7 +178,7 @@ def candidate_grid(
         ValueError: empty box, bad stride/sizes/angles, or no centre left (every grid centre
             off the centre mask): the grid would be empty.
     """
-    _check_values(sizes, angles_deg, stride)
+    check_grid_values(sizes, angles_deg, stride)
     centres = grid_centres(region, stride=stride, centre_mask=centre_mask)
     n_c = centres.shape[0]
     if n_c == 0:

@@ -38,7 +38,7 @@ from typing import Any, Sequence
 
 import torch
 
-from dlsr_torch.detection.candidates import DEFAULT_ANGLES_DEG, DEFAULT_SIZES, DEFAULT_TOP_K, candidate_grid
+from dlsr_torch.detection.candidates import DEFAULT_ANGLES_DEG, DEFAULT_SIZES, DEFAULT_TOP_K, candidate_grid, check_grid_values
 from dlsr_torch.detection.consensus import DEFAULT_TEMPERATURE, check_consensus, rank_with_consensus
 from dlsr_torch.detection.prior import check_size_prior
 from dlsr_torch.detection.region import search_region
@@ -139,6 +139,7 @@ class ExactDetector:
         self.intrinsics = intrinsics
         self.progress = progress
         self.size_prior = size_prior
+        check_grid_values(self.sizes, self.angles_deg, self.stride)  # before the prior reads the sizes
         check_size_prior(size_prior, self.sizes)
         self.consensus, self.consensus_temperature = consensus, float(consensus_temperature)
         self.share_crops = bool(share_crops)

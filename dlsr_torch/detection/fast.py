@@ -89,7 +89,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from dlsr_torch.detection.candidates import DEFAULT_TOP_K
+from dlsr_torch.detection.candidates import DEFAULT_TOP_K, check_grid_values
 from dlsr_torch.detection.consensus import DEFAULT_TEMPERATURE, check_consensus, rank_with_consensus
 from dlsr_torch.detection.integral import box_any, quadrant_window_sums
 from dlsr_torch.detection.prior import check_size_prior
@@ -311,6 +311,7 @@ class FastDetector(nn.Module):
             raise ConfigError(f"min_spacing must be a number >= 0 (pixels), got {min_spacing!r}")
         self.min_spacing = float(min_spacing)
         self.size_prior = size_prior
+        check_grid_values(self.sizes, self.angles_deg, self.stride)  # before the prior reads the sizes
         check_size_prior(size_prior, self.sizes)
         from dlsr_torch.detection.scorer import QuadrantScoreNet, default_compile, resolve_precision
 
@@ -740,6 +741,7 @@ class FastDetector(nn.Module):
                 "n_positions": info["n_positions"],
                 "rescored": n_rescored,
                 "exact_band": self.exact_band and self._matmul_path(),
+                "min_spacing": self.min_spacing,
                 "proposals": self.coder_name if self.proposals is not None else None,
                 "max_snap_px": float(snap.max()) if snap.numel() else 0.0,
                 "n_candidates": int(rects.shape[0]),

@@ -9,8 +9,10 @@ fast detector (paper grid: stride 10 px, sides 10..90 px, angles every 15 deg) f
 of every test image. Each run checkpoints per fold in ``results/table2/`` and resumes.
 
 With ``--exact-band`` the fast detector codes the patches on the edge of each candidate's padding
-band with the band masked (``FastDetector(exact_band=True)``), in checkpoints and a section of
-their own.
+band with the band masked (``FastDetector(exact_band=True)``), and with ``--min-spacing M`` it
+codes every m-th position of lattices finer than ``M`` px (``FastDetector(min_spacing=M)``), each
+in checkpoints and a section of their own. The models do not depend on the detector, so such a
+run is compared image by image with the default detector's run, as far as its checkpoint went.
 
 Combinations coded by LARS would run the library's LARS solver at every map position
 (2-4 M per image, ~2k patches/s): they are listed as not run.
@@ -57,11 +59,12 @@ def _ckpt(out: Path, name: str, split: str, prior: bool, det: int, pos: int, con
 
 
 def _cv_folds(ds, config, args, ckpt: Path, *, size_prior: float, detector_negatives: int, compute: bool,
-              detector_positives: int = 0, consensus: int = 0, exact_band: bool | None = None) -> list[dict]:
+              detector_positives: int = 0, consensus: int = 0, variant: bool = True) -> list[dict]:
     """The run's finished folds: computed (resuming from ``ckpt``), or with ``compute=False``
     only read back from ``ckpt`` (``stop_after=0``), whose settings must match the run's.
-    ``exact_band``: the fast detector's option (default: ``--exact-band``'s)."""
-    exact_band = args.exact_band if exact_band is None else exact_band
+    ``variant``: the fast detector with ``--exact-band`` and ``--min-spacing`` as given (False:
+    the default detector)."""
+    kwargs = _detector_variant(args) if variant else {}
     return detection_cross_validation(
         ds, config, split=args.split, n_folds=args.folds, detector="fast", seed=0, checkpoint=ckpt, progress=compute,
         proposals=args.proposals if config.coder in NOT_FAST else 0,
@@ -69,8 +72,27 @@ def _cv_folds(ds, config, args, ckpt: Path, *, size_prior: float, detector_negat
         hard_negatives=args.hard_negatives, size_prior=size_prior, detector_negatives=detector_negatives,
         detector_positives=detector_positives, stop_after=None if compute else 0,
         consensus=consensus, consensus_temperature=args.consensus_temperature if consensus else 1.0,
-        detector_kwargs={"exact_band": True} if exact_band else None,
+        detector_kwargs=kwargs or None,
     )["folds"]
+
+
+def _detector_variant(args) -> dict:
+    """The fast detector's options other than its defaults (``--exact-band``, ``--min-spacing``)."""
+    kwargs = {}
+    if args.exact_band:
+        kwargs["exact_band"] = True
+    if args.min_spacing:
+        kwargs["min_spacing"] = float(args.min_spacing)
+    return kwargs
+
+
+def _variant_suffix(args) -> str:
+    """The checkpoint-name suffix of the detector variant ('' for the default detector)."""
+    return ("_band" if args.exact_band else "") + (f"_ms{args.min_spacing:g}" if args.min_spacing else "")
+
+
+def _variant_words(args) -> str:
+    return " and ".join((["exact_band"] if args.exact_band else []) + ([f"min_spacing {args.min_spacing:g} px"] if args.min_spacing else []))
 
 
 def _other_row(what: str, folds: list[dict], n_folds: int) -> list[str]:
@@ -80,9 +102,9 @@ def _other_row(what: str, folds: list[dict], n_folds: int) -> list[str]:
             f"{statistics.fmean(f['seconds_per_image'] for f in folds):.1f}", f"{sum(f['seconds'] for f in folds):.0f}"]
 
 
-def _paired(band: list[dict], plain: list[dict]) -> str:
-    """Image by image, the top-1 of ``band`` (``--exact-band``) against ``plain`` (the default
-    band approximation), over the folds both runs finished."""
+def _paired(band: list[dict], plain: list[dict], words: str = "exact_band") -> str:
+    """Image by image, the top-1 of ``band`` (the detector variant ``words``: ``--exact-band``,
+    ``--min-spacing``) against ``plain`` (the default detector), over the folds both runs finished."""
     right = {}
     for run, folds in (("band", band), ("plain", plain)):
         for f in folds:
@@ -92,8 +114,8 @@ def _paired(band: list[dict], plain: list[dict]) -> str:
     n_band, n_plain = sum(r["band"] for r in both), sum(r["plain"] for r in both)
     only_band = sum(r["band"] and not r["plain"] for r in both)
     only_plain = sum(r["plain"] and not r["band"] for r in both)
-    return (f"on the {len(both)} test images both runs detected on, top-1 right {n_band} times with exact_band and {n_plain} "
-            f"with the default band approximation; right only with exact_band on {only_band}, only with the default on "
+    return (f"on the {len(both)} test images both runs detected on, top-1 right {n_band} times with {words} and {n_plain} "
+            f"with the default detector; right only with {words} on {only_band}, only with the default on "
             f"{only_plain}")
 
 
@@ -166,6 +188,9 @@ def main() -> None:
                     help="the fast detector codes the patches on the edge of a candidate's padding band with the band masked, as "
                          "the exact crop does (FastDetector(exact_band=True), 4-5x the detection time); checkpoints end in _band "
                          "and the section is one of its own")
+    ap.add_argument("--min-spacing", type=float, default=0.0,
+                    help="the fast detector codes every m-th position of lattices finer than this many pixels (FastDetector(min_spacing=...), "
+                         "an approximation); checkpoints end in _ms<M> and the section is one of its own (0: every position)")
     ap.add_argument("--proposals", type=int, default=0,
                     help="run the LARS / masked rows as a cascade: a proposal model ranks the grid, the model re-scores its "
                          "best N (at least --consensus); checkpoints end in _prop<N>")
@@ -218,8 +243,8 @@ def main() -> None:
                      args.consensus, args.consensus_temperature, args.rotated_negatives, augment)
         if config.coder in NOT_FAST:
             ckpt = ckpt.with_name(f"{ckpt.stem}_prop{args.proposals}{f'_mine{args.mine_top}' if args.mine_top else ''}.json")
-        if args.exact_band:
-            ckpt = ckpt.with_name(f"{ckpt.stem}_band.json")
+        if _variant_suffix(args):
+            ckpt = ckpt.with_name(f"{ckpt.stem}{_variant_suffix(args)}.json")
         folds = _cv_folds(ds, config, args, ckpt, size_prior=args.size_prior, detector_negatives=args.detector_negatives,
                           detector_positives=args.detector_positives, consensus=args.consensus, compute=not args.report_only)
         main_folds = folds
@@ -261,27 +286,29 @@ def main() -> None:
                 what.append(f"consensus over {cons}" if cons else "no consensus")
             path = _ckpt(out, name, args.split, prior, det, pos, cons, args.consensus_temperature, rot, aug)
             ablations.append((", ".join(what), prior, det, pos, cons, rot, aug,
-                              path.with_name(f"{path.stem}_band.json") if args.exact_band else path))
+                              path.with_name(f"{path.stem}{_variant_suffix(args)}.json")))
         for what, prior, det, pos, cons, rot, aug, path in ablations:
             folds = _cv_folds(ds, configs[rot, aug], args, path, size_prior=(args.size_prior or 1.0) if prior else 0.0,
                               detector_negatives=det, detector_positives=pos, consensus=cons, compute=False)
             if folds:
                 rows.append(_other_row(f"{label}, {what}", folds, args.folds))
-        if args.exact_band and main_folds:
+        if _variant_suffix(args) and main_folds:
             # the same run with the default band approximation, as far as its checkpoint went
             # (--report-only reads it): the same models, since the detector takes no part in the
             # training (hard negatives are mined by the model's own crop scores), so the images
             # compare one by one
-            plain = _cv_folds(ds, config, args, ckpt.with_name(ckpt.name.replace("_band.json", ".json")),
+            plain = _cv_folds(ds, config, args, ckpt.with_name(ckpt.name.replace(f"{_variant_suffix(args)}.json", ".json")),
                               size_prior=args.size_prior, detector_negatives=args.detector_negatives,
-                              detector_positives=args.detector_positives, consensus=args.consensus, compute=False, exact_band=False)
+                              detector_positives=args.detector_positives, consensus=args.consensus, compute=False, variant=False)
             if plain:
-                rows.append(_other_row(f"{label}, the default band approximation", plain, args.folds))
-                notes.append(f"{label}: {_paired(main_folds, plain)}")
+                rows.append(_other_row(f"{label}, the default detector", plain, args.folds))
+                notes.append(f"{label}: {_paired(main_folds, plain, _variant_words(args))}")
     head = (
         f"Top-1 detection accuracy, {args.split}-wise {args.folds}-fold CV on {len(ds)} real Cornell images, fast detector "
         + ("with `exact_band=True` (the patches on the edge of a candidate's padding band coded with the band masked, as the "
            "exact crop masks it, so its scores differ from the exact pipeline's by centre snapping alone) " if args.exact_band else "")
+        + (f"with `min_spacing={args.min_spacing:g}` (on lattices finer than {args.min_spacing:g} px only every m-th position along each "
+           "axis is coded and stands for its m x m cell, an approximation of the sum pooling) " if args.min_spacing else "")
         + "(paper grid: stride 10 px, w and h 10..90 px, angles 0..165 deg every 15; search region from depth and colour, "
         f"no ground truth); per fold a model trained on the training images only, with {args.random_negatives} random and "
         f"{args.hard_negatives} mined non-grasps per training image"
@@ -305,7 +332,8 @@ def main() -> None:
     kept = ""
     # runs with symmetry copies get a section of their own: the main sections' rows are relative to their main run
     title = (f"detection: Table 2, {args.split}-wise" + (", with symmetry copies" if augment else "")
-             + patch_norm_suffix(args.patch_norm) + (", exact band" if args.exact_band else ""))
+             + patch_norm_suffix(args.patch_norm) + (", exact band" if args.exact_band else "")
+             + (f", min spacing {args.min_spacing:g} px" if args.min_spacing else ""))
     if args.keep_measured:
         rows, kept_labels = _keep_measured(rows, head, title)
         if kept_labels:
