@@ -102,20 +102,20 @@ def _other_row(what: str, folds: list[dict], n_folds: int) -> list[str]:
             f"{statistics.fmean(f['seconds_per_image'] for f in folds):.1f}", f"{sum(f['seconds'] for f in folds):.0f}"]
 
 
-def _paired(band: list[dict], plain: list[dict], words: str = "exact_band") -> str:
-    """Image by image, the top-1 of ``band`` (the detector variant ``words``: ``--exact-band``,
+def _paired(variant: list[dict], plain: list[dict], words: str) -> str:
+    """Image by image, the top-1 of ``variant`` (the detector variant ``words``: ``--exact-band``,
     ``--min-spacing``) against ``plain`` (the default detector), over the folds both runs finished."""
     right = {}
-    for run, folds in (("band", band), ("plain", plain)):
+    for run, folds in (("variant", variant), ("plain", plain)):
         for f in folds:
             for p in f["per_image"]:
                 right.setdefault((f["fold"], p["image_id"]), {})[run] = bool(p["success"])
     both = [r for r in right.values() if len(r) == 2]
-    n_band, n_plain = sum(r["band"] for r in both), sum(r["plain"] for r in both)
-    only_band = sum(r["band"] and not r["plain"] for r in both)
-    only_plain = sum(r["plain"] and not r["band"] for r in both)
-    return (f"on the {len(both)} test images both runs detected on, top-1 right {n_band} times with {words} and {n_plain} "
-            f"with the default detector; right only with {words} on {only_band}, only with the default on "
+    n_variant, n_plain = sum(r["variant"] for r in both), sum(r["plain"] for r in both)
+    only_variant = sum(r["variant"] and not r["plain"] for r in both)
+    only_plain = sum(r["plain"] and not r["variant"] for r in both)
+    return (f"on the {len(both)} test images both runs detected on, top-1 right {n_variant} times with {words} and {n_plain} "
+            f"with the default detector; right only with {words} on {only_variant}, only with the default on "
             f"{only_plain}")
 
 
