@@ -104,7 +104,7 @@ def grid_centres(region, *, stride: int = 10, centre_mask: torch.Tensor | None =
             region's ``centre_mask`` (None for a plain box or a fallback region: keep all).
 
     Raises:
-        ValueError: an empty box or a bad stride.
+        ConfigError: an empty box or a bad stride.
         ShapeError: ``centre_mask`` not 2-D or not covering the box.
     """
     (x0, y0, x1, y1), own_mask = _box_of(region)
@@ -175,7 +175,7 @@ def candidate_grid(
         centre_mask: ``(H, W)`` bool overriding the region's centre mask.
 
     Raises:
-        ValueError: empty box, bad stride/sizes/angles, or no centre left (every grid centre
+        ConfigError: empty box, bad stride/sizes/angles, or no centre left (every grid centre
             off the centre mask): the grid would be empty.
     """
     check_grid_values(sizes, angles_deg, stride)

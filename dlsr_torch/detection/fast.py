@@ -294,15 +294,14 @@ class FastDetector(nn.Module):
         cfg = model.config
         if dtype not in (torch.float32, torch.float64):
             raise DTypeError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
-        for name, val in (("top_k", top_k), ("block", block), ("band", band), ("stride", stride)):
+        for name, val in (("top_k", top_k), ("block", block), ("band", band)):
             if isinstance(val, bool) or not isinstance(val, int) or val < 1:
                 raise ConfigError(f"{name} must be a positive integer, got {val!r}")
         if isinstance(rescore_top, bool) or not isinstance(rescore_top, int) or rescore_top < 0:
             raise ConfigError(f"rescore_top must be an integer >= 0, got {rescore_top!r}")
         self.model = model
         self.stride, self.sizes, self.angles_deg = stride, list(sizes), list(angles_deg)
-        if not self.sizes or not self.angles_deg:
-            raise ConfigError("sizes and angles_deg must not be empty")
+        check_grid_values(self.sizes, self.angles_deg, self.stride)  # before the prior reads the sizes
         self.top_k, self.rescore_top = top_k, rescore_top
         self.region_kwargs = dict(region_kwargs or {})
         self.intrinsics = intrinsics
@@ -311,7 +310,6 @@ class FastDetector(nn.Module):
             raise ConfigError(f"min_spacing must be a number >= 0 (pixels), got {min_spacing!r}")
         self.min_spacing = float(min_spacing)
         self.size_prior = size_prior
-        check_grid_values(self.sizes, self.angles_deg, self.stride)  # before the prior reads the sizes
         check_size_prior(size_prior, self.sizes)
         from dlsr_torch.detection.scorer import QuadrantScoreNet, default_compile, resolve_precision
 
