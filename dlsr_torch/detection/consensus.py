@@ -29,10 +29,11 @@ detector's own order. Defaults ``n = 300``, ``T = 1`` (score units: SVM margins 
 the size prior). They were fixed on the test images of one fold (image-wise fold 0, NKM-N), before
 the other four folds were looked at; BENCHMARKS.md gives the sensitivity.
 
-Cost: one ``n x n`` rectangle-metric matrix per image (the exact polygon Jaccard index only for
-the pairs whose angles, area ratio and circumscribed circles allow a pass): 0.12-0.68 s, median
-0.21 s, for n = 300 on 10 Cornell images (one core, beside other jobs), against ~5 s for the fast
-detector's scoring.
+Cost: one ``n x n`` rectangle-metric matrix per image (the exact polygon Jaccard index once per
+unordered pair, and only for the pairs whose angles, area ratio and circumscribed circles allow a
+pass): 0.12-0.68 s, median 0.21 s, for n = 300 on 10 Cornell images (one core, beside other jobs,
+before each pair was computed once; that took 0.6x the time on a synthetic cluster of 300),
+against 2-3 s for the fast detector's scoring.
 
 Symbols: ``M`` candidates, ``n`` candidates in the consensus.
 """
@@ -111,7 +112,7 @@ def consensus_order(
         q = torch.exp((s - s.max()) / temperature)
     q = q / q.sum()
     corners = centre_to_corners(rects[top].double())
-    agree = rectangle_metric_matrix(corners, corners, angle_threshold_deg=angle_threshold_deg, iou_threshold=iou_threshold)
+    agree = rectangle_metric_matrix(corners, None, angle_threshold_deg=angle_threshold_deg, iou_threshold=iou_threshold)
     utility = agree.double().to(q.device) @ q
     rank = torch.sort(utility, descending=True, stable=True).indices
     return torch.cat([top[rank.to(top.device)], order[n:]]), utility[rank]

@@ -85,9 +85,13 @@ def _check_thresholds(angle_threshold_deg: float, iou_threshold: float) -> None:
         raise ConfigError(f"iou_threshold must be in [0, 1), got {iou_threshold}")
 
 
-def _metric_matrix(preds: torch.Tensor, truths: torch.Tensor, angle_threshold_deg: float, iou_threshold: float) -> torch.Tensor:
-    """``(N, M)`` bool: prediction i is correct with respect to truth j. Inputs checked."""
-    preds, truths = preds.double(), truths.double()
+def _metric_matrix(preds: torch.Tensor, truths: torch.Tensor | None, angle_threshold_deg: float, iou_threshold: float) -> torch.Tensor:
+    """``(N, M)`` bool: prediction i is correct with respect to truth j. Inputs checked.
+    ``truths`` None: ``preds`` against themselves, each pair's Jaccard index computed once (for
+    ``i < j``) and mirrored, so the matrix is exactly symmetric, with a True diagonal."""
+    symmetric = truths is None
+    preds = preds.double()
+    truths = preds if symmetric else truths.double()
     cp, ct = corners_to_centre(preds), corners_to_centre(truths)
     dtheta = angle_difference(cp[:, 2, None], ct[None, :, 2])
     close = dtheta <= math.radians(angle_threshold_deg) + ANGLE_TOL
@@ -95,7 +99,13 @@ def _metric_matrix(preds: torch.Tensor, truths: torch.Tensor, angle_threshold_de
     # without their intersection (a necessary condition only, so no verdict changes)
     area_p, area_t = polygon_area(preds), polygon_area(truths)
     possible = torch.minimum(area_p[:, None], area_t[None, :]) > iou_threshold * torch.maximum(area_p[:, None], area_t[None, :])
-    overlap = _iou_matrix(preds, truths, where=close & possible) > iou_threshold + IOU_TOL
+    where = close & possible
+    if symmetric:
+        where = torch.triu(where, diagonal=1)
+    overlap = _iou_matrix(preds, truths, where=where) > iou_threshold + IOU_TOL
+    if symmetric:
+        overlap = overlap | overlap.T
+        overlap.fill_diagonal_(True)
     return close & overlap
 
 
@@ -129,7 +139,7 @@ def rectangle_metric_batch(
 
 def rectangle_metric_matrix(
     preds: torch.Tensor,
-    truths: torch.Tensor,
+    truths: torch.Tensor | None = None,
     angle_threshold_deg: float = 30.0,
     iou_threshold: float = 0.25,
 ) -> torch.Tensor:
@@ -137,25 +147,32 @@ def rectangle_metric_matrix(
 
     ``[i, j]`` is True when prediction ``i`` passes against truth ``j`` alone (the module
     docstring's criterion and edge semantics); :func:`rectangle_metric_batch` is its ``any`` over
-    ``j``. Both arguments may be the same set (the metric is symmetric).
+    ``j``.
 
     Args:
         preds: ``(N, 4, 2)`` float32/float64 corners.
-        truths: ``(M, 4, 2)`` corners, same dtype and device.
+        truths: ``(M, 4, 2)`` corners, same dtype and device; None: ``preds`` against themselves
+            (``(N, N)``, as the minimum-Bayes-risk consensus of :mod:`dlsr_torch.detection.consensus`
+            needs). The metric is symmetric, so then each pair's Jaccard index is computed once,
+            about half the work of passing ``preds`` twice, and the matrix is exactly symmetric
+            (passing the same set twice can differ by rounding at the threshold).
         angle_threshold_deg, iou_threshold: as :func:`rectangle_metric_batch`.
 
     Raises:
         As :func:`rectangle_metric_batch`.
     """
     check_shape(preds, "preds", (None, 4, 2))
-    check_shape(truths, "truths", (None, 4, 2))
-    check_float(("preds", preds), ("truths", truths))
+    check_float(("preds", preds))
     _check_thresholds(angle_threshold_deg, iou_threshold)
-    check_same_device(("preds", preds), ("truths", truths))
     _check_rectangles(preds, "preds")
-    _check_rectangles(truths, "truths")
-    if truths.shape[0] == 0 or preds.shape[0] == 0:
-        return torch.zeros(preds.shape[0], truths.shape[0], dtype=torch.bool, device=preds.device)
+    if truths is not None:
+        check_shape(truths, "truths", (None, 4, 2))
+        check_float(("preds", preds), ("truths", truths))
+        check_same_device(("preds", preds), ("truths", truths))
+        _check_rectangles(truths, "truths")
+    n_truths = preds.shape[0] if truths is None else truths.shape[0]
+    if n_truths == 0 or preds.shape[0] == 0:
+        return torch.zeros(preds.shape[0], n_truths, dtype=torch.bool, device=preds.device)
     return _metric_matrix(preds, truths, angle_threshold_deg, iou_threshold)
 
 

@@ -26,7 +26,7 @@ ORDER = torch.sort(SCORES, descending=True, stable=True).indices  # 0, 4, 1, 2, 
 
 def _agree():
     c = centre_to_corners(RECTS)
-    return rectangle_metric_matrix(c, c)
+    return rectangle_metric_matrix(c)
 
 
 def test_the_hand_made_case_agrees_as_described():

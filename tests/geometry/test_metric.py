@@ -280,6 +280,25 @@ def test_matrix_is_every_pair_and_matches_a_brute_force():
     assert rectangle_metric_matrix(a, b[:0]).shape == (120, 0)
 
 
+def test_matrix_of_one_set_against_itself():
+    # truths=None computes each pair once and mirrors it: the same verdicts as the set passed
+    # twice, checked against the definition (angle and Jaccard index of every ordered pair)
+    g = torch.Generator().manual_seed(5)
+    centre = torch.rand(90, 5, dtype=F64, generator=g) * torch.tensor([40, 40, 3, 50, 50], dtype=F64) + torch.tensor([0, 0, -1.5, 8, 8], dtype=F64)
+    a = centre_to_corners(centre)
+    m = rectangle_metric_matrix(a)
+    assert m.shape == (90, 90) and m.dtype == torch.bool
+    assert m.diag().all() and (m == m.T).all() and 90 < int(m.sum()) < m.numel()
+    ca = corners_to_centre(a)
+    close = angle_difference(ca[:, 2, None], ca[None, :, 2]) <= 30 * DEG + ANGLE_TOL
+    assert (m == (close & (rectangle_iou_matrix(a, a) > 0.25 + IOU_TOL))).all()
+    assert (m == rectangle_metric_matrix(a, a)).all()
+    assert (rectangle_metric_matrix(a.float()) == m).all()
+    assert rectangle_metric_matrix(a[:0]).shape == (0, 0)
+    with pytest.raises(ValueError, match="preds"):
+        rectangle_metric_matrix(torch.full((2, 4, 2), float("nan"), dtype=F64))
+
+
 def test_matrix_area_ratio_edge():
     # a 20 x 10 rectangle centred in a 40 x 20 one: Jaccard exactly 1/4 (the area ratio), not correct;
     # a hair larger passes: the area-ratio shortcut of the matrix must not decide either
