@@ -68,7 +68,8 @@ candidates scored by the model (:mod:`dlsr_torch.detection.cascade`).
 
 Cost: only the map positions some candidate window covers are coded (the union of the
 windows, row band by row band), at ``2 P K`` flops per position for the correlations (``+ 2 P²``
-for KMT's norms; x3 in bf16x3). Windows of one map overlap when ``L`` exceeds the centre
+for KMT's norms; x3 in bf16x3; ``P`` becomes ``(C - 1) p²`` where the rows leave out the gray
+channel, :meth:`~dlsr_torch.detection.scorer.QuadrantScoreNet.score_positions`). Windows of one map overlap when ``L`` exceeds the centre
 stride, so large ``L`` share most of their work, and every ``(w, h)`` with the same
 ``max(w, h)`` shares one map; a map of ``L <= stride`` shares nothing across centres (its
 windows tile the plane), so the smallest ``L`` (spacing ``L/S`` below a pixel) dominates the
@@ -385,7 +386,7 @@ class FastDetector(nn.Module):
         step = self._step(big)
         band = max(step, self.band - self.band % step)  # bands start on multiples of step
         precision = self.precision if self.dtype == torch.float32 else "float32"
-        flops, n_pos = 0.0, 0
+        stats = {"flops": 0.0, "positions": 0}  # what score_positions multiplies
         # a loop over bands of map rows (bounded memory), never over candidates; in each band only
         # the positions some window covers are coded (with step > 1: one per step x step cell)
         for by in range(0, out_h, band):
@@ -400,15 +401,13 @@ class FastDetector(nn.Module):
             lo, hi = int(code_c.min()), int(code_c.max()) + 1
             n_rows = int(code_r.max()) + p
             x, valid = self._lattice_samples(image, cos, sin, s, row0 + by, n_rows, col0 + lo, hi - lo + p - 1)
+            # a turned patch counts as a position of its own map
             scores = self.scorer.score_positions(x, valid, code_r, code_c - lo, precision=precision, compiled=self.compile,
-                                                 turned=turned)  # (n, 4 or 8)
+                                                 turned=turned, stats=stats)  # (n, 4 or 8)
             if step > 1:
                 scores = scores[inverse]
             smap[by + rr, cc] = scores
-            n_coded = code_r.numel() * (2 if turned else 1)  # a turned patch counts as a position of its own map
-            flops += self.scorer.flops(n_coded)
-            n_pos += n_coded
-        return smap, flops, n_pos
+        return smap, stats["flops"], stats["positions"]
 
     def _score_map_conv(self, image, cos, sin, s, row0: int, col0: int, needed: torch.Tensor, smap: torch.Tensor):
         """The scorer's ``forward`` (the exported graph, or the generic coders) on full blocks of
@@ -454,8 +453,8 @@ class FastDetector(nn.Module):
 
         Returns:
             ``corrections`` ``(M,)`` float64, to add to the window sums, the number of patches
-            coded, and that number weighted by each patch's share of kept entries (the matmul
-            multiplies only those: :meth:`QuadrantScoreNet.score_positions`), for the flops.
+            coded, and their flops (the matmul multiplies only the kept entries:
+            :meth:`QuadrantScoreNet.score_positions`).
         """
         from dlsr_torch.detection.integral import half_split
 
@@ -513,8 +512,9 @@ class FastDetector(nn.Module):
         s = big / size
         x, valid = self._lattice_samples(image, math.cos(theta), math.sin(theta), s, r0 + i_lo, n_rows, c0 + j_lo, n_cols)
         precision = self.precision if self.dtype == torch.float32 else "float32"
+        stats: dict = {}
         scores = self.scorer.score_positions(x, valid, ii - i_lo, jj - j_lo, precision=precision, compiled=self.compile,
-                                             entry_mask=masks, mask_index=vv)
+                                             entry_mask=masks, mask_index=vv, stats=stats)
         delta = scores.double() - tmap[ii, jj].double()  # (N, 4)
         # prefix sums along each run's axis: the coded positions are sorted by (variant, row,
         # col), so a horizontal run is consecutive entries; vertical runs read a column-sorted copy
@@ -552,8 +552,7 @@ class FastDetector(nn.Module):
                               torch.stack([second_half[:, 2], second_half[:, 3]], 1))
         corr = h0 * (along_0[:, 0] + along_1[:, 0]) + h1 * (along_0[:, 1] + along_1[:, 1])
         out.index_add_(0, cand, corr)
-        share = masks.reshape(n_var, -1).sum(dim=1).double() / (p * p)
-        return out, int(vv.shape[0]), float(share[vv].sum())
+        return out, int(vv.shape[0]), stats.get("flops", 0.0)
 
     def _step(self, big: float) -> int:
         """``m``: every ``m``-th position of a map of long side ``big`` is coded (``min_spacing``)."""
@@ -632,10 +631,10 @@ class FastDetector(nn.Module):
             q = quadrant_window_sums(table, rows, cols, (r_lo[idx], r_hi[idx]), (c_lo[idx], c_hi[idx]), size=size, patch_size=p)
             scores[idx] = q.sum(dim=1) + self.scorer.quad_bias.double()
             if band_exact:
-                fix, n_band, n_full = self._band_corrections(image, theta, L, smap, lat_r0, lat_c0, rows, cols, rects[idx, 3],
-                                                             rects[idx, 4])
+                fix, n_band, band_flops = self._band_corrections(image, theta, L, smap, lat_r0, lat_c0, rows, cols, rects[idx, 3],
+                                                                 rects[idx, 4])
                 scores[idx] += fix
-                gflop += self.scorer.flops(1) * n_full / 1e9  # a masked patch multiplies its kept entries only
+                gflop += band_flops / 1e9
                 n_pos += n_band
 
         # one map per (angle, long side), each scoring all its candidates at once; a map and its

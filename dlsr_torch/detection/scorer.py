@@ -598,19 +598,32 @@ class QuadrantScoreNet(nn.Module):
         """True when the coder's path is a fixed graph (``EXPORTABLE_CODERS``)."""
         return self.coder.name in EXPORTABLE_CODERS
 
-    def flops(self, n_positions: int) -> float:
+    def flops(self, n_positions: int, *, depth: int | None = None, gray: bool = False) -> float:
         """Multiply-adds x 2 run for ``n_positions`` output positions (the iterative solvers of
-        the generic path are not counted)."""
+        the generic path are not counted).
+
+        ``depth``: entries per patch the folded matmul multiplies; None: all ``P = C p²`` (the
+        conv of :meth:`forward`). ``gray``: the rows leave the gray channel out
+        (:meth:`_gray_folds`), so KMT's norm columns shrink to ``min(P, (C - 1) p²)``
+        (:func:`_norm_columns`); ``depth`` then defaults to ``(C - 1) p²``. A masked patch of
+        :meth:`score_positions` (``entry_mask``) multiplies only its kept entries: ``depth``
+        is their count. :meth:`score_positions` counts what it runs this way (``stats``)."""
         k, n = self.n_atoms, float(n_positions)
-        fl = 2.0 * self.weight[0].numel() * self.weight.shape[0] * n  # the folded conv
         name = self.coder.name
+        n_in = self.weight[0].numel()  # P
+        if gray:
+            n_in = (self.n_channels - 1) * self.patch_size**2
+        outputs = self.weight.shape[0]  # K (+ P for KMT)
+        if gray and name == "kmt":
+            outputs = k + min(outputs - k, n_in)
+        fl = 2.0 * (n_in if depth is None else depth) * outputs * n  # the folded conv
         if name == "st":
             fl += 2.0 * k * n
         elif name == "omp":
             # per step: argmax and correlation update over K, Cholesky growth over j atoms
             fl += n * sum(4.0 * k * (j + 1) + 2.0 * j * j for j in range(self.coder.n_nonzero_coefs))
         elif name == "kmt":
-            fl += 2.0 * (self.weight.shape[0] - k) * n + 6.0 * k * n
+            fl += 2.0 * (outputs - k) * n + 6.0 * k * n
         return fl + 2.0 * 4 * 2 * k * n
 
     def _generic_codes(self, y: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
@@ -843,6 +856,7 @@ class QuadrantScoreNet(nn.Module):
         turned: bool = False,
         entry_mask: torch.Tensor | None = None,
         mask_index: torch.Tensor | None = None,
+        stats: dict | None = None,
     ) -> torch.Tensor:
         """Quadrant scores of chosen positions of a block: ``forward(samples, valid)[0, :, rows, cols].T``
         (up to rounding), coding only those positions: the fast detector's matmul path.
@@ -897,6 +911,10 @@ class QuadrantScoreNet(nn.Module):
             chunk: positions per matmul. 4096: on 2 threads the bf16x3 matmul runs at about
                 half its rate with 1024 rows (1.4 against 2.8 TFLOP/s here), and a detection
                 took 18 % less time (2026-12-16, 4 Cornell images).
+            stats: a dict to which ``"flops"`` (:meth:`flops` of the rows as multiplied: without
+                the gray channel when it folds, only the kept entries of a masked patch, both
+                orientations with ``turned``) and ``"positions"`` (patches coded, a turned one
+                counting apart) are added; None: not counted.
 
         Returns:
             ``(N, 4)`` scores in the dtype of ``samples`` (0 where the patch has no valid
@@ -937,6 +955,7 @@ class QuadrantScoreNet(nn.Module):
         gray = self._gray_folds(x)
         if gray:
             x = torch.cat([x[:3], x[4:]])  # the gray channel's weights are on R, G, B (_row_weights)
+        c_in = x.shape[0]  # channels the matmul multiplies (before any bf16x3 split)
         rebuild = partial = None
         if self.patch_norm != "none":
             # patches with 0 < count < p² valid samples: the rows rebuild() writes, and how many
@@ -1015,6 +1034,11 @@ class QuadrantScoreNet(nn.Module):
                     both = self._folded(buf, precision, turned, gray, out=None if prod_all is None else prod_all[:n_pad], kept=kept)
                 scores = self._scores_of(both, precision, compiled, turned, gray)
                 out[c0 : c0 + n] = scores[:n].to(out.dtype) * any_valid[c0 : c0 + n, None]
+                if stats is not None:
+                    n_code = n * (2 if turned else 1)
+                    depth = c_in * (p * p if block is None else (block[1] - block[0]) * (block[3] - block[2]))
+                    stats["flops"] = stats.get("flops", 0.0) + self.flops(n_code, depth=depth, gray=gray)
+                    stats["positions"] = stats.get("positions", 0) + n_code
         if order is not None:
             out = torch.empty_like(out).index_copy_(0, order, out)
         return out

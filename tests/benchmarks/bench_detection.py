@@ -284,7 +284,7 @@ def main() -> None:
         "positions per map are about (covered area) / (L/24)^2, so the smallest long side (L = 10 px, lattice spacing "
         "0.42 px, ~5.8 positions per image pixel, windows that do not overlap at a 10 px stride) dominates. Per coded "
         "position it runs the folded matmul (K + P outputs for KMT; GFLOP / matmul rate is its floor, 3x the GFLOP in "
-        "bfloat16 for bf16x3; the GFLOP count all 8 channels, and on Cornell samples the matmul leaves the gray channel "
+        "bfloat16 for bf16x3; the GFLOP count what the matmul multiplies: on Cornell samples it leaves the gray channel "
         "out, 7/8 of the conv's depth, since gray is the BT.601 mix of R, G, B, and KMT's norm columns then shrink from "
         "P to 7 p^2; not for a model that standardizes each patch, whose gray channel is standardized on its own), the "
         "patch gather, and the coder's "

@@ -414,9 +414,16 @@ def test_gray_channel_folds_into_rgb_when_it_is_their_mix(tiny_model, tiny_datas
     assert net._gray_folds(centred)
     rows, cols = torch.meshgrid(torch.arange(ref.shape[1]), torch.arange(ref.shape[2]), indexing="ij")
     rows, cols = rows.reshape(-1), cols.reshape(-1)
-    folded = net.score_positions(x, v, rows, cols, turned=True)
+    stats = {}
+    folded = net.score_positions(x, v, rows, cols, turned=True, stats=stats)
     # KMT: the norm columns shrink to the folded rows' 7 p^2 entries (_norm_columns)
     assert net._row_weights("float32", gray=True)[1].shape == (7 * 36, net.n_atoms + 7 * 36)
+    # the flops counted are those of the 7-channel rows and their K + 7 p^2 columns, both orientations
+    n2, k = 2 * rows.numel(), net.n_atoms
+    kmt_steps = 2.0 * 7 * 36 + 6.0 * k + 16.0 * k  # ||y||^2, distances and triangle, quadrant weights
+    assert stats["positions"] == n2
+    assert stats["flops"] == pytest.approx(n2 * (2.0 * 7 * 36 * (k + 7 * 36) + kmt_steps), rel=1e-12)
+    assert stats["flops"] < net.flops(n2)
     scale = ref.abs().max().item()
     torch.testing.assert_close(folded[:, :4], ref[:, rows, cols].T, rtol=0, atol=1e-10 * scale)
     monkeypatch.setattr(QuadrantScoreNet, "_gray_folds", lambda self, x: False)
@@ -426,7 +433,11 @@ def test_gray_channel_folds_into_rgb_when_it_is_their_mix(tiny_model, tiny_datas
     bent = x.clone()
     bent[:, 3] += 1e-3 * torch.randn(bent[:, 3].shape, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
     assert not net._gray_folds(torch.where(v[0] > 0.5, bent[0], net.channel_mean[:, None, None]) - net.channel_mean[:, None, None])
-    torch.testing.assert_close(net.score_positions(bent, v, rows, cols), net(bent, v)[0][:, rows, cols].T, rtol=0, atol=1e-10 * scale)
+    stats = {}
+    torch.testing.assert_close(net.score_positions(bent, v, rows, cols, stats=stats), net(bent, v)[0][:, rows, cols].T, rtol=0,
+                               atol=1e-10 * scale)
+    assert stats == {"flops": net.flops(rows.numel()), "positions": rows.numel()}
+    assert stats["flops"] == pytest.approx(rows.numel() * (2.0 * 288 * (k + 288) + 2.0 * 288 + 22.0 * k), rel=1e-12)
     # float32 samples from float32 channels fold with the model's own means (to float32 rounding)
     net32 = QuadrantScoreNet.from_recognizer(tiny_model, torch.float32)
     ch32, _ = rgbd_to_channels(s.rgb, s.depth, s.depth_mask)
@@ -463,7 +474,17 @@ def check_entry_mask(tiny_model, coder):
     masks[1] = (lines[:, None] + lines[None, :]) % 2 == 0  # not a block: the rows keep every entry, the others 0
     masks[2] = (lines == p - 1)[:, None].expand(p, p)  # one line or column kept: a box one short would count none
     masks[3] = (lines == p - 1)[None, :].expand(p, p)
-    got = net.score_positions(x, valid.double(), rows, cols, chunk=5, entry_mask=masks)
+    stats = {}
+    got = net.score_positions(x, valid.double(), rows, cols, chunk=5, entry_mask=masks, stats=stats)
+    # a mask whose kept entries are a block multiplies those alone; the others (and an empty
+    # mask) multiply whole rows
+    def depth(m):
+        li, lj = m.any(1).nonzero().flatten(), m.any(0).nonzero().flatten()
+        block = li.numel() > 0 and int(m.sum()) == li.numel() * lj.numel() and bool(m[li[0] : li[-1] + 1, lj[0] : lj[-1] + 1].all())
+        return 8 * (int(m.sum()) if block else p * p)
+    assert depth(masks[1]) == 8 * p * p and depth(masks[2]) == 8 * p and depth(masks[0]) == 8 * p * p
+    assert stats["positions"] == len(rows)
+    assert stats["flops"] == pytest.approx(sum(net.flops(1, depth=depth(m)) for m in masks), rel=1e-12)
     for t in range(len(rows)):
         v = valid.clone()
         r, c = int(rows[t]), int(cols[t])
