@@ -581,7 +581,25 @@ class GraspRecognizer(nn.Module):
         """``(N,)`` bool: True where the rectangle is judged a grasp."""
         return self.decision_function(crops, crop_mask) > 0
 
+    @property
+    def device(self) -> torch.device:
+        """The device of the model's buffers (``.to(device)`` moves them)."""
+        return self.features.dictionary.device
+
     def score_rectangles(self, sample: Any, corners: torch.Tensor) -> torch.Tensor:
-        """SVM scores ``(N,)`` of rectangles ``corners (N, 4, 2)`` of one RGB-D sample."""
+        """SVM scores ``(N,)`` of rectangles ``corners (N, 4, 2)`` of one RGB-D sample, on the
+        model's :attr:`device` (a dataset's CPU sample and the corners are moved there)."""
+        from types import SimpleNamespace
+
+        from dlsr_torch.errors import check_sample
+
+        check_sample(sample)
+        dev = self.device
+        if isinstance(corners, torch.Tensor):
+            corners = corners.to(dev)
+        fields = (sample.rgb, sample.depth, sample.depth_mask)
+        if all(isinstance(t, torch.Tensor) for t in fields) and any(t.device != dev for t in fields):
+            rgb, depth, depth_mask = (t.to(dev) for t in fields)  # other types: rectangle_crops names them
+            sample = SimpleNamespace(rgb=rgb, depth=depth, depth_mask=depth_mask)
         crops, mask = rectangle_crops(sample, corners, size=self.config.crop_size)
         return self.decision_function(crops, mask)

@@ -148,6 +148,13 @@ class ExactDetector:
         return (f"ExactDetector(stride={self.stride}, sizes={self.sizes}, angles_deg={self.angles_deg}, top_k={self.top_k}, "
                 f"chunk_size={self.chunk_size}, consensus={self.consensus}, share_crops={self.share_crops})")
 
+    @property
+    def device(self) -> torch.device:
+        """Where the detector computes: its model's device (``model.to(device)`` moves it)."""
+        for t in self.model.buffers():
+            return t.device
+        return torch.device("cpu")
+
     def detect(self, sample) -> Detections:
         """Detections of one :class:`dlsr_torch.data.GraspSample` (``rgb``, ``depth``, ``depth_mask``)."""
         from dlsr_torch.errors import check_sample
@@ -165,6 +172,8 @@ class ExactDetector:
             depth_mask: ``(H, W)`` bool, True where ``depth`` is valid.
             image_id: named in errors and warnings.
 
+        The inputs are moved to :attr:`device` (the model's) first, and the detections live there.
+
         Returns:
             :class:`Detections` with ``min(top_k, M)`` rectangles, best first; ``info`` holds
             ``box``, ``fallback``, ``reason``, ``n_candidates``, ``seconds`` and ``detector``.
@@ -174,6 +183,8 @@ class ExactDetector:
         from dlsr_torch.pipeline import DLSRFeatures
 
         t0 = time.perf_counter()
+        dev = self.device  # a dataset's CPU sample goes to the model (a no-op on the CPU)
+        rgb, depth, depth_mask = rgb.to(dev), depth.to(dev), depth_mask.to(dev)
         region = search_region(depth, depth_mask, rgb=rgb, intrinsics=self.intrinsics, image_id=image_id, **self.region_kwargs)
         rects = candidate_grid(region, stride=self.stride, sizes=self.sizes, angles_deg=self.angles_deg)
         rects[:, 2] = wrap_angle(rects[:, 2])

@@ -358,6 +358,14 @@ class FastDetector(nn.Module):
         out = F.grid_sample(image, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
         return out[:, :-1], out[:, -1:] >= 1 - _MASK_TOLERANCE
 
+    @property
+    def device(self) -> torch.device:
+        """Where the detector computes: its scorer's device (the model's, or wherever ``.to``
+        moved the detector). :meth:`detect_arrays` moves its inputs there."""
+        for t in self.scorer.buffers():
+            return t.device
+        return self.model.features.dictionary.device
+
     def _matmul_path(self) -> bool:
         """True when maps are scored by the matmul path (the library's own scorer with ST, KMT or
         OMP), not by the scorer's ``forward`` on blocks."""
@@ -680,6 +688,8 @@ class FastDetector(nn.Module):
             depth_mask: ``(H, W)`` bool, True where depth is valid.
             image_id: named in errors and warnings.
 
+        The inputs are moved to :attr:`device` first, and the detections live there.
+
         Returns:
             :class:`Detections`, best first; ``info`` holds the search region ``box``, ``gflop``,
             ``n_maps``, ``n_positions``, ``rescored``, ``exact_band`` (whether the band's edge
@@ -695,6 +705,8 @@ class FastDetector(nn.Module):
         from dlsr_torch.geometry import centre_to_corners, wrap_angle
 
         start = time.perf_counter()
+        dev = self.device  # a dataset's CPU sample goes to the model (a no-op on the CPU)
+        rgb, depth, depth_mask = rgb.to(dev), depth.to(dev), depth_mask.to(dev)
         region = search_region(depth, depth_mask, rgb=rgb, intrinsics=self.intrinsics, image_id=image_id, **self.region_kwargs)
         rects = candidate_grid(region, stride=self.stride, sizes=self.sizes, angles_deg=self.angles_deg)
         if rects.shape[0] == 0:
