@@ -129,3 +129,13 @@ def test_score_rectangles_moves_the_sample(tiny_model, moved, tiny_dataset):
     got = moved.score_rectangles(sample, sample.positives)
     assert moved.device.type == DEVICE.type and _on_device(got)
     torch.testing.assert_close(got.cpu(), ref, rtol=0, atol=1e-4 * ref.abs().max().item())
+
+
+def test_detection_evaluation_on_the_device(tiny_model, moved, tiny_dataset):
+    from dlsr_torch.evaluation.detection import evaluate_detection
+
+    kw = dict(detector="fast", indices=[5, 6, 7], progress=False, **COARSE)
+    ref = evaluate_detection(tiny_model, tiny_dataset, **kw)
+    got = evaluate_detection(moved, tiny_dataset, **kw)
+    assert got["n_images"] == ref["n_images"] == 3
+    assert [r["success"] for r in got["per_image"]] == [r["success"] for r in ref["per_image"]]
