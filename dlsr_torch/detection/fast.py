@@ -69,11 +69,11 @@ candidates scored by the model (:mod:`dlsr_torch.detection.cascade`).
 Cost: only the map positions some candidate window covers are coded (the union of the
 windows, row band by row band), at ``2 P K`` flops per position for the correlations (``+ 2 P²``
 for KMT's norms; x3 in bf16x3; ``P`` becomes ``(C - 1) p²`` where the rows leave out the gray
-channel, :meth:`~dlsr_torch.detection.scorer.QuadrantScoreNet.score_positions`). Windows of one map overlap when ``L`` exceeds the centre
-stride, so large ``L`` share most of their work, and every ``(w, h)`` with the same
-``max(w, h)`` shares one map; a map of ``L <= stride`` shares nothing across centres (its
-windows tile the plane), so the smallest ``L`` (spacing ``L/S`` below a pixel) dominates the
-flops. A quarter-turn pair (``quarter_turns``) costs the flops of its two maps but one grid
+channel, :meth:`~dlsr_torch.detection.scorer.QuadrantScoreNet.score_positions`). Windows of one
+map overlap when ``L`` exceeds the centre stride, so large ``L`` share most of their work, and
+every ``(w, h)`` with the same ``max(w, h)`` shares one map; a map of ``L <= stride`` shares
+nothing across centres (its windows tile the plane), so the smallest ``L`` (spacing ``L/S``
+below a pixel) dominates the flops. A quarter-turn pair (``quarter_turns``) costs the flops of its two maps but one grid
 sampling and one patch gather. ``info['gflop']`` and ``info['n_positions']`` report what ran.
 
 Symbols: C = 8 channels, S crop side, p patch side, P = C p², K atoms, M candidates.
