@@ -145,8 +145,15 @@ def _band_edges(extent: torch.Tensor, big: torch.Tensor | float, size: int) -> t
 def _band_range(extent: torch.Tensor, big: torch.Tensor, size: int, patch_size: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Window-relative half-open ranges of patch positions that overlap the rectangle's band
     (:func:`_band_edges`): patch ``r`` overlaps it when one of its pixels ``r .. r + p - 1`` is
-    inside."""
-    any_in, first, last = _band_edges(extent, big, size)
+    inside. The edges are found once per pair of a distinct ``extent`` and a distinct ``big`` (at
+    most 81 on the paper's grid, against 30k-230k candidates) and gathered."""
+    ext, ext_i = torch.unique(extent, return_inverse=True)
+    bigs, big_i = torch.unique(big, return_inverse=True)
+    if ext.numel() * bigs.numel() < extent.numel():
+        grid = _band_edges(ext.repeat_interleave(bigs.numel()), bigs.repeat(ext.numel()), size)
+        any_in, first, last = (t[ext_i * bigs.numel() + big_i] for t in grid)
+    else:  # sides off a grid: as many pairs as candidates
+        any_in, first, last = _band_edges(extent, big, size)
     n = size - patch_size + 1
     lo = (first - patch_size + 1).clamp_min(0)
     hi = (last + 1).clamp_max(n)

@@ -304,6 +304,27 @@ def test_map_keys_are_the_row_uniques_of_angle_and_long_side():
     assert empty.shape == (0, 2) and empty_group.shape == (0,)
 
 
+def test_band_range_per_distinct_side_pair_is_the_per_candidate_rule():
+    """_band_range finds the band's edges once per (extent, long side) pair and gathers them:
+    the per-candidate float64 rule's ranges, on the grid's sides (ties included: L = 80 and
+    extent 10 put a crop line exactly on the band's edge) and off it."""
+    from dlsr_torch.detection.fast import _band_edges, _band_range
+
+    g = torch.Generator().manual_seed(0)
+    sides = torch.arange(10.0, 91.0, 10.0, dtype=torch.float64)
+    for jitter in (0.0, 3.0):
+        w = sides[torch.randint(0, 9, (3000,), generator=g)] + jitter * torch.rand(3000, generator=g, dtype=torch.float64)
+        h = sides[torch.randint(0, 9, (3000,), generator=g)]
+        big = torch.maximum(w, h)
+        for extent in (w, h):
+            any_in, first, last = _band_edges(extent, big, 24)
+            lo, hi = _band_range(extent, big, 24, 6)
+            assert torch.equal(lo, torch.where(any_in, (first - 5).clamp_min(0), 0))
+            assert torch.equal(hi, torch.where(any_in, (last + 1).clamp_max(19), 0))
+    lo, hi = _band_range(w[:0], big[:0], 24, 6)
+    assert lo.shape == hi.shape == (0,)
+
+
 def _lattice_bands(box, big: float, theta: float, n: int, seed: int):
     """On-lattice candidates of long side ``big`` with a padding band: half with ``h < big``
     (a band of rows), half with ``w < big`` (columns), short sides from 10 px (a band narrower
