@@ -33,7 +33,7 @@ Cost: one ``n x n`` rectangle-metric matrix per image (the exact polygon Jaccard
 unordered pair, and only for the pairs whose angles, area ratio and circumscribed circles allow a
 pass): 0.12-0.68 s, median 0.21 s, for n = 300 on 10 Cornell images (one core, beside other jobs,
 before each pair was computed once; that took 0.6x the time on a synthetic cluster of 300),
-against 2-3 s for the fast detector's scoring.
+against about 3 s for a whole fast detection (2026-12-18, 2 threads).
 
 Symbols: ``M`` candidates, ``n`` candidates in the consensus.
 """

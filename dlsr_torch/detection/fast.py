@@ -73,8 +73,8 @@ channel, :meth:`~dlsr_torch.detection.scorer.QuadrantScoreNet.score_positions`).
 map overlap when ``L`` exceeds the centre stride, so large ``L`` share most of their work, and
 every ``(w, h)`` with the same ``max(w, h)`` shares one map; a map of ``L <= stride`` shares
 nothing across centres (its windows tile the plane), so the smallest ``L`` (spacing ``L/S``
-below a pixel) dominates the flops. A quarter-turn pair (``quarter_turns``) costs the flops of its two maps but one grid
-sampling and one patch gather. ``info['gflop']`` and ``info['n_positions']`` report what ran.
+below a pixel) dominates the flops. A quarter-turn pair (``quarter_turns``) costs the flops of
+its two maps but one grid sampling and one patch gather. ``info['gflop']`` and ``info['n_positions']`` report what ran.
 
 Symbols: C = 8 channels, S crop side, p patch side, P = C p², K atoms, M candidates.
 """
