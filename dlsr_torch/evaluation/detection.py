@@ -10,8 +10,9 @@ Cross-validation (image-wise or object-wise, as for recognition): per outer fold
 :class:`GraspRecognizer` with the config's hyper-parameters (no inner search) is fitted on the
 labelled rectangle crops of the training images, then run as a detector on every test image.
 Each finished fold is written to a checkpoint JSON; a run started again with it skips the
-finished folds. Folds are seeded independently (``seed * 1000 + fold``), so a resumed run ends
-with exactly the result of an uninterrupted one.
+finished folds. Folds are seeded independently
+(:func:`~dlsr_torch.evaluation.recognition.fold_seed`), so a resumed run ends with exactly the
+result of an uninterrupted one.
 """
 
 from __future__ import annotations
@@ -349,7 +350,7 @@ def detection_cross_validation(
         ``{"task": "detection", "detector", "split", "n_folds", "complete", "n_images",
         "accuracy_mean", "accuracy_std", "folds": [...], "seconds"}``.
     """
-    from dlsr_torch.evaluation.recognition import _folds, crops_of_dataset
+    from dlsr_torch.evaluation.recognition import _folds, crops_of_dataset, fold_seed
 
     if detector not in DETECTORS:
         raise ConfigError(f"detector must be one of {', '.join(DETECTORS)}, got {detector!r}")
@@ -406,7 +407,7 @@ def detection_cross_validation(
             data = crops_of_dataset(dataset, size=config.crop_size, progress=progress, random_negatives=config.random_negatives,
                                     seed=seed, rotated_negatives=config.rotated_negatives)
         model, kwargs, mined = fit_detection_model(
-            dataset, config, data.subset(train_img), train_img.tolist(), seed=seed * 1000 + k, detector_kwargs=detector_kwargs,
+            dataset, config, data.subset(train_img), train_img.tolist(), seed=fold_seed(seed, k), detector_kwargs=detector_kwargs,
             hard_negatives=hard_negatives, detector_negatives=detector_negatives, detector_positives=detector_positives,
             size_prior=size_prior, proposals=proposals, mine_top=mine_top,
         )

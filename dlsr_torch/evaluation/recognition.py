@@ -40,7 +40,7 @@ from dlsr_torch.crops.symmetry import check_augment
 from dlsr_torch.errors import ConfigError
 from dlsr_torch.pipeline import GraspRecognizer, PipelineConfig, labelled_crops
 
-__all__ = ["CVGrid", "default_grid", "recognition_accuracy", "nested_cross_validation", "LabelledCrops", "crops_of_dataset"]
+__all__ = ["CVGrid", "default_grid", "recognition_accuracy", "nested_cross_validation", "LabelledCrops", "crops_of_dataset", "fold_seed"]
 
 
 @dataclass
@@ -191,6 +191,13 @@ def recognition_accuracy(model: GraspRecognizer, data: LabelledCrops) -> float:
     """Fraction of rectangles whose predicted label equals the true one."""
     pred = model.predict(data.crops, data.mask)
     return float((pred == data.labels).double().mean())
+
+
+def fold_seed(seed: int, fold: int) -> int:
+    """The seed of outer fold ``fold`` of a cross-validation seeded with ``seed``: folds are
+    seeded independently, so a resumed run ends with the result of an uninterrupted one, and a
+    benchmark that trains one fold alone trains the same model."""
+    return seed * 1000 + fold
 
 
 def _folds(split: str, image_ids: Sequence[int], object_ids: Sequence[Any] | None, n_folds: int, seed: int):
@@ -344,7 +351,7 @@ def nested_cross_validation(
         outer_train, test = data.subset(train_img), data.subset(test_img)
         best, trials, dict_seconds, reused = None, [], 0.0, True
         for learning in grid.learning_values():
-            fold_cfg = config.replace(seed=seed * 1000 + k, **learning)
+            fold_cfg = config.replace(seed=fold_seed(seed, k), **learning)
             # symmetry copies (augment) of the training part only; the test crops stay as labelled
             train = outer_train.augmented(fold_cfg.augment)
             model = GraspRecognizer(fold_cfg)

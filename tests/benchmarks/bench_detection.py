@@ -43,7 +43,7 @@ from dlsr_torch.detection.consensus import score_top1_corners  # noqa: E402
 from dlsr_torch.detection.exact import ExactDetector  # noqa: E402
 from dlsr_torch.detection.fast import FastDetector  # noqa: E402
 from dlsr_torch.evaluation.detection import detection_success, fit_detection_model  # noqa: E402
-from dlsr_torch.evaluation.recognition import _folds, crops_of_dataset  # noqa: E402
+from dlsr_torch.evaluation.recognition import _folds, crops_of_dataset, fold_seed  # noqa: E402
 from dlsr_torch.geometry.metric import rectangle_metric  # noqa: E402
 from dlsr_torch.evaluation.tables import combination_label, patch_norm_suffix  # noqa: E402
 from dlsr_torch.patches import PATCH_NORMS  # noqa: E402
@@ -128,7 +128,7 @@ def main() -> None:
     t = time.perf_counter()
     data = crops_of_dataset(ds, size=cfg.crop_size, progress=False, random_negatives=cfg.random_negatives, seed=0)
     model, kwargs, _ = fit_detection_model(
-        ds, cfg, data.subset(train_img), train_img.tolist(), seed=args.fold, detector_kwargs=grid,
+        ds, cfg, data.subset(train_img), train_img.tolist(), seed=fold_seed(0, args.fold), detector_kwargs=grid,
         hard_negatives=args.hard_negatives, detector_negatives=args.detector_negatives, size_prior=args.size_prior,
     )
     train_s = time.perf_counter() - t

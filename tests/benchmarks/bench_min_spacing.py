@@ -35,7 +35,7 @@ sys.path.insert(0, str(ROOT))
 from dlsr_torch.data import CornellDataset  # noqa: E402
 from dlsr_torch.detection.fast import FastDetector  # noqa: E402
 from dlsr_torch.evaluation.detection import detection_success, fit_detection_model  # noqa: E402
-from dlsr_torch.evaluation.recognition import _folds, crops_of_dataset  # noqa: E402
+from dlsr_torch.evaluation.recognition import _folds, crops_of_dataset, fold_seed  # noqa: E402
 from dlsr_torch.evaluation.tables import combination_label, patch_norm_suffix  # noqa: E402
 from dlsr_torch.pipeline import PipelineConfig  # noqa: E402
 from tests.benchmarks._report import markdown_table, section_patch_norm, write_section  # noqa: E402
@@ -53,7 +53,7 @@ def _spacings(text: str) -> list[float]:
 def run_fold(ds, cfg, data, k: int, train_img, test_img, spacings, grid: dict, compile_: bool) -> dict:
     """One fold: the model as detection_cross_validation trains it, then each spacing's detections."""
     t = time.perf_counter()
-    model, kwargs, _ = fit_detection_model(ds, cfg, data.subset(train_img), train_img.tolist(), seed=k, detector_kwargs=grid,
+    model, kwargs, _ = fit_detection_model(ds, cfg, data.subset(train_img), train_img.tolist(), seed=fold_seed(0, k), detector_kwargs=grid,
                                            hard_negatives=20, size_prior=1.0)
     out = {"train_s": time.perf_counter() - t, "per_spacing": {}}
     samples = [ds[i] for i in test_img.tolist()]
