@@ -161,15 +161,14 @@ def rectangle_metric_matrix(
     Raises:
         As :func:`rectangle_metric_batch`.
     """
-    check_shape(preds, "preds", (None, 4, 2))
-    check_float(("preds", preds))
+    named = [("preds", preds)] + ([("truths", truths)] if truths is not None else [])
+    for name, t in named:
+        check_shape(t, name, (None, 4, 2))
+    check_float(*named)
     _check_thresholds(angle_threshold_deg, iou_threshold)
-    _check_rectangles(preds, "preds")
-    if truths is not None:
-        check_shape(truths, "truths", (None, 4, 2))
-        check_float(("preds", preds), ("truths", truths))
-        check_same_device(("preds", preds), ("truths", truths))
-        _check_rectangles(truths, "truths")
+    check_same_device(*named)
+    for name, t in named:
+        _check_rectangles(t, name)
     n_truths = preds.shape[0] if truths is None else truths.shape[0]
     if n_truths == 0 or preds.shape[0] == 0:
         return torch.zeros(preds.shape[0], n_truths, dtype=torch.bool, device=preds.device)
