@@ -201,16 +201,18 @@ def _progress(enabled: bool, total: int, desc: str):
     return lambda it: tqdm(it, total=total, desc=desc, unit="img", leave=False)
 
 
-def train_recognizer(data: str, config, *, progress: bool = True, depth_source: str = "auto"):
+def train_recognizer(data: str, config, *, progress: bool = True, depth_source: str = "auto", device: str = "cpu"):
     """Train a GraspRecognizer on every labelled rectangle of the root ``data``; returns
     (model, info dict). For a coder without a matmul path (LARS, masked LARS, masked OMP),
     ``info["proposals"]`` holds its proposal model (:mod:`dlsr_torch.detection.cascade`), fitted
-    here because the training crops are; :func:`cmd_train` saves it and puts its folder there."""
+    here because the training crops are; :func:`cmd_train` saves it and puts its folder there.
+    The crops are cut on the CPU and the model learns on ``device``, where it is returned."""
     from dlsr_torch.data import CornellDataset
     from dlsr_torch.crops import n_copies
-    from dlsr_torch.errors import DataFormatError
+    from dlsr_torch.errors import DataFormatError, resolve_device
     from dlsr_torch.pipeline import GraspRecognizer, labelled_crops
 
+    dev = resolve_device(device)
     t0 = time.perf_counter()
     ds = CornellDataset(data, depth_source=depth_source)
     counts = ds.summary()
@@ -223,14 +225,15 @@ def train_recognizer(data: str, config, *, progress: bool = True, depth_source: 
     crops, mask, labels, _ = labelled_crops(samples, size=config.crop_size, progress=_progress(progress, len(ds), "crops"),
                                             random_negatives=config.random_negatives, seed=config.seed,
                                             rotated_negatives=config.rotated_negatives, augment=config.augment)
+    crops, mask, labels = crops.to(dev), mask.to(dev), labels.to(dev)
     t_crops = time.perf_counter()
-    model = GraspRecognizer(config)
+    model = GraspRecognizer(config).to(dev)
     model.features.fit(crops, mask)
     t_dict = time.perf_counter()
     feats = model.features(crops, mask)
     model.fit_head(feats, labels)
     t_end = time.perf_counter()
-    train_acc = float(((model.svm.decision_function(feats.double()) > 0) == labels).double().mean())
+    train_acc = float(((model.svm.decision_function(feats.double()) > 0) == labels).double().mean().cpu())
     from dlsr_torch.detection.prior import SizePrior
 
     # the detectors' size prior, from the same training labels (stored beside the model)
@@ -259,17 +262,20 @@ def cmd_train(args: argparse.Namespace) -> int:
     from dlsr_torch.io import save_model
     from dlsr_torch.pipeline import PipelineConfig
 
+    device = _device(args)
     config = PipelineConfig.from_yaml(args.config)
     if args.n_components is not None:
         config = config.replace(n_components=args.n_components)
     config = _with_patch_norm(_with_augment(config, args.augment), args.patch_norm)
-    model, info = train_recognizer(args.data, config, progress=not args.no_progress, depth_source=args.depth_source)
+    model, info = train_recognizer(args.data, config, progress=not args.no_progress, depth_source=args.depth_source,
+                                   device=device)
     info["config_file"] = str(args.config)
+    info["device"] = str(device)
     prior = info.pop("size_prior")
     proposals = info.pop("proposals", None)
-    save_model(model, args.out, extra={"training": info, "size_prior": prior})
+    save_model(model.cpu(), args.out, extra={"training": info, "size_prior": prior})  # saved from the CPU, loaded anywhere
     if proposals is not None:  # read back by the fast detection verbs
-        save_model(proposals, Path(args.out) / PROPOSALS_DIR, extra={"proposals_for": str(args.out)})
+        save_model(proposals.cpu(), Path(args.out) / PROPOSALS_DIR, extra={"proposals_for": str(args.out)})
         info["proposals"] = str(Path(args.out) / PROPOSALS_DIR)
     _write_json(args.json, {"model": str(args.out), **info})
     return 0
@@ -281,10 +287,11 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     from dlsr_torch.io import load_model
     from dlsr_torch.pipeline import labelled_crops
 
+    device = _device(args)
     if args.task == "detection":
         from dlsr_torch.evaluation.detection import evaluate_detection
 
-        model = load_model(args.model)
+        model = load_model(args.model, map_location=device)
         ds = CornellDataset(args.data, depth_source=args.depth_source)
         if ds.summary()["n_positive"] == 0:
             raise DataFormatError("no image has a grasp rectangle (pcdXXXXcpos.txt): detection accuracy is undefined", ds.root)
@@ -297,14 +304,15 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         _write_json(args.json, payload)
         return 0
     t0 = time.perf_counter()
-    model = load_model(args.model)
+    model = load_model(args.model, map_location=device)
     ds = CornellDataset(args.data, depth_source=args.depth_source)
     counts = ds.summary()
     if counts["n_positive"] + counts["n_negative"] == 0:
         raise DataFormatError("no labelled rectangle (pcdXXXXcpos.txt / cneg.txt) to score: recognition accuracy is undefined", ds.root)
     samples = (ds[i] for i in range(len(ds)))
     crops, mask, labels, _ = labelled_crops(samples, size=model.config.crop_size, progress=_progress(not args.no_progress, len(ds), "crops"))
-    pred = model.predict(crops, mask)
+    dev = model.features.dictionary.device
+    pred = model.predict(crops.to(dev), mask.to(dev)).cpu()
     payload = {
         "task": "recognition",
         "n_images": len(ds),
@@ -345,7 +353,7 @@ def _detector_kwargs(args: argparse.Namespace) -> dict:
         from dlsr_torch.io import load_model
 
         # a cascade: the proposal model ranks the grid, the model re-scores the consensus's candidates
-        kw["proposals"] = load_model(Path(folder) / PROPOSALS_DIR)
+        kw["proposals"] = load_model(Path(folder) / PROPOSALS_DIR, map_location=getattr(args, "device", "cpu"))
         kw["rescore_top"] = max(getattr(args, "rescore_top", 0) or 0, getattr(args, "consensus", 0) or 0, getattr(args, "top_k", None) or DEFAULT_TOP_K)
         print(f"note: {folder} has a proposal model: ranking by it, re-scoring the best {kw['rescore_top']} with the model",
               file=sys.stderr)
@@ -413,7 +421,8 @@ def cmd_detect(args: argparse.Namespace) -> int:
 
     if Path(args.out).suffix.lower() != ".png" or Path(args.out).is_dir():
         raise ConfigError(f"--out {args.out}: the overlay is written as PNG; name a file ending in .png")
-    model = load_model(args.model)
+    device = _device(args)
+    model = load_model(args.model, map_location=device)
     rgb = read_rgb(args.rgb)
     if str(args.depth).endswith(".txt") or str(args.depth).endswith(".pcd"):
         depth, mask = read_pcd(args.depth, height=rgb.shape[1], width=rgb.shape[2])
@@ -427,6 +436,7 @@ def cmd_detect(args: argparse.Namespace) -> int:
     else:
         from dlsr_torch.detection.exact import ExactDetector as Detector
     det = Detector(model, **_detector_kwargs(args), **_consensus_kwargs(args)).detect_arrays(rgb, depth, mask)
+    det = det.to("cpu")
     labels = [f"{i + 1}: {s:.2f}" for i, s in enumerate(det.scores.tolist())]
     # draw the best last so it is on top
     picture = draw_grasps(rgb, det.corners.flip(0), labels=labels[::-1])
@@ -628,6 +638,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--patch-norm", choices=_PATCH_NORMS, help=_PATCH_NORM_HELP)
     p.add_argument("--json", help="write the training summary to this JSON file")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    _add_device(p)
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("evaluate", help="score a trained model on a root")
@@ -644,6 +655,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--per-image", action="store_true", help="with --task detection: keep per-image results in the JSON")
     p.add_argument("--json", help="write the result to this JSON file")
     p.add_argument("--no-progress", action="store_true")
+    _add_device(p)
     p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser("detect", help="detect grasps in one RGB-D image and draw the best ones")
@@ -658,6 +670,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_detection_args(p)
     p.add_argument("--out", required=True, help="overlay PNG to write")
     p.add_argument("--json", help="write the top-k rectangles and scores to this JSON file")
+    _add_device(p)
     p.set_defaults(func=cmd_detect)
 
     p = sub.add_parser("cv", help="nested cross-validated accuracy of a config")
@@ -749,6 +762,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", help="write the summary to this JSON file")
     p.set_defaults(func=cmd_export)
     return parser
+
+
+def _add_device(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--device", default="cpu",
+                   help="where the model computes: cpu (default), cuda, cuda:1, mps, ...; checked before any work, and an "
+                        "error names a device that cannot be used here (images are read on the CPU and moved there)")
+
+
+def _device(args: argparse.Namespace):
+    """``--device`` as a checked torch.device (a DeviceError naming the flag otherwise)."""
+    from dlsr_torch.errors import resolve_device
+
+    return resolve_device(args.device, "--device")
 
 
 def _add_depth_source(p: argparse.ArgumentParser) -> None:

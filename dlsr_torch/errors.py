@@ -27,6 +27,7 @@ __all__ = [
     "check_float",
     "check_same_device",
     "check_sample",
+    "resolve_device",
 ]
 
 
@@ -43,7 +44,7 @@ class DTypeError(DLSRError, TypeError):
 
 
 class DeviceError(DLSRError, ValueError):
-    """Tensors that must live together are on different devices."""
+    """Tensors that must live together are on different devices, or a device that cannot be used."""
 
 
 class DataFormatError(DLSRError, ValueError):
@@ -138,6 +139,27 @@ def check_same_device(*named: tuple[str, torch.Tensor]) -> torch.device:
         if t.device != first.device:
             raise DeviceError(f"{name} is on {t.device} but {first_name} is on {first.device}; move them to one device")
     return first.device
+
+
+def resolve_device(device: "str | torch.device", name: str = "device") -> torch.device:
+    """The :class:`torch.device` ``device`` names, checked by allocating an empty tensor there.
+
+    Raises:
+        DeviceError: the string is not a device torch knows (``"gpu"``), or the device cannot be
+            used here (``"cuda"`` without a CUDA GPU or a CUDA build of torch, ``"cuda:3"``
+            beside one GPU), naming it and what torch said.
+    """
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError):
+        raise DeviceError(f"{name} {device!r} is not a device torch knows; name one such as cpu, cuda, cuda:1 or mps") from None
+    try:
+        torch.empty(0, device=dev)
+    except (RuntimeError, AssertionError) as exc:
+        why = (str(exc).strip().splitlines() or [type(exc).__name__])[0].split(". ")[0][:200]  # torch's first sentence
+        hint = " (torch.cuda.is_available() is False here)" if dev.type == "cuda" and not torch.cuda.is_available() else ""
+        raise DeviceError(f"{name} {str(dev)!r} cannot be used{hint}: {why}") from None
+    return dev
 
 
 def check_sample(sample: Any, name: str = "sample") -> None:

@@ -18,7 +18,7 @@ from typing import Any
 import torch
 
 import dlsr_torch
-from dlsr_torch.errors import DataFormatError
+from dlsr_torch.errors import DataFormatError, resolve_device
 
 __all__ = ["save_model", "load_model", "WEIGHTS_FILE", "CONFIG_FILE", "FORMAT_VERSION"]
 
@@ -88,12 +88,14 @@ def load_model(folder: str | os.PathLike, *, map_location: str | torch.device = 
             missing, unreadable, corrupt (checksum), truncated, or do not match the config, or
             when the config was edited after saving (its own checksum; folders saved before
             it existed have none and are not checked).
+        DeviceError: ``map_location`` is not a device torch can use here (:func:`dlsr_torch.errors.resolve_device`).
     """
     from safetensors import SafetensorError
     from safetensors.torch import load_file
 
     from dlsr_torch.pipeline import GraspRecognizer, PipelineConfig
 
+    map_location = resolve_device(map_location, "map_location")  # before reading anything
     folder = Path(folder)
     cfg_path, weights = folder / CONFIG_FILE, folder / WEIGHTS_FILE
     if not folder.is_dir():

@@ -187,6 +187,45 @@ def test_detection_verbs_keep_their_contract(tmp_path, capsys):
     assert rc == 2 and "zero.tiff: depth file has no valid pixel" in err
 
 
+def test_device_flag(tmp_path, capsys):
+    """--device of train, evaluate and detect: cpu gives the default's numbers; a device that
+    cannot be used here is a one-line error before any work (no model folder, no overlay)."""
+    from dlsr_torch.data import write_synthetic_dataset
+
+    root = write_synthetic_dataset(tmp_path / "s", n_images=3, seed=2, height=240, width=320)
+    grid = ["--sizes", "20,40", "--angles", "0,90", "--stride", 20]
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("model:\n  learner: nkm\n  coder: n\n  n_components: 12\n  max_train_patches: 5000\n  random_negatives: 3\n")
+    for name, extra in (("m", []), ("mc", ["--device", "cpu"])):
+        rc, _, _ = _run(["train", "--data", root, "--config", cfg, "--out", tmp_path / name, "--no-progress",
+                         "--json", tmp_path / f"{name}.json", *extra], capsys)
+        assert rc == 0
+    info = [json.loads((tmp_path / f"{n}.json").read_text()) for n in ("m", "mc")]
+    assert info[1]["device"] == "cpu" and info[0]["train_accuracy"] == info[1]["train_accuracy"]
+    rc, _, _ = _run(["evaluate", "--model", tmp_path / "mc", "--data", root, "--device", "cpu", "--json", tmp_path / "e.json",
+                     "--no-progress"], capsys)
+    assert rc == 0 and json.loads((tmp_path / "e.json").read_text())["accuracy"] == info[1]["train_accuracy"]
+    d = root / "01"
+    src = ["--model", tmp_path / "mc", "--rgb", d / "pcd0100r.png", "--depth", d / "pcd0100d.tiff", "--top-k", 2, *grid]
+    for name, extra in (("d", []), ("dc", ["--device", "cpu"])):
+        rc, _, _ = _run(["detect", *src, "--out", tmp_path / f"{name}.png", "--json", tmp_path / f"{name}.json", *extra], capsys)
+        assert rc == 0
+    tops = [json.loads((tmp_path / f"{n}.json").read_text())["top_k"] for n in ("d", "dc")]
+    assert tops[0] == tops[1]
+    bad = ["gpu"] + ([] if torch.cuda.is_available() else ["cuda"])
+    for dev in bad:
+        message = "is not a device torch knows" if dev == "gpu" else "cannot be used (torch.cuda.is_available() is False here)"
+        for argv, made in (
+            (["train", "--data", root, "--config", cfg, "--out", tmp_path / "never", "--no-progress"], tmp_path / "never"),
+            (["evaluate", "--model", tmp_path / "mc", "--data", root, "--no-progress"], None),
+            (["evaluate", "--task", "detection", "--model", tmp_path / "mc", "--data", root, "--no-progress", *grid], None),
+            (["detect", *src, "--out", tmp_path / "never.png"], tmp_path / "never.png"),
+        ):
+            rc, _, err = _run([*argv, "--device", dev], capsys)
+            assert rc == 2 and f"device {dev!r}" in err and message in err, (argv, err)
+            assert made is None or not made.exists()
+
+
 def test_train_and_evaluate_refuse_data_without_labels(tmp_path, capsys):
     from dlsr_torch.data import write_synthetic_dataset
 

@@ -128,6 +128,15 @@ def test_load_errors(trained, tmp_path):
     data = weights.read_bytes()
     with pytest.raises(DataFormatError, match="model folder does not exist"):
         load_model(tmp_path / "nowhere")
+    from dlsr_torch.errors import DeviceError
+
+    # the device is checked first, with its own error (not torch's deep in .to)
+    with pytest.raises(DeviceError, match="map_location 'gpu' is not a device torch knows"):
+        load_model(tmp_path / "nowhere", map_location="gpu")
+    if not torch.cuda.is_available():
+        with pytest.raises(DeviceError, match=r"map_location 'cuda' cannot be used \(torch.cuda.is_available\(\) is False here\)"):
+            load_model(folder, map_location="cuda")
+    assert load_model(folder, map_location=torch.device("cpu")).features.dictionary.device.type == "cpu"
     weights.write_bytes(data[: len(data) // 2])
     with pytest.raises(DataFormatError, match="checksum"):
         load_model(folder)

@@ -34,6 +34,11 @@ class Detections:
         """``(4, 2)`` corners of the best rectangle."""
         return self.corners[0]
 
+    def to(self, device: str | torch.device) -> "Detections":
+        """The same detections with ``rects``, ``corners`` and ``scores`` on ``device`` (``info`` as it is)."""
+        return Detections(self.rects.to(device), self.corners.to(device), self.scores.to(device), self.n_candidates, self.seconds,
+                          self.info)
+
     def to_dict(self) -> dict:
         return {
             "rects": self.rects.tolist(),

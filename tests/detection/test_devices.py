@@ -139,3 +139,33 @@ def test_detection_evaluation_on_the_device(tiny_model, moved, tiny_dataset):
     got = evaluate_detection(moved, tiny_dataset, **kw)
     assert got["n_images"] == ref["n_images"] == 3
     assert [r["success"] for r in got["per_image"]] == [r["success"] for r in ref["per_image"]]
+
+
+def test_cli_device_flag(tiny_model, tiny_dataset, tmp_path, capsys):
+    """``dlsr-grasp detect`` and ``evaluate --task detection`` with ``--device``: the CPU's
+    top-k; ``train --device`` learns there and saves a model that loads on the CPU."""
+    import json
+
+    from dlsr_torch.cli import main
+    from dlsr_torch.io import load_model, save_model
+
+    save_model(tiny_model, tmp_path / "m")
+    root, image = tiny_dataset.root, tiny_dataset[6]
+    d = next(p for p in root.rglob(f"pcd{image.image_id}r.png")).parent
+    grid = ["--sizes", "20,40", "--angles", "0,90", "--stride", 20, "--size-prior", 0]
+    src = ["detect", "--model", tmp_path / "m", "--rgb", d / f"pcd{image.image_id}r.png", "--depth", d / f"pcd{image.image_id}d.tiff",
+           "--top-k", 3, *grid]
+    tops = []
+    for name, dev in (("cpu", "cpu"), ("dev", str(DEVICE))):
+        assert main([str(a) for a in [*src, "--out", tmp_path / f"{name}.png", "--json", tmp_path / f"{name}.json", "--device", dev]]) == 0
+        tops.append(json.loads((tmp_path / f"{name}.json").read_text())["top_k"])
+    torch.testing.assert_close(torch.tensor([t["rect"] for t in tops[1]]), torch.tensor([t["rect"] for t in tops[0]]), rtol=0, atol=1e-6)
+    assert [t["score"] for t in tops[0]] == pytest.approx([t["score"] for t in tops[1]], abs=1e-4 * max(1.0, abs(tops[0][0]["score"])))
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("model:\n  learner: nkm\n  coder: n\n  n_components: 12\n  max_train_patches: 5000\n  random_negatives: 3\n")
+    assert main([str(a) for a in ["train", "--data", root, "--config", cfg, "--out", tmp_path / "t", "--no-progress", "--device", str(DEVICE),
+                                  "--json", tmp_path / "t.json"]]) == 0
+    info = json.loads((tmp_path / "t.json").read_text())
+    assert info["device"] == str(DEVICE) and info["train_accuracy"] > 0.5
+    assert load_model(tmp_path / "t").features.dictionary.device.type == "cpu"
+    capsys.readouterr()
