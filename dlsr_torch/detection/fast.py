@@ -67,9 +67,10 @@ can be run as a cascade, ``proposals`` ranking the grid and only the best ``resc
 candidates scored by the model (:mod:`dlsr_torch.detection.cascade`).
 
 Cost: only the map positions some candidate window covers are coded (the union of the
-windows, row band by row band), at ``2 P K`` flops per position for the correlations (``+ 2 P²``
-for KMT's norms; x3 in bf16x3; ``P`` becomes ``(C - 1) p²`` where the rows leave out the gray
-channel, :meth:`~dlsr_torch.detection.scorer.QuadrantScoreNet.score_positions`). Windows of one
+windows, row band by row band), at ``2 P K`` flops per position for the correlations (``+ 5/4 P²``
+for KMT's norms, a triangular factor multiplied in four blocks, ``2 P²`` in bf16x3; x3 in
+bf16x3; ``P`` becomes ``(C - 1) p²`` where the rows leave out the gray channel,
+:meth:`~dlsr_torch.detection.scorer.QuadrantScoreNet.score_positions`). Windows of one
 map overlap when ``L`` exceeds the centre stride, so large ``L`` share most of their work, and
 every ``(w, h)`` with the same ``max(w, h)`` shares one map; a map of ``L <= stride`` shares
 nothing across centres (its windows tile the plane), so the smallest ``L`` (spacing ``L/S``

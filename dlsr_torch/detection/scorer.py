@@ -162,15 +162,17 @@ def _biased_block(both: torch.Tensor, bias: torch.Tensor, lo: int, hi: int) -> t
 
 
 def _coder_scores(
-    both: torch.Tensor, bias: torch.Tensor, quad_pos: torch.Tensor, quad_neg: torch.Tensor, name: str, k: int, tau: float
+    both: torch.Tensor, bias: torch.Tensor, quad_pos: torch.Tensor, quad_neg: torch.Tensor, name: str, k: int, tau: float,
+    y_sq_extra: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """ST or KMT scores ``(n, 4)`` of one chunk's folded product (:meth:`QuadrantScoreNet._folded`).
 
     ``both`` ``(n, K [+ P] + pad)``: float32/64 with the bias added, or (bf16x3) the bfloat16
     product, whose bias is added block by block here as it is converted to float32. ``bias``
     ``(K [+ P] + pad)``; ``quad_pos``, ``quad_neg`` ``(K, 4)``. For KMT the first ``K`` columns
-    hold ``‖d_k‖² - 2 a_k``. The steps run in place on fresh tensors (eager);
-    :func:`_coder_scores_functional` is the same math for ``torch.compile``.
+    hold ``‖d_k‖² - 2 a_k``; ``y_sq_extra`` ``(n, 1)`` or None: the part of ``‖y‖²`` from norm
+    columns multiplied apart (:meth:`QuadrantScoreNet._folded`). The steps run in place on fresh
+    tensors (eager); :func:`_coder_scores_functional` is the same math for ``torch.compile``.
     """
     # ``both[:, :k]`` is a strided view (the rows are K [+ P] + padding wide): each step below
     # writes a fresh contiguous (n, K) first, because in-place unary ops such as ``sqrt_`` on
@@ -183,47 +185,61 @@ def _coder_scores(
         return pos @ quad_pos + neg @ quad_neg
     y = _biased_block(both, bias, k, both.shape[1])
     y_sq = torch.linalg.vector_norm(y, dim=1, keepdim=True).square_()
+    if y_sq_extra is not None:
+        y_sq.add_(y_sq_extra)
     # corr holds ||d||^2 - 2a: z = ||y - d_k||
     z = (corr.add_(y_sq) if fresh else torch.add(corr, y_sq)).clamp_min_(0.0).sqrt_()
     w = torch.sub(z.mean(dim=1, keepdim=True), z, out=z).clamp_min_(0.0)  # mean(z) - z_k, >= 0
     return w @ quad_pos
 
 
-def _norm_columns(w: torch.Tensor, bias: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """KMT's whitened-patch columns, as few as the rows' rank: the same ``‖y‖²`` from fewer outputs.
+#: KMT's triangular norm columns (:func:`_triangular_norm`) are multiplied in this many blocks of
+#: columns, each from the first row entry it reads (:meth:`QuadrantScoreNet._folded`): 5/8 of the
+#: square factor's flops for them, 0.82x the folded matmul's for K = 300, P = 288
+NORM_BLOCKS = 4
 
-    KMT reads the whitened patch ``y = x W_y + b_y`` only through ``‖y‖²``. When the rows ``x``
-    are shorter than ``y`` (``D < P``: the gray channel folded onto R, G, B leaves ``D = 7 p²``
-    of ``P = 8 p²``), the thin QR ``W_yᵀ = Q R`` (``Q`` ``(P, D)`` orthonormal columns) gives
-    ``‖y‖² = ‖x Rᵀ + Qᵀ b_y‖² + ‖b_y - Q Qᵀ b_y‖²``: ``D`` columns ``Rᵀ`` with bias ``Qᵀ b_y``,
-    and the constant moved into the correlation columns' bias (they hold ``‖d_k‖² - 2 a_k``, to
-    which ``‖y‖²`` is added). Done in float64.
+
+def _triangular_norm(w: torch.Tensor, bias: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """KMT's whitened-patch columns as a lower-triangular factor: the same ``‖y‖²``, half of it zeros.
+
+    KMT reads the whitened patch ``y = x W_y + b_y`` only through
+    ``‖y‖² = ‖x W_y‖² + 2 x W_y b_yᵀ + ‖b_y‖²``. The thin QR ``W_yᵀ = Q R`` (in float64) gives
+    ``‖x W_y‖² = ‖x Rᵀ‖²`` with ``Rᵀ`` ``(D, D')`` lower triangular, ``D' = min(D, P)``: output
+    ``j`` reads only the row entries ``i >= j``, and :meth:`QuadrantScoreNet._folded` skips the
+    others block by block (:data:`NORM_BLOCKS`). The linear and constant terms move into the
+    correlation columns, which hold ``‖d_k‖² - 2 a_k`` and to which ``‖y‖²`` is added, so the new
+    columns have no bias, and one bias serves a patch and its turned copy (whose factor is its
+    own). When the rows are shorter than ``y`` (``D < P``: the gray channel folded onto R, G, B)
+    there are also fewer columns.
 
     Args:
-        w: ``(C', p, p, K + P)`` weights in conv order (KMT: the first ``K`` columns the
-            correlations, the rest ``W_y``).
+        w: ``(D, K + P)`` weights, rows in the order of the matmul's rows (for KMT: the first
+            ``K`` columns the correlations, the rest ``W_y``).
         bias: ``(K + P,)``.
         k: ``K``.
 
     Returns:
-        ``(C', p, p, K + D')`` weights and ``(K + D',)`` bias, ``D' = min(D, P)``; unchanged when
-        ``D >= P``.
+        ``(D, K + D')`` weights and ``(K + D',)`` bias, in the dtypes given.
     """
-    shape = w.shape
-    d_in = shape[0] * shape[1] * shape[2]
-    if shape[-1] - k <= d_in:
-        return w, bias
-    w_y = w[..., k:].reshape(d_in, -1).double()  # (D, P)
-    q, r = torch.linalg.qr(w_y.T)  # (P, D), (D, D)
-    b_y = bias[k:].double()
-    qb = q.T @ b_y
-    rest = (b_y - q @ qb).square().sum()  # the part of b_y that no row reaches
-    w = torch.cat([w[..., :k], r.T.reshape(*shape[:3], d_in).to(w.dtype)], dim=-1)
-    return w, torch.cat([bias[:k] + rest.to(bias.dtype), qb.to(bias.dtype)])
+    w_y, b_y = w[:, k:].double(), bias[k:].double()  # (D, P), (P,)
+    _, r = torch.linalg.qr(w_y.T)  # (D', D), upper triangular (trapezoidal when P < D)
+    corr = w[:, :k].double() + 2.0 * (w_y @ b_y)[:, None]  # + 2 x W_y b_y
+    corr_bias = bias[:k].double() + b_y.square().sum()  # + ||b_y||^2
+    weights = torch.cat([corr, r.T], dim=1).to(w.dtype)
+    return weights, torch.cat([corr_bias, torch.zeros(r.shape[0], dtype=torch.float64, device=bias.device)]).to(bias.dtype)
+
+
+def norm_block_edges(d: int, cpix: int, blocks: int = NORM_BLOCKS) -> list[int]:
+    """First columns of the blocks of :func:`_triangular_norm`'s ``d`` norm columns, on pixel
+    boundaries (multiples of ``cpix``, a pixel's row entries): block ``b`` reads the row entries
+    from ``edges[b]`` on."""
+    pixels = d // cpix
+    return sorted({(b * pixels // blocks) * cpix for b in range(blocks)})
 
 
 def _coder_scores_functional(
-    both: torch.Tensor, bias: torch.Tensor, quad_pos: torch.Tensor, quad_neg: torch.Tensor, name: str, k: int, tau: float
+    both: torch.Tensor, bias: torch.Tensor, quad_pos: torch.Tensor, quad_neg: torch.Tensor, name: str, k: int, tau: float,
+    y_sq_extra: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """:func:`_coder_scores` written without in-place ops or ``out=``, the form
     ``torch.compile`` fuses best (the in-place one compiles to about half the gain).
@@ -244,6 +260,8 @@ def _coder_scores_functional(
         pos, neg = (corr - tau).clamp_min(0.0), (-corr - tau).clamp_min(0.0)
         return torch.stack([(pos * quad_pos[:, q] + neg * quad_neg[:, q]).sum(dim=1) for q in quads], dim=1)
     y_sq = f[:, k:].square().sum(dim=1, keepdim=True)
+    if y_sq_extra is not None:
+        y_sq = y_sq + y_sq_extra
     z = (corr + y_sq).clamp_min(0.0).sqrt()
     w = (z.mean(dim=1, keepdim=True) - z).clamp_min(0.0)
     return torch.stack([(w * quad_pos[:, q]).sum(dim=1) for q in quads], dim=1)
@@ -598,16 +616,18 @@ class QuadrantScoreNet(nn.Module):
         """True when the coder's path is a fixed graph (``EXPORTABLE_CODERS``)."""
         return self.coder.name in EXPORTABLE_CODERS
 
-    def flops(self, n_positions: int, *, depth: int | None = None, gray: bool = False) -> float:
+    def flops(self, n_positions: int, *, depth: int | None = None, gray: bool = False, blocked: bool = False) -> float:
         """Multiply-adds x 2 run for ``n_positions`` output positions (the iterative solvers of
         the generic path are not counted).
 
         ``depth``: entries per patch the folded matmul multiplies; None: all ``P = C p²`` (the
         conv of :meth:`forward`). ``gray``: the rows leave the gray channel out
         (:meth:`_gray_folds`), so KMT's norm columns shrink to ``min(P, (C - 1) p²)``
-        (:func:`_norm_columns`); ``depth`` then defaults to ``(C - 1) p²``. A masked patch of
+        (:func:`_triangular_norm`); ``depth`` then defaults to ``(C - 1) p²``. A masked patch of
         :meth:`score_positions` (``entry_mask``) multiplies only its kept entries: ``depth``
-        is their count. :meth:`score_positions` counts what it runs this way (``stats``)."""
+        is their count. ``blocked``: KMT's norm columns multiplied block by block, each from
+        the first entry it reads (:meth:`_norm_plan`; whole patches only). :meth:`score_positions`
+        counts what it runs this way (``stats``)."""
         k, n = self.n_atoms, float(n_positions)
         name = self.coder.name
         n_in = self.weight[0].numel()  # P
@@ -616,7 +636,12 @@ class QuadrantScoreNet(nn.Module):
         outputs = self.weight.shape[0]  # K (+ P for KMT)
         if gray and name == "kmt":
             outputs = k + min(outputs - k, n_in)
-        fl = 2.0 * (n_in if depth is None else depth) * outputs * n  # the folded conv
+        if blocked and name == "kmt":
+            d = outputs - k
+            edges = norm_block_edges(d, n_in // self.patch_size**2) + [d]
+            fl = 2.0 * n * (n_in * k + sum((n_in - e0) * (e1 - e0) for e0, e1 in zip(edges[:-1], edges[1:])))
+        else:
+            fl = 2.0 * (n_in if depth is None else depth) * outputs * n  # the folded conv
         if name == "st":
             fl += 2.0 * k * n
         elif name == "omp":
@@ -722,17 +747,14 @@ class QuadrantScoreNet(nn.Module):
 
         ``gray``: for rows without the gray channel (channel 3; :meth:`_gray_folds`): its
         weights are added to R, G and B's times the BT.601 weights, ``C - 1`` channels left.
-        For KMT the ``P`` columns of the whitened patch then give way to ``(C - 1) p²`` that
-        give the same ``‖y‖²`` (:func:`_norm_columns`).
+
+        For KMT the ``P`` columns of the whitened patch are a lower-triangular factor of each
+        orientation's own (:func:`_triangular_norm`, ``min(P, D)`` columns for rows of ``D``
+        entries), which :meth:`_folded` multiplies block by block (:meth:`_norm_plan`).
 
         Derived from the buffers on first use and again whenever one of them changed
         (``load_state_dict``, ``.to``)."""
-        sources = (self.weight, self.bias, self.quad_weights, self.channel_mean, self.atom_sq)
-        version = tuple((t.data_ptr(), t._version, t.dtype, t.device) for t in sources)
-        cache = self.__dict__.setdefault("_row_weight_cache", {})
-        if cache.get("version") != version:
-            cache.clear()
-            cache["version"] = version
+        cache = self._weight_cache()
         key = (precision == "bf16x3", turned, gray)
         if key not in cache:
             c, p, k = self.n_channels, self.patch_size, self.n_atoms
@@ -744,22 +766,64 @@ class QuadrantScoreNet(nn.Module):
             w = w.reshape(c, p, p, -1)
             if gray:  # x_gray = Σ g_c x_c: its weights move onto R, G, B
                 w = torch.cat([w[:3] + torch.tensor(_GRAY_WEIGHTS, dtype=w.dtype, device=w.device)[:, None, None, None] * w[3], w[4:]])
-                if self.coder.name == "kmt":
-                    w, bias = _norm_columns(w, bias, k)
+            w = w.permute(1, 2, 0, 3)  # (p, p, C', K'): entry order (i, j, c)
+            halves = [w, w.flip(1).transpose(0, 1)] if turned else [w]  # [W | W_t]
+            if self.coder.name == "kmt":  # each orientation's own factor; one bias for both
+                factored = [_triangular_norm(h.reshape(-1, h.shape[-1]), bias, k) for h in halves]
+                bias = factored[0][1]
+                halves = [f.reshape(p, p, -1, f.shape[-1]) for f, _ in factored]
             if precision == "bf16x3":
                 # zero columns up to a multiple of 32 outputs: AMX tiles are 32 bf16 wide, and
                 # ragged widths run ~1.3x slower (zero outputs add nothing to ||y||^2)
-                pad = -w.shape[-1] % 32
-                w, bias = F.pad(w, (0, pad)), F.pad(bias, (0, pad))
-                hi = w.to(torch.bfloat16)
-                lo = (w - hi.to(w.dtype)).to(torch.bfloat16)
-                w = torch.cat([hi, lo, hi])  # (3C, p, p, K'): channels [x_hi | x_hi | x_lo]
-            w = w.permute(1, 2, 0, 3)  # (p, p, C', K'): entry order (i, j, c)
-            if turned:
-                w = torch.cat([w, w.flip(1).transpose(0, 1)], dim=-1)  # [W | W_t]
-                bias = torch.cat([bias, bias])
+                pad = -halves[0].shape[-1] % 32
+                bias = F.pad(bias, (0, pad))
+                split = []
+                for h in halves:
+                    h = F.pad(h, (0, pad))
+                    hi = h.to(torch.bfloat16)
+                    lo = (h - hi.to(h.dtype)).to(torch.bfloat16)
+                    split.append(torch.cat([hi, lo, hi], dim=2))  # (p, p, 3C', K'): channels [x_hi | x_hi | x_lo]
+                halves = split
+            w = torch.cat(halves, dim=-1)
+            bias = torch.cat([bias] * len(halves))
             quad = self.quad_weights
             cache[key] = (bias, w.reshape(-1, w.shape[-1]).contiguous(), quad[:, :k].T.contiguous(), quad[:, k:].T.contiguous())
+        return cache[key]
+
+    def _weight_cache(self) -> dict:
+        """The cache of the matmul path's derived weights, emptied when a buffer they come from changed."""
+        sources = (self.weight, self.bias, self.quad_weights, self.channel_mean, self.atom_sq)
+        version = tuple((t.data_ptr(), t._version, t.dtype, t.device) for t in sources)
+        cache = self.__dict__.setdefault("_row_weight_cache", {})
+        if cache.get("version") != version:
+            cache.clear()
+            cache["version"] = version
+        return cache
+
+    def _norm_plan(self, turned: bool, gray: bool) -> tuple[torch.Tensor, torch.Tensor, list[tuple[int, torch.Tensor]]] | None:
+        """KMT's float matmul in blocks of norm columns (:func:`norm_block_edges`), each from the
+        first row entry it reads (the others' weights are 0: :func:`_triangular_norm`).
+
+        Returns ``(w₁, b₁, blocks)``: ``w₁`` ``(D, O (K + e₁))`` and ``b₁`` the correlations and
+        the first block of norm columns of each of the ``O`` orientations (1, or 2 with
+        ``turned``), side by side as :meth:`_row_weights` has them (the coder reads each
+        orientation's ``K + e₁`` columns as its ``[corr | y]``); ``blocks`` the further blocks,
+        ``(e_b, w_b)`` with ``w_b`` ``(D - e_b, O (e_{b+1} - e_b))`` for row entries ``e_b:``,
+        both orientations' columns in one matmul, no bias. None for the other coders."""
+        if self.coder.name != "kmt":
+            return None
+        cache = self._weight_cache()
+        key = ("plan", turned, gray)
+        if key not in cache:
+            bias, w, _, _ = self._row_weights("float32", turned, gray)
+            k, d = self.n_atoms, w.shape[0]
+            half = w.shape[1] // (2 if turned else 1)
+            edges = norm_block_edges(half - k, d // self.patch_size**2) + [half - k]
+            offs = range(0, w.shape[1], half)
+            first = torch.cat([torch.arange(o, o + k + edges[1]) for o in offs]).to(w.device)
+            blocks = [(e0, torch.cat([w[e0:, o + k + e0 : o + k + e1] for o in offs], dim=1).contiguous())
+                      for e0, e1 in zip(edges[1:-1], edges[2:])]
+            cache[key] = (w[:, first].contiguous(), bias[first].contiguous(), blocks)
         return cache[key]
 
     def _kept_weights(self, precision: str, turned: bool, gray: bool, kept: torch.Tensor) -> torch.Tensor:
@@ -773,11 +837,11 @@ class QuadrantScoreNet(nn.Module):
         return cache[key]
 
     def _folded(self, rows: torch.Tensor, precision: str, turned: bool = False, gray: bool = False,
-                out: torch.Tensor | None = None, kept: torch.Tensor | None = None) -> torch.Tensor:
-        """``x W + b`` ``(n, K [+ P])`` (``turned``: ``(n, 2 (K [+ P]))``, the patch then the
-        patch turned), float32/64, of gathered rows (see :meth:`_row_weights`); for ``"bf16x3"``
-        the bfloat16 product ``x W`` alone: :meth:`_scores_of` adds ``b`` to the column blocks it
-        reads as it converts them to float32 (one pass each).
+                out: torch.Tensor | None = None, kept: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """``(x W + b, None)``: ``(n, K [+ P])`` (``turned``: ``(n, 2 (K [+ P]))``, the patch then
+        the patch turned), float32/64, of gathered rows (see :meth:`_row_weights`); for
+        ``"bf16x3"`` the bfloat16 product ``x W`` alone: :meth:`_scores_of` adds ``b`` to the
+        column blocks it reads as it converts them to float32 (one pass each).
 
         ``out``: a buffer of the product's shape and dtype to write it into (``"mixed"`` ignores
         it), which :meth:`score_positions` reuses for all its chunks. A plain ``mm`` (bf16x3)
@@ -786,13 +850,17 @@ class QuadrantScoreNet(nn.Module):
         while it copies the bias there.
 
         ``kept``: the entries (row-layout indices) the rows hold; the weights' other rows are
-        left out (:meth:`_kept_weights`)."""
+        left out (:meth:`_kept_weights`). Otherwise KMT's float product runs in blocks of columns
+        (:meth:`_norm_plan`), 0.82x the flops for K = 300, P = 288: the first item is then each
+        orientation's correlations and first block of norm columns ``(n, O (K + e₁))``, and the
+        second the rest of ``‖y‖²`` ``(O n, 1)``, one row per orientation in the order of
+        ``first.reshape(O n, -1)``. bf16x3 and ``"mixed"`` multiply the triangular factor whole."""
         bias, w, _, _ = self._row_weights(precision, turned, gray)
         if kept is not None:
             w = self._kept_weights(precision, turned, gray, kept)
         k = self.n_atoms
         if precision == "bf16x3":
-            return torch.mm(rows, w, out=out) if out is not None else rows @ w
+            return (torch.mm(rows, w, out=out) if out is not None else rows @ w), None
         if precision == "mixed" and self.coder.name == "kmt":
             # correlations in float32; the whitened patch, needed only for ||y||^2 (a shift
             # common to all K distances, which mean(z) - z_k mostly cancels), in bf16
@@ -803,37 +871,54 @@ class QuadrantScoreNet(nn.Module):
                 torch.addmm(bias[corr], rows, w[:, corr], out=both[:, corr])
                 with matmul_precision("bf16"):
                     both[:, y] = torch.addmm(bias[y], rows, w[:, y])
-            return both
+            return both, None
+        plan = self._norm_plan(turned, gray) if kept is None else None
         with matmul_precision("bf16" if precision == "bf16" else "float32"):
-            return torch.addmm(bias, rows, w, out=out) if out is not None else torch.addmm(bias, rows, w)
+            if plan is None:
+                return torch.addmm(bias, rows, w, out=out) if out is not None else torch.addmm(bias, rows, w), None
+            # KMT: the triangular norm columns block by block, each from the first entry it
+            # reads; the blocks after the first give their part of ||y||^2 per orientation
+            w1, b1, blocks = plan
+            n, n_or = rows.shape[0], 2 if turned else 1
+            flat = out.view(-1) if out is not None else torch.empty(n * w.shape[1], dtype=rows.dtype, device=rows.device)
+            both = torch.addmm(b1, rows, w1, out=flat[: n * w1.shape[1]].view(n, w1.shape[1]))
+            extra, at = None, n * w1.shape[1]
+            for e0, wb in blocks:
+                part = torch.mm(rows[:, e0:], wb, out=flat[at : at + n * wb.shape[1]].view(n, wb.shape[1]))
+                at += n * wb.shape[1]
+                sq = part.view(n, n_or, -1).square().sum(dim=2)
+                extra = sq if extra is None else extra.add_(sq)
+            return both, extra.reshape(n * n_or, 1)
 
     def _scores_of(self, both: torch.Tensor, precision: str, compiled: bool = False, turned: bool = False,
-                   gray: bool = False) -> torch.Tensor:
-        """Coder, polarity split and quadrant weights on the :meth:`_folded` output (of rows with
-        ``gray`` folded or not): ``(n, 4)`` (``turned``: ``(n, 8)``, one half of
-        the columns after the other); ST and KMT through :func:`_coder_scores` (compiled when
-        ``compiled``, see :func:`compiled_coder_scores`)."""
+                   gray: bool = False, extra: torch.Tensor | None = None) -> torch.Tensor:
+        """Coder, polarity split and quadrant weights on the :meth:`_folded` output ``(both,
+        extra)`` (of rows with ``gray`` folded or not): ``(n, 4)`` (``turned``: ``(n, 8)``, one
+        half of the columns after the other); ST and KMT through :func:`_coder_scores` (compiled
+        when ``compiled``, see :func:`compiled_coder_scores`)."""
         bias = self._row_weights(precision, False, gray)[0]
         if turned:
             # each row is [patch | turned patch] with the same bias: as (2 n, K [+ P]) rows, one
             # contiguous pass (two strided halves run ~20 % slower)
             n = both.shape[0]
-            return self._orientation_scores(both.reshape(2 * n, -1), bias, precision, compiled).reshape(n, 8)
-        return self._orientation_scores(both, bias, precision, compiled)
+            return self._orientation_scores(both.reshape(2 * n, -1), bias, precision, compiled, extra).reshape(n, 8)
+        return self._orientation_scores(both, bias, precision, compiled, extra)
 
-    def _orientation_scores(self, both: torch.Tensor, bias: torch.Tensor, precision: str, compiled: bool) -> torch.Tensor:
+    def _orientation_scores(self, both: torch.Tensor, bias: torch.Tensor, precision: str, compiled: bool,
+                            extra: torch.Tensor | None = None) -> torch.Tensor:
         """:meth:`_scores_of` of rows of one patch orientation each: ``both`` ``(n, K [+ P] + pad)``
-        and its ``bias``."""
+        (or fewer norm columns, with the rest of ``‖y‖²`` in ``extra`` ``(n, 1)``) and its
+        ``bias``."""
         name, k = self.coder.name, self.n_atoms
         _, _, quad_pos, quad_neg = self._row_weights(precision)
         if name in ("st", "kmt"):
             fn = compiled_coder_scores() if compiled else None
             if fn is not None:
                 try:
-                    return fn(both, bias, quad_pos, quad_neg, name, k, float(self.coder.tau))
+                    return fn(both, bias, quad_pos, quad_neg, name, k, float(self.coder.tau), extra)
                 except Exception as err:  # noqa: BLE001 - no working compiler: warn once, then eager
                     _compile_failed(err)
-            return _coder_scores(both, bias, quad_pos, quad_neg, name, k, float(self.coder.tau))
+            return _coder_scores(both, bias, quad_pos, quad_neg, name, k, float(self.coder.tau), extra)
         corr = _biased_block(both, bias, 0, k)
         from dlsr_torch.coding.omp import _gram_rows, _omp_kernel
 
@@ -1010,7 +1095,7 @@ class QuadrantScoreNet(nn.Module):
                     buf = rows_all.view(-1)[: n_pad * run_k * len(sub)].view(n_pad, run_k * len(sub))
                     for i, slab in enumerate(sub):
                         torch.index_select(slab, 0, b, out=buf[:, i * run_k : (i + 1) * run_k])
-                    both = self._folded(buf, precision, turned, gray, out=None if prod_all is None else prod_all[:n_pad], kept=kept)
+                    both, extra = self._folded(buf, precision, turned, gray, out=None if prod_all is None else prod_all[:n_pad], kept=kept)
                 else:
                     buf = rows_all[:n_pad]
                     if rebuild is not None and int(partial[c0 + n] - partial[c0]) == n:
@@ -1031,13 +1116,14 @@ class QuadrantScoreNet(nn.Module):
                         rebuild(buf, b, c0, n, split)
                     if kept is not None:
                         buf = buf[:, kept]  # the rebuilt rows are 0 off the block
-                    both = self._folded(buf, precision, turned, gray, out=None if prod_all is None else prod_all[:n_pad], kept=kept)
-                scores = self._scores_of(both, precision, compiled, turned, gray)
+                    both, extra = self._folded(buf, precision, turned, gray, out=None if prod_all is None else prod_all[:n_pad], kept=kept)
+                scores = self._scores_of(both, precision, compiled, turned, gray, extra)
                 out[c0 : c0 + n] = scores[:n].to(out.dtype) * any_valid[c0 : c0 + n, None]
                 if stats is not None:
                     n_code = n * (2 if turned else 1)
                     depth = c_in * (p * p if block is None else (block[1] - block[0]) * (block[3] - block[2]))
-                    stats["flops"] = stats.get("flops", 0.0) + self.flops(n_code, depth=depth, gray=gray)
+                    blocked = block is None and precision not in ("bf16x3", "mixed")  # _folded's _norm_plan
+                    stats["flops"] = stats.get("flops", 0.0) + self.flops(n_code, depth=depth, gray=gray, blocked=blocked)
                     stats["positions"] = stats.get("positions", 0) + n_code
         if order is not None:
             out = torch.empty_like(out).index_copy_(0, order, out)

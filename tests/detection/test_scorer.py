@@ -372,25 +372,57 @@ def test_runs_over_many_images_compile_by_default(tiny_model, tiny_dataset, monk
     assert seen[-1] is False
 
 
-def test_norm_columns_keep_the_norm_with_fewer_outputs():
-    """KMT's whitened-patch columns for rows of rank D < P: D columns and a constant give the
-    same ||y||^2, and the correlation columns are untouched but for that constant."""
-    from dlsr_torch.detection.scorer import _norm_columns
+def test_triangular_norm_keeps_the_distances():
+    """KMT's whitened-patch columns as a lower-triangular factor: every atom's squared distance
+    ``corr + ||y||^2`` is unchanged, with ``min(D, P)`` columns for rows of ``D`` entries, no
+    bias on them, and their output ``j`` reading only the entries ``i >= j``."""
+    from dlsr_torch.detection.scorer import _triangular_norm, norm_block_edges
 
     g = torch.Generator().manual_seed(0)
-    k, c, p, n_out = 5, 3, 2, 17  # D = 12 rows' entries, P = 17 whitened entries
-    w = torch.randn(c, p, p, k + n_out, generator=g, dtype=torch.float64)
-    bias = torch.randn(k + n_out, generator=g, dtype=torch.float64)
-    x = torch.randn(50, c * p * p, generator=g, dtype=torch.float64)
-    w2, b2 = _norm_columns(w, bias, k)
-    assert w2.shape == (c, p, p, k + c * p * p) and b2.shape == (k + c * p * p,)
-    before, after = x @ w.reshape(-1, k + n_out) + bias, x @ w2.reshape(-1, w2.shape[-1]) + b2
-    torch.testing.assert_close(after[:, :k] + after[:, k:].square().sum(1, keepdim=True),
-                               before[:, :k] + before[:, k:].square().sum(1, keepdim=True), rtol=1e-12, atol=1e-12)
-    torch.testing.assert_close(w2[..., :k], w[..., :k], rtol=0, atol=0)
-    # rows as long as y: nothing to gain, unchanged
-    same, same_b = _norm_columns(w[..., : k + c * p * p], bias[: k + c * p * p], k)
-    assert torch.equal(same, w[..., : k + c * p * p]) and torch.equal(same_b, bias[: k + c * p * p])
+    k = 5
+    for d, n_out in ((12, 17), (12, 12), (12, 9)):  # D rows' entries, P whitened entries
+        w = torch.randn(d, k + n_out, generator=g, dtype=torch.float64)
+        bias = torch.randn(k + n_out, generator=g, dtype=torch.float64)
+        x = torch.randn(50, d, generator=g, dtype=torch.float64)
+        w2, b2 = _triangular_norm(w, bias, k)
+        assert w2.shape == (d, k + min(d, n_out)) and b2.shape == (k + min(d, n_out),)
+        before, after = x @ w + bias, x @ w2 + b2
+        torch.testing.assert_close(after[:, :k] + after[:, k:].square().sum(1, keepdim=True),
+                                   before[:, :k] + before[:, k:].square().sum(1, keepdim=True), rtol=1e-12, atol=1e-12)
+        tri = w2[:, k:]
+        assert torch.equal(b2[k:], torch.zeros(tri.shape[1], dtype=torch.float64)) and torch.equal(torch.tril(tri), tri)
+        assert bool((tri.diagonal().abs() > 0).all())  # a full-rank W_y: no column left empty
+    w32, b32 = _triangular_norm(w.float(), bias.float(), k)
+    assert w32.dtype == b32.dtype == torch.float32
+    # block starts on pixel boundaries (8 and 7 entries per pixel), at most one block per pixel
+    assert norm_block_edges(288, 8) == [0, 72, 144, 216] and norm_block_edges(252, 7) == [0, 63, 126, 189]
+    assert norm_block_edges(12, 3, blocks=8) == [0, 3, 6, 9] and norm_block_edges(40, 8, blocks=1) == [0]
+
+
+@pytest.mark.parametrize("turned", [False, True])
+def test_blocked_norm_columns_give_the_whole_factors_scores(tiny_model, turned, monkeypatch):
+    """KMT's float matmul in blocks of norm columns (QuadrantScoreNet._norm_plan) scores what
+    the whole triangular factor does, in fewer flops, and what the pipeline does."""
+    model = _variant(tiny_model)
+    net = QuadrantScoreNet.from_recognizer(model, torch.float64)
+    x, valid = _block(model, height=20, width=23)
+    x, valid = x[:1], valid[:1].double()
+    p = net.patch_size
+    rows, cols = torch.meshgrid(torch.arange(20 - p + 1), torch.arange(23 - p + 1), indexing="ij")
+    rows, cols = rows.reshape(-1), cols.reshape(-1)
+    w1, _, blocks = net._norm_plan(turned, False)
+    assert len(blocks) == 3 and [e for e, _ in blocks] == [72, 144, 216]  # P = 288: 4 blocks of 9 pixels
+    assert w1.shape == (288, (2 if turned else 1) * (net.n_atoms + 72))
+    stats, whole_stats = {}, {}
+    got = net.score_positions(x, valid, rows, cols, chunk=50, turned=turned, stats=stats)
+    monkeypatch.setattr(QuadrantScoreNet, "_norm_plan", lambda self, turned, gray: None)
+    whole = net.score_positions(x, valid, rows, cols, chunk=50, turned=turned, stats=whole_stats)
+    monkeypatch.undo()
+    scale = whole.abs().max().item()
+    torch.testing.assert_close(got, whole, rtol=0, atol=1e-10 * scale)
+    ref = _reference(model, x, valid > 0.5)[0][:, rows, cols].T
+    torch.testing.assert_close(got[:, :4], ref, rtol=0, atol=1e-9 * scale)
+    assert stats["positions"] == whole_stats["positions"] and stats["flops"] < 0.85 * net.flops(stats["positions"])
 
 
 def test_gray_channel_folds_into_rgb_when_it_is_their_mix(tiny_model, tiny_dataset, monkeypatch):
@@ -416,13 +448,15 @@ def test_gray_channel_folds_into_rgb_when_it_is_their_mix(tiny_model, tiny_datas
     rows, cols = rows.reshape(-1), cols.reshape(-1)
     stats = {}
     folded = net.score_positions(x, v, rows, cols, turned=True, stats=stats)
-    # KMT: the norm columns shrink to the folded rows' 7 p^2 entries (_norm_columns)
+    # KMT: the norm columns shrink to the folded rows' 7 p^2 entries (_triangular_norm)
     assert net._row_weights("float32", gray=True)[1].shape == (7 * 36, net.n_atoms + 7 * 36)
-    # the flops counted are those of the 7-channel rows and their K + 7 p^2 columns, both orientations
+    # the flops counted are those of the 7-channel rows, their K correlations and the 7 p^2
+    # triangular norm columns in 4 blocks of 9 pixels (each from the first entry it reads), both orientations
     n2, k = 2 * rows.numel(), net.n_atoms
     kmt_steps = 2.0 * 7 * 36 + 6.0 * k + 16.0 * k  # ||y||^2, distances and triangle, quadrant weights
+    norm = sum((252 - e) * 63 for e in (0, 63, 126, 189))
     assert stats["positions"] == n2
-    assert stats["flops"] == pytest.approx(n2 * (2.0 * 7 * 36 * (k + 7 * 36) + kmt_steps), rel=1e-12)
+    assert stats["flops"] == pytest.approx(n2 * (2.0 * (252 * k + norm) + kmt_steps), rel=1e-12)
     assert stats["flops"] < net.flops(n2)
     scale = ref.abs().max().item()
     torch.testing.assert_close(folded[:, :4], ref[:, rows, cols].T, rtol=0, atol=1e-10 * scale)
@@ -436,8 +470,10 @@ def test_gray_channel_folds_into_rgb_when_it_is_their_mix(tiny_model, tiny_datas
     stats = {}
     torch.testing.assert_close(net.score_positions(bent, v, rows, cols, stats=stats), net(bent, v)[0][:, rows, cols].T, rtol=0,
                                atol=1e-10 * scale)
-    assert stats == {"flops": net.flops(rows.numel()), "positions": rows.numel()}
-    assert stats["flops"] == pytest.approx(rows.numel() * (2.0 * 288 * (k + 288) + 2.0 * 288 + 22.0 * k), rel=1e-12)
+    assert stats == {"flops": net.flops(rows.numel(), blocked=True), "positions": rows.numel()}
+    norm = sum((288 - e) * 72 for e in (0, 72, 144, 216))
+    assert stats["flops"] == pytest.approx(rows.numel() * (2.0 * (288 * k + norm) + 2.0 * 288 + 22.0 * k), rel=1e-12)
+    assert net.flops(rows.numel()) == pytest.approx(rows.numel() * (2.0 * 288 * (k + 288) + 2.0 * 288 + 22.0 * k), rel=1e-12)
     # float32 samples from float32 channels fold with the model's own means (to float32 rounding)
     net32 = QuadrantScoreNet.from_recognizer(tiny_model, torch.float32)
     ch32, _ = rgbd_to_channels(s.rgb, s.depth, s.depth_mask)
@@ -477,14 +513,16 @@ def check_entry_mask(tiny_model, coder):
     stats = {}
     got = net.score_positions(x, valid.double(), rows, cols, chunk=5, entry_mask=masks, stats=stats)
     # a mask whose kept entries are a block multiplies those alone; the others (and an empty
-    # mask) multiply whole rows
-    def depth(m):
+    # mask) multiply whole rows, KMT's norm columns block by block (QuadrantScoreNet._norm_plan)
+    def is_block(m):
         li, lj = m.any(1).nonzero().flatten(), m.any(0).nonzero().flatten()
-        block = li.numel() > 0 and int(m.sum()) == li.numel() * lj.numel() and bool(m[li[0] : li[-1] + 1, lj[0] : lj[-1] + 1].all())
-        return 8 * (int(m.sum()) if block else p * p)
+        return li.numel() > 0 and int(m.sum()) == li.numel() * lj.numel() and bool(m[li[0] : li[-1] + 1, lj[0] : lj[-1] + 1].all())
+
+    def depth(m):
+        return 8 * (int(m.sum()) if is_block(m) else p * p)
     assert depth(masks[1]) == 8 * p * p and depth(masks[2]) == 8 * p and depth(masks[0]) == 8 * p * p
     assert stats["positions"] == len(rows)
-    assert stats["flops"] == pytest.approx(sum(net.flops(1, depth=depth(m)) for m in masks), rel=1e-12)
+    assert stats["flops"] == pytest.approx(sum(net.flops(1, depth=depth(m), blocked=not is_block(m)) for m in masks), rel=1e-12)
     for t in range(len(rows)):
         v = valid.clone()
         r, c = int(rows[t]), int(cols[t])
