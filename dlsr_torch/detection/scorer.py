@@ -888,7 +888,7 @@ class QuadrantScoreNet(nn.Module):
                 at += n * wb.shape[1]
                 sq = part.view(n, n_or, -1).square().sum(dim=2)
                 extra = sq if extra is None else extra.add_(sq)
-            return both, extra.reshape(n * n_or, 1)
+            return both, None if extra is None else extra.reshape(n * n_or, 1)  # None: one block (p = 1)
 
     def _scores_of(self, both: torch.Tensor, precision: str, compiled: bool = False, turned: bool = False,
                    gray: bool = False, extra: torch.Tensor | None = None) -> torch.Tensor:
@@ -1122,8 +1122,8 @@ class QuadrantScoreNet(nn.Module):
                 if stats is not None:
                     n_code = n * (2 if turned else 1)
                     depth = c_in * (p * p if block is None else (block[1] - block[0]) * (block[3] - block[2]))
-                    blocked = block is None and precision not in ("bf16x3", "mixed")  # _folded's _norm_plan
-                    stats["flops"] = stats.get("flops", 0.0) + self.flops(n_code, depth=depth, gray=gray, blocked=blocked)
+                    # _folded ran KMT's norm columns in blocks (_norm_plan) when it returned their rest of ||y||^2
+                    stats["flops"] = stats.get("flops", 0.0) + self.flops(n_code, depth=depth, gray=gray, blocked=extra is not None)
                     stats["positions"] = stats.get("positions", 0) + n_code
         if order is not None:
             out = torch.empty_like(out).index_copy_(0, order, out)

@@ -425,6 +425,27 @@ def test_blocked_norm_columns_give_the_whole_factors_scores(tiny_model, turned, 
     assert stats["positions"] == whole_stats["positions"] and stats["flops"] < 0.85 * net.flops(stats["positions"])
 
 
+def test_kmt_with_one_pixel_patches_has_one_norm_block():
+    """p = 1: the norm columns are one block (one pixel), so the matmul path has no rest of
+    ||y||^2 to add and still scores what the conv does, at the unblocked flops."""
+    from dlsr_torch.detection.scorer import norm_block_edges
+
+    g = torch.Generator().manual_seed(0)
+    k, c = 5, 8
+    d = F.normalize(torch.randn(k, c, generator=g, dtype=torch.float64), dim=1)
+    net = QuadrantScoreNet(torch.randn(k + c, c, 1, 1, generator=g, dtype=torch.float64), torch.randn(k + c, generator=g, dtype=torch.float64),
+                           torch.randn(4, 2 * k, generator=g, dtype=torch.float64), torch.tensor(0.0, dtype=torch.float64),
+                           torch.zeros(c, dtype=torch.float64), d, Coder("kmt"))
+    assert norm_block_edges(c, c) == [0] and net._norm_plan(False, False)[2] == []
+    x = torch.randn(1, c, 5, 6, generator=g, dtype=torch.float64)
+    v = torch.ones(1, 1, 5, 6, dtype=torch.float64)
+    rows, cols = (t.reshape(-1) for t in torch.meshgrid(torch.arange(5), torch.arange(6), indexing="ij"))
+    stats = {}
+    got = net.score_positions(x, v, rows, cols, stats=stats)
+    torch.testing.assert_close(got, net(x, v)[0][:, rows, cols].T, rtol=0, atol=1e-12)
+    assert stats == {"flops": net.flops(30), "positions": 30}
+
+
 def test_gray_channel_folds_into_rgb_when_it_is_their_mix(tiny_model, tiny_dataset, monkeypatch):
     """Samples from rgbd_to_channels have gray = BT.601 mix of R, G, B: the matmul path drops
     the channel (weights moved onto R, G, B) with the same scores; samples that break the
