@@ -311,8 +311,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         raise DataFormatError("no labelled rectangle (pcdXXXXcpos.txt / cneg.txt) to score: recognition accuracy is undefined", ds.root)
     samples = (ds[i] for i in range(len(ds)))
     crops, mask, labels, _ = labelled_crops(samples, size=model.config.crop_size, progress=_progress(not args.no_progress, len(ds), "crops"))
-    dev = model.features.dictionary.device
-    pred = model.predict(crops.to(dev), mask.to(dev)).cpu()
+    pred = model.predict(crops.to(model.device), mask.to(model.device)).cpu()
     payload = {
         "task": "recognition",
         "n_images": len(ds),
