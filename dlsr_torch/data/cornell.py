@@ -34,6 +34,7 @@ from dlsr_torch.data.rectangles_io import (
     read_rectangles,
 )
 from dlsr_torch.errors import ConfigError, DataFormatError, DataWarning, DroppedRectangleWarning
+from dlsr_torch.geometry.formats import rectangularity_error
 
 __all__ = ["GraspSample", "CornellDataset", "DepthSource"]
 
@@ -181,6 +182,8 @@ class CornellDataset(Dataset):
                         s.n_outside = int((~inside).sum())
                         s.n_kept -= s.n_outside
                         rects = rects[inside]
+                        # counted among the kept only if still kept: a dropped one is counted once
+                        s.n_not_rectangular = int((rectangularity_error(rects) > tolerance).sum())
                 store.append(rects)
                 stats.append(s)
         self._stats = stats

@@ -223,3 +223,17 @@ def test_rectangles_off_the_image_are_dropped_and_counted(tmp_path):
     with pytest.warns(DroppedRectangleWarning, match=r"1 rectangle with the centre off the image dropped \(pcd0101cpos.txt: 1\)"):
         ds = CornellDataset(root)
     assert torch.equal(ds.rectangles(1)[0], before) and ds.summary()["n_dropped"] == 1
+
+
+def test_a_dropped_rectangle_is_not_also_counted_as_kept(tmp_path):
+    # a parallelogram (not rectangular) whose centre is off the image: dropped once, not also
+    # reported as a kept rectangle that is not rectangular
+    root = make_root(tmp_path)
+    f = root / "01" / "pcd0101cpos.txt"
+    f.write_text(f.read_text() + "-300 -300\n-260 -300\n-250 -280\n-290 -280\n")
+    with pytest.warns(DroppedRectangleWarning) as record:
+        ds = CornellDataset(root)
+    text = " ".join(str(w.message) for w in record)
+    assert "1 rectangle with the centre off the image dropped" in text and "not rectangular" not in text
+    stats = [s for s in ds.rectangle_stats() if s.path.endswith("pcd0101cpos.txt")][0]
+    assert (stats.n_outside, stats.n_not_rectangular) == (1, 0)
