@@ -106,13 +106,18 @@ def consensus_order(
     s = scores[top].double()
     if torch.isnan(s).any():
         raise ValueError("NaN scores among the candidates of the consensus")
-    if math.isinf(temperature):
-        q = torch.ones_like(s)
-    else:
-        q = torch.exp((s - s.max()) / temperature)
-    q = q / q.sum()
     corners = centre_to_corners(rects[top].double())
     agree = rectangle_metric_matrix(corners, None, angle_threshold_deg=angle_threshold_deg, iou_threshold=iou_threshold)
+    if math.isinf(temperature):
+        # equal weights: a vote count, ranked as the integer it is (a float sum of k copies of
+        # 1/n differs in its last bits with where the k agreeing candidates sit, and a stable
+        # sort would order equal votes by that noise instead of by the detector's order)
+        votes = agree.to(device=s.device, dtype=torch.int64).sum(dim=1)
+        rank = torch.sort(votes, descending=True, stable=True).indices
+        utility = votes.double() / votes.shape[0]
+        return torch.cat([top[rank.to(top.device)], order[n:]]), utility[rank]
+    q = torch.exp((s - s.max()) / temperature)
+    q = q / q.sum()
     utility = agree.double().to(q.device) @ q
     rank = torch.sort(utility, descending=True, stable=True).indices
     return torch.cat([top[rank.to(top.device)], order[n:]]), utility[rank]

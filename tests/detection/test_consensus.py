@@ -57,6 +57,31 @@ def test_temperature_limits():
     assert set(new[:3].tolist()) == {1, 2, 3} and torch.allclose(utility, torch.tensor([0.6, 0.6, 0.6, 0.2, 0.2], dtype=torch.float64))
 
 
+
+def test_equal_votes_keep_the_detectors_order():
+    # T = inf on 300 grid candidates: candidates with the same vote count stay in the detector's
+    # order (summing k copies of 1/n in floating point differs in its last bits with where the
+    # agreeing candidates sit; that noise must not pick the top-1)
+    from dlsr_torch.detection.candidates import candidate_grid
+
+    grid = candidate_grid((100, 100, 141, 141), stride=10).double()
+    moved_ties = 0
+    for seed in range(12):
+        gen = torch.Generator().manual_seed(seed)
+        rects = grid[torch.randperm(grid.shape[0], generator=gen)[:300]]
+        scores = torch.randn(300, dtype=torch.float64, generator=gen)
+        order = torch.sort(scores, descending=True, stable=True).indices
+        new, utility = consensus_order(order, scores, rects, n=300, temperature=math.inf)
+        votes = rectangle_metric_matrix(centre_to_corners(rects[order]), None).sum(1)  # by detector rank
+        rank_of = torch.empty(300, dtype=torch.int64)
+        rank_of[order] = torch.arange(300)
+        ranks = rank_of[new]
+        expected = torch.sort(votes, descending=True, stable=True).indices
+        assert ranks.tolist() == expected.tolist()
+        assert torch.equal(utility, votes[expected].double() / 300)
+        moved_ties += int((votes[1:] == votes[:-1]).sum())
+    assert moved_ties > 0  # the seeds do hold equal votes
+
 def test_only_the_best_n_take_part_and_the_rest_keep_their_order():
     # n = 2: the square and the far rectangle, which agree with nobody: score order unchanged
     new, utility = consensus_order(ORDER, SCORES, RECTS, n=2, temperature=1.0)
