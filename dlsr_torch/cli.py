@@ -49,6 +49,41 @@ def _write_json(path: str | None, payload: dict) -> None:
     print(text)
 
 
+#: what each verb's ``--out`` names: a folder, or a file (with the suffix it must have, or None)
+_OUT_KINDS = {"synth": "folder", "train": "folder", "table1": "folder", "fig5": "folder", "demo": "folder",
+              "draw": ".png", "detect": ".png", "export": None}
+
+
+def _check_output(path: str, flag: str, kind: str | None) -> None:
+    """Refuse an output path that cannot be written, before any work: a file where a folder is
+    wanted or the reverse, a wrong suffix, or a parent that is a file (ConfigError naming the
+    flag). ``kind``: ``"folder"``, a suffix such as ``".png"``, or None (any file)."""
+    from dlsr_torch.errors import ConfigError
+
+    out = Path(path)
+    if kind == "folder":
+        if out.exists() and not out.is_dir():
+            raise ConfigError(f"{flag} {path} is a file; name a folder to write into")
+    else:
+        if out.is_dir():
+            raise ConfigError(f"{flag} {path} is a folder; name the file to write")
+        if kind is not None and out.suffix.lower() != kind:
+            raise ConfigError(f"{flag} {path}: the file is written as {kind[1:].upper()}; name a file ending in {kind}")
+    for parent in out.absolute().parents:  # the nearest existing folder above must be a folder
+        if parent.exists():
+            if not parent.is_dir():
+                raise ConfigError(f"{flag} {path}: {parent} is a file, not a folder")
+            break
+
+
+def _check_outputs(args: argparse.Namespace) -> None:
+    """``--json`` and ``--out`` of a verb, checked by :func:`_check_output` before it runs."""
+    if getattr(args, "json", None):
+        _check_output(args.json, "--json", None)
+    if getattr(args, "out", None) and args.verb in _OUT_KINDS:
+        _check_output(args.out, "--out", _OUT_KINDS[args.verb])
+
+
 def _show_warnings() -> None:
     """Print warnings as ``warning: <message>`` on stderr (counts, no source line)."""
 
@@ -259,7 +294,7 @@ def train_recognizer(data: str, config, *, progress: bool = True, depth_source: 
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from dlsr_torch.io import save_model
+    from dlsr_torch.io import save_model, weights_checksum
     from dlsr_torch.pipeline import PipelineConfig
 
     device = _device(args)
@@ -274,9 +309,15 @@ def cmd_train(args: argparse.Namespace) -> int:
     prior = info.pop("size_prior")
     proposals = info.pop("proposals", None)
     save_model(model.cpu(), args.out, extra={"training": info, "size_prior": prior})  # saved from the CPU, loaded anywhere
-    if proposals is not None:  # read back by the fast detection verbs
-        save_model(proposals.cpu(), Path(args.out) / PROPOSALS_DIR, extra={"proposals_for": str(args.out)})
-        info["proposals"] = str(Path(args.out) / PROPOSALS_DIR)
+    stale = Path(args.out) / PROPOSALS_DIR
+    if proposals is not None:  # read back by the fast detection verbs, which check it is this model's
+        save_model(proposals.cpu(), stale, extra={"proposals_for": str(args.out), "model_weights_sha256": weights_checksum(args.out)})
+        info["proposals"] = str(stale)
+    elif stale.is_dir():  # from an earlier model trained into this folder: the detectors would rank by it
+        import shutil
+
+        shutil.rmtree(stale)
+        print(f"note: removed {stale}, the proposal model of the model this one replaces", file=sys.stderr)
     _write_json(args.json, {"model": str(args.out), **info})
     return 0
 
@@ -327,16 +368,19 @@ def _model_size_prior(folder, weight: float):
     """The size prior stored beside a trained model (``dlsr-grasp train``), at ``weight``; None
     when the weight is 0 or the folder holds none (a warning then: scores are the SVM's alone)."""
     from dlsr_torch.detection.prior import SizePrior
-    from dlsr_torch.io import CONFIG_FILE
+    from dlsr_torch.errors import ConfigError, DataFormatError
+    from dlsr_torch.io import CONFIG_FILE, model_extra
 
     if not weight:
         return None
-    meta = json.loads((Path(folder) / CONFIG_FILE).read_text())
-    stored = (meta.get("extra") or {}).get("size_prior")
+    stored = model_extra(folder).get("size_prior")
     if stored is None:
         print(f"note: {folder} holds no size prior (trained before it was stored); ranking by SVM score alone", file=sys.stderr)
         return None
-    return SizePrior.from_dict(stored).with_weight(weight)
+    try:
+        return SizePrior.from_dict(stored).with_weight(weight)
+    except ConfigError as exc:
+        raise DataFormatError(f"extra.size_prior: {exc}", Path(folder) / CONFIG_FILE) from None
 
 
 #: the folder inside a model folder where `train` stores the proposal model of a LARS, masked
@@ -351,8 +395,16 @@ def _detector_kwargs(args: argparse.Namespace) -> dict:
         from dlsr_torch.detection.candidates import DEFAULT_TOP_K
         from dlsr_torch.io import load_model
 
+        from dlsr_torch.errors import DataFormatError
+        from dlsr_torch.io import model_extra, weights_checksum
+
         # a cascade: the proposal model ranks the grid, the model re-scores the consensus's candidates
-        kw["proposals"] = load_model(Path(folder) / PROPOSALS_DIR, map_location=getattr(args, "device", "cpu"))
+        prop = Path(folder) / PROPOSALS_DIR
+        kw["proposals"] = load_model(prop, map_location=getattr(args, "device", "cpu"))
+        made_for = model_extra(prop).get("model_weights_sha256")  # absent in folders trained before it was stored
+        if made_for is not None and made_for != weights_checksum(folder):
+            raise DataFormatError(f"the proposal model was trained for another model than the one in {folder} (its weights' "
+                                  "checksum differs); train the model again, or remove this folder to rank by the model alone", prop)
         kw["rescore_top"] = max(getattr(args, "rescore_top", 0) or 0, getattr(args, "consensus", 0) or 0, getattr(args, "top_k", None) or DEFAULT_TOP_K)
         print(f"note: {folder} has a proposal model: ranking by it, re-scoring the best {kw['rescore_top']} with the model",
               file=sys.stderr)
@@ -414,13 +466,10 @@ def _add_detection_args(p: argparse.ArgumentParser) -> None:
 
 def cmd_detect(args: argparse.Namespace) -> int:
     from dlsr_torch.data import check_depth_values, read_depth_tiff, read_pcd, read_rgb
-    from dlsr_torch.errors import ConfigError
     from dlsr_torch.io import load_model
     from dlsr_torch.viz import draw_grasps, save_png
 
-    if Path(args.out).suffix.lower() != ".png" or Path(args.out).is_dir():
-        raise ConfigError(f"--out {args.out}: the overlay is written as PNG; name a file ending in .png")
-    device = _device(args)
+    device = _device(args)  # --out and --json were checked before (_check_outputs)
     model = load_model(args.model, map_location=device)
     rgb = read_rgb(args.rgb)
     if str(args.depth).endswith(".txt") or str(args.depth).endswith(".pcd"):
@@ -588,10 +637,6 @@ def cmd_export(args: argparse.Namespace) -> int:
             raise SystemExit("error: --without-patch-norm applies to conv, torchvision and safetensors; "
                              "the onnx graph normalizes each patch itself")
         options["without_patch_norm"] = True
-    from dlsr_torch.errors import ConfigError
-
-    if Path(args.out).is_dir():
-        raise ConfigError(f"--out {args.out} is a folder; name the file to write (e.g. {Path(args.out) / ('model.' + args.format)})")
     payload = {"model": str(args.model), **export(model, args.format, args.out, **options)}
     _write_json(args.json, payload)
     return 0
@@ -788,8 +833,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     from dlsr_torch.errors import DLSRError
 
     try:
+        _check_outputs(args)
         return int(args.func(args) or 0)
-    except (DLSRError, FileNotFoundError) as exc:
+    except (DLSRError, OSError) as exc:  # OSError: a file that cannot be read or written (named by it)
         print(f"error: {exc}", file=sys.stderr)
         return 2
 

@@ -6,6 +6,7 @@ Inner kernels do not re-check: the public function that calls them checks once.
 
 from __future__ import annotations
 
+import math
 import os
 from typing import Any, Sequence
 
@@ -85,6 +86,19 @@ class DroppedRectangleWarning(DLSRWarning):
 
 class NumericalWarning(DLSRWarning):
     """Numerical degeneracy: dead atoms re-drawn, dependent atoms, no convergence; with counts."""
+
+
+def check_config_number(name: str, v: Any, *, positive: bool = True) -> None:
+    """Raise a ConfigError unless ``v`` is a finite int or float (not a bool: YAML's ``true`` is
+    one to Python) that is ``> 0`` (``positive``) or ``>= 0``."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or (v <= 0 if positive else v < 0):
+        raise ConfigError(f"{name} must be a finite number {'> 0' if positive else '>= 0'}, got {v!r}")
+
+
+def check_seed(v: Any) -> None:
+    """Raise a ConfigError unless ``v`` is an integer seed in ``[0, 2**63)``."""
+    if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v < 2**63:
+        raise ConfigError(f"seed must be an integer >= 0, got {v!r}")
 
 
 def check_shape(x: torch.Tensor, name: str, shape: Sequence[int | str | None]) -> None:

@@ -20,7 +20,7 @@ import torch
 import dlsr_torch
 from dlsr_torch.errors import DataFormatError, resolve_device
 
-__all__ = ["save_model", "load_model", "WEIGHTS_FILE", "CONFIG_FILE", "FORMAT_VERSION"]
+__all__ = ["save_model", "load_model", "model_extra", "weights_checksum", "WEIGHTS_FILE", "CONFIG_FILE", "FORMAT_VERSION"]
 
 WEIGHTS_FILE = "model.safetensors"
 CONFIG_FILE = "model.json"
@@ -80,6 +80,35 @@ def save_model(model: torch.nn.Module, folder: str | os.PathLike, *, extra: dict
     return folder
 
 
+def model_extra(folder: str | os.PathLike) -> dict[str, Any]:
+    """The ``extra`` metadata :func:`save_model` stored in a model folder's ``model.json``
+    (``{}`` when it has none).
+
+    Raises:
+        DataFormatError: naming the file, when ``model.json`` is missing, not JSON, or its
+            ``extra`` is not a mapping.
+    """
+    cfg_path = Path(folder) / CONFIG_FILE
+    if not cfg_path.is_file():
+        raise DataFormatError(f"missing {CONFIG_FILE}; a model folder holds {CONFIG_FILE} and {WEIGHTS_FILE}", cfg_path)
+    try:
+        meta = json.loads(cfg_path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise DataFormatError(f"not valid JSON ({exc})", cfg_path) from None
+    extra = meta.get("extra", {}) if isinstance(meta, dict) else None
+    if extra is None:
+        return {}
+    if not isinstance(extra, dict):
+        raise DataFormatError(f"'extra' is {type(extra).__name__}, not a mapping", cfg_path)
+    return extra
+
+
+def weights_checksum(folder: str | os.PathLike) -> str | None:
+    """The SHA-256 of a model folder's weights as its ``model.json`` records it (None if absent)."""
+    meta = json.loads((Path(folder) / CONFIG_FILE).read_text())
+    return meta.get("weights_sha256") if isinstance(meta, dict) else None
+
+
 def load_model(folder: str | os.PathLike, *, map_location: str | torch.device = "cpu") -> torch.nn.Module:
     """Load a model saved by :func:`save_model`.
 
@@ -120,6 +149,10 @@ def load_model(folder: str | os.PathLike, *, map_location: str | torch.device = 
     except (SafetensorError, OSError, ValueError) as exc:
         raise DataFormatError(f"cannot read the weights ({exc})", weights) from None
     manifest = meta.get("tensors", {})
+    if not isinstance(manifest, dict):
+        raise DataFormatError(f"'tensors' is {type(manifest).__name__}, not a mapping of tensor names to their shape and dtype", cfg_path)
+    if not isinstance(meta.get("extra", {}), dict):
+        raise DataFormatError(f"'extra' is {type(meta['extra']).__name__}, not a mapping", cfg_path)
     if set(manifest) != set(tensors):
         raise DataFormatError(
             f"weights hold tensors {sorted(set(tensors) ^ set(manifest))} that model.json does not list (or the reverse)", weights

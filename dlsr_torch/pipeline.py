@@ -34,7 +34,7 @@ from torch import nn
 
 from dlsr_torch.coding.natural import Coder, CoderSpec, check_learner_coder, resolve_coder
 from dlsr_torch.crops.symmetry import check_augment, symmetry_copies
-from dlsr_torch.errors import ConfigError, NotFittedError, check_float, check_shape
+from dlsr_torch.errors import ConfigError, NotFittedError, check_config_number, check_float, check_seed, check_shape
 from dlsr_torch.patches.standardize import check_patch_norm
 from dlsr_torch.pooling import QuadrantSumPool
 
@@ -42,6 +42,9 @@ __all__ = ["PipelineConfig", "DLSRFeatures", "GraspRecognizer", "rectangle_crops
 
 
 TRAINING_ONLY_OPTIONS = frozenset({"dictionary_epochs"})
+
+#: the top-level sections of a LightningCLI config file (``configs/``; ``python -m train fit --config``)
+LIGHTNING_SECTIONS = frozenset({"model", "data", "trainer", "seed_everything", "ckpt_path", "optimizer", "lr_scheduler"})
 
 
 @dataclass
@@ -127,13 +130,12 @@ class PipelineConfig:
         if self.patch_size > self.crop_size:
             raise ConfigError(f"patch_size ({self.patch_size}) must not exceed crop_size ({self.crop_size})")
         for name in ("C", "alpha", "zca_eps"):
-            v = getattr(self, name)
-            if not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
-                raise ConfigError(f"{name} must be a finite number > 0, got {v!r}")
-        if not isinstance(self.tau, (int, float)) or not math.isfinite(self.tau) or self.tau < 0:
-            raise ConfigError(f"tau must be a finite number >= 0, got {self.tau!r}")
-        if not isinstance(self.learner_kwargs, dict):
-            raise ConfigError(f"learner_kwargs must be a mapping, got {type(self.learner_kwargs).__name__}")
+            check_config_number(name, getattr(self, name))
+        check_config_number("tau", self.tau, positive=False)
+        check_seed(self.seed)
+        from dlsr_torch.dictionaries import check_learner_kwargs
+
+        check_learner_kwargs(self.learner, self.learner_kwargs)  # a typo is named now, not after cropping
 
     @property
     def n_features(self) -> int:
@@ -163,14 +165,26 @@ class PipelineConfig:
         from dlsr_torch.errors import DataFormatError
 
         path = Path(path)
+        if path.is_dir():
+            raise DataFormatError("is a folder; --config names a YAML file such as configs/recognition/nkm_n.yaml", path)
         if not path.is_file():
             raise DataFormatError("config file not found", path)
         try:
             doc = yaml.safe_load(path.read_text())
+        except (OSError, UnicodeDecodeError) as exc:
+            raise DataFormatError(f"cannot read the config as text ({exc})", path) from None
         except yaml.YAMLError as exc:
             raise DataFormatError(f"not valid YAML: {exc}", path) from None
         if not isinstance(doc, dict):
             raise DataFormatError("a config must be a YAML mapping", path)
+        if "model" in doc:
+            # the LightningCLI layout: anything else at the top level is a typo or a pipeline
+            # option indented wrongly (it would be silently ignored)
+            stray = sorted(set(doc) - LIGHTNING_SECTIONS)
+            if stray:
+                raise DataFormatError(
+                    f"top-level key(s) {stray} are not sections of a LightningCLI config ({', '.join(sorted(LIGHTNING_SECTIONS))}); "
+                    "pipeline options go under 'model:'", path)
         section = doc.get("model", doc)
         if isinstance(section, dict) and "init_args" in section:
             section = section["init_args"]

@@ -109,6 +109,32 @@ def test_errors_are_reported(tmp_path, capsys):
     assert rc == 2 and "C must be" in err
 
 
+def test_output_paths_are_checked_before_any_work(tmp_path, capsys):
+    """--json and --out that cannot be written are one-line errors before the verb reads anything
+    (here the data and the model do not even exist), not a traceback after the work."""
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    nowhere = tmp_path / "nowhere"
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("model:\n  learner: nkm\n")
+    for argv, message in (
+        (["data-info", "--data", nowhere, "--json", tmp_path], f"--json {tmp_path} is a folder; name the file to write"),
+        (["evaluate", "--model", nowhere, "--data", nowhere, "--json", afile / "r.json"], f"{afile} is a file, not a folder"),
+        (["train", "--data", nowhere, "--config", cfg, "--out", afile], f"--out {afile} is a file; name a folder to write into"),
+        (["synth", "--out", afile / "s"], f"{afile} is a file, not a folder"),
+        (["draw", "--data", nowhere, "--out", tmp_path / "noext"], "the file is written as PNG; name a file ending in .png"),
+        (["draw", "--data", nowhere, "--out", tmp_path], "is a folder; name the file to write"),
+        (["detect", "--model", nowhere, "--rgb", afile, "--depth", afile, "--out", afile / "o.png"], f"{afile} is a file, not a folder"),
+        (["export", "--model", nowhere, "--format", "conv", "--out", afile / "c.pt"], f"{afile} is a file, not a folder"),
+    ):
+        rc, _, err = _run(argv, capsys)
+        assert rc == 2 and message in err and "Traceback" not in err, (argv, err)
+    assert not nowhere.exists() and afile.read_text() == "x"
+    # an OSError the checks cannot foresee (here: a file that cannot be read) is one line too
+    rc, _, err = _run(["draw", "--rgb", tmp_path, "--out", tmp_path / "x.png"], capsys)
+    assert rc == 2 and err.startswith("error: ") and len(err.strip().splitlines()) == 1, err
+
+
 def test_detection_verbs_keep_their_contract(tmp_path, capsys):
     """evaluate --task detection, detect and cv --task detection, as the README documents them,
     on small synthetic scenes; consensus (the default) and --consensus 0 on the same model."""
@@ -168,8 +194,8 @@ def test_detection_verbs_keep_their_contract(tmp_path, capsys):
     # bad values and paths: a one-line error before any work, no traceback
     src = ["--model", tmp_path / "m", "--rgb", d / "pcd0100r.png", "--depth", d / "pcd0100d.tiff"]
     for argv, message in (
-        (["detect", *src, "--out", tmp_path, *grid], "the overlay is written as PNG"),
-        (["detect", *src, "--out", tmp_path / "o.jpeg", *grid], "the overlay is written as PNG"),
+        (["detect", *src, "--out", tmp_path, *grid], "is a folder; name the file to write"),
+        (["detect", *src, "--out", tmp_path / "o.jpeg", *grid], "the file is written as PNG; name a file ending in .png"),
         (["detect", *src, "--out", tmp_path / "o.png", "--sizes", "20", "--angles", "0", "--stride", 10000], "candidate grid is empty"),
         (["detect", *src, "--out", tmp_path / "o.png", "--detector", "exact", "--top-k", 0, *grid], "top_k must be"),
         (["cv", "--task", "detection", "--data", root, "--config", cfg, "--folds", 2, "--max-test-images", 0, "--no-progress", *grid],
@@ -271,6 +297,25 @@ def test_a_lars_model_detects_through_its_stored_proposals(tmp_path, capsys):
     rects = torch.tensor([t["rect"] for t in det["top_k"]], dtype=torch.float64)
     want = model.score_rectangles(CornellDataset(root)[0], corners).double() + _model_size_prior(tmp_path / "m", 1.0)(rects).double()
     torch.testing.assert_close(torch.tensor([t["score"] for t in det["top_k"]], dtype=torch.float64), want, rtol=1e-5, atol=1e-5)
+    # a proposal model beside another model (its checksum names the model it was trained for) is refused
+    import shutil
+
+    from dlsr_torch.io import save_model
+
+    save_model(proposals, tmp_path / "other")
+    shutil.copytree(tmp_path / "m" / "proposals", tmp_path / "other" / "proposals")
+    rc, _, err = _run(["detect", "--model", tmp_path / "other", "--rgb", d / "pcd0100r.png", "--depth", d / "pcd0100d.tiff",
+                       "--out", tmp_path / "o2.png", "--sizes", "20,40", "--angles", "0,90", "--stride", 20], capsys)
+    assert rc == 2 and "the proposal model was trained for another model" in err
+    # a model without a cascade trained into the folder removes the old proposal model, which
+    # the detectors would otherwise rank by
+    cfg.write_text("model:\n  learner: nkm\n  coder: n\n  n_components: 16\n  max_train_patches: 10000\n")
+    rc, _, err = _run(["train", "--data", root, "--config", cfg, "--out", tmp_path / "m", "--no-progress"], capsys)
+    assert rc == 0 and "removed" in err and not (tmp_path / "m" / "proposals").exists()
+    rc, _, err = _run(["detect", "--model", tmp_path / "m", "--rgb", d / "pcd0100r.png", "--depth", d / "pcd0100d.tiff",
+                       "--out", tmp_path / "o3.png", "--json", tmp_path / "d3.json", "--sizes", "20,40", "--angles", "0,90",
+                       "--stride", 20], capsys)
+    assert rc == 0 and "proposal model" not in err and json.loads((tmp_path / "d3.json").read_text()).get("proposals") is None
 
 
 def test_demo_runs_end_to_end_small(tmp_path, capsys):

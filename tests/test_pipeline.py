@@ -35,6 +35,16 @@ def trained(crops):
         (dict(n_components=0), "n_components must be a positive integer"),
         (dict(patch_size=30), "patch_size"),
         (dict(tau=-0.1), "tau"),
+        # YAML's true is a bool, and a bool is an int to Python: refused as a number
+        (dict(C=True), "C must be a finite number > 0, got True"),
+        (dict(tau=True), "tau must be a finite number >= 0, got True"),
+        (dict(seed="banana"), "seed must be an integer >= 0, got 'banana'"),
+        (dict(seed=-1), "seed must be an integer >= 0"),
+        # learner_kwargs are checked against the learner when the config is made, not after cropping
+        (dict(learner_kwargs={"max_itr": 3}), r"learner_kwargs \['max_itr'\] are not options of the nkm learner \(NormalizedKMeans: .*max_iter"),
+        (dict(learner="odl1", learner_kwargs={"max_iters": 3}), r"not options of the odl1 learner \(ODL1: .*max_iter"),
+        (dict(learner_kwargs={"seed": 3}), r"learner_kwargs must not set \['seed'\]"),
+        (dict(learner_kwargs=[3]), "learner_kwargs must be a mapping"),
     ],
 )
 def test_bad_configs(bad, match):
@@ -54,6 +64,24 @@ def test_unknown_option_and_yaml(tmp_path):
         PipelineConfig.from_yaml(p)
     with pytest.raises(DataFormatError, match="not found"):
         PipelineConfig.from_yaml(tmp_path / "missing.yaml")
+    with pytest.raises(DataFormatError, match="is a folder; --config names a YAML file"):
+        PipelineConfig.from_yaml(tmp_path)
+    # a file that is not text (a PNG renamed) is named, not a UnicodeDecodeError
+    p.write_bytes(b"\x89PNG\r\n\x1a\n" + bytes(range(256)))
+    with pytest.raises(DataFormatError, match="c.yaml: cannot read the config as text"):
+        PipelineConfig.from_yaml(p)
+    # options indented out of model: would be ignored: refused, named
+    p.write_text("model:\n  learner: nkm\n  coder: n\nn_components: 16\nC: 5\ntrainr:\n  max_epochs: 3\n")
+    with pytest.raises(DataFormatError, match=r"top-level key\(s\) \['C', 'n_components', 'trainr'\] are not sections"):
+        PipelineConfig.from_yaml(p)
+    # the configs' own sections are all accepted
+    p.write_text("seed_everything: 1\nmodel:\n  learner: nkm\ndata:\n  fold: 0\ntrainer:\n  max_epochs: 3\nckpt_path: null\n")
+    assert PipelineConfig.from_yaml(p).learner == "nkm"
+    from pathlib import Path
+
+    for f in sorted((Path(__file__).parents[1] / "configs").rglob("*.yaml")):
+        if "graspnet" not in f.parts:
+            PipelineConfig.from_yaml(f)
 
 
 def test_crops_and_labels(crops):
@@ -163,6 +191,18 @@ def test_load_errors(trained, tmp_path):
     (folder / "model.json").write_text(json.dumps(meta))
     with pytest.raises(DataFormatError, match="tensor manifest entry"):
         load_model(folder)
+    # a manifest or extra of the wrong kind is named, not an AttributeError
+    for key, value, message in (("tensors", [1], "'tensors' is list, not a mapping"), ("tensors", None, "'tensors' is NoneType"),
+                                ("extra", [1], "'extra' is list, not a mapping")):
+        meta = json.loads(json.dumps(original))
+        meta[key] = value
+        (folder / "model.json").write_text(json.dumps(meta))
+        with pytest.raises(DataFormatError, match=message):
+            load_model(folder)
+    from dlsr_torch.io import model_extra
+
+    with pytest.raises(DataFormatError, match="model.json: 'extra' is list"):
+        model_extra(folder)
     (folder / "model.json").write_text("{not json")
     with pytest.raises(DataFormatError, match="not valid JSON"):
         load_model(folder)

@@ -108,9 +108,7 @@ class DLSRRecognitionModule(pl.LightningModule):
         self.automatic_optimization = False
         if isinstance(dictionary_epochs, bool) or not isinstance(dictionary_epochs, int) or dictionary_epochs < 1:
             raise ConfigError(f"dictionary_epochs must be a positive integer, got {dictionary_epochs!r}")
-        learner_kwargs = dict(learner_kwargs or {})
-        if "seed" in learner_kwargs or "n_components" in learner_kwargs:
-            raise ConfigError("learner_kwargs must not set seed or n_components: they are the model's own options")
+        learner_kwargs = dict(learner_kwargs or {})  # names checked by PipelineConfig (check_learner_kwargs)
         self.config = PipelineConfig(
             learner=learner, coder=coder, n_components=n_components, alpha=alpha, n_nonzero_coefs=n_nonzero_coefs,
             tau=tau, C=C, crop_size=crop_size, patch_size=patch_size, n_channels=n_channels, zca_eps=zca_eps,
@@ -131,13 +129,10 @@ class DLSRRecognitionModule(pl.LightningModule):
 
     def _make_learner(self) -> torch.nn.Module:
         from dlsr_torch.dictionaries import make_learner
+        from dlsr_torch.dictionaries.unsupervised import learner_options
 
         cfg = self.config
-        kwargs = dict(cfg.learner_kwargs)
-        if cfg.learner == "odl0":
-            kwargs.setdefault("n_nonzero_coefs", cfg.n_nonzero_coefs)
-        if cfg.learner == "odl1":
-            kwargs.setdefault("alpha", cfg.alpha)
+        kwargs = learner_options(cfg.learner, cfg.learner_kwargs, alpha=cfg.alpha, n_nonzero_coefs=cfg.n_nonzero_coefs)
         # The learner draws from this generator, re-seeded before every partial_fit (see
         # _reseed), so its draws do not depend on how many batches ran in this process.
         self._learner_gen = torch.Generator()

@@ -27,7 +27,6 @@ Symbols: N maps, C input channels, n map side, p patch side, P = C p p, K atoms.
 
 from __future__ import annotations
 
-import math
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -36,7 +35,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from dlsr_torch.coding.natural import Coder, CoderSpec, check_learner_coder, resolve_coder
-from dlsr_torch.errors import ConfigError, NotFittedError, ShapeError, check_float, check_shape
+from dlsr_torch.errors import ConfigError, NotFittedError, ShapeError, check_config_number, check_float, check_seed, check_shape
 
 __all__ = ["LayerConfig", "DictionaryLayer"]
 
@@ -90,11 +89,12 @@ class LayerConfig:
             self.pool_stride = self.pool_size
         _positive_int("pool_stride", self.pool_stride)
         for name in ("alpha", "zca_eps"):
-            v = getattr(self, name)
-            if not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
-                raise ConfigError(f"{name} must be a finite number > 0, got {v!r}")
-        if not isinstance(self.tau, (int, float)) or not math.isfinite(self.tau) or self.tau < 0:
-            raise ConfigError(f"tau must be a finite number >= 0, got {self.tau!r}")
+            check_config_number(name, getattr(self, name))
+        check_config_number("tau", self.tau, positive=False)
+        check_seed(self.seed)
+        from dlsr_torch.dictionaries import check_learner_kwargs
+
+        check_learner_kwargs(self.learner, self.learner_kwargs)
 
     @property
     def n_features(self) -> int:
