@@ -49,6 +49,14 @@ def _write_json(path: str | None, payload: dict) -> None:
     print(text)
 
 
+def _usage_error(message: str) -> Exception:
+    """A wrong combination or value of flags: a ConfigError, which :func:`main` prints as one
+    ``error:`` line with exit status 2 (argparse's own usage errors exit 2 as well)."""
+    from dlsr_torch.errors import ConfigError
+
+    return ConfigError(message)
+
+
 #: what each verb's ``--out`` names: a folder, or a file (with the suffix it must have, or None)
 _OUT_KINDS = {"synth": "folder", "train": "folder", "table1": "folder", "fig5": "folder", "demo": "folder",
               "draw": ".png", "detect": ".png", "export": None}
@@ -133,7 +141,7 @@ def _find_image(ds, image_id: str | None) -> int:
     ids = list(ds.image_ids)
     key = image_id.removeprefix("pcd").removesuffix("r.png").zfill(4)
     if key not in ids:
-        raise SystemExit(f"error: image id {image_id!r} is not in {ds.root} (it has {len(ids)} images, e.g. {ids[:3]})")
+        raise _usage_error(f"image id {image_id!r} is not in {ds.root} (it has {len(ids)} images, e.g. {ids[:3]})")
     return ids.index(key)
 
 
@@ -155,7 +163,7 @@ def cmd_draw(args: argparse.Namespace) -> int:
         pos = read_rectangles(args.pos)[0] if args.pos else torch.zeros(0, 4, 2, dtype=torch.float64)
         neg = read_rectangles(args.neg)[0] if args.neg else torch.zeros(0, 4, 2, dtype=torch.float64)
     else:
-        raise SystemExit("error: draw needs --data DIR [--id ID] or --rgb R.png [--pos cpos.txt] [--neg cneg.txt]")
+        raise _usage_error("draw needs --data DIR [--id ID] or --rgb R.png [--pos cpos.txt] [--neg cneg.txt]")
     picture = rgb
     if args.which in ("neg", "both") and len(neg):
         # negatives in grey, so the positives stand out
@@ -178,7 +186,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from dlsr_torch.viz import draw_grasps, save_png
 
     if args.n - args.test < 2 or args.test < 1:
-        raise SystemExit(f"error: need --test >= 1 and at least 2 training scenes, got --n {args.n} --test {args.test}")
+        raise _usage_error(f"need --test >= 1 and at least 2 training scenes, got --n {args.n} --test {args.test}")
     out = Path(args.out)
     t0 = time.perf_counter()
     root = write_synthetic_dataset(out / "data", n_images=args.n, seed=args.seed, depth_format="tiff")
@@ -421,11 +429,11 @@ def _detector_kwargs(args: argparse.Namespace) -> dict:
             kw[name] = getattr(args, name)
     if getattr(args, "exact_band", False):
         if args.detector != "fast":
-            raise SystemExit("--exact-band is an option of the fast detector (--detector fast); the exact detector masks the band itself")
+            raise _usage_error("--exact-band is an option of the fast detector (--detector fast); the exact detector masks the band itself")
         kw["exact_band"] = True
     if getattr(args, "min_spacing", None):
         if args.detector != "fast":
-            raise SystemExit("--min-spacing is an option of the fast detector (--detector fast); the exact detector codes every patch")
+            raise _usage_error("--min-spacing is an option of the fast detector (--detector fast); the exact detector codes every patch")
         kw["min_spacing"] = args.min_spacing
     return kw
 
@@ -477,7 +485,7 @@ def cmd_detect(args: argparse.Namespace) -> int:
     else:
         depth, mask = read_depth_tiff(args.depth)
     if tuple(depth.shape) != tuple(rgb.shape[1:]):
-        raise SystemExit(f"error: depth {args.depth} is {tuple(depth.shape)} but rgb {args.rgb} is {tuple(rgb.shape[1:])}")
+        raise _usage_error(f"depth {args.depth} is {tuple(depth.shape)} but rgb {args.rgb} is {tuple(rgb.shape[1:])}")
     check_depth_values(depth, mask, args.depth)
     if args.detector == "fast":
         from dlsr_torch.detection.fast import FastDetector as Detector
@@ -577,6 +585,19 @@ def grid_from_arguments(args: argparse.Namespace):
     return CVGrid(zca_eps=tuple(args.grid_zca_eps or ()), augment=augment)
 
 
+#: cv options that only detection reads (dest names; --angles is angles_deg)
+_CV_DETECTION_DESTS = ("detector", "top_k", "rescore_top", "proposals", "mine_top", "max_test_images", "size_prior", "hard_negatives",
+                       "detector_negatives", "detector_positives", "stride", "sizes", "angles_deg", "exact_band", "min_spacing",
+                       "consensus", "consensus_temperature")
+
+
+def _detection_flags_given(args: argparse.Namespace) -> list[str]:
+    """The detection-only flags of ``cv`` set to something other than their default."""
+    defaults = build_parser().parse_args(["cv", "--data", "-", "--config", "-"])
+    flags = {"angles_deg": "--angles"}
+    return [flags.get(d, "--" + d.replace("_", "-")) for d in _CV_DETECTION_DESTS if getattr(args, d) != getattr(defaults, d)]
+
+
 def cmd_cv(args: argparse.Namespace) -> int:
     from dlsr_torch.data import CornellDataset
     from dlsr_torch.evaluation.recognition import nested_cross_validation
@@ -589,7 +610,7 @@ def cmd_cv(args: argparse.Namespace) -> int:
         from dlsr_torch.evaluation.detection import detection_cross_validation
 
         if args.grid_zca_eps or args.grid_augment:
-            raise SystemExit("error: --grid-zca-eps and --grid-augment apply to --task recognition only")
+            raise _usage_error("--grid-zca-eps and --grid-augment apply to --task recognition only")
 
         result = detection_cross_validation(
             ds, config, split=args.split, n_folds=args.folds, detector=args.detector, seed=args.seed,
@@ -605,6 +626,9 @@ def cmd_cv(args: argparse.Namespace) -> int:
                 f.pop("per_image", None)
         _write_json(args.json, result)
         return 0
+    given = _detection_flags_given(args)
+    if given:
+        raise _usage_error(f"{', '.join(given)} apply to --task detection only")
     result = nested_cross_validation(
         ds, config, split=args.split, n_folds=args.folds, n_inner_folds=args.inner_folds, seed=args.seed,
         checkpoint=checkpoint, progress=not args.no_progress, grid=grid_from_arguments(args),
@@ -629,12 +653,12 @@ def cmd_export(args: argparse.Namespace) -> int:
             try:
                 options["atoms"] = [int(a) for a in args.atoms.split(",")]
             except ValueError:
-                raise SystemExit(f"error: --atoms must be comma-separated integers, got {args.atoms!r}") from None
+                raise _usage_error(f"--atoms must be comma-separated integers, got {args.atoms!r}") from None
     elif args.format == "safetensors":
         options = {"folded": not args.unfolded}
     if args.without_patch_norm:
         if args.format == "onnx":
-            raise SystemExit("error: --without-patch-norm applies to conv, torchvision and safetensors; "
+            raise _usage_error("--without-patch-norm applies to conv, torchvision and safetensors; "
                              "the onnx graph normalizes each patch itself")
         options["without_patch_norm"] = True
     payload = {"model": str(args.model), **export(model, args.format, args.out, **options)}

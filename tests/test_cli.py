@@ -168,18 +168,18 @@ def test_detection_verbs_keep_their_contract(tmp_path, capsys):
                      "--out", tmp_path / "ob.png", "--json", tmp_path / "db.json", "--top-k", 3, "--exact-band", *grid], capsys)
     band = json.loads((tmp_path / "db.json").read_text())
     assert rc == 0 and band["exact_band"] is True and band["n_positions"] > det["n_positions"]
-    with pytest.raises(SystemExit, match="--exact-band is an option of the fast detector"):
-        _run(["detect", "--model", tmp_path / "m", "--rgb", d / "pcd0100r.png", "--depth", d / "pcd0100d.tiff",
-              "--out", tmp_path / "ob.png", "--detector", "exact", "--exact-band", *grid], capsys)
+    rc, _, err = _run(["detect", "--model", tmp_path / "m", "--rgb", d / "pcd0100r.png", "--depth", d / "pcd0100d.tiff",
+                       "--out", tmp_path / "ob.png", "--detector", "exact", "--exact-band", *grid], capsys)
+    assert rc == 2 and err.startswith("error: --exact-band is an option of the fast detector")
     # 20 px sides: lattices of 0.83 px, so --min-spacing 2 codes every 2nd position along each axis
     rc, _, _ = _run(["detect", "--model", tmp_path / "m", "--rgb", d / "pcd0100r.png", "--depth", d / "pcd0100d.tiff",
                      "--out", tmp_path / "om.png", "--json", tmp_path / "dm.json", "--top-k", 3, "--min-spacing", 2, *grid], capsys)
     coarse = json.loads((tmp_path / "dm.json").read_text())
     assert rc == 0 and coarse["min_spacing"] == 2.0 and det["min_spacing"] == 0.0
     assert coarse["n_positions"] < det["n_positions"] and coarse["n_candidates"] == det["n_candidates"]
-    with pytest.raises(SystemExit, match="--min-spacing is an option of the fast detector"):
-        _run(["detect", "--model", tmp_path / "m", "--rgb", d / "pcd0100r.png", "--depth", d / "pcd0100d.tiff",
-              "--out", tmp_path / "om.png", "--detector", "exact", "--min-spacing", 2, *grid], capsys)
+    rc, _, err = _run(["detect", "--model", tmp_path / "m", "--rgb", d / "pcd0100r.png", "--depth", d / "pcd0100d.tiff",
+                       "--out", tmp_path / "om.png", "--detector", "exact", "--min-spacing", 2, *grid], capsys)
+    assert rc == 2 and err.startswith("error: --min-spacing is an option of the fast detector")
     rc, _, _ = _run(["cv", "--task", "detection", "--data", root, "--config", cfg, "--split", "image", "--folds", 2,
                      "--detector", "fast", "--max-test-images", 1, "--json", tmp_path / "cv.json", "--no-progress", "--top-k", 2, *grid],
                     capsys)
@@ -326,8 +326,8 @@ def test_demo_runs_end_to_end_small(tmp_path, capsys):
     assert result["n_train_images"] == 3 and result["n_test_images"] == 1
     assert 0 <= result["recognition_accuracy"] <= 1 and result["detection_accuracy"] in (0.0, 1.0)
     assert (tmp_path / "d" / "overlay.png").is_file() and (tmp_path / "d" / "model" / "model.safetensors").is_file()
-    with pytest.raises(SystemExit, match="need --test >= 1 and at least 2 training scenes"):
-        main(["demo", "--out", str(tmp_path / "e"), "--n", "2", "--test", "1"])
+    rc, _, err = _run(["demo", "--out", tmp_path / "e", "--n", 2, "--test", 1], capsys)
+    assert rc == 2 and err.startswith("error: need --test >= 1 and at least 2 training scenes")
 
 
 def test_augment_flag_of_train_and_cv(synthetic_root, tmp_path, capsys):
@@ -362,8 +362,12 @@ def test_cv_grid_flags_search_zca_eps_and_copies(synthetic_root, tmp_path, capsy
     rc, _, err = _run(["cv", "--task", "recognition", "--data", synthetic_root, "--config", cfg, "--folds", 2,
                        "--grid-zca-eps", -1, "--no-progress"], capsys)
     assert rc == 2 and "zca_eps values must be finite numbers > 0" in err
-    with pytest.raises(SystemExit, match="apply to --task recognition only"):
-        main(["cv", "--task", "detection", "--data", str(synthetic_root), "--config", str(cfg), "--grid-zca-eps", "0.01"])
+    rc, _, err = _run(["cv", "--task", "detection", "--data", synthetic_root, "--config", cfg, "--grid-zca-eps", "0.01"], capsys)
+    assert rc == 2 and "apply to --task recognition only" in err
+    # and the reverse: detection's options are refused with --task recognition, not ignored
+    rc, _, err = _run(["cv", "--task", "recognition", "--data", synthetic_root, "--config", cfg, "--detector", "exact",
+                       "--hard-negatives", 5, "--angles", "0,90", "--consensus", 0], capsys)
+    assert rc == 2 and "error: --detector, --hard-negatives, --angles, --consensus apply to --task detection only" in err
     # --mine-top reaches detection_cross_validation, which refuses it without a cascade to mine through
     rc, _, err = _run(["cv", "--task", "detection", "--data", synthetic_root, "--config", cfg, "--folds", 2, "--hard-negatives", 3,
                        "--mine-top", 6, "--no-progress"], capsys)

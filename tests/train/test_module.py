@@ -183,7 +183,8 @@ def test_hyperparameters_are_the_pipeline_config_plus_dictionary_epochs():
     [
         ({"dictionary_epochs": 0}, "dictionary_epochs must be a positive integer"),
         ({"learner": "pca"}, "unknown learner 'pca'"),
-        ({"learner_kwargs": {"seed": 3}}, "learner_kwargs must not set seed"),
+        ({"learner_kwargs": {"seed": 3}}, r"learner_kwargs must not set \['seed'\]"),
+        ({"learner_kwargs": {"max_itr": 3}}, r"learner_kwargs \['max_itr'\] are not options of the nkm learner"),
     ],
 )
 def test_bad_options(changes, match):
