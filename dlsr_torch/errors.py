@@ -23,8 +23,11 @@ __all__ = [
     "DLSRWarning",
     "DataWarning",
     "DroppedRectangleWarning",
+    "NumericalError",
     "NumericalWarning",
     "check_shape",
+    "check_config_number",
+    "check_seed",
     "check_float",
     "check_same_device",
     "check_sample",
@@ -69,6 +72,10 @@ class NotFittedError(DLSRError, RuntimeError):
 
 class ConfigError(DLSRError, ValueError):
     """A configuration value is unknown or out of range."""
+
+
+class NumericalError(DLSRError, ValueError):
+    """A computation gave values that cannot be used, such as NaN scores to rank."""
 
 
 class DLSRWarning(UserWarning):

@@ -138,7 +138,7 @@ def test_output_paths_are_checked_before_any_work(tmp_path, capsys):
 def test_detection_verbs_keep_their_contract(tmp_path, capsys):
     """evaluate --task detection, detect and cv --task detection, as the README documents them,
     on small synthetic scenes; consensus (the default) and --consensus 0 on the same model."""
-    from dlsr_torch.data import write_synthetic_dataset
+    from dlsr_torch.data import CornellDataset, write_synthetic_dataset
 
     root = write_synthetic_dataset(tmp_path / "s", n_images=4, seed=5, height=240, width=320)
     grid = ["--sizes", "20,40", "--angles", "0,45,90,135", "--stride", 20]
@@ -185,6 +185,7 @@ def test_detection_verbs_keep_their_contract(tmp_path, capsys):
                     capsys)
     cv = json.loads((tmp_path / "cv.json").read_text())
     assert rc == 0 and cv["task"] == "detection" and cv["complete"] and len(cv["folds"]) == 2
+    assert cv["n_test_images"] == 2 and cv["n_images"] == len(CornellDataset(root))  # one test image per fold
     assert all("accuracy_score_top1" in f for f in cv["folds"])
     saved = json.loads((tmp_path / "cv.ckpt.json").read_text())
     assert saved["consensus"] == 300 and saved["detector_kwargs"] == {"top_k": 2, "stride": 20, "sizes": [20, 40], "angles_deg": [0, 45, 90, 135]}

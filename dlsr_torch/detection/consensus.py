@@ -44,7 +44,7 @@ import math
 
 import torch
 
-from dlsr_torch.errors import ConfigError, check_shape
+from dlsr_torch.errors import ConfigError, NumericalError, check_shape
 
 __all__ = ["DEFAULT_CONSENSUS_TOP", "DEFAULT_TEMPERATURE", "check_consensus", "consensus_order", "score_top1_corners"]
 
@@ -91,7 +91,7 @@ def consensus_order(
 
     Raises:
         ConfigError: bad ``n`` or ``temperature``. ShapeError: inconsistent shapes.
-        ValueError: NaN scores among the best ``n``.
+        NumericalError: NaN scores among the best ``n`` (a ValueError).
     """
     from dlsr_torch.geometry import centre_to_corners
     from dlsr_torch.geometry.metric import rectangle_metric_matrix
@@ -105,7 +105,7 @@ def consensus_order(
     top = order[:n]
     s = scores[top].double()
     if torch.isnan(s).any():
-        raise ValueError("NaN scores among the candidates of the consensus")
+        raise NumericalError("NaN scores among the candidates of the consensus")
     corners = centre_to_corners(rects[top].double())
     agree = rectangle_metric_matrix(corners, None, angle_threshold_deg=angle_threshold_deg, iou_threshold=iou_threshold)
     if math.isinf(temperature):

@@ -43,7 +43,7 @@ from dlsr_torch.detection.consensus import DEFAULT_TEMPERATURE, check_consensus,
 from dlsr_torch.detection.prior import check_size_prior
 from dlsr_torch.detection.region import search_region
 from dlsr_torch.detection.types import Detections
-from dlsr_torch.errors import ConfigError, NotFittedError
+from dlsr_torch.errors import ConfigError, NotFittedError, NumericalError
 
 __all__ = ["ExactDetector", "check_detector_model", "rank_candidates"]
 
@@ -73,7 +73,15 @@ def check_detector_model(model: Any, crop_size: int | None = None) -> None:
 
 
 def rank_candidates(scores: torch.Tensor, top_k: int) -> torch.Tensor:
-    """Indices ``(min(top_k, M),)`` of the best scores ``(M,)``: decreasing score, ties by index."""
+    """Indices ``(min(top_k, M),)`` of the best scores ``(M,)``: decreasing score, ties by index.
+
+    Raises:
+        NumericalError: NaN scores (a descending sort would put them first, as the top-1).
+    """
+    nan = torch.isnan(scores)
+    if bool(nan.any()):
+        raise NumericalError(f"{int(nan.sum())} of {scores.shape[0]} candidate scores are NaN; a NaN in the image's channels "
+                             "or the model's weights gives them, and they cannot be ranked")
     order = torch.sort(scores, descending=True, stable=True).indices
     return order[:top_k]
 

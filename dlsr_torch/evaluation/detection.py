@@ -348,7 +348,9 @@ def detection_cross_validation(
 
     Returns:
         ``{"task": "detection", "detector", "split", "n_folds", "complete", "n_images",
-        "accuracy_mean", "accuracy_std", "folds": [...], "seconds"}``.
+        "n_test_images", "accuracy_mean", "accuracy_std", "folds": [...], "seconds"}``:
+        ``n_images`` the dataset's, ``n_test_images`` those detected on in the folds run so
+        far (fewer with ``max_test_images`` or an incomplete run).
     """
     from dlsr_torch.evaluation.recognition import _folds, crops_of_dataset, fold_seed
 
@@ -441,6 +443,7 @@ def detection_cross_validation(
         "n_folds": n_folds,
         "complete": len(folds) == n_folds,
         "n_images": len(dataset),
+        "n_test_images": sum(int(f["n_test_images"]) for f in folds),
         "accuracy_mean": statistics.fmean(accs) if accs else float("nan"),
         "accuracy_std": statistics.pstdev(accs) if len(accs) > 1 else 0.0,
         "folds": folds,

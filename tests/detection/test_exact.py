@@ -80,6 +80,11 @@ def test_rank_ties_by_index():
     scores = torch.tensor([1.0, 3.0, 3.0, 2.0, 3.0], dtype=torch.float64)
     assert rank_candidates(scores, 4).tolist() == [1, 2, 4, 3]
     assert rank_candidates(scores, 10).tolist() == [1, 2, 4, 3, 0]
+    # a NaN would sort first and become the top-1: refused, counted
+    from dlsr_torch.errors import NumericalError
+
+    with pytest.raises(NumericalError, match="1 of 5 candidate scores are NaN"):
+        rank_candidates(torch.tensor([1.0, float("nan"), 3.0, 2.0, 0.0]), 2)
 
 
 def test_errors(tiny_model):
