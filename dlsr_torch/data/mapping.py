@@ -34,7 +34,7 @@ def read_object_mapping(path: str | os.PathLike) -> dict[str, tuple[int, str]]:
     """
     path = Path(path)
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8-sig")  # a byte-order mark is not part of the first image id
     except (OSError, UnicodeDecodeError) as exc:
         raise DataFormatError(f"cannot read object mapping file ({exc.__class__.__name__}: {exc})", path) from exc
     mapping: dict[str, tuple[int, str]] = {}

@@ -114,7 +114,7 @@ def read_rectangles(
     """
     path = Path(path)
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8-sig")  # utf-8-sig: a byte-order mark (Windows editors) is not a number
     except (OSError, UnicodeDecodeError) as exc:
         raise DataFormatError(f"cannot read rectangle file ({exc.__class__.__name__}: {exc})", path) from exc
     values: list[tuple[float, float]] = []

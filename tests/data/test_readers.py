@@ -122,6 +122,10 @@ def test_write_read_rectangles_round_trip(tmp_path):
     back, _ = read_rectangles(path)
     torch.testing.assert_close(back, corners, atol=1e-9, rtol=0)
     assert len(path.read_text().splitlines()) == 8
+    # the same file saved by a Windows editor (byte-order mark, CRLF) reads the same
+    bom = tmp_path / "bom.txt"
+    bom.write_bytes(b"\xef\xbb\xbf" + path.read_bytes().replace(b"\n", b"\r\n"))
+    assert torch.equal(read_rectangles(bom)[0], back)
 
 
 # ---------------------------------------------------------------- RGB and depth tiff
@@ -294,6 +298,8 @@ def test_mapping_malformed(tmp_path, text, line, match):
 def test_mapping_repeats_allowed(tmp_path):
     f = tmp_path / "m.txt"
     f.write_text("0100 26 Remote pcdb_0002\n0100 26 Remote pcdb_0002\n\n101 3 Cup pcdb_0001\n")
+    assert read_object_mapping(f) == {"0100": (26, "Remote"), "0101": (3, "Cup")}
+    f.write_bytes(b"\xef\xbb\xbf" + f.read_bytes())  # a byte-order mark before the first image id
     assert read_object_mapping(f) == {"0100": (26, "Remote"), "0101": (3, "Cup")}
 
 
