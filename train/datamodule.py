@@ -136,8 +136,13 @@ class CornellDataModule(pl.LightningDataModule):
             return
         from dlsr_torch.data import CornellDataset
 
+        from dlsr_torch.detection.prior import SizePrior
+
         dataset = CornellDataset(self.data_dir)
         self.train_images, self.val_images = self._split(dataset)
+        # the detectors' (w, h) prior from the training images' grasps, stored beside the model
+        # as `dlsr-grasp train` stores it (DLSRModule.on_train_end)
+        self.size_prior = SizePrior.from_dataset(dataset, self.train_images.tolist()).to_dict()
         self.train_set = self._crops(dataset, self.train_images, self.random_negatives, self.rotated_negatives, self.augment)
         self.val_set = self._crops(dataset, self.val_images) if self.val_images.numel() else None
 

@@ -223,15 +223,21 @@ class DLSRRecognitionModule(pl.LightningModule):
             self.learner.partial_fit(rows)
         else:
             step = getattr(self.learner, "batch_size", budget)
-            # The number of steps depends only on the budget, the same on every rank (each
-            # step is a collective under DDP).
-            n_steps = max(1, math.ceil(min(budget, rows.shape[0] if world == 1 else budget) / step))
+            n_rows = min(budget, rows.shape[0])
+            if world > 1:
+                # each step is a collective: every rank takes as many as the rank with the fewest
+                # rows can fill (a short last batch, such as one crop, has fewer than the budget)
+                agreed = torch.tensor([n_rows], dtype=torch.int64, device=rows.device)
+                torch.distributed.all_reduce(agreed, op=torch.distributed.ReduceOp.MIN)
+                n_rows = int(agreed)
+            n_steps = max(1, math.ceil(n_rows / step))
             for j, chunk in enumerate(torch.tensor_split(rows, n_steps)):
                 if chunk.shape[0] == 0:
                     if world > 1:
                         raise RuntimeError(
-                            f"rank {self.global_rank} has only {rows.shape[0]} fully valid patches in batch {batch_idx} "
-                            f"for {n_steps} learner steps; raise data.batch_size"
+                            f"rank {self.global_rank} has no fully valid patch in batch {batch_idx} of epoch {self.current_epoch} "
+                            "(every crop of the batch has padding or missing depth on every patch); its learner step is a "
+                            "collective the other ranks wait in"
                         )
                     continue
                 self._reseed(batch_idx, j)
@@ -304,10 +310,14 @@ class DLSRRecognitionModule(pl.LightningModule):
         folder = self.model_dir()  # on every rank: trainer.log_dir is a collective under DDP
         if not self.recognizer.is_fitted or not self.trainer.is_global_zero:
             return  # interrupted before the SVM phase: nothing to save
-        extra = {"dictionary_epochs": self.dictionary_epochs, "epochs": self.current_epoch + 1}
+        # at on_train_end Lightning's current_epoch already counts the last epoch as completed
+        extra = {"dictionary_epochs": self.dictionary_epochs, "epochs": self.current_epoch}
         if self.train_accuracy is not None:
             extra["train_accuracy"] = self.train_accuracy
         val = self.trainer.callback_metrics.get("val_accuracy")
         if val is not None:
             extra["val_accuracy"] = float(val)
+        prior = getattr(getattr(self.trainer, "datamodule", None), "size_prior", None)
+        if prior is not None:  # read by the detection verbs, as for `dlsr-grasp train`'s folders
+            extra["size_prior"] = prior
         save_model(self.recognizer, folder, extra=extra)

@@ -247,7 +247,7 @@ class OnlineDictionaryLearning(DictionaryLearner):
         x = x.to(device=d.device, dtype=d.dtype)
         c = self.codes(x, d)
         cc, cx = c.T @ c, c.T @ x
-        eta = torch.tensor(float(x.shape[0]), dtype=torch.float64)
+        eta = torch.tensor(float(x.shape[0]), dtype=torch.float64, device=x.device)  # on cc's device: all_reduce_sum joins them
         ddp.all_reduce_sum(cc, cx, eta)
         t = int(self.n_steps_) + 1
         n = float(eta)

@@ -13,9 +13,17 @@ import pytest
 ROOT = Path(__file__).resolve().parents[2]
 
 
+# ODL-0 with eta = 2 and a budget above every batch's patches: a rank's learner steps are as
+# many as the rank with the fewest rows can fill (agreed by an all-reduce), where a count from the
+# budget alone left ranks with empty steps (and the other rank waiting in the collective)
+ODL_SMALL_STEPS = ["--model.learner", "odl0", "--model.coder", "omp", "--model.max_train_patches", "1000000",
+                   "--model.learner_kwargs", "{batch_size: 64}"]
+
+
 @pytest.mark.slow
 @pytest.mark.distributed
-def test_two_process_ddp_fit_saves_a_loadable_model(tmp_path):
+@pytest.mark.parametrize("extra", [[], ODL_SMALL_STEPS], ids=["nkm", "odl0_steps_from_the_fewest_rows"])
+def test_two_process_ddp_fit_saves_a_loadable_model(tmp_path, extra):
     from dlsr_torch.data import write_synthetic_dataset
     from dlsr_torch.io import load_model
 
@@ -24,7 +32,7 @@ def test_two_process_ddp_fit_saves_a_loadable_model(tmp_path):
         sys.executable, "-m", "train", "fit", "--config", str(ROOT / "configs/recognition/tiny.yaml"),
         "--data.data_dir", str(data), "--trainer.logger.init_args.save_dir", str(tmp_path / "runs"),
         "--trainer.strategy", "ddp", "--trainer.devices", "2", "--trainer.accelerator", "cpu",
-        "--trainer.enable_progress_bar", "false",
+        "--trainer.enable_progress_bar", "false", *extra,
     ]
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     proc = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)

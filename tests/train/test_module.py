@@ -103,6 +103,14 @@ def test_fit_saves_a_model_that_loads_and_scores_like_the_trained_one(full_run, 
     crops, mask, labels = tiny_data.val_set.tensors
     acc = (loaded.predict(crops, mask) == labels).double().mean()
     assert float(trainer.callback_metrics["val_accuracy"]) == pytest.approx(float(acc), abs=1e-6)
+    # the folder holds what the detection verbs read, as `dlsr-grasp train`'s do: the size prior of
+    # the training images' grasps; and the epochs run (3 + 2 dictionary epochs)
+    from dlsr_torch.detection.prior import SizePrior
+    from dlsr_torch.io import model_extra
+
+    extra = model_extra(folder)
+    want = SizePrior.from_dataset(CornellDataset(str(tiny_root)), tiny_data.train_images.tolist()).to_dict()
+    assert extra["size_prior"] == want and extra["epochs"] == 5 and extra["dictionary_epochs"] == 2
 
 
 def test_dictionary_is_the_learner_output_with_unit_rows(full_run):
