@@ -127,6 +127,8 @@ def load_model(folder: str | os.PathLike, *, map_location: str | torch.device = 
     map_location = resolve_device(map_location, "map_location")  # before reading anything
     folder = Path(folder)
     cfg_path, weights = folder / CONFIG_FILE, folder / WEIGHTS_FILE
+    if folder.is_file():
+        raise DataFormatError(f"is a file; a model is a folder holding {CONFIG_FILE} and {WEIGHTS_FILE}", folder)
     if not folder.is_dir():
         raise DataFormatError("model folder does not exist (train one with `dlsr-grasp train`)", folder)
     for p in (cfg_path, weights):

@@ -156,6 +156,8 @@ def test_load_errors(trained, tmp_path):
     data = weights.read_bytes()
     with pytest.raises(DataFormatError, match="model folder does not exist"):
         load_model(tmp_path / "nowhere")
+    with pytest.raises(DataFormatError, match="model.safetensors: is a file; a model is a folder"):
+        load_model(weights)
     from dlsr_torch.errors import DeviceError
 
     # the device is checked first, with its own error (not torch's deep in .to)
