@@ -106,5 +106,5 @@ def test_cli_flag(tiny_normed_model, tmp_path, capsys):
                "--without-patch-norm"])
     assert rc == 0 and load_safetensors(tmp_path / "l.safetensors").standardizer.patch_norm == tiny_normed_model.config.patch_norm
     capsys.readouterr()
-    with pytest.raises(SystemExit, match="onnx graph normalizes each patch itself"):
-        main(["export", "--model", str(model_dir), "--format", "onnx", "--out", str(tmp_path / "s.onnx"), "--without-patch-norm"])
+    rc = main(["export", "--model", str(model_dir), "--format", "onnx", "--out", str(tmp_path / "s.onnx"), "--without-patch-norm"])
+    assert rc == 2 and "onnx graph normalizes each patch itself" in capsys.readouterr().err and not (tmp_path / "s.onnx").exists()
