@@ -401,10 +401,8 @@ def _detector_kwargs(args: argparse.Namespace) -> dict:
     folder = getattr(args, "model", None)
     if folder is not None and getattr(args, "detector", None) == "fast" and (Path(folder) / PROPOSALS_DIR).is_dir():
         from dlsr_torch.detection.candidates import DEFAULT_TOP_K
-        from dlsr_torch.io import load_model
-
         from dlsr_torch.errors import DataFormatError
-        from dlsr_torch.io import model_extra, weights_checksum
+        from dlsr_torch.io import load_model, model_extra, weights_checksum
 
         # a cascade: the proposal model ranks the grid, the model re-scores the consensus's candidates
         prop = Path(folder) / PROPOSALS_DIR
@@ -485,7 +483,9 @@ def cmd_detect(args: argparse.Namespace) -> int:
     else:
         depth, mask = read_depth_tiff(args.depth)
     if tuple(depth.shape) != tuple(rgb.shape[1:]):
-        raise _usage_error(f"depth {args.depth} is {tuple(depth.shape)} but rgb {args.rgb} is {tuple(rgb.shape[1:])}")
+        from dlsr_torch.errors import DataFormatError
+
+        raise DataFormatError(f"the depth is {tuple(depth.shape)} but rgb {args.rgb} is {tuple(rgb.shape[1:])}", args.depth)
     check_depth_values(depth, mask, args.depth)
     if args.detector == "fast":
         from dlsr_torch.detection.fast import FastDetector as Detector
@@ -659,7 +659,7 @@ def cmd_export(args: argparse.Namespace) -> int:
     if args.without_patch_norm:
         if args.format == "onnx":
             raise _usage_error("--without-patch-norm applies to conv, torchvision and safetensors; "
-                             "the onnx graph normalizes each patch itself")
+                               "the onnx graph normalizes each patch itself")
         options["without_patch_norm"] = True
     payload = {"model": str(args.model), **export(model, args.format, args.out, **options)}
     _write_json(args.json, payload)

@@ -212,6 +212,9 @@ def test_detection_verbs_keep_their_contract(tmp_path, capsys):
     write_depth_tiff(tmp_path / "zero.tiff", torch.zeros(240, 320))
     rc, _, err = _run(["detect", *src[:4], "--depth", tmp_path / "zero.tiff", "--out", tmp_path / "z.png", *grid], capsys)
     assert rc == 2 and "zero.tiff: depth file has no valid pixel" in err
+    write_depth_tiff(tmp_path / "small.tiff", torch.ones(120, 160))  # another image's size than the rgb
+    rc, _, err = _run(["detect", *src[:4], "--depth", tmp_path / "small.tiff", "--out", tmp_path / "s.png", *grid], capsys)
+    assert rc == 2 and "small.tiff: the depth is (120, 160) but rgb" in err and "(240, 320)" in err
 
 
 def test_device_flag(tmp_path, capsys):
