@@ -80,6 +80,14 @@ def save_model(model: torch.nn.Module, folder: str | os.PathLike, *, extra: dict
     return folder
 
 
+def _read_meta(cfg_path: Path) -> Any:
+    """The parsed ``model.json`` (a DataFormatError naming it when it is not JSON)."""
+    try:
+        return json.loads(cfg_path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise DataFormatError(f"not valid JSON ({exc})", cfg_path) from None
+
+
 def model_extra(folder: str | os.PathLike) -> dict[str, Any]:
     """The ``extra`` metadata :func:`save_model` stored in a model folder's ``model.json``
     (``{}`` when it has none).
@@ -91,10 +99,7 @@ def model_extra(folder: str | os.PathLike) -> dict[str, Any]:
     cfg_path = Path(folder) / CONFIG_FILE
     if not cfg_path.is_file():
         raise DataFormatError(f"missing {CONFIG_FILE}; a model folder holds {CONFIG_FILE} and {WEIGHTS_FILE}", cfg_path)
-    try:
-        meta = json.loads(cfg_path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise DataFormatError(f"not valid JSON ({exc})", cfg_path) from None
+    meta = _read_meta(cfg_path)
     extra = meta.get("extra", {}) if isinstance(meta, dict) else None
     if extra is None:
         return {}
@@ -134,10 +139,7 @@ def load_model(folder: str | os.PathLike, *, map_location: str | torch.device = 
     for p in (cfg_path, weights):
         if not p.is_file():
             raise DataFormatError(f"missing {p.name}; a model folder holds {CONFIG_FILE} and {WEIGHTS_FILE}", p)
-    try:
-        meta = json.loads(cfg_path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise DataFormatError(f"not valid JSON ({exc})", cfg_path) from None
+    meta = _read_meta(cfg_path)
     if not isinstance(meta, dict) or meta.get("library") != "dlsr_torch":
         raise DataFormatError("not a dlsr_torch model file (no 'library': 'dlsr_torch')", cfg_path)
     if meta.get("format_version") != FORMAT_VERSION:
