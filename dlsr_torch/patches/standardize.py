@@ -13,13 +13,12 @@ and absolute depth), ``"standardize"`` also divides by ``sqrt(var + eps)`` (its 
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import torch
 import torch.nn.functional as F
 
-from dlsr_torch.errors import ConfigError, DTypeError, NotFittedError, ShapeError, check_float, check_same_device, check_shape
+from dlsr_torch.errors import ConfigError, DTypeError, NotFittedError, ShapeError, check_config_number, check_float, check_same_device, check_shape
 
 __all__ = ["ChannelStandardizer", "PATCH_NORMS", "standardize", "channel_sums", "normalize_patches", "standardized_crop_patches"]
 
@@ -112,8 +111,7 @@ def check_patch_norm(mode: Any, eps: Any) -> None:
     """Raise a ConfigError naming a bad ``patch_norm`` or ``patch_norm_eps``."""
     if mode not in PATCH_NORMS:
         raise ConfigError(f"patch_norm must be one of {', '.join(PATCH_NORMS)}, got {mode!r}")
-    if isinstance(eps, bool) or not isinstance(eps, (int, float)) or not math.isfinite(eps) or eps <= 0:
-        raise ConfigError(f"patch_norm_eps must be a finite number > 0, got {eps!r}")
+    check_config_number("patch_norm_eps", eps)
 
 
 def normalize_patches(z: torch.Tensor, mask: torch.Tensor | None, n_channels: int, mode: str = "center", eps: float = 0.1) -> torch.Tensor:
