@@ -110,7 +110,7 @@ def model_extra(folder: str | os.PathLike) -> dict[str, Any]:
 
 def weights_checksum(folder: str | os.PathLike) -> str | None:
     """The SHA-256 of a model folder's weights as its ``model.json`` records it (None if absent)."""
-    meta = json.loads((Path(folder) / CONFIG_FILE).read_text())
+    meta = _read_meta(Path(folder) / CONFIG_FILE)
     return meta.get("weights_sha256") if isinstance(meta, dict) else None
 
 
