@@ -4,9 +4,14 @@
 splits its images image-wise or object-wise (:func:`dlsr_torch.data.image_wise_folds` /
 :func:`dlsr_torch.data.object_wise_folds`, Jiang et al. 2011; Trottier et al. 2017), crops every
 positive and negative rectangle once (:func:`dlsr_torch.pipeline.labelled_crops`) and serves
-``(crops (B, C, S, S) float32, crop_mask (B, S, S) bool, label (B,) bool)`` batches.
+``(crops (B, C, S, S) float32, crop_mask (B, S, S) bool, label (B,) bool, index (B,) int64)``
+batches, ``index`` being each crop's position in its set.
 
-Under DDP Lightning wraps the samplers in a ``DistributedSampler`` that shards the rectangles.
+Under DDP Lightning wraps the samplers in a ``DistributedSampler`` that shards the rectangles and
+pads every rank to the same count with repeated crops; the module uses ``index`` to count each
+crop once in the SVM fit and in ``val_accuracy`` (:func:`train.metrics.held_out_accuracy`). The
+streaming standardization, whitening and dictionary statistics do see the up to ``world - 1``
+repeated crops of each epoch.
 """
 
 from __future__ import annotations
@@ -128,7 +133,7 @@ class CornellDataModule(pl.LightningDataModule):
         crops, mask, labels, _ = labelled_crops((dataset[int(i)] for i in index), size=self.crop_size,
                                                 random_negatives=random_negatives, seed=self.seed,
                                                 rotated_negatives=rotated_negatives, augment=augment)
-        return TensorDataset(crops, mask, labels)
+        return TensorDataset(crops, mask, labels, torch.arange(labels.shape[0]))
 
     def setup(self, stage: str | None = None) -> None:
         """Crop the rectangles of the train and held-out images (once; later calls reuse them)."""

@@ -24,6 +24,7 @@ the start of training (``elapsed_s``); :attr:`GraspNetModule.history` keeps one 
 
 from __future__ import annotations
 
+import math
 import time
 from typing import Any, Literal
 
@@ -160,7 +161,7 @@ class GraspNetModule(pl.LightningModule):
         self.register_buffer("initialized", torch.tensor(False))
         self.history: list[dict[str, float]] = []
         self._t0: float | None = None
-        self._hits: list[bool] = []
+        self._hits: list[tuple[int, bool]] = []  # (image index, top-1 right)
 
     # -- initialization ------------------------------------------------------------------------
     def _random_windows(self, views, masks, n: int, size: int = 24) -> tuple[torch.Tensor, torch.Tensor]:
@@ -245,15 +246,21 @@ class GraspNetModule(pl.LightningModule):
             r[:, 0] = r[:, 0] / scale + ox
             r[:, 1] = r[:, 1] / scale + oy
             r[:, 3:] = r[:, 3:] / scale
-            self._hits.append(detection_success(centre_to_corners(r), dm.positives[i]))
+            self._hits.append((i, bool(detection_success(centre_to_corners(r), dm.positives[i]))))
 
     def on_validation_epoch_end(self) -> None:
-        if not self._hits:
+        from train.metrics import held_out_accuracy
+
+        hits, self._hits = self._hits, []
+        # each held-out image once, summed over the DDP ranks (whose DistributedSampler pads
+        # with repeated images); a collective, so every rank calls it, with or without hits
+        index = torch.tensor([i for i, _ in hits], dtype=torch.long, device=self.device)
+        correct = torch.tensor([h for _, h in hits], dtype=torch.bool, device=self.device)
+        acc = held_out_accuracy(index, correct, len(self.trainer.datamodule.meta))
+        if math.isnan(acc):  # nothing validated on any rank
             return
-        acc = sum(self._hits) / len(self._hits)
-        self._hits = []
         elapsed = time.perf_counter() - self._t0 if self._t0 is not None else 0.0
-        self.log("val_accuracy", acc, prog_bar=True)
+        self.log("val_accuracy", acc, prog_bar=True, sync_dist=True)  # equal on every rank
         self.log("elapsed_s", elapsed)
         if not self.trainer.sanity_checking:
             self.history.append({"epoch": int(self.current_epoch), "val_accuracy": acc, "elapsed_s": elapsed})

@@ -16,7 +16,8 @@ epoch                 phase
                       ``max_train_patches`` patches; the subsample of a batch is cut into steps of
                       the learner's own ``batch_size`` (ODL's η, k-means' mini-batch).
 3 + D − 1 (last)      features of every batch; the L2-SVM is fitted on all of them (all-gathered
-                      under DDP) once the epoch's batches are done, before validation.
+                      under DDP, each crop once) once the epoch's batches are done, before
+                      validation.
 ====================  ===========================================================================
 
 Under ``partial_fit`` the learners are their streaming versions, which differ from the batch
@@ -125,6 +126,8 @@ class DLSRRecognitionModule(pl.LightningModule):
         self.ddp_anchor = torch.nn.Parameter(torch.zeros(1))
         self._features: list[torch.Tensor] = []
         self._labels: list[torch.Tensor] = []
+        self._index: list[torch.Tensor] = []  # the SVM epoch's crop indices (DDP pads with repeats)
+        self._val: list[tuple[torch.Tensor, torch.Tensor]] = []  # (index, correct) per validation batch
         self.train_accuracy: float | None = None
 
     def _make_learner(self) -> torch.nn.Module:
@@ -178,18 +181,19 @@ class DLSRRecognitionModule(pl.LightningModule):
         elif phase == "whiten":
             self.recognizer.features.whitening.reset()
         elif phase == "svm":
-            self._features, self._labels = [], []
+            self._features, self._labels, self._index = [], [], []
 
     # -- one step ----------------------------------------------------------------------------
     def training_step(self, batch: tuple[torch.Tensor, ...], batch_idx: int) -> None:
         from dlsr_torch.patches import extract_patches
 
-        crops, mask, labels = batch
+        crops, mask, labels, index = batch
         feats = self.recognizer.features
         phase = self.phase()
         if phase == "svm":
             self._features.append(feats(crops, mask).detach())
             self._labels.append(labels.detach())
+            self._index.append(index.detach())
             return None
         p = self.config.n_features
         if phase == "standardize":
@@ -272,14 +276,20 @@ class DLSRRecognitionModule(pl.LightningModule):
 
     def _fit_svm(self) -> None:
         """Fit the L2-SVM on the features of the whole last epoch (once)."""
+        from train.metrics import first_visits
+
         if not self._features:
             return
-        x, y = torch.cat(self._features), torch.cat(self._labels)
-        self._features, self._labels = [], []
+        x, y, index = torch.cat(self._features), torch.cat(self._labels), torch.cat(self._index)
+        self._features, self._labels, self._index = [], [], []
         if self.trainer.world_size > 1:
-            # The DistributedSampler pads every rank to the same count: shapes agree.
+            # The DistributedSampler pads every rank to the same count (shapes agree) by repeating
+            # crops from the start of its list: keep each crop's first copy, in crop order, so the
+            # SVM sees the training set once, as in one process.
             x = self.all_gather(x).reshape(-1, x.shape[-1])
             y = self.all_gather(y.to(torch.uint8)).reshape(-1).bool()  # gloo has no bool collectives
+            first = first_visits(self.all_gather(index).reshape(-1))
+            x, y = x[first], y[first]
         self.recognizer.fit_head(x, y)
         pred = self.recognizer.svm.decision_function(x.double()) > 0
         self.train_accuracy = float((pred == y.bool()).double().mean())
@@ -293,10 +303,24 @@ class DLSRRecognitionModule(pl.LightningModule):
     def validation_step(self, batch: tuple[torch.Tensor, ...], batch_idx: int) -> None:
         if not self.recognizer.is_fitted:
             return None
-        crops, mask, labels = batch
-        correct = (self.recognizer.predict(crops, mask) == labels.bool()).double()
-        self.log("val_accuracy", correct.mean(), batch_size=labels.shape[0], on_epoch=True, sync_dist=True, prog_bar=True)
+        crops, mask, labels, index = batch
+        self._val.append((index.detach(), (self.recognizer.predict(crops, mask) == labels.bool()).detach()))
         return None
+
+    def on_validation_epoch_end(self) -> None:
+        from train.metrics import held_out_accuracy
+
+        visits, self._val = self._val, []
+        if not self.recognizer.is_fitted:
+            return  # the same on every rank: before the SVM phase nothing is validated
+        index = torch.cat([i for i, _ in visits]) if visits else torch.zeros(0, dtype=torch.long, device=self.device)
+        correct = torch.cat([c for _, c in visits]) if visits else torch.zeros(0, dtype=torch.bool, device=self.device)
+        # every held-out crop once, summed over the ranks (a collective: every rank calls it)
+        loader = self.trainer.val_dataloaders
+        loader = loader[0] if isinstance(loader, (list, tuple)) else loader
+        acc = held_out_accuracy(index, correct, len(loader.dataset))
+        if not math.isnan(acc):
+            self.log("val_accuracy", acc, sync_dist=True, prog_bar=True)  # equal on every rank
 
     # -- results -------------------------------------------------------------------------------
     def model_dir(self) -> Path:

@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -22,8 +23,10 @@ ODL_SMALL_STEPS = ["--model.learner", "odl0", "--model.coder", "omp", "--model.m
 
 @pytest.mark.slow
 @pytest.mark.distributed
-@pytest.mark.parametrize("extra", [[], ODL_SMALL_STEPS], ids=["nkm", "odl0_steps_from_the_fewest_rows"])
-def test_two_process_ddp_fit_saves_a_loadable_model(tmp_path, extra):
+# On these 8 images (99 crops) fold 1 holds out an odd count (23) and fold 0 trains on one (73),
+# so that the DistributedSampler pads that set with a repeated crop on 2 ranks.
+@pytest.mark.parametrize("extra, fold", [([], 1), (ODL_SMALL_STEPS, 0)], ids=["nkm", "odl0_steps_from_the_fewest_rows"])
+def test_two_process_ddp_fit_saves_a_loadable_model(tmp_path, extra, fold):
     from dlsr_torch.data import write_synthetic_dataset
     from dlsr_torch.io import load_model
 
@@ -32,7 +35,7 @@ def test_two_process_ddp_fit_saves_a_loadable_model(tmp_path, extra):
         sys.executable, "-m", "train", "fit", "--config", str(ROOT / "configs/recognition/tiny.yaml"),
         "--data.data_dir", str(data), "--trainer.logger.init_args.save_dir", str(tmp_path / "runs"),
         "--trainer.strategy", "ddp", "--trainer.devices", "2", "--trainer.accelerator", "cpu",
-        "--trainer.enable_progress_bar", "false", *extra,
+        "--trainer.enable_progress_bar", "false", "--data.fold", str(fold), *extra,
     ]
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     proc = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
@@ -41,4 +44,29 @@ def test_two_process_ddp_fit_saves_a_loadable_model(tmp_path, extra):
     model = load_model(run / "model")
     assert model.is_fitted and model.config.n_components == 16
     assert (run / "config.yaml").is_file() and (run / "checkpoints" / "last.ckpt").is_file()
-    assert "val_accuracy" in (run / "metrics.csv").read_text()
+    # val_accuracy counts each held-out crop once, and the SVM saw each training crop once (its
+    # training accuracy is over the training set): the DistributedSampler pads an odd set with a
+    # repeated crop, which a per-batch mean synced over the ranks, and the gathered features,
+    # counted twice
+    import csv
+
+    from dlsr_torch.io import model_extra
+    from train import CornellDataModule
+
+    dm = CornellDataModule(str(data), split="image", n_folds=4, fold=fold, seed=0, crop_size=12)
+    dm.setup()
+    crops, mask, labels, _ = dm.val_set.tensors
+    logged = [float(r["val_accuracy"]) for r in csv.DictReader((run / "metrics.csv").open()) if r.get("val_accuracy")]
+    assert logged
+    assert logged[-1] == pytest.approx(float((model.predict(crops, mask) == labels).double().mean()), abs=1e-6)  # logged as float32
+    tcrops, tmask, tlabels, _ = dm.train_set.tensors
+    train_acc = float((model.predict(tcrops, tmask) == tlabels).double().mean())
+    assert model_extra(run / "model")["train_accuracy"] == pytest.approx(train_acc, abs=1e-9)
+    # the SVM is the one fitted here on the same dictionary's features of each training crop once
+    # (in crop order); a padded repeat would weigh one crop twice and move the weights
+    ref = load_model(run / "model")
+    ref.fit_head(ref.features(tcrops, tmask), tlabels.bool())
+    torch.testing.assert_close(model.svm.coef_, ref.svm.coef_, rtol=1e-6, atol=1e-9)
+    torch.testing.assert_close(model.svm.intercept_, ref.svm.intercept_, rtol=1e-6, atol=1e-9)
+    odd = {"val": labels.shape[0] % 2, "train": tlabels.shape[0] % 2}
+    assert odd == ({"val": 1, "train": 0} if fold == 1 else {"val": 0, "train": 1}), odd

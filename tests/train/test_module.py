@@ -100,7 +100,8 @@ def test_fit_saves_a_model_that_loads_and_scores_like_the_trained_one(full_run, 
     expected = model.recognizer.cpu().score_rectangles(sample, corners)
     torch.testing.assert_close(loaded.score_rectangles(sample, corners), expected, rtol=0, atol=0)
     # the validation accuracy logged is that of the saved model on the held-out crops
-    crops, mask, labels = tiny_data.val_set.tensors
+    crops, mask, labels, index = tiny_data.val_set.tensors
+    assert torch.equal(index, torch.arange(labels.shape[0]))
     acc = (loaded.predict(crops, mask) == labels).double().mean()
     assert float(trainer.callback_metrics["val_accuracy"]) == pytest.approx(float(acc), abs=1e-6)
     # the folder holds what the detection verbs read, as `dlsr-grasp train`'s do: the size prior of
@@ -206,8 +207,11 @@ def test_datamodule_folds_and_batches(tiny_data, tiny_root):
     dm = tiny_data
     train_idx, val_idx = image_wise_folds(8, n_folds=4, seed=0)[0]
     assert dm.train_images.tolist() == train_idx.tolist() and dm.val_images.tolist() == val_idx.tolist()
-    crops, mask, labels = next(iter(dm.train_dataloader()))
+    crops, mask, labels, index = next(iter(dm.train_dataloader()))
     assert crops.shape == (32, 8, 12, 12) and crops.dtype == torch.float32
+    # each crop's position in its set (a shuffled batch), which DDP de-duplicates by
+    assert index.dtype == torch.int64 and len(set(index.tolist())) == 32 and int(index.max()) < len(dm.train_set)
+    torch.testing.assert_close(crops, dm.train_set.tensors[0][index], rtol=0, atol=0)
     assert mask.shape == (32, 12, 12) and mask.dtype == torch.bool and labels.dtype == torch.bool
     assert labels.any() and not labels.all()
     # the shuffle depends on (seed, epoch) only
@@ -275,7 +279,7 @@ def test_patch_norm_reaches_the_whitening_epoch(tiny_data, tmp_path):
     make_trainer(tmp_path, 4, name="pn").fit(model, datamodule=tiny_data)
     feats, cfg = model.recognizer.features, model.config
     assert feats.standardizer.patch_norm == "standardize"
-    crops, mask, _ = tiny_data.train_set.tensors
+    crops, mask, _, _ = tiny_data.train_set.tensors
     x, m = extract_patches(crops, mask, cfg.patch_size)
     x, m = x.reshape(-1, cfg.n_features), m.reshape(-1, cfg.n_features)
     normed = feats.standardizer.transform(x, m)
