@@ -23,6 +23,8 @@ class DLSRCLI(LightningCLI):
         parser.link_arguments("model.random_negatives", "data.random_negatives")
         parser.link_arguments("model.rotated_negatives", "data.rotated_negatives")
         parser.link_arguments("model.augment", "data.augment")
+        # the crops must be cut at the model's S: one value, set under model:
+        parser.link_arguments("model.crop_size", "data.crop_size")
 
 
 def main(args: list[str] | dict[str, Any] | None = None, run: bool = True) -> LightningCLI:

@@ -64,7 +64,8 @@ class CornellDataModule(pl.LightningDataModule):
         n_folds: number of outer folds (5 in Trottier et al. 2017).
         fold: the held-out fold in ``[0, n_folds)``; ``-1`` trains on every image (no validation).
         seed: seed of the fold split and of the per-epoch shuffle.
-        crop_size: S, side of the rectangle crops (must equal the model's ``crop_size``).
+        crop_size: S, side of the rectangle crops (must equal the model's ``crop_size``; the CLI
+            links it to ``model.crop_size``).
         batch_size: rectangle crops per batch.
         num_workers: DataLoader workers (the crops are in memory: 0 is usually right).
         random_negatives: per training image, extra random non-grasp rectangles

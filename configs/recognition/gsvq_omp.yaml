@@ -23,7 +23,6 @@ data:
   n_folds: 5
   fold: 0
   seed: 0
-  crop_size: 24
   batch_size: 64
   num_workers: 0
 trainer:

@@ -21,7 +21,6 @@ data:
   n_folds: 4
   fold: 0
   seed: 0
-  crop_size: 12
   batch_size: 32
   num_workers: 0
 trainer:

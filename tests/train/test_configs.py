@@ -39,7 +39,7 @@ def test_config_reads_as_pipeline_config(name):
     # not the paper's: each patch standardized on its own (BENCHMARKS.md, Table 1 with and without it)
     assert (cfg.patch_norm, cfg.patch_norm_eps) == ("standardize", 0.1)
     doc = yaml.safe_load(path.read_text())
-    assert doc["data"]["crop_size"] == cfg.crop_size
+    assert "crop_size" not in doc["data"]  # linked to model.crop_size by the CLI
     assert doc["trainer"]["max_epochs"] == 4
     assert path.read_text().startswith("# Trottier et al. 2017 (WACV), Table 1")
 
@@ -66,6 +66,7 @@ def test_config_parses_and_prints_in_lightning_cli(name, cli_parser, tmp_path):
     init = cli_parser.instantiate_classes(cfg)
     assert init.model.config == PipelineConfig.from_yaml(path)
     assert init.data.data_dir == str(tmp_path)
+    assert init.data.crop_size == init.model.config.crop_size  # linked
     assert init.trainer.max_epochs == init.model.n_epochs
     (ckpt,) = [c for c in init.trainer.callbacks if isinstance(c, ModelCheckpoint)]
     assert ckpt.save_last and ckpt._every_n_epochs == 1
@@ -106,3 +107,13 @@ def test_random_negatives_link_model_and_data(tmp_path):
     cli = main(["--config", str(CONFIGS / "tiny.yaml"), "--data.data_dir", str(tmp_path), "--model.augment", "[turn, mirror]",
                 "--trainer.logger.init_args.save_dir", str(tmp_path)], run=False)
     assert cli.model.config.augment == ["turn", "mirror"] and cli.datamodule.augment == ["turn", "mirror"]
+
+
+def test_crop_size_links_model_and_data(tmp_path):
+    cli = main(["--config", str(CONFIGS / "tiny.yaml"), "--data.data_dir", str(tmp_path), "--model.crop_size", "16",
+                "--trainer.logger.init_args.save_dir", str(tmp_path)], run=False)
+    assert cli.model.config.crop_size == 16 and cli.datamodule.crop_size == 16
+    # the data side is not a separate option any more: one S, set under model
+    with pytest.raises(SystemExit):
+        main(["--config", str(CONFIGS / "tiny.yaml"), "--data.data_dir", str(tmp_path), "--data.crop_size", "16",
+              "--trainer.logger.init_args.save_dir", str(tmp_path)], run=False)
