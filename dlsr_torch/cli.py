@@ -30,7 +30,6 @@ export:
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 import warnings
@@ -41,7 +40,9 @@ __all__ = ["main", "build_parser"]
 
 
 def _write_json(path: str | None, payload: dict) -> None:
-    text = json.dumps(payload, indent=2, sort_keys=False)
+    from dlsr_torch.io import strict_json
+
+    text = strict_json(payload)  # NaN / inf as null: the file is for other programs to read
     if path:
         out = Path(path)
         out.parent.mkdir(parents=True, exist_ok=True)
@@ -181,7 +182,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
     from dlsr_torch.data import CornellDataset, write_synthetic_dataset
     from dlsr_torch.evaluation.detection import detection_ranking, evaluate_detection
-    from dlsr_torch.io import save_model
+    from dlsr_torch.io import save_model, strict_json
     from dlsr_torch.pipeline import GraspRecognizer, PipelineConfig, labelled_crops
     from dlsr_torch.viz import draw_grasps, save_png
 
@@ -231,7 +232,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     result = {"n_train_images": n_train, "n_test_images": len(test_idx), "recognition_accuracy": rec_acc,
               "detection_accuracy": det["accuracy"], "detection_seconds_per_image": det["seconds_per_image"],
               "overlay": str(overlay), "model": str(out / "model"), "seconds": round(time.perf_counter() - t0, 2)}
-    (out / "demo.json").write_text(json.dumps(result, indent=2) + "\n")
+    (out / "demo.json").write_text(strict_json(result) + "\n")
     print(f"done in {result['seconds']:.1f} s; results in {out / 'demo.json'}")
     return 0
 

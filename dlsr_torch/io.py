@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 from pathlib import Path
 from typing import Any
@@ -20,11 +21,31 @@ import torch
 import dlsr_torch
 from dlsr_torch.errors import DataFormatError, resolve_device
 
-__all__ = ["save_model", "load_model", "model_extra", "weights_checksum", "WEIGHTS_FILE", "CONFIG_FILE", "FORMAT_VERSION"]
+__all__ = ["save_model", "load_model", "model_extra", "weights_checksum", "strict_json", "WEIGHTS_FILE", "CONFIG_FILE", "FORMAT_VERSION"]
 
 WEIGHTS_FILE = "model.safetensors"
 CONFIG_FILE = "model.json"
 FORMAT_VERSION = 1
+
+
+def _finite_or_none(value: Any) -> Any:
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _finite_or_none(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite_or_none(v) for v in value]
+    return value
+
+
+def strict_json(payload: Any, indent: int | None = 2) -> str:
+    """JSON text of ``payload`` with every NaN or infinite float written as ``null``.
+
+    Python's :func:`json.dumps` writes them as bare ``NaN`` / ``Infinity``, which RFC 8259 does
+    not allow and strict readers (``jq``, JavaScript's ``JSON.parse``) refuse. Used for the
+    results the CLI and the table scripts write for other programs to read.
+    """
+    return json.dumps(_finite_or_none(payload), indent=indent, allow_nan=False)
 
 
 def _sha256(path: Path) -> str:

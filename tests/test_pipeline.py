@@ -364,3 +364,15 @@ def test_patch_scores_sum_to_the_linear_score(coder, patch_norm, crops):
         feats.patch_scores(c, m, weights[:, :-1])
     with pytest.raises(NotFittedError):
         DLSRFeatures(cfg).patch_scores(c, m, weights)
+
+
+def test_strict_json_writes_non_finite_floats_as_null():
+    from dlsr_torch.io import strict_json
+
+    payload = {"accuracy": float("nan"), "folds": [0.5, float("inf"), (float("-inf"), 1)], "n": 3, "name": "NaN"}
+    text = strict_json(payload)
+    assert "NaN" not in text.replace('"NaN"', "") and "Infinity" not in text
+    assert json.loads(text) == {"accuracy": None, "folds": [0.5, None, [None, 1]], "n": 3, "name": "NaN"}
+    # what json.dumps alone writes, and a strict reader refuses
+    with pytest.raises(ValueError):
+        json.loads(json.dumps(payload), parse_constant=lambda c: (_ for _ in ()).throw(ValueError(c)))

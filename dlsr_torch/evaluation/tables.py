@@ -19,6 +19,7 @@ from typing import Any, Sequence
 
 from dlsr_torch.coding.natural import LEARNER_NAMES
 from dlsr_torch.errors import ConfigError, DataFormatError
+from dlsr_torch.io import strict_json
 from dlsr_torch.evaluation.recognition import CVGrid, crops_of_dataset, nested_cross_validation
 from dlsr_torch.pipeline import PipelineConfig
 
@@ -116,7 +117,7 @@ def run_recognition_table(
         "n_rectangles": int(crops.labels.numel()), "grid": (grid or CVGrid()).to_dict(), "seconds": time.perf_counter() - t0,
         "results": {n: {k: v for k, v in r.items() if k != "folds"} | {"folds": r["folds"]} for n, r in rows.items()},
     }
-    (out_dir / f"table_{split}.json").write_text(json.dumps(table, indent=1))
+    (out_dir / f"table_{split}.json").write_text(strict_json(table, indent=1))
     (out_dir / f"table_{split}.md").write_text(table_markdown(table))
     return table
 
@@ -336,6 +337,6 @@ def run_dictionary_size_sweep(
     md = [f"Accuracy against dictionary size d, {config.learner.upper()}-{config.coder.upper()}, {split}-wise nested "
           f"{n_folds}x{n_inner_folds} CV on {len(dataset)} images.", "", "| d | accuracy % | std % | wall time s |", "|---|---|---|---|"]
     md += [f"| {p['n_components']} | {100 * p['accuracy_mean']:.2f} | {100 * p['accuracy_std']:.2f} | {p['seconds']:.0f} |" for p in points]
-    (out_dir / f"fig5_{split}.json").write_text(json.dumps(result, indent=1))
+    (out_dir / f"fig5_{split}.json").write_text(strict_json(result, indent=1))
     (out_dir / f"fig5_{split}.md").write_text("\n".join(md) + "\n")
     return result

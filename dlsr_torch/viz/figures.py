@@ -157,7 +157,7 @@ def make_figures(
     from dlsr_torch.evaluation.detection import detection_ranking, evaluate_detection
     from dlsr_torch.evaluation.holdout import fit_on_holdout
     from dlsr_torch.evaluation.paper import PAPER_TABLE1_BEST
-    from dlsr_torch.io import save_model
+    from dlsr_torch.io import save_model, strict_json
     from dlsr_torch.pipeline import PipelineConfig
     from dlsr_torch.viz._mpl import require_matplotlib
     from dlsr_torch.viz.atoms import plot_atoms
@@ -228,7 +228,7 @@ def make_figures(
         "pictures": [p.name for p in (atoms_path, det_path, fig5_png)],
         "torch": torch.__version__, "seconds": round(time.perf_counter() - t0, 1),
     }
-    (out / "figures.json").write_text(json.dumps(info, indent=1) + "\n")
+    (out / "figures.json").write_text(strict_json(info, indent=1) + "\n")
     log(f"done in {info['seconds']:.0f} s")
     return info
 
