@@ -15,7 +15,8 @@ two-layer :class:`~dlsr_torch.stacking.StackedDLSR` (NKM dictionaries, ST coders
 everything trains end to end with Adam: BCE on the quality logit, smooth-L1 on the angle and
 size maps at the positive pixels. Training batches are flipped at random (horizontal and
 vertical, with the normals' x / y and the angle maps' sign flipped to match), seeded by
-``(seed, global step)`` so a resumed run sees the same batches.
+``(seed, global step)`` so a resumed run sees the same batches. A run resumed from a checkpoint
+keeps the checkpoint's weights (the stack is not learned again) and its ``history``.
 
 Validation: the top-1 decoded grasp of each held-out view, mapped back to the image, judged by
 the rectangle metric against the image's positives (``val_accuracy``), with the wall time since
@@ -187,8 +188,11 @@ class GraspNetModule(pl.LightningModule):
         win, wm = self._random_windows(views, masks, hp.stack_windows)
         return StackedDLSR([first, second]).fit(win, wm)
 
-    def setup(self, stage: str | None = None) -> None:
-        if stage != "fit" or bool(self.initialized):
+    def on_fit_start(self) -> None:
+        # Lightning restores a checkpoint after `setup` and before `on_fit_start`: a resumed run
+        # has `initialized` set and the checkpoint's input statistics and weights, and does not
+        # learn the stack again (it would be overwritten)
+        if bool(self.initialized):
             return
         dm = self.trainer.datamodule
         mean, std = dm.input_stats()
@@ -197,6 +201,20 @@ class GraspNetModule(pl.LightningModule):
             i = dm.train_index
             self.net.load_stack(self.learn_stack(dm.views[i], dm.masks[i]))
         self.initialized.fill_(True)
+        if torch.distributed.is_available() and torch.distributed.is_initialized():
+            # DDP broadcast rank 0's weights when it wrapped the module, before this: every rank
+            # learned the same stack from the same seeds, and rank 0's copy makes them equal bit for bit
+            for t in self.state_dict().values():
+                torch.distributed.broadcast(t, src=0)
+
+    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        checkpoint["graspnet_history"] = [dict(row) for row in self.history]
+        checkpoint["graspnet_elapsed_s"] = time.perf_counter() - self._t0 if self._t0 is not None else 0.0
+
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        # a resumed run keeps the epochs' rows and counts elapsed_s from the first start
+        self.history = [dict(row) for row in checkpoint.get("graspnet_history", [])]
+        self._t0 = time.perf_counter() - float(checkpoint.get("graspnet_elapsed_s", 0.0))
 
     # -- training ------------------------------------------------------------------------------
     def configure_optimizers(self):

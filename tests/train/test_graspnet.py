@@ -65,9 +65,9 @@ def test_tiny_fit_dlsr_init(synthetic_root, tmp_path):
     stack = fresh.learn_stack(dm.views[dm.train_index], dm.masks[dm.train_index])
     fresh.net.load_stack(stack)
     again = GraspNetModule(init="dlsr", k1=8, k2=8, head_channels=8, stack_windows=200, learner_iter=5)
-    again.trainer = trainer  # setup reads the data module through the trainer
+    again.trainer = trainer  # on_fit_start reads the data module through the trainer
     again.initialized.fill_(False)
-    again.setup("fit")
+    again.on_fit_start()
     assert torch.equal(again.net.conv1.weight, fresh.net.conv1.weight)
     rects, scores = module.detect_views(dm.views[:2], dm.masks[:2], top_k=3)
     assert rects.shape == (2, 3, 5) and torch.isfinite(rects).all()
@@ -80,3 +80,37 @@ def test_bad_options():
         GraspNetModule(init="imagenet")
     with pytest.raises(ConfigError, match="split"):
         GraspViewDataModule(split="scene")
+
+
+def test_resume_keeps_the_checkpoint_and_the_history(synthetic_root, tmp_path, monkeypatch):
+    """A run resumed from last.ckpt does not learn the stack again (the checkpoint's weights are
+    kept) and keeps the first epochs' history rows and elapsed time."""
+    import lightning.pytorch as pl
+    from lightning.pytorch.callbacks import ModelCheckpoint
+
+    def trainer(epochs):
+        return pl.Trainer(max_epochs=epochs, logger=False, enable_progress_bar=False, enable_model_summary=False,
+                          num_sanity_val_steps=0, default_root_dir=tmp_path,
+                          callbacks=[ModelCheckpoint(dirpath=tmp_path / "ckpt", save_last=True, save_top_k=0)])
+
+    kw = dict(init="dlsr", k1=8, k2=8, head_channels=8, stack_windows=200, learner_iter=5)
+    dm = GraspViewDataModule(str(synthetic_root), n_folds=2, fold=0, batch_size=4)
+    first = GraspNetModule(**kw)
+    trainer(1).fit(first, datamodule=dm)
+    assert len(first.history) == 1
+    resumed = GraspNetModule(**kw)
+    monkeypatch.setattr(GraspNetModule, "learn_stack", lambda *a: (_ for _ in ()).throw(AssertionError("learned again")))
+    seen = {}
+
+    class Spy(pl.Callback):
+        def on_train_start(self, trainer, module):  # after the restore, before any step
+            seen["conv1"] = module.net.conv1.weight.detach().clone()
+
+    t = trainer(2)
+    t.callbacks.append(Spy())
+    t.fit(resumed, datamodule=GraspViewDataModule(str(synthetic_root), n_folds=2, fold=0, batch_size=4),
+          ckpt_path=str(tmp_path / "ckpt" / "last.ckpt"))
+    torch.testing.assert_close(seen["conv1"], first.net.conv1.weight.detach(), rtol=0, atol=0)
+    assert [r["epoch"] for r in resumed.history] == [0, 1]
+    assert resumed.history[0] == first.history[0]
+    assert resumed.history[1]["elapsed_s"] > resumed.history[0]["elapsed_s"]
