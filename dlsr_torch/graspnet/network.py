@@ -107,8 +107,8 @@ class GraspNet(nn.Module):
         layer's are the stack's ST ``tau``.
 
         Raises:
-            ConfigError: not two layers, sizes that differ from this network's, or a coder
-                other than ST (only ST is a threshold CReLU).
+            ConfigError: not two layers, sizes that differ from this network's, a coder other
+                than ST (only ST is a threshold CReLU), or a layer with a ``patch_norm``.
         """
         from dlsr_torch.detection.folding import whitened_conv
 
@@ -121,6 +121,10 @@ class GraspNet(nn.Module):
                 raise ConfigError(f"layer {i + 1} of the stack codes with {spec.name!r}; GraspNet's threshold CReLU is the 'st' coder")
             if layer.dictionary.shape[0] != k:
                 raise ConfigError(f"layer {i + 1} of the stack has {layer.dictionary.shape[0]} atoms, GraspNet has {k} filters")
+            norm = getattr(layer.standardizer, "patch_norm", "none")
+            if norm != "none":
+                raise ConfigError(f"layer {i + 1} of the stack normalizes each patch (patch_norm={norm!r}), which GraspNet's "
+                                  "convolutions cannot do; learn the stack with patch_norm='none'")
         p1, p2 = layers[0].config.patch_size, layers[1].config.patch_size
         if (p1, p2) != (6, 2) or layers[0].config.n_channels != self.n_channels:
             raise ConfigError(f"GraspNet needs 6x6x{self.n_channels} then 2x2 patches, got {p1}x{p1}x{layers[0].config.n_channels} then {p2}x{p2}")

@@ -59,6 +59,10 @@ class LayerConfig:
         pool_size: q, side of the local max pooling after the polarity split (1 = none).
         pool_stride: t, its stride (None: ``pool_size``).
         zca_eps: ZCA eigenvalue regularizer.
+        patch_norm, patch_norm_eps: each patch normalized on its own after the standardization
+            (``"none"``, ``"center"``, ``"standardize"``), as in
+            :class:`~dlsr_torch.pipeline.PipelineConfig`; one conv cannot do it, so the folding
+            paths refuse or mark it (:mod:`dlsr_torch.export`).
         max_train_patches: cap of fully valid patches given to ZCA and the learner.
         learner_kwargs: extra keyword arguments of the learner.
         chunk_size: maps per chunk when coding, to bound memory.
@@ -76,6 +80,8 @@ class LayerConfig:
     pool_size: int = 1
     pool_stride: int | None = None
     zca_eps: float = 0.1
+    patch_norm: str = "none"
+    patch_norm_eps: float = 0.1
     max_train_patches: int = 200_000
     learner_kwargs: dict = field(default_factory=dict)
     chunk_size: int = 256
@@ -93,6 +99,9 @@ class LayerConfig:
         check_config_number("tau", self.tau, positive=False)
         check_seed(self.seed)
         from dlsr_torch.dictionaries import check_learner_kwargs
+        from dlsr_torch.patches.standardize import check_patch_norm
+
+        check_patch_norm(self.patch_norm, self.patch_norm_eps)
 
         check_learner_kwargs(self.learner, self.learner_kwargs)
 
@@ -125,7 +134,8 @@ class LayerConfig:
     def from_pipeline(cls, config: Any, **changes: Any) -> "LayerConfig":
         """The first layer equal to a :class:`~dlsr_torch.pipeline.PipelineConfig`'s features."""
         d = {k: getattr(config, k) for k in ("n_channels", "patch_size", "n_components", "learner", "coder", "alpha",
-                                             "n_nonzero_coefs", "tau", "zca_eps", "max_train_patches", "chunk_size", "seed")}
+                                             "n_nonzero_coefs", "tau", "zca_eps", "patch_norm", "patch_norm_eps",
+                                             "max_train_patches", "chunk_size", "seed")}
         d["learner_kwargs"] = dict(config.learner_kwargs)
         d.update(changes)
         return cls(**d)
@@ -146,7 +156,8 @@ class DictionaryLayer(nn.Module):
         if not isinstance(config, LayerConfig):
             raise TypeError(f"config must be a LayerConfig, got {type(config).__name__}")
         self.config = config
-        self.standardizer = ChannelStandardizer(config.n_channels, config.patch_size)
+        self.standardizer = ChannelStandardizer(config.n_channels, config.patch_size, patch_norm=config.patch_norm,
+                                                patch_eps=config.patch_norm_eps)
         self.whitening = ZCAWhitening(eps=config.zca_eps)
         self.register_buffer("dictionary", torch.zeros(0, config.n_features))
         self.coder = Coder.from_spec(config.coder_spec())

@@ -122,3 +122,9 @@ def test_network_shapes_and_errors(stack_and_windows):
     kmt.load_state_dict(stack.state_dict())
     with pytest.raises(ConfigError, match="'kmt'"):
         GraspNet(12, 10).load_stack(kmt)
+    # a stack whose first layer normalizes each patch: the network's convolutions cannot
+    normed = StackedDLSR([LayerConfig(n_components=12, coder="st", tau=0.2, pool_size=3, pool_stride=2, patch_norm="standardize"),
+                          LayerConfig(n_channels=24, patch_size=2, n_components=10, coder="st")])
+    normed.load_state_dict(stack.state_dict())
+    with pytest.raises(ConfigError, match=r"layer 1 .*patch_norm='standardize'"):
+        GraspNet(12, 10).load_stack(normed)

@@ -26,15 +26,16 @@ def two_layers(k1=16, k2=12, coder2="st"):
     return [first, second]
 
 
-@pytest.mark.parametrize("coder", ["st", "n", "momp"])
-def test_one_layer_stack_is_the_pipeline(crops, coder):
+@pytest.mark.parametrize("coder, patch_norm", [("st", "none"), ("n", "none"), ("momp", "none"), ("n", "standardize"), ("st", "center")])
+def test_one_layer_stack_is_the_pipeline(crops, coder, patch_norm):
     c, m, _ = crops
-    cfg = BASE.replace(coder=coder)
+    cfg = BASE.replace(coder=coder, patch_norm=patch_norm)  # every configs/recognition file standardizes each patch
     ref = DLSRFeatures(cfg).fit(c, m)
     stack = StackedDLSR([LayerConfig.from_pipeline(cfg)]).fit(c, m)
     assert torch.equal(stack.layers[0].dictionary, ref.dictionary)
     assert torch.allclose(stack(c, m), ref(c, m), rtol=1e-5, atol=1e-5)
     assert stack.n_output_features == ref.n_output_features
+    assert stack.layers[0].standardizer.patch_norm == patch_norm
 
 
 def test_two_layers_shapes_masks_and_greedy_order(crops):
