@@ -223,10 +223,13 @@ def standardized_crop_patches(
     z64 = z.double()
     cnt = counts.clamp_min(1.0)[..., None]  # (N, L, 1)
     nu = box(z64) / cnt  # (N, L, C)
+    # both window sums before x changes in place: with one patch per crop (p = S) x is a view of
+    # z, and for float64 crops z64 is z itself
+    sq = box(z64 * z64) if mode == "standardize" else None
     v = x.view(n, -1, c, p2)
     v.addcmul_(nu.to(crops.dtype)[..., None], pixels.to(crops.dtype), value=-1.0)
     if mode == "standardize":
-        var = (box(z64 * z64) / cnt - nu * nu).clamp_min(0.0)
+        var = (sq / cnt - nu * nu).clamp_min(0.0)
         v.mul_((var + eps).rsqrt().to(crops.dtype)[..., None])
     return x, counts, entry_mask
 

@@ -167,6 +167,21 @@ def test_transform_crops_equals_extract_then_transform(mode, dtype):
     assert torch.equal(got4, got2[:, pos2])
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("mode", ["center", "standardize"])
+def test_transform_crops_with_one_patch_per_crop(mode, dtype):
+    """p = S: the only patch is a view of the crop, which is centred in place; the spread must
+    come from the values before that (float64 crops share storage with their float64 copy)."""
+    from dlsr_torch.patches import extract_patches
+
+    crops, mask = _crops(dtype, s=4)
+    x, m = extract_patches(crops, mask, 4)
+    st = ChannelStandardizer(3, 4, patch_norm=mode, patch_eps=1e-3).fit(x, m)
+    got = st.transform_crops(crops, mask)[0]
+    tol = dict(rtol=1e-4, atol=1e-4) if dtype == torch.float32 else dict(rtol=1e-10, atol=1e-10)
+    torch.testing.assert_close(got, st.transform(x, m), **tol)
+
+
 def test_transform_crops_errors():
     from dlsr_torch.patches import extract_patches
 
