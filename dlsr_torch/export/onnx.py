@@ -108,7 +108,9 @@ def export_onnx(model: Any, path: str | os.PathLike, *, opset_version: int = _OP
     samples = torch.randn(1, net.n_channels, side, side, generator=g)
     valid = (torch.rand(1, 1, side, side, generator=g) > 0.1).float()
     buffer = io.BytesIO()
-    dyn = {"B": 0, "H": 2, "W": 3}
+    # the scores are (B, 4, H - p + 1, W - p + 1): their own size names, so that the graph does
+    # not declare them the inputs' H x W
+    axes = {name: {0: "B", 2: "H", 3: "W"} for name in ONNX_INPUTS} | {ONNX_OUTPUT: {0: "B", 2: "H_out", 3: "W_out"}}
     with warnings.catch_warnings():
         # the TorchScript exporter's deprecation notice and tracer notes on shape arithmetic
         warnings.simplefilter("ignore")
@@ -120,7 +122,7 @@ def export_onnx(model: Any, path: str | os.PathLike, *, opset_version: int = _OP
             input_names=list(ONNX_INPUTS),
             output_names=[ONNX_OUTPUT],
             opset_version=opset_version,
-            dynamic_axes={name: {v: k for k, v in dyn.items()} for name in (*ONNX_INPUTS, ONNX_OUTPUT)},
+            dynamic_axes=axes,
         )
     proto = onnx.load_from_string(buffer.getvalue())
     import dlsr_torch

@@ -124,6 +124,9 @@ def test_metadata_and_graph(tiny_model, tmp_path):
     assert [i.name for i in proto.graph.input] == ["samples", "valid"] and [o.name for o in proto.graph.output] == ["quadrant_scores"]
     dims = [d.dim_param or d.dim_value for d in proto.graph.input[0].type.tensor_type.shape.dim]
     assert dims == ["B", 8, "H", "W"]
+    # the scores' sides are H - p + 1 and W - p + 1, not the inputs' (what a runtime plans buffers from)
+    out = [d.dim_param or d.dim_value for d in proto.graph.output[0].type.tensor_type.shape.dim]
+    assert out[:2] == ["B", 4] and out[2] not in ("H", "W") and out[3] not in ("H", "W", out[2])
 
 
 def test_detector_runs_with_the_onnx_graph(tiny_model, tiny_dataset, tmp_path):
