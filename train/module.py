@@ -268,6 +268,11 @@ class DLSRRecognitionModule(pl.LightningModule):
             self._reduce_sum(z.sum_, z.outer_, z.count_)
             z.finalize()
         elif phase == "dictionary":
+            if self.learner.components_.dim() != 2:  # random patches: fewer than K rows offered
+                raise ConfigError(
+                    f"the dictionary epoch offered {type(self.learner).__name__} too few fully valid patches for "
+                    f"n_components={self.config.n_components}; raise max_train_patches or use more training images"
+                )
             feats.dictionary = self.learner.components_.detach().to(torch.float32).clone()
         else:
             self._fit_svm()

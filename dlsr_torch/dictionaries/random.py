@@ -47,11 +47,17 @@ class RandomPatches(DictionaryLearner):
         factory, _ = self._batches(X, self.batch_size)
         for batch in factory():
             self.partial_fit(batch)
-        self._check_fitted()
+        if self.components_.dim() != 2:
+            n = 0 if self._sampler is None else int(torch.isfinite(self._sampler.keys).sum())
+            raise ConfigError(
+                f"RandomPatches needs at least n_components={self.n_components} non-zero samples, got {n}; fit on more data"
+            )
         return self
 
     def partial_fit(self, batch: torch.Tensor, y: None = None) -> "RandomPatches":
-        """Offer a batch to the running uniform draw; ``components_`` is updated."""
+        """Offer a batch to the running uniform draw; ``components_`` is updated once the draw
+        holds ``n_components`` non-zero rows (until then the learner stays unfitted: a stream
+        of batches smaller than K fills it over several calls)."""
         x = self._check_batch(batch, "batch")
         if self._sampler is None:
             self._sampler, self._int = BottomK(self.n_components), self._int_seed()
@@ -60,12 +66,8 @@ class RandomPatches(DictionaryLearner):
         self._seen += x.shape[0]
         self._sampler.update(keys, x)
         rows = self._sampler.rows[torch.isfinite(self._sampler.keys)]
-        if rows.shape[0] < self.n_components:
-            raise ConfigError(
-                f"RandomPatches needs at least n_components={self.n_components} non-zero samples, has {rows.shape[0]} so far; "
-                "fit on more data (or pass all batches to fit)"
-            )
-        self._set_components(ddp.broadcast(rows.clone()))
+        if rows.shape[0] >= self.n_components:
+            self._set_components(ddp.broadcast(rows.clone()))
         return self
 
 

@@ -16,6 +16,15 @@ def test_random_patches_are_normalized_training_rows():
     chunked = RandomPatches(20, seed=0).fit(iter(x.split(41)))
     torch.testing.assert_close(chunked.components_, m.components_)
     assert not torch.allclose(RandomPatches(20, seed=1).fit(x).components_, m.components_)
+    # batches smaller than K: the same draw, filled over several batches
+    torch.testing.assert_close(RandomPatches(20, seed=0).fit(list(x.split(10))).components_, m.components_)
+    torch.testing.assert_close(RandomPatches(20, seed=0, batch_size=10).fit(x).components_, m.components_)
+    stream = RandomPatches(20, seed=0).partial_fit(x[:12])  # 8 non-zero rows so far: not fitted yet
+    assert stream.components_.dim() != 2
+    stream.partial_fit(x[12:])
+    torch.testing.assert_close(stream.components_, m.components_)
+    with pytest.raises(ConfigError, match="n_components=20 non-zero samples, got 14"):
+        RandomPatches(20, seed=0).fit(x[:21])
 
 
 def test_random_uniform():
