@@ -135,7 +135,7 @@ class PipelineConfig:
         check_seed(self.seed)
         from dlsr_torch.dictionaries import check_learner_kwargs
 
-        check_learner_kwargs(self.learner, self.learner_kwargs)  # a typo is named now, not after cropping
+        check_learner_kwargs(self.learner, self.learner_kwargs, self.coder)  # a typo is named now, not after cropping
 
     @property
     def n_features(self) -> int:

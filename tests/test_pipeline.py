@@ -45,11 +45,26 @@ def trained(crops):
         (dict(learner="odl1", learner_kwargs={"max_iters": 3}), r"not options of the odl1 learner \(ODL1: .*max_iter"),
         (dict(learner_kwargs={"seed": 3}), r"learner_kwargs must not set \['seed'\]"),
         (dict(learner_kwargs=[3]), "learner_kwargs must be a mapping"),
+        # ODL fixes its sparsity itself (a TypeError when the learner was built)
+        (dict(learner="odl0", coder="omp", learner_kwargs={"sparsity": "l1"}), r"\['sparsity'\] are not options of the odl0"),
+        # the natural coder codes with the learner's own lambda / gamma: one value, the config's
+        (dict(learner="odl1", coder="n", learner_kwargs={"alpha": 0.2}), "must not set 'alpha' with coder 'n'"),
+        (dict(learner="odl0", coder="n", learner_kwargs={"n_nonzero_coefs": 2}), "must not set 'n_nonzero_coefs' with coder 'n'"),
     ],
 )
 def test_bad_configs(bad, match):
     with pytest.raises(ConfigError, match=match):
         PipelineConfig(**bad)
+
+
+def test_learner_kwargs_that_are_allowed():
+    from dlsr_torch.dictionaries import check_learner_kwargs
+
+    # another coder may learn with one lambda and code with another
+    assert PipelineConfig(learner="odl1", coder="lars", learner_kwargs={"alpha": 0.2}).coder_spec().alpha == 0.1
+    check_learner_kwargs("ODL1", {"alpha": 0.2})  # names as make_learner takes them
+    with pytest.raises(ConfigError, match="unknown dictionary learner 'pca'"):
+        check_learner_kwargs("pca", {})
 
 
 def test_unknown_option_and_yaml(tmp_path):

@@ -64,27 +64,48 @@ def make_learner(name: str, **kwargs) -> DictionaryLearner:
 _SET_BY_PIPELINE = ("n_components", "seed")
 
 
-def check_learner_kwargs(name: str, kwargs: Any) -> None:
+#: the learner option that its natural coder shares (ODL-0's gamma, ODL-1's lambda)
+_NATURAL_CODER_OPTION = {"odl0": "n_nonzero_coefs", "odl1": "alpha"}
+
+
+def check_learner_kwargs(name: str, kwargs: Any, coder: str | None = None) -> None:
     """Raise a ConfigError naming the keys of a config's ``learner_kwargs`` that the learner
-    ``name`` does not take (a typo such as ``max_itr``) or that the config sets itself, before
-    any data is read; the learner checks their values when it is built."""
+    ``name`` does not take (a typo such as ``max_itr``, or an option the learner fixes itself,
+    such as ODL-0's ``sparsity``) or that the config sets itself, before any data is read; the
+    learner checks their values when it is built.
+
+    With ``coder="n"`` the learner's natural coder codes with the learner's own gamma / lambda,
+    which are then the config's ``n_nonzero_coefs`` / ``alpha``: ``learner_kwargs`` must not set
+    them apart (another coder may learn and code with different values)."""
     import inspect
 
     if not isinstance(kwargs, dict):
         raise ConfigError(f"learner_kwargs must be a mapping, got {type(kwargs).__name__}")
-    cls = LEARNERS[name]
+    key = name.lower() if isinstance(name, str) else name
+    if key not in LEARNERS:
+        raise ConfigError(f"unknown dictionary learner {name!r}; valid names: {', '.join(LEARNERS)}")
+    cls = LEARNERS[key]
     named: set[str] = set()
+    fixed: set[str] = set()  # passed by a subclass to its base class itself (ODL-0 / ODL-1's sparsity)
     for klass in cls.__mro__:  # a learner's **kwargs go on to its base class's __init__ (ODL-0, ODL-1)
         if "__init__" not in vars(klass):
             continue
         params = inspect.signature(klass.__init__).parameters.values()
-        named |= {p.name for p in params if p.name != "self" and p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)}
+        names = {p.name for p in params if p.name != "self" and p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)}
+        named |= names - fixed
         if not any(p.kind == p.VAR_KEYWORD for p in params):
             break
-    taken = sorted(named)
+        fixed |= set(getattr(klass, "_fixed_base_options", ()))
+    taken = sorted(named - fixed)
     own = sorted(k for k in kwargs if k in _SET_BY_PIPELINE)
     if own:
         raise ConfigError(f"learner_kwargs must not set {own}: they are the config's own options (n_components, seed)")
+    shared = _NATURAL_CODER_OPTION.get(key)
+    if coder is not None and str(coder).lower() == "n" and shared in kwargs:
+        raise ConfigError(
+            f"learner_kwargs must not set {shared!r} with coder 'n': the natural coder of {key} codes with the learner's "
+            f"own {shared}, so set the config's {shared} (it is given to both)"
+        )
     unknown = sorted(k for k in kwargs if k not in taken)
     if unknown:
         allowed = [k for k in taken if k not in _SET_BY_PIPELINE]

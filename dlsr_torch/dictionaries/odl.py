@@ -299,12 +299,18 @@ class OnlineDictionaryLearning(DictionaryLearner):
 class ODL0(OnlineDictionaryLearning):
     """ODL-0: :class:`OnlineDictionaryLearning` with ``sparsity="l0"`` (OMP, gamma)."""
 
+    #: passed to the base class here, not an option of this learner (dictionaries.check_learner_kwargs)
+    _fixed_base_options = ("sparsity",)
+
     def __init__(self, n_components: int = 300, n_nonzero_coefs: int = 5, **kwargs):
         super().__init__(n_components, sparsity="l0", n_nonzero_coefs=n_nonzero_coefs, **kwargs)
 
 
 class ODL1(OnlineDictionaryLearning):
     """ODL-1: :class:`OnlineDictionaryLearning` with ``sparsity="l1"`` (LARS-Lasso, lambda)."""
+
+    #: passed to the base class here, not an option of this learner (dictionaries.check_learner_kwargs)
+    _fixed_base_options = ("sparsity",)
 
     def __init__(self, n_components: int = 300, alpha: float = 0.1, **kwargs):
         super().__init__(n_components, sparsity="l1", alpha=alpha, **kwargs)

@@ -21,7 +21,9 @@ __all__ = ["fit_whitened_dictionary", "learner_options"]
 
 def learner_options(learner: str, learner_kwargs: dict, *, alpha: float, n_nonzero_coefs: int) -> dict:
     """The learner's keyword arguments: ``learner_kwargs``, with ODL-0 given the config's gamma
-    and ODL-1 its lambda unless ``learner_kwargs`` sets them (the same gamma / lambda then code)."""
+    and ODL-1 its lambda unless ``learner_kwargs`` sets them (then the learner learns with its
+    own value and the coder codes with the config's; with the natural coder ``"n"`` the config
+    checks refuse that, since the natural coder shares the learner's value)."""
     kwargs = dict(learner_kwargs)
     if learner == "odl0":
         kwargs.setdefault("n_nonzero_coefs", n_nonzero_coefs)

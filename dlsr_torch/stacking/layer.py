@@ -103,7 +103,7 @@ class LayerConfig:
 
         check_patch_norm(self.patch_norm, self.patch_norm_eps)
 
-        check_learner_kwargs(self.learner, self.learner_kwargs)
+        check_learner_kwargs(self.learner, self.learner_kwargs, self.coder)
 
     @property
     def n_features(self) -> int:
