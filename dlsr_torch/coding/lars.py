@@ -65,11 +65,17 @@ _CAP_STEP = 16
 
 
 class _SharedGram:
-    """Gram operator of one dictionary shared by all samples: ``G (K, K)``."""
+    """Gram operator of one dictionary shared by all samples: ``G (K, K)``; ``rank`` bounds the
+    rank of ``G`` (``P`` for ``G = D Dᵀ`` with ``D (K, P)``; ``K`` when only ``G`` is known)."""
 
-    def __init__(self, gram: torch.Tensor):
+    def __init__(self, gram: torch.Tensor, rank: int | None = None):
         self.gram = gram
         self.diag = gram.diagonal()
+        self.rank = gram.shape[0] if rank is None else min(int(rank), gram.shape[0])
+
+    def max_active(self) -> int:
+        """At most this many atoms can be linearly independent (per sample)."""
+        return self.rank
 
     def subset(self, rows: torch.Tensor) -> "_SharedGram":
         return self
@@ -228,7 +234,11 @@ def _lars_chunk(
         sigma = gjj - (b * beta).sum(dim=1)
         free = ~st["valid"]
         has_slot = free.any(dim=1)
-        dependent = do & (~has_slot | (sigma <= dep_tol * gjj))
+        # a join beyond the rank (P atoms span the patch space; fewer observed entries for a masked
+        # sample) is dependent whatever sigma says: the bordered inverse drifts along the path, and
+        # in float32 it had let such atoms in (codes with more than P non-zeros, off the KKT)
+        at_rank = st["valid"].sum(dim=1) >= op.max_active()
+        dependent = do & (~has_slot | at_rank | (sigma <= dep_tol * gjj))
         n_dep = int(dependent.sum())
         if n_dep:
             counts["dependent"] += n_dep
@@ -564,7 +574,7 @@ def lasso_lars_path(x: torch.Tensor, dictionary: torch.Tensor, alphas, *, max_it
     max_iter = _check_max_iter(max_iter, dictionary.shape[0])
     correlations = x @ dictionary.T
     gram = dictionary @ dictionary.T
-    return _run_chunks(correlations, _SharedGram(gram), alphas, max_iter, _CHUNK, "lasso_lars")
+    return _run_chunks(correlations, _SharedGram(gram, dictionary.shape[1]), alphas, max_iter, _CHUNK, "lasso_lars")
 
 
 class LassoLARS(nn.Module):

@@ -37,6 +37,10 @@ class _MaskedGram:
     def subset(self, rows: torch.Tensor) -> "_MaskedGram":
         return _MaskedGram(self.dictionary, self.mask[rows])
 
+    def max_active(self) -> torch.Tensor:
+        """``(n,)``: at most a sample's observed entries of atoms can be linearly independent."""
+        return self.mask.sum(dim=1)
+
     def matvec(self, v: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
         """``v G_n`` row by row for ``v (n, K)``."""
         return torch.mm((v @ self.dictionary).mul_(self.mask), self.dictionary.T, out=out)
@@ -116,7 +120,7 @@ def masked_lasso_lars_path(
     part = torch.nonzero((observed > 0) & (observed < mask.shape[1])).squeeze(1)
     counts = {"dependent": 0, "max_iter": 0, "nonfinite": 0}  # one warning for both groups
     if full.numel():
-        gram = _SharedGram(dictionary @ dictionary.T)
+        gram = _SharedGram(dictionary @ dictionary.T, dictionary.shape[1])
         out[:, full] = _run_chunks(x0[full] @ dictionary.T, gram, alphas, max_iter, _CHUNK, "", counts)
     if part.numel():
         op = _MaskedGram(dictionary, mask[part].to(x.dtype))

@@ -279,3 +279,25 @@ def test_path_errors():
         lasso_lars_path(x, d, 0.1)
     with pytest.raises(ConfigError, match="finite float > 0"):
         lasso_lars_path(x, d, [0.1, -1.0])
+
+
+@pytest.mark.parametrize("alpha", [1e-4, 1e-3])
+def test_float32_active_set_never_outgrows_the_rank(alpha):
+    """K = 60 atoms in P = 32 dimensions at a tiny alpha: the path reaches rank P, where the
+    bordered float32 inverse had let dependent atoms in (33-35 non-zeros, KKT off by up to 15x
+    alpha). At most P atoms are active, and a masked sample has at most its observed count."""
+    import warnings
+
+    from dlsr_torch.coding.masked_lars import masked_lasso_lars
+
+    for seed in range(6):
+        g = torch.Generator().manual_seed(seed)
+        d = torch.nn.functional.normalize(torch.randn(60, 32, generator=g, dtype=torch.float64), dim=1)
+        x = torch.randn(100, 32, generator=g, dtype=torch.float64)
+        m = torch.rand(100, 32, generator=g) > 0.4
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # the skipped joins are counted in a NumericalWarning
+            w = lasso_lars(x.float(), d.float(), alpha)
+            wm = masked_lasso_lars(x.float(), d.float(), alpha, m)
+        assert int((w != 0).sum(dim=1).max()) <= 32, seed
+        assert bool(((wm != 0).sum(dim=1) <= m.sum(dim=1)).all()), seed
