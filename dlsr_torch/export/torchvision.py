@@ -287,13 +287,20 @@ def save_torchvision(model: nn.Module, adaptation: dict[str, Any], path: str | o
     return path
 
 
-def load_torchvision(path: str | os.PathLike) -> tuple[nn.Module, dict[str, Any]]:
+def load_torchvision(path: str | os.PathLike, model: nn.Module | None = None) -> tuple[nn.Module, dict[str, Any]]:
     """Rebuild a model written by :func:`save_torchvision` (its conv replaced again when the
     adaptation was ``"replace"``). Returns ``(model, payload without the state_dict)``.
 
+    Args:
+        path: the file.
+        model: the network to load into, for a file saved from a network that
+            :func:`load_into_torchvision` adapted (its adaptation names no ``arch``); None:
+            built from the file's ``arch`` (files of :func:`torchvision_model` and
+            ``dlsr-grasp export --format torchvision``).
+
     Raises:
-        DataFormatError: naming the file, when it is missing, of another format, or the weights do
-            not fit the architecture.
+        DataFormatError: naming the file, when it is missing, of another format, without an
+            architecture and no ``model`` given, or the weights do not fit the architecture.
     """
     import torchvision
 
@@ -306,14 +313,21 @@ def load_torchvision(path: str | os.PathLike) -> tuple[nn.Module, dict[str, Any]
         raise DataFormatError(f"cannot read the file ({type(exc).__name__}: {exc})", path) from None
     if not isinstance(d, dict) or d.get("format") != TORCHVISION_FORMAT or d.get("format_version") != _VERSION:
         raise DataFormatError(f"not a dlsr_torch torchvision file (format {TORCHVISION_FORMAT!r}, version {_VERSION})", path)
-    info = d["adaptation"]
-    model = torchvision.models.get_model(info["arch"], weights=None)
+    info = d.get("adaptation")
+    if not isinstance(info, dict) or not {"conv", "in_channels"} <= set(info) or not isinstance(d.get("state_dict"), dict):
+        raise DataFormatError("the file's adaptation or state_dict is missing or incomplete (it needs 'conv' and 'in_channels')", path)
+    if model is None:
+        if "arch" not in info:
+            raise DataFormatError("the file names no torchvision architecture (it was saved from a network adapted by "
+                                  "load_into_torchvision): pass that network as load_torchvision(path, model=...)", path)
+        model = torchvision.models.get_model(info["arch"], weights=None)
     old = model.get_submodule(info["conv"])
     if old.in_channels != info["in_channels"]:
         _set_submodule(model, info["conv"], nn.Conv2d(info["in_channels"], old.out_channels, old.kernel_size, stride=old.stride,
-                                                      padding=old.padding, bias=old.bias is not None))
+                                                      padding=old.padding, bias=old.bias is not None,
+                                                      dtype=old.weight.dtype, device=old.weight.device))
     try:
         model.load_state_dict(d["state_dict"], strict=True)
     except RuntimeError as exc:
-        raise DataFormatError(f"weights do not fit {info['arch']}: {exc}", path) from None
+        raise DataFormatError(f"weights do not fit {info.get('arch', type(model).__name__)}: {exc}", path) from None
     return model, {k: v for k, v in d.items() if k != "state_dict"}

@@ -115,6 +115,21 @@ def test_save_load_round_trip(tiny_model, raw_images, tmp_path):
     torch.testing.assert_close(again.eval()(x), model.eval()(x), rtol=0, atol=0)
 
 
+def test_round_trip_of_an_adapted_network(tiny_model, tmp_path):
+    """A network the caller built and load_into_torchvision adapted has no arch in its
+    adaptation: the file names that, and loads into a network the caller passes."""
+    net = _resnet()
+    info = load_into_torchvision(tiny_model, net, channels="replace")
+    assert "arch" not in info
+    path = save_torchvision(net, info, tmp_path / "own.pt", layer=tiny_model)
+    with pytest.raises(DataFormatError, match=r"own.pt.*names no torchvision architecture.*model=\.\.\."):
+        load_torchvision(path)
+    again, payload = load_torchvision(path, model=_resnet())
+    assert payload["adaptation"] == info
+    for (k, a), (_, b) in zip(net.state_dict().items(), again.state_dict().items()):
+        assert torch.equal(a, b), k
+
+
 def test_errors(tiny_model, tmp_path):
     with pytest.raises(ConfigError, match=r"conv1 takes 3 input channels but the atoms have 8 \(R, G, B, K, D, Nx, Ny, Nz\).*channels='replace'.*channels='rgb'"):
         load_into_torchvision(tiny_model, _resnet())
