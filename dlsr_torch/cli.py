@@ -646,10 +646,18 @@ def cmd_export(args: argparse.Namespace) -> int:
     from dlsr_torch.export import export
     from dlsr_torch.io import load_model
 
+    # flags of another format are refused, not dropped (an --unfolded conv was a folded one)
+    own = {"torchvision": ("arch", "channels", "atoms"), "safetensors": ("unfolded",)}
+    stray = [f"--{name}" for fmt, names in own.items() if fmt != args.format for name in names
+             if getattr(args, name) not in (None, False)]
+    if stray:
+        where = "; ".join(f"{', '.join('--' + n for n in names)}: {fmt}" for fmt, names in own.items())
+        verb = "does" if len(stray) == 1 else "do"
+        raise _usage_error(f"{', '.join(stray)} {verb} not apply to --format {args.format} ({where})")
     model = load_model(args.model)
     options: dict = {}
     if args.format == "torchvision":
-        options = {"arch": args.arch, "channels": args.channels}
+        options = {"arch": args.arch or "resnet18", "channels": args.channels}
         if args.atoms:
             try:
                 options["atoms"] = [int(a) for a in args.atoms.split(",")]
@@ -819,7 +827,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", required=True, help="model folder written by train")
     p.add_argument("--format", required=True, choices=["conv", "torchvision", "safetensors", "onnx"])
     p.add_argument("--out", required=True, help="file to write, e.g. conv.pt, resnet18.pt, layer.safetensors, scorer.onnx")
-    p.add_argument("--arch", default="resnet18", help="torchvision: the model whose conv1/bn1 take the atoms")
+    p.add_argument("--arch", help="torchvision: the model whose conv1/bn1 take the atoms (default: resnet18)")
     p.add_argument("--channels", choices=["replace", "rgb"], help="torchvision: replace conv1 by an 8-input conv, or keep 3 "
                    "inputs and use the atoms' R, G, B slice (required: conv1 takes 3 channels, the atoms 8)")
     p.add_argument("--atoms", help="torchvision: comma-separated atom indices for conv1's filters (default: the first 64)")

@@ -63,3 +63,15 @@ def test_bad_requests(model_dir, tiny_model, tmp_path, capsys):
     lars_dir = save_model(lars, tmp_path / "lars")
     rc, _, err = _run(["export", "--model", lars_dir, "--format", "onnx", "--out", tmp_path / "l.onnx"], capsys)
     assert rc == 2 and "coder 'lars' is not exportable to ONNX" in err and "st, kmt, omp" in err
+
+
+def test_flags_of_another_format_are_refused(model_dir, tmp_path, capsys):
+    """--unfolded for a conv gave a folded conv with exit 0; such flags are named, nothing written."""
+    rc, _, err = _run(["export", "--model", model_dir, "--format", "conv", "--out", tmp_path / "c.pt", "--unfolded",
+                       "--channels", "rgb", "--atoms", "1,2"], capsys)
+    assert rc == 2 and "--channels, --atoms, --unfolded do not apply to --format conv" in err and not (tmp_path / "c.pt").exists()
+    rc, _, err = _run(["export", "--model", model_dir, "--format", "safetensors", "--out", tmp_path / "l.safetensors",
+                       "--arch", "resnet34"], capsys)
+    assert rc == 2 and "--arch does not apply to --format safetensors" in err
+    rc, _, err = _run(["export", "--model", model_dir, "--format", "onnx", "--out", tmp_path / "s.onnx", "--unfolded"], capsys)
+    assert rc == 2 and "--unfolded does not apply to --format onnx" in err
