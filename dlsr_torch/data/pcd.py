@@ -93,6 +93,20 @@ def _locate_bad_line(data: bytes, n_fields: int, first_line: int) -> tuple[int, 
     return first_line + max(len(data.splitlines()) - 1, 0), ""
 
 
+def _tokens_per_line(data: bytes) -> np.ndarray:
+    """Whitespace-separated tokens on each line of the data block ``(lines,)`` int64, blank
+    lines 0 (vectorized: about a tenth of the parse on a 640x480 cloud)."""
+    b = np.frombuffer(data, dtype=np.uint8)
+    newlines = np.flatnonzero(b == 10)
+    if b.size == 0:
+        return np.zeros(1, dtype=np.int64)
+    space = b <= 32  # ASCII whitespace and control bytes
+    starts = np.flatnonzero(~space[1:] & space[:-1]) + 1
+    if not space[0]:
+        starts = np.concatenate(([0], starts))
+    return np.bincount(np.searchsorted(newlines, starts), minlength=newlines.size + 1)
+
+
 def read_pcd(path: str | os.PathLike, height: int = 480, width: int = 640) -> tuple[torch.Tensor, torch.Tensor]:
     """Read an ASCII PCD point cloud as a range image.
 
@@ -155,6 +169,12 @@ def read_pcd(path: str | os.PathLike, height: int = 480, width: int = 640) -> tu
             bad = values.size % n_fields != 0
         except (ValueError, DeprecationWarning):
             bad = True
+    per_line = None
+    if not bad:
+        # one point per line: a line with too many numbers and one with too few add up to whole
+        # points, which the total alone would regroup across lines
+        per_line = _tokens_per_line(data)
+        bad = bool(((per_line != 0) & (per_line != n_fields)).any())
     if bad:
         number, text = _locate_bad_line(data, n_fields, n_header + 1)
         raise DataFormatError(f"expected {n_fields} numbers ({' '.join(fields)}), got {text!r}", path, number)
@@ -174,7 +194,7 @@ def read_pcd(path: str | os.PathLike, height: int = 480, width: int = 640) -> tu
             f"point index {index[first]:g} is not a pixel of a {height}x{width} image "
             f"(0 <= index < {height * width}); pass the cloud's height and width",
             path,
-            n_header + 1 + first,
+            n_header + 1 + int(np.flatnonzero(per_line)[first]),  # that point's line, blank lines counted
         )
     rng = np.sqrt((xyz * xyz).sum(axis=1)) / 1000.0  # millimetres -> metres
     good = np.isfinite(rng) & (rng > 0)

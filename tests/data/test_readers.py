@@ -253,6 +253,10 @@ def test_pcd_nearest_point_wins(tmp_path):
         ("FIELDS x y z index\nPOINTS 2\nDATA ascii\n", "1 2 3 4\n1 2 3\n", 5, "expected 4 numbers"),
         ("FIELDS x y z index\nPOINTS 3\nDATA ascii\n", "1 2 3 4\n1 2 3 5\n", 2, "POINTS 3 but the data block has 2"),
         ("FIELDS x y z index\nPOINTS 2\nDATA ascii\n", "1 2 3 4\n1 2 3 99\n", 5, "index 99 is not a pixel"),
+        # a blank line before it: the line named is the point's own
+        ("FIELDS x y z index\nPOINTS 2\nDATA ascii\n", "\n1 2 3 4\n\n1 2 3 99\n", 7, "index 99 is not a pixel"),
+        # one number too many, then one too few: the same total, but not one point per line
+        ("FIELDS x y z index\nPOINTS 2\nDATA ascii\n", "0 0 1000 1 0\n0 2000 5\n", 4, "expected 4 numbers"),
         ("FIELDS x y z index\nBOGUS 1\nDATA ascii\n", "", 2, "unexpected PCD header entry 'BOGUS'"),
         ("FIELDS x y z index\nCOUNT 1 1 3 1\nDATA ascii\n", "", 2, "COUNT must be 1"),
     ],
@@ -262,6 +266,13 @@ def test_pcd_malformed(tmp_path, header, data, line, match):
     f.write_text(header + data)
     with pytest.raises(DataFormatError, match=rf"pcd.txt, line {line}: .*{match}"):
         read_pcd(f, height=2, width=4)
+
+
+def test_pcd_blank_lines_are_allowed(tmp_path):
+    f = tmp_path / "pcd.txt"
+    f.write_text("FIELDS x y z index\nPOINTS 2\nDATA ascii\n\n0 0 1000 1\n   \n0 0 2000 5\n\n")
+    depth, mask = read_pcd(f, height=2, width=4)
+    assert mask.sum() == 2 and depth[0, 1] == 1.0 and depth[1, 1] == 2.0
 
 
 def test_pcd_missing_and_no_data_line(tmp_path):
