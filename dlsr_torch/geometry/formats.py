@@ -40,7 +40,14 @@ def wrap_angle(theta: torch.Tensor) -> torch.Tensor:
     wrapped = torch.remainder(theta + math.pi / 2, math.pi) - math.pi / 2
     # remainder of a tiny negative number rounds up to pi itself (theta just below -pi/2), which
     # would give pi/2, outside the half-open range.
-    return torch.where(wrapped >= math.pi / 2, wrapped - math.pi, wrapped)
+    wrapped = torch.where(wrapped >= math.pi / 2, wrapped - math.pi, wrapped)
+    if wrapped.is_floating_point() and wrapped.dtype != torch.float64:
+        # float32(-pi/2) lies below -pi/2: read in float64 (corners_to_centre of its corners) it
+        # wraps to +pi/2, the rectangle turned by pi, so a 90 degree candidate and its corners
+        # were cropped at opposite orientations. Such values move up by one ulp.
+        below = wrapped.double() < -math.pi / 2
+        wrapped = torch.where(below, torch.nextafter(wrapped, torch.zeros_like(wrapped)), wrapped)
+    return wrapped
 
 
 def corners_to_centre(corners: torch.Tensor) -> torch.Tensor:

@@ -34,6 +34,11 @@ def test_exact_scores_equal_recognizer(tiny_model, tiny_dataset):
     assert torch.allclose(d.scores, torch.sort(all_scores, descending=True).values[:4], atol=1e-5, rtol=1e-5)
     idx = torch.tensor(d.info["candidate_index"])
     assert torch.equal(d.rects, g[idx])
+    # every candidate's score is the recognizer's on its own corners, the 90 degree ones included
+    # (float32 wrapped -pi/2 and its corners had been cropped at opposite orientations)
+    every = ExactDetector(tiny_model, top_k=grid.shape[0], **COARSE).detect(sample)
+    assert bool((every.rects[:, 2].abs() > 1.5).any())
+    torch.testing.assert_close(every.scores, tiny_model.score_rectangles(sample, every.corners), atol=1e-5, rtol=1e-5)
     # the same result whatever the chunking
     d2 = ExactDetector(tiny_model, top_k=4, chunk_size=4096, **COARSE).detect_arrays(sample.rgb, sample.depth, sample.depth_mask)
     assert torch.equal(d2.rects, d.rects) and torch.allclose(d2.scores, d.scores, atol=1e-9)

@@ -115,6 +115,20 @@ def test_wrap_angle_just_below_minus_half_pi_stays_in_range():
     assert w.item() < math.pi / 2 and w.item() == pytest.approx(-math.pi / 2)
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float16, torch.bfloat16])
+def test_wrap_angle_low_precision_stays_in_range_read_in_float64(dtype):
+    """float32(-pi/2) is below -pi/2: read in float64 (corners_to_centre of the corners) it
+    wrapped to +pi/2, the rectangle turned by pi. Wrapped angles stay at or above -pi/2."""
+    theta = torch.tensor([math.pi / 2, -math.pi / 2, 3 * math.pi / 2, 0.3], dtype=dtype)
+    w = wrap_angle(theta)
+    assert bool((w.double() >= -math.pi / 2).all()) and bool((w.double() < math.pi / 2).all())
+    assert w[:3].double().sub(-math.pi / 2).abs().max() < 2e-2  # one ulp of the dtype above -pi/2
+    # the corners of a 90 degree rectangle give its angle back, not the turned one
+    rect = torch.tensor([[50.0, 60.0, float(wrap_angle(torch.tensor([math.pi / 2]))[0]), 20.0, 10.0]])
+    back = corners_to_centre(centre_to_corners(rect.double()))
+    assert back[0, 2].item() == pytest.approx(rect[0, 2].item(), abs=1e-6)
+
+
 def test_wrap_angle_turn_by_pi_same_grasp():
     theta = torch.linspace(-1.5, 1.5, 101, dtype=torch.float64)
     torch.testing.assert_close(wrap_angle(theta + math.pi), wrap_angle(theta), atol=1e-12, rtol=0)
