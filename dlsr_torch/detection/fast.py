@@ -84,7 +84,6 @@ from __future__ import annotations
 
 import math
 import time
-from types import SimpleNamespace
 from typing import Any, Sequence
 
 import torch
@@ -207,8 +206,9 @@ class FastDetector(nn.Module):
         sizes: candidate widths and heights in pixels.
         angles_deg: candidate angles in degrees.
         top_k: how many detections to return.
-        rescore_top: re-score the best ``rescore_top`` candidates exactly with
-            ``model.score_rectangles`` and re-rank them first (0 = off).
+        rescore_top: re-score the best ``rescore_top`` candidates exactly (the model on their
+            float32 crops, as ``model.score_rectangles`` scores them, with this detector's
+            ``intrinsics``) and re-rank them first (0 = off).
         region_kwargs: keyword arguments of :func:`dlsr_torch.detection.region.search_region`.
         intrinsics: the camera (None: Kinect v1 default), for the normals and the region.
         dtype: dtype of the maps and convolutions (float32; float64 for exactness checks).
@@ -731,8 +731,13 @@ class FastDetector(nn.Module):
         if self.rescore_top > 0:
             n_rescored = min(self.rescore_top, rects.shape[0])
             best = order[:n_rescored]
-            sample = SimpleNamespace(rgb=rgb, depth=depth, depth_mask=depth_mask)
-            exact = self.model.score_rectangles(sample, centre_to_corners(rects[best].double())).double().to(scores.device) + prior[best]
+            # from this detection's channels (its camera's normals) and the candidates themselves,
+            # in float32 as model.score_rectangles crops: no round trip through the corners
+            from dlsr_torch.crops import crop_rectangles
+
+            ch32 = channels if channels.dtype == torch.float32 else channels.float()
+            crops, crop_mask = crop_rectangles(ch32, mask, rects[best].to(ch32.dtype), None, size=self.model.config.crop_size)
+            exact = self.model.decision_function(crops, crop_mask).double().to(scores.device) + prior[best]
             scores = scores.clone()
             scores[best] = exact
             order = torch.cat([best[torch.sort(exact, descending=True, stable=True).indices], order[n_rescored:]])

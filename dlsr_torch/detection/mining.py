@@ -183,7 +183,8 @@ def detector_crops(detector: Any, sample: Any, *, negatives: int = 10, positives
     pos = correct.nonzero().flatten()[:positives]
     keep = torch.cat([neg, pos])
     kept = corners[keep].to(sample.positives.dtype)
-    crops, mask = rectangle_crops(sample, kept, size=detector.model.config.crop_size)
+    # the detector's camera for the normals, as its own maps used
+    crops, mask = rectangle_crops(sample, kept, size=detector.model.config.crop_size, intrinsics=getattr(detector, "intrinsics", None))
     labels = torch.cat([torch.zeros(neg.numel(), dtype=torch.bool), torch.ones(pos.numel(), dtype=torch.bool)])
     crops, mask, src = _with_copies(crops, mask, kept, augment)
     return crops, mask, labels[src], int((det.scores[neg] > 0).sum())

@@ -148,6 +148,15 @@ def test_detect_matches_exact_detector_grid(tiny_model, image):
     again = FastDetector(tiny_model, top_k=3, rescore_top=10, **COARSE).detect(sample)
     assert again.info["rescored"] == 10
     torch.testing.assert_close(again.scores, tiny_model.score_rectangles(sample, again.corners).double(), rtol=1e-5, atol=1e-5)
+    # with another camera the re-scoring uses its normals too, as the maps do
+    from dlsr_torch.channels import CameraIntrinsics
+    from dlsr_torch.pipeline import rectangle_crops
+
+    h, w = sample.depth.shape
+    cam = CameraIntrinsics(fx=250.0, fy=250.0, cx=w / 2 - 10, cy=h / 2 + 5, width=w, height=h)
+    other = FastDetector(tiny_model, top_k=3, rescore_top=10, intrinsics=cam, **COARSE).detect(sample)
+    crops, cmask = rectangle_crops(sample, other.corners, size=tiny_model.config.crop_size, intrinsics=cam)
+    torch.testing.assert_close(other.scores, tiny_model.decision_function(crops, cmask).double(), rtol=1e-5, atol=1e-5)
     # forward is detect_arrays
     fwd = fast(sample.rgb, sample.depth, sample.depth_mask)
     torch.testing.assert_close(fwd.scores, got.scores)

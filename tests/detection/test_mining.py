@@ -122,6 +122,16 @@ def test_detector_crops_label_its_best_candidates_by_the_metric(tiny_model, tiny
     only, only_mask, fp = detector_negative_crops(det, s, per_image=4)
     torch.testing.assert_close(only, crops[:n_neg])
     assert fp == n_fp
+    # a detector for another camera: its crops' normals are that camera's, as its maps' were
+    from dlsr_torch.channels import CameraIntrinsics
+
+    h, w = s.depth.shape
+    cam = CameraIntrinsics(fx=250.0, fy=250.0, cx=w / 2, cy=h / 2, width=w, height=h)
+    other = FastDetector(tiny_model, top_k=60, precision="float32", intrinsics=cam, **COARSE)
+    got, _, _, _ = detector_crops(other, s, negatives=4, positives=0)
+    kept = other.detect(s).corners.double()
+    kept = kept[~rectangle_metric_batch(kept, s.positives.double())][:4].to(s.positives.dtype)
+    torch.testing.assert_close(got, rectangle_crops(s, kept, intrinsics=cam)[0])
 
 
 def test_detector_positives_are_added_as_positives(tiny_dataset):
