@@ -449,7 +449,8 @@ def search_region(
             extrapolated, also puts "above" the table.
         support_ring: width in pixels of that ring.
         colour_threshold: with ``rgb``, the distance in RGB (channels in [0, 1]) from the table's
-            median colour above which a table-plane pixel is foreground.
+            local colour (a trimmed local mean, see ``_colour_foreground``) above which a
+            table-plane pixel is foreground.
         min_fragment: components of the foreground smaller than this (pixels) are dropped when
             they lie farther than ``fragment_reach`` pixels from every component at least this
             large (0 or 1 keeps them all). 150 px is a 12 x 12 blob; the smallest Cornell
@@ -555,8 +556,8 @@ def search_region(
         fg = kept | (_dilate(kept, 2) & fg)
     fg = _drop_fragments(fg, min_fragment, fragment_reach)
     n_fg = int(fg.sum())
-    if n_fg < min_pixels:
-        return fallback(f"{n_fg} foreground pixels above the table (fewer than min_pixels={min_pixels})", plane, fg)
+    if n_fg == 0 or n_fg < min_pixels:  # min_pixels = 0 still needs one pixel to place a box
+        return fallback(f"{n_fg} foreground pixels above the table (fewer than min_pixels={max(min_pixels, 1)})", plane, fg)
     rows = fg.any(dim=1).nonzero().flatten()
     cols = fg.any(dim=0).nonzero().flatten()
     x0 = max(int(cols[0]) - margin, 0)

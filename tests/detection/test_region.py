@@ -53,6 +53,10 @@ def test_fallback_on_flat_table():
     assert r.fallback and "foreground" in r.reason
     assert r.box == (w // 4, h // 4, w - w // 4, h - h // 4)
     assert r.centre_mask is None
+    # min_pixels = 0 still falls back without any foreground (was an IndexError placing the box)
+    with pytest.warns(SearchRegionWarning, match="0 foreground pixels"):
+        r0 = search_region(sc.table_depth, torch.ones_like(sc.depth_mask), min_pixels=0)
+    assert r0.fallback and r0.box == r.box
 
 
 def test_no_depth_error_names_image():
