@@ -332,6 +332,14 @@ def nested_cross_validation(
         ``{"accuracy_mean", "accuracy_std", "folds": [...], "seconds", ...}``.
     """
     grid = grid or default_grid()
+    extra = {k: getattr(config, k) for k in ("random_negatives", "rotated_negatives") if getattr(config, k)}
+    if extra:
+        # they were silently dropped: the crops are the labelled rectangles, as in Table 1
+        raise ConfigError(
+            f"recognition cross-validation trains and scores on the labelled rectangles (Table 1 of the paper); the config's "
+            f"{', '.join(f'{k}={v}' for k, v in extra.items())} would not be used: set them to 0 here (they are for detection "
+            "models: `dlsr-grasp train`, `dlsr-grasp cv --task detection`)"
+        )
     if isinstance(n_inner_folds, bool) or not isinstance(n_inner_folds, int) or n_inner_folds < 2:
         raise ConfigError(f"n_inner_folds must be an integer >= 2 (the inner folds that choose C and the coder's parameter), "
                           f"got {n_inner_folds!r}")

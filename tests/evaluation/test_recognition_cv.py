@@ -49,15 +49,25 @@ def test_resume_gives_the_uninterrupted_result(ds_and_crops, tmp_path):
                                 progress=False, checkpoint=ckpt)
     # a checkpoint from before a pipeline option existed reads as that option's default ...
     state = json.loads(ckpt.read_text())
-    del state["config"]["rotated_negatives"]
+    del state["config"]["patch_norm_eps"]
     ckpt.write_text(json.dumps(state))
     again = nested_cross_validation(ds, CFG, n_folds=2, n_inner_folds=2, grid=GRID, crops=crops, progress=False,
                                     checkpoint=ckpt, stop_after=0)
     assert [f["accuracy"] for f in again["folds"]] == [f["accuracy"] for f in full["folds"]]
     # ... and does not match a run that sets it otherwise
     with pytest.raises(ConfigError, match="config differ"):
-        nested_cross_validation(ds, CFG.replace(rotated_negatives=1), n_folds=2, n_inner_folds=2, grid=GRID, crops=crops,
+        nested_cross_validation(ds, CFG.replace(patch_norm_eps=0.5), n_folds=2, n_inner_folds=2, grid=GRID, crops=crops,
                                 progress=False, checkpoint=ckpt)
+
+
+@pytest.mark.parametrize("extra", [{"random_negatives": 3}, {"rotated_negatives": 1}])
+def test_negatives_for_detection_are_refused_not_dropped(ds_and_crops, extra):
+    """The crops are the labelled rectangles (Table 1): extra negatives were silently unused
+    while the result recorded them."""
+    ds, crops = ds_and_crops
+    key, value = next(iter(extra.items()))
+    with pytest.raises(ConfigError, match=f"{key}={value} would not be used"):
+        nested_cross_validation(ds, CFG.replace(**extra), n_folds=2, n_inner_folds=2, grid=GRID, crops=crops, progress=False)
 
 
 def test_object_wise_and_bad_split(ds_and_crops):
