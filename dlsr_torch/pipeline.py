@@ -579,7 +579,9 @@ class GraspRecognizer(nn.Module):
         if C is not None and C != self.svm.C:
             self.config = self.config.replace(C=C)
             self.features.config = self.config
-            self.svm = LinearSVM(C=C)
+            old = self.svm  # a new C, the head's other options kept
+            self.svm = LinearSVM(C=C, standardize=old.standardize, max_iter=old.max_iter, tol=old.tol,
+                                 penalize_intercept=old.penalize_intercept)
         self.svm.fit(features.double(), labels)
         return self
 

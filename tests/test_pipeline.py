@@ -391,3 +391,14 @@ def test_strict_json_writes_non_finite_floats_as_null():
     # what json.dumps alone writes, and a strict reader refuses
     with pytest.raises(ValueError):
         json.loads(json.dumps(payload), parse_constant=lambda c: (_ for _ in ()).throw(ValueError(c)))
+
+
+def test_fit_head_with_a_new_C_keeps_the_head_options():
+    from dlsr_torch.heads import LinearSVM
+
+    m = GraspRecognizer(PipelineConfig(C=1.0))
+    m.svm = LinearSVM(C=1.0, penalize_intercept=True, max_iter=5000, tol=1e-8, standardize=False)
+    g = torch.Generator().manual_seed(0)
+    m.fit_head(torch.randn(40, 6, generator=g, dtype=torch.float64), torch.arange(40) % 2 == 0, C=0.5)
+    assert (m.svm.C, m.svm.penalize_intercept, m.svm.max_iter, m.svm.tol, m.svm.standardize) == (0.5, True, 5000, 1e-8, False)
+    assert m.config.C == 0.5
