@@ -205,7 +205,8 @@ class GraspNetModule(pl.LightningModule):
             # DDP broadcast rank 0's weights when it wrapped the module, before this: every rank
             # learned the same stack from the same seeds, and rank 0's copy makes them equal bit for bit
             for t in self.state_dict().values():
-                torch.distributed.broadcast(t, src=0)
+                if t.is_floating_point():  # weights and input statistics (`initialized` is True on every rank)
+                    torch.distributed.broadcast(t, src=0)
 
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         checkpoint["graspnet_history"] = [dict(row) for row in self.history]

@@ -70,3 +70,45 @@ def test_two_process_ddp_fit_saves_a_loadable_model(tmp_path, extra, fold):
     torch.testing.assert_close(model.svm.intercept_, ref.svm.intercept_, rtol=1e-6, atol=1e-9)
     odd = {"val": labels.shape[0] % 2, "train": tlabels.shape[0] % 2}
     assert odd == ({"val": 1, "train": 0} if fold == 1 else {"val": 0, "train": 1}), odd
+
+
+@pytest.mark.slow
+@pytest.mark.distributed
+def test_two_process_ddp_graspnet_learns_the_stack_and_validates_every_image(tmp_path):
+    """GraspNet under 2-process gloo DDP: the stack is learned in on_fit_start (after DDP wrapped
+    the module) and rank 0's weights are broadcast; val_accuracy is the one-process accuracy of
+    the saved weights on the 5 held-out images (the sampler repeats one on the second rank). With
+    one epoch of this tiny network the old per-rank value happened to agree as well: the counting
+    itself is checked in test_metrics.py and by the recognition runs above."""
+    import csv
+
+    from dlsr_torch.data import write_synthetic_dataset
+
+    data = write_synthetic_dataset(tmp_path / "cornell", n_images=10, seed=0, height=240, width=320)
+    cmd = [
+        sys.executable, "-m", "train.graspnet", "fit", "--config", str(ROOT / "configs/graspnet/dlsr_init.yaml"),
+        "--data.data_dir", str(data), "--data.n_folds", "2", "--data.batch_size", "2", "--data.view_size", "160",
+        "--model.k1", "8", "--model.k2", "8", "--model.head_channels", "8", "--model.stack_windows", "200",
+        "--model.learner_iter", "3", "--trainer.max_epochs", "1", "--trainer.default_root_dir", str(tmp_path / "runs"),
+        "--trainer.strategy", "ddp", "--trainer.devices", "2", "--trainer.accelerator", "cpu",
+        "--trainer.enable_progress_bar", "false", "--trainer.logger", "lightning.pytorch.loggers.CSVLogger",
+        "--trainer.logger.save_dir", str(tmp_path / "runs"),
+    ]
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    proc = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    (metrics,) = (tmp_path / "runs").rglob("metrics.csv")
+    logged = [float(r["val_accuracy"]) for r in csv.DictReader(metrics.open()) if r.get("val_accuracy")]
+    assert len(logged) == 1
+    # the same weights validated in one process, on the same 5 images
+    import lightning.pytorch as pl
+
+    from train.graspnet import GraspNetModule, GraspViewDataModule
+
+    (ckpt,) = (tmp_path / "runs").rglob("*.ckpt")
+    module = GraspNetModule.load_from_checkpoint(str(ckpt))
+    dm = GraspViewDataModule(str(data), n_folds=2, fold=0, view_size=160, batch_size=2)
+    trainer = pl.Trainer(accelerator="cpu", devices=1, logger=False, enable_progress_bar=False, enable_model_summary=False)
+    (ref,) = trainer.validate(module, datamodule=dm, verbose=False)
+    assert len(dm.val_index) == 5
+    assert logged[0] == pytest.approx(ref["val_accuracy"], abs=1e-6)
