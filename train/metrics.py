@@ -10,7 +10,8 @@ instead, so the result is the single-process accuracy of the same predictions.
 from __future__ import annotations
 
 import torch
-import torch.distributed as dist
+
+from dlsr_torch.dictionaries import _distributed as ddp
 
 __all__ = ["first_visits", "held_out_accuracy"]
 
@@ -41,8 +42,7 @@ def held_out_accuracy(index: torch.Tensor, correct: torch.Tensor, n: int) -> flo
     both = torch.zeros(2, n, dtype=torch.float64, device=index.device)
     both[0].index_add_(0, index, torch.ones_like(index, dtype=torch.float64))
     both[1].index_add_(0, index, correct.to(device=index.device, dtype=torch.float64))
-    if dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1:
-        dist.all_reduce(both, op=dist.ReduceOp.SUM)
+    ddp.all_reduce_sum(both)  # the learners' helper: a no-op in one process
     seen = both[0] > 0
     if not bool(seen.any()):
         return float("nan")
