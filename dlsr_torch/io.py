@@ -29,6 +29,10 @@ FORMAT_VERSION = 1
 
 
 def _finite_or_none(value: Any) -> Any:
+    if isinstance(value, torch.Tensor) and value.numel() == 1 and value.dim() == 0:
+        value = value.item()
+    elif type(value).__module__ == "numpy" and hasattr(value, "item") and getattr(value, "shape", None) == ():
+        value = value.item()  # NumPy scalars (np.float32, np.int64, np.bool_) as Python numbers
     if isinstance(value, float):
         return value if math.isfinite(value) else None
     if isinstance(value, dict):
@@ -46,6 +50,17 @@ def strict_json(payload: Any, indent: int | None = 2) -> str:
     results the CLI and the table scripts write for other programs to read.
     """
     return json.dumps(_finite_or_none(payload), indent=indent, allow_nan=False)
+
+
+def _replace_atomically(path: Path, write) -> None:
+    """``write(tmp)`` to a temporary file beside ``path``, then rename it over ``path``: a
+    reader never sees a half-written file, and a failed write leaves the old file as it was."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def _sha256(path: Path) -> str:
@@ -68,10 +83,19 @@ def save_model(model: torch.nn.Module, folder: str | os.PathLike, *, extra: dict
     Args:
         model: the fitted model.
         folder: created if absent; existing model files in it are replaced.
-        extra: JSON-serialisable metadata stored under ``"extra"`` (e.g. training data, timings).
+        extra: JSON-serialisable metadata stored under ``"extra"`` (e.g. training data, timings);
+            NaN and infinite floats are stored as ``null``, NumPy and 0-d tensor scalars as numbers.
 
     Returns:
         The folder.
+
+    Raises:
+        TypeError: ``extra`` holds something JSON cannot write; checked before any file is
+            written, so an existing model in ``folder`` is left intact.
+
+    The weights and ``model.json`` are each written to a temporary file and renamed into place,
+    the weights first: a save that fails part-way leaves a folder that :func:`load_model`
+    refuses (checksum) or the old model, never a mix it accepts.
     """
     from safetensors.torch import save_file
 
@@ -81,11 +105,22 @@ def save_model(model: torch.nn.Module, folder: str | os.PathLike, *, extra: dict
         raise TypeError(f"save_model takes a GraspRecognizer, got {type(model).__name__}")
     if not model.is_fitted:
         raise ValueError("the model is not fitted; train it before saving")
+    try:
+        strict_json(extra or {})
+    except (TypeError, ValueError) as exc:
+        raise TypeError(f"save_model: extra is not JSON-serialisable ({exc})") from None
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     tensors = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
     weights = folder / WEIGHTS_FILE
-    save_file(tensors, str(weights), metadata={"library": "dlsr_torch", "version": dlsr_torch.__version__})
+    metadata = {"library": "dlsr_torch", "version": dlsr_torch.__version__}
+    digest: dict[str, str] = {}
+
+    def write_weights(tmp: Path) -> None:
+        save_file(tensors, str(tmp), metadata=metadata)
+        digest["sha256"] = _sha256(tmp)
+
+    _replace_atomically(weights, write_weights)
     meta = {
         "library": "dlsr_torch",
         "version": dlsr_torch.__version__,
@@ -93,11 +128,12 @@ def save_model(model: torch.nn.Module, folder: str | os.PathLike, *, extra: dict
         "kind": type(model).__name__,
         "config": model.config.to_dict(),
         "tensors": {k: {"shape": list(v.shape), "dtype": str(v.dtype).removeprefix("torch.")} for k, v in tensors.items()},
-        "weights_sha256": _sha256(weights),
+        "weights_sha256": digest["sha256"],
         "config_sha256": _config_sha256(model.config.to_dict()),
         "extra": extra or {},
     }
-    (folder / CONFIG_FILE).write_text(json.dumps(meta, indent=2) + "\n")
+    text = strict_json(meta) + "\n"
+    _replace_atomically(folder / CONFIG_FILE, lambda tmp: tmp.write_text(text))
     return folder
 
 
@@ -121,7 +157,9 @@ def model_extra(folder: str | os.PathLike) -> dict[str, Any]:
     if not cfg_path.is_file():
         raise DataFormatError(f"missing {CONFIG_FILE}; a model folder holds {CONFIG_FILE} and {WEIGHTS_FILE}", cfg_path)
     meta = _read_meta(cfg_path)
-    extra = meta.get("extra", {}) if isinstance(meta, dict) else None
+    if not isinstance(meta, dict):
+        raise DataFormatError(f"holds a JSON {type(meta).__name__}, not an object; not a dlsr_torch model file", cfg_path)
+    extra = meta.get("extra", {})
     if extra is None:
         return {}
     if not isinstance(extra, dict):
@@ -130,8 +168,15 @@ def model_extra(folder: str | os.PathLike) -> dict[str, Any]:
 
 
 def weights_checksum(folder: str | os.PathLike) -> str | None:
-    """The SHA-256 of a model folder's weights as its ``model.json`` records it (None if absent)."""
-    meta = _read_meta(Path(folder) / CONFIG_FILE)
+    """The SHA-256 of a model folder's weights as its ``model.json`` records it (None if absent).
+
+    Raises:
+        DataFormatError: naming the file, when ``model.json`` is missing or not JSON.
+    """
+    cfg_path = Path(folder) / CONFIG_FILE
+    if not cfg_path.is_file():
+        raise DataFormatError(f"missing {CONFIG_FILE}; a model folder holds {CONFIG_FILE} and {WEIGHTS_FILE}", cfg_path)
+    meta = _read_meta(cfg_path)
     return meta.get("weights_sha256") if isinstance(meta, dict) else None
 
 

@@ -393,6 +393,42 @@ def test_strict_json_writes_non_finite_floats_as_null():
         json.loads(json.dumps(payload), parse_constant=lambda c: (_ for _ in ()).throw(ValueError(c)))
 
 
+def test_strict_json_writes_numpy_and_tensor_scalars_as_numbers():
+    import numpy as np
+
+    from dlsr_torch.io import strict_json
+
+    payload = {"a": np.float32("nan"), "b": np.float64(0.25), "c": np.int64(3), "d": torch.tensor(0.5), "e": np.bool_(True)}
+    assert json.loads(strict_json(payload)) == {"a": None, "b": 0.25, "c": 3, "d": 0.5, "e": True}
+    with pytest.raises(TypeError):
+        strict_json({"t": torch.ones(2)})  # a tensor that is not a scalar is still refused
+
+
+def test_save_model_writes_strict_json_and_a_failed_save_keeps_the_old_model(trained, crops, tmp_path):
+    import numpy as np
+
+    from dlsr_torch.io import model_extra, weights_checksum
+
+    c, m, _, _ = crops
+    folder = save_model(trained, tmp_path / "m", extra={"accuracy": float("nan"), "seconds": np.float32(1.5)})
+    text = (folder / "model.json").read_text()
+    json.loads(text, parse_constant=lambda const: (_ for _ in ()).throw(ValueError(const)))  # no bare NaN
+    assert model_extra(folder) == {"accuracy": None, "seconds": 1.5}
+    before = {name: (folder / name).read_bytes() for name in ("model.safetensors", "model.json")}
+    other = GraspRecognizer(trained.config.replace(seed=1)).fit(c, m, crops[2])
+    with pytest.raises(TypeError, match="extra is not JSON-serialisable"):
+        save_model(other, folder, extra={"bad": object()})
+    assert {name: (folder / name).read_bytes() for name in before} == before  # nothing written
+    assert sorted(p.name for p in folder.iterdir()) == ["model.json", "model.safetensors"]  # no temporary left
+    assert torch.equal(load_model(folder).decision_function(c, m), trained.decision_function(c, m))
+    # model.json must be an object; a missing one is named
+    (folder / "model.json").write_text("[1, 2]")
+    with pytest.raises(DataFormatError, match="holds a JSON list, not an object"):
+        model_extra(folder)
+    with pytest.raises(DataFormatError, match="missing model.json"):
+        weights_checksum(tmp_path / "nowhere")
+
+
 def test_fit_head_with_a_new_C_keeps_the_head_options():
     from dlsr_torch.heads import LinearSVM
 
