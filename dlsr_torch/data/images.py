@@ -137,23 +137,47 @@ def read_depth_tiff(path: str | os.PathLike) -> tuple[torch.Tensor, torch.Tensor
     return depth_from_array(metres)
 
 
+_RGB_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".ppm")
+_DEPTH_SUFFIXES = (".tif", ".tiff")  # formats that keep float32 values (PNG or JPEG would round them to 8 bits)
+
+
+def _imwrite(path: Path, array: np.ndarray, what: str) -> None:
+    try:
+        ok = cv2.imwrite(str(path), array)
+    except cv2.error as exc:
+        raise DataFormatError(f"OpenCV could not write the {what} ({str(exc).strip().splitlines()[-1]})", path) from None
+    if not ok:
+        raise DataFormatError(f"OpenCV could not write the {what} (is the folder writable?)", path)
+
+
 def write_rgb(path: str | os.PathLike, rgb: torch.Tensor) -> Path:
-    """Write a ``(3, H, W)`` uint8 RGB tensor as a PNG (or any format OpenCV infers from the name)."""
+    """Write a ``(3, H, W)`` uint8 RGB tensor as a PNG, or another image format named by the
+    suffix (``.png``, ``.jpg``/``.jpeg``, ``.bmp``, ``.tif``/``.tiff``, ``.webp``, ``.ppm``).
+
+    Raises:
+        DataFormatError: naming the path, for another suffix or a failed write.
+    """
     if not isinstance(rgb, torch.Tensor) or rgb.dim() != 3 or rgb.shape[0] != 3:
         got = tuple(rgb.shape) if isinstance(rgb, torch.Tensor) else type(rgb).__name__
         raise ShapeError(f"rgb must have shape (3, H, W), got {got}")
     if rgb.dtype != torch.uint8:
         raise DTypeError(f"rgb must be uint8, got {rgb.dtype}")
     path = Path(path)
+    if path.suffix.lower() not in _RGB_SUFFIXES:
+        raise DataFormatError(f"an RGB image name must end in one of {', '.join(_RGB_SUFFIXES)}, not {path.suffix or 'nothing'!r}", path)
     bgr = cv2.cvtColor(np.ascontiguousarray(rgb.cpu().numpy().transpose(1, 2, 0)), cv2.COLOR_RGB2BGR)
-    if not cv2.imwrite(str(path), bgr):
-        raise DataFormatError("OpenCV could not write the image", path)
+    _imwrite(path, bgr, "image")
     return path
 
 
 def write_depth_tiff(path: str | os.PathLike, depth: torch.Tensor, mask: torch.Tensor | None = None) -> Path:
     """Write ``(H, W)`` depth in metres as a float32 TIFF; pixels where ``mask`` is False get 0
-    (which :func:`read_depth_tiff` reads back as missing)."""
+    (which :func:`read_depth_tiff` reads back as missing).
+
+    Raises:
+        DataFormatError: naming the path, when it does not end in ``.tif``/``.tiff`` (OpenCV
+            would write another format's 8 bits: metres rounded to 0 or 1) or cannot be written.
+    """
     if not isinstance(depth, torch.Tensor) or depth.dim() != 2:
         got = tuple(depth.shape) if isinstance(depth, torch.Tensor) else type(depth).__name__
         raise ShapeError(f"depth must have shape (H, W), got {got}")
@@ -163,6 +187,8 @@ def write_depth_tiff(path: str | os.PathLike, depth: torch.Tensor, mask: torch.T
             raise ShapeError(f"mask must have the shape of depth {tuple(depth.shape)}, got {tuple(mask.shape)}")
         values = np.where(mask.cpu().numpy().astype(bool), values, np.float32(0))
     path = Path(path)
-    if not cv2.imwrite(str(path), values):
-        raise DataFormatError("OpenCV could not write the depth image", path)
+    if path.suffix.lower() not in _DEPTH_SUFFIXES:
+        raise DataFormatError(f"a depth image is written as float32 TIFF; the name must end in .tiff or .tif, not {path.suffix or 'nothing'!r}",
+                              path)
+    _imwrite(path, values, "depth image")
     return path

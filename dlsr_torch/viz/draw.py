@@ -25,6 +25,23 @@ NEGATIVE_COLOURS = ((160, 160, 160), (90, 90, 90))  # RGB: plates and opening of
 MISSING_DEPTH_COLOUR = (255, 0, 255)  # RGB: magenta, a colour no depth gray takes
 
 
+def to_uint8(arr: np.ndarray, name: str = "picture") -> np.ndarray:
+    """Pixel values as uint8: uint8 as it is, floats read as [0, 1] (scaled by 255, rounded and
+    clipped, so a resize's overshoot past 1.0 is clipped rather than turning the scale), other
+    integers and bools as 0..255 values (clipped)."""
+    if arr.size == 0:
+        raise ShapeError(f"{name} is empty, shape {arr.shape}")
+    if arr.dtype == np.uint8:
+        return arr
+    if np.issubdtype(arr.dtype, np.floating):
+        if not np.isfinite(arr).all():
+            raise ValueError(f"{name} has non-finite values")
+        return np.clip(np.round(arr.astype(np.float64) * 255.0), 0, 255).astype(np.uint8)
+    if np.issubdtype(arr.dtype, np.integer) or arr.dtype == np.bool_:
+        return np.clip(arr.astype(np.int64) * (255 if arr.dtype == np.bool_ else 1), 0, 255).astype(np.uint8)
+    raise ShapeError(f"{name} must be uint8 or float in [0, 1], got dtype {arr.dtype}")
+
+
 def _as_hwc_uint8(rgb: torch.Tensor | np.ndarray) -> np.ndarray:
     arr = rgb.detach().cpu().numpy() if isinstance(rgb, torch.Tensor) else np.asarray(rgb)
     if arr.ndim != 3:
@@ -33,9 +50,10 @@ def _as_hwc_uint8(rgb: torch.Tensor | np.ndarray) -> np.ndarray:
         arr = arr.transpose(1, 2, 0)
     if arr.shape[-1] != 3:
         raise ShapeError(f"rgb must be (3, H, W) or (H, W, 3), got shape {arr.shape}")
-    if arr.dtype != np.uint8:
-        arr = np.clip(arr * (255.0 if arr.max() <= 1.0 else 1.0), 0, 255).astype(np.uint8)
-    return np.ascontiguousarray(arr)
+    return np.ascontiguousarray(to_uint8(arr, "rgb"))
+
+
+_MAX_COORD = 1 << 20  # corners farther than this from the image are a broken rectangle, not one to draw
 
 
 def draw_grasps(
@@ -54,7 +72,8 @@ def draw_grasps(
         corners: ``(N, 4, 2)`` rectangle corners in pixels.
         plate_colour, opening_colour: RGB colours of the plate and opening edges.
         thickness: line width in pixels.
-        labels: optional text per rectangle (e.g. its score), written at ``p0``.
+        labels: optional text per rectangle (e.g. its score; numbers are written with ``str``),
+            written at ``p0``.
 
     Returns:
         ``(H, W, 3)`` uint8 RGB picture.
@@ -67,11 +86,13 @@ def draw_grasps(
     for i, quad in enumerate(pts):
         if not np.isfinite(quad).all():
             raise ValueError(f"corners[{i}] has non-finite values: {quad.tolist()}")
+        if np.abs(quad).max() > _MAX_COORD:
+            raise ValueError(f"corners[{i}] lie more than {_MAX_COORD} px from the image: {quad.tolist()}")
         q = np.round(quad).astype(np.int32)
         for a, b, colour in ((0, 1, plate_colour), (2, 3, plate_colour), (1, 2, opening_colour), (3, 0, opening_colour)):
             cv2.line(img, tuple(map(int, q[a])), tuple(map(int, q[b])), tuple(int(c) for c in colour), thickness, cv2.LINE_AA)
         if labels is not None:
-            cv2.putText(img, labels[i], tuple(map(int, q[0])), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 0), 1, cv2.LINE_AA)
+            cv2.putText(img, str(labels[i]), tuple(map(int, q[0])), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 0), 1, cv2.LINE_AA)
     return img
 
 
@@ -124,11 +145,33 @@ def depth_picture(depth: torch.Tensor | np.ndarray, depth_mask: torch.Tensor | n
     return out
 
 def save_png(path: str | os.PathLike, picture: np.ndarray) -> Path:
-    """Write an ``(H, W, 3)`` uint8 RGB picture to ``path`` as PNG; the folder is created."""
+    """Write a picture to ``path`` as PNG; the folder is created.
+
+    Args:
+        path: must end in ``.png``.
+        picture: ``(H, W, 3)`` RGB or ``(H, W)`` gray, uint8 or float in [0, 1] (what
+            :func:`dlsr_torch.viz.tile_grid` gives), read as :func:`to_uint8` does.
+
+    Raises:
+        DataFormatError: naming the path, when it does not end in ``.png`` or cannot be written.
+        ShapeError: a picture of another shape or dtype.
+    """
     path = Path(path)
+    if path.suffix.lower() != ".png":
+        raise DataFormatError(f"save_png writes PNG files; the name must end in .png, not {path.suffix or 'nothing'!r}", path)
+    arr = np.asarray(picture)
+    if arr.ndim == 2:
+        arr = np.repeat(arr[..., None], 3, axis=2)
+    if arr.ndim != 3 or arr.shape[2] != 3:
+        raise ShapeError(f"picture must be (H, W, 3) RGB or (H, W) gray, got shape {arr.shape}")
+    arr = np.ascontiguousarray(to_uint8(arr))
     path.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(path), cv2.cvtColor(np.ascontiguousarray(picture), cv2.COLOR_RGB2BGR)):
-        raise DataFormatError("could not write the PNG (is the folder writable, does the name end in .png?)", path)
+    try:
+        ok = cv2.imwrite(str(path), cv2.cvtColor(arr, cv2.COLOR_RGB2BGR))
+    except cv2.error as exc:
+        raise DataFormatError(f"OpenCV could not write the PNG ({str(exc).strip().splitlines()[-1]})", path) from None
+    if not ok:
+        raise DataFormatError("could not write the PNG (is the folder writable?)", path)
     return path
 
 

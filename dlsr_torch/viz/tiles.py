@@ -9,6 +9,7 @@ Symbols: N tiles, h, w tile size, H, W picture size.
 from __future__ import annotations
 
 import math
+import numbers
 from typing import Sequence
 
 import cv2
@@ -86,8 +87,9 @@ def tile_grid(
             raise ConfigError(f"{name} must be an integer >= {lo}, got {v!r}")
     n, h, w = tiles.shape[:3]
     n_cols = grid_columns(n) if n_cols is None else n_cols
-    if isinstance(n_cols, bool) or not isinstance(n_cols, int) or n_cols < 1:
+    if isinstance(n_cols, (bool, np.bool_)) or not isinstance(n_cols, numbers.Integral) or n_cols < 1:
         raise ConfigError(f"n_cols must be a positive integer, got {n_cols!r}")
+    n_cols = int(n_cols)
     n_rows = math.ceil(n / n_cols)
     colour = tiles.shape[3:]
     out = np.full((n_rows * (h + pad) + pad, n_cols * (w + pad) + pad, *colour), pad_value, dtype=np.float64)
@@ -101,14 +103,14 @@ def tile_grid(
 
 
 def _as_uint8_rgb(picture: np.ndarray) -> np.ndarray:
+    from dlsr_torch.viz.draw import to_uint8
+
     p = np.asarray(picture)
     if p.ndim == 2:
         p = np.repeat(p[..., None], 3, axis=2)
     if p.ndim != 3 or p.shape[2] != 3:
         raise ShapeError(f"a picture must be (H, W) or (H, W, 3), got shape {p.shape}")
-    if p.dtype != np.uint8:
-        p = np.clip(np.round(np.asarray(p, dtype=np.float64) * 255.0), 0, 255).astype(np.uint8)
-    return p
+    return to_uint8(p)
 
 
 def titled(picture: np.ndarray, title: str, *, band: int = 22, font_scale: float = 0.5) -> np.ndarray:
@@ -149,8 +151,9 @@ def side_by_side(
         raise ShapeError(f"titles has {len(titles)} entries but there are {len(pictures)} pictures")
     cells = [titled(p, t) if titles is not None else _as_uint8_rgb(p) for p, t in zip(pictures, titles or [None] * len(pictures))]
     n_cols = len(cells) if n_cols is None else n_cols
-    if isinstance(n_cols, bool) or not isinstance(n_cols, int) or n_cols < 1:
+    if isinstance(n_cols, (bool, np.bool_)) or not isinstance(n_cols, numbers.Integral) or n_cols < 1:
         raise ConfigError(f"n_cols must be a positive integer, got {n_cols!r}")
+    n_cols = int(n_cols)
     n_rows = math.ceil(len(cells) / n_cols)
     heights = [max(c.shape[0] for c in cells[r * n_cols : (r + 1) * n_cols]) for r in range(n_rows)]
     widths = [max(c.shape[1] for c in cells[k::n_cols]) for k in range(min(n_cols, len(cells)))]

@@ -194,6 +194,22 @@ def test_depth_tiff_write_round_trip_and_errors(tmp_path):
         read_depth_tiff(tmp_path / "colour.png")
 
 
+
+def test_writers_refuse_names_that_lose_or_cannot_hold_the_values(tmp_path):
+    depth = torch.full((4, 5), 0.8)
+    for name in ("d.png", "d.jpg", "d"):  # OpenCV would write 8 bits there: 0.8 m as 1, or raise
+        with pytest.raises(DataFormatError, match="must end in .tiff or .tif"):
+            write_depth_tiff(tmp_path / name, depth)
+    d, _ = read_depth_tiff(write_depth_tiff(tmp_path / "d.TIF", depth))
+    assert torch.equal(d, depth)
+    rgb = torch.zeros(3, 4, 4, dtype=torch.uint8)
+    for name in ("c", "c.xyz"):
+        with pytest.raises(DataFormatError, match="an RGB image name must end in one of"):
+            write_rgb(tmp_path / name, rgb)
+    with pytest.raises(DataFormatError, match="could not write the image"):
+        write_rgb(tmp_path / "no" / "such" / "folder.png", rgb)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["d.TIF"]
+
 # ---------------------------------------------------------------- PCD
 def test_pcd_round_trip(tmp_path):
     g = torch.Generator().manual_seed(3)

@@ -45,3 +45,49 @@ def test_draw_labelled_draws_negatives_under_positives():
                                                                opening_colour=NEGATIVE_COLOURS[1], thickness=1), pos))
     np.testing.assert_array_equal(draw_labelled(rgb, pos), draw_grasps(rgb, pos))
     assert (rgb == 0).all()  # the input is not drawn on
+
+
+def test_float_pictures_are_read_as_unit_range_whatever_their_maximum():
+    from dlsr_torch.viz import side_by_side
+
+    f = np.full((4, 4, 3), 0.5, np.float32)
+    f[0, 0, 0] = 1.0001  # a resize's overshoot: still a [0, 1] picture, not a 0..255 one
+    assert draw_grasps(f, torch.zeros(0, 4, 2))[1, 1].tolist() == [128, 128, 128]
+    assert side_by_side([f])[1, 1].tolist() == [128, 128, 128]  # the two helpers agree
+    assert draw_grasps(f, torch.zeros(0, 4, 2))[0, 0, 0] == 255  # clipped
+    with pytest.raises(ShapeError, match="rgb is empty"):
+        draw_grasps(np.zeros((0, 0, 3), np.uint8), torch.zeros(0, 4, 2))
+    with pytest.raises(ValueError, match="rgb has non-finite values"):
+        draw_grasps(np.full((4, 4, 3), np.nan), torch.zeros(0, 4, 2))
+
+
+def test_draw_grasps_writes_number_labels_and_refuses_far_corners():
+    rgb = np.zeros((40, 40, 3), np.uint8)
+    corners = centre_to_corners(torch.tensor([[20.0, 20.0, 0.0, 16.0, 8.0]]))
+    with_label = draw_grasps(rgb, corners, labels=[0.5])
+    np.testing.assert_array_equal(with_label, draw_grasps(rgb, corners, labels=["0.5"]))
+    assert not np.array_equal(with_label, draw_grasps(rgb, corners))
+    with pytest.raises(ValueError, match=r"corners\[0\] lie more than"):
+        draw_grasps(rgb, corners * 1e9)
+
+
+def test_save_png_checks_name_and_picture_and_writes_float_pictures(tmp_path):
+    import cv2
+
+    from dlsr_torch.errors import DataFormatError
+    from dlsr_torch.viz import save_png
+
+    gray = np.linspace(0.0, 1.0, 12).reshape(3, 4)  # float64 in [0, 1], as tile_grid gives
+    path = save_png(tmp_path / "g.png", gray)
+    back = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    assert back.shape == (3, 4, 3) and back.dtype == np.uint8
+    np.testing.assert_array_equal(back[..., 0], np.round(gray * 255).astype(np.uint8))  # not 0/1 values
+    rgb = np.zeros((2, 2, 3), np.uint8)
+    rgb[0, 0] = (255, 0, 0)
+    np.testing.assert_array_equal(cv2.imread(str(save_png(tmp_path / "c.PNG", rgb)))[0, 0], (0, 0, 255))  # written as BGR
+    for name in ("noext", "a.jpg"):
+        with pytest.raises(DataFormatError, match="must end in .png"):
+            save_png(tmp_path / name, rgb)
+    with pytest.raises(ShapeError, match=r"picture must be \(H, W, 3\)"):
+        save_png(tmp_path / "x.png", np.zeros((2, 2, 4), np.uint8))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["c.PNG", "g.png"]

@@ -104,3 +104,10 @@ def test_encode_png_round_trip():
     np.testing.assert_array_equal(back, pic)
     with pytest.raises(ShapeError, match="uint8"):
         encode_png(pic.astype(np.float32))
+
+
+def test_numpy_integer_columns_are_accepted():
+    tiles = np.random.default_rng(0).random((5, 3, 3))
+    np.testing.assert_array_equal(tile_grid(tiles, n_cols=np.int64(2)), tile_grid(tiles, n_cols=2))
+    with pytest.raises(ConfigError, match="n_cols must be a positive integer"):
+        tile_grid(tiles, n_cols=np.bool_(True))
