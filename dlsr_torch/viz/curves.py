@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Any, Mapping, Sequence
 
 from dlsr_torch.errors import ConfigError
@@ -11,12 +12,17 @@ __all__ = ["sweep_points", "plot_dictionary_size_sweep"]
 
 def sweep_points(result: Mapping[str, Any]) -> tuple[list[int], list[float], list[float]]:
     """``(d, mean accuracy %, std %)`` of a :func:`dlsr_torch.evaluation.tables.run_dictionary_size_sweep`
-    result (or its ``fig5_<split>.json``), sorted by d."""
+    result (or its ``fig5_<split>.json``), sorted by d. A ``null`` accuracy (how the JSON file
+    stores a NaN: a point where no fold finished) is NaN, as in memory."""
     points = result.get("points") if isinstance(result, Mapping) else None
     if not points:
         raise ConfigError("result has no 'points'; pass what run_dictionary_size_sweep returns (or its fig5_<split>.json)")
+
+    def value(x):
+        return math.nan if x is None else float(x)
+
     try:
-        pts = sorted((int(p["n_components"]), 100 * float(p["accuracy_mean"]), 100 * float(p["accuracy_std"])) for p in points)
+        pts = sorted((int(p["n_components"]), 100 * value(p["accuracy_mean"]), 100 * value(p["accuracy_std"])) for p in points)
     except (KeyError, TypeError, ValueError) as exc:
         raise ConfigError(f"every point needs n_components, accuracy_mean and accuracy_std ({exc})") from None
     d, mean, std = (list(v) for v in zip(*pts))

@@ -44,8 +44,10 @@ def focus_box(
 ) -> tuple[int, int, int, int]:
     """A box ``(x0, y0, x1, y1)`` (pixels, ``x1``/``y1`` exclusive) round every rectangle of
     ``corners`` (each ``(N_i, 4, 2)``), grown by ``margin`` and to at least ``min_side`` on each
-    axis, clipped to the image ``(H, W)``. Used to zoom every detector's picture of one image on
-    the same part of it."""
+    axis (a box that would cross the image's edge is moved inside it, so it keeps ``min_side``
+    where the image is that large), then clipped to the image ``(H, W)``; the whole image when
+    no rectangle reaches it. Used to zoom every detector's picture of one image on the same part
+    of it."""
     h, w = image_size
     pts = [c.reshape(-1, 2).double() for c in corners if c.numel()]
     if not pts:
@@ -58,7 +60,12 @@ def focus_box(
         if b - a < min_side:
             mid = 0.5 * (a + b)
             a, b = mid - min_side / 2, mid + min_side / 2
+        if b - a <= size:  # shift inside the image rather than cut the zoom short
+            shift = max(0.0, -a) - max(0.0, b - size)
+            a, b = a + shift, b + shift
         a, b = max(0, int(np.floor(a))), min(size, int(np.ceil(b)))
+        if a >= b:  # every rectangle off the image on this axis
+            a, b = 0, size
         box.append((a, b))
     (x0, x1), (y0, y1) = box
     return x0, y0, x1, y1

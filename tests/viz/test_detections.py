@@ -39,6 +39,11 @@ def test_focus_box_covers_the_rectangles_and_stays_inside():
     assert focus_box([c], (120, 160), margin=10, min_side=100) == (30, 10, 130, 110)
     assert focus_box([c], (120, 160), margin=200) == (0, 0, 160, 120)
     assert focus_box([c[:0]], (120, 160)) == (0, 0, 160, 120)
+    # near an edge the zoom is moved inside, keeping min_side; off the image: the whole image
+    edge = _corners([[150.0, 110.0, 0.0, 10.0, 10.0]])
+    assert focus_box([edge], (120, 160), margin=5, min_side=60) == (100, 60, 160, 120)
+    off = _corners([[500.0, 400.0, 0.0, 10.0, 10.0]])
+    assert focus_box([off], (120, 160)) == (0, 0, 160, 120)
 
 
 def test_detection_picture_frame_and_crop():
@@ -93,10 +98,12 @@ def test_detector_comparison_one_row_per_image_one_column_per_detector():
     assert (grid[22 + 0, 160 + 6] == HIT_COLOUR).all()  # row 1, fast: hit
     assert (grid[142 + 6 + 22, 160 + 6] == MISS_COLOUR).all()  # row 2, fast: miss
     assert (grid[142 + 6 + 22, 0] == HIT_COLOUR).all()  # row 2, exact: hit
-    zoomed = detector_comparison(ds, _results(), ["0101"])
-    # one row; both cells cropped to one box round the truth at (80, 60) and the miss at (20, 20)
+    big = [SimpleNamespace(image_id=s.image_id, rgb=torch.zeros(3, 240, 320, dtype=torch.uint8), positives=s.positives) for s in ds]
+    zoomed = detector_comparison(big, _results(), ["0101"])
+    # one row; both cells cropped to one box round the truth at (80, 60) and the miss at (20, 20),
+    # grown to focus_box's 160 px and moved inside the image: (0, 0, 160, 160)
     assert zoomed.shape[0] == 240 + 22  # scaled to the default row height, plus the title
-    assert zoomed.shape[1] < 2 * round(160 * 240 / 120) + 6  # narrower than the whole image scaled alike
+    assert zoomed.shape[1] == 2 * 240 + 6  # a square zoom, narrower than the whole image scaled alike (2 x 320 + 6)
     with pytest.raises(ConfigError, match="keep_detections=True"):
         detector_comparison(ds, {"exact": {"per_image": [{"image_id": "0100", "success": True, "seconds": 0.1}]}})
     with pytest.raises(ConfigError, match="'0999' is not in the dataset"):
