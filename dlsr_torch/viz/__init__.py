@@ -6,7 +6,7 @@ return matplotlib figures and need the ``plot`` extra (``pip install -e ".[plot]
 only when called. ``python -m dlsr_torch.viz.figures`` regenerates the README's pictures.
 """
 
-from dlsr_torch.viz.atoms import MODALITIES, atom_mosaics, atom_tiles, atoms_before_whitening, plot_atoms
+from dlsr_torch.viz.atoms import MODALITIES, atom_mosaics, atom_tiles, atoms_before_whitening, crop_mosaics, plot_atoms
 from dlsr_torch.viz.curves import plot_dictionary_size_sweep, sweep_points
 from dlsr_torch.viz.detections import (
     detection_picture,
@@ -34,6 +34,7 @@ __all__ = [
     "MODALITIES",
     "atom_tiles",
     "atom_mosaics",
+    "crop_mosaics",
     "atoms_before_whitening",
     "plot_atoms",
     "sweep_points",

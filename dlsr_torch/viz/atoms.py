@@ -27,7 +27,7 @@ import torch
 from dlsr_torch.errors import ConfigError, NotFittedError, ShapeError
 from dlsr_torch.viz.tiles import contrast_normalize, grid_columns, tile_grid
 
-__all__ = ["MODALITIES", "atom_tiles", "atom_mosaics", "atoms_before_whitening", "plot_atoms"]
+__all__ = ["MODALITIES", "atom_tiles", "atom_mosaics", "crop_mosaics", "atoms_before_whitening", "plot_atoms"]
 
 #: modality -> the channels (names of :data:`dlsr_torch.channels.CHANNEL_NAMES`) of its tiles
 MODALITIES: dict[str, tuple[str, ...]] = {
@@ -113,6 +113,61 @@ def atom_mosaics(
         tiles = atom_tiles(dictionary, m, **tile_kwargs)
         cols = n_cols if n_cols is not None else grid_columns(tiles.shape[0], aspect=4 / 3)
         out[m] = tile_grid(tiles, cols, pad=pad, scale=scale)
+    return out
+
+
+def crop_mosaics(
+    crops: torch.Tensor | np.ndarray,
+    crop_mask: torch.Tensor | np.ndarray,
+    modalities: Sequence[str] = ("rgb", "depth"),
+    *,
+    n_channels: int = 8,
+    channel_names: Sequence[str] | None = None,
+    n_cols: int | None = None,
+    scale: int = 1,
+    pad: int = 1,
+) -> dict[str, np.ndarray]:
+    """``{modality: mosaic}`` of rectangle crops, as :func:`atom_mosaics` lays out atoms, with
+    the crops' mask: each tile is stretched (min-max) over its valid pixels only, and the
+    invalid ones (the padding, missing depth) are painted
+    :data:`dlsr_torch.viz.draw.MISSING_DEPTH_COLOUR`, so a crop's depths are not squeezed
+    against the zeros the model never reads.
+
+    Args:
+        crops: ``(N, C, S, S)`` (:func:`dlsr_torch.crops.crop_rectangles`,
+            :func:`dlsr_torch.pipeline.labelled_crops`).
+        crop_mask: ``(N, S, S)`` bool, True where valid.
+        modalities, n_channels, channel_names: as :func:`atom_tiles`.
+        n_cols, scale, pad: see :func:`tile_grid` (default columns: a square-ish grid).
+
+    Returns:
+        ``{modality: (H, W, 3) float64 in [0, 1]}``.
+    """
+    from dlsr_torch.channels import CHANNEL_NAMES
+    from dlsr_torch.viz.draw import MISSING_DEPTH_COLOUR
+
+    c = crops.detach().cpu().double().numpy() if isinstance(crops, torch.Tensor) else np.asarray(crops, dtype=np.float64)
+    m = crop_mask.detach().cpu().numpy() if isinstance(crop_mask, torch.Tensor) else np.asarray(crop_mask)
+    if c.ndim != 4 or c.shape[1] != n_channels or c.shape[2] != c.shape[3] or c.shape[0] == 0:
+        raise ShapeError(f"crops must be (N, {n_channels}, S, S) with N >= 1, got shape {c.shape}")
+    if m.dtype != np.bool_ or m.shape != (c.shape[0], c.shape[2], c.shape[3]):
+        raise ShapeError(f"crop_mask must be bool {(c.shape[0], c.shape[2], c.shape[3])}, got {m.dtype} {m.shape}")
+    names = tuple(CHANNEL_NAMES if channel_names is None else channel_names)
+    if len(names) != n_channels:
+        raise ConfigError(f"channel_names has {len(names)} names but n_channels is {n_channels}")
+    out = {}
+    for mod in modalities:
+        if mod not in MODALITIES:
+            raise ConfigError(f"modality must be one of {', '.join(MODALITIES)}, got {mod!r}")
+        lacking = [ch for ch in MODALITIES[mod] if ch not in names]
+        if lacking:
+            raise ConfigError(f"modality {mod!r} needs channels {MODALITIES[mod]}, the crops' channels {names} lack {lacking}")
+        picked = c[:, [names.index(ch) for ch in MODALITIES[mod]]].transpose(0, 2, 3, 1)  # (N, S, S, c)
+        tiles = contrast_normalize(picked, valid=m)
+        tiles = np.repeat(tiles, 3, axis=3) if tiles.shape[3] == 1 else tiles
+        tiles[~m] = np.asarray(MISSING_DEPTH_COLOUR, dtype=np.float64) / 255.0
+        cols = n_cols if n_cols is not None else grid_columns(tiles.shape[0], aspect=4 / 3)
+        out[mod] = tile_grid(tiles, cols, pad=pad, scale=scale)
     return out
 
 

@@ -20,7 +20,7 @@ from dlsr_torch.errors import ConfigError, ShapeError
 __all__ = ["contrast_normalize", "tile_grid", "grid_columns", "titled", "side_by_side"]
 
 
-def contrast_normalize(x: np.ndarray, *, mode: str = "minmax") -> np.ndarray:
+def contrast_normalize(x: np.ndarray, *, mode: str = "minmax", valid: np.ndarray | None = None) -> np.ndarray:
     """Stretch every tile of ``x`` ``(N, ...)`` to [0, 1] on its own.
 
     Args:
@@ -28,9 +28,13 @@ def contrast_normalize(x: np.ndarray, *, mode: str = "minmax") -> np.ndarray:
             included, share one scale, so a colour tile keeps its hue).
         mode: ``"minmax"`` maps each tile's minimum to 0 and maximum to 1; ``"symmetric"`` maps 0
             to 0.5 and the largest absolute value to 0 or 1 (the sign of an atom stays readable).
+        valid: optional bool array of ``x``'s leading shape (e.g. ``(N, H, W)`` for colour
+            tiles ``(N, H, W, 3)``): only these entries set a tile's scale (a crop's padding and
+            missing depth do not squeeze its depths into a sliver); the others come out 0.5.
 
     Returns:
-        ``(N, ...)`` float64 in [0, 1]. A constant tile becomes 0.5 (nothing to stretch).
+        ``(N, ...)`` float64 in [0, 1]. A constant tile, or one with no valid entry, becomes 0.5
+        (nothing to stretch).
     """
     if mode not in ("minmax", "symmetric"):
         raise ConfigError(f"mode must be 'minmax' or 'symmetric', got {mode!r}")
@@ -39,15 +43,24 @@ def contrast_normalize(x: np.ndarray, *, mode: str = "minmax") -> np.ndarray:
         raise ShapeError(f"x must be (N, ...) with one tile per row, got shape {x.shape}")
     if not np.isfinite(x).all():
         raise ValueError(f"x has {int((~np.isfinite(x)).sum())} non-finite entries; a tile must be finite to be shown")
-    flat = x.reshape(x.shape[0], -1)
+    if valid is None:
+        keep = np.ones(x.shape, dtype=bool)
+    else:
+        valid = np.asarray(valid)
+        if valid.dtype != np.bool_ or valid.shape != x.shape[: valid.ndim] or valid.ndim < 1:
+            raise ShapeError(f"valid must be a bool array of x's leading shape {x.shape[:valid.ndim]}, got {valid.dtype} {valid.shape}")
+        keep = np.broadcast_to(valid.reshape(valid.shape + (1,) * (x.ndim - valid.ndim)), x.shape)
+    flat, keep = x.reshape(x.shape[0], -1), keep.reshape(x.shape[0], -1)
+    any_valid = keep.any(axis=1, keepdims=True)
     if mode == "minmax":
-        lo = flat.min(axis=1, keepdims=True)
-        span = flat.max(axis=1, keepdims=True) - lo
+        lo = np.where(keep, flat, np.inf).min(axis=1, keepdims=True)
+        hi = np.where(keep, flat, -np.inf).max(axis=1, keepdims=True)
+        lo, span = np.where(any_valid, lo, 0.0), np.where(any_valid, hi - lo, 0.0)
         out = np.where(span > 0, (flat - lo) / np.where(span > 0, span, 1.0), 0.5)
     else:
-        peak = np.abs(flat).max(axis=1, keepdims=True)
+        peak = np.where(keep, np.abs(flat), 0.0).max(axis=1, keepdims=True)
         out = np.where(peak > 0, 0.5 + 0.5 * flat / np.where(peak > 0, peak, 1.0), 0.5)
-    return out.reshape(x.shape)
+    return np.where(keep, out, 0.5).reshape(x.shape)
 
 
 def grid_columns(n: int, aspect: float = 1.0) -> int:

@@ -13,7 +13,7 @@ import torch
 from dlsr_torch.channels import CHANNEL_NAMES
 from dlsr_torch.errors import ConfigError, NotFittedError, ShapeError
 from dlsr_torch.patches import ZCAWhitening
-from dlsr_torch.viz import MODALITIES, atom_mosaics, atom_tiles, atoms_before_whitening, plot_atoms
+from dlsr_torch.viz import MODALITIES, atom_mosaics, atom_tiles, atoms_before_whitening, contrast_normalize, plot_atoms
 
 
 def _dictionary(k=5, c=8, p=6, seed=0):
@@ -118,3 +118,39 @@ def test_plotting_without_matplotlib_names_the_extra(monkeypatch):
     with pytest.raises(ImportError, match=r"plot extra"):
         plot_atoms(_dictionary(4))
     assert atom_mosaics(_dictionary(4))["gray"].ndim == 2  # the numpy pictures need no matplotlib
+
+
+def test_crop_mosaics_stretch_over_valid_pixels_and_paint_the_masked_ones():
+    from dlsr_torch.viz import crop_mosaics
+    from dlsr_torch.viz.draw import MISSING_DEPTH_COLOUR
+
+    crops = torch.zeros(2, 8, 4, 4)
+    crops[:, 4] = torch.linspace(0.97, 1.0, 16).reshape(4, 4)  # depth: a narrow range of metres
+    mask = torch.ones(2, 4, 4, dtype=torch.bool)
+    mask[0, 0, :] = False  # padding / missing depth, stored as 0 in the crop
+    crops[0, 4, 0, :] = 0.0
+    mosaic = crop_mosaics(crops, mask, ["depth"], n_cols=2, pad=0)["depth"]
+    assert mosaic.shape == (4, 8, 3)
+    first = mosaic[:, :4]
+    np.testing.assert_allclose(first[0], np.tile(np.asarray(MISSING_DEPTH_COLOUR) / 255.0, (4, 1)))
+    valid_gray = first[1:, :, 0]
+    assert valid_gray.min() == 0.0 and valid_gray.max() == 1.0  # the valid depths span the whole scale
+    np.testing.assert_allclose(mosaic[:, 4:, 0], np.linspace(0.0, 1.0, 16).reshape(4, 4), atol=1e-5)  # fully valid crop
+    # without the mask the zeros would take the bottom of the scale and the depths a sliver
+    squeezed = contrast_normalize(crops[:1, 4].numpy())
+    assert squeezed[0, 1:].min() > 0.95
+    with pytest.raises(ShapeError, match="crop_mask must be bool"):
+        crop_mosaics(crops, mask[:1], ["depth"])
+    with pytest.raises(ConfigError, match="modality must be one of"):
+        crop_mosaics(crops, mask, ["heat"])
+
+
+def test_contrast_normalize_valid_entries_set_the_scale():
+    x = np.array([[0.0, 5.0, 6.0, 7.0]])
+    out = contrast_normalize(x, valid=np.array([[False, True, True, True]]))
+    np.testing.assert_allclose(out, [[0.5, 0.0, 0.5, 1.0]])
+    np.testing.assert_allclose(contrast_normalize(x, valid=np.zeros((1, 4), bool)), [[0.5] * 4])  # nothing valid
+    sym = contrast_normalize(np.array([[-9.0, 1.0, -2.0]]), mode="symmetric", valid=np.array([[False, True, True]]))
+    np.testing.assert_allclose(sym, [[0.5, 0.75, 0.0]])
+    with pytest.raises(ShapeError, match="valid must be a bool array"):
+        contrast_normalize(x, valid=np.ones((1, 3), bool))
