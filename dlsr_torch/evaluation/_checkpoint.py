@@ -16,12 +16,17 @@ def write_checkpoint(path: Path, state: dict[str, Any]) -> None:
     tmp.replace(path)
 
 
+_FIRST_DATA_KEYS = ("n_images", "sha1")  # what every fingerprint has held: always checked
+
+
 def data_fingerprint(dataset) -> dict[str, Any]:
-    """What a checkpoint records of the data it was computed on: ``n_images`` and a SHA-1 of the
+    """What a checkpoint records of the data it was computed on: ``n_images``, a SHA-1 of the
     image ids and every labelled rectangle (:meth:`~dlsr_torch.data.CornellDataset.rectangles`,
-    read without decoding an image; other datasets: their samples' ids and rectangles). A run
-    resumed on other data (another root, an edited label file) is then refused instead of
-    reporting the old folds as its own."""
+    read without decoding an image; other datasets: their samples' ids and rectangles), and,
+    where the dataset has them, a SHA-1 of its ``object_ids`` (the object-wise folds follow
+    them) and its ``depth_source`` (a tiff and a point cloud give other depths). A run resumed
+    on other data (another root, an edited label or mapping file, another depth reader) is then
+    refused instead of reporting the old folds as its own."""
     import hashlib
 
     h = hashlib.sha1()
@@ -38,7 +43,14 @@ def data_fingerprint(dataset) -> dict[str, Any]:
         for r in (pos, neg):
             h.update(str(tuple(r.shape)).encode())
             h.update(r.detach().to("cpu").double().contiguous().numpy().tobytes())
-    return {"n_images": n, "sha1": h.hexdigest()}
+    out: dict[str, Any] = {"n_images": n, "sha1": h.hexdigest()}
+    objects = getattr(dataset, "object_ids", None)
+    if objects is not None:
+        out["objects_sha1"] = hashlib.sha1(json.dumps([None if o is None else int(o) for o in objects]).encode()).hexdigest()
+    source = getattr(dataset, "depth_source", None)
+    if isinstance(source, str):
+        out["depth_source"] = source
+    return out
 
 
 def resume_folds(path: Path | None, state: dict[str, Any], keys: tuple[str, ...], defaults: dict[str, Any] | None = None) -> dict[str, Any]:
@@ -71,6 +83,13 @@ def resume_folds(path: Path | None, state: dict[str, Any], keys: tuple[str, ...]
     defaults = dict(defaults or {})
     if "data" in keys:
         defaults.setdefault("data", state["data"])
+        if isinstance(previous.get("data"), dict) and isinstance(state["data"], dict):
+            # the entries a fingerprint gained later (objects_sha1, depth_source) are checked
+            # only where both sides have them: a checkpoint written before them, or data
+            # without object ids or a depth reader (samples in a list), is not refused for them
+            prev, now = previous["data"], state["data"]
+            previous["data"] = {k: v for k, v in prev.items() if k in _FIRST_DATA_KEYS or k in now}
+            state = {**state, "data": {k: v for k, v in now.items() if k in _FIRST_DATA_KEYS or k in prev}}
     if "config" in keys and isinstance(previous.get("config"), dict):
         from dlsr_torch.pipeline import PipelineConfig
 

@@ -29,7 +29,28 @@ def test_data_fingerprint_tells_datasets_apart(tmp_path):
     assert fa["n_images"] == fb["n_images"] == 3 and fa != fb
     assert data_fingerprint(CornellDataset(a)) == fa  # the same data, read again
     ds = CornellDataset(a)
-    assert data_fingerprint([ds[i] for i in range(3)]) == fa  # samples in memory: the same fingerprint
+    in_memory = data_fingerprint([ds[i] for i in range(3)])  # samples in a list: the same ids and rectangles
+    assert {k: fa[k] for k in in_memory} == in_memory and set(fa) - set(in_memory) == {"objects_sha1", "depth_source"}
+    path = tmp_path / "cv.json"
+    write_checkpoint(path, {"seed": 0, "data": fa, "folds": {"0": {"accuracy": 0.5}}})
+    assert resume_folds(path, {"seed": 0, "data": in_memory, "folds": {}}, ("seed", "data")) == {"0": {"accuracy": 0.5}}
+    # another depth reader or another object mapping (other object-wise folds) is refused
+    assert data_fingerprint(CornellDataset(a, depth_source="tiff"))["depth_source"] == "tiff"
+    with pytest.raises(ConfigError, match="data differ"):
+        resume_folds(path, {"seed": 0, "data": data_fingerprint(CornellDataset(a, depth_source="tiff")), "folds": {}}, ("seed", "data"))
+    mapping = a / "cgd_objects.txt"  # "<image id> <object id> <category> <background>" per line
+    text = mapping.read_text().splitlines()
+    swapped = text[:]
+    swapped[0], swapped[1] = text[0][:5] + text[1][5:], text[1][:5] + text[0][5:]  # images 0100 and 0101 trade objects
+    mapping.write_text("\n".join(swapped) + "\n")
+    moved = data_fingerprint(CornellDataset(a))
+    assert moved["sha1"] == fa["sha1"] and moved["objects_sha1"] != fa["objects_sha1"]
+    with pytest.raises(ConfigError, match="data differ"):
+        resume_folds(path, {"seed": 0, "data": moved, "folds": {}}, ("seed", "data"))
+    # an older checkpoint's fingerprint, without the later entries, is checked on what it has
+    write_checkpoint(path, {"seed": 0, "data": {"n_images": 3, "sha1": fa["sha1"]}, "folds": {"0": {"accuracy": 0.5}}})
+    assert resume_folds(path, {"seed": 0, "data": moved, "folds": {}}, ("seed", "data")) == {"0": {"accuracy": 0.5}}
+    mapping.write_text("\n".join(text) + "\n")
     lines = (a / "01" / "pcd0101cpos.txt").read_text().splitlines()
     (a / "01" / "pcd0101cpos.txt").write_text("\n".join(lines[:-4]) + "\n")  # one label fewer
     assert data_fingerprint(CornellDataset(a)) != fa
