@@ -140,7 +140,9 @@ def evaluate_detection(
         detector's ``consensus``, also ``accuracy_score_top1`` and each image's
         ``success_score_top1``: those of the highest-scoring candidate of the same run. An image
         without a grasp rectangle counts as a miss, and a :class:`~dlsr_torch.errors.DataWarning`
-        counts them.
+        counts them. With a compiled fast detector, the first image is detected once untimed
+        before the timed pass (torch.compile's one-off build is not a per-image cost), and
+        ``warmup_seconds`` gives that detection's time.
     """
     from dlsr_torch.detection.consensus import score_top1_corners
 
@@ -151,6 +153,13 @@ def evaluate_detection(
         # a run over many images compiles the coder (unless DLSR_COMPILE=0): scorer.compile_enabled
         detector_kwargs = {**detector_kwargs, "compile": default_compile(model.features.dictionary.device, len(idx))}
     det = make_detector(model, detector, **detector_kwargs)
+    warmup = None
+    if idx and getattr(det, "compile", False):
+        # torch.compile builds the coder on its first call (seconds): one untimed detection of
+        # the first image first, so seconds_per_image is the steady-state time per image
+        t = time.perf_counter()
+        det.detect(dataset[idx[0]])
+        warmup = time.perf_counter() - t
     it = idx
     if progress:
         from tqdm.auto import tqdm
@@ -189,6 +198,8 @@ def evaluate_detection(
         "seconds_per_image": sum(p["seconds"] for p in per_image) / n if n else float("nan"),
         "per_image": per_image,
     }
+    if warmup is not None:
+        out["warmup_seconds"] = warmup
     if n and all("success_score_top1" in p for p in per_image):
         out["accuracy_score_top1"] = sum(p["success_score_top1"] for p in per_image) / n
     return out
