@@ -30,6 +30,7 @@ export:
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 import warnings
@@ -86,9 +87,13 @@ def _check_output(path: str, flag: str, kind: str | None) -> None:
 
 
 def _check_outputs(args: argparse.Namespace) -> None:
-    """``--json`` and ``--out`` of a verb, checked by :func:`_check_output` before it runs."""
+    """``--json``, ``--checkpoint`` and ``--out`` of a verb, checked by :func:`_check_output` before it runs."""
     if getattr(args, "json", None):
         _check_output(args.json, "--json", None)
+    if getattr(args, "checkpoint", None):
+        _check_output(args.checkpoint, "--checkpoint", None)
+        if getattr(args, "json", None) and Path(args.checkpoint).absolute() == Path(args.json).absolute():
+            raise _usage_error(f"--checkpoint {args.checkpoint} is the --json file; the result would overwrite the checkpoint it resumes from")
     if getattr(args, "out", None) and args.verb in _OUT_KINDS:
         _check_output(args.out, "--out", _OUT_KINDS[args.verb])
 
@@ -421,7 +426,9 @@ def _detector_kwargs(args: argparse.Namespace) -> dict:
             kw["size_prior"] = prior
     if getattr(args, "top_k", None) is not None:
         kw["top_k"] = args.top_k
-    if getattr(args, "rescore_top", None) and args.detector == "fast" and "proposals" not in kw:
+    if getattr(args, "rescore_top", None) and args.detector != "fast":
+        raise _usage_error("--rescore-top is an option of the fast detector (--detector fast); the exact detector's scores are exact already")
+    if getattr(args, "rescore_top", None) and "proposals" not in kw:
         kw["rescore_top"] = args.rescore_top
     for name in ("stride", "sizes", "angles_deg"):
         if getattr(args, name, None) is not None:
@@ -440,6 +447,29 @@ def _detector_kwargs(args: argparse.Namespace) -> dict:
 def _consensus_kwargs(args: argparse.Namespace) -> dict:
     """The detector's consensus arguments (none with ``--consensus 0``)."""
     return {"consensus": args.consensus, "consensus_temperature": args.consensus_temperature} if args.consensus else {}
+
+
+def _weight(text: str) -> float:
+    """argparse type of ``--size-prior``: a finite weight >= 0 (named by argparse, not blamed
+    on a model file later)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
+    if not (math.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(f"must be a finite weight >= 0, got {text!r}")
+    return value
+
+
+def _count(text: str) -> int:
+    """argparse type of a count such as ``--rescore-top``: an integer >= 0."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {text!r}")
+    return value
 
 
 def _int_list(text: str) -> tuple[int, ...]:
@@ -479,7 +509,7 @@ def cmd_detect(args: argparse.Namespace) -> int:
     device = _device(args)  # --out and --json were checked before (_check_outputs)
     model = load_model(args.model, map_location=device)
     rgb = read_rgb(args.rgb)
-    if str(args.depth).endswith(".txt") or str(args.depth).endswith(".pcd"):
+    if Path(args.depth).suffix.lower() in (".txt", ".pcd"):
         depth, mask = read_pcd(args.depth, height=rgb.shape[1], width=rgb.shape[2])
     else:
         depth, mask = read_depth_tiff(args.depth)
@@ -725,8 +755,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", required=True, help="Cornell-layout root")
     p.add_argument("--detector", default="fast", choices=["fast", "exact"], help="with --task detection")
     p.add_argument("--top-k", type=int, default=None)
-    p.add_argument("--rescore-top", type=int, default=0, help="fast detector: re-score the best K candidates exactly")
-    p.add_argument("--size-prior", type=float, default=1.0,
+    p.add_argument("--rescore-top", type=_count, default=0, help="fast detector: re-score the best K candidates exactly")
+    p.add_argument("--size-prior", type=_weight, default=1.0,
                    help="detection: weight of the (w, h) prior stored with the model by `train` (0: SVM score alone)")
     _add_detection_args(p)
     p.add_argument("--per-image", action="store_true", help="with --task detection: keep per-image results in the JSON")
@@ -741,8 +771,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--depth", required=True, help="depth tiff (metres) or Cornell point cloud pcdXXXX.txt")
     p.add_argument("--detector", default="fast", choices=["fast", "exact"])
     p.add_argument("--top-k", type=int, default=None, help="how many rectangles to return and draw (default: the detector's, 5)")
-    p.add_argument("--rescore-top", type=int, default=0, help="fast detector: re-score the best K candidates exactly")
-    p.add_argument("--size-prior", type=float, default=1.0,
+    p.add_argument("--rescore-top", type=_count, default=0, help="fast detector: re-score the best K candidates exactly")
+    p.add_argument("--size-prior", type=_weight, default=1.0,
                    help="detection: weight of the (w, h) prior stored with the model by `train` (0: SVM score alone)")
     _add_detection_args(p)
     p.add_argument("--out", required=True, help="overlay PNG to write")
@@ -767,7 +797,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--verbose", action="store_true", help="keep every inner-fold trial (per-image detections) in the JSON")
     p.add_argument("--detector", default="fast", choices=["fast", "exact"], help="with --task detection")
     p.add_argument("--top-k", type=int, default=None)
-    p.add_argument("--rescore-top", type=int, default=0, help="fast detector: re-score the best K candidates exactly")
+    p.add_argument("--rescore-top", type=_count, default=0, help="fast detector: re-score the best K candidates exactly")
     p.add_argument("--proposals", type=int, default=0,
                    help="with --task detection --detector fast, for LARS, masked LARS and masked OMP configs: a cascade, a "
                         "proposal model per fold ranking the grid and the model re-scoring its best N (at least --consensus)")
@@ -775,7 +805,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --proposals and --hard-negatives: the mining runs the cascade too, the proposal model ranking each "
                         "training image's random candidates and the model scoring its best N (0: the model scores them all)")
     p.add_argument("--max-test-images", type=int, default=None, help="with --task detection: detect on at most this many test images per fold")
-    p.add_argument("--size-prior", type=float, default=1.0,
+    p.add_argument("--size-prior", type=_weight, default=1.0,
                    help="with --task detection: weight of the (w, h) prior fitted on each fold's training grasps (0: SVM score alone)")
     p.add_argument("--hard-negatives", type=int, default=0,
                    help="with --task detection: per training image, add this many mined non-grasps and refit the SVM")

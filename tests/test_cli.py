@@ -126,6 +126,9 @@ def test_output_paths_are_checked_before_any_work(tmp_path, capsys):
         (["draw", "--data", nowhere, "--out", tmp_path], "is a folder; name the file to write"),
         (["detect", "--model", nowhere, "--rgb", afile, "--depth", afile, "--out", afile / "o.png"], f"{afile} is a file, not a folder"),
         (["export", "--model", nowhere, "--format", "conv", "--out", afile / "c.pt"], f"{afile} is a file, not a folder"),
+        (["cv", "--data", nowhere, "--config", cfg, "--checkpoint", tmp_path], f"--checkpoint {tmp_path} is a folder; name the file to write"),
+        (["cv", "--data", nowhere, "--config", cfg, "--json", tmp_path / "cv.json", "--checkpoint", tmp_path / "cv.json"],
+         "is the --json file; the result would overwrite the checkpoint"),
     ):
         rc, _, err = _run(argv, capsys)
         assert rc == 2 and message in err and "Traceback" not in err, (argv, err)
@@ -207,6 +210,23 @@ def test_detection_verbs_keep_their_contract(tmp_path, capsys):
     ):
         rc, _, err = _run(argv, capsys)
         assert rc == 2 and message in err, (argv, err)
+    # a point cloud is read as one whatever the suffix's case
+    from dlsr_torch.data import read_depth_tiff, write_pcd
+
+    depth, mask = read_depth_tiff(d / "pcd0100d.tiff")
+    write_pcd(tmp_path / "cloud.PCD", depth, mask)
+    rc, _, err = _run(["detect", *src[:4], "--depth", tmp_path / "cloud.PCD", "--out", tmp_path / "p.png", "--json", tmp_path / "p.json",
+                       "--top-k", 3, *grid], capsys)
+    assert rc == 0, err
+    assert len(json.loads((tmp_path / "p.json").read_text())["top_k"]) == 3
+    # flag values argparse refuses, naming the flag (not the model file), and a flag of the other detector
+    for flag, value in (("--size-prior", -1), ("--size-prior", "nan"), ("--rescore-top", -2)):
+        with pytest.raises(SystemExit) as exit_info:
+            _run(["detect", *src, "--out", tmp_path / "o.png", flag, value, *grid], capsys)
+        err = capsys.readouterr().err
+        assert exit_info.value.code == 2 and f"argument {flag}: must be" in err and "model.json" not in err
+    rc, _, err = _run(["detect", *src, "--out", tmp_path / "o.png", "--detector", "exact", "--rescore-top", 5, *grid], capsys)
+    assert rc == 2 and err.startswith("error: --rescore-top is an option of the fast detector")
     from dlsr_torch.data import write_depth_tiff
 
     write_depth_tiff(tmp_path / "zero.tiff", torch.zeros(240, 320))

@@ -18,6 +18,7 @@ result of an uninterrupted one.
 from __future__ import annotations
 
 import json
+import math
 import os
 import statistics
 import time
@@ -99,8 +100,7 @@ def detection_ranking(dataset, train_indices: Sequence[int], *, sizes: Sequence[
 
     consensus = DEFAULT_CONSENSUS_TOP if consensus is None else consensus
     check_consensus(consensus, 1.0)
-    if isinstance(size_prior, bool) or not isinstance(size_prior, (int, float)) or not size_prior >= 0:
-        raise ConfigError(f"size_prior must be a weight >= 0, got {size_prior!r}")
+    _check_size_prior(size_prior)
     out: dict[str, Any] = {}
     if size_prior:
         from dlsr_torch.detection.prior import SizePrior
@@ -109,6 +109,11 @@ def detection_ranking(dataset, train_indices: Sequence[int], *, sizes: Sequence[
     if consensus:
         out["consensus"] = int(consensus)
     return out
+
+
+def _check_size_prior(size_prior) -> None:
+    if isinstance(size_prior, bool) or not isinstance(size_prior, (int, float)) or not 0 <= size_prior < math.inf:
+        raise ConfigError(f"size_prior must be a finite weight >= 0, got {size_prior!r}")
 
 
 def evaluate_detection(
@@ -379,6 +384,7 @@ def detection_cross_validation(
     from dlsr_torch.detection.consensus import check_consensus
 
     check_consensus(consensus, consensus_temperature)
+    _check_size_prior(size_prior)  # before any crop is cut, not when the first fold ranks
     if isinstance(proposals, bool) or not isinstance(proposals, int) or proposals < 0:
         raise ConfigError(f"proposals must be an integer >= 0, got {proposals!r}")
     if proposals and consensus > proposals:

@@ -295,3 +295,12 @@ def test_mining_reads_a_sequence_of_samples_one_at_a_time(tiny_model, tiny_datas
     fit_with_hard_negatives(copy.deepcopy(tiny_model), crops, mask, labels, Subset(data, [0, 1, 2, 3]), per_image=2)
     assert len(data.refs) == 4  # every image read once
     assert data.most_alive <= 1  # and at most the one before still held while the next is read
+
+
+@pytest.mark.parametrize("weight", [-1.0, float("nan"), float("inf"), True])
+def test_detection_cv_refuses_a_bad_size_prior_before_any_work(tiny_dataset, weight, monkeypatch):
+    from dlsr_torch.evaluation import recognition
+
+    monkeypatch.setattr(recognition, "crops_of_dataset", lambda *a, **k: pytest.fail("crops were cut before the check"))
+    with pytest.raises(ConfigError, match="size_prior must be a finite weight >= 0"):
+        detection_cross_validation(tiny_dataset, TINY, n_folds=2, progress=False, size_prior=weight, detector_kwargs=COARSE)
