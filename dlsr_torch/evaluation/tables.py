@@ -91,22 +91,26 @@ def run_recognition_table(
     out_dir = Path(out_dir)
     (out_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    first = next(iter(configs.values()))
-    crops = crops_of_dataset(dataset, size=first.crop_size, progress=progress)
+    if not configs:
+        raise ConfigError("configs is empty: give at least one combination")
+    crops_by_size: dict[int, Any] = {}  # the crops are cut once per crop size the configs use
     cache: dict = {}
     rows: dict[str, Any] = {}
     # Learners in order, so each learner's dictionaries are reused while still in the cache.
     for name, cfg in sorted(configs.items(), key=lambda kv: (LEARNER_NAMES.index(kv[1].learner), kv[0])):
+        if cfg.crop_size not in crops_by_size:
+            crops_by_size[cfg.crop_size] = crops_of_dataset(dataset, size=cfg.crop_size, progress=progress)
         res = nested_cross_validation(
             dataset, cfg, split=split, n_folds=n_folds, n_inner_folds=n_inner_folds, grid=grid, seed=seed,
-            checkpoint=out_dir / "checkpoints" / f"{name}_{split}.json", progress=progress, crops=crops, dictionary_cache=cache,
+            checkpoint=out_dir / "checkpoints" / f"{name}_{split}.json", progress=progress, crops=crops_by_size[cfg.crop_size],
+            dictionary_cache=cache,
             stop_after=stop_after,
         )
         for f in res["folds"]:
             f.pop("trials", None)
         # A combination's time: its own folds plus its learner's dictionary learning.
         res["seconds_combination"] = sum(f["seconds"] for f in res["folds"]) + sum(
-            f["dictionary_seconds"] for f in res["folds"] if f.get("dictionary_reused")
+            f.get("dictionary_seconds", 0.0) for f in res["folds"] if f.get("dictionary_reused")
         )
         rows[name] = res
         # drop other learners' dictionaries once a learner is done
@@ -114,7 +118,7 @@ def run_recognition_table(
             del cache[key]
     table = {
         "split": split, "n_folds": n_folds, "n_inner_folds": n_inner_folds, "seed": seed, "n_images": len(dataset),
-        "n_rectangles": int(crops.labels.numel()), "grid": (grid or CVGrid()).to_dict(), "seconds": time.perf_counter() - t0,
+        "n_rectangles": int(next(iter(crops_by_size.values())).labels.numel()), "grid": (grid or CVGrid()).to_dict(), "seconds": time.perf_counter() - t0,
         "results": {n: {k: v for k, v in r.items() if k != "folds"} | {"folds": r["folds"]} for n, r in rows.items()},
     }
     (out_dir / f"table_{split}.json").write_text(strict_json(table, indent=1))

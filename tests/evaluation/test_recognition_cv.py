@@ -123,6 +123,19 @@ def test_table_and_sweep_write_json_and_markdown(ds_and_crops, tmp_path):
     assert "| 16 |" in (tmp_path / "f" / "fig5_image.md").read_text()
 
 
+def test_table_cuts_crops_for_each_crop_size(ds_and_crops, tmp_path):
+    """A table of configs with other crop sizes runs each on its own crops (it cut them once, at
+    the first config's size, and failed in the next config, after the first had run)."""
+    from dlsr_torch.evaluation.tables import run_recognition_table
+
+    ds, _ = ds_and_crops
+    configs = {"nkm_n": CFG.replace(coder="n"), "nkm_n_small": CFG.replace(coder="n", crop_size=12, patch_size=4)}
+    table = run_recognition_table(ds, configs, tmp_path / "t", n_folds=2, n_inner_folds=2, grid=CVGrid(C=(0.1,)), progress=False)
+    a, b = table["results"]["nkm_n"], table["results"]["nkm_n_small"]
+    assert a["complete"] and b["complete"] and a["config"]["crop_size"] == 24 and b["config"]["crop_size"] == 12
+    assert a["n_rectangles"] == b["n_rectangles"]
+
+
 def test_nested_cv_copies_the_training_part_only(ds_and_crops, monkeypatch):
     """With ``augment`` every fold's dictionary, inner folds and final SVM see the training
     crops and their symmetry copies; the test rectangles are scored as labelled."""
