@@ -438,3 +438,11 @@ def test_fit_head_with_a_new_C_keeps_the_head_options():
     m.fit_head(torch.randn(40, 6, generator=g, dtype=torch.float64), torch.arange(40) % 2 == 0, C=0.5)
     assert (m.svm.C, m.svm.penalize_intercept, m.svm.max_iter, m.svm.tol, m.svm.standardize) == (0.5, True, 5000, 1e-8, False)
     assert m.config.C == 0.5
+
+
+def test_too_few_valid_patches_is_a_config_error_naming_the_remedies(crops):
+    c, m, y, _ = crops
+    holes = m.clone()
+    holes[:, ::3, :] = False  # a masked row every third: no 6 x 6 patch is fully valid
+    with pytest.raises(ConfigError, match=r"only 0 fully valid training patches .* --depth-source tiff"):
+        GraspRecognizer(PipelineConfig(learner="nkm", coder="n", **SMALL)).fit(c, holes, y)

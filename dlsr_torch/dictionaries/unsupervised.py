@@ -62,7 +62,8 @@ def fit_whitened_dictionary(
         the dictionary ``(K, P)`` float32 with unit-norm rows.
 
     Raises:
-        ValueError: fewer fully valid patches than ``n_components``.
+        ConfigError: fewer fully valid patches than ``n_components`` (a ``ValueError``, so the
+            CLI prints it as one line).
     """
     standardizer.reset()
     for x, m in patch_chunks():
@@ -74,9 +75,12 @@ def fit_whitened_dictionary(
         keep.append(z[m.reshape(-1, m.shape[-1]).all(dim=1)])
     n_valid = sum(int(k.shape[0]) for k in keep)
     if n_valid < config.n_components:
-        raise ValueError(
-            f"only {n_valid} fully valid training patches for a dictionary of {config.n_components} atoms; "
-            "give more rectangles or a smaller n_components"
+        from dlsr_torch.errors import ConfigError
+
+        raise ConfigError(
+            f"only {n_valid} fully valid training patches (a patch with any masked pixel, padding or missing depth, is left "
+            f"out) for a dictionary of {config.n_components} atoms; give more rectangles, a smaller n_components or "
+            "patch_size, or depth with fewer holes (for Cornell point clouds: --depth-source tiff, the inpainted depth)"
         )
     pool = torch.cat(keep)
     if pool.shape[0] > config.max_train_patches:

@@ -8,6 +8,7 @@ test images are images it never saw.
 
 from __future__ import annotations
 
+import numbers
 from dataclasses import dataclass
 
 import torch
@@ -76,6 +77,9 @@ def fit_on_holdout(
         max_train_images: use only the first this many training images (a quick setting).
         max_test_images: score only the first this many held-out images (``test`` lists them all).
     """
+    for name, limit in (("max_train_images", max_train_images), ("max_test_images", max_test_images)):
+        if limit is not None and (isinstance(limit, bool) or not isinstance(limit, numbers.Integral) or limit < 1):
+            raise ConfigError(f"{name} must be an integer >= 1 or None, got {limit!r}")  # -1 would slice from the end
     train, test = holdout_split(dataset, split=split, n_folds=n_folds, fold=fold, seed=seed)
     if max_train_images is not None:
         train = train[: int(max_train_images)]

@@ -51,3 +51,11 @@ def test_fit_on_holdout_trains_on_symmetry_copies(tiny_dataset, monkeypatch):
     h = fit_on_holdout(tiny_dataset, TINY.replace(augment=["turn", "mirror"]), n_folds=4, fold=0, max_train_images=3)
     n_labelled = sum(tiny_dataset[i].positives.shape[0] + tiny_dataset[i].negatives.shape[0] for i in h.train)
     assert h.n_rectangles == n_labelled and seen == [4 * n_labelled]
+
+
+@pytest.mark.parametrize("name,value", [("max_train_images", -1), ("max_train_images", 0), ("max_test_images", -1), ("max_test_images", 1.5),
+                                        ("max_test_images", True)])
+def test_fit_on_holdout_refuses_limits_below_one(tiny_dataset, name, value):
+    # -1 used to slice from the end (7 of 8 training images) and 0 to fail deep inside
+    with pytest.raises(ConfigError, match=f"{name} must be an integer >= 1 or None"):
+        fit_on_holdout(tiny_dataset, TINY, n_folds=4, **{name: value})
