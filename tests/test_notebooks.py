@@ -3,10 +3,15 @@
 Each runs in a fresh kernel with ``DLSR_NOTEBOOK_SMALL=1`` (see :mod:`dlsr_torch.viz.notebook`),
 its working directory ``notebooks/`` as in Jupyter; a cell that raises fails the test with the
 cell's traceback. The Cornell cells run when ``../shared/cornell`` (or ``$DLSR_CORNELL``) is
-there and print a note and skip when it is not; both ways are exercised.
+there and print a note and skip when it is not (or fall back to synthetic scenes); the runs
+without it are exercised for every notebook with a Cornell branch, whether or not the data is
+here. Besides running, the outputs must hold the measured numbers they print (no NaN, each
+accuracy a percentage), not only the paper's constants.
 """
 
 from __future__ import annotations
+
+import re
 
 import pytest
 
@@ -22,6 +27,14 @@ NOTEBOOKS = sorted(NOTEBOOK_DIR.glob("[0-9][0-9]_*.ipynb"))
 CELL_TIMEOUT_S = 300  # a hung cell fails instead of stalling CI
 #: pictures each notebook shows at least (02 shows tables only)
 MIN_PICTURES = {"01_quickstart": 4, "03_detections": 1, "04_fig5": 1, "05_fig6_atoms": 2}
+#: accuracies each notebook prints, as regular expressions with one number (a percentage)
+MEASURED = {
+    "01_quickstart": [r"([\d.]+) % right on the labelled rectangles"],
+    "03_detections": [r"\| exact \(ours\) \| ([\d.]+)", r"\| fast \(ours\) \| ([\d.]+)"],
+}
+#: the notebooks that use Cornell when it is there, and what they print without it
+FALLBACK = {"03_detections": "detecting on synthetic scenes instead", "05_fig6_atoms": "learning on synthetic scenes instead",
+            "06_stacking_export": "using synthetic scenes instead"}
 #: what each notebook's outputs must show besides running (the paper's numbers beside ours)
 EXPECTED = {
     "02_table1": ["| learner | LARS |", "NKM-LARS |", "96.86"],
@@ -85,6 +98,30 @@ def test_notebook_runs_on_the_small_setting(path, monkeypatch, tmp_path):
         assert "note:" in text and "skipped" in text
     for expected in EXPECTED.get(path.stem, []):
         assert expected in text, f"{path.name}: {expected!r} not in its outputs"
+    _check_measured(path.stem, text)
+
+
+def _check_measured(stem: str, text: str) -> None:
+    # Python prints a NaN number as "nan" (the data summaries' "NaN rectangles" are words)
+    assert not re.search(r"(?<![A-Za-z])nan(?![A-Za-z])", text), f"{stem}: a NaN in its outputs"
+    if stem == "06_stacking_export":  # the folded conv is the layer's coding, to float32 roundoff
+        gaps = re.findall(r"layer codes\| = ([0-9.e+-]+) over", text)
+        assert gaps and all(float(g) < 1e-4 for g in gaps), f"{stem}: conv vs layer codes {gaps}"
+    for pattern in MEASURED.get(stem, []):
+        found = re.findall(pattern, text)
+        assert found, f"{stem}: no {pattern!r} in its outputs"
+        assert all(0.0 <= float(v) <= 100.0 for v in found), f"{stem}: {pattern!r} gave {found}, not percentages"
+
+
+@pytest.mark.parametrize("stem", sorted(FALLBACK))
+def test_notebook_falls_back_to_synthetic_scenes_without_cornell(stem, monkeypatch, tmp_path):
+    nb = _execute(NOTEBOOK_DIR / f"{stem}.ipynb", monkeypatch, tmp_path, DLSR_CORNELL=str(tmp_path / "no_cornell_here"))
+    text = _text(nb)
+    assert FALLBACK[stem] in text and "no_cornell_here" in text, text[:2000]
+    if stem == "06_stacking_export":
+        assert re.search(r"over the [1-9]\d* fully valid patch positions", text)
+    assert _n_images(nb) >= MIN_PICTURES.get(stem, 0)
+    _check_measured(stem, text)
 
 
 def test_quickstart_skips_cornell_cleanly_without_it(monkeypatch, tmp_path):
