@@ -255,16 +255,14 @@ class GraspNetModule(pl.LightningModule):
     def validation_step(self, batch, batch_idx):
         from dlsr_torch.evaluation.detection import detection_success
         from dlsr_torch.geometry import centre_to_corners
+        from dlsr_torch.graspnet.views import view_to_image
 
         dm = self.trainer.datamodule
         (index,) = batch
         rects, _ = self.detect_views(dm.views[index].to(self.device), dm.masks[index].to(self.device))
         for j, i in enumerate(index.tolist()):
-            (ox, oy), scale = dm.meta[i]
-            r = rects[j, :1].double().cpu().clone()
-            r[:, 0] = r[:, 0] / scale + ox
-            r[:, 1] = r[:, 1] / scale + oy
-            r[:, 3:] = r[:, 3:] / scale
+            origin, scale = dm.meta[i]
+            r = view_to_image(rects[j, :1].double().cpu(), origin, scale)
             self._hits.append((i, bool(detection_success(centre_to_corners(r), dm.positives[i]))))
 
     def on_validation_epoch_end(self) -> None:

@@ -14,6 +14,6 @@ Leitner, RSS 2018); the later layers train end to end.
 from dlsr_torch.graspnet.decode import decode_grasps
 from dlsr_torch.graspnet.network import GraspNet, threshold_crelu
 from dlsr_torch.graspnet.targets import MAP_NAMES, grasp_targets
-from dlsr_torch.graspnet.views import ImageView, image_view
+from dlsr_torch.graspnet.views import ImageView, image_to_view, image_view, view_to_image
 
-__all__ = ["GraspNet", "threshold_crelu", "grasp_targets", "MAP_NAMES", "decode_grasps", "ImageView", "image_view"]
+__all__ = ["GraspNet", "threshold_crelu", "grasp_targets", "MAP_NAMES", "decode_grasps", "ImageView", "image_view", "image_to_view", "view_to_image"]

@@ -6,7 +6,11 @@ the table, found without labels), clipped to the image, resampled by ``scale`` (
 ``160 x 160`` view). Channels are the 8 of :func:`dlsr_torch.channels.rgbd_to_channels`;
 the mask travels with them (area-averaged; a view pixel is valid when all its source pixels are).
 
-Coordinates: a point ``p`` of the image is ``(p - origin) * scale`` in the view.
+Coordinates: pixel ``(i, j)`` has its centre at ``(x, y) = (j, i)``, in the image as in the view.
+Area resampling makes view pixel ``j`` the mean of image pixels ``origin + j / scale`` up to
+``origin + (j + 1) / scale``, so its centre is image ``origin + (j + 0.5) / scale - 0.5``: a
+point ``p`` of the image is ``(p - origin + 0.5) * scale - 0.5`` in the view
+(:func:`image_to_view`, :func:`view_to_image`).
 
 Symbols: C = 8 channels, V view side.
 """
@@ -20,7 +24,27 @@ import torch.nn.functional as F
 
 from dlsr_torch.errors import ConfigError
 
-__all__ = ["ImageView", "image_view"]
+__all__ = ["ImageView", "image_view", "image_to_view", "view_to_image"]
+
+
+def image_to_view(rects: torch.Tensor, origin: tuple[float, float], scale: float) -> torch.Tensor:
+    """Centre-form rectangles ``(M, 5)`` from image to view coordinates (a view of ``origin``
+    ``(x0, y0)`` and ``scale``, resampled by area: pixel centres map to pixel centres)."""
+    out = rects.clone()
+    out[:, 0] = (rects[:, 0] - origin[0] + 0.5) * scale - 0.5
+    out[:, 1] = (rects[:, 1] - origin[1] + 0.5) * scale - 0.5
+    out[:, 3:] = rects[:, 3:] * scale
+    return out
+
+
+def view_to_image(rects: torch.Tensor, origin: tuple[float, float], scale: float) -> torch.Tensor:
+    """Centre-form rectangles ``(M, 5)`` from view to image coordinates: the inverse of
+    :func:`image_to_view`."""
+    out = rects.clone()
+    out[:, 0] = (rects[:, 0] + 0.5) / scale - 0.5 + origin[0]
+    out[:, 1] = (rects[:, 1] + 0.5) / scale - 0.5 + origin[1]
+    out[:, 3:] = rects[:, 3:] / scale
+    return out
 
 
 @dataclass
@@ -39,20 +63,12 @@ class ImageView:
     scale: float
 
     def to_view(self, rects: torch.Tensor) -> torch.Tensor:
-        """Centre-form rectangles ``(M, 5)`` from image to view coordinates."""
-        out = rects.clone()
-        out[:, 0] = (rects[:, 0] - self.origin[0]) * self.scale
-        out[:, 1] = (rects[:, 1] - self.origin[1]) * self.scale
-        out[:, 3:] = rects[:, 3:] * self.scale
-        return out
+        """Centre-form rectangles ``(M, 5)`` from image to view coordinates (:func:`image_to_view`)."""
+        return image_to_view(rects, self.origin, self.scale)
 
     def to_image(self, rects: torch.Tensor) -> torch.Tensor:
-        """Centre-form rectangles ``(M, 5)`` from view to image coordinates."""
-        out = rects.clone()
-        out[:, 0] = rects[:, 0] / self.scale + self.origin[0]
-        out[:, 1] = rects[:, 1] / self.scale + self.origin[1]
-        out[:, 3:] = rects[:, 3:] / self.scale
-        return out
+        """Centre-form rectangles ``(M, 5)`` from view to image coordinates (:func:`view_to_image`)."""
+        return view_to_image(rects, self.origin, self.scale)
 
 
 def image_view(rgb: torch.Tensor, depth: torch.Tensor, depth_mask: torch.Tensor, *, size: int = 320, scale: float = 0.5,

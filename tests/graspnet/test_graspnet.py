@@ -43,6 +43,26 @@ def test_decode_reads_the_peak_and_its_maps():
     assert decode_grasps(maps, top_k=1, valid=valid)[0][0, 0, 1] >= 20
 
 
+def test_decode_leaves_invalid_pixels_out_before_the_peak_test():
+    from dlsr_torch.errors import DTypeError, ShapeError
+
+    maps = torch.full((1, 5, 16, 16), -10.0)
+    maps[0, 0, 8, 8], maps[0, 0, 8, 9], maps[0, 0, 2, 2] = 5.0, 4.0, 1.0
+    valid = torch.ones(1, 16, 16, dtype=torch.bool)
+    valid[0, 8, 8] = False  # missing depth at the highest logit: its valid neighbour must still win
+    rects, scores = decode_grasps(maps, top_k=2, sigma=0, valid=valid)
+    assert rects[0, 0, :2].tolist() == [9.0, 8.0] and rects[0, 1, :2].tolist() == [2.0, 2.0]
+    # nothing valid: no detection, every score -inf
+    rects, scores = decode_grasps(maps, top_k=3, sigma=0, valid=torch.zeros(1, 16, 16, dtype=torch.bool))
+    assert torch.isinf(scores).all() and (scores < 0).all()
+    with pytest.raises(ShapeError, match="maps must have shape"):
+        decode_grasps(maps[0])
+    with pytest.raises(ShapeError, match="valid must have shape"):
+        decode_grasps(maps, valid=valid[:, None])
+    with pytest.raises(DTypeError, match="valid must be a bool tensor"):
+        decode_grasps(maps, valid=valid.float())
+
+
 def test_view_coordinates_round_trip(synthetic_root):
     from dlsr_torch.data import CornellDataset
     from dlsr_torch.geometry import corners_to_centre
@@ -62,6 +82,36 @@ def test_view_coordinates_round_trip(synthetic_root):
         assert torch.allclose(v.channels[:, 0, 0], block.mean(dim=(1, 2)), atol=1e-5)
     with pytest.raises(ConfigError, match="view size"):
         image_view(s.rgb, s.depth, s.depth_mask, size=1000)
+
+
+@pytest.mark.parametrize("scale", [0.5, 0.25])
+def test_view_coordinates_put_a_view_pixel_where_its_content_is(synthetic_root, scale, monkeypatch):
+    """Area resampling: view pixel j holds image pixels origin + j / s .. origin + (j + 1) / s,
+    centred at image x = origin + (j + 0.5) / s - 0.5 (it was mapped to origin + j / s: 0.5 px
+    off at scale 0.5, 1.5 px at 0.25)."""
+    from types import SimpleNamespace
+
+    from dlsr_torch.data import CornellDataset
+    from dlsr_torch.detection import region
+
+    s = CornellDataset(synthetic_root)[0]
+    h, w = s.depth.shape
+    monkeypatch.setattr(region, "search_region", lambda *a, **k: SimpleNamespace(box=(100, 90, 300, 290)))  # a view at (100, 90)
+    rgb = s.rgb.clone()
+    rgb[0] = (torch.arange(w) - 100).clamp(0, 255).to(torch.uint8)[None].expand(h, w)  # red = the column, from the view's left
+    rgb[1] = (torch.arange(h) - 90).clamp(0, 255).to(torch.uint8)[:, None].expand(h, w)  # green = the row
+    filled = torch.where(s.depth_mask, s.depth, s.depth[s.depth_mask].median())  # every pixel valid: plain area means
+    v = image_view(rgb, filled, torch.ones_like(s.depth_mask), size=200, scale=scale)
+    assert v.origin == (100, 90)
+    j = torch.arange(3, 12, dtype=torch.float64)
+    rects = torch.zeros(9, 5, dtype=torch.float64)
+    rects[:, 0], rects[:, 1] = j, j.flip(0)
+    content_x = v.channels[0, rects[:, 1].long(), rects[:, 0].long()].double() * 255 + 100
+    content_y = v.channels[1, rects[:, 1].long(), rects[:, 0].long()].double() * 255 + 90
+    back = v.to_image(rects)
+    torch.testing.assert_close(back[:, 0], content_x, atol=1e-3, rtol=0)
+    torch.testing.assert_close(back[:, 1], content_y, atol=1e-3, rtol=0)
+    torch.testing.assert_close(v.to_view(back), rects)
 
 
 @pytest.fixture(scope="module")
