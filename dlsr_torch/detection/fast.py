@@ -178,9 +178,10 @@ def _map_keys(theta: torch.Tensor, big: torch.Tensor) -> tuple[torch.Tensor, tor
     return torch.stack([th[keys // ls.numel()], ls[keys % ls.numel()]], dim=1), group
 
 
-def _check_proposals(model: Any, proposals: Any, rescore_top: int, consensus: int) -> None:
+def _check_proposals(model: Any, proposals: Any, rescore_top: int, consensus: int, top_k: int) -> None:
     """A proposal model fits ``model``'s crops and channels, has a matmul path, and is followed
-    by re-scoring."""
+    by re-scoring of at least the candidates the consensus reads and the detector returns (a
+    ranking that mixed the two models' score scales would be neither's)."""
     from dlsr_torch.detection.exact import check_detector_model
     from dlsr_torch.detection.scorer import EXPORTABLE_CODERS
 
@@ -193,6 +194,10 @@ def _check_proposals(model: Any, proposals: Any, rescore_top: int, consensus: in
     if rescore_top < 1:
         raise ConfigError(f"proposals rank the grid for the model: set rescore_top >= 1 (at least consensus = {consensus}) "
                           "so that the best candidates get the model's own scores")
+    for name, n in (("consensus", consensus), ("top_k", top_k)):
+        if n and n > rescore_top:
+            raise ConfigError(f"rescore_top = {rescore_top} re-scores fewer candidates than {name} = {n}: the {name} would mix "
+                              "proposal and model scores; set rescore_top >= max(consensus, top_k)")
 
 
 class FastDetector(nn.Module):
@@ -222,8 +227,9 @@ class FastDetector(nn.Module):
         precision: of the folded matmul (ST, KMT, OMP): ``"float32"``; ``"bf16x3"``: bfloat16
             matmuls of split operands, ``x_hi W_hi + x_hi W_lo + x_lo W_hi`` (see
             :meth:`~dlsr_torch.detection.scorer.QuadrantScoreNet.score_positions`): on CPUs with
-            AMX about 3x the float32 rate, window sums within ~1e-4 of the float64 ones on the
-            K = 300 Cornell model (float32: ~1e-7); ``"bf16"``: float32 in and out with bfloat16
+            AMX about 3x the float32 rate, window sums within ~1e-3 of the float64 ones (2.7e-4
+            and 8e-4 measured on K = 32 Cornell models without and with ``patch_norm``; the
+            products' bfloat16 output rounding is most of it; float32: ~1e-7); ``"bf16"``: float32 in and out with bfloat16
             products (oneDNN's float32 math mode): scores move by up to ~5 % of the largest,
             because the whitened filters' large weights cancel and their rounding does not;
             ``"mixed"``: for KMT, the correlations in float32 and the whitened patch (only its
@@ -233,7 +239,9 @@ class FastDetector(nn.Module):
             ``m``-th position along each axis is coded, ``m = floor(min_spacing S / L)``, and
             each coded position stands for its ``m x m`` cell in the window sums (an
             approximation of the sum pooling where neighbouring patches are sub-pixel shifts of
-            each other). 0 (default): every position.
+            each other). The cells are anchored on the map's lattice (indices multiple of
+            ``m``), so a candidate's score does not depend on the other candidates or the
+            search region. 0 (default): every position.
         compile: run the ST / KMT steps after each matmul through ``torch.compile``
             (:func:`~dlsr_torch.detection.scorer.compiled_coder_scores`: 10-15 % off a Cornell
             detection on 2 CPU threads, scores equal to float32 rounding; the first detection
@@ -335,7 +343,7 @@ class FastDetector(nn.Module):
 
         self.size, self.patch_size = cfg.crop_size, cfg.patch_size
         if proposals is not None:
-            _check_proposals(model, proposals, rescore_top, consensus)
+            _check_proposals(model, proposals, rescore_top, consensus, top_k)
         self.proposals = proposals
         # the per-position model (folded conv -> coder -> polarity split -> quadrant weights):
         # the one module dlsr_torch.export.export_onnx writes; the proposal model's in a cascade
@@ -410,15 +418,23 @@ class FastDetector(nn.Module):
             if rr.numel() == 0:
                 continue
             if step > 1:
-                cells, inverse = torch.unique((rr // step) * out_w + cc // step, return_inverse=True)
-                code_r, code_c = (cells // out_w) * step, (cells % out_w) * step
+                # the m x m cells are anchored on the map's own lattice (absolute indices), so a
+                # candidate's score does not depend on where the other candidates' windows start
+                cell_r = torch.div(rr + (row0 + by), step, rounding_mode="floor")
+                cell_c = torch.div(cc + col0, step, rounding_mode="floor")
+                r_min, c_min = int(cell_r.min()), int(cell_c.min())
+                n_cell_c = int(cell_c.max()) - c_min + 1
+                cells, inverse = torch.unique((cell_r - r_min) * n_cell_c + (cell_c - c_min), return_inverse=True)
+                code_r = (cells // n_cell_c + r_min) * step - (row0 + by)  # band-relative, may start above the band
+                code_c = (cells % n_cell_c + c_min) * step - col0
             else:
                 code_r, code_c = rr, cc
             lo, hi = int(code_c.min()), int(code_c.max()) + 1
-            n_rows = int(code_r.max()) + p
-            x, valid = self._lattice_samples(image, cos, sin, s, row0 + by, n_rows, col0 + lo, hi - lo + p - 1)
+            r_lo = int(code_r.min())
+            n_rows = int(code_r.max()) - r_lo + p
+            x, valid = self._lattice_samples(image, cos, sin, s, row0 + by + r_lo, n_rows, col0 + lo, hi - lo + p - 1)
             # a turned patch counts as a position of its own map
-            scores = self.scorer.score_positions(x, valid, code_r, code_c - lo, precision=precision, compiled=self.compile,
+            scores = self.scorer.score_positions(x, valid, code_r - r_lo, code_c - lo, precision=precision, compiled=self.compile,
                                                  turned=turned, stats=stats)  # (n, 4 or 8)
             if step > 1:
                 scores = scores[inverse]
@@ -614,6 +630,10 @@ class FastDetector(nn.Module):
         check_shape(channels, "channels", (1, 8, None, None))
         check_shape(mask, "mask", (1, channels.shape[2], channels.shape[3]))
         check_shape(rects, "rects", (None, 5))
+        bad = ~torch.isfinite(rects).all(dim=1) | (rects[:, 3] <= 0) | (rects[:, 4] <= 0)
+        if bool(bad.any()):  # as crop_rectangles refuses them: no score is made up for these
+            i = int(bad.nonzero()[0])
+            raise ValueError(f"rects[{i}] = {rects[i].tolist()}: {int(bad.sum())} candidate(s) with non-finite values or w, h <= 0")
         dev = channels.device
         channels = channels.to(self.dtype)
         image = torch.cat([channels, mask[:, None].to(self.dtype)], dim=1)  # the mask sampled with the channels

@@ -352,11 +352,14 @@ def _mask_variants(entry_mask: torch.Tensor, mask_index: torch.Tensor | None, n:
     """The distinct masks ``(V, p²)`` bool of :meth:`QuadrantScoreNet.score_positions`'s
     ``entry_mask`` and each position's ``(N,)`` index into them: given (``mask_index``), or found
     by reading each ``(N, p, p)`` mask as the integer of its ``p²`` bits (``unique`` over rows,
-    ``dim=0``, is ~50x slower)."""
+    ``dim=0``, is ~50x slower, and is what ``p > 8`` takes: 81 or more bits do not fit an int64)."""
     if entry_mask.dtype != torch.bool:
         raise DTypeError(f"entry_mask must be bool, got {entry_mask.dtype}")
     if mask_index is None:
         check_shape(entry_mask, "entry_mask", (n, p, p))
+        if p * p > 64:  # more entries than an int64 has bits: compare the masks row by row
+            masks, mask_id = torch.unique(entry_mask.reshape(-1, p * p), dim=0, return_inverse=True)
+            return masks, mask_id
         bits = entry_mask.reshape(-1, p * p).long() << torch.arange(p * p, device=entry_mask.device)
         codes, mask_id = torch.unique(bits.sum(dim=1), return_inverse=True)
         return (codes[:, None] >> torch.arange(p * p, device=entry_mask.device)) & 1 == 1, mask_id
@@ -967,8 +970,9 @@ class QuadrantScoreNet(nn.Module):
           weights likewise, and the product ``x_hi W_hi + x_hi W_lo + x_lo W_hi`` is one bfloat16
           matmul of three times the depth, products exact and summed in float32, the result
           rounded to bfloat16 once: on AMX CPUs about 3x the float32 rate, window sums within
-          ~1e-4 of float64 on Cornell models (plain bfloat16: ~1e-3 to 1e-2, because the whitened
-          filters' large weights cancel and their rounding does not);
+          ~1e-3 of float64 on Cornell models (2.7e-4 to 8e-4 of the largest measured, most of it
+          that output rounding; plain bfloat16: ~1e-3 to 1e-2, because the whitened filters'
+          large weights cancel and their rounding does not);
         * ``"bf16"``: oneDNN's float32 math mode (see :func:`matmul_precision`);
         * ``"mixed"``: KMT's correlations in float32 and its ``‖y‖²`` columns in bf16 (other
           coders: float32).
@@ -1007,6 +1011,7 @@ class QuadrantScoreNet(nn.Module):
 
         Raises:
             ConfigError: a coder other than ST, KMT, OMP, or an unknown precision.
+            ValueError: a position whose patch is not inside the block.
         """
         if self.coder.name not in EXPORTABLE_CODERS:
             raise ConfigError(f"the matmul path runs the st, kmt and omp coders, not {self.coder.name!r}")
@@ -1014,6 +1019,12 @@ class QuadrantScoreNet(nn.Module):
             raise ConfigError(f"precision must be one of {', '.join(q for q in PRECISIONS if q != 'auto')}, got {precision!r}")
         p = self.patch_size
         h, w = samples.shape[2], samples.shape[3]
+        check_shape(rows, "rows", ("N",))
+        check_shape(cols, "cols", (rows.shape[0],))
+        if rows.numel() and (int(rows.min()) < 0 or int(cols.min()) < 0 or int(rows.max()) > h - p or int(cols.max()) > w - p):
+            # a negative index would read a patch wrapped onto the previous row, not fail
+            raise ValueError(f"positions must have 0 <= rows <= {h - p} and 0 <= cols <= {w - p} (a {h} x {w} block, p = {p}), got rows "
+                             f"[{int(rows.min())}, {int(rows.max())}] and cols [{int(cols.min())}, {int(cols.max())}]")
         v = valid.to(samples.dtype)
         mean = self.channel_mean.to(samples.dtype)[:, None, None]
         x = torch.where(v[0] > 0.5, samples[0], mean).sub_(mean)  # (C, H, W), centred; invalid -> 0

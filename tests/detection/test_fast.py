@@ -197,6 +197,11 @@ def test_cascade_ranks_with_proposals_and_rescores_with_the_model(tiny_dataset, 
         FastDetector(model, proposals=proposals, **COARSE)
     with pytest.raises(ConfigError, match="matmul path"):
         FastDetector(model, rescore_top=5, proposals=model, **COARSE)
+    # the consensus and the returned top-k must see the model's scores only, not the proposals'
+    with pytest.raises(ConfigError, match="rescore_top = 2 re-scores fewer candidates than consensus = 50"):
+        FastDetector(model, top_k=2, rescore_top=2, consensus=50, proposals=proposals, **COARSE)
+    with pytest.raises(ConfigError, match="rescore_top = 2 re-scores fewer candidates than top_k = 3"):
+        FastDetector(model, top_k=3, rescore_top=2, proposals=proposals, **COARSE)
     with pytest.raises(ConfigError, match="no proposal model is needed"):
         fit_proposal_model(tiny_model, crops, mask, labels)
     with pytest.raises(ConfigError, match="not exportable"):  # its scorer is the proposal model's

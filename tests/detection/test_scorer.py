@@ -241,10 +241,74 @@ def test_min_spacing_codes_fewer_positions_and_keeps_the_ranking(tiny_model, tin
     assert len(top_full & top_sub) >= 10
 
 
+def test_min_spacing_scores_do_not_depend_on_the_other_candidates(tiny_model, tiny_dataset):
+    """The m x m cells are anchored on the map's lattice: adding a candidate whose window starts
+    one lattice row higher (the map patch's origin moves) leaves the others' scores as they were."""
+    from dlsr_torch.channels import rgbd_to_channels
+    from dlsr_torch.detection.region import search_region
+
+    s = tiny_dataset[5]
+    ch, mk = rgbd_to_channels(s.rgb, s.depth, s.depth_mask, dtype=torch.float64)
+    x0, y0, x1, y1 = search_region(s.depth, s.depth_mask, rgb=s.rgb).box
+    big, step = 20.0, 20.0 / 24
+    g = torch.Generator().manual_seed(0)
+    # candidates on the (theta = 0, L = 20) lattice: centres (a + 1/2) step, (b + 1/2) step
+    a = torch.randint(int(x0 / step) + 20, int(x1 / step) - 20, (6,), generator=g).double()
+    b = torch.randint(int(y0 / step) + 20, int(y1 / step) - 20, (6,), generator=g).double()
+    rects = torch.stack([(a + 0.5) * step, (b + 0.5) * step, torch.zeros(6, dtype=torch.float64), torch.full((6,), big),
+                         torch.full((6,), big)], dim=1)
+    extra = rects[:1].clone()
+    extra[0, 1] = rects[:, 1].min() - step  # one lattice row above the highest window
+    det = FastDetector(tiny_model.double(), dtype=torch.float64, min_spacing=2.0)
+    assert det._step(big) == 2
+    alone, _ = det.score_candidates(ch, mk, rects)
+    together, _ = det.score_candidates(ch, mk, torch.cat([rects, extra]))
+    torch.testing.assert_close(together[:6], alone, atol=1e-9, rtol=0)
+    # and each alone, by itself
+    for i in range(6):
+        torch.testing.assert_close(det.score_candidates(ch, mk, rects[i : i + 1])[0], alone[i : i + 1], atol=1e-9, rtol=0)
+
+
+def test_bad_candidates_and_positions_are_refused(tiny_model, tiny_dataset):
+    from dlsr_torch.channels import rgbd_to_channels
+
+    s = tiny_dataset[5]
+    ch, mk = rgbd_to_channels(s.rgb, s.depth, s.depth_mask)
+    det = FastDetector(tiny_model)
+    good = torch.tensor([[200.0, 150.0, 0.0, 40.0, 20.0]], dtype=torch.float64)
+    for bad in ([float("nan"), 150.0, 0.0, 40.0, 20.0], [200.0, 150.0, 0.0, 40.0, -20.0], [200.0, 150.0, 0.0, 0.0, 0.0]):
+        with pytest.raises(ValueError, match=r"rects\[1\] = .* non-finite values or w, h <= 0"):
+            det.score_candidates(ch, mk, torch.cat([good, torch.tensor([bad], dtype=torch.float64)]))
+    net = det.scorer
+    x, v = ch[:, :, :30, :30], mk[:, None, :30, :30]
+    p = net.patch_size
+    ok = net.score_positions(x, v, torch.tensor([0, 30 - p]), torch.tensor([0, 30 - p]), precision="float32")
+    assert ok.shape == (2, 4)
+    for rows, cols in (([3], [-1]), ([-1], [0]), ([0], [30 - p + 1]), ([30 - p + 1], [0])):
+        with pytest.raises(ValueError, match="positions must have 0 <= rows"):
+            net.score_positions(x, v, torch.tensor(rows), torch.tensor(cols), precision="float32")
+
+
+def test_mask_variants_of_patches_above_8_x_8():
+    """Masks of p >= 9 (81 entries) do not fit the int64 bit packing: two masks that differ only
+    at entry 80 stay two variants."""
+    from dlsr_torch.detection.scorer import _mask_variants
+
+    m = torch.ones(3, 9, 9, dtype=torch.bool)
+    m[1, 8, 8] = False  # entry 80
+    masks, ids = _mask_variants(m, None, 3, 9)
+    assert masks.shape == (2, 81) and ids[0] == ids[2] != ids[1]
+    torch.testing.assert_close(masks[ids], m.reshape(3, 81))
+    small = torch.ones(2, 8, 8, dtype=torch.bool)
+    small[1, 7, 7] = False  # bit 63, the sign bit: still two variants, decoded right
+    masks, ids = _mask_variants(small, None, 2, 8)
+    torch.testing.assert_close(masks[ids], small.reshape(2, 64))
+
+
 def test_bf16x3_beats_bf16_on_real_cornell_filters(cornell_root):
     """The whitened filters of a model trained on real patches have large weights that cancel:
-    rounding them to bfloat16 moves window sums by ~1e-3 of the largest, splitting them into
-    hi + lo parts (bf16x3) by ~1e-4, against float64."""
+    rounding them to bfloat16 moves window sums by ~1e-3 to 1e-2 of the largest, splitting them
+    into hi + lo parts (bf16x3) by a few 1e-4, against float64."""
     from dlsr_torch.channels import rgbd_to_channels
     from dlsr_torch.data import CornellDataset
     from dlsr_torch.pipeline import PipelineConfig, labelled_crops
