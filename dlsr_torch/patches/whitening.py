@@ -28,6 +28,9 @@ from dlsr_torch.patches.standardize import FittedModule, _check_mask, _check_pat
 __all__ = ["ZCAWhitening", "zca_whiten", "zca_matrices"]
 
 
+_SINGULAR = 1e-12  # lambda_min + eps below this share of lambda_max: a singular whitening
+
+
 def zca_matrices(
     mean_sum: torch.Tensor, outer_sum: torch.Tensor, count: float, eps: float
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -42,6 +45,11 @@ def zca_matrices(
     Returns:
         mean ``(P,)``, whitening ``(P, P)`` = ``U diag(1/sqrt(lambda+eps)) U^T`` and
         dewhitening ``(P, P)`` = ``U diag(sqrt(lambda+eps)) U^T``; covariance with ``ddof = 0``.
+
+    Raises:
+        NumericalError: ``lambda + eps`` is 0, or below 1e-12 of the largest eigenvalue, in
+            some direction (``eps = 0`` on rank-deficient patches, e.g. ``patch_norm="center"``,
+            whose channel blocks sum to 0): the whitening would be infinite or amplify noise.
     """
     mean = mean_sum / count
     cov = outer_sum / count - torch.outer(mean, mean)
@@ -49,6 +57,14 @@ def zca_matrices(
     with single_threaded():  # see dlsr_torch._threads: multi-threaded eigh is slow here
         lam, u = torch.linalg.eigh(cov)
     lam = lam.clamp_min(0.0)  # round-off can make null directions slightly negative
+    top = float(lam.max()) if lam.numel() else 0.0
+    if float((lam + eps).min()) <= _SINGULAR * max(top, 1e-300):
+        from dlsr_torch.errors import NumericalError
+
+        raise NumericalError(
+            f"the patch covariance is singular (smallest eigenvalue {float(lam.min()):.3g}, largest {top:.3g}) and eps = {eps}: "
+            "its inverse square root is infinite or noise; set eps > 0 (zca_eps; 0.1 is the default)"
+        )
     w = (u * (lam + eps).rsqrt()) @ u.T
     winv = (u * (lam + eps).sqrt()) @ u.T
     return mean, w, winv

@@ -76,3 +76,18 @@ def test_errors():
     with pytest.raises(ConfigError, match="eps"):
         ZCAWhitening(eps=-1)
     assert "eps=0.1" in repr(ZCAWhitening())
+
+
+def test_eps_zero_on_singular_patches_is_refused_not_infinite():
+    from dlsr_torch.errors import NumericalError
+
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(500, 6, generator=g, dtype=torch.float64)
+    x = x - x.mean(dim=1, keepdim=True)  # every patch sums to 0 (patch_norm "center"): rank 5 of 6
+    with pytest.raises(NumericalError, match=r"singular .* eps = 0.0: .* set eps > 0"):
+        ZCAWhitening(eps=0.0).fit(x)
+    w = ZCAWhitening(eps=0.1).fit(x).whitening_
+    assert torch.isfinite(w).all()
+    full = torch.randn(500, 6, generator=g, dtype=torch.float64)  # full rank: eps = 0 is plain ZCA
+    y = ZCAWhitening(eps=0.0).fit(full).transform(full)
+    torch.testing.assert_close(torch.cov(y.T, correction=0), torch.eye(6, dtype=torch.float64), atol=1e-10, rtol=0)
