@@ -27,6 +27,8 @@ Symbols: C = 8 channels, K1, K2 atoms per layer, V view side.
 
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -59,8 +61,9 @@ class GraspNet(nn.Module):
         for name, v in (("k1", k1), ("k2", k2), ("head_channels", head_channels), ("n_channels", n_channels)):
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ConfigError(f"{name} must be a positive integer, got {v!r}")
-        if tau1 < 0 or tau2 < 0:
-            raise ConfigError(f"tau1 and tau2 must be >= 0, got {tau1}, {tau2}")
+        for name, v in (("tau1", tau1), ("tau2", tau2)):
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v < math.inf:
+                raise ConfigError(f"{name} must be a finite number >= 0, got {v!r}")
         self.k1, self.k2, self.n_channels = k1, k2, n_channels
         self.tau1, self.tau2 = float(tau1), float(tau2)
         self.conv1 = nn.Conv2d(n_channels, k1, 6)
@@ -72,8 +75,24 @@ class GraspNet(nn.Module):
         self.out = nn.Conv2d(head_channels, 5, 3, padding=1)
         self.register_buffer("input_mean", torch.zeros(n_channels))
         self.register_buffer("input_std", torch.ones(n_channels))
+        self._stack_loaded = False  # load_stack folded input_mean / input_std into conv1
 
     def set_input_stats(self, mean: torch.Tensor, std: torch.Tensor) -> "GraspNet":
+        """Set the per-channel input statistics ``(C,)`` that :meth:`normalize` applies.
+
+        Call it before :meth:`load_stack`, which folds them into ``conv1``.
+
+        Raises:
+            ShapeError: ``mean`` or ``std`` not ``(C,)``. ConfigError: a stack is loaded already
+                (its folded ``conv1`` would no longer match the statistics).
+        """
+        from dlsr_torch.errors import check_shape
+
+        check_shape(mean, "mean", (self.n_channels,))
+        check_shape(std, "std", (self.n_channels,))
+        if self._stack_loaded:
+            raise ConfigError("set_input_stats after load_stack: conv1 holds the old statistics folded in; set the statistics "
+                              "first, then load the stack")
         self.input_mean.copy_(mean)
         self.input_std.copy_(std.clamp_min(1e-6))
         return self
@@ -107,8 +126,9 @@ class GraspNet(nn.Module):
         layer's are the stack's ST ``tau``.
 
         Raises:
-            ConfigError: not two layers, sizes that differ from this network's, a coder other
-                than ST (only ST is a threshold CReLU), or a layer with a ``patch_norm``.
+            ConfigError: not two layers, sizes that differ from this network's, a first layer
+                that does not pool 3 x 3 with stride 2, a coder other than ST (only ST is a
+                threshold CReLU), or a layer with a ``patch_norm``.
         """
         from dlsr_torch.detection.folding import whitened_conv
 
@@ -128,6 +148,10 @@ class GraspNet(nn.Module):
         p1, p2 = layers[0].config.patch_size, layers[1].config.patch_size
         if (p1, p2) != (6, 2) or layers[0].config.n_channels != self.n_channels:
             raise ConfigError(f"GraspNet needs 6x6x{self.n_channels} then 2x2 patches, got {p1}x{p1}x{layers[0].config.n_channels} then {p2}x{p2}")
+        q = layers[0].config.pool_size
+        t = layers[0].config.pool_stride or q
+        if (q, t) != (3, 2):  # the pool between GraspNet's two layers: layer 2's atoms were learned on such maps
+            raise ConfigError(f"GraspNet max-pools 3x3 with stride 2 after layer 1; the stack's layer 1 pools {q}x{q} with stride {t}")
         c1 = whitened_conv(layers[0], torch.float64)
         w1 = c1.weight * self.input_std.double()[None, :, None, None]
         b1 = c1.bias + (c1.weight * self.input_mean.double()[None, :, None, None]).sum(dim=(1, 2, 3))
@@ -137,6 +161,7 @@ class GraspNet(nn.Module):
         self.conv2.weight.copy_(c2.weight.float())
         self.conv2.bias.copy_(c2.bias.float())
         self.tau1, self.tau2 = layers[0].coder.tau, layers[1].coder.tau
+        self._stack_loaded = True
         return self
 
     def extra_repr(self) -> str:

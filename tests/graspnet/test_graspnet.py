@@ -178,3 +178,17 @@ def test_network_shapes_and_errors(stack_and_windows):
     normed.load_state_dict(stack.state_dict())
     with pytest.raises(ConfigError, match=r"layer 1 .*patch_norm='standardize'"):
         GraspNet(12, 10).load_stack(normed)
+    # layer 2's atoms were learned on 3 x 3 / 2 pooled maps: a stack pooling otherwise is refused
+    unpooled = StackedDLSR([LayerConfig(n_components=12, coder="st", tau=0.2), LayerConfig(n_channels=24, patch_size=2, n_components=10, coder="st")])
+    unpooled.load_state_dict(stack.state_dict())
+    with pytest.raises(ConfigError, match="the stack's layer 1 pools 1x1 with stride 1"):
+        GraspNet(12, 10).load_stack(unpooled)
+    # the statistics are folded into conv1 at load: setting them afterwards is refused
+    loaded = GraspNet(12, 10).load_stack(stack)
+    with pytest.raises(ConfigError, match="set_input_stats after load_stack"):
+        loaded.set_input_stats(torch.zeros(8), torch.ones(8))
+    with pytest.raises(ShapeError, match="mean must have shape"):
+        GraspNet(12, 10).set_input_stats(torch.zeros(7), torch.ones(7))
+    for bad in (float("nan"), -0.1, float("inf")):
+        with pytest.raises(ConfigError, match="tau1 must be a finite number >= 0"):
+            GraspNet(12, 10, tau1=bad)
