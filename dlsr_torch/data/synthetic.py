@@ -136,6 +136,14 @@ def _random_spec(rng: np.random.Generator, shape: str | None = None) -> ObjectSp
     )
 
 
+def _check_seed(value, name: str) -> None:
+    """A seed numpy's ``default_rng`` takes: an integer >= 0, or a sequence of them (named in the
+    ConfigError, where numpy's own error would not say which argument was wrong)."""
+    items = list(value) if isinstance(value, (list, tuple)) else [value]
+    if not items or any(isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0 for v in items):
+        raise ConfigError(f"{name} must be an integer >= 0 (or a sequence of them), got {value!r}")
+
+
 def synthetic_object(object_id: int, family_seed: int = 0) -> ObjectSpec:
     """The object with id ``object_id``: a deterministic function of ``(family_seed, object_id)``.
 
@@ -143,6 +151,7 @@ def synthetic_object(object_id: int, family_seed: int = 0) -> ObjectSpec:
     """
     if object_id < 0:
         raise ConfigError(f"object_id must be >= 0, got {object_id}")
+    _check_seed(family_seed, "family_seed")
     rng = np.random.default_rng([int(family_seed), int(object_id), 0x0B])
     return _random_spec(rng, SHAPES[object_id % len(SHAPES)])
 
@@ -343,6 +352,8 @@ def generate_scene(
         raise ConfigError(f"synthetic scenes need at least 240x320 pixels, got {height}x{width}")
     if n_objects is not None and not 1 <= n_objects <= 3:
         raise ConfigError(f"n_objects must be 1, 2 or 3, got {n_objects}")
+    _check_seed(seed, "seed")
+    _check_seed(family_seed, "family_seed")
     rng = np.random.default_rng(seed)
     if object_id is None:
         object_id = int(rng.integers(1000))
@@ -577,11 +588,12 @@ def write_synthetic_dataset(
     (the demo and the notebooks do); a folder holding other Cornell files is refused.
 
     Raises:
-        ConfigError: unknown ``depth_format``, bad ``n_images`` or ``n_objects``, or ``out``
+        ConfigError: unknown ``depth_format``, bad ``n_images``, ``n_objects`` or ``seed``, or ``out``
             holds Cornell files (other ids, the other depth format) this write would not replace.
     """
     if depth_format not in ("tiff", "pcd", "both"):
         raise ConfigError(f"depth_format must be 'tiff', 'pcd' or 'both', got {depth_format!r}")
+    _check_seed(seed, "seed")  # before the folder is made
     ids = synthetic_image_ids(n_images)
     if n_objects is None:
         n_objects = max(min(n_images, 5), n_images // 4)

@@ -65,6 +65,7 @@ def quadrant_sum_pool(codes: torch.Tensor, weights: torch.Tensor, valid: torch.T
     if valid is not None:
         check_shape(valid, "valid", (codes.shape[0], codes.shape[1]))
         w = weights.to(codes.dtype)[None] * valid.to(codes.dtype)[:, None, :]  # (N, 4, L)
+        codes = codes.masked_fill(~valid[..., None], 0.0)  # a NaN code of an invalid patch stays out (0 x NaN is NaN)
         pooled = torch.bmm(w, codes)  # (N, 4, F)
     else:
         pooled = torch.einsum("ql,nlf->nqf", weights.to(codes.dtype), codes)
@@ -97,6 +98,7 @@ def polarity_quadrant_pool(
     if valid is not None:
         check_shape(valid, "valid", (codes.shape[0], codes.shape[1]))
         w = w * valid.to(codes.dtype)[:, None, :]
+        codes = codes.masked_fill(~valid[..., None], 0.0)  # a NaN code of an invalid patch stays out (0 x NaN is NaN)
     if nonnegative:
         pos = torch.bmm(w, codes)  # (N, 4, F)
         neg = torch.zeros_like(pos)

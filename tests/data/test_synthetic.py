@@ -147,6 +147,15 @@ def test_errors(tmp_path):
         generate_scene(0, height=100, width=100)
     with pytest.raises(ConfigError, match="n_objects must be 1, 2 or 3"):
         generate_scene(0, n_objects=4)
+    # a bad seed is named, and nothing is written for it
+    with pytest.raises(ConfigError, match="seed must be an integer >= 0"):
+        write_synthetic_dataset(tmp_path / "neg", 2, seed=-1)
+    assert not (tmp_path / "neg").exists()
+    with pytest.raises(ConfigError, match="family_seed must be an integer >= 0"):
+        generate_scene(0, family_seed=-3)
+    with pytest.raises(ConfigError, match="seed must be an integer >= 0"):
+        generate_scene([1, -2])
+    generate_scene([1, 2], height=240, width=320)  # a sequence seed, as write_synthetic_dataset passes
 
 
 def test_writing_over_another_dataset_is_refused(tmp_path):

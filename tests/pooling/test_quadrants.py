@@ -78,3 +78,20 @@ def test_polarity_pool_equals_split_then_pool():
     assert not torch.allclose(polarity_quadrant_pool(codes, w, valid, nonnegative=True), quadrant_sum_pool(split, w, valid))
     with pytest.raises(ShapeError, match="codes must be"):
         QuadrantSumPool(24, 6).forward_split(codes[:, :100], None)
+
+
+def test_an_invalid_patch_code_never_reaches_the_sums_even_nan():
+    from dlsr_torch.pooling.quadrants import polarity_quadrant_pool, quadrant_sum_pool, quadrant_weights
+
+    w = quadrant_weights(24, 6)
+    g = torch.Generator().manual_seed(0)
+    codes = torch.randn(2, w.shape[1], 5, generator=g, dtype=torch.float64)
+    valid = torch.ones(2, w.shape[1], dtype=torch.bool)
+    valid[0, 7] = False
+    clean = codes.clone()
+    clean[0, 7] = 0.0
+    codes[0, 7] = float("nan")  # what a coder could leave in a patch it had nothing to code in
+    for pool in (quadrant_sum_pool, polarity_quadrant_pool):
+        got = pool(codes, w, valid)
+        assert torch.isfinite(got).all()
+        torch.testing.assert_close(got, pool(clean, w, valid))
