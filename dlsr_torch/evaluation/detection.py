@@ -210,6 +210,15 @@ def evaluate_detection(
     return out
 
 
+def _fast_options() -> set[str]:
+    """The keyword arguments :class:`~dlsr_torch.detection.fast.FastDetector` takes."""
+    import inspect
+
+    from dlsr_torch.detection.fast import FastDetector
+
+    return set(inspect.signature(FastDetector.__init__).parameters) - {"self", "model"}
+
+
 def fit_detection_model(
     dataset,
     config: PipelineConfig,
@@ -277,7 +286,9 @@ def fit_detection_model(
         train_samples = Subset(dataset, [int(i) for i in train_indices])
         for source, per_image in (("random", hard_negatives), ("detector", detector_negatives)):
             if per_image:
-                det_kw = {k: v for k, v in kwargs.items() if k != "top_k"}
+                # the mining detector is the fast one whatever the test detector: the exact
+                # detector's own options (chunk_size, share_crops, progress, crop_size) stay out
+                det_kw = {k: v for k, v in kwargs.items() if k != "top_k" and k in _fast_options()}
                 random_cascade = {}
                 if cascade and source == "detector":
                     det_kw.update(cascade)

@@ -304,3 +304,17 @@ def test_detection_cv_refuses_a_bad_size_prior_before_any_work(tiny_dataset, wei
     monkeypatch.setattr(recognition, "crops_of_dataset", lambda *a, **k: pytest.fail("crops were cut before the check"))
     with pytest.raises(ConfigError, match="size_prior must be a finite weight >= 0"):
         detection_cross_validation(tiny_dataset, TINY, n_folds=2, progress=False, size_prior=weight, detector_kwargs=COARSE)
+
+
+def test_mining_for_the_exact_detector_passes_the_fast_detector_its_own_options(tiny_dataset):
+    """The mining detector is the fast one: an exact-only option in detector_kwargs (share_crops,
+    chunk_size) stays with the test detector instead of failing the mining's FastDetector."""
+    from dlsr_torch.evaluation.detection import fit_detection_model
+    from dlsr_torch.evaluation.recognition import crops_of_dataset
+
+    idx = [0, 1, 2]
+    data = crops_of_dataset(tiny_dataset, size=TINY.crop_size, progress=False).subset(idx)
+    kw = {**COARSE, "share_crops": True, "chunk_size": 512}
+    model, out, mined = fit_detection_model(tiny_dataset, TINY, data, idx, detector_kwargs=kw, detector_negatives=2)
+    assert mined["detector"]["source"] == "detector" and mined["detector"]["rounds"] == 1 and sum(mined["detector"]["mined"]) > 0
+    assert out["share_crops"] is True and out["chunk_size"] == 512  # the test detector still gets them
