@@ -229,7 +229,8 @@ class FastDetector(nn.Module):
             :meth:`~dlsr_torch.detection.scorer.QuadrantScoreNet.score_positions`): on CPUs with
             AMX about 3x the float32 rate, window sums within ~1e-3 of the float64 ones (2.7e-4
             and 8e-4 measured on K = 32 Cornell models without and with ``patch_norm``; the
-            products' bfloat16 output rounding is most of it; float32: ~1e-7); ``"bf16"``: float32 in and out with bfloat16
+            products' bfloat16 output rounding is most of it; float32: ~1e-7); ``"bf16"``:
+            float32 in and out with bfloat16
             products (oneDNN's float32 math mode): scores move by up to ~5 % of the largest,
             because the whitened filters' large weights cancel and their rounding does not;
             ``"mixed"``: for KMT, the correlations in float32 and the whitened patch (only its
