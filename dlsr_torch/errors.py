@@ -7,6 +7,7 @@ Inner kernels do not re-check: the public function that calls them checks once.
 from __future__ import annotations
 
 import math
+import numbers
 import os
 from typing import Any, Sequence
 
@@ -102,10 +103,13 @@ def check_config_number(name: str, v: Any, *, positive: bool = True) -> None:
         raise ConfigError(f"{name} must be a finite number {'> 0' if positive else '>= 0'}, got {v!r}")
 
 
-def check_seed(v: Any) -> None:
-    """Raise a ConfigError unless ``v`` is an integer seed in ``[0, 2**63)``."""
-    if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v < 2**63:
-        raise ConfigError(f"seed must be an integer >= 0, got {v!r}")
+def check_seed(v: Any, name: str = "seed", *, sequence: bool = False) -> None:
+    """Raise a ConfigError naming ``name`` unless ``v`` is an integer seed in ``[0, 2**63)``
+    (NumPy integers included), or with ``sequence`` a non-empty list or tuple of them (what
+    ``numpy.random.default_rng`` also takes)."""
+    items = list(v) if sequence and isinstance(v, (list, tuple)) else [v]
+    if not items or any(isinstance(x, bool) or not isinstance(x, numbers.Integral) or not 0 <= x < 2**63 for x in items):
+        raise ConfigError(f"{name} must be an integer >= 0{' (or a sequence of them)' if sequence else ''}, got {v!r}")
 
 
 def check_shape(x: torch.Tensor, name: str, shape: Sequence[int | str | None]) -> None:

@@ -51,7 +51,7 @@ from dlsr_torch.data.images import write_depth_tiff, write_rgb
 from dlsr_torch.data.mapping import write_object_mapping
 from dlsr_torch.data.pcd import write_pcd
 from dlsr_torch.data.rectangles_io import write_rectangles
-from dlsr_torch.errors import ConfigError
+from dlsr_torch.errors import ConfigError, check_seed
 from dlsr_torch.geometry.formats import centre_to_corners
 
 __all__ = [
@@ -136,14 +136,6 @@ def _random_spec(rng: np.random.Generator, shape: str | None = None) -> ObjectSp
     )
 
 
-def _check_seed(value, name: str) -> None:
-    """A seed numpy's ``default_rng`` takes: an integer >= 0, or a sequence of them (named in the
-    ConfigError, where numpy's own error would not say which argument was wrong)."""
-    items = list(value) if isinstance(value, (list, tuple)) else [value]
-    if not items or any(isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0 for v in items):
-        raise ConfigError(f"{name} must be an integer >= 0 (or a sequence of them), got {value!r}")
-
-
 def synthetic_object(object_id: int, family_seed: int = 0) -> ObjectSpec:
     """The object with id ``object_id``: a deterministic function of ``(family_seed, object_id)``.
 
@@ -151,7 +143,7 @@ def synthetic_object(object_id: int, family_seed: int = 0) -> ObjectSpec:
     """
     if object_id < 0:
         raise ConfigError(f"object_id must be >= 0, got {object_id}")
-    _check_seed(family_seed, "family_seed")
+    check_seed(family_seed, "family_seed")  # named, where numpy's own error would not say which argument
     rng = np.random.default_rng([int(family_seed), int(object_id), 0x0B])
     return _random_spec(rng, SHAPES[object_id % len(SHAPES)])
 
@@ -352,8 +344,8 @@ def generate_scene(
         raise ConfigError(f"synthetic scenes need at least 240x320 pixels, got {height}x{width}")
     if n_objects is not None and not 1 <= n_objects <= 3:
         raise ConfigError(f"n_objects must be 1, 2 or 3, got {n_objects}")
-    _check_seed(seed, "seed")
-    _check_seed(family_seed, "family_seed")
+    check_seed(seed, "seed", sequence=True)
+    check_seed(family_seed, "family_seed")
     rng = np.random.default_rng(seed)
     if object_id is None:
         object_id = int(rng.integers(1000))
@@ -593,7 +585,7 @@ def write_synthetic_dataset(
     """
     if depth_format not in ("tiff", "pcd", "both"):
         raise ConfigError(f"depth_format must be 'tiff', 'pcd' or 'both', got {depth_format!r}")
-    _check_seed(seed, "seed")  # before the folder is made
+    check_seed(seed)  # before the folder is made
     ids = synthetic_image_ids(n_images)
     if n_objects is None:
         n_objects = max(min(n_images, 5), n_images // 4)

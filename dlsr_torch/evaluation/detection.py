@@ -288,7 +288,8 @@ def fit_detection_model(
             if per_image:
                 # the mining detector is the fast one whatever the test detector: the exact
                 # detector's own options (chunk_size, share_crops, progress, crop_size) stay out
-                det_kw = {k: v for k, v in kwargs.items() if k != "top_k" and k in _fast_options()}
+                fast_options = _fast_options()
+                det_kw = {k: v for k, v in kwargs.items() if k != "top_k" and k in fast_options}
                 random_cascade = {}
                 if cascade and source == "detector":
                     det_kw.update(cascade)

@@ -164,14 +164,11 @@ def save_png(path: str | os.PathLike, picture: np.ndarray) -> Path:
         arr = np.repeat(arr[..., None], 3, axis=2)
     if arr.ndim != 3 or arr.shape[2] != 3:
         raise ShapeError(f"picture must be (H, W, 3) RGB or (H, W) gray, got shape {arr.shape}")
+    from dlsr_torch.data.images import _imwrite
+
     arr = np.ascontiguousarray(to_uint8(arr))
     path.parent.mkdir(parents=True, exist_ok=True)
-    try:
-        ok = cv2.imwrite(str(path), cv2.cvtColor(arr, cv2.COLOR_RGB2BGR))
-    except cv2.error as exc:
-        raise DataFormatError(f"OpenCV could not write the PNG ({str(exc).strip().splitlines()[-1]})", path) from None
-    if not ok:
-        raise DataFormatError("could not write the PNG (is the folder writable?)", path)
+    _imwrite(path, cv2.cvtColor(arr, cv2.COLOR_RGB2BGR), "PNG")
     return path
 
 
