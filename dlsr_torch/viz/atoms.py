@@ -50,6 +50,23 @@ def _atoms_array(dictionary: torch.Tensor | np.ndarray, n_channels: int, patch_s
     return d.reshape(d.shape[0], n_channels, patch_size, patch_size)
 
 
+def _modality_channels(modality: str, n_channels: int, channel_names: Sequence[str] | None, whose: str) -> list[int]:
+    """The channel indices of ``modality`` among ``channel_names`` (default
+    :data:`dlsr_torch.channels.CHANNEL_NAMES`); ConfigErrors for an unknown modality, a name
+    count other than ``n_channels``, or missing channels (``whose`` names the owner in them)."""
+    from dlsr_torch.channels import CHANNEL_NAMES
+
+    if modality not in MODALITIES:
+        raise ConfigError(f"modality must be one of {', '.join(MODALITIES)}, got {modality!r}")
+    names = tuple(CHANNEL_NAMES if channel_names is None else channel_names)
+    if len(names) != n_channels:
+        raise ConfigError(f"channel_names has {len(names)} names but n_channels is {n_channels}")
+    missing = [ch for ch in MODALITIES[modality] if ch not in names]
+    if missing:
+        raise ConfigError(f"modality {modality!r} needs channels {MODALITIES[modality]}, {whose} channels {names} lack {missing}")
+    return [names.index(ch) for ch in MODALITIES[modality]]
+
+
 def atom_tiles(
     dictionary: torch.Tensor | np.ndarray,
     modality: str,
@@ -72,18 +89,9 @@ def atom_tiles(
     Returns:
         ``(K, p, p)`` for gray and depth, ``(K, p, p, 3)`` for RGB and normals; float64 in [0, 1].
     """
-    from dlsr_torch.channels import CHANNEL_NAMES
-
-    if modality not in MODALITIES:
-        raise ConfigError(f"modality must be one of {', '.join(MODALITIES)}, got {modality!r}")
-    names = tuple(CHANNEL_NAMES if channel_names is None else channel_names)
-    if len(names) != n_channels:
-        raise ConfigError(f"channel_names has {len(names)} names but n_channels is {n_channels}")
-    missing = [c for c in MODALITIES[modality] if c not in names]
-    if missing:
-        raise ConfigError(f"modality {modality!r} needs channels {MODALITIES[modality]}, the dictionary's channels {names} lack {missing}")
+    index = _modality_channels(modality, n_channels, channel_names, "the dictionary's")
     atoms = _atoms_array(dictionary, n_channels, patch_size)
-    picked = atoms[:, [names.index(c) for c in MODALITIES[modality]]]  # (K, c, p, p)
+    picked = atoms[:, index]  # (K, c, p, p)
     tiles = picked[:, 0] if picked.shape[1] == 1 else picked.transpose(0, 2, 3, 1)
     return contrast_normalize(tiles, mode=mode)
 
@@ -143,7 +151,6 @@ def crop_mosaics(
     Returns:
         ``{modality: (H, W, 3) float64 in [0, 1]}``.
     """
-    from dlsr_torch.channels import CHANNEL_NAMES
     from dlsr_torch.viz.draw import MISSING_DEPTH_COLOUR
 
     c = crops.detach().cpu().double().numpy() if isinstance(crops, torch.Tensor) else np.asarray(crops, dtype=np.float64)
@@ -152,17 +159,9 @@ def crop_mosaics(
         raise ShapeError(f"crops must be (N, {n_channels}, S, S) with N >= 1, got shape {c.shape}")
     if m.dtype != np.bool_ or m.shape != (c.shape[0], c.shape[2], c.shape[3]):
         raise ShapeError(f"crop_mask must be bool {(c.shape[0], c.shape[2], c.shape[3])}, got {m.dtype} {m.shape}")
-    names = tuple(CHANNEL_NAMES if channel_names is None else channel_names)
-    if len(names) != n_channels:
-        raise ConfigError(f"channel_names has {len(names)} names but n_channels is {n_channels}")
     out = {}
     for mod in modalities:
-        if mod not in MODALITIES:
-            raise ConfigError(f"modality must be one of {', '.join(MODALITIES)}, got {mod!r}")
-        lacking = [ch for ch in MODALITIES[mod] if ch not in names]
-        if lacking:
-            raise ConfigError(f"modality {mod!r} needs channels {MODALITIES[mod]}, the crops' channels {names} lack {lacking}")
-        picked = c[:, [names.index(ch) for ch in MODALITIES[mod]]].transpose(0, 2, 3, 1)  # (N, S, S, c)
+        picked = c[:, _modality_channels(mod, n_channels, channel_names, "the crops'")].transpose(0, 2, 3, 1)  # (N, S, S, c)
         tiles = contrast_normalize(picked, valid=m)
         tiles = np.repeat(tiles, 3, axis=3) if tiles.shape[3] == 1 else tiles
         tiles[~m] = np.asarray(MISSING_DEPTH_COLOUR, dtype=np.float64) / 255.0

@@ -70,6 +70,13 @@ def grid_columns(n: int, aspect: float = 1.0) -> int:
     return max(1, min(n, math.ceil(math.sqrt(n * aspect))))
 
 
+def _check_columns(n_cols) -> int:
+    """``n_cols`` as an int, or a ConfigError unless it is a positive integer (NumPy's included)."""
+    if isinstance(n_cols, (bool, np.bool_)) or not isinstance(n_cols, numbers.Integral) or n_cols < 1:
+        raise ConfigError(f"n_cols must be a positive integer, got {n_cols!r}")
+    return int(n_cols)
+
+
 def tile_grid(
     tiles: np.ndarray,
     n_cols: int | None = None,
@@ -100,9 +107,7 @@ def tile_grid(
             raise ConfigError(f"{name} must be an integer >= {lo}, got {v!r}")
     n, h, w = tiles.shape[:3]
     n_cols = grid_columns(n) if n_cols is None else n_cols
-    if isinstance(n_cols, (bool, np.bool_)) or not isinstance(n_cols, numbers.Integral) or n_cols < 1:
-        raise ConfigError(f"n_cols must be a positive integer, got {n_cols!r}")
-    n_cols = int(n_cols)
+    n_cols = _check_columns(n_cols)
     n_rows = math.ceil(n / n_cols)
     colour = tiles.shape[3:]
     out = np.full((n_rows * (h + pad) + pad, n_cols * (w + pad) + pad, *colour), pad_value, dtype=np.float64)
@@ -164,9 +169,7 @@ def side_by_side(
         raise ShapeError(f"titles has {len(titles)} entries but there are {len(pictures)} pictures")
     cells = [titled(p, t) if titles is not None else _as_uint8_rgb(p) for p, t in zip(pictures, titles or [None] * len(pictures))]
     n_cols = len(cells) if n_cols is None else n_cols
-    if isinstance(n_cols, (bool, np.bool_)) or not isinstance(n_cols, numbers.Integral) or n_cols < 1:
-        raise ConfigError(f"n_cols must be a positive integer, got {n_cols!r}")
-    n_cols = int(n_cols)
+    n_cols = _check_columns(n_cols)
     n_rows = math.ceil(len(cells) / n_cols)
     heights = [max(c.shape[0] for c in cells[r * n_cols : (r + 1) * n_cols]) for r in range(n_rows)]
     widths = [max(c.shape[1] for c in cells[k::n_cols]) for k in range(min(n_cols, len(cells)))]
