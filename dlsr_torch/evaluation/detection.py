@@ -18,7 +18,6 @@ result of an uninterrupted one.
 from __future__ import annotations
 
 import json
-import math
 import os
 import statistics
 import time
@@ -29,7 +28,7 @@ import torch
 from torch.utils.data import Subset
 
 from dlsr_torch.evaluation._checkpoint import data_fingerprint, fold_bar, pending_folds, resume_folds, write_checkpoint
-from dlsr_torch.errors import ConfigError
+from dlsr_torch.errors import ConfigError, check_config_number
 from dlsr_torch.pipeline import GraspRecognizer, PipelineConfig
 
 __all__ = ["detection_success", "make_detector", "detection_ranking", "evaluate_detection", "fit_detection_model", "detection_cross_validation", "DETECTORS"]
@@ -100,7 +99,7 @@ def detection_ranking(dataset, train_indices: Sequence[int], *, sizes: Sequence[
 
     consensus = DEFAULT_CONSENSUS_TOP if consensus is None else consensus
     check_consensus(consensus, 1.0)
-    _check_size_prior(size_prior)
+    check_config_number("size_prior", size_prior, positive=False)
     out: dict[str, Any] = {}
     if size_prior:
         from dlsr_torch.detection.prior import SizePrior
@@ -109,11 +108,6 @@ def detection_ranking(dataset, train_indices: Sequence[int], *, sizes: Sequence[
     if consensus:
         out["consensus"] = int(consensus)
     return out
-
-
-def _check_size_prior(size_prior) -> None:
-    if isinstance(size_prior, bool) or not isinstance(size_prior, (int, float)) or not 0 <= size_prior < math.inf:
-        raise ConfigError(f"size_prior must be a finite weight >= 0, got {size_prior!r}")
 
 
 def evaluate_detection(
@@ -396,7 +390,7 @@ def detection_cross_validation(
     from dlsr_torch.detection.consensus import check_consensus
 
     check_consensus(consensus, consensus_temperature)
-    _check_size_prior(size_prior)  # before any crop is cut, not when the first fold ranks
+    check_config_number("size_prior", size_prior, positive=False)  # before any crop is cut, not when the first fold ranks
     if isinstance(proposals, bool) or not isinstance(proposals, int) or proposals < 0:
         raise ConfigError(f"proposals must be an integer >= 0, got {proposals!r}")
     if proposals and consensus > proposals:

@@ -27,13 +27,11 @@ Symbols: C = 8 channels, K1, K2 atoms per layer, V view side.
 
 from __future__ import annotations
 
-import math
-
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from dlsr_torch.errors import ConfigError, ShapeError
+from dlsr_torch.errors import ConfigError, ShapeError, check_config_number
 
 __all__ = ["GraspNet", "threshold_crelu"]
 
@@ -61,9 +59,8 @@ class GraspNet(nn.Module):
         for name, v in (("k1", k1), ("k2", k2), ("head_channels", head_channels), ("n_channels", n_channels)):
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ConfigError(f"{name} must be a positive integer, got {v!r}")
-        for name, v in (("tau1", tau1), ("tau2", tau2)):
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v < math.inf:
-                raise ConfigError(f"{name} must be a finite number >= 0, got {v!r}")
+        check_config_number("tau1", tau1, positive=False)
+        check_config_number("tau2", tau2, positive=False)
         self.k1, self.k2, self.n_channels = k1, k2, n_channels
         self.tau1, self.tau2 = float(tau1), float(tau2)
         self.conv1 = nn.Conv2d(n_channels, k1, 6)

@@ -302,7 +302,7 @@ def test_detection_cv_refuses_a_bad_size_prior_before_any_work(tiny_dataset, wei
     from dlsr_torch.evaluation import recognition
 
     monkeypatch.setattr(recognition, "crops_of_dataset", lambda *a, **k: pytest.fail("crops were cut before the check"))
-    with pytest.raises(ConfigError, match="size_prior must be a finite weight >= 0"):
+    with pytest.raises(ConfigError, match="size_prior must be a finite number >= 0"):
         detection_cross_validation(tiny_dataset, TINY, n_folds=2, progress=False, size_prior=weight, detector_kwargs=COARSE)
 
 
