@@ -381,7 +381,9 @@ def _lars_chunk(
         # Only inactive correlations are read again (active ones are lambda s by construction).
         c.addcmul_(a, gamma.unsqueeze(1), value=-1.0)
         lam.sub_(gamma)
-        st["iters"] += 1
+        # the budget counts path events (joins and leaves), not the cuts at the alphas: a path
+        # over many alphas would otherwise run out early and keep codes of a larger lambda
+        st["iters"] += (is_join | is_drop).long()
         if bool(reached.any()):
             # The path reached the next alpha: cut it there exactly and record the codes; the
             # sample goes on towards the next alpha (no event happened, the direction stays).

@@ -269,6 +269,21 @@ def test_path_through_chunks_and_max_iter(monkeypatch):
     assert torch.isfinite(short).all() and (short[0] != 0).sum(dim=1).max() <= 2
 
 
+def test_path_budget_counts_events_not_alphas():
+    """``max_iter`` (default 4 K + 10 = 30 here) bounds the path's joins and leaves; the cuts at
+    40 alphas are not events. Counting them ran the budget out at a larger lambda (codes off by
+    ~1 at the smallest alpha, with a max_iter warning that a single run does not give)."""
+    import warnings
+
+    x, d = standardized(20, 8, 25, torch.float64), unit_dictionary(5, 8, 26, torch.float64)
+    alphas = torch.linspace(0.01, 1.0, 40).tolist()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", NumericalWarning)
+        path = lasso_lars_path(x, d, alphas)
+    for a, codes in zip(alphas[:3], path[:3]):
+        torch.testing.assert_close(codes, lasso_lars(x, d, a), atol=1e-8, rtol=0)
+
+
 def test_path_errors():
     x, d = standardized(5, 12, 0), unit_dictionary(20, 12, 1)
     with pytest.raises(ConfigError, match="distinct"):
