@@ -103,6 +103,14 @@ def check_config_number(name: str, v: Any, *, positive: bool = True) -> None:
         raise ConfigError(f"{name} must be a finite number {'> 0' if positive else '>= 0'}, got {v!r}")
 
 
+def check_finite(t: torch.Tensor, name: str, hint: str = "") -> None:
+    """Raise a ValueError naming ``name`` and counting its NaN / inf entries when it has any (one
+    reduction when it has none). ``hint``: what to do instead, appended to the message."""
+    if t.numel() and not bool(torch.isfinite(t).all()):
+        bad = int((~torch.isfinite(t)).sum())
+        raise ValueError(f"{name} has {bad} NaN/inf entries of {t.numel()}" + (f"; {hint}" if hint else ""))
+
+
 def check_seed(v: Any, name: str = "seed", *, sequence: bool = False) -> None:
     """Raise a ConfigError naming ``name`` unless ``v`` is an integer seed in ``[0, 2**63)``
     (NumPy integers included), or with ``sequence`` a non-empty list or tuple of them (what

@@ -16,7 +16,7 @@ from typing import Callable, Iterable, Iterator
 import torch
 
 from dlsr_torch.dictionaries import _distributed as ddp
-from dlsr_torch.errors import ConfigError, NotFittedError, NumericalWarning, ShapeError, check_float
+from dlsr_torch.errors import ConfigError, NotFittedError, NumericalWarning, ShapeError, check_finite, check_float
 from dlsr_torch.patches.standardize import FittedModule
 
 __all__ = ["DictionaryLearner", "normalize_rows", "index_keys", "BottomK", "TopK", "as_batches"]
@@ -180,6 +180,8 @@ class DictionaryLearner(FittedModule):
             raise ShapeError(f"{name} has P={x.shape[1]} features but the learner was fitted with P={p}")
         if x.shape[0] == 0:
             raise ShapeError(f"{name} is empty (0 rows); pass at least one patch")
+        # a NaN patch would turn atoms it touches into NaN (k-means centroids, ODL's statistics)
+        check_finite(x, name, "learn from fully valid patches only (those whose mask is all True)")
         return x
 
     def _check_fitted(self) -> None:

@@ -18,7 +18,8 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 
-from dlsr_torch.errors import ConfigError, DTypeError, NotFittedError, ShapeError, check_config_number, check_float, check_same_device, check_shape
+from dlsr_torch.errors import (ConfigError, DTypeError, NotFittedError, ShapeError, check_config_number, check_finite, check_float,
+                               check_same_device, check_shape)
 
 __all__ = ["ChannelStandardizer", "PATCH_NORMS", "standardize", "channel_sums", "normalize_patches", "standardized_crop_patches"]
 
@@ -40,6 +41,16 @@ class FittedModule(torch.nn.Module):
                 self._buffers[name] = torch.empty_like(state_dict[key], device=buf.device)
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
         self._dirty = False
+
+    def _save_to_state_dict(self, destination: dict[str, Any], prefix: str, keep_vars: bool) -> None:
+        # statistics are finalized lazily: a module streamed with partial_fit and saved before its
+        # first transform would save stale ones, and its loaded copy (not dirty) would use them
+        if getattr(self, "_dirty", False):
+            try:
+                self.finalize()
+            except NotFittedError:  # nothing valid seen yet: saved as is, and not fitted when loaded
+                pass
+        super()._save_to_state_dict(destination, prefix, keep_vars)
 
 
 def _check_patches(x: torch.Tensor, name: str, n_features: int | None) -> None:
@@ -290,6 +301,9 @@ class ChannelStandardizer(FittedModule):
         check_float(("x", x))
         _check_mask(mask, x)
         count, s, ss = channel_sums(x, mask, self.n_channels)
+        if not bool(torch.isfinite(ss).all()):  # a NaN / inf valid entry (invalid ones may hold anything)
+            check_finite(x if mask is None else x[mask], "x (its valid entries)", "mark missing values False in mask")
+            raise ValueError("x's valid entries are too large: their squares overflow the channel sums")
         dev = self.count_.device
         self.count_ += count.to(dev)
         self.sum_ += s.to(dev)

@@ -22,7 +22,7 @@ import torch
 
 from dlsr_torch._threads import single_threaded
 
-from dlsr_torch.errors import ConfigError, NotFittedError, check_float
+from dlsr_torch.errors import ConfigError, NotFittedError, check_finite, check_float
 from dlsr_torch.patches.standardize import FittedModule, _check_mask, _check_patches
 
 __all__ = ["ZCAWhitening", "zca_whiten", "zca_matrices"]
@@ -137,6 +137,7 @@ class ZCAWhitening(FittedModule):
         v = x.reshape(-1, x.shape[-1])
         if mask is not None:
             v = v[mask.reshape(v.shape).all(dim=1)]
+        check_finite(v, "x (its fully valid patches)", "mark missing values False in mask")
         v = v.double().to(self.count_.device)
         p = x.shape[-1]
         if self.sum_.numel() == 0:

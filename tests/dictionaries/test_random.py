@@ -64,3 +64,13 @@ def test_errors():
         RandomPatches(10).fit(torch.randn(5, 3))
     with pytest.raises(ConfigError, match="batch_size"):
         RandomPatches(10, batch_size=0)
+
+
+@pytest.mark.parametrize("name", sorted(LEARNERS))
+def test_nan_or_inf_patches_are_refused(name):
+    """One NaN in 2400 entries turned k-means centroids and RP atoms into NaN silently."""
+    x = torch.randn(200, 12, generator=torch.Generator().manual_seed(0))
+    x[5, 3] = float("nan")
+    x[9, 0] = float("-inf")
+    with pytest.raises(ValueError, match="X has 2 NaN/inf entries"):
+        make_learner(name, n_components=6).fit(x)

@@ -198,3 +198,28 @@ def test_transform_crops_errors():
         st.transform_crops(crops.long(), mask)
     with pytest.raises(NotFittedError):
         ChannelStandardizer(3, 3).transform_crops(crops, mask)
+
+
+def test_nan_in_valid_entries_is_refused_and_under_the_mask_ignored():
+    """A NaN or inf among the valid entries made a NaN mean and reset the std to 1 silently; it
+    is refused, naming how many. Invalid entries may hold anything."""
+    x, mask = _data()
+    x[3, 5] = float("nan")
+    x[7, 2] = float("inf")
+    with pytest.raises(ValueError, match=r"x \(its valid entries\) has 2 NaN/inf entries"):
+        ChannelStandardizer(3, 2).fit(x)
+    mask[3, 5] = mask[7, 2] = False
+    st = ChannelStandardizer(3, 2).fit(x, mask)
+    assert torch.isfinite(st.mean_).all() and torch.isfinite(st.std_).all()
+
+
+def test_streamed_statistics_survive_a_state_dict_round_trip():
+    """After partial_fit and before any transform the statistics are not finalized yet; the
+    state_dict finalizes them, so a loaded copy transforms as the original (it held mean 0 and
+    std 1: a transform mean of 2.6 for data centred by the original)."""
+    x, mask = _data()
+    st = ChannelStandardizer(3, 2).partial_fit(x[:100], mask[:100]).partial_fit(x[100:], mask[100:])
+    st2 = ChannelStandardizer(3, 2)
+    st2.load_state_dict(st.state_dict())
+    torch.testing.assert_close(st2.transform(x, mask), st.transform(x, mask))
+    torch.testing.assert_close(st2.mean_, ChannelStandardizer(3, 2).fit(x, mask).mean_)

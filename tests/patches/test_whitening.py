@@ -91,3 +91,19 @@ def test_eps_zero_on_singular_patches_is_refused_not_infinite():
     full = torch.randn(500, 6, generator=g, dtype=torch.float64)  # full rank: eps = 0 is plain ZCA
     y = ZCAWhitening(eps=0.0).fit(full).transform(full)
     torch.testing.assert_close(torch.cov(y.T, correction=0), torch.eye(6, dtype=torch.float64), atol=1e-10, rtol=0)
+
+
+def test_nan_patches_refused_masked_ones_ignored_and_streamed_state_saved():
+    """A NaN in a fully valid patch made linalg.eigh fail on an "ill-conditioned" matrix, not
+    naming the NaN; a masked one is left out. A streamed whitening saved before its first
+    transform (its matrices not yet computed) loads fitted."""
+    x = _correlated()
+    x[4, 1] = float("nan")
+    with pytest.raises(ValueError, match=r"fully valid patches\) has 1 NaN/inf"):
+        ZCAWhitening().fit(x)
+    mask = torch.ones_like(x, dtype=torch.bool)
+    mask[4, 1] = False
+    stream = ZCAWhitening().partial_fit(x, mask)
+    fresh = ZCAWhitening()
+    fresh.load_state_dict(stream.state_dict())
+    torch.testing.assert_close(fresh.transform(x[5:]), ZCAWhitening().fit(x[mask.all(1)]).transform(x[5:]))
