@@ -59,8 +59,9 @@ def masked_omp(
     Per sample: ``min_w ‖m_n ⊙ (x_n − w D)‖²`` s.t. ``‖w‖₀ ≤ γ``, equal to OMP of ``x_n[m_n]``
     against ``D[:, m_n]`` with the atoms not renormalised (see the module docstring for why).
     Values of ``x`` under ``mask == False`` are ignored (they may be anything finite or not).
-    A sample with fewer observed entries than γ stops early on dependent atoms (counted in a
-    :class:`NumericalWarning`); a fully masked sample gets a zero code.
+    A sample with fewer observed entries than γ stops once its observed entries are fitted
+    exactly (its residual correlations vanish: no warning), with fewer than γ atoms; a fully
+    masked sample gets a zero code.
 
     Args:
         x: ``(N, P)`` patches, float32 or float64.

@@ -79,7 +79,8 @@ def _omp_kernel(
     n = alpha.shape[0]
     eps = torch.finfo(alpha.dtype).eps
     alpha = alpha.clone()
-    # A sample whose largest residual correlation fell to eps (relative to its first one) is
+    # A sample whose largest residual correlation fell to sqrt(eps) of its first one (squares
+    # are compared: |a_k|² <= eps |a_0|²; 3.4e-4 in float32, 1.5e-8 in float64) is
     # represented exactly; picking another atom would only fit round-off (scikit-learn stops on
     # the same condition, in absolute terms). The residual correlations of the chosen atoms are
     # zero up to round-off (the residual is orthogonal to them), so they are never picked again
