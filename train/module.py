@@ -173,6 +173,12 @@ class DLSRRecognitionModule(pl.LightningModule):
             raise ConfigError(
                 f"data.crop_size ({dm.crop_size}) differs from model.crop_size ({self.config.crop_size}); set both to the same S"
             )
+        # the data make the training crops, the model records how in model.json: they must agree
+        # (the CLI links them; the Python API does not)
+        for name in ("random_negatives", "rotated_negatives", "augment"):
+            if dm is not None and hasattr(dm, name) and getattr(dm, name) != getattr(self.config, name):
+                raise ConfigError(f"data.{name} ({getattr(dm, name)!r}) differs from model.{name} ({getattr(self.config, name)!r}); "
+                                  "set both to the same value (the saved model records the model's)")
 
     def on_train_epoch_start(self) -> None:
         phase = self.phase()
@@ -301,8 +307,10 @@ class DLSRRecognitionModule(pl.LightningModule):
 
     # -- validation ------------------------------------------------------------------------------
     def on_validation_epoch_start(self) -> None:
-        # Lightning validates after the last training batch but before on_train_epoch_end.
-        if self.trainer.state.fn == "fit" and self.phase() == "svm":
+        # Lightning validates after the last training batch but before on_train_epoch_end. A
+        # validation inside the SVM epoch (val_check_interval < 1) comes before all its features
+        # are in: the SVM is fitted at the last batch only, and validated from then on.
+        if self.trainer.state.fn == "fit" and self.phase() == "svm" and self.trainer.is_last_batch:
             self._fit_svm()
 
     def validation_step(self, batch: tuple[torch.Tensor, ...], batch_idx: int) -> None:

@@ -171,6 +171,35 @@ def test_crop_size_must_match_the_data(tiny_data, tmp_path):
         trainer.fit(tiny_model(crop_size=24), datamodule=tiny_data)
 
 
+@pytest.mark.parametrize("name, value", [("random_negatives", 5), ("rotated_negatives", 2), ("augment", ["turn"])])
+def test_negatives_and_augment_must_match_the_data(tiny_data, tmp_path, name, value):
+    """The data module makes the training crops and the saved model records the model's
+    options: a model told of negatives or copies the data never made is refused."""
+    trainer = make_trainer(tmp_path, 4)
+    with pytest.raises(ConfigError, match=rf"data.{name} .* differs from model.{name}"):
+        trainer.fit(tiny_model(**{name: value}), datamodule=tiny_data)
+
+
+def test_validation_inside_the_svm_epoch_waits_for_all_its_features(tiny_data, tmp_path):
+    """With val_check_interval 0.5 Lightning validates halfway through the SVM epoch: the SVM
+    was fitted there on the first half of the crops and refitted on the second half only
+    (coefficients 0.12 off, a logged train accuracy of 1.0 for 0.73). It is fitted once, on
+    every training crop's features."""
+    model = tiny_model()
+    trainer = pl.Trainer(accelerator="cpu", devices=1, max_epochs=4, logger=False, enable_checkpointing=False,
+                         enable_progress_bar=False, enable_model_summary=False, num_sanity_val_steps=0, val_check_interval=0.5)
+    trainer.fit(model, datamodule=tiny_data)
+    crops, mask, labels, _ = tiny_data.train_set.tensors
+    rec = model.recognizer
+    feats = rec.features(crops, mask)
+    import copy
+
+    ref = copy.deepcopy(rec)
+    ref.fit_head(feats, labels.bool())
+    torch.testing.assert_close(rec.svm.coef_, ref.svm.coef_, atol=1e-8, rtol=0)
+    assert model.train_accuracy == pytest.approx(float((rec.predict(crops, mask) == labels).double().mean()))
+
+
 def test_phases_by_epoch():
     m = tiny_model(dictionary_epochs=3)
     assert m.n_epochs == 6
