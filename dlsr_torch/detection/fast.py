@@ -360,6 +360,21 @@ class FastDetector(nn.Module):
             + (f", proposals for {self.model.features.coder.name}" if self.proposals is not None else "")
         )
 
+    def warm_up(self) -> float:
+        """Builds every compiled kernel a detection may run (with ``compile``; :meth:`QuadrantScoreNet.warm_up
+        <dlsr_torch.detection.scorer.QuadrantScoreNet.warm_up>` with this detector's precision
+        and map orientations), so that no detection pays torch.compile's build. One untimed
+        detection is not enough for that: which kernels it runs depends on its image (an image
+        without depth holes in its search region builds neither kind of partly valid patch's).
+        Returns the seconds it took; 0.0 without ``compile`` or off the matmul path (nothing to
+        build)."""
+        if not (self.compile and self._matmul_path()):
+            return 0.0
+        start = time.perf_counter()
+        precision = self.precision if self.dtype == torch.float32 else "float32"
+        self.scorer.warm_up(precision, turned=(False, True) if self.quarter_turns else (False,))
+        return time.perf_counter() - start
+
     def _lattice_samples(self, image, cos, sin, s, r0: int, n_rows: int, c0: int, n_cols: int):
         """Bilinear samples ``(1, C, n_rows, n_cols)`` and validity ``(1, 1, n_rows, n_cols)`` of
         lattice rows ``r0 ..`` and columns ``c0 ..`` of a ``(θ, L)`` map (spacing ``s``), from

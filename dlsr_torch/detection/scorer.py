@@ -47,7 +47,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
-from typing import Any
+from typing import Any, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -266,6 +266,10 @@ def _coder_scores_functional(
     w = (z.mean(dim=1, keepdim=True) - z).clamp_min(0.0)
     return torch.stack([(w * quad_pos[:, q]).sum(dim=1) for q in quads], dim=1)
 
+
+#: the fewest rows a compiled kernel is called with (smaller calls are padded): torch.compile
+#: specializes sizes 0 and 1, so a call with one row would compile a kernel of its own
+_MIN_COMPILED_ROWS = 2
 
 #: set when torch.compile failed here once (no C++ compiler, say): later calls run eager
 _COMPILE_STATE: dict[str, Any] = {}
@@ -1160,9 +1164,17 @@ class QuadrantScoreNet(nn.Module):
         eps = self.patch_eps
 
         def rows_of(b: torch.Tensor, split: bool, kp: torch.Tensor | None) -> torch.Tensor:
+            m = b.shape[0]
+            if compiled and m < _MIN_COMPILED_ROWS:
+                # torch.compile specializes sizes 0 and 1 even with dynamic shapes: a chunk with a
+                # single such patch would build a kernel of its own (seconds, inside a detection)
+                b = torch.cat([b, b[:1].expand(_MIN_COMPILED_ROWS - m)])
+                kp = None if kp is None else torch.cat([kp, kp[:1].expand(_MIN_COMPILED_ROWS - m, -1)])
             if kp is None:
-                return _call("rows", normalized_rows, compiled, xs, vs, b, offsets, inv_var, eps, standardize, split)
-            return _call("rows_kept", normalized_rows, compiled, xs, vs, b, offsets, inv_var, eps, standardize, split, kp)
+                out = _call("rows", normalized_rows, compiled, xs, vs, b, offsets, inv_var, eps, standardize, split)
+            else:
+                out = _call("rows_kept", normalized_rows, compiled, xs, vs, b, offsets, inv_var, eps, standardize, split, kp)
+            return out[:m]
 
         def build(buf: torch.Tensor, base: torch.Tensor, c0: int, n: int, split: bool) -> None:
             lo, hi = torch.searchsorted(todo, torch.tensor([c0, c0 + n], device=todo.device)).tolist()
@@ -1183,6 +1195,55 @@ class QuadrantScoreNet(nn.Module):
             return _call("std_rows", standardized_rows, compiled, rows, inv_var.to(rows.dtype), eps, split)
 
         return rows_of
+
+    @torch.no_grad()
+    def warm_up(self, precision: str = "float32", turned: Sequence[bool] = (False, True)) -> None:
+        """Builds the compiled kernels :meth:`score_positions` may run with ``compiled=True``
+        (:func:`_compiled`: the coder's steps, with and without the rest of KMT's ``‖y‖²``, and
+        for a ``patch_norm`` the rows of fully and partly valid patches, with and without entry
+        masks), on a small synthetic block, so that no later call pays torch.compile's build
+        (seconds each). Which kernels a call runs depends on its data: a detection whose every
+        patch is fully valid builds only some of them, and the next image with a depth hole
+        built the others while it was timed (2026-12-24, 1 thread: 4.5 s).
+
+        The block's channels are drawn around the model's channel means, with the gray channel
+        the BT.601 mix of R, G, B as :func:`dlsr_torch.channels.rgbd_to_channels` makes it (so
+        the matmul's gray fold, :meth:`_gray_folds`, is as on real samples), and a corner of
+        invalid samples: positions with no, some and every sample valid.
+
+        Args:
+            precision: as :meth:`score_positions` will be called with.
+            turned: the ``turned`` values it will be called with.
+        """
+        p, c = self.patch_size, self.n_channels
+        dtype, dev = self.channel_mean.dtype, self.channel_mean.device
+        # not square, and no two sizes alike: torch.compile's first trace would otherwise assume
+        # the equality ("duck sizing") and build again for the first block that breaks it
+        height, width = p + 14, p + 19
+        g = torch.Generator().manual_seed(0)
+        noise = torch.randn(c, height, width, generator=g, dtype=dtype)
+        x = self.channel_mean.cpu()[:, None, None] + self.channel_std.cpu()[:, None, None] * noise  # (C, H, W)
+        if c == 8:
+            w = _GRAY_WEIGHTS
+            x[3] = w[0] * x[0] + w[1] * x[1] + w[2] * x[2]
+        valid = torch.ones(1, 1, height, width, dtype=dtype)
+        valid[..., : p + 1, : p + 1] = 0.0  # a hole: patches with no, some and all samples valid
+        x, valid = x[None].to(dev), valid.to(dev)
+        n_r, n_c = height - p + 1, width - p + 1
+        pos = torch.arange(n_r * n_c, device=dev)
+        rows, cols = pos // n_c, pos % n_c
+        # 300 positions in chunks of 256: a chunk that fills the product buffer and one that
+        # does not (the compiled coder's first trace tells the two apart)
+        chunk = 2 * _ROW_QUANTUM
+        for t in turned:
+            self.score_positions(x, valid, rows, cols, precision=precision, chunk=chunk, compiled=True, turned=bool(t))
+        # a padding band's edge: patches with their first line or last column masked, in runs of
+        # 100 and 200 positions (again one short chunk and one full)
+        masks = torch.ones(2, p, p, dtype=torch.bool, device=dev)
+        masks[0, 0, :] = False
+        masks[1, :, -1] = False
+        self.score_positions(x, valid, rows, cols, precision=precision, chunk=chunk, compiled=True, entry_mask=masks,
+                             mask_index=(pos % 3 != 0).long())
 
     def score_block(self, samples: torch.Tensor, valid: torch.Tensor, *, step: int = 1, precision: str = "float32") -> torch.Tensor:
         """:meth:`forward` for one block through the matmul path, at every ``step``-th position.

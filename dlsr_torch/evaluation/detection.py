@@ -139,9 +139,10 @@ def evaluate_detection(
         detector's ``consensus``, also ``accuracy_score_top1`` and each image's
         ``success_score_top1``: those of the highest-scoring candidate of the same run. An image
         without a grasp rectangle counts as a miss, and a :class:`~dlsr_torch.errors.DataWarning`
-        counts them. With a compiled fast detector, the first image is detected once untimed
-        before the timed pass (torch.compile's one-off build is not a per-image cost), and
-        ``warmup_seconds`` gives that detection's time.
+        counts them. With a compiled fast detector, its kernels are built first
+        (:meth:`~dlsr_torch.detection.fast.FastDetector.warm_up`) and the first image is
+        detected once untimed before the timed pass (torch.compile's one-off build is not a
+        per-image cost), and ``warmup_seconds`` gives the time of both.
     """
     from dlsr_torch.detection.consensus import score_top1_corners
 
@@ -154,9 +155,10 @@ def evaluate_detection(
     det = make_detector(model, detector, **detector_kwargs)
     warmup = None
     if idx and getattr(det, "compile", False):
-        # torch.compile builds the coder on its first call (seconds): one untimed detection of
-        # the first image first, so seconds_per_image is the steady-state time per image
+        # torch.compile builds each kernel on its first call (seconds): every kernel first, then
+        # one untimed detection of the first image, so seconds_per_image is the steady-state time
         t = time.perf_counter()
+        det.warm_up()
         det.detect(dataset[idx[0]])
         warmup = time.perf_counter() - t
     it = idx

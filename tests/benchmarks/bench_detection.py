@@ -6,7 +6,7 @@ images only, with the same random, mined and detector-mined negatives and size p
 ``bench_table2.py``), then on that fold's held-out test images
 
 * seconds per 640x480 image of :class:`FastDetector` (paper grid: stride 10 px, sizes 10..90 px,
-  angles 0..165 deg) over ``--images`` test images, after one untimed warm-up detection, with its GFLOP per image (the conv and coding
+  angles 0..165 deg) over ``--images`` test images, after ``warm_up()`` and one untimed warm-up detection, with its GFLOP per image (the conv and coding
   flops it runs);
 * seconds per image of :class:`ExactDetector` on the first ``--exact-images`` of them (it is slow);
 * the ratio, the machine's matmul GFLOP/s measured in the same run (float32 and bfloat16, the
@@ -62,6 +62,13 @@ def matmul_gflops(k: int, p: int = 288, n: int = 8192, repeats: int = 10, dtype:
     for _ in range(repeats):
         a @ b
     return 2.0 * n * p * k * repeats / (time.perf_counter() - t) / 1e9
+
+
+def _compile_builds() -> int:
+    """Frames torch.compile has built in this process so far (torch._dynamo's counter)."""
+    from torch._dynamo.utils import counters
+
+    return int(counters["frames"]["total"])
 
 
 def _agree(a, b) -> bool:
@@ -149,11 +156,14 @@ def main() -> None:
     ref_s, ref_same, ref_diff = [], [], []
     coarse_s, coarse_ok, coarse_same, coarse_agree = [], [], [], []
     band_s, band_gf, band_ok, band_same, band_agree = [], [], [], [], []
-    # one untimed detection per fast variant first: oneDNN plans a kernel per matmul shape and
-    # torch.compile compiles the coder on first use, once per process, not per image
+    # every compiled kernel first (warm_up), then one untimed detection per fast variant:
+    # oneDNN plans a kernel per matmul shape and torch.compile builds each kernel on first use,
+    # once per process, not per image
     for det in (fast, fast_rescored, fast_coarse, fast_band):
         if det is not None:
+            det.warm_up()
             det.detect(ds[test_ids[0]])
+    builds_before = _compile_builds()
     rows, fast_s, fast_gf, fast_ok, fast_ok_score = [], [], [], [], []
     exact_s, exact_ok, exact_ok_score, agree, agree_score, agree_r, rescored_s = [], [], [], [], [], [], []
     exact_gf, ref_gf = [], []
@@ -213,6 +223,7 @@ def main() -> None:
                 band_agree.append(_agree(det_b.corners[0], ref.corners[0]))
                 row[12] = band_agree[-1]
         rows.append(row)
+    builds_timed = _compile_builds() - builds_before  # the exact detector compiles nothing
     mean_fast = sum(fast_s) / len(fast_s)
     mean_gf = sum(fast_gf) / len(fast_gf)
     top1 = f"consensus over the best {args.consensus}" if args.consensus else "highest score"
@@ -227,7 +238,8 @@ def main() -> None:
         + f"; top-1 by {top1}",
         f"- matmul throughput: float32 (8192, 288) @ (288, {k_out}): **{gflops:.1f} GFLOP/s**; bfloat16 "
         f"(8192, 864) @ (864, {k_out + (-k_out % 32)}), the bf16x3 shape: **{gflops_bf16:.1f} GFLOP/s**",
-        f"- fast detector (precision {fast.precision}, compiled coder {fast.compile}; timed after one untimed warm-up detection): **{mean_fast:.2f} s per image**, {mean_gf:.1f} GFLOP per image "
+        f"- fast detector (precision {fast.precision}, compiled coder {fast.compile}; timed after `warm_up()` and one untimed warm-up detection; "
+        f"torch.compile builds during the timed detections: {builds_timed}): **{mean_fast:.2f} s per image**, {mean_gf:.1f} GFLOP per image "
         f"(= {mean_gf / gflops:.2f} s at the float32 matmul rate"
         + (f"; bf16x3 runs 3x that in bfloat16: {3 * mean_gf / gflops_bf16:.2f} s at the bfloat16 rate" if fast.precision == "bf16x3" else "")
         + f") over {len(fast_s)} images; top-1 correct on {_pct(fast_ok)} (by highest score: {_pct(fast_ok_score)})",

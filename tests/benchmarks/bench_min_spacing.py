@@ -59,7 +59,8 @@ def run_fold(ds, cfg, data, k: int, train_img, test_img, spacings, grid: dict, c
     samples = [ds[i] for i in test_img.tolist()]
     for m in spacings:
         det = FastDetector(model, top_k=5, compile=compile_, consensus=300, min_spacing=m, **kwargs)
-        det.detect(samples[0])  # untimed warm-up: compiling, oneDNN's kernel plans
+        det.warm_up()  # every compiled kernel, then one untimed detection: oneDNN's kernel plans
+        det.detect(samples[0])
         rows = []
         for s in samples:
             d = det.detect(s)

@@ -376,3 +376,82 @@ def test_exact_band_equals_exact_scores_for_rectangles(tiny_model, image, coder)
                                rtol=0, atol=1e-12)
     with pytest.raises(ConfigError, match="exact_band"):
         FastDetector(model, exact_band=1)
+
+
+def _recording_compiler(monkeypatch):
+    """Replaces torch.compile in the scorer (``scorer._compiled``) by eager calls that record
+    what a compiled kernel's guards read: the kernel, and per argument its dtype, its sizes 0 and
+    1 (torch.compile specializes those), whether it is a view and whether it spans its base's
+    first axis (a guard of the coder's compiled graph), or the Python value."""
+    from dlsr_torch.detection import scorer
+
+    calls = []
+
+    def signature(a):
+        if isinstance(a, torch.Tensor):
+            view = a._base is not None
+            return ("tensor", a.dtype, tuple(d if d <= 1 else -1 for d in a.shape), view, view and a._base.shape[0] == a.shape[0])
+        return a if a is None or isinstance(a, (bool, int, float, str)) else type(a).__name__
+
+    def fake(key, fn):
+        def run(*args):
+            calls.append((key, tuple(signature(a) for a in args)))
+            return fn(*args)
+
+        return run
+
+    monkeypatch.setattr(scorer, "_compiled", fake)
+    return calls
+
+
+@pytest.mark.parametrize("exact_band", [False, True])
+def test_warm_up_builds_every_kernel_a_detection_runs(tiny_normed_model, tiny_dataset, monkeypatch, exact_band):
+    """After ``warm_up`` a compiled detection calls no kernel that torch.compile would build
+    anew: every (kernel, guard-relevant signature) it calls was called by the warm-up, and no
+    kernel gets a first axis of size 0 or 1. One untimed detection did not do this: an image
+    without depth holes never builds the partly valid patches' kernels, and a chunk with one
+    such patch built a kernel of its own for its size-1 row (both seen inside timed Cornell
+    detections, 4-16 s each)."""
+    calls = _recording_compiler(monkeypatch)
+    det = FastDetector(tiny_normed_model, compile=True, exact_band=exact_band, **COARSE)
+    assert det.warm_up() > 0.0
+    built = set(calls)
+    keys = {k for k, _ in built}
+    want = {"fn", "rows"} | ({"std_rows"} if tiny_normed_model.config.patch_norm == "standardize" else set())
+    assert want | ({"rows_kept"} if exact_band else set()) <= keys, keys
+    s = copy.copy(tiny_dataset[5])
+    mask = s.depth_mask.clone()
+    h, w = mask.shape
+    mask[h // 3 : h // 3 + 9, :: 7] = False  # thin holes across the objects: partly valid patches everywhere
+    s.depth_mask = mask
+    calls.clear()
+    det.detect(s)
+    assert {k for k, _ in calls} >= want, calls  # the detection ran them ...
+    assert set(calls) <= built, set(calls) - built  # ... each as the warm-up built it
+    for key, sig in calls:
+        for a in sig:
+            assert not (isinstance(a, tuple) and a[0] == "tensor" and a[2] and a[2][0] in (0, 1)), (key, sig)
+    assert FastDetector(tiny_normed_model, compile=False, **COARSE).warm_up() == 0.0
+
+
+@pytest.mark.slow
+def test_warm_up_leaves_nothing_to_compile(tiny_normed_model, tiny_dataset, monkeypatch):
+    """The same with torch.compile itself: after ``warm_up``, detections of images with depth
+    holes compile no frame (torch._dynamo's counter)."""
+    from torch._dynamo.utils import counters
+
+    from dlsr_torch.detection import scorer
+
+    monkeypatch.setattr(scorer, "_COMPILE_STATE", {})
+    det = FastDetector(tiny_normed_model, compile=True, exact_band=True, **COARSE)
+    det.warm_up()
+    if "failed" in scorer._COMPILE_STATE:
+        pytest.skip(f"torch.compile failed here: {scorer._COMPILE_STATE['failed']}")
+    before = counters["frames"]["total"]
+    for i, step in ((5, 7), (6, 5), (7, 11)):
+        s = copy.copy(tiny_dataset[i])
+        mask = s.depth_mask.clone()
+        mask[40:49, ::step] = False
+        s.depth_mask = mask
+        det.detect(s)
+    assert counters["frames"]["total"] == before
