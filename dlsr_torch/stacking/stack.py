@@ -86,19 +86,25 @@ class StackedDLSR(nn.Module):
         if crop_mask is not None:
             check_shape(crop_mask, "crop_mask", (crops.shape[0], self.crop_size, self.crop_size))
 
-    def fit(self, crops: torch.Tensor, crop_mask: torch.Tensor | None = None, *, n_layers: int | None = None) -> "StackedDLSR":
+    def fit(self, crops: torch.Tensor, crop_mask: torch.Tensor | None = None, *, n_layers: int | None = None,
+            keep_fitted: bool = False) -> "StackedDLSR":
         """Greedy layer-wise fit: layer ``k`` learns on the (fitted) layers below's output.
 
         Args:
             crops: ``(N, C, S, S)`` training crops; crop_mask: ``(N, S, S)`` bool.
-            n_layers: fit only the first ``n_layers`` (None: all); lower layers already fitted
-                are kept, so a deeper stack grows from a fitted shallow one.
+            n_layers: fit only the first ``n_layers`` (None: all).
+            keep_fitted: keep the layers already fitted and fit only the others, so a deeper
+                stack grows from a fitted shallow one (the crops should be those it was fitted
+                on). False: every layer up to ``n_layers`` learns from these crops, as a refit
+                on other data must.
         """
         self._check_crops(crops, crop_mask)
+        if not isinstance(keep_fitted, bool):
+            raise ConfigError(f"keep_fitted must be True or False, got {keep_fitted!r}")
         top = len(self.layers) if n_layers is None else n_layers
         maps, mask = crops, crop_mask
         for i, layer in enumerate(self.layers[:top]):
-            if not layer.is_fitted:
+            if not (keep_fitted and layer.is_fitted):
                 layer.fit(maps, mask)
             if i + 1 < top:
                 maps, mask = layer(maps, mask)

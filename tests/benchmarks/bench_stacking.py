@@ -85,7 +85,7 @@ def main() -> None:
         stack = StackedDLSR([first, second])
         stack.fit(data.crops[tr], data.mask[tr], n_layers=1)
         t1 = time.perf_counter()
-        stack.fit(data.crops[tr], data.mask[tr])
+        stack.fit(data.crops[tr], data.mask[tr], keep_fitted=True)  # layer 2 on the fitted layer 1
         t2 = time.perf_counter()
         feats = stack(data.crops, data.mask).double()
         k1 = 8 * args.k1

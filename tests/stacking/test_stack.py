@@ -45,8 +45,16 @@ def test_two_layers_shapes_masks_and_greedy_order(crops):
     stack.fit(c, m, n_layers=1)
     assert stack.layers[0].is_fitted and not stack.layers[1].is_fitted
     d1 = stack.layers[0].dictionary.clone()
-    stack.fit(c, m)  # grows the fitted first layer: it is kept, not relearned
+    stack.fit(c, m, keep_fitted=True)  # grows the fitted first layer: it is kept, not relearned
     assert torch.equal(stack.layers[0].dictionary, d1)
+    # a refit on other crops learns every layer anew (it kept the old data's layers)
+    other = StackedDLSR(two_layers())
+    other.load_state_dict(stack.state_dict())
+    other.fit(c[: c.shape[0] // 2], m[: c.shape[0] // 2])
+    assert not torch.equal(other.layers[0].dictionary, d1)
+    assert not torch.equal(other.layers[1].dictionary, stack.layers[1].dictionary)
+    with pytest.raises(ConfigError, match="keep_fitted"):
+        other.fit(c, m, keep_fitted=1)
     assert stack.layers[1].dictionary.shape == (12, 32 * 9)
     assert torch.allclose(stack.layers[1].dictionary.norm(dim=1), torch.ones(12), atol=1e-5)
     per_layer = stack.layer_codes(c, m)
