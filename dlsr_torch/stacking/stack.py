@@ -71,6 +71,11 @@ class StackedDLSR(nn.Module):
         self.crop_size = crop_size
         self.feature_layers = sorted(chosen)
         self.layers = nn.ModuleList(DictionaryLayer(cfg) for cfg in layers)
+        # a layer above the first reads the polarity-split, pooled codes of the one below (positive
+        # parts, then negative), not RGB-D channels: named so, for the exports' channel order
+        for below, layer in zip(layers[:-1], self.layers[1:]):
+            k = below.n_components
+            layer.channel_names = [f"code{j}+" for j in range(k)] + [f"code{j}-" for j in range(k)]
 
     @property
     def is_fitted(self) -> bool:

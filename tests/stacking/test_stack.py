@@ -131,3 +131,21 @@ def test_a_stacked_layer_exports_as_a_conv_and_safetensors(crops, tmp_path):
     assert torch.allclose(F.softshrink(conv(x), layer.coder.tau), codes, atol=1e-8)
     loaded = load_safetensors(save_safetensors(layer, tmp_path / "layer2.safetensors"))
     assert loaded.metadata["n_channels"] == 32 and loaded.metadata["patch_size"] == 3
+
+
+def test_upper_layers_are_named_by_the_codes_they_read(crops):
+    """A second layer over 4 atoms reads 8 channels, the polarity-split codes; its exports named
+    them R, G, B, gray, depth, normals, and channels='rgb' picked code channels 0-2."""
+    from dlsr_torch.export import torchvision_model
+    from dlsr_torch.export._layer import channel_names
+
+    import dataclasses
+
+    c, m, _ = crops
+    first, second = two_layers(k1=4, k2=6)
+    stack = StackedDLSR([dataclasses.replace(first, n_components=4), second]).fit(c, m)
+    assert channel_names(stack.layers[0]) == ["R", "G", "B", "K", "D", "Nx", "Ny", "Nz"]
+    assert channel_names(stack.layers[1]) == ["code0+", "code1+", "code2+", "code3+", "code0-", "code1-", "code2-", "code3-"]
+    with pytest.raises(ConfigError, match="R, G, B"):
+        torchvision_model(stack.layers[1], "resnet18", channels="rgb")
+
