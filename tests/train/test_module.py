@@ -186,7 +186,7 @@ def test_validation_inside_the_svm_epoch_waits_for_all_its_features(tiny_data, t
     (coefficients 0.12 off, a logged train accuracy of 1.0 for 0.73). It is fitted once, on
     every training crop's features."""
     model = tiny_model()
-    trainer = pl.Trainer(accelerator="cpu", devices=1, max_epochs=4, logger=False, enable_checkpointing=False,
+    trainer = pl.Trainer(accelerator="cpu", devices=1, max_epochs=4, logger=False, enable_checkpointing=False, default_root_dir=str(tmp_path),
                          enable_progress_bar=False, enable_model_summary=False, num_sanity_val_steps=0, val_check_interval=0.5)
     trainer.fit(model, datamodule=tiny_data)
     crops, mask, labels, _ = tiny_data.train_set.tensors
