@@ -259,6 +259,7 @@ class GraspNetModule(pl.LightningModule):
 
         dm = self.trainer.datamodule
         (index,) = batch
+        index = index.cpu()  # Lightning moved the batch to the module's device; the views stay on the CPU
         rects, _ = self.detect_views(dm.views[index].to(self.device), dm.masks[index].to(self.device))
         for j, i in enumerate(index.tolist()):
             origin, scale = dm.meta[i]

@@ -150,8 +150,12 @@ class GraspNet(nn.Module):
         if (q, t) != (3, 2):  # the pool between GraspNet's two layers: layer 2's atoms were learned on such maps
             raise ConfigError(f"GraspNet max-pools 3x3 with stride 2 after layer 1; the stack's layer 1 pools {q}x{q} with stride {t}")
         c1 = whitened_conv(layers[0], torch.float64)
-        w1 = c1.weight * self.input_std.double()[None, :, None, None]
-        b1 = c1.bias + (c1.weight * self.input_mean.double()[None, :, None, None]).sum(dim=(1, 2, 3))
+        # folded where the stack is (the CPU, say), then copied onto this net's device (Lightning
+        # has moved the net to the GPU before on_fit_start learns the stack on CPU views)
+        std = self.input_std.double().to(c1.weight.device)[None, :, None, None]
+        mean = self.input_mean.double().to(c1.weight.device)[None, :, None, None]
+        w1 = c1.weight * std
+        b1 = c1.bias + (c1.weight * mean).sum(dim=(1, 2, 3))
         c2 = whitened_conv(layers[1], torch.float64)
         self.conv1.weight.copy_(w1.float())
         self.conv1.bias.copy_(b1.float())
