@@ -65,6 +65,18 @@ PHASES = ("standardize", "whiten", "dictionary", "svm")
 _ONE_PASS = ("rp", "r")
 
 
+def learner_steps(rows: torch.Tensor, n_rows: int, step: int, generator: torch.Generator) -> list[torch.Tensor]:
+    """A batch's learner steps: ``n_rows`` of its ``rows`` ``(R, P)`` (a random subset when it
+    has more), cut into ``ceil(n_rows / step)`` chunks of at most ``step`` rows, the learner's
+    own ``batch_size`` (ODL's η, k-means' mini-batch). Under DDP every rank passes the agreed
+    ``n_rows`` (the fewest any rank has), so the ranks take the same number of steps, each of
+    the learner's size; cutting all of a rank's rows into that many steps made the steps of a
+    rank with more rows larger than ``step``."""
+    if rows.shape[0] > n_rows:
+        rows = rows[torch.randperm(rows.shape[0], generator=generator)[:n_rows].to(rows.device)]
+    return list(torch.tensor_split(rows, max(1, math.ceil(n_rows / step))))
+
+
 class DLSRRecognitionModule(pl.LightningModule):
     """Lightning training of :class:`dlsr_torch.pipeline.GraspRecognizer`, one stage per epoch.
 
@@ -240,8 +252,7 @@ class DLSRRecognitionModule(pl.LightningModule):
                 agreed = torch.tensor([n_rows], dtype=torch.int64, device=rows.device)
                 torch.distributed.all_reduce(agreed, op=torch.distributed.ReduceOp.MIN)
                 n_rows = int(agreed)
-            n_steps = max(1, math.ceil(n_rows / step))
-            for j, chunk in enumerate(torch.tensor_split(rows, n_steps)):
+            for j, chunk in enumerate(learner_steps(rows, n_rows, step, g)):
                 if chunk.shape[0] == 0:
                     if world > 1:
                         raise RuntimeError(

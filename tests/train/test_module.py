@@ -200,6 +200,20 @@ def test_validation_inside_the_svm_epoch_waits_for_all_its_features(tiny_data, t
     assert model.train_accuracy == pytest.approx(float((rec.predict(crops, mask) == labels).double().mean()))
 
 
+def test_learner_steps_are_at_most_the_learners_batch_size():
+    """Under DDP the ranks agree on the fewest rows any has (3000 here): a rank with 5000 took
+    12 steps of 416-417 rows, not of the learner's 256, so its ODL steps were larger. It takes
+    a random 3000 of them, in steps of at most 256; a rank with just its share keeps its order."""
+    from train.module import learner_steps
+
+    rows = torch.arange(5000, dtype=torch.float64)[:, None].expand(-1, 4).contiguous()
+    chunks = learner_steps(rows, 3000, 256, torch.Generator().manual_seed(0))
+    assert len(chunks) == 12 and max(c.shape[0] for c in chunks) <= 256
+    taken = torch.cat(chunks)[:, 0]
+    assert taken.shape == (3000,) and taken.unique().numel() == 3000 and taken.max() > 3000
+    torch.testing.assert_close(torch.cat(learner_steps(rows[:3000], 3000, 256, torch.Generator().manual_seed(0))), rows[:3000])
+
+
 def test_phases_by_epoch():
     m = tiny_model(dictionary_epochs=3)
     assert m.n_epochs == 6
