@@ -363,10 +363,13 @@ def _lars_chunk(
         torch.minimum(t1, t3, out=t1).masked_fill_(st["blocked"], inf)
         gamma_join, atom = t1.min(dim=1)
         gamma_join.clamp_min_(0.0)
-        # Leaves: an active coefficient moving towards zero reaches it.
+        # Leaves: an active coefficient moving against its sign reaches zero. The test reads the
+        # sign, not beta: an atom that joined at a tie (gamma = 0) still has beta = 0, and when
+        # the next direction moves it against its sign it must leave at once (gamma = 0), where
+        # beta * u < 0 missed it and let the coefficient grow with the wrong sign.
         beta = st["beta"]
-        shrinking = st["valid"] & (beta * u < 0)
-        g_drop = torch.where(shrinking, -beta / torch.where(shrinking, u, torch.ones_like(u)), inf)
+        shrinking = st["valid"] & (st["sgn"] * u < 0)
+        g_drop = torch.where(shrinking, (-beta / torch.where(shrinking, u, torch.ones_like(u))).clamp_min(0.0), inf)
         gamma_drop, slot = g_drop.min(dim=1)
         gamma_stop = lam - alphas[st["stage"].clamp_max(n_stages - 1)]
         frozen = st["frozen"]

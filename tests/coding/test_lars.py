@@ -269,6 +269,20 @@ def test_path_through_chunks_and_max_iter(monkeypatch):
     assert torch.isfinite(short).all() and (short[0] != 0).sum(dim=1).max() <= 2
 
 
+def test_an_atom_that_joined_at_a_tie_leaves_when_its_direction_turns():
+    """Integer atoms give exact ties: atom 6 joins at gamma = 0 with beta = 0, and the next
+    direction moves it against its sign. The leave test read beta * u < 0 (0 here), so the
+    coefficient grew to -0.186 with a correlation of +alpha: objective 5.9665 against the lasso's
+    5.5987 (SPAMS, and coordinate descent), with no warning."""
+    rows = [[0, -1, 1, 0, 0, 0], [-1, 1, 1, 0, -1, 0], [0, -1, -1, 1, 1, -1], [1, 1, -1, 0, -1, 0], [1, 1, 1, 0, 1, -1],
+            [0, -1, 0, -1, 1, -1], [-1, 0, 1, -1, -1, 1], [-1, 0, -1, -1, 0, -1], [1, 0, -1, 1, -1, 1]]
+    d = torch.nn.functional.normalize(torch.tensor(rows, dtype=torch.float64), dim=1)
+    x = torch.tensor([[-1.0, 0, 3, -3, 1, -1]], dtype=torch.float64)
+    w = lasso_lars(x, d, 1.0)
+    assert_kkt(x, d, w, 1.0, 1e-10)
+    np.testing.assert_allclose(w.numpy(), spams_lasso(x, d, 1.0), atol=1e-6)
+
+
 def test_path_budget_counts_events_not_alphas():
     """``max_iter`` (default 4 K + 10 = 30 here) bounds the path's joins and leaves; the cuts at
     40 alphas are not events. Counting them ran the budget out at a larger lambda (codes off by
