@@ -124,6 +124,9 @@ def load_conv2d(path: str | os.PathLike, *, map_location: str | torch.device = "
         raise DataFormatError(f"not a dlsr_torch conv file (no 'format': {CONV_FORMAT!r})", path)
     if d.get("format_version") != _VERSION:
         raise DataFormatError(f"conv file version {d.get('format_version')!r}; this dlsr_torch reads version {_VERSION}", path)
+    missing = [key for key in ("in_channels", "out_channels", "kernel_size", "weight", "bias", "channel_mean", "metadata") if key not in d]
+    if missing:  # a damaged or hand-made file: named, not a KeyError
+        raise DataFormatError(f"conv file lacks {', '.join(repr(m) for m in missing)}", path)
     c, k, p = d["in_channels"], d["out_channels"], d["kernel_size"]
     w, b = d["weight"], d["bias"]
     if tuple(w.shape) != (k, c, p, p) or tuple(b.shape) != (k,) or tuple(d["channel_mean"].shape) != (c,):

@@ -199,6 +199,9 @@ def load_safetensors(path: str | os.PathLike) -> LoadedLayer:
     manifest = meta.get("tensors", {})
     if set(tensors) != set(want) or set(manifest) != set(want):
         raise DataFormatError(f"a {'folded' if folded else 'unfolded'} layer file holds {list(want)}; this one holds {sorted(tensors)}", path)
+    missing = [key for key in ("n_channels", "patch_size", "n_atoms", "channel_order") if key not in meta]
+    if missing or any(not isinstance(spec, dict) or not {"shape", "dtype"} <= set(spec) for spec in manifest.values()):
+        raise DataFormatError(f"metadata lacks {', '.join(repr(m) for m in missing) or 'a tensor shape or dtype'}", path)
     for k, spec in manifest.items():
         t = tensors[k]
         if list(t.shape) != spec["shape"] or str(t.dtype).removeprefix("torch.") != spec["dtype"]:

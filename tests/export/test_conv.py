@@ -91,3 +91,9 @@ def test_errors(tiny_model, tmp_path):
     torch.save({"format": "other"}, tmp_path / "other.pt")
     with pytest.raises(DataFormatError, match="other.pt: not a dlsr_torch conv file"):
         load_conv2d(tmp_path / "other.pt")
+    # a dlsr_torch conv file with a key removed (a KeyError before)
+    good = torch.load(save_conv2d(tiny_model, tmp_path / "good.pt"), weights_only=False)
+    del good["bias"]
+    torch.save(good, tmp_path / "short.pt")
+    with pytest.raises(DataFormatError, match="short.pt: conv file lacks 'bias'"):
+        load_conv2d(tmp_path / "short.pt")

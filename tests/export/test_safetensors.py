@@ -88,6 +88,11 @@ def test_errors(tiny_model, tmp_path):
     save_file(tensors, str(tmp_path / "bad.safetensors"), metadata=meta)
     with pytest.raises(DataFormatError, match="tensor 'bias' is \\(15,\\)"):
         load_safetensors(tmp_path / "bad.safetensors")
+    # metadata without a size it names (a KeyError before)
+    short = {k: v for k, v in meta.items() if k != "n_atoms"}
+    save_file(load_file(str(path)), str(tmp_path / "short.safetensors"), metadata=short)
+    with pytest.raises(DataFormatError, match="metadata lacks 'n_atoms'"):
+        load_safetensors(tmp_path / "short.safetensors")
     (tmp_path / "junk.safetensors").write_bytes(b"not a safetensors file")
     with pytest.raises(DataFormatError, match="cannot read"):
         load_safetensors(tmp_path / "junk.safetensors")
