@@ -53,6 +53,7 @@ Symbols: C channels, p patch side, K atoms, k kernel side, s stride, q padding.
 from __future__ import annotations
 
 import math
+import numbers
 import os
 from pathlib import Path
 from typing import Any, Sequence
@@ -102,7 +103,8 @@ def _resolve_channels(channels: Any, names: list[str], target_in: int, conv: str
         if names[:3] != ["R", "G", "B"]:
             raise ConfigError(f"channels='rgb' needs a layer whose first channels are R, G, B; this one has {', '.join(names)}")
         idx = [0, 1, 2]
-    elif isinstance(channels, str):
+    elif isinstance(channels, str) or not isinstance(channels, (list, tuple)) or any(
+            isinstance(c, bool) or not isinstance(c, numbers.Integral) for c in channels):
         raise ConfigError(f"channels must be None, 'replace', 'rgb' or a list of channel indices, got {channels!r}")
     else:
         idx = [int(c) for c in channels]

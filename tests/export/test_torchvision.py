@@ -137,6 +137,9 @@ def test_errors(tiny_model, tmp_path):
         load_into_torchvision(tiny_model, _resnet(), channels=[0, 4])
     with pytest.raises(ConfigError, match="channels must be None, 'replace', 'rgb'"):
         load_into_torchvision(tiny_model, _resnet(), channels="depth")
+    for bad in (4, [0, 1.5, 2], [True, 1, 2]):  # an int gave a bare TypeError
+        with pytest.raises(ConfigError, match="channels must be None, 'replace', 'rgb'"):
+            load_into_torchvision(tiny_model, _resnet(), channels=bad)
     with pytest.raises(ConfigError, match="atoms must be 1 to 64 distinct indices in \\[0, 16\\)"):
         load_into_torchvision(tiny_model, _resnet(), channels="replace", atoms=[0, 16])
     with pytest.raises(ConfigError, match="no submodule 'stem'"):
