@@ -158,7 +158,8 @@ def evaluate_detection(
         # torch.compile builds each kernel on its first call (seconds): every kernel first, then
         # one untimed detection of the first image, so seconds_per_image is the steady-state time
         t = time.perf_counter()
-        det.warm_up()
+        if hasattr(det, "warm_up"):  # FastDetector's; another detector may only compile on use
+            det.warm_up()
         det.detect(dataset[idx[0]])
         warmup = time.perf_counter() - t
     it = idx

@@ -47,20 +47,24 @@ def test_a_compiled_detector_is_warmed_up_outside_the_timer(tiny_model, tiny_dat
     real = evaluation.make_detector(tiny_model, "fast", compile=False, **COARSE)
     clock, calls = [0.0], []
 
-    class Compiling:  # the real detector's results on a fake clock: 100 s for the first call (the build), 1 s after
-        compile = True
+    class Compiling:  # the real detector's results on a fake clock: 50 s to build its kernels, 100 s for the
+        compile = True  # first detection (what warm_up left: oneDNN plans, say), 1 s after
+
+        def warm_up(self):
+            calls.append("warm_up")
+            clock[0] += 50.0
 
         def detect(self, sample):
             calls.append(sample.image_id)
-            clock[0] += 100.0 if len(calls) == 1 else 1.0
+            clock[0] += 100.0 if len(calls) == 2 else 1.0
             return real.detect(sample)
 
     monkeypatch.setattr(evaluation, "make_detector", lambda *a, **k: Compiling())
     monkeypatch.setattr(evaluation, "time", SimpleNamespace(perf_counter=lambda: clock[0]))
     res = evaluate_detection(tiny_model, tiny_dataset, "fast", indices=[5, 6], progress=False, compile=True)
     ids = [tiny_dataset[5].image_id, tiny_dataset[6].image_id]
-    assert calls == [ids[0], *ids] and [p["image_id"] for p in res["per_image"]] == ids
-    assert res["warmup_seconds"] == 100.0 and [p["seconds"] for p in res["per_image"]] == [1.0, 1.0]
+    assert calls == ["warm_up", ids[0], *ids] and [p["image_id"] for p in res["per_image"]] == ids
+    assert res["warmup_seconds"] == 150.0 and [p["seconds"] for p in res["per_image"]] == [1.0, 1.0]
     assert res["seconds_per_image"] == 1.0
     monkeypatch.undo()  # the real, uncompiled detector: nothing to warm up
     assert "warmup_seconds" not in evaluate_detection(tiny_model, tiny_dataset, "fast", indices=[5], progress=False, compile=False, **COARSE)
