@@ -9,7 +9,7 @@ import math
 
 import torch
 
-from dlsr_torch.errors import ConfigError, DTypeError, ShapeError, check_float, check_same_device, check_shape
+from dlsr_torch.errors import ConfigError, DTypeError, ShapeError, check_finite, check_float, check_same_device, check_shape
 
 __all__ = ["check_codes_input", "check_n_nonzero_coefs", "check_gram_input", "check_maps_input"]
 
@@ -61,11 +61,7 @@ def _check_finite(name: str, t: torch.Tensor) -> None:
         return
     top = float(t.abs().amax())
     if not math.isfinite(top):
-        bad = int((~torch.isfinite(t)).sum())
-        raise ValueError(
-            f"{name} has {bad} NaN/inf entries; missing values must come as a mask "
-            "(use masked_omp with mask=False there), never as NaN"
-        )
+        check_finite(t, name, "missing values must come as a mask (use masked_omp with mask=False there), never as NaN")
     limit = math.sqrt(torch.finfo(t.dtype).max / (16.0 * max(t.shape[-1], 1)))
     if top > limit:
         raise ValueError(
