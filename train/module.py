@@ -181,13 +181,9 @@ class DLSRRecognitionModule(pl.LightningModule):
                 f"set trainer.max_epochs={self.n_epochs} or model.dictionary_epochs={max(self.trainer.max_epochs or 0, 4) - 3}"
             )
         dm = getattr(self.trainer, "datamodule", None)
-        if dm is not None and getattr(dm, "crop_size", self.config.crop_size) != self.config.crop_size:
-            raise ConfigError(
-                f"data.crop_size ({dm.crop_size}) differs from model.crop_size ({self.config.crop_size}); set both to the same S"
-            )
         # the data make the training crops, the model records how in model.json: they must agree
         # (the CLI links them; the Python API does not)
-        for name in ("random_negatives", "rotated_negatives", "augment"):
+        for name in ("crop_size", "random_negatives", "rotated_negatives", "augment"):
             if dm is not None and hasattr(dm, name) and getattr(dm, name) != getattr(self.config, name):
                 raise ConfigError(f"data.{name} ({getattr(dm, name)!r}) differs from model.{name} ({getattr(self.config, name)!r}); "
                                   "set both to the same value (the saved model records the model's)")
