@@ -428,6 +428,16 @@ def test_warm_up_builds_every_kernel_a_detection_runs(tiny_normed_model, tiny_da
     det.detect(s)
     assert {k for k, _ in calls} >= want, calls  # the detection ran them ...
     assert set(calls) <= built, set(calls) - built  # ... each as the warm-up built it
+    # and directly: 4225 positions (a full chunk of 4096, then a short one) of a block whose one
+    # invalid sample leaves a single partly valid patch (a rebuild of one row)
+    g = torch.Generator().manual_seed(1)
+    st = tiny_normed_model.features.standardizer
+    x = (torch.randn(1, 8, 70, 71, generator=g, dtype=torch.float64) * st.std_[None, :, None, None] + st.mean_[None, :, None, None]).float()
+    valid = torch.ones(1, 1, 70, 71)
+    valid[..., 0, 0] = 0.0
+    pos = torch.arange(65 * 66)
+    det.scorer.score_positions(x, valid, pos // 66, pos % 66, compiled=True)
+    assert set(calls) <= built, set(calls) - built
     for key, sig in calls:
         for a in sig:
             assert not (isinstance(a, tuple) and a[0] == "tensor" and a[2] and a[2][0] in (0, 1)), (key, sig)
