@@ -30,6 +30,13 @@ refinement, so roundoff does not accumulate along the path. Samples that are don
 compacted out of the batch, so the cost follows the total number of events rather than the
 longest path.
 
+Exact ties (e.g. repeated atoms, or atoms that are integer combinations of others): a joining
+atom in the span of the active ones is skipped. After a later leave it may no longer be in that
+span, and the homotopy cannot take it back in without cycling at the tie; a code that skipped an
+atom is therefore checked against the lasso's optimality conditions at the end and, if off them,
+finished by coordinate descent (counted in the warning). Codes that skipped nothing are never
+touched.
+
 Several alphas (:func:`lasso_lars_path`): the path passes through the solution of every lambda
 below ``lambda_0``, so one run down to the smallest alpha is cut exactly at each of them in turn
 (each sample carries the index of its next alpha; reaching one records the codes, recomputed
@@ -156,11 +163,18 @@ def _matvec_sym(ginv: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
 
 
 def _lars_chunk(
-    c0: torch.Tensor, op, alphas: torch.Tensor, max_iter: int, counts: dict, slabs: _Slabs | None = None
+    c0: torch.Tensor,
+    op,
+    alphas: torch.Tensor,
+    max_iter: int,
+    counts: dict,
+    slabs: _Slabs | None = None,
+    skipped: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """LARS-lasso for one chunk. ``c0 (n, K)`` correlations ``x Dᵀ``, ``alphas (S,)`` strictly
     decreasing; returns codes ``(S, n, K)``, the solution at each alpha of one homotopy path.
-    ``slabs`` (reused across chunks) holds the inverses."""
+    ``slabs`` (reused across chunks) holds the inverses; ``skipped (n,)`` bool, if given, is set
+    where a sample skipped a joining atom as linearly dependent."""
     n, k = c0.shape
     n_stages = alphas.numel()
     dtype, device = c0.dtype, c0.device
@@ -243,6 +257,8 @@ def _lars_chunk(
         if n_dep:
             counts["dependent"] += n_dep
             st["blocked"][ar[dependent], atom[dependent]] = True
+            if skipped is not None:
+                skipped[st["row"][dependent]] = True
         do = do & ~dependent
         slot = free.to(torch.uint8).argmax(dim=1)
         s_new = torch.sign(st["c"].gather(1, atom.unsqueeze(1)).squeeze(1))
@@ -461,10 +477,80 @@ def _run_chunks(
     for start in range(0, n, chunk_size):
         stop = min(start + chunk_size, n)
         rows = torch.arange(start, stop, device=c0.device)
-        out[where_in_out, start:stop] = _lars_chunk(c0[start:stop], op.subset(rows), desc, max_iter, counts, slabs)
+        sub_op = op.subset(rows)
+        skipped = torch.zeros(stop - start, dtype=torch.bool, device=c0.device)
+        codes = _lars_chunk(c0[start:stop], sub_op, desc, max_iter, counts, slabs, skipped)
+        if bool(skipped.any()):
+            _finish_skipped(codes, c0[start:stop], sub_op, desc, skipped, counts)
+        out[where_in_out, start:stop] = codes
     if own:
         _warn_counts(counts, max_iter, where, stacklevel=4)
     return out
+
+
+def _kkt_violation(w: torch.Tensor, c0: torch.Tensor, op, alpha: float) -> torch.Tensor:
+    """``(n,)`` largest violation of the lasso's optimality conditions by the codes ``w (n, K)``:
+    with ``c = c0 - w G`` (the residual's correlations), ``|c_k - alpha sign(w_k)|`` on the
+    support and ``|c_k| - alpha`` (if positive) off it."""
+    c = c0 - op.matvec(w)
+    on = w != 0
+    off_excess = (c.abs() - alpha).clamp_min(0.0)
+    on_excess = (c - alpha * torch.sign(w)).abs()
+    return torch.where(on, on_excess, off_excess).amax(dim=1) if w.shape[1] else w.new_zeros(w.shape[0])
+
+
+def _finish_skipped(
+    codes: torch.Tensor, c0: torch.Tensor, op, alphas: torch.Tensor, skipped: torch.Tensor, counts: dict
+) -> None:
+    """Finish, in place, the codes ``(S, n, K)`` of the samples that skipped a dependent atom.
+
+    An atom skipped as linearly dependent on the active set keeps its correlation at ``lambda``
+    while that set holds; after a later leave it may no longer be in the span of the new set, yet
+    the homotopy cannot let it join again without cycling at the tie (exactly tied atoms, e.g. a
+    dictionary with repeated or integer-combination atoms). Such a code can break the optimality
+    conditions at the end of the path. Each sample that skipped an atom is checked at every alpha;
+    those off the conditions by more than ``sqrt(eps) * lambda_0`` are finished by cyclic
+    coordinate descent on the lasso (Friedman, Hastie, Hoefling, Tibshirani, "Pathwise coordinate
+    optimization", 2007) from the LARS code, until the violation is below ``0.1 sqrt(eps) * lambda_0``
+    or 2000 sweeps. Other samples are untouched."""
+    rows = torch.nonzero(skipped).squeeze(1)
+    sub_op = op.subset(rows)
+    c0s = c0[rows]
+    dtype = c0.dtype
+    eps = torch.finfo(dtype).eps
+    lam0 = c0s.abs().amax(dim=1) if c0s.shape[1] else c0s.new_zeros(rows.numel())
+    k = c0.shape[1]
+    full_idx = torch.arange(k, device=c0.device).expand(rows.numel(), k)
+    for s_, alpha_t in enumerate(alphas.tolist()):
+        w = codes[s_, rows]
+        bad = _kkt_violation(w, c0s, sub_op, alpha_t) > math.sqrt(eps) * lam0
+        if not bool(bad.any()):
+            continue
+        b = torch.nonzero(bad).squeeze(1)
+        op_b = sub_op.subset(b)
+        wb = w[b].clone()
+        cb = c0s[b] - op_b.matvec(wb)
+        target = 0.1 * math.sqrt(eps) * lam0[b]
+        grams = []  # the rows G[j] of each sample, (nb, K) per atom, read once
+        for j in range(k):
+            jj = torch.full((b.numel(),), j, dtype=torch.long, device=c0.device)
+            grams.append(op_b.column_at(jj, full_idx[: b.numel()]))
+        converged = False
+        for _ in range(2000):
+            for j, (gj, gjj) in enumerate(grams):
+                z = cb[:, j] + gjj * wb[:, j]
+                new = torch.where(gjj > 0, torch.sign(z) * (z.abs() - alpha_t).clamp_min(0.0) / gjj.clamp_min(eps), 0.0)
+                delta = new - wb[:, j]
+                cb.sub_(delta.unsqueeze(1) * gj)
+                wb[:, j] = new
+            if bool((_kkt_violation(wb, c0s[b], op_b, alpha_t) <= target).all()):
+                converged = True
+                break
+        counts["finished"] = counts.get("finished", 0) + b.numel()
+        if not converged:
+            viol = _kkt_violation(wb, c0s[b], op_b, alpha_t)
+            counts["unfinished"] = counts.get("unfinished", 0) + int((viol > target).sum())
+        codes[s_, rows[b]] = wb
 
 
 def _warn_counts(counts: dict, max_iter: int, where: str, stacklevel: int = 3) -> None:
@@ -472,6 +558,14 @@ def _warn_counts(counts: dict, max_iter: int, where: str, stacklevel: int = 3) -
     notes = []
     if counts["dependent"]:
         notes.append(f"{counts['dependent']} joining atoms were linearly dependent on the active ones and skipped")
+    if counts.get("finished"):
+        note = (
+            f"{counts['finished']} codes (sample and alpha) broke the optimality conditions after such a skip "
+            "and were finished by coordinate descent"
+        )
+        if counts.get("unfinished"):
+            note += f" ({counts['unfinished']} still off them after 2000 sweeps)"
+        notes.append(note)
     if counts["max_iter"]:
         notes.append(f"{counts['max_iter']} samples reached max_iter={max_iter} before lambda = alpha (their codes solve the lasso at a larger lambda)")
     if counts["nonfinite"]:
@@ -504,7 +598,8 @@ def lars_lasso_gram(
 
     Warns:
         NumericalWarning: with counts, when joining atoms are linearly dependent on the active set
-            (they are skipped), when samples reach ``max_iter``, or when a code was non-finite
+            (they are skipped; a code that then breaks the optimality conditions is finished by
+            coordinate descent), when samples reach ``max_iter``, or when a code was non-finite
             (it is set to zero; NaN never leaves this function).
     """
     check_gram_input(correlations, gram)
@@ -543,7 +638,8 @@ def lasso_lars(x: torch.Tensor, dictionary: torch.Tensor, alpha: float, *, max_i
         ConfigError: ``alpha`` is not a finite float > 0, or ``max_iter`` is not an int >= 1.
 
     Warns:
-        NumericalWarning: with counts, for linearly dependent atoms (skipped), samples that
+        NumericalWarning: with counts, for linearly dependent atoms (skipped; codes that then
+            break the optimality conditions are finished by coordinate descent), samples that
             reached ``max_iter``, and non-finite codes (set to zero).
     """
     return lasso_lars_path(x, dictionary, [alpha], max_iter=max_iter)[0]

@@ -84,7 +84,8 @@ def masked_lasso_lars(
 
     Warns:
         NumericalWarning: with counts, for dependent atoms (a mask with few observed entries
-            makes atoms dependent sooner), samples that reached ``max_iter``, non-finite codes.
+            makes atoms dependent sooner; codes that then break the optimality conditions are
+            finished by coordinate descent), samples that reached ``max_iter``, non-finite codes.
     """
     return masked_lasso_lars_path(x, dictionary, [_check_alpha(alpha)], mask, max_iter=max_iter)[0]
 

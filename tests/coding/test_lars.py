@@ -283,6 +283,45 @@ def test_an_atom_that_joined_at_a_tie_leaves_when_its_direction_turns():
     np.testing.assert_allclose(w.numpy(), spams_lasso(x, d, 1.0), atol=1e-6)
 
 
+# Integer atoms with exact ties: atom 0 (0, 1, 0, -1, 0) joins at a tie where it lies in the span
+# of the active atoms and is skipped; after a later leave it is no longer in that span, and the
+# homotopy's code broke the optimality conditions (|d_0 r| = 0.699 > alpha = 0.5): objective
+# 0.0715 above the lasso's (scikit-learn's coordinate descent), with only the "skipped" warning.
+_TIE_ROWS = [[0, 1, 0, -1, 0], [0, -1, 1, 1, 0], [1, 0, -1, -1, 0], [1, 1, -1, 1, 1], [0, 1, 1, -1, 0],
+             [0, -1, 0, 1, 1], [-1, -1, -1, 0, 0], [1, -1, 0, 0, 1], [1, -1, 1, 0, 0], [1, 0, 1, 0, -1]]
+_TIE_X = [[-2.0, -3.0, 3.0, -2.0, 0.0]]
+
+
+def test_a_skipped_dependent_atom_that_becomes_independent_is_finished_to_the_lasso():
+    d = torch.nn.functional.normalize(torch.tensor(_TIE_ROWS, dtype=torch.float64), dim=1)
+    x = torch.tensor(_TIE_X, dtype=torch.float64)
+    with pytest.warns(NumericalWarning, match="1 codes .* finished by coordinate descent"):
+        w = lasso_lars(x, d, 0.5)
+    assert_kkt(x, d, w, 0.5, 1e-8)
+    objective = lambda c: float(0.5 * ((x - c @ d) ** 2).sum() + 0.5 * c.abs().sum())
+    assert objective(w) <= objective(torch.as_tensor(spams_lasso(x, d, 0.5))) + 1e-10
+    # the other alphas of a path are checked too; a sample beside it that skips nothing is untouched
+    other = standardized(3, 5, 41)
+    with pytest.warns(NumericalWarning, match="finished by coordinate descent"):
+        path = lasso_lars_path(torch.cat([other, x]), d, [1.0, 0.5, 0.05])
+    for a, codes in zip([1.0, 0.5, 0.05], path):
+        assert_kkt(torch.cat([other, x]), d, codes, a, 1e-8)
+
+
+def test_masked_lars_finishes_a_skipped_dependent_atom_too():
+    from dlsr_torch.coding.masked_lars import masked_lasso_lars
+
+    d = torch.nn.functional.normalize(torch.tensor(_TIE_ROWS, dtype=torch.float64), dim=1)
+    # a sixth, unobserved entry: the masked lasso is the same lasso as above
+    g = torch.Generator().manual_seed(3)
+    d6 = torch.cat([d, torch.randn(10, 1, generator=g, dtype=torch.float64)], dim=1)
+    x6 = torch.tensor([_TIE_X[0] + [7.0]], dtype=torch.float64)
+    mask = torch.tensor([[True] * 5 + [False]])
+    with pytest.warns(NumericalWarning, match="finished by coordinate descent"):
+        w = masked_lasso_lars(x6, d6, 0.5, mask)
+    assert_kkt(x6[:, :5], d, w, 0.5, 1e-8)
+
+
 def test_path_budget_counts_events_not_alphas():
     """``max_iter`` (default 4 K + 10 = 30 here) bounds the path's joins and leaves; the cuts at
     40 alphas are not events. Counting them ran the budget out at a larger lambda (codes off by
