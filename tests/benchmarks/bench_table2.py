@@ -24,6 +24,7 @@ Combinations coded by LARS would run the library's LARS solver at every map posi
 from __future__ import annotations
 
 import argparse
+import re
 import statistics
 import sys
 import time
@@ -126,11 +127,18 @@ def _score_top1(folds: list[dict]) -> str:
     return f"{statistics.fmean(100 * f['accuracy_score_top1'] for f in folds):.2f}"
 
 
+def _run_label(label: str) -> str:
+    """A row's label without the "(k of n folds)" an other run's row carries, so that the row
+    of a run that went further replaces the row of its earlier state."""
+    return re.sub(r" \(\d+ of \d+ folds\)$", "", label)
+
+
 def _keep_measured(rows: list[list], head: str, title: str) -> tuple[list[list], list[str]]:
     """Merge the rows of BENCHMARKS.md's section ``title`` into ``rows``: a row that this run
-    could not fill ("not run", or absent because its checkpoint is missing) takes the section's
-    value. The section must describe the same main run (the same paragraph ``head``), since the
-    rows' labels are relative to it. Returns the merged rows and the kept rows' labels."""
+    could not fill ("not run", or absent because its checkpoint is missing or its combination is
+    not in ``--only``) takes the section's value. The section must describe the same main run
+    (the same paragraph ``head``), since the rows' labels are relative to it. Returns the merged
+    rows and the kept rows' labels."""
     section = read_section(title)
     if section is None:
         raise SystemExit(f"--keep-measured: BENCHMARKS.md has no section {title!r}")
@@ -138,22 +146,28 @@ def _keep_measured(rows: list[list], head: str, title: str) -> tuple[list[list],
         raise SystemExit(f"--keep-measured: the section {title!r} describes another main run; run with its settings")
     lines = [ln for ln in section.splitlines() if ln.startswith("| ")]
     old = [[c.strip() for c in ln.strip().strip("|").split("|")] for ln in lines[1:]]  # skip the header
-    old = [r for r in old if not set(r[0]) <= set("-")]
-    new_labels = {r[0] for r in rows if r[1] != "not run"}
-    old_by_label = {r[0]: r for r in old}
-    kept = [label for label, r in old_by_label.items() if label not in new_labels and r[1] != "not run"]
-    merged, done = [], set()
+    old = [r for r in old if not set(r[0]) <= set("-") and r[1] != "not run"]
+    measured = {_run_label(r[0]) for r in rows if r[1] != "not run"}
+    keep = [r for r in old if _run_label(r[0]) not in measured]  # in the section's order
+    keep_by_run = {_run_label(r[0]): r for r in keep}
+    merged, used = [], set()
+
+    def take(r: list) -> None:
+        run = _run_label(r[0])
+        if run in used:
+            return
+        used.add(run)
+        merged.append(keep_by_run.get(run, r) if r[1] == "not run" else r)
+
     for r in rows:  # each combination's main row, then its other runs, kept ones after its own
-        label = r[0]
-        if label in done:
-            continue
-        if "," not in label:  # a combination's main row
-            merged.append(old_by_label[label] if label in kept else r)
-            merged += [o for o in old if o[0].startswith(label + ", ") and o[0] in kept and o[0] not in {x[0] for x in rows}]
-        else:
-            merged.append(r)
-        done.add(label)
-    return merged, [k for k in kept if k in {x[0] for x in merged}]
+        take(r)
+        if "," not in r[0]:  # a combination's main row: its other runs kept from the section
+            for o in keep:
+                if o[0].startswith(r[0] + ", ") and _run_label(o[0]) not in {_run_label(x[0]) for x in rows}:
+                    take(o)
+    for o in keep:  # combinations this run did not compute at all (not in --only)
+        take(o)
+    return merged, [r[0] for r in merged if r in keep]
 
 
 def main() -> None:
@@ -229,6 +243,10 @@ def main() -> None:
         config = configs[args.rotated_negatives, augment]
         label = combination_label(config.learner, config.coder)  # Table 1's names: ODL-0-N, NKM-LARS
         if config.coder in NOT_FAST and not args.proposals:
+            if args.keep_measured:
+                # its kept row would be a cascade's, beside a note that it was not run at all
+                raise SystemExit(f"--keep-measured: {label} runs as a cascade only; pass --proposals (and --mine-top) as its run had, "
+                                 "or leave it out of --only")
             rows.append([label, "not run", "", "", "", ""])
             notes.append(f"{label}: the fast detector would run the {config.coder} solver at every map position (2-4 M per image); "
                          "--proposals N runs it as a cascade (dlsr_torch.detection.cascade)")
@@ -285,6 +303,8 @@ def main() -> None:
             if cons != main_run[3]:
                 what.append(f"consensus over {cons}" if cons else "no consensus")
             path = _ckpt(out, name, args.split, prior, det, pos, cons, args.consensus_temperature, rot, aug)
+            if config.coder in NOT_FAST:  # named as the main run's cascade checkpoint is
+                path = path.with_name(f"{path.stem}_prop{args.proposals}{f'_mine{args.mine_top}' if args.mine_top else ''}.json")
             ablations.append((", ".join(what), prior, det, pos, cons, rot, aug,
                               path.with_name(f"{path.stem}{_variant_suffix(args)}.json")))
         for what, prior, det, pos, cons, rot, aug, path in ablations:

@@ -1,0 +1,60 @@
+"""The benchmark scripts' bookkeeping: a fold computed by another run is never reported as this
+one's, and a section's kept rows are neither doubled nor dropped."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from tests.benchmarks.bench_min_spacing import load_fold
+
+
+def test_min_spacing_fold_checkpoint_of_another_run_is_refused(tmp_path):
+    key = {"config": {"n_components": 300}, "split": "image", "threads": 2, "cells": "lattice", "data": {"sha1": "ab"}}
+    f = tmp_path / "fold0.json"
+    assert load_fold(f, key, [0.0, 2.0]) is None  # nothing yet
+    f.write_text(json.dumps({"key": key, "per_spacing": {"0.0": [], "2.0": []}}))
+    assert load_fold(f, key, [0.0, 2.0])["key"] == key
+    assert load_fold(f, key, [0.0, 3.0]) is None  # a spacing it lacks: recomputed
+    # checkpoints from before the lattice-anchored cells lack the field; other threads, other data
+    for name, value in (("cells", None), ("threads", 1), ("data", {"sha1": "cd"})):
+        old = {n: v for n, v in key.items() if n != name}
+        if value is not None:
+            old[name] = value
+        f.write_text(json.dumps({"key": old, "per_spacing": {"0.0": [], "2.0": []}}))
+        with pytest.raises(SystemExit, match=rf"another run \(its {name} differ"):
+            load_fold(f, key, [0.0, 2.0])
+        assert json.loads(f.read_text())["key"] == old  # left as it was
+
+
+_HEAD = "HEAD PARAGRAPH"
+_SECTION = f"""
+{_HEAD}
+
+| combination | accuracy % | per fold | highest score % | s per image (fast) | wall s (train + mine + detect) |
+|---|---|---|---|---|---|
+| NKM-N | 87.50 ± 6.85 | 75.0 93.8 87.5 87.5 93.8 | 61.25 | 9.0 | 2146 |
+| NKM-N, no size prior (3 of 5 folds) | 80.00 | 75.0 81.2 83.8 |  | 9.0 | 1200 |
+| GSVQ-ST | 86.25 ± 4.68 | 81.2 87.5 87.5 81.2 93.8 | 61.25 | 4.5 | 1170 |
+"""
+
+
+def test_table2_keep_measured_replaces_a_run_that_went_further_and_keeps_the_others(monkeypatch):
+    import tests.benchmarks.bench_table2 as b
+
+    monkeypatch.setattr(b, "read_section", lambda title: _SECTION)
+    rows = [["NKM-N", "88.00 ± 1.00", "x", "", "9.0", "2000"],
+            ["NKM-N, no size prior (4 of 5 folds)", "79.00", "x", "", "9.0", "1600"],
+            ["GSVQ-ST", "not run", "", "", "", ""]]
+    merged, kept = b._keep_measured(rows, _HEAD, "t")
+    # the 3-fold row of the ablation was kept beside its 4-fold row
+    assert [r[:2] for r in merged] == [["NKM-N", "88.00 ± 1.00"], ["NKM-N, no size prior (4 of 5 folds)", "79.00"],
+                                       ["GSVQ-ST", "86.25 ± 4.68"]]
+    assert kept == ["GSVQ-ST"]
+    # --only nkm_n: GSVQ-ST is not among this run's rows at all, and was dropped from the section
+    merged, kept = b._keep_measured([["NKM-N", "not run", "", "", "", ""]], _HEAD, "t")
+    assert [r[0] for r in merged] == ["NKM-N", "NKM-N, no size prior (3 of 5 folds)", "GSVQ-ST"]
+    assert kept == [r[0] for r in merged]
+    with pytest.raises(SystemExit, match="another main run"):
+        b._keep_measured(rows, "OTHER HEAD", "t")
