@@ -34,6 +34,7 @@ sys.path.insert(0, str(ROOT))
 
 from dlsr_torch.data import CornellDataset  # noqa: E402
 from dlsr_torch.detection.fast import FastDetector  # noqa: E402
+from dlsr_torch.evaluation._checkpoint import data_fingerprint  # noqa: E402
 from dlsr_torch.evaluation.detection import detection_success, fit_detection_model  # noqa: E402
 from dlsr_torch.evaluation.recognition import _folds, crops_of_dataset, fold_seed  # noqa: E402
 from dlsr_torch.evaluation.tables import combination_label, patch_norm_suffix  # noqa: E402
@@ -70,6 +71,20 @@ def run_fold(ds, cfg, data, k: int, train_img, test_img, spacings, grid: dict, c
         print(f"fold {k} min_spacing {m:g}: {sum(r['success'] for r in rows)}/{len(rows)} right, "
               f"{statistics.fmean(r['seconds'] for r in rows):.2f} s per image", flush=True)
     return out
+
+
+def load_fold(path: Path, key: dict, spacings: list[float]) -> dict | None:
+    """The fold checkpointed at ``path`` if it holds every spacing (else None: recompute it).
+    A checkpoint of another run (its ``key`` differs) is refused, never reused or overwritten."""
+    if not path.exists():
+        return None
+    done = json.loads(path.read_text())
+    old = done.get("key") or {}
+    if old != key:
+        differ = sorted(n for n in set(key) | set(old) if old.get(n) != key.get(n))
+        raise SystemExit(f"{path}: a checkpoint of another run (its {', '.join(differ)} differ from this run's); "
+                         "pass another --out, or delete it to recompute")
+    return done if all(str(m) in done["per_spacing"] for m in spacings) else None
 
 
 def main() -> None:
@@ -112,13 +127,17 @@ def main() -> None:
         picked = {ds.image_ids[i] for i in test_picked.tolist()}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    key = {"config": cfg.to_dict(), "split": args.split, "grid": grid, "compile": args.compile}
+    # what a fold's results depend on: the data (another root is refused, not reported as this
+    # one), the threads (the seconds), and the cells' anchoring (checkpoints from before commit
+    # f4ef1c2 anchored them at the candidates' first window and lack the field)
+    key = {"config": cfg.to_dict(), "split": args.split, "grid": grid, "compile": args.compile,
+           "data": data_fingerprint(ds), "threads": args.threads, "cells": "lattice"}
     data = None
     folds = []
     for k, (train_img, test_img) in enumerate(outer):
         f = out / f"{args.config}_{args.split}_fold{k}.json"
-        done = json.loads(f.read_text()) if f.exists() else None
-        if done is not None and done.get("key") == key and all(str(m) in done["per_spacing"] for m in args.spacings):
+        done = load_fold(f, key, args.spacings)
+        if done is not None:
             folds.append(done)
             continue
         if data is None:
