@@ -139,8 +139,10 @@ def main() -> None:
         hard_negatives=args.hard_negatives, detector_negatives=args.detector_negatives, size_prior=args.size_prior,
     )
     train_s = time.perf_counter() - t
-    n_train = int(data.subset(train_img).labels.numel())
-    print(f"trained {cfg.learner}-{cfg.coder} K={cfg.n_components} on {len(train_img)} images ({n_train} rectangles + mined) in {train_s:.1f} s")
+    n_train = int(data.subset(train_img).labels.numel())  # the labelled rectangles and the random non-grasps
+    n_labelled = sum(sum(r.shape[0] for r in ds.rectangles(i)) for i in train_img.tolist()) if hasattr(ds, "rectangles") else n_train
+    print(f"trained {cfg.learner}-{cfg.coder} K={cfg.n_components} on {len(train_img)} images ({n_labelled} labelled rectangles, "
+          f"{n_train - n_labelled} random non-grasps, then mined ones) in {train_s:.1f} s")
     k_out = FastDetector(model).scorer.weight.shape[0]  # K (+ P for KMT) outputs of the folded conv
     gflops = matmul_gflops(k_out)
     gflops_bf16 = matmul_gflops(k_out + (-k_out % 32), p=3 * 288, dtype=torch.bfloat16)
@@ -229,8 +231,8 @@ def main() -> None:
     top1 = f"consensus over the best {args.consensus}" if args.consensus else "highest score"
     summary = [
         f"- model: {cfg.learner}-{cfg.coder}, K = {cfg.n_components}, {args.split}-wise fold {args.fold} of 5 (as in Table 2): trained on its "
-        f"{len(train_img)} training images only ({n_train} labelled rectangles, with {args.random_negatives} random, "
-        f"{args.hard_negatives} mined and {args.detector_negatives} detector-mined non-grasps per image) in {train_s:.0f} s; "
+        f"{len(train_img)} training images only ({n_labelled} labelled rectangles, with {cfg.random_negatives} random, "
+        f"{args.hard_negatives} mined and {args.detector_negatives} detector-mined non-grasps per image: {n_train} crops before mining) in {train_s:.0f} s; "
         f"tested on its first {len(test_ids)} held-out images"
         + (f"; every patch normalized on its own (`patch_norm: {cfg.patch_norm}`, eps {cfg.patch_norm_eps:g})" if cfg.patch_norm != "none" else ""),
         f"- grid: stride {grid['stride']} px, sizes {list(grid['sizes'])}, angles {list(grid['angles_deg'])} deg",
