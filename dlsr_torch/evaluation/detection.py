@@ -430,10 +430,12 @@ def detection_cross_validation(
     data = None
     bar = fold_bar(progress, n_folds, len(state["folds"]), f"{config.learner}-{config.coder} {split}-wise detection CV")
     for k, train_img, test_img in pending_folds(outer, state["folds"], stop_after):
-        tf = time.perf_counter()
         if data is None:  # crops only when some fold is left to compute
             data = crops_of_dataset(dataset, size=config.crop_size, progress=progress, random_negatives=config.random_negatives,
                                     seed=seed, rotated_negatives=config.rotated_negatives)
+        # a fold's seconds are its training, mining and detection: the crops of the whole set
+        # (once per invocation) would load the first fold each resumed run computes
+        tf = time.perf_counter()
         model, kwargs, mined = fit_detection_model(
             dataset, config, data.subset(train_img), train_img.tolist(), seed=fold_seed(seed, k), detector_kwargs=detector_kwargs,
             hard_negatives=hard_negatives, detector_negatives=detector_negatives, detector_positives=detector_positives,
