@@ -424,13 +424,18 @@ class FastDetector(nn.Module):
                 raise ConfigError("turned maps need the matmul path (a QuadrantScoreNet with st, kmt or omp)")
             return self._score_map_conv(image, cos, sin, s, row0, col0, needed, smap)
         step = self._step(big)
-        band = max(step, self.band - self.band % step)  # bands start on multiples of step
+        band = max(step, self.band - self.band % step)
+        # with step > 1 every band but the first starts on a lattice index that is a multiple of
+        # step (absolute, as the cells are), so no cell straddles two bands and is coded twice;
+        # the first band runs up to the first such start past `band`
+        first = band + (-row0) % step if step > 1 else band
+        starts = [0] + list(range(first, out_h, band))
         precision = self.precision if self.dtype == torch.float32 else "float32"
         stats = {"flops": 0.0, "positions": 0}  # what score_positions multiplies
         # a loop over bands of map rows (bounded memory), never over candidates; in each band only
         # the positions some window covers are coded (with step > 1: one per step x step cell)
-        for by in range(0, out_h, band):
-            rr, cc = needed[by : by + band].nonzero(as_tuple=True)
+        for by, stop in zip(starts, starts[1:] + [out_h]):
+            rr, cc = needed[by:stop].nonzero(as_tuple=True)
             if rr.numel() == 0:
                 continue
             if step > 1:

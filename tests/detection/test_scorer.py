@@ -269,6 +269,38 @@ def test_min_spacing_scores_do_not_depend_on_the_other_candidates(tiny_model, ti
         torch.testing.assert_close(det.score_candidates(ch, mk, rects[i : i + 1])[0], alone[i : i + 1], atol=1e-9, rtol=0)
 
 
+@pytest.mark.parametrize("row0", [0, 1, 3])
+def test_min_spacing_codes_each_cell_once_across_bands(tiny_model, tiny_dataset, row0):
+    """Bands of map rows start on the cells' absolute lattice (multiples of m): when the map
+    patch's origin ``row0`` is not a multiple of m, bands that started at ``row0 + k band``
+    coded the cells crossing a band edge in both bands (1352 codes for 1313 cells in a review
+    repro), inflating the GFLOP and time of the coarse spacings."""
+    from dlsr_torch.channels import rgbd_to_channels
+
+    s = tiny_dataset[5]
+    ch, mk = rgbd_to_channels(s.rgb, s.depth, s.depth_mask)
+    det = FastDetector(tiny_model, min_spacing=2.0, band=8)
+    big = 10.0
+    m = det._step(big)
+    assert m == 4
+    out_h, out_w, col0 = 70, 30, 2
+    needed = torch.ones(out_h, out_w, dtype=torch.bool)
+    image = torch.cat([ch, mk[:, None].to(ch.dtype)], dim=1)  # as score_candidates builds it
+    smap, _, positions = det._score_map(image, 0.0, big, 100 + row0, 300 + col0, needed)
+    rows = torch.div(torch.arange(out_h) + 100 + row0, m, rounding_mode="floor").unique().numel()
+    cols = torch.div(torch.arange(out_w) + 300 + col0, m, rounding_mode="floor").unique().numel()
+    assert positions == rows * cols
+    # the positions of one cell share its scores, whichever band they lie in
+    cr = torch.div(torch.arange(out_h) + 100 + row0, m, rounding_mode="floor")
+    cc = torch.div(torch.arange(out_w) + 300 + col0, m, rounding_mode="floor")
+    for i in range(out_h):
+        for j in range(out_w):
+            i0 = int((cr == cr[i]).nonzero()[0])
+            j0 = int((cc == cc[j]).nonzero()[0])
+            assert torch.equal(smap[i, j], smap[i0, j0])
+    assert smap.abs().sum() > 0
+
+
 def test_bad_candidates_and_positions_are_refused(tiny_model, tiny_dataset):
     from dlsr_torch.channels import rgbd_to_channels
 
