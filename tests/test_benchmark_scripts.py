@@ -58,3 +58,15 @@ def test_table2_keep_measured_replaces_a_run_that_went_further_and_keeps_the_oth
     assert kept == [r[0] for r in merged]
     with pytest.raises(SystemExit, match="another main run"):
         b._keep_measured(rows, "OTHER HEAD", "t")
+
+
+def test_table2_variant_note_says_when_the_models_differ():
+    """With --detector-negatives the fold's fast detector mines negatives: a --min-spacing run
+    mines with its own detector, so its models are not the default run's."""
+    import argparse
+
+    import tests.benchmarks.bench_table2 as b
+
+    assert b._models_compared(argparse.Namespace(detector_negatives=0)).startswith("the same models")
+    note = b._models_compared(argparse.Namespace(detector_negatives=20))
+    assert note.startswith("not the same models") and "20 detector negatives" in note

@@ -120,6 +120,17 @@ def _paired(variant: list[dict], plain: list[dict], words: str) -> str:
             f"{only_plain}")
 
 
+def _models_compared(args) -> str:
+    """Whether a detector variant's run and the default detector's run share their models. The
+    random non-grasps are mined by the model's own crop scores (or the proposal model's, for a
+    cascade), which the variant leaves alone; ``--detector-negatives`` mines with the fold's fast
+    detector, the variant in one run and the default in the other, so the models differ."""
+    if args.detector_negatives:
+        return (f"not the same models: each run mined its {args.detector_negatives} detector negatives per training image "
+                "with its own detector, so the difference is not the detector's alone")
+    return "the same models (the detector takes no part in their training), so the difference is the detector's"
+
+
 def _score_top1(folds: list[dict]) -> str:
     """Mean accuracy of the runs' highest-score top-1 (consensus runs record it), else empty."""
     if not folds or any("accuracy_score_top1" not in f for f in folds):
@@ -313,16 +324,15 @@ def main() -> None:
             if folds:
                 rows.append(_other_row(f"{label}, {what}", folds, args.folds))
         if _variant_suffix(args) and main_folds:
-            # the same run with the default band approximation, as far as its checkpoint went
-            # (--report-only reads it): the same models, since the detector takes no part in the
-            # training (hard negatives are mined by the model's own crop scores), so the images
-            # compare one by one
+            # the same run with the default detector, as far as its checkpoint went (--report-only
+            # reads it), image by image; the same models unless detector negatives were mined
+            # (_models_compared)
             plain = _cv_folds(ds, config, args, ckpt.with_name(ckpt.name.replace(f"{_variant_suffix(args)}.json", ".json")),
                               size_prior=args.size_prior, detector_negatives=args.detector_negatives,
                               detector_positives=args.detector_positives, consensus=args.consensus, compute=False, variant=False)
             if plain:
                 rows.append(_other_row(f"{label}, the default detector", plain, args.folds))
-                notes.append(f"{label}: {_paired(main_folds, plain, _variant_words(args))}")
+                notes.append(f"{label}: {_paired(main_folds, plain, _variant_words(args))}; {_models_compared(args)}")
     head = (
         f"Top-1 detection accuracy, {args.split}-wise {args.folds}-fold CV on {len(ds)} real Cornell images, fast detector "
         + ("with `exact_band=True` (the patches on the edge of a candidate's padding band coded with the band masked, as the "
