@@ -70,3 +70,18 @@ def test_table2_variant_note_says_when_the_models_differ():
     assert b._models_compared(argparse.Namespace(detector_negatives=0)).startswith("the same models")
     note = b._models_compared(argparse.Namespace(detector_negatives=20))
     assert note.startswith("not the same models") and "20 detector negatives" in note
+
+
+def test_write_section_reports_the_hand_notes_it_drops(monkeypatch, tmp_path, capsys):
+    import tests.benchmarks._report as r
+
+    bench = tmp_path / "BENCHMARKS.md"
+    bench.write_text("# B\n\n<!-- begin s -->\n## s\n\n- date: x\n- note (added by hand): keep me\n\nold\n<!-- end s -->\n")
+    monkeypatch.setattr(r, "BENCHMARKS", bench)
+    r.write_section("s", "new body", cmd="c")
+    text = bench.read_text()
+    assert "new body" in text and "old" not in text and "keep me" not in text
+    err = capsys.readouterr().err
+    assert "1 hand-added note(s)" in err and "- note (added by hand): keep me" in err
+    r.write_section("s", "newer body", cmd="c")  # nothing by hand left: nothing said
+    assert "hand-added" not in capsys.readouterr().err

@@ -82,7 +82,14 @@ def write_section(name: str, body: str, cmd: str | None = None, *, dry_run: bool
     )
     text = BENCHMARKS.read_text() if BENCHMARKS.exists() else HEADER
     pattern = _section_pattern(name)
-    if pattern.search(text):
+    found = pattern.search(text)
+    if found:
+        # a rewritten section loses the notes added to it by hand: say so, and print them, so
+        # that whoever re-ran it can keep what still holds (in --note, or by hand again)
+        dropped = [ln for ln in found.group(0).splitlines() if ln.startswith("- note (added by hand")]
+        if dropped:
+            print(f"write_section: section {name!r} had {len(dropped)} hand-added note(s), not kept:\n" + "\n".join(dropped),
+                  file=sys.stderr)
         text = pattern.sub(lambda _m: section, text)
     else:
         text = text.rstrip() + "\n\n" + section + "\n"
