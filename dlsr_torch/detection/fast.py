@@ -425,10 +425,10 @@ class FastDetector(nn.Module):
             return self._score_map_conv(image, cos, sin, s, row0, col0, needed, smap)
         step = self._step(big)
         band = max(step, self.band - self.band % step)
-        # with step > 1 every band but the first starts on a lattice index that is a multiple of
-        # step (absolute, as the cells are), so no cell straddles two bands and is coded twice;
-        # the first band runs up to the first such start past `band`
-        first = band + (-row0) % step if step > 1 else band
+        # every band but the first starts on a lattice index that is a multiple of step (absolute,
+        # as the cells are), so no cell straddles two bands and is coded twice; the first band
+        # runs up to the first such start past `band` (with step = 1, `band` itself)
+        first = band + (-row0) % step
         starts = [0] + list(range(first, out_h, band))
         precision = self.precision if self.dtype == torch.float32 else "float32"
         stats = {"flops": 0.0, "positions": 0}  # what score_positions multiplies

@@ -287,12 +287,10 @@ def test_min_spacing_codes_each_cell_once_across_bands(tiny_model, tiny_dataset,
     needed = torch.ones(out_h, out_w, dtype=torch.bool)
     image = torch.cat([ch, mk[:, None].to(ch.dtype)], dim=1)  # as score_candidates builds it
     smap, _, positions = det._score_map(image, 0.0, big, 100 + row0, 300 + col0, needed)
-    rows = torch.div(torch.arange(out_h) + 100 + row0, m, rounding_mode="floor").unique().numel()
-    cols = torch.div(torch.arange(out_w) + 300 + col0, m, rounding_mode="floor").unique().numel()
-    assert positions == rows * cols
-    # the positions of one cell share its scores, whichever band they lie in
-    cr = torch.div(torch.arange(out_h) + 100 + row0, m, rounding_mode="floor")
+    cr = torch.div(torch.arange(out_h) + 100 + row0, m, rounding_mode="floor")  # each map row's cell row
     cc = torch.div(torch.arange(out_w) + 300 + col0, m, rounding_mode="floor")
+    assert positions == cr.unique().numel() * cc.unique().numel()
+    # the positions of one cell share its scores, whichever band they lie in
     for i in range(out_h):
         for j in range(out_w):
             i0 = int((cr == cr[i]).nonzero()[0])
