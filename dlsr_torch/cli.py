@@ -441,6 +441,14 @@ def _detector_kwargs(args: argparse.Namespace) -> dict:
         if args.detector != "fast":
             raise _usage_error("--min-spacing is an option of the fast detector (--detector fast); the exact detector codes every patch")
         kw["min_spacing"] = args.min_spacing
+    if getattr(args, "learned_sizes", False):
+        if not getattr(args, "size_prior", None):
+            raise _usage_error("--learned-sizes scores the (w, h) pairs of the training grasps, which the size prior holds: "
+                               "it needs a --size-prior weight > 0")
+        if getattr(args, "model", None) is not None and "size_prior" not in kw:
+            raise _usage_error(f"--learned-sizes needs the size prior stored with the model, and {args.model} holds none "
+                               "(trained before it was stored): train the model again")
+        kw["learned_sizes"] = True
     return kw
 
 
@@ -495,6 +503,10 @@ def _add_detection_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--min-spacing", type=float, default=None,
                    help="fast detector: on lattices finer than this many pixels (the small sides' maps), code only every "
                         "m-th position along each axis, standing for its m x m cell (an approximation; default 0: every position)")
+    p.add_argument("--learned-sizes", action="store_true",
+                   help="detection: score only the grid's (w, h) pairs that some training grasp has (from the size prior; "
+                        "an approximation of the paper's grid: on Cornell it drops the 10 x 10 px squares and ~40%% of the "
+                        "fast detector's flops)")
     p.add_argument("--consensus", type=int, default=DEFAULT_CONSENSUS_TOP,
                    help="detection: re-rank the best N candidates by expected rectangle-metric success (0: by score alone)")
     p.add_argument("--consensus-temperature", type=float, default=DEFAULT_TEMPERATURE,
@@ -533,6 +545,8 @@ def cmd_detect(args: argparse.Namespace) -> int:
                          for i, (s, r, c) in enumerate(zip(det.scores.tolist(), det.rects.tolist(), det.corners.tolist()))]}
     if args.detector == "fast":  # what the fast detector coded
         payload.update(exact_band=det.info["exact_band"], min_spacing=det.info["min_spacing"], n_positions=det.info["n_positions"], gflop=det.info["gflop"])
+    # --learned-sizes: the grid's candidates of (w, h) pairs no training grasp has, left out
+    payload.update(learned_sizes=bool(args.learned_sizes), skipped_sizes=det.info["skipped_sizes"])
     if det.info.get("proposals"):  # a cascade: ranked by the proposal model, the best re-scored with the model
         payload.update(proposals=det.info["proposals"], rescored=det.info["rescored"])
     if "consensus" in det.info:
@@ -619,7 +633,7 @@ def grid_from_arguments(args: argparse.Namespace):
 #: cv options that only detection reads (dest names; --angles is angles_deg)
 _CV_DETECTION_DESTS = ("detector", "top_k", "rescore_top", "proposals", "mine_top", "max_test_images", "size_prior", "hard_negatives",
                        "detector_negatives", "detector_positives", "stride", "sizes", "angles_deg", "exact_band", "min_spacing",
-                       "consensus", "consensus_temperature")
+                       "learned_sizes", "consensus", "consensus_temperature")
 
 
 def _detection_flags_given(args: argparse.Namespace) -> list[str]:

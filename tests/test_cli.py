@@ -183,6 +183,19 @@ def test_detection_verbs_keep_their_contract(tmp_path, capsys):
     rc, _, err = _run(["detect", "--model", tmp_path / "m", "--rgb", d / "pcd0100r.png", "--depth", d / "pcd0100d.tiff",
                        "--out", tmp_path / "om.png", "--detector", "exact", "--min-spacing", 2, *grid], capsys)
     assert rc == 2 and err.startswith("error: --min-spacing is an option of the fast detector")
+    # the synthetic grasps' plate edges are nearer 20 than 40 px: --learned-sizes leaves out the w = 40 candidates
+    assert det["learned_sizes"] is False and det["skipped_sizes"] == 0
+    for detector in ("fast", "exact"):
+        rc, _, err = _run(["detect", "--model", tmp_path / "m", "--rgb", d / "pcd0100r.png", "--depth", d / "pcd0100d.tiff",
+                           "--out", tmp_path / "ol.png", "--json", tmp_path / "dl.json", "--top-k", 3, "--learned-sizes",
+                           "--detector", detector, *grid], capsys)
+        learned = json.loads((tmp_path / "dl.json").read_text())
+        assert rc == 0, err
+        assert learned["learned_sizes"] is True and learned["skipped_sizes"] == learned["n_candidates"] == det["n_candidates"] // 2
+        assert all(r["rect"][3] == 20 for r in learned["top_k"])
+    rc, _, err = _run(["detect", "--model", tmp_path / "m", "--rgb", d / "pcd0100r.png", "--depth", d / "pcd0100d.tiff",
+                       "--out", tmp_path / "ol.png", "--learned-sizes", "--size-prior", 0, *grid], capsys)
+    assert rc == 2 and "--learned-sizes scores the (w, h) pairs of the training grasps" in err
     rc, _, _ = _run(["cv", "--task", "detection", "--data", root, "--config", cfg, "--split", "image", "--folds", 2,
                      "--detector", "fast", "--max-test-images", 1, "--json", tmp_path / "cv.json", "--no-progress", "--top-k", 2, *grid],
                     capsys)
@@ -192,6 +205,13 @@ def test_detection_verbs_keep_their_contract(tmp_path, capsys):
     assert all("accuracy_score_top1" in f for f in cv["folds"])
     saved = json.loads((tmp_path / "cv.ckpt.json").read_text())
     assert saved["consensus"] == 300 and saved["detector_kwargs"] == {"top_k": 2, "stride": 20, "sizes": [20, 40], "angles_deg": [0, 45, 90, 135]}
+    rc, _, _ = _run(["cv", "--task", "detection", "--data", root, "--config", cfg, "--split", "image", "--folds", 2,
+                     "--detector", "fast", "--max-test-images", 1, "--json", tmp_path / "cvl.json", "--no-progress", "--top-k", 2,
+                     "--learned-sizes", *grid], capsys)
+    assert rc == 0 and json.loads((tmp_path / "cvl.ckpt.json").read_text())["detector_kwargs"]["learned_sizes"] is True
+    rc, _, err = _run(["cv", "--task", "detection", "--data", root, "--config", cfg, "--folds", 2, "--no-progress",
+                       "--learned-sizes", "--size-prior", 0, *grid], capsys)
+    assert rc == 2 and "--learned-sizes scores the (w, h) pairs" in err
     rc, _, err = _run(["evaluate", "--task", "detection", "--model", tmp_path / "m", "--data", root, "--no-progress",
                        "--sizes", "0,20"], capsys)
     assert rc == 2 and "sizes must be" in err

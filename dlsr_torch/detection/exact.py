@@ -40,7 +40,7 @@ import torch
 
 from dlsr_torch.detection.candidates import DEFAULT_ANGLES_DEG, DEFAULT_SIZES, DEFAULT_TOP_K, candidate_grid, check_grid_values
 from dlsr_torch.detection.consensus import DEFAULT_TEMPERATURE, check_consensus, rank_with_consensus
-from dlsr_torch.detection.prior import check_size_prior
+from dlsr_torch.detection.prior import check_learned_sizes, check_size_prior, keep_learned_sizes
 from dlsr_torch.detection.region import search_region
 from dlsr_torch.detection.types import Detections
 from dlsr_torch.errors import ConfigError, NotFittedError, NumericalError
@@ -102,6 +102,9 @@ class ExactDetector:
         progress: show a tqdm bar over the chunks.
         size_prior: a :class:`~dlsr_torch.detection.prior.SizePrior` added to every candidate's
             SVM score before ranking (None: the SVM score alone, as the paper).
+        learned_sizes: score only the grid's ``(w, h)`` pairs that some training grasp has
+            (needs ``size_prior``; as :class:`~dlsr_torch.detection.fast.FastDetector`, so the
+            two detectors rank one set). False (default): the paper's whole grid.
         consensus: the best this many candidates are re-ranked by their expected success under
             the rectangle metric (:mod:`dlsr_torch.detection.consensus`); 0 (default): by score,
             as the paper.
@@ -128,6 +131,7 @@ class ExactDetector:
         crop_size: int | None = None,
         progress: bool = False,
         size_prior=None,
+        learned_sizes: bool = False,
         consensus: int = 0,
         consensus_temperature: float = DEFAULT_TEMPERATURE,
         share_crops: bool = True,
@@ -149,12 +153,15 @@ class ExactDetector:
         self.size_prior = size_prior
         check_grid_values(self.sizes, self.angles_deg, self.stride)  # before the prior reads the sizes
         check_size_prior(size_prior, self.sizes)
+        check_learned_sizes(learned_sizes, size_prior)
+        self.learned_sizes = learned_sizes
         self.consensus, self.consensus_temperature = consensus, float(consensus_temperature)
         self.share_crops = bool(share_crops)
 
     def __repr__(self) -> str:
         return (f"ExactDetector(stride={self.stride}, sizes={self.sizes}, angles_deg={self.angles_deg}, top_k={self.top_k}, "
-                f"chunk_size={self.chunk_size}, consensus={self.consensus}, share_crops={self.share_crops})")
+                f"chunk_size={self.chunk_size}, consensus={self.consensus}, share_crops={self.share_crops}"
+                + (", learned_sizes=True)" if self.learned_sizes else ")"))
 
     @property
     def device(self) -> torch.device:
@@ -184,7 +191,8 @@ class ExactDetector:
 
         Returns:
             :class:`Detections` with ``min(top_k, M)`` rectangles, best first; ``info`` holds
-            ``box``, ``fallback``, ``reason``, ``n_candidates``, ``seconds`` and ``detector``.
+            ``box``, ``fallback``, ``reason``, ``n_candidates``, ``skipped_sizes`` (the grid's
+            candidates ``learned_sizes`` left out), ``seconds`` and ``detector``.
         """
         from dlsr_torch.channels import rgbd_to_channels
         from dlsr_torch.geometry import centre_to_corners, wrap_angle
@@ -195,6 +203,9 @@ class ExactDetector:
         rgb, depth, depth_mask = rgb.to(dev), depth.to(dev), depth_mask.to(dev)
         region = search_region(depth, depth_mask, rgb=rgb, intrinsics=self.intrinsics, image_id=image_id, **self.region_kwargs)
         rects = candidate_grid(region, stride=self.stride, sizes=self.sizes, angles_deg=self.angles_deg)
+        n_skipped = 0
+        if self.learned_sizes:
+            rects, n_skipped = keep_learned_sizes(rects, self.size_prior)
         rects[:, 2] = wrap_angle(rects[:, 2])
         channels, mask = rgbd_to_channels(rgb, depth, depth_mask, self.intrinsics)
         rects = rects.to(channels.device)
@@ -208,7 +219,7 @@ class ExactDetector:
         top = rects[best]
         seconds = time.perf_counter() - t0
         info = {"detector": "exact", "box": list(region.box), "fallback": region.fallback, "reason": region.reason,
-                "n_candidates": int(rects.shape[0]), "seconds": seconds, "candidate_index": best.tolist(), "shared_crops": shared,
+                "n_candidates": int(rects.shape[0]), "skipped_sizes": n_skipped, "seconds": seconds, "candidate_index": best.tolist(), "shared_crops": shared,
                 "n_codes": n_codes, "gflop": n_codes * self._flops_per_code() / 1e9}
         if consensus is not None:
             info["consensus"] = consensus

@@ -93,7 +93,7 @@ from torch import nn
 from dlsr_torch.detection.candidates import DEFAULT_TOP_K, check_grid_values
 from dlsr_torch.detection.consensus import DEFAULT_TEMPERATURE, check_consensus, rank_with_consensus
 from dlsr_torch.detection.integral import box_any, quadrant_window_sums
-from dlsr_torch.detection.prior import check_size_prior
+from dlsr_torch.detection.prior import check_learned_sizes, check_size_prior, keep_learned_sizes
 from dlsr_torch.detection.types import Detections
 from dlsr_torch.errors import ConfigError, DTypeError, check_shape
 
@@ -258,6 +258,11 @@ class FastDetector(nn.Module):
             float32 rounding. The matmul path only (ST, KMT, OMP); False: every map on its own.
         size_prior: a :class:`~dlsr_torch.detection.prior.SizePrior` added to every candidate's
             score (fast and re-scored alike) before ranking; None: the SVM score alone.
+        learned_sizes: score only the grid's ``(w, h)`` pairs that some training grasp has
+            (:meth:`SizePrior.seen <dlsr_torch.detection.prior.SizePrior.seen>`; needs
+            ``size_prior``): the other candidates are left out before scoring, and a map whose
+            long side no kept candidate has is not built. An approximation of the paper's grid
+            (:mod:`dlsr_torch.detection.prior`); False (default): the whole grid.
         consensus, consensus_temperature: as :class:`~dlsr_torch.detection.exact.ExactDetector`,
             applied to the final ranking (after any re-scoring).
         proposals: a proposal model (:func:`~dlsr_torch.detection.cascade.fit_proposal_model`)
@@ -298,6 +303,7 @@ class FastDetector(nn.Module):
         compile: bool | None = None,
         quarter_turns: bool = True,
         size_prior=None,
+        learned_sizes: bool = False,
         consensus: int = 0,
         consensus_temperature: float = DEFAULT_TEMPERATURE,
         proposals: Any = None,
@@ -329,6 +335,8 @@ class FastDetector(nn.Module):
         self.min_spacing = float(min_spacing)
         self.size_prior = size_prior
         check_size_prior(size_prior, self.sizes)
+        check_learned_sizes(learned_sizes, size_prior)
+        self.learned_sizes = learned_sizes
         from dlsr_torch.detection.scorer import QuadrantScoreNet, default_compile, resolve_precision
 
         if compile is not None and not isinstance(compile, bool):
@@ -357,6 +365,7 @@ class FastDetector(nn.Module):
             f"coder={self.coder_name}, stride={self.stride}, sizes={self.sizes}, angles_deg={self.angles_deg}, "
             f"top_k={self.top_k}, rescore_top={self.rescore_top}, dtype={self.dtype}, precision={self.precision}, band={self.band}, "
             f"min_spacing={self.min_spacing}, compile={self.compile}, quarter_turns={self.quarter_turns}, consensus={self.consensus}"
+            + (", learned_sizes=True" if self.learned_sizes else "")
             + (f", proposals for {self.model.features.coder.name}" if self.proposals is not None else "")
         )
 
@@ -742,7 +751,8 @@ class FastDetector(nn.Module):
         Returns:
             :class:`Detections`, best first; ``info`` holds the search region ``box``, ``gflop``,
             ``n_maps``, ``n_positions``, ``rescored``, ``exact_band`` (whether the band's edge
-            patches were coded masked), ``max_snap_px``.
+            patches were coded masked), ``max_snap_px``, ``skipped_sizes`` (the grid's
+            candidates ``learned_sizes`` left out).
 
         Raises:
             ValueError: the image has no valid depth (from ``search_region``), or no candidate.
@@ -758,6 +768,9 @@ class FastDetector(nn.Module):
         rgb, depth, depth_mask = rgb.to(dev), depth.to(dev), depth_mask.to(dev)
         region = search_region(depth, depth_mask, rgb=rgb, intrinsics=self.intrinsics, image_id=image_id, **self.region_kwargs)
         rects = candidate_grid(region, stride=self.stride, sizes=self.sizes, angles_deg=self.angles_deg)
+        n_skipped = 0
+        if self.learned_sizes:
+            rects, n_skipped = keep_learned_sizes(rects, self.size_prior)
         if rects.shape[0] == 0:
             raise ValueError(f"the search region {region.box} holds no candidate centre; lower stride or enlarge the region")
         # the exact detector's convention: theta wrapped to [-pi/2, pi/2), as corners_to_centre gives
@@ -808,6 +821,7 @@ class FastDetector(nn.Module):
                 "proposals": self.coder_name if self.proposals is not None else None,
                 "max_snap_px": float(snap.max()) if snap.numel() else 0.0,
                 "n_candidates": int(rects.shape[0]),
+                "skipped_sizes": n_skipped,
                 "seconds": seconds,
                 **({"consensus": consensus} if consensus is not None else {}),
             },

@@ -15,6 +15,16 @@ with ``p`` the smoothed histogram of the training grasps' ``(w, h)`` snapped to 
 lengths and ``u`` uniform over the grid's ``(w, h)`` pairs (a candidate's a priori share): the
 log-odds correction of a detector whose candidate distribution differs from the label
 distribution. Only training labels enter ``p``; angles and positions are left alone.
+
+**Learned sizes.** The prior also keeps the raw counts, so a detector can score only the
+``(w, h)`` pairs of its grid that some training grasp has (``learned_sizes=True`` of
+:class:`~dlsr_torch.detection.fast.FastDetector` and
+:class:`~dlsr_torch.detection.exact.ExactDetector`, :meth:`SizePrior.seen`): the candidate
+shapes learned from the training boxes, as detectors pick their anchor shapes (Redmon &
+Farhadi, "YOLO9000", CVPR 2017, k-means on the training boxes). On the 80 Cornell images no
+labelled grasp has both sides nearer 10 than 20 px, so the 10 x 10 px squares go, and with them
+the fast detector's finest lattice (0.42 px), about 40 % of its flops. An approximation of the
+paper's grid, off by default.
 """
 
 from __future__ import annotations
@@ -27,7 +37,7 @@ import torch
 
 from dlsr_torch.errors import ConfigError, check_shape
 
-__all__ = ["SizePrior", "check_size_prior"]
+__all__ = ["SizePrior", "check_learned_sizes", "check_size_prior", "keep_learned_sizes"]
 
 
 @dataclass
@@ -38,17 +48,24 @@ class SizePrior:
         sizes: the side lengths (pixels) of the candidate grid, increasing.
         log_ratio: ``(n, n)`` float64, ``[i, j]`` for ``w ~ sizes[i]``, ``h ~ sizes[j]``.
         weight: multiplies the log ratio (0: no prior).
+        counts: ``(n, n)`` float64, the training grasps in each ``(w, h)`` bin, without the
+            smoothing (what :meth:`seen` reads); None for a prior saved before they were kept.
     """
 
     sizes: tuple[int, ...]
     log_ratio: torch.Tensor
     weight: float = 1.0
+    counts: torch.Tensor | None = None
 
     def __post_init__(self) -> None:
         n = len(self.sizes)
         if n == 0:
             raise ConfigError("a size prior needs at least one side length")
         check_shape(self.log_ratio, "log_ratio", (n, n))
+        if self.counts is not None:
+            check_shape(self.counts, "counts", (n, n))
+            if not bool(torch.isfinite(self.counts).all()) or bool((self.counts < 0).any()):
+                raise ConfigError("a size prior's counts must be finite and >= 0")
         if not (isinstance(self.weight, (int, float)) and not isinstance(self.weight, bool) and self.weight >= 0 and math.isfinite(self.weight)):
             raise ConfigError(f"size prior weight must be a finite number >= 0, got {self.weight!r}")
 
@@ -90,7 +107,7 @@ class SizePrior:
         if total == 0:
             raise ConfigError("a size prior needs at least one labelled grasp")
         log_ratio = (counts / counts.sum()).log() - math.log(1.0 / (n * n))
-        return cls(tuple(int(s) for s in grid.tolist()), log_ratio, float(weight))
+        return cls(tuple(int(s) for s in grid.tolist()), log_ratio, float(weight), counts - float(smoothing))
 
     @classmethod
     def from_dataset(cls, dataset, indices: Iterable[int] | None = None, **kwargs) -> "SizePrior":
@@ -109,6 +126,21 @@ class SizePrior:
         r = rects.double()
         table = self.log_ratio.to(rects.device)
         return self.weight * table[_nearest(grid, r[:, 3]), _nearest(grid, r[:, 4])]
+
+    def seen(self, rects: torch.Tensor) -> torch.Tensor:
+        """``(M,)`` bool: whether some training grasp lies in the ``(w, h)`` bin of each
+        rectangle ``(M, 5)`` (centre form; the bins of :meth:`__call__`): the learned sizes.
+
+        Raises:
+            ConfigError: the prior has no counts (saved before they were kept: fit it again).
+        """
+        check_shape(rects, "rects", (None, 5))
+        if self.counts is None:
+            raise ConfigError("this size prior holds no grasp counts (it was saved before they were kept), so it cannot tell "
+                              "which sizes the training grasps have; fit it again (SizePrior.fit, or train the model again)")
+        grid = torch.tensor(self.sizes, dtype=torch.float64, device=rects.device)
+        r = rects.double()
+        return self.counts.to(rects.device)[_nearest(grid, r[:, 3]), _nearest(grid, r[:, 4])] > 0
 
     def check_sizes(self, sizes: Sequence[float]) -> None:
         """Refuse candidate sides the prior cannot speak for.
@@ -136,17 +168,22 @@ class SizePrior:
             )
 
     def to_dict(self) -> dict:
-        return {"sizes": list(self.sizes), "log_ratio": self.log_ratio.tolist(), "weight": self.weight}
+        out = {"sizes": list(self.sizes), "log_ratio": self.log_ratio.tolist(), "weight": self.weight}
+        if self.counts is not None:
+            out["counts"] = self.counts.tolist()
+        return out
 
     @classmethod
     def from_dict(cls, d: dict) -> "SizePrior":
         try:
-            return cls(tuple(int(s) for s in d["sizes"]), torch.tensor(d["log_ratio"], dtype=torch.float64), float(d.get("weight", 1.0)))
-        except (KeyError, TypeError, ValueError) as e:
+            counts = d.get("counts")  # absent in priors saved before the counts were kept
+            return cls(tuple(int(s) for s in d["sizes"]), torch.tensor(d["log_ratio"], dtype=torch.float64), float(d.get("weight", 1.0)),
+                       None if counts is None else torch.tensor(counts, dtype=torch.float64))
+        except (KeyError, TypeError, ValueError, AttributeError) as e:
             raise ConfigError(f"not a size prior: {e}") from e
 
     def with_weight(self, weight: float) -> "SizePrior":
-        return SizePrior(self.sizes, self.log_ratio, float(weight))
+        return SizePrior(self.sizes, self.log_ratio, float(weight), self.counts)
 
 
 def check_size_prior(size_prior, sizes: Sequence[float]) -> None:
@@ -154,6 +191,42 @@ def check_size_prior(size_prior, sizes: Sequence[float]) -> None:
     (:meth:`SizePrior.check_sizes`); None, or a prior of another kind, is not checked."""
     if size_prior is not None and hasattr(size_prior, "check_sizes"):
         size_prior.check_sizes(sizes)
+
+
+def check_learned_sizes(learned_sizes, size_prior) -> None:
+    """A detector's check of ``learned_sizes``: a bool, and when True a size prior that keeps its
+    grasp counts (:meth:`SizePrior.seen`).
+
+    Raises:
+        ConfigError: not a bool; True without a size prior, or with one without counts.
+    """
+    if not isinstance(learned_sizes, bool):
+        raise ConfigError(f"learned_sizes must be True or False, got {learned_sizes!r}")
+    if not learned_sizes:
+        return
+    if size_prior is None or not hasattr(size_prior, "seen"):
+        raise ConfigError("learned_sizes=True scores only the (w, h) pairs the training grasps have, which the size prior "
+                          "knows: pass size_prior=SizePrior.fit(...) (on the command line, a --size-prior weight > 0 "
+                          "with a model trained by dlsr-grasp train)")
+    if getattr(size_prior, "counts", None) is None:
+        raise ConfigError("learned_sizes=True needs a size prior with grasp counts; this one was saved before they were "
+                          "kept: fit it again (SizePrior.fit, or train the model again)")
+
+
+def keep_learned_sizes(rects: torch.Tensor, size_prior) -> tuple[torch.Tensor, int]:
+    """The candidates ``(M, 5)`` whose ``(w, h)`` bin has a training grasp
+    (:meth:`SizePrior.seen`), in their order, and how many were left out.
+
+    Raises:
+        ConfigError: none is left (no training grasp has a size of this grid).
+    """
+    keep = size_prior.seen(rects)
+    n_kept = int(keep.sum())
+    if n_kept == 0 and rects.shape[0] > 0:
+        sides = sorted({float(v) for v in rects[:, 3:].flatten().tolist()})
+        raise ConfigError(f"learned_sizes left no candidate: no training grasp lies in a (w, h) bin of this grid's sides "
+                          f"{[f'{v:g}' for v in sides]} px; detect with the whole grid (learned_sizes=False)")
+    return rects[keep], int(keep.numel()) - n_kept
 
 
 def _nearest(grid: torch.Tensor, values: torch.Tensor) -> torch.Tensor:

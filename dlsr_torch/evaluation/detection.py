@@ -409,6 +409,9 @@ def detection_cross_validation(
     if mine_top and mine_top < hard_negatives:
         raise ConfigError(f"mine_top = {mine_top} scores fewer candidates than the hard_negatives = {hard_negatives} kept")
     detector_kwargs = dict(detector_kwargs or {})
+    if detector_kwargs.get("learned_sizes") and not size_prior:
+        raise ConfigError("learned_sizes scores the (w, h) pairs of each fold's training grasps, which its size prior holds: "
+                          "it needs size_prior > 0")
     t0 = time.perf_counter()
     object_ids = list(getattr(dataset, "object_ids", None) or []) or None
     outer = _folds(split, list(range(len(dataset))), object_ids, n_folds, seed)
