@@ -7,16 +7,24 @@ import json
 
 import pytest
 
-from tests.benchmarks.bench_min_spacing import load_fold
+from tests.benchmarks.bench_min_spacing import load_fold, variants
 
 
 def test_min_spacing_fold_checkpoint_of_another_run_is_refused(tmp_path):
     key = {"config": {"n_components": 300}, "split": "image", "threads": 2, "cells": "lattice", "data": {"sha1": "ab"}}
     f = tmp_path / "fold0.json"
-    assert load_fold(f, key, [0.0, 2.0]) is None  # nothing yet
+    runs = variants([0.0, 2.0], False)
+    assert runs == [(0.0, False), (2.0, False)]
+    assert load_fold(f, key, runs) is None  # nothing yet
     f.write_text(json.dumps({"key": key, "per_spacing": {"0.0": [], "2.0": []}}))
-    assert load_fold(f, key, [0.0, 2.0])["key"] == key
-    assert load_fold(f, key, [0.0, 3.0]) is None  # a spacing it lacks: recomputed
+    assert load_fold(f, key, runs)["key"] == key
+    assert load_fold(f, key, variants([0.0, 3.0], False)) is None  # a spacing it lacks: recomputed
+    both = variants([0.0, 2.0], True)  # --learned-sizes: each spacing again with learned sizes
+    assert both == [(0.0, False), (2.0, False), (0.0, True), (2.0, True)]
+    assert load_fold(f, key, both) is None
+    f.write_text(json.dumps({"key": key, "per_spacing": {"0.0": [], "2.0": [], "0.0+learned": [], "2.0+learned": []}}))
+    assert load_fold(f, key, both)["key"] == key and load_fold(f, key, runs)["key"] == key
+    f.write_text(json.dumps({"key": key, "per_spacing": {"0.0": [], "2.0": []}}))
     # checkpoints from before the lattice-anchored cells lack the field; other threads, other data
     for name, value in (("cells", None), ("threads", 1), ("data", {"sha1": "cd"})):
         old = {n: v for n, v in key.items() if n != name}
@@ -24,7 +32,7 @@ def test_min_spacing_fold_checkpoint_of_another_run_is_refused(tmp_path):
             old[name] = value
         f.write_text(json.dumps({"key": old, "per_spacing": {"0.0": [], "2.0": []}}))
         with pytest.raises(SystemExit, match=rf"another run \(its {name} differ"):
-            load_fold(f, key, [0.0, 2.0])
+            load_fold(f, key, runs)
         assert json.loads(f.read_text())["key"] == old  # left as it was
 
 

@@ -111,6 +111,9 @@ def main() -> None:
     ap.add_argument("--detector-negatives", type=int, default=20)
     ap.add_argument("--size-prior", type=float, default=1.0, help="weight of the (w, h) prior of the training grasps (0: none)")
     ap.add_argument("--consensus", type=int, default=300, help="both detectors re-rank their best N by expected success (0: off)")
+    ap.add_argument("--learned-sizes", action="store_true",
+                    help="every detector scores only the grid's (w, h) pairs that the fold's training grasps have "
+                         "(learned_sizes=True, an approximation of the paper's grid); the section gets ', learned sizes'")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     warnings.simplefilter("ignore")
@@ -149,6 +152,10 @@ def main() -> None:
     print(f"matmul: {gflops:.1f} GFLOP/s float32, {gflops_bf16:.1f} GFLOP/s bfloat16 ({args.threads} threads)")
 
     cons = {"consensus": args.consensus} if args.consensus else {}
+    if args.learned_sizes:
+        if "size_prior" not in kwargs:
+            ap.error("--learned-sizes needs the size prior (--size-prior > 0)")
+        kwargs["learned_sizes"] = True
     fast = FastDetector(model, top_k=5, compile=args.compile, **kwargs, **cons)
     fast_rescored = FastDetector(model, top_k=5, rescore_top=args.rescore, compile=args.compile, **kwargs, **cons) if args.rescore else None
     fast_coarse = FastDetector(model, top_k=5, min_spacing=args.min_spacing, compile=args.compile, **kwargs, **cons) if args.min_spacing else None
@@ -235,7 +242,9 @@ def main() -> None:
         f"{args.hard_negatives} mined and {args.detector_negatives} detector-mined non-grasps per image: {n_train} crops before mining) in {train_s:.0f} s; "
         f"tested on its first {len(test_ids)} held-out images"
         + (f"; every patch normalized on its own (`patch_norm: {cfg.patch_norm}`, eps {cfg.patch_norm_eps:g})" if cfg.patch_norm != "none" else ""),
-        f"- grid: stride {grid['stride']} px, sizes {list(grid['sizes'])}, angles {list(grid['angles_deg'])} deg",
+        f"- grid: stride {grid['stride']} px, sizes {list(grid['sizes'])}, angles {list(grid['angles_deg'])} deg"
+        + (f"; learned sizes (`learned_sizes=True`, both detectors): only the {int((kwargs['size_prior'].counts > 0).sum())} of "
+           f"{len(grid['sizes']) ** 2} (w, h) pairs that some training grasp of the fold has" if args.learned_sizes else ""),
         "- ranking: SVM score" + (f" + {args.size_prior:g} x the (w, h) log prior of the training grasps" if args.size_prior else " alone")
         + f"; top-1 by {top1}",
         f"- matmul throughput: float32 (8192, 288) @ (288, {k_out}): **{gflops:.1f} GFLOP/s**; bfloat16 "
@@ -321,6 +330,8 @@ def main() -> None:
     if fast.precision != "bf16x3":
         name += f", {fast.precision} matmul"
     name += patch_norm_suffix(args.patch_norm)
+    if args.learned_sizes:
+        name += ", learned sizes"
     write_section(name, body, dry_run=args.quick or args.dry_run)
 
 
