@@ -80,6 +80,23 @@ def test_table2_variant_note_says_when_the_models_differ():
     assert note.startswith("not the same models") and "20 detector negatives" in note
 
 
+def test_table2_learned_sizes_runs_are_a_variant_of_their_own():
+    """--learned-sizes passes learned_sizes=True to the fast detector, under checkpoints of its own
+    whose default-detector partner is the name without the suffix."""
+    import argparse
+
+    import tests.benchmarks.bench_table2 as b
+
+    args = argparse.Namespace(exact_band=False, min_spacing=2.0, learned_sizes=True)
+    assert b._detector_variant(args) == {"min_spacing": 2.0, "learned_sizes": True}
+    assert b._variant_suffix(args) == "_ms2_learned" and b._variant_words(args) == "min_spacing 2 px and learned sizes"
+    plain = argparse.Namespace(exact_band=False, min_spacing=0.0, learned_sizes=False)
+    assert b._detector_variant(plain) == {} and b._variant_suffix(plain) == ""
+    only = argparse.Namespace(exact_band=False, min_spacing=0.0, learned_sizes=True)
+    name = "nkm_n_image_c300" + b._variant_suffix(only) + ".json"
+    assert name.replace(f"{b._variant_suffix(only)}.json", ".json") == "nkm_n_image_c300.json"
+
+
 def test_write_section_reports_the_hand_notes_it_drops(monkeypatch, tmp_path, capsys):
     import tests.benchmarks._report as r
 

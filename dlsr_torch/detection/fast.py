@@ -74,7 +74,8 @@ bf16x3; ``P`` becomes ``(C - 1) p²`` where the rows leave out the gray channel,
 map overlap when ``L`` exceeds the centre stride, so large ``L`` share most of their work, and
 every ``(w, h)`` with the same ``max(w, h)`` shares one map; a map of ``L <= stride`` shares
 nothing across centres (its windows tile the plane), so the smallest ``L`` (spacing ``L/S``
-below a pixel) dominates the flops. A quarter-turn pair (``quarter_turns``) costs the flops of
+below a pixel) dominates the flops; ``learned_sizes`` leaves it out where no training grasp is that
+small (the 10 x 10 px squares on Cornell, about 40 % of the flops). A quarter-turn pair (``quarter_turns``) costs the flops of
 its two maps but one grid sampling and one patch gather. ``info['gflop']`` and ``info['n_positions']`` report what ran.
 
 Symbols: C = 8 channels, S crop side, p patch side, P = C p², K atoms, M candidates.

@@ -10,8 +10,9 @@ of every test image. Each run checkpoints per fold in ``results/table2/`` and re
 
 With ``--exact-band`` the fast detector codes the patches on the edge of each candidate's padding
 band with the band masked (``FastDetector(exact_band=True)``), and with ``--min-spacing M`` it
-codes every m-th position of lattices finer than ``M`` px (``FastDetector(min_spacing=M)``), each
-in checkpoints and a section of their own. The models do not depend on the detector, so such a
+codes every m-th position of lattices finer than ``M`` px (``FastDetector(min_spacing=M)``), and
+with ``--learned-sizes`` it scores only the grid's ``(w, h)`` pairs that the fold's training grasps
+have (``FastDetector(learned_sizes=True)``), each in checkpoints and a section of their own. The models do not depend on the detector, so such a
 run is compared image by image with the default detector's run, as far as its checkpoint went.
 
 Combinations coded by LARS would run the library's LARS solver at every map position
@@ -78,22 +79,27 @@ def _cv_folds(ds, config, args, ckpt: Path, *, size_prior: float, detector_negat
 
 
 def _detector_variant(args) -> dict:
-    """The fast detector's options other than its defaults (``--exact-band``, ``--min-spacing``)."""
+    """The fast detector's options other than its defaults (``--exact-band``, ``--min-spacing``,
+    ``--learned-sizes``)."""
     kwargs = {}
     if args.exact_band:
         kwargs["exact_band"] = True
     if args.min_spacing:
         kwargs["min_spacing"] = float(args.min_spacing)
+    if args.learned_sizes:
+        kwargs["learned_sizes"] = True
     return kwargs
 
 
 def _variant_suffix(args) -> str:
     """The checkpoint-name suffix of the detector variant ('' for the default detector)."""
-    return ("_band" if args.exact_band else "") + (f"_ms{args.min_spacing:g}" if args.min_spacing else "")
+    return (("_band" if args.exact_band else "") + (f"_ms{args.min_spacing:g}" if args.min_spacing else "")
+            + ("_learned" if args.learned_sizes else ""))
 
 
 def _variant_words(args) -> str:
-    return " and ".join((["exact_band"] if args.exact_band else []) + ([f"min_spacing {args.min_spacing:g} px"] if args.min_spacing else []))
+    return " and ".join((["exact_band"] if args.exact_band else []) + ([f"min_spacing {args.min_spacing:g} px"] if args.min_spacing else [])
+                        + (["learned sizes"] if args.learned_sizes else []))
 
 
 def _other_row(what: str, folds: list[dict], n_folds: int) -> list[str]:
@@ -216,6 +222,10 @@ def main() -> None:
     ap.add_argument("--min-spacing", type=float, default=0.0,
                     help="the fast detector codes every m-th position of lattices finer than this many pixels (FastDetector(min_spacing=...), "
                          "an approximation); checkpoints end in _ms<M> and the section is one of its own (0: every position)")
+    ap.add_argument("--learned-sizes", action="store_true",
+                    help="the fast detector scores only the grid's (w, h) pairs that the fold's training grasps have "
+                         "(FastDetector(learned_sizes=True), an approximation of the paper's grid); checkpoints end in _learned "
+                         "and the section is one of its own")
     ap.add_argument("--proposals", type=int, default=0,
                     help="run the LARS / masked rows as a cascade: a proposal model ranks the grid, the model re-scores its "
                          "best N (at least --consensus); checkpoints end in _prop<N>")
@@ -339,6 +349,8 @@ def main() -> None:
            "exact crop masks it, so its scores differ from the exact pipeline's by centre snapping alone) " if args.exact_band else "")
         + (f"with `min_spacing={args.min_spacing:g}` (on lattices finer than {args.min_spacing:g} px only every m-th position along each "
            "axis is coded and stands for its m x m cell, an approximation of the sum pooling) " if args.min_spacing else "")
+        + ("with learned sizes (`learned_sizes=True`: only the grid's (w, h) pairs that some training grasp of the fold has are "
+           "scored, `dlsr_torch.detection.prior`) " if args.learned_sizes else "")
         + "(paper grid: stride 10 px, w and h 10..90 px, angles 0..165 deg every 15; search region from depth and colour, "
         f"no ground truth); per fold a model trained on the training images only, with {args.random_negatives} random and "
         f"{args.hard_negatives} mined non-grasps per training image"
@@ -363,7 +375,7 @@ def main() -> None:
     # runs with symmetry copies get a section of their own: the main sections' rows are relative to their main run
     title = (f"detection: Table 2, {args.split}-wise" + (", with symmetry copies" if augment else "")
              + patch_norm_suffix(args.patch_norm) + (", exact band" if args.exact_band else "")
-             + (f", min spacing {args.min_spacing:g} px" if args.min_spacing else ""))
+             + (f", min spacing {args.min_spacing:g} px" if args.min_spacing else "") + (", learned sizes" if args.learned_sizes else ""))
     if args.keep_measured:
         rows, kept_labels = _keep_measured(rows, head, title)
         if kept_labels:
