@@ -305,7 +305,8 @@ def main() -> None:
         # positives), as far as they went
         main_run = (bool(args.size_prior), args.detector_negatives, args.detector_positives, args.consensus, args.rotated_negatives,
                     augment)
-        runs = {(p, d, q, c, r, a) for p in (True, False) for d in (args.detector_negatives, 0)
+        # (without the prior there are no learned sizes: no such run of a --learned-sizes variant)
+        runs = {(p, d, q, c, r, a) for p in ((True,) if args.learned_sizes else (True, False)) for d in (args.detector_negatives, 0)
                 for q in {args.detector_positives, args.compare_positives, 0} for c in {args.consensus, 0}
                 for r in {args.rotated_negatives, args.compare_rotated, 0} for a in augments if d or not q}
         ablations = []
