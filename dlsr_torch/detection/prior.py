@@ -122,10 +122,13 @@ class SizePrior:
     def __call__(self, rects: torch.Tensor) -> torch.Tensor:
         """``(M,)`` float64 additive scores of rectangles ``(M, 5)`` (centre form)."""
         check_shape(rects, "rects", (None, 5))
+        return self.weight * self.log_ratio.to(rects.device)[self._bins(rects)]
+
+    def _bins(self, rects: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The ``(w, h)`` bin ``(i, j)`` of each rectangle ``(M, 5)``: the nearest fitted sides."""
         grid = torch.tensor(self.sizes, dtype=torch.float64, device=rects.device)
         r = rects.double()
-        table = self.log_ratio.to(rects.device)
-        return self.weight * table[_nearest(grid, r[:, 3]), _nearest(grid, r[:, 4])]
+        return _nearest(grid, r[:, 3]), _nearest(grid, r[:, 4])
 
     def seen(self, rects: torch.Tensor) -> torch.Tensor:
         """``(M,)`` bool: whether some training grasp lies in the ``(w, h)`` bin of each
@@ -138,9 +141,7 @@ class SizePrior:
         if self.counts is None:
             raise ConfigError("this size prior holds no grasp counts (it was saved before they were kept), so it cannot tell "
                               "which sizes the training grasps have; fit it again (SizePrior.fit, or train the model again)")
-        grid = torch.tensor(self.sizes, dtype=torch.float64, device=rects.device)
-        r = rects.double()
-        return self.counts.to(rects.device)[_nearest(grid, r[:, 3]), _nearest(grid, r[:, 4])] > 0
+        return self.counts.to(rects.device)[self._bins(rects)] > 0
 
     def check_sizes(self, sizes: Sequence[float]) -> None:
         """Refuse candidate sides the prior cannot speak for.
