@@ -97,6 +97,33 @@ def test_table2_learned_sizes_runs_are_a_variant_of_their_own():
     assert name.replace(f"{b._variant_suffix(only)}.json", ".json") == "nkm_n_image_c300.json"
 
 
+def test_table2_exact_runs_pair_with_the_fast_run_and_count_agreement():
+    """--exact runs the exact detector under checkpoints ending in _exact, paired with the fast run
+    of the same name; the paired note counts the images each gets right and the top-1s that agree
+    under the rectangle metric."""
+    import argparse
+
+    import tests.benchmarks.bench_table2 as b
+
+    args = argparse.Namespace(exact=True, exact_band=False, min_spacing=0.0, learned_sizes=False)
+    assert b._detector_variant(args) == {} and b._variant_suffix(args) == "_exact"
+    assert b._variant_words(args) == "the exact detector"
+    both = argparse.Namespace(exact=True, exact_band=False, min_spacing=0.0, learned_sizes=True)
+    assert b._detector_variant(both) == {"learned_sizes": True} and b._variant_suffix(both) == "_exact_learned"
+    square = [[0.0, 0.0], [20.0, 0.0], [20.0, 20.0], [0.0, 20.0]]
+    moved = [[x + 15.0, y] for x, y in square]  # IoU 5/35 with the square: no agreement
+    near = [[x + 2.0, y] for x, y in square]
+    exact = [{"fold": 0, "per_image": [{"image_id": "a", "success": True, "top1": square},
+                                       {"image_id": "b", "success": False, "top1": square},
+                                       {"image_id": "c", "success": True, "top1": square}]}]
+    fast = [{"fold": 0, "per_image": [{"image_id": "a", "success": True, "top1": near},
+                                      {"image_id": "b", "success": True, "top1": moved}]}]
+    note = b._paired(exact, fast, "the exact detector", "the fast detector")
+    assert note.startswith("on the 2 test images both runs detected on, top-1 right 1 times with the exact detector and 2 with the fast")
+    assert "only with the exact detector on 0, only with the fast detector on 1" in note
+    assert note.endswith("agree (rectangle metric, one against the other) on 1 of 2")
+
+
 def test_write_section_reports_the_hand_notes_it_drops(monkeypatch, tmp_path, capsys):
     import tests.benchmarks._report as r
 

@@ -12,8 +12,11 @@ With ``--exact-band`` the fast detector codes the patches on the edge of each ca
 band with the band masked (``FastDetector(exact_band=True)``), and with ``--min-spacing M`` it
 codes every m-th position of lattices finer than ``M`` px (``FastDetector(min_spacing=M)``), and
 with ``--learned-sizes`` it scores only the grid's ``(w, h)`` pairs that the fold's training grasps
-have (``FastDetector(learned_sizes=True)``), each in checkpoints and a section of their own. The models do not depend on the detector, so such a
-run is compared image by image with the default detector's run, as far as its checkpoint went.
+have (``FastDetector(learned_sizes=True)``), each in checkpoints and a section of their own. With ``--exact``
+the exact detector (``ExactDetector``, every candidate cropped and scored, ~40 s per image) runs
+instead of the fast one (with ``--learned-sizes`` too, if given). The models do not depend on the detector, so such a
+run is compared image by image with the default detector's run, as far as its checkpoint went:
+how often each is right, and how often their top-1s agree under the rectangle metric.
 
 Combinations coded by LARS would run the library's LARS solver at every map position
 (2-4 M per image, ~2k patches/s): they are listed as not run.
@@ -64,11 +67,12 @@ def _cv_folds(ds, config, args, ckpt: Path, *, size_prior: float, detector_negat
               detector_positives: int = 0, consensus: int = 0, variant: bool = True) -> list[dict]:
     """The run's finished folds: computed (resuming from ``ckpt``), or with ``compute=False``
     only read back from ``ckpt`` (``stop_after=0``), whose settings must match the run's.
-    ``variant``: the fast detector with ``--exact-band`` and ``--min-spacing`` as given (False:
-    the default detector)."""
+    ``variant``: the detector with ``--exact``, ``--exact-band``, ``--min-spacing`` and
+    ``--learned-sizes`` as given (False: the default, fast, detector)."""
     kwargs = _detector_variant(args) if variant else {}
+    detector = "exact" if variant and getattr(args, "exact", False) else "fast"
     return detection_cross_validation(
-        ds, config, split=args.split, n_folds=args.folds, detector="fast", seed=0, checkpoint=ckpt, progress=compute,
+        ds, config, split=args.split, n_folds=args.folds, detector=detector, seed=0, checkpoint=ckpt, progress=compute,
         proposals=args.proposals if config.coder in NOT_FAST else 0,
         mine_top=args.mine_top if config.coder in NOT_FAST else 0,
         hard_negatives=args.hard_negatives, size_prior=size_prior, detector_negatives=detector_negatives,
@@ -79,8 +83,8 @@ def _cv_folds(ds, config, args, ckpt: Path, *, size_prior: float, detector_negat
 
 
 def _detector_variant(args) -> dict:
-    """The fast detector's options other than its defaults (``--exact-band``, ``--min-spacing``,
-    ``--learned-sizes``)."""
+    """The detector's options other than its defaults (``--exact-band``, ``--min-spacing``,
+    ``--learned-sizes``; with ``--exact`` only the last, which both detectors take)."""
     kwargs = {}
     if args.exact_band:
         kwargs["exact_band"] = True
@@ -93,12 +97,13 @@ def _detector_variant(args) -> dict:
 
 def _variant_suffix(args) -> str:
     """The checkpoint-name suffix of the detector variant ('' for the default detector)."""
-    return (("_band" if args.exact_band else "") + (f"_ms{args.min_spacing:g}" if args.min_spacing else "")
-            + ("_learned" if args.learned_sizes else ""))
+    return (("_exact" if getattr(args, "exact", False) else "") + ("_band" if args.exact_band else "")
+            + (f"_ms{args.min_spacing:g}" if args.min_spacing else "") + ("_learned" if args.learned_sizes else ""))
 
 
 def _variant_words(args) -> str:
-    return " and ".join((["exact_band"] if args.exact_band else []) + ([f"min_spacing {args.min_spacing:g} px"] if args.min_spacing else [])
+    return " and ".join((["the exact detector"] if getattr(args, "exact", False) else []) + (["exact_band"] if args.exact_band else [])
+                        + ([f"min_spacing {args.min_spacing:g} px"] if args.min_spacing else [])
                         + (["learned sizes"] if args.learned_sizes else []))
 
 
@@ -109,21 +114,29 @@ def _other_row(what: str, folds: list[dict], n_folds: int) -> list[str]:
             f"{statistics.fmean(f['seconds_per_image'] for f in folds):.1f}", f"{sum(f['seconds'] for f in folds):.0f}"]
 
 
-def _paired(variant: list[dict], plain: list[dict], words: str) -> str:
-    """Image by image, the top-1 of ``variant`` (the detector variant ``words``: ``--exact-band``,
-    ``--min-spacing``) against ``plain`` (the default detector), over the folds both runs finished."""
-    right = {}
+def _paired(variant: list[dict], plain: list[dict], words: str, plain_words: str = "the default detector") -> str:
+    """Image by image, the top-1 of ``variant`` (the detector variant ``words``: ``--exact``,
+    ``--exact-band``, ``--min-spacing``, ``--learned-sizes``) against ``plain`` (the default
+    detector, ``plain_words``), over the folds both runs finished: how often each is right, and
+    how often their two top-1s agree under the rectangle metric (where both runs recorded them)."""
+    from dlsr_torch.geometry.metric import rectangle_metric_batch
+
+    right, top1 = {}, {}
     for run, folds in (("variant", variant), ("plain", plain)):
         for f in folds:
             for p in f["per_image"]:
                 right.setdefault((f["fold"], p["image_id"]), {})[run] = bool(p["success"])
+                if p.get("top1") is not None:
+                    top1.setdefault((f["fold"], p["image_id"]), {})[run] = torch.tensor(p["top1"], dtype=torch.float64)
     both = [r for r in right.values() if len(r) == 2]
     n_variant, n_plain = sum(r["variant"] for r in both), sum(r["plain"] for r in both)
     only_variant = sum(r["variant"] and not r["plain"] for r in both)
     only_plain = sum(r["plain"] and not r["variant"] for r in both)
+    pairs = [t for t in top1.values() if len(t) == 2]
+    agree = sum(bool(rectangle_metric_batch(t["variant"][None], t["plain"][None])[0]) for t in pairs)
     return (f"on the {len(both)} test images both runs detected on, top-1 right {n_variant} times with {words} and {n_plain} "
-            f"with the default detector; right only with {words} on {only_variant}, only with the default on "
-            f"{only_plain}")
+            f"with {plain_words}; right only with {words} on {only_variant}, only with {plain_words} on "
+            f"{only_plain}; the two top-1s agree (rectangle metric, one against the other) on {agree} of {len(pairs)}")
 
 
 def _models_compared(args) -> str:
@@ -226,6 +239,10 @@ def main() -> None:
                     help="the fast detector scores only the grid's (w, h) pairs that the fold's training grasps have "
                          "(FastDetector(learned_sizes=True), an approximation of the paper's grid); checkpoints end in _learned "
                          "and the section is one of its own")
+    ap.add_argument("--exact", action="store_true",
+                    help="the exact detector (ExactDetector: every candidate cropped and scored by the recognition pipeline, "
+                         "~40 s per image on 2 cores) instead of the fast one, with the same models; checkpoints end in _exact, "
+                         "the section is one of its own, and the run is compared image by image with the fast detector's")
     ap.add_argument("--proposals", type=int, default=0,
                     help="run the LARS / masked rows as a cascade: a proposal model ranks the grid, the model re-scores its "
                          "best N (at least --consensus); checkpoints end in _prop<N>")
@@ -244,6 +261,8 @@ def main() -> None:
     ap.add_argument("--report-only", action="store_true",
                     help="compute nothing: the table from the checkpoints as far as they went (missing runs: 'not run')")
     args = ap.parse_args()
+    if args.exact and (args.exact_band or args.min_spacing):
+        ap.error("--exact-band and --min-spacing are options of the fast detector, not of --exact")
     torch.set_num_threads(args.threads)
     warnings.simplefilter("ignore")
     ds = CornellDataset(args.root)
@@ -263,6 +282,9 @@ def main() -> None:
                    for rot in {args.rotated_negatives, args.compare_rotated, 0} for aug in augments}
         config = configs[args.rotated_negatives, augment]
         label = combination_label(config.learner, config.coder)  # Table 1's names: ODL-0-N, NKM-LARS
+        if args.exact and config.coder in NOT_FAST:
+            raise SystemExit(f"--exact: {label} would run the {config.coder} solver on the 361 patches of every candidate "
+                             "(minutes per image); leave it out of --only")
         if config.coder in NOT_FAST and not args.proposals:
             if args.keep_measured:
                 # its kept row would be a cascade's, beside a note that it was not run at all
@@ -342,10 +364,13 @@ def main() -> None:
                               size_prior=args.size_prior, detector_negatives=args.detector_negatives,
                               detector_positives=args.detector_positives, consensus=args.consensus, compute=False, variant=False)
             if plain:
-                rows.append(_other_row(f"{label}, the default detector", plain, args.folds))
-                notes.append(f"{label}: {_paired(main_folds, plain, _variant_words(args))}; {_models_compared(args)}")
+                rows.append(_other_row(f"{label}, the {'fast' if args.exact else 'default'} detector", plain, args.folds))
+                plain_words = "the fast detector" if args.exact else "the default detector"
+                notes.append(f"{label}: {_paired(main_folds, plain, _variant_words(args), plain_words)}; {_models_compared(args)}")
     head = (
-        f"Top-1 detection accuracy, {args.split}-wise {args.folds}-fold CV on {len(ds)} real Cornell images, fast detector "
+        f"Top-1 detection accuracy, {args.split}-wise {args.folds}-fold CV on {len(ds)} real Cornell images, "
+        + ("exact detector (`ExactDetector`: every candidate cropped, turned upright and scored by the recognition pipeline, "
+           "no centre snapping and the padding band masked, the paper's detector) " if args.exact else "fast detector ")
         + ("with `exact_band=True` (the patches on the edge of a candidate's padding band coded with the band masked, as the "
            "exact crop masks it, so its scores differ from the exact pipeline's by centre snapping alone) " if args.exact_band else "")
         + (f"with `min_spacing={args.min_spacing:g}` (on lattices finer than {args.min_spacing:g} px only every m-th position along each "
@@ -375,7 +400,7 @@ def main() -> None:
     kept = ""
     # runs with symmetry copies get a section of their own: the main sections' rows are relative to their main run
     title = (f"detection: Table 2, {args.split}-wise" + (", with symmetry copies" if augment else "")
-             + patch_norm_suffix(args.patch_norm) + (", exact band" if args.exact_band else "")
+             + patch_norm_suffix(args.patch_norm) + (", exact detector" if args.exact else "") + (", exact band" if args.exact_band else "")
              + (f", min spacing {args.min_spacing:g} px" if args.min_spacing else "") + (", learned sizes" if args.learned_sizes else ""))
     if args.keep_measured:
         rows, kept_labels = _keep_measured(rows, head, title)
@@ -384,7 +409,7 @@ def main() -> None:
                     f"their commands and dates are in the git history of BENCHMARKS.md): {'; '.join(kept_labels)}.")
     body = (
         head + "\n\n"
-        + markdown_table(["combination", "accuracy %", "per fold", "highest score %", "s per image (fast)",
+        + markdown_table(["combination", "accuracy %", "per fold", "highest score %", f"s per image ({'exact' if args.exact else 'fast'})",
                           "wall s (train + mine + detect)"], rows)
         + ("\n\n" + "\n".join(f"- {n}" for n in notes) if notes else "")
         + kept
