@@ -13,7 +13,8 @@ two-layer :class:`~dlsr_torch.stacking.StackedDLSR` (NKM dictionaries, ST coders
 24x24 windows of the *training* views, and loads it into the network's first two layers
 (:meth:`GraspNet.load_stack`); ``init="random"`` keeps PyTorch's default initialization. Then
 everything trains end to end with Adam: BCE on the quality logit, smooth-L1 on the angle and
-size maps at the positive pixels. Training batches are flipped at random (horizontal and
+size maps at the positive pixels, both over the valid view pixels only (those the decoder can
+pick). Training batches are flipped at random (horizontal and
 vertical, with the normals' x / y and the angle maps' sign flipped to match), seeded by
 ``(seed, global step)`` so a resumed run sees the same batches. A run resumed from a checkpoint
 keeps the checkpoint's weights (the stack is not learned again) and its ``history``.
@@ -221,9 +222,18 @@ class GraspNetModule(pl.LightningModule):
     def configure_optimizers(self):
         return torch.optim.Adam(self.parameters(), lr=self.hparams.lr, weight_decay=self.hparams.weight_decay)
 
-    def loss(self, out: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
-        pos = targets[:, 0] > 0.5
-        bce = F.binary_cross_entropy_with_logits(out[:, 0], targets[:, 0])
+    def loss(self, out: torch.Tensor, targets: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
+        """BCE of the quality logit, averaged over the ``valid`` pixels ``(B, H, W)`` bool (all
+        when None), plus smooth-L1 of the angle and size maps at the valid positive pixels.
+        Invalid pixels (no depth, or outside the image) are never decoded
+        (:func:`~dlsr_torch.graspnet.decode_grasps` takes peaks only at valid pixels), so they
+        take no part in the loss either; a batch without a valid pixel gives a zero loss."""
+        if valid is None:
+            valid = torch.ones_like(targets[:, 0], dtype=torch.bool)
+        pos = (targets[:, 0] > 0.5) & valid
+        bce_all = F.binary_cross_entropy_with_logits(out[:, 0], targets[:, 0], reduction="none")
+        n_valid = valid.sum()
+        bce = (bce_all * valid).sum() / n_valid.clamp_min(1)
         if pos.any():
             reg = F.smooth_l1_loss(out[:, 1:].permute(0, 2, 3, 1)[pos], targets[:, 1:].permute(0, 2, 3, 1)[pos])
         else:
@@ -239,7 +249,7 @@ class GraspNetModule(pl.LightningModule):
         g = torch.Generator().manual_seed(mix_seed(self.hparams.seed, self.global_step))
         views, masks, targets = _flip(views, masks, targets, g)
         out = self.net(self.net.normalize(views, masks))
-        loss = self.loss(out, targets)
+        loss = self.loss(out, targets, masks)
         self.log("train_loss", loss, prog_bar=True, batch_size=views.shape[0])
         return loss
 

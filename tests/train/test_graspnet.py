@@ -73,6 +73,33 @@ def test_tiny_fit_dlsr_init(synthetic_root, tmp_path):
     assert rects.shape == (2, 3, 5) and torch.isfinite(rects).all()
 
 
+def test_loss_counts_only_the_valid_pixels():
+    """Invalid view pixels are never decoded, so the loss ignores what the net says there: the BCE
+    is averaged over the valid pixels and a positive at an invalid pixel is not regressed."""
+    import torch.nn.functional as F
+
+    module = GraspNetModule(init="random", k1=4, k2=4, head_channels=4)
+    g = torch.Generator().manual_seed(0)
+    out = torch.randn(2, 5, 6, 6, generator=g)
+    targets = torch.randn(2, 5, 6, 6, generator=g)
+    targets[:, 0] = (torch.rand(2, 6, 6, generator=g) > 0.7).float()
+    valid = torch.ones(2, 6, 6, dtype=torch.bool)
+    # all valid: the plain mean BCE plus the regression at the positives
+    pos = targets[:, 0] > 0.5
+    plain = F.binary_cross_entropy_with_logits(out[:, 0], targets[:, 0]) + F.smooth_l1_loss(
+        out[:, 1:].permute(0, 2, 3, 1)[pos], targets[:, 1:].permute(0, 2, 3, 1)[pos])
+    assert torch.allclose(module.loss(out, targets, valid), plain) and torch.allclose(module.loss(out, targets), plain)
+    valid[0, :3] = False
+    targets[0, :, 1, 1] = torch.tensor([1.0, 0.5, 0.5, 0.5, 0.5])  # a positive where the view is invalid
+    base = module.loss(out, targets, valid)
+    changed = out.clone()
+    changed[0, :, :3] = 100.0  # anything at the invalid pixels
+    assert torch.equal(module.loss(changed, targets, valid), base)
+    changed[1, 0, 0, 0] += 5.0  # a valid pixel does count
+    assert not torch.equal(module.loss(changed, targets, valid), base)
+    assert float(module.loss(out, targets, torch.zeros_like(valid))) == 0.0
+
+
 def test_bad_options():
     from dlsr_torch.errors import ConfigError
 
