@@ -364,8 +364,8 @@ def main() -> None:
                               size_prior=args.size_prior, detector_negatives=args.detector_negatives,
                               detector_positives=args.detector_positives, consensus=args.consensus, compute=False, variant=False)
             if plain:
-                rows.append(_other_row(f"{label}, the {'fast' if args.exact else 'default'} detector", plain, args.folds))
                 plain_words = "the fast detector" if args.exact else "the default detector"
+                rows.append(_other_row(f"{label}, {plain_words}", plain, args.folds))
                 notes.append(f"{label}: {_paired(main_folds, plain, _variant_words(args), plain_words)}; {_models_compared(args)}")
     head = (
         f"Top-1 detection accuracy, {args.split}-wise {args.folds}-fold CV on {len(ds)} real Cornell images, "
