@@ -441,6 +441,11 @@ def _detector_kwargs(args: argparse.Namespace) -> dict:
         if args.detector != "fast":
             raise _usage_error("--min-spacing is an option of the fast detector (--detector fast); the exact detector codes every patch")
         kw["min_spacing"] = args.min_spacing
+    if getattr(args, "precision", None):
+        if args.detector != "fast":
+            raise _usage_error("--precision is an option of the fast detector (--detector fast); the exact detector crops "
+                               "and codes in float32")
+        kw["precision"] = args.precision
     if getattr(args, "learned_sizes", False):
         if not getattr(args, "size_prior", None):
             raise _usage_error("--learned-sizes scores the (w, h) pairs of the training grasps, which the size prior holds: "
@@ -491,6 +496,7 @@ def _int_list(text: str) -> tuple[int, ...]:
 def _add_detection_args(p: argparse.ArgumentParser) -> None:
     """The candidate grid (default: the paper's) and the consensus of the detection verbs."""
     from dlsr_torch.detection.consensus import DEFAULT_CONSENSUS_TOP, DEFAULT_TEMPERATURE
+    from dlsr_torch.detection.scorer import PRECISIONS
 
     p.add_argument("--stride", type=int, default=None, help="detection: pixels between candidate centres (default 10)")
     p.add_argument("--sizes", type=_int_list, default=None, help="detection: candidate sides in pixels, e.g. 20,40,60 (default 10,20,...,90)")
@@ -503,6 +509,10 @@ def _add_detection_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--min-spacing", type=float, default=None,
                    help="fast detector: on lattices finer than this many pixels (the small sides' maps), code only every "
                         "m-th position along each axis, standing for its m x m cell (an approximation; default 0: every position)")
+    p.add_argument("--precision", choices=PRECISIONS, default=None,
+                   help="fast detector: precision of its folded matmul (default auto: bf16x3 on CPUs with AMX, else float32; "
+                        "bf16: one bfloat16 pass, about 4x float32's rate where the CPU has bfloat16 dot products, scores "
+                        "off by ~1e-2 of their spread)")
     p.add_argument("--learned-sizes", action="store_true",
                    help="detection: score only the grid's (w, h) pairs that some training grasp has (from the size prior; "
                         "an approximation of the paper's grid: on Cornell it drops the 10 x 10 px squares and ~40%% of the "
@@ -544,7 +554,8 @@ def cmd_detect(args: argparse.Namespace) -> int:
                "top_k": [{"rank": i + 1, "score": float(s), "rect": r, "corners": c}
                          for i, (s, r, c) in enumerate(zip(det.scores.tolist(), det.rects.tolist(), det.corners.tolist()))]}
     if args.detector == "fast":  # what the fast detector coded
-        payload.update(exact_band=det.info["exact_band"], min_spacing=det.info["min_spacing"], n_positions=det.info["n_positions"], gflop=det.info["gflop"])
+        payload.update(exact_band=det.info["exact_band"], min_spacing=det.info["min_spacing"], precision=det.info["precision"],
+                       n_positions=det.info["n_positions"], gflop=det.info["gflop"])
     # --learned-sizes: the grid's candidates of (w, h) pairs no training grasp has, left out
     payload.update(learned_sizes=bool(args.learned_sizes), skipped_sizes=det.info["skipped_sizes"])
     if det.info.get("proposals"):  # a cascade: ranked by the proposal model, the best re-scored with the model
@@ -633,7 +644,7 @@ def grid_from_arguments(args: argparse.Namespace):
 #: cv options that only detection reads (dest names; --angles is angles_deg)
 _CV_DETECTION_DESTS = ("detector", "top_k", "rescore_top", "proposals", "mine_top", "max_test_images", "size_prior", "hard_negatives",
                        "detector_negatives", "detector_positives", "stride", "sizes", "angles_deg", "exact_band", "min_spacing",
-                       "learned_sizes", "consensus", "consensus_temperature")
+                       "precision", "learned_sizes", "consensus", "consensus_temperature")
 
 
 def _detection_flags_given(args: argparse.Namespace) -> list[str]:

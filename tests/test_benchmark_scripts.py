@@ -97,6 +97,21 @@ def test_table2_learned_sizes_runs_are_a_variant_of_their_own():
     assert name.replace(f"{b._variant_suffix(only)}.json", ".json") == "nkm_n_image_c300.json"
 
 
+def test_table2_precision_runs_are_a_variant_of_their_own():
+    """--precision bf16 passes precision="bf16" to the fast detector, under checkpoints ending in
+    _bf16, paired with the default detector's run of the same models."""
+    import argparse
+
+    import tests.benchmarks.bench_table2 as b
+
+    args = argparse.Namespace(exact=False, exact_band=False, min_spacing=0.0, learned_sizes=False, precision="bf16")
+    assert b._detector_variant(args) == {"precision": "bf16"}
+    assert b._variant_suffix(args) == "_bf16" and b._variant_words(args) == "precision bf16"
+    with_sizes = argparse.Namespace(exact=False, exact_band=False, min_spacing=0.0, learned_sizes=True, precision="bf16x3")
+    assert b._variant_suffix(with_sizes) == "_learned_bf16x3"
+    assert b._variant_words(with_sizes) == "learned sizes and precision bf16x3"
+
+
 def test_table2_exact_runs_pair_with_the_fast_run_and_count_agreement():
     """--exact runs the exact detector under checkpoints ending in _exact, paired with the fast run
     of the same name; the paired note counts the images each gets right and the top-1s that agree

@@ -183,6 +183,15 @@ def test_detection_verbs_keep_their_contract(tmp_path, capsys):
     rc, _, err = _run(["detect", "--model", tmp_path / "m", "--rgb", d / "pcd0100r.png", "--depth", d / "pcd0100d.tiff",
                        "--out", tmp_path / "om.png", "--detector", "exact", "--min-spacing", 2, *grid], capsys)
     assert rc == 2 and err.startswith("error: --min-spacing is an option of the fast detector")
+    # --precision bf16: one bfloat16 matmul pass; the default is float32, or bf16x3 on AMX CPUs
+    rc, _, _ = _run(["detect", "--model", tmp_path / "m", "--rgb", d / "pcd0100r.png", "--depth", d / "pcd0100d.tiff",
+                     "--out", tmp_path / "op.png", "--json", tmp_path / "dp.json", "--top-k", 3, "--precision", "bf16", *grid], capsys)
+    b16 = json.loads((tmp_path / "dp.json").read_text())
+    assert rc == 0 and b16["precision"] == "bf16" and det["precision"] in ("float32", "bf16x3")
+    assert b16["n_positions"] == det["n_positions"]
+    rc, _, err = _run(["detect", "--model", tmp_path / "m", "--rgb", d / "pcd0100r.png", "--depth", d / "pcd0100d.tiff",
+                       "--out", tmp_path / "op.png", "--detector", "exact", "--precision", "bf16", *grid], capsys)
+    assert rc == 2 and err.startswith("error: --precision is an option of the fast detector")
     # the synthetic grasps' plate edges are nearer 20 than 40 px: --learned-sizes leaves out the w = 40 candidates
     assert det["learned_sizes"] is False and det["skipped_sizes"] == 0
     for detector in ("fast", "exact"):

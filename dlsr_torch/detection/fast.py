@@ -230,10 +230,11 @@ class FastDetector(nn.Module):
             :meth:`~dlsr_torch.detection.scorer.QuadrantScoreNet.score_positions`): on CPUs with
             AMX about 3x the float32 rate, window sums within ~1e-3 of the float64 ones (2.7e-4
             and 8e-4 measured on K = 32 Cornell models without and with ``patch_norm``; the
-            products' bfloat16 output rounding is most of it; float32: ~1e-7); ``"bf16"``:
-            float32 in and out with bfloat16
-            products (oneDNN's float32 math mode): scores move by up to ~5 % of the largest,
-            because the whitened filters' large weights cancel and their rounding does not;
+            products' bfloat16 output rounding is most of it; float32: ~1e-7); ``"bf16"``: one
+            bfloat16 matmul ``x_hi W_hi`` (a third of bf16x3's depth: about 4x the float32 rate
+            on CPUs with AVX-512 BF16 or AMX): scores move by up to ~5 % of the largest (on
+            Cornell models ~3e-2 against a spread of ~1), because the whitened filters' large
+            weights cancel and their rounding does not;
             ``"mixed"``: for KMT, the correlations in float32 and the whitened patch (only its
             norm ``‖y‖²`` is used) in bf16; ``"auto"`` (default): bf16x3 on a CPU with AMX, else
             float32. float64 maps ignore it.
@@ -752,7 +753,8 @@ class FastDetector(nn.Module):
         Returns:
             :class:`Detections`, best first; ``info`` holds the search region ``box``, ``gflop``,
             ``n_maps``, ``n_positions``, ``rescored``, ``exact_band`` (whether the band's edge
-            patches were coded masked), ``max_snap_px``, ``skipped_sizes`` (the grid's
+            patches were coded masked), ``precision`` (of the matmul; the dtype for float64
+            maps), ``max_snap_px``, ``skipped_sizes`` (the grid's
             candidates ``learned_sizes`` left out).
 
         Raises:
@@ -819,6 +821,7 @@ class FastDetector(nn.Module):
                 "rescored": n_rescored,
                 "exact_band": self.exact_band and self._matmul_path(),
                 "min_spacing": self.min_spacing,
+                "precision": self.precision if self.dtype == torch.float32 else str(self.dtype).removeprefix("torch."),
                 "proposals": self.coder_name if self.proposals is not None else None,
                 "max_snap_px": float(snap.max()) if snap.numel() else 0.0,
                 "n_candidates": int(rects.shape[0]),

@@ -70,6 +70,28 @@ _ROW_QUANTUM = 128
 #: precisions of the folded matmul of :meth:`QuadrantScoreNet.score_positions`
 PRECISIONS = ("auto", "float32", "bf16x3", "mixed", "bf16")
 
+#: bfloat16 terms of each row entry per precision: bf16x3's ``[hi, hi, lo]``, bf16's ``hi``;
+#: precisions not listed multiply rows in their own dtype
+_BF16_TERMS = {"bf16x3": 3, "bf16": 1}
+
+
+def bf16_terms(precision: str) -> int:
+    """How many bfloat16 terms each row entry of :meth:`QuadrantScoreNet.score_positions`'s
+    matmul has for ``precision``: 3 (``"bf16x3"``), 1 (``"bf16"``) or 0 (rows in their dtype)."""
+    return _BF16_TERMS.get(precision, 0)
+
+
+def _bf16_split(d: torch.Tensor, terms: int, dim: int) -> torch.Tensor:
+    """``d`` as bfloat16 terms along ``dim``: ``[hi, hi, lo]`` (``terms = 3``, ``lo = bf16(d -
+    hi)``), ``hi`` (1) or ``d`` itself (0)."""
+    if not terms:
+        return d
+    top = d.to(torch.bfloat16)
+    if terms == 1:
+        return top
+    return torch.cat([top, top, (d - top.to(d.dtype)).to(torch.bfloat16)], dim=dim)
+
+
 #: channel 3 (gray) of the paper's 8 channels is this mix of channels 0-2 (R, G, B)
 _GRAY_WEIGHTS = BT601
 
@@ -106,7 +128,8 @@ def resolve_precision(precision: str, device: torch.device) -> str:
 def matmul_precision(precision: str):
     """Run float32 CPU matmuls in ``precision``: ``"bf16"`` sets oneDNN's float32 math mode to
     bfloat16 (inputs rounded to bfloat16's 8-bit mantissa, products summed in float32; on
-    AMX about 5x the float32 rate here), ``"float32"`` leaves them alone. Restored on exit."""
+    AMX about 5x the float32 rate here), ``"float32"`` leaves them alone. Restored on exit.
+    ``"mixed"`` runs KMT's norm columns so; ``"bf16"`` multiplies bfloat16 tensors itself."""
     mk = getattr(torch.backends.mkldnn, "matmul", None)
     if precision != "bf16" or mk is None or not hasattr(mk, "fp32_precision"):
         yield
@@ -155,7 +178,7 @@ def quadrant_scores(codes: torch.Tensor, any_valid: torch.Tensor, quad_weights: 
 
 def _biased_block(both: torch.Tensor, bias: torch.Tensor, lo: int, hi: int) -> torch.Tensor:
     """Columns ``lo:hi`` of a chunk's folded product with the bias: for the bfloat16 product of
-    bf16x3, ``float32(both) + bias`` (a fresh tensor); otherwise the biased view itself."""
+    bf16x3 and bf16, ``float32(both) + bias`` (a fresh tensor); otherwise the biased view itself."""
     if both.dtype == torch.bfloat16:
         return both[:, lo:hi].float().add_(bias[lo:hi])
     return both[:, lo:hi]
@@ -167,7 +190,7 @@ def _coder_scores(
 ) -> torch.Tensor:
     """ST or KMT scores ``(n, 4)`` of one chunk's folded product (:meth:`QuadrantScoreNet._folded`).
 
-    ``both`` ``(n, K [+ P] + pad)``: float32/64 with the bias added, or (bf16x3) the bfloat16
+    ``both`` ``(n, K [+ P] + pad)``: float32/64 with the bias added, or (bf16x3, bf16) the bfloat16
     product, whose bias is added block by block here as it is converted to float32. ``bias``
     ``(K [+ P] + pad)``; ``quad_pos``, ``quad_neg`` ``(K, 4)``. For KMT the first ``K`` columns
     hold ``‖d_k‖² - 2 a_k``; ``y_sq_extra`` ``(n, 1)`` or None: the part of ``‖y‖²`` from norm
@@ -177,7 +200,7 @@ def _coder_scores(
     # ``both[:, :k]`` is a strided view (the rows are K [+ P] + padding wide): each step below
     # writes a fresh contiguous (n, K) first, because in-place unary ops such as ``sqrt_`` on
     # a strided view take a slow path (7x slower on 2 CPU threads, K = 300)
-    fresh = both.dtype == torch.bfloat16  # bf16x3: add the bias block by block, in float32
+    fresh = both.dtype == torch.bfloat16  # bf16x3, bf16: add the bias block by block, in float32
     corr = _biased_block(both, bias, 0, k)
     if name == "st":
         pos = (corr - tau).clamp_min_(0.0)
@@ -416,7 +439,7 @@ def _kept_valid_count(valid: torch.Tensor, rows: torch.Tensor, cols: torch.Tenso
 
 
 def normalized_rows(xs: torch.Tensor, vs: torch.Tensor, base: torch.Tensor, offsets: torch.Tensor, inv_var: torch.Tensor,
-                    eps: float, standardize: bool, split: bool, keep: torch.Tensor | None = None) -> torch.Tensor:
+                    eps: float, standardize: bool, split: int, keep: torch.Tensor | None = None) -> torch.Tensor:
     """The matmul rows of patches normalized per channel over their valid samples (``patch_norm``).
 
     Row ``r`` is the patch whose samples are the pixels ``base[r] + offsets`` of the channel-last
@@ -435,13 +458,14 @@ def normalized_rows(xs: torch.Tensor, vs: torch.Tensor, base: torch.Tensor, offs
         inv_var: ``(C,)`` ``1 / σ²``.
         eps: the variance regularizer.
         standardize: divide by the spread (else only centre).
-        split: bfloat16 rows ``[hi, hi, lo]`` per sample (bf16x3), else rows in ``xs``'s dtype.
+        split: bfloat16 terms per sample (:func:`bf16_terms`): 3, rows ``[hi, hi, lo]``
+            (bf16x3); 1, ``hi`` (bf16); 0, rows in ``xs``'s dtype.
         keep: ``(n, p²)`` float, 1.0 for the entries each patch keeps: the others count as
             invalid (the padding band of :meth:`QuadrantScoreNet.score_positions`'s
             ``entry_mask``); None: all.
 
     Returns:
-        ``(n, p² C)`` (``split``: ``(n, 3 p² C)`` bfloat16), entry order ``(i, j, c)``.
+        ``(n, p² C)`` (``split`` > 0: ``(n, split p² C)`` bfloat16), entry order ``(i, j, c)``.
     """
     idx = base[:, None] + offsets[None, :]  # (n, p p)
     patch = xs[idx]  # (n, p p, C)
@@ -452,13 +476,10 @@ def normalized_rows(xs: torch.Tensor, vs: torch.Tensor, base: torch.Tensor, offs
     d = (patch - patch.sum(dim=1, keepdim=True) / n_valid) * valid
     if standardize:
         d = d * (d.square().sum(dim=1, keepdim=True) / n_valid * inv_var + eps).rsqrt()
-    if split:
-        top = d.to(torch.bfloat16)
-        d = torch.cat([top, top, (d - top.to(d.dtype)).to(torch.bfloat16)], dim=2)
-    return d.reshape(d.shape[0], -1)
+    return _bf16_split(d, split, 2).reshape(d.shape[0], -1)
 
 
-def standardized_rows(rows: torch.Tensor, inv_var: torch.Tensor, eps: float, split: bool) -> torch.Tensor:
+def standardized_rows(rows: torch.Tensor, inv_var: torch.Tensor, eps: float, split: int) -> torch.Tensor:
     """:func:`normalized_rows` with ``standardize`` for patches whose samples are all valid, from
     their gathered rows: each channel minus its patch mean, divided by
     ``sqrt(v / σ² + eps)``.
@@ -472,18 +493,15 @@ def standardized_rows(rows: torch.Tensor, inv_var: torch.Tensor, eps: float, spl
         rows: ``(n, p² C)`` centred samples ``x - μ``, entry order ``(i, j, c)``.
         inv_var: ``(C,)`` ``1 / σ²``.
         eps: the variance regularizer.
-        split: bfloat16 rows ``[hi, hi, lo]`` per sample (bf16x3), else rows in ``rows``'s dtype.
+        split: bfloat16 terms per sample, as :func:`normalized_rows`.
 
     Returns:
-        ``(n, p² C)`` (``split``: ``(n, 3 p² C)`` bfloat16), entry order ``(i, j, c)``.
+        ``(n, p² C)`` (``split`` > 0: ``(n, split p² C)`` bfloat16), entry order ``(i, j, c)``.
     """
     r = rows.reshape(rows.shape[0], -1, inv_var.shape[0])  # (n, p p, C)
     d = r - r.mean(dim=1, keepdim=True)
     d = d * (d.square().mean(dim=1, keepdim=True) * inv_var + eps).rsqrt()
-    if split:
-        top = d.to(torch.bfloat16)
-        d = torch.cat([top, top, (d - top.to(d.dtype)).to(torch.bfloat16)], dim=2)
-    return d.reshape(d.shape[0], -1)
+    return _bf16_split(d, split, 2).reshape(d.shape[0], -1)
 
 
 def _call(key: str, fn, compiled: bool, *args):
@@ -745,7 +763,8 @@ class QuadrantScoreNet(nn.Module):
         Centred samples are small (invalid ones are exactly 0), so rounding them to bfloat16 keeps
         their detail (a raw depth of 0.7 m in bfloat16 is only good to 2 mm). For ``"bf16x3"`` the
         rows hold ``[x_hi, x_hi, x_lo]`` per pixel (``3C`` channels) and the weights
-        ``[W_hi, W_lo, W_hi]``, ``P' = 3P``; otherwise ``P' = P``. For KMT the correlation
+        ``[W_hi, W_lo, W_hi]``, ``P' = 3P``; for ``"bf16"`` ``x_hi`` and ``W_hi``; otherwise
+        ``P' = P``. For KMT the correlation
         columns give ``‖d_k‖² - 2 a_k`` directly (weights scaled by -2, ``‖d_k‖²`` in the bias),
         so the distances need one add of ``‖y‖²``.
 
@@ -762,7 +781,8 @@ class QuadrantScoreNet(nn.Module):
         Derived from the buffers on first use and again whenever one of them changed
         (``load_state_dict``, ``.to``)."""
         cache = self._weight_cache()
-        key = (precision == "bf16x3", turned, gray)
+        terms = bf16_terms(precision)
+        key = (terms, turned, gray)
         if key not in cache:
             c, p, k = self.n_channels, self.patch_size, self.n_atoms
             w = self.weight.reshape(self.weight.shape[0], -1).T.clone()  # (P, K'), conv order (c, i, j)
@@ -779,7 +799,7 @@ class QuadrantScoreNet(nn.Module):
                 factored = [_triangular_norm(h.reshape(-1, h.shape[-1]), bias, k) for h in halves]
                 bias = factored[0][1]
                 halves = [f.reshape(p, p, -1, f.shape[-1]) for f, _ in factored]
-            if precision == "bf16x3":
+            if terms:
                 # zero columns up to a multiple of 32 outputs: AMX tiles are 32 bf16 wide, and
                 # ragged widths run ~1.3x slower (zero outputs add nothing to ||y||^2)
                 pad = -halves[0].shape[-1] % 32
@@ -788,8 +808,10 @@ class QuadrantScoreNet(nn.Module):
                 for h in halves:
                     h = F.pad(h, (0, pad))
                     hi = h.to(torch.bfloat16)
-                    lo = (h - hi.to(h.dtype)).to(torch.bfloat16)
-                    split.append(torch.cat([hi, lo, hi], dim=2))  # (p, p, 3C', K'): channels [x_hi | x_hi | x_lo]
+                    if terms == 3:
+                        lo = (h - hi.to(h.dtype)).to(torch.bfloat16)
+                        hi = torch.cat([hi, lo, hi], dim=2)  # (p, p, 3C', K'): channels [x_hi | x_hi | x_lo]
+                    split.append(hi)
                 halves = split
             w = torch.cat(halves, dim=-1)
             bias = torch.cat([bias] * len(halves))
@@ -838,7 +860,7 @@ class QuadrantScoreNet(nn.Module):
         the kept entries of their patches (their other entries are 0), cached per ``kept``."""
         w = self._row_weights(precision, turned, gray)[1]
         cache = self.__dict__["_row_weight_cache"]  # cleared with the weights (_row_weights)
-        key = ("kept", precision == "bf16x3", turned, gray, tuple(kept.tolist()))
+        key = ("kept", bf16_terms(precision), turned, gray, tuple(kept.tolist()))
         if key not in cache:
             cache[key] = w[kept].contiguous()
         return cache[key]
@@ -847,11 +869,11 @@ class QuadrantScoreNet(nn.Module):
                 out: torch.Tensor | None = None, kept: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
         """``(x W + b, None)``: ``(n, K [+ P])`` (``turned``: ``(n, 2 (K [+ P]))``, the patch then
         the patch turned), float32/64, of gathered rows (see :meth:`_row_weights`); for
-        ``"bf16x3"`` the bfloat16 product ``x W`` alone: :meth:`_scores_of` adds ``b`` to the
-        column blocks it reads as it converts them to float32 (one pass each).
+        ``"bf16x3"`` and ``"bf16"`` the bfloat16 product ``x W`` alone: :meth:`_scores_of` adds
+        ``b`` to the column blocks it reads as it converts them to float32 (one pass each).
 
         ``out``: a buffer of the product's shape and dtype to write it into (``"mixed"`` ignores
-        it), which :meth:`score_positions` reuses for all its chunks. A plain ``mm`` (bf16x3)
+        it), which :meth:`score_positions` reuses for all its chunks. A plain ``mm`` (bfloat16)
         pages in a fresh output of several MB itself: into a reused buffer it took 0.87-0.94x
         the time (float32 shapes of the path, AVX2, 2 threads); ``addmm`` pages its output in
         while it copies the bias there.
@@ -861,12 +883,12 @@ class QuadrantScoreNet(nn.Module):
         (:meth:`_norm_plan`), 0.82x the flops for K = 300, P = 288: the first item is then each
         orientation's correlations and first block of norm columns ``(n, O (K + e₁))``, and the
         second the rest of ``‖y‖²`` ``(O n, 1)``, one row per orientation in the order of
-        ``first.reshape(O n, -1)``. bf16x3 and ``"mixed"`` multiply the triangular factor whole."""
+        ``first.reshape(O n, -1)``. bf16x3, bf16 and ``"mixed"`` multiply the triangular factor whole."""
         bias, w, _, _ = self._row_weights(precision, turned, gray)
         if kept is not None:
             w = self._kept_weights(precision, turned, gray, kept)
         k = self.n_atoms
-        if precision == "bf16x3":
+        if bf16_terms(precision):
             return (torch.mm(rows, w, out=out) if out is not None else rows @ w), None
         if precision == "mixed" and self.coder.name == "kmt":
             # correlations in float32; the whitened patch, needed only for ||y||^2 (a shift
@@ -880,22 +902,21 @@ class QuadrantScoreNet(nn.Module):
                     both[:, y] = torch.addmm(bias[y], rows, w[:, y])
             return both, None
         plan = self._norm_plan(turned, gray) if kept is None else None
-        with matmul_precision("bf16" if precision == "bf16" else "float32"):
-            if plan is None:
-                return torch.addmm(bias, rows, w, out=out) if out is not None else torch.addmm(bias, rows, w), None
-            # KMT: the triangular norm columns block by block, each from the first entry it
-            # reads; the blocks after the first give their part of ||y||^2 per orientation
-            w1, b1, blocks = plan
-            n, n_or = rows.shape[0], 2 if turned else 1
-            flat = out.view(-1) if out is not None else torch.empty(n * w.shape[1], dtype=rows.dtype, device=rows.device)
-            both = torch.addmm(b1, rows, w1, out=flat[: n * w1.shape[1]].view(n, w1.shape[1]))
-            extra, at = None, n * w1.shape[1]
-            for e0, wb in blocks:
-                part = torch.mm(rows[:, e0:], wb, out=flat[at : at + n * wb.shape[1]].view(n, wb.shape[1]))
-                at += n * wb.shape[1]
-                sq = part.view(n, n_or, -1).square().sum(dim=2)
-                extra = sq if extra is None else extra.add_(sq)
-            return both, None if extra is None else extra.reshape(n * n_or, 1)  # None: one block (p = 1)
+        if plan is None:
+            return torch.addmm(bias, rows, w, out=out) if out is not None else torch.addmm(bias, rows, w), None
+        # KMT: the triangular norm columns block by block, each from the first entry it
+        # reads; the blocks after the first give their part of ||y||^2 per orientation
+        w1, b1, blocks = plan
+        n, n_or = rows.shape[0], 2 if turned else 1
+        flat = out.view(-1) if out is not None else torch.empty(n * w.shape[1], dtype=rows.dtype, device=rows.device)
+        both = torch.addmm(b1, rows, w1, out=flat[: n * w1.shape[1]].view(n, w1.shape[1]))
+        extra, at = None, n * w1.shape[1]
+        for e0, wb in blocks:
+            part = torch.mm(rows[:, e0:], wb, out=flat[at : at + n * wb.shape[1]].view(n, wb.shape[1]))
+            at += n * wb.shape[1]
+            sq = part.view(n, n_or, -1).square().sum(dim=2)
+            extra = sq if extra is None else extra.add_(sq)
+        return both, None if extra is None else extra.reshape(n * n_or, 1)  # None: one block (p = 1)
 
     def _scores_of(self, both: torch.Tensor, precision: str, compiled: bool = False, turned: bool = False,
                    gray: bool = False, extra: torch.Tensor | None = None) -> torch.Tensor:
@@ -977,7 +998,10 @@ class QuadrantScoreNet(nn.Module):
           ~1e-3 of float64 on Cornell models (2.7e-4 to 8e-4 of the largest measured, most of it
           that output rounding; plain bfloat16: ~1e-3 to 1e-2, because the whitened filters'
           large weights cancel and their rounding does not);
-        * ``"bf16"``: oneDNN's float32 math mode (see :func:`matmul_precision`);
+        * ``"bf16"``: one bfloat16 matmul of ``x_hi W_hi`` (the map and the weights rounded to
+          bfloat16 once, products summed in float32, the result rounded to bfloat16): a third of
+          bf16x3's depth, so about 4x the float32 rate on CPUs with native bfloat16 dot products
+          (AVX-512 BF16 or AMX), with scores off by ~1e-2 of their spread on Cornell models;
         * ``"mixed"``: KMT's correlations in float32 and its ``‖y‖²`` columns in bf16 (other
           coders: float32).
 
@@ -1063,17 +1087,16 @@ class QuadrantScoreNet(nn.Module):
             some = (count > 0) & (count < p * p)
             rebuild = self._row_builder(x, some.nonzero().squeeze(1), v, p, compiled, keep)
             partial = F.pad(some.cumsum(0), (1, 0))
-        split = precision == "bf16x3"
+        split = bf16_terms(precision)  # bfloat16 terms per entry: 3 (bf16x3), 1 (bf16) or 0
         # "standardize" gathers full-precision rows and standardizes them per row (each row its
-        # own scale, so the bf16x3 split comes after); the others gather rows ready for the matmul
+        # own scale, so the bfloat16 split comes after); the others gather rows ready for the matmul
         standardize = self.patch_norm == "standardize"
-        c3 = 3 * x.shape[0] if split and not standardize else x.shape[0]  # map channels: [hi | hi | lo] for bf16x3
+        c3 = split * x.shape[0] if split and not standardize else x.shape[0]  # map channels: [hi | hi | lo] for bf16x3
         row_dtype = torch.bfloat16 if split else x.dtype
         run = p * c3  # one patch row: p pixels x C' channels, contiguous
         std_rows = self._std_rows(compiled) if standardize else None
         if split and not standardize:
-            hi = x.to(torch.bfloat16)
-            x = torch.cat([hi, hi, (x - hi.to(x.dtype)).to(torch.bfloat16)])  # (3C, H, W)
+            x = _bf16_split(x, split, 0)  # (split C, H, W)
         flat = x.permute(1, 2, 0).contiguous().reshape(-1)  # channel-last (H, W, C')
         n_start = (h - p) * w + (w - p) + 1  # flat offsets r W + c of possible top-left samples
         slabs = [flat[i * w * c3 :].as_strided((n_start, run), (c3, 1)) for i in range(p)]  # overlapping views
@@ -1092,7 +1115,7 @@ class QuadrantScoreNet(nn.Module):
                 i0, i1, j0, j1 = block
                 # the block's entries in the final row layout (cpix values per pixel), and for
                 # rows gathered ready for the matmul, the sub-runs of its lines
-                cpix = 3 * c3 if split and standardize else c3
+                cpix = split * c3 if split and standardize else c3
                 pix = (torch.arange(i0, i1, device=x.device)[:, None] * p + torch.arange(j0, j1, device=x.device)[None, :]).reshape(-1)
                 kept = (pix[:, None] * cpix + torch.arange(cpix, device=x.device)[None, :]).reshape(-1)
                 if rebuild is None and not standardize:
@@ -1116,8 +1139,8 @@ class QuadrantScoreNet(nn.Module):
                     if rebuild is not None and int(partial[c0 + n] - partial[c0]) == n:
                         # rebuild() writes every row of this chunk (patches with some entry
                         # invalid or dropped, as on a band's edge): nothing to gather first
-                        if standardize and split:  # the rows std_rows() would have made: bf16 [hi, hi, lo]
-                            buf = torch.zeros(n_pad, 3 * buf.shape[1], dtype=torch.bfloat16, device=buf.device)
+                        if standardize and split:  # the rows std_rows() would have made: bfloat16 terms
+                            buf = torch.zeros(n_pad, split * buf.shape[1], dtype=torch.bfloat16, device=buf.device)
                         else:
                             buf.zero_()
                     else:
@@ -1154,7 +1177,8 @@ class QuadrantScoreNet(nn.Module):
         gathered (``"center"``) or as :meth:`_std_rows` made them (``"standardize"``); a patch
         with no valid sample scores 0 whatever its row. ``x`` ``(C, H, W)`` centred samples
         (invalid 0), ``v`` ``(1, 1, H, W)`` validity, ``keep`` ``(N, p²)`` bool the entries each
-        position keeps (``entry_mask``) or None. ``split``: write bf16x3 rows ``[hi, hi, lo]``."""
+        position keeps (``entry_mask``) or None. ``split``: write rows of that many bfloat16
+        terms (:func:`bf16_terms`)."""
         c, h, w = x.shape
         xs = x.permute(1, 2, 0).reshape(h * w, c).contiguous()  # channel-last, full precision
         vs = (v[0, 0] > 0.5).to(x.dtype).reshape(-1).contiguous()
@@ -1163,7 +1187,7 @@ class QuadrantScoreNet(nn.Module):
         inv_var = self.channel_std.to(x.dtype).square().reciprocal()
         eps = self.patch_eps
 
-        def rows_of(b: torch.Tensor, split: bool, kp: torch.Tensor | None) -> torch.Tensor:
+        def rows_of(b: torch.Tensor, split: int, kp: torch.Tensor | None) -> torch.Tensor:
             m = b.shape[0]
             if compiled and m < _MIN_COMPILED_ROWS:
                 # torch.compile specializes sizes 0 and 1 even with dynamic shapes: a chunk with a
@@ -1176,7 +1200,7 @@ class QuadrantScoreNet(nn.Module):
                 out = _call("rows_kept", normalized_rows, compiled, xs, vs, b, offsets, inv_var, eps, standardize, split, kp)
             return out[:m]
 
-        def build(buf: torch.Tensor, base: torch.Tensor, c0: int, n: int, split: bool) -> None:
+        def build(buf: torch.Tensor, base: torch.Tensor, c0: int, n: int, split: int) -> None:
             lo, hi = torch.searchsorted(todo, torch.tensor([c0, c0 + n], device=todo.device)).tolist()
             if hi > lo:
                 local = todo[lo:hi] - c0  # rows of this chunk
@@ -1191,7 +1215,7 @@ class QuadrantScoreNet(nn.Module):
         inv_var = self.channel_std.square().reciprocal()
         eps = self.patch_eps
 
-        def rows_of(rows: torch.Tensor, split: bool) -> torch.Tensor:
+        def rows_of(rows: torch.Tensor, split: int) -> torch.Tensor:
             return _call("std_rows", standardized_rows, compiled, rows, inv_var.to(rows.dtype), eps, split)
 
         return rows_of

@@ -18,11 +18,14 @@ images only, with the same random, mined and detector-mined negatives and size p
     python tests/benchmarks/bench_detection.py --exact-images 8 --threads 1   # writes BENCHMARKS.md
     python tests/benchmarks/bench_detection.py --exact-images 0               # fast detector alone
     python tests/benchmarks/bench_detection.py --quick    # smoke run (K=32, coarse grid), prints only
+    python tests/benchmarks/bench_detection.py --exact-images 0 --precision float32 --also-precision bf16
 
 A run on another fold (``--fold 1``, ``--split object``) or of another combination (``--config
 gsvq_st``) writes a section of its own, named after them, so the sections of several runs stand
 side by side; so does a run whose fast detector takes a matmul path other than bf16x3 (a CPU
-without AMX: ``float32``), since the two paths' speeds are not comparable.
+without AMX: ``float32``), since the two paths' speeds are not comparable. ``--also-precision P``
+times a second fast detector with precision ``P`` on the same images (its seconds against the
+first's, its top-1s, and how far it moves the first's top-5 scores), in a section of its own.
 """
 
 from __future__ import annotations
@@ -42,6 +45,7 @@ from dlsr_torch.data import CornellDataset  # noqa: E402
 from dlsr_torch.detection.consensus import score_top1_corners  # noqa: E402
 from dlsr_torch.detection.exact import ExactDetector  # noqa: E402
 from dlsr_torch.detection.fast import FastDetector  # noqa: E402
+from dlsr_torch.detection.scorer import PRECISIONS  # noqa: E402
 from dlsr_torch.evaluation.detection import detection_success, fit_detection_model  # noqa: E402
 from dlsr_torch.evaluation.recognition import _folds, crops_of_dataset, fold_seed  # noqa: E402
 from dlsr_torch.geometry.metric import rectangle_metric  # noqa: E402
@@ -111,6 +115,10 @@ def main() -> None:
     ap.add_argument("--detector-negatives", type=int, default=20)
     ap.add_argument("--size-prior", type=float, default=1.0, help="weight of the (w, h) prior of the training grasps (0: none)")
     ap.add_argument("--consensus", type=int, default=300, help="both detectors re-rank their best N by expected success (0: off)")
+    ap.add_argument("--precision", default="auto", choices=PRECISIONS,
+                    help="the fast detector's matmul precision (FastDetector(precision=...); auto: bf16x3 with AMX, else float32)")
+    ap.add_argument("--also-precision", default=None, choices=[p for p in PRECISIONS if p != "auto"],
+                    help="also time a fast detector with this precision on the same images, against the first")
     ap.add_argument("--learned-sizes", action="store_true",
                     help="every detector scores only the grid's (w, h) pairs that the fold's training grasps have "
                          "(learned_sizes=True, an approximation of the paper's grid); the section gets ', learned sizes'")
@@ -149,14 +157,20 @@ def main() -> None:
     k_out = FastDetector(model).scorer.weight.shape[0]  # K (+ P for KMT) outputs of the folded conv
     gflops = matmul_gflops(k_out)
     gflops_bf16 = matmul_gflops(k_out + (-k_out % 32), p=3 * 288, dtype=torch.bfloat16)
-    print(f"matmul: {gflops:.1f} GFLOP/s float32, {gflops_bf16:.1f} GFLOP/s bfloat16 ({args.threads} threads)")
+    gflops_bf16_1 = matmul_gflops(k_out + (-k_out % 32), p=288, dtype=torch.bfloat16)
+    print(f"matmul: {gflops:.1f} GFLOP/s float32, {gflops_bf16:.1f} / {gflops_bf16_1:.1f} GFLOP/s bfloat16 at depth 3P / P "
+          f"({args.threads} threads)")
 
     cons = {"consensus": args.consensus} if args.consensus else {}
     if args.learned_sizes:
         if "size_prior" not in kwargs:
             ap.error("--learned-sizes needs the size prior (--size-prior > 0)")
         kwargs["learned_sizes"] = True
-    fast = FastDetector(model, top_k=5, compile=args.compile, **kwargs, **cons)
+    fast = FastDetector(model, top_k=5, compile=args.compile, precision=args.precision, **kwargs, **cons)
+    fast_other = (FastDetector(model, top_k=5, compile=args.compile, precision=args.also_precision, **kwargs, **cons)
+                  if args.also_precision else None)
+    if fast_other is not None and fast_other.precision == fast.precision:
+        ap.error(f"--also-precision {args.also_precision} is the fast detector's own precision")
     fast_rescored = FastDetector(model, top_k=5, rescore_top=args.rescore, compile=args.compile, **kwargs, **cons) if args.rescore else None
     fast_coarse = FastDetector(model, top_k=5, min_spacing=args.min_spacing, compile=args.compile, **kwargs, **cons) if args.min_spacing else None
     fast_band = FastDetector(model, top_k=5, exact_band=True, compile=args.compile, **kwargs, **cons) if args.exact_band else None
@@ -164,11 +178,12 @@ def main() -> None:
     exact_ref = ExactDetector(model, top_k=5, share_crops=False, **kwargs, **cons) if args.exact_reference else None
     ref_s, ref_same, ref_diff = [], [], []
     coarse_s, coarse_ok, coarse_same, coarse_agree = [], [], [], []
+    other_s, other_gf, other_ok, other_same, other_agree, other_diff = [], [], [], [], [], []
     band_s, band_gf, band_ok, band_same, band_agree = [], [], [], [], []
     # every compiled kernel first (warm_up), then one untimed detection per fast variant:
     # oneDNN plans a kernel per matmul shape and torch.compile builds each kernel on first use,
     # once per process, not per image
-    for det in (fast, fast_rescored, fast_coarse, fast_band):
+    for det in (fast, fast_other, fast_rescored, fast_coarse, fast_band):
         if det is not None:
             det.warm_up()
             det.detect(ds[test_ids[0]])
@@ -185,6 +200,19 @@ def main() -> None:
         fast_ok_score.append(detection_success(score_top1_corners(det)[None], s.positives))
         print(f"fast  {s.image_id}: {det.seconds:.2f} s, {det.n_candidates} candidates, {det.info['n_maps']} maps, "
               f"{det.info['n_positions']} positions, {det.info['gflop']:.1f} GFLOP, top-1 correct {fast_ok[-1]}", flush=True)
+        if fast_other is not None:
+            det_o = fast_other.detect(s)
+            other_s.append(det_o.seconds)
+            other_gf.append(det_o.info["gflop"])
+            other_ok.append(detection_success(det_o, s.positives))
+            other_same.append(_agree(det_o.corners[0], det.corners[0]))
+            # the first detector's top-k rescored by the other: how far the precision moves a score
+            top_o, _ = fast_other.score_candidates(*_channels(fast_other, s), det.rects.to(fast_other.dtype))
+            if fast_other.size_prior is not None:
+                top_o = top_o + fast_other.size_prior(det.rects).to(top_o)
+            other_diff.append(float((top_o - det.scores.to(top_o)).abs().max()))
+            print(f"{fast_other.precision} {s.image_id}: {det_o.seconds:.2f} s, top-1 correct {other_ok[-1]}, same top-1 {other_same[-1]}, "
+                  f"top-{det.rects.shape[0]} scores within {other_diff[-1]:.1e}", flush=True)
         if fast_coarse is not None:
             det_c = fast_coarse.detect(s)
             coarse_s.append(det_c.seconds)
@@ -212,6 +240,8 @@ def main() -> None:
             agree_score.append(_agree(score_top1_corners(det), score_top1_corners(ref)))
             if fast_coarse is not None:
                 coarse_agree.append(_agree(det_c.corners[0], ref.corners[0]))
+            if fast_other is not None:
+                other_agree.append(_agree(det_o.corners[0], ref.corners[0]))
             if fast_rescored is not None:
                 det_r = fast_rescored.detect(s)
                 rescored_s.append(det_r.seconds)
@@ -248,13 +278,23 @@ def main() -> None:
         "- ranking: SVM score" + (f" + {args.size_prior:g} x the (w, h) log prior of the training grasps" if args.size_prior else " alone")
         + f"; top-1 by {top1}",
         f"- matmul throughput: float32 (8192, 288) @ (288, {k_out}): **{gflops:.1f} GFLOP/s**; bfloat16 "
-        f"(8192, 864) @ (864, {k_out + (-k_out % 32)}), the bf16x3 shape: **{gflops_bf16:.1f} GFLOP/s**",
+        f"(8192, 864) @ (864, {k_out + (-k_out % 32)}), the bf16x3 shape: **{gflops_bf16:.1f} GFLOP/s**; bfloat16 "
+        f"(8192, 288) @ (288, {k_out + (-k_out % 32)}), the bf16 shape: **{gflops_bf16_1:.1f} GFLOP/s**",
         f"- fast detector (precision {fast.precision}, compiled coder {fast.compile}; timed after `warm_up()` and one untimed warm-up detection; "
         f"torch.compile builds during the timed detections: {builds_timed}): **{mean_fast:.2f} s per image**, {mean_gf:.1f} GFLOP per image "
         f"(= {mean_gf / gflops:.2f} s at the float32 matmul rate"
-        + (f"; bf16x3 runs 3x that in bfloat16: {3 * mean_gf / gflops_bf16:.2f} s at the bfloat16 rate" if fast.precision == "bf16x3" else "")
+        + _bf16_floor(fast.precision, mean_gf, gflops_bf16, gflops_bf16_1)
         + f") over {len(fast_s)} images; top-1 correct on {_pct(fast_ok)} (by highest score: {_pct(fast_ok_score)})",
     ]
+    if other_s:
+        summary.append(
+            f"- fast with `precision={fast_other.precision}` on the same images: **{sum(other_s) / len(other_s):.2f} s per image** "
+            f"({sum(other_s) / sum(fast_s):.2f}x the {fast.precision} detector's; {sum(other_gf) / len(other_gf):.1f} GFLOP per image"
+            + _bf16_floor(fast_other.precision, sum(other_gf) / len(other_gf), gflops_bf16, gflops_bf16_1) + "); "
+            f"top-1 correct on {_pct(other_ok)}; same top-1 as the {fast.precision} detector (rectangle metric) on {_pct(other_same)}; "
+            f"its scores of the {fast.precision} detector's top-5 within {max(other_diff):.1e} of them"
+            + (f"; top-1 agreement with the exact detector {_pct(other_agree)}" if other_agree else "")
+        )
     if coarse_s:
         summary.append(
             f"- fast with `min_spacing={args.min_spacing:g}` (an approximation: on lattices finer than {args.min_spacing:g} px, only "
@@ -307,7 +347,7 @@ def main() -> None:
         "positions per map are about (covered area) / (L/24)^2, so the smallest long side (L = 10 px, lattice spacing "
         "0.42 px, ~5.8 positions per image pixel, windows that do not overlap at a 10 px stride) dominates. Per coded "
         "position it runs the folded matmul (K + P outputs for KMT; GFLOP / matmul rate is its floor, 3x the GFLOP in "
-        "bfloat16 for bf16x3; the GFLOP count what the matmul multiplies: on Cornell samples it leaves the gray channel "
+        "bfloat16 for bf16x3, 1x for bf16; the GFLOP count what the matmul multiplies: on Cornell samples it leaves the gray channel "
         "out, 7/8 of the conv's depth, since gray is the BT.601 mix of R, G, B, and KMT's norm columns then shrink from "
         "P to 7 p^2; not for a model that standardizes each patch, whose gray channel is standardized on its own), the "
         "patch gather, and the coder's "
@@ -332,7 +372,25 @@ def main() -> None:
     name += patch_norm_suffix(args.patch_norm)
     if args.learned_sizes:
         name += ", learned sizes"
+    if fast_other is not None:
+        name += f", against {fast_other.precision}"
     write_section(name, body, dry_run=args.quick or args.dry_run)
+
+
+def _channels(det, sample):
+    """The channels and mask ``det.score_candidates`` takes for a dataset sample."""
+    from dlsr_torch.channels import rgbd_to_channels
+
+    return rgbd_to_channels(sample.rgb, sample.depth, sample.depth_mask, det.intrinsics, dtype=det.dtype)
+
+
+def _bf16_floor(precision: str, gflop: float, rate_3p: float, rate_p: float) -> str:
+    """The matmul's floor at the bfloat16 rate, for the precisions that multiply in bfloat16."""
+    if precision == "bf16x3":
+        return f"; bf16x3 runs 3x that in bfloat16: {3 * gflop / rate_3p:.2f} s at the bfloat16 rate"
+    if precision == "bf16":
+        return f"; bf16 runs it in bfloat16: {gflop / rate_p:.2f} s at the bfloat16 rate"
+    return ""
 
 
 if __name__ == "__main__":

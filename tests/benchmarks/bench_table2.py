@@ -12,7 +12,8 @@ With ``--exact-band`` the fast detector codes the patches on the edge of each ca
 band with the band masked (``FastDetector(exact_band=True)``), and with ``--min-spacing M`` it
 codes every m-th position of lattices finer than ``M`` px (``FastDetector(min_spacing=M)``), and
 with ``--learned-sizes`` it scores only the grid's ``(w, h)`` pairs that the fold's training grasps
-have (``FastDetector(learned_sizes=True)``), each in checkpoints and a section of their own. With ``--exact``
+have (``FastDetector(learned_sizes=True)``), and with ``--precision P`` it multiplies in ``P``
+(``FastDetector(precision=P)``, e.g. ``bf16``), each in checkpoints and a section of their own. With ``--exact``
 the exact detector (``ExactDetector``, every candidate cropped and scored, ~40 s per image) runs
 instead of the fast one (with ``--learned-sizes`` too, if given). The models do not depend on the detector, so such a
 run is compared image by image with the default detector's run, as far as its checkpoint went:
@@ -41,6 +42,7 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
 from dlsr_torch.data import CornellDataset  # noqa: E402
+from dlsr_torch.detection.scorer import PRECISIONS  # noqa: E402
 from dlsr_torch.evaluation.detection import detection_cross_validation  # noqa: E402
 from dlsr_torch.evaluation.tables import combination_label, patch_norm_suffix  # noqa: E402
 from dlsr_torch.patches import PATCH_NORMS  # noqa: E402
@@ -92,19 +94,23 @@ def _detector_variant(args) -> dict:
         kwargs["min_spacing"] = float(args.min_spacing)
     if args.learned_sizes:
         kwargs["learned_sizes"] = True
+    if getattr(args, "precision", None):
+        kwargs["precision"] = args.precision
     return kwargs
 
 
 def _variant_suffix(args) -> str:
     """The checkpoint-name suffix of the detector variant ('' for the default detector)."""
     return (("_exact" if getattr(args, "exact", False) else "") + ("_band" if args.exact_band else "")
-            + (f"_ms{args.min_spacing:g}" if args.min_spacing else "") + ("_learned" if args.learned_sizes else ""))
+            + (f"_ms{args.min_spacing:g}" if args.min_spacing else "") + ("_learned" if args.learned_sizes else "")
+            + (f"_{args.precision}" if getattr(args, "precision", None) else ""))
 
 
 def _variant_words(args) -> str:
     return " and ".join((["the exact detector"] if getattr(args, "exact", False) else []) + (["exact_band"] if args.exact_band else [])
                         + ([f"min_spacing {args.min_spacing:g} px"] if args.min_spacing else [])
-                        + (["learned sizes"] if args.learned_sizes else []))
+                        + (["learned sizes"] if args.learned_sizes else [])
+                        + ([f"precision {args.precision}"] if getattr(args, "precision", None) else []))
 
 
 def _other_row(what: str, folds: list[dict], n_folds: int) -> list[str]:
@@ -239,6 +245,10 @@ def main() -> None:
                     help="the fast detector scores only the grid's (w, h) pairs that the fold's training grasps have "
                          "(FastDetector(learned_sizes=True), an approximation of the paper's grid); checkpoints end in _learned "
                          "and the section is one of its own")
+    ap.add_argument("--precision", default=None, choices=[p for p in PRECISIONS if p not in ("auto", "float32")],
+                    help="the fast detector's matmul precision (FastDetector(precision=...); default: auto, which is float32 "
+                         "without AMX); checkpoints end in _<precision>, the section is one of its own, and the run is compared "
+                         "image by image with the default detector's")
     ap.add_argument("--exact", action="store_true",
                     help="the exact detector (ExactDetector: every candidate cropped and scored by the recognition pipeline, "
                          "~40 s per image on 2 cores) instead of the fast one, with the same models; checkpoints end in _exact, "
@@ -261,8 +271,8 @@ def main() -> None:
     ap.add_argument("--report-only", action="store_true",
                     help="compute nothing: the table from the checkpoints as far as they went (missing runs: 'not run')")
     args = ap.parse_args()
-    if args.exact and (args.exact_band or args.min_spacing):
-        ap.error("--exact-band and --min-spacing are options of the fast detector, not of --exact")
+    if args.exact and (args.exact_band or args.min_spacing or args.precision):
+        ap.error("--exact-band, --min-spacing and --precision are options of the fast detector, not of --exact")
     torch.set_num_threads(args.threads)
     warnings.simplefilter("ignore")
     ds = CornellDataset(args.root)
@@ -377,6 +387,7 @@ def main() -> None:
            "axis is coded and stands for its m x m cell, an approximation of the sum pooling) " if args.min_spacing else "")
         + ("with learned sizes (`learned_sizes=True`: only the grid's (w, h) pairs that some training grasp of the fold has are "
            "scored, `dlsr_torch.detection.prior`) " if args.learned_sizes else "")
+        + (f"with `precision={args.precision}` (its folded matmul in {args.precision}, `FastDetector(precision=...)`) " if args.precision else "")
         + "(paper grid: stride 10 px, w and h 10..90 px, angles 0..165 deg every 15; search region from depth and colour, "
         f"no ground truth); per fold a model trained on the training images only, with {args.random_negatives} random and "
         f"{args.hard_negatives} mined non-grasps per training image"
@@ -401,7 +412,8 @@ def main() -> None:
     # runs with symmetry copies get a section of their own: the main sections' rows are relative to their main run
     title = (f"detection: Table 2, {args.split}-wise" + (", with symmetry copies" if augment else "")
              + patch_norm_suffix(args.patch_norm) + (", exact detector" if args.exact else "") + (", exact band" if args.exact_band else "")
-             + (f", min spacing {args.min_spacing:g} px" if args.min_spacing else "") + (", learned sizes" if args.learned_sizes else ""))
+             + (f", min spacing {args.min_spacing:g} px" if args.min_spacing else "") + (", learned sizes" if args.learned_sizes else "")
+             + (f", {args.precision} matmul" if args.precision else ""))
     if args.keep_measured:
         rows, kept_labels = _keep_measured(rows, head, title)
         if kept_labels:

@@ -161,7 +161,7 @@ def test_compiled_rows_equal_eager(tiny_normed_model):
             assert (got - eager).abs().max().item() < 5e-4 * scale
 
 
-@pytest.mark.parametrize("split", [False, True])
+@pytest.mark.parametrize("split", [0, 1, 3])  # bfloat16 terms: none, bf16's hi, bf16x3's [hi, hi, lo]
 def test_standardized_rows_equal_normalized_rows_on_full_patches(split):
     """The fast rows of fully valid patches (gathered rows, no mask) are the masked rows'."""
     from dlsr_torch.detection.scorer import normalized_rows, standardized_rows
@@ -173,16 +173,19 @@ def test_standardized_rows_equal_normalized_rows_on_full_patches(split):
     base = torch.tensor([0, 5, 3 * w + 2, (h - p) * w + (w - p)])
     offsets = (torch.arange(p)[:, None] * w + torch.arange(p)[None, :]).reshape(-1)
     inv_var = torch.tensor([1.0, 0.04, 1e4], dtype=torch.float64)
-    dt = torch.float32 if split else torch.float64  # bf16x3 rows are split from float32
+    dt = torch.float32 if split else torch.float64  # bfloat16 rows are split from float32
     ref = normalized_rows(xs.to(dt), vs.to(dt), base, offsets, inv_var.to(dt), 0.1, True, split)
     rows = xs[base[:, None] + offsets[None, :]].reshape(len(base), -1).to(dt)  # the slab gather's rows
     got = standardized_rows(rows, inv_var.to(dt), 0.1, split)
-    assert got.shape == ref.shape and got.dtype == ref.dtype
-    if split:  # hi + lo carries the value; the two roundings may split it apart by an ulp of hi
+    assert got.shape == ref.shape == (len(base), max(split, 1) * p * p * c) and got.dtype == ref.dtype
+    if split == 3:  # hi + lo carries the value; the two roundings may split it apart by an ulp of hi
         def value(r):
             r = r.float().reshape(len(base), p * p, 3, c)
             return r[:, :, 0] + r[:, :, 2]
         torch.testing.assert_close(value(got), value(ref), rtol=0, atol=1e-6)
+    elif split == 1:  # hi alone: the two float32 values may round to neighbouring bfloat16s
+        assert got.dtype == torch.bfloat16
+        torch.testing.assert_close(got.float(), ref.float(), rtol=2.0**-7, atol=1e-6)
     else:
         torch.testing.assert_close(got, ref, rtol=0, atol=1e-12)
     # a hole: the masked rows differ, which is why score_positions rebuilds partial patches

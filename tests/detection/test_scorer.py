@@ -11,7 +11,7 @@ from dlsr_torch.coding import kmeans_triangle
 from dlsr_torch.coding.natural import Coder
 from dlsr_torch.detection.fast import FastDetector
 from dlsr_torch.detection.folding import svm_quadrant_weights
-from dlsr_torch.detection.scorer import EXPORTABLE_CODERS, QuadrantScoreNet, _has_bf16_matmul, kmeans_triangle_maps, quadrant_scores
+from dlsr_torch.detection.scorer import EXPORTABLE_CODERS, QuadrantScoreNet, kmeans_triangle_maps, quadrant_scores
 from dlsr_torch.errors import ConfigError, DTypeError, NotFittedError, ShapeError
 from dlsr_torch.pipeline import GraspRecognizer
 
@@ -207,6 +207,12 @@ def test_matmul_path_bf16_is_close_and_float32_is_float32(tiny_model):
     b16 = net.score_block(x32, v32, precision="bf16")
     # bfloat16 products: a few per mille of the scores' size, never the size itself
     assert (b16.double() - ref).abs().max().item() < 3e-2 * scale
+    assert b16.dtype == torch.float32 and not torch.equal(b16, f32)
+    # one bfloat16 term per entry (bf16x3: three), the rows and weights of a float32 matmul's depth
+    depth = net._row_weights("float32")[1].shape[0]
+    for precision, terms in (("bf16", 1), ("bf16x3", 3)):
+        w = net._row_weights(precision)[1]
+        assert w.dtype == torch.bfloat16 and w.shape[0] == terms * depth
     with matmul_precision("bf16"):
         pass  # restores the previous setting
     assert (net.score_block(x32, v32, precision="float32") - f32).abs().max().item() == 0
@@ -358,10 +364,10 @@ def test_bf16x3_beats_bf16_on_real_cornell_filters(cornell_root):
         wins = F.avg_pool2d(torch.stack([got, ref]), 19, stride=1) * 361  # the 24 x 24 crops' sums
         return float((wins[0] - wins[1]).abs().max() / wins[1].abs().max())
 
-    split = window_error("bf16x3")
+    split, plain = window_error("bf16x3"), window_error("bf16")
     assert split < 1e-3
-    if _has_bf16_matmul():  # elsewhere oneDNN's bfloat16 math mode runs float32 (AVX2 CPUs)
-        assert split < 0.25 * window_error("bf16")
+    # bf16 multiplies bfloat16 tensors on every CPU (natively or emulated), so it always rounds
+    assert split < 0.25 * plain and plain < 3e-2
     assert window_error("float32") < 1e-5
 
 
