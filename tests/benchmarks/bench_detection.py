@@ -112,7 +112,9 @@ def main() -> None:
                          "its own); one other than none gets a section of its own")
     ap.add_argument("--random-negatives", type=int, default=20)
     ap.add_argument("--hard-negatives", type=int, default=20)
-    ap.add_argument("--detector-negatives", type=int, default=20)
+    ap.add_argument("--detector-negatives", type=int, default=0,
+                    help="the fold detector's N best false positives per training image, then a refit (0, as bench_table2.py's "
+                         "default: the fold model is Table 2's; sections before 2026-12-24 ran with 20)")
     ap.add_argument("--size-prior", type=float, default=1.0, help="weight of the (w, h) prior of the training grasps (0: none)")
     ap.add_argument("--consensus", type=int, default=300, help="both detectors re-rank their best N by expected success (0: off)")
     ap.add_argument("--precision", default="auto", choices=PRECISIONS,
