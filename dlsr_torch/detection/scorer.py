@@ -829,7 +829,7 @@ class QuadrantScoreNet(nn.Module):
             cache["version"] = version
         return cache
 
-    def _norm_plan(self, turned: bool, gray: bool) -> tuple[torch.Tensor, torch.Tensor, list[tuple[int, torch.Tensor]]] | None:
+    def _norm_plan(self, turned: bool, gray: bool, precision: str = "float32") -> tuple[torch.Tensor, torch.Tensor, list[tuple[int, torch.Tensor]]] | None:
         """KMT's float matmul in blocks of norm columns (:func:`norm_block_edges`), each from the
         first row entry it reads (the others' weights are 0: :func:`_triangular_norm`).
 
@@ -838,10 +838,19 @@ class QuadrantScoreNet(nn.Module):
         ``turned``), side by side as :meth:`_row_weights` has them (the coder reads each
         orientation's ``K + e₁`` columns as its ``[corr | y]``); ``blocks`` the further blocks,
         ``(e_b, w_b)`` with ``w_b`` ``(D - e_b, O (e_{b+1} - e_b))`` for row entries ``e_b:``,
-        both orientations' columns in one matmul, no bias. None for the other coders."""
+        both orientations' columns in one matmul, no bias. None for the other coders.
+
+        ``precision``: ``"bf16"`` gives the same plan with bfloat16 weights (its rows have the
+        float32 rows' layout, one term per entry), ``"float32"`` the weights in their dtype."""
         if self.coder.name != "kmt":
             return None
         cache = self._weight_cache()
+        if precision == "bf16":
+            key = ("plan_bf16", turned, gray)
+            if key not in cache:
+                w1, b1, blocks = self._norm_plan(turned, gray)
+                cache[key] = (w1.to(torch.bfloat16), b1, [(e0, wb.to(torch.bfloat16)) for e0, wb in blocks])
+            return cache[key]
         key = ("plan", turned, gray)
         if key not in cache:
             bias, w, _, _ = self._row_weights("float32", turned, gray)
@@ -883,12 +892,15 @@ class QuadrantScoreNet(nn.Module):
         (:meth:`_norm_plan`), 0.82x the flops for K = 300, P = 288: the first item is then each
         orientation's correlations and first block of norm columns ``(n, O (K + e₁))``, and the
         second the rest of ``‖y‖²`` ``(O n, 1)``, one row per orientation in the order of
-        ``first.reshape(O n, -1)``. bf16x3, bf16 and ``"mixed"`` multiply the triangular factor whole."""
+        ``first.reshape(O n, -1)``; for bf16 in bfloat16 without the bias (the coder adds it),
+        the rest of ``‖y‖²`` summed in float32. bf16x3 and ``"mixed"`` multiply the triangular
+        factor whole."""
         bias, w, _, _ = self._row_weights(precision, turned, gray)
         if kept is not None:
             w = self._kept_weights(precision, turned, gray, kept)
         k = self.n_atoms
-        if bf16_terms(precision):
+        terms = bf16_terms(precision)
+        if terms == 3 or (terms and kept is not None):
             return (torch.mm(rows, w, out=out) if out is not None else rows @ w), None
         if precision == "mixed" and self.coder.name == "kmt":
             # correlations in float32; the whitened patch, needed only for ||y||^2 (a shift
@@ -901,20 +913,23 @@ class QuadrantScoreNet(nn.Module):
                 with matmul_precision("bf16"):
                     both[:, y] = torch.addmm(bias[y], rows, w[:, y])
             return both, None
-        plan = self._norm_plan(turned, gray) if kept is None else None
+        plan = self._norm_plan(turned, gray, precision) if kept is None else None
         if plan is None:
+            if terms:
+                return (torch.mm(rows, w, out=out) if out is not None else rows @ w), None
             return torch.addmm(bias, rows, w, out=out) if out is not None else torch.addmm(bias, rows, w), None
         # KMT: the triangular norm columns block by block, each from the first entry it
         # reads; the blocks after the first give their part of ||y||^2 per orientation
         w1, b1, blocks = plan
         n, n_or = rows.shape[0], 2 if turned else 1
         flat = out.view(-1) if out is not None else torch.empty(n * w.shape[1], dtype=rows.dtype, device=rows.device)
-        both = torch.addmm(b1, rows, w1, out=flat[: n * w1.shape[1]].view(n, w1.shape[1]))
+        first = flat[: n * w1.shape[1]].view(n, w1.shape[1])
+        both = torch.mm(rows, w1, out=first) if terms else torch.addmm(b1, rows, w1, out=first)
         extra, at = None, n * w1.shape[1]
         for e0, wb in blocks:
             part = torch.mm(rows[:, e0:], wb, out=flat[at : at + n * wb.shape[1]].view(n, wb.shape[1]))
             at += n * wb.shape[1]
-            sq = part.view(n, n_or, -1).square().sum(dim=2)
+            sq = (part.float() if terms else part).view(n, n_or, -1).square().sum(dim=2)
             extra = sq if extra is None else extra.add_(sq)
         return both, None if extra is None else extra.reshape(n * n_or, 1)  # None: one block (p = 1)
 
@@ -939,6 +954,8 @@ class QuadrantScoreNet(nn.Module):
         ``bias``."""
         name, k = self.coder.name, self.n_atoms
         _, _, quad_pos, quad_neg = self._row_weights(precision)
+        if both.dtype == torch.bfloat16 and bias.shape[0] > both.shape[1]:
+            bias = bias[: both.shape[1]]  # bf16's blocked KMT product: the first block's columns (their bias is 0)
         if name in ("st", "kmt"):
             fn = compiled_coder_scores() if compiled else None
             if fn is not None:

@@ -515,7 +515,7 @@ def test_blocked_norm_columns_give_the_whole_factors_scores(tiny_model, turned, 
     assert w1.shape == (288, (2 if turned else 1) * (net.n_atoms + 72))
     stats, whole_stats = {}, {}
     got = net.score_positions(x, valid, rows, cols, chunk=50, turned=turned, stats=stats)
-    monkeypatch.setattr(QuadrantScoreNet, "_norm_plan", lambda self, turned, gray: None)
+    monkeypatch.setattr(QuadrantScoreNet, "_norm_plan", lambda self, turned, gray, precision="float32": None)
     whole = net.score_positions(x, valid, rows, cols, chunk=50, turned=turned, stats=whole_stats)
     monkeypatch.undo()
     scale = whole.abs().max().item()
@@ -523,6 +523,19 @@ def test_blocked_norm_columns_give_the_whole_factors_scores(tiny_model, turned, 
     ref = _reference(model, x, valid > 0.5)[0][:, rows, cols].T
     torch.testing.assert_close(got[:, :4], ref, rtol=0, atol=1e-9 * scale)
     assert stats["positions"] == whole_stats["positions"] and stats["flops"] < 0.85 * net.flops(stats["positions"])
+    # bf16 runs the same blocks in bfloat16 (the rest of ||y||^2 summed in float32): the same
+    # flops as the float32 blocks, the whole factor's scores to bfloat16 rounding
+    net32 = QuadrantScoreNet.from_recognizer(tiny_model, torch.float32)
+    x32, v32 = x.float(), valid.float()
+    b16_stats, b16_whole_stats = {}, {}
+    b16 = net32.score_positions(x32, v32, rows, cols, chunk=50, turned=turned, precision="bf16", stats=b16_stats)
+    monkeypatch.setattr(QuadrantScoreNet, "_norm_plan", lambda self, turned, gray, precision="float32": None)
+    b16_whole = net32.score_positions(x32, v32, rows, cols, chunk=50, turned=turned, precision="bf16", stats=b16_whole_stats)
+    monkeypatch.undo()
+    assert b16_stats["flops"] == stats["flops"] and b16_whole_stats["flops"] == whole_stats["flops"]
+    assert float((b16.double() - whole).abs().max()) < 3e-2 * scale
+    assert float((b16_whole.double() - whole).abs().max()) < 3e-2 * scale
+    assert not torch.equal(b16, b16_whole)  # the blocked path ran: other roundings
 
 
 def test_kmt_with_one_pixel_patches_has_one_norm_block():
