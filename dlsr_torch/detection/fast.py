@@ -34,7 +34,8 @@ heavily, so almost all that work is repeated. This detector does it once per map
    detector runs the same numbers as matmuls over the positions it needs
    (:meth:`~dlsr_torch.detection.scorer.QuadrantScoreNet.score_positions`: each patch gathered
    from a channel-last map into a row, the coder in place while a chunk of rows is in cache),
-   in ``precision`` (float32, or on AMX CPUs ``bf16x3``: bfloat16 matmuls of split operands).
+   in ``precision`` (float32, or on AMX CPUs ``bf16x3``: bfloat16 matmuls of split operands; ``bf16``,
+   one bfloat16 pass, is an opt-in approximation).
 4. Every candidate's score is ``β`` plus the quadrant-weighted sums of ``s_q`` over its window,
    from summed-area tables (:func:`~dlsr_torch.detection.integral.quadrant_window_sums`), with the
    ½-weight centre line of :class:`~dlsr_torch.pooling.QuadrantSumPool`.
@@ -68,8 +69,8 @@ candidates scored by the model (:mod:`dlsr_torch.detection.cascade`).
 
 Cost: only the map positions some candidate window covers are coded (the union of the
 windows, row band by row band), at ``2 P K`` flops per position for the correlations (``+ 5/4 P²``
-for KMT's norms, a triangular factor multiplied in four blocks, ``2 P²`` in bf16x3; x3 in
-bf16x3; ``P`` becomes ``(C - 1) p²`` where the rows leave out the gray channel,
+for KMT's norms, a triangular factor multiplied in four blocks (also in bf16), ``2 P²`` in
+bf16x3; x3 in bf16x3; ``P`` becomes ``(C - 1) p²`` where the rows leave out the gray channel,
 :meth:`~dlsr_torch.detection.scorer.QuadrantScoreNet.score_positions`). Windows of one
 map overlap when ``L`` exceeds the centre stride, so large ``L`` share most of their work, and
 every ``(w, h)`` with the same ``max(w, h)`` shares one map; a map of ``L <= stride`` shares
