@@ -295,7 +295,8 @@ def main() -> None:
             + _bf16_floor(fast_other.precision, sum(other_gf) / len(other_gf), gflops_bf16, gflops_bf16_1) + "); "
             f"top-1 correct on {_pct(other_ok)}; same top-1 as the {fast.precision} detector (rectangle metric) on {_pct(other_same)}; "
             f"its scores of the {fast.precision} detector's top-5 within {max(other_diff):.1e} of them"
-            + (f"; top-1 agreement with the exact detector {_pct(other_agree)}" if other_agree else "")
+            + (f"; top-1 agreement with the exact detector {_pct(other_agree)}, "
+               f"{sum(exact_s) / sum(other_s[j] for j in exact_js):.0f}x faster than it on its images" if other_agree else "")
         )
     if coarse_s:
         summary.append(
