@@ -123,6 +123,21 @@ def test_detectors_on_the_device_find_the_cpu_rectangles(tiny_model, moved, tiny
     torch.testing.assert_close(got.rects.cpu().double(), ref.rects.double(), rtol=0, atol=1e-6)
 
 
+def test_bf16_fast_detector_on_the_device_scores_as_float32_on_the_cpu(tiny_model, moved, tiny_dataset):
+    """One bfloat16 pass on the device: the CPU's float32 scores to bfloat16 rounding."""
+    from dlsr_torch.channels import rgbd_to_channels
+
+    sample = tiny_dataset[6]
+    ref = FastDetector(tiny_model, precision="float32", **COARSE)
+    rects = ref.detect(sample).rects.float()
+    ch, mk = rgbd_to_channels(sample.rgb, sample.depth, sample.depth_mask)
+    want, _ = ref.score_candidates(ch, mk, rects)
+    det = FastDetector(moved, precision="bf16", **COARSE)
+    got, _ = det.score_candidates(ch.to(DEVICE), mk.to(DEVICE), rects.to(DEVICE))
+    assert det.precision == "bf16" and _on_device(got)
+    assert float((got.cpu() - want).abs().max()) < 3e-2 * max(1.0, want.abs().max().item())
+
+
 def test_score_rectangles_moves_the_sample(tiny_model, moved, tiny_dataset):
     sample = tiny_dataset[5]
     ref = tiny_model.score_rectangles(sample, sample.positives)
