@@ -384,8 +384,14 @@ def _table_hull(table: torch.Tensor) -> torch.Tensor:
     out = np.zeros(table.shape, dtype=np.uint8)
     if n > 1:
         big = 1 + int(np.argmax(stats[1:, 4]))
-        ys, xs = np.nonzero(labels == big)
-        hull = cv2.convexHull(np.stack([xs, ys], axis=1).astype(np.int32))
+        part = labels == big
+        # each row's leftmost and rightmost pixel: every other pixel of the row lies between
+        # them, so their hull is the hull of all the part's pixels (from ~1k points, not ~100k)
+        rows = np.flatnonzero(part.any(axis=1))
+        first = part[rows].argmax(axis=1)
+        last = part.shape[1] - 1 - part[rows, ::-1].argmax(axis=1)
+        ends = np.concatenate([np.stack([first, rows], axis=1), np.stack([last, rows], axis=1)])
+        hull = cv2.convexHull(ends.astype(np.int32))
         cv2.fillConvexPoly(out, hull, 1)
     return torch.from_numpy(out.astype(bool)).to(table.device)
 

@@ -2,6 +2,7 @@ import warnings
 
 import pytest
 import torch
+import torch.nn.functional as F
 
 from dlsr_torch.data import generate_scene
 from dlsr_torch.detection.region import SearchRegion, SearchRegionWarning, fit_table_surface, search_region
@@ -240,3 +241,28 @@ def test_dilate_and_erode_are_the_square_max_and_min_filters():
         assert torch.equal(_erode(full, r), want), r
     x = torch.randn(3, 5, 7, dtype=torch.float64, generator=g)
     torch.testing.assert_close(_channel_norm(x), x.norm(dim=0))
+
+
+def test_table_hull_from_row_ends_is_the_hull_of_all_pixels():
+    """_table_hull takes the hull of each row's two end pixels of the largest part: the same
+    filled polygon as the hull of all its pixels, on ragged, holed and concave parts."""
+    import cv2
+    import numpy as np
+
+    from dlsr_torch.detection.region import _dilate, _erode, _table_hull
+
+    g = torch.Generator().manual_seed(0)
+    for trial in range(6):
+        blob = F.avg_pool2d(torch.rand(1, 1, 60, 80, generator=g), 9, stride=1, padding=4)[0, 0] > 0.5
+        blob[20:40, 30:50] = True  # a big part, with a notch and a hole
+        blob[25:30, 30:38] = False
+        blob[32:35, 40:44] = False
+        opened = (_dilate(_erode(blob, 2), 2) & blob).numpy().astype("uint8")
+        n, labels, stats, _ = cv2.connectedComponentsWithStats(opened, connectivity=8)
+        big = 1 + int(np.argmax(stats[1:, 4]))
+        ys, xs = np.nonzero(labels == big)
+        want = np.zeros(blob.shape, dtype=np.uint8)
+        cv2.fillConvexPoly(want, cv2.convexHull(np.stack([xs, ys], axis=1).astype(np.int32)), 1)
+        got = _table_hull(blob)
+        assert got.dtype == torch.bool and torch.equal(got, torch.from_numpy(want.astype(bool))), trial
+    assert not bool(_table_hull(torch.zeros(10, 12, dtype=torch.bool)).any())
