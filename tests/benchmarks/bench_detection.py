@@ -179,9 +179,8 @@ def main() -> None:
     exact = ExactDetector(model, top_k=5, **kwargs, **cons)
     exact_ref = ExactDetector(model, top_k=5, share_crops=False, **kwargs, **cons) if args.exact_reference else None
     ref_s, ref_same, ref_diff = [], [], []
-    coarse_s, coarse_ok, coarse_same, coarse_agree = [], [], [], []
-    other_s, other_gf, other_ok, other_same, other_agree, other_diff = [], [], [], [], [], []
-    band_s, band_gf, band_ok, band_same, band_agree = [], [], [], [], []
+    coarse, other, band = _record(), _record(), _record()  # the fast variants' per-image records
+    other_diff = []
     # every compiled kernel first (warm_up), then one untimed detection per fast variant:
     # oneDNN plans a kernel per matmul shape and torch.compile builds each kernel on first use,
     # once per process, not per image
@@ -203,33 +202,22 @@ def main() -> None:
         print(f"fast  {s.image_id}: {det.seconds:.2f} s, {det.n_candidates} candidates, {det.info['n_maps']} maps, "
               f"{det.info['n_positions']} positions, {det.info['gflop']:.1f} GFLOP, top-1 correct {fast_ok[-1]}", flush=True)
         if fast_other is not None:
-            det_o = fast_other.detect(s)
-            other_s.append(det_o.seconds)
-            other_gf.append(det_o.info["gflop"])
-            other_ok.append(detection_success(det_o, s.positives))
-            other_same.append(_agree(det_o.corners[0], det.corners[0]))
+            det_o = _detect_variant(fast_other, s, det, other)
             # the first detector's top-k rescored by the other: how far the precision moves a score
             top_o, _ = fast_other.score_candidates(*_channels(fast_other, s), det.rects.to(fast_other.dtype))
             if fast_other.size_prior is not None:
                 top_o = top_o + fast_other.size_prior(det.rects).to(top_o)
             other_diff.append(float((top_o - det.scores.to(top_o)).abs().max()))
-            print(f"{fast_other.precision} {s.image_id}: {det_o.seconds:.2f} s, top-1 correct {other_ok[-1]}, same top-1 {other_same[-1]}, "
+            print(f"{fast_other.precision} {s.image_id}: {det_o.seconds:.2f} s, top-1 correct {other['ok'][-1]}, same top-1 {other['same'][-1]}, "
                   f"top-{det.rects.shape[0]} scores within {other_diff[-1]:.1e}", flush=True)
         if fast_coarse is not None:
-            det_c = fast_coarse.detect(s)
-            coarse_s.append(det_c.seconds)
-            coarse_ok.append(detection_success(det_c, s.positives))
-            coarse_same.append(_agree(det_c.corners[0], det.corners[0]))
+            det_c = _detect_variant(fast_coarse, s, det, coarse)
         band_cells = ["", "", ""]
         if fast_band is not None:
-            det_b = fast_band.detect(s)
-            band_s.append(det_b.seconds)
-            band_gf.append(det_b.info["gflop"])
-            band_ok.append(detection_success(det_b, s.positives))
-            band_same.append(_agree(det_b.corners[0], det.corners[0]))
-            band_cells = [f"{det_b.seconds:.2f}", band_ok[-1], ""]
-            print(f"band  {s.image_id}: {det_b.seconds:.2f} s, {det_b.info['n_positions']} positions, top-1 correct {band_ok[-1]}, "
-                  f"same top-1 as fast {band_same[-1]}", flush=True)
+            det_b = _detect_variant(fast_band, s, det, band)
+            band_cells = [f"{det_b.seconds:.2f}", band['ok'][-1], ""]
+            print(f"band  {s.image_id}: {det_b.seconds:.2f} s, {det_b.info['n_positions']} positions, top-1 correct {band['ok'][-1]}, "
+                  f"same top-1 as fast {band['same'][-1]}", flush=True)
         row = [s.image_id, det.n_candidates, det.info["n_positions"], f"{det.info['gflop']:.1f}", f"{det.seconds:.2f}", "", "", "", fast_ok[-1], "",
                *band_cells]
         if j in exact_js:
@@ -241,9 +229,9 @@ def main() -> None:
             agree.append(_agree(det.corners[0], ref.corners[0]))
             agree_score.append(_agree(score_top1_corners(det), score_top1_corners(ref)))
             if fast_coarse is not None:
-                coarse_agree.append(_agree(det_c.corners[0], ref.corners[0]))
+                coarse['agree'].append(_agree(det_c.corners[0], ref.corners[0]))
             if fast_other is not None:
-                other_agree.append(_agree(det_o.corners[0], ref.corners[0]))
+                other['agree'].append(_agree(det_o.corners[0], ref.corners[0]))
             if fast_rescored is not None:
                 det_r = fast_rescored.detect(s)
                 rescored_s.append(det_r.seconds)
@@ -261,8 +249,8 @@ def main() -> None:
                 print(f"exact per-candidate {s.image_id}: {alone.seconds:.1f} s ({alone.seconds / ref.seconds:.2f}x the shared crops'), "
                       f"same top-5 {ref_same[-1]}, top-5 scores within {ref_diff[-1]:.1e}", flush=True)
             if fast_band is not None:
-                band_agree.append(_agree(det_b.corners[0], ref.corners[0]))
-                row[12] = band_agree[-1]
+                band['agree'].append(_agree(det_b.corners[0], ref.corners[0]))
+                row[12] = band['agree'][-1]
         rows.append(row)
     builds_timed = _compile_builds() - builds_before  # the exact detector compiles nothing
     mean_fast = sum(fast_s) / len(fast_s)
@@ -288,31 +276,31 @@ def main() -> None:
         + _bf16_floor(fast.precision, mean_gf, gflops_bf16, gflops_bf16_1)
         + f") over {len(fast_s)} images; top-1 correct on {_pct(fast_ok)} (by highest score: {_pct(fast_ok_score)})",
     ]
-    if other_s:
+    if other['s']:
         summary.append(
-            f"- fast with `precision={fast_other.precision}` on the same images: **{sum(other_s) / len(other_s):.2f} s per image** "
-            f"({sum(other_s) / sum(fast_s):.2f}x the {fast.precision} detector's; {sum(other_gf) / len(other_gf):.1f} GFLOP per image"
-            + _bf16_floor(fast_other.precision, sum(other_gf) / len(other_gf), gflops_bf16, gflops_bf16_1) + "); "
-            f"top-1 correct on {_pct(other_ok)}; same top-1 as the {fast.precision} detector (rectangle metric) on {_pct(other_same)}; "
+            f"- fast with `precision={fast_other.precision}` on the same images: **{sum(other['s']) / len(other['s']):.2f} s per image** "
+            f"({sum(other['s']) / sum(fast_s):.2f}x the {fast.precision} detector's; {sum(other['gf']) / len(other['gf']):.1f} GFLOP per image"
+            + _bf16_floor(fast_other.precision, sum(other['gf']) / len(other['gf']), gflops_bf16, gflops_bf16_1) + "); "
+            f"top-1 correct on {_pct(other['ok'])}; same top-1 as the {fast.precision} detector (rectangle metric) on {_pct(other['same'])}; "
             f"its scores of the {fast.precision} detector's top-5 within {max(other_diff):.1e} of them"
-            + (f"; top-1 agreement with the exact detector {_pct(other_agree)}, "
-               f"{sum(exact_s) / sum(other_s[j] for j in exact_js):.0f}x faster than it on its images" if other_agree else "")
+            + (f"; top-1 agreement with the exact detector {_pct(other['agree'])}, "
+               f"{sum(exact_s) / sum(other['s'][j] for j in exact_js):.0f}x faster than it on its images" if other['agree'] else "")
         )
-    if coarse_s:
+    if coarse['s']:
         summary.append(
             f"- fast with `min_spacing={args.min_spacing:g}` (an approximation: on lattices finer than {args.min_spacing:g} px, only "
-            f"every m-th position along each axis is coded and stands for its m x m cell): {sum(coarse_s) / len(coarse_s):.2f} s per image; "
-            f"top-1 correct on {_pct(coarse_ok)}; same top-1 as the fast detector (rectangle metric) on {_pct(coarse_same)}"
-            + (f"; top-1 agreement with the exact detector {_pct(coarse_agree)}" if coarse_agree else "")
+            f"every m-th position along each axis is coded and stands for its m x m cell): {sum(coarse['s']) / len(coarse['s']):.2f} s per image; "
+            f"top-1 correct on {_pct(coarse['ok'])}; same top-1 as the fast detector (rectangle metric) on {_pct(coarse['same'])}"
+            + (f"; top-1 agreement with the exact detector {_pct(coarse['agree'])}" if coarse['agree'] else "")
         )
-    if band_s:
+    if band['s']:
         summary.append(
             f"- fast with `exact_band=True` (patches on the edge of a candidate's padding band coded with the band masked, as "
             f"the exact crop masks it; the scores then differ from the exact pipeline's by centre snapping alone): "
-            f"{sum(band_s) / len(band_s):.2f} s per image ({sum(band_s) / sum(fast_s[: len(band_s)]):.1f}x the fast detector's), "
-            f"{sum(band_gf) / len(band_gf):.1f} GFLOP per image; top-1 correct on {_pct(band_ok)}; same top-1 as the fast "
-            f"detector on {_pct(band_same)}"
-            + (f"; top-1 agreement with the exact detector {_pct(band_agree)}" if band_agree else "")
+            f"{sum(band['s']) / len(band['s']):.2f} s per image ({sum(band['s']) / sum(fast_s[: len(band['s'])]):.1f}x the fast detector's), "
+            f"{sum(band['gf']) / len(band['gf']):.1f} GFLOP per image; top-1 correct on {_pct(band['ok'])}; same top-1 as the fast "
+            f"detector on {_pct(band['same'])}"
+            + (f"; top-1 agreement with the exact detector {_pct(band['agree'])}" if band['agree'] else "")
         )
     if exact_s:
         mean_exact = sum(exact_s) / len(exact_s)
@@ -378,6 +366,22 @@ def main() -> None:
     if fast_other is not None:
         name += f", against {fast_other.precision}"
     write_section(name, body, dry_run=args.quick or args.dry_run)
+
+
+def _record() -> dict[str, list]:
+    """Per-image records of a fast variant: seconds, GFLOP, top-1 correct, same top-1 as the
+    fast detector, top-1 agreement with the exact detector."""
+    return {"s": [], "gf": [], "ok": [], "same": [], "agree": []}
+
+
+def _detect_variant(variant, sample, base, rec: dict[str, list]):
+    """``variant.detect(sample)``, recorded in ``rec`` against the fast detector's ``base``."""
+    got = variant.detect(sample)
+    rec["s"].append(got.seconds)
+    rec["gf"].append(got.info["gflop"])
+    rec["ok"].append(detection_success(got, sample.positives))
+    rec["same"].append(_agree(got.corners[0], base.corners[0]))
+    return got
 
 
 def _channels(det, sample):
