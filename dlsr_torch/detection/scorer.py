@@ -184,29 +184,16 @@ def _biased_block(both: torch.Tensor, bias: torch.Tensor, lo: int, hi: int) -> t
     return both[:, lo:hi]
 
 
-def _rest_of_norm(rest: tuple[torch.Tensor, ...], rows: int) -> torch.Tensor:
-    """``(rows, 1)``: the part of each row's ``‖y‖²`` in the norm blocks after the first
-    (:meth:`QuadrantScoreNet._folded`): ``rest`` holds each block's product ``(n, O w_b)``,
-    ``O = rows / n`` orientations side by side; bfloat16 products are summed in float32."""
-    n = rest[0].shape[0]
-    total = None
-    for part in rest:
-        f = part.float() if part.dtype == torch.bfloat16 else part
-        sq = f.view(n, rows // n, -1).square().sum(dim=2)
-        total = sq if total is None else total + sq
-    return total.reshape(rows, 1)
-
-
 def _coder_scores(
     both: torch.Tensor, bias: torch.Tensor, quad_pos: torch.Tensor, quad_neg: torch.Tensor, name: str, k: int, tau: float,
-    rest: tuple[torch.Tensor, ...] | None = None,
+    y_sq_extra: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """ST or KMT scores ``(n, 4)`` of one chunk's folded product (:meth:`QuadrantScoreNet._folded`).
 
     ``both`` ``(n, K [+ P] + pad)``: float32/64 with the bias added, or (bf16x3, bf16) the bfloat16
     product, whose bias is added block by block here as it is converted to float32. ``bias``
     ``(K [+ P] + pad)``; ``quad_pos``, ``quad_neg`` ``(K, 4)``. For KMT the first ``K`` columns
-    hold ``‖d_k‖² - 2 a_k``; ``rest`` (:func:`_rest_of_norm`) or None: the products of the norm
+    hold ``‖d_k‖² - 2 a_k``; ``y_sq_extra`` ``(n, 1)`` or None: the part of ``‖y‖²`` from norm
     columns multiplied apart (:meth:`QuadrantScoreNet._folded`). The steps run in place on fresh
     tensors (eager); :func:`_coder_scores_functional` is the same math for ``torch.compile``.
     """
@@ -221,8 +208,8 @@ def _coder_scores(
         return pos @ quad_pos + neg @ quad_neg
     y = _biased_block(both, bias, k, both.shape[1])
     y_sq = torch.linalg.vector_norm(y, dim=1, keepdim=True).square_()
-    if rest is not None:
-        y_sq.add_(_rest_of_norm(rest, y_sq.shape[0]))
+    if y_sq_extra is not None:
+        y_sq.add_(y_sq_extra)
     # corr holds ||d||^2 - 2a: z = ||y - d_k||
     z = (corr.add_(y_sq) if fresh else torch.add(corr, y_sq)).clamp_min_(0.0).sqrt_()
     w = torch.sub(z.mean(dim=1, keepdim=True), z, out=z).clamp_min_(0.0)  # mean(z) - z_k, >= 0
@@ -275,7 +262,7 @@ def norm_block_edges(d: int, cpix: int, blocks: int = NORM_BLOCKS) -> list[int]:
 
 def _coder_scores_functional(
     both: torch.Tensor, bias: torch.Tensor, quad_pos: torch.Tensor, quad_neg: torch.Tensor, name: str, k: int, tau: float,
-    rest: tuple[torch.Tensor, ...] | None = None,
+    y_sq_extra: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """:func:`_coder_scores` written without in-place ops or ``out=``, the form
     ``torch.compile`` fuses best (the in-place one compiles to about half the gain).
@@ -296,8 +283,8 @@ def _coder_scores_functional(
         pos, neg = (corr - tau).clamp_min(0.0), (-corr - tau).clamp_min(0.0)
         return torch.stack([(pos * quad_pos[:, q] + neg * quad_neg[:, q]).sum(dim=1) for q in quads], dim=1)
     y_sq = f[:, k:].square().sum(dim=1, keepdim=True)
-    if rest is not None:  # the other norm blocks' squares, in the same graph
-        y_sq = y_sq + _rest_of_norm(rest, y_sq.shape[0])
+    if y_sq_extra is not None:
+        y_sq = y_sq + y_sq_extra
     z = (corr + y_sq).clamp_min(0.0).sqrt()
     w = (z.mean(dim=1, keepdim=True) - z).clamp_min(0.0)
     return torch.stack([(w * quad_pos[:, q]).sum(dim=1) for q in quads], dim=1)
@@ -888,7 +875,7 @@ class QuadrantScoreNet(nn.Module):
         return cache[key]
 
     def _folded(self, rows: torch.Tensor, precision: str, turned: bool = False, gray: bool = False,
-                out: torch.Tensor | None = None, kept: torch.Tensor | None = None) -> tuple[torch.Tensor, tuple[torch.Tensor, ...] | None]:
+                out: torch.Tensor | None = None, kept: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
         """``(x W + b, None)``: ``(n, K [+ P])`` (``turned``: ``(n, 2 (K [+ P]))``, the patch then
         the patch turned), float32/64, of gathered rows (see :meth:`_row_weights`); for
         ``"bf16x3"`` and ``"bf16"`` the bfloat16 product ``x W`` alone: :meth:`_scores_of` adds
@@ -904,11 +891,10 @@ class QuadrantScoreNet(nn.Module):
         left out (:meth:`_kept_weights`). Otherwise KMT's float product runs in blocks of columns
         (:meth:`_norm_plan`), 0.82x the flops for K = 300, P = 288: the first item is then each
         orientation's correlations and first block of norm columns ``(n, O (K + e₁))``, and the
-        second the other blocks' products ``(n, O (e_{b+1} - e_b))``, whose squares the coder
-        adds to ``‖y‖²`` (:func:`_rest_of_norm`: one row per orientation in the order of
-        ``first.reshape(O n, -1)``, in the compiled coder's own graph); for bf16 all in bfloat16
-        without the bias (the coder adds it), the squares summed in float32. bf16x3 and
-        ``"mixed"`` multiply the triangular factor whole."""
+        second the rest of ``‖y‖²`` ``(O n, 1)``, one row per orientation in the order of
+        ``first.reshape(O n, -1)``; for bf16 in bfloat16 without the bias (the coder adds it),
+        the rest of ``‖y‖²`` summed in float32. bf16x3 and ``"mixed"`` multiply the triangular
+        factor whole."""
         bias, w, _, _ = self._row_weights(precision, turned, gray)
         if kept is not None:
             w = self._kept_weights(precision, turned, gray, kept)
@@ -939,16 +925,18 @@ class QuadrantScoreNet(nn.Module):
         flat = out.view(-1) if out is not None else torch.empty(n * w.shape[1], dtype=rows.dtype, device=rows.device)
         first = flat[: n * w1.shape[1]].view(n, w1.shape[1])
         both = torch.mm(rows, w1, out=first) if terms else torch.addmm(b1, rows, w1, out=first)
-        rest, at = [], n * w1.shape[1]
+        extra, at = None, n * w1.shape[1]
         for e0, wb in blocks:
-            rest.append(torch.mm(rows[:, e0:], wb, out=flat[at : at + n * wb.shape[1]].view(n, wb.shape[1])))
+            part = torch.mm(rows[:, e0:], wb, out=flat[at : at + n * wb.shape[1]].view(n, wb.shape[1]))
             at += n * wb.shape[1]
-        return both, tuple(rest) or None  # None: one block (p = 1)
+            sq = (part.float() if terms else part).view(n, n_or, -1).square().sum(dim=2)
+            extra = sq if extra is None else extra.add_(sq)
+        return both, None if extra is None else extra.reshape(n * n_or, 1)  # None: one block (p = 1)
 
     def _scores_of(self, both: torch.Tensor, precision: str, compiled: bool = False, turned: bool = False,
-                   gray: bool = False, rest: tuple[torch.Tensor, ...] | None = None) -> torch.Tensor:
+                   gray: bool = False, extra: torch.Tensor | None = None) -> torch.Tensor:
         """Coder, polarity split and quadrant weights on the :meth:`_folded` output ``(both,
-        rest)`` (of rows with ``gray`` folded or not): ``(n, 4)`` (``turned``: ``(n, 8)``, one
+        extra)`` (of rows with ``gray`` folded or not): ``(n, 4)`` (``turned``: ``(n, 8)``, one
         half of the columns after the other); ST and KMT through :func:`_coder_scores` (compiled
         when ``compiled``, see :func:`compiled_coder_scores`)."""
         bias = self._row_weights(precision, False, gray)[0]
@@ -956,13 +944,13 @@ class QuadrantScoreNet(nn.Module):
             # each row is [patch | turned patch] with the same bias: as (2 n, K [+ P]) rows, one
             # contiguous pass (two strided halves run ~20 % slower)
             n = both.shape[0]
-            return self._orientation_scores(both.reshape(2 * n, -1), bias, precision, compiled, rest).reshape(n, 8)
-        return self._orientation_scores(both, bias, precision, compiled, rest)
+            return self._orientation_scores(both.reshape(2 * n, -1), bias, precision, compiled, extra).reshape(n, 8)
+        return self._orientation_scores(both, bias, precision, compiled, extra)
 
     def _orientation_scores(self, both: torch.Tensor, bias: torch.Tensor, precision: str, compiled: bool,
-                            rest: tuple[torch.Tensor, ...] | None = None) -> torch.Tensor:
+                            extra: torch.Tensor | None = None) -> torch.Tensor:
         """:meth:`_scores_of` of rows of one patch orientation each: ``both`` ``(n, K [+ P] + pad)``
-        (or fewer norm columns, with the other norm blocks' products in ``rest``) and its
+        (or fewer norm columns, with the rest of ``‖y‖²`` in ``extra`` ``(n, 1)``) and its
         ``bias``."""
         name, k = self.coder.name, self.n_atoms
         _, _, quad_pos, quad_neg = self._row_weights(precision)
@@ -972,10 +960,10 @@ class QuadrantScoreNet(nn.Module):
             fn = compiled_coder_scores() if compiled else None
             if fn is not None:
                 try:
-                    return fn(both, bias, quad_pos, quad_neg, name, k, float(self.coder.tau), rest)
+                    return fn(both, bias, quad_pos, quad_neg, name, k, float(self.coder.tau), extra)
                 except Exception as err:  # noqa: BLE001 - no working compiler: warn once, then eager
                     _compile_failed(err)
-            return _coder_scores(both, bias, quad_pos, quad_neg, name, k, float(self.coder.tau), rest)
+            return _coder_scores(both, bias, quad_pos, quad_neg, name, k, float(self.coder.tau), extra)
         corr = _biased_block(both, bias, 0, k)
         from dlsr_torch.coding.omp import _gram_rows, _omp_kernel
 
@@ -1162,7 +1150,7 @@ class QuadrantScoreNet(nn.Module):
                     buf = rows_all.view(-1)[: n_pad * run_k * len(sub)].view(n_pad, run_k * len(sub))
                     for i, slab in enumerate(sub):
                         torch.index_select(slab, 0, b, out=buf[:, i * run_k : (i + 1) * run_k])
-                    both, rest = self._folded(buf, precision, turned, gray, out=None if prod_all is None else prod_all[:n_pad], kept=kept)
+                    both, extra = self._folded(buf, precision, turned, gray, out=None if prod_all is None else prod_all[:n_pad], kept=kept)
                 else:
                     buf = rows_all[:n_pad]
                     if rebuild is not None and int(partial[c0 + n] - partial[c0]) == n:
@@ -1183,14 +1171,14 @@ class QuadrantScoreNet(nn.Module):
                         rebuild(buf, b, c0, n, split)
                     if kept is not None:
                         buf = buf[:, kept]  # the rebuilt rows are 0 off the block
-                    both, rest = self._folded(buf, precision, turned, gray, out=None if prod_all is None else prod_all[:n_pad], kept=kept)
-                scores = self._scores_of(both, precision, compiled, turned, gray, rest)
+                    both, extra = self._folded(buf, precision, turned, gray, out=None if prod_all is None else prod_all[:n_pad], kept=kept)
+                scores = self._scores_of(both, precision, compiled, turned, gray, extra)
                 out[c0 : c0 + n] = scores[:n].to(out.dtype) * any_valid[c0 : c0 + n, None]
                 if stats is not None:
                     n_code = n * (2 if turned else 1)
                     depth = c_in * (p * p if block is None else (block[1] - block[0]) * (block[3] - block[2]))
                     # _folded ran KMT's norm columns in blocks (_norm_plan) when it returned their rest of ||y||^2
-                    stats["flops"] = stats.get("flops", 0.0) + self.flops(n_code, depth=depth, gray=gray, blocked=rest is not None)
+                    stats["flops"] = stats.get("flops", 0.0) + self.flops(n_code, depth=depth, gray=gray, blocked=extra is not None)
                     stats["positions"] = stats.get("positions", 0) + n_code
         if order is not None:
             out = torch.empty_like(out).index_copy_(0, order, out)
