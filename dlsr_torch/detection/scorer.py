@@ -900,8 +900,6 @@ class QuadrantScoreNet(nn.Module):
             w = self._kept_weights(precision, turned, gray, kept)
         k = self.n_atoms
         terms = bf16_terms(precision)
-        if terms == 3 or (terms and kept is not None):
-            return (torch.mm(rows, w, out=out) if out is not None else rows @ w), None
         if precision == "mixed" and self.coder.name == "kmt":
             # correlations in float32; the whitened patch, needed only for ||y||^2 (a shift
             # common to all K distances, which mean(z) - z_k mostly cancels), in bf16
@@ -913,7 +911,7 @@ class QuadrantScoreNet(nn.Module):
                 with matmul_precision("bf16"):
                     both[:, y] = torch.addmm(bias[y], rows, w[:, y])
             return both, None
-        plan = self._norm_plan(turned, gray, precision) if kept is None else None
+        plan = self._norm_plan(turned, gray, precision) if kept is None and terms != 3 else None
         if plan is None:
             if terms:
                 return (torch.mm(rows, w, out=out) if out is not None else rows @ w), None
