@@ -112,6 +112,26 @@ def test_table2_precision_runs_are_a_variant_of_their_own():
     assert b._variant_words(with_sizes) == "learned sizes and precision bf16x3"
 
 
+def test_table2_rescore_runs_are_a_variant_paired_with_the_exact_run():
+    """--rescore N passes rescore_top=N to the fast detector, under checkpoints ending in _rs<N>;
+    its exact twin is the exact detector's run with the same sizes and none of the fast options."""
+    import argparse
+    from pathlib import Path
+
+    import tests.benchmarks.bench_table2 as b
+
+    args = argparse.Namespace(exact=False, exact_band=False, min_spacing=0.0, learned_sizes=False, precision=None, rescore=300)
+    assert b._detector_variant(args) == {"rescore_top": 300}
+    assert b._variant_suffix(args) == "_rs300" and b._variant_words(args) == "its best 300 re-scored exactly"
+    twin, path = b._exact_twin(args, Path("out/nkm_n_image_c300_rs300.json"))
+    assert twin.exact and not twin.rescore and path == Path("out/nkm_n_image_c300_exact.json")
+    assert b._detector_variant(twin) == {}
+    sized = argparse.Namespace(exact=False, exact_band=False, min_spacing=0.0, learned_sizes=True, precision="bf16", rescore=50)
+    assert b._variant_suffix(sized) == "_learned_bf16_rs50"
+    twin, path = b._exact_twin(sized, Path(f"nkm_n_object_c300{b._variant_suffix(sized)}.json"))
+    assert path == Path("nkm_n_object_c300_exact_learned.json") and b._detector_variant(twin) == {"learned_sizes": True}
+
+
 def test_table2_exact_runs_pair_with_the_fast_run_and_count_agreement():
     """--exact runs the exact detector under checkpoints ending in _exact, paired with the fast run
     of the same name; the paired note counts the images each gets right and the top-1s that agree

@@ -96,6 +96,8 @@ def _detector_variant(args) -> dict:
         kwargs["learned_sizes"] = True
     if getattr(args, "precision", None):
         kwargs["precision"] = args.precision
+    if getattr(args, "rescore", 0):
+        kwargs["rescore_top"] = int(args.rescore)
     return kwargs
 
 
@@ -103,14 +105,25 @@ def _variant_suffix(args) -> str:
     """The checkpoint-name suffix of the detector variant ('' for the default detector)."""
     return (("_exact" if getattr(args, "exact", False) else "") + ("_band" if args.exact_band else "")
             + (f"_ms{args.min_spacing:g}" if args.min_spacing else "") + ("_learned" if args.learned_sizes else "")
-            + (f"_{args.precision}" if getattr(args, "precision", None) else ""))
+            + (f"_{args.precision}" if getattr(args, "precision", None) else "")
+            + (f"_rs{args.rescore}" if getattr(args, "rescore", 0) else ""))
+
+
+def _exact_twin(args, ckpt: Path) -> tuple[argparse.Namespace, Path]:
+    """The exact detector's run that a fast variant's run (``args``, checkpoint ``ckpt``) is
+    compared with: the same models and sizes (``--learned-sizes`` is both detectors'), none of the
+    fast detector's own options; its arguments and checkpoint."""
+    twin = argparse.Namespace(**{**vars(args), "exact": True, "exact_band": False, "min_spacing": 0.0, "precision": None,
+                                 "rescore": 0})
+    return twin, ckpt.with_name(ckpt.name.replace(f"{_variant_suffix(args)}.json", f"{_variant_suffix(twin)}.json"))
 
 
 def _variant_words(args) -> str:
     return " and ".join((["the exact detector"] if getattr(args, "exact", False) else []) + (["exact_band"] if args.exact_band else [])
                         + ([f"min_spacing {args.min_spacing:g} px"] if args.min_spacing else [])
                         + (["learned sizes"] if args.learned_sizes else [])
-                        + ([f"precision {args.precision}"] if getattr(args, "precision", None) else []))
+                        + ([f"precision {args.precision}"] if getattr(args, "precision", None) else [])
+                        + ([f"its best {args.rescore} re-scored exactly"] if getattr(args, "rescore", 0) else []))
 
 
 def _other_row(what: str, folds: list[dict], n_folds: int) -> list[str]:
@@ -249,6 +262,10 @@ def main() -> None:
                     help="the fast detector's matmul precision (FastDetector(precision=...); default: auto, which is float32 "
                          "without AMX); checkpoints end in _<precision>, the section is one of its own, and the run is compared "
                          "image by image with the default detector's")
+    ap.add_argument("--rescore", type=int, default=0,
+                    help="the fast detector re-scores its best N candidates exactly (FastDetector(rescore_top=N): cropped and "
+                         "scored by the recognition pipeline, before consensus); checkpoints end in _rs<N>, the section is one "
+                         "of its own, and the run is compared image by image with the default detector's and the exact one's")
     ap.add_argument("--exact", action="store_true",
                     help="the exact detector (ExactDetector: every candidate cropped and scored by the recognition pipeline, "
                          "~40 s per image on 2 cores) instead of the fast one, with the same models; checkpoints end in _exact, "
@@ -271,8 +288,10 @@ def main() -> None:
     ap.add_argument("--report-only", action="store_true",
                     help="compute nothing: the table from the checkpoints as far as they went (missing runs: 'not run')")
     args = ap.parse_args()
-    if args.exact and (args.exact_band or args.min_spacing or args.precision):
-        ap.error("--exact-band, --min-spacing and --precision are options of the fast detector, not of --exact")
+    if args.exact and (args.exact_band or args.min_spacing or args.precision or args.rescore):
+        ap.error("--exact-band, --min-spacing, --precision and --rescore are options of the fast detector, not of --exact")
+    if args.rescore < 0:
+        ap.error("--rescore must be >= 0")
     torch.set_num_threads(args.threads)
     warnings.simplefilter("ignore")
     ds = CornellDataset(args.root)
@@ -377,6 +396,16 @@ def main() -> None:
                 plain_words = "the fast detector" if args.exact else "the default detector"
                 rows.append(_other_row(f"{label}, {plain_words}", plain, args.folds))
                 notes.append(f"{label}: {_paired(main_folds, plain, _variant_words(args), plain_words)}; {_models_compared(args)}")
+            if not args.exact:
+                # and with the exact detector (with the variant's sizes), where that run's checkpoint is here
+                exact_args, exact_ckpt = _exact_twin(args, ckpt)
+                exact = _cv_folds(ds, config, exact_args, exact_ckpt,
+                                  size_prior=args.size_prior, detector_negatives=args.detector_negatives,
+                                  detector_positives=args.detector_positives, consensus=args.consensus, compute=False)
+                if exact:
+                    rows.append(_other_row(f"{label}, the exact detector", exact, args.folds))
+                    notes.append(f"{label}: {_paired(main_folds, exact, _variant_words(args), 'the exact detector')}; "
+                                 f"{_models_compared(args)}")
     head = (
         f"Top-1 detection accuracy, {args.split}-wise {args.folds}-fold CV on {len(ds)} real Cornell images, "
         + ("exact detector (`ExactDetector`: every candidate cropped, turned upright and scored by the recognition pipeline, "
@@ -388,6 +417,9 @@ def main() -> None:
         + ("with learned sizes (`learned_sizes=True`: only the grid's (w, h) pairs that some training grasp of the fold has are "
            "scored, `dlsr_torch.detection.prior`) " if args.learned_sizes else "")
         + (f"with `precision={args.precision}` (its folded matmul in {args.precision}, `FastDetector(precision=...)`) " if args.precision else "")
+        + (f"with its best {args.rescore} candidates re-scored exactly (`rescore_top={args.rescore}`: cropped, turned upright and "
+           "scored by the recognition pipeline, as the exact detector scores them; consensus then reads their exact scores) "
+           if args.rescore else "")
         + "(paper grid: stride 10 px, w and h 10..90 px, angles 0..165 deg every 15; search region from depth and colour, "
         f"no ground truth); per fold a model trained on the training images only, with {args.random_negatives} random and "
         f"{args.hard_negatives} mined non-grasps per training image"
@@ -413,7 +445,7 @@ def main() -> None:
     title = (f"detection: Table 2, {args.split}-wise" + (", with symmetry copies" if augment else "")
              + patch_norm_suffix(args.patch_norm) + (", exact detector" if args.exact else "") + (", exact band" if args.exact_band else "")
              + (f", min spacing {args.min_spacing:g} px" if args.min_spacing else "") + (", learned sizes" if args.learned_sizes else "")
-             + (f", {args.precision} matmul" if args.precision else ""))
+             + (f", {args.precision} matmul" if args.precision else "") + (f", best {args.rescore} re-scored" if args.rescore else ""))
     if args.keep_measured:
         rows, kept_labels = _keep_measured(rows, head, title)
         if kept_labels:
