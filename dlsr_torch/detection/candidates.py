@@ -34,7 +34,8 @@ import torch
 
 from dlsr_torch.errors import ConfigError, ShapeError
 
-__all__ = ["DEFAULT_SIZES", "DEFAULT_ANGLES_DEG", "DEFAULT_TOP_K", "GridShape", "check_grid_values", "grid_centres", "grid_shape", "candidate_grid", "unravel_candidates"]
+__all__ = ["DEFAULT_SIZES", "DEFAULT_ANGLES_DEG", "DEFAULT_TOP_K", "GridShape", "check_grid_values", "grid_centres", "grid_shape", "candidate_grid",
+           "image_candidates", "unravel_candidates"]
 
 #: rectangle sides (pixels) of the paper's grid: 10 to 90 in steps of 10
 DEFAULT_SIZES = tuple(range(10, 91, 10))
@@ -197,3 +198,45 @@ def candidate_grid(
     w = side.view(1, 1, n_s, 1).expand(shape)
     h = side.view(1, 1, 1, n_s).expand(shape)
     return torch.stack([cx, cy, th, w, h], dim=-1).reshape(-1, 5)
+
+
+def image_candidates(
+    rgb: torch.Tensor,
+    depth: torch.Tensor,
+    depth_mask: torch.Tensor,
+    *,
+    intrinsics=None,
+    region_kwargs: dict | None = None,
+    stride: int = 10,
+    sizes: Sequence[float] = DEFAULT_SIZES,
+    angles_deg: Sequence[float] = DEFAULT_ANGLES_DEG,
+    learned_sizes: bool = False,
+    size_prior=None,
+    image_id: str | None = None,
+):
+    """The candidates both detectors score on one image: the search region
+    (:func:`~dlsr_torch.detection.region.search_region`, from depth and colour, no ground truth),
+    its grid (:func:`candidate_grid`), with ``learned_sizes`` only the ``(w, h)`` pairs of the
+    training grasps (:func:`~dlsr_torch.detection.prior.keep_learned_sizes`), and ``theta``
+    wrapped to ``[-pi/2, pi/2)`` as :func:`~dlsr_torch.geometry.corners_to_centre` gives it.
+
+    Returns:
+        ``(region, rects, n_skipped)``: the :class:`~dlsr_torch.detection.region.SearchRegion`,
+        the candidates ``(M, 5)`` float32 on the inputs' device, and how many of the grid's
+        ``learned_sizes`` left out (0 without it).
+
+    Raises:
+        ValueError: no valid depth (from ``search_region``). ConfigError: an empty grid (no
+        centre on the region's mask at this stride), or ``learned_sizes`` left no candidate.
+    """
+    from dlsr_torch.detection.prior import keep_learned_sizes
+    from dlsr_torch.detection.region import search_region
+    from dlsr_torch.geometry import wrap_angle
+
+    region = search_region(depth, depth_mask, rgb=rgb, intrinsics=intrinsics, image_id=image_id, **(region_kwargs or {}))
+    rects = candidate_grid(region, stride=stride, sizes=sizes, angles_deg=angles_deg)
+    n_skipped = 0
+    if learned_sizes:
+        rects, n_skipped = keep_learned_sizes(rects, size_prior)
+    rects[:, 2] = wrap_angle(rects[:, 2])
+    return region, rects, n_skipped

@@ -38,10 +38,9 @@ from typing import Any, Sequence
 
 import torch
 
-from dlsr_torch.detection.candidates import DEFAULT_ANGLES_DEG, DEFAULT_SIZES, DEFAULT_TOP_K, candidate_grid, check_grid_values
+from dlsr_torch.detection.candidates import DEFAULT_ANGLES_DEG, DEFAULT_SIZES, DEFAULT_TOP_K, check_grid_values, image_candidates
 from dlsr_torch.detection.consensus import DEFAULT_TEMPERATURE, check_consensus, rank_with_consensus
-from dlsr_torch.detection.prior import check_learned_sizes, check_size_prior, keep_learned_sizes
-from dlsr_torch.detection.region import search_region
+from dlsr_torch.detection.prior import check_learned_sizes, check_size_prior
 from dlsr_torch.detection.types import Detections
 from dlsr_torch.errors import ConfigError, NotFittedError, NumericalError
 
@@ -195,18 +194,15 @@ class ExactDetector:
             candidates ``learned_sizes`` left out), ``seconds`` and ``detector``.
         """
         from dlsr_torch.channels import rgbd_to_channels
-        from dlsr_torch.geometry import centre_to_corners, wrap_angle
+        from dlsr_torch.geometry import centre_to_corners
         from dlsr_torch.pipeline import DLSRFeatures
 
         t0 = time.perf_counter()
         dev = self.device  # a dataset's CPU sample goes to the model (a no-op on the CPU)
         rgb, depth, depth_mask = rgb.to(dev), depth.to(dev), depth_mask.to(dev)
-        region = search_region(depth, depth_mask, rgb=rgb, intrinsics=self.intrinsics, image_id=image_id, **self.region_kwargs)
-        rects = candidate_grid(region, stride=self.stride, sizes=self.sizes, angles_deg=self.angles_deg)
-        n_skipped = 0
-        if self.learned_sizes:
-            rects, n_skipped = keep_learned_sizes(rects, self.size_prior)
-        rects[:, 2] = wrap_angle(rects[:, 2])
+        region, rects, n_skipped = image_candidates(
+            rgb, depth, depth_mask, intrinsics=self.intrinsics, region_kwargs=self.region_kwargs, stride=self.stride, sizes=self.sizes,
+            angles_deg=self.angles_deg, learned_sizes=self.learned_sizes, size_prior=self.size_prior, image_id=image_id)
         channels, mask = rgbd_to_channels(rgb, depth, depth_mask, self.intrinsics)
         rects = rects.to(channels.device)
         shared = self.share_crops and isinstance(self.model.features, DLSRFeatures)

@@ -95,7 +95,7 @@ from torch import nn
 from dlsr_torch.detection.candidates import DEFAULT_TOP_K, check_grid_values
 from dlsr_torch.detection.consensus import DEFAULT_TEMPERATURE, check_consensus, rank_with_consensus
 from dlsr_torch.detection.integral import box_any, quadrant_window_sums
-from dlsr_torch.detection.prior import check_learned_sizes, check_size_prior, keep_learned_sizes
+from dlsr_torch.detection.prior import check_learned_sizes, check_size_prior
 from dlsr_torch.detection.types import Detections
 from dlsr_torch.errors import ConfigError, DTypeError, check_shape
 
@@ -759,26 +759,20 @@ class FastDetector(nn.Module):
             candidates ``learned_sizes`` left out).
 
         Raises:
-            ValueError: the image has no valid depth (from ``search_region``), or no candidate.
+            ValueError: the image has no valid depth (from ``search_region``). ConfigError: no
+            candidate (:func:`~dlsr_torch.detection.candidates.image_candidates`).
         """
         from dlsr_torch.channels import rgbd_to_channels
-        from dlsr_torch.detection.candidates import candidate_grid
+        from dlsr_torch.detection.candidates import image_candidates
         from dlsr_torch.detection.exact import rank_candidates
-        from dlsr_torch.detection.region import search_region
-        from dlsr_torch.geometry import centre_to_corners, wrap_angle
+        from dlsr_torch.geometry import centre_to_corners
 
         start = time.perf_counter()
         dev = self.device  # a dataset's CPU sample goes to the model (a no-op on the CPU)
         rgb, depth, depth_mask = rgb.to(dev), depth.to(dev), depth_mask.to(dev)
-        region = search_region(depth, depth_mask, rgb=rgb, intrinsics=self.intrinsics, image_id=image_id, **self.region_kwargs)
-        rects = candidate_grid(region, stride=self.stride, sizes=self.sizes, angles_deg=self.angles_deg)
-        n_skipped = 0
-        if self.learned_sizes:
-            rects, n_skipped = keep_learned_sizes(rects, self.size_prior)
-        if rects.shape[0] == 0:
-            raise ValueError(f"the search region {region.box} holds no candidate centre; lower stride or enlarge the region")
-        # the exact detector's convention: theta wrapped to [-pi/2, pi/2), as corners_to_centre gives
-        rects[:, 2] = wrap_angle(rects[:, 2])
+        region, rects, n_skipped = image_candidates(
+            rgb, depth, depth_mask, intrinsics=self.intrinsics, region_kwargs=self.region_kwargs, stride=self.stride, sizes=self.sizes,
+            angles_deg=self.angles_deg, learned_sizes=self.learned_sizes, size_prior=self.size_prior, image_id=image_id)
         channels, mask = rgbd_to_channels(rgb, depth, depth_mask, self.intrinsics, dtype=self.dtype)
         rects = rects.to(channels.device)
         scores, info = self.score_candidates(channels, mask, rects)

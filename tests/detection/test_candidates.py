@@ -79,3 +79,30 @@ def test_errors():
         candidate_grid((0, 0, 50, 40), centre_mask=torch.ones(10, 10, dtype=torch.bool))
     with pytest.raises(ValueError, match="SearchRegion or a box"):
         candidate_grid((0, 0, 50))
+
+
+def test_image_candidates_are_what_both_detectors_score(tiny_model, tiny_dataset):
+    """Both detectors score the grid of :func:`image_candidates` (region from depth and colour,
+    theta wrapped to [-pi/2, pi/2)), and a grid with no centre is the same clear error for both."""
+    from dlsr_torch.detection.candidates import image_candidates
+    from dlsr_torch.detection.exact import ExactDetector
+    from dlsr_torch.detection.fast import FastDetector
+    from dlsr_torch.detection.region import search_region
+    from dlsr_torch.geometry import wrap_angle
+
+    s = tiny_dataset[5]
+    grid = {"sizes": (20, 40), "angles_deg": (0, 90, 150), "stride": 20}
+    region, rects, skipped = image_candidates(s.rgb, s.depth, s.depth_mask, **grid)
+    expected = candidate_grid(search_region(s.depth, s.depth_mask, rgb=s.rgb), **grid)
+    assert skipped == 0 and torch.equal(rects[:, [0, 1, 3, 4]], expected[:, [0, 1, 3, 4]])
+    assert torch.allclose(rects[:, 2], wrap_angle(expected[:, 2])) and float(rects[:, 2].max()) < math.pi / 2
+    assert sorted({round(math.degrees(float(t))) for t in rects[:, 2]}) == [-90, -30, 0]  # 90 and 150 deg wrapped
+    for det in (ExactDetector(tiny_model, top_k=rects.shape[0], consensus=0, size_prior=None, **grid),
+                FastDetector(tiny_model, top_k=rects.shape[0], consensus=0, size_prior=None, compile=False, **grid)):
+        out = det.detect(s)
+        assert out.n_candidates == rects.shape[0] and out.info["box"] == list(region.box)
+        found = {tuple(round(v, 3) for v in r) for r in out.rects.double().tolist()}
+        assert found <= {tuple(round(v, 3) for v in r) for r in rects.double().tolist()}
+    for cls, kw in ((ExactDetector, {}), (FastDetector, {"compile": False})):
+        with pytest.raises(ConfigError, match="candidate grid is empty"):
+            cls(tiny_model, **{**grid, "stride": 10000}, **kw).detect(s)
