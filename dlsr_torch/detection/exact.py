@@ -44,7 +44,7 @@ from dlsr_torch.detection.prior import check_learned_sizes, check_size_prior
 from dlsr_torch.detection.types import Detections
 from dlsr_torch.errors import ConfigError, NotFittedError, NumericalError
 
-__all__ = ["ExactDetector", "check_detector_model", "rank_candidates"]
+__all__ = ["ExactDetector", "check_detector_model", "rank_candidates", "shared_crop_scores"]
 
 
 def check_detector_model(model: Any, crop_size: int | None = None) -> None:
@@ -252,54 +252,77 @@ class ExactDetector:
         return torch.cat(scores), rects.shape[0] * n_side * n_side
 
     def _shared_scores(self, channels: torch.Tensor, mask: torch.Tensor, rects: torch.Tensor, image_id: str | None) -> tuple[torch.Tensor, int]:
-        """The scores of :meth:`_scores` from the crops of the candidates' long sides (module
-        docstring), and the number of patches coded.
+        """The scores of :meth:`_scores` from the crops of the candidates' long sides
+        (:func:`shared_crop_scores`), and the number of patches coded."""
+        return shared_crop_scores(self.model, channels, mask, rects, chunk_size=self.chunk_size,
+                                  chunks=lambda n, step: self._chunks(n, step, image_id))
 
-        Candidates are grouped by ``(L, x, y, θ)``; a chunk holds ``chunk_size // 8`` groups
-        (about ``chunk_size`` candidates on the paper's grid), sorted by ``L`` so that a chunk
-        has few ``(w, h)``. Per chunk: the square crops and every patch's share
-        (:meth:`DLSRFeatures.patch_scores`), then per ``(w, h)`` the shares of the patches its
-        band leaves whole, plus those of the patches its band's edge cuts, coded again from
-        the square crops with the band masked (as :func:`crop_rectangles` masks it)."""
-        import torch.nn.functional as F
 
-        from dlsr_torch.crops import crop_rectangles
-        from dlsr_torch.crops.rectangles import rectangle_band
-        from dlsr_torch.detection.folding import svm_quadrant_weights
+def shared_crop_scores(model: Any, channels: torch.Tensor, mask: torch.Tensor, rects: torch.Tensor, *, chunk_size: int = 4096,
+                       chunks=None) -> tuple[torch.Tensor, int]:
+    """The recognition scores of ``rects`` ``(M, 5)`` (centre form, ``theta`` wrapped) from the
+    crops of their long sides (module docstring, "Shared crops"): ``model.decision_function`` of
+    each candidate's own crop, to float roundoff, and the number of patches coded.
 
-        features = self.model.features
-        size, p = self.model.config.crop_size, self.model.config.patch_size
-        weights, bias = svm_quadrant_weights(self.model)
-        m = rects.shape[0]
-        big = torch.maximum(rects[:, 3], rects[:, 4])
-        squares, group = torch.unique(torch.stack([big, rects[:, 0], rects[:, 1], rects[:, 2]], dim=1), dim=0, return_inverse=True)
-        shapes, kind = torch.unique(rects[:, 3:5], dim=0, return_inverse=True)
-        bands = rectangle_band(torch.cat([shapes.new_zeros(shapes.shape[0], 3), shapes], dim=1), size)  # (T, S, S)
-        cover = F.avg_pool2d(bands[:, None].double(), p, 1, divisor_override=1).flatten(1)  # (T, L): band pixels per patch
-        whole = (cover == p * p).double()  # patches the band leaves whole
-        cut = [((c > 0) & (c < p * p)).nonzero().squeeze(1) for c in cover]  # patches its edge cuts
-        order = torch.argsort(group, stable=True)
-        bounds = torch.searchsorted(group[order], torch.arange(0, squares.shape[0] + 1, device=group.device)).tolist()
-        scores = torch.empty(m, dtype=torch.float64, device=rects.device)
-        per_kind = torch.bincount(kind, minlength=len(cut)).tolist()
-        n_codes = squares.shape[0] * cover.shape[1] + sum(int(c.numel()) * k for c, k in zip(cut, per_kind))  # squares, then cut patches
-        per_chunk = max(1, self.chunk_size // 8)
-        for g0 in self._chunks(squares.shape[0], per_chunk, image_id):
-            g1 = min(g0 + per_chunk, squares.shape[0])
-            cand = order[bounds[g0] : bounds[g1]]
-            sq = squares[g0:g1]
-            sq = torch.stack([sq[:, 1], sq[:, 2], sq[:, 3], sq[:, 0], sq[:, 0]], dim=1)  # (x, y, θ, L, L)
-            crops, crop_mask = crop_rectangles(channels, mask, sq, None, size=size, chunk_size=self.chunk_size)
-            shares = features.patch_scores(crops, crop_mask, weights)  # (g, L)
-            local, kinds = group[cand] - g0, kind[cand]
-            total = (shares[local] * whole[kinds]).sum(dim=1)
-            for t in torch.unique(kinds).tolist():
-                if cut[t].numel() == 0:
-                    continue
-                sel = (kinds == t).nonzero().squeeze(1)
-                src = local[sel]
-                band = bands[t]
-                total[sel] += features.patch_scores(crops[src] * band.to(crops.dtype), crop_mask[src] & band, weights,
-                                                    positions=cut[t]).sum(dim=1)
-            scores[cand] = total + bias.to(total.device)
-        return scores, n_codes
+    Any set of candidates: they are grouped by ``(L, x, y, θ)``; a chunk holds
+    ``chunk_size // 8`` groups (about ``chunk_size`` candidates on the paper's grid), sorted by
+    ``L`` so that a chunk has few ``(w, h)``. Per chunk: the square crops and every patch's share
+    (:meth:`DLSRFeatures.patch_scores`), then per ``(w, h)`` the shares of the patches its band
+    leaves whole, plus those of the patches its band's edge cuts, coded again from the square
+    crops with the band masked (as :func:`~dlsr_torch.crops.crop_rectangles` masks it). The
+    exact detector scores its grid this way, and the fast detector its ``rescore_top`` best.
+
+    Args:
+        model: a fitted :class:`~dlsr_torch.pipeline.GraspRecognizer` with
+            :class:`~dlsr_torch.pipeline.DLSRFeatures`.
+        channels: ``(8, H, W)`` float32 channels; ``mask``: ``(H, W)`` bool.
+        chunk_size: candidates per chunk (bounds the memory).
+        chunks: ``chunks(n, step)`` giving the chunks' first groups (a progress bar); default
+            ``range(0, n, step)``.
+
+    Returns:
+        ``(M,)`` float64 scores and the patch codes it ran.
+    """
+    import torch.nn.functional as F
+
+    from dlsr_torch.crops import crop_rectangles
+    from dlsr_torch.crops.rectangles import rectangle_band
+    from dlsr_torch.detection.folding import svm_quadrant_weights
+
+    features = model.features
+    size, p = model.config.crop_size, model.config.patch_size
+    weights, bias = svm_quadrant_weights(model)
+    m = rects.shape[0]
+    big = torch.maximum(rects[:, 3], rects[:, 4])
+    squares, group = torch.unique(torch.stack([big, rects[:, 0], rects[:, 1], rects[:, 2]], dim=1), dim=0, return_inverse=True)
+    shapes, kind = torch.unique(rects[:, 3:5], dim=0, return_inverse=True)
+    bands = rectangle_band(torch.cat([shapes.new_zeros(shapes.shape[0], 3), shapes], dim=1), size)  # (T, S, S)
+    cover = F.avg_pool2d(bands[:, None].double(), p, 1, divisor_override=1).flatten(1)  # (T, L): band pixels per patch
+    whole = (cover == p * p).double()  # patches the band leaves whole
+    cut = [((c > 0) & (c < p * p)).nonzero().squeeze(1) for c in cover]  # patches its edge cuts
+    order = torch.argsort(group, stable=True)
+    bounds = torch.searchsorted(group[order], torch.arange(0, squares.shape[0] + 1, device=group.device)).tolist()
+    scores = torch.empty(m, dtype=torch.float64, device=rects.device)
+    per_kind = torch.bincount(kind, minlength=len(cut)).tolist()
+    n_codes = squares.shape[0] * cover.shape[1] + sum(int(c.numel()) * k for c, k in zip(cut, per_kind))  # squares, then cut patches
+    per_chunk = max(1, chunk_size // 8)
+    starts = chunks(squares.shape[0], per_chunk) if chunks is not None else range(0, squares.shape[0], per_chunk)
+    for g0 in starts:
+        g1 = min(g0 + per_chunk, squares.shape[0])
+        cand = order[bounds[g0] : bounds[g1]]
+        sq = squares[g0:g1]
+        sq = torch.stack([sq[:, 1], sq[:, 2], sq[:, 3], sq[:, 0], sq[:, 0]], dim=1)  # (x, y, θ, L, L)
+        crops, crop_mask = crop_rectangles(channels, mask, sq, None, size=size, chunk_size=chunk_size)
+        shares = features.patch_scores(crops, crop_mask, weights)  # (g, L)
+        local, kinds = group[cand] - g0, kind[cand]
+        total = (shares[local] * whole[kinds]).sum(dim=1)
+        for t in torch.unique(kinds).tolist():
+            if cut[t].numel() == 0:
+                continue
+            sel = (kinds == t).nonzero().squeeze(1)
+            src = local[sel]
+            band = bands[t]
+            total[sel] += features.patch_scores(crops[src] * band.to(crops.dtype), crop_mask[src] & band, weights,
+                                                positions=cut[t]).sum(dim=1)
+        scores[cand] = total + bias.to(total.device)
+    return scores, n_codes

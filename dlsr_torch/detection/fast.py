@@ -785,11 +785,7 @@ class FastDetector(nn.Module):
             best = order[:n_rescored]
             # from this detection's channels (its camera's normals) and the candidates themselves,
             # in float32 as model.score_rectangles crops: no round trip through the corners
-            from dlsr_torch.crops import crop_rectangles
-
-            ch32 = channels if channels.dtype == torch.float32 else channels.float()
-            crops, crop_mask = crop_rectangles(ch32, mask, rects[best].to(ch32.dtype), None, size=self.model.config.crop_size)
-            exact = self.model.decision_function(crops, crop_mask).double().to(scores.device) + prior[best]
+            exact = self._exact_scores(channels, mask, rects[best]).to(scores.device) + prior[best]
             scores = scores.clone()
             scores[best] = exact
             order = torch.cat([best[torch.sort(exact, descending=True, stable=True).indices], order[n_rescored:]])
@@ -825,6 +821,22 @@ class FastDetector(nn.Module):
                 **({"consensus": consensus} if consensus is not None else {}),
             },
         )
+
+    def _exact_scores(self, channels: torch.Tensor, mask: torch.Tensor, rects: torch.Tensor) -> torch.Tensor:
+        """``(M,)`` float64 recognition scores of ``rects`` (``rescore_top``): for a DLSR model
+        from the crops of their long sides (:func:`~dlsr_torch.detection.exact.shared_crop_scores`,
+        as the exact detector scores them: the best candidates share many centres, angles and
+        long sides), else each cropped and scored alone."""
+        from dlsr_torch.crops import crop_rectangles
+        from dlsr_torch.detection.exact import shared_crop_scores
+        from dlsr_torch.pipeline import DLSRFeatures
+
+        ch32 = channels if channels.dtype == torch.float32 else channels.float()
+        rects = rects.to(ch32.dtype)
+        if isinstance(self.model.features, DLSRFeatures):
+            return shared_crop_scores(self.model, ch32, mask, rects)[0]
+        crops, crop_mask = crop_rectangles(ch32, mask, rects, None, size=self.model.config.crop_size)
+        return self.model.decision_function(crops, crop_mask).double()
 
     def detect(self, sample: Any) -> Detections:
         """:meth:`detect_arrays` on a :class:`dlsr_torch.data.GraspSample` (``rgb``, ``depth``, ``depth_mask``)."""

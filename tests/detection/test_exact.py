@@ -79,6 +79,13 @@ def test_shared_crops_equal_each_candidate_scored_alone(coder, patch_norm, tiny_
     assert b.info["n_codes"] == 361 * b.n_candidates and 0 < a.info["gflop"] < b.info["gflop"]
     assert torch.equal(a.rects, b.rects)
     torch.testing.assert_close(a.scores, b.scores, rtol=1e-5, atol=1e-6)
+    # any set of candidates in any order (the fast detector's rescore_top best): scattered, shuffled
+    from dlsr_torch.detection.exact import shared_crop_scores
+
+    pick = torch.randperm(grid.shape[0], generator=torch.Generator().manual_seed(3))[:150]
+    some, n_some = shared_crop_scores(model, channels, cmask, grid[pick], chunk_size=64)
+    torch.testing.assert_close(some, want[pick], rtol=1e-5, atol=1e-5 * float(want.abs().max()))
+    assert n_some < 361 * pick.numel()
 
 
 def test_rank_ties_by_index():
