@@ -190,7 +190,7 @@ def main() -> None:
             det.detect(ds[test_ids[0]])
     builds_before = _compile_builds()
     rows, fast_s, fast_gf, fast_ok, fast_ok_score = [], [], [], [], []
-    exact_s, exact_ok, exact_ok_score, agree, agree_score, agree_r, rescored_s = [], [], [], [], [], [], []
+    exact_s, exact_ok, exact_ok_score, agree, agree_score, agree_r, rescored_s, rescored_ok = [], [], [], [], [], [], [], []
     exact_gf, ref_gf = [], []
     for j, i in enumerate(test_ids):
         s = ds[i]
@@ -236,6 +236,7 @@ def main() -> None:
                 det_r = fast_rescored.detect(s)
                 rescored_s.append(det_r.seconds)
                 agree_r.append(_agree(det_r.corners[0], ref.corners[0]))
+                rescored_ok.append(detection_success(det_r, s.positives))
             print(f"exact {s.image_id}: {ref.seconds:.1f} s ({ref.seconds / det.seconds:.0f}x the fast one), top-1 agree {agree[-1]} "
                   f"(by score alone {agree_score[-1]}), exact top-1 correct {exact_ok[-1]}", flush=True)
             row[5:10] = [f"{ref.seconds:.1f}", f"{ref.seconds / det.seconds:.0f}x", agree[-1], fast_ok[-1], exact_ok[-1]]
@@ -325,7 +326,8 @@ def main() -> None:
         if rescored_s:
             summary.append(
                 f"- fast + exact re-scoring of its best {args.rescore} (`rescore_top={args.rescore}`): "
-                f"{sum(rescored_s) / len(rescored_s):.2f} s per image, top-1 agreement {_pct(agree_r)}"
+                f"{sum(rescored_s) / len(rescored_s):.2f} s per image on the exact images ({sum(exact_s) / sum(rescored_s):.0f}x faster than "
+                f"the exact detector), top-1 agreement {_pct(agree_r)}, top-1 correct {_pct(rescored_ok)}"
             )
     print("\n".join(summary))
     table = markdown_table(
