@@ -215,7 +215,11 @@ class FastDetector(nn.Module):
         top_k: how many detections to return.
         rescore_top: re-score the best ``rescore_top`` candidates exactly (the model on their
             float32 crops, as ``model.score_rectangles`` scores them, with this detector's
-            ``intrinsics``) and re-rank them first (0 = off).
+            ``intrinsics``; from the crops of their long sides,
+            :func:`~dlsr_torch.detection.exact.shared_crop_scores`) and re-rank them first,
+            before the consensus (0 = off). On the 80 Cornell images (NKM-N, both 5-fold
+            splits) 1000 gave the exact detector's top-1 on 79 of 80 images per split, for
+            about 1.4 s more per image on 2 cores; 300 on 72-76 (BENCHMARKS.md).
         region_kwargs: keyword arguments of :func:`dlsr_torch.detection.region.search_region`.
         intrinsics: the camera (None: Kinect v1 default), for the normals and the region.
         dtype: dtype of the maps and convolutions (float32; float64 for exactness checks).
