@@ -219,7 +219,7 @@ class FastDetector(nn.Module):
             :func:`~dlsr_torch.detection.exact.shared_crop_scores`) and re-rank them first,
             before the consensus (0 = off). On the 80 Cornell images (NKM-N, both 5-fold
             splits) 1000 gave the exact detector's top-1 on 79 of 80 images per split, for
-            about 1.4 s more per image on 2 cores; 300 on 72-76 (BENCHMARKS.md).
+            about 1.4 s more per image on 2 cores; 500 on 74-79, 300 on 72-76 (BENCHMARKS.md).
         region_kwargs: keyword arguments of :func:`dlsr_torch.detection.region.search_region`.
         intrinsics: the camera (None: Kinect v1 default), for the normals and the region.
         dtype: dtype of the maps and convolutions (float32; float64 for exactness checks).
