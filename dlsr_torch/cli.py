@@ -555,11 +555,11 @@ def cmd_detect(args: argparse.Namespace) -> int:
                          for i, (s, r, c) in enumerate(zip(det.scores.tolist(), det.rects.tolist(), det.corners.tolist()))]}
     if args.detector == "fast":  # what the fast detector coded
         payload.update(exact_band=det.info["exact_band"], min_spacing=det.info["min_spacing"], precision=det.info["precision"],
-                       n_positions=det.info["n_positions"], gflop=det.info["gflop"])
+                       n_positions=det.info["n_positions"], gflop=det.info["gflop"], rescored=det.info["rescored"])
     # --learned-sizes: the grid's candidates of (w, h) pairs no training grasp has, left out
     payload.update(learned_sizes=bool(args.learned_sizes), skipped_sizes=det.info["skipped_sizes"])
     if det.info.get("proposals"):  # a cascade: ranked by the proposal model, the best re-scored with the model
-        payload.update(proposals=det.info["proposals"], rescored=det.info["rescored"])
+        payload["proposals"] = det.info["proposals"]
     if "consensus" in det.info:
         payload["consensus"] = det.info["consensus"]
     _write_json(args.json, payload)

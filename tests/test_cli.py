@@ -189,6 +189,11 @@ def test_detection_verbs_keep_their_contract(tmp_path, capsys):
     b16 = json.loads((tmp_path / "dp.json").read_text())
     assert rc == 0 and b16["precision"] == "bf16" and det["precision"] in ("float32", "bf16x3")
     assert b16["n_positions"] == det["n_positions"]
+    # --rescore-top K: the best K re-scored exactly, as the JSON says
+    rc, _, _ = _run(["detect", "--model", tmp_path / "m", "--rgb", d / "pcd0100r.png", "--depth", d / "pcd0100d.tiff",
+                     "--out", tmp_path / "or.png", "--json", tmp_path / "dr.json", "--top-k", 3, "--rescore-top", 7, *grid], capsys)
+    again = json.loads((tmp_path / "dr.json").read_text())
+    assert rc == 0 and again["rescored"] == 7 and det["rescored"] == 0
     rc, _, err = _run(["detect", "--model", tmp_path / "m", "--rgb", d / "pcd0100r.png", "--depth", d / "pcd0100d.tiff",
                        "--out", tmp_path / "op.png", "--detector", "exact", "--precision", "bf16", *grid], capsys)
     assert rc == 2 and err.startswith("error: --precision is an option of the fast detector")
