@@ -465,3 +465,22 @@ def test_warm_up_leaves_nothing_to_compile(tiny_normed_model, tiny_dataset, monk
         s.depth_mask = mask
         det.detect(s)
     assert counters["frames"]["total"] == before
+
+
+def test_rescoring_every_candidate_gives_the_exact_detectors_detections(tiny_model, tiny_dataset, image):
+    """With ``rescore_top`` covering the whole grid the fast detector's ranking is the exact
+    detector's: the same top-k rectangles, the same scores to float roundoff, consensus and
+    size prior included (both read the same scores)."""
+    from dlsr_torch.detection.prior import SizePrior
+
+    sample = image[0]
+    prior = SizePrior.fit([tiny_dataset[i].positives for i in range(4)], sizes=COARSE["sizes"])
+    for kw in ({"consensus": 0, "size_prior": None}, {"consensus": 20, "size_prior": prior}):
+        ref = ExactDetector(tiny_model, top_k=5, **kw, **COARSE).detect(sample)
+        got = FastDetector(tiny_model, top_k=5, rescore_top=ref.n_candidates, compile=False, **kw, **COARSE).detect(sample)
+        assert got.info["rescored"] == ref.n_candidates
+        assert torch.equal(got.rects.float(), ref.rects.float())
+        torch.testing.assert_close(got.scores, ref.scores.double(), rtol=1e-6, atol=1e-6)
+    # without it the fast detector's scores are its maps' (snapped centres, band edges unmasked)
+    alone = FastDetector(tiny_model, top_k=5, compile=False, consensus=0, size_prior=None, **COARSE).detect(sample)
+    assert float((alone.scores - ExactDetector(tiny_model, top_k=5, consensus=0, size_prior=None, **COARSE).detect(sample).scores).abs().max()) > 1e-3
