@@ -475,12 +475,14 @@ def test_rescoring_every_candidate_gives_the_exact_detectors_detections(tiny_mod
 
     sample = image[0]
     prior = SizePrior.fit([tiny_dataset[i].positives for i in range(4)], sizes=COARSE["sizes"])
+    refs = []
     for kw in ({"consensus": 0, "size_prior": None}, {"consensus": 20, "size_prior": prior}):
         ref = ExactDetector(tiny_model, top_k=5, **kw, **COARSE).detect(sample)
+        refs.append(ref)
         got = FastDetector(tiny_model, top_k=5, rescore_top=ref.n_candidates, compile=False, **kw, **COARSE).detect(sample)
         assert got.info["rescored"] == ref.n_candidates
         assert torch.equal(got.rects.float(), ref.rects.float())
         torch.testing.assert_close(got.scores, ref.scores.double(), rtol=1e-6, atol=1e-6)
     # without it the fast detector's scores are its maps' (snapped centres, band edges unmasked)
     alone = FastDetector(tiny_model, top_k=5, compile=False, consensus=0, size_prior=None, **COARSE).detect(sample)
-    assert float((alone.scores - ExactDetector(tiny_model, top_k=5, consensus=0, size_prior=None, **COARSE).detect(sample).scores).abs().max()) > 1e-3
+    assert float((alone.scores - refs[0].scores).abs().max()) > 1e-3  # refs[0]: no consensus, no prior, as here
