@@ -159,6 +159,34 @@ def test_table2_exact_runs_pair_with_the_fast_run_and_count_agreement():
     assert note.endswith("agree (rectangle metric, one against the other) on 1 of 2")
 
 
+def test_table2_test_images_subset_is_the_variant_only(monkeypatch):
+    """--test-images N detects on the first N test images of each fold, under checkpoints ending
+    in _first<N>; the default detector's run it is paired with is read whole (all its images)."""
+    import argparse
+    from pathlib import Path
+
+    import tests.benchmarks.bench_table2 as b
+
+    args = argparse.Namespace(exact=True, exact_band=False, min_spacing=0.0, learned_sizes=False, precision=None, rescore=0,
+                              test_images=4, split="image", folds=5, proposals=0, mine_top=0, hard_negatives=20,
+                              consensus_temperature=1.0)
+    assert b._variant_suffix(args) == "_exact_first4" and b._detector_variant(args) == {}
+    name = "rp_n_object_c300" + b._variant_suffix(args) + ".json"
+    assert name.replace(f"{b._variant_suffix(args)}.json", ".json") == "rp_n_object_c300.json"
+    seen = []
+    monkeypatch.setattr(b, "detection_cross_validation", lambda ds, config, **kw: seen.append(kw) or {"folds": []})
+    config = argparse.Namespace(coder="n")
+    b._cv_folds(None, config, args, Path("x.json"), size_prior=1.0, detector_negatives=0, compute=False)
+    b._cv_folds(None, config, args, Path("y.json"), size_prior=1.0, detector_negatives=0, compute=False, variant=False)
+    assert [kw["max_test_images"] for kw in seen] == [4, None]
+    assert [kw["detector"] for kw in seen] == ["exact", "fast"]
+    whole = argparse.Namespace(**{**vars(args), "test_images": 0})
+    assert b._variant_suffix(whole) == "_exact"
+    seen.clear()
+    b._cv_folds(None, config, whole, Path("x.json"), size_prior=1.0, detector_negatives=0, compute=False)
+    assert seen[0]["max_test_images"] is None
+
+
 def test_write_section_reports_the_hand_notes_it_drops(monkeypatch, tmp_path, capsys):
     import tests.benchmarks._report as r
 

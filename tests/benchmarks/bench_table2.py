@@ -18,6 +18,8 @@ the exact detector (``ExactDetector``, every candidate cropped and scored, ~40 s
 instead of the fast one (with ``--learned-sizes`` too, if given). The models do not depend on the detector, so such a
 run is compared image by image with the default detector's run, as far as its checkpoint went:
 how often each is right, and how often their top-1s agree under the rectangle metric.
+``--test-images N`` detects on the first N test images of each fold only (the same models): the
+documented subset on which the exact detector of a slow combination is compared with the fast one.
 
 Combinations coded by LARS would run the library's LARS solver at every map position
 (2-4 M per image, ~2k patches/s): they are listed as not run.
@@ -70,7 +72,8 @@ def _cv_folds(ds, config, args, ckpt: Path, *, size_prior: float, detector_negat
     """The run's finished folds: computed (resuming from ``ckpt``), or with ``compute=False``
     only read back from ``ckpt`` (``stop_after=0``), whose settings must match the run's.
     ``variant``: the detector with ``--exact``, ``--exact-band``, ``--min-spacing`` and
-    ``--learned-sizes`` as given (False: the default, fast, detector)."""
+    ``--learned-sizes`` as given, on the first ``--test-images`` test images of each fold
+    (False: the default, fast, detector on all of them)."""
     kwargs = _detector_variant(args) if variant else {}
     detector = "exact" if variant and getattr(args, "exact", False) else "fast"
     return detection_cross_validation(
@@ -80,7 +83,7 @@ def _cv_folds(ds, config, args, ckpt: Path, *, size_prior: float, detector_negat
         hard_negatives=args.hard_negatives, size_prior=size_prior, detector_negatives=detector_negatives,
         detector_positives=detector_positives, stop_after=None if compute else 0,
         consensus=consensus, consensus_temperature=args.consensus_temperature if consensus else 1.0,
-        detector_kwargs=kwargs or None,
+        detector_kwargs=kwargs or None, max_test_images=(getattr(args, "test_images", 0) or None) if variant else None,
     )["folds"]
 
 
@@ -106,7 +109,8 @@ def _variant_suffix(args) -> str:
     return (("_exact" if getattr(args, "exact", False) else "") + ("_band" if args.exact_band else "")
             + (f"_ms{args.min_spacing:g}" if args.min_spacing else "") + ("_learned" if args.learned_sizes else "")
             + (f"_{args.precision}" if getattr(args, "precision", None) else "")
-            + (f"_rs{args.rescore}" if getattr(args, "rescore", 0) else ""))
+            + (f"_rs{args.rescore}" if getattr(args, "rescore", 0) else "")
+            + (f"_first{args.test_images}" if getattr(args, "test_images", 0) else ""))
 
 
 def _exact_twin(args, ckpt: Path) -> tuple[argparse.Namespace, Path]:
@@ -266,6 +270,10 @@ def main() -> None:
                     help="the fast detector re-scores its best N candidates exactly (FastDetector(rescore_top=N): cropped and "
                          "scored by the recognition pipeline, before consensus); checkpoints end in _rs<N>, the section is one "
                          "of its own, and the run is compared image by image with the default detector's and the exact one's")
+    ap.add_argument("--test-images", type=int, default=0,
+                    help="detect on the first N test images of each fold only (a documented subset, e.g. for --exact; "
+                         "detection_cross_validation(max_test_images=N)); checkpoints end in _first<N>, the section is one of "
+                         "its own, and the run is compared image by image with the default detector's on those images")
     ap.add_argument("--exact", action="store_true",
                     help="the exact detector (ExactDetector: every candidate cropped and scored by the recognition pipeline, "
                          "~40 s per image on 2 cores) instead of the fast one, with the same models; checkpoints end in _exact, "
@@ -292,6 +300,8 @@ def main() -> None:
         ap.error("--exact-band, --min-spacing, --precision and --rescore are options of the fast detector, not of --exact")
     if args.rescore < 0:
         ap.error("--rescore must be >= 0")
+    if args.test_images < 0:
+        ap.error("--test-images must be >= 0 (0: every test image)")
     torch.set_num_threads(args.threads)
     warnings.simplefilter("ignore")
     ds = CornellDataset(args.root)
@@ -420,6 +430,8 @@ def main() -> None:
         + (f"with its best {args.rescore} candidates re-scored exactly (`rescore_top={args.rescore}`: cropped, turned upright and "
            "scored by the recognition pipeline, as the exact detector scores them; consensus then reads their exact scores) "
            if args.rescore else "")
+        + (f"on the first {args.test_images} test images of each fold (`max_test_images`; the accuracy is theirs) "
+           if args.test_images else "")
         + "(paper grid: stride 10 px, w and h 10..90 px, angles 0..165 deg every 15; search region from depth and colour, "
         f"no ground truth); per fold a model trained on the training images only, with {args.random_negatives} random and "
         f"{args.hard_negatives} mined non-grasps per training image"
@@ -445,7 +457,8 @@ def main() -> None:
     title = (f"detection: Table 2, {args.split}-wise" + (", with symmetry copies" if augment else "")
              + patch_norm_suffix(args.patch_norm) + (", exact detector" if args.exact else "") + (", exact band" if args.exact_band else "")
              + (f", min spacing {args.min_spacing:g} px" if args.min_spacing else "") + (", learned sizes" if args.learned_sizes else "")
-             + (f", {args.precision} matmul" if args.precision else "") + (f", best {args.rescore} re-scored" if args.rescore else ""))
+             + (f", {args.precision} matmul" if args.precision else "") + (f", best {args.rescore} re-scored" if args.rescore else "")
+             + (f", first {args.test_images} test images per fold" if args.test_images else ""))
     if args.keep_measured:
         rows, kept_labels = _keep_measured(rows, head, title)
         if kept_labels:
