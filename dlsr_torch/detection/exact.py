@@ -44,7 +44,7 @@ from dlsr_torch.detection.prior import check_learned_sizes, check_size_prior
 from dlsr_torch.detection.types import Detections
 from dlsr_torch.errors import ConfigError, NotFittedError, NumericalError
 
-__all__ = ["ExactDetector", "check_detector_model", "rank_candidates", "shared_crop_scores"]
+__all__ = ["ExactDetector", "check_detector_model", "exact_scores", "rank_candidates", "shared_crop_scores"]
 
 
 def check_detector_model(model: Any, crop_size: int | None = None) -> None:
@@ -206,7 +206,8 @@ class ExactDetector:
         channels, mask = rgbd_to_channels(rgb, depth, depth_mask, self.intrinsics)
         rects = rects.to(channels.device)
         shared = self.share_crops and isinstance(self.model.features, DLSRFeatures)
-        scores, n_codes = (self._shared_scores if shared else self._scores)(channels, mask, rects, image_id)
+        scores, n_codes = exact_scores(self.model, channels, mask, rects, share=shared, chunk_size=self.chunk_size,
+                                       chunks=lambda n, step: self._chunks(n, step, image_id))
         if self.size_prior is not None:
             scores = scores.double() + self.size_prior(rects).to(scores.device)
         order, consensus = rank_with_consensus(rank_candidates(scores, rects.shape[0]), scores, rects, n=self.consensus,
@@ -237,25 +238,43 @@ class ExactDetector:
         cfg = self.model.config
         return 2.0 * cfg.n_features * (cfg.n_features + cfg.n_components)
 
-    def _scores(self, channels: torch.Tensor, mask: torch.Tensor, rects: torch.Tensor, image_id: str | None) -> tuple[torch.Tensor, int]:
-        """``(M,)`` float64 scores of ``rects`` ``(M, 5)``, each candidate cropped and scored on
-        its own, and the number of patches coded."""
-        from dlsr_torch.crops import crop_rectangles
 
-        size = self.model.config.crop_size
-        scores = [torch.zeros(0, dtype=torch.float64, device=rects.device)]
-        for s in self._chunks(rects.shape[0], self.chunk_size, image_id):
-            chunk = rects[s : s + self.chunk_size]
-            crops, crop_mask = crop_rectangles(channels, mask, chunk, None, size=size, chunk_size=self.chunk_size)
-            scores.append(self.model.decision_function(crops, crop_mask))
-        n_side = (self.model.config.crop_size - self.model.config.patch_size) + 1
-        return torch.cat(scores), rects.shape[0] * n_side * n_side
+def exact_scores(model: Any, channels: torch.Tensor, mask: torch.Tensor, rects: torch.Tensor, *, share: bool = True,
+                 chunk_size: int = 4096, chunks=None) -> tuple[torch.Tensor, int]:
+    """The recognition scores of ``rects`` ``(M, 5)`` (centre form, ``theta`` wrapped): what
+    :class:`ExactDetector` scores its grid with, and :class:`~dlsr_torch.detection.fast.FastDetector`
+    its ``rescore_top`` best.
 
-    def _shared_scores(self, channels: torch.Tensor, mask: torch.Tensor, rects: torch.Tensor, image_id: str | None) -> tuple[torch.Tensor, int]:
-        """The scores of :meth:`_scores` from the crops of the candidates' long sides
-        (:func:`shared_crop_scores`), and the number of patches coded."""
-        return shared_crop_scores(self.model, channels, mask, rects, chunk_size=self.chunk_size,
-                                  chunks=lambda n, step: self._chunks(n, step, image_id))
+    With ``share`` and a model whose features are :class:`~dlsr_torch.pipeline.DLSRFeatures`,
+    from the crops of their long sides (:func:`shared_crop_scores`); otherwise (a stacked
+    network, or ``share=False``) each candidate is cropped and scored on its own
+    (:meth:`GraspRecognizer.decision_function`), ``chunk_size`` at a time. The same scores to
+    float roundoff.
+
+    Args:
+        model: a fitted :class:`~dlsr_torch.pipeline.GraspRecognizer`.
+        channels: ``(8, H, W)`` float32 channels; ``mask``: ``(H, W)`` bool.
+        share: share the crops where the model allows it.
+        chunk_size: candidates per chunk (bounds the memory).
+        chunks: ``chunks(n, step)`` giving the chunks' starts (a progress bar); default
+            ``range(0, n, step)``.
+
+    Returns:
+        ``(M,)`` float64 scores and the patch codes it ran.
+    """
+    from dlsr_torch.crops import crop_rectangles
+    from dlsr_torch.pipeline import DLSRFeatures
+
+    if share and isinstance(model.features, DLSRFeatures):
+        return shared_crop_scores(model, channels, mask, rects, chunk_size=chunk_size, chunks=chunks)
+    size, p = model.config.crop_size, model.config.patch_size
+    scores = [torch.zeros(0, dtype=torch.float64, device=rects.device)]
+    starts = range(0, rects.shape[0], chunk_size) if chunks is None else chunks(rects.shape[0], chunk_size)
+    for s in starts:
+        chunk = rects[s : s + chunk_size]
+        crops, crop_mask = crop_rectangles(channels, mask, chunk, None, size=size, chunk_size=chunk_size)
+        scores.append(model.decision_function(crops, crop_mask).double())
+    return torch.cat(scores), rects.shape[0] * (size - p + 1) ** 2
 
 
 def shared_crop_scores(model: Any, channels: torch.Tensor, mask: torch.Tensor, rects: torch.Tensor, *, chunk_size: int = 4096,

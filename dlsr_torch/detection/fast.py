@@ -827,20 +827,14 @@ class FastDetector(nn.Module):
         )
 
     def _exact_scores(self, channels: torch.Tensor, mask: torch.Tensor, rects: torch.Tensor) -> torch.Tensor:
-        """``(M,)`` float64 recognition scores of ``rects`` (``rescore_top``): for a DLSR model
-        from the crops of their long sides (:func:`~dlsr_torch.detection.exact.shared_crop_scores`,
-        as the exact detector scores them: the best candidates share many centres, angles and
-        long sides), else each cropped and scored alone."""
-        from dlsr_torch.crops import crop_rectangles
-        from dlsr_torch.detection.exact import shared_crop_scores
-        from dlsr_torch.pipeline import DLSRFeatures
+        """``(M,)`` float64 recognition scores of ``rects`` (``rescore_top``), as the exact detector
+        scores them (:func:`~dlsr_torch.detection.exact.exact_scores`: for a DLSR model from the
+        crops of their long sides, since the best candidates share many centres, angles and long
+        sides; else each cropped and scored alone)."""
+        from dlsr_torch.detection.exact import exact_scores
 
         ch32 = channels if channels.dtype == torch.float32 else channels.float()
-        rects = rects.to(ch32.dtype)
-        if isinstance(self.model.features, DLSRFeatures):
-            return shared_crop_scores(self.model, ch32, mask, rects)[0]
-        crops, crop_mask = crop_rectangles(ch32, mask, rects, None, size=self.model.config.crop_size)
-        return self.model.decision_function(crops, crop_mask).double()
+        return exact_scores(self.model, ch32, mask, rects.to(ch32.dtype))[0]
 
     def detect(self, sample: Any) -> Detections:
         """:meth:`detect_arrays` on a :class:`dlsr_torch.data.GraspSample` (``rgb``, ``depth``, ``depth_mask``)."""

@@ -2,7 +2,8 @@ import pytest
 import torch
 
 from dlsr_torch.detection.candidates import candidate_grid
-from dlsr_torch.detection.exact import ExactDetector, rank_candidates
+from dlsr_torch.crops import crop_rectangles
+from dlsr_torch.detection.exact import ExactDetector, exact_scores, rank_candidates
 from dlsr_torch.detection.region import search_region
 from dlsr_torch.detection.types import Detections
 from dlsr_torch.errors import ConfigError, NotFittedError
@@ -67,8 +68,11 @@ def test_shared_crops_equal_each_candidate_scored_alone(coder, patch_norm, tiny_
     channels, cmask = rgbd_to_channels(sample.rgb, sample.depth, depth_mask)
     assert not bool(cmask.all())
     det = ExactDetector(model, chunk_size=200, sizes=(10, 20, 30, 50), angles_deg=(0, 45), stride=20)
-    want, n_alone = det._scores(channels, cmask, grid, None)
-    got, n_shared = det._shared_scores(channels, cmask, grid, None)
+    want, n_alone = exact_scores(model, channels, cmask, grid, share=False, chunk_size=200)
+    got, n_shared = exact_scores(model, channels, cmask, grid, chunk_size=200)
+    direct = model.decision_function(*crop_rectangles(channels, cmask, grid, None, size=model.config.crop_size))
+    # the per-candidate path is the model's own scores of its crops
+    torch.testing.assert_close(want, direct.double(), rtol=1e-6, atol=1e-6 * float(want.abs().max()))
     assert got.dtype == torch.float64 and got.shape == want.shape
     assert n_alone == 361 * grid.shape[0] and n_shared < 0.8 * n_alone
     torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5 * float(want.abs().max()))
