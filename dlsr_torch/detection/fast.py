@@ -216,7 +216,7 @@ class FastDetector(nn.Module):
         rescore_top: re-score the best ``rescore_top`` candidates exactly (the model on their
             float32 crops, as ``model.score_rectangles`` scores them, with this detector's
             ``intrinsics``; from the crops of their long sides,
-            :func:`~dlsr_torch.detection.exact.shared_crop_scores`) and re-rank them first,
+            :func:`~dlsr_torch.detection.exact.exact_scores`) and re-rank them first,
             before the consensus (0 = off). On the 80 Cornell images (NKM-N, both 5-fold
             splits) 1000 gave the exact detector's top-1 on 79 of 80 images per split, for
             about 1.4 s more per image on 2 cores; 500 on 74-79, 300 on 72-76 (BENCHMARKS.md).
