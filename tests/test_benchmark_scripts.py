@@ -187,6 +187,25 @@ def test_table2_test_images_subset_is_the_variant_only(monkeypatch):
     assert seen[0]["max_test_images"] is None
 
 
+def test_table2_default_run_is_restricted_to_the_subsets_images():
+    """A --test-images run's paired default-detector row counts only the images that run detected
+    on, fold by fold, with both accuracies recomputed there."""
+    import tests.benchmarks.bench_table2 as b
+
+    plain = [{"fold": 0, "accuracy": 0.5, "accuracy_score_top1": 0.25, "seconds": 9.0, "seconds_per_image": 1.0,
+              "per_image": [{"image_id": "a", "success": True, "success_score_top1": True},
+                            {"image_id": "b", "success": True, "success_score_top1": False},
+                            {"image_id": "c", "success": False, "success_score_top1": False},
+                            {"image_id": "d", "success": False, "success_score_top1": False}]},
+             {"fold": 1, "accuracy": 1.0, "seconds": 1.0, "seconds_per_image": 1.0,
+              "per_image": [{"image_id": "e", "success": True}]}]
+    variant = [{"fold": 0, "per_image": [{"image_id": "a", "success": False}, {"image_id": "c", "success": True}]}]
+    got = b._on_images(plain, variant)
+    assert len(got) == 1 and [p["image_id"] for p in got[0]["per_image"]] == ["a", "c"]
+    assert got[0]["accuracy"] == 0.5 and got[0]["accuracy_score_top1"] == 0.5 and got[0]["n_test_images"] == 2
+    assert plain[0]["accuracy"] == 0.5 and len(plain[0]["per_image"]) == 4  # the run's own record is left alone
+
+
 def test_write_section_reports_the_hand_notes_it_drops(monkeypatch, tmp_path, capsys):
     import tests.benchmarks._report as r
 

@@ -137,6 +137,24 @@ def _other_row(what: str, folds: list[dict], n_folds: int) -> list[str]:
             f"{statistics.fmean(f['seconds_per_image'] for f in folds):.1f}", f"{sum(f['seconds'] for f in folds):.0f}"]
 
 
+def _on_images(plain: list[dict], variant: list[dict]) -> list[dict]:
+    """``plain``'s folds restricted to the test images that ``variant`` (a ``--test-images`` run)
+    detected on in the same fold, their accuracies (consensus and highest score) recomputed on
+    those images; folds the variant did not reach are left out. The seconds stay the whole run's."""
+    seen = {f["fold"]: {p["image_id"] for p in f["per_image"]} for f in variant}
+    out = []
+    for f in plain:
+        if f["fold"] not in seen:
+            continue
+        per = [p for p in f["per_image"] if p["image_id"] in seen[f["fold"]]]
+        g = {**f, "per_image": per, "n_test_images": len(per),
+             "accuracy": sum(bool(p["success"]) for p in per) / max(len(per), 1)}
+        if "accuracy_score_top1" in f:
+            g["accuracy_score_top1"] = sum(bool(p.get("success_score_top1")) for p in per) / max(len(per), 1)
+        out.append(g)
+    return out
+
+
 def _paired(variant: list[dict], plain: list[dict], words: str, plain_words: str = "the default detector") -> str:
     """Image by image, the top-1 of ``variant`` (the detector variant ``words``: ``--exact``,
     ``--exact-band``, ``--min-spacing``, ``--learned-sizes``) against ``plain`` (the default
@@ -402,9 +420,12 @@ def main() -> None:
             plain = _cv_folds(ds, config, args, ckpt.with_name(ckpt.name.replace(f"{_variant_suffix(args)}.json", ".json")),
                               size_prior=args.size_prior, detector_negatives=args.detector_negatives,
                               detector_positives=args.detector_positives, consensus=args.consensus, compute=False, variant=False)
+            if plain and args.test_images:
+                plain = _on_images(plain, main_folds)  # its row on the images this run detected on
             if plain:
                 plain_words = "the fast detector" if args.exact else "the default detector"
-                rows.append(_other_row(f"{label}, {plain_words}", plain, args.folds))
+                rows.append(_other_row(f"{label}, {plain_words}" + (" on the same images" if args.test_images else ""), plain,
+                                       args.folds))
                 notes.append(f"{label}: {_paired(main_folds, plain, _variant_words(args), plain_words)}; {_models_compared(args)}")
             if not args.exact:
                 # and with the exact detector (with the variant's sizes), where that run's checkpoint is here
