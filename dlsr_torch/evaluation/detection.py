@@ -453,7 +453,7 @@ def detection_cross_validation(
             "seconds_per_image": res["seconds_per_image"], "seconds": time.perf_counter() - tf,
             **({"mined": mined} if mined else {}),
             **({"accuracy_score_top1": res["accuracy_score_top1"]} if "accuracy_score_top1" in res else {}),
-            "per_image": [{kk: p[kk] for kk in ("image_id", "success", "score", "top1", "success_score_top1") if kk in p}
+            "per_image": [{kk: p[kk] for kk in ("image_id", "success", "score", "top1", "success_score_top1", "seconds") if kk in p}
                           for p in res["per_image"]],
         }
         if ckpt is not None:

@@ -140,7 +140,9 @@ def _other_row(what: str, folds: list[dict], n_folds: int) -> list[str]:
 def _on_images(plain: list[dict], variant: list[dict]) -> list[dict]:
     """``plain``'s folds restricted to the test images that ``variant`` (a ``--test-images`` run)
     detected on in the same fold, their accuracies (consensus and highest score) recomputed on
-    those images; folds the variant did not reach are left out. The seconds stay the whole run's."""
+    those images, and its seconds per image too where its record has each image's (checkpoints
+    written since 2026-12-24 evening; older ones keep the whole fold's mean); folds the variant
+    did not reach are left out. The wall seconds stay the whole fold's (training included)."""
     seen = {f["fold"]: {p["image_id"] for p in f["per_image"]} for f in variant}
     out = []
     for f in plain:
@@ -149,6 +151,8 @@ def _on_images(plain: list[dict], variant: list[dict]) -> list[dict]:
         per = [p for p in f["per_image"] if p["image_id"] in seen[f["fold"]]]
         g = {**f, "per_image": per, "n_test_images": len(per),
              "accuracy": sum(bool(p["success"]) for p in per) / max(len(per), 1)}
+        if per and all("seconds" in p for p in per):
+            g["seconds_per_image"] = sum(p["seconds"] for p in per) / len(per)
         if "accuracy_score_top1" in f:
             g["accuracy_score_top1"] = sum(bool(p.get("success_score_top1")) for p in per) / max(len(per), 1)
         out.append(g)

@@ -150,6 +150,8 @@ def test_detection_cv_with_consensus_records_both_top1s(tiny_dataset, tmp_path):
     fold = res["folds"][0]
     assert fold["accuracy"] == sum(p["success"] for p in fold["per_image"]) / 2
     assert fold["accuracy_score_top1"] == sum(p["success_score_top1"] for p in fold["per_image"]) / 2
+    # each image's seconds are kept, so a subset's time can be read back (bench_table2 --test-images)
+    assert fold["seconds_per_image"] == pytest.approx(sum(p["seconds"] for p in fold["per_image"]) / 2)
     saved = json.loads((tmp_path / "c.json").read_text())
     assert saved["consensus"] == 50 and saved["consensus_temperature"] == 1.0
     with pytest.raises(ConfigError, match="belongs to another run"):  # consensus is part of the run
