@@ -206,12 +206,10 @@ def test_table2_default_run_is_restricted_to_the_subsets_images():
     assert plain[0]["accuracy"] == 0.5 and len(plain[0]["per_image"]) == 4  # the run's own record is left alone
     # without each image's seconds (older checkpoints) the fold's mean stays; with them, the subset's
     assert got[0]["seconds_per_image"] == 1.0 and got[0]["seconds"] == 9.0
-    for p, sec in zip(plain[0]["per_image"], (0.5, 3.0, 1.5, 3.0)):
+    for p, sec in zip(plain[0]["per_image"], (0.5, 3.0, 2.5, 3.0)):
         p["seconds"] = sec
     timed = b._on_images(plain, variant)
-    assert timed[0]["seconds_per_image"] == 1.0 and timed[0]["seconds"] == 9.0  # (0.5 + 1.5) / 2
-    plain[0]["per_image"][2]["seconds"] = 2.5
-    assert b._on_images(plain, variant)[0]["seconds_per_image"] == 1.5
+    assert timed[0]["seconds_per_image"] == 1.5 and timed[0]["seconds"] == 9.0  # (0.5 + 2.5) / 2, not the fold's 1.0
 
 
 def test_write_section_reports_the_hand_notes_it_drops(monkeypatch, tmp_path, capsys):
