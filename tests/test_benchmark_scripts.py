@@ -225,3 +225,25 @@ def test_write_section_reports_the_hand_notes_it_drops(monkeypatch, tmp_path, ca
     assert "1 hand-added note(s)" in err and "- note (added by hand): keep me" in err
     r.write_section("s", "newer body", cmd="c")  # nothing by hand left: nothing said
     assert "hand-added" not in capsys.readouterr().err
+
+
+def test_detection_section_names_keep_each_kind_of_run_apart():
+    import argparse
+
+    from tests.benchmarks.bench_detection import section_name
+
+    def args(**kw):
+        base = dict(config="nkm_n", split="image", fold=0, patch_norm=None, learned_sizes=False, exact_reference=False)
+        return argparse.Namespace(**{**base, **kw})
+
+    assert section_name(args(), "NKM-N", 8, "bf16x3") == "detection: fast vs exact"
+    assert section_name(args(), "NKM-N", 0, "bf16x3") == "detection: fast detector alone"
+    full = section_name(args(config="gsvq_st", split="object", fold=2, learned_sizes=True, exact_reference=True),
+                        "GSVQ-ST", 2, "float32", "bf16")
+    assert full == ("detection: fast vs exact, GSVQ-ST, object-wise fold 2, float32 matmul, learned sizes, against bf16, "
+                    "with the per-candidate exact detector")
+    # the per-candidate reference runs on the exact images only: a run without them names none
+    assert section_name(args(exact_reference=True), "NKM-N", 0, "float32") == "detection: fast detector alone, float32 matmul"
+    # the 16-image "against bf16" section is not the one a per-candidate run writes
+    assert (section_name(args(exact_reference=True), "NKM-N", 2, "float32", "bf16")
+            != section_name(args(), "NKM-N", 2, "float32", "bf16"))

@@ -322,6 +322,8 @@ def main() -> None:
                 f"`GraspRecognizer.decision_function`) took **{sum(ref_s) / len(ref_s):.1f} s per image** on the same images ({sum(ref_gf) / len(ref_gf):.1f} GFLOP), "
                 f"{sum(ref_s) / sum(exact_s):.2f}x the shared path's, with the same top-5 rectangles on {_pct(ref_same)} and "
                 f"their scores within {max(ref_diff):.1e}; fast is {sum(ref_s) / sum(fast_s[j] for j in exact_js):.0f}x faster than it"
+                + (f" ({fast.precision}), {sum(ref_s) / sum(other['s'][j] for j in exact_js):.0f}x with `precision={fast_other.precision}`"
+                   if other['s'] else "")
             )
         if rescored_s:
             summary.append(
@@ -351,23 +353,36 @@ def main() -> None:
         "angle, against 81 x 361 = 29,241 when every candidate is cropped alone; the fast detector shares one map across "
         "the (w, h) pairs with the same max(w, h) and across overlapping windows.\n"
     )
-    # a run without the exact detector has no ratio: its own section, so the last ratio stays; a
-    # fold other than image-wise fold 0 gets its own section too, so the folds' runs add up
+    name = section_name(args, combination_label(cfg.learner, cfg.coder), n_exact, fast.precision,
+                        None if fast_other is None else fast_other.precision)
+    write_section(name, body, dry_run=args.quick or args.dry_run)
+
+
+def section_name(args: argparse.Namespace, combination: str, n_exact: int, precision: str,
+                 other_precision: str | None = None) -> str:
+    """The BENCHMARKS.md section a run writes: one per kind of run, so that a run never replaces
+    the numbers of a run that measured something else.
+
+    A run without the exact detector has no ratio (its own section, so the last ratio stays); a
+    combination other than NKM-N, a fold other than image-wise fold 0, a matmul path other than
+    bf16x3 (float32 on a CPU without AMX), a patch norm, learned sizes, a second precision and the
+    per-candidate exact reference each add to the name.
+    """
     name = SECTION if n_exact else "detection: fast detector alone"
-    # a combination other than NKM-N (the sections' first) gets its own section too
     if args.config != "nkm_n":
-        name += f", {combination_label(cfg.learner, cfg.coder)}"
+        name += f", {combination}"
     if (args.split, args.fold) != ("image", 0):
         name += f", {args.split}-wise fold {args.fold}"
-    # the matmul path differs by CPU (bf16x3 with AMX, float32 without): each its own section
-    if fast.precision != "bf16x3":
-        name += f", {fast.precision} matmul"
+    if precision != "bf16x3":
+        name += f", {precision} matmul"
     name += patch_norm_suffix(args.patch_norm)
     if args.learned_sizes:
         name += ", learned sizes"
-    if fast_other is not None:
-        name += f", against {fast_other.precision}"
-    write_section(name, body, dry_run=args.quick or args.dry_run)
+    if other_precision is not None:
+        name += f", against {other_precision}"
+    if args.exact_reference and n_exact:
+        name += ", with the per-candidate exact detector"
+    return name
 
 
 def _record() -> dict[str, list]:
