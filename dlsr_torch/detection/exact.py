@@ -195,7 +195,6 @@ class ExactDetector:
         """
         from dlsr_torch.channels import rgbd_to_channels
         from dlsr_torch.geometry import centre_to_corners
-        from dlsr_torch.pipeline import DLSRFeatures
 
         t0 = time.perf_counter()
         dev = self.device  # a dataset's CPU sample goes to the model (a no-op on the CPU)
@@ -205,7 +204,7 @@ class ExactDetector:
             angles_deg=self.angles_deg, learned_sizes=self.learned_sizes, size_prior=self.size_prior, image_id=image_id)
         channels, mask = rgbd_to_channels(rgb, depth, depth_mask, self.intrinsics)
         rects = rects.to(channels.device)
-        shared = self.share_crops and isinstance(self.model.features, DLSRFeatures)
+        shared = shares_crops(self.model, self.share_crops)
         scores, n_codes = exact_scores(self.model, channels, mask, rects, share=shared, chunk_size=self.chunk_size,
                                        chunks=lambda n, step: self._chunks(n, step, image_id))
         if self.size_prior is not None:
@@ -225,7 +224,7 @@ class ExactDetector:
 
     def _chunks(self, n: int, step: int, image_id: str | None):
         """``range(0, n, step)``, under a progress bar with ``progress``."""
-        starts = range(0, n, step)
+        starts = _starts(n, step)
         if self.progress:
             from tqdm.auto import tqdm
 
@@ -237,6 +236,20 @@ class ExactDetector:
         ``2 P (P + K)`` (the coder's other steps, and LARS's or OMP's iterations, not counted)."""
         cfg = self.model.config
         return 2.0 * cfg.n_features * (cfg.n_features + cfg.n_components)
+
+
+def _starts(n: int, step: int) -> range:
+    """The chunks' starts, ``range(0, n, step)``: the default ``chunks`` of the scorers below."""
+    return range(0, n, step)
+
+
+def shares_crops(model: Any, share: bool = True) -> bool:
+    """Whether :func:`exact_scores` scores from shared crops: with ``share`` and a model whose
+    features are :class:`~dlsr_torch.pipeline.DLSRFeatures` (a stacked network has no per-patch
+    shares, so its candidates are cropped one by one)."""
+    from dlsr_torch.pipeline import DLSRFeatures
+
+    return bool(share) and isinstance(model.features, DLSRFeatures)
 
 
 def exact_scores(model: Any, channels: torch.Tensor, mask: torch.Tensor, rects: torch.Tensor, *, share: bool = True,
@@ -263,14 +276,12 @@ def exact_scores(model: Any, channels: torch.Tensor, mask: torch.Tensor, rects: 
         ``(M,)`` float64 scores and the patch codes it ran.
     """
     from dlsr_torch.crops import crop_rectangles
-    from dlsr_torch.pipeline import DLSRFeatures
 
-    if share and isinstance(model.features, DLSRFeatures):
+    if shares_crops(model, share):
         return shared_crop_scores(model, channels, mask, rects, chunk_size=chunk_size, chunks=chunks)
     size, p = model.config.crop_size, model.config.patch_size
     scores = [torch.zeros(0, dtype=torch.float64, device=rects.device)]
-    starts = range(0, rects.shape[0], chunk_size) if chunks is None else chunks(rects.shape[0], chunk_size)
-    for s in starts:
+    for s in (chunks or _starts)(rects.shape[0], chunk_size):
         chunk = rects[s : s + chunk_size]
         crops, crop_mask = crop_rectangles(channels, mask, chunk, None, size=size, chunk_size=chunk_size)
         scores.append(model.decision_function(crops, crop_mask).double())
@@ -325,8 +336,7 @@ def shared_crop_scores(model: Any, channels: torch.Tensor, mask: torch.Tensor, r
     per_kind = torch.bincount(kind, minlength=len(cut)).tolist()
     n_codes = squares.shape[0] * cover.shape[1] + sum(int(c.numel()) * k for c, k in zip(cut, per_kind))  # squares, then cut patches
     per_chunk = max(1, chunk_size // 8)
-    starts = chunks(squares.shape[0], per_chunk) if chunks is not None else range(0, squares.shape[0], per_chunk)
-    for g0 in starts:
+    for g0 in (chunks or _starts)(squares.shape[0], per_chunk):
         g1 = min(g0 + per_chunk, squares.shape[0])
         cand = order[bounds[g0] : bounds[g1]]
         sq = squares[g0:g1]

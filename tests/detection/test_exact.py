@@ -117,3 +117,13 @@ def test_errors(tiny_model):
         ExactDetector(object())
     with pytest.raises(ValueError, match="top_k"):
         ExactDetector(tiny_model, top_k=0)
+
+
+def test_shares_crops_only_for_dlsr_features(tiny_model):
+    from types import SimpleNamespace
+
+    from dlsr_torch.detection.exact import shares_crops
+
+    assert shares_crops(tiny_model) and not shares_crops(tiny_model, share=False)
+    # features without per-patch shares (another feature network): each candidate alone
+    assert not shares_crops(SimpleNamespace(features=torch.nn.Identity()))
