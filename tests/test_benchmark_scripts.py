@@ -242,6 +242,8 @@ def test_detection_section_names_keep_each_kind_of_run_apart():
                         "GSVQ-ST", 2, "float32", "bf16")
     assert full == ("detection: fast vs exact, GSVQ-ST, object-wise fold 2, float32 matmul, learned sizes, against bf16, "
                     "with the per-candidate exact detector")
+    # oneDNN's float32 products change both detectors' speeds: a section of their own
+    assert section_name(args(), "NKM-N", 2, "float32", None, "onednn") == "detection: fast vs exact, float32 matmul, oneDNN float32"
     # the per-candidate reference runs on the exact images only: a run without them names none
     assert section_name(args(exact_reference=True), "NKM-N", 0, "float32") == "detection: fast detector alone, float32 matmul"
     # the 16-image "against bf16" section is not the one a per-candidate run writes

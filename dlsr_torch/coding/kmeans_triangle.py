@@ -11,6 +11,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from dlsr_torch._linalg import linear
 from dlsr_torch.coding._checks import check_codes_input
 
 __all__ = ["kmeans_triangle", "KMeansTriangle"]
@@ -35,7 +36,7 @@ def kmeans_triangle(x: torch.Tensor, dictionary: torch.Tensor) -> torch.Tensor:
     check_codes_input(x, dictionary)
     x_sq = torch.linalg.vector_norm(x, dim=1, keepdim=True).square_()  # a fused reduction: no (N, P) square
     d_sq = dictionary.square().sum(dim=1)
-    z = torch.addmm(d_sq.unsqueeze(0), x, dictionary.T, beta=1.0, alpha=-2.0)
+    z = linear(x, dictionary * -2.0, d_sq)  # ‖d‖² - 2 x Dᵀ (x (-2 D) is exact; oneDNN where faster, dlsr_torch._linalg)
     z = z.add_(x_sq).clamp_min_(0.0).sqrt_()
     mu = z.mean(dim=1, keepdim=True)
     return torch.sub(mu, z, out=z).clamp_min_(0.0)

@@ -12,6 +12,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from dlsr_torch._linalg import linear
 from dlsr_torch.coding._checks import check_codes_input
 from dlsr_torch.errors import ConfigError
 
@@ -42,7 +43,7 @@ def soft_threshold(x: torch.Tensor, dictionary: torch.Tensor, tau: float) -> tor
     check_codes_input(x, dictionary)
     tau = _check_tau(tau)
     # softshrink is exactly z − clamp(z, −τ, τ) = sign(z) max(|z| − τ, 0) in one pass.
-    return F.softshrink(x @ dictionary.T, tau)
+    return F.softshrink(linear(x, dictionary), tau)  # x Dᵀ (oneDNN where faster, dlsr_torch._linalg)
 
 
 class SoftThreshold(nn.Module):

@@ -38,6 +38,7 @@ from typing import Any, Sequence
 
 import torch
 
+from dlsr_torch._linalg import float32_matmul
 from dlsr_torch.detection.candidates import DEFAULT_ANGLES_DEG, DEFAULT_SIZES, DEFAULT_TOP_K, check_grid_values, image_candidates
 from dlsr_torch.detection.consensus import DEFAULT_TEMPERATURE, check_consensus, rank_with_consensus
 from dlsr_torch.detection.prior import check_learned_sizes, check_size_prior
@@ -191,7 +192,8 @@ class ExactDetector:
         Returns:
             :class:`Detections` with ``min(top_k, M)`` rectangles, best first; ``info`` holds
             ``box``, ``fallback``, ``reason``, ``n_candidates``, ``skipped_sizes`` (the grid's
-            candidates ``learned_sizes`` left out), ``seconds`` and ``detector``.
+            candidates ``learned_sizes`` left out), ``float32_matmul`` (the float32 products' backend,
+            :mod:`dlsr_torch._linalg`), ``seconds`` and ``detector``.
         """
         from dlsr_torch.channels import rgbd_to_channels
         from dlsr_torch.geometry import centre_to_corners
@@ -216,7 +218,7 @@ class ExactDetector:
         seconds = time.perf_counter() - t0
         info = {"detector": "exact", "box": list(region.box), "fallback": region.fallback, "reason": region.reason,
                 "n_candidates": int(rects.shape[0]), "skipped_sizes": n_skipped, "seconds": seconds, "candidate_index": best.tolist(), "shared_crops": shared,
-                "n_codes": n_codes, "gflop": n_codes * self._flops_per_code() / 1e9}
+                "n_codes": n_codes, "gflop": n_codes * self._flops_per_code() / 1e9, "float32_matmul": float32_matmul()}
         if consensus is not None:
             info["consensus"] = consensus
         return Detections(rects=top, corners=centre_to_corners(top.double()), scores=scores[best], n_candidates=int(rects.shape[0]),

@@ -92,6 +92,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from dlsr_torch._linalg import float32_matmul
 from dlsr_torch.detection.candidates import DEFAULT_TOP_K, check_grid_values
 from dlsr_torch.detection.consensus import DEFAULT_TEMPERATURE, check_consensus, rank_with_consensus
 from dlsr_torch.detection.integral import box_any, quadrant_window_sums
@@ -759,7 +760,7 @@ class FastDetector(nn.Module):
             :class:`Detections`, best first; ``info`` holds the search region ``box``, ``gflop``,
             ``n_maps``, ``n_positions``, ``rescored``, ``exact_band`` (whether the band's edge
             patches were coded masked), ``precision`` (of the matmul; the dtype for float64
-            maps), ``max_snap_px``, ``skipped_sizes`` (the grid's
+            maps), ``float32_matmul`` (the float32 products' backend, :mod:`dlsr_torch._linalg`), ``max_snap_px``, ``skipped_sizes`` (the grid's
             candidates ``learned_sizes`` left out).
 
         Raises:
@@ -817,6 +818,7 @@ class FastDetector(nn.Module):
                 "exact_band": self.exact_band and self._matmul_path(),
                 "min_spacing": self.min_spacing,
                 "precision": self.precision if self.dtype == torch.float32 else str(self.dtype).removeprefix("torch."),
+                "float32_matmul": float32_matmul(),
                 "proposals": self.coder_name if self.proposals is not None else None,
                 "max_snap_px": float(snap.max()) if snap.numel() else 0.0,
                 "n_candidates": int(rects.shape[0]),

@@ -53,6 +53,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from dlsr_torch._linalg import float32_matmul, linear
 from dlsr_torch.channels.rgbd import BT601
 from dlsr_torch.coding.natural import Coder
 from dlsr_torch.detection.integral import box_count, box_sum, integral_image
@@ -874,6 +875,20 @@ class QuadrantScoreNet(nn.Module):
             cache[key] = w[kept].contiguous()
         return cache[key]
 
+    def _product(self, rows: torch.Tensor, w: torch.Tensor, bias: torch.Tensor | None, out: torch.Tensor | None) -> torch.Tensor:
+        """``rows @ w (+ bias)`` of float rows: through oneDNN where it is the float32 CPU backend
+        (:mod:`dlsr_torch._linalg`; 2.3x torch's ``addmm`` on an AMD CPU), with ``w``'s transpose
+        cached beside the weights; otherwise ``addmm``/``mm``, into ``out`` when given."""
+        if rows.dtype == torch.float32 and rows.device.type == "cpu" and float32_matmul() == "onednn":
+            cache = self._weight_cache()
+            entry = cache.get(("t", id(w)))
+            if entry is None or entry[0] is not w:  # holding w keeps its id its own
+                entry = cache[("t", id(w))] = (w, w.T.contiguous())
+            return linear(rows, entry[1], bias)
+        if bias is None:
+            return torch.mm(rows, w, out=out) if out is not None else rows @ w
+        return torch.addmm(bias, rows, w, out=out) if out is not None else torch.addmm(bias, rows, w)
+
     def _folded(self, rows: torch.Tensor, precision: str, turned: bool = False, gray: bool = False,
                 out: torch.Tensor | None = None, kept: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
         """``(x W + b, None)``: ``(n, K [+ P])`` (``turned``: ``(n, 2 (K [+ P]))``, the patch then
@@ -915,17 +930,17 @@ class QuadrantScoreNet(nn.Module):
         if plan is None:
             if terms:
                 return (torch.mm(rows, w, out=out) if out is not None else rows @ w), None
-            return torch.addmm(bias, rows, w, out=out) if out is not None else torch.addmm(bias, rows, w), None
+            return self._product(rows, w, bias, out), None
         # KMT: the triangular norm columns block by block, each from the first entry it
         # reads; the blocks after the first give their part of ||y||^2 per orientation
         w1, b1, blocks = plan
         n, n_or = rows.shape[0], 2 if turned else 1
         flat = out.view(-1) if out is not None else torch.empty(n * w.shape[1], dtype=rows.dtype, device=rows.device)
         first = flat[: n * w1.shape[1]].view(n, w1.shape[1])
-        both = torch.mm(rows, w1, out=first) if terms else torch.addmm(b1, rows, w1, out=first)
+        both = torch.mm(rows, w1, out=first) if terms else self._product(rows, w1, b1, first)
         extra, at = None, n * w1.shape[1]
         for e0, wb in blocks:
-            part = torch.mm(rows[:, e0:], wb, out=flat[at : at + n * wb.shape[1]].view(n, wb.shape[1]))
+            part = self._product(rows[:, e0:], wb, None, flat[at : at + n * wb.shape[1]].view(n, wb.shape[1]))
             at += n * wb.shape[1]
             sq = (part.float() if terms else part).view(n, n_or, -1).square().sum(dim=2)
             extra = sq if extra is None else extra.add_(sq)

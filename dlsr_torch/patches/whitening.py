@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import torch
 
+from dlsr_torch._linalg import linear
 from dlsr_torch._threads import single_threaded
 
 from dlsr_torch.errors import ConfigError, NotFittedError, check_finite, check_float
@@ -89,7 +90,7 @@ def zca_whiten(x: torch.Tensor, mean: torch.Tensor, whitening: torch.Tensor) -> 
     p = x.shape[-1]
     flat = x.reshape(-1, p)
     bias = -(mean @ whitening)
-    return torch.addmm(bias, flat, whitening).reshape(x.shape)
+    return linear(flat, whitening.T, bias).reshape(x.shape)  # addmm, or oneDNN where faster (dlsr_torch._linalg)
 
 
 class ZCAWhitening(FittedModule):

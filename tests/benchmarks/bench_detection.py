@@ -41,6 +41,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
+from dlsr_torch._linalg import FLOAT32_MATMULS, float32_matmul, linear, set_float32_matmul  # noqa: E402
 from dlsr_torch.data import CornellDataset  # noqa: E402
 from dlsr_torch.detection.consensus import score_top1_corners  # noqa: E402
 from dlsr_torch.detection.exact import ExactDetector  # noqa: E402
@@ -57,14 +58,19 @@ from tests.benchmarks._report import markdown_table, section_patch_norm, write_s
 SECTION = "detection: fast vs exact"
 
 
-def matmul_gflops(k: int, p: int = 288, n: int = 8192, repeats: int = 10, dtype: torch.dtype = torch.float32) -> float:
+def matmul_gflops(k: int, p: int = 288, n: int = 8192, repeats: int = 10, dtype: torch.dtype = torch.float32,
+                  backend: bool = True) -> float:
     """GFLOP/s of ``(n, p) @ (p, k)`` in ``dtype``, the shape of the folded conv's work (for
-    bf16x3: ``p = 3 P`` and ``k`` padded to a multiple of 32)."""
+    bf16x3: ``p = 3 P`` and ``k`` padded to a multiple of 32). ``backend``: float32 through
+    :func:`dlsr_torch._linalg.linear`, the detectors' float32 backend (oneDNN or torch's BLAS
+    call); False: ``torch.mm`` itself."""
     a, b = torch.randn(n, p).to(dtype), torch.randn(p, k).to(dtype)
-    a @ b  # warm-up
+    bt = b.T.contiguous()
+    op = (lambda: linear(a, bt)) if backend and dtype == torch.float32 else (lambda: a @ b)
+    op()  # warm-up
     t = time.perf_counter()
     for _ in range(repeats):
-        a @ b
+        op()
     return 2.0 * n * p * k * repeats / (time.perf_counter() - t) / 1e9
 
 
@@ -99,6 +105,8 @@ def main() -> None:
                     help="also run the exact detector's per-candidate path (ExactDetector(share_crops=False), each candidate "
                          "cropped and scored alone) on the exact images: its time, and whether its top-5 equal the shared path's")
     ap.add_argument("--dry-run", action="store_true", help="print the section instead of writing it")
+    ap.add_argument("--float32-matmul", default=None, choices=FLOAT32_MATMULS,
+                    help="both detectors' float32 CPU product (dlsr_torch._linalg; default: $DLSR_FLOAT32_MATMUL or auto)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--rescore", type=int, default=100, help="rescore_top of the fast detector's second variant (0: none)")
     ap.add_argument("--no-compile", dest="compile", action="store_false",
@@ -126,6 +134,8 @@ def main() -> None:
                          "(learned_sizes=True, an approximation of the paper's grid); the section gets ', learned sizes'")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    if args.float32_matmul is not None:
+        set_float32_matmul(args.float32_matmul)
     warnings.simplefilter("ignore")
 
     ds = CornellDataset(args.root)
@@ -158,9 +168,11 @@ def main() -> None:
           f"{n_train - n_labelled} random non-grasps, then mined ones) in {train_s:.1f} s")
     k_out = FastDetector(model).scorer.weight.shape[0]  # K (+ P for KMT) outputs of the folded conv
     gflops = matmul_gflops(k_out)
+    backend = float32_matmul()
+    gflops_mm = matmul_gflops(k_out, backend=False) if backend != "aten" else gflops
     gflops_bf16 = matmul_gflops(k_out + (-k_out % 32), p=3 * 288, dtype=torch.bfloat16)
     gflops_bf16_1 = matmul_gflops(k_out + (-k_out % 32), p=288, dtype=torch.bfloat16)
-    print(f"matmul: {gflops:.1f} GFLOP/s float32, {gflops_bf16:.1f} / {gflops_bf16_1:.1f} GFLOP/s bfloat16 at depth 3P / P "
+    print(f"matmul: {gflops:.1f} GFLOP/s float32 ({backend}; torch.mm {gflops_mm:.1f}), {gflops_bf16:.1f} / {gflops_bf16_1:.1f} GFLOP/s bfloat16 at depth 3P / P "
           f"({args.threads} threads)")
 
     cons = {"consensus": args.consensus} if args.consensus else {}
@@ -268,7 +280,8 @@ def main() -> None:
            f"{len(grid['sizes']) ** 2} (w, h) pairs that some training grasp of the fold has" if args.learned_sizes else ""),
         "- ranking: SVM score" + (f" + {args.size_prior:g} x the (w, h) log prior of the training grasps" if args.size_prior else " alone")
         + f"; top-1 by {top1}",
-        f"- matmul throughput: float32 (8192, 288) @ (288, {k_out}): **{gflops:.1f} GFLOP/s**; bfloat16 "
+        f"- matmul throughput: float32 (8192, 288) @ (288, {k_out}): **{gflops:.1f} GFLOP/s** (the detectors' float32 backend, "
+        f"`{backend}`, `dlsr_torch._linalg`" + (f"; torch.mm {gflops_mm:.1f}" if backend != "aten" else "") + "); bfloat16 "
         f"(8192, 864) @ (864, {k_out + (-k_out % 32)}), the bf16x3 shape: **{gflops_bf16:.1f} GFLOP/s**; bfloat16 "
         f"(8192, 288) @ (288, {k_out + (-k_out % 32)}), the bf16 shape: **{gflops_bf16_1:.1f} GFLOP/s**",
         f"- fast detector (precision {fast.precision}, compiled coder {fast.compile}; timed after `warm_up()` and one untimed warm-up detection; "
@@ -354,19 +367,20 @@ def main() -> None:
         "the (w, h) pairs with the same max(w, h) and across overlapping windows.\n"
     )
     name = section_name(args, combination_label(cfg.learner, cfg.coder), n_exact, fast.precision,
-                        None if fast_other is None else fast_other.precision)
+                        None if fast_other is None else fast_other.precision, backend)
     write_section(name, body, dry_run=args.quick or args.dry_run)
 
 
 def section_name(args: argparse.Namespace, combination: str, n_exact: int, precision: str,
-                 other_precision: str | None = None) -> str:
+                 other_precision: str | None = None, float32_backend: str = "aten") -> str:
     """The BENCHMARKS.md section a run writes: one per kind of run, so that a run never replaces
     the numbers of a run that measured something else.
 
     A run without the exact detector has no ratio (its own section, so the last ratio stays); a
     combination other than NKM-N, a fold other than image-wise fold 0, a matmul path other than
-    bf16x3 (float32 on a CPU without AMX), a patch norm, learned sizes, a second precision and the
-    per-candidate exact reference each add to the name.
+    bf16x3 (float32 on a CPU without AMX), float32 products through oneDNN
+    (:mod:`dlsr_torch._linalg`: both detectors' speeds change), a patch norm, learned sizes, a
+    second precision and the per-candidate exact reference each add to the name.
     """
     name = SECTION if n_exact else "detection: fast detector alone"
     if args.config != "nkm_n":
@@ -375,6 +389,8 @@ def section_name(args: argparse.Namespace, combination: str, n_exact: int, preci
         name += f", {args.split}-wise fold {args.fold}"
     if precision != "bf16x3":
         name += f", {precision} matmul"
+    if float32_backend == "onednn":
+        name += ", oneDNN float32"
     name += patch_norm_suffix(args.patch_norm)
     if args.learned_sizes:
         name += ", learned sizes"

@@ -486,3 +486,37 @@ def test_rescoring_every_candidate_gives_the_exact_detectors_detections(tiny_mod
     # without it the fast detector's scores are its maps' (snapped centres, band edges unmasked)
     alone = FastDetector(tiny_model, top_k=5, compile=False, consensus=0, size_prior=None, **COARSE).detect(sample)
     assert float((alone.scores - refs[0].scores).abs().max()) > 1e-3  # refs[0]: no consensus, no prior, as here
+
+
+@pytest.mark.parametrize("coder", [None, "st"])  # None: the tiny model's natural KMT
+def test_float32_matmul_backends_give_the_same_detections(tiny_model, image, coder):
+    from dlsr_torch import _linalg
+
+    if not _linalg.onednn_available():
+        pytest.skip("torch build without oneDNN")
+    model = copy.deepcopy(tiny_model)
+    if coder is not None:
+        model.features.coder = Coder(coder, tau=0.1)
+    sample = image[0]
+    runs, calls, real = {}, [], _linalg._onednn_linear
+
+    def counted(*args):
+        calls.append(args[0].shape[0])
+        return real(*args)
+
+    try:
+        _linalg._onednn_linear = counted
+        for backend in ("aten", "onednn"):
+            _linalg.set_float32_matmul(backend)
+            fast = FastDetector(model, top_k=5, precision="float32", **COARSE).detect(sample)
+            n_fast = len(calls)
+            runs[backend] = fast, ExactDetector(model, top_k=5, **COARSE).detect(sample)
+            assert (n_fast > 0 and len(calls) > n_fast) == (backend == "onednn")  # both detectors took it
+    finally:
+        _linalg._onednn_linear = real
+        _linalg.set_float32_matmul(None)
+    (fa, ea), (fo, eo) = runs["aten"], runs["onednn"]
+    for a, o in ((fa, fo), (ea, eo)):  # the fast and the exact detector: the same top-5, scores to float32 roundoff
+        assert torch.equal(a.rects, o.rects)
+        assert (a.info["float32_matmul"], o.info["float32_matmul"]) == ("aten", "onednn")
+        torch.testing.assert_close(a.scores, o.scores, rtol=1e-4, atol=1e-4)
