@@ -31,6 +31,7 @@ first's, its top-1s, and how far it moves the first's top-5 scores), in a sectio
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 import time
 import warnings
@@ -107,6 +108,9 @@ def main() -> None:
     ap.add_argument("--dry-run", action="store_true", help="print the section instead of writing it")
     ap.add_argument("--float32-matmul", default=None, choices=FLOAT32_MATMULS,
                     help="both detectors' float32 CPU product (dlsr_torch._linalg; default: $DLSR_FLOAT32_MATMUL or auto)")
+    ap.add_argument("--also-float32-matmul", default=None, choices=[b for b in FLOAT32_MATMULS if b != "auto"],
+                    help="also time the fast detector (and the exact one on its images) with this float32 backend, "
+                         "on the same images, right after the main backend's detection")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--rescore", type=int, default=100, help="rescore_top of the fast detector's second variant (0: none)")
     ap.add_argument("--no-compile", dest="compile", action="store_false",
@@ -200,6 +204,12 @@ def main() -> None:
         if det is not None:
             det.warm_up()
             det.detect(ds[test_ids[0]])
+    main_backend, alt = float32_matmul(), {"s": [], "same": [], "diff": [], "exact_s": [], "exact_same": []}
+    if args.also_float32_matmul == main_backend:
+        ap.error(f"--also-float32-matmul {args.also_float32_matmul} is the main backend")
+    if args.also_float32_matmul:
+        with _backend(args.also_float32_matmul):
+            fast.detect(ds[test_ids[0]])  # its own kernel plans
     builds_before = _compile_builds()
     rows, fast_s, fast_gf, fast_ok, fast_ok_score = [], [], [], [], []
     exact_s, exact_ok, exact_ok_score, agree, agree_score, agree_r, rescored_s, rescored_ok = [], [], [], [], [], [], [], []
@@ -213,6 +223,14 @@ def main() -> None:
         fast_ok_score.append(detection_success(score_top1_corners(det)[None], s.positives))
         print(f"fast  {s.image_id}: {det.seconds:.2f} s, {det.n_candidates} candidates, {det.info['n_maps']} maps, "
               f"{det.info['n_positions']} positions, {det.info['gflop']:.1f} GFLOP, top-1 correct {fast_ok[-1]}", flush=True)
+        if args.also_float32_matmul:
+            with _backend(args.also_float32_matmul):
+                det_m = fast.detect(s)
+            alt["s"].append(det_m.seconds)
+            alt["same"].append(bool(torch.equal(det_m.rects, det.rects)))
+            if alt["same"][-1]:
+                alt["diff"].append(float((det_m.scores - det.scores).abs().max()))
+            print(f"fast ({args.also_float32_matmul}) {s.image_id}: {det_m.seconds:.2f} s, same top-5 {alt['same'][-1]}", flush=True)
         if fast_other is not None:
             det_o = _detect_variant(fast_other, s, det, other)
             # the first detector's top-k rescored by the other: how far the precision moves a score
@@ -252,6 +270,12 @@ def main() -> None:
             print(f"exact {s.image_id}: {ref.seconds:.1f} s ({ref.seconds / det.seconds:.0f}x the fast one), top-1 agree {agree[-1]} "
                   f"(by score alone {agree_score[-1]}), exact top-1 correct {exact_ok[-1]}", flush=True)
             row[5:10] = [f"{ref.seconds:.1f}", f"{ref.seconds / det.seconds:.0f}x", agree[-1], fast_ok[-1], exact_ok[-1]]
+            if args.also_float32_matmul:
+                with _backend(args.also_float32_matmul):
+                    ref_m = exact.detect(s)
+                alt["exact_s"].append(ref_m.seconds)
+                alt["exact_same"].append(bool(torch.equal(ref_m.rects, ref.rects)))
+                print(f"exact ({args.also_float32_matmul}) {s.image_id}: {ref_m.seconds:.1f} s, same top-5 {alt['exact_same'][-1]}", flush=True)
             if exact_ref is not None:
                 alone = exact_ref.detect(s)
                 ref_s.append(alone.seconds)
@@ -299,6 +323,17 @@ def main() -> None:
             f"its scores of the {fast.precision} detector's top-5 within {max(other_diff):.1e} of them"
             + (f"; top-1 agreement with the exact detector {_pct(other['agree'])}, "
                f"{sum(exact_s) / sum(other['s'][j] for j in exact_js):.0f}x faster than it on its images" if other['agree'] else "")
+        )
+    if alt["s"]:
+        b = args.also_float32_matmul
+        summary.append(
+            f"- float32 products through `{b}` instead of `{main_backend}` (`--also-float32-matmul {b}`, same detectors, same images, "
+            f"each right after the main detection): fast **{sum(alt['s']) / len(alt['s']):.2f} s per image** "
+            f"({sum(alt['s']) / sum(fast_s):.2f}x the `{main_backend}` time), the same top-5 rectangles on {_pct(alt['same'])}"
+            + (f", scores within {max(alt['diff']):.1e}" if alt["diff"] else "")
+            + (f"; exact {sum(alt['exact_s']) / len(alt['exact_s']):.1f} s per image ({sum(alt['exact_s']) / sum(exact_s):.2f}x), the same top-5 "
+               f"on {_pct(alt['exact_same'])}; fast vs exact with `{b}` both: "
+               f"{sum(alt['exact_s']) / sum(alt['s'][j] for j in exact_js):.0f}x" if alt["exact_s"] else "")
         )
     if coarse['s']:
         summary.append(
@@ -399,6 +434,17 @@ def section_name(args: argparse.Namespace, combination: str, n_exact: int, preci
     if args.exact_reference and n_exact:
         name += ", with the per-candidate exact detector"
     return name
+
+
+@contextlib.contextmanager
+def _backend(name: str):
+    """Both detectors' float32 products through ``name`` for a while (dlsr_torch._linalg)."""
+    before = float32_matmul()
+    set_float32_matmul(name)
+    try:
+        yield
+    finally:
+        set_float32_matmul(before)
 
 
 def _record() -> dict[str, list]:
