@@ -26,6 +26,7 @@ from typing import Callable
 import torch
 from torch import nn
 
+from dlsr_torch._linalg import linear
 from dlsr_torch.coding._checks import check_codes_input, check_n_nonzero_coefs
 from dlsr_torch.coding.omp import _check_chunk_size, _check_tol, _omp_kernel, _warn_dependent
 from dlsr_torch.errors import ConfigError
@@ -98,7 +99,7 @@ def masked_omp(
         xs = torch.where(mask[sl], x[sl], torch.zeros((), dtype=x.dtype, device=x.device))
         norms_sq = xs.square().sum(dim=1) if tol is not None else None
         index, coef, dep, _ = _omp_kernel(
-            xs @ dictionary.T,
+            linear(xs, dictionary),
             _masked_gram_rows(dictionary, mask_f),
             n_nonzero_coefs,
             norms_sq=norms_sq,

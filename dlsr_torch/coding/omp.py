@@ -31,6 +31,7 @@ from typing import Callable
 import torch
 from torch import nn
 
+from dlsr_torch._linalg import linear
 from dlsr_torch.coding._checks import check_codes_input, check_gram_input, check_n_nonzero_coefs
 from dlsr_torch.errors import ConfigError, NumericalWarning
 
@@ -362,7 +363,7 @@ def omp(
         xs = x[start : start + chunk]
         norms_sq = xs.square().sum(dim=1) if tol is not None else None
         index, coef, dep, _ = _omp_kernel(
-            xs @ dictionary.T, _gram_rows(gram), n_nonzero_coefs, norms_sq=norms_sq,
+            linear(xs, dictionary), _gram_rows(gram), n_nonzero_coefs, norms_sq=norms_sq,
             tol=tol,
             buffer=buffer,
             proj_sq=gram.diagonal().expand(xs.shape[0], -1).clone() if ormp else None,
