@@ -16,6 +16,7 @@ CUDA, gradients) is ``F.linear``.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import time
 
@@ -24,7 +25,7 @@ import torch.nn.functional as F
 
 from dlsr_torch.errors import ConfigError
 
-__all__ = ["FLOAT32_MATMULS", "float32_matmul", "linear", "onednn_available", "set_float32_matmul"]
+__all__ = ["FLOAT32_MATMULS", "float32_matmul", "linear", "onednn_available", "set_float32_matmul", "using_float32_matmul"]
 
 #: the float32 CPU product's backends: ``"auto"`` times the other two once (per thread count)
 FLOAT32_MATMULS = ("auto", "aten", "onednn")
@@ -50,6 +51,18 @@ def set_float32_matmul(backend: str | None) -> None:
     if backend is not None:
         _check(backend, "set_float32_matmul")
     _STATE["setting"] = backend
+
+
+@contextlib.contextmanager
+def using_float32_matmul(backend: str):
+    """Context in which float32 CPU products take ``backend`` (as :func:`set_float32_matmul`);
+    the previous setting (a name, or None: ``$DLSR_FLOAT32_MATMUL`` / ``"auto"``) comes back after."""
+    previous = _STATE["setting"]
+    set_float32_matmul(backend)
+    try:
+        yield
+    finally:
+        _STATE["setting"] = previous
 
 
 def _check(backend: str, where: str) -> str:

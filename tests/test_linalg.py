@@ -93,3 +93,21 @@ def test_backend_names_are_checked(monkeypatch):
 @needs_onednn
 def test_speedup_measures_both():
     assert _linalg._speedup(n=256, p=32, k=64, repeats=1) > 0
+
+
+def test_using_float32_matmul_restores_the_previous_setting():
+    from dlsr_torch._linalg import using_float32_matmul
+
+    set_float32_matmul(None)
+    with using_float32_matmul("aten"):
+        assert float32_matmul() == "aten"
+    assert _linalg._STATE["setting"] is None  # back to $DLSR_FLOAT32_MATMUL / auto, not a fixed name
+    set_float32_matmul("aten")
+    with pytest.raises(RuntimeError, match="inside"):
+        with using_float32_matmul("auto"):
+            raise RuntimeError("inside")
+    assert _linalg._STATE["setting"] == "aten"
+    with pytest.raises(ConfigError, match="one of"):
+        with using_float32_matmul("mkl"):
+            pass
+    assert _linalg._STATE["setting"] == "aten"

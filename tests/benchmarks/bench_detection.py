@@ -31,7 +31,6 @@ first's, its top-1s, and how far it moves the first's top-5 scores), in a sectio
 from __future__ import annotations
 
 import argparse
-import contextlib
 import sys
 import time
 import warnings
@@ -42,7 +41,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
-from dlsr_torch._linalg import FLOAT32_MATMULS, float32_matmul, linear, set_float32_matmul  # noqa: E402
+from dlsr_torch._linalg import FLOAT32_MATMULS, float32_matmul, linear, set_float32_matmul, using_float32_matmul  # noqa: E402
 from dlsr_torch.data import CornellDataset  # noqa: E402
 from dlsr_torch.detection.consensus import score_top1_corners  # noqa: E402
 from dlsr_torch.detection.exact import ExactDetector  # noqa: E402
@@ -204,11 +203,11 @@ def main() -> None:
         if det is not None:
             det.warm_up()
             det.detect(ds[test_ids[0]])
-    main_backend, alt = float32_matmul(), {"s": [], "same": [], "diff": [], "exact_s": [], "exact_same": []}
+    main_backend, alt = backend, {"s": [], "same": [], "diff": [], "exact_s": [], "exact_same": []}  # resolved above
     if args.also_float32_matmul == main_backend:
         ap.error(f"--also-float32-matmul {args.also_float32_matmul} is the main backend")
     if args.also_float32_matmul:
-        with _backend(args.also_float32_matmul):
+        with using_float32_matmul(args.also_float32_matmul):
             fast.detect(ds[test_ids[0]])  # its own kernel plans
     builds_before = _compile_builds()
     rows, fast_s, fast_gf, fast_ok, fast_ok_score = [], [], [], [], []
@@ -224,7 +223,7 @@ def main() -> None:
         print(f"fast  {s.image_id}: {det.seconds:.2f} s, {det.n_candidates} candidates, {det.info['n_maps']} maps, "
               f"{det.info['n_positions']} positions, {det.info['gflop']:.1f} GFLOP, top-1 correct {fast_ok[-1]}", flush=True)
         if args.also_float32_matmul:
-            with _backend(args.also_float32_matmul):
+            with using_float32_matmul(args.also_float32_matmul):
                 det_m = fast.detect(s)
             alt["s"].append(det_m.seconds)
             alt["same"].append(bool(torch.equal(det_m.rects, det.rects)))
@@ -271,7 +270,7 @@ def main() -> None:
                   f"(by score alone {agree_score[-1]}), exact top-1 correct {exact_ok[-1]}", flush=True)
             row[5:10] = [f"{ref.seconds:.1f}", f"{ref.seconds / det.seconds:.0f}x", agree[-1], fast_ok[-1], exact_ok[-1]]
             if args.also_float32_matmul:
-                with _backend(args.also_float32_matmul):
+                with using_float32_matmul(args.also_float32_matmul):
                     ref_m = exact.detect(s)
                 alt["exact_s"].append(ref_m.seconds)
                 alt["exact_same"].append(bool(torch.equal(ref_m.rects, ref.rects)))
@@ -434,17 +433,6 @@ def section_name(args: argparse.Namespace, combination: str, n_exact: int, preci
     if args.exact_reference and n_exact:
         name += ", with the per-candidate exact detector"
     return name
-
-
-@contextlib.contextmanager
-def _backend(name: str):
-    """Both detectors' float32 products through ``name`` for a while (dlsr_torch._linalg)."""
-    before = float32_matmul()
-    set_float32_matmul(name)
-    try:
-        yield
-    finally:
-        set_float32_matmul(before)
 
 
 def _record() -> dict[str, list]:

@@ -507,14 +507,13 @@ def test_float32_matmul_backends_give_the_same_detections(tiny_model, image, cod
     try:
         _linalg._onednn_linear = counted
         for backend in ("aten", "onednn"):
-            _linalg.set_float32_matmul(backend)
-            fast = FastDetector(model, top_k=5, precision="float32", **COARSE).detect(sample)
-            n_fast = len(calls)
-            runs[backend] = fast, ExactDetector(model, top_k=5, **COARSE).detect(sample)
+            with _linalg.using_float32_matmul(backend):
+                fast = FastDetector(model, top_k=5, precision="float32", **COARSE).detect(sample)
+                n_fast = len(calls)
+                runs[backend] = fast, ExactDetector(model, top_k=5, **COARSE).detect(sample)
             assert (n_fast > 0 and len(calls) > n_fast) == (backend == "onednn")  # both detectors took it
     finally:
         _linalg._onednn_linear = real
-        _linalg.set_float32_matmul(None)
     (fa, ea), (fo, eo) = runs["aten"], runs["onednn"]
     for a, o in ((fa, fo), (ea, eo)):  # the fast and the exact detector: the same top-5, scores to float32 roundoff
         assert torch.equal(a.rects, o.rects)
