@@ -253,7 +253,10 @@ class FastDetector(nn.Module):
             search region. 0 (default): every position.
         compile: run the ST / KMT steps after each matmul through ``torch.compile``
             (:func:`~dlsr_torch.detection.scorer.compiled_coder_scores`: 10-15 % off a Cornell
-            detection on 2 CPU threads, scores equal to float32 rounding; the first detection
+            detection on 2 CPU threads, scores equal to float32 rounding), and OMP's kernel
+            (:func:`~dlsr_torch.detection.scorer.compiled_omp_scores`: its steps fused, an ODL-0-N
+            detection in about half the time: 2.9-3.2 against 5.7-6.1 s per Cornell image, 2
+            threads, 2026-12-24); the first detection
             compiles: about 8 s with a cold cache, 1-2 s from inductor's disk cache); falls
             back to eager with a warning when compiling fails. None (default): on for CPU
             models when the environment sets ``DLSR_COMPILE=1``, else off (for a few images

@@ -371,6 +371,33 @@ def compiled_coder_scores():
     return _compiled("fn", _coder_scores_functional)
 
 
+#: rows per OMP kernel call on the matmul path. The kernel keeps γ rows ``V`` of ``(rows, K)``
+#: beside the correlations; 1024 rows keep them in cache: a detector chunk's 8192 rows (4096
+#: positions, two orientations) in one call took about twice the time per row (2026-12-24,
+#: 2 threads, K = 300, γ = 5)
+_OMP_ROWS = 1024
+
+
+def _omp_quadrant_scores(corr: torch.Tensor, gram: torch.Tensor, quad_pos: torch.Tensor, quad_neg: torch.Tensor, gamma: int,
+                         buffer: torch.Tensor | None = None) -> torch.Tensor:
+    """OMP's quadrant scores ``(n, 4)`` from correlations ``corr`` ``(n, K)`` and the Gram
+    ``(K, K)``: the γ chosen atoms' quadrant weights, gathered, so no dense ``(n, K)`` codes. A
+    sample's atoms are distinct, and the coefficients of steps after it stopped are 0, so this
+    equals ``split(codes) @ [quad_pos; quad_neg]``. With ``buffer`` ``(γ, >= n, K)`` the kernel's
+    fast path writes into it (eager); without, the export form (every step run, no
+    data-dependent branch: what ``torch.compile`` traces whole, :func:`compiled_omp_scores`)."""
+    from dlsr_torch.coding.omp import _gram_rows, _omp_kernel
+
+    index, coef, _, _ = _omp_kernel(corr, _gram_rows(gram), gamma, early_exit=buffer is not None, buffer=buffer)
+    return (coef.clamp_min(0.0)[:, :, None] * quad_pos[index]).sum(1) + ((-coef).clamp_min(0.0)[:, :, None] * quad_neg[index]).sum(1)
+
+
+def compiled_omp_scores():
+    """:func:`_omp_quadrant_scores` (its export form) through ``torch.compile`` (dynamic shapes;
+    one graph per γ), built on first use; None once compiling has failed."""
+    return _compiled("omp", _omp_quadrant_scores)
+
+
 def _patch_offsets(p: int, width: int, device: torch.device) -> torch.Tensor:
     """``(p²,)`` flat offsets, row-major, of a ``p x p`` patch's samples in a map ``width`` wide."""
     return (torch.arange(p, device=device)[:, None] * width + torch.arange(p, device=device)[None, :]).reshape(-1)
@@ -977,14 +1004,41 @@ class QuadrantScoreNet(nn.Module):
                 except Exception as err:  # noqa: BLE001 - no working compiler: warn once, then eager
                     _compile_failed(err)
             return _coder_scores(both, bias, quad_pos, quad_neg, name, k, float(self.coder.tau), extra)
-        corr = _biased_block(both, bias, 0, k)
-        from dlsr_torch.coding.omp import _gram_rows, _omp_kernel
+        return self._omp_scores(_biased_block(both, bias, 0, k), quad_pos, quad_neg, compiled)
 
-        # the γ chosen atoms' quadrant weights, gathered: no dense (n, K) codes. A sample's atoms
-        # are distinct, and the coefficients of steps after it stopped are 0, so this equals
-        # split(codes) @ weights
-        index, coef, _, _ = _omp_kernel(corr, _gram_rows(self.gram), self.coder.n_nonzero_coefs)
-        return (coef.clamp_min(0.0)[:, :, None] * quad_pos[index]).sum(1) + ((-coef).clamp_min(0.0)[:, :, None] * quad_neg[index]).sum(1)
+    def _omp_scores(self, corr: torch.Tensor, quad_pos: torch.Tensor, quad_neg: torch.Tensor, compiled: bool) -> torch.Tensor:
+        """OMP scores ``(n, 4)`` of correlations ``corr`` ``(n, K)``, :data:`_OMP_ROWS` rows per
+        kernel call (:func:`_omp_quadrant_scores`; compiled with ``compiled``), into one buffer of
+        the kernel's rows ``V`` reused across calls in eager mode."""
+        n, gamma = corr.shape[0], self.coder.n_nonzero_coefs
+        out = torch.empty(n, quad_pos.shape[1], dtype=corr.dtype, device=corr.device)
+        fn = compiled_omp_scores() if compiled else None
+        buffer = None
+        for lo in range(0, n, _OMP_ROWS):
+            block = corr[lo : lo + _OMP_ROWS]
+            m = block.shape[0]
+            if fn is not None:
+                if m < _MIN_COMPILED_ROWS:  # sizes 0 and 1 would build kernels of their own
+                    block = torch.cat([block, block[:1].expand(_MIN_COMPILED_ROWS - m, -1)])
+                try:
+                    out[lo : lo + m] = fn(block, self.gram, quad_pos, quad_neg, gamma)[:m]
+                    continue
+                except Exception as err:  # noqa: BLE001 - no working compiler: warn once, then eager
+                    _compile_failed(err)
+                    fn = None
+            if buffer is None:
+                buffer = self._omp_buffer(gamma, corr)
+            out[lo : lo + m] = _omp_quadrant_scores(block[:m], self.gram, quad_pos, quad_neg, gamma, buffer)
+        return out
+
+    def _omp_buffer(self, gamma: int, like: torch.Tensor) -> torch.Tensor:
+        """The eager OMP kernel's scratch ``(γ, _OMP_ROWS, K)``, kept across calls (a fresh one
+        per chunk is paged in each time)."""
+        shape = (gamma, _OMP_ROWS, like.shape[1])
+        buf = self.__dict__.get("_omp_scratch")
+        if buf is None or buf.shape != shape or buf.dtype != like.dtype or buf.device != like.device:
+            buf = self.__dict__["_omp_scratch"] = like.new_empty(shape)
+        return buf
 
     def score_positions(
         self,
@@ -1041,9 +1095,9 @@ class QuadrantScoreNet(nn.Module):
             rows, cols: ``(N,)`` int64 top-left sample of each position, ``0 <= rows <= H - p``,
                 ``0 <= cols <= W - p``.
             precision: see above (``"auto"`` is resolved by the detector).
-            compiled: run the ST / KMT steps after the matmul through ``torch.compile``
-                (:func:`compiled_coder_scores`); falls back to eager with a warning when
-                compiling fails.
+            compiled: run the ST / KMT steps after the matmul (:func:`compiled_coder_scores`),
+                and OMP's kernel (:func:`compiled_omp_scores`), through ``torch.compile``; falls
+                back to eager with a warning when compiling fails.
             turned: also score every patch turned a quarter turn (see above).
             entry_mask: ``(N, p, p)`` bool, the entries of each patch that count; the others
                 are treated as invalid samples (set to ``μ_c``, left out of a ``patch_norm``'s

@@ -9,6 +9,7 @@ import torch.nn.functional as F
 
 from dlsr_torch.coding import kmeans_triangle
 from dlsr_torch.coding.natural import Coder
+from dlsr_torch.detection import scorer as scorer_module
 from dlsr_torch.detection.fast import FastDetector
 from dlsr_torch.detection.folding import svm_quadrant_weights
 from dlsr_torch.detection.scorer import EXPORTABLE_CODERS, QuadrantScoreNet, kmeans_triangle_maps, quadrant_scores
@@ -371,10 +372,13 @@ def test_bf16x3_beats_bf16_on_real_cornell_filters(cornell_root):
     assert window_error("float32") < 1e-5
 
 
-@pytest.mark.parametrize("coder", [None, "st"])  # None: natural KMT
-def test_compiled_coder_equals_eager(tiny_model, coder):
-    """``compiled=True`` (torch.compile of the ST / KMT steps) gives the eager scores to float32
-    rounding, in float32 and bf16x3, for chunk sizes that differ (dynamic shapes)."""
+@pytest.mark.parametrize("coder", [None, "st", "omp"])  # None: natural KMT
+def test_compiled_coder_equals_eager(tiny_model, coder, monkeypatch):
+    """``compiled=True`` (torch.compile of the ST / KMT steps, of OMP's kernel) gives the eager
+    scores to float32 rounding, in float32 and bf16x3, for chunk sizes that differ (dynamic
+    shapes; OMP also in blocks of 255 rows, so that a chunk padded to 256 rows leaves a last
+    block of 1, padded for the compiled kernel)."""
+    monkeypatch.setattr(scorer_module, "_OMP_ROWS", 255)
     from dlsr_torch.detection import scorer
 
     if "failed" in scorer._COMPILE_STATE:
@@ -399,8 +403,27 @@ def test_compiled_coder_equals_eager(tiny_model, coder):
         err_compiled = (got.double() - ref).abs().max().item()
         # (bounds of the eager paths' own test above: bf16x3's output rounding on random samples)
         bound = {"float32": 1e-3, "bf16x3": 1e-2}[precision]
-        assert err_compiled < bound * scale and err_compiled < 3 * err_eager + 1e-6 * scale, (precision, err_compiled, err_eager)
+        if coder != "omp" or precision == "float32":
+            # (in bf16x3 OMP's atom choice flips on some patches, eager or compiled alike)
+            assert err_compiled < bound * scale and err_compiled < 3 * err_eager + 1e-6 * scale, (precision, err_compiled, err_eager)
         assert (got - eager).abs().max().item() < 5e-4 * scale
+
+
+def test_omp_runs_in_blocks_of_rows_with_the_same_scores(tiny_model, monkeypatch):
+    """The matmul path's OMP codes a chunk's rows in blocks of ``_OMP_ROWS`` (cache-sized), into
+    one scratch buffer kept across calls: each row is coded on its own, so any block size gives
+    the same scores, bit for bit."""
+    net = QuadrantScoreNet.from_recognizer(_variant(tiny_model, "omp"), torch.float32)
+    x, valid = _block(tiny_model, height=20, width=23)
+    n = 15 * 18
+    rows, cols = torch.arange(n) // 18, torch.arange(n) % 18
+    whole = net.score_positions(x[:1].float(), valid[:1].float(), rows, cols, chunk=200)
+    for size in (7, 64):
+        monkeypatch.setattr(scorer_module, "_OMP_ROWS", size)
+        for turned in (False, True):
+            got = net.score_positions(x[:1].float(), valid[:1].float(), rows, cols, chunk=200, turned=turned)
+            assert torch.equal(got[:, :4], whole), (size, turned)
+        assert net.__dict__["_omp_scratch"].shape == (net.coder.n_nonzero_coefs, size, net.n_atoms)
 
 
 def test_compile_failure_falls_back_to_eager_with_a_warning(tiny_model, monkeypatch):
