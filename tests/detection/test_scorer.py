@@ -376,7 +376,7 @@ def test_bf16x3_beats_bf16_on_real_cornell_filters(cornell_root):
 def test_compiled_coder_equals_eager(tiny_model, coder, monkeypatch):
     """``compiled=True`` (torch.compile of the ST / KMT steps, of OMP's kernel) gives the eager
     scores to float32 rounding, in float32 and bf16x3, for chunk sizes that differ (dynamic
-    shapes; OMP also in blocks of 255 rows, so that a chunk padded to 256 rows leaves a last
+    shapes; OMP also in blocks of 255 rows, so that a full chunk of 256 positions leaves a last
     block of 1, padded for the compiled kernel)."""
     monkeypatch.setattr(scorer_module, "_OMP_ROWS", 255)
     from dlsr_torch.detection import scorer
@@ -389,10 +389,11 @@ def test_compiled_coder_equals_eager(tiny_model, coder, monkeypatch):
     x32, v32 = x[:1].float(), valid[:1].float()
     n = 19 * 20
     rows, cols = torch.arange(n) // 20, torch.arange(n) % 20
+    chunk = 256 if coder == "omp" else 150  # OMP: the 256th position of a chunk is a block of its own
     for precision in ("float32", "bf16x3"):
-        eager = net.score_positions(x32, v32, rows, cols, precision=precision, chunk=150)
+        eager = net.score_positions(x32, v32, rows, cols, precision=precision, chunk=chunk)
         with torch.no_grad():
-            got = net.score_positions(x32, v32, rows, cols, precision=precision, chunk=150, compiled=True)
+            got = net.score_positions(x32, v32, rows, cols, precision=precision, chunk=chunk, compiled=True)
         assert "failed" not in scorer._COMPILE_STATE, scorer._COMPILE_STATE.get("failed")
         assert got.dtype == torch.float32 and got.shape == (n, 4)
         ref = QuadrantScoreNet.from_recognizer(model, torch.float64).score_positions(x[:1], valid[:1].double(), rows, cols)
