@@ -31,6 +31,7 @@ from typing import Callable
 import torch
 from torch import nn
 
+from dlsr_torch import _compile
 from dlsr_torch._linalg import linear
 from dlsr_torch.coding._checks import check_codes_input, check_gram_input, check_n_nonzero_coefs
 from dlsr_torch.errors import ConfigError, NumericalWarning
@@ -224,6 +225,39 @@ def _gram_rows(gram: torch.Tensor) -> Callable[[torch.Tensor, torch.Tensor | Non
     return rows
 
 
+def _omp_codes(alpha: torch.Tensor, gram: torch.Tensor, n_steps: int, norms_sq: torch.Tensor | None, tol: float | None,
+               proj_sq: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(index, coef, n_dependent)`` of :func:`_omp_kernel` with a shared Gram in its export
+    form (every step run, no data-dependent branch): what ``torch.compile`` traces whole."""
+    index, coef, dep, _ = _omp_kernel(alpha, _gram_rows(gram), n_steps, norms_sq=norms_sq, tol=tol, early_exit=False, proj_sq=proj_sq)
+    return index, coef, dep
+
+
+def _chunk_codes(alpha, gram, n_steps, norms_sq, tol, buffer, proj_sq, compiled: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """One chunk's ``(index, coef, n_dependent)``: through the compiled kernel
+    (:func:`_omp_codes`, :func:`dlsr_torch._compile.compiled`) when ``compiled``, else the eager
+    one into ``buffer``. A chunk of fewer than 2 rows runs eagerly (torch.compile specializes
+    sizes 0 and 1), and so does every chunk once compiling has failed (warned once)."""
+    fn = _compile.compiled("omp_codes", _omp_codes) if compiled and alpha.shape[0] >= _compile.MIN_ROWS else None
+    if fn is not None:
+        try:
+            return fn(alpha, gram, n_steps, norms_sq, tol, proj_sq)
+        except Exception as err:  # noqa: BLE001 - no working compiler: warn once, then eager
+            _compile.failed(err, "batched OMP", stacklevel=4)
+            if proj_sq is not None:  # the failed call may have run some steps on it
+                proj_sq = gram.diagonal().expand(alpha.shape[0], -1).clone()
+    index, coef, dep, _ = _omp_kernel(alpha, _gram_rows(gram), n_steps, norms_sq=norms_sq, tol=tol, buffer=buffer, proj_sq=proj_sq)
+    return index, coef, dep
+
+
+def _use_compile(compile: bool | None, device: torch.device) -> bool:
+    if compile is None:
+        return _compile.default_compile(device)
+    if not isinstance(compile, bool):
+        raise ConfigError(f"compile must be True, False or None, got {compile!r}")
+    return compile
+
+
 def _scatter_codes(index: torch.Tensor, coef: torch.Tensor, n_atoms: int) -> torch.Tensor:
     codes = coef.new_zeros(coef.shape[0], n_atoms)
     return codes.scatter_add_(1, index, coef)
@@ -238,6 +272,7 @@ def omp_gram(
     tol: float | None = None,
     chunk_size: int | None = None,
     selection: str = "omp",
+    compile: bool | None = None,
 ) -> torch.Tensor:
     """Batch-OMP from the correlations ``α⁰ = x Dᵀ`` and the Gram matrix ``G = D Dᵀ`` only.
 
@@ -256,13 +291,19 @@ def omp_gram(
             ``argmax |α_k|`` (Pati 1993; scikit-learn's ``orthogonal_mp``). ``"ormp"``: pick the
             atom whose addition lowers the residual most, ``argmax α_k² / ‖P⊥ d_k‖²`` (order
             recursive MP / forward selection, which is what SPAMS's ``spams.omp`` computes).
+        compile: run each chunk through ``torch.compile`` of the kernel (its export form, every
+            step fused; :mod:`dlsr_torch._compile`): the same codes to float rounding, faster
+            (BENCHMARKS.md, "core: sparse coding throughput"), but the first call of a process
+            compiles (seconds). None (default): on for CPU tensors when the environment sets
+            ``DLSR_COMPILE=1``, else off. A failing compile warns once and runs eagerly.
 
     Returns:
         ``(N, K)`` codes, at most γ non-zeros per row, dtype of ``correlations``.
 
     Raises:
         ShapeError, DTypeError, DeviceError: bad tensors (see :func:`check_gram_input`).
-        ConfigError: γ out of range, negative ``tol``, ``tol`` without ``norms_sq``, bad ``chunk_size``.
+        ConfigError: γ out of range, negative ``tol``, ``tol`` without ``norms_sq``, bad ``chunk_size``
+            or ``compile``.
 
     Warns:
         NumericalWarning: with the count of samples that stopped early on a linearly dependent atom.
@@ -274,24 +315,19 @@ def omp_gram(
         raise ConfigError("tol needs norms_sq (the squared norms ‖x‖² of the samples) in omp_gram")
     chunk = _check_chunk_size(chunk_size)
     ormp = _check_selection(selection)
-    return _omp_gram_chunks(correlations, gram, n_nonzero_coefs, norms_sq, tol, chunk, ormp)
+    return _omp_gram_chunks(correlations, gram, n_nonzero_coefs, norms_sq, tol, chunk, ormp, _use_compile(compile, gram.device))
 
 
-def _omp_gram_chunks(correlations, gram, n_nonzero_coefs, norms_sq, tol, chunk, ormp) -> torch.Tensor:
+def _omp_gram_chunks(correlations, gram, n_nonzero_coefs, norms_sq, tol, chunk, ormp, compiled=False) -> torch.Tensor:
     n, k_atoms = correlations.shape
     out = correlations.new_zeros(n, k_atoms)
     buffer = correlations.new_empty(n_nonzero_coefs, min(chunk, n), k_atoms)
     n_dependent = 0
     for start in range(0, n, chunk):
         sl = slice(start, start + chunk)
-        index, coef, dep, _ = _omp_kernel(
-            correlations[sl],
-            _gram_rows(gram),
-            n_nonzero_coefs,
-            norms_sq=None if norms_sq is None else norms_sq[sl],
-            tol=tol,
-            buffer=buffer,
-            proj_sq=gram.diagonal().expand(correlations[sl].shape[0], -1).clone() if ormp else None,
+        index, coef, dep = _chunk_codes(
+            correlations[sl], gram, n_nonzero_coefs, None if norms_sq is None else norms_sq[sl], tol, buffer,
+            gram.diagonal().expand(correlations[sl].shape[0], -1).clone() if ormp else None, compiled,
         )
         out[sl].scatter_add_(1, index, coef)
         n_dependent += int(dep)
@@ -307,6 +343,7 @@ def omp(
     tol: float | None = None,
     chunk_size: int | None = None,
     selection: str = "omp",
+    compile: bool | None = None,
 ) -> torch.Tensor:
     """Orthogonal matching pursuit of every patch against the dictionary (Batch-OMP).
 
@@ -329,6 +366,11 @@ def omp(
             ``argmax |α_k|`` (Pati 1993; scikit-learn's ``orthogonal_mp``). ``"ormp"``: pick the
             atom whose addition lowers the residual most, ``argmax α_k² / ‖P⊥ d_k‖²`` (order
             recursive MP / forward selection, which is what SPAMS's ``spams.omp`` computes).
+        compile: run each chunk through ``torch.compile`` of the kernel (its export form, every
+            step fused; :mod:`dlsr_torch._compile`): the same codes to float rounding, faster
+            (BENCHMARKS.md, "core: sparse coding throughput"), but the first call of a process
+            compiles (seconds). None (default): on for CPU tensors when the environment sets
+            ``DLSR_COMPILE=1``, else off. A failing compile warns once and runs eagerly.
 
     Returns:
         ``(N, K)`` codes with at most γ non-zeros per row, dtype of ``x``.
@@ -337,8 +379,8 @@ def omp(
         ShapeError: ``x`` not ``(N, P)``, ``dictionary`` not ``(K, P)`` with the same ``P``.
         DTypeError: not float32/float64, or mixed dtypes.
         DeviceError: ``x`` and ``dictionary`` on different devices.
-        ConfigError: γ not an int in ``[1, min(K, P)]``, negative ``tol``, bad ``chunk_size``
-            or ``selection``.
+        ConfigError: γ not an int in ``[1, min(K, P)]``, negative ``tol``, bad ``chunk_size``,
+            ``selection`` or ``compile``.
 
     Warns:
         NumericalWarning: with the count of samples that stopped early on a linearly dependent atom.
@@ -354,6 +396,7 @@ def omp(
     _check_tol(tol)
     chunk = _check_chunk_size(chunk_size)
     ormp = _check_selection(selection)
+    compiled = _use_compile(compile, x.device)
     gram = dictionary @ dictionary.T
     n, k_atoms = x.shape[0], dictionary.shape[0]
     out = x.new_zeros(n, k_atoms)
@@ -362,11 +405,9 @@ def omp(
     for start in range(0, n, chunk):
         xs = x[start : start + chunk]
         norms_sq = xs.square().sum(dim=1) if tol is not None else None
-        index, coef, dep, _ = _omp_kernel(
-            linear(xs, dictionary), _gram_rows(gram), n_nonzero_coefs, norms_sq=norms_sq,
-            tol=tol,
-            buffer=buffer,
-            proj_sq=gram.diagonal().expand(xs.shape[0], -1).clone() if ormp else None,
+        index, coef, dep = _chunk_codes(
+            linear(xs, dictionary), gram, n_nonzero_coefs, norms_sq, tol, buffer,
+            gram.diagonal().expand(xs.shape[0], -1).clone() if ormp else None, compiled,
         )
         out[start : start + chunk].scatter_add_(1, index, coef)
         n_dependent += int(dep)

@@ -53,6 +53,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from dlsr_torch import _compile
+from dlsr_torch._compile import COMPILE_MIN_IMAGES, compile_enabled, default_compile  # noqa: F401 - the detectors' switch, from here too
 from dlsr_torch._linalg import float32_matmul, linear
 from dlsr_torch.channels.rgbd import BT601
 from dlsr_torch.coding.natural import Coder
@@ -291,71 +293,15 @@ def _coder_scores_functional(
     return torch.stack([(w * quad_pos[:, q]).sum(dim=1) for q in quads], dim=1)
 
 
-#: the fewest rows a compiled kernel is called with (smaller calls are padded): torch.compile
-#: specializes sizes 0 and 1, so a call with one row would compile a kernel of its own
-_MIN_COMPILED_ROWS = 2
-
-#: set when torch.compile failed here once (no C++ compiler, say): later calls run eager
-_COMPILE_STATE: dict[str, Any] = {}
-
-
-#: runs over at least this many images compile the fast detector's coder by default
-COMPILE_MIN_IMAGES = 8
-
-
-def compile_enabled(n_images: int | None = None) -> bool:
-    """Whether the fast detector compiles its coder by default (``FastDetector(compile=None)``;
-    :func:`default_compile`).
-
-    The environment variable ``DLSR_COMPILE`` decides: ``1`` on, ``0`` off; unset (or ``auto``)
-    on for a run over ``n_images >= COMPILE_MIN_IMAGES`` images (``evaluate_detection``,
-    ``detection_cross_validation`` and the hard-negative mining say how many they will detect
-    on), off for single detections (``n_images`` None). Always off once compiling has failed in
-    this process. The first detection of a process compiles (about 8 s with a cold cache, 1-2 s
-    from inductor's disk cache, more than a few images gain), and a compiled Cornell detection
-    then takes about 0.7x the eager time (2026-12-17, 6 images, 1 thread beside two other jobs:
-    3.28 against 4.70 s)."""
-    import os
-
-    if "failed" in _COMPILE_STATE:
-        return False
-    mode = os.environ.get("DLSR_COMPILE", "").strip().lower() or "auto"
-    if mode == "auto":
-        return n_images is not None and n_images >= COMPILE_MIN_IMAGES
-    return mode == "1"
-
-
-def default_compile(device: torch.device, n_images: int | None = None) -> bool:
-    """:func:`compile_enabled` for a model on ``device``: CPU models only (inductor's CPU
-    kernels are what was measured)."""
-    return torch.device(device).type == "cpu" and compile_enabled(n_images)
+#: the fewest rows a compiled kernel is called with (smaller calls are padded)
+_MIN_COMPILED_ROWS = _compile.MIN_ROWS
 
 
 def _compiled(key: str, fn):
-    """``fn`` through ``torch.compile`` (inductor, dynamic shapes), built on first use and kept
-    in ``_COMPILE_STATE[key]``; None once compiling has failed in this process."""
-    if "failed" in _COMPILE_STATE:
-        return None
-    if key not in _COMPILE_STATE:
-        compiled = torch.compile(fn, dynamic=True)
-
-        def first_call(*args):
-            # inductor's import of cpp_extension logs "No CUDA runtime is found" on CPU-only
-            # machines, which is noise here: quiet that logger for the call that compiles
-            import logging
-
-            log = logging.getLogger("torch.utils.cpp_extension")
-            level = log.level
-            log.setLevel(logging.ERROR)
-            try:
-                out = compiled(*args)
-            finally:
-                log.setLevel(level)
-            _COMPILE_STATE[key] = compiled
-            return out
-
-        _COMPILE_STATE[key] = first_call
-    return _COMPILE_STATE[key]
+    """:func:`dlsr_torch._compile.compiled`: ``fn`` through ``torch.compile``, built on first use;
+    None once compiling has failed in this process (the switch and the fallback are shared with
+    batched OMP, :mod:`dlsr_torch._compile`)."""
+    return _compile.compiled(key, fn)
 
 
 def compiled_coder_scores():
@@ -545,11 +491,7 @@ def _call(key: str, fn, compiled: bool, *args):
 
 
 def _compile_failed(err: Exception) -> None:
-    import warnings
-
-    _COMPILE_STATE["failed"] = repr(err)
-    warnings.warn(f"torch.compile of the fast detector's coder failed ({type(err).__name__}: {err}); "
-                  "running it eagerly from now on (same scores, slower)", RuntimeWarning, stacklevel=3)
+    _compile.failed(err, "the fast detector's coder", stacklevel=3)
 
 
 class QuadrantScoreNet(nn.Module):

@@ -161,13 +161,20 @@ def main() -> None:
         print(rows[-1])
 
     for gamma in (1, 5, 10):
-        omp(x[:256], d, gamma)  # warm-up
-        ours = n / timed(lambda: omp(x, d, gamma), 2)
-        ours_ormp = n / timed(lambda: omp(x, d, gamma, selection="ormp"), 2)
+        omp(x[:256], d, gamma, compile=False)  # warm-up
+        ours = n / timed(lambda: omp(x, d, gamma, compile=False), 2)
+        ours_ormp = n / timed(lambda: omp(x, d, gamma, selection="ormp", compile=False), 2)
+        # compiled kernels (dlsr_torch._compile): built by the warm-up calls, outside the timing
+        omp(x[:256], d, gamma, compile=True)
+        omp(x[:256], d, gamma, selection="ormp", compile=True)
+        ours_c = n / timed(lambda: omp(x, d, gamma, compile=True), 2)
+        ours_ormp_c = n / timed(lambda: omp(x, d, gamma, selection="ormp", compile=True), 2)
         sp = n / timed(lambda: spams.omp(xf, df, L=gamma, numThreads=2)) if spams else None
         sk = sk_rate(algorithm="omp", n_nonzero_coefs=gamma)
         add(f"OMP γ = {gamma}", ours, sp, sk)
         add(f"OMP γ = {gamma}, selection='ormp' (SPAMS's rule)", ours_ormp, sp, None)
+        add(f"OMP γ = {gamma}, compile=True", ours_c, sp, sk)
+        add(f"OMP γ = {gamma}, selection='ormp', compile=True", ours_ormp_c, sp, None)
     for alpha in args.alphas:
         ours = None
         if lasso_lars is not None:
@@ -199,7 +206,10 @@ def main() -> None:
             "Rates in patches/second.",
             markdown_table(["coder", "ours", "SPAMS", "scikit-learn", "ours/SPAMS", "ours/sklearn"], rows),
             "spams.omp selects by the largest residual decrease (ORMP, forward selection), scikit-learn "
-            "and our default by the largest correlation (OMP); `selection='ormp'` computes SPAMS's codes.",
+            "and our default by the largest correlation (OMP); `selection='ormp'` computes SPAMS's codes. "
+            "`compile=True`: each chunk through torch.compile of the kernel (every step fused, "
+            "`dlsr_torch._compile`; built before the timing, the same codes to float32 rounding); "
+            "the other rows are eager (the default unless `DLSR_COMPILE=1`).",
             st_line,
         ]
     )

@@ -144,6 +144,71 @@ def test_module_equals_function():
     torch.testing.assert_close(OMP(4, selection="ormp")(x, d), omp(x, d, 4, selection="ormp"))
 
 
+def _check_compiled_equals_eager(dtype, tol, selection):
+    from dlsr_torch import _compile
+
+    if "failed" in _compile._COMPILE_STATE:
+        pytest.skip(f"torch.compile failed earlier in this process: {_compile._COMPILE_STATE['failed']}")
+    x, d = random_problem(n=41, p=48, k=80, seed=2)
+    xs, ds = x.to(dtype), d.to(dtype)
+    eager = omp(xs, ds, 6, tol=tol, chunk_size=20, selection=selection, compile=False)
+    got = omp(xs, ds, 6, tol=tol, chunk_size=20, selection=selection, compile=True)
+    assert "failed" not in _compile._COMPILE_STATE, _compile._COMPILE_STATE.get("failed")
+    assert got.dtype == dtype and ((got != 0) == (eager != 0)).all()
+    atol = 1e-12 if dtype == torch.float64 else 1e-5
+    torch.testing.assert_close(got, eager, atol=atol, rtol=0)
+    norms = xs.square().sum(1) if tol is not None else None
+    torch.testing.assert_close(omp_gram(xs @ ds.T, ds @ ds.T, 6, norms, tol=tol, selection=selection, compile=True), eager, atol=atol, rtol=0)
+
+
+def test_compiled_equals_eager():
+    """``compile=True`` (torch.compile of the kernel's export form) gives the eager codes: the same
+    atoms, coefficients to float32 rounding, over chunks of 20 rows and a last one of 1 (run
+    eagerly); :func:`omp_gram` as well. One compiled graph: the other variants are slow."""
+    _check_compiled_equals_eager(torch.float32, None, "omp")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("selection", ["omp", "ormp"])
+@pytest.mark.parametrize("tol", [None, 5.0])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_compiled_equals_eager_in_every_variant(dtype, tol, selection):
+    """As above for float64, ``tol`` and ORMP (each its own compiled graph, ~20 s each), and the
+    dependent-atom count."""
+    _check_compiled_equals_eager(dtype, tol, selection)
+    dd = torch.nn.functional.normalize(torch.tensor([[1.0, 0.0, 0.0], [1.0, 1e-9, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64), dim=1)
+    xd = torch.tensor([[0.0, 1.0, 0.0], [0.0, 0.0, 2.0]], dtype=torch.float64)
+    with pytest.warns(NumericalWarning, match="1 of 2 samples"):
+        torch.testing.assert_close(omp(xd, dd, 2, compile=True, selection=selection), omp(xd, dd, 2, selection=selection))
+
+
+def test_compile_default_follows_the_environment_and_failure_falls_back(monkeypatch):
+    """``compile=None`` compiles only where ``DLSR_COMPILE=1`` says so; a compile that fails warns
+    once and gives the eager codes, and later calls stay eager."""
+    from dlsr_torch import _compile
+
+    x, d = random_problem(n=9)
+    eager = omp(x, d, 3, compile=False)
+    calls = []
+
+    def broken(*args):
+        calls.append(1)
+        raise RuntimeError("no C++ compiler")
+
+    monkeypatch.setattr(_compile, "_COMPILE_STATE", {"omp_codes": broken})
+    monkeypatch.delenv("DLSR_COMPILE", raising=False)
+    torch.testing.assert_close(omp(x, d, 3), eager, atol=0, rtol=0)
+    assert not calls  # unset: not compiled
+    monkeypatch.setenv("DLSR_COMPILE", "1")
+    with pytest.warns(RuntimeWarning, match="torch.compile of batched OMP failed .*no C\\+\\+ compiler.*eagerly"):
+        torch.testing.assert_close(omp(x, d, 3, selection="ormp"), omp(x, d, 3, selection="ormp", compile=False), atol=0, rtol=0)
+    assert len(calls) == 1 and "failed" in _compile._COMPILE_STATE
+    torch.testing.assert_close(omp(x, d, 3, compile=True), eager, atol=0, rtol=0)
+    assert len(calls) == 1  # no second try
+    with pytest.raises(ConfigError, match="compile must be"):
+        omp(x, d, 3, compile="yes")
+
+
 def test_float32_agrees_with_float64():
     x, d = random_problem(n=50, p=64, k=100)
     c64 = omp(x, d, 5)

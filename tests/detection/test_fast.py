@@ -7,6 +7,7 @@ import math
 import pytest
 import torch
 
+from dlsr_torch import _compile
 from dlsr_torch.channels import rgbd_to_channels
 from dlsr_torch.coding.natural import Coder
 from dlsr_torch.crops import crop_rectangles
@@ -452,11 +453,11 @@ def test_warm_up_leaves_nothing_to_compile(tiny_normed_model, tiny_dataset, monk
 
     from dlsr_torch.detection import scorer
 
-    monkeypatch.setattr(scorer, "_COMPILE_STATE", {})
+    monkeypatch.setattr(_compile, "_COMPILE_STATE", {})
     det = FastDetector(tiny_normed_model, compile=True, exact_band=True, **COARSE)
     det.warm_up()
-    if "failed" in scorer._COMPILE_STATE:
-        pytest.skip(f"torch.compile failed here: {scorer._COMPILE_STATE['failed']}")
+    if "failed" in _compile._COMPILE_STATE:
+        pytest.skip(f"torch.compile failed here: {_compile._COMPILE_STATE['failed']}")
     before = counters["frames"]["total"]
     for i, step in ((5, 7), (6, 5), (7, 11)):
         s = copy.copy(tiny_dataset[i])

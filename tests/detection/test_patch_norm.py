@@ -9,6 +9,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from dlsr_torch import _compile
 from dlsr_torch.coding.natural import Coder
 from dlsr_torch.crops import crop_rectangles
 from dlsr_torch.detection.fast import FastDetector
@@ -140,8 +141,8 @@ def test_single_conv_exports_are_refused(tiny_normed_model, tmp_path):
 def test_compiled_rows_equal_eager(tiny_normed_model):
     from dlsr_torch.detection import scorer
 
-    if "failed" in scorer._COMPILE_STATE:
-        pytest.skip(f"torch.compile failed earlier in this process: {scorer._COMPILE_STATE['failed']}")
+    if "failed" in _compile._COMPILE_STATE:
+        pytest.skip(f"torch.compile failed earlier in this process: {_compile._COMPILE_STATE['failed']}")
     net = QuadrantScoreNet.from_recognizer(tiny_normed_model, torch.float32)
     x, valid = _block(tiny_normed_model, torch.float32, height=20, width=23)
     x, v = x[:1], valid[:1].float()
@@ -155,7 +156,7 @@ def test_compiled_rows_equal_eager(tiny_normed_model):
     for precision, bound in (("float32", 1e-3), ("bf16x3", 1e-2)):
         eager = net.score_positions(x, v, rows, cols, precision=precision, chunk=64)
         got = net.score_positions(x, v, rows, cols, precision=precision, chunk=64, compiled=True)
-        assert "failed" not in scorer._COMPILE_STATE, scorer._COMPILE_STATE.get("failed")
+        assert "failed" not in _compile._COMPILE_STATE, _compile._COMPILE_STATE.get("failed")
         assert (got.double() - ref).abs().max().item() < bound * scale and (eager.double() - ref).abs().max().item() < bound * scale
         if precision == "float32":
             assert (got - eager).abs().max().item() < 5e-4 * scale

@@ -7,6 +7,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from dlsr_torch import _compile
 from dlsr_torch.coding import kmeans_triangle
 from dlsr_torch.coding.natural import Coder
 from dlsr_torch.detection import scorer as scorer_module
@@ -381,8 +382,8 @@ def test_compiled_coder_equals_eager(tiny_model, coder, monkeypatch):
     monkeypatch.setattr(scorer_module, "_OMP_ROWS", 255)
     from dlsr_torch.detection import scorer
 
-    if "failed" in scorer._COMPILE_STATE:
-        pytest.skip(f"torch.compile failed earlier in this process: {scorer._COMPILE_STATE['failed']}")
+    if "failed" in _compile._COMPILE_STATE:
+        pytest.skip(f"torch.compile failed earlier in this process: {_compile._COMPILE_STATE['failed']}")
     model = _variant(tiny_model, coder)
     net = QuadrantScoreNet.from_recognizer(model, torch.float32)
     x, valid = _block(model, height=24, width=25)
@@ -394,7 +395,7 @@ def test_compiled_coder_equals_eager(tiny_model, coder, monkeypatch):
         eager = net.score_positions(x32, v32, rows, cols, precision=precision, chunk=chunk)
         with torch.no_grad():
             got = net.score_positions(x32, v32, rows, cols, precision=precision, chunk=chunk, compiled=True)
-        assert "failed" not in scorer._COMPILE_STATE, scorer._COMPILE_STATE.get("failed")
+        assert "failed" not in _compile._COMPILE_STATE, _compile._COMPILE_STATE.get("failed")
         assert got.dtype == torch.float32 and got.shape == (n, 4)
         ref = QuadrantScoreNet.from_recognizer(model, torch.float64).score_positions(x[:1], valid[:1].double(), rows, cols)
         scale = ref.abs().max().item()
@@ -433,7 +434,7 @@ def test_compile_failure_falls_back_to_eager_with_a_warning(tiny_model, monkeypa
     def broken(*args):
         raise RuntimeError("no C++ compiler")
 
-    monkeypatch.setattr(scorer, "_COMPILE_STATE", {"fn": broken})
+    monkeypatch.setattr(_compile, "_COMPILE_STATE", {"fn": broken})
     net = QuadrantScoreNet.from_recognizer(_variant(tiny_model), torch.float32)
     x, valid = _block(tiny_model, height=14, width=15)
     rows, cols = torch.arange(9), torch.arange(9)
@@ -445,7 +446,7 @@ def test_compile_failure_falls_back_to_eager_with_a_warning(tiny_model, monkeypa
     # and the detector's default follows: off once compiling has failed, even with DLSR_COMPILE=1
     monkeypatch.setenv("DLSR_COMPILE", "1")
     assert FastDetector(tiny_model).compile is False
-    monkeypatch.setattr(scorer, "_COMPILE_STATE", {})
+    monkeypatch.setattr(_compile, "_COMPILE_STATE", {})
     assert FastDetector(tiny_model).compile is True and FastDetector(tiny_model, compile=False).compile is False
     for unset in ("0", ""):  # off unless DLSR_COMPILE=1
         monkeypatch.setenv("DLSR_COMPILE", unset)
@@ -462,7 +463,7 @@ def test_runs_over_many_images_compile_by_default(tiny_model, tiny_dataset, monk
     from dlsr_torch.detection import scorer
     from dlsr_torch.evaluation import detection as evaluation
 
-    monkeypatch.setattr(scorer, "_COMPILE_STATE", {})
+    monkeypatch.setattr(_compile, "_COMPILE_STATE", {})
     n = scorer.COMPILE_MIN_IMAGES
     for mode in (None, "auto", "AUTO", ""):
         if mode is None:
@@ -475,10 +476,10 @@ def test_runs_over_many_images_compile_by_default(tiny_model, tiny_dataset, monk
     assert not scorer.compile_enabled(10 * n)
     monkeypatch.setenv("DLSR_COMPILE", "1")
     assert scorer.compile_enabled() and scorer.compile_enabled(1)
-    monkeypatch.setattr(scorer, "_COMPILE_STATE", {"failed": "no compiler"})
+    monkeypatch.setattr(_compile, "_COMPILE_STATE", {"failed": "no compiler"})
     assert not scorer.compile_enabled(10 * n)
 
-    monkeypatch.setattr(scorer, "_COMPILE_STATE", {})
+    monkeypatch.setattr(_compile, "_COMPILE_STATE", {})
     monkeypatch.delenv("DLSR_COMPILE")
     seen = []
 

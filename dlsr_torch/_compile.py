@@ -1,0 +1,90 @@
+"""``torch.compile`` of the library's elementwise kernels, with one switch and one fallback.
+
+Used by the fast detector's coders (:mod:`dlsr_torch.detection.scorer`) and by batched OMP
+(:func:`dlsr_torch.coding.omp`): each kernel is compiled once per process (inductor, dynamic
+shapes), on first use; a compile that fails (no C++ compiler, say) warns once and every later
+call in the process runs eagerly, with the same results.
+
+``DLSR_COMPILE`` decides the default: ``1`` on, ``0`` off; unset (or ``auto``) on for runs over
+at least :data:`COMPILE_MIN_IMAGES` images (:func:`compile_enabled`).
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from typing import Any, Callable
+
+import torch
+
+__all__ = ["COMPILE_MIN_IMAGES", "MIN_ROWS", "compile_enabled", "compiled", "default_compile", "failed"]
+
+#: the compiled kernels by key, and ``"failed"`` (the error) once torch.compile failed here
+_COMPILE_STATE: dict[str, Any] = {}
+
+#: runs over at least this many images compile by default
+COMPILE_MIN_IMAGES = 8
+
+#: the fewest rows a compiled kernel is called with (smaller calls are padded): torch.compile
+#: specializes sizes 0 and 1, so a call with one row would compile a kernel of its own
+MIN_ROWS = 2
+
+
+def compile_enabled(n_images: int | None = None) -> bool:
+    """Whether a kernel is compiled by default (``FastDetector(compile=None)``, ``omp(compile=None)``;
+    :func:`default_compile`).
+
+    The environment variable ``DLSR_COMPILE`` decides: ``1`` on, ``0`` off; unset (or ``auto``)
+    on for a run over ``n_images >= COMPILE_MIN_IMAGES`` images (``evaluate_detection``,
+    ``detection_cross_validation`` and the hard-negative mining say how many they will detect
+    on), off otherwise (``n_images`` None: a single detection, a coding call). Always off once
+    compiling has failed in this process. The first call of a process compiles (seconds: about
+    8 s for a detection's kernels with a cold cache, 1-2 s from inductor's disk cache), and a
+    compiled Cornell detection then takes about 0.7x the eager time (2026-12-17, 6 images, 1
+    thread beside two other jobs: 3.28 against 4.70 s)."""
+    if "failed" in _COMPILE_STATE:
+        return False
+    mode = os.environ.get("DLSR_COMPILE", "").strip().lower() or "auto"
+    if mode == "auto":
+        return n_images is not None and n_images >= COMPILE_MIN_IMAGES
+    return mode == "1"
+
+
+def default_compile(device: torch.device, n_images: int | None = None) -> bool:
+    """:func:`compile_enabled` for tensors on ``device``: CPU only (inductor's CPU kernels are
+    what was measured)."""
+    return torch.device(device).type == "cpu" and compile_enabled(n_images)
+
+
+def compiled(key: str, fn: Callable) -> Callable | None:
+    """``fn`` through ``torch.compile`` (inductor, dynamic shapes), built on first use and kept
+    in ``_COMPILE_STATE[key]``; None once compiling has failed in this process."""
+    if "failed" in _COMPILE_STATE:
+        return None
+    if key not in _COMPILE_STATE:
+        built = torch.compile(fn, dynamic=True)
+
+        def first_call(*args):
+            # inductor's import of cpp_extension logs "No CUDA runtime is found" on CPU-only
+            # machines, which is noise here: quiet that logger for the call that compiles
+            import logging
+
+            log = logging.getLogger("torch.utils.cpp_extension")
+            level = log.level
+            log.setLevel(logging.ERROR)
+            try:
+                out = built(*args)
+            finally:
+                log.setLevel(level)
+            _COMPILE_STATE[key] = built
+            return out
+
+        _COMPILE_STATE[key] = first_call
+    return _COMPILE_STATE[key]
+
+
+def failed(err: Exception, what: str, stacklevel: int = 3) -> None:
+    """Record that compiling failed (every later call runs eagerly) and warn once, naming ``what``."""
+    _COMPILE_STATE["failed"] = repr(err)
+    warnings.warn(f"torch.compile of {what} failed ({type(err).__name__}: {err}); "
+                  "running it eagerly from now on (same results, slower)", RuntimeWarning, stacklevel=stacklevel + 1)
