@@ -243,7 +243,7 @@ def _chunk_codes(alpha, gram, n_steps, norms_sq, tol, buffer, proj_sq, compiled:
         try:
             return fn(alpha, gram, n_steps, norms_sq, tol, proj_sq)
         except Exception as err:  # noqa: BLE001 - no working compiler: warn once, then eager
-            _compile.failed(err, "batched OMP", stacklevel=4)
+            _compile.failed(err, "batched OMP", stacklevel=3)  # the warning names omp()'s caller
             if proj_sq is not None:  # the failed call may have run some steps on it
                 proj_sq = gram.diagonal().expand(alpha.shape[0], -1).clone()
     index, coef, dep, _ = _omp_kernel(alpha, _gram_rows(gram), n_steps, norms_sq=norms_sq, tol=tol, buffer=buffer, proj_sq=proj_sq)
