@@ -42,6 +42,24 @@ __all__ = ["omp", "omp_gram", "OMP"]
 DEFAULT_CHUNK_SIZE = 2048
 
 
+def _row_max(score: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``score.max(dim=1)``: each row's largest value and the first index of it, ``(N,)`` each.
+
+    Traced by ``torch.compile`` (not by ``torch.export``), the index is found as the smallest
+    index whose entry equals the row maximum: two plain reductions, which inductor vectorizes
+    along the row, where its ``argmax`` runs element by element (2026-12-24, 2 threads,
+    (4096, 300) float32: 0.36 against 0.76 ms). The same index, as ties resolve to the first;
+    for finite rows only (the callers' inputs are checked finite), so a row without a match
+    (a NaN) is clamped to the last index rather than read out of bounds. Eagerly, and for ONNX,
+    ``max``: the mask and second pass would cost 2.8x there."""
+    if not torch.compiler.is_compiling() or torch.compiler.is_exporting():
+        return score.max(dim=1)
+    top = score.amax(dim=1, keepdim=True)
+    k = score.shape[1]
+    idx = torch.arange(k, device=score.device)
+    return top.squeeze(1), torch.where(score == top, idx, k).amin(dim=1).clamp_max(k - 1)
+
+
 def _omp_kernel(
     alpha: torch.Tensor,
     gram_rows: Callable[[torch.Tensor, torch.Tensor | None], torch.Tensor],
@@ -109,7 +127,7 @@ def _omp_kernel(
     steps_done = 0
     for step in range(n_steps):
         if proj_sq is None:
-            a_abs, k = alpha.abs().max(dim=1)
+            a_abs, k = _row_max(alpha.abs())
             k1 = k.unsqueeze(1)
             alpha_k = alpha.gather(1, k1).squeeze(1)
         else:

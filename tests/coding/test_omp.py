@@ -168,6 +168,30 @@ def test_compiled_equals_eager():
     _check_compiled_equals_eager(torch.float32, None, "omp")
 
 
+
+def test_compiled_row_max_keeps_the_first_of_tied_maxima():
+    """The kernel's atom pick as torch.compile traces it (the smallest index equal to the row's
+    maximum, :func:`dlsr_torch.coding.omp._row_max`) is ``max(dim=1)``'s: the same values and, on
+    exact ties, the first index; a row with a NaN still gives an index inside the row."""
+    from dlsr_torch import _compile
+    from dlsr_torch.coding.omp import _row_max
+
+    if "failed" in _compile._COMPILE_STATE:
+        pytest.skip(f"torch.compile failed earlier in this process: {_compile._COMPILE_STATE['failed']}")
+    score = torch.tensor([[1.0, 3.0, 3.0, 2.0, 0.0], [5.0, 5.0, 5.0, 5.0, 5.0], [0.0, -1.0, 0.0, 4.0, 4.0],
+                          [-2.0, -3.0, -1.0, -1.0, -4.0]])
+    score = torch.cat([score, torch.rand(60, 5)])
+    score[-1, 2:] = score[-1, 1]  # a random row with a tie at its maximum
+    traced = torch.compile(_row_max, dynamic=True)
+    values, index = traced(score)
+    expected = score.max(dim=1)
+    assert index.tolist()[:4] == [1, 0, 3, 2]
+    assert torch.equal(index, expected.indices) and torch.equal(values, expected.values)
+    assert torch.equal(_row_max(score)[1], expected.indices)  # eagerly: max itself
+    with_nan = score[:3].clone()
+    with_nan[0, 2] = float("nan")
+    assert 0 <= int(traced(with_nan)[1][0]) < score.shape[1]
+
 @pytest.mark.slow
 @pytest.mark.parametrize("selection", ["omp", "ormp"])
 @pytest.mark.parametrize("tol", [None, 5.0])
