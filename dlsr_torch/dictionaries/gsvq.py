@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import torch
 
+from dlsr_torch._linalg import linear
 from dlsr_torch.dictionaries.base import Seed, normalize_rows
 from dlsr_torch.dictionaries.kmeans import _AssignUpdateLearner
 
@@ -58,7 +59,7 @@ def gsvq_assign(x: torch.Tensor, dictionary: torch.Tensor) -> tuple[torch.Tensor
     Returns:
         labels ``(N,)`` int64 and gains ``(N,)`` (dtype of x).
     """
-    s = x @ dictionary.T
+    s = linear(x, dictionary)  # x Dᵀ, through oneDNN where faster (dlsr_torch._linalg)
     labels = s.abs().argmax(dim=1)
     return labels, s.gather(1, labels[:, None]).squeeze(1)
 

@@ -2,9 +2,12 @@ import numpy as np
 import pytest
 import torch
 
+from dlsr_torch._linalg import onednn_available, using_float32_matmul
 from dlsr_torch.dictionaries import GainShapeVQ, gsvq_assign
 from dlsr_torch.errors import ConfigError, NotFittedError, NumericalWarning
 from tests.dictionaries._helpers import match_abs_cosine
+
+needs_onednn = pytest.mark.skipif(not onednn_available(), reason="torch build without oneDNN")
 
 
 def _planted(n=2000, p=10, k=6, seed=0, dtype=torch.float64):
@@ -63,3 +66,19 @@ def test_errors():
     assert m.components_.numel() == 0
     with pytest.raises(NotFittedError, match="not fitted"):
         m._check_fitted()
+
+
+@pytest.mark.parametrize("backend", ["aten", pytest.param("onednn", marks=needs_onednn)])
+def test_float32_assignment_on_each_matmul_backend(backend):
+    """The float32 correlations run through ``dlsr_torch._linalg.linear`` (oneDNN where faster):
+    on either backend, float64's atom of largest |correlation| (where the two largest differ by
+    more than float32 rounding) and its signed gain."""
+    x64, d64 = _planted(n=3000, p=40, k=30)
+    s = x64 @ d64.T
+    two = s.abs().topk(2, dim=1).values
+    clear = (two[:, 0] - two[:, 1]) > 1e-4 * two[:, 0]
+    with using_float32_matmul(backend):
+        labels, gains = gsvq_assign(x64.float(), d64.float())
+    assert clear.float().mean() > 0.99
+    assert torch.equal(labels[clear], s.abs().argmax(1)[clear])
+    torch.testing.assert_close(gains[clear].double(), s.gather(1, labels[:, None]).squeeze(1)[clear], rtol=1e-5, atol=1e-4)

@@ -2,9 +2,12 @@ import numpy as np
 import pytest
 import torch
 
+from dlsr_torch._linalg import onednn_available, using_float32_matmul
 from dlsr_torch.dictionaries import NormalizedKMeans, kmeans_assign, kmeans_plusplus
 from dlsr_torch.errors import ConfigError, NotFittedError, NumericalWarning, ShapeError
 from tests.dictionaries._helpers import match_distance, planted_clusters
+
+needs_onednn = pytest.mark.skipif(not onednn_available(), reason="torch build without oneDNN")
 
 
 def test_matches_sklearn_on_planted_clusters():
@@ -130,3 +133,22 @@ def test_one_pass_inertia_sums_and_counts_equal_numpy(dtype):
     ref = np.stack([xn[lab == j].sum(0) for j in range(5)])
     np.testing.assert_allclose(m.sums_.numpy(), ref, rtol=rel, atol=rel * np.abs(ref).max())
     assert m.sums_.dtype == torch.float64
+
+
+@pytest.mark.parametrize("backend", ["aten", pytest.param("onednn", marks=needs_onednn)])
+def test_float32_assignment_on_each_matmul_backend(backend):
+    """The float32 assignment product runs through ``dlsr_torch._linalg.linear`` (oneDNN where it
+    is faster): on either backend, the float64 nearest centres (wherever the two nearest differ
+    by more than float32 rounding) and squared distances, and one Lloyd pass's inertia."""
+    x64, _ = planted_clusters(sep=1.0, n=3000)
+    x, init = x64.float(), x64[:5].float()
+    d = ((x64[:, None] - init.double()[None]) ** 2).sum(-1)
+    two = d.topk(2, dim=1, largest=False).values
+    clear = (two[:, 1] - two[:, 0]) > 1e-4 * two[:, 1]
+    with using_float32_matmul(backend):
+        labels, dist = kmeans_assign(x, init)
+        m = NormalizedKMeans(5, init=init, max_iter=1, batch_size=512).fit(x)
+    assert clear.float().mean() > 0.99
+    assert torch.equal(labels[clear], d.argmin(1)[clear])
+    torch.testing.assert_close(dist.double(), d.min(1).values, rtol=1e-5, atol=1e-4)
+    assert float(m.inertia_) == pytest.approx(float(d.min(1).values.sum()), rel=1e-5)
