@@ -6,8 +6,11 @@ import numpy as np
 import pytest
 import torch
 
+from dlsr_torch._linalg import onednn_available, using_float32_matmul
 from dlsr_torch.coding.lars import LassoLARS, lars_lasso_gram, lasso_lars, lasso_lars_path
 from dlsr_torch.errors import ConfigError, DeviceError, DTypeError, NumericalWarning, ShapeError
+
+needs_onednn = pytest.mark.skipif(not onednn_available(), reason="torch build without oneDNN")
 
 
 def standardized(n: int, p: int, seed: int, dtype=torch.float64) -> torch.Tensor:
@@ -137,10 +140,13 @@ def test_module_equals_function():
     assert "alpha=0.2" in repr(coder) and "max_iter=50" in repr(coder)
 
 
-def test_float32_close_to_float64():
+@pytest.mark.parametrize("backend", ["aten", pytest.param("onednn", marks=needs_onednn)])
+def test_float32_close_to_float64(backend):
+    """On either float32 product backend (the Gram products go through dlsr_torch._linalg)."""
     x, d = standardized(12, 288, 19), unit_dictionary(300, 288, 20)
     w64 = lasso_lars(x, d, 1.5)
-    w32 = lasso_lars(x.float(), d.float(), 1.5)
+    with using_float32_matmul(backend):
+        w32 = lasso_lars(x.float(), d.float(), 1.5)
     assert w32.dtype == torch.float32
     torch.testing.assert_close(w32.double(), w64, atol=2e-4, rtol=0)
 
