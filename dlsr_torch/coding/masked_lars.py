@@ -21,7 +21,6 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from dlsr_torch._linalg import linear
 from dlsr_torch.coding._checks import check_codes_input
 from dlsr_torch.coding.lars import _CHUNK, _check_alpha, _check_alphas, _check_max_iter, _run_chunks, _SharedGram, _warn_counts
 
@@ -31,23 +30,20 @@ __all__ = ["masked_lasso_lars", "masked_lasso_lars_path", "MaskedLassoLARS"]
 class _MaskedGram:
     """Per-sample Gram operator ``G_n = D diag(m_n) Dᵀ`` for ``D (K, P)`` and ``m (n, P)``."""
 
-    def __init__(self, dictionary: torch.Tensor, mask: torch.Tensor, dictionary_t: torch.Tensor | None = None):
+    def __init__(self, dictionary: torch.Tensor, mask: torch.Tensor):
         self.dictionary = dictionary
-        # (P, K): linear(v, dictionary_t) = v D; made once and shared by the subsets
-        self.dictionary_t = dictionary.T.contiguous() if dictionary_t is None else dictionary_t
         self.mask = mask
 
     def subset(self, rows: torch.Tensor) -> "_MaskedGram":
-        return _MaskedGram(self.dictionary, self.mask[rows], self.dictionary_t)
+        return _MaskedGram(self.dictionary, self.mask[rows])
 
     def max_active(self) -> torch.Tensor:
         """``(n,)``: at most a sample's observed entries of atoms can be linearly independent."""
         return self.mask.sum(dim=1)
 
-    def matvec(self, v: torch.Tensor) -> torch.Tensor:
-        """``v G_n`` row by row for ``v (n, K)``; both products through
-        :func:`dlsr_torch._linalg.linear` (oneDNN for float32 where faster)."""
-        return linear(linear(v, self.dictionary_t).mul_(self.mask), self.dictionary)
+    def matvec(self, v: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
+        """``v G_n`` row by row for ``v (n, K)``."""
+        return torch.mm((v @ self.dictionary).mul_(self.mask), self.dictionary.T, out=out)
 
     def column_at(self, j: torch.Tensor, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Entries ``G_n[j_n, idx_n]`` ``(n, cap)`` and the diagonal ``G_n[j_n, j_n]`` ``(n,)``."""

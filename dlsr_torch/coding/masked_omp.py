@@ -39,9 +39,10 @@ def _masked_gram_rows(dictionary: torch.Tensor, mask_f: torch.Tensor) -> Callabl
 
     def rows(k: torch.Tensor, out: torch.Tensor | None) -> torch.Tensor:
         picked = dictionary.index_select(0, k).mul_(mask_f)  # (N, P)
-        if out is None:
-            return picked @ dictionary.T
-        return torch.matmul(picked, dictionary.T, out=out)
+        # through dlsr_torch._linalg (oneDNN for float32 where faster: 2.2x torch's BLAS call on
+        # the AMD host, which pays for the copy into the kernel's buffer)
+        row = linear(picked, dictionary)
+        return row if out is None else out.copy_(row)
 
     return rows
 

@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 import torch
 
-from dlsr_torch._linalg import onednn_available, using_float32_matmul
 from dlsr_torch.coding.lars import lasso_lars
 from dlsr_torch.coding.masked_lars import MaskedLassoLARS, masked_lasso_lars, masked_lasso_lars_path
 from dlsr_torch.errors import ConfigError, DTypeError, ShapeError
@@ -84,13 +83,10 @@ def test_module_equals_function():
     assert "alpha=0.3" in repr(coder)
 
 
-@pytest.mark.parametrize("backend", ["aten", pytest.param("onednn", marks=pytest.mark.skipif(not onednn_available(), reason="no oneDNN"))])
-def test_float32_close_to_float64(backend):
-    """On either float32 product backend (the per-sample Gram products go through dlsr_torch._linalg)."""
+def test_float32_close_to_float64():
     x, d, m = standardized(10, 288, 23), unit_dictionary(300, 288, 24), random_mask(10, 288, 0.8, 25)
     w64 = masked_lasso_lars(x, d, 1.5, m)
-    with using_float32_matmul(backend):
-        w32 = masked_lasso_lars(x.float(), d.float(), 1.5, m)
+    w32 = masked_lasso_lars(x.float(), d.float(), 1.5, m)
     torch.testing.assert_close(w32.double(), w64, atol=2e-4, rtol=0)
 
 

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from dlsr_torch._linalg import onednn_available, using_float32_matmul
 from dlsr_torch.coding import MaskedOMP, masked_omp, omp
 from dlsr_torch.errors import ConfigError, DTypeError, NumericalWarning, ShapeError
 from tests._reference.omp_loop import masked_omp_loop, random_problem
@@ -69,11 +70,14 @@ def test_module_equals_function():
     assert "n_nonzero_coefs=3" in repr(module)
 
 
-def test_float32_agrees_with_float64():
+@pytest.mark.parametrize("backend", ["aten", pytest.param("onednn", marks=pytest.mark.skipif(not onednn_available(), reason="no oneDNN"))])
+def test_float32_agrees_with_float64(backend):
+    """On either float32 product backend (the masked Gram rows go through dlsr_torch._linalg)."""
     x, d = random_problem(n=30, p=64, k=100)
     mask = _mask(30, 64, keep=0.8)
     c64 = masked_omp(x, d, 4, mask)
-    c32 = masked_omp(x.float(), d.float(), 4, mask)
+    with using_float32_matmul(backend):
+        c32 = masked_omp(x.float(), d.float(), 4, mask)
     assert c32.dtype == torch.float32
     torch.testing.assert_close(c32.double(), c64, atol=1e-4, rtol=0)
 
