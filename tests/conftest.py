@@ -9,12 +9,17 @@ from pathlib import Path
 import pytest
 import torch
 
+from dlsr_torch._linalg import onednn_available
+
 # the fast detector's coder runs eagerly in the test suite, whatever the caller's environment
 # (torch.compile would compile once per process and coder, seconds each);
 # tests/detection/test_scorer.py checks the compiled path
 os.environ["DLSR_COMPILE"] = "0"
 
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
+
+#: for tests of the oneDNN float32 product backend (dlsr_torch._linalg)
+needs_onednn = pytest.mark.skipif(not onednn_available(), reason="torch build without oneDNN")
 
 
 def cornell_path() -> Path:

@@ -7,10 +7,9 @@ import torch
 import torch.nn.functional as F
 
 from dlsr_torch import _linalg
-from dlsr_torch._linalg import float32_matmul, linear, onednn_available, set_float32_matmul
+from dlsr_torch._linalg import float32_matmul, linear, set_float32_matmul
 from dlsr_torch.errors import ConfigError
-
-needs_onednn = pytest.mark.skipif(not onednn_available(), reason="torch build without oneDNN")
+from tests.conftest import needs_onednn
 
 
 @pytest.fixture(autouse=True)

@@ -6,11 +6,10 @@ import numpy as np
 import pytest
 import torch
 
-from dlsr_torch._linalg import onednn_available, using_float32_matmul
+from dlsr_torch._linalg import using_float32_matmul
 from dlsr_torch.coding.lars import LassoLARS, lars_lasso_gram, lasso_lars, lasso_lars_path
 from dlsr_torch.errors import ConfigError, DeviceError, DTypeError, NumericalWarning, ShapeError
-
-needs_onednn = pytest.mark.skipif(not onednn_available(), reason="torch build without oneDNN")
+from tests.conftest import needs_onednn
 
 
 def standardized(n: int, p: int, seed: int, dtype=torch.float64) -> torch.Tensor:

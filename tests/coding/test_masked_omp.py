@@ -8,10 +8,11 @@ import numpy as np
 import pytest
 import torch
 
-from dlsr_torch._linalg import onednn_available, using_float32_matmul
+from dlsr_torch._linalg import using_float32_matmul
 from dlsr_torch.coding import MaskedOMP, masked_omp, omp
 from dlsr_torch.errors import ConfigError, DTypeError, NumericalWarning, ShapeError
 from tests._reference.omp_loop import masked_omp_loop, random_problem
+from tests.conftest import needs_onednn
 
 
 def _mask(n, p, keep=0.7, seed=0):
@@ -70,7 +71,7 @@ def test_module_equals_function():
     assert "n_nonzero_coefs=3" in repr(module)
 
 
-@pytest.mark.parametrize("backend", ["aten", pytest.param("onednn", marks=pytest.mark.skipif(not onednn_available(), reason="no oneDNN"))])
+@pytest.mark.parametrize("backend", ["aten", pytest.param("onednn", marks=needs_onednn)])
 def test_float32_agrees_with_float64(backend):
     """On either float32 product backend (the masked Gram rows go through dlsr_torch._linalg)."""
     x, d = random_problem(n=30, p=64, k=100)

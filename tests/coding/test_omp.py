@@ -168,7 +168,6 @@ def test_compiled_equals_eager():
     _check_compiled_equals_eager(torch.float32, None, "omp")
 
 
-
 def test_compiled_row_max_keeps_the_first_of_tied_maxima():
     """The kernel's atom pick as torch.compile traces it (the smallest index equal to the row's
     maximum, :func:`dlsr_torch.coding.omp._row_max`) is ``max(dim=1)``'s: the same values and, on
@@ -191,6 +190,7 @@ def test_compiled_row_max_keeps_the_first_of_tied_maxima():
     with_nan = score[:3].clone()
     with_nan[0, 2] = float("nan")
     assert 0 <= int(traced(with_nan)[1][0]) < score.shape[1]
+
 
 @pytest.mark.slow
 @pytest.mark.parametrize("selection", ["omp", "ormp"])

@@ -2,12 +2,11 @@ import numpy as np
 import pytest
 import torch
 
-from dlsr_torch._linalg import onednn_available, using_float32_matmul
+from dlsr_torch._linalg import using_float32_matmul
 from dlsr_torch.dictionaries import GainShapeVQ, gsvq_assign
 from dlsr_torch.errors import ConfigError, NotFittedError, NumericalWarning
+from tests.conftest import needs_onednn
 from tests.dictionaries._helpers import match_abs_cosine
-
-needs_onednn = pytest.mark.skipif(not onednn_available(), reason="torch build without oneDNN")
 
 
 def _planted(n=2000, p=10, k=6, seed=0, dtype=torch.float64):

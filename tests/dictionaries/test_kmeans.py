@@ -2,12 +2,11 @@ import numpy as np
 import pytest
 import torch
 
-from dlsr_torch._linalg import onednn_available, using_float32_matmul
+from dlsr_torch._linalg import using_float32_matmul
 from dlsr_torch.dictionaries import NormalizedKMeans, kmeans_assign, kmeans_plusplus
 from dlsr_torch.errors import ConfigError, NotFittedError, NumericalWarning, ShapeError
+from tests.conftest import needs_onednn
 from tests.dictionaries._helpers import match_distance, planted_clusters
-
-needs_onednn = pytest.mark.skipif(not onednn_available(), reason="torch build without oneDNN")
 
 
 def test_matches_sklearn_on_planted_clusters():
