@@ -11,16 +11,20 @@ at least :data:`COMPILE_MIN_IMAGES` images (:func:`compile_enabled`).
 
 from __future__ import annotations
 
+import contextlib
 import os
 import warnings
 from typing import Any, Callable
 
 import torch
 
-__all__ = ["COMPILE_MIN_IMAGES", "MIN_ROWS", "compile_enabled", "compiled", "default_compile", "failed"]
+__all__ = ["COMPILE_MIN_IMAGES", "MIN_ROWS", "compile_enabled", "compiled", "compiling", "default_compile", "failed"]
 
 #: the compiled kernels by key, and ``"failed"`` (the error) once torch.compile failed here
 _COMPILE_STATE: dict[str, Any] = {}
+
+#: inside :func:`compiling`: the choice for the calls that leave it to the library
+_RUN_CHOICE: list[bool | None] = [None]
 
 #: runs over at least this many images compile by default
 COMPILE_MIN_IMAGES = 8
@@ -52,8 +56,27 @@ def compile_enabled(n_images: int | None = None) -> bool:
 
 def default_compile(device: torch.device, n_images: int | None = None) -> bool:
     """:func:`compile_enabled` for tensors on ``device``: CPU only (inductor's CPU kernels are
-    what was measured)."""
-    return torch.device(device).type == "cpu" and compile_enabled(n_images)
+    what was measured). Without ``n_images``, inside :func:`compiling`, that context's choice."""
+    if torch.device(device).type != "cpu":
+        return False
+    if n_images is None and _RUN_CHOICE[0] is not None:
+        return _RUN_CHOICE[0] and "failed" not in _COMPILE_STATE
+    return compile_enabled(n_images)
+
+
+@contextlib.contextmanager
+def compiling(on: bool):
+    """Within: the calls that leave compiling to the library (``omp(compile=None)``, a detector
+    built with ``compile=None``) compile when ``on`` (CPU tensors, and unless compiling has
+    failed), whatever ``DLSR_COMPILE`` says. This is how a detector that compiles (a run over
+    many images, or ``compile=True``) passes its choice to the batched coders the recognition
+    model calls: :class:`~dlsr_torch.detection.exact.ExactDetector` runs each detection in it."""
+    previous = _RUN_CHOICE[0]
+    _RUN_CHOICE[0] = bool(on)
+    try:
+        yield
+    finally:
+        _RUN_CHOICE[0] = previous
 
 
 def compiled(key: str, fn: Callable) -> Callable | None:

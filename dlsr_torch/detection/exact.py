@@ -38,6 +38,7 @@ from typing import Any, Sequence
 
 import torch
 
+from dlsr_torch import _compile
 from dlsr_torch._linalg import float32_matmul
 from dlsr_torch.detection.candidates import DEFAULT_ANGLES_DEG, DEFAULT_SIZES, DEFAULT_TOP_K, check_grid_values, image_candidates
 from dlsr_torch.detection.consensus import DEFAULT_TEMPERATURE, check_consensus, rank_with_consensus
@@ -115,6 +116,13 @@ class ExactDetector:
             each candidate on its own (:meth:`GraspRecognizer.decision_function`). Models
             whose features are not :class:`~dlsr_torch.pipeline.DLSRFeatures` (a stacked
             network) always take the per-candidate path.
+        compile: run the recognition model's batched coders that can compile (OMP:
+            :func:`dlsr_torch.coding.omp`) through ``torch.compile`` during each detection
+            (:func:`dlsr_torch._compile.compiling`; the same codes to float32 rounding). ODL-0-N
+            on Cornell image 0131: 43.6-45.2 against 59.6-65.6 s, the same detections (2026-12-25). None (default): as
+            :func:`~dlsr_torch._compile.default_compile` decides (``DLSR_COMPILE``;
+            :func:`~dlsr_torch.evaluation.evaluate_detection` passes True for runs of 8 images
+            or more). :meth:`warm_up` builds the kernels first.
     """
 
     def __init__(
@@ -135,8 +143,11 @@ class ExactDetector:
         consensus: int = 0,
         consensus_temperature: float = DEFAULT_TEMPERATURE,
         share_crops: bool = True,
+        compile: bool | None = None,
     ):
         check_detector_model(model, crop_size)
+        if compile is not None and not isinstance(compile, bool):
+            raise ConfigError(f"compile must be True, False or None, got {compile!r}")
         check_consensus(consensus, consensus_temperature)
         for name, v in (("top_k", top_k), ("chunk_size", chunk_size)):
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
@@ -157,6 +168,22 @@ class ExactDetector:
         self.learned_sizes = learned_sizes
         self.consensus, self.consensus_temperature = consensus, float(consensus_temperature)
         self.share_crops = bool(share_crops)
+        self.compile = _compile.default_compile(self.device) if compile is None else compile
+
+    def warm_up(self) -> float:
+        """Score two candidates of a small synthetic image the way :meth:`detect_arrays` does, so
+        the kernels that ``compile`` builds on first use are built before a timed detection.
+        Returns the seconds it took (nothing to build without ``compile``)."""
+        t0 = time.perf_counter()
+        if self.compile:
+            g = torch.Generator().manual_seed(0)
+            channels = torch.rand(1, 8, 48, 48, generator=g).to(self.device)
+            mask = torch.ones(1, 48, 48, dtype=torch.bool, device=self.device)
+            rects = torch.tensor([[24.0, 24.0, 0.0, 30.0, 20.0], [24.0, 24.0, 0.5, 20.0, 20.0]], device=self.device)
+            with _compile.compiling(True):
+                exact_scores(self.model, channels, mask, rects, share=shares_crops(self.model, self.share_crops),
+                             chunk_size=self.chunk_size)
+        return time.perf_counter() - t0
 
     def __repr__(self) -> str:
         return (f"ExactDetector(stride={self.stride}, sizes={self.sizes}, angles_deg={self.angles_deg}, top_k={self.top_k}, "
@@ -193,7 +220,7 @@ class ExactDetector:
             :class:`Detections` with ``min(top_k, M)`` rectangles, best first; ``info`` holds
             ``box``, ``fallback``, ``reason``, ``n_candidates``, ``skipped_sizes`` (the grid's
             candidates ``learned_sizes`` left out), ``float32_matmul`` (the float32 products' backend,
-            :mod:`dlsr_torch._linalg`), ``seconds`` and ``detector``.
+            :mod:`dlsr_torch._linalg`), ``compile``, ``seconds`` and ``detector``.
         """
         from dlsr_torch.channels import rgbd_to_channels
         from dlsr_torch.geometry import centre_to_corners
@@ -207,8 +234,9 @@ class ExactDetector:
         channels, mask = rgbd_to_channels(rgb, depth, depth_mask, self.intrinsics)
         rects = rects.to(channels.device)
         shared = shares_crops(self.model, self.share_crops)
-        scores, n_codes = exact_scores(self.model, channels, mask, rects, share=shared, chunk_size=self.chunk_size,
-                                       chunks=lambda n, step: self._chunks(n, step, image_id))
+        with _compile.compiling(self.compile):
+            scores, n_codes = exact_scores(self.model, channels, mask, rects, share=shared, chunk_size=self.chunk_size,
+                                           chunks=lambda n, step: self._chunks(n, step, image_id))
         if self.size_prior is not None:
             scores = scores.double() + self.size_prior(rects).to(scores.device)
         order, consensus = rank_with_consensus(rank_candidates(scores, rects.shape[0]), scores, rects, n=self.consensus,
@@ -218,7 +246,8 @@ class ExactDetector:
         seconds = time.perf_counter() - t0
         info = {"detector": "exact", "box": list(region.box), "fallback": region.fallback, "reason": region.reason,
                 "n_candidates": int(rects.shape[0]), "skipped_sizes": n_skipped, "seconds": seconds, "candidate_index": best.tolist(), "shared_crops": shared,
-                "n_codes": n_codes, "gflop": n_codes * self._flops_per_code() / 1e9, "float32_matmul": float32_matmul()}
+                "n_codes": n_codes, "gflop": n_codes * self._flops_per_code() / 1e9, "float32_matmul": float32_matmul(),
+                "compile": self.compile}
         if consensus is not None:
             info["consensus"] = consensus
         return Detections(rects=top, corners=centre_to_corners(top.double()), scores=scores[best], n_candidates=int(rects.shape[0]),

@@ -838,8 +838,11 @@ class FastDetector(nn.Module):
         sides; else each cropped and scored alone)."""
         from dlsr_torch.detection.exact import exact_scores
 
+        from dlsr_torch import _compile
+
         ch32 = channels if channels.dtype == torch.float32 else channels.float()
-        return exact_scores(self.model, ch32, mask, rects.to(ch32.dtype))[0]
+        with _compile.compiling(self.compile):  # the model's batched OMP compiles with the detector's coders
+            return exact_scores(self.model, ch32, mask, rects.to(ch32.dtype))[0]
 
     def detect(self, sample: Any) -> Detections:
         """:meth:`detect_arrays` on a :class:`dlsr_torch.data.GraspSample` (``rgb``, ``depth``, ``depth_mask``)."""

@@ -129,9 +129,10 @@ def evaluate_detection(
         progress: show a progress bar over images.
         keep_detections: also keep each image's :class:`~dlsr_torch.detection.types.Detections`
             (its top-k) under ``"detections"`` in ``per_image``, e.g. to draw them.
-        **detector_kwargs: passed to the detector (``stride``, ``sizes``, ``angles_deg``, ...). The
-            fast detector's ``compile`` defaults to on for 8 images or more
-            (:func:`dlsr_torch.detection.scorer.compile_enabled`; ``DLSR_COMPILE=0`` turns it off).
+        **detector_kwargs: passed to the detector (``stride``, ``sizes``, ``angles_deg``, ...).
+            Either detector's ``compile`` defaults to on for 8 images or more
+            (:func:`dlsr_torch.detection.scorer.compile_enabled`; ``DLSR_COMPILE=0`` turns it off):
+            the fast detector's coders, the exact one's batched OMP.
 
     Returns:
         ``{"task": "detection", "detector", "n_images", "accuracy", "seconds_per_image",
@@ -139,18 +140,18 @@ def evaluate_detection(
         detector's ``consensus``, also ``accuracy_score_top1`` and each image's
         ``success_score_top1``: those of the highest-scoring candidate of the same run. An image
         without a grasp rectangle counts as a miss, and a :class:`~dlsr_torch.errors.DataWarning`
-        counts them. With a compiled fast detector, its kernels are built first
-        (:meth:`~dlsr_torch.detection.fast.FastDetector.warm_up`) and the first image is
-        detected once untimed before the timed pass (torch.compile's one-off build is not a
-        per-image cost), and ``warmup_seconds`` gives the time of both.
+        counts them. With a compiled detector, its kernels are built first (its ``warm_up``),
+        and a fast detector also detects the first image once untimed before the timed pass
+        (torch.compile's one-off build is not a per-image cost; an exact detection takes a
+        minute, and its warm-up scores the code path of one); ``warmup_seconds`` gives the time.
     """
     from dlsr_torch.detection.consensus import score_top1_corners
 
     idx = list(range(len(dataset))) if indices is None else [int(i) for i in indices]
-    if detector == "fast" and detector_kwargs.get("compile") is None:
+    if detector in DETECTORS and detector_kwargs.get("compile") is None:
         from dlsr_torch.detection.scorer import default_compile
 
-        # a run over many images compiles the coder (unless DLSR_COMPILE=0): scorer.compile_enabled
+        # a run over many images compiles the coders (unless DLSR_COMPILE=0): scorer.compile_enabled
         detector_kwargs = {**detector_kwargs, "compile": default_compile(model.features.dictionary.device, len(idx))}
     det = make_detector(model, detector, **detector_kwargs)
     warmup = None
@@ -158,9 +159,10 @@ def evaluate_detection(
         # torch.compile builds each kernel on its first call (seconds): every kernel first, then
         # one untimed detection of the first image, so seconds_per_image is the steady-state time
         t = time.perf_counter()
-        if hasattr(det, "warm_up"):  # FastDetector's; another detector may only compile on use
+        if hasattr(det, "warm_up"):  # a detector without one may only compile on use
             det.warm_up()
-        det.detect(dataset[idx[0]])
+        if detector == "fast":
+            det.detect(dataset[idx[0]])
         warmup = time.perf_counter() - t
     it = idx
     if progress:

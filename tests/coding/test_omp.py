@@ -282,3 +282,40 @@ def test_errors():
         omp_gram(x @ d.T, (d @ d.T)[:50, :50], 2)
     with pytest.raises(ConfigError, match="positive int"):
         OMP(0)
+
+
+def test_compiling_context_decides_for_calls_that_leave_it_to_the_library(monkeypatch):
+    """Inside ``_compile.compiling(on)``, ``omp(compile=None)`` compiles exactly when ``on``,
+    whatever ``DLSR_COMPILE`` says; an explicit ``compile=`` still wins; the setting before comes
+    back after, and a failed compile keeps everything eager."""
+    from dlsr_torch import _compile
+    from dlsr_torch.coding.omp import _omp_codes
+
+    x, d = random_problem(n=9)
+    eager = omp(x, d, 3, compile=False)
+    calls = []
+
+    def recording(*args):  # stands in for the compiled kernel: the same codes, counted
+        calls.append(1)
+        return _omp_codes(*args)
+
+    monkeypatch.setattr(_compile, "_COMPILE_STATE", {"omp_codes": recording})
+    monkeypatch.setenv("DLSR_COMPILE", "0")
+    with _compile.compiling(True):
+        torch.testing.assert_close(omp(x, d, 3), eager, atol=1e-12, rtol=0)
+        assert calls and _compile.default_compile(torch.device("cpu"))
+        assert not _compile.default_compile(torch.device("meta"))  # CPU only
+        n = len(calls)
+        omp(x, d, 3, compile=False)
+        assert len(calls) == n  # an explicit choice wins
+        with _compile.compiling(False):
+            omp(x, d, 3)
+            assert len(calls) == n
+        omp(x, d, 3)
+        assert len(calls) > n  # the outer choice is back
+    n = len(calls)
+    omp(x, d, 3)
+    assert len(calls) == n and not _compile.default_compile(torch.device("cpu"))  # DLSR_COMPILE=0 again
+    monkeypatch.setattr(_compile, "_COMPILE_STATE", {"failed": "no compiler"})
+    with _compile.compiling(True):
+        assert not _compile.default_compile(torch.device("cpu"))

@@ -127,3 +127,42 @@ def test_shares_crops_only_for_dlsr_features(tiny_model):
     assert shares_crops(tiny_model) and not shares_crops(tiny_model, share=False)
     # features without per-patch shares (another feature network): each candidate alone
     assert not shares_crops(SimpleNamespace(features=torch.nn.Identity()))
+
+
+def test_compile_runs_the_models_omp_compiled_with_the_same_detections(tiny_dataset, monkeypatch):
+    """``ExactDetector(compile=True)`` codes through the compiled OMP kernel in ``warm_up`` and in
+    every detection (here a stand-in that counts its calls and returns the eager codes), with the
+    eager detector's detections; ``compile=None`` follows ``DLSR_COMPILE``; a bad value is refused."""
+    from dlsr_torch import _compile
+    from dlsr_torch.coding.omp import _omp_codes
+    from dlsr_torch.pipeline import labelled_crops
+
+    from tests.detection.conftest import TINY
+
+    crops, mask, labels, _ = labelled_crops(tiny_dataset[i] for i in range(4))
+    model = GraspRecognizer(TINY.replace(coder="omp", n_nonzero_coefs=3)).fit(crops, mask, labels)
+    calls = []
+
+    def recording(*args):
+        calls.append(1)
+        return _omp_codes(*args)
+
+    monkeypatch.setattr(_compile, "_COMPILE_STATE", {"omp_codes": recording})
+    eager = ExactDetector(model, compile=False, **COARSE)
+    assert eager.warm_up() >= 0.0 and not calls  # nothing to build
+    want = eager.detect(tiny_dataset[5])
+    assert not calls and want.info["compile"] is False
+    det = ExactDetector(model, compile=True, **COARSE)
+    det.warm_up()
+    assert calls
+    n = len(calls)
+    got = det.detect(tiny_dataset[5])
+    assert len(calls) > n and got.info["compile"] is True
+    assert torch.equal(got.rects, want.rects)
+    torch.testing.assert_close(got.scores, want.scores, atol=1e-5, rtol=0)
+    monkeypatch.setenv("DLSR_COMPILE", "1")
+    assert ExactDetector(model, **COARSE).compile is True
+    monkeypatch.setenv("DLSR_COMPILE", "0")
+    assert ExactDetector(model, **COARSE).compile is False
+    with pytest.raises(ConfigError, match="compile must be"):
+        ExactDetector(model, compile="yes")

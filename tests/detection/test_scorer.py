@@ -459,7 +459,7 @@ def test_compile_failure_falls_back_to_eager_with_a_warning(tiny_model, monkeypa
 
 def test_runs_over_many_images_compile_by_default(tiny_model, tiny_dataset, monkeypatch):
     """Unset (or ``auto``), ``DLSR_COMPILE`` compiles for runs of ``COMPILE_MIN_IMAGES`` images or
-    more; ``0`` and ``1`` force it; evaluate_detection passes its image count."""
+    more; ``0`` and ``1`` force it; evaluate_detection passes its image count, to either detector."""
     from dlsr_torch.detection import scorer
     from dlsr_torch.evaluation import detection as evaluation
 
@@ -488,10 +488,11 @@ def test_runs_over_many_images_compile_by_default(tiny_model, tiny_dataset, monk
         raise RuntimeError("stop")  # the choice is all this test needs
 
     monkeypatch.setattr(evaluation, "make_detector", spy)
-    for count, want in ((n, True), (n - 1, False)):
-        with pytest.raises(RuntimeError, match="stop"):
-            evaluation.evaluate_detection(tiny_model, [tiny_dataset[0]] * count, "fast", progress=False)
-        assert seen[-1] is want
+    for detector in ("fast", "exact"):  # the exact detector's batched OMP compiles too
+        for count, want in ((n, True), (n - 1, False)):
+            with pytest.raises(RuntimeError, match="stop"):
+                evaluation.evaluate_detection(tiny_model, [tiny_dataset[0]] * count, detector, progress=False)
+            assert seen[-1] is want
     with pytest.raises(RuntimeError, match="stop"):  # an explicit choice is kept
         evaluation.evaluate_detection(tiny_model, [tiny_dataset[0]] * n, "fast", progress=False, compile=False)
     assert seen[-1] is False
