@@ -119,7 +119,8 @@ class ExactDetector:
         compile: run the recognition model's batched coders that can compile (OMP:
             :func:`dlsr_torch.coding.omp`) through ``torch.compile`` during each detection
             (:func:`dlsr_torch._compile.compiling`; the same codes to float32 rounding). ODL-0-N
-            on Cornell image 0131: 43.6-45.2 against 59.6-65.6 s, the same detections (2026-12-25). None (default): as
+            on Cornell image 0131: 43.6-45.2 against 59.6-65.6 s, the same detections
+            (2026-12-25). None (default): as
             :func:`~dlsr_torch._compile.default_compile` decides (``DLSR_COMPILE``;
             :func:`~dlsr_torch.evaluation.evaluate_detection` passes True for runs of 8 images
             or more). :meth:`warm_up` builds the kernels first.
@@ -170,6 +171,7 @@ class ExactDetector:
         self.share_crops = bool(share_crops)
         self.compile = _compile.default_compile(self.device) if compile is None else compile
 
+    @torch.no_grad()
     def warm_up(self) -> float:
         """Score two candidates of a small synthetic image the way :meth:`detect_arrays` does, so
         the kernels that ``compile`` builds on first use are built before a timed detection.
