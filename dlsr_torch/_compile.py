@@ -18,7 +18,7 @@ from typing import Any, Callable
 
 import torch
 
-__all__ = ["COMPILE_MIN_IMAGES", "MIN_ROWS", "compile_enabled", "compiled", "compiling", "default_compile", "failed"]
+__all__ = ["COMPILE_MIN_IMAGES", "MIN_ROWS", "compile_enabled", "compiled", "compiling", "default_compile", "failed", "resolve"]
 
 #: the compiled kernels by key, and ``"failed"`` (the error) once torch.compile failed here
 _COMPILE_STATE: dict[str, Any] = {}
@@ -62,6 +62,22 @@ def default_compile(device: torch.device, n_images: int | None = None) -> bool:
     if n_images is None and _RUN_CHOICE[0] is not None:
         return _RUN_CHOICE[0] and "failed" not in _COMPILE_STATE
     return compile_enabled(n_images)
+
+
+def resolve(compile: bool | None, device: torch.device) -> bool:
+    """A ``compile`` argument as the library's callers take it: True or False as given, None
+    as :func:`default_compile` decides for ``device``.
+
+    Raises:
+        ConfigError: anything else.
+    """
+    if compile is None:
+        return default_compile(device)
+    if not isinstance(compile, bool):
+        from dlsr_torch.errors import ConfigError
+
+        raise ConfigError(f"compile must be True, False or None, got {compile!r}")
+    return compile
 
 
 @contextlib.contextmanager

@@ -268,14 +268,6 @@ def _chunk_codes(alpha, gram, n_steps, norms_sq, tol, buffer, proj_sq, compiled:
     return index, coef, dep
 
 
-def _use_compile(compile: bool | None, device: torch.device) -> bool:
-    if compile is None:
-        return _compile.default_compile(device)
-    if not isinstance(compile, bool):
-        raise ConfigError(f"compile must be True, False or None, got {compile!r}")
-    return compile
-
-
 def _scatter_codes(index: torch.Tensor, coef: torch.Tensor, n_atoms: int) -> torch.Tensor:
     codes = coef.new_zeros(coef.shape[0], n_atoms)
     return codes.scatter_add_(1, index, coef)
@@ -333,7 +325,7 @@ def omp_gram(
         raise ConfigError("tol needs norms_sq (the squared norms ‖x‖² of the samples) in omp_gram")
     chunk = _check_chunk_size(chunk_size)
     ormp = _check_selection(selection)
-    return _omp_gram_chunks(correlations, gram, n_nonzero_coefs, norms_sq, tol, chunk, ormp, _use_compile(compile, gram.device))
+    return _omp_gram_chunks(correlations, gram, n_nonzero_coefs, norms_sq, tol, chunk, ormp, _compile.resolve(compile, gram.device))
 
 
 def _omp_gram_chunks(correlations, gram, n_nonzero_coefs, norms_sq, tol, chunk, ormp, compiled=False) -> torch.Tensor:
@@ -414,7 +406,7 @@ def omp(
     _check_tol(tol)
     chunk = _check_chunk_size(chunk_size)
     ormp = _check_selection(selection)
-    compiled = _use_compile(compile, x.device)
+    compiled = _compile.resolve(compile, x.device)
     gram = dictionary @ dictionary.T
     n, k_atoms = x.shape[0], dictionary.shape[0]
     out = x.new_zeros(n, k_atoms)

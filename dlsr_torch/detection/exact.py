@@ -147,8 +147,6 @@ class ExactDetector:
         compile: bool | None = None,
     ):
         check_detector_model(model, crop_size)
-        if compile is not None and not isinstance(compile, bool):
-            raise ConfigError(f"compile must be True, False or None, got {compile!r}")
         check_consensus(consensus, consensus_temperature)
         for name, v in (("top_k", top_k), ("chunk_size", chunk_size)):
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
@@ -169,7 +167,7 @@ class ExactDetector:
         self.learned_sizes = learned_sizes
         self.consensus, self.consensus_temperature = consensus, float(consensus_temperature)
         self.share_crops = bool(share_crops)
-        self.compile = _compile.default_compile(self.device) if compile is None else compile
+        self.compile = _compile.resolve(compile, self.device)
 
     @torch.no_grad()
     def warm_up(self) -> float:

@@ -348,12 +348,11 @@ class FastDetector(nn.Module):
         check_size_prior(size_prior, self.sizes)
         check_learned_sizes(learned_sizes, size_prior)
         self.learned_sizes = learned_sizes
-        from dlsr_torch.detection.scorer import QuadrantScoreNet, default_compile, resolve_precision
+        from dlsr_torch import _compile
+        from dlsr_torch.detection.scorer import QuadrantScoreNet, resolve_precision
 
-        if compile is not None and not isinstance(compile, bool):
-            raise ConfigError(f"compile must be True, False or None, got {compile!r}")
         device = model.features.dictionary.device
-        self.compile = default_compile(device) if compile is None else compile
+        self.compile = _compile.resolve(compile, device)
         if not isinstance(quarter_turns, bool):
             raise ConfigError(f"quarter_turns must be True or False, got {quarter_turns!r}")
         self.quarter_turns = quarter_turns
@@ -836,9 +835,8 @@ class FastDetector(nn.Module):
         scores them (:func:`~dlsr_torch.detection.exact.exact_scores`: for a DLSR model from the
         crops of their long sides, since the best candidates share many centres, angles and long
         sides; else each cropped and scored alone)."""
-        from dlsr_torch.detection.exact import exact_scores
-
         from dlsr_torch import _compile
+        from dlsr_torch.detection.exact import exact_scores
 
         ch32 = channels if channels.dtype == torch.float32 else channels.float()
         with _compile.compiling(self.compile):  # the model's batched OMP compiles with the detector's coders
