@@ -125,8 +125,14 @@ def cmd_data_info(args: argparse.Namespace) -> int:
         ids = depth["without_depth"]
         warnings.warn(f"{len(ids)} image(s) have no depth file that depth_source={depth['depth_source']!r} reads "
                       f"({', '.join(ids[:10])}{' ...' if len(ids) > 10 else ''}); reading them will fail", DataWarning)
+    if args.check:
+        bad = ds.unreadable(progress=_progress(not args.no_progress, len(ds), "check"))
+        info["check"] = {"n_read": len(ds) - len(bad), "unreadable": bad}
+        if bad:
+            warnings.warn(f"{len(bad)} of {len(ds)} image(s) cannot be read: " + "; ".join(b["error"] for b in bad[:5])
+                          + (f"; ... ({len(bad) - 5} more in the JSON)" if len(bad) > 5 else ""), DataWarning)
     _write_json(args.json, info)
-    return 0
+    return 1 if args.check and info["check"]["unreadable"] else 0
 
 
 def cmd_synth(args: argparse.Namespace) -> int:
@@ -738,6 +744,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("data-info", help="count images, rectangles and objects of a Cornell-layout root")
     p.add_argument("--data", required=True, help="Cornell-layout root (folders 01/..10/ or flat)")
     p.add_argument("--json", help="write the counts to this JSON file")
+    p.add_argument("--check", action="store_true",
+                   help="also read every image (RGB and depth, as training does) and list those that fail, with the file "
+                        "and the reason, under \"check\"; exit status 1 if any does (ASCII point clouds: about 0.6 s each)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar for --check")
     _add_depth_source(p)
     p.set_defaults(func=cmd_data_info)
 

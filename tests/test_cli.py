@@ -1,6 +1,7 @@
 """The dlsr-grasp command line, run in-process through dlsr_torch.cli.main."""
 
 import json
+from pathlib import Path
 
 import pytest
 import torch
@@ -28,6 +29,10 @@ def test_data_info_on_cornell(cornell_root, tmp_path, capsys):
     with pytest.warns(DataWarning, match=r"80 image\(s\) have no depth file that depth_source='pcd' reads \(0100, 0101"):
         rc, _, _ = _run(["data-info", "--data", cornell_root, "--depth-source", "pcd", "--json", tmp_path / "p.json"], capsys)
     assert rc == 0 and len(json.loads((tmp_path / "p.json").read_text())["depth"]["without_depth"]) == 80
+    # --check reads all 80 (TIFF depth): every one reads
+    with pytest.warns(UserWarning, match="3 rectangles"):
+        rc, _, _ = _run(["data-info", "--data", cornell_root, "--check", "--no-progress", "--json", tmp_path / "c.json"], capsys)
+    assert rc == 0 and json.loads((tmp_path / "c.json").read_text())["check"] == {"n_read": 80, "unreadable": []}
 
 
 def test_synth_then_data_info_and_draw(tmp_path, capsys):
@@ -44,6 +49,35 @@ def test_synth_then_data_info_and_draw(tmp_path, capsys):
     assert rc == 2 and "pcd0100d.tiff" in err
     rc, _, _ = _run(["draw", "--data", tmp_path / "s", "--depth-source", "pcd", "--out", tmp_path / "p.png"], capsys)
     assert rc == 0
+
+
+def test_data_info_check_reads_every_image_and_lists_the_bad_ones(tmp_path, capsys):
+    rc, _, _ = _run(["synth", "--out", tmp_path / "s", "--n", 3, "--seed", 2, "--depth-format", "pcd"], capsys)
+    assert rc == 0
+    rc, _, _ = _run(["data-info", "--data", tmp_path / "s", "--check", "--no-progress", "--json", tmp_path / "ok.json"], capsys)
+    assert rc == 0 and json.loads((tmp_path / "ok.json").read_text())["check"] == {"n_read": 3, "unreadable": []}
+    # without --check nothing is read: no "check" entry
+    rc, _, _ = _run(["data-info", "--data", tmp_path / "s", "--json", tmp_path / "plain.json"], capsys)
+    assert rc == 0 and "check" not in json.loads((tmp_path / "plain.json").read_text())
+    d = tmp_path / "s" / "01"
+    (d / "pcd0100r.png").write_bytes(b"\x89PNG not an image")  # a corrupt RGB file
+    cloud = d / "pcd0102.txt"
+    text = cloud.read_text()
+    cloud.write_text(text[: len(text) // 2])  # a point cloud cut in the middle of a line
+    from dlsr_torch.errors import DataWarning
+
+    with pytest.warns(DataWarning, match=r"2 of 3 image\(s\) cannot be read: .*pcd0100r\.png"):
+        rc, _, _ = _run(["data-info", "--data", tmp_path / "s", "--check", "--no-progress", "--json", tmp_path / "bad.json"], capsys)
+    assert rc == 1
+    check = json.loads((tmp_path / "bad.json").read_text())["check"]
+    assert check["n_read"] == 1
+    assert [(b["id"], Path(b["path"]).name) for b in check["unreadable"]] == [("0100", "pcd0100r.png"), ("0102", "pcd0102.txt")]
+    assert "cannot decode" in check["unreadable"][0]["error"] and "line" in check["unreadable"][1]["error"]
+    # training stops at the first of them, naming it
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("model:\n  learner: nkm\n  coder: n\n  n_components: 16\n  max_train_patches: 10000\n")
+    rc, _, err = _run(["train", "--data", tmp_path / "s", "--config", cfg, "--out", tmp_path / "m", "--no-progress"], capsys)
+    assert rc == 2 and "pcd0100r.png" in err
 
 
 def test_draw_from_files(cornell_root, tmp_path, capsys):

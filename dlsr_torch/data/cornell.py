@@ -278,6 +278,28 @@ class CornellDataset(Dataset):
                 without.append(image_id)
         return {"depth_source": self.depth_source, "n_tiff": n_tiff, "n_pcd": n_pcd, "without_depth": without}
 
+    def unreadable(self, progress=None) -> list[dict[str, str]]:
+        """Read every image as ``self[i]`` does (RGB, depth, the checks of their sizes and depth
+        values) and return one entry per image that fails: ``{"id", "path", "error"}``, the
+        file and the reason as the :class:`~dlsr_torch.errors.DataFormatError` (or ``OSError``)
+        that reading it raised; ``[]`` when every image reads. Where ``self[i]`` stops at the
+        first bad file, this lists them all, for a check before a long run (``dlsr-grasp
+        data-info --check``). Seconds on TIFF depth; an ASCII point cloud takes about 0.6 s.
+
+        Args:
+            progress: None, or a callable wrapping the range of indices (a progress bar).
+        """
+        indices = range(len(self._ids))
+        bad: list[dict[str, str]] = []
+        for i in (progress(indices) if progress is not None else indices):
+            try:
+                self[i]
+            except DataFormatError as err:
+                bad.append({"id": self._ids[i], "path": err.path or "", "error": str(err)})
+            except OSError as err:  # a file that exists but cannot be opened (permissions, I/O)
+                bad.append({"id": self._ids[i], "path": os.fspath(err.filename or ""), "error": f"{type(err).__name__}: {err}"})
+        return bad
+
     def rectangle_stats(self) -> list[RectangleStats]:
         """What reading each rectangle file found (kept, NaN-dropped, not rectangular), in
         image order, positives before negatives."""
