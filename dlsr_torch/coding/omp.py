@@ -304,8 +304,10 @@ def omp_gram(
         compile: run each chunk through ``torch.compile`` of the kernel (its export form, every
             step fused; :mod:`dlsr_torch._compile`): the same codes to float rounding, faster
             (BENCHMARKS.md, "core: sparse coding throughput"), but the first call of a process
-            compiles (seconds). None (default): on for CPU tensors when the environment sets
-            ``DLSR_COMPILE=1``, else off. A failing compile warns once and runs eagerly.
+            compiles (seconds). None (default): for CPU tensors, inside
+            :func:`~dlsr_torch._compile.compiling` (the exact detector runs in it) that
+            context's choice, else on when the environment sets ``DLSR_COMPILE=1``; off on
+            other devices. A failing compile warns once and runs eagerly.
 
     Returns:
         ``(N, K)`` codes, at most γ non-zeros per row, dtype of ``correlations``.
@@ -379,8 +381,10 @@ def omp(
         compile: run each chunk through ``torch.compile`` of the kernel (its export form, every
             step fused; :mod:`dlsr_torch._compile`): the same codes to float rounding, faster
             (BENCHMARKS.md, "core: sparse coding throughput"), but the first call of a process
-            compiles (seconds). None (default): on for CPU tensors when the environment sets
-            ``DLSR_COMPILE=1``, else off. A failing compile warns once and runs eagerly.
+            compiles (seconds). None (default): for CPU tensors, inside
+            :func:`~dlsr_torch._compile.compiling` (the exact detector runs in it) that
+            context's choice, else on when the environment sets ``DLSR_COMPILE=1``; off on
+            other devices. A failing compile warns once and runs eagerly.
 
     Returns:
         ``(N, K)`` codes with at most γ non-zeros per row, dtype of ``x``.
