@@ -283,9 +283,14 @@ def train_recognizer(data: str, config, *, progress: bool = True, depth_source: 
     crops, mask, labels = crops.to(dev), mask.to(dev), labels.to(dev)
     t_crops = time.perf_counter()
     model = GraspRecognizer(config).to(dev)
-    model.features.fit(crops, mask)
-    t_dict = time.perf_counter()
-    feats = model.features(crops, mask)
+    from dlsr_torch import _compile
+
+    # training on 8 images or more compiles the batched coders (LARS, OMP) and learners that use
+    # them, unless DLSR_COMPILE=0: the same codes, the one-off build paid once
+    with _compile.compiling(_compile.default_compile(dev, len(ds))):
+        model.features.fit(crops, mask)
+        t_dict = time.perf_counter()
+        feats = model.features(crops, mask)
     model.fit_head(feats, labels)
     t_end = time.perf_counter()
     train_acc = float(((model.svm.decision_function(feats.double()) > 0) == labels).double().mean().cpu())

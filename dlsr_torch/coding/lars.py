@@ -56,6 +56,7 @@ import warnings
 import torch
 from torch import nn
 
+from dlsr_torch import _compile
 from dlsr_torch._linalg import linear
 from dlsr_torch.coding._checks import check_codes_input, check_gram_input
 from dlsr_torch.errors import ConfigError, NumericalWarning
@@ -166,6 +167,51 @@ def _matvec_sym(ginv: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     return torch.bmm(v.unsqueeze(1), ginv).squeeze(1)
 
 
+def _join_roots(c: torch.Tensor, a: torch.Tensor, lam: torch.Tensor, blocked: torch.Tensor, drop_atom: torch.Tensor,
+                drop_pos: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Each sample's first join on its segment, ``(gamma, atom)`` ``(n,)``: the smallest root,
+    over the atoms not ``blocked``, of ``c_k - gamma a_k = +-(lambda - gamma)``.
+
+    :func:`_join_roots_in_place` without in-place ops, for ``torch.compile``, which fuses it into
+    one pass over the ``(n, K)`` correlations instead of nine (the same roots and atoms, bit for
+    bit). ``drop_atom`` ``(n,)`` is the atom that just left (``-1``: none) and ``drop_pos``
+    whether its sign was positive: the root it left from is spurious."""
+    lam_ = lam.unsqueeze(1)
+    tiny = torch.finfo(c.dtype).tiny
+    left = torch.arange(c.shape[1], device=c.device).unsqueeze(0) == drop_atom.unsqueeze(1)
+    up = torch.where(left & drop_pos.unsqueeze(1), float("inf"), (lam_ - c) / (1.0 - a).clamp_min(tiny))
+    down = torch.where(left & ~drop_pos.unsqueeze(1), float("inf"), (lam_ + c) / (1.0 + a).clamp_min(tiny))
+    return torch.minimum(up, down).masked_fill(blocked, float("inf")).min(dim=1)
+
+
+def _join_roots_in_place(c: torch.Tensor, a: torch.Tensor, lam_: torch.Tensor, st: dict, ar: torch.Tensor,
+                         buffers: tuple[torch.Tensor, ...]) -> tuple[torch.Tensor, torch.Tensor]:
+    """The join roots of :func:`_lars_chunk`'s step (``lam_`` ``(n, 1)``, ``st`` its state), in
+    the four ``(n, K)`` ``buffers``: the eager form, one pass per op and nothing allocated.
+    Clears ``st["drop_atom"]``."""
+    t1, t2, t3, t4 = buffers
+    tiny = torch.finfo(c.dtype).tiny
+    inf = float("inf")
+    torch.sub(lam_, c, out=t1)
+    torch.sub(1.0, a, out=t2).clamp_min_(tiny)
+    t1.div_(t2)
+    torch.add(lam_, c, out=t3)
+    torch.add(a, 1.0, out=t4).clamp_min_(tiny)
+    t3.div_(t4)
+    # The atom that just left sits on the boundary it left from: that root (gamma = 0) is
+    # spurious (Efron et al. 2004, section 3.1, lasso modification).
+    just = st["drop_atom"] >= 0
+    if bool(just.any()):
+        r = ar[just]
+        ja = st["drop_atom"][just]
+        pos = st["drop_sign"][just] > 0
+        t1[r[pos], ja[pos]] = inf
+        t3[r[~pos], ja[~pos]] = inf
+        st["drop_atom"][just] = -1
+    torch.minimum(t1, t3, out=t1).masked_fill_(st["blocked"], inf)
+    return t1.min(dim=1)
+
+
 def _lars_chunk(
     c0: torch.Tensor,
     op,
@@ -174,11 +220,13 @@ def _lars_chunk(
     counts: dict,
     slabs: _Slabs | None = None,
     skipped: torch.Tensor | None = None,
+    compiled: bool = False,
 ) -> torch.Tensor:
     """LARS-lasso for one chunk. ``c0 (n, K)`` correlations ``x Dᵀ``, ``alphas (S,)`` strictly
     decreasing; returns codes ``(S, n, K)``, the solution at each alpha of one homotopy path.
     ``slabs`` (reused across chunks) holds the inverses; ``skipped (n,)`` bool, if given, is set
-    where a sample skipped a joining atom as linearly dependent."""
+    where a sample skipped a joining atom as linearly dependent. ``compiled``: each step's join
+    roots through ``torch.compile`` of :func:`_join_roots`."""
     n, k = c0.shape
     n_stages = alphas.numel()
     dtype, device = c0.dtype, c0.device
@@ -188,7 +236,6 @@ def _lars_chunk(
     # drops "degenerate regressors" on a tiny Cholesky pivot).
     dep_tol = 1e3 * eps
     inf = float("inf")
-    tiny = torch.finfo(dtype).tiny
 
     out = torch.zeros(n_stages, n, k, dtype=dtype, device=device)
     lam = c0.abs().amax(dim=1) if k > 0 else torch.zeros(n, dtype=dtype, device=device)
@@ -364,24 +411,16 @@ def _lars_chunk(
         # <= 0 has no crossing; clamping the denominator to `tiny` sends it past lambda, beyond
         # the stop at lambda - alpha, so it is never chosen. A numerator below zero (|c| above
         # lambda by roundoff) gives a negative root: that atom joins now (gamma clamped to 0).
-        torch.sub(lam_, c, out=t1)
-        torch.sub(1.0, a, out=t2).clamp_min_(tiny)
-        t1.div_(t2)
-        torch.add(lam_, c, out=t3)
-        torch.add(a, 1.0, out=t4).clamp_min_(tiny)
-        t3.div_(t4)
-        # The atom that just left sits on the boundary it left from: that root (gamma = 0) is
-        # spurious (Efron et al. 2004, section 3.1, lasso modification).
-        just = st["drop_atom"] >= 0
-        if bool(just.any()):
-            r = ar[just]
-            ja = st["drop_atom"][just]
-            pos = st["drop_sign"][just] > 0
-            t1[r[pos], ja[pos]] = inf
-            t3[r[~pos], ja[~pos]] = inf
-            st["drop_atom"][just] = -1
-        torch.minimum(t1, t3, out=t1).masked_fill_(st["blocked"], inf)
-        gamma_join, atom = t1.min(dim=1)
+        join = _compile.compiled("lars_join", _join_roots) if compiled and c.shape[0] >= _compile.MIN_ROWS else None
+        if join is not None:
+            try:
+                gamma_join, atom = join(c, a, lam, st["blocked"], st["drop_atom"], st["drop_sign"] > 0)
+                st["drop_atom"].fill_(-1)
+            except Exception as err:  # noqa: BLE001 - no working compiler: warn once, then eager
+                _compile.failed(err, "LARS's join step", stacklevel=4)
+                compiled, join = False, None
+        if join is None:
+            gamma_join, atom = _join_roots_in_place(c, a, lam_, st, ar, (t1, t2, t3, t4))
         gamma_join.clamp_min_(0.0)
         # Leaves: an active coefficient moving against its sign reaches zero. The test reads the
         # sign, not beta: an atom that joined at a tie (gamma = 0) still has beta = 0, and when
@@ -464,10 +503,12 @@ def _check_alphas(alphas) -> list[float]:
 
 
 def _run_chunks(
-    c0: torch.Tensor, op, alphas: list[float], max_iter: int, chunk_size: int, where: str, counts: dict | None = None
+    c0: torch.Tensor, op, alphas: list[float], max_iter: int, chunk_size: int, where: str, counts: dict | None = None,
+    compiled: bool = False,
 ) -> torch.Tensor:
     """Run the core over chunks of samples and emit one counted warning for all of them (or,
     given ``counts``, add to it and leave the warning to the caller: :func:`_warn_counts`).
+    ``compiled``: as :func:`_lars_chunk`.
 
     Returns ``(S, N, K)``: the codes at ``alphas[s]``, in the order given."""
     own = counts is None
@@ -483,7 +524,7 @@ def _run_chunks(
         rows = torch.arange(start, stop, device=c0.device)
         sub_op = op.subset(rows)
         skipped = torch.zeros(stop - start, dtype=torch.bool, device=c0.device)
-        codes = _lars_chunk(c0[start:stop], sub_op, desc, max_iter, counts, slabs, skipped)
+        codes = _lars_chunk(c0[start:stop], sub_op, desc, max_iter, counts, slabs, skipped, compiled)
         if bool(skipped.any()):
             _finish_skipped(codes, c0[start:stop], sub_op, desc, skipped, counts)
         out[where_in_out, start:stop] = codes
@@ -579,7 +620,7 @@ def _warn_counts(counts: dict, max_iter: int, where: str, stacklevel: int = 3) -
 
 
 def lars_lasso_gram(
-    correlations: torch.Tensor, gram: torch.Tensor, alpha: float, *, max_iter: int | None = None
+    correlations: torch.Tensor, gram: torch.Tensor, alpha: float, *, max_iter: int | None = None, compile: bool | None = None
 ) -> torch.Tensor:
     """Exact LARS-lasso in Gram form (Efron et al. 2004), batched over samples.
 
@@ -592,6 +633,7 @@ def lars_lasso_gram(
         alpha: the l1 weight, a finite float > 0.
         max_iter: largest number of path events (joins plus leaves) per sample; ``None`` means
             ``4 K + 10``.
+        compile: as :func:`lasso_lars`.
 
     Returns:
         ``(N, K)`` codes, dtype of ``correlations``.
@@ -609,10 +651,12 @@ def lars_lasso_gram(
     check_gram_input(correlations, gram)
     alpha = _check_alpha(alpha)
     max_iter = _check_max_iter(max_iter, gram.shape[0])
-    return _run_chunks(correlations, _SharedGram(gram), [alpha], max_iter, _CHUNK, "lars_lasso_gram")[0]
+    compiled = _compile.resolve(compile, gram.device)
+    return _run_chunks(correlations, _SharedGram(gram), [alpha], max_iter, _CHUNK, "lars_lasso_gram", None, compiled)[0]
 
 
-def lasso_lars(x: torch.Tensor, dictionary: torch.Tensor, alpha: float, *, max_iter: int | None = None) -> torch.Tensor:
+def lasso_lars(x: torch.Tensor, dictionary: torch.Tensor, alpha: float, *, max_iter: int | None = None,
+               compile: bool | None = None) -> torch.Tensor:
     """Lasso codes by LARS (Efron, Hastie, Johnstone, Tibshirani, "Least Angle Regression", 2004).
 
     For each row ``x_n`` returns the exact minimiser of
@@ -631,6 +675,13 @@ def lasso_lars(x: torch.Tensor, dictionary: torch.Tensor, alpha: float, *, max_i
             overcomplete dictionary.
         max_iter: largest number of path events (joins plus leaves) per sample; ``None`` means
             ``4 K + 10``.
+        compile: find each step's joining atoms through ``torch.compile`` of one fused kernel
+            (:func:`_join_roots`; :mod:`dlsr_torch._compile`): the same codes bit for bit, in
+            about 0.9x the time (BENCHMARKS.md, "core: sparse coding throughput"), but the
+            first call of a process compiles (seconds). None (default): for CPU tensors, inside
+            :func:`~dlsr_torch._compile.compiling` (cross-validation and training runs over 8
+            images or more) that context's choice, else on when the environment sets
+            ``DLSR_COMPILE=1``. A failing compile warns once and runs eagerly.
 
     Returns:
         ``(N, K)`` codes, dtype and device of ``x``.
@@ -646,10 +697,11 @@ def lasso_lars(x: torch.Tensor, dictionary: torch.Tensor, alpha: float, *, max_i
             break the optimality conditions are finished by coordinate descent), samples that
             reached ``max_iter``, and non-finite codes (set to zero).
     """
-    return lasso_lars_path(x, dictionary, [alpha], max_iter=max_iter)[0]
+    return lasso_lars_path(x, dictionary, [alpha], max_iter=max_iter, compile=compile)[0]
 
 
-def lasso_lars_path(x: torch.Tensor, dictionary: torch.Tensor, alphas, *, max_iter: int | None = None) -> torch.Tensor:
+def lasso_lars_path(x: torch.Tensor, dictionary: torch.Tensor, alphas, *, max_iter: int | None = None,
+                    compile: bool | None = None) -> torch.Tensor:
     """Lasso codes at several ``alphas`` from one LARS homotopy per sample (Efron et al. 2004).
 
     The LARS-lasso path is piecewise linear in lambda and passes through the lasso solution of
@@ -665,6 +717,7 @@ def lasso_lars_path(x: torch.Tensor, dictionary: torch.Tensor, alphas, *, max_it
         max_iter: largest number of path events per sample for the whole path (to the smallest
             alpha); ``None`` means ``4 K + 10``. A sample that runs out keeps its last codes for
             the alphas it did not reach (counted in the warning).
+        compile: as :func:`lasso_lars`.
 
     Returns:
         ``(S, N, K)`` codes; ``[s]`` is ``lasso_lars(x, dictionary, alphas[s])``.
@@ -679,7 +732,8 @@ def lasso_lars_path(x: torch.Tensor, dictionary: torch.Tensor, alphas, *, max_it
     max_iter = _check_max_iter(max_iter, dictionary.shape[0])
     correlations = x @ dictionary.T
     gram = dictionary @ dictionary.T
-    return _run_chunks(correlations, _SharedGram(gram, dictionary.shape[1]), alphas, max_iter, _CHUNK, "lasso_lars")
+    compiled = _compile.resolve(compile, x.device)
+    return _run_chunks(correlations, _SharedGram(gram, dictionary.shape[1]), alphas, max_iter, _CHUNK, "lasso_lars", None, compiled)
 
 
 class LassoLARS(nn.Module):

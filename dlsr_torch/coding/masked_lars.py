@@ -21,6 +21,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from dlsr_torch import _compile
 from dlsr_torch.coding._checks import check_codes_input
 from dlsr_torch.coding.lars import _CHUNK, _check_alpha, _check_alphas, _check_max_iter, _run_chunks, _SharedGram, _warn_counts
 
@@ -55,7 +56,8 @@ class _MaskedGram:
 
 
 def masked_lasso_lars(
-    x: torch.Tensor, dictionary: torch.Tensor, alpha: float, mask: torch.Tensor, *, max_iter: int | None = None
+    x: torch.Tensor, dictionary: torch.Tensor, alpha: float, mask: torch.Tensor, *, max_iter: int | None = None,
+    compile: bool | None = None,
 ) -> torch.Tensor:
     """Masked lasso codes by LARS (Trottier et al. 2017's mLARS; Efron et al. 2004).
 
@@ -72,6 +74,8 @@ def masked_lasso_lars(
         alpha: the l1 weight, a finite float > 0.
         mask: ``(N, P)`` bool, ``True`` where an entry of ``x`` is observed.
         max_iter: largest number of path events per sample; ``None`` means ``4 K + 10``.
+        compile: each step's joining atoms through ``torch.compile``, as
+            :func:`dlsr_torch.coding.lars.lasso_lars` (the same codes; None: its default).
 
     Returns:
         ``(N, K)`` codes, dtype and device of ``x``.
@@ -87,11 +91,12 @@ def masked_lasso_lars(
             makes atoms dependent sooner; codes that then break the optimality conditions are
             finished by coordinate descent), samples that reached ``max_iter``, non-finite codes.
     """
-    return masked_lasso_lars_path(x, dictionary, [_check_alpha(alpha)], mask, max_iter=max_iter)[0]
+    return masked_lasso_lars_path(x, dictionary, [_check_alpha(alpha)], mask, max_iter=max_iter, compile=compile)[0]
 
 
 def masked_lasso_lars_path(
-    x: torch.Tensor, dictionary: torch.Tensor, alphas, mask: torch.Tensor, *, max_iter: int | None = None
+    x: torch.Tensor, dictionary: torch.Tensor, alphas, mask: torch.Tensor, *, max_iter: int | None = None,
+    compile: bool | None = None,
 ) -> torch.Tensor:
     """Masked lasso codes at several ``alphas`` from one LARS homotopy per sample.
 
@@ -106,6 +111,7 @@ def masked_lasso_lars_path(
         alphas: ``S`` distinct l1 weights, each a finite float > 0, in any order.
         mask: ``(N, P)`` bool, ``True`` where an entry of ``x`` is observed.
         max_iter: largest number of path events per sample; ``None`` means ``4 K + 10``.
+        compile: as :func:`masked_lasso_lars`.
 
     Returns:
         ``(S, N, K)`` codes; ``[s]`` is ``masked_lasso_lars(x, dictionary, alphas[s], mask)``.
@@ -113,6 +119,7 @@ def masked_lasso_lars_path(
     check_codes_input(x, dictionary, mask)
     alphas = _check_alphas(alphas)
     max_iter = _check_max_iter(max_iter, dictionary.shape[0])
+    compiled = _compile.resolve(compile, x.device)
     # Zero-fill through where, so unobserved entries (even NaN) never reach the correlations.
     x0 = torch.where(mask, x, torch.zeros((), dtype=x.dtype, device=x.device))
     out = torch.zeros(len(alphas), x.shape[0], dictionary.shape[0], dtype=x.dtype, device=x.device)
@@ -122,10 +129,10 @@ def masked_lasso_lars_path(
     counts = {"dependent": 0, "max_iter": 0, "nonfinite": 0}  # one warning for both groups
     if full.numel():
         gram = _SharedGram(dictionary @ dictionary.T, dictionary.shape[1])
-        out[:, full] = _run_chunks(x0[full] @ dictionary.T, gram, alphas, max_iter, _CHUNK, "", counts)
+        out[:, full] = _run_chunks(x0[full] @ dictionary.T, gram, alphas, max_iter, _CHUNK, "", counts, compiled)
     if part.numel():
         op = _MaskedGram(dictionary, mask[part].to(x.dtype))
-        out[:, part] = _run_chunks(x0[part] @ dictionary.T, op, alphas, max_iter, _CHUNK, "", counts)
+        out[:, part] = _run_chunks(x0[part] @ dictionary.T, op, alphas, max_iter, _CHUNK, "", counts, compiled)
     _warn_counts(counts, max_iter, "masked_lasso_lars")
     return out
 

@@ -27,6 +27,7 @@ from typing import Any, Sequence
 import torch
 from torch.utils.data import Subset
 
+from dlsr_torch import _compile
 from dlsr_torch.evaluation._checkpoint import data_fingerprint, fold_bar, pending_folds, resume_folds, write_checkpoint
 from dlsr_torch.errors import ConfigError, check_config_number
 from dlsr_torch.pipeline import GraspRecognizer, PipelineConfig
@@ -441,11 +442,14 @@ def detection_cross_validation(
         # a fold's seconds are its training, mining and detection: the crops of the whole set
         # (once per invocation) would load the first fold each resumed run computes
         tf = time.perf_counter()
-        model, kwargs, mined = fit_detection_model(
-            dataset, config, data.subset(train_img), train_img.tolist(), seed=fold_seed(seed, k), detector_kwargs=detector_kwargs,
-            hard_negatives=hard_negatives, detector_negatives=detector_negatives, detector_positives=detector_positives,
-            size_prior=size_prior, proposals=proposals, mine_top=mine_top,
-        )
+        # training on 8 images or more compiles the batched coders and the learners built on
+        # them (LARS, OMP; ODL-0, ODL-1), unless DLSR_COMPILE=0, as the detectors compile
+        with _compile.compiling(_compile.default_compile(data.crops.device, len(train_img))):
+            model, kwargs, mined = fit_detection_model(
+                dataset, config, data.subset(train_img), train_img.tolist(), seed=fold_seed(seed, k),
+                detector_kwargs=detector_kwargs, hard_negatives=hard_negatives, detector_negatives=detector_negatives,
+                detector_positives=detector_positives, size_prior=size_prior, proposals=proposals, mine_top=mine_top,
+            )
         test_list = test_img.tolist()[:max_test_images] if max_test_images is not None else test_img.tolist()
         if consensus:
             kwargs.update(consensus=consensus, consensus_temperature=consensus_temperature)

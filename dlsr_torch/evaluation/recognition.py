@@ -35,6 +35,7 @@ from typing import Any, Sequence
 
 import torch
 
+from dlsr_torch import _compile
 from dlsr_torch.evaluation._checkpoint import data_fingerprint, fold_bar, pending_folds, resume_folds, write_checkpoint
 from dlsr_torch.crops.symmetry import check_augment
 from dlsr_torch.errors import ConfigError
@@ -307,6 +308,7 @@ def nested_cross_validation(
     crops: LabelledCrops | None = None,
     stop_after: int | None = None,
     dictionary_cache: dict | None = None,
+    compile: bool | None = None,
 ) -> dict[str, Any]:
     """Nested cross-validated recognition accuracy of ``config`` on ``dataset``.
 
@@ -327,6 +329,11 @@ def nested_cross_validation(
         dictionary_cache: a dict shared between calls: the fitted standardization, ZCA and
             dictionary of each (learner settings, fold) are kept there and reused by every
             coder of the same learner (Table 1 learns each learner's dictionaries once).
+        compile: run the folds in :func:`dlsr_torch._compile.compiling`, so that the batched
+            coders and the learners built on them (LARS, masked LARS, OMP; ODL-0, ODL-1) run
+            their ``torch.compile`` kernels: the same codes, faster after a one-off build of
+            seconds. None (default): on for CPU crops of 8 images or more unless
+            ``DLSR_COMPILE=0`` (:func:`dlsr_torch._compile.default_compile`).
 
     Returns:
         ``{"accuracy_mean", "accuracy_std", "folds": [...], "seconds", ...}``.
@@ -354,43 +361,46 @@ def nested_cross_validation(
     state["folds"] = resume_folds(ckpt, state, ("config", "split", "n_folds", "n_inner_folds", "grid", "seed", "data"))
     coder_settings = grid.coder_values(config)
     bar = fold_bar(progress, n_folds, len(state["folds"]), f"{config.learner}-{config.coder} {split}-wise CV")
-    for k, train_img, test_img in pending_folds(outer, state["folds"], stop_after):
-        tf = time.perf_counter()
-        outer_train, test = data.subset(train_img), data.subset(test_img)
-        best, trials, dict_seconds, reused = None, [], 0.0, True
-        for learning in grid.learning_values():
-            fold_cfg = config.replace(seed=fold_seed(seed, k), **learning)
-            # symmetry copies (augment) of the training part only; the test crops stay as labelled
-            train = outer_train.augmented(fold_cfg.augment)
-            model = GraspRecognizer(fold_cfg)
-            seconds, was_reused = _fit_fold_features(model, train, (_learning_key(fold_cfg), split, n_folds, k), dictionary_cache)
-            dict_seconds, reused = dict_seconds + seconds, reused and was_reused
-            chosen, inner_acc, setting_trials, train_features = _inner_select(
-                model, train, coder_settings, grid, split, object_of_image, n_inner_folds, seed + k
-            )
-            trials += [{**learning, **t} for t in setting_trials]
-            if best is None or inner_acc > best[1]:  # first of equals, in grid order
-                best = ({**learning, **chosen}, inner_acc, model, train, train_features, fold_cfg)
-        chosen, inner_acc, model, train, train_features, fold_cfg = best
-        final_cfg = fold_cfg.replace(**chosen)
-        model.config = final_cfg
-        from dlsr_torch.coding.natural import Coder
+    device = data.crops.device
+    compiled = _compile.default_compile(device, len(dataset)) if compile is None else _compile.resolve(compile, device)
+    with _compile.compiling(compiled):
+        for k, train_img, test_img in pending_folds(outer, state["folds"], stop_after):
+            tf = time.perf_counter()
+            outer_train, test = data.subset(train_img), data.subset(test_img)
+            best, trials, dict_seconds, reused = None, [], 0.0, True
+            for learning in grid.learning_values():
+                fold_cfg = config.replace(seed=fold_seed(seed, k), **learning)
+                # symmetry copies (augment) of the training part only; the test crops stay as labelled
+                train = outer_train.augmented(fold_cfg.augment)
+                model = GraspRecognizer(fold_cfg)
+                seconds, was_reused = _fit_fold_features(model, train, (_learning_key(fold_cfg), split, n_folds, k), dictionary_cache)
+                dict_seconds, reused = dict_seconds + seconds, reused and was_reused
+                chosen, inner_acc, setting_trials, train_features = _inner_select(
+                    model, train, coder_settings, grid, split, object_of_image, n_inner_folds, seed + k
+                )
+                trials += [{**learning, **t} for t in setting_trials]
+                if best is None or inner_acc > best[1]:  # first of equals, in grid order
+                    best = ({**learning, **chosen}, inner_acc, model, train, train_features, fold_cfg)
+            chosen, inner_acc, model, train, train_features, fold_cfg = best
+            final_cfg = fold_cfg.replace(**chosen)
+            model.config = final_cfg
+            from dlsr_torch.coding.natural import Coder
 
-        model.features.config = final_cfg
-        model.features.coder = Coder.from_spec(final_cfg.coder_spec())
-        model.fit_head(train_features, train.labels, C=final_cfg.C)
-        acc = recognition_accuracy(model, test)
-        state["folds"][str(k)] = {
-            "fold": k, "accuracy": acc, "chosen": chosen, "inner_accuracy": inner_acc, "n_train_images": int(len(train_img)),
-            "n_test_images": int(len(test_img)), "n_test_rectangles": int(test.labels.numel()), "seconds": time.perf_counter() - tf,
-            "dictionary_seconds": dict_seconds, "dictionary_reused": reused,
-            "trials": trials,
-        }
-        if ckpt is not None:
-            write_checkpoint(ckpt, state)
-        if bar is not None:
-            bar.update(1)
-            bar.set_postfix(acc=f"{acc:.3f}")
+            model.features.config = final_cfg
+            model.features.coder = Coder.from_spec(final_cfg.coder_spec())
+            model.fit_head(train_features, train.labels, C=final_cfg.C)
+            acc = recognition_accuracy(model, test)
+            state["folds"][str(k)] = {
+                "fold": k, "accuracy": acc, "chosen": chosen, "inner_accuracy": inner_acc, "n_train_images": int(len(train_img)),
+                "n_test_images": int(len(test_img)), "n_test_rectangles": int(test.labels.numel()), "seconds": time.perf_counter() - tf,
+                "dictionary_seconds": dict_seconds, "dictionary_reused": reused,
+                "trials": trials,
+            }
+            if ckpt is not None:
+                write_checkpoint(ckpt, state)
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(acc=f"{acc:.3f}")
     if bar is not None:
         bar.close()
     folds = [state["folds"][str(k)] for k in range(n_folds) if str(k) in state["folds"]]
@@ -412,4 +422,5 @@ def nested_cross_validation(
         "folds": folds,
         "seconds": time.perf_counter() - t0,
         "seconds_folds": sum(f["seconds"] for f in folds),
+        "compile": compiled,
     }

@@ -176,13 +176,16 @@ def main() -> None:
         add(f"OMP γ = {gamma}, compile=True", ours_c, sp, sk)
         add(f"OMP γ = {gamma}, selection='ormp', compile=True", ours_ormp_c, sp, None)
     for alpha in args.alphas:
-        ours = None
+        ours = ours_c = None
         if lasso_lars is not None:
-            lasso_lars(x[:256], d, alpha)
-            ours = n / timed(lambda: lasso_lars(x, d, alpha))
+            lasso_lars(x[:256], d, alpha, compile=False)
+            ours = n / timed(lambda: lasso_lars(x, d, alpha, compile=False))
+            lasso_lars(x[:256], d, alpha, compile=True)  # builds the compiled join step, outside the timing
+            ours_c = n / timed(lambda: lasso_lars(x, d, alpha, compile=True))
         sp = n / timed(lambda: spams.lasso(xf, df, lambda1=alpha, mode=2, numThreads=2)) if spams else None
         sk = sk_rate(algorithm="lasso_lars", alpha=alpha)
         add(f"LARS-lasso α = {alpha}", ours, sp, sk)
+        add(f"LARS-lasso α = {alpha}, compile=True", ours_c, sp, sk)
     soft_threshold(x[:256], d, 0.5)
     t_st = timed(lambda: soft_threshold(x, d, 0.5), 3)
     add("soft threshold τ = 0.5", n / t_st, None, sk_rate(algorithm="threshold", alpha=0.5))
@@ -207,9 +210,11 @@ def main() -> None:
             markdown_table(["coder", "ours", "SPAMS", "scikit-learn", "ours/SPAMS", "ours/sklearn"], rows),
             "spams.omp selects by the largest residual decrease (ORMP, forward selection), scikit-learn "
             "and our default by the largest correlation (OMP); `selection='ormp'` computes SPAMS's codes. "
-            "`compile=True`: each chunk through torch.compile of the kernel (every step fused, "
-            "`dlsr_torch._compile`; built before the timing, the same codes to float32 rounding); "
-            "the other rows are eager (the default unless `DLSR_COMPILE=1`).",
+            "`compile=True`: OMP runs each chunk through torch.compile of its kernel (every step fused, "
+            "`dlsr_torch._compile`; the same codes to float32 rounding), LARS each step's join search "
+            "(one fused pass; the same codes bit for bit); built before the timing. The other rows are "
+            "eager, the default of a single call unless `DLSR_COMPILE=1`; cross-validation and training "
+            "runs over 8 images or more compile.",
             st_line,
         ]
     )

@@ -374,3 +374,71 @@ def test_float32_active_set_never_outgrows_the_rank(alpha):
             wm = masked_lasso_lars(x.float(), d.float(), alpha, m)
         assert int((w != 0).sum(dim=1).max()) <= 32, seed
         assert bool(((wm != 0).sum(dim=1) <= m.sum(dim=1)).all()), seed
+
+
+@pytest.mark.filterwarnings("ignore:lasso_lars.*linearly dependent:dlsr_torch.errors.NumericalWarning")
+def test_compiled_join_step_gives_the_eager_codes_bit_for_bit(monkeypatch):
+    """``compile=True`` finds each step's joining atom through torch.compile of one fused kernel
+    (:func:`dlsr_torch.coding.lars._join_roots`): the same codes as the in-place steps, bit for
+    bit, along paths with leaves (the root an atom just left from is spurious) and through the
+    cut at each alpha; masked LARS too."""
+    import dlsr_torch.coding.lars as lars
+    from dlsr_torch import _compile
+    from dlsr_torch.coding.masked_lars import masked_lasso_lars
+
+    if "failed" in _compile._COMPILE_STATE:
+        pytest.skip(f"torch.compile failed earlier in this process: {_compile._COMPILE_STATE['failed']}")
+    x, d = standardized(300, 16, 31, torch.float32), unit_dictionary(40, 16, 32, torch.float32)
+    alphas = [0.05, 0.2, 0.6]
+    eager = lasso_lars_path(x, d, alphas, compile=False)
+    kernel = torch.compile(lars._join_roots, dynamic=True)
+    after_leave = []
+
+    def recording(c, a, lam, blocked, drop_atom, drop_pos):  # the compiled kernel, with its calls counted
+        after_leave.append(int((drop_atom >= 0).sum()))
+        return kernel(c, a, lam, blocked, drop_atom, drop_pos)
+
+    monkeypatch.setitem(_compile._COMPILE_STATE, "lars_join", recording)
+    assert torch.equal(lasso_lars_path(x, d, alphas, compile=True), eager)
+    assert len(after_leave) > 20 and sum(after_leave) > 0  # every step, some right after a leave
+    mask = torch.rand(x.shape, generator=torch.Generator().manual_seed(3)) > 0.2
+    n = len(after_leave)
+    assert torch.equal(masked_lasso_lars(x, d, 0.2, mask, compile=True), masked_lasso_lars(x, d, 0.2, mask, compile=False))
+    assert len(after_leave) > n
+
+
+def test_compiled_join_step_follows_the_switch_and_a_failed_compile_falls_back(monkeypatch):
+    """``compile=None`` compiles where ``_compile`` says (``DLSR_COMPILE=1``, or inside
+    ``compiling(True)``); a compile that fails warns once, gives the eager codes, and the later
+    calls stay eager."""
+    import dlsr_torch.coding.lars as lars
+    from dlsr_torch import _compile
+
+    x, d = standardized(40, 12, 41), unit_dictionary(30, 12, 42)
+    eager = lasso_lars(x, d, 0.1, compile=False)
+    calls = []
+
+    def counting(*args):  # the eager functional form, counted: where the compiled kernel would run
+        calls.append(1)
+        return lars._join_roots(*args)
+
+    monkeypatch.setattr(_compile, "_COMPILE_STATE", {"lars_join": counting})
+    monkeypatch.setenv("DLSR_COMPILE", "0")
+    assert torch.equal(lasso_lars(x, d, 0.1), eager) and not calls
+    with _compile.compiling(True):
+        assert torch.equal(lasso_lars(x, d, 0.1), eager) and calls
+    n = len(calls)
+    assert torch.equal(lasso_lars(x, d, 0.1), eager) and len(calls) == n  # the context's choice is gone
+
+    def broken(*args):
+        calls.append(1)
+        raise RuntimeError("no C++ compiler")
+
+    monkeypatch.setattr(_compile, "_COMPILE_STATE", {"lars_join": broken})
+    monkeypatch.setenv("DLSR_COMPILE", "1")
+    with pytest.warns(RuntimeWarning, match="torch.compile of LARS's join step failed .*no C\\+\\+ compiler.*eagerly"):
+        assert torch.equal(lasso_lars(x, d, 0.1), eager)
+    assert len(calls) == n + 1 and "failed" in _compile._COMPILE_STATE
+    assert torch.equal(lasso_lars(x, d, 0.1, compile=True), eager) and len(calls) == n + 1  # no second try
+    with pytest.raises(ConfigError, match="compile must be"):
+        lasso_lars(x, d, 0.1, compile="yes")

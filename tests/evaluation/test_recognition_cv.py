@@ -238,3 +238,33 @@ def test_grid_without_learning_settings_keeps_the_old_checkpoint_key():
 def test_bad_grid(kwargs, match):
     with pytest.raises(ConfigError, match=match):
         CVGrid(**kwargs)
+
+
+def test_nested_cv_over_many_images_runs_its_coders_compiled(ds_and_crops, monkeypatch):
+    """A run over 8 images or more (here 10) runs its folds in ``_compile.compiling(True)``, so
+    the batched coders that leave compiling to the library (OMP here) run their compiled
+    kernels, unless ``DLSR_COMPILE=0`` or ``compile=False``; the result says which."""
+    from dlsr_torch import _compile
+    from dlsr_torch.coding.omp import _omp_codes
+
+    ds, crops = ds_and_crops
+    assert len(ds) >= _compile.COMPILE_MIN_IMAGES
+    calls = []
+
+    def recording(*args):  # stands in for the compiled kernel: the same codes, counted
+        calls.append(1)
+        return _omp_codes(*args)
+
+    monkeypatch.setattr(_compile, "_COMPILE_STATE", {"omp_codes": recording})
+    cfg, grid = CFG.replace(coder="omp"), CVGrid(C=(1.0,), n_nonzero_coefs=(2,))
+    kw = dict(n_folds=2, n_inner_folds=2, grid=grid, crops=crops, progress=False)
+    monkeypatch.delenv("DLSR_COMPILE", raising=False)
+    compiled = nested_cross_validation(ds, cfg, **kw)
+    assert compiled["compile"] is True and calls
+    n = len(calls)
+    eager = nested_cross_validation(ds, cfg, compile=False, **kw)
+    assert eager["compile"] is False and len(calls) == n
+    assert [f["accuracy"] for f in eager["folds"]] == [f["accuracy"] for f in compiled["folds"]]
+    monkeypatch.setenv("DLSR_COMPILE", "0")
+    assert nested_cross_validation(ds, cfg, **kw)["compile"] is False and len(calls) == n
+    assert not _compile.default_compile(crops.crops.device)  # the run's choice does not outlive it
