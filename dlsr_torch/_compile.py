@@ -1,12 +1,16 @@
 """``torch.compile`` of the library's elementwise kernels, with one switch and one fallback.
 
-Used by the fast detector's coders (:mod:`dlsr_torch.detection.scorer`) and by batched OMP
-(:func:`dlsr_torch.coding.omp`): each kernel is compiled once per process (inductor, dynamic
-shapes), on first use; a compile that fails (no C++ compiler, say) warns once and every later
-call in the process runs eagerly, with the same results.
+Used by the fast detector's coders (:mod:`dlsr_torch.detection.scorer`), batched OMP
+(:func:`dlsr_torch.coding.omp`) and LARS's join search (:func:`dlsr_torch.coding.lasso_lars`):
+each kernel is compiled once per process (inductor, dynamic shapes), on first use; a compile
+that fails (no C++ compiler, say) warns once and every later call in the process runs eagerly,
+with the same results.
 
 ``DLSR_COMPILE`` decides the default: ``1`` on, ``0`` off; unset (or ``auto``) on for runs over
-at least :data:`COMPILE_MIN_IMAGES` images (:func:`compile_enabled`).
+at least :data:`COMPILE_MIN_IMAGES` images (:func:`compile_enabled`). Such runs (the detectors'
+evaluation, recognition cross-validation, detection cross-validation's training, ``dlsr-grasp
+train``) pass their choice to the coders they call through :func:`compiling`; a single coding
+call outside them stays eager unless ``DLSR_COMPILE=1``.
 """
 
 from __future__ import annotations
