@@ -151,6 +151,7 @@ class DLSRRecognitionModule(pl.LightningModule):
         # The learner draws from this generator, re-seeded before every partial_fit (see
         # _reseed), so its draws do not depend on how many batches ran in this process.
         self._learner_gen = torch.Generator()
+        self._compile = False  # on_fit_start decides: _compile.default_compile over the training images
         return make_learner(cfg.learner, n_components=cfg.n_components, seed=self._learner_gen, **kwargs)
 
     # -- phases ------------------------------------------------------------------------------
@@ -181,6 +182,12 @@ class DLSRRecognitionModule(pl.LightningModule):
                 f"set trainer.max_epochs={self.n_epochs} or model.dictionary_epochs={max(self.trainer.max_epochs or 0, 4) - 3}"
             )
         dm = getattr(self.trainer, "datamodule", None)
+        from dlsr_torch import _compile
+
+        # a run over 8 training images or more compiles the batched coders (LARS, OMP) and the
+        # learners on them, unless DLSR_COMPILE=0, as dlsr-grasp train does
+        n_images = len(dm.train_images) if dm is not None and getattr(dm, "train_images", None) is not None else None
+        self._compile = _compile.default_compile(self.device, n_images)
         # the data make the training crops, the model records how in model.json: they must agree
         # (the CLI links them; the Python API does not)
         for name in ("crop_size", "random_negatives", "rotated_negatives", "augment"):
@@ -199,6 +206,12 @@ class DLSRRecognitionModule(pl.LightningModule):
 
     # -- one step ----------------------------------------------------------------------------
     def training_step(self, batch: tuple[torch.Tensor, ...], batch_idx: int) -> None:
+        from dlsr_torch import _compile
+
+        with _compile.compiling(self._compile):
+            return self._training_step(batch, batch_idx)
+
+    def _training_step(self, batch: tuple[torch.Tensor, ...], batch_idx: int) -> None:
         from dlsr_torch.patches import extract_patches
 
         crops, mask, labels, index = batch
@@ -323,8 +336,12 @@ class DLSRRecognitionModule(pl.LightningModule):
     def validation_step(self, batch: tuple[torch.Tensor, ...], batch_idx: int) -> None:
         if not self.recognizer.is_fitted:
             return None
+        from dlsr_torch import _compile
+
         crops, mask, labels, index = batch
-        self._val.append((index.detach(), (self.recognizer.predict(crops, mask) == labels.bool()).detach()))
+        with _compile.compiling(self._compile):
+            predicted = self.recognizer.predict(crops, mask)
+        self._val.append((index.detach(), (predicted == labels.bool()).detach()))
         return None
 
     def on_validation_epoch_end(self) -> None:

@@ -333,3 +333,33 @@ def test_patch_norm_reaches_the_whitening_epoch(tiny_data, tmp_path):
     unnormed = standardize(x, feats.standardizer.mean_features().to(x.dtype), feats.standardizer.std_features().to(x.dtype), m)
     torch.testing.assert_close(normalize_patches(unnormed, m, cfg.n_channels, "standardize", cfg.patch_norm_eps), normed)
     assert (ZCAWhitening(eps=cfg.zca_eps).fit(unnormed, m).whitening_ - ref.whitening_).abs().max() > 1e-2
+
+
+def test_a_run_over_many_training_images_compiles_its_coders(tiny_data, tmp_path, monkeypatch):
+    """As ``dlsr-grasp train``: over ``COMPILE_MIN_IMAGES`` training images or more (lowered to
+    4 here; this data module trains on 6) the steps run in ``_compile.compiling(True)``, so the
+    batched coders that leave compiling to the library (OMP here, in the SVM epoch and in
+    validation) run their compiled kernels; ``DLSR_COMPILE=0`` keeps them eager."""
+    from dlsr_torch import _compile
+    from dlsr_torch.coding.omp import _omp_codes
+
+    calls = []
+
+    def recording(*args):  # stands in for the compiled kernel: the same codes, counted
+        calls.append(1)
+        return _omp_codes(*args)
+
+    monkeypatch.setattr(_compile, "_COMPILE_STATE", {"omp_codes": recording})
+    monkeypatch.setattr(_compile, "COMPILE_MIN_IMAGES", 4)
+    assert len(tiny_data.train_images) >= 4
+    monkeypatch.delenv("DLSR_COMPILE", raising=False)
+    compiled = tiny_model(coder="omp")
+    make_trainer(tmp_path, 4, name="compiled").fit(compiled, datamodule=tiny_data)
+    assert compiled._compile is True and calls
+    n = len(calls)
+    assert not _compile.default_compile(torch.device("cpu"))  # nothing outlives the steps
+    monkeypatch.setenv("DLSR_COMPILE", "0")
+    eager = tiny_model(coder="omp")
+    make_trainer(tmp_path, 4, name="eager").fit(eager, datamodule=tiny_data)
+    assert eager._compile is False and len(calls) == n
+    torch.testing.assert_close(eager.recognizer.svm.coef_, compiled.recognizer.svm.coef_)
