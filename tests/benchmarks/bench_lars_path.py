@@ -81,13 +81,17 @@ def main() -> None:
         return out, time.perf_counter() - t
 
     rows, ratios, t_paths = [], {}, {}
-    lasso_lars(x[:256], d, GRID[0])  # warm-up
+    lasso_lars(x[:256], d, GRID[0], compile=False)  # warm-up
+    lasso_lars(x[:256], d, GRID[0], compile=True)  # builds the compiled join step, outside the timing
     for name, one, path in (
-        ("LARS-lasso", lambda a: lasso_lars(x, d, a), lambda: lasso_lars_path(x, d, GRID)),
-        ("masked LARS", lambda a: masked_lasso_lars(x, d, a, m), lambda: masked_lasso_lars_path(x, d, GRID, m)),
+        ("LARS-lasso", lambda a: lasso_lars(x, d, a, compile=False), lambda c: lasso_lars_path(x, d, GRID, compile=c)),
+        ("masked LARS", lambda a: masked_lasso_lars(x, d, a, m, compile=False),
+         lambda c: masked_lasso_lars_path(x, d, GRID, m, compile=c)),
     ):
         sep, t_sep = timed(lambda: [one(a) for a in GRID])
-        codes, t_path = timed(path)
+        codes, t_path = timed(lambda: path(False))
+        codes_c, t_path_c = timed(lambda: path(True))  # as cross-validation runs it (8 images or more)
+        same = "the same codes" if torch.equal(codes_c, codes) else f"codes within {float((codes_c - codes).abs().max()):.1e}"
         diff = torch.stack([(s - c).abs().amax(dim=1) for s, c in zip(sep, codes)]).amax(dim=0)  # (N,)
         off = torch.nonzero(diff > 1e-3).flatten()
         ratios[name], t_paths[name] = t_sep / t_path, t_path
@@ -100,7 +104,8 @@ def main() -> None:
             pn = (lambda: masked_lasso_lars_path(xs, d.double(), GRID, ms)) if "masked" in name else (lambda: lasso_lars_path(xs, d.double(), GRID))
             d64 = max(float((fn(a) - c).abs().max()) for a, c in zip(GRID, pn()))
             note = f" ({off.numel()} patches above 1e-3; in float64 they agree to {d64:.0e})"
-        rows.append([name, f"{n / t_sep:,.0f}", f"{n / t_path:,.0f}", f"{t_sep / t_path:.2f}", f"{float(diff.max()):.1e}{note}"])
+        rows.append([name, f"{n / t_sep:,.0f}", f"{n / t_path:,.0f}", f"{t_sep / t_path:.2f}", f"{float(diff.max()):.1e}{note}",
+                     f"{n / t_path_c:,.0f} ({t_path / t_path_c:.2f}x the eager path's rate, {same})"])
         print(rows[-1], flush=True)
     # the masked coder before it sent fully observed patches to the shared Gram: every patch
     # through the per-sample Gram operator
@@ -109,7 +114,7 @@ def main() -> None:
 
     x0 = torch.where(m, x, torch.zeros(()))
     _, t_all = timed(lambda: _run_chunks(x0 @ d.T, _MaskedGram(d, m.float()), list(GRID), 4 * K + 10, _CHUNK, "bench"))
-    rows.append(["masked LARS, every patch through the per-sample Gram", "", f"{n / t_all:,.0f}", "", ""])
+    rows.append(["masked LARS, every patch through the per-sample Gram", "", f"{n / t_all:,.0f}", "", "", ""])
     print(rows[-1], flush=True)
     sp_line = (f" Sending the fully observed patches to the shared Gram makes the masked path {t_all / t_paths['masked LARS']:.2f}x "
                "faster than coding every patch with its own Gram operator.")
@@ -124,9 +129,12 @@ def main() -> None:
         f"{args.threads} thread(s); lambda grid {list(GRID)} (the nested CV's). Masks of the masked rows from real 24x24 "
         f"rectangle crops: {frac[0]:.0%} of the patches fully observed, {frac[1]:.0%} not at all. Rates in patches/second "
         "for the whole grid.",
-        markdown_table(["coder", "one run per lambda", "one path (lasso_lars_path)", "ratio", "max |codes diff|"], rows),
+        markdown_table(["coder", "one run per lambda", "one path (lasso_lars_path)", "ratio", "max |codes diff|",
+                        "one path, compile=True"], rows),
         f"One homotopy per patch codes the grid {ratios['LARS-lasso']:.2f}x faster than one LARS run per lambda "
-        f"({ratios['masked LARS']:.2f}x for masked LARS), with the same codes up to float32 roundoff (see the last column).{sp_line}"
+        f"({ratios['masked LARS']:.2f}x for masked LARS), with the same codes up to float32 roundoff (the 'max |codes diff|' "
+        "column). `compile=True` (each step's join search as one torch.compile kernel, built before the timing) is how "
+        f"cross-validation over 8 images or more codes the grid; the other columns run eagerly.{sp_line}"
         + (f" {args.note}" if args.note else ""),
     ])
     if args.quick:
