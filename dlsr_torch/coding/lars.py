@@ -71,6 +71,12 @@ __all__ = ["lasso_lars", "lasso_lars_path", "lars_lasso_gram", "LassoLARS"]
 _CHUNK = 4096
 # Slots are added this many at a time when an active set outgrows its storage.
 _CAP_STEP = 16
+# With compile, steps of at least this many samples find their joins through the compiled kernel
+# (:func:`_join_roots`); smaller ones (a chunk's tail, ODL-1's 256-sample batches) run eagerly.
+# lasso_lars on 4096 / 1024 / 256 real patches, 4 alternating runs each (2 threads, AMD EPYC,
+# 2026-12-25): compiled 0.82x / 0.94x / 1.02x the eager time (1.12-1.15x in an earlier run of
+# 256): the kernel call's fixed cost (~0.15 ms) is what the small steps save.
+_COMPILED_MIN_ROWS = 512
 
 
 class _SharedGram:
@@ -411,7 +417,7 @@ def _lars_chunk(
         # <= 0 has no crossing; clamping the denominator to `tiny` sends it past lambda, beyond
         # the stop at lambda - alpha, so it is never chosen. A numerator below zero (|c| above
         # lambda by roundoff) gives a negative root: that atom joins now (gamma clamped to 0).
-        join = _compile.compiled("lars_join", _join_roots) if compiled and c.shape[0] >= _compile.MIN_ROWS else None
+        join = _compile.compiled("lars_join", _join_roots) if compiled and c.shape[0] >= _COMPILED_MIN_ROWS else None
         if join is not None:
             try:
                 gamma_join, atom = join(c, a, lam, st["blocked"], st["drop_atom"], st["drop_sign"] > 0)
@@ -677,8 +683,9 @@ def lasso_lars(x: torch.Tensor, dictionary: torch.Tensor, alpha: float, *, max_i
             ``4 K + 10``.
         compile: find each step's joining atoms through ``torch.compile`` of one fused kernel
             (:func:`_join_roots`; :mod:`dlsr_torch._compile`): the same codes bit for bit, in
-            about 0.9x the time (BENCHMARKS.md, "core: sparse coding throughput"), but the
-            first call of a process compiles (seconds). None (default): for CPU tensors, inside
+            0.8-0.95x the time on thousands of patches (BENCHMARKS.md, "core: sparse coding
+            throughput"; steps of fewer than 512 samples stay eager), but the first call of a
+            process compiles (seconds). None (default): for CPU tensors, inside
             :func:`~dlsr_torch._compile.compiling` (cross-validation and training runs over 8
             images or more) that context's choice, else on when the environment sets
             ``DLSR_COMPILE=1``. A failing compile warns once and runs eagerly.

@@ -400,6 +400,9 @@ def test_compiled_join_step_gives_the_eager_codes_bit_for_bit(monkeypatch):
 
     monkeypatch.setitem(_compile._COMPILE_STATE, "lars_join", recording)
     assert torch.equal(lasso_lars_path(x, d, alphas, compile=True), eager)
+    assert not after_leave  # 300 samples: below _COMPILED_MIN_ROWS every step runs eagerly
+    monkeypatch.setattr(lars, "_COMPILED_MIN_ROWS", 2)
+    assert torch.equal(lasso_lars_path(x, d, alphas, compile=True), eager)
     assert len(after_leave) > 20 and sum(after_leave) > 0  # every step, some right after a leave
     mask = torch.rand(x.shape, generator=torch.Generator().manual_seed(3)) > 0.2
     n = len(after_leave)
@@ -417,6 +420,7 @@ def test_compiled_join_step_follows_the_switch_and_a_failed_compile_falls_back(m
     x, d = standardized(40, 12, 41), unit_dictionary(30, 12, 42)
     eager = lasso_lars(x, d, 0.1, compile=False)
     calls = []
+    monkeypatch.setattr(lars, "_COMPILED_MIN_ROWS", 2)
 
     def counting(*args):  # the eager functional form, counted: where the compiled kernel would run
         calls.append(1)
