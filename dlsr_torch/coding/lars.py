@@ -227,12 +227,14 @@ def _lars_chunk(
     slabs: _Slabs | None = None,
     skipped: torch.Tensor | None = None,
     compiled: bool = False,
+    finish_capped: bool = False,
 ) -> torch.Tensor:
     """LARS-lasso for one chunk. ``c0 (n, K)`` correlations ``x Dᵀ``, ``alphas (S,)`` strictly
     decreasing; returns codes ``(S, n, K)``, the solution at each alpha of one homotopy path.
     ``slabs`` (reused across chunks) holds the inverses; ``skipped (n,)`` bool, if given, is set
-    where a sample skipped a joining atom as linearly dependent. ``compiled``: each step's join
-    roots through ``torch.compile`` of :func:`_join_roots`."""
+    where a sample skipped a joining atom as linearly dependent, and, with ``finish_capped``, where
+    one reached ``max_iter`` (both are then checked and finished by :func:`_finish_skipped`).
+    ``compiled``: each step's join roots through ``torch.compile`` of :func:`_join_roots`."""
     n, k = c0.shape
     n_stages = alphas.numel()
     dtype, device = c0.dtype, c0.device
@@ -468,6 +470,11 @@ def _lars_chunk(
         if n_exhausted:
             counts["max_iter"] += n_exhausted
             record(st, op, torch.nonzero(exhausted).squeeze(1), through_last=True)
+            if finish_capped and skipped is not None:
+                # the default cap guards against a path that cycles in floating point: its codes
+                # are those of a larger lambda, and coordinate descent takes them to the lasso's
+                skipped[st["row"][exhausted]] = True
+                counts["capped_finished"] = counts.get("capped_finished", 0) + n_exhausted
         done = frozen | exhausted | (st["stage"] >= n_stages)
         n_done = int(done.sum())
         m = done.numel()
@@ -510,11 +517,12 @@ def _check_alphas(alphas) -> list[float]:
 
 def _run_chunks(
     c0: torch.Tensor, op, alphas: list[float], max_iter: int, chunk_size: int, where: str, counts: dict | None = None,
-    compiled: bool = False,
+    compiled: bool = False, finish_capped: bool = False,
 ) -> torch.Tensor:
     """Run the core over chunks of samples and emit one counted warning for all of them (or,
     given ``counts``, add to it and leave the warning to the caller: :func:`_warn_counts`).
-    ``compiled``: as :func:`_lars_chunk`.
+    ``compiled``, ``finish_capped``: as :func:`_lars_chunk` (``finish_capped``: ``max_iter`` is
+    the default guard, not the caller's budget).
 
     Returns ``(S, N, K)``: the codes at ``alphas[s]``, in the order given."""
     own = counts is None
@@ -530,7 +538,7 @@ def _run_chunks(
         rows = torch.arange(start, stop, device=c0.device)
         sub_op = op.subset(rows)
         skipped = torch.zeros(stop - start, dtype=torch.bool, device=c0.device)
-        codes = _lars_chunk(c0[start:stop], sub_op, desc, max_iter, counts, slabs, skipped, compiled)
+        codes = _lars_chunk(c0[start:stop], sub_op, desc, max_iter, counts, slabs, skipped, compiled, finish_capped)
         if bool(skipped.any()):
             _finish_skipped(codes, c0[start:stop], sub_op, desc, skipped, counts)
         out[where_in_out, start:stop] = codes
@@ -553,7 +561,8 @@ def _kkt_violation(w: torch.Tensor, c0: torch.Tensor, op, alpha: float) -> torch
 def _finish_skipped(
     codes: torch.Tensor, c0: torch.Tensor, op, alphas: torch.Tensor, skipped: torch.Tensor, counts: dict
 ) -> None:
-    """Finish, in place, the codes ``(S, n, K)`` of the samples that skipped a dependent atom.
+    """Finish, in place, the codes ``(S, n, K)`` of the samples that skipped a dependent atom (or
+    reached the default event cap: a path that cycles in floating point stops at a larger lambda).
 
     An atom skipped as linearly dependent on the active set keeps its correlation at ``lambda``
     while that set holds; after a later leave it may no longer be in the span of the new set, yet
@@ -611,14 +620,19 @@ def _warn_counts(counts: dict, max_iter: int, where: str, stacklevel: int = 3) -
         notes.append(f"{counts['dependent']} joining atoms were linearly dependent on the active ones and skipped")
     if counts.get("finished"):
         note = (
-            f"{counts['finished']} codes (sample and alpha) broke the optimality conditions after such a skip "
-            "and were finished by coordinate descent"
+            f"{counts['finished']} codes (sample and alpha) broke the optimality conditions after a skipped atom or "
+            "at the event cap and were finished by coordinate descent"
         )
         if counts.get("unfinished"):
             note += f" ({counts['unfinished']} still off them after 2000 sweeps)"
         notes.append(note)
-    if counts["max_iter"]:
-        notes.append(f"{counts['max_iter']} samples reached max_iter={max_iter} before lambda = alpha (their codes solve the lasso at a larger lambda)")
+    capped = counts.get("capped_finished", 0)
+    if capped:
+        notes.append(f"{capped} samples reached the event cap max_iter={max_iter} before lambda = alpha (paths that cycle in "
+                     "floating point); their codes were checked at each alpha and finished by coordinate descent where off")
+    if counts["max_iter"] - capped:
+        notes.append(f"{counts['max_iter'] - capped} samples reached max_iter={max_iter} before lambda = alpha (their codes "
+                     "solve the lasso at a larger lambda)")
     if counts["nonfinite"]:
         notes.append(f"{counts['nonfinite']} samples gave non-finite codes and were set to zero")
     if notes:
@@ -637,8 +651,10 @@ def lars_lasso_gram(
         correlations: ``(N, K)`` correlations ``x Dᵀ``, float32 or float64.
         gram: ``(K, K)`` Gram matrix ``D Dᵀ``, same dtype and device.
         alpha: the l1 weight, a finite float > 0.
-        max_iter: largest number of path events (joins plus leaves) per sample; ``None`` means
-            ``4 K + 10``.
+        max_iter: largest number of path events (joins plus leaves) per sample, a budget: a
+            sample that runs out keeps the codes of a larger lambda (counted in the warning).
+            ``None``: ``4 K + 10``, a guard against a path that cycles in floating point; a
+            sample that reaches it is finished by coordinate descent (counted).
         compile: as :func:`lasso_lars`.
 
     Returns:
@@ -656,9 +672,10 @@ def lars_lasso_gram(
     """
     check_gram_input(correlations, gram)
     alpha = _check_alpha(alpha)
+    finish = max_iter is None
     max_iter = _check_max_iter(max_iter, gram.shape[0])
     compiled = _compile.resolve(compile, gram.device)
-    return _run_chunks(correlations, _SharedGram(gram), [alpha], max_iter, _CHUNK, "lars_lasso_gram", None, compiled)[0]
+    return _run_chunks(correlations, _SharedGram(gram), [alpha], max_iter, _CHUNK, "lars_lasso_gram", None, compiled, finish)[0]
 
 
 def lasso_lars(x: torch.Tensor, dictionary: torch.Tensor, alpha: float, *, max_iter: int | None = None,
@@ -679,8 +696,10 @@ def lasso_lars(x: torch.Tensor, dictionary: torch.Tensor, alpha: float, *, max_i
         alpha: the l1 weight, a finite float > 0. ``alpha >= max_k |x_n d_kᵀ|`` gives the zero
             code for that sample. ``alpha = 0`` (least squares) is refused: it is ill-posed for an
             overcomplete dictionary.
-        max_iter: largest number of path events (joins plus leaves) per sample; ``None`` means
-            ``4 K + 10``.
+        max_iter: largest number of path events (joins plus leaves) per sample, a budget: a
+            sample that runs out keeps the codes of a larger lambda (counted in the warning).
+            ``None``: ``4 K + 10``, a guard against a path that cycles in floating point; a
+            sample that reaches it is finished by coordinate descent (counted).
         compile: find each step's joining atoms through ``torch.compile`` of one fused kernel
             (:func:`_join_roots`; :mod:`dlsr_torch._compile`): the same codes bit for bit, in
             0.8-0.95x the time on thousands of patches (BENCHMARKS.md, "core: sparse coding
@@ -722,8 +741,10 @@ def lasso_lars_path(x: torch.Tensor, dictionary: torch.Tensor, alphas, *, max_it
         dictionary: ``(K, P)`` atoms as rows.
         alphas: ``S`` distinct l1 weights, each a finite float > 0, in any order.
         max_iter: largest number of path events per sample for the whole path (to the smallest
-            alpha); ``None`` means ``4 K + 10``. A sample that runs out keeps its last codes for
-            the alphas it did not reach (counted in the warning).
+            alpha). A sample that runs out keeps its last codes for the alphas it did not reach
+            (counted in the warning). ``None``: ``4 K + 10``, a guard against a path that cycles
+            in floating point; such a sample's codes are finished by coordinate descent at each
+            alpha where they are off the lasso's optimality conditions (counted).
         compile: as :func:`lasso_lars`.
 
     Returns:
@@ -736,11 +757,13 @@ def lasso_lars_path(x: torch.Tensor, dictionary: torch.Tensor, alphas, *, max_it
     """
     check_codes_input(x, dictionary)
     alphas = _check_alphas(alphas)
+    finish = max_iter is None
     max_iter = _check_max_iter(max_iter, dictionary.shape[0])
     correlations = x @ dictionary.T
     gram = dictionary @ dictionary.T
     compiled = _compile.resolve(compile, x.device)
-    return _run_chunks(correlations, _SharedGram(gram, dictionary.shape[1]), alphas, max_iter, _CHUNK, "lasso_lars", None, compiled)
+    return _run_chunks(correlations, _SharedGram(gram, dictionary.shape[1]), alphas, max_iter, _CHUNK, "lasso_lars", None, compiled,
+                       finish)
 
 
 class LassoLARS(nn.Module):

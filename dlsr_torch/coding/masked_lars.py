@@ -73,7 +73,9 @@ def masked_lasso_lars(
         dictionary: ``(K, P)`` atoms as rows.
         alpha: the l1 weight, a finite float > 0.
         mask: ``(N, P)`` bool, ``True`` where an entry of ``x`` is observed.
-        max_iter: largest number of path events per sample; ``None`` means ``4 K + 10``.
+        max_iter: largest number of path events per sample; ``None`` means ``4 K + 10``, a guard
+            (a sample that reaches it is finished by coordinate descent), as in
+            :func:`dlsr_torch.coding.lars.lasso_lars`.
         compile: each step's joining atoms through ``torch.compile``, as
             :func:`dlsr_torch.coding.lars.lasso_lars` (the same codes; None: its default).
 
@@ -110,7 +112,9 @@ def masked_lasso_lars_path(
         dictionary: ``(K, P)`` atoms as rows.
         alphas: ``S`` distinct l1 weights, each a finite float > 0, in any order.
         mask: ``(N, P)`` bool, ``True`` where an entry of ``x`` is observed.
-        max_iter: largest number of path events per sample; ``None`` means ``4 K + 10``.
+        max_iter: largest number of path events per sample; ``None`` means ``4 K + 10``, a guard
+            (a sample that reaches it is finished by coordinate descent), as in
+            :func:`dlsr_torch.coding.lars.lasso_lars`.
         compile: as :func:`masked_lasso_lars`.
 
     Returns:
@@ -118,6 +122,7 @@ def masked_lasso_lars_path(
     """
     check_codes_input(x, dictionary, mask)
     alphas = _check_alphas(alphas)
+    finish = max_iter is None
     max_iter = _check_max_iter(max_iter, dictionary.shape[0])
     compiled = _compile.resolve(compile, x.device)
     # Zero-fill through where, so unobserved entries (even NaN) never reach the correlations.
@@ -129,10 +134,10 @@ def masked_lasso_lars_path(
     counts = {"dependent": 0, "max_iter": 0, "nonfinite": 0}  # one warning for both groups
     if full.numel():
         gram = _SharedGram(dictionary @ dictionary.T, dictionary.shape[1])
-        out[:, full] = _run_chunks(x0[full] @ dictionary.T, gram, alphas, max_iter, _CHUNK, "", counts, compiled)
+        out[:, full] = _run_chunks(x0[full] @ dictionary.T, gram, alphas, max_iter, _CHUNK, "", counts, compiled, finish)
     if part.numel():
         op = _MaskedGram(dictionary, mask[part].to(x.dtype))
-        out[:, part] = _run_chunks(x0[part] @ dictionary.T, op, alphas, max_iter, _CHUNK, "", counts, compiled)
+        out[:, part] = _run_chunks(x0[part] @ dictionary.T, op, alphas, max_iter, _CHUNK, "", counts, compiled, finish)
     _warn_counts(counts, max_iter, "masked_lasso_lars")
     return out
 

@@ -446,3 +446,36 @@ def test_compiled_join_step_follows_the_switch_and_a_failed_compile_falls_back(m
     assert torch.equal(lasso_lars(x, d, 0.1, compile=True), eager) and len(calls) == n + 1  # no second try
     with pytest.raises(ConfigError, match="compile must be"):
         lasso_lars(x, d, 0.1, compile="yes")
+
+
+def test_a_sample_at_the_default_event_cap_is_finished_to_the_lasso(monkeypatch):
+    """The default ``max_iter`` guards against paths that cycle in floating point (on real
+    whitened patches, 2 in 20,000 at alpha = 0.1 reached 4 K + 10 events, one of them 0.2 off the
+    optimality conditions). A sample that reaches it is finished by coordinate descent, at every
+    alpha where it is off them, and counted; a ``max_iter`` given by the caller stays a budget
+    (the codes of a larger lambda). The cap is lowered to 6 events here; with fewer atoms than
+    dimensions the lasso is strongly convex and coordinate descent converges in few sweeps."""
+    import dlsr_torch.coding.lars as lars
+    import dlsr_torch.coding.masked_lars as masked
+    from dlsr_torch.coding.masked_lars import masked_lasso_lars
+
+    x, d = standardized(30, 16, 51), unit_dictionary(12, 16, 52)
+    exact = lasso_lars_path(x, d, [0.1, 0.5])
+    low_cap = lambda max_iter, n_atoms: 6 if max_iter is None else max_iter  # noqa: E731
+    monkeypatch.setattr(lars, "_check_max_iter", low_cap)
+    monkeypatch.setattr(masked, "_check_max_iter", low_cap)
+    with pytest.warns(NumericalWarning, match=r"(\d+) samples reached the event cap max_iter=6 .*finished by coordinate descent") as rec:
+        finished = lasso_lars_path(x, d, [0.1, 0.5])
+    assert "still off" not in str(rec[0].message)
+    for s_, alpha in enumerate([0.1, 0.5]):
+        assert_kkt(x, d, finished[s_], alpha, 1e-6)
+        torch.testing.assert_close(finished[s_], exact[s_], atol=1e-5, rtol=0)
+    np.testing.assert_allclose(finished[0].numpy(), spams_lasso(x, d, 0.1), atol=1e-5)
+    # the caller's budget: codes of a larger lambda, at most 6 events' worth of atoms
+    with pytest.warns(NumericalWarning, match=r"samples reached max_iter=6 before lambda = alpha \(their codes solve"):
+        budget = lasso_lars(x, d, 0.1, max_iter=6)
+    assert ((budget != 0).sum(1) <= 6).all() and not torch.allclose(budget, exact[0], atol=1e-3)
+    # masked LARS too (an all-True mask is the plain lasso)
+    full = torch.ones_like(x, dtype=torch.bool)
+    with pytest.warns(NumericalWarning, match="event cap"):
+        torch.testing.assert_close(masked_lasso_lars(x, d, 0.1, full), exact[0], atol=1e-5, rtol=0)
