@@ -141,6 +141,9 @@ class DLSRRecognitionModule(pl.LightningModule):
         self._index: list[torch.Tensor] = []  # the SVM epoch's crop indices (DDP pads with repeats)
         self._val: list[tuple[torch.Tensor, torch.Tensor]] = []  # (index, correct) per validation batch
         self.train_accuracy: float | None = None
+        # whether the steps compile the batched coders: on_fit_start decides from the number of
+        # training images (dlsr_torch._compile.default_compile); off for a module used outside a fit
+        self._compile = False
 
     def _make_learner(self) -> torch.nn.Module:
         from dlsr_torch.dictionaries import make_learner
@@ -151,7 +154,6 @@ class DLSRRecognitionModule(pl.LightningModule):
         # The learner draws from this generator, re-seeded before every partial_fit (see
         # _reseed), so its draws do not depend on how many batches ran in this process.
         self._learner_gen = torch.Generator()
-        self._compile = False  # on_fit_start decides: _compile.default_compile over the training images
         return make_learner(cfg.learner, n_components=cfg.n_components, seed=self._learner_gen, **kwargs)
 
     # -- phases ------------------------------------------------------------------------------
