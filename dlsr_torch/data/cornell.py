@@ -284,7 +284,7 @@ class CornellDataset(Dataset):
         file and the reason as the :class:`~dlsr_torch.errors.DataFormatError` (or ``OSError``)
         that reading it raised; ``[]`` when every image reads. Where ``self[i]`` stops at the
         first bad file, this lists them all, for a check before a long run (``dlsr-grasp
-        data-info --check``). Seconds on TIFF depth; an ASCII point cloud takes about 0.6 s.
+        data-info --check``). About 20 ms per image with TIFF depth, 0.6 s with an ASCII point cloud.
 
         Args:
             progress: None, or a callable wrapping the range of indices (a progress bar).
