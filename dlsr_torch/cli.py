@@ -377,7 +377,10 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         raise DataFormatError("no labelled rectangle (pcdXXXXcpos.txt / cneg.txt) to score: recognition accuracy is undefined", ds.root)
     samples = (ds[i] for i in range(len(ds)))
     crops, mask, labels, _ = labelled_crops(samples, size=model.config.crop_size, progress=_progress(not args.no_progress, len(ds), "crops"))
-    pred = model.predict(crops.to(model.device), mask.to(model.device)).cpu()
+    from dlsr_torch import _compile
+
+    with _compile.compiling(_compile.default_compile(model.device, len(ds))):  # 8 images or more: compiled coders
+        pred = model.predict(crops.to(model.device), mask.to(model.device)).cpu()
     payload = {
         "task": "recognition",
         "n_images": len(ds),

@@ -506,3 +506,36 @@ def test_patch_norm_flag_of_train_cv_and_table1(synthetic_root, tmp_path, capsys
     assert rc == 0 and table["results"]["nkm_n"]["config"]["patch_norm"] == "standardize"
     with pytest.raises(SystemExit):
         main(["train", "--data", str(synthetic_root), "--config", str(cfg), "--out", str(tmp_path / "x"), "--patch-norm", "local"])
+
+
+def test_train_and_evaluate_over_many_images_compile_their_coders(synthetic_root, tmp_path, capsys, monkeypatch):
+    """``train`` and ``evaluate --task recognition`` on 8 images or more (here 10) run their
+    batched coders compiled (OMP here: a counting stand-in for its kernel), unless
+    ``DLSR_COMPILE=0``; the accuracy is the same either way."""
+    from dlsr_torch import _compile
+    from dlsr_torch.coding.omp import _omp_codes
+
+    calls = []
+
+    def recording(*args):  # stands in for the compiled kernel: the same codes, counted
+        calls.append(1)
+        return _omp_codes(*args)
+
+    monkeypatch.setattr(_compile, "_COMPILE_STATE", {"omp_codes": recording})
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("model:\n  learner: nkm\n  coder: omp\n  n_components: 16\n  n_nonzero_coefs: 2\n  max_train_patches: 10000\n")
+    monkeypatch.setenv("DLSR_COMPILE", "0")
+    rc, _, _ = _run(["train", "--data", synthetic_root, "--config", cfg, "--out", tmp_path / "m", "--no-progress"], capsys)
+    assert rc == 0 and not calls
+    rc, _, _ = _run(["evaluate", "--task", "recognition", "--model", tmp_path / "m", "--data", synthetic_root, "--no-progress",
+                     "--json", tmp_path / "eager.json"], capsys)
+    assert rc == 0 and not calls
+    monkeypatch.delenv("DLSR_COMPILE")
+    rc, _, _ = _run(["evaluate", "--task", "recognition", "--model", tmp_path / "m", "--data", synthetic_root, "--no-progress",
+                     "--json", tmp_path / "compiled.json"], capsys)
+    assert rc == 0 and calls
+    eager, compiled = (json.loads((tmp_path / f"{n}.json").read_text()) for n in ("eager", "compiled"))
+    assert compiled["accuracy"] == eager["accuracy"]
+    n = len(calls)
+    rc, _, _ = _run(["train", "--data", synthetic_root, "--config", cfg, "--out", tmp_path / "m2", "--no-progress"], capsys)
+    assert rc == 0 and len(calls) > n
