@@ -180,7 +180,8 @@ def main() -> None:
         if lasso_lars is not None:
             lasso_lars(x[:256], d, alpha, compile=False)
             ours = n / timed(lambda: lasso_lars(x, d, alpha, compile=False))
-            lasso_lars(x[:256], d, alpha, compile=True)  # builds the compiled join step, outside the timing
+            # builds the compiled join step, outside the timing (steps of 512 samples or more use it)
+            lasso_lars(x[:1024], d, alpha, compile=True)
             ours_c = n / timed(lambda: lasso_lars(x, d, alpha, compile=True))
         sp = n / timed(lambda: spams.lasso(xf, df, lambda1=alpha, mode=2, numThreads=2)) if spams else None
         sk = sk_rate(algorithm="lasso_lars", alpha=alpha)

@@ -82,7 +82,7 @@ def main() -> None:
 
     rows, ratios, t_paths = [], {}, {}
     lasso_lars(x[:256], d, GRID[0], compile=False)  # warm-up
-    lasso_lars(x[:256], d, GRID[0], compile=True)  # builds the compiled join step, outside the timing
+    lasso_lars(x[:1024], d, GRID[0], compile=True)  # builds the compiled join step (steps of 512 samples or more), untimed
     for name, one, path in (
         ("LARS-lasso", lambda a: lasso_lars(x, d, a, compile=False), lambda c: lasso_lars_path(x, d, GRID, compile=c)),
         ("masked LARS", lambda a: masked_lasso_lars(x, d, a, m, compile=False),
