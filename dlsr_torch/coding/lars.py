@@ -193,8 +193,9 @@ def _join_roots(c: torch.Tensor, a: torch.Tensor, lam: torch.Tensor, blocked: to
 def _join_roots_in_place(c: torch.Tensor, a: torch.Tensor, lam_: torch.Tensor, st: dict, ar: torch.Tensor,
                          buffers: tuple[torch.Tensor, ...]) -> tuple[torch.Tensor, torch.Tensor]:
     """The join roots of :func:`_lars_chunk`'s step (``lam_`` ``(n, 1)``, ``st`` its state), in
-    the four ``(n, K)`` ``buffers``: the eager form, one pass per op and nothing allocated.
-    Clears ``st["drop_atom"]``."""
+    the four reused ``(n, K)`` ``buffers``: the eager form of :func:`_join_roots`, the same values,
+    kept because run eagerly it takes 0.45-0.63x the functional form's time (no (n, K)
+    temporaries; 2 threads, n = 256 ... 4096, K = 300, 2026-12-25). Clears ``st["drop_atom"]``."""
     t1, t2, t3, t4 = buffers
     tiny = torch.finfo(c.dtype).tiny
     inf = float("inf")
