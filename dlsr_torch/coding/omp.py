@@ -20,7 +20,10 @@ is ``v = (G_k,: − w V) / l``, and the residual correlations follow by a rank-o
 coefficients are ``c = L⁻ᵀ y`` (one back substitution). This is algebraically the Batch-OMP
 recursion of Rubinstein et al. (their ``α = α⁰ − G_I (G_II)⁻¹ α⁰_I``) with the triangular solves
 moved out of the loop; the squared residual norm drops by ``y²`` per step, which gives the ``tol``
-stop for free.
+stop for free. Under ``torch.compile`` the kernel is written without ``V``
+(:func:`_omp_residual_kernel`): each step's residual correlations are recomputed from ``α⁰`` and
+the chosen atoms' Gram rows inside the reduction that picks the next atom, so no ``(N, K)`` rows
+are written per step.
 """
 
 from __future__ import annotations
@@ -180,6 +183,91 @@ def _omp_kernel(
     )
 
 
+def _omp_residual_kernel(
+    alpha: torch.Tensor,
+    gram: torch.Tensor,
+    n_steps: int,
+    *,
+    norms_sq: torch.Tensor | None = None,
+    tol: float | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`_omp_kernel`'s export form for a shared Gram, written for ``torch.compile``: the same
+    steps, stops and results (to rounding), without the rows ``V``.
+
+    Each step's residual correlations are recomputed from the correlations and the chosen atoms'
+    Gram rows, ``α = α⁰ − Σ_i c_i G_{k_i,:}`` with the current coefficients ``c`` (Rubinstein,
+    Zibulevsky, Elad 2008, the form before their rank-one rewrite), inside the argmax that reads
+    them: inductor fuses that sum into the reduction's loop, so no ``(N, K)`` tensor is written
+    per step, and the Gram (``K x K``) stays in cache. ``w = L⁻¹ G_I,k`` is then a forward
+    substitution over at most γ entries, and ``c = L⁻ᵀ y`` a back substitution after every step.
+    Compiled, against :func:`_omp_kernel`'s export form compiled (2026-12-25, 2 threads, in-process
+    alternating runs on a noisy host, ODL-0-N's dictionary, K = 300, γ = 5): :func:`omp` on 8,192
+    samples in chunks of 2,048 took a median 0.79x the time (8 pairs), and fast detections of 4
+    Cornell images, whose OMP runs on 1,024-row blocks, 0.92x (10 pairs, 9 of them below 1), with
+    the same top-5 rectangles. Eagerly each step would write ``j + 1`` fresh ``(N, K)`` tensors,
+    so the eager paths keep :func:`_omp_kernel`.
+
+    Args:
+        alpha: ``(N, K)`` correlations ``x Dᵀ``; not modified.
+        gram: ``(K, K)`` the Gram matrix ``D Dᵀ``.
+        n_steps: γ.
+        norms_sq, tol: as :func:`_omp_kernel` (the ``tol`` stop needs ``norms_sq``).
+
+    Returns:
+        ``(index, coef, n_dependent)`` as :func:`_omp_kernel`: atom indices and coefficients
+        ``(N, γ)`` (zero after a sample stopped) and the count of samples stopped by a linearly
+        dependent atom (0-dim).
+    """
+    n = alpha.shape[0]
+    eps = torch.finfo(alpha.dtype).eps
+    zero = torch.zeros((), dtype=alpha.dtype, device=alpha.device)
+    one = torch.ones((), dtype=alpha.dtype, device=alpha.device)
+    alpha0_sq = alpha.abs().amax(dim=1).square()
+    active = torch.ones(n, dtype=torch.bool, device=alpha.device)
+    dependent = torch.zeros(n, dtype=torch.bool, device=alpha.device)
+    res_sq = norms_sq.clone() if norms_sq is not None else None
+    index: list[torch.Tensor] = []
+    rows_l: list[torch.Tensor] = []  # Cholesky rows [w, l] as (N, step + 1)
+    ys: list[torch.Tensor] = []  # y = L⁻¹ α⁰_I
+    coef: list[torch.Tensor] = []  # c = L⁻ᵀ y after the latest step
+    for step in range(n_steps):
+        resid = alpha
+        for i in range(step):  # fused into the reductions below: never written out
+            resid = resid - gram[index[i]] * coef[i].unsqueeze(1)
+        a_abs, k = _row_max(resid.abs())
+        g_kk = gram[k, k]
+        # w = L⁻¹ G_I,k by forward substitution (a stopped step's row is [0 .. 0, 1])
+        w: list[torch.Tensor] = []
+        for i in range(step):
+            acc = gram[index[i], k]
+            for m in range(i):
+                acc = acc - rows_l[i][:, m] * w[m]
+            w.append(acc / rows_l[i][:, i])
+        l_sq = g_kk
+        for w_i in w:
+            l_sq = l_sq - w_i.square()
+        done = a_abs.square() <= eps * alpha0_sq
+        if res_sq is not None and tol is not None:
+            done = done | (res_sq <= tol)
+        dep = (l_sq <= eps * g_kk) & ~done
+        dependent = dependent | (dep & active)
+        active = active & ~done & ~dep
+        l = torch.sqrt(torch.where(active, l_sq, one))
+        w = [torch.where(active, w_i, zero) for w_i in w]
+        # the new entry of L⁻¹ α⁰_I (α_k / l of the rank-one form); 0 once a sample has stopped
+        acc = alpha.gather(1, k.unsqueeze(1)).squeeze(1)
+        for i in range(step):
+            acc = acc - w[i] * ys[i]
+        y = torch.where(active, acc / l, zero)
+        if res_sq is not None:
+            res_sq = res_sq - y.square()
+        rows_l.append(torch.stack(w + [l], dim=1))
+        ys.append(y)
+        index.append(k)
+        coef = list(_back_substitute(rows_l, ys).unbind(1))
+    return torch.stack(index, dim=1), torch.stack(coef, dim=1), dependent.sum()
+
+
 def _back_substitute(rows_l: list[torch.Tensor], ys: list[torch.Tensor]) -> torch.Tensor:
     """Solve ``Lᵀ c = y`` for lower-triangular ``L`` given by its rows; batched over samples.
 
@@ -245,8 +333,11 @@ def _gram_rows(gram: torch.Tensor) -> Callable[[torch.Tensor, torch.Tensor | Non
 
 def _omp_codes(alpha: torch.Tensor, gram: torch.Tensor, n_steps: int, norms_sq: torch.Tensor | None, tol: float | None,
                proj_sq: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """``(index, coef, n_dependent)`` of :func:`_omp_kernel` with a shared Gram in its export
-    form (every step run, no data-dependent branch): what ``torch.compile`` traces whole."""
+    """``(index, coef, n_dependent)`` with a shared Gram, every step run and no data-dependent
+    branch: what ``torch.compile`` traces whole. OMP runs :func:`_omp_residual_kernel`, ORMP
+    (``proj_sq``, whose gains need the rows ``V``) :func:`_omp_kernel`'s export form."""
+    if proj_sq is None:
+        return _omp_residual_kernel(alpha, gram, n_steps, norms_sq=norms_sq, tol=tol)
     index, coef, dep, _ = _omp_kernel(alpha, _gram_rows(gram), n_steps, norms_sq=norms_sq, tol=tol, early_exit=False, proj_sq=proj_sq)
     return index, coef, dep
 

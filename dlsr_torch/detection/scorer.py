@@ -330,11 +330,15 @@ def _omp_quadrant_scores(corr: torch.Tensor, gram: torch.Tensor, quad_pos: torch
     ``(K, K)``: the γ chosen atoms' quadrant weights, gathered, so no dense ``(n, K)`` codes. A
     sample's atoms are distinct, and the coefficients of steps after it stopped are 0, so this
     equals ``split(codes) @ [quad_pos; quad_neg]``. With ``buffer`` ``(γ, >= n, K)`` the kernel's
-    fast path writes into it (eager); without, the export form (every step run, no
-    data-dependent branch: what ``torch.compile`` traces whole, :func:`compiled_omp_scores`)."""
-    from dlsr_torch.coding.omp import _gram_rows, _omp_kernel
+    fast path writes into it (eager); without, :func:`~dlsr_torch.coding.omp._omp_residual_kernel`
+    (every step run, no data-dependent branch, no ``V`` rows: what ``torch.compile`` traces
+    whole, :func:`compiled_omp_scores`)."""
+    from dlsr_torch.coding.omp import _gram_rows, _omp_kernel, _omp_residual_kernel
 
-    index, coef, _, _ = _omp_kernel(corr, _gram_rows(gram), gamma, early_exit=buffer is not None, buffer=buffer)
+    if buffer is None:
+        index, coef, _ = _omp_residual_kernel(corr, gram, gamma)
+    else:
+        index, coef, _, _ = _omp_kernel(corr, _gram_rows(gram), gamma, buffer=buffer)
     return (coef.clamp_min(0.0)[:, :, None] * quad_pos[index]).sum(1) + ((-coef).clamp_min(0.0)[:, :, None] * quad_neg[index]).sum(1)
 
 

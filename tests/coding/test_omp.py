@@ -319,3 +319,41 @@ def test_compiling_context_decides_for_calls_that_leave_it_to_the_library(monkey
     monkeypatch.setattr(_compile, "_COMPILE_STATE", {"failed": "no compiler"})
     with _compile.compiling(True):
         assert not _compile.default_compile(torch.device("cpu"))
+
+
+@pytest.mark.parametrize("tol", [None, 5.0])
+def test_residual_kernel_equals_the_rank_one_kernel(tol):
+    """The compiled path's kernel (residual correlations recomputed from the chosen atoms' Gram
+    rows, no ``V`` rows) runs the rank-one kernel's steps: the same atoms, coefficients and
+    dependent-atom count, on samples that stop early (a zero sample, one made of two atoms, the
+    ``tol`` stop) and on a linearly dependent atom, eagerly in float64."""
+    from dlsr_torch.coding.omp import _gram_rows, _omp_kernel, _omp_residual_kernel
+
+    def both(x, d, gamma):
+        alpha, gram, norms = x @ d.T, d @ d.T, x.square().sum(1)
+        ref = _omp_kernel(alpha, _gram_rows(gram), gamma, norms_sq=norms, tol=tol, early_exit=False)[:3]
+        return ref, _omp_residual_kernel(alpha, gram, gamma, norms_sq=norms, tol=tol)
+
+    x, d = random_problem(n=40, p=24, k=50, seed=3)
+    x[0] = 0.0
+    x[1] = 1.5 * d[5] - 0.5 * d[9]  # two atoms: stops after them (‖x‖² < tol: at once)
+    (index, coef, dep), (got_index, got_coef, got_dep) = both(x, d, 6)
+    live = coef != 0  # a stopped step's index is its argmax's, with coefficient 0
+    assert torch.equal(got_coef != 0, live) and torch.equal(got_index[live], index[live])
+    torch.testing.assert_close(got_coef, coef, atol=1e-10, rtol=0)
+    assert int(got_dep) == int(dep) == 0
+    assert (got_coef[0] == 0).all()
+    if tol is None:
+        assert int(live[1].sum()) == 2 and bool(live[2:].all())
+    else:
+        assert not live[1].any() and int((live.sum(1) < 6).sum()) > 2
+    codes = torch.zeros(40, 50, dtype=x.dtype).scatter_add_(1, got_index, got_coef)
+    torch.testing.assert_close(codes, omp(x, d, 6, tol=tol, compile=False), atol=1e-10, rtol=0)
+    if tol is not None:
+        return
+    # atom 1 lies 1e-9 from atom 0: the second step of sample 0 would need it
+    dd = torch.nn.functional.normalize(torch.tensor([[1.0, 0.0, 0.0], [1.0, 1e-9, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64), dim=1)
+    xd = torch.tensor([[0.0, 1.0, 0.0], [0.0, 0.0, 2.0]], dtype=torch.float64)
+    (index, coef, dep), (got_index, got_coef, got_dep) = both(xd, dd, 2)
+    assert int(dep) == int(got_dep) == 1
+    torch.testing.assert_close(got_coef, coef, atol=1e-12, rtol=0)
