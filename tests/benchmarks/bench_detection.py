@@ -203,6 +203,9 @@ def main() -> None:
         if det is not None:
             det.warm_up()
             det.detect(ds[test_ids[0]])
+    for det in (exact, exact_ref):  # with DLSR_COMPILE=1 the exact detector compiles its OMP too
+        if det is not None:
+            det.warm_up()
     main_backend, alt = backend, {"s": [], "same": [], "diff": [], "exact_s": [], "exact_same": []}  # resolved above
     if args.also_float32_matmul == main_backend:
         ap.error(f"--also-float32-matmul {args.also_float32_matmul} is the main backend")
@@ -288,7 +291,7 @@ def main() -> None:
                 band['agree'].append(_agree(det_b.corners[0], ref.corners[0]))
                 row[12] = band['agree'][-1]
         rows.append(row)
-    builds_timed = _compile_builds() - builds_before  # the exact detector compiles nothing
+    builds_timed = _compile_builds() - builds_before  # both detectors' (the exact one compiles with DLSR_COMPILE=1)
     mean_fast = sum(fast_s) / len(fast_s)
     mean_gf = sum(fast_gf) / len(fast_gf)
     top1 = f"consensus over the best {args.consensus}" if args.consensus else "highest score"
@@ -355,7 +358,8 @@ def main() -> None:
         ratio = mean_exact / (sum(fast_s[j] for j in exact_js) / len(exact_s))
         which = f"the first {n_exact}" if not args.exact_from else f"images {args.exact_from + 1}-{args.exact_from + n_exact}"
         summary += [
-            f"- exact detector: **{mean_exact:.1f} s per image** over {which} of these images, {sum(exact_gf) / len(exact_gf):.1f} GFLOP "
+            f"- exact detector (compiled batched coders {exact.compile}, `DLSR_COMPILE`; timed after `warm_up()`): "
+            f"**{mean_exact:.1f} s per image** over {which} of these images, {sum(exact_gf) / len(exact_gf):.1f} GFLOP "
             f"per image (its patch codes' ZCA and atom products, 2 P (P + K) each; {sum(exact_gf) / len(exact_gf) / gflops:.2f} s at "
             f"the float32 matmul rate); fast is **{ratio:.0f}x** faster",
             f"- on those {len(exact_s)} images: top-1 correct, fast {_pct([fast_ok[j] for j in exact_js])}, exact {_pct(exact_ok)}; "
