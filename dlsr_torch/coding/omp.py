@@ -48,18 +48,35 @@ DEFAULT_CHUNK_SIZE = 2048
 def _row_max(score: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """``score.max(dim=1)``: each row's largest value and the first index of it, ``(N,)`` each.
 
-    Traced by ``torch.compile`` (not by ``torch.export``), the index is found as the smallest
-    index whose entry equals the row maximum: two plain reductions, which inductor vectorizes
-    along the row, where its ``argmax`` runs element by element (2026-12-24, 2 threads,
-    (4096, 300) float32: 0.36 against 0.76 ms). The same index, as ties resolve to the first;
-    for finite rows only (the callers' inputs are checked finite), so a row without a match
-    (a NaN) is clamped to the last index rather than read out of bounds. Eagerly, and for ONNX,
-    ``max``: the mask and second pass would cost 2.8x there."""
+    Traced by ``torch.compile`` (not by ``torch.export``) it is one or two plain reductions, which
+    inductor vectorizes along the row, where its ``argmax`` runs element by element (2026-12-24,
+    2 threads, (4096, 300) float32: 0.36 against 0.76 ms with two reductions):
+
+    * float32: one ``amax`` over int64 keys, the value's bits in the high half (mapped so that
+      signed-integer order is float order) and ``K - 1 - index`` in the low half, so the largest
+      value wins and, among equal ones, the first index. A single reduction also lets inductor
+      fuse the expression that makes ``score`` into it (OMP's residual correlations,
+      :func:`_omp_residual_kernel`), where two reductions read it twice: that kernel took 0.38x the
+      time (median of 12 in-process alternating pairs, 8,192 samples in 1,024-row blocks,
+      K = 300, γ = 5, 2 threads, 2026-12-25). ``-0.0`` orders below ``+0.0`` (the callers pass
+      absolute values).
+    * other dtypes: the row maximum, then the smallest index whose entry equals it.
+
+    The same index as ``max``, as ties resolve to the first; for finite rows only (the callers'
+    inputs are checked finite), a row with a NaN still gives an index inside the row. Eagerly, and
+    for ONNX, ``max``: the keys or the mask and second pass would cost 2.8x there."""
     if not torch.compiler.is_compiling() or torch.compiler.is_exporting():
         return score.max(dim=1)
-    top = score.amax(dim=1, keepdim=True)
     k = score.shape[1]
     idx = torch.arange(k, device=score.device)
+    if score.dtype == torch.float32:
+        bits = score.view(torch.int32)
+        bits = bits ^ ((bits >> 31) & 0x7FFFFFFF)  # negative floats: their magnitude bits flipped
+        best = ((bits.to(torch.int64) << 32) | (k - 1 - idx)).amax(dim=1)
+        top = (best >> 32).to(torch.int32)
+        top = top ^ ((top >> 31) & 0x7FFFFFFF)
+        return top.view(torch.float32), (k - 1) - (best & 0xFFFFFFFF)
+    top = score.amax(dim=1, keepdim=True)
     return top.squeeze(1), torch.where(score == top, idx, k).amin(dim=1).clamp_max(k - 1)
 
 
@@ -204,8 +221,10 @@ def _omp_residual_kernel(
     alternating runs on a noisy host, ODL-0-N's dictionary, K = 300, γ = 5): :func:`omp` on 8,192
     samples in chunks of 2,048 took a median 0.79x the time (8 pairs), and fast detections of 4
     Cornell images, whose OMP runs on 1,024-row blocks, 0.92x (10 pairs, 9 of them below 1), with
-    the same top-5 rectangles. Eagerly each step would write ``j + 1`` fresh ``(N, K)`` tensors,
-    so the eager paths keep :func:`_omp_kernel`.
+    the same top-5 rectangles; with the atom pick as one reduction (:func:`_row_max`), 0.94x
+    again (8 pairs, the same scores) and :func:`omp`'s codes 0.59x (12 pairs, against the
+    rank-one kernel's). Eagerly each step would write ``j + 1`` fresh ``(N, K)`` tensors, so the
+    eager paths keep :func:`_omp_kernel`.
 
     Args:
         alpha: ``(N, K)`` correlations ``x Dᵀ``; not modified.

@@ -182,10 +182,12 @@ def test_compiled_row_max_keeps_the_first_of_tied_maxima():
     score = torch.cat([score, torch.rand(60, 5)])
     score[-1, 2:] = score[-1, 1]  # a random row with a tie at its maximum
     traced = torch.compile(_row_max, dynamic=True)
-    values, index = traced(score)
-    expected = score.max(dim=1)
-    assert index.tolist()[:4] == [1, 0, 3, 2]
-    assert torch.equal(index, expected.indices) and torch.equal(values, expected.values)
+    # float32 keys, negative entries and absolute values; float64's two reductions
+    for rows, first in ((score, [1, 0, 3, 2]), (score.abs(), [1, 0, 3, 4]), (score.double(), [1, 0, 3, 2])):
+        values, index = traced(rows)
+        expected = rows.max(dim=1)
+        assert index.tolist()[:4] == first
+        assert torch.equal(index, expected.indices) and torch.equal(values, expected.values)
     assert torch.equal(_row_max(score)[1], expected.indices)  # eagerly: max itself
     with_nan = score[:3].clone()
     with_nan[0, 2] = float("nan")
