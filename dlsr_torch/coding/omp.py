@@ -80,6 +80,23 @@ def _row_max(score: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return top.squeeze(1), torch.where(score == top, idx, k).amin(dim=1).clamp_max(k - 1)
 
 
+def _step_stops(a_abs: torch.Tensor, alpha0_sq: torch.Tensor, l_sq: torch.Tensor, g_kk: torch.Tensor, res_sq: torch.Tensor | None,
+                tol: float | None, active: torch.Tensor, dependent: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """One step's stop rules, the same in both kernels: a sample stops when its largest residual
+    correlation fell to ``sqrt(eps)`` of its first one (``|a_k|² <= eps |a_0|²``) or its squared
+    residual norm to ``tol``, and stops as dependent when the new atom's squared distance to the
+    span of the chosen ones, ``G_kk − ‖w‖² = l²``, is below ``eps G_kk``. Returns the new
+    ``active`` and ``dependent`` masks ``(N,)`` and ``l`` (1 where a sample stopped)."""
+    eps = torch.finfo(l_sq.dtype).eps
+    done = a_abs.square() <= eps * alpha0_sq
+    if res_sq is not None and tol is not None:
+        done = done | (res_sq <= tol)
+    dep = (l_sq <= eps * g_kk) & ~done
+    dependent = dependent | (dep & active)
+    active = active & ~done & ~dep
+    return active, dependent, torch.sqrt(torch.where(active, l_sq, torch.ones_like(l_sq)))
+
+
 def _omp_kernel(
     alpha: torch.Tensor,
     gram_rows: Callable[[torch.Tensor, torch.Tensor | None], torch.Tensor],
@@ -143,7 +160,6 @@ def _omp_kernel(
     ys: list[torch.Tensor] = []  # y = L⁻¹ α⁰_I, one (N,) entry per step
     index: list[torch.Tensor] = []
     zero = torch.zeros((), dtype=alpha.dtype, device=alpha.device)
-    one = torch.ones((), dtype=alpha.dtype, device=alpha.device)
     steps_done = 0
     for step in range(n_steps):
         if proj_sq is None:
@@ -163,14 +179,7 @@ def _omp_kernel(
         l_sq = g_kk
         for w_j in w_cols:
             l_sq = l_sq - w_j.squeeze(1).square()
-        done = a_abs.square() <= eps * alpha0_sq
-        if res_sq is not None and tol is not None:
-            done = done | (res_sq <= tol)
-        # G_kk − ‖w‖² is the squared distance of atom k to the span of the chosen ones.
-        dep = (l_sq <= eps * g_kk) & ~done
-        dependent = dependent | (dep & active)
-        active = active & ~done & ~dep
-        l = torch.sqrt(torch.where(active, l_sq, one))
+        active, dependent, l = _step_stops(a_abs, alpha0_sq, l_sq, g_kk, res_sq, tol, active, dependent)
         # inv_l = 0 on stopped samples zeroes their new V row and y at no extra pass.
         inv_l = torch.where(active, 1.0 / l, zero).unsqueeze(1)
         w_cols = [torch.where(active.unsqueeze(1), w_j, zero) for w_j in w_cols]
@@ -238,9 +247,7 @@ def _omp_residual_kernel(
         dependent atom (0-dim).
     """
     n = alpha.shape[0]
-    eps = torch.finfo(alpha.dtype).eps
     zero = torch.zeros((), dtype=alpha.dtype, device=alpha.device)
-    one = torch.ones((), dtype=alpha.dtype, device=alpha.device)
     alpha0_sq = alpha.abs().amax(dim=1).square()
     active = torch.ones(n, dtype=torch.bool, device=alpha.device)
     dependent = torch.zeros(n, dtype=torch.bool, device=alpha.device)
@@ -265,13 +272,7 @@ def _omp_residual_kernel(
         l_sq = g_kk
         for w_i in w:
             l_sq = l_sq - w_i.square()
-        done = a_abs.square() <= eps * alpha0_sq
-        if res_sq is not None and tol is not None:
-            done = done | (res_sq <= tol)
-        dep = (l_sq <= eps * g_kk) & ~done
-        dependent = dependent | (dep & active)
-        active = active & ~done & ~dep
-        l = torch.sqrt(torch.where(active, l_sq, one))
+        active, dependent, l = _step_stops(a_abs, alpha0_sq, l_sq, g_kk, res_sq, tol, active, dependent)
         w = [torch.where(active, w_i, zero) for w_i in w]
         # the new entry of L⁻¹ α⁰_I (α_k / l of the rank-one form); 0 once a sample has stopped
         acc = alpha.gather(1, k.unsqueeze(1)).squeeze(1)
