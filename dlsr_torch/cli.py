@@ -5,7 +5,8 @@ Verbs:
     synth      write a synthetic RGB-D grasp dataset in the Cornell layout
     draw       render an image with its grasp rectangles to PNG
     train      learn a recognition model (dictionary + SVM) on every labelled rectangle of a root
-    evaluate   score a trained model on a root (recognition accuracy)
+    evaluate   score a trained model on a root: recognition accuracy, or with --task detection
+               top-1 detection accuracy under the rectangle metric
     table1     Table 1: nested-CV recognition accuracy of every learner x coder
     fig5       Fig. 5: nested-CV recognition accuracy against the dictionary size
     detect     detect grasps in one RGB-D image, write an overlay and the top-k rectangles
@@ -256,20 +257,45 @@ def _progress(enabled: bool, total: int, desc: str):
     return lambda it: tqdm(it, total=total, desc=desc, unit="img", leave=False)
 
 
+def _dataset(data: str, depth_source: str = "auto", config=None):
+    """The Cornell-layout root ``data`` for a verb that reads every image (train, evaluate, cv,
+    table1, fig5), checked before the run: every image has a depth file ``depth_source`` reads
+    (a missing one would otherwise stop the run at that image, minutes in on the full dataset's
+    point clouds), and with ``config``, that it wants the 8 channels made from RGB-D images.
+
+    Raises:
+        DataFormatError: images without depth (all of them named). ConfigError: ``n_channels`` is not 8.
+    """
+    from dlsr_torch.channels import CHANNEL_NAMES
+    from dlsr_torch.data import CornellDataset
+    from dlsr_torch.errors import ConfigError, DataFormatError
+
+    if config is not None and config.n_channels != len(CHANNEL_NAMES):
+        raise ConfigError(f"n_channels: {config.n_channels} in the config, but crops of RGB-D images have the "
+                          f"{len(CHANNEL_NAMES)} channels {', '.join(CHANNEL_NAMES)} (dlsr_torch.channels)")
+    ds = CornellDataset(data, depth_source=depth_source)
+    missing = ds.depth_files()["without_depth"]
+    if missing:
+        wanted = {"auto": "neither pcdXXXXd.tiff nor the point cloud pcdXXXX.txt", "tiff": "no pcdXXXXd.tiff",
+                  "pcd": "no point cloud pcdXXXX.txt"}[ds.depth_source]
+        shown = ", ".join(missing[:20]) + (f" and {len(missing) - 20} more" if len(missing) > 20 else "")
+        raise DataFormatError(f"{len(missing)} of {len(ds)} images have {wanted} (--depth-source {ds.depth_source}): {shown}", ds.root)
+    return ds
+
+
 def train_recognizer(data: str, config, *, progress: bool = True, depth_source: str = "auto", device: str = "cpu"):
     """Train a GraspRecognizer on every labelled rectangle of the root ``data``; returns
     (model, info dict). For a coder without a matmul path (LARS, masked LARS, masked OMP),
     ``info["proposals"]`` holds its proposal model (:mod:`dlsr_torch.detection.cascade`), fitted
     here because the training crops are; :func:`cmd_train` saves it and puts its folder there.
     The crops are cut on the CPU and the model learns on ``device``, where it is returned."""
-    from dlsr_torch.data import CornellDataset
     from dlsr_torch.crops import n_copies
     from dlsr_torch.errors import DataFormatError, resolve_device
     from dlsr_torch.pipeline import GraspRecognizer, labelled_crops
 
     dev = resolve_device(device)
     t0 = time.perf_counter()
-    ds = CornellDataset(data, depth_source=depth_source)
+    ds = _dataset(data, depth_source, config)
     counts = ds.summary()
     if counts["n_positive"] == 0:
         raise DataFormatError("no grasp rectangle (pcdXXXXcpos.txt) to learn from: every cpos file is empty or missing", ds.root)
@@ -348,7 +374,6 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    from dlsr_torch.data import CornellDataset
     from dlsr_torch.errors import DataFormatError
     from dlsr_torch.io import load_model
     from dlsr_torch.pipeline import labelled_crops
@@ -358,7 +383,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         from dlsr_torch.evaluation.detection import evaluate_detection
 
         model = load_model(args.model, map_location=device)
-        ds = CornellDataset(args.data, depth_source=args.depth_source)
+        ds = _dataset(args.data, args.depth_source)
         if ds.summary()["n_positive"] == 0:
             raise DataFormatError("no image has a grasp rectangle (pcdXXXXcpos.txt): detection accuracy is undefined", ds.root)
         result = evaluate_detection(model, ds, detector=args.detector, progress=not args.no_progress, **_detector_kwargs(args),
@@ -371,7 +396,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         return 0
     t0 = time.perf_counter()
     model = load_model(args.model, map_location=device)
-    ds = CornellDataset(args.data, depth_source=args.depth_source)
+    ds = _dataset(args.data, args.depth_source)
     counts = ds.summary()
     if counts["n_positive"] + counts["n_negative"] == 0:
         raise DataFormatError("no labelled rectangle (pcdXXXXcpos.txt / cneg.txt) to score: recognition accuracy is undefined", ds.root)
@@ -507,6 +532,13 @@ def _int_list(text: str) -> tuple[int, ...]:
     return values  # the detectors check the values
 
 
+_TASK_HELP = ("recognition (default): classify the labelled rectangles; detection: search each image's candidate grid "
+              "and judge its top-1 by the rectangle metric")
+_DETECTOR_HELP = ("with --task detection: fast (default; the model as convolutions over shared maps, about a second per "
+                  "image) or exact (every candidate cropped and scored; about a minute per image)")
+_TOP_K_HELP = "detection: how many rectangles each detection keeps (default 5)"
+
+
 def _add_detection_args(p: argparse.ArgumentParser) -> None:
     """The candidate grid (default: the paper's) and the consensus of the detection verbs."""
     from dlsr_torch.detection.consensus import DEFAULT_CONSENSUS_TOP, DEFAULT_TEMPERATURE
@@ -532,7 +564,8 @@ def _add_detection_args(p: argparse.ArgumentParser) -> None:
                         "an approximation of the paper's grid: on Cornell it drops the 10 x 10 px squares and ~40%% of the "
                         "fast detector's flops)")
     p.add_argument("--consensus", type=int, default=DEFAULT_CONSENSUS_TOP,
-                   help="detection: re-rank the best N candidates by expected rectangle-metric success (0: by score alone)")
+                   help=f"detection: re-rank the best N candidates by expected rectangle-metric success (default "
+                        f"{DEFAULT_CONSENSUS_TOP}; 0: by score alone). The top-k are then in that order, not by score")
     p.add_argument("--consensus-temperature", type=float, default=DEFAULT_TEMPERATURE,
                    help="detection: temperature T of the consensus weights exp((s - s_max) / T) (inf: equal weights)")
 
@@ -581,10 +614,9 @@ def cmd_detect(args: argparse.Namespace) -> int:
 
 
 def cmd_table1(args: argparse.Namespace) -> int:
-    from dlsr_torch.data import CornellDataset
     from dlsr_torch.evaluation.tables import load_table_configs, run_recognition_table
 
-    ds = CornellDataset(args.data, depth_source=args.depth_source)
+    ds = _dataset(args.data, args.depth_source)
     configs = load_table_configs(args.configs, only=args.only.split(",") if args.only else None)
     configs = {name: _with_patch_norm(c, args.patch_norm) for name, c in configs.items()}
     table = run_recognition_table(ds, configs, args.out, split=args.split, n_folds=args.folds, n_inner_folds=args.inner_folds,
@@ -595,12 +627,11 @@ def cmd_table1(args: argparse.Namespace) -> int:
 
 
 def cmd_fig5(args: argparse.Namespace) -> int:
-    from dlsr_torch.data import CornellDataset
     from dlsr_torch.evaluation.tables import run_dictionary_size_sweep
     from dlsr_torch.pipeline import PipelineConfig
 
-    ds = CornellDataset(args.data, depth_source=args.depth_source)
     config = PipelineConfig.from_yaml(args.config)
+    ds = _dataset(args.data, args.depth_source, config)
     run_dictionary_size_sweep(ds, config, args.sizes, args.out, split=args.split, n_folds=args.folds,
                               n_inner_folds=args.inner_folds, seed=args.seed, progress=not args.no_progress)
     print((Path(args.out) / f"fig5_{args.split}.md").read_text())
@@ -669,12 +700,11 @@ def _detection_flags_given(args: argparse.Namespace) -> list[str]:
 
 
 def cmd_cv(args: argparse.Namespace) -> int:
-    from dlsr_torch.data import CornellDataset
     from dlsr_torch.evaluation.recognition import nested_cross_validation
     from dlsr_torch.pipeline import PipelineConfig
 
     config = _with_patch_norm(_with_augment(PipelineConfig.from_yaml(args.config), args.augment), args.patch_norm)
-    ds = CornellDataset(args.data, depth_source=args.depth_source)
+    ds = _dataset(args.data, args.depth_source, config)
     checkpoint = args.checkpoint or (str(Path(args.json).with_suffix(".ckpt.json")) if args.json else None)
     if args.task == "detection":
         from dlsr_torch.evaluation.detection import detection_cross_validation
@@ -791,13 +821,14 @@ def build_parser() -> argparse.ArgumentParser:
     _add_device(p)
     p.set_defaults(func=cmd_train)
 
-    p = sub.add_parser("evaluate", help="score a trained model on a root")
+    p = sub.add_parser("evaluate", help="score a trained model on a root: recognition accuracy, or with --task detection "
+                                        "top-1 detection accuracy under the rectangle metric")
     _add_depth_source(p)
-    p.add_argument("--task", default="recognition", choices=["recognition", "detection"])
+    p.add_argument("--task", default="recognition", choices=["recognition", "detection"], help=_TASK_HELP)
     p.add_argument("--model", required=True, help="model folder written by train")
     p.add_argument("--data", required=True, help="Cornell-layout root")
-    p.add_argument("--detector", default="fast", choices=["fast", "exact"], help="with --task detection")
-    p.add_argument("--top-k", type=int, default=None)
+    p.add_argument("--detector", default="fast", choices=["fast", "exact"], help=_DETECTOR_HELP)
+    p.add_argument("--top-k", type=int, default=None, help=_TOP_K_HELP)
     p.add_argument("--rescore-top", type=_count, default=0, help="fast detector: re-score the best K candidates exactly")
     p.add_argument("--size-prior", type=_weight, default=1.0,
                    help="detection: weight of the (w, h) prior stored with the model by `train` (0: SVM score alone)")
@@ -811,8 +842,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("detect", help="detect grasps in one RGB-D image and draw the best ones")
     p.add_argument("--model", required=True, help="model folder written by train")
     p.add_argument("--rgb", required=True, help="RGB png")
-    p.add_argument("--depth", required=True, help="depth tiff (metres) or Cornell point cloud pcdXXXX.txt")
-    p.add_argument("--detector", default="fast", choices=["fast", "exact"])
+    p.add_argument("--depth", required=True,
+                   help="depth TIFF (float metres, or uint16 millimetres) or Cornell point cloud pcdXXXX.txt (.pcd also read)")
+    p.add_argument("--detector", default="fast", choices=["fast", "exact"], help=_DETECTOR_HELP.removeprefix("with --task detection: "))
     p.add_argument("--top-k", type=int, default=None, help="how many rectangles to return and draw (default: the detector's, 5)")
     p.add_argument("--rescore-top", type=_count, default=0, help="fast detector: re-score the best K candidates exactly")
     p.add_argument("--size-prior", type=_weight, default=1.0,
@@ -823,13 +855,15 @@ def build_parser() -> argparse.ArgumentParser:
     _add_device(p)
     p.set_defaults(func=cmd_detect)
 
-    p = sub.add_parser("cv", help="nested cross-validated accuracy of a config")
+    p = sub.add_parser("cv", help="cross-validated accuracy of a config: nested recognition CV (Table 1) or, with --task "
+                                  "detection, detection CV under the rectangle metric (Table 2)")
     _add_depth_source(p)
-    p.add_argument("--task", default="recognition", choices=["recognition", "detection"])
-    p.add_argument("--data", required=True)
-    p.add_argument("--config", required=True)
-    p.add_argument("--split", default="image", choices=["image", "object"])
-    p.add_argument("--folds", type=int, default=5, help="outer folds")
+    p.add_argument("--task", default="recognition", choices=["recognition", "detection"], help=_TASK_HELP)
+    p.add_argument("--data", required=True, help="Cornell-layout root")
+    p.add_argument("--config", required=True, help="YAML config, e.g. configs/recognition/nkm_n.yaml")
+    p.add_argument("--split", default="image", choices=["image", "object"],
+                   help="image-wise folds (default) or object-wise: no object in two folds (cgd_objects.txt)")
+    p.add_argument("--folds", type=int, default=5, help="outer folds (default 5, at least 2)")
     p.add_argument("--inner-folds", type=int, default=5, help="inner folds for hyper-parameter choice")
     p.add_argument("--augment", help=_AUGMENT_HELP)
     p.add_argument("--patch-norm", choices=_PATCH_NORMS, help=_PATCH_NORM_HELP)
@@ -838,8 +872,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", help="write the result to this JSON file")
     p.add_argument("--checkpoint", help="resume file (default: OUT.ckpt.json beside --json)")
     p.add_argument("--verbose", action="store_true", help="keep every inner-fold trial (per-image detections) in the JSON")
-    p.add_argument("--detector", default="fast", choices=["fast", "exact"], help="with --task detection")
-    p.add_argument("--top-k", type=int, default=None)
+    p.add_argument("--detector", default="fast", choices=["fast", "exact"], help=_DETECTOR_HELP)
+    p.add_argument("--top-k", type=int, default=None, help=_TOP_K_HELP)
     p.add_argument("--rescore-top", type=_count, default=0, help="fast detector: re-score the best K candidates exactly")
     p.add_argument("--proposals", type=int, default=0,
                    help="with --task detection --detector fast, for LARS, masked LARS and masked OMP configs: a cascade, a "

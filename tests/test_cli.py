@@ -364,6 +364,41 @@ def test_train_and_evaluate_refuse_data_without_labels(tmp_path, capsys):
     assert rc == 2 and "no labelled rectangle" in err  # not an accuracy of NaN
 
 
+def test_long_verbs_check_depth_files_and_channels_before_reading(tmp_path, capsys, monkeypatch):
+    """train, evaluate, cv, table1 and fig5 refuse a root with images that have no depth file, all
+    of them named, before they read an image (it would stop the run at the first such image, minutes
+    into the full dataset's point clouds); and a config for other than the 8 RGB-D channels."""
+    from dlsr_torch.data import CornellDataset, write_synthetic_dataset
+
+    root = write_synthetic_dataset(tmp_path / "s", n_images=3, seed=5, height=240, width=320)
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("model:\n  learner: nkm\n  coder: n\n  n_components: 16\n  max_train_patches: 10000\n")
+    ids = CornellDataset(root).image_ids
+    for i in ids[1:]:
+        (root / "01" / f"pcd{i}d.tiff").unlink()
+
+    def no_reading(self, i):
+        raise AssertionError("an image was read before the check")
+
+    monkeypatch.setattr(CornellDataset, "__getitem__", no_reading)
+    model = tmp_path / "m"
+    model.mkdir()
+    for argv in (["train", "--config", cfg, "--out", tmp_path / "m2"], ["evaluate", "--model", model],
+                 ["evaluate", "--task", "detection", "--model", model], ["cv", "--config", cfg],
+                 ["table1", "--out", tmp_path / "t1"], ["fig5", "--config", cfg, "--sizes", "8", "--out", tmp_path / "f5"]):
+        if argv[0] == "evaluate":
+            monkeypatch.setattr("dlsr_torch.io.load_model", lambda *a, **k: None)
+        rc, _, err = _run([*argv, "--data", root, "--no-progress"], capsys)
+        assert rc == 2 and f"2 of 3 images have neither pcdXXXXd.tiff nor the point cloud pcdXXXX.txt (--depth-source auto): {ids[1]}, {ids[2]}" in err, (argv, err)
+    rc, _, err = _run(["train", "--data", root, "--config", cfg, "--out", tmp_path / "m2", "--depth-source", "pcd"], capsys)
+    assert rc == 2 and "3 of 3 images have no point cloud pcdXXXX.txt (--depth-source pcd)" in err
+    cfg4 = tmp_path / "c4.yaml"
+    cfg4.write_text("model:\n  learner: nkm\n  coder: n\n  n_channels: 4\n")
+    for argv in (["train", "--out", tmp_path / "m3"], ["cv"]):
+        rc, _, err = _run([*argv, "--data", root, "--config", cfg4], capsys)
+        assert rc == 2 and "n_channels: 4 in the config, but crops of RGB-D images have the 8 channels R, G, B, K, D, Nx, Ny, Nz" in err
+
+
 def test_a_lars_model_detects_through_its_stored_proposals(tmp_path, capsys):
     """train stores a LARS model's proposal model; detect then ranks with it and re-scores the
     consensus's candidates with the model: the JSON scores are the model's own (plus the prior)."""
