@@ -42,8 +42,10 @@ only around the objects rather than over the whole image. No ground truth is use
    element), where candidate centres may lie (:func:`dlsr_torch.detection.candidates.candidate_grid`).
 
 Fallback (documented, with a :class:`SearchRegionWarning`): when fewer than ``min_pixels``
-foreground pixels remain (a flat table, an object thinner than ``min_height``, a failed fit), the
-region is the central half of the image (``[W/4, 3W/4) × [H/4, 3H/4)``) with ``fallback=True``,
+foreground pixels remain (a flat table, an object thinner than ``min_height``, a failed fit), or
+when the valid depth is one value to within ``MIN_DEPTH_SPREAD`` (a file filled with a constant:
+no scene to fit, and constant range is a sphere about the camera, whose rim the table fit would
+take for objects), the region is the central half of the image (``[W/4, 3W/4) × [H/4, 3H/4)``) with ``fallback=True``,
 ``centre_mask=None`` (every centre of the box) and the reason.
 
 Depths below ``MIN_VALID_DEPTH`` (0.2 m, nearer than a Kinect v1 can measure) are ignored: the
@@ -71,6 +73,9 @@ __all__ = ["SearchRegion", "SearchRegionWarning", "search_region", "fit_table_su
 #: the real Cornell d.tiff files carry ~33 bogus ~0.03 m pixels in column 0.
 MIN_VALID_DEPTH = 0.2
 
+#: valid depths that all lie within this many metres of each other (1 mm, under a Kinect's noise
+#: on any real scene) are no scene: the region falls back
+MIN_DEPTH_SPREAD = 1e-3
 
 #: a depth step (metres, between 4-neighbours) larger than this is an occluding contour
 DEPTH_EDGE_JUMP = 0.03
@@ -528,6 +533,12 @@ def search_region(
     # optical axis), where a plane is 1/(affine in the pixel): a quadratic in the pixel matches
     # it to < 1 mm for the tilts of a table-top camera, while range adds the ray-length term
     # (up to ~2 cm of quartic curvature in the image corners at 0.8 m).
+    spread = float(d[valid].max() - d[valid].min())
+    if spread < MIN_DEPTH_SPREAD:
+        # one value everywhere (a file filled with a constant): no scene, and its range, a sphere
+        # about the camera, is not a plane: the fit would call its rim "above the table"
+        return fallback(f"the depth is {float(d[valid][0]):.4g} m at every valid pixel (within {spread * 1e3:.2g} mm): "
+                        "no table or object to find", nan_plane, empty)
     ray_len = _channel_norm(intr.rays(height, width, dtype=torch.float64, device=depth.device, normalize=False))
     z_all = (d / ray_len)[valid]
     z = z_all

@@ -98,6 +98,23 @@ def test_surface_fit_recovers_planted_quadratic_with_outliers():
     assert float((inl == ~out).double().mean()) > 0.99
 
 
+def test_fallback_on_constant_depth():
+    """A depth file filled with one value is no scene: constant range is a sphere about the
+    camera, and the table fit took its rim for objects (a region on the image's edge, no warning).
+    It falls back, saying why; depths within the 1 mm spread are treated alike."""
+    sc = generate_scene(0)
+    h, w = sc.depth.shape
+    for depth in (torch.full_like(sc.depth, 1.2035), 1.2 + 4e-4 * torch.rand(h, w, generator=torch.Generator().manual_seed(0))):
+        with pytest.warns(SearchRegionWarning, match=r"the depth is 1\.2\d* m at every valid pixel"):
+            r = search_region(depth.to(sc.depth.dtype), torch.ones_like(sc.depth_mask), rgb=sc.rgb)
+        assert r.fallback and r.box == (w // 4, h // 4, w - w // 4, h - h // 4) and not bool(r.mask.any())
+    # 2 mm of spread is a (flat) scene: fitted, not this fallback
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", SearchRegionWarning)
+        r = search_region(sc.table_depth, torch.ones_like(sc.depth_mask))
+    assert "every valid pixel" not in r.reason
+
+
 def test_flat_object_found_by_colour_only():
     # an object painted on the table (no height): invisible in depth, found with the RGB image
     sc = generate_scene(0)
