@@ -185,7 +185,7 @@ def candidate_grid(
     if n_c == 0:
         raise ConfigError(
             f"the candidate grid is empty: no centre of the box {_box_of(region)[0]} at stride {stride} lies on the centre mask; "
-            "use a smaller stride or pass the box alone"
+            "use a smaller stride, or give candidate_grid the box alone (no centre mask)"
         )
     dev = centres.device
     theta = torch.tensor([math.radians(float(a)) for a in angles_deg], dtype=torch.float32, device=dev)
@@ -226,13 +226,20 @@ def image_candidates(
         ``learned_sizes`` left out (0 without it).
 
     Raises:
-        ValueError: no valid depth (from ``search_region``). ConfigError: an empty grid (no
-        centre on the region's mask at this stride), or ``learned_sizes`` left no candidate.
+        ValueError: no valid depth (from ``search_region``). ConfigError: bad grid values, a
+        size longer than the image's diagonal, an empty grid (no centre on the region's mask at
+        this stride), or ``learned_sizes`` left no candidate.
     """
     from dlsr_torch.detection.prior import keep_learned_sizes
     from dlsr_torch.detection.region import search_region
     from dlsr_torch.geometry import wrap_angle
 
+    height, width = depth.shape[-2], depth.shape[-1]
+    check_grid_values(sizes, angles_deg, stride)
+    if max(float(s) for s in sizes) > math.hypot(height, width):
+        # such a rectangle cannot lie in the image at any angle: its crop would be padding
+        raise ConfigError(f"sizes {tuple(sizes)!r}: a side of {max(float(s) for s in sizes):g} px is longer than the diagonal of "
+                          f"the {width} x {height} image ({math.hypot(height, width):.0f} px); candidate sides are in pixels")
     region = search_region(depth, depth_mask, rgb=rgb, intrinsics=intrinsics, image_id=image_id, **(region_kwargs or {}))
     rects = candidate_grid(region, stride=stride, sizes=sizes, angles_deg=angles_deg)
     n_skipped = 0

@@ -81,6 +81,21 @@ def test_errors():
         candidate_grid((0, 0, 50))
 
 
+def test_image_candidates_refuse_sides_longer_than_the_image():
+    """A candidate side longer than the image's diagonal fits in it at no angle (its crop is all
+    padding): refused before the search region is computed, naming the size and the image."""
+    from dlsr_torch.data import generate_scene
+    from dlsr_torch.detection.candidates import image_candidates
+
+    sc = generate_scene(0)
+    h, w = sc.depth.shape
+    diag = math.hypot(h, w)
+    with pytest.raises(ConfigError, match=rf"a side of {math.ceil(diag) + 1} px is longer than the diagonal of the {w} x {h} image"):
+        image_candidates(sc.rgb, sc.depth, sc.depth_mask, sizes=(20, math.ceil(diag) + 1))
+    _, rects, _ = image_candidates(sc.rgb, sc.depth, sc.depth_mask, sizes=(20, math.floor(diag)))
+    assert float(rects[:, 3:].max()) == math.floor(diag)
+
+
 def test_image_candidates_are_what_both_detectors_score(tiny_model, tiny_dataset):
     """Both detectors score the grid of :func:`image_candidates` (region from depth and colour,
     theta wrapped to [-pi/2, pi/2)), and a grid with no centre is the same clear error for both."""
