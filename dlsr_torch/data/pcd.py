@@ -53,6 +53,8 @@ def _parse_header(lines: list[bytes], path: Path) -> tuple[dict[str, list[str]],
     offset = 0
     for number, raw in enumerate(lines, start=1):
         offset += len(raw)
+        if number == 1 and raw.startswith(b"\xef\xbb\xbf"):  # a UTF-8 byte-order mark (some editors write one)
+            raw = raw[3:]
         line = raw.decode("ascii", errors="replace").strip()
         if not line or line.startswith("#"):
             continue

@@ -253,6 +253,23 @@ def test_pcd_cornell_example_range_and_index(tmp_path):
     assert abs(depth[39, 587].item() - expected) < 1e-6
 
 
+def test_pcd_with_a_utf8_byte_order_mark_reads(tmp_path):
+    """Some editors save a UTF-8 byte-order mark before the first line: the header still parses
+    (it was refused as an unknown entry, its name garbled)."""
+    text = ("# .PCD v.7 - Point Cloud Data file format\nFIELDS x y z rgb index\nSIZE 4 4 4 4 4\n"
+            "TYPE F F F F U\nCOUNT 1 1 1 1 1\nWIDTH 1\nHEIGHT 1\nPOINTS 1\nDATA ascii\n1924.064 -647.111 -119.4176 0 25547\n")
+    plain, marked = tmp_path / "pcd0100.txt", tmp_path / "pcd0101.txt"
+    plain.write_text(text)
+    marked.write_bytes(b"\xef\xbb\xbf" + text.encode())
+    (d0, m0), (d1, m1) = read_pcd(plain), read_pcd(marked)
+    assert torch.equal(m0, m1) and torch.equal(d0, d1) and bool(m1[39, 587])
+    # past the first line a stray mark is still an error, with its line
+    bad = tmp_path / "pcd0102.txt"
+    bad.write_bytes(text.replace("FIELDS", "\ufeffFIELDS").encode())
+    with pytest.raises(DataFormatError, match=r"pcd0102.txt, line 2: unexpected PCD header entry"):
+        read_pcd(bad)
+
+
 def test_pcd_nearest_point_wins(tmp_path):
     f = tmp_path / "p.txt"
     f.write_text("FIELDS x y z index\nPOINTS 3\nDATA ascii\n0 0 900 5\n0 0 700 5\n0 0 800 5\n")
