@@ -249,3 +249,38 @@ def test_detection_section_names_keep_each_kind_of_run_apart():
     # the 16-image "against bf16" section is not the one a per-candidate run writes
     assert (section_name(args(exact_reference=True), "NKM-N", 2, "float32", "bf16")
             != section_name(args(), "NKM-N", 2, "float32", "bf16"))
+
+
+def test_phase_timer_counts_nested_phases_once(monkeypatch):
+    """bench_detection_phases' timer: a phase's time is its calls' time less that of the patched
+    calls they make, so the phases add up to the whole; the patches come off again."""
+    import types
+
+    import tests.benchmarks.bench_detection_phases as b
+
+    clock = {"t": 0.0}
+    monkeypatch.setattr(b.time, "perf_counter", lambda: clock["t"])
+
+    def tick(dt):
+        clock["t"] += dt
+
+    owner = types.SimpleNamespace()
+    owner.inner = lambda: tick(2.0)
+
+    def outer():
+        tick(1.0)
+        owner.inner()
+        owner.inner()
+        tick(0.5)
+
+    owner.outer = outer
+    inner = owner.inner
+    timer = b.PhaseTimer()
+    timer.patch(owner, "inner", "inner")
+    timer.patch(owner, "outer", "outer")
+    owner.outer()
+    owner.inner()
+    assert timer.take() == {"outer": 1.5, "inner": 6.0}
+    assert timer.take() == {}
+    timer.restore()
+    assert owner.inner is inner and owner.outer is outer
