@@ -573,7 +573,7 @@ def _add_detection_args(p: argparse.ArgumentParser) -> None:
 def cmd_detect(args: argparse.Namespace) -> int:
     from dlsr_torch.data import check_depth_values, read_depth_tiff, read_pcd, read_rgb
     from dlsr_torch.io import load_model
-    from dlsr_torch.viz import draw_grasps, save_png
+    from dlsr_torch.viz import draw_grasps, draw_legend, save_png
 
     device = _device(args)  # --out and --json were checked before (_check_outputs)
     model = load_model(args.model, map_location=device)
@@ -593,9 +593,12 @@ def cmd_detect(args: argparse.Namespace) -> int:
         from dlsr_torch.detection.exact import ExactDetector as Detector
     det = Detector(model, **_detector_kwargs(args), **_consensus_kwargs(args)).detect_arrays(rgb, depth, mask)
     det = det.to("cpu")
-    labels = [f"{i + 1}: {s:.2f}" for i, s in enumerate(det.scores.tolist())]
-    # draw the best last so it is on top
-    picture = draw_grasps(rgb, det.corners.flip(0), labels=labels[::-1])
+    ranks = [str(i + 1) for i in range(det.scores.numel())]
+    # the best drawn last, so it is on top; each rectangle labelled with its rank, the scores in a legend
+    picture = draw_grasps(rgb, det.corners.flip(0), labels=ranks[::-1])
+    order = "consensus order" if det.info.get("consensus") else "by score"
+    draw_legend(picture, [f"top-{len(ranks)}, {args.detector} ({order})"]
+                + [f"{r}: score {s:.2f}" for r, s in zip(ranks, det.scores.tolist())])
     path = save_png(args.out, picture)
     payload = {"detector": args.detector, "overlay": str(path), "n_candidates": det.n_candidates, "seconds": det.seconds,
                "top_k": [{"rank": i + 1, "score": float(s), "rect": r, "corners": c}

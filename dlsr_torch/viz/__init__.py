@@ -15,7 +15,17 @@ from dlsr_torch.viz.detections import (
     focus_box,
     split_hits_and_failures,
 )
-from dlsr_torch.viz.draw import OPENING_COLOUR, PLATE_COLOUR, depth_picture, draw_grasps, draw_labelled, encode_png, save_png
+from dlsr_torch.viz.draw import (
+    OPENING_COLOUR,
+    PLATE_COLOUR,
+    depth_picture,
+    draw_grasps,
+    draw_labelled,
+    draw_legend,
+    encode_png,
+    label_boxes,
+    save_png,
+)
 from dlsr_torch.viz.tiles import contrast_normalize, grid_columns, side_by_side, tile_grid, titled
 
 __all__ = [
@@ -23,6 +33,8 @@ __all__ = [
     "OPENING_COLOUR",
     "draw_grasps",
     "draw_labelled",
+    "draw_legend",
+    "label_boxes",
     "depth_picture",
     "save_png",
     "encode_png",

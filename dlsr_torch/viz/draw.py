@@ -17,7 +17,8 @@ import torch
 
 from dlsr_torch.errors import DataFormatError, ShapeError, check_shape
 
-__all__ = ["PLATE_COLOUR", "OPENING_COLOUR", "NEGATIVE_COLOURS", "MISSING_DEPTH_COLOUR", "draw_grasps", "draw_labelled", "depth_picture", "save_png", "encode_png"]
+__all__ = ["PLATE_COLOUR", "OPENING_COLOUR", "NEGATIVE_COLOURS", "MISSING_DEPTH_COLOUR", "draw_grasps", "draw_labelled", "draw_legend",
+           "label_boxes", "depth_picture", "save_png", "encode_png"]
 
 PLATE_COLOUR = (220, 30, 30)  # RGB: the plates, red
 OPENING_COLOUR = (30, 90, 230)  # RGB: the opening, blue
@@ -55,6 +56,50 @@ def _as_hwc_uint8(rgb: torch.Tensor | np.ndarray) -> np.ndarray:
 
 _MAX_COORD = 1 << 20  # corners farther than this from the image are a broken rectangle, not one to draw
 
+_FONT, _FONT_SCALE, _LABEL_COLOUR = cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 0)
+
+
+def label_boxes(anchors: np.ndarray, sizes: np.ndarray, height: int, width: int) -> np.ndarray:
+    """Where to write text labels so that none covers another: ``(N, 2)`` int top-left corners.
+
+    Label ``i`` of ``sizes[i] = (w, h)`` pixels goes at its anchor ``anchors[i] = (x, y)`` (the
+    label's top-left), kept inside the ``height x width`` image, and is moved down (then up) by
+    its height until its box meets no label placed before it. Rectangles of one detection often
+    share a centre and a corner: their labels were written over each other.
+    """
+    placed: list[tuple[int, int, int, int]] = []
+    out = np.zeros((len(anchors), 2), dtype=np.int64)
+    for i, ((x, y), (w, h)) in enumerate(zip(np.asarray(anchors, dtype=np.int64), np.asarray(sizes, dtype=np.int64))):
+        x = int(min(max(x, 0), max(width - w, 0)))
+        y0 = int(min(max(y, 0), max(height - h, 0)))
+        step = int(h) + 2
+        tries = [y0 + k * step for k in range(height // step + 1)] + [y0 - k * step for k in range(1, height // step + 1)]
+        for y in tries:
+            if y < 0 or y + h > height:
+                continue
+            if all(x + w <= a or a + c <= x or y + h <= b or b + d <= y for a, b, c, d in placed):
+                break
+        else:
+            y = y0  # no free place in the column: keep the anchor
+        placed.append((x, y, int(w), int(h)))
+        out[i] = (x, y)
+    return out
+
+
+def draw_legend(img: np.ndarray, lines: Sequence[str], *, corner: tuple[int, int] = (4, 4)) -> np.ndarray:
+    """Write ``lines`` on a dark box at ``corner`` (top-left, pixels) of ``img`` ``(H, W, 3)`` uint8, in place."""
+    if not lines:
+        return img
+    sizes = [cv2.getTextSize(str(t), _FONT, _FONT_SCALE, 1) for t in lines]
+    line_h = max(sz[1] + base for sz, base in sizes) + 3
+    box_w = max(sz[0] for sz, _ in sizes) + 8
+    x0, y0 = corner
+    x1, y1 = min(x0 + box_w, img.shape[1] - 1), min(y0 + line_h * len(lines) + 4, img.shape[0] - 1)
+    cv2.rectangle(img, (x0, y0), (x1, y1), (0, 0, 0), -1)
+    for k, text in enumerate(lines):
+        cv2.putText(img, str(text), (x0 + 4, y0 + (k + 1) * line_h), _FONT, _FONT_SCALE, _LABEL_COLOUR, 1, cv2.LINE_AA)
+    return img
+
 
 def draw_grasps(
     rgb: torch.Tensor | np.ndarray,
@@ -72,8 +117,9 @@ def draw_grasps(
         corners: ``(N, 4, 2)`` rectangle corners in pixels.
         plate_colour, opening_colour: RGB colours of the plate and opening edges.
         thickness: line width in pixels.
-        labels: optional text per rectangle (e.g. its score; numbers are written with ``str``),
-            written at ``p0``.
+        labels: optional text per rectangle (e.g. its rank; numbers are written with ``str``),
+            written by ``p0``, moved along so that no label covers another (:func:`label_boxes`;
+            the last rectangle's, drawn on top, keeps its place).
 
     Returns:
         ``(H, W, 3)`` uint8 RGB picture.
@@ -83,6 +129,7 @@ def draw_grasps(
         raise ShapeError(f"labels has {len(labels)} entries but corners has {corners.shape[0]} rectangles")
     img = _as_hwc_uint8(rgb).copy()
     pts = corners.detach().cpu().double().numpy()
+    anchors = []
     for i, quad in enumerate(pts):
         if not np.isfinite(quad).all():
             raise ValueError(f"corners[{i}] has non-finite values: {quad.tolist()}")
@@ -91,8 +138,16 @@ def draw_grasps(
         q = np.round(quad).astype(np.int32)
         for a, b, colour in ((0, 1, plate_colour), (2, 3, plate_colour), (1, 2, opening_colour), (3, 0, opening_colour)):
             cv2.line(img, tuple(map(int, q[a])), tuple(map(int, q[b])), tuple(int(c) for c in colour), thickness, cv2.LINE_AA)
-        if labels is not None:
-            cv2.putText(img, str(labels[i]), tuple(map(int, q[0])), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 0), 1, cv2.LINE_AA)
+        anchors.append(q[0])
+    if labels is not None and len(labels):
+        sizes = [cv2.getTextSize(str(t), _FONT, _FONT_SCALE, 1) for t in labels]
+        wh = np.array([(w, h + base) for (w, h), base in sizes])  # each label's box, its baseline's descent included
+        # placed from the last rectangle (drawn on top) to the first: the last keeps its anchor
+        order = list(range(len(labels)))[::-1]
+        tops = label_boxes(np.array(anchors)[order], wh[order], img.shape[0], img.shape[1])
+        for (x, y), i in zip(tops, order):
+            # putText's origin is the baseline's left end
+            cv2.putText(img, str(labels[i]), (int(x), int(y) + sizes[i][0][1]), _FONT, _FONT_SCALE, _LABEL_COLOUR, 1, cv2.LINE_AA)
     return img
 
 

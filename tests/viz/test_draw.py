@@ -71,6 +71,33 @@ def test_draw_grasps_writes_number_labels_and_refuses_far_corners():
         draw_grasps(rgb, corners * 1e9)
 
 
+def test_labels_of_rectangles_sharing_a_corner_do_not_cover_each_other():
+    """A detection's top-k often share a centre and a corner: their labels were written on top of
+    each other. label_boxes moves each one off those placed before it, inside the image; the
+    last rectangle's (drawn on top) keeps its anchor."""
+    from dlsr_torch.viz import draw_legend, label_boxes
+
+    anchors = np.array([[30, 50]] * 5 + [[0, 95]])
+    sizes = np.array([[12, 10]] * 5 + [[40, 10]])
+    tops = label_boxes(anchors, sizes, 100, 60)
+    assert tuple(tops[0]) == (30, 50)
+    boxes = [(x, y, x + w, y + h) for (x, y), (w, h) in zip(tops, sizes)]
+    for i, a in enumerate(boxes):
+        assert 0 <= a[0] and a[2] <= 60 and 0 <= a[1] and a[3] <= 100  # inside the image
+        for b in boxes[:i]:
+            assert a[2] <= b[0] or b[2] <= a[0] or a[3] <= b[1] or b[3] <= a[1], (a, b)
+    # drawn: five rectangles on one corner write five separate labels
+    rgb = np.zeros((80, 80, 3), np.uint8)
+    corners = centre_to_corners(torch.tensor([[40.0, 40.0, 0.0, w, 10.0] for w in (10.0, 14.0, 18.0, 22.0, 26.0)]))
+    shifted = corners - corners[:, :1] + corners[:1, :1]  # every rectangle's p0 on the first's
+    pic = draw_grasps(rgb, shifted, labels=["1", "2", "3", "4", "5"], thickness=1)
+    yellow = (pic[..., 0] > 200) & (pic[..., 1] > 200) & (pic[..., 2] < 80)
+    rows = np.flatnonzero(yellow.any(axis=1))
+    assert rows.max() - rows.min() > 4 * 10  # five lines of text, one under another
+    legend = draw_legend(np.zeros((100, 160, 3), np.uint8), ["top-2", "1: score 3.42", "2: score 4.06"])
+    assert legend[:, :, 1].max() > 200 and not legend[70:].any() and not legend[:, 130:].any()  # in its box, the rest untouched
+
+
 def test_save_png_checks_name_and_picture_and_writes_float_pictures(tmp_path):
     import cv2
 
