@@ -297,17 +297,23 @@ def _coder_scores_functional(
 _MIN_COMPILED_ROWS = _compile.MIN_ROWS
 
 
+#: per compiled kernel, its positional arguments whose first dimension is the row count (the
+#: symbol of the kernel: :func:`dlsr_torch._compile.compiled`); their other sizes, and every
+#: size of the other arguments (the model's weights), are constants
+_ROW_ARGS = {"fn": (0, 7), "omp": (0,), "rows": (0, 1, 2), "rows_kept": (0, 1, 2, 8), "std_rows": (0,)}
+
+
 def _compiled(key: str, fn):
-    """:func:`dlsr_torch._compile.compiled`: ``fn`` through ``torch.compile``, built on first use;
-    None once compiling has failed in this process (the switch and the fallback are shared with
-    batched OMP, :mod:`dlsr_torch._compile`)."""
-    return _compile.compiled(key, fn)
+    """:func:`dlsr_torch._compile.compiled`: ``fn`` through ``torch.compile``, built on first use,
+    its row count dynamic (:data:`_ROW_ARGS`); None once compiling has failed in this process
+    (the switch and the fallback are shared with batched OMP, :mod:`dlsr_torch._compile`)."""
+    return _compile.compiled(key, fn, rows=_ROW_ARGS[key])
 
 
 def compiled_coder_scores():
-    """:func:`_coder_scores_functional` through ``torch.compile`` (inductor, dynamic shapes: one
-    kernel per coder and dtype, not per chunk size), built on first use; None once compiling
-    has failed.
+    """:func:`_coder_scores_functional` through ``torch.compile`` (inductor, the row count
+    dynamic and the columns fixed: one kernel per coder, dtype and model width, not per chunk
+    size; :func:`dlsr_torch._compile.compiled`), built on first use; None once compiling has failed.
 
     The elementwise steps (bias, ‖y‖², distances, square roots, mean, clamps) fuse into a few
     loops over the chunk instead of a dozen passes: on 2 CPU threads the ST/KMT post-matmul work
@@ -343,8 +349,8 @@ def _omp_quadrant_scores(corr: torch.Tensor, gram: torch.Tensor, quad_pos: torch
 
 
 def compiled_omp_scores():
-    """:func:`_omp_quadrant_scores` (its export form) through ``torch.compile`` (dynamic shapes;
-    one graph per γ), built on first use; None once compiling has failed."""
+    """:func:`_omp_quadrant_scores` (its export form) through ``torch.compile`` (the row count
+    dynamic, :func:`dlsr_torch._compile.compiled`; one graph per γ), built on first use; None once compiling has failed."""
     return _compiled("omp", _omp_quadrant_scores)
 
 
