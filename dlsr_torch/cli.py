@@ -331,6 +331,9 @@ def train_recognizer(data: str, config, *, progress: bool = True, depth_source: 
         "n_rectangles": int(labels.numel()) // n_copies(config.augment),
         "n_positive": int(labels.sum()) // n_copies(config.augment),
         "n_training_crops": int(labels.numel()),
+        # label lines not learned from (NaN corners, no convex quadrilateral, centre off the
+        # image), each file's count also warned when the dataset was read
+        "n_dropped_rectangles": counts["n_dropped"],
         "train_accuracy": train_acc,
         "seconds": {"crops": t_crops - t0, "dictionary": t_dict - t_crops, "features_and_svm": t_end - t_dict, "total": t_end - t0},
         "size_prior": prior,
@@ -410,6 +413,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         "task": "recognition",
         "n_images": len(ds),
         "n_rectangles": int(labels.numel()),
+        "n_dropped_rectangles": counts["n_dropped"],  # label lines not scored (as data-info counts them)
         "accuracy": float((pred == labels).double().mean()),
         "seconds": round(time.perf_counter() - t0, 3),
     }

@@ -107,7 +107,7 @@ def test_train_evaluate_cv(synthetic_root, tmp_path, capsys):
     rc, _, _ = _run(["evaluate", "--task", "recognition", "--model", tmp_path / "m", "--data", synthetic_root,
                      "--json", tmp_path / "e.json", "--no-progress"], capsys)
     e = json.loads((tmp_path / "e.json").read_text())
-    assert set(e) == {"task", "n_images", "n_rectangles", "accuracy", "seconds"}
+    assert set(e) == {"task", "n_images", "n_rectangles", "n_dropped_rectangles", "accuracy", "seconds"}
     assert e["task"] == "recognition" and e["n_images"] == 10 and 0.8 < e["accuracy"] <= 1.0
     rc, _, _ = _run(["cv", "--task", "recognition", "--data", synthetic_root, "--config", cfg, "--split", "image",
                      "--folds", 2, "--inner-folds", 2, "--json", tmp_path / "cv.json", "--no-progress"], capsys)
@@ -362,6 +362,30 @@ def test_train_and_evaluate_refuse_data_without_labels(tmp_path, capsys):
         f.write_text("")
     rc, _, err = _run(["evaluate", "--model", tmp_path / "m", "--data", root, "--no-progress"], capsys)
     assert rc == 2 and "no labelled rectangle" in err  # not an accuracy of NaN
+
+
+def test_train_and_evaluate_count_the_label_lines_they_drop(tmp_path, capsys):
+    """A rectangle with NaN corners is dropped with a warning when the dataset is read, and train's
+    and evaluate's JSON say how many were: the crops are of the other rectangles."""
+    from dlsr_torch.data import write_synthetic_dataset
+
+    root = write_synthetic_dataset(tmp_path / "s", n_images=2, seed=5, height=240, width=320)
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("model:\n  learner: nkm\n  coder: n\n  n_components: 16\n  max_train_patches: 10000\n")
+    argv = ["train", "--data", root, "--config", cfg, "--out", tmp_path / "m", "--no-progress", "--json", tmp_path / "t.json"]
+    rc, _, _ = _run(argv, capsys)
+    clean = json.loads((tmp_path / "t.json").read_text())
+    assert rc == 0 and clean["n_dropped_rectangles"] == 0
+    pos = root / "01" / "pcd0100cpos.txt"
+    pos.write_text(pos.read_text() + "NaN NaN\nNaN NaN\nNaN NaN\nNaN NaN\n")  # one more rectangle, its corners NaN
+    with pytest.warns(UserWarning, match="NaN"):
+        rc, _, _ = _run(argv, capsys)
+    t = json.loads((tmp_path / "t.json").read_text())
+    assert rc == 0 and t["n_dropped_rectangles"] == 1 and t["n_rectangles"] == clean["n_rectangles"]
+    with pytest.warns(UserWarning, match="NaN"):
+        rc, _, _ = _run(["evaluate", "--model", tmp_path / "m", "--data", root, "--no-progress", "--json", tmp_path / "e.json"], capsys)
+    e = json.loads((tmp_path / "e.json").read_text())
+    assert rc == 0 and e["n_dropped_rectangles"] == 1 and e["n_rectangles"] == clean["n_rectangles"]
 
 
 def test_long_verbs_check_depth_files_and_channels_before_reading(tmp_path, capsys, monkeypatch):
