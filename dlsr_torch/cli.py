@@ -888,7 +888,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mine-top", type=int, default=0,
                    help="with --proposals and --hard-negatives: the mining runs the cascade too, the proposal model ranking each "
                         "training image's random candidates and the model scoring its best N (0: the model scores them all)")
-    p.add_argument("--max-test-images", type=int, default=None, help="with --task detection: detect on at most this many test images per fold")
+    p.add_argument("--max-test-images", type=int, default=None, help="with --task detection: detect on at most this many test images per fold (the first; each fold names the others in test_images_left_out)")
     p.add_argument("--size-prior", type=_weight, default=1.0,
                    help="with --task detection: weight of the (w, h) prior fitted on each fold's training grasps (0: SVM score alone)")
     p.add_argument("--hard-negatives", type=int, default=0,

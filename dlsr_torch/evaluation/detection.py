@@ -339,7 +339,8 @@ def detection_cross_validation(
         seed: seeds the folds and each fold's dictionary learning.
         checkpoint: JSON where each finished fold is recorded; a run started again resumes.
         progress: show progress bars.
-        max_test_images: detect on at most this many test images per fold (the first ones).
+        max_test_images: detect on at most this many test images per fold (the first ones); a
+            fold's others are named in its ``test_images_left_out``.
         stop_after: stop after this many newly computed folds (to test resuming).
         detector_kwargs: keyword arguments of the detector (grid, top_k, ...).
         hard_negatives: per training image, this many mined non-grasps (one round of
@@ -451,12 +452,14 @@ def detection_cross_validation(
                 detector_positives=detector_positives, size_prior=size_prior, proposals=proposals, mine_top=mine_top,
             )
         test_list = test_img.tolist()[:max_test_images] if max_test_images is not None else test_img.tolist()
+        left_out = [dataset.image_ids[i] for i in test_img.tolist()[len(test_list):]]  # max_test_images: named, not lost
         if consensus:
             kwargs.update(consensus=consensus, consensus_temperature=consensus_temperature)
         res = evaluate_detection(model, dataset, detector, indices=test_list, progress=False, **kwargs)
         state["folds"][str(k)] = {
             "fold": k, "accuracy": res["accuracy"], "n_train_images": int(len(train_img)), "n_test_images": res["n_images"],
             "seconds_per_image": res["seconds_per_image"], "seconds": time.perf_counter() - tf,
+            **({"test_images_left_out": left_out} if left_out else {}),
             **({"mined": mined} if mined else {}),
             **({"accuracy_score_top1": res["accuracy_score_top1"]} if "accuracy_score_top1" in res else {}),
             "per_image": [{kk: p[kk] for kk in ("image_id", "success", "score", "top1", "success_score_top1", "seconds") if kk in p}

@@ -118,6 +118,11 @@ def test_detection_cv_with_hard_negatives_runs_one_fold(tiny_dataset, tmp_path):
     kw = dict(split="image", n_folds=2, detector="fast", seed=0, progress=False, max_test_images=1, detector_kwargs=COARSE)
     res = detection_cross_validation(tiny_dataset, TINY, stop_after=1, hard_negatives=3, checkpoint=tmp_path / "c.json", **kw)
     assert len(res["folds"]) == 1 and res["folds"][0]["n_test_images"] == 1
+    # the fold's other test images are named, not silently skipped
+    from dlsr_torch.evaluation.recognition import _folds
+
+    test_ids = [tiny_dataset.image_ids[i] for i in _folds("image", list(range(len(tiny_dataset))), None, 2, 0)[0][1].tolist()]
+    assert [p["image_id"] for p in res["folds"][0]["per_image"]] + res["folds"][0]["test_images_left_out"] == test_ids
     assert json.loads((tmp_path / "c.json").read_text())["hard_negatives"] == 3
     assert res["folds"][0]["mined"]["random"]["mined"][0] > 0 and "detector" not in res["folds"][0]["mined"]
     # then the fold detector's own false positives: a run of its own (checkpoint key), both sources recorded
