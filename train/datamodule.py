@@ -150,6 +150,15 @@ class CornellDataModule(pl.LightningDataModule):
         # as `dlsr-grasp train` stores it (DLSRModule.on_train_end)
         self.size_prior = SizePrior.from_dataset(dataset, self.train_images.tolist()).to_dict()
         self.train_set = self._crops(dataset, self.train_images, self.random_negatives, self.rotated_negatives, self.augment)
+        labels = self.train_set.tensors[2]
+        if labels.numel() == 0 or bool(labels.all()) or not bool(labels.any()):
+            from dlsr_torch.errors import ConfigError
+
+            # found here, not in the SVM epoch after the standardizer, ZCA and dictionary ran
+            kinds = "no rectangle" if labels.numel() == 0 else ("grasps only" if bool(labels.all()) else "non-grasps only")
+            raise ConfigError(f"the training images of fold {self.fold} ({len(self.train_images)} images) give {kinds} "
+                              f"({labels.numel()} crops): the SVM needs both classes; add negatives (data.random_negatives) "
+                              "or other images")
         self.val_set = self._crops(dataset, self.val_images) if self.val_images.numel() else None
 
     def train_dataloader(self) -> DataLoader:

@@ -52,6 +52,7 @@ from typing import Any
 
 import lightning.pytorch as pl
 import torch
+from lightning.pytorch.utilities import rank_zero_info
 
 from dlsr_torch.errors import ConfigError
 from dlsr_torch.pipeline import GraspRecognizer, PipelineConfig
@@ -173,16 +174,33 @@ class DLSRRecognitionModule(pl.LightningModule):
             return "dictionary"
         return "svm"
 
-    def configure_optimizers(self) -> None:
-        return None  # statistics only: nothing is trained by gradient descent
+    def configure_optimizers(self) -> torch.optim.Optimizer:
+        """Nothing is trained by gradient descent: a zero-rate SGD on the DDP anchor alone, stepped
+        once per batch (:meth:`training_step`) so that ``trainer.global_step`` counts the batches.
+        Lightning counts manual optimization's steps by optimizer steps, and its
+        ``ModelCheckpoint`` skips an epoch end whose ``global_step`` it has saved already: with no
+        optimizer it stayed 0 and ``last.ckpt`` was written only when the run ended, so an
+        interrupted run left nothing to resume from (2026-12-25)."""
+        return torch.optim.SGD([self.ddp_anchor], lr=0.0)
 
     def on_fit_start(self) -> None:
         if self.trainer.max_epochs != self.n_epochs:
+            fix = f"set trainer.max_epochs={self.n_epochs}"
+            if self.trainer.max_epochs is not None and self.trainer.max_epochs >= 4:
+                fix += f" or model.dictionary_epochs={self.trainer.max_epochs - 3}"
+            else:
+                fix += " (at least 4: one epoch per phase)"
             raise ConfigError(
                 f"trainer.max_epochs is {self.trainer.max_epochs}, but this model trains in 3 + dictionary_epochs = "
-                f"{self.n_epochs} epochs (standardize, whiten, {self.dictionary_epochs} dictionary pass(es), SVM); "
-                f"set trainer.max_epochs={self.n_epochs} or model.dictionary_epochs={max(self.trainer.max_epochs or 0, 4) - 3}"
+                f"{self.n_epochs} epochs (standardize, whiten, {self.dictionary_epochs} dictionary pass(es), SVM); {fix}"
             )
+        if self.trainer.ckpt_path is not None and self.recognizer.is_fitted:
+            # the weights are restored by now (the loops' progress is not): an SVM is fitted only
+            # at the end of the last epoch, so this checkpoint is of a finished run, and Lightning
+            # would end at once ("max_epochs reached") with no model written
+            raise ConfigError(
+                f"the checkpoint {self.trainer.ckpt_path} is of a finished run (all {self.n_epochs} epochs, its SVM "
+                "fitted): there is nothing to resume; its model is in the model/ folder of that run's log directory")
         dm = getattr(self.trainer, "datamodule", None)
         from dlsr_torch import _compile
 
@@ -211,7 +229,9 @@ class DLSRRecognitionModule(pl.LightningModule):
         from dlsr_torch import _compile
 
         with _compile.compiling(self._compile):
-            return self._training_step(batch, batch_idx)
+            self._training_step(batch, batch_idx)
+        self.optimizers().step()  # no gradient, no update: counts the batch (configure_optimizers)
+        return None
 
     def _training_step(self, batch: tuple[torch.Tensor, ...], batch_idx: int) -> None:
         from dlsr_torch.patches import extract_patches
@@ -335,6 +355,12 @@ class DLSRRecognitionModule(pl.LightningModule):
         if self.trainer.state.fn == "fit" and self.phase() == "svm" and self.trainer.is_last_batch:
             self._fit_svm()
 
+    def on_validation_start(self) -> None:
+        if self.trainer.state.fn == "validate" and not self.recognizer.is_fitted:
+            # `validate` alone scores an untrained model: nothing to report
+            raise ConfigError("validate needs a trained model: pass --ckpt_path with the last.ckpt of a run that "
+                              "reached its SVM epoch (python -m train validate --config ... --ckpt_path ...)")
+
     def validation_step(self, batch: tuple[torch.Tensor, ...], batch_idx: int) -> None:
         if not self.recognizer.is_fitted:
             return None
@@ -384,3 +410,4 @@ class DLSRRecognitionModule(pl.LightningModule):
         if prior is not None:  # read by the detection verbs, as for `dlsr-grasp train`'s folders
             extra["size_prior"] = prior
         save_model(self.recognizer, folder, extra=extra)
+        rank_zero_info(f"model saved to {folder}")  # with no logger, the trainer's default_root_dir (the working directory)

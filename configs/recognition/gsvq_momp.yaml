@@ -40,6 +40,6 @@ trainer:
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
       init_args:
         save_last: true
-        save_top_k: 0
+        save_top_k: 1           # the newest epoch (no monitor); with 0, Lightning 2.6 writes last.ckpt only when the run ends
         every_n_epochs: 1
         save_on_train_epoch_end: true

@@ -70,6 +70,9 @@ def test_config_parses_and_prints_in_lightning_cli(name, cli_parser, tmp_path):
     assert init.trainer.max_epochs == init.model.n_epochs
     (ckpt,) = [c for c in init.trainer.callbacks if isinstance(c, ModelCheckpoint)]
     assert ckpt.save_last and ckpt._every_n_epochs == 1
+    # last.ckpt at every epoch end (Lightning 2.6 writes it only after an epoch's own checkpoint:
+    # with save_top_k 0, only when the run ends; tests/train/test_module.py runs this setting)
+    assert ckpt.save_top_k >= 1 and ckpt.monitor is None and ckpt._save_on_train_epoch_end is True
 
 
 def test_print_config_of_the_fit_subcommand():

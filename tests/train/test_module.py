@@ -54,7 +54,8 @@ class StopAfter(Callback):
 
 
 def make_trainer(root: Path, max_epochs: int, *callbacks: Callback, name: str = "run") -> pl.Trainer:
-    ckpt = ModelCheckpoint(save_last=True, save_top_k=0, every_n_epochs=1, save_on_train_epoch_end=True)
+    """A trainer with the recognition configs' checkpoint callback (configs/recognition/*.yaml)."""
+    ckpt = ModelCheckpoint(save_last=True, save_top_k=1, every_n_epochs=1, save_on_train_epoch_end=True)
     return pl.Trainer(
         accelerator="cpu",
         devices=1,
@@ -159,10 +160,61 @@ def test_checkpoint_holds_the_streaming_state(full_run):
         assert key in state and state[key].numel() > 0, key
 
 
+class CrashAt(Callback):
+    """Raise at the start of epoch ``epoch``: an interruption that never reaches ``on_train_end``
+    (a killed job), unlike :class:`StopAfter`. Records the checkpoints found at each epoch start."""
+
+    def __init__(self, epoch: int):
+        self.epoch = epoch
+        self.seen: list[list[str]] = []
+
+    def on_train_epoch_start(self, trainer, pl_module):
+        folder = Path(trainer.log_dir) / "checkpoints"
+        self.seen.append(sorted(p.name for p in folder.glob("last*.ckpt")) if folder.is_dir() else [])
+        if trainer.current_epoch == self.epoch:
+            raise RuntimeError("killed")
+
+
+def test_an_epoch_end_writes_last_ckpt_and_a_crashed_run_resumes_from_it(full_run, tiny_data, tmp_path):
+    """last.ckpt is written at every epoch end, not only when training ends: a run killed in epoch
+    3 resumes from the end of epoch 2 and ends as the uninterrupted one. (With no optimizer
+    ``global_step`` stayed 0, Lightning's ModelCheckpoint skipped every epoch end as already
+    saved, and a killed run left no checkpoint at all.)"""
+    reference, ref_trainer = full_run
+    crash = CrashAt(3)
+    t1 = make_trainer(tmp_path, 5, crash, name="crashed")
+    with pytest.raises(RuntimeError, match="killed"):
+        t1.fit(tiny_model(dictionary_epochs=2), datamodule=tiny_data)
+    assert crash.seen == [[], ["last.ckpt"], ["last.ckpt"], ["last.ckpt"]]
+    ckpt = Path(t1.log_dir) / "checkpoints" / "last.ckpt"
+    saved = torch.load(ckpt, weights_only=False)
+    assert saved["epoch"] == 2 and saved["global_step"] == 3 * 3  # 3 batches per epoch
+    resumed = tiny_model(dictionary_epochs=2)
+    t2 = make_trainer(tmp_path, 5, name="resumed")
+    t2.fit(resumed, datamodule=tiny_data, ckpt_path=str(ckpt))
+    got, want = fitted_state(resumed), fitted_state(reference)
+    for k in want:
+        torch.testing.assert_close(got[k], want[k].to(got[k].device), rtol=0, atol=0, msg=k)
+    assert float(t2.callback_metrics["val_accuracy"]) == float(ref_trainer.callback_metrics["val_accuracy"])
+    # the finished run's own last.ckpt has nothing left to resume: said, not a silent no-op
+    done = Path(t2.log_dir) / "checkpoints" / "last.ckpt"
+    with pytest.raises(ConfigError, match=r"is of a finished run \(all 5 epochs"):
+        make_trainer(tmp_path, 5, name="again").fit(tiny_model(dictionary_epochs=2), datamodule=tiny_data, ckpt_path=str(done))
+    # validate scores the checkpoint's model, and refuses a module with none
+    v = make_trainer(tmp_path, 5, name="val")
+    metrics = v.validate(tiny_model(dictionary_epochs=2), datamodule=tiny_data, ckpt_path=str(done), verbose=False)
+    assert metrics[0]["val_accuracy"] == float(ref_trainer.callback_metrics["val_accuracy"])
+    with pytest.raises(ConfigError, match="validate needs a trained model"):
+        make_trainer(tmp_path, 5, name="val0").validate(tiny_model(dictionary_epochs=2), datamodule=tiny_data, verbose=False)
+
+
 def test_max_epochs_must_be_three_plus_dictionary_epochs(tiny_data, tmp_path):
     trainer = make_trainer(tmp_path, 4)
-    with pytest.raises(ConfigError, match=r"max_epochs is 4.*3 \+ dictionary_epochs = 5"):
+    with pytest.raises(ConfigError, match=r"max_epochs is 4.*3 \+ dictionary_epochs = 5.*max_epochs=5 or model.dictionary_epochs=1"):
         trainer.fit(tiny_model(dictionary_epochs=2), datamodule=tiny_data)
+    # below 4 no dictionary_epochs fits: only max_epochs is suggested
+    with pytest.raises(ConfigError, match=r"max_epochs is 2.*set trainer.max_epochs=4 \(at least 4"):
+        make_trainer(tmp_path, 2).fit(tiny_model(), datamodule=tiny_data)
 
 
 def test_crop_size_must_match_the_data(tiny_data, tmp_path):
@@ -363,3 +415,20 @@ def test_a_run_over_many_training_images_compiles_its_coders(tiny_data, tmp_path
     make_trainer(tmp_path, 4, name="eager").fit(eager, datamodule=tiny_data)
     assert eager._compile is False and len(calls) == n
     torch.testing.assert_close(eager.recognizer.svm.coef_, compiled.recognizer.svm.coef_)
+
+
+def test_training_crops_of_one_class_are_refused_at_setup(tiny_root, tmp_path):
+    """Training images with grasps only (no cneg rectangle, no made negatives) are refused when
+    the data are set up, not in the SVM epoch after the standardizer, ZCA and dictionary ran."""
+    import shutil
+
+    root = tmp_path / "cornell"
+    shutil.copytree(tiny_root, root)
+    for f in root.rglob("*cneg.txt"):
+        f.write_text("")
+    dm = CornellDataModule(str(root), split="image", n_folds=4, fold=0, seed=0, crop_size=12, batch_size=32)
+    with pytest.raises(ConfigError, match=r"fold 0 \(6 images\) give grasps only .*both classes"):
+        dm.setup("fit")
+    made = CornellDataModule(str(root), split="image", n_folds=4, fold=0, seed=0, crop_size=12, batch_size=32, random_negatives=2)
+    made.setup("fit")  # random non-grasps make the second class
+    assert not bool(made.train_set.tensors[2].all())
