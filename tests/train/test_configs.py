@@ -120,3 +120,18 @@ def test_crop_size_links_model_and_data(tmp_path):
     with pytest.raises(SystemExit):
         main(["--config", str(CONFIGS / "tiny.yaml"), "--data.data_dir", str(tmp_path), "--data.crop_size", "16",
               "--trainer.logger.init_args.save_dir", str(tmp_path)], run=False)
+
+
+def test_library_errors_end_python_m_train_with_one_line(tmp_path):
+    """``python -m train`` reports the library's errors as ``error: <message>`` with exit status 2
+    (here: a data folder that does not exist), not as a traceback."""
+    import subprocess
+
+    root = Path(__file__).resolve().parents[2]
+    missing = tmp_path / "nowhere"
+    proc = subprocess.run([sys.executable, "-m", "train", "fit", "--config", str(CONFIGS / "tiny.yaml"), "--data.data_dir", str(missing),
+                           "--trainer.logger", "false", "--trainer.enable_progress_bar", "false"],
+                          cwd=root, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 2, proc.stderr
+    last = proc.stderr.strip().splitlines()[-1]
+    assert last.startswith("error: ") and str(missing) in last and "Traceback" not in proc.stderr, proc.stderr
