@@ -135,3 +135,20 @@ def test_library_errors_end_python_m_train_with_one_line(tmp_path):
     assert proc.returncode == 2, proc.stderr
     last = proc.stderr.strip().splitlines()[-1]
     assert last.startswith("error: ") and str(missing) in last and "Traceback" not in proc.stderr, proc.stderr
+
+
+def test_spawned_ddp_processes_are_refused_before_they_hang():
+    """ddp_spawn's children could not rebuild the module's tensors and the parent waited forever:
+    the CLI refuses a spawning strategy (one device too: it still starts a child) and lets ddp through."""
+    import lightning.pytorch as pl
+
+    from dlsr_torch.errors import ConfigError
+    from train.cli import _refuse_spawned_processes
+
+    with pytest.raises(ConfigError, match="use --trainer.strategy ddp"):
+        _refuse_spawned_processes(pl.Trainer(strategy="ddp_spawn", devices=2, accelerator="cpu", logger=False))
+    with pytest.raises(ConfigError, match="start method 'spawn'"):
+        _refuse_spawned_processes(pl.Trainer(strategy="ddp_spawn", devices=1, accelerator="cpu", logger=False))
+    _refuse_spawned_processes(pl.Trainer(strategy="ddp", devices=2, accelerator="cpu", logger=False))
+    _refuse_spawned_processes(pl.Trainer(strategy="ddp_fork", devices=2, accelerator="cpu", logger=False))  # forked: nothing pickled
+    _refuse_spawned_processes(pl.Trainer(devices=1, accelerator="cpu", logger=False))
