@@ -2,9 +2,9 @@
 
 Used by the fast detector's coders (:mod:`dlsr_torch.detection.scorer`), batched OMP
 (:func:`dlsr_torch.coding.omp`) and LARS's join search (:func:`dlsr_torch.coding.lasso_lars`):
-each kernel is compiled on first use (inductor), with its row count a symbol and its column
-counts (K, P, the row layout) constants: one build per column layout (:func:`compiled`). A
-compile that fails (no C++ compiler, say) warns once and every later call in the process runs
+each kernel is compiled on first use (inductor), the coding kernels with every size a symbol,
+the detector's with only its row count one and its column counts (K, P, the row layout)
+constants (:func:`compiled`). A compile that fails (no C++ compiler, say) warns once and every later call in the process runs
 eagerly, with the same results.
 
 ``DLSR_COMPILE`` decides the default: ``1`` on, ``0`` off; unset (or ``auto``) on for runs over
@@ -100,30 +100,32 @@ def compiling(on: bool):
         _RUN_CHOICE[0] = previous
 
 
-def compiled(key: str, fn: Callable, rows: tuple[int, ...] = (0,)) -> Callable | None:
+def compiled(key: str, fn: Callable, rows: tuple[int, ...] | None = None) -> Callable | None:
     """``fn`` through ``torch.compile`` (inductor), built on first use and kept in
     ``_COMPILE_STATE[key]``; None once compiling has failed in this process.
 
-    Only the row count is a symbol of the kernel: the first dimension of the positional
-    arguments ``rows`` (the tensors among them) is marked dynamic on every call
-    (``torch._dynamo.maybe_mark_dynamic``), and every other size is a constant of the generated
-    loops (``dynamic=False``), so a call with other column counts (another coder layout, another
-    model) builds a kernel of its own instead of making the columns symbolic. With every size
-    symbolic (``dynamic=True``, until 2026-12-25) inductor did not vectorize the loops over ``K``
-    or ``P``: the fast detector's KMT coder took 1.7 against 0.66 ms per 8192 rows and its patch
-    standardization 2.1 against 0.85 ms per 4096 (2 threads, AMD EPYC); in alternating Cornell
-    detections the two phases took 0.52x and 0.65x their time and the whole detection 0.93x (5
-    pairs, 0.65-0.97, the same top-5); compiled OMP coded in 0.87-0.90x and LARS in 0.95x the time.
-    dynamo's automatic dynamic shapes (``dynamic=None``) would instead mark whatever size differs
-    between two calls, the KMT coder's column count among them (full and partly valid patches
-    bring two)."""
+    ``rows`` None: every size is a symbol (``dynamic=True``), one build for every size. Batched
+    OMP and LARS take this: a process codes with every dictionary size of a sweep (Fig. 5), and
+    with ``K`` a constant each size would be a build of its own, 38-55 s for the OMP kernel
+    (K = 50 ... 300, 2026-12-25, AMD EPYC, 2 threads), for 0.87-0.95x the coding time.
+
+    ``rows`` a tuple: only the row count is a symbol, the first dimension of those positional
+    arguments (the tensors among them), marked on every call
+    (``torch._dynamo.maybe_mark_dynamic``); every other size is a constant of the generated loops
+    (``dynamic=False``), and a call with other column counts (another coder layout, another
+    model) builds a kernel of its own. The fast detector's kernels take this: with ``K`` and
+    ``P`` symbolic inductor did not vectorize their loops (the KMT coder 1.7 against 0.66 ms per
+    8192 rows, the patch standardization 2.1 against 0.85 ms per 4096; 2 threads, AMD EPYC), and
+    its detections use one model of fixed size. dynamo's automatic dynamic shapes
+    (``dynamic=None``) would instead make whatever size differs between two calls a symbol, the
+    KMT coder's column count among them (full and partly valid patches bring two)."""
     if "failed" in _COMPILE_STATE:
         return None
     if key not in _COMPILE_STATE:
-        built = torch.compile(fn, dynamic=False)
+        built = torch.compile(fn, dynamic=rows is None)
 
         def marked(*args):
-            for i in rows:
+            for i in rows or ():
                 if i < len(args) and isinstance(args[i], torch.Tensor):
                     torch._dynamo.maybe_mark_dynamic(args[i], 0)
             return built(*args)

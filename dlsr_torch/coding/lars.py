@@ -420,7 +420,7 @@ def _lars_chunk(
         # <= 0 has no crossing; clamping the denominator to `tiny` sends it past lambda, beyond
         # the stop at lambda - alpha, so it is never chosen. A numerator below zero (|c| above
         # lambda by roundoff) gives a negative root: that atom joins now (gamma clamped to 0).
-        join = _compile.compiled("lars_join", _join_roots, rows=(0, 1, 2, 3, 4, 5)) if compiled and c.shape[0] >= _COMPILED_MIN_ROWS else None
+        join = _compile.compiled("lars_join", _join_roots) if compiled and c.shape[0] >= _COMPILED_MIN_ROWS else None
         if join is not None:
             try:
                 gamma_join, atom = join(c, a, lam, st["blocked"], st["drop_atom"], st["drop_sign"] > 0)

@@ -367,7 +367,7 @@ def _chunk_codes(alpha, gram, n_steps, norms_sq, tol, buffer, proj_sq, compiled:
     (:func:`_omp_codes`, :func:`dlsr_torch._compile.compiled`) when ``compiled``, else the eager
     one into ``buffer``. A chunk of fewer than 2 rows runs eagerly (torch.compile specializes
     sizes 0 and 1), and so does every chunk once compiling has failed (warned once)."""
-    fn = _compile.compiled("omp_codes", _omp_codes, rows=(0, 3, 5)) if compiled and alpha.shape[0] >= _compile.MIN_ROWS else None
+    fn = _compile.compiled("omp_codes", _omp_codes) if compiled and alpha.shape[0] >= _compile.MIN_ROWS else None
     if fn is not None:
         try:
             return fn(alpha, gram, n_steps, norms_sq, tol, proj_sq)

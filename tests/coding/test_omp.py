@@ -208,6 +208,28 @@ def test_compiled_equals_eager_in_every_variant(dtype, tol, selection):
         torch.testing.assert_close(omp(xd, dd, 2, compile=True, selection=selection), omp(xd, dd, 2, selection=selection))
 
 
+@pytest.mark.slow
+def test_compiled_kernels_build_once_for_every_dictionary_size_and_row_count(monkeypatch):
+    """Batched OMP's and LARS's compiled kernels have every size symbolic: a sweep over dictionary
+    sizes (Fig. 5) and chunks of any row count reuse one build each (a constant K cost one build
+    of 38-55 s per size for the OMP kernel)."""
+    from torch._dynamo.utils import counters
+
+    from dlsr_torch import _compile
+    from dlsr_torch.coding import lasso_lars
+
+    monkeypatch.setattr(_compile, "_COMPILE_STATE", {})
+    g = torch.Generator().manual_seed(0)
+    for name, code in (("omp", lambda x, d: omp(x, d, 4, compile=True)), ("lars", lambda x, d: lasso_lars(x, d, 0.1, compile=True))):
+        frames = []
+        for k, n in ((40, 2100), (64, 2500), (40, 3000), (100, 2200)):
+            d = torch.nn.functional.normalize(torch.randn(k, 24, generator=g, dtype=torch.float64), dim=1)
+            x = torch.randn(n, 24, generator=g, dtype=torch.float64)
+            code(x, d)
+            frames.append(counters["frames"]["total"])
+        assert frames[1:] == frames[:1] * 3, (name, frames)
+
+
 def test_compile_default_follows_the_environment_and_failure_falls_back(monkeypatch):
     """``compile=None`` compiles only where ``DLSR_COMPILE=1`` says so; a compile that fails warns
     once and gives the eager codes, and later calls stay eager."""
