@@ -17,6 +17,7 @@ call outside them stays eager unless ``DLSR_COMPILE=1``.
 from __future__ import annotations
 
 import contextlib
+import types
 import os
 import warnings
 from typing import Any, Callable
@@ -118,11 +119,21 @@ def compiled(key: str, fn: Callable, rows: tuple[int, ...] | None = None) -> Cal
     8192 rows, the patch standardization 2.1 against 0.85 ms per 4096; 2 threads, AMD EPYC), and
     its detections use one model of fixed size. dynamo's automatic dynamic shapes
     (``dynamic=None``) would instead make whatever size differs between two calls a symbol, the
-    KMT coder's column count among them (full and partly valid patches bring two)."""
+    KMT coder's column count among them (full and partly valid patches bring two).
+
+    Each key compiles a copy of ``fn`` with a code object of its own: dynamo keeps its kernels,
+    and its limit of ``torch._dynamo.config.recompile_limit`` (8) builds, per code object, and
+    past the limit it runs the function eagerly. Keys that share a function (two row layouts of
+    :func:`~dlsr_torch.detection.scorer.normalized_rows`, the coders of
+    :func:`~dlsr_torch.detection.scorer.compiled_coder_scores`) would otherwise share that
+    budget: a process that detected with a KMT and an ST model, each in float32 and bf16, with
+    and without ``exact_band``, had used all 8 of the coder's by its third model (2026-12-25)."""
     if "failed" in _COMPILE_STATE:
         return None
     if key not in _COMPILE_STATE:
-        built = torch.compile(fn, dynamic=rows is None)
+        own = types.FunctionType(fn.__code__.replace(), fn.__globals__, fn.__name__, fn.__defaults__, fn.__closure__)
+        own.__kwdefaults__ = fn.__kwdefaults__
+        built = torch.compile(own, dynamic=rows is None)
 
         def marked(*args):
             for i in rows or ():

@@ -307,20 +307,22 @@ def _compiled(key: str, fn):
     """:func:`dlsr_torch._compile.compiled`: ``fn`` through ``torch.compile``, built on first use,
     its row count dynamic (:data:`_ROW_ARGS`); None once compiling has failed in this process
     (the switch and the fallback are shared with batched OMP, :mod:`dlsr_torch._compile`)."""
-    return _compile.compiled(key, fn, rows=_ROW_ARGS[key])
+    return _compile.compiled(key, fn, rows=_ROW_ARGS[key.split(":")[0]])
 
 
-def compiled_coder_scores():
+def compiled_coder_scores(name: str = "kmt", dtype: torch.dtype = torch.float32):
     """:func:`_coder_scores_functional` through ``torch.compile`` (inductor, the row count
     dynamic and the columns fixed: one kernel per coder, dtype and model width, not per chunk
     size; :func:`dlsr_torch._compile.compiled`), built on first use; None once compiling has failed.
+    Kept per coder ``name`` (``"st"``, ``"kmt"``) and ``dtype`` of the product (float32,
+    bfloat16), each with dynamo's build budget of its own.
 
     The elementwise steps (bias, ‖y‖², distances, square roots, mean, clamps) fuse into a few
     loops over the chunk instead of a dozen passes: on 2 CPU threads the ST/KMT post-matmul work
     takes about half the time (0.84 against 1.8 ms per 4096 rows, K = 300) and a Cornell
     detection 10-15 % less. The sums are reordered, so scores move at float32 rounding
     level (~1e-6 relative)."""
-    return _compiled("fn", _coder_scores_functional)
+    return _compiled(f"fn:{name}:{dtype}", _coder_scores_functional)
 
 
 #: rows per OMP kernel call on the matmul path. The kernel keeps γ rows ``V`` of ``(rows, K)``
@@ -949,7 +951,7 @@ class QuadrantScoreNet(nn.Module):
         if both.dtype == torch.bfloat16 and bias.shape[0] > both.shape[1]:
             bias = bias[: both.shape[1]]  # bf16's blocked KMT product: the first block's columns (their bias is 0)
         if name in ("st", "kmt"):
-            fn = compiled_coder_scores() if compiled else None
+            fn = compiled_coder_scores(name, both.dtype) if compiled else None
             if fn is not None:
                 try:
                     return fn(both, bias, quad_pos, quad_neg, name, k, float(self.coder.tau), extra)

@@ -417,7 +417,7 @@ def test_warm_up_builds_every_kernel_a_detection_runs(tiny_normed_model, tiny_da
     det = FastDetector(tiny_normed_model, compile=True, exact_band=exact_band, **COARSE)
     assert det.warm_up() > 0.0
     built = set(calls)
-    keys = {k for k, _ in built}
+    keys = {k.split(":")[0] for k, _ in built}  # the coder's keys: fn:<coder>:<dtype>
     want = {"fn", "rows"} | ({"std_rows"} if tiny_normed_model.config.patch_norm == "standardize" else set())
     assert want | ({"rows_kept"} if exact_band else set()) <= keys, keys
     s = copy.copy(tiny_dataset[5])
@@ -427,7 +427,7 @@ def test_warm_up_builds_every_kernel_a_detection_runs(tiny_normed_model, tiny_da
     s.depth_mask = mask
     calls.clear()
     det.detect(s)
-    assert {k for k, _ in calls} >= want, calls  # the detection ran them ...
+    assert {k.split(":")[0] for k, _ in calls} >= want, calls  # the detection ran them ...
     assert set(calls) <= built, set(calls) - built  # ... each as the warm-up built it
     # and directly: 4225 positions (a full chunk of 4096, then a short one) of a block whose one
     # invalid sample leaves a single partly valid patch (a rebuild of one row)

@@ -428,13 +428,47 @@ def test_omp_runs_in_blocks_of_rows_with_the_same_scores(tiny_model, monkeypatch
         assert net.__dict__["_omp_scratch"].shape == (net.coder.n_nonzero_coefs, size, net.n_atoms)
 
 
+def test_compiled_keys_have_dynamo_budgets_of_their_own(monkeypatch):
+    """Two keys compiling one function build on code objects of their own: dynamo's kernels, and
+    its limit of 8 builds per code object (past which it runs eagerly), are not shared between
+    them, and the function itself stays uncompiled. With one code object a process detecting
+    with a KMT and an ST model in float32 and bf16 had spent the coder's 8 builds by its third."""
+    from torch._dynamo.eval_frame import _debug_get_cache_entry_list
+
+    monkeypatch.setattr(_compile, "_COMPILE_STATE", {})
+
+    def scaled(x):
+        return (x * 2.0).sum(dim=1)
+
+    a, b = _compile.compiled("a", scaled, rows=(0,)), _compile.compiled("b", scaled, rows=(0,))
+    x = torch.randn(6, 3)
+    torch.testing.assert_close(a(x), scaled(x))
+    for y in (torch.randn(9, 5), torch.randn(4, 7), torch.randn(11, 5)):
+        torch.testing.assert_close(b(y), scaled(y))
+    codes = {k: _compile._COMPILE_STATE[k] for k in ("a", "b")}
+    assert len(codes) == 2
+    assert len(_debug_get_cache_entry_list(scaled.__code__)) == 0  # the function itself is never compiled
+    # a: one build (3 columns); b: one per column count (5, 7), the row count symbolic
+    entries = [len(_debug_get_cache_entry_list(code)) for code in _compiled_codes(codes)]
+    assert entries == [1, 2], entries
+
+
+def _compiled_codes(state):
+    """The code objects the compiled wrappers of ``_compile._COMPILE_STATE`` entries run."""
+    out = []
+    for wrapper in state.values():
+        built = dict(zip(wrapper.__code__.co_freevars, (c.cell_contents for c in wrapper.__closure__)))["built"]
+        out.append(built._torchdynamo_orig_callable.__code__)
+    return out
+
+
 def test_compile_failure_falls_back_to_eager_with_a_warning(tiny_model, monkeypatch):
     from dlsr_torch.detection import scorer
 
     def broken(*args):
         raise RuntimeError("no C++ compiler")
 
-    monkeypatch.setattr(_compile, "_COMPILE_STATE", {"fn": broken})
+    monkeypatch.setattr(_compile, "_COMPILE_STATE", {"fn:kmt:torch.float32": broken})
     net = QuadrantScoreNet.from_recognizer(_variant(tiny_model), torch.float32)
     x, valid = _block(tiny_model, height=14, width=15)
     rows, cols = torch.arange(9), torch.arange(9)
