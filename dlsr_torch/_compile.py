@@ -4,8 +4,8 @@ Used by the fast detector's coders (:mod:`dlsr_torch.detection.scorer`), batched
 (:func:`dlsr_torch.coding.omp`) and LARS's join search (:func:`dlsr_torch.coding.lasso_lars`):
 each kernel is compiled on first use (inductor), the coding kernels with every size a symbol,
 the detector's with only its row count one and its column counts (K, P, the row layout)
-constants (:func:`compiled`). A compile that fails (no C++ compiler, say) warns once and every later call in the process runs
-eagerly, with the same results.
+constants (:func:`compiled`). A compile that fails (no C++ compiler, say) warns once and every
+later call in the process runs eagerly, with the same results.
 
 ``DLSR_COMPILE`` decides the default: ``1`` on, ``0`` off; unset (or ``auto``) on for runs over
 at least :data:`COMPILE_MIN_IMAGES` images (:func:`compile_enabled`). Such runs (the detectors'
@@ -17,8 +17,8 @@ call outside them stays eager unless ``DLSR_COMPILE=1``.
 from __future__ import annotations
 
 import contextlib
-import types
 import os
+import types
 import warnings
 from typing import Any, Callable
 

@@ -151,7 +151,7 @@ class CornellDataModule(pl.LightningDataModule):
         self.size_prior = SizePrior.from_dataset(dataset, self.train_images.tolist()).to_dict()
         self.train_set = self._crops(dataset, self.train_images, self.random_negatives, self.rotated_negatives, self.augment)
         labels = self.train_set.tensors[2]
-        if labels.numel() == 0 or bool(labels.all()) or not bool(labels.any()):
+        if bool(labels.all()) or not bool(labels.any()):  # all() holds for no crops too
             from dlsr_torch.errors import ConfigError
 
             # found here, not in the SVM epoch after the standardizer, ZCA and dictionary ran
