@@ -189,16 +189,17 @@ def _biased_block(both: torch.Tensor, bias: torch.Tensor, lo: int, hi: int) -> t
 
 def _coder_scores(
     both: torch.Tensor, bias: torch.Tensor, quad_pos: torch.Tensor, quad_neg: torch.Tensor, name: str, k: int, tau: float,
-    y_sq_extra: torch.Tensor | None = None,
+    *norm_parts: torch.Tensor,
 ) -> torch.Tensor:
     """ST or KMT scores ``(n, 4)`` of one chunk's folded product (:meth:`QuadrantScoreNet._folded`).
 
     ``both`` ``(n, K [+ P] + pad)``: float32/64 with the bias added, or (bf16x3, bf16) the bfloat16
     product, whose bias is added block by block here as it is converted to float32. ``bias``
     ``(K [+ P] + pad)``; ``quad_pos``, ``quad_neg`` ``(K, 4)``. For KMT the first ``K`` columns
-    hold ``‖d_k‖² - 2 a_k``; ``y_sq_extra`` ``(n, 1)`` or None: the part of ``‖y‖²`` from norm
-    columns multiplied apart (:meth:`QuadrantScoreNet._folded`). The steps run in place on fresh
-    tensors (eager); :func:`_coder_scores_functional` is the same math for ``torch.compile``.
+    hold ``‖d_k‖² - 2 a_k``; ``norm_parts`` ``(n, e)`` each (bfloat16 for bf16): the norm columns
+    multiplied apart (:meth:`QuadrantScoreNet._folded`), whose squares add to ``‖y‖²``. The steps
+    run in place on fresh tensors (eager); :func:`_coder_scores_functional` is the same math for
+    ``torch.compile``.
     """
     # ``both[:, :k]`` is a strided view (the rows are K [+ P] + padding wide): each step below
     # writes a fresh contiguous (n, K) first, because in-place unary ops such as ``sqrt_`` on
@@ -211,8 +212,8 @@ def _coder_scores(
         return pos @ quad_pos + neg @ quad_neg
     y = _biased_block(both, bias, k, both.shape[1])
     y_sq = torch.linalg.vector_norm(y, dim=1, keepdim=True).square_()
-    if y_sq_extra is not None:
-        y_sq.add_(y_sq_extra)
+    for part in norm_parts:
+        y_sq.add_((part.float() if part.dtype == torch.bfloat16 else part).square().sum(dim=1, keepdim=True))
     # corr holds ||d||^2 - 2a: z = ||y - d_k||
     z = (corr.add_(y_sq) if fresh else torch.add(corr, y_sq)).clamp_min_(0.0).sqrt_()
     w = torch.sub(z.mean(dim=1, keepdim=True), z, out=z).clamp_min_(0.0)  # mean(z) - z_k, >= 0
@@ -265,7 +266,7 @@ def norm_block_edges(d: int, cpix: int, blocks: int = NORM_BLOCKS) -> list[int]:
 
 def _coder_scores_functional(
     both: torch.Tensor, bias: torch.Tensor, quad_pos: torch.Tensor, quad_neg: torch.Tensor, name: str, k: int, tau: float,
-    y_sq_extra: torch.Tensor | None = None,
+    *norm_parts: torch.Tensor,
 ) -> torch.Tensor:
     """:func:`_coder_scores` written without in-place ops or ``out=``, the form
     ``torch.compile`` fuses best (the in-place one compiles to about half the gain).
@@ -286,8 +287,8 @@ def _coder_scores_functional(
         pos, neg = (corr - tau).clamp_min(0.0), (-corr - tau).clamp_min(0.0)
         return torch.stack([(pos * quad_pos[:, q] + neg * quad_neg[:, q]).sum(dim=1) for q in quads], dim=1)
     y_sq = f[:, k:].square().sum(dim=1, keepdim=True)
-    if y_sq_extra is not None:
-        y_sq = y_sq + y_sq_extra
+    for part in norm_parts:  # fused into the same loop over the rows
+        y_sq = y_sq + (part.float() if part.dtype == torch.bfloat16 else part).square().sum(dim=1, keepdim=True)
     z = (corr + y_sq).clamp_min(0.0).sqrt()
     w = (z.mean(dim=1, keepdim=True) - z).clamp_min(0.0)
     return torch.stack([(w * quad_pos[:, q]).sum(dim=1) for q in quads], dim=1)
@@ -298,9 +299,10 @@ _MIN_COMPILED_ROWS = _compile.MIN_ROWS
 
 
 #: per compiled kernel, its positional arguments whose first dimension is the row count (the
-#: symbol of the kernel: :func:`dlsr_torch._compile.compiled`); their other sizes, and every
-#: size of the other arguments (the model's weights), are constants
-_ROW_ARGS = {"fn": (0, 7), "omp": (0,), "rows": (0, 1, 2), "rows_kept": (0, 1, 2, 8), "std_rows": (0,)}
+#: symbol of the kernel: :func:`dlsr_torch._compile.compiled`; the coder's from 7 on are its
+#: norm parts); their other sizes, and every size of the other arguments (the model's weights),
+#: are constants
+_ROW_ARGS = {"fn": (0, 7, 8, 9, 10, 11, 12), "omp": (0,), "rows": (0, 1, 2), "rows_kept": (0, 1, 2, 8), "std_rows": (0,)}
 
 
 def _compiled(key: str, fn):
@@ -871,8 +873,8 @@ class QuadrantScoreNet(nn.Module):
         return torch.addmm(bias, rows, w, out=out) if out is not None else torch.addmm(bias, rows, w)
 
     def _folded(self, rows: torch.Tensor, precision: str, turned: bool = False, gray: bool = False,
-                out: torch.Tensor | None = None, kept: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """``(x W + b, None)``: ``(n, K [+ P])`` (``turned``: ``(n, 2 (K [+ P]))``, the patch then
+                out: torch.Tensor | None = None, kept: torch.Tensor | None = None) -> tuple[torch.Tensor, tuple[torch.Tensor, ...]]:
+        """``(x W + b, ())``: ``(n, K [+ P])`` (``turned``: ``(n, 2 (K [+ P]))``, the patch then
         the patch turned), float32/64, of gathered rows (see :meth:`_row_weights`); for
         ``"bf16x3"`` and ``"bf16"`` the bfloat16 product ``x W`` alone: :meth:`_scores_of` adds
         ``b`` to the column blocks it reads as it converts them to float32 (one pass each).
@@ -887,10 +889,13 @@ class QuadrantScoreNet(nn.Module):
         left out (:meth:`_kept_weights`). Otherwise KMT's float product runs in blocks of columns
         (:meth:`_norm_plan`), 0.82x the flops for K = 300, P = 288: the first item is then each
         orientation's correlations and first block of norm columns ``(n, O (K + e₁))``, and the
-        second the rest of ``‖y‖²`` ``(O n, 1)``, one row per orientation in the order of
-        ``first.reshape(O n, -1)``; for bf16 in bfloat16 without the bias (the coder adds it),
-        the rest of ``‖y‖²`` summed in float32. bf16x3 and ``"mixed"`` multiply the triangular
-        factor whole."""
+        second the further blocks' products ``(n, O (e_{b+1} - e_b))`` each, the orientations
+        side by side (as ``(O n, e_{b+1} - e_b)`` their rows are in the order of
+        ``first.reshape(O n, -1)``), which the coder squares and adds to ``‖y‖²`` in its own
+        loop (:func:`_coder_scores_functional`; eager passes of their own took about 10 % of a
+        Cornell detection's wall time, 2026-12-25, py-spy); for bf16 all in bfloat16, without
+        the bias (the coder adds it). bf16x3 and ``"mixed"`` multiply the triangular factor
+        whole."""
         bias, w, _, _ = self._row_weights(precision, turned, gray)
         if kept is not None:
             w = self._kept_weights(precision, turned, gray, kept)
@@ -906,31 +911,29 @@ class QuadrantScoreNet(nn.Module):
                 torch.addmm(bias[corr], rows, w[:, corr], out=both[:, corr])
                 with matmul_precision("bf16"):
                     both[:, y] = torch.addmm(bias[y], rows, w[:, y])
-            return both, None
+            return both, ()
         plan = self._norm_plan(turned, gray, precision) if kept is None and terms != 3 else None
         if plan is None:
             if terms:
-                return (torch.mm(rows, w, out=out) if out is not None else rows @ w), None
-            return self._product(rows, w, bias, out), None
+                return (torch.mm(rows, w, out=out) if out is not None else rows @ w), ()
+            return self._product(rows, w, bias, out), ()
         # KMT: the triangular norm columns block by block, each from the first entry it
-        # reads; the blocks after the first give their part of ||y||^2 per orientation
+        # reads; the blocks after the first are squared by the coder
         w1, b1, blocks = plan
-        n, n_or = rows.shape[0], 2 if turned else 1
+        n = rows.shape[0]
         flat = out.view(-1) if out is not None else torch.empty(n * w.shape[1], dtype=rows.dtype, device=rows.device)
         first = flat[: n * w1.shape[1]].view(n, w1.shape[1])
         both = torch.mm(rows, w1, out=first) if terms else self._product(rows, w1, b1, first)
-        extra, at = None, n * w1.shape[1]
+        parts, at = [], n * w1.shape[1]
         for e0, wb in blocks:
-            part = self._product(rows[:, e0:], wb, None, flat[at : at + n * wb.shape[1]].view(n, wb.shape[1]))
+            parts.append(self._product(rows[:, e0:], wb, None, flat[at : at + n * wb.shape[1]].view(n, wb.shape[1])))
             at += n * wb.shape[1]
-            sq = (part.float() if terms else part).view(n, n_or, -1).square().sum(dim=2)
-            extra = sq if extra is None else extra.add_(sq)
-        return both, None if extra is None else extra.reshape(n * n_or, 1)  # None: one block (p = 1)
+        return both, tuple(parts)  # empty: one block (p = 1)
 
     def _scores_of(self, both: torch.Tensor, precision: str, compiled: bool = False, turned: bool = False,
-                   gray: bool = False, extra: torch.Tensor | None = None) -> torch.Tensor:
+                   gray: bool = False, parts: Sequence[torch.Tensor] = ()) -> torch.Tensor:
         """Coder, polarity split and quadrant weights on the :meth:`_folded` output ``(both,
-        extra)`` (of rows with ``gray`` folded or not): ``(n, 4)`` (``turned``: ``(n, 8)``, one
+        parts)`` (of rows with ``gray`` folded or not): ``(n, 4)`` (``turned``: ``(n, 8)``, one
         half of the columns after the other); ST and KMT through :func:`_coder_scores` (compiled
         when ``compiled``, see :func:`compiled_coder_scores`)."""
         bias = self._row_weights(precision, False, gray)[0]
@@ -938,13 +941,14 @@ class QuadrantScoreNet(nn.Module):
             # each row is [patch | turned patch] with the same bias: as (2 n, K [+ P]) rows, one
             # contiguous pass (two strided halves run ~20 % slower)
             n = both.shape[0]
-            return self._orientation_scores(both.reshape(2 * n, -1), bias, precision, compiled, extra).reshape(n, 8)
-        return self._orientation_scores(both, bias, precision, compiled, extra)
+            parts = tuple(part.reshape(2 * n, -1) for part in parts)
+            return self._orientation_scores(both.reshape(2 * n, -1), bias, precision, compiled, parts).reshape(n, 8)
+        return self._orientation_scores(both, bias, precision, compiled, parts)
 
     def _orientation_scores(self, both: torch.Tensor, bias: torch.Tensor, precision: str, compiled: bool,
-                            extra: torch.Tensor | None = None) -> torch.Tensor:
+                            parts: Sequence[torch.Tensor] = ()) -> torch.Tensor:
         """:meth:`_scores_of` of rows of one patch orientation each: ``both`` ``(n, K [+ P] + pad)``
-        (or fewer norm columns, with the rest of ``‖y‖²`` in ``extra`` ``(n, 1)``) and its
+        (or fewer norm columns, with the others in ``parts`` ``(n, e)`` each) and its
         ``bias``."""
         name, k = self.coder.name, self.n_atoms
         _, _, quad_pos, quad_neg = self._row_weights(precision)
@@ -954,10 +958,10 @@ class QuadrantScoreNet(nn.Module):
             fn = compiled_coder_scores(name, both.dtype) if compiled else None
             if fn is not None:
                 try:
-                    return fn(both, bias, quad_pos, quad_neg, name, k, float(self.coder.tau), extra)
+                    return fn(both, bias, quad_pos, quad_neg, name, k, float(self.coder.tau), *parts)
                 except Exception as err:  # noqa: BLE001 - no working compiler: warn once, then eager
                     _compile_failed(err)
-            return _coder_scores(both, bias, quad_pos, quad_neg, name, k, float(self.coder.tau), extra)
+            return _coder_scores(both, bias, quad_pos, quad_neg, name, k, float(self.coder.tau), *parts)
         return self._omp_scores(_biased_block(both, bias, 0, k), quad_pos, quad_neg, compiled)
 
     def _omp_scores(self, corr: torch.Tensor, quad_pos: torch.Tensor, quad_neg: torch.Tensor, compiled: bool) -> torch.Tensor:
@@ -1171,7 +1175,7 @@ class QuadrantScoreNet(nn.Module):
                     buf = rows_all.view(-1)[: n_pad * run_k * len(sub)].view(n_pad, run_k * len(sub))
                     for i, slab in enumerate(sub):
                         torch.index_select(slab, 0, b, out=buf[:, i * run_k : (i + 1) * run_k])
-                    both, extra = self._folded(buf, precision, turned, gray, out=None if prod_all is None else prod_all[:n_pad], kept=kept)
+                    both, parts = self._folded(buf, precision, turned, gray, out=None if prod_all is None else prod_all[:n_pad], kept=kept)
                 else:
                     buf = rows_all[:n_pad]
                     if rebuild is not None and int(partial[c0 + n] - partial[c0]) == n:
@@ -1192,14 +1196,14 @@ class QuadrantScoreNet(nn.Module):
                         rebuild(buf, b, c0, n, split)
                     if kept is not None:
                         buf = buf[:, kept]  # the rebuilt rows are 0 off the block
-                    both, extra = self._folded(buf, precision, turned, gray, out=None if prod_all is None else prod_all[:n_pad], kept=kept)
-                scores = self._scores_of(both, precision, compiled, turned, gray, extra)
+                    both, parts = self._folded(buf, precision, turned, gray, out=None if prod_all is None else prod_all[:n_pad], kept=kept)
+                scores = self._scores_of(both, precision, compiled, turned, gray, parts)
                 out[c0 : c0 + n] = scores[:n].to(out.dtype) * any_valid[c0 : c0 + n, None]
                 if stats is not None:
                     n_code = n * (2 if turned else 1)
                     depth = c_in * (p * p if block is None else (block[1] - block[0]) * (block[3] - block[2]))
-                    # _folded ran KMT's norm columns in blocks (_norm_plan) when it returned their rest of ||y||^2
-                    stats["flops"] = stats.get("flops", 0.0) + self.flops(n_code, depth=depth, gray=gray, blocked=extra is not None)
+                    # _folded ran KMT's norm columns in blocks (_norm_plan) when it returned the further blocks
+                    stats["flops"] = stats.get("flops", 0.0) + self.flops(n_code, depth=depth, gray=gray, blocked=bool(parts))
                     stats["positions"] = stats.get("positions", 0) + n_code
         if order is not None:
             out = torch.empty_like(out).index_copy_(0, order, out)
@@ -1261,7 +1265,7 @@ class QuadrantScoreNet(nn.Module):
     @torch.no_grad()
     def warm_up(self, precision: str = "float32", turned: Sequence[bool] = (False, True)) -> None:
         """Builds the compiled kernels :meth:`score_positions` may run with ``compiled=True``
-        (:func:`_compiled`: the coder's steps, with and without the rest of KMT's ``‖y‖²``, and
+        (:func:`_compiled`: the coder's steps, with and without KMT's further norm blocks, and
         for a ``patch_norm`` the rows of fully and partly valid patches, with and without entry
         masks), on a small synthetic block, so that no later call pays torch.compile's build
         (seconds each). Which kernels a call runs depends on its data: a detection whose every
