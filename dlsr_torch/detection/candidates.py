@@ -32,10 +32,10 @@ from typing import NamedTuple, Sequence
 
 import torch
 
-from dlsr_torch.errors import ConfigError, ShapeError
+from dlsr_torch.errors import ConfigError, ShapeError, check_shape
 
 __all__ = ["DEFAULT_SIZES", "DEFAULT_ANGLES_DEG", "DEFAULT_TOP_K", "GridShape", "check_grid_values", "grid_centres", "grid_shape", "candidate_grid",
-           "image_candidates", "unravel_candidates"]
+           "image_candidates", "scorable_candidates", "unravel_candidates"]
 
 #: rectangle sides (pixels) of the paper's grid: 10 to 90 in steps of 10
 DEFAULT_SIZES = tuple(range(10, 91, 10))
@@ -247,3 +247,33 @@ def image_candidates(
         rects, n_skipped = keep_learned_sizes(rects, size_prior)
     rects[:, 2] = wrap_angle(rects[:, 2])
     return region, rects, n_skipped
+
+
+def scorable_candidates(rects: torch.Tensor) -> torch.Tensor:
+    """``rects`` ``(M, 5)`` (centre form) as the detectors' scorers take them: refused when some
+    candidate cannot be cropped, and with ``theta`` wrapped to ``[-pi/2, pi/2)`` where it is not.
+
+    A rectangle turned by pi is the same grasp, and its score is that of the wrapped rectangle
+    (the crop's orientation; :func:`dlsr_torch.geometry.wrap_angle`, the convention of
+    :func:`image_candidates` and of ``score_rectangles``'s corners): :func:`candidate_grid`'s
+    90-165 degrees are scored as -90 to -15. Angles already in range are returned untouched (a
+    second wrap could move them by an ulp).
+
+    Raises:
+        ShapeError: not ``(M, 5)``. ValueError: a candidate with a non-finite value, or
+        ``w <= 0`` or ``h <= 0`` (as :func:`dlsr_torch.crops.crop_rectangles` refuses them: no
+        score is made up for these).
+    """
+    from dlsr_torch.geometry import wrap_angle
+
+    check_shape(rects, "rects", (None, 5))
+    bad = ~torch.isfinite(rects).all(dim=1) | (rects[:, 3] <= 0) | (rects[:, 4] <= 0)
+    if bool(bad.any()):
+        i = int(bad.nonzero()[0])
+        raise ValueError(f"rects[{i}] = {rects[i].tolist()}: {int(bad.sum())} candidate(s) with non-finite values or w, h <= 0")
+    theta = rects[:, 2]
+    outside = (theta.double() < -math.pi / 2) | (theta.double() >= math.pi / 2)
+    if bool(outside.any()):
+        rects = rects.clone()
+        rects[outside, 2] = wrap_angle(theta[outside])
+    return rects

@@ -40,7 +40,8 @@ import torch
 
 from dlsr_torch import _compile
 from dlsr_torch._linalg import float32_matmul
-from dlsr_torch.detection.candidates import DEFAULT_ANGLES_DEG, DEFAULT_SIZES, DEFAULT_TOP_K, check_grid_values, image_candidates
+from dlsr_torch.detection.candidates import (DEFAULT_ANGLES_DEG, DEFAULT_SIZES, DEFAULT_TOP_K, check_grid_values, image_candidates,
+                                            scorable_candidates)
 from dlsr_torch.detection.consensus import DEFAULT_TEMPERATURE, check_consensus, rank_with_consensus
 from dlsr_torch.detection.prior import check_learned_sizes, check_size_prior
 from dlsr_torch.detection.types import Detections
@@ -250,7 +251,7 @@ class ExactDetector:
                 "compile": self.compile}
         if consensus is not None:
             info["consensus"] = consensus
-        return Detections(rects=top, corners=centre_to_corners(top.double()), scores=scores[best], n_candidates=int(rects.shape[0]),
+        return Detections(rects=top.double(), corners=centre_to_corners(top.double()), scores=scores[best], n_candidates=int(rects.shape[0]),
                           seconds=seconds, info=info)
 
     def _chunks(self, n: int, step: int, image_id: str | None):
@@ -285,7 +286,7 @@ def shares_crops(model: Any, share: bool = True) -> bool:
 
 def exact_scores(model: Any, channels: torch.Tensor, mask: torch.Tensor, rects: torch.Tensor, *, share: bool = True,
                  chunk_size: int = 4096, chunks=None) -> tuple[torch.Tensor, int]:
-    """The recognition scores of ``rects`` ``(M, 5)`` (centre form, ``theta`` wrapped): what
+    """The recognition scores of ``rects`` ``(M, 5)`` (centre form; a ``theta`` outside ``[-pi/2, pi/2)`` is wrapped, :func:`~dlsr_torch.detection.candidates.scorable_candidates`): what
     :class:`ExactDetector` scores its grid with, and :class:`~dlsr_torch.detection.fast.FastDetector`
     its ``rescore_top`` best.
 
@@ -297,7 +298,8 @@ def exact_scores(model: Any, channels: torch.Tensor, mask: torch.Tensor, rects: 
 
     Args:
         model: a fitted :class:`~dlsr_torch.pipeline.GraspRecognizer`.
-        channels: ``(8, H, W)`` float32 channels; ``mask``: ``(H, W)`` bool.
+        channels: ``(1, 8, H, W)`` float32 channels; ``mask``: ``(1, H, W)`` bool (as
+            :func:`dlsr_torch.channels.rgbd_to_channels` gives them).
         share: share the crops where the model allows it.
         chunk_size: candidates per chunk (bounds the memory).
         chunks: ``chunks(n, step)`` giving the chunks' starts (a progress bar); default
@@ -308,6 +310,7 @@ def exact_scores(model: Any, channels: torch.Tensor, mask: torch.Tensor, rects: 
     """
     from dlsr_torch.crops import crop_rectangles
 
+    rects = scorable_candidates(rects)  # refused if some cannot be cropped; theta wrapped
     if shares_crops(model, share):
         return shared_crop_scores(model, channels, mask, rects, chunk_size=chunk_size, chunks=chunks)
     size, p = model.config.crop_size, model.config.patch_size
@@ -321,7 +324,7 @@ def exact_scores(model: Any, channels: torch.Tensor, mask: torch.Tensor, rects: 
 
 def shared_crop_scores(model: Any, channels: torch.Tensor, mask: torch.Tensor, rects: torch.Tensor, *, chunk_size: int = 4096,
                        chunks=None) -> tuple[torch.Tensor, int]:
-    """The recognition scores of ``rects`` ``(M, 5)`` (centre form, ``theta`` wrapped) from the
+    """The recognition scores of ``rects`` ``(M, 5)`` (centre form; a ``theta`` outside ``[-pi/2, pi/2)`` is wrapped, :func:`~dlsr_torch.detection.candidates.scorable_candidates`) from the
     crops of their long sides (module docstring, "Shared crops"): ``model.decision_function`` of
     each candidate's own crop, to float roundoff, and the number of patches coded.
 
@@ -336,7 +339,8 @@ def shared_crop_scores(model: Any, channels: torch.Tensor, mask: torch.Tensor, r
     Args:
         model: a fitted :class:`~dlsr_torch.pipeline.GraspRecognizer` with
             :class:`~dlsr_torch.pipeline.DLSRFeatures`.
-        channels: ``(8, H, W)`` float32 channels; ``mask``: ``(H, W)`` bool.
+        channels: ``(1, 8, H, W)`` float32 channels; ``mask``: ``(1, H, W)`` bool (as
+            :func:`dlsr_torch.channels.rgbd_to_channels` gives them).
         chunk_size: candidates per chunk (bounds the memory).
         chunks: ``chunks(n, step)`` giving the chunks' first groups (a progress bar); default
             ``range(0, n, step)``.
@@ -350,6 +354,7 @@ def shared_crop_scores(model: Any, channels: torch.Tensor, mask: torch.Tensor, r
     from dlsr_torch.crops.rectangles import rectangle_band
     from dlsr_torch.detection.folding import svm_quadrant_weights
 
+    rects = scorable_candidates(rects)  # its squares would hide a w or h <= 0
     features = model.features
     size, p = model.config.crop_size, model.config.patch_size
     weights, bias = svm_quadrant_weights(model)

@@ -93,7 +93,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from dlsr_torch._linalg import float32_matmul
-from dlsr_torch.detection.candidates import DEFAULT_TOP_K, check_grid_values
+from dlsr_torch.detection.candidates import DEFAULT_TOP_K, check_grid_values, scorable_candidates
 from dlsr_torch.detection.consensus import DEFAULT_TEMPERATURE, check_consensus, rank_with_consensus
 from dlsr_torch.detection.integral import box_any, quadrant_window_sums
 from dlsr_torch.detection.prior import check_learned_sizes, check_size_prior
@@ -669,11 +669,7 @@ class FastDetector(nn.Module):
         """
         check_shape(channels, "channels", (1, 8, None, None))
         check_shape(mask, "mask", (1, channels.shape[2], channels.shape[3]))
-        check_shape(rects, "rects", (None, 5))
-        bad = ~torch.isfinite(rects).all(dim=1) | (rects[:, 3] <= 0) | (rects[:, 4] <= 0)
-        if bool(bad.any()):  # as crop_rectangles refuses them: no score is made up for these
-            i = int(bad.nonzero()[0])
-            raise ValueError(f"rects[{i}] = {rects[i].tolist()}: {int(bad.sum())} candidate(s) with non-finite values or w, h <= 0")
+        rects = scorable_candidates(rects)  # refused if some cannot be cropped; theta wrapped
         dev = channels.device
         channels = channels.to(self.dtype)
         image = torch.cat([channels, mask[:, None].to(self.dtype)], dim=1)  # the mask sampled with the channels

@@ -166,3 +166,62 @@ def test_compile_runs_the_models_omp_compiled_with_the_same_detections(tiny_data
     assert ExactDetector(model, **COARSE).compile is False
     with pytest.raises(ConfigError, match="compile must be"):
         ExactDetector(model, compile="yes")
+
+
+def test_scorers_wrap_angles_and_refuse_what_cannot_be_cropped(tiny_model, tiny_dataset):
+    """candidate_grid's 90-165 degrees are the grasps of -90 to -15: every scorer gives them the
+    wrapped rectangle's score (not the crop turned by pi), and all three refuse a w or h <= 0
+    (the shared crops would otherwise score the L x L square of a 0-wide candidate)."""
+    from dlsr_torch.channels import rgbd_to_channels
+    from dlsr_torch.detection.candidates import scorable_candidates
+    from dlsr_torch.detection.fast import FastDetector
+
+    s = tiny_dataset[5]
+    ch, mk = rgbd_to_channels(s.rgb, s.depth, s.depth_mask)
+    region = search_region(s.depth, s.depth_mask, rgb=s.rgb)
+    rects = candidate_grid(region, stride=40, sizes=(30, 40), angles_deg=(0, 105, 120, 165))
+    assert bool((rects[:, 2] >= torch.pi / 2).any())
+    wrapped = rects.clone()
+    wrapped[:, 2] = wrap_angle(rects[:, 2])
+    assert torch.equal(scorable_candidates(wrapped), wrapped)  # in range: untouched
+    assert torch.equal(scorable_candidates(rects), wrapped)
+    det = FastDetector(tiny_model, stride=40, sizes=(30, 40), angles_deg=(0, 105, 120, 165))
+    score = {
+        "fast": lambda r: det.score_candidates(ch, mk, r)[0],
+        "shared": lambda r: exact_scores(tiny_model, ch, mk, r)[0],
+        "alone": lambda r: exact_scores(tiny_model, ch, mk, r, share=False)[0],
+    }
+    for name, fn in score.items():
+        a, b = fn(rects), fn(wrapped)
+        assert torch.equal(a, b), name
+        assert b.std() > 0.01, name  # the turned crop would score otherwise: the check can fail
+    turned = wrapped.clone()
+    turned[:, 2] += torch.pi  # the same rectangles, the crop turned: what was scored before
+    assert not torch.allclose(_turned_scores(tiny_model, ch, mk, turned), score["alone"](wrapped), atol=1e-3)
+    bad = torch.cat([wrapped[:1], torch.tensor([[200.0, 150.0, 0.3, 0.0, 20.0]])])
+    for name, fn in score.items():
+        with pytest.raises(ValueError, match=r"rects\[1\] = .* non-finite values or w, h <= 0"):
+            fn(bad)
+
+
+def _turned_scores(model, ch, mk, rects):
+    """The recognition scores of ``rects`` cropped as given (no wrapping): turned by pi from
+    the wrapped rectangles' crops."""
+    crops, crop_mask = crop_rectangles(ch, mk, rects, None, size=model.config.crop_size)
+    return model.decision_function(crops, crop_mask).double()
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_detectors_return_float64_rectangles_for_models_of_any_float_dtype(tiny_model, tiny_dataset, dtype):
+    """Both detectors give float64 rects, corners and scores; a bfloat16 model's per-patch
+    shares (the exact detector's shared crops) are weighted in float64, not mixed with it."""
+    import copy
+
+    from dlsr_torch.detection.fast import FastDetector
+
+    model = copy.deepcopy(tiny_model).to(dtype)
+    s = tiny_dataset[5]
+    for det in (ExactDetector(model, **COARSE), FastDetector(model, **COARSE)):
+        out = det.detect(s)
+        assert out.rects.dtype == out.corners.dtype == out.scores.dtype == torch.float64, type(det).__name__
+        assert bool(torch.isfinite(out.scores).all())
