@@ -525,7 +525,7 @@ class DLSRFeatures(nn.Module):
         """
         k = self.config.n_components
         check_shape(weights, "weights", (4, 2 * k))
-        qw = self.pool.weights.to(crops.device)
+        qw = self.pool.weights.to(crops.device, torch.float64)  # in float64 whatever the model's dtype
         if positions is not None:
             qw = qw[:, positions]
         omega = (qw.T @ weights.to(device=crops.device, dtype=torch.float64)).to(crops.dtype)  # (L', 2K)

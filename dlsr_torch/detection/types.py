@@ -14,9 +14,10 @@ class Detections:
     """The best-scoring candidate rectangles of one image, best first.
 
     Attributes:
-        rects: ``(k, 5)`` centre form ``(x, y, theta, w, h)`` (see :mod:`dlsr_torch.geometry.formats`).
-        corners: ``(k, 4, 2)`` the same rectangles as corners.
-        scores: ``(k,)`` SVM decision values (higher = better grasp).
+        rects: ``(k, 5)`` float64, centre form ``(x, y, theta, w, h)`` (see
+            :mod:`dlsr_torch.geometry.formats`), ``theta`` wrapped to ``[-pi/2, pi/2)``.
+        corners: ``(k, 4, 2)`` float64, the same rectangles as corners.
+        scores: ``(k,)`` float64 SVM decision values (higher = better grasp).
         n_candidates: how many candidates were scored.
         seconds: wall time of the detection.
         info: detector-specific details (search region, GFLOP, ...).
