@@ -176,7 +176,8 @@ def detector_crops(detector: Any, sample: Any, *, negatives: int = 10, positives
     from dlsr_torch.geometry import rectangle_metric_batch
     from dlsr_torch.pipeline import rectangle_crops
 
-    det = detector.detect(sample)
+    # a detector answers on its model's device; the crops come from the sample, as the labelled ones
+    det = detector.detect(sample).to(sample.positives.device)
     corners = det.corners.double()
     correct = rectangle_metric_batch(corners, sample.positives.double())  # no truths: every candidate is wrong
     neg = (~correct).nonzero().flatten()[:negatives]
@@ -185,7 +186,7 @@ def detector_crops(detector: Any, sample: Any, *, negatives: int = 10, positives
     kept = corners[keep].to(sample.positives.dtype)
     # the detector's camera for the normals, as its own maps used
     crops, mask = rectangle_crops(sample, kept, size=detector.model.config.crop_size, intrinsics=getattr(detector, "intrinsics", None))
-    labels = torch.cat([torch.zeros(neg.numel(), dtype=torch.bool), torch.ones(pos.numel(), dtype=torch.bool)])
+    labels = torch.cat([torch.zeros(neg.numel(), dtype=torch.bool), torch.ones(pos.numel(), dtype=torch.bool)]).to(crops.device)
     crops, mask, src = _with_copies(crops, mask, kept, augment)
     return crops, mask, labels[src], int((det.scores[neg] > 0).sum())
 

@@ -184,3 +184,17 @@ def test_cli_device_flag(tiny_model, tiny_dataset, tmp_path, capsys):
     assert info["device"] == str(DEVICE) and info["train_accuracy"] > 0.5
     assert load_model(tmp_path / "t").features.dictionary.device.type == "cpu"
     capsys.readouterr()
+
+
+def test_detector_mining_with_a_model_on_the_device(tiny_model, moved, tiny_dataset):
+    """The detector answers on the model's device and the sample's grasps stay on the CPU:
+    mining labels its candidates (the rectangle metric) and crops them where the sample is,
+    the CPU model's crops."""
+    from dlsr_torch.detection.mining import detector_crops
+
+    s = tiny_dataset[0]
+    ref = detector_crops(FastDetector(tiny_model, top_k=60, precision="float32", **COARSE), s, negatives=4, positives=3)
+    got = detector_crops(FastDetector(moved, top_k=60, precision="float32", **COARSE), s, negatives=4, positives=3)
+    assert torch.equal(got[2], ref[2]) and got[3] == ref[3]
+    assert got[0].device == got[1].device == got[2].device == s.positives.device
+    torch.testing.assert_close(got[0], ref[0], rtol=0, atol=1e-5)
