@@ -30,12 +30,13 @@ paper's grid, off by default.
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
 from typing import Iterable, Sequence
 
 import torch
 
-from dlsr_torch.errors import ConfigError, check_shape
+from dlsr_torch.errors import ConfigError, DroppedRectangleWarning, check_shape
 
 __all__ = ["SizePrior", "check_learned_sizes", "check_size_prior", "keep_learned_sizes"]
 
@@ -82,28 +83,43 @@ class SizePrior:
 
         Args:
             positives: per training image, ``(N, 4, 2)`` corners of its grasps.
-            sizes: the grid's side lengths; each grasp's ``w`` and ``h`` go to the nearest one.
+            sizes: the grid's side lengths, whole pixels, each once; each grasp's ``w`` and ``h``
+                go to the nearest one (a side beyond the grid to its largest).
             smoothing: added to every ``(w, h)`` count (Laplace), so no size is ruled out.
             weight: see the class.
 
+        Grasps with a non-finite corner or a side of 0 have no size and are left out, counted in
+        one :class:`~dlsr_torch.errors.DroppedRectangleWarning` (the dataset reader drops such
+        rectangles already; this guards grasps given directly).
+
         Raises:
-            ConfigError: no grasp at all, bad ``smoothing``.
+            ConfigError: no grasp at all, bad ``smoothing``, sizes that are not distinct whole
+            positive pixel lengths.
         """
         from dlsr_torch.geometry import corners_to_centre
 
         if not smoothing > 0:
             raise ConfigError(f"smoothing must be > 0, got {smoothing!r}")
-        grid = torch.tensor(sorted(int(s) for s in sizes), dtype=torch.float64)
+        bad_size = [s for s in sizes if isinstance(s, bool) or not (math.isfinite(float(s)) and float(s) >= 1 and float(s) == int(float(s)))]
+        if len(sizes) == 0 or bad_size or len({int(float(s)) for s in sizes}) < len(sizes):
+            raise ConfigError(f"a size prior's sizes must be distinct whole pixel lengths >= 1, got {tuple(sizes)!r}")
+        grid = torch.tensor(sorted(int(float(s)) for s in sizes), dtype=torch.float64)
         n = grid.shape[0]
         counts = torch.full((n, n), float(smoothing), dtype=torch.float64)
-        total = 0
+        total = dropped = 0
         for corners in positives:
             if corners.shape[0] == 0:
                 continue
             c = corners_to_centre(corners.double())
+            ok = torch.isfinite(c).all(dim=1) & (c[:, 3] > 0) & (c[:, 4] > 0)
+            dropped += int((~ok).sum())
+            c = c[ok]
             wi, hi = _nearest(grid, c[:, 3]), _nearest(grid, c[:, 4])
             counts.index_put_((wi, hi), torch.ones_like(wi, dtype=torch.float64), accumulate=True)
             total += int(c.shape[0])
+        if dropped:
+            warnings.warn(f"size prior: left out {dropped} grasp(s) with a non-finite corner or a side of 0 ({total} counted)",
+                          DroppedRectangleWarning, stacklevel=2)
         if total == 0:
             raise ConfigError("a size prior needs at least one labelled grasp")
         log_ratio = (counts / counts.sum()).log() - math.log(1.0 / (n * n))

@@ -173,3 +173,21 @@ def test_cross_validation_refuses_learned_sizes_without_a_prior_before_any_work(
 
     with pytest.raises(ConfigError, match="learned_sizes scores the"):
         detection_cross_validation(tiny_dataset, TINY, n_folds=2, detector_kwargs={"learned_sizes": True}, size_prior=0.0, progress=False)
+
+
+def test_fit_leaves_out_grasps_without_a_size_and_refuses_sizes_that_are_not_whole_pixels():
+    from dlsr_torch.errors import DroppedRectangleWarning
+    from dlsr_torch.geometry import centre_to_corners
+
+    good = centre_to_corners(torch.tensor([[100.0, 100.0, 0.2, 40.0, 20.0]], dtype=torch.float64))
+    nan = torch.full((1, 4, 2), float("nan"), dtype=torch.float64)
+    flat = centre_to_corners(torch.tensor([[100.0, 100.0, 0.2, 40.0, 0.0]], dtype=torch.float64))
+    with pytest.warns(DroppedRectangleWarning, match="left out 2 grasp"):
+        p = SizePrior.fit([torch.cat([good, nan]), flat])
+    assert p.counts.sum() == 1 and p.counts[3, 1] == 1  # only the 40 x 20 px grasp, in its own bin
+    with pytest.warns(DroppedRectangleWarning), pytest.raises(ConfigError, match="at least one labelled grasp"):
+        SizePrior.fit([nan])
+    for sizes in ((20, 20.5, 30), (20, 20.0), (0, 10), (True, 10), ()):
+        with pytest.raises(ConfigError, match="distinct whole pixel lengths"):
+            SizePrior.fit([good], sizes=sizes)
+    assert SizePrior.fit([good], sizes=(30.0, 10, 20)).sizes == (10, 20, 30)
