@@ -44,6 +44,7 @@ from dlsr_torch.detection.candidates import (DEFAULT_ANGLES_DEG, DEFAULT_SIZES, 
                                             scorable_candidates)
 from dlsr_torch.detection.consensus import DEFAULT_TEMPERATURE, check_consensus, rank_with_consensus
 from dlsr_torch.detection.prior import check_learned_sizes, check_size_prior
+from dlsr_torch.detection.region import check_region_kwargs
 from dlsr_torch.detection.types import Detections
 from dlsr_torch.errors import ConfigError, NotFittedError, NumericalError
 
@@ -158,7 +159,7 @@ class ExactDetector:
         self.angles_deg = tuple(angles_deg)
         self.top_k = top_k
         self.chunk_size = chunk_size
-        self.region_kwargs = dict(region_kwargs or {})
+        self.region_kwargs = check_region_kwargs(region_kwargs)  # a misspelt key fails here, not at the first image
         self.intrinsics = intrinsics
         self.progress = progress
         self.size_prior = size_prior

@@ -97,6 +97,7 @@ from dlsr_torch.detection.candidates import DEFAULT_TOP_K, check_grid_values, sc
 from dlsr_torch.detection.consensus import DEFAULT_TEMPERATURE, check_consensus, rank_with_consensus
 from dlsr_torch.detection.integral import box_any, quadrant_window_sums
 from dlsr_torch.detection.prior import check_learned_sizes, check_size_prior
+from dlsr_torch.detection.region import check_region_kwargs
 from dlsr_torch.detection.types import Detections
 from dlsr_torch.errors import ConfigError, DTypeError, check_shape
 
@@ -338,7 +339,7 @@ class FastDetector(nn.Module):
         self.stride, self.sizes, self.angles_deg = stride, list(sizes), list(angles_deg)
         check_grid_values(self.sizes, self.angles_deg, self.stride)  # before the prior reads the sizes
         self.top_k, self.rescore_top = top_k, rescore_top
-        self.region_kwargs = dict(region_kwargs or {})
+        self.region_kwargs = check_region_kwargs(region_kwargs)  # a misspelt key fails here, not at the first image
         self.intrinsics = intrinsics
         self.dtype, self.block, self.band = dtype, block, band
         if isinstance(min_spacing, bool) or not isinstance(min_spacing, (int, float)) or not min_spacing >= 0:

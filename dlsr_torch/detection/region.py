@@ -65,9 +65,9 @@ import torch.nn.functional as F
 from dlsr_torch._threads import single_threaded
 from dlsr_torch.data.images import check_depth_values
 from dlsr_torch.detection.integral import box_any
-from dlsr_torch.errors import DLSRWarning, DTypeError, ShapeError, check_same_device, check_shape
+from dlsr_torch.errors import ConfigError, DLSRWarning, DTypeError, ShapeError, check_same_device, check_shape
 
-__all__ = ["SearchRegion", "SearchRegionWarning", "search_region", "fit_table_surface", "MIN_VALID_DEPTH"]
+__all__ = ["SearchRegion", "SearchRegionWarning", "check_region_kwargs", "search_region", "fit_table_surface", "MIN_VALID_DEPTH"]
 
 #: Depths (metres) below this are treated as invalid: a Kinect v1 measures from ~0.4-0.5 m, and
 #: the real Cornell d.tiff files carry ~33 bogus ~0.03 m pixels in column 0.
@@ -417,6 +417,30 @@ def _depth_edges(z: torch.Tensor, valid: torch.Tensor, jump: float) -> torch.Ten
 
 def _central_half(height: int, width: int) -> tuple[int, int, int, int]:
     return (width // 4, height // 4, width - width // 4, height - height // 4)
+
+
+#: search_region's arguments a detector passes itself (the image, its camera and id)
+_PER_IMAGE = ("depth", "depth_mask", "rgb", "intrinsics", "image_id")
+
+
+def check_region_kwargs(region_kwargs: dict | None) -> dict:
+    """A detector's ``region_kwargs`` as a dict, checked when the detector is built: each key a
+    setting of :func:`search_region` (not one of the per-image arguments the detector passes).
+
+    Raises:
+        ConfigError: not a mapping, or an unknown key (named, with the settings there are).
+    """
+    import inspect
+
+    if region_kwargs is None:
+        return {}
+    if not isinstance(region_kwargs, dict):
+        raise ConfigError(f"region_kwargs must be a dict of search_region settings, got {type(region_kwargs).__name__}")
+    settings = [n for n in inspect.signature(search_region).parameters if n not in _PER_IMAGE]
+    unknown = sorted(k for k in region_kwargs if k not in settings)
+    if unknown:
+        raise ConfigError(f"region_kwargs: unknown search_region setting(s) {unknown}; the settings are {settings}")
+    return dict(region_kwargs)
 
 
 def search_region(

@@ -283,3 +283,18 @@ def test_table_hull_from_row_ends_is_the_hull_of_all_pixels():
         got = _table_hull(blob)
         assert got.dtype == torch.bool and torch.equal(got, torch.from_numpy(want.astype(bool))), trial
     assert not bool(_table_hull(torch.zeros(10, 12, dtype=torch.bool)).any())
+
+
+def test_detectors_check_their_region_settings_when_built(tiny_model):
+    from dlsr_torch.detection.exact import ExactDetector
+    from dlsr_torch.detection.fast import FastDetector
+    from dlsr_torch.errors import ConfigError
+
+    for cls in (ExactDetector, FastDetector):
+        assert cls(tiny_model, region_kwargs={"margin": 5}).region_kwargs == {"margin": 5}
+        with pytest.raises(ConfigError, match=r"unknown search_region setting\(s\) \['min_heigth'\]"):
+            cls(tiny_model, region_kwargs={"min_heigth": 0.02})
+        with pytest.raises(ConfigError, match=r"unknown search_region setting\(s\) \['depth'\]"):
+            cls(tiny_model, region_kwargs={"depth": None})  # the detector passes the image itself
+        with pytest.raises(ConfigError, match="must be a dict"):
+            cls(tiny_model, region_kwargs=[("margin", 5)])
