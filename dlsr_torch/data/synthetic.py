@@ -528,28 +528,75 @@ def synthetic_image_ids(n_images: int) -> list[str]:
     return [f"{i:04d}" for i in ids[:n_images]]
 
 
+#: the background every synthetic image has in ``cgd_objects.txt`` (a real mapping names a pcdb_XXXX)
+_SYNTHETIC_BACKGROUND = "pcdb_synthetic"
+
+
+def _written_paths(ids: list[str], depth_format: str) -> set[Path]:
+    """The files :func:`write_synthetic_dataset` writes for ``ids``, relative to its root."""
+    suffixes = ["r.png", "cpos.txt", "cneg.txt"]
+    suffixes += ["d.tiff"] if depth_format in ("tiff", "both") else []
+    suffixes += [".txt"] if depth_format in ("pcd", "both") else []
+    return {Path(f"{int(i) // 100:02d}") / f"pcd{i}{suffix}" for i in ids for suffix in suffixes}
+
+
+def _is_own_mapping(path: Path, ids: list[str]) -> bool:
+    """Whether the mapping file ``path`` is one an earlier :func:`write_synthetic_dataset` of
+    (some of) ``ids`` wrote: every entry names one of them and the synthetic background."""
+    try:
+        lines = path.read_text(encoding="utf-8-sig").splitlines()
+    except (OSError, UnicodeDecodeError):
+        return False
+    wanted = set(ids)
+    for line in lines:
+        tokens = line.split()
+        if not tokens:
+            continue
+        if len(tokens) != 4 or not tokens[0].isdigit() or tokens[3] != _SYNTHETIC_BACKGROUND:
+            return False
+        if f"{int(tokens[0]):04d}" not in wanted:
+            return False
+    return True
+
+
 def _check_nothing_left_behind(root: Path, ids: list[str], depth_format: str) -> None:
-    """Refuse to write into a folder that holds Cornell files this write would not replace:
-    the result would mix two datasets (images of another run beside a new object mapping, a
-    depth file of another seed beside a new RGB). Writing the same ids and depth format again
-    (a re-run) replaces every file and is allowed."""
+    """Refuse, before anything is written, to write into a folder that holds files this write
+    would not replace or could not write: the result would mix two datasets (images of another
+    run beside a new object mapping, a depth file of another seed beside a new RGB, a flat
+    folder of the same ids beside ``01/``) or lose a file the write did not make (a real
+    ``cgd_objects.txt``). Writing the same ids and depth format again (a re-run) replaces every
+    file and is allowed, and so is writing more ids over an earlier synthetic write.
+
+    Files are compared by their path under ``root`` (``01/pcd0100r.png``), not their name: a
+    flat ``pcd0100r.png`` beside the ``01/pcd0100r.png`` written would be the same image twice."""
     if not root.is_dir():
         return
-    names = {"r.png", "cpos.txt", "cneg.txt"}
-    names |= {"d.tiff"} if depth_format in ("tiff", "both") else set()
-    names |= {".txt"} if depth_format in ("pcd", "both") else set()
-    written = {f"pcd{i}{suffix}" for i in ids for suffix in names}
+    written = _written_paths(ids, depth_format)
+    folders = sorted({p.parent for p in written})
+    for folder in folders:  # a file named 01 where the folder 01/ goes
+        if (root / folder).exists() and not (root / folder).is_dir():
+            raise ConfigError(f"{root / folder} is a file, where this write puts the images {folder}/pcdXXXX*; "
+                              "write into an empty folder, or remove that file first")
     stale = []
-    for folder in [root, *sorted(p for p in root.iterdir() if p.is_dir())]:
+    for folder in [root, *sorted(p for p in root.iterdir() if p.is_dir())]:  # where CornellDataset looks
         for entry in sorted(folder.iterdir()):
-            if CORNELL_FILE_NAME.match(entry.name) and entry.name not in written:
+            if not CORNELL_FILE_NAME.match(entry.name):
+                continue
+            if entry.relative_to(root) not in written or entry.is_dir():
                 stale.append(entry)
     if stale:
         shown = ", ".join(str(p.relative_to(root)) for p in stale[:5]) + (" ..." if len(stale) > 5 else "")
         raise ConfigError(
             f"{root} already holds {len(stale)} Cornell file(s) this write of {len(ids)} image(s) "
-            f"(depth {depth_format}) would not replace ({shown}); the folder would mix two datasets. "
-            "Write into an empty folder, or remove the old one first"
+            f"(depth {depth_format}, in {', '.join(f'{f}/' for f in folders)}) would not replace ({shown}); "
+            "the folder would mix two datasets. Write into an empty folder, or remove the old one first"
+        )
+    mapping = root / "cgd_objects.txt"
+    if mapping.is_dir() or (mapping.exists() and not _is_own_mapping(mapping, ids)):
+        raise ConfigError(
+            f"{mapping} is not the object mapping of an earlier synthetic write of these ids (its entries name other "
+            f"images or a real background, not {_SYNTHETIC_BACKGROUND}); this write would replace it. Write into an "
+            "empty folder, or move the file away first"
         )
 
 
@@ -577,11 +624,13 @@ def write_synthetic_dataset(
     Writing a PCD costs about a second per image (ASCII text of ~250k points); tiff is fast.
 
     Writing again into the same folder with the same ids and depth format replaces every file
-    (the demo and the notebooks do); a folder holding other Cornell files is refused.
+    (the demo and the notebooks do); a folder holding other Cornell files, or a
+    ``cgd_objects.txt`` this function did not write, is refused before anything is written.
 
     Raises:
         ConfigError: unknown ``depth_format``, bad ``n_images``, ``n_objects`` or ``seed``, or ``out``
-            holds Cornell files (other ids, the other depth format) this write would not replace.
+            holds Cornell files this write would not replace (other ids, the other depth format,
+            the same ids outside their ``01/`` ... folders) or an object mapping it did not write.
     """
     if depth_format not in ("tiff", "pcd", "both"):
         raise ConfigError(f"depth_format must be 'tiff', 'pcd' or 'both', got {depth_format!r}")
@@ -608,6 +657,6 @@ def write_synthetic_dataset(
             write_depth_tiff(f"{stem}d.tiff", scene.depth, scene.depth_mask)
         if depth_format in ("pcd", "both"):
             write_pcd(f"{stem}.txt", scene.depth, scene.depth_mask, rgb=scene.rgb)
-        entries[image_id] = (object_id, scene.category, "pcdb_synthetic")
+        entries[image_id] = (object_id, scene.category, _SYNTHETIC_BACKGROUND)
     write_object_mapping(root / "cgd_objects.txt", entries)
     return root

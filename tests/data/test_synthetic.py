@@ -175,6 +175,39 @@ def test_writing_over_another_dataset_is_refused(tmp_path):
     assert CornellDataset(root).summary()["n_images"] == 6
 
 
+def test_writing_over_a_flat_dataset_or_a_real_mapping_is_refused(tmp_path):
+    """A flat Cornell folder of the same ids (pcd0100* beside where 01/pcd0100* would go) and a
+    mapping file the write did not make are refused before anything is written."""
+    flat = tmp_path / "flat"
+    root = write_synthetic_dataset(tmp_path / "s", 3, seed=0, height=240, width=320)
+    flat.mkdir()
+    for p in sorted((root / "01").iterdir()):  # the same ids, flat in the root
+        (flat / p.name).write_bytes(p.read_bytes())
+    real = "0100 26 Remote_Controller pcdb_0002\n0101 26 Remote_Controller pcdb_0002\n0102 27 Bowl pcdb_0003\n"
+    (flat / "cgd_objects.txt").write_text(real)
+    before = {p.name: p.read_bytes() for p in flat.iterdir()}
+    with pytest.raises(ConfigError, match=r"already holds 12 Cornell file\(s\).*\(pcd0100cneg.txt, pcd0100cpos.txt"):
+        write_synthetic_dataset(flat, 3, seed=0, height=240, width=320)
+    assert {p.name: p.read_bytes() for p in flat.iterdir()} == before  # nothing written, the mapping kept
+    assert CornellDataset(flat).summary()["n_images"] == 3
+    # a mapping of another dataset, alone in the folder: replacing it would lose it
+    alone = tmp_path / "alone"
+    alone.mkdir()
+    (alone / "cgd_objects.txt").write_text(real)
+    with pytest.raises(ConfigError, match=r"alone/cgd_objects.txt is not the object mapping of an earlier synthetic write"):
+        write_synthetic_dataset(alone, 3, seed=0, height=240, width=320)
+    assert sorted(p.name for p in alone.iterdir()) == ["cgd_objects.txt"] and (alone / "cgd_objects.txt").read_text() == real
+    # a file where the folder 01/ goes
+    blocked = tmp_path / "blocked"
+    blocked.mkdir()
+    (blocked / "01").write_text("x")
+    with pytest.raises(ConfigError, match=r"blocked/01 is a file, where this write puts the images 01/pcdXXXX"):
+        write_synthetic_dataset(blocked, 3, seed=0, height=240, width=320)
+    # the write's own earlier mapping is replaced, as before
+    write_synthetic_dataset(root, 5, seed=1, height=240, width=320)
+    assert CornellDataset(root).summary()["n_images"] == 5
+
+
 def test_written_dataset_reads_back(tmp_path):
     root = write_synthetic_dataset(tmp_path / "synth", 6, seed=5, depth_format="both", height=240, width=320)
     assert sorted(p.name for p in root.iterdir()) == ["01", "cgd_objects.txt"]
