@@ -19,14 +19,44 @@ def write_checkpoint(path: Path, state: dict[str, Any]) -> None:
 _FIRST_DATA_KEYS = ("n_images", "sha1")  # what every fingerprint has held: always checked
 
 
+def _depth_files_read(dataset) -> dict[str, Any] | None:
+    """Which depth file each image of a Cornell-layout dataset is read from: ``n_tiff`` and
+    ``n_pcd`` (images read from a ``pcdXXXXd.tiff`` / a point cloud ``pcdXXXX.txt``), ``n_none``
+    (neither exists) and a SHA-1 of the files' paths under the root, image by image. None for a
+    dataset without :meth:`~dlsr_torch.data.CornellDataset.paths` and a ``depth_source``."""
+    import hashlib
+
+    source = getattr(dataset, "depth_source", None)
+    if not isinstance(source, str) or not hasattr(dataset, "paths"):
+        return None
+    root = Path(dataset.root)
+    h = hashlib.sha1()
+    counts = {"n_tiff": 0, "n_pcd": 0, "n_none": 0}
+    for i in range(len(dataset)):
+        paths = dataset.paths(i)
+        # the rule of CornellDataset.__getitem__: "auto" reads the tiff when it exists, else the cloud
+        if source == "tiff" or (source == "auto" and paths["tiff"].is_file()):
+            kind = "tiff"
+        elif paths["pcd"].is_file() or source == "pcd":
+            kind = "pcd"
+        else:
+            kind = "none"
+        counts[f"n_{kind}"] += 1
+        name = "-" if kind == "none" else paths[kind].relative_to(root).as_posix()
+        h.update(f"{name}\n".encode())
+    return {**counts, "sha1": h.hexdigest()}
+
+
 def data_fingerprint(dataset) -> dict[str, Any]:
     """What a checkpoint records of the data it was computed on: ``n_images``, a SHA-1 of the
     image ids and every labelled rectangle (:meth:`~dlsr_torch.data.CornellDataset.rectangles`,
     read without decoding an image; other datasets: their samples' ids and rectangles), and,
     where the dataset has them, a SHA-1 of its ``object_ids`` (the object-wise folds follow
-    them) and its ``depth_source`` (a tiff and a point cloud give other depths). A run resumed
-    on other data (another root, an edited label or mapping file, another depth reader) is then
-    refused instead of reporting the old folds as its own."""
+    them), its ``depth_source`` (a tiff and a point cloud give other depths), its ``root``
+    (resolved, absolute) and the depth file each image is read from (``depth_files``:
+    :func:`_depth_files_read`; with ``auto``, a tiff added beside a cloud changes it). A run
+    resumed on other data (another root, an edited label or mapping file, another depth reader
+    or other depth files) is then refused instead of reporting the old folds as its own."""
     import hashlib
 
     h = hashlib.sha1()
@@ -50,7 +80,42 @@ def data_fingerprint(dataset) -> dict[str, Any]:
     source = getattr(dataset, "depth_source", None)
     if isinstance(source, str):
         out["depth_source"] = source
+    root = getattr(dataset, "root", None)
+    if root is not None:
+        out["root"] = str(Path(root).resolve())
+    depth = _depth_files_read(dataset)
+    if depth is not None:
+        out["depth_files"] = depth
     return out
+
+
+def _data_differences(previous: dict[str, Any], now: dict[str, Any]) -> str:
+    """What differs between two fingerprints (:func:`data_fingerprint`), in words."""
+    said = []
+    for key in sorted(set(previous) | set(now), key=lambda k: (k not in ("root", "depth_source", "depth_files"), k)):
+        old, new = previous.get(key), now.get(key)
+        if old == new:
+            continue
+        if key == "root":
+            said.append(f"root {old} in the checkpoint, {new} now")
+        elif key == "depth_source":
+            said.append(f"depth_source {old!r} in the checkpoint, {new!r} now")
+        elif key == "depth_files" and isinstance(old, dict) and isinstance(new, dict):
+            def files(d):
+                return f"{d.get('n_tiff')} tiff, {d.get('n_pcd')} point cloud" + (f", {d['n_none']} none" if d.get("n_none") else "")
+
+            same = "the same counts, other files" if {k: v for k, v in old.items() if k != "sha1"} == \
+                {k: v for k, v in new.items() if k != "sha1"} else f"{files(old)} in the checkpoint, {files(new)} now"
+            said.append(f"the depth files read ({same})")
+        elif key == "n_images":
+            said.append(f"n_images {old} in the checkpoint, {new} now")
+        elif key == "sha1":
+            said.append("the image ids or rectangles")
+        elif key == "objects_sha1":
+            said.append("the object mapping")
+        else:
+            said.append(key)
+    return "; ".join(said)
 
 
 def resume_folds(path: Path | None, state: dict[str, Any], keys: tuple[str, ...], defaults: dict[str, Any] | None = None) -> dict[str, Any]:
@@ -84,7 +149,7 @@ def resume_folds(path: Path | None, state: dict[str, Any], keys: tuple[str, ...]
     if "data" in keys:
         defaults.setdefault("data", state["data"])
         if isinstance(previous.get("data"), dict) and isinstance(state["data"], dict):
-            # the entries a fingerprint gained later (objects_sha1, depth_source) are checked
+            # the entries a fingerprint gained later (objects_sha1, depth_source, root, depth_files) are checked
             # only where both sides have them: a checkpoint written before them, or data
             # without object ids or a depth reader (samples in a list), is not refused for them
             prev, now = previous["data"], state["data"]
@@ -97,7 +162,10 @@ def resume_folds(path: Path | None, state: dict[str, Any], keys: tuple[str, ...]
         previous["config"] = {**{k: v for k, v in base.items() if k not in previous["config"]}, **previous["config"]}
     differ = [k for k in keys if previous.get(k, defaults.get(k)) != state[k]]
     if differ:
-        raise ConfigError(f"checkpoint {path} belongs to another run ({', '.join(differ)} differ); remove it or pick another path")
+        detail = ""
+        if "data" in differ and isinstance(previous.get("data"), dict) and isinstance(state["data"], dict):
+            detail = f": {_data_differences(previous['data'], state['data'])}"
+        raise ConfigError(f"checkpoint {path} belongs to another run ({', '.join(differ)} differ{detail}); remove it or pick another path")
     return previous["folds"]
 
 

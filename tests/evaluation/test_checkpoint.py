@@ -30,7 +30,7 @@ def test_data_fingerprint_tells_datasets_apart(tmp_path):
     assert data_fingerprint(CornellDataset(a)) == fa  # the same data, read again
     ds = CornellDataset(a)
     in_memory = data_fingerprint([ds[i] for i in range(3)])  # samples in a list: the same ids and rectangles
-    assert {k: fa[k] for k in in_memory} == in_memory and set(fa) - set(in_memory) == {"objects_sha1", "depth_source"}
+    assert {k: fa[k] for k in in_memory} == in_memory and set(fa) - set(in_memory) == {"objects_sha1", "depth_source", "root", "depth_files"}
     path = tmp_path / "cv.json"
     write_checkpoint(path, {"seed": 0, "data": fa, "folds": {"0": {"accuracy": 0.5}}})
     assert resume_folds(path, {"seed": 0, "data": in_memory, "folds": {}}, ("seed", "data")) == {"0": {"accuracy": 0.5}}
@@ -61,6 +61,39 @@ def test_data_fingerprint_tells_datasets_apart(tmp_path):
         resume_folds(path, {"seed": 0, "data": fb, "folds": {}}, ("seed", "data"))
     write_checkpoint(path, {"seed": 0, "folds": {"0": {"accuracy": 0.5}}})
     assert resume_folds(path, {"seed": 0, "data": fb, "folds": {}}, ("seed", "data")) == {"0": {"accuracy": 0.5}}
+
+
+def test_data_fingerprint_records_the_root_and_the_depth_files_read(tmp_path):
+    """Another root with the same labels, or tiffs added beside a cloud-only root (which
+    --depth-source auto then reads), is refused, naming what differs; the same root resumes."""
+    import shutil
+
+    from dlsr_torch.data import CornellDataset, read_pcd, write_depth_tiff, write_synthetic_dataset
+    from dlsr_torch.evaluation._checkpoint import data_fingerprint
+
+    a = write_synthetic_dataset(tmp_path / "a", 2, seed=0, depth_format="pcd", height=240, width=320)
+    b = tmp_path / "b"
+    shutil.copytree(a, b)  # the same ids, labels and mapping in another root
+    fa = data_fingerprint(CornellDataset(a))
+    assert fa["root"] == str(a.resolve()) and fa["depth_files"]["n_pcd"] == 2 and fa["depth_files"]["n_tiff"] == 0
+    path = tmp_path / "cv.json"
+    write_checkpoint(path, {"seed": 0, "data": fa, "folds": {"0": {"accuracy": 0.5}}})
+    done = {"0": {"accuracy": 0.5}}
+    assert resume_folds(path, {"seed": 0, "data": data_fingerprint(CornellDataset(a)), "folds": {}}, ("seed", "data")) == done
+    fb = data_fingerprint(CornellDataset(b))
+    assert {k: v for k, v in fb.items() if k != "root"} == {k: v for k, v in fa.items() if k != "root"}
+    with pytest.raises(ConfigError, match=f"data differ: root {a.resolve()} in the checkpoint, {b.resolve()} now"):
+        resume_folds(path, {"seed": 0, "data": fb, "folds": {}}, ("seed", "data"))
+    for image_id in ("0100", "0101"):  # d.tiff beside each cloud: auto now reads the tiffs
+        depth, mask = read_pcd(a / "01" / f"pcd{image_id}.txt", height=240, width=320)
+        write_depth_tiff(a / "01" / f"pcd{image_id}d.tiff", depth, mask)
+    with_tiff = data_fingerprint(CornellDataset(a))
+    assert with_tiff["depth_source"] == fa["depth_source"] == "auto" and with_tiff["sha1"] == fa["sha1"]
+    with pytest.raises(ConfigError, match=r"data differ: the depth files read \(0 tiff, 2 point cloud in the checkpoint, "
+                                          r"2 tiff, 0 point cloud now\)"):
+        resume_folds(path, {"seed": 0, "data": with_tiff, "folds": {}}, ("seed", "data"))
+    # --depth-source pcd reads the clouds still: the checkpoint's data
+    assert data_fingerprint(CornellDataset(a, depth_source="pcd"))["depth_files"] == fa["depth_files"]
 
 
 def test_corrupt_checkpoints_are_named(tmp_path):
