@@ -97,6 +97,46 @@ def _check_outputs(args: argparse.Namespace) -> None:
             raise _usage_error(f"--checkpoint {args.checkpoint} is the --json file; the result would overwrite the checkpoint it resumes from")
     if getattr(args, "out", None) and args.verb in _OUT_KINDS:
         _check_output(args.out, "--out", _OUT_KINDS[args.verb])
+    _refuse_overwrite(args)
+
+
+#: the flags (dest: flag) that name a file a verb reads
+_INPUT_FILES = {"rgb": "--rgb", "depth": "--depth", "pos": "--pos", "neg": "--neg", "config": "--config"}
+
+
+def _refuse_overwrite(args: argparse.Namespace) -> None:
+    """Refuse, before any work, an output file (``--out`` of a file, ``--json``, ``--checkpoint``)
+    that is another of them or a file the verb reads, paths compared resolved: an input file flag
+    (``--rgb``, ``--depth``, ``--pos``, ``--neg``, ``--config``), an existing dataset file of the
+    ``--data`` root (``pcdXXXX...`` files, the object mapping) or the model files of ``--model``.
+    New files anywhere, and other files in those folders, may be written (ConfigError otherwise)."""
+    from dlsr_torch.data.cornell import CORNELL_FILE_NAME
+    from dlsr_torch.data.mapping import find_mapping_file
+    from dlsr_torch.io import CONFIG_FILE, WEIGHTS_FILE
+
+    written: dict[Path, str] = {}
+    for flag in ("--out", "--json", "--checkpoint"):
+        path = getattr(args, flag[2:], None)
+        if not path or (flag == "--out" and _OUT_KINDS.get(args.verb) == "folder"):
+            continue
+        out = Path(path).resolve()
+        if out in written:
+            raise _usage_error(f"{flag} {path} is also the {written[out]} file: one output would overwrite the other")
+        written[out] = flag
+        reads = [(Path(getattr(args, dest)).resolve(), f"the {name} input")
+                 for dest, name in _INPUT_FILES.items() if getattr(args, dest, None)]
+        if getattr(args, "data", None) and out.is_file():
+            root = Path(args.data).resolve()
+            mapping = find_mapping_file(root)
+            if (root in out.parents and CORNELL_FILE_NAME.match(out.name)) or (mapping is not None and out == mapping.resolve()):
+                reads.append((out, f"a file of the --data root {args.data}"))
+        if getattr(args, "model", None):
+            model = Path(args.model).resolve()
+            reads += [(folder / name, f"a file of the --model folder {args.model}")
+                      for folder in (model, model / PROPOSALS_DIR) for name in (CONFIG_FILE, WEIGHTS_FILE)]
+        for source, what in reads:
+            if out == source:
+                raise _usage_error(f"{flag} {path} is {what}: writing it would overwrite what {args.verb} reads; name another file")
 
 
 def _show_warnings() -> None:

@@ -172,6 +172,53 @@ def test_output_paths_are_checked_before_any_work(tmp_path, capsys):
     assert rc == 2 and err.startswith("error: ") and len(err.strip().splitlines()) == 1, err
 
 
+def test_outputs_that_would_overwrite_an_input_or_each_other_are_refused(tmp_path, capsys):
+    """An output file that is an input file, a dataset or model file, or another output is a
+    one-line error before any work (the model does not even load), and the file is left as it
+    was; new files, in the data root too, are written."""
+    from dlsr_torch.data import write_synthetic_dataset
+
+    root = write_synthetic_dataset(tmp_path / "s", n_images=2, seed=1, height=240, width=320)
+    d = root / "01"
+    rgb, depth, cpos = d / "pcd0100r.png", d / "pcd0100d.tiff", d / "pcd0100cpos.txt"
+    model = tmp_path / "m"
+    model.mkdir()
+    (model / "model.json").write_text("{}")
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("model:\n  learner: nkm\n")
+    inputs = [rgb, depth, cpos, root / "cgd_objects.txt", model / "model.json", cfg]
+    before = {p: p.read_bytes() for p in inputs}
+    src = ["--model", model, "--rgb", rgb, "--depth", depth]
+    for argv, message in (
+        (["detect", *src, "--out", rgb], f"--out {rgb} is the --rgb input: writing it would overwrite what detect reads"),
+        (["detect", *src, "--out", tmp_path / "o.png", "--json", depth], f"--json {depth} is the --depth input"),
+        (["detect", *src, "--out", tmp_path / "o.png", "--json", tmp_path / "o.png"],
+         f"--json {tmp_path / 'o.png'} is also the --out file: one output would overwrite the other"),
+        (["evaluate", "--model", model, "--data", root, "--json", cpos], f"--json {cpos} is a file of the --data root"),
+        (["evaluate", "--model", model, "--data", root, "--json", model / "model.json"], "is a file of the --model folder"),
+        (["cv", "--data", root, "--config", cfg, "--json", cfg], f"--json {cfg} is the --config input"),
+        (["cv", "--data", root, "--config", cfg, "--json", root / "cgd_objects.txt"], "is a file of the --data root"),
+        (["cv", "--data", root, "--config", cfg, "--json", tmp_path / "cv.json", "--checkpoint", cfg], "is the --config input"),
+        (["draw", "--data", root, "--out", rgb], f"--out {rgb} is a file of the --data root"),
+        (["draw", "--rgb", rgb, "--out", rgb], "is the --rgb input"),
+        (["data-info", "--data", root, "--json", cpos], "is a file of the --data root"),
+        (["export", "--model", model, "--format", "conv", "--out", model / "model.json"], "is a file of the --model folder"),
+    ):
+        rc, _, err = _run(argv, capsys)
+        assert rc == 2 and message in err and len(err.strip().splitlines()) == 1, (argv, err)
+    assert all(p.read_bytes() == b for p, b in before.items())
+    assert not (tmp_path / "o.png").exists()
+    # paths compared resolved: the same file named another way
+    rc, _, err = _run(["detect", *src, "--out", d / ".." / "01" / "pcd0100r.png"], capsys)
+    assert rc == 2 and "is the --rgb input" in err
+    # new files in the data root, and a file there that the dataset does not read, are written
+    rc, _, err = _run(["draw", "--data", root, "--out", d / "drawn.png"], capsys)
+    assert rc == 0 and (d / "drawn.png").is_file(), err
+    for _ in range(2):
+        rc, _, err = _run(["data-info", "--data", root, "--json", root / "info.json"], capsys)
+        assert rc == 0, err
+
+
 def test_detection_verbs_keep_their_contract(tmp_path, capsys):
     """evaluate --task detection, detect and cv --task detection, as the README documents them,
     on small synthetic scenes; consensus (the default) and --consensus 0 on the same model."""
