@@ -433,6 +433,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
                                     **_consensus_kwargs(args))
         per_image = result.pop("per_image", None)
         payload = {k: result[k] for k in ("task", "detector", "n_images", "accuracy", "seconds_per_image")}
+        # and what else the evaluation measured: warmup_seconds (a compiled detector's one-off
+        # build), accuracy_score_top1 (with consensus: the same run's highest-score top-1s)
+        payload.update({k: v for k, v in result.items() if k not in payload})
         if args.per_image and per_image is not None:
             payload["per_image"] = per_image
         _write_json(args.json, payload)

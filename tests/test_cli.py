@@ -219,7 +219,7 @@ def test_outputs_that_would_overwrite_an_input_or_each_other_are_refused(tmp_pat
         assert rc == 0, err
 
 
-def test_detection_verbs_keep_their_contract(tmp_path, capsys):
+def test_detection_verbs_keep_their_contract(tmp_path, capsys, monkeypatch):
     """evaluate --task detection, detect and cv --task detection, as the README documents them,
     on small synthetic scenes; consensus (the default) and --consensus 0 on the same model."""
     from dlsr_torch.data import CornellDataset, write_synthetic_dataset
@@ -233,7 +233,9 @@ def test_detection_verbs_keep_their_contract(tmp_path, capsys):
     rc, _, _ = _run(["evaluate", "--task", "detection", "--model", tmp_path / "m", "--data", root, "--detector", "fast",
                      "--json", tmp_path / "e.json", "--no-progress", "--per-image", *grid], capsys)
     e = json.loads((tmp_path / "e.json").read_text())
-    assert rc == 0 and set(e) == {"task", "detector", "n_images", "accuracy", "seconds_per_image", "per_image"}
+    contract = {"task", "detector", "n_images", "accuracy", "seconds_per_image"}
+    # with consensus (the default), also the accuracy of the same run's highest-score top-1s
+    assert rc == 0 and set(e) == contract | {"per_image", "accuracy_score_top1"}
     assert e["task"] == "detection" and e["detector"] == "fast" and e["n_images"] == 4 and 0 <= e["accuracy"] <= 1
     rc, _, _ = _run(["evaluate", "--task", "detection", "--model", tmp_path / "m", "--data", root, "--detector", "fast",
                      "--json", tmp_path / "e0.json", "--no-progress", "--per-image", "--consensus", 0, *grid], capsys)
@@ -241,6 +243,17 @@ def test_detection_verbs_keep_their_contract(tmp_path, capsys):
     # the consensus run's highest-score top-1 is what --consensus 0 returns
     assert [p["success_score_top1"] for p in e["per_image"]] == [p["success"] for p in e0["per_image"]]
     assert all("success_score_top1" not in p for p in e0["per_image"])
+    assert set(e0) == contract | {"per_image"} and e["accuracy_score_top1"] == e0["accuracy"]
+    # a compiled detector's warm-up time is kept too (faked here: compiling takes minutes)
+    from dlsr_torch.evaluation import detection
+
+    real = detection.evaluate_detection
+    monkeypatch.setattr(detection, "evaluate_detection", lambda *a, **k: {**real(*a, **k), "warmup_seconds": 1.5})
+    rc, _, _ = _run(["evaluate", "--task", "detection", "--model", tmp_path / "m", "--data", root, "--json", tmp_path / "ew.json",
+                     "--no-progress", *grid], capsys)
+    ew = json.loads((tmp_path / "ew.json").read_text())
+    assert rc == 0 and set(ew) == contract | {"accuracy_score_top1", "warmup_seconds"} and ew["warmup_seconds"] == 1.5
+    monkeypatch.setattr(detection, "evaluate_detection", real)
     d = root / "01"
     rc, _, _ = _run(["detect", "--model", tmp_path / "m", "--rgb", d / "pcd0100r.png", "--depth", d / "pcd0100d.tiff",
                      "--out", tmp_path / "o.png", "--json", tmp_path / "d.json", "--top-k", 3, *grid], capsys)
