@@ -204,11 +204,15 @@ def cmd_draw(args: argparse.Namespace) -> int:
     from dlsr_torch.viz import draw_grasps, save_png
 
     if args.data:
-        from dlsr_torch.data import CornellDataset
+        from dlsr_torch.data import CornellDataset, read_rgb
 
-        ds = CornellDataset(args.data, depth_source=args.depth_source)
-        sample = ds[_find_image(ds, args.id)]
-        rgb, pos, neg = sample.rgb, sample.positives, sample.negatives
+        if args.depth_source is not None:
+            print("note: draw reads no depth (the RGB image and its rectangles only): --depth-source has no effect", file=sys.stderr)
+        ds = CornellDataset(args.data)
+        i = _find_image(ds, args.id)
+        # the RGB image and the rectangles alone: a root without depth files, or a corrupt one, draws
+        rgb = read_rgb(ds.paths(i)["rgb"])
+        pos, neg = ds.rectangles(i)
     elif args.rgb:
         from dlsr_torch.data import read_rectangles, read_rgb
 
@@ -848,7 +852,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_synth)
 
     p = sub.add_parser("draw", help="render an image with its grasp rectangles to PNG")
-    _add_depth_source(p)
+    p.add_argument("--depth-source", default=None, choices=["auto", "tiff", "pcd"],
+                   help="accepted as the other verbs take it, but draw reads no depth: it has no effect (a note says so)")
     p.add_argument("--data", help="Cornell-layout root")
     p.add_argument("--id", help="image id, e.g. 0100 (default: the first image)")
     p.add_argument("--rgb", help="an RGB png, instead of --data")

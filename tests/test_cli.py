@@ -44,11 +44,29 @@ def test_synth_then_data_info_and_draw(tmp_path, capsys):
     assert info["depth"] == {"depth_source": "auto", "n_tiff": 0, "n_pcd": 3, "without_depth": []}
     rc, out, _ = _run(["draw", "--data", tmp_path / "s", "--out", tmp_path / "d.png"], capsys)
     assert rc == 0 and (tmp_path / "d.png").stat().st_size > 1000
-    # the dataset verbs read the depth source asked for: this root has point clouds only
+    # draw reads no depth: a depth source this root lacks (point clouds only) draws all the same, with a note
     rc, _, err = _run(["draw", "--data", tmp_path / "s", "--depth-source", "tiff", "--out", tmp_path / "t.png"], capsys)
-    assert rc == 2 and "pcd0100d.tiff" in err
+    assert rc == 0 and "--depth-source has no effect" in err
     rc, _, _ = _run(["draw", "--data", tmp_path / "s", "--depth-source", "pcd", "--out", tmp_path / "p.png"], capsys)
     assert rc == 0
+
+
+def test_draw_from_a_root_reads_no_depth(tmp_path, capsys):
+    """draw --data draws the RGB image and its rectangles: an image whose depth file is missing
+    or corrupt draws, the same picture as draw from the files."""
+    from dlsr_torch.data import write_synthetic_dataset
+
+    root = write_synthetic_dataset(tmp_path / "s", n_images=2, seed=4, height=240, width=320)
+    d = root / "01"
+    (d / "pcd0100d.tiff").write_bytes(b"II*\x00 not a tiff")
+    (d / "pcd0101d.tiff").unlink()
+    for image_id in ("0100", "0101"):
+        rc, out, err = _run(["draw", "--data", root, "--id", image_id, "--out", tmp_path / f"{image_id}.png"], capsys)
+        assert rc == 0 and "positive" in out and err == "", err
+        rc, _, err = _run(["draw", "--rgb", d / f"pcd{image_id}r.png", "--pos", d / f"pcd{image_id}cpos.txt",
+                           "--neg", d / f"pcd{image_id}cneg.txt", "--out", tmp_path / f"{image_id}_files.png"], capsys)
+        assert rc == 0, err
+        assert (tmp_path / f"{image_id}.png").read_bytes() == (tmp_path / f"{image_id}_files.png").read_bytes()
 
 
 def test_data_info_check_reads_every_image_and_lists_the_bad_ones(tmp_path, capsys):
