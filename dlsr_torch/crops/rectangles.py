@@ -24,8 +24,9 @@ padding_mode="zeros")``, the same as ``cv2.warpAffine(..., INTER_LINEAR, BORDER_
 * its centre lies inside the rectangle (``|a| L <= w / 2`` and ``|b| L <= h / 2`` for the two
   coefficients above); the padding band outside it is False and its values are set to 0;
 * and every image pixel with a non-zero bilinear weight is inside the image and valid in
-  ``mask``, i.e. the bilinear interpolation of the mask is ``>= 1 - 1e-6`` (the tolerance
-  absorbs float32 rounding of weights that sum to one).
+  ``mask``, i.e. the bilinear interpolation of the mask is ``>= 1 - MASK_TOLERANCE`` (1e-3:
+  the tolerance absorbs float32 rounding of the sample points, ~1e-5 px, so a point on a pixel
+  centre next to a hole is valid in float32 and float64 alike).
 
 Values at crop pixels that are invalid for the second reason are the bilinear samples (with zero
 outside the image); use ``crop_mask``.
@@ -43,9 +44,14 @@ from dlsr_torch.errors import DTypeError, ShapeError, check_float, check_same_de
 
 __all__ = ["crop_rectangles", "RectangleCrops", "rectangle_band", "MASK_TOLERANCE"]
 
-#: A crop pixel is valid when the bilinear interpolation of the source mask is >= 1 - this:
-#: the weights of an all-valid neighbourhood sum to 1 up to float32 rounding (~1e-7).
-MASK_TOLERANCE = 1e-6
+#: A crop pixel is valid when the bilinear interpolation of the source mask is >= 1 - this,
+#: i.e. when invalid or outside pixels hold at most this much of its bilinear weight. Not 1e-6:
+#: a point on a pixel centre (every sample of a 0 or 90 degree map with a whole-pixel lattice)
+#: lands ~1e-5 px off it in float32 normalised coordinates, which gives a missing neighbour a
+#: weight of ~1e-5 and flipped the point's validity with the rounding; 1e-3 keeps the rule clear
+#: of that noise, and a sample it admits takes at most 0.1 % of its value from an invalid pixel
+#: (whose depth and normal rgbd_to_channels sets to 0).
+MASK_TOLERANCE = 1e-3
 
 
 def rectangle_band(rects: torch.Tensor, size: int) -> torch.Tensor:

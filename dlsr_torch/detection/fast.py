@@ -93,6 +93,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from dlsr_torch._linalg import float32_matmul
+from dlsr_torch.crops import MASK_TOLERANCE
 from dlsr_torch.detection.candidates import DEFAULT_TOP_K, check_grid_values, scorable_candidates
 from dlsr_torch.detection.consensus import DEFAULT_TEMPERATURE, check_consensus, rank_with_consensus
 from dlsr_torch.detection.integral import box_any, quadrant_window_sums
@@ -103,9 +104,6 @@ from dlsr_torch.errors import ConfigError, DTypeError, check_shape
 
 __all__ = ["FastDetector", "lattice_centres"]
 
-#: bilinear samples of the mask at least this are valid: the rule of dlsr_torch.crops
-#: (MASK_TOLERANCE), so both detectors agree on which samples are valid.
-_MASK_TOLERANCE = 1e-6
 
 
 def lattice_centres(rects: torch.Tensor, size: int = 24) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -408,7 +406,7 @@ class FastDetector(nn.Module):
         py = a[None, :] * sin + b[:, None] * cos
         grid = torch.stack([(2 * px + 1) / w - 1, (2 * py + 1) / h - 1], dim=-1)[None].to(dtype)
         out = F.grid_sample(image, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
-        return out[:, :-1], out[:, -1:] >= 1 - _MASK_TOLERANCE
+        return out[:, :-1], out[:, -1:] >= 1 - MASK_TOLERANCE  # the rule of the crops: both detectors agree
 
     @property
     def device(self) -> torch.device:

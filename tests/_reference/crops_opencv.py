@@ -16,7 +16,7 @@ import math
 
 import numpy as np
 
-MASK_TOLERANCE = 1e-6  # as in dlsr_torch.crops.rectangles
+MASK_TOLERANCE = 1e-3  # as in dlsr_torch.crops.rectangles
 
 
 def affine_matrix(rect, size: int) -> np.ndarray:

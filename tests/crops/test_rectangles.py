@@ -161,6 +161,30 @@ def test_hole_maps_exactly():
     assert (~expect).sum() == 5 * 4
 
 
+def test_samples_on_pixel_centres_next_to_holes_are_valid_in_either_dtype():
+    """θ = 0 / 90°, L = 24 px centred on a half pixel: every crop pixel samples a pixel centre,
+    which is valid exactly when that pixel is, in float64 and in float32 (whose normalised
+    coordinates put the point ~1e-5 px off the centre: MASK_TOLERANCE must clear that)."""
+    rng = np.random.default_rng(7)
+    height, width = 480, 640
+    mask = rng.random((1, height, width)) > 0.1  # 10 % scattered holes
+    img = rng.random((1, 1, height, width))
+    # L = 24 px at theta = 0 or 90 deg, centre on a half pixel: crop pixel (i, j) samples a pixel centre
+    cx = rng.integers(30, width - 30, 200) + 0.5
+    cy = rng.integers(30, height - 30, 200) + 0.5
+    theta = np.where(np.arange(200) % 2 == 0, 0.0, math.pi / 2)
+    rects = np.column_stack([cx, cy, theta, np.full(200, 24.0), np.full(200, 24.0)])
+    j = np.arange(24) - 11.5
+    for dtype in (torch.float64, torch.float32):
+        _, valid = crop_rectangles(torch.from_numpy(img).to(dtype), torch.from_numpy(mask), torch.from_numpy(rects).to(dtype))
+        for n in range(200):
+            a, b = j[None, :], j[:, None]  # crop column along u, row along v
+            c, s = (1.0, 0.0) if theta[n] == 0 else (0.0, 1.0)
+            px = np.rint(cx[n] + a * c - b * s).astype(int)
+            py = np.rint(cy[n] + a * s + b * c).astype(int)
+            np.testing.assert_array_equal(valid[n].numpy(), mask[0, py, px], err_msg=f"{dtype} rect {n}")
+
+
 def test_outside_image_is_masked():
     img = np.ones((1, 1, 20, 20))
     mask = np.ones((1, 20, 20), dtype=bool)
@@ -261,4 +285,4 @@ def test_errors():
         crop_rectangles(ch, mk, r, bi, chunk_size=0)
     with pytest.raises(ValueError, match="size must be a positive integer"):
         RectangleCrops(size=-1)
-    assert MASK_TOLERANCE == 1e-6
+    assert MASK_TOLERANCE == 1e-3

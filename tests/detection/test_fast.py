@@ -226,6 +226,25 @@ def test_float32_detector_close_to_float64(tiny_model, image):
     assert float((s16 - s64).abs().max()) < 0.1 * s64.abs().max().item()
 
 
+def test_samples_on_pixel_centres_next_to_holes_score_alike_in_every_path(tiny_model, image):
+    """Maps at 0 and 90 degrees with a 1 px lattice sample pixel centres exactly; next to depth
+    holes, float32 coordinates off by ~1e-5 px must not flip a sample's validity (the mask rule
+    keeps MASK_TOLERANCE clear of float32 rounding): float32 and float64, with and without
+    quarter-turn pairs, and the exact crops give the same scores."""
+    _, ch, mk, box = image
+    g = torch.Generator().manual_seed(3)
+    holes = mk.clone()
+    holes &= torch.rand(holes.shape, generator=g, dtype=torch.float64) > 0.05  # 5 % scattered missing depth
+    rects = torch.cat([_lattice_squares(box, 24.0, theta, 30, seed) for seed, theta in ((1, 0.0), (2, -math.pi / 2))])
+    model = _variant(tiny_model)
+    exact = _exact(model, ch, holes, rects)
+    for kw in (dict(), dict(quarter_turns=False)):
+        s64, _ = FastDetector(model, dtype=torch.float64, **kw).score_candidates(ch, holes, rects)
+        torch.testing.assert_close(s64, exact, rtol=0, atol=1e-9 * exact.abs().max().item())
+        s32, _ = FastDetector(tiny_model, precision="float32", **kw).score_candidates(ch.float(), holes, rects.float())
+        torch.testing.assert_close(s32.double(), exact, rtol=1e-3, atol=1e-3 * exact.abs().max().item())
+
+
 def test_errors(tiny_model, image):
     with pytest.raises(NotFittedError, match="not fitted"):
         FastDetector(GraspRecognizer(TINY))
