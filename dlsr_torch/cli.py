@@ -203,11 +203,17 @@ def cmd_draw(args: argparse.Namespace) -> int:
 
     from dlsr_torch.viz import draw_grasps, save_png
 
+    files = [flag for flag, value in (("--rgb", args.rgb), ("--pos", args.pos), ("--neg", args.neg)) if value]
+    if args.data and files:  # one source of the image and its rectangles, not one silently dropped
+        raise _usage_error(f"{', '.join(files)} and --data both name what to draw: give --data DIR [--id ID] for an image "
+                           "of a root, or --rgb R.png [--pos cpos.txt] [--neg cneg.txt] for files, not both")
+    if args.id is not None and not args.data:
+        raise _usage_error(f"--id {args.id} picks an image of a --data root; with --rgb the image drawn is that file")
+    if args.depth_source is not None:
+        print("note: draw reads no depth (the RGB image and its rectangles only): --depth-source has no effect", file=sys.stderr)
     if args.data:
         from dlsr_torch.data import CornellDataset, read_rgb
 
-        if args.depth_source is not None:
-            print("note: draw reads no depth (the RGB image and its rectangles only): --depth-source has no effect", file=sys.stderr)
         ds = CornellDataset(args.data)
         i = _find_image(ds, args.id)
         # the RGB image and the rectangles alone: a root without depth files, or a corrupt one, draws
@@ -420,11 +426,27 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+#: the flags of evaluate that only --task detection reads (dest: flag); None unless given, so
+#: that --task recognition refuses them, then their defaults (build_parser, cmd_evaluate)
+_EVALUATE_DETECTION_FLAGS = {"detector": "--detector", "top_k": "--top-k", "rescore_top": "--rescore-top",
+                             "size_prior": "--size-prior", "stride": "--stride", "sizes": "--sizes", "angles_deg": "--angles",
+                             "exact_band": "--exact-band", "min_spacing": "--min-spacing", "precision": "--precision",
+                             "learned_sizes": "--learned-sizes", "consensus": "--consensus",
+                             "consensus_temperature": "--consensus-temperature", "per_image": "--per-image"}
+
+
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from dlsr_torch.errors import DataFormatError
     from dlsr_torch.io import load_model
     from dlsr_torch.pipeline import labelled_crops
 
+    given = [flag for dest, flag in _EVALUATE_DETECTION_FLAGS.items() if getattr(args, dest) is not None]
+    if args.task == "recognition" and given:
+        raise _usage_error(f"{', '.join(given)} {'applies' if len(given) == 1 else 'apply'} to --task detection only; "
+                           "--task recognition (the default) scores the labelled rectangles")
+    for dest, default in args.detection_defaults.items():  # the flags not given: their defaults
+        if getattr(args, dest) is None:
+            setattr(args, dest, default)
     device = _device(args)
     if args.task == "detection":
         from dlsr_torch.evaluation.detection import evaluate_detection
@@ -892,7 +914,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", help="write the result to this JSON file")
     p.add_argument("--no-progress", action="store_true")
     _add_device(p)
-    p.set_defaults(func=cmd_evaluate)
+    p.set_defaults(func=cmd_evaluate, detection_defaults={d: p.get_default(d) for d in _EVALUATE_DETECTION_FLAGS},
+                   **dict.fromkeys(_EVALUATE_DETECTION_FLAGS))
 
     p = sub.add_parser("detect", help="detect grasps in one RGB-D image and draw the best ones")
     p.add_argument("--model", required=True, help="model folder written by train")

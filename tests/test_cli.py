@@ -237,6 +237,30 @@ def test_outputs_that_would_overwrite_an_input_or_each_other_are_refused(tmp_pat
         assert rc == 0, err
 
 
+def test_conflicting_flags_are_refused_not_ignored(tmp_path, capsys):
+    """draw from a root and from files at once, and detection flags of evaluate --task
+    recognition, are one-line errors naming the flags (before the model or data are read)."""
+    from dlsr_torch.data import write_synthetic_dataset
+
+    root = write_synthetic_dataset(tmp_path / "s", n_images=2, seed=1, height=240, width=320)
+    d = root / "01"
+    rgb, cpos, cneg = d / "pcd0100r.png", d / "pcd0100cpos.txt", d / "pcd0100cneg.txt"
+    nowhere = tmp_path / "nowhere"
+    ev = ["evaluate", "--model", nowhere, "--data", nowhere]
+    for argv, message in (
+        (["draw", "--data", root, "--rgb", rgb, "--out", tmp_path / "x.png"], "--rgb and --data both name what to draw"),
+        (["draw", "--data", root, "--pos", cpos, "--neg", cneg, "--out", tmp_path / "x.png"], "--pos, --neg and --data both name"),
+        (["draw", "--rgb", rgb, "--pos", cpos, "--id", "0101", "--out", tmp_path / "x.png"], "--id 0101 picks an image of a --data root"),
+        ([*ev, "--detector", "exact"], "error: --detector applies to --task detection only"),
+        ([*ev, "--task", "recognition", "--detector", "fast"], "error: --detector applies to --task detection only"),
+        ([*ev, "--top-k", 3, "--consensus", 0, "--per-image"], "error: --top-k, --consensus, --per-image apply to --task detection only"),
+        ([*ev, "--sizes", "20,40", "--angles", "0,90", "--exact-band", "--size-prior", 1], "--size-prior, --sizes, --angles, --exact-band apply"),
+    ):
+        rc, _, err = _run(argv, capsys)
+        assert rc == 2 and message in err and len(err.strip().splitlines()) == 1, (argv, err)
+    assert not (tmp_path / "x.png").exists()
+
+
 def test_detection_verbs_keep_their_contract(tmp_path, capsys, monkeypatch):
     """evaluate --task detection, detect and cv --task detection, as the README documents them,
     on small synthetic scenes; consensus (the default) and --consensus 0 on the same model."""
@@ -271,6 +295,7 @@ def test_detection_verbs_keep_their_contract(tmp_path, capsys, monkeypatch):
                      "--no-progress", *grid], capsys)
     ew = json.loads((tmp_path / "ew.json").read_text())
     assert rc == 0 and set(ew) == contract | {"accuracy_score_top1", "warmup_seconds"} and ew["warmup_seconds"] == 1.5
+    assert ew["detector"] == "fast" and ew["accuracy"] == e["accuracy"]  # the defaults of the flags not given
     monkeypatch.setattr(detection, "evaluate_detection", real)
     d = root / "01"
     rc, _, _ = _run(["detect", "--model", tmp_path / "m", "--rgb", d / "pcd0100r.png", "--depth", d / "pcd0100d.tiff",
