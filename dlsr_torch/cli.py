@@ -158,7 +158,11 @@ def cmd_data_info(args: argparse.Namespace) -> int:
     stats = ds.rectangle_stats()
     info["rectangles"] = {"n_nan": sum(s.n_nan for s in stats), "n_unscorable": sum(s.n_unscorable for s in stats),
                           "n_not_rectangular": sum(s.n_not_rectangular for s in stats),
-                          "missing_files": [Path(s.path).name for s in stats if s.missing]}
+                          "missing_files": [Path(s.path).name for s in stats if s.missing],
+                          # a corner off the image: partly off (kept, crops padded) or the centre off too
+                          # (dropped, in n_dropped, and counted in n_centre_off_image)
+                          "n_off_image": sum(s.n_off_image for s in stats),
+                          "n_centre_off_image": sum(s.n_outside for s in stats)}
     info["skipped_ids"] = list(ds.skipped_ids)
     depth = ds.depth_files()
     info["depth"] = depth

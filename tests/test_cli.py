@@ -21,7 +21,8 @@ def test_data_info_on_cornell(cornell_root, tmp_path, capsys):
     assert rc == 0
     info = json.loads((tmp_path / "i.json").read_text())
     assert info == {"n_images": 80, "n_positive": 381, "n_negative": 234, "n_dropped": 3, "n_objects": 21,
-                    "rectangles": {"n_nan": 3, "n_unscorable": 0, "n_not_rectangular": 0, "missing_files": []},
+                    "rectangles": {"n_nan": 3, "n_unscorable": 0, "n_not_rectangular": 0, "missing_files": [],
+                                   "n_off_image": 0, "n_centre_off_image": 0},
                     "skipped_ids": [], "depth": {"depth_source": "auto", "n_tiff": 80, "n_pcd": 0, "without_depth": []}}
     # the shared subset has no point clouds: asking for them is reported up front, per image
     from dlsr_torch.errors import DataWarning
@@ -67,6 +68,30 @@ def test_draw_from_a_root_reads_no_depth(tmp_path, capsys):
                            "--neg", d / f"pcd{image_id}cneg.txt", "--out", tmp_path / f"{image_id}_files.png"], capsys)
         assert rc == 0, err
         assert (tmp_path / f"{image_id}.png").read_bytes() == (tmp_path / f"{image_id}_files.png").read_bytes()
+
+
+def test_data_info_counts_the_rectangles_off_the_image(tmp_path, capsys):
+    """data-info's rectangles block counts the labelled rectangles with a corner off the image,
+    partly off (kept) or with the centre off too (dropped, in n_dropped as before)."""
+    from dlsr_torch.data import write_synthetic_dataset
+    from dlsr_torch.errors import DroppedRectangleWarning
+
+    root = write_synthetic_dataset(tmp_path / "s", n_images=2, seed=1, height=240, width=320)
+    rc, _, _ = _run(["data-info", "--data", root, "--json", tmp_path / "before.json"], capsys)
+    before = json.loads((tmp_path / "before.json").read_text())
+    assert rc == 0 and before["rectangles"]["n_off_image"] == before["rectangles"]["n_centre_off_image"] == 0
+    f = root / "01" / "pcd0100cpos.txt"
+    f.write_text(f.read_text() + "-10 100\n30 100\n30 120\n-10 120\n"  # partly off, on the left
+                 "290 220\n330 220\n330 250\n290 250\n"  # partly off, at the bottom right corner
+                 "400 100\n440 100\n440 120\n400 120\n")  # wholly off, on the right
+    with pytest.warns(DroppedRectangleWarning, match="1 rectangle with the centre off the image"):
+        rc, _, _ = _run(["data-info", "--data", root, "--json", tmp_path / "after.json"], capsys)
+    after = json.loads((tmp_path / "after.json").read_text())
+    assert rc == 0 and after["rectangles"]["n_off_image"] == 3 and after["rectangles"]["n_centre_off_image"] == 1
+    assert after["n_positive"] == before["n_positive"] + 2 and after["n_dropped"] == before["n_dropped"] + 1
+    # the other lines are as before
+    assert {k: v for k, v in after["rectangles"].items() if not k.endswith("off_image")} == \
+        {k: v for k, v in before["rectangles"].items() if not k.endswith("off_image")}
 
 
 def test_data_info_check_reads_every_image_and_lists_the_bad_ones(tmp_path, capsys):

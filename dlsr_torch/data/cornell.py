@@ -175,6 +175,9 @@ class CornellDataset(Dataset):
                     continue
                 rects, s = read_rectangles(path, tolerance=tolerance, warn=False)
                 if size is not None and rects.shape[0]:
+                    x, y = rects[..., 0], rects[..., 1]
+                    on = (x >= 0) & (x < size[0]) & (y >= 0) & (y < size[1])
+                    s.n_off_image = int((~on.all(dim=1)).sum())  # a corner off the image (counted, for data-info)
                     # a rectangle whose centre is off the image crops padding alone: dropped, counted
                     c = rects.mean(dim=1)
                     inside = (c[:, 0] >= 0) & (c[:, 0] < size[0]) & (c[:, 1] >= 0) & (c[:, 1] < size[1])

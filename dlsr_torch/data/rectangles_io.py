@@ -67,6 +67,10 @@ class RectangleStats:
             no rectangles).
         n_outside: rectangles :class:`~dlsr_torch.data.CornellDataset` dropped because their
             centre lies off the image (they would crop padding alone).
+        n_off_image: rectangles (not dropped for NaN or as unscorable) with a corner off the
+            image, ``[0, W) x [0, H)`` as for the centre: partly off (kept, their crops padded) or
+            with the centre off too (also counted in ``n_outside``); set by
+            :class:`~dlsr_torch.data.CornellDataset`, which knows the image size.
     """
 
     path: str
@@ -77,6 +81,7 @@ class RectangleStats:
     unscorable_lines: tuple[int, ...] = ()
     missing: bool = False
     n_outside: int = 0
+    n_off_image: int = 0
 
 
 def _parse_float(token: str) -> float | None:

@@ -236,4 +236,4 @@ def test_a_dropped_rectangle_is_not_also_counted_as_kept(tmp_path):
     text = " ".join(str(w.message) for w in record)
     assert "1 rectangle with the centre off the image dropped" in text and "not rectangular" not in text
     stats = [s for s in ds.rectangle_stats() if s.path.endswith("pcd0101cpos.txt")][0]
-    assert (stats.n_outside, stats.n_not_rectangular) == (1, 0)
+    assert (stats.n_outside, stats.n_not_rectangular, stats.n_off_image) == (1, 0, 1)
