@@ -648,7 +648,7 @@ def _add_detection_args(p: argparse.ArgumentParser) -> None:
 
 
 def cmd_detect(args: argparse.Namespace) -> int:
-    from dlsr_torch.data import check_depth_values, read_depth_tiff, read_pcd, read_rgb
+    from dlsr_torch.data import check_depth_normals, check_depth_values, read_depth_tiff, read_pcd, read_rgb
     from dlsr_torch.io import load_model
     from dlsr_torch.viz import draw_grasps, draw_legend, save_png
 
@@ -664,6 +664,7 @@ def cmd_detect(args: argparse.Namespace) -> int:
 
         raise DataFormatError(f"the depth is {tuple(depth.shape)} but rgb {args.rgb} is {tuple(rgb.shape[1:])}", args.depth)
     check_depth_values(depth, mask, args.depth)
+    check_depth_normals(depth, mask, args.depth)
     if args.detector == "fast":
         from dlsr_torch.detection.fast import FastDetector as Detector
     else:

@@ -123,6 +123,43 @@ def test_data_info_check_reads_every_image_and_lists_the_bad_ones(tmp_path, caps
     assert rc == 2 and "pcd0100r.png" in err
 
 
+def test_depth_without_normals_is_a_data_error_naming_the_file(tmp_path, capsys):
+    """Depth valid only on isolated pixels (every other row and column) has no surface normal:
+    data-info --check lists its file, and train and detect stop with an error naming it, not a
+    bare ValueError of rgbd_to_channels."""
+    from dlsr_torch.data import CornellDataset, read_depth_tiff, write_depth_tiff, write_synthetic_dataset
+    from dlsr_torch.errors import DataFormatError, DataWarning
+
+    root = write_synthetic_dataset(tmp_path / "s", n_images=2, seed=1, height=240, width=320)
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("model:\n  learner: nkm\n  coder: n\n  n_components: 8\n  max_train_patches: 2000\n  random_negatives: 2\n")
+    rc, _, err = _run(["train", "--data", root, "--config", cfg, "--out", tmp_path / "m", "--no-progress"], capsys)
+    assert rc == 0, err
+    d = root / "01"
+    tiff = d / "pcd0100d.tiff"
+    depth, mask = read_depth_tiff(tiff)
+    sparse = torch.zeros_like(mask)
+    sparse[::2, ::2] = mask[::2, ::2]
+    write_depth_tiff(tiff, depth, sparse)
+    with pytest.raises(DataFormatError, match=r"pcd0100d\.tiff: depth file is valid on \d+ isolated pixels .* no surface normal"):
+        CornellDataset(root)[0]
+    with pytest.warns(DataWarning, match=r"1 of 2 image\(s\) cannot be read: .*pcd0100d\.tiff"):
+        rc, _, _ = _run(["data-info", "--data", root, "--check", "--no-progress", "--json", tmp_path / "c.json"], capsys)
+    check = json.loads((tmp_path / "c.json").read_text())["check"]
+    assert rc == 1 and check["n_read"] == 1 and [(b["id"], Path(b["path"]).name) for b in check["unreadable"]] == [("0100", tiff.name)]
+    assert "no surface normal" in check["unreadable"][0]["error"] and "too sparse" in check["unreadable"][0]["error"]
+    rc, _, err = _run(["train", "--data", root, "--config", cfg, "--out", tmp_path / "m2", "--no-progress"], capsys)
+    assert rc == 2 and f"{tiff}: depth file is valid on" in err and "no surface normal" in err, err
+    rc, _, err = _run(["detect", "--model", tmp_path / "m", "--rgb", d / "pcd0100r.png", "--depth", tiff, "--out", tmp_path / "o.png",
+                       "--sizes", "20", "--angles", "0,90", "--stride", 40], capsys)
+    assert rc == 2 and f"{tiff}: depth file is valid on" in err and not (tmp_path / "o.png").exists(), err
+    # arrays keep rgbd_to_channels's ValueError, which now says what to do
+    from dlsr_torch.channels import rgbd_to_channels
+
+    with pytest.raises(ValueError, match="have valid depth but no valid normal .* too sparse for surface normals"):
+        rgbd_to_channels(torch.zeros(3, 240, 320, dtype=torch.uint8), depth, sparse)
+
+
 def test_draw_from_files(cornell_root, tmp_path, capsys):
     d = cornell_root / "01"
     rc, out, _ = _run(["draw", "--rgb", d / "pcd0100r.png", "--pos", d / "pcd0100cpos.txt", "--out", tmp_path / "x.png"], capsys)

@@ -133,7 +133,8 @@ def _rgbd_to_channels(
     if no_normal:
         raise ValueError(
             f"image(s) {no_normal} of the batch have valid depth but no valid normal "
-            "(no valid pixel has valid neighbours along both axes)"
+            "(no valid pixel has valid neighbours along both axes): the depth is too sparse for surface normals; fill "
+            "its holes, or use denser depth (dlsr_torch.data.check_depth_normals names the file of a dataset's depth)"
         )
     d = torch.where(valid, depth, torch.zeros((), dtype=dtype, device=depth.device))
     channels = torch.cat([colour, gray[:, None], d[:, None], normals], dim=1)

@@ -10,7 +10,7 @@
 """
 
 from dlsr_torch.data.cornell import CornellDataset, DepthSource, GraspSample
-from dlsr_torch.data.images import check_depth_values, depth_from_array, read_depth_tiff, read_rgb, write_depth_tiff, write_rgb
+from dlsr_torch.data.images import check_depth_normals, check_depth_values, depth_from_array, read_depth_tiff, read_rgb, write_depth_tiff, write_rgb
 from dlsr_torch.data.mapping import MAPPING_NAMES, find_mapping_file, read_object_mapping, write_object_mapping
 from dlsr_torch.data.pcd import CameraIntrinsics, read_pcd, write_pcd
 from dlsr_torch.data.rectangles_io import (
@@ -46,6 +46,7 @@ __all__ = [
     "read_depth_tiff",
     "write_depth_tiff",
     "check_depth_values",
+    "check_depth_normals",
     "depth_from_array",
     "read_pcd",
     "write_pcd",

@@ -24,7 +24,7 @@ from typing import Any, Literal
 import torch
 from torch.utils.data import Dataset
 
-from dlsr_torch.data.images import check_depth_values, read_depth_tiff, read_rgb
+from dlsr_torch.data.images import check_depth_normals, check_depth_values, read_depth_tiff, read_rgb
 from dlsr_torch.data.mapping import find_mapping_file, read_object_mapping
 from dlsr_torch.data.pcd import read_pcd
 from dlsr_torch.data.rectangles_io import (
@@ -352,6 +352,7 @@ class CornellDataset(Dataset):
                 depth_path,
             )
         check_depth_values(depth, mask, depth_path)
+        check_depth_normals(depth, mask, depth_path)  # the channels need a normal somewhere (data-info --check too)
         object_id, category = self._objects[i]
         return GraspSample(
             image_id=self._ids[i],

@@ -20,7 +20,7 @@ import torch
 
 from dlsr_torch.errors import DataFormatError, DTypeError, ShapeError
 
-__all__ = ["read_rgb", "read_depth_tiff", "write_rgb", "write_depth_tiff", "depth_from_array"]
+__all__ = ["read_rgb", "read_depth_tiff", "write_rgb", "write_depth_tiff", "depth_from_array", "check_depth_normals"]
 
 
 def _imread(path: Path, flags: int, what: str) -> np.ndarray:
@@ -110,6 +110,34 @@ def check_depth_values(depth: torch.Tensor, mask: torch.Tensor, path: str | os.P
         raise DataFormatError(
             f"{what} has a median valid depth of {median:g} m, too near for a depth camera (expected {lo:g}-{hi:g}); "
             "is it in other units? (float images are read as metres, uint16 as millimetres)",
+            path,
+        )
+
+
+def check_depth_normals(depth: torch.Tensor, mask: torch.Tensor, path: str | os.PathLike | None = None, *,
+                        name: str | None = None) -> None:
+    """Refuse a depth image on which no surface normal exists, so no Nx, Ny, Nz channels
+    (:mod:`dlsr_torch.channels.normals`): a normal needs a valid pixel with a valid neighbour
+    along its row and along its column, which depth valid only on isolated pixels (every other
+    row and column, say) has nowhere. ``rgbd_to_channels`` would refuse it with a ValueError
+    naming no file; this names ``path``. Arguments as :func:`check_depth_values`.
+
+    Raises:
+        DataFormatError: no valid pixel has a valid neighbour along both axes.
+    """
+    valid = mask & torch.isfinite(depth) & (depth > 0)
+    along_row = torch.zeros_like(valid)
+    along_row[:, 1:] |= valid[:, :-1]
+    along_row[:, :-1] |= valid[:, 1:]
+    along_column = torch.zeros_like(valid)
+    along_column[1:] |= valid[:-1]
+    along_column[:-1] |= valid[1:]
+    if not bool((valid & along_row & along_column).any()):
+        what = name or ("depth" if path is None else "depth file")
+        raise DataFormatError(
+            f"{what} is valid on {int(valid.sum())} isolated pixels but on none with a valid neighbour along its row and its "
+            "column, so no surface normal (the Nx, Ny, Nz channels) exists: the depth is too sparse; fill its holes, or "
+            "read a denser depth (e.g. the pcdXXXXd.tiff rather than the point cloud)",
             path,
         )
 
