@@ -430,13 +430,33 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
-#: the flags of evaluate that only --task detection reads (dest: flag); None unless given, so
-#: that --task recognition refuses them, then their defaults (build_parser, cmd_evaluate)
-_EVALUATE_DETECTION_FLAGS = {"detector": "--detector", "top_k": "--top-k", "rescore_top": "--rescore-top",
-                             "size_prior": "--size-prior", "stride": "--stride", "sizes": "--sizes", "angles_deg": "--angles",
-                             "exact_band": "--exact-band", "min_spacing": "--min-spacing", "precision": "--precision",
-                             "learned_sizes": "--learned-sizes", "consensus": "--consensus",
-                             "consensus_temperature": "--consensus-temperature", "per_image": "--per-image"}
+#: the flags of evaluate and cv that only --task detection reads (dests); parsed to None unless
+#: given, so that --task recognition refuses them, given or not the default (_defer_defaults)
+_EVALUATE_DETECTION_DESTS = ("detector", "top_k", "rescore_top", "size_prior", "stride", "sizes", "angles_deg", "exact_band",
+                             "min_spacing", "precision", "learned_sizes", "consensus", "consensus_temperature", "per_image")
+_CV_DETECTION_DESTS = ("detector", "top_k", "rescore_top", "proposals", "mine_top", "max_test_images", "size_prior", "hard_negatives",
+                       "detector_negatives", "detector_positives", "stride", "sizes", "angles_deg", "exact_band", "min_spacing",
+                       "precision", "learned_sizes", "consensus", "consensus_temperature")
+
+
+def _defer_defaults(p: argparse.ArgumentParser, dests: tuple[str, ...]) -> None:
+    """Parse the options ``dests`` of ``p`` to None unless given, keeping their defaults and
+    flags for :func:`_given_flags` (so a flag given with its default value is seen too)."""
+    flags = {a.dest: a.option_strings[0] for a in p._actions if a.dest in dests}
+    missing = set(dests) - set(flags)
+    if missing:
+        raise AssertionError(f"no option of {p.prog} has the dest(s) {sorted(missing)}")
+    p.set_defaults(deferred={d: (flags[d], p.get_default(d)) for d in dests}, **dict.fromkeys(dests))
+
+
+def _given_flags(args: argparse.Namespace) -> list[str]:
+    """The deferred flags (:func:`_defer_defaults`) given on the command line; every one not
+    given then gets its default."""
+    given = [flag for dest, (flag, _) in args.deferred.items() if getattr(args, dest) is not None]
+    for dest, (_, default) in args.deferred.items():
+        if getattr(args, dest) is None:
+            setattr(args, dest, default)
+    return given
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
@@ -444,13 +464,10 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     from dlsr_torch.io import load_model
     from dlsr_torch.pipeline import labelled_crops
 
-    given = [flag for dest, flag in _EVALUATE_DETECTION_FLAGS.items() if getattr(args, dest) is not None]
+    given = _given_flags(args)
     if args.task == "recognition" and given:
         raise _usage_error(f"{', '.join(given)} {'applies' if len(given) == 1 else 'apply'} to --task detection only; "
                            "--task recognition (the default) scores the labelled rectangles")
-    for dest, default in args.detection_defaults.items():  # the flags not given: their defaults
-        if getattr(args, dest) is None:
-            setattr(args, dest, default)
     device = _device(args)
     if args.task == "detection":
         from dlsr_torch.evaluation.detection import evaluate_detection
@@ -768,22 +785,13 @@ def grid_from_arguments(args: argparse.Namespace):
 
 
 #: cv options that only detection reads (dest names; --angles is angles_deg)
-_CV_DETECTION_DESTS = ("detector", "top_k", "rescore_top", "proposals", "mine_top", "max_test_images", "size_prior", "hard_negatives",
-                       "detector_negatives", "detector_positives", "stride", "sizes", "angles_deg", "exact_band", "min_spacing",
-                       "precision", "learned_sizes", "consensus", "consensus_temperature")
-
-
-def _detection_flags_given(args: argparse.Namespace) -> list[str]:
-    """The detection-only flags of ``cv`` set to something other than their default."""
-    defaults = build_parser().parse_args(["cv", "--data", "-", "--config", "-"])
-    flags = {"angles_deg": "--angles"}
-    return [flags.get(d, "--" + d.replace("_", "-")) for d in _CV_DETECTION_DESTS if getattr(args, d) != getattr(defaults, d)]
-
-
 def cmd_cv(args: argparse.Namespace) -> int:
     from dlsr_torch.evaluation.recognition import nested_cross_validation
     from dlsr_torch.pipeline import PipelineConfig
 
+    given = _given_flags(args)
+    if args.task == "recognition" and given:
+        raise _usage_error(f"{', '.join(given)} {'applies' if len(given) == 1 else 'apply'} to --task detection only")
     config = _with_patch_norm(_with_augment(PipelineConfig.from_yaml(args.config), args.augment), args.patch_norm)
     ds = _dataset(args.data, args.depth_source, config)
     checkpoint = args.checkpoint or (str(Path(args.json).with_suffix(".ckpt.json")) if args.json else None)
@@ -807,9 +815,6 @@ def cmd_cv(args: argparse.Namespace) -> int:
                 f.pop("per_image", None)
         _write_json(args.json, result)
         return 0
-    given = _detection_flags_given(args)
-    if given:
-        raise _usage_error(f"{', '.join(given)} apply to --task detection only")
     result = nested_cross_validation(
         ds, config, split=args.split, n_folds=args.folds, n_inner_folds=args.inner_folds, seed=args.seed,
         checkpoint=checkpoint, progress=not args.no_progress, grid=grid_from_arguments(args),
@@ -919,8 +924,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", help="write the result to this JSON file")
     p.add_argument("--no-progress", action="store_true")
     _add_device(p)
-    p.set_defaults(func=cmd_evaluate, detection_defaults={d: p.get_default(d) for d in _EVALUATE_DETECTION_FLAGS},
-                   **dict.fromkeys(_EVALUATE_DETECTION_FLAGS))
+    p.set_defaults(func=cmd_evaluate)
+    _defer_defaults(p, _EVALUATE_DETECTION_DESTS)
 
     p = sub.add_parser("detect", help="detect grasps in one RGB-D image and draw the best ones")
     p.add_argument("--model", required=True, help="model folder written by train")
@@ -976,6 +981,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_detection_args(p)
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_cv)
+    _defer_defaults(p, _CV_DETECTION_DESTS)
 
     p = sub.add_parser("table1", help="Table 1: nested-CV recognition accuracy of every learner x coder")
     _add_depth_source(p)

@@ -300,7 +300,7 @@ def test_outputs_that_would_overwrite_an_input_or_each_other_are_refused(tmp_pat
 
 
 def test_conflicting_flags_are_refused_not_ignored(tmp_path, capsys):
-    """draw from a root and from files at once, and detection flags of evaluate --task
+    """draw from a root and from files at once, and detection flags of evaluate and cv --task
     recognition, are one-line errors naming the flags (before the model or data are read)."""
     from dlsr_torch.data import write_synthetic_dataset
 
@@ -309,6 +309,7 @@ def test_conflicting_flags_are_refused_not_ignored(tmp_path, capsys):
     rgb, cpos, cneg = d / "pcd0100r.png", d / "pcd0100cpos.txt", d / "pcd0100cneg.txt"
     nowhere = tmp_path / "nowhere"
     ev = ["evaluate", "--model", nowhere, "--data", nowhere]
+    cv = ["cv", "--data", nowhere, "--config", nowhere]
     for argv, message in (
         (["draw", "--data", root, "--rgb", rgb, "--out", tmp_path / "x.png"], "--rgb and --data both name what to draw"),
         (["draw", "--data", root, "--pos", cpos, "--neg", cneg, "--out", tmp_path / "x.png"], "--pos, --neg and --data both name"),
@@ -317,6 +318,9 @@ def test_conflicting_flags_are_refused_not_ignored(tmp_path, capsys):
         ([*ev, "--task", "recognition", "--detector", "fast"], "error: --detector applies to --task detection only"),
         ([*ev, "--top-k", 3, "--consensus", 0, "--per-image"], "error: --top-k, --consensus, --per-image apply to --task detection only"),
         ([*ev, "--sizes", "20,40", "--angles", "0,90", "--exact-band", "--size-prior", 1], "--size-prior, --sizes, --angles, --exact-band apply"),
+        # cv alike, a flag given with its default value included (it was compared with the default and let through)
+        ([*cv, "--detector", "fast"], "error: --detector applies to --task detection only"),
+        ([*cv, "--hard-negatives", 0, "--max-test-images", 2], "error: --max-test-images, --hard-negatives apply to --task detection"),
     ):
         rc, _, err = _run(argv, capsys)
         assert rc == 2 and message in err and len(err.strip().splitlines()) == 1, (argv, err)
