@@ -104,19 +104,27 @@ def _check_outputs(args: argparse.Namespace) -> None:
 _INPUT_FILES = {"rgb": "--rgb", "depth": "--depth", "pos": "--pos", "neg": "--neg", "config": "--config"}
 
 
+def _default_checkpoint(json_path: str | Path) -> Path:
+    """cv's resume file when ``--checkpoint`` is not given: ``OUT.ckpt.json`` beside ``--json OUT.json``."""
+    return Path(json_path).with_suffix(".ckpt.json")
+
+
 def _refuse_overwrite(args: argparse.Namespace) -> None:
     """Refuse, before any work, an output file (``--out`` of a file, ``--json``, ``--checkpoint``)
     that is another of them or a file the verb reads, paths compared resolved: an input file flag
-    (``--rgb``, ``--depth``, ``--pos``, ``--neg``, ``--config``), an existing dataset file of the
-    ``--data`` root (``pcdXXXX...`` files, the object mapping) or the model files of ``--model``.
-    New files anywhere, and other files in those folders, may be written (ConfigError otherwise)."""
+    (``--rgb``, ``--depth``, ``--pos``, ``--neg``, ``--config``), a dataset file of the ``--data``
+    root (a ``pcdXXXX...`` name under it, existing or not: a new one would join the dataset; the
+    object mapping) or the model files of ``--model``; for ``cv``, also its default checkpoint
+    beside ``--json``. Other new files, in those folders too, may be written (ConfigError otherwise)."""
     from dlsr_torch.data.cornell import CORNELL_FILE_NAME
     from dlsr_torch.data.mapping import find_mapping_file
     from dlsr_torch.io import CONFIG_FILE, WEIGHTS_FILE
 
     written: dict[Path, str] = {}
-    for flag in ("--out", "--json", "--checkpoint"):
-        path = getattr(args, flag[2:], None)
+    outputs = [(flag, getattr(args, flag[2:], None)) for flag in ("--out", "--json", "--checkpoint")]
+    if args.verb == "cv" and args.json and not args.checkpoint:  # cmd_cv's default checkpoint, beside --json
+        outputs.append((f"the default --checkpoint (beside --json {args.json})", str(_default_checkpoint(args.json))))
+    for flag, path in outputs:
         if not path or (flag == "--out" and _OUT_KINDS.get(args.verb) == "folder"):
             continue
         out = Path(path).resolve()
@@ -125,10 +133,15 @@ def _refuse_overwrite(args: argparse.Namespace) -> None:
         written[out] = flag
         reads = [(Path(getattr(args, dest)).resolve(), f"the {name} input")
                  for dest, name in _INPUT_FILES.items() if getattr(args, dest, None)]
-        if getattr(args, "data", None) and out.is_file():
+        if getattr(args, "data", None):
             root = Path(args.data).resolve()
             mapping = find_mapping_file(root)
-            if (root in out.parents and CORNELL_FILE_NAME.match(out.name)) or (mapping is not None and out == mapping.resolve()):
+            if root in out.parents and CORNELL_FILE_NAME.match(out.name) and not out.exists():
+                raise _usage_error(f"{flag} {path} has a dataset file's name inside the --data root {args.data}: the next "
+                                   "read of the root would take it for part of the dataset; name another file")
+            if root in out.parents and CORNELL_FILE_NAME.match(out.name):
+                reads.append((out, f"a file of the --data root {args.data}"))
+            elif mapping is not None and out == mapping.resolve():
                 reads.append((out, f"a file of the --data root {args.data}"))
         if getattr(args, "model", None):
             model = Path(args.model).resolve()
@@ -794,7 +807,7 @@ def cmd_cv(args: argparse.Namespace) -> int:
         raise _usage_error(f"{', '.join(given)} {'applies' if len(given) == 1 else 'apply'} to --task detection only")
     config = _with_patch_norm(_with_augment(PipelineConfig.from_yaml(args.config), args.augment), args.patch_norm)
     ds = _dataset(args.data, args.depth_source, config)
-    checkpoint = args.checkpoint or (str(Path(args.json).with_suffix(".ckpt.json")) if args.json else None)
+    checkpoint = args.checkpoint or (str(_default_checkpoint(args.json)) if args.json else None)
     if args.task == "detection":
         from dlsr_torch.evaluation.detection import detection_cross_validation
 

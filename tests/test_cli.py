@@ -266,7 +266,8 @@ def test_outputs_that_would_overwrite_an_input_or_each_other_are_refused(tmp_pat
     (model / "model.json").write_text("{}")
     cfg = tmp_path / "c.yaml"
     cfg.write_text("model:\n  learner: nkm\n")
-    inputs = [rgb, depth, cpos, root / "cgd_objects.txt", model / "model.json", cfg]
+    (tmp_path / "cv.ckpt.json").write_text("model:\n  learner: nkm\n")  # a config that cv's default checkpoint would replace
+    inputs = [rgb, depth, cpos, root / "cgd_objects.txt", model / "model.json", cfg, tmp_path / "cv.ckpt.json"]
     before = {p: p.read_bytes() for p in inputs}
     src = ["--model", model, "--rgb", rgb, "--depth", depth]
     for argv, message in (
@@ -283,11 +284,16 @@ def test_outputs_that_would_overwrite_an_input_or_each_other_are_refused(tmp_pat
         (["draw", "--rgb", rgb, "--out", rgb], "is the --rgb input"),
         (["data-info", "--data", root, "--json", cpos], "is a file of the --data root"),
         (["export", "--model", model, "--format", "conv", "--out", model / "model.json"], "is a file of the --model folder"),
+        # cv's default checkpoint (OUT.ckpt.json beside --json) is an output too
+        (["cv", "--data", root, "--config", tmp_path / "cv.ckpt.json", "--json", tmp_path / "cv.json"],
+         f"the default --checkpoint (beside --json {tmp_path / 'cv.json'}) {tmp_path / 'cv.ckpt.json'} is the --config input"),
+        # a new file with a dataset file's name inside the root would join the dataset
+        (["draw", "--data", root, "--out", d / "pcd0199r.png"], "has a dataset file's name inside the --data root"),
     ):
         rc, _, err = _run(argv, capsys)
         assert rc == 2 and message in err and len(err.strip().splitlines()) == 1, (argv, err)
     assert all(p.read_bytes() == b for p, b in before.items())
-    assert not (tmp_path / "o.png").exists()
+    assert not (tmp_path / "o.png").exists() and not (d / "pcd0199r.png").exists()
     # paths compared resolved: the same file named another way
     rc, _, err = _run(["detect", *src, "--out", d / ".." / "01" / "pcd0100r.png"], capsys)
     assert rc == 2 and "is the --rgb input" in err
