@@ -276,8 +276,8 @@ class CornellDataset(Dataset):
             tiff, pcd = paths["tiff"].is_file(), paths["pcd"].is_file()
             n_tiff += tiff
             n_pcd += pcd
-            usable = {"tiff": tiff, "pcd": pcd, "auto": tiff or pcd}[self.depth_source]
-            if not usable:
+            read = self.depth_path(i)
+            if read is None or not read.is_file():
                 without.append(image_id)
         return {"depth_source": self.depth_source, "n_tiff": n_tiff, "n_pcd": n_pcd, "without_depth": without}
 
@@ -321,6 +321,15 @@ class CornellDataset(Dataset):
             "negatives": folder / f"pcd{image_id}cneg.txt",
         }
 
+    def depth_path(self, i: int) -> Path | None:
+        """The depth file ``self[i]`` reads, by ``depth_source``: the ``d.tiff`` or the point
+        cloud ``.txt`` (which may not exist; reading then raises), and with ``auto`` the tiff
+        where it exists, else the cloud, else None (neither exists)."""
+        paths = self.paths(i)
+        if self.depth_source != "auto":
+            return paths["tiff" if self.depth_source == "tiff" else "pcd"]
+        return next((paths[k] for k in ("tiff", "pcd") if paths[k].is_file()), None)
+
     def _check_index(self, i: int) -> int:
         n = len(self._ids)
         if not -n <= i < n:
@@ -332,18 +341,16 @@ class CornellDataset(Dataset):
         i = self._check_index(i)
         paths = self.paths(i)
         rgb = read_rgb(paths["rgb"])
-        use_tiff = self.depth_source == "tiff" or (self.depth_source == "auto" and paths["tiff"].is_file())
-        if self.depth_source == "auto" and not use_tiff and not paths["pcd"].is_file():
+        depth_path = self.depth_path(i)
+        if depth_path is None:
             raise DataFormatError(
                 f"no depth for image {self._ids[i]}: neither {paths['tiff']} nor {paths['pcd']} exists",
                 paths["rgb"].parent,
             )
         height, width = rgb.shape[1:]
-        if use_tiff:
-            depth_path = paths["tiff"]
+        if depth_path == paths["tiff"]:
             depth, mask = read_depth_tiff(depth_path)
         else:
-            depth_path = paths["pcd"]
             depth, mask = read_pcd(depth_path, height=height, width=width)
         if tuple(depth.shape) != (height, width):
             raise DataFormatError(

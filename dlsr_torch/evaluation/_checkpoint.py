@@ -23,27 +23,19 @@ def _depth_files_read(dataset) -> dict[str, Any] | None:
     """Which depth file each image of a Cornell-layout dataset is read from: ``n_tiff`` and
     ``n_pcd`` (images read from a ``pcdXXXXd.tiff`` / a point cloud ``pcdXXXX.txt``), ``n_none``
     (neither exists) and a SHA-1 of the files' paths under the root, image by image. None for a
-    dataset without :meth:`~dlsr_torch.data.CornellDataset.paths` and a ``depth_source``."""
+    dataset without :meth:`~dlsr_torch.data.CornellDataset.depth_path` and a ``depth_source``."""
     import hashlib
 
-    source = getattr(dataset, "depth_source", None)
-    if not isinstance(source, str) or not hasattr(dataset, "paths"):
+    if not isinstance(getattr(dataset, "depth_source", None), str) or not hasattr(dataset, "depth_path"):
         return None
     root = Path(dataset.root)
     h = hashlib.sha1()
     counts = {"n_tiff": 0, "n_pcd": 0, "n_none": 0}
     for i in range(len(dataset)):
-        paths = dataset.paths(i)
-        # the rule of CornellDataset.__getitem__: "auto" reads the tiff when it exists, else the cloud
-        if source == "tiff" or (source == "auto" and paths["tiff"].is_file()):
-            kind = "tiff"
-        elif paths["pcd"].is_file() or source == "pcd":
-            kind = "pcd"
-        else:
-            kind = "none"
+        path = dataset.depth_path(i)  # the file dataset[i] reads
+        kind = "none" if path is None else "tiff" if path == dataset.paths(i)["tiff"] else "pcd"
         counts[f"n_{kind}"] += 1
-        name = "-" if kind == "none" else paths[kind].relative_to(root).as_posix()
-        h.update(f"{name}\n".encode())
+        h.update(f"{'-' if path is None else path.relative_to(root).as_posix()}\n".encode())
     return {**counts, "sha1": h.hexdigest()}
 
 
