@@ -300,9 +300,9 @@ _MIN_COMPILED_ROWS = _compile.MIN_ROWS
 
 #: per compiled kernel, its positional arguments whose first dimension is the row count (the
 #: symbol of the kernel: :func:`dlsr_torch._compile.compiled`; the coder's from 7 on are its
-#: norm parts); their other sizes, and every size of the other arguments (the model's weights),
-#: are constants
-_ROW_ARGS = {"fn": (0, 7, 8, 9, 10, 11, 12), "omp": (0,), "rows": (0, 1, 2), "rows_kept": (0, 1, 2, 8), "std_rows": (0,)}
+#: norm parts, one per norm block after the first); their other sizes, and every size of the
+#: other arguments (the model's weights), are constants
+_ROW_ARGS = {"fn": (0, *range(7, 7 + NORM_BLOCKS - 1)), "omp": (0,), "rows": (0, 1, 2), "rows_kept": (0, 1, 2, 8), "std_rows": (0,)}
 
 
 def _compiled(key: str, fn):
