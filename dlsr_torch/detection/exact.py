@@ -311,9 +311,9 @@ def exact_scores(model: Any, channels: torch.Tensor, mask: torch.Tensor, rects: 
     """
     from dlsr_torch.crops import crop_rectangles
 
-    rects = scorable_candidates(rects)  # refused if some cannot be cropped; theta wrapped
-    if shares_crops(model, share):
+    if shares_crops(model, share):  # which checks and wraps rects itself
         return shared_crop_scores(model, channels, mask, rects, chunk_size=chunk_size, chunks=chunks)
+    rects = scorable_candidates(rects)  # refused if some cannot be cropped; theta wrapped
     size, p = model.config.crop_size, model.config.patch_size
     scores = [torch.zeros(0, dtype=torch.float64, device=rects.device)]
     for s in (chunks or _starts)(rects.shape[0], chunk_size):
