@@ -46,3 +46,25 @@ def synthetic_root(tmp_path_factory) -> Path:
     from dlsr_torch.data import write_synthetic_dataset
 
     return write_synthetic_dataset(tmp_path_factory.mktemp("synthetic") / "cornell", n_images=10, seed=3, depth_format="tiff")
+
+
+def pytest_collection_finish(session) -> None:
+    """Queue the notebook runs the selected tests need (:mod:`tests._notebook_runs`), so they
+    execute in the background while the rest of the suite runs."""
+    if session.config.option.collectonly:
+        return
+    wanted = []
+    for item in session.items:
+        runs_of = getattr(getattr(item, "module", None), "notebook_runs_of", None)
+        if runs_of is not None:
+            wanted += runs_of(item)
+    if wanted:
+        from tests import _notebook_runs
+
+        _notebook_runs.start(wanted)
+
+
+def pytest_sessionfinish(session, exitstatus) -> None:  # noqa: ARG001
+    from tests import _notebook_runs
+
+    _notebook_runs.stop()

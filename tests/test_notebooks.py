@@ -7,6 +7,10 @@ there and print a note and skip when it is not (or fall back to synthetic scenes
 without it are exercised for every notebook with a Cornell branch, whether or not the data is
 here. Besides running, the outputs must hold the measured numbers they print (no NaN, each
 accuracy a percentage), not only the paper's constants.
+
+The runs execute in the background from the end of collection on, one at a time, on the core
+the rest of the suite leaves idle (:mod:`tests._notebook_runs`); :func:`notebook_runs_of` tells
+``tests/conftest.py`` which run each selected test needs.
 """
 
 from __future__ import annotations
@@ -15,16 +19,15 @@ import re
 
 import pytest
 
-from tests.conftest import PROJECT_ROOT
+from tests import _notebook_runs as runs
+from tests._notebook_runs import NO_CORNELL, NOTEBOOK_DIR
 
 nbformat = pytest.importorskip("nbformat")
 nbclient = pytest.importorskip("nbclient")
 pytest.importorskip("ipykernel")
 pytest.importorskip("matplotlib")
 
-NOTEBOOK_DIR = PROJECT_ROOT / "notebooks"
 NOTEBOOKS = sorted(NOTEBOOK_DIR.glob("[0-9][0-9]_*.ipynb"))
-CELL_TIMEOUT_S = 300  # a hung cell fails instead of stalling CI
 #: pictures each notebook shows at least (02 shows tables only)
 MIN_PICTURES = {"01_quickstart": 4, "03_detections": 1, "04_fig5": 1, "05_fig6_atoms": 2}
 #: accuracies each notebook prints, as regular expressions with one number (a percentage)
@@ -43,19 +46,18 @@ EXPECTED = {
 }
 
 
-def _execute(path, monkeypatch, tmp_path, **env):
-    """Run the notebook at ``path`` on the small setting; returns the executed notebook."""
-    monkeypatch.setenv("DLSR_NOTEBOOK_SMALL", "1")
-    monkeypatch.setenv("DLSR_NOTEBOOK_OUT", str(tmp_path))
-    monkeypatch.setenv("OMP_NUM_THREADS", "1")  # the kernel shares 2 cores with pytest's own process
-    monkeypatch.setenv("MPLBACKEND", "module://matplotlib_inline.backend_inline")
-    for k, v in env.items():
-        monkeypatch.setenv(k, v)
-    nb = nbformat.read(path, as_version=4)
-    client = nbclient.NotebookClient(nb, timeout=CELL_TIMEOUT_S, kernel_name="python3",
-                                     resources={"metadata": {"path": str(NOTEBOOK_DIR)}})
-    client.execute()
-    return nb
+def notebook_runs_of(item) -> list[tuple[str, str]]:
+    """The notebook runs ``(kind, stem)`` (:mod:`tests._notebook_runs`) that test ``item`` of
+    this module reads: queued by ``tests/conftest.py`` when collection ends."""
+    name = item.originalname if hasattr(item, "originalname") else item.name
+    params = getattr(getattr(item, "callspec", None), "params", {})
+    if name == "test_notebook_runs_on_the_small_setting":
+        return [("small", params["path"].stem)]
+    if name == "test_notebook_falls_back_to_synthetic_scenes_without_cornell":
+        return [("no_cornell", params["stem"])]
+    if name == "test_quickstart_skips_cornell_cleanly_without_it":
+        return [("no_cornell", "01_quickstart")]
+    return []
 
 
 def _text(nb) -> str:
@@ -89,8 +91,8 @@ def test_notebook_is_committed_without_outputs_and_explains_itself(path):
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
-def test_notebook_runs_on_the_small_setting(path, monkeypatch, tmp_path):
-    nb = _execute(path, monkeypatch, tmp_path)
+def test_notebook_runs_on_the_small_setting(path):
+    nb = runs.result("small", path.stem)
     text = _text(nb)
     assert "setting: small (CI)" in text
     assert _n_images(nb) >= MIN_PICTURES.get(path.stem, 0), f"{path.name} shows fewer pictures than it should"
@@ -114,18 +116,18 @@ def _check_measured(stem: str, text: str) -> None:
 
 
 @pytest.mark.parametrize("stem", sorted(FALLBACK))
-def test_notebook_falls_back_to_synthetic_scenes_without_cornell(stem, monkeypatch, tmp_path):
-    nb = _execute(NOTEBOOK_DIR / f"{stem}.ipynb", monkeypatch, tmp_path, DLSR_CORNELL=str(tmp_path / "no_cornell_here"))
+def test_notebook_falls_back_to_synthetic_scenes_without_cornell(stem):
+    nb = runs.result("no_cornell", stem)
     text = _text(nb)
-    assert FALLBACK[stem] in text and "no_cornell_here" in text, text[:2000]
+    assert FALLBACK[stem] in text and NO_CORNELL in text, text[:2000]
     if stem == "06_stacking_export":
         assert re.search(r"over the [1-9]\d* fully valid patch positions", text)
     assert _n_images(nb) >= MIN_PICTURES.get(stem, 0)
     _check_measured(stem, text)
 
 
-def test_quickstart_skips_cornell_cleanly_without_it(monkeypatch, tmp_path):
-    nb = _execute(NOTEBOOK_DIR / "01_quickstart.ipynb", monkeypatch, tmp_path, DLSR_CORNELL=str(tmp_path / "no_cornell_here"))
+def test_quickstart_skips_cornell_cleanly_without_it():
+    nb = runs.result("no_cornell", "01_quickstart")
     text = _text(nb)
-    assert "Cornell absent" in text and "note: the Cornell part needs the real Cornell data" in text and "no_cornell_here" in text
+    assert "Cornell absent" in text and "note: the Cornell part needs the real Cornell data" in text and NO_CORNELL in text
     assert "Cornell: trained on" not in text
