@@ -350,17 +350,28 @@ def _dataset(data: str, depth_source: str = "auto", config=None):
     return ds
 
 
-def train_recognizer(data: str, config, *, progress: bool = True, depth_source: str = "auto", device: str = "cpu"):
-    """Train a GraspRecognizer on every labelled rectangle of the root ``data``; returns
-    (model, info dict). For a coder without a matmul path (LARS, masked LARS, masked OMP),
-    ``info["proposals"]`` holds its proposal model (:mod:`dlsr_torch.detection.cascade`), fitted
-    here because the training crops are; :func:`cmd_train` saves it and puts its folder there.
-    The crops are cut on the CPU and the model learns on ``device``, where it is returned."""
+def train_recognizer(data: str, config, *, progress: bool = True, depth_source: str = "auto", device: str = "cpu",
+                     hard_negatives: int = 0, mine_top: int = 0):
+    """Train a GraspRecognizer on every labelled rectangle of the root ``data`` (and the
+    config's random non-grasps); returns (model, info dict). For a coder without a matmul path
+    (LARS, masked LARS, masked OMP), ``info["proposals"]`` holds its proposal model
+    (:mod:`dlsr_torch.detection.cascade`), fitted here because the training crops are;
+    :func:`cmd_train` saves it and puts its folder there. The crops are cut on the CPU and the
+    model learns on ``device``, where it is returned.
+
+    ``hard_negatives``: then mine that many non-grasps per image among random candidates
+    (:func:`dlsr_torch.detection.mining.fit_with_hard_negatives`, the random source) and refit
+    the SVM, as ``cv --task detection --hard-negatives`` trains each fold (Table 2's models);
+    ``mine_top`` (a proposal model's coder only): the proposal model ranks each image's random
+    candidates and the model scores its best ``mine_top``. CPU only."""
     from dlsr_torch.crops import n_copies
-    from dlsr_torch.errors import DataFormatError, resolve_device
+    from dlsr_torch.errors import ConfigError, DataFormatError, resolve_device
     from dlsr_torch.pipeline import GraspRecognizer, labelled_crops
 
     dev = resolve_device(device)
+    if hard_negatives and dev.type != "cpu":
+        raise ConfigError(f"hard negative mining reads and scores the images on the CPU; train with --hard-negatives on the CPU, "
+                          f"not {dev}")
     t0 = time.perf_counter()
     ds = _dataset(data, depth_source, config)
     counts = ds.summary()
@@ -369,13 +380,18 @@ def train_recognizer(data: str, config, *, progress: bool = True, depth_source: 
     if counts["n_negative"] == 0 and not config.random_negatives and not config.rotated_negatives:
         raise DataFormatError("no non-grasp rectangle (pcdXXXXcneg.txt) to learn from, and the config makes none "
                               "(random_negatives: 0, rotated_negatives: 0)", ds.root)
+    from dlsr_torch.detection.cascade import PROPOSAL_CODERS, fit_proposal_model
+
+    model = GraspRecognizer(config).to(dev)
+    if mine_top and model.features.coder.name not in PROPOSAL_CODERS:
+        raise ConfigError(f"--mine-top ranks the random candidates by the proposal model of a {', '.join(sorted(PROPOSAL_CODERS))} "
+                          f"coder; the {model.features.coder.name} coder has none (its model scores every candidate)")
     samples = (ds[i] for i in range(len(ds)))
     crops, mask, labels, _ = labelled_crops(samples, size=config.crop_size, progress=_progress(progress, len(ds), "crops"),
                                             random_negatives=config.random_negatives, seed=config.seed,
                                             rotated_negatives=config.rotated_negatives, augment=config.augment)
     crops, mask, labels = crops.to(dev), mask.to(dev), labels.to(dev)
     t_crops = time.perf_counter()
-    model = GraspRecognizer(config).to(dev)
     from dlsr_torch import _compile
 
     # training on 8 images or more compiles the batched coders (LARS, OMP) and learners that use
@@ -386,6 +402,25 @@ def train_recognizer(data: str, config, *, progress: bool = True, depth_source: 
         feats = model.features(crops, mask)
     model.fit_head(feats, labels)
     t_end = time.perf_counter()
+    proposals = None
+    if model.features.coder.name in PROPOSAL_CODERS:
+        # the fast detector's first stage for a coder without a matmul path (detection.cascade),
+        # on the crops before mining, as the detection CV fits it
+        proposals = fit_proposal_model(model, crops, mask, labels)
+    t_proposals = time.perf_counter()
+    mined = None
+    if hard_negatives:
+        from dlsr_torch.detection.mining import fit_with_hard_negatives
+
+        cascade = {"proposals": proposals, "rescore_top": max(mine_top, hard_negatives)} if mine_top else {}
+        with _compile.compiling(_compile.default_compile(dev, len(ds))):
+            # the dataset is read again, an image at a time; the SVM is refitted on the training
+            # crops' features and the mined ones'
+            mined = fit_with_hard_negatives(model, crops, mask, labels, ds, rounds=1, per_image=hard_negatives, seed=config.seed,
+                                            source="random", features=(feats, labels), **cascade)
+        mined.pop("features")
+    t_mined = time.perf_counter()
+    # on the training crops (labelled, and random ones), by the final SVM
     train_acc = float(((model.svm.decision_function(feats.double()) > 0) == labels).double().mean().cpu())
     from dlsr_torch.detection.prior import SizePrior
 
@@ -402,15 +437,19 @@ def train_recognizer(data: str, config, *, progress: bool = True, depth_source: 
         # image), each file's count also warned when the dataset was read
         "n_dropped_rectangles": counts["n_dropped"],
         "train_accuracy": train_acc,
-        "seconds": {"crops": t_crops - t0, "dictionary": t_dict - t_crops, "features_and_svm": t_end - t_dict, "total": t_end - t0},
+        "seconds": {"crops": t_crops - t0, "dictionary": t_dict - t_crops, "features_and_svm": t_end - t_dict},
         "size_prior": prior,
     }
-    from dlsr_torch.detection.cascade import PROPOSAL_CODERS, fit_proposal_model
-
-    if model.features.coder.name in PROPOSAL_CODERS:
-        # the fast detector's first stage for a coder without a matmul path (detection.cascade)
-        info["proposals"] = fit_proposal_model(model, crops, mask, labels)
-        info["seconds"]["proposals"] = time.perf_counter() - t_end
+    if proposals is not None:
+        info["proposals"] = proposals
+        info["seconds"]["proposals"] = t_proposals - t_end
+    if mined is not None:
+        # mined non-grasps (rectangles; their symmetry copies are training crops too) and how many
+        # of them the first SVM took for grasps
+        info["hard_negatives"] = {"per_image": hard_negatives, "mine_top": mine_top, "mined": sum(mined["mined"]),
+                                  "false_positives": sum(mined["false_positives"]), "n_training_crops": mined["n_train"]}
+        info["seconds"]["hard_negatives"] = t_mined - t_proposals
+    info["seconds"]["total"] = t_mined - t0
     return model, info
 
 
@@ -422,9 +461,11 @@ def cmd_train(args: argparse.Namespace) -> int:
     config = PipelineConfig.from_yaml(args.config)
     if args.n_components is not None:
         config = config.replace(n_components=args.n_components)
-    config = _with_patch_norm(_with_augment(config, args.augment), args.patch_norm)
+    config = _with_random_negatives(_with_patch_norm(_with_augment(config, args.augment), args.patch_norm), args.random_negatives)
+    if args.mine_top and not args.hard_negatives:
+        raise _usage_error("--mine-top picks the candidates --hard-negatives mines from; give --hard-negatives too")
     model, info = train_recognizer(args.data, config, progress=not args.no_progress, depth_source=args.depth_source,
-                                   device=device)
+                                   device=device, hard_negatives=args.hard_negatives, mine_top=args.mine_top)
     info["config_file"] = str(args.config)
     info["device"] = str(device)
     prior = info.pop("size_prior")
@@ -761,6 +802,16 @@ def _with_patch_norm(config, patch_norm: str | None):
     return config if patch_norm is None else config.replace(patch_norm=patch_norm)
 
 
+def _with_random_negatives(config, random_negatives: int | None):
+    """``config`` with ``--random-negatives N`` replacing its ``random_negatives``."""
+    return config if random_negatives is None else config.replace(random_negatives=random_negatives)
+
+
+_RANDOM_NEGATIVES_HELP = ("per training image, this many random rectangles (the grid's sizes and angles, centres within 40 px of "
+                          "a grasp) that fail the rectangle metric against every grasp, as extra non-grasps, replacing the "
+                          "config's random_negatives (Table 2's models: 20)")
+
+
 #: dlsr_torch.patches.PATCH_NORMS, spelled out so the parser builds without importing torch (a test keeps them equal)
 _PATCH_NORMS = ("none", "center", "standardize")
 
@@ -806,6 +857,7 @@ def cmd_cv(args: argparse.Namespace) -> int:
     if args.task == "recognition" and given:
         raise _usage_error(f"{', '.join(given)} {'applies' if len(given) == 1 else 'apply'} to --task detection only")
     config = _with_patch_norm(_with_augment(PipelineConfig.from_yaml(args.config), args.augment), args.patch_norm)
+    config = _with_random_negatives(config, args.random_negatives)
     ds = _dataset(args.data, args.depth_source, config)
     checkpoint = args.checkpoint or (str(_default_checkpoint(args.json)) if args.json else None)
     if args.task == "detection":
@@ -916,6 +968,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--n-components", type=int, help="override the dictionary size d")
     p.add_argument("--augment", help=_AUGMENT_HELP)
     p.add_argument("--patch-norm", choices=_PATCH_NORMS, help=_PATCH_NORM_HELP)
+    p.add_argument("--random-negatives", type=_count, default=None, help=_RANDOM_NEGATIVES_HELP)
+    p.add_argument("--hard-negatives", type=_count, default=0,
+                   help="then mine N non-grasps per image, the model's highest-scoring of 300 random ones near its grasps, and "
+                        "refit the SVM, as cv --task detection --hard-negatives trains each fold (Table 2's models: 20); 0: none")
+    p.add_argument("--mine-top", type=_count, default=0,
+                   help="with --hard-negatives, for LARS, masked LARS and masked OMP configs: the proposal model ranks each "
+                        "image's random candidates and the model scores its best N (0: the model scores them all)")
     p.add_argument("--json", help="write the training summary to this JSON file")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     _add_device(p)
@@ -968,6 +1027,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--inner-folds", type=int, default=5, help="inner folds for hyper-parameter choice")
     p.add_argument("--augment", help=_AUGMENT_HELP)
     p.add_argument("--patch-norm", choices=_PATCH_NORMS, help=_PATCH_NORM_HELP)
+    p.add_argument("--random-negatives", type=_count, default=None, help=_RANDOM_NEGATIVES_HELP)
     add_grid_arguments(p, "with --task recognition: ")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", help="write the result to this JSON file")

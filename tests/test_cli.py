@@ -7,6 +7,9 @@ import pytest
 import torch
 
 from dlsr_torch.cli import main
+from dlsr_torch.data import CornellDataset
+from dlsr_torch.pipeline import PipelineConfig
+from tests.conftest import PROJECT_ROOT
 
 
 def _run(argv, capsys):
@@ -212,6 +215,107 @@ def test_train_honours_the_configs_negatives(synthetic_root):
     _, info = train_recognizer(synthetic_root, copied, progress=False)
     assert info["n_rectangles"] == n_labelled and info["n_training_crops"] == 4 * n_labelled
     assert info["n_positive"] == sum(ds[i].positives.shape[0] for i in range(len(ds)))
+
+
+def test_train_mines_hard_negatives_as_the_detection_cv_trains_a_fold(synthetic_root, tmp_path, capsys):
+    """train --random-negatives R --hard-negatives N is the detection CV's training of a fold
+    (fit_detection_model, Table 2's models) on every image of the root: the same model, to the bit;
+    the mining refits the SVM, and is recorded."""
+    from dlsr_torch.evaluation.detection import fit_detection_model
+    from dlsr_torch.evaluation.recognition import crops_of_dataset
+    from dlsr_torch.io import load_model
+
+    cfg_file = PROJECT_ROOT / "configs" / "recognition" / "tiny.yaml"
+    rc, out, _ = _run(["train", "--data", synthetic_root, "--config", cfg_file, "--out", tmp_path / "m", "--random-negatives", 5,
+                       "--hard-negatives", 3, "--no-progress"], capsys)
+    assert rc == 0
+    info = json.loads(out)
+    ds = CornellDataset(synthetic_root)
+    with_grasps = sum(ds[i].positives.shape[0] > 0 for i in range(len(ds)))
+    assert info["hard_negatives"]["per_image"] == 3 and 0 < info["hard_negatives"]["mined"] <= 3 * with_grasps
+    assert info["hard_negatives"]["n_training_crops"] == info["n_training_crops"] + info["hard_negatives"]["mined"]
+    assert info["seconds"]["total"] >= info["seconds"]["hard_negatives"] > 0
+    model = load_model(tmp_path / "m")
+
+    config = PipelineConfig.from_yaml(cfg_file).replace(random_negatives=5)
+    every = list(range(len(ds)))
+    data = crops_of_dataset(ds, size=config.crop_size, random_negatives=5, seed=config.seed)
+    fold, _, mined = fit_detection_model(ds, config, data.subset(torch.tensor(every)), every, seed=config.seed, hard_negatives=3)
+    assert mined["random"]["mined"] == [info["hard_negatives"]["mined"]]
+    for (name, a), (_, b) in zip(model.state_dict().items(), fold.state_dict().items()):
+        assert torch.equal(a, b), name
+    # without the mining: the same dictionary, another SVM
+    rc, _, _ = _run(["train", "--data", synthetic_root, "--config", cfg_file, "--out", tmp_path / "plain", "--random-negatives", 5,
+                     "--no-progress"], capsys)
+    plain = load_model(tmp_path / "plain")
+    assert rc == 0 and torch.equal(plain.features.dictionary, model.features.dictionary)
+    assert not torch.equal(plain.svm.coef_, model.svm.coef_)
+
+
+def test_train_mines_a_lars_model_through_its_proposals_as_the_detection_cv(synthetic_root, tmp_path, capsys):
+    """--mine-top R: the proposal model (fitted before the mining, stored beside the model)
+    ranks each image's random candidates and the LARS model scores its best R, as the detection
+    CV mines a cascade's fold (fit_detection_model with proposals and mine_top)."""
+    from dlsr_torch.evaluation.detection import fit_detection_model
+    from dlsr_torch.evaluation.recognition import crops_of_dataset
+    from dlsr_torch.io import load_model
+
+    text = (PROJECT_ROOT / "configs" / "recognition" / "tiny.yaml").read_text().replace("coder: n", "coder: lars")
+    cfg_file = tmp_path / "tiny_lars.yaml"
+    cfg_file.write_text(text)
+    rc, out, _ = _run(["train", "--data", synthetic_root, "--config", cfg_file, "--out", tmp_path / "m", "--random-negatives", 5,
+                       "--hard-negatives", 2, "--mine-top", 4, "--no-progress"], capsys)
+    assert rc == 0
+    info = json.loads(out)
+    assert info["hard_negatives"]["mine_top"] == 4 and info["hard_negatives"]["mined"] > 0 and "proposals" in info
+    model = load_model(tmp_path / "m")
+    config = PipelineConfig.from_yaml(cfg_file).replace(random_negatives=5)
+    assert config.coder == "lars"
+    ds = CornellDataset(synthetic_root)
+    every = list(range(len(ds)))
+    data = crops_of_dataset(ds, size=config.crop_size, random_negatives=5, seed=config.seed)
+    fold, kwargs, mined = fit_detection_model(ds, config, data.subset(torch.tensor(every)), every, seed=config.seed, hard_negatives=2,
+                                              proposals=300, mine_top=4)
+    assert mined["random"]["mined"] == [info["hard_negatives"]["mined"]]
+    for (name, a), (_, b) in zip(model.state_dict().items(), fold.state_dict().items()):
+        assert torch.equal(a, b), name
+    stored = load_model(tmp_path / "m" / "proposals")
+    for (name, a), (_, b) in zip(stored.state_dict().items(), kwargs["proposals"].state_dict().items()):
+        assert torch.equal(a, b), name
+
+
+def test_cv_random_negatives_replace_the_configs(synthetic_root, tmp_path, capsys, monkeypatch):
+    """cv --random-negatives N trains both tasks' folds with N random non-grasps per image instead
+    of the config's (the cross-validations themselves are stood in for: only the config matters)."""
+    import dlsr_torch.evaluation.detection as detection
+    import dlsr_torch.evaluation.recognition as recognition
+
+    seen = []
+
+    def fake(dataset, config, **kwargs):
+        seen.append(config.random_negatives)
+        return {"folds": []}
+
+    monkeypatch.setattr(detection, "detection_cross_validation", fake)
+    monkeypatch.setattr(recognition, "nested_cross_validation", fake)
+    cfg = PROJECT_ROOT / "configs" / "recognition" / "tiny.yaml"
+    for task in ("detection", "recognition"):
+        base = ["cv", "--task", task, "--data", synthetic_root, "--config", cfg, "--no-progress"]
+        assert _run(base, capsys)[0] == 0 and _run(base + ["--random-negatives", 7], capsys)[0] == 0
+    assert seen == [0, 7, 0, 7]
+
+
+def test_train_mining_flags_are_checked(synthetic_root, tmp_path, capsys):
+    cfg = PROJECT_ROOT / "configs" / "recognition" / "tiny.yaml"
+    base = ["train", "--data", synthetic_root, "--config", cfg, "--out", tmp_path / "m", "--no-progress"]
+    rc, _, err = _run(base + ["--mine-top", 50], capsys)
+    assert rc == 2 and "--mine-top picks the candidates --hard-negatives mines from" in err
+    rc, _, err = _run(base + ["--hard-negatives", 2, "--mine-top", 50], capsys)  # tiny.yaml codes with KMT: no proposal model
+    assert rc == 2 and "--mine-top ranks the random candidates by the proposal model" in err and "the kmt coder has none" in err
+    assert not (tmp_path / "m").exists()  # refused before any work
+    with pytest.raises(SystemExit):
+        _run(base + ["--hard-negatives", -1], capsys)
+    assert "must be an integer >= 0" in capsys.readouterr().err
 
 
 def test_errors_are_reported(tmp_path, capsys):
