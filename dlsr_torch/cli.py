@@ -4,7 +4,8 @@ Verbs:
     data-info  count images, rectangles, dropped rectangles and objects of a Cornell-layout root
     synth      write a synthetic RGB-D grasp dataset in the Cornell layout
     draw       render an image with its grasp rectangles to PNG
-    train      learn a recognition model (dictionary + SVM) on every labelled rectangle of a root
+    train      learn a model (dictionary + SVM) on every labelled rectangle of a root, with 20 random and
+               20 mined non-grasps per image by default (DETECTION_TRAINING, Table 2's models)
     evaluate   score a trained model on a root: recognition accuracy, or with --task detection
                top-1 detection accuracy under the rectangle metric
     table1     Table 1: nested-CV recognition accuracy of every learner x coder
@@ -461,11 +462,19 @@ def cmd_train(args: argparse.Namespace) -> int:
     config = PipelineConfig.from_yaml(args.config)
     if args.n_components is not None:
         config = config.replace(n_components=args.n_components)
-    config = _with_random_negatives(_with_patch_norm(_with_augment(config, args.augment), args.patch_norm), args.random_negatives)
+    config = _with_patch_norm(_with_augment(config, args.augment), args.patch_norm)
+    config = _with_random_negatives(config, args.random_negatives, detection=True)
     if args.mine_top and not args.hard_negatives:
-        raise _usage_error("--mine-top picks the candidates --hard-negatives mines from; give --hard-negatives too")
+        raise _usage_error("--mine-top picks the candidates --hard-negatives mines from; --hard-negatives is 0")
+    mine_top = args.mine_top
+    if mine_top is None:  # a cascade's mining scores the proposals' best (PROPOSAL_CODERS), the others score all
+        from dlsr_torch.detection.cascade import PROPOSAL_CODERS
+        from dlsr_torch.pipeline import GraspRecognizer
+
+        cascade = GraspRecognizer(config).features.coder.name in PROPOSAL_CODERS
+        mine_top = DETECTION_TRAINING["mine_top"] if cascade and args.hard_negatives else 0
     model, info = train_recognizer(args.data, config, progress=not args.no_progress, depth_source=args.depth_source,
-                                   device=device, hard_negatives=args.hard_negatives, mine_top=args.mine_top)
+                                   device=device, hard_negatives=args.hard_negatives, mine_top=mine_top)
     info["config_file"] = str(args.config)
     info["device"] = str(device)
     prior = info.pop("size_prior")
@@ -802,14 +811,28 @@ def _with_patch_norm(config, patch_norm: str | None):
     return config if patch_norm is None else config.replace(patch_norm=patch_norm)
 
 
-def _with_random_negatives(config, random_negatives: int | None):
-    """``config`` with ``--random-negatives N`` replacing its ``random_negatives``."""
-    return config if random_negatives is None else config.replace(random_negatives=random_negatives)
+#: how the detection verbs' models are trained unless told otherwise (``train``, ``cv --task
+#: detection``): Table 2's protocol (BENCHMARKS.md), 20 random and 20 mined non-grasps per
+#: training image; a LARS, masked-LARS or masked-OMP model's mining scores the proposal model's
+#: best 60 of each image's random candidates (Table 2's NKM-LARS row). On the 80 Cornell images,
+#: image-wise NKM-N, cv --task detection gave 85.00 % with them and 68.75 % without (2026-12-25).
+DETECTION_TRAINING = {"random_negatives": 20, "hard_negatives": 20, "mine_top": 60}
+
+
+def _with_random_negatives(config, random_negatives: int | None, detection: bool = False):
+    """``config`` with ``--random-negatives N`` replacing its ``random_negatives``; not given, a
+    detection model gets :data:`DETECTION_TRAINING`'s where the config has none."""
+    if random_negatives is None:
+        if not detection or config.random_negatives:
+            return config
+        random_negatives = DETECTION_TRAINING["random_negatives"]
+    return config.replace(random_negatives=random_negatives)
 
 
 _RANDOM_NEGATIVES_HELP = ("per training image, this many random rectangles (the grid's sizes and angles, centres within 40 px of "
                           "a grasp) that fail the rectangle metric against every grasp, as extra non-grasps, replacing the "
-                          "config's random_negatives (Table 2's models: 20)")
+                          "config's random_negatives (default: the config's, or 20 where it has none, for a detection model: "
+                          "train and cv --task detection; 0: none)")
 
 
 #: dlsr_torch.patches.PATCH_NORMS, spelled out so the parser builds without importing torch (a test keeps them equal)
@@ -857,7 +880,7 @@ def cmd_cv(args: argparse.Namespace) -> int:
     if args.task == "recognition" and given:
         raise _usage_error(f"{', '.join(given)} {'applies' if len(given) == 1 else 'apply'} to --task detection only")
     config = _with_patch_norm(_with_augment(PipelineConfig.from_yaml(args.config), args.augment), args.patch_norm)
-    config = _with_random_negatives(config, args.random_negatives)
+    config = _with_random_negatives(config, args.random_negatives, detection=args.task == "detection")
     ds = _dataset(args.data, args.depth_source, config)
     checkpoint = args.checkpoint or (str(_default_checkpoint(args.json)) if args.json else None)
     if args.task == "detection":
@@ -872,7 +895,8 @@ def cmd_cv(args: argparse.Namespace) -> int:
             hard_negatives=args.hard_negatives, size_prior=args.size_prior, detector_negatives=args.detector_negatives,
             detector_positives=args.detector_positives,
             detector_kwargs=_detector_kwargs(args), consensus=args.consensus, consensus_temperature=args.consensus_temperature,
-            proposals=args.proposals, mine_top=args.mine_top,
+            proposals=args.proposals,
+            mine_top=args.mine_top if args.mine_top is not None else DETECTION_TRAINING["mine_top"] if args.proposals else 0,
         )
         result["config_file"] = str(args.config)
         if not args.verbose:
@@ -960,7 +984,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output PNG")
     p.set_defaults(func=cmd_draw)
 
-    p = sub.add_parser("train", help="learn a recognition model on every labelled rectangle of a root")
+    p = sub.add_parser("train", help="learn a model on every labelled rectangle of a root, with 20 random and 20 mined "
+                                     "non-grasps per image (Table 2's models; --random-negatives 0 --hard-negatives 0: none)")
     _add_depth_source(p)
     p.add_argument("--data", required=True, help="Cornell-layout root")
     p.add_argument("--config", required=True, help="YAML config, e.g. configs/recognition/nkm_n.yaml")
@@ -969,12 +994,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--augment", help=_AUGMENT_HELP)
     p.add_argument("--patch-norm", choices=_PATCH_NORMS, help=_PATCH_NORM_HELP)
     p.add_argument("--random-negatives", type=_count, default=None, help=_RANDOM_NEGATIVES_HELP)
-    p.add_argument("--hard-negatives", type=_count, default=0,
+    p.add_argument("--hard-negatives", type=_count, default=DETECTION_TRAINING["hard_negatives"],
                    help="then mine N non-grasps per image, the model's highest-scoring of 300 random ones near its grasps, and "
-                        "refit the SVM, as cv --task detection --hard-negatives trains each fold (Table 2's models: 20); 0: none")
-    p.add_argument("--mine-top", type=_count, default=0,
+                        "refit the SVM, as cv --task detection trains each fold (default 20, Table 2's models; 0: none, with "
+                        "--random-negatives 0 the paper's recognizer of the labelled rectangles only)")
+    p.add_argument("--mine-top", type=_count, default=None,
                    help="with --hard-negatives, for LARS, masked LARS and masked OMP configs: the proposal model ranks each "
-                        "image's random candidates and the model scores its best N (0: the model scores them all)")
+                        "image's random candidates and the model scores its best N (default 60 for those, as Table 2's "
+                        "NKM-LARS row; 0: the model scores them all)")
     p.add_argument("--json", help="write the training summary to this JSON file")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     _add_device(p)
@@ -1039,14 +1066,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--proposals", type=int, default=0,
                    help="with --task detection --detector fast, for LARS, masked LARS and masked OMP configs: a cascade, a "
                         "proposal model per fold ranking the grid and the model re-scoring its best N (at least --consensus)")
-    p.add_argument("--mine-top", type=int, default=0,
+    p.add_argument("--mine-top", type=_count, default=None,
                    help="with --proposals and --hard-negatives: the mining runs the cascade too, the proposal model ranking each "
-                        "training image's random candidates and the model scoring its best N (0: the model scores them all)")
+                        "training image's random candidates and the model scoring its best N (default 60 with --proposals, "
+                        "Table 2's NKM-LARS row; 0: the model scores them all)")
     p.add_argument("--max-test-images", type=int, default=None, help="with --task detection: detect on at most this many test images per fold (the first; each fold names the others in test_images_left_out)")
     p.add_argument("--size-prior", type=_weight, default=1.0,
                    help="with --task detection: weight of the (w, h) prior fitted on each fold's training grasps (0: SVM score alone)")
-    p.add_argument("--hard-negatives", type=int, default=0,
-                   help="with --task detection: per training image, add this many mined non-grasps and refit the SVM")
+    p.add_argument("--hard-negatives", type=_count, default=DETECTION_TRAINING["hard_negatives"],
+                   help="with --task detection: per training image, add this many mined non-grasps and refit the SVM "
+                        "(default 20, Table 2's protocol; 0: none)")
     p.add_argument("--detector-negatives", type=int, default=0,
                    help="with --task detection: then add the fold's fast detector's N best false positives per training image and refit")
     p.add_argument("--detector-positives", type=int, default=0,

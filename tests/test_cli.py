@@ -246,7 +246,7 @@ def test_train_mines_hard_negatives_as_the_detection_cv_trains_a_fold(synthetic_
         assert torch.equal(a, b), name
     # without the mining: the same dictionary, another SVM
     rc, _, _ = _run(["train", "--data", synthetic_root, "--config", cfg_file, "--out", tmp_path / "plain", "--random-negatives", 5,
-                     "--no-progress"], capsys)
+                     "--hard-negatives", 0, "--no-progress"], capsys)
     plain = load_model(tmp_path / "plain")
     assert rc == 0 and torch.equal(plain.features.dictionary, model.features.dictionary)
     assert not torch.equal(plain.svm.coef_, model.svm.coef_)
@@ -286,14 +286,15 @@ def test_train_mines_a_lars_model_through_its_proposals_as_the_detection_cv(synt
 
 def test_cv_random_negatives_replace_the_configs(synthetic_root, tmp_path, capsys, monkeypatch):
     """cv --random-negatives N trains both tasks' folds with N random non-grasps per image instead
-    of the config's (the cross-validations themselves are stood in for: only the config matters)."""
+    of the config's, and detection defaults to Table 2's protocol (the cross-validations
+    themselves are stood in for: only what they are given matters)."""
     import dlsr_torch.evaluation.detection as detection
     import dlsr_torch.evaluation.recognition as recognition
 
     seen = []
 
     def fake(dataset, config, **kwargs):
-        seen.append(config.random_negatives)
+        seen.append((config.random_negatives, kwargs.get("hard_negatives")))
         return {"folds": []}
 
     monkeypatch.setattr(detection, "detection_cross_validation", fake)
@@ -302,15 +303,53 @@ def test_cv_random_negatives_replace_the_configs(synthetic_root, tmp_path, capsy
     for task in ("detection", "recognition"):
         base = ["cv", "--task", task, "--data", synthetic_root, "--config", cfg, "--no-progress"]
         assert _run(base, capsys)[0] == 0 and _run(base + ["--random-negatives", 7], capsys)[0] == 0
-    assert seen == [0, 7, 0, 7]
+    # detection: Table 2's 20 random and 20 mined non-grasps unless told otherwise; recognition:
+    # the config's (none), as Table 1
+    assert seen == [(20, 20), (7, 20), (0, None), (7, None)]
+    assert _run(["cv", "--task", "detection", "--data", synthetic_root, "--config", cfg, "--random-negatives", 0, "--hard-negatives", 0,
+                 "--no-progress"], capsys)[0] == 0 and seen[-1] == (0, 0)
+    # a cascade's mining scores the proposals' best 60 of each image's random candidates unless told
+    mines = []
+    monkeypatch.setattr(detection, "detection_cross_validation", lambda dataset, config, **kw: mines.append(kw["mine_top"]) or {"folds": []})
+    base = ["cv", "--task", "detection", "--data", synthetic_root, "--config", cfg, "--no-progress"]
+    for extra in ([], ["--proposals", 300], ["--proposals", 300, "--mine-top", 0]):
+        assert _run(base + extra, capsys)[0] == 0
+    assert mines == [0, 60, 0]
+
+
+def test_train_defaults_to_table2s_negatives(synthetic_root, tmp_path, capsys, monkeypatch):
+    """Without flags, train gives each image 20 random and 20 mined non-grasps (Table 2's models,
+    DETECTION_TRAINING), a cascade's mining scoring the proposals' best 60; the config's own
+    random_negatives win over the default (train_recognizer is stood in for)."""
+    import dlsr_torch.cli as cli
+
+    seen = []
+
+    def fake(data, config, **kwargs):
+        seen.append((config.random_negatives, kwargs["hard_negatives"], kwargs["mine_top"]))
+        raise SystemExit(0)
+
+    monkeypatch.setattr(cli, "train_recognizer", fake)
+    tiny = (PROJECT_ROOT / "configs" / "recognition" / "tiny.yaml").read_text()
+    for name, text in (("kmt", tiny), ("lars", tiny.replace("coder: n", "coder: lars")),
+                       ("own", tiny.replace("coder: n", "coder: n\n  random_negatives: 7"))):
+        (tmp_path / f"{name}.yaml").write_text(text)
+        for extra in ([], ["--hard-negatives", 0], ["--random-negatives", 3, "--mine-top", 9]):
+            with pytest.raises(SystemExit):
+                _run(["train", "--data", synthetic_root, "--config", tmp_path / f"{name}.yaml", "--out", tmp_path / "m", *extra], capsys)
+    # (random negatives, hard negatives, mine top) per config and flags; an explicit --mine-top
+    # on a KMT model is refused by train_recognizer itself (test_train_mining_flags_are_checked)
+    assert seen == [(20, 20, 0), (20, 0, 0), (3, 20, 9),
+                    (20, 20, 60), (20, 0, 0), (3, 20, 9),
+                    (7, 20, 0), (7, 0, 0), (3, 20, 9)]
 
 
 def test_train_mining_flags_are_checked(synthetic_root, tmp_path, capsys):
     cfg = PROJECT_ROOT / "configs" / "recognition" / "tiny.yaml"
     base = ["train", "--data", synthetic_root, "--config", cfg, "--out", tmp_path / "m", "--no-progress"]
-    rc, _, err = _run(base + ["--mine-top", 50], capsys)
-    assert rc == 2 and "--mine-top picks the candidates --hard-negatives mines from" in err
-    rc, _, err = _run(base + ["--hard-negatives", 2, "--mine-top", 50], capsys)  # tiny.yaml codes with KMT: no proposal model
+    rc, _, err = _run(base + ["--hard-negatives", 0, "--mine-top", 50], capsys)
+    assert rc == 2 and "--mine-top picks the candidates --hard-negatives mines from; --hard-negatives is 0" in err
+    rc, _, err = _run(base + ["--mine-top", 50], capsys)  # tiny.yaml codes with KMT: no proposal model
     assert rc == 2 and "--mine-top ranks the random candidates by the proposal model" in err and "the kmt coder has none" in err
     assert not (tmp_path / "m").exists()  # refused before any work
     with pytest.raises(SystemExit):
@@ -551,8 +590,6 @@ def test_detection_verbs_keep_their_contract(tmp_path, capsys, monkeypatch):
         (["detect", *src, "--out", tmp_path / "o.png", "--detector", "exact", "--top-k", 0, *grid], "top_k must be"),
         (["cv", "--task", "detection", "--data", root, "--config", cfg, "--folds", 2, "--max-test-images", 0, "--no-progress", *grid],
          "max_test_images must be"),
-        (["cv", "--task", "detection", "--data", root, "--config", cfg, "--folds", 2, "--hard-negatives", -3, "--no-progress",
-          "--json", tmp_path / "hn.json", *grid], "hard_negatives must be"),
         (["export", "--model", tmp_path / "m", "--format", "onnx", "--out", tmp_path], "is a folder"),
     ):
         rc, _, err = _run(argv, capsys)
@@ -572,6 +609,10 @@ def test_detection_verbs_keep_their_contract(tmp_path, capsys, monkeypatch):
             _run(["detect", *src, "--out", tmp_path / "o.png", flag, value, *grid], capsys)
         err = capsys.readouterr().err
         assert exit_info.value.code == 2 and f"argument {flag}: must be" in err and "model.json" not in err
+    with pytest.raises(SystemExit) as exit_info:  # a count: refused by the parser, before the data is read
+        _run(["cv", "--task", "detection", "--data", root, "--config", cfg, "--folds", 2, "--hard-negatives", -3, "--no-progress",
+              "--json", tmp_path / "hn.json", *grid], capsys)
+    assert exit_info.value.code == 2 and "argument --hard-negatives: must be an integer >= 0" in capsys.readouterr().err
     rc, _, err = _run(["detect", *src, "--out", tmp_path / "o.png", "--detector", "exact", "--rescore-top", 5, *grid], capsys)
     assert rc == 2 and err.startswith("error: --rescore-top is an option of the fast detector")
     from dlsr_torch.data import write_depth_tiff
@@ -651,7 +692,9 @@ def test_train_and_evaluate_count_the_label_lines_they_drop(tmp_path, capsys):
     root = write_synthetic_dataset(tmp_path / "s", n_images=2, seed=5, height=240, width=320)
     cfg = tmp_path / "c.yaml"
     cfg.write_text("model:\n  learner: nkm\n  coder: n\n  n_components: 16\n  max_train_patches: 10000\n")
-    argv = ["train", "--data", root, "--config", cfg, "--out", tmp_path / "m", "--no-progress", "--json", tmp_path / "t.json"]
+    # the labelled rectangles only (no random or mined non-grasps), as evaluate scores
+    argv = ["train", "--data", root, "--config", cfg, "--out", tmp_path / "m", "--random-negatives", 0, "--hard-negatives", 0,
+            "--no-progress", "--json", tmp_path / "t.json"]
     rc, _, _ = _run(argv, capsys)
     clean = json.loads((tmp_path / "t.json").read_text())
     assert rc == 0 and clean["n_dropped_rectangles"] == 0
