@@ -813,7 +813,8 @@ def test_augment_flag_of_train_and_cv(synthetic_root, tmp_path, capsys):
     assert _with_augment(base, "mirror,turn").augment == ["turn", "mirror"]
     cfg = tmp_path / "c.yaml"
     cfg.write_text("model:\n  learner: nkm\n  coder: n\n  n_components: 8\n  max_train_patches: 5000\n")
-    rc, _, _ = _run(["train", "--data", synthetic_root, "--config", cfg, "--out", tmp_path / "m", "--no-progress", "--augment",
+    rc, _, _ = _run(["train", "--data", synthetic_root, "--config", cfg, "--out", tmp_path / "m",
+                     "--no-progress", "--hard-negatives", 0, "--augment",
                      "turn,mirror", "--json", tmp_path / "t.json"], capsys)
     meta = json.loads((tmp_path / "m" / "model.json").read_text())
     t = json.loads((tmp_path / "t.json").read_text())
@@ -866,13 +867,15 @@ def test_patch_norm_flag_of_train_cv_and_table1(synthetic_root, tmp_path, capsys
     assert _PATCH_NORMS == PATCH_NORMS
     cfg = tmp_path / "c.yaml"
     cfg.write_text("model:\n  learner: nkm\n  coder: n\n  n_components: 8\n  max_train_patches: 5000\n")
-    rc, _, _ = _run(["train", "--data", synthetic_root, "--config", cfg, "--out", tmp_path / "m", "--no-progress", "--patch-norm",
+    rc, _, _ = _run(["train", "--data", synthetic_root, "--config", cfg, "--out", tmp_path / "m",
+                     "--no-progress", "--hard-negatives", 0, "--patch-norm",
                      "standardize"], capsys)
     meta = json.loads((tmp_path / "m" / "model.json").read_text())
     assert rc == 0 and meta["config"]["patch_norm"] == "standardize"
     normed = tmp_path / "normed.yaml"  # as configs/recognition/*.yaml: --patch-norm none gives the paper's setting
     normed.write_text(cfg.read_text() + "  patch_norm: standardize\n")
-    rc, _, _ = _run(["train", "--data", synthetic_root, "--config", normed, "--out", tmp_path / "p", "--no-progress", "--patch-norm",
+    rc, _, _ = _run(["train", "--data", synthetic_root, "--config", normed, "--out", tmp_path / "p",
+                     "--no-progress", "--hard-negatives", 0, "--patch-norm",
                      "none"], capsys)
     assert rc == 0 and json.loads((tmp_path / "p" / "model.json").read_text())["config"]["patch_norm"] == "none"
     rc, _, _ = _run(["cv", "--task", "recognition", "--data", synthetic_root, "--config", cfg, "--folds", 2, "--inner-folds", 2,
@@ -906,7 +909,8 @@ def test_train_and_evaluate_over_many_images_compile_their_coders(synthetic_root
     cfg = tmp_path / "c.yaml"
     cfg.write_text("model:\n  learner: nkm\n  coder: omp\n  n_components: 16\n  n_nonzero_coefs: 2\n  max_train_patches: 10000\n")
     monkeypatch.setenv("DLSR_COMPILE", "0")
-    rc, _, _ = _run(["train", "--data", synthetic_root, "--config", cfg, "--out", tmp_path / "m", "--no-progress"], capsys)
+    rc, _, _ = _run(["train", "--data", synthetic_root, "--config", cfg, "--out", tmp_path / "m",
+                     "--no-progress", "--hard-negatives", 0], capsys)
     assert rc == 0 and not calls
     rc, _, _ = _run(["evaluate", "--task", "recognition", "--model", tmp_path / "m", "--data", synthetic_root, "--no-progress",
                      "--json", tmp_path / "eager.json"], capsys)
@@ -918,5 +922,6 @@ def test_train_and_evaluate_over_many_images_compile_their_coders(synthetic_root
     eager, compiled = (json.loads((tmp_path / f"{n}.json").read_text()) for n in ("eager", "compiled"))
     assert compiled["accuracy"] == eager["accuracy"]
     n = len(calls)
-    rc, _, _ = _run(["train", "--data", synthetic_root, "--config", cfg, "--out", tmp_path / "m2", "--no-progress"], capsys)
+    rc, _, _ = _run(["train", "--data", synthetic_root, "--config", cfg, "--out", tmp_path / "m2",
+                     "--no-progress", "--hard-negatives", 0], capsys)
     assert rc == 0 and len(calls) > n
