@@ -4,8 +4,8 @@ Verbs:
     data-info  count images, rectangles, dropped rectangles and objects of a Cornell-layout root
     synth      write a synthetic RGB-D grasp dataset in the Cornell layout
     draw       render an image with its grasp rectangles to PNG
-    train      learn a model (dictionary + SVM) on every labelled rectangle of a root, with 20 random and
-               20 mined non-grasps per image by default (DETECTION_TRAINING, Table 2's models)
+    train      learn a recognition model (dictionary + SVM) on every labelled rectangle of a root (with
+               --random-negatives 20 --hard-negatives 20: Table 2's detection models)
     evaluate   score a trained model on a root: recognition accuracy, or with --task detection
                top-1 detection accuracy under the rectangle metric
     table1     Table 1: nested-CV recognition accuracy of every learner x coder
@@ -463,7 +463,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     if args.n_components is not None:
         config = config.replace(n_components=args.n_components)
     config = _with_patch_norm(_with_augment(config, args.augment), args.patch_norm)
-    config = _with_random_negatives(config, args.random_negatives, detection=True)
+    config = _with_random_negatives(config, args.random_negatives)
     if args.mine_top and not args.hard_negatives:
         raise _usage_error("--mine-top picks the candidates --hard-negatives mines from; --hard-negatives is 0")
     mine_top = args.mine_top
@@ -811,17 +811,19 @@ def _with_patch_norm(config, patch_norm: str | None):
     return config if patch_norm is None else config.replace(patch_norm=patch_norm)
 
 
-#: how the detection verbs' models are trained unless told otherwise (``train``, ``cv --task
-#: detection``): Table 2's protocol (BENCHMARKS.md), 20 random and 20 mined non-grasps per
-#: training image; a LARS, masked-LARS or masked-OMP model's mining scores the proposal model's
-#: best 60 of each image's random candidates (Table 2's NKM-LARS row). On the 80 Cornell images,
-#: image-wise NKM-N, cv --task detection gave 85.00 % with them and 68.75 % without (2026-12-25).
+#: how ``cv --task detection`` trains its folds unless told otherwise: Table 2's protocol
+#: (BENCHMARKS.md), 20 random and 20 mined non-grasps per training image; a LARS, masked-LARS or
+#: masked-OMP model's mining scores the proposal model's best 60 of each image's random
+#: candidates (Table 2's NKM-LARS row; ``train``'s ``--mine-top`` default too). On the 80
+#: Cornell images, image-wise NKM-N, it gave 85.00 % with them and 68.75 % without (2026-12-25).
+#: ``train`` learns from the labelled rectangles (issue 4's contract, the recognizer of Table 1);
+#: ``train --random-negatives 20 --hard-negatives 20`` is a Table 2 fold's model.
 DETECTION_TRAINING = {"random_negatives": 20, "hard_negatives": 20, "mine_top": 60}
 
 
 def _with_random_negatives(config, random_negatives: int | None, detection: bool = False):
-    """``config`` with ``--random-negatives N`` replacing its ``random_negatives``; not given, a
-    detection model gets :data:`DETECTION_TRAINING`'s where the config has none."""
+    """``config`` with ``--random-negatives N`` replacing its ``random_negatives``; not given, the
+    detection CV's folds get :data:`DETECTION_TRAINING`'s where the config has none."""
     if random_negatives is None:
         if not detection or config.random_negatives:
             return config
@@ -831,8 +833,8 @@ def _with_random_negatives(config, random_negatives: int | None, detection: bool
 
 _RANDOM_NEGATIVES_HELP = ("per training image, this many random rectangles (the grid's sizes and angles, centres within 40 px of "
                           "a grasp) that fail the rectangle metric against every grasp, as extra non-grasps, replacing the "
-                          "config's random_negatives (default: the config's, or 20 where it has none, for a detection model: "
-                          "train and cv --task detection; 0: none)")
+                          "config's random_negatives (default: the config's; with cv --task detection, 20 where the config "
+                          "has none, Table 2's protocol; 0: none)")
 
 
 #: dlsr_torch.patches.PATCH_NORMS, spelled out so the parser builds without importing torch (a test keeps them equal)
@@ -984,8 +986,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output PNG")
     p.set_defaults(func=cmd_draw)
 
-    p = sub.add_parser("train", help="learn a model on every labelled rectangle of a root, with 20 random and 20 mined "
-                                     "non-grasps per image (Table 2's models; --random-negatives 0 --hard-negatives 0: none)")
+    p = sub.add_parser("train", help="learn a recognition model on every labelled rectangle of a root (with "
+                                     "--random-negatives 20 --hard-negatives 20: the detection model of Table 2's folds)")
     _add_depth_source(p)
     p.add_argument("--data", required=True, help="Cornell-layout root")
     p.add_argument("--config", required=True, help="YAML config, e.g. configs/recognition/nkm_n.yaml")
@@ -994,10 +996,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--augment", help=_AUGMENT_HELP)
     p.add_argument("--patch-norm", choices=_PATCH_NORMS, help=_PATCH_NORM_HELP)
     p.add_argument("--random-negatives", type=_count, default=None, help=_RANDOM_NEGATIVES_HELP)
-    p.add_argument("--hard-negatives", type=_count, default=DETECTION_TRAINING["hard_negatives"],
+    p.add_argument("--hard-negatives", type=_count, default=0,
                    help="then mine N non-grasps per image, the model's highest-scoring of 300 random ones near its grasps, and "
-                        "refit the SVM, as cv --task detection trains each fold (default 20, Table 2's models; 0: none, with "
-                        "--random-negatives 0 the paper's recognizer of the labelled rectangles only)")
+                        "refit the SVM, as cv --task detection trains each fold (Table 2's models: --random-negatives 20 "
+                        "--hard-negatives 20); default 0: the labelled rectangles only")
     p.add_argument("--mine-top", type=_count, default=None,
                    help="with --hard-negatives, for LARS, masked LARS and masked OMP configs: the proposal model ranks each "
                         "image's random candidates and the model scores its best N (default 60 for those, as Table 2's "

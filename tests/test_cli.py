@@ -246,7 +246,7 @@ def test_train_mines_hard_negatives_as_the_detection_cv_trains_a_fold(synthetic_
         assert torch.equal(a, b), name
     # without the mining: the same dictionary, another SVM
     rc, _, _ = _run(["train", "--data", synthetic_root, "--config", cfg_file, "--out", tmp_path / "plain", "--random-negatives", 5,
-                     "--hard-negatives", 0, "--no-progress"], capsys)
+                     "--no-progress"], capsys)
     plain = load_model(tmp_path / "plain")
     assert rc == 0 and torch.equal(plain.features.dictionary, model.features.dictionary)
     assert not torch.equal(plain.svm.coef_, model.svm.coef_)
@@ -317,10 +317,10 @@ def test_cv_random_negatives_replace_the_configs(synthetic_root, tmp_path, capsy
     assert mines == [0, 60, 0]
 
 
-def test_train_defaults_to_table2s_negatives(synthetic_root, tmp_path, capsys, monkeypatch):
-    """Without flags, train gives each image 20 random and 20 mined non-grasps (Table 2's models,
-    DETECTION_TRAINING), a cascade's mining scoring the proposals' best 60; the config's own
-    random_negatives win over the default (train_recognizer is stood in for)."""
+def test_train_negatives_default_to_the_labelled_rectangles(synthetic_root, tmp_path, capsys, monkeypatch):
+    """train learns from the labelled rectangles and the config's random_negatives unless told
+    (issue 4's contract); --random-negatives 20 --hard-negatives 20 is Table 2's model, a
+    cascade's mining then scoring the proposals' best 60 (train_recognizer is stood in for)."""
     import dlsr_torch.cli as cli
 
     seen = []
@@ -334,22 +334,22 @@ def test_train_defaults_to_table2s_negatives(synthetic_root, tmp_path, capsys, m
     for name, text in (("kmt", tiny), ("lars", tiny.replace("coder: n", "coder: lars")),
                        ("own", tiny.replace("coder: n", "coder: n\n  random_negatives: 7"))):
         (tmp_path / f"{name}.yaml").write_text(text)
-        for extra in ([], ["--hard-negatives", 0], ["--random-negatives", 3, "--mine-top", 9]):
+        for extra in ([], ["--random-negatives", 20, "--hard-negatives", 20], ["--hard-negatives", 5, "--mine-top", 9]):
             with pytest.raises(SystemExit):
                 _run(["train", "--data", synthetic_root, "--config", tmp_path / f"{name}.yaml", "--out", tmp_path / "m", *extra], capsys)
     # (random negatives, hard negatives, mine top) per config and flags; an explicit --mine-top
     # on a KMT model is refused by train_recognizer itself (test_train_mining_flags_are_checked)
-    assert seen == [(20, 20, 0), (20, 0, 0), (3, 20, 9),
-                    (20, 20, 60), (20, 0, 0), (3, 20, 9),
-                    (7, 20, 0), (7, 0, 0), (3, 20, 9)]
+    assert seen == [(0, 0, 0), (20, 20, 0), (0, 5, 9),
+                    (0, 0, 0), (20, 20, 60), (0, 5, 9),
+                    (7, 0, 0), (20, 20, 0), (7, 5, 9)]
 
 
 def test_train_mining_flags_are_checked(synthetic_root, tmp_path, capsys):
     cfg = PROJECT_ROOT / "configs" / "recognition" / "tiny.yaml"
     base = ["train", "--data", synthetic_root, "--config", cfg, "--out", tmp_path / "m", "--no-progress"]
-    rc, _, err = _run(base + ["--hard-negatives", 0, "--mine-top", 50], capsys)
+    rc, _, err = _run(base + ["--mine-top", 50], capsys)
     assert rc == 2 and "--mine-top picks the candidates --hard-negatives mines from; --hard-negatives is 0" in err
-    rc, _, err = _run(base + ["--mine-top", 50], capsys)  # tiny.yaml codes with KMT: no proposal model
+    rc, _, err = _run(base + ["--hard-negatives", 2, "--mine-top", 50], capsys)  # tiny.yaml codes with KMT: no proposal model
     assert rc == 2 and "--mine-top ranks the random candidates by the proposal model" in err and "the kmt coder has none" in err
     assert not (tmp_path / "m").exists()  # refused before any work
     with pytest.raises(SystemExit):
@@ -692,9 +692,7 @@ def test_train_and_evaluate_count_the_label_lines_they_drop(tmp_path, capsys):
     root = write_synthetic_dataset(tmp_path / "s", n_images=2, seed=5, height=240, width=320)
     cfg = tmp_path / "c.yaml"
     cfg.write_text("model:\n  learner: nkm\n  coder: n\n  n_components: 16\n  max_train_patches: 10000\n")
-    # the labelled rectangles only (no random or mined non-grasps), as evaluate scores
-    argv = ["train", "--data", root, "--config", cfg, "--out", tmp_path / "m", "--random-negatives", 0, "--hard-negatives", 0,
-            "--no-progress", "--json", tmp_path / "t.json"]
+    argv = ["train", "--data", root, "--config", cfg, "--out", tmp_path / "m", "--no-progress", "--json", tmp_path / "t.json"]
     rc, _, _ = _run(argv, capsys)
     clean = json.loads((tmp_path / "t.json").read_text())
     assert rc == 0 and clean["n_dropped_rectangles"] == 0
@@ -813,8 +811,7 @@ def test_augment_flag_of_train_and_cv(synthetic_root, tmp_path, capsys):
     assert _with_augment(base, "mirror,turn").augment == ["turn", "mirror"]
     cfg = tmp_path / "c.yaml"
     cfg.write_text("model:\n  learner: nkm\n  coder: n\n  n_components: 8\n  max_train_patches: 5000\n")
-    rc, _, _ = _run(["train", "--data", synthetic_root, "--config", cfg, "--out", tmp_path / "m",
-                     "--no-progress", "--hard-negatives", 0, "--augment",
+    rc, _, _ = _run(["train", "--data", synthetic_root, "--config", cfg, "--out", tmp_path / "m", "--no-progress", "--augment",
                      "turn,mirror", "--json", tmp_path / "t.json"], capsys)
     meta = json.loads((tmp_path / "m" / "model.json").read_text())
     t = json.loads((tmp_path / "t.json").read_text())
@@ -867,15 +864,13 @@ def test_patch_norm_flag_of_train_cv_and_table1(synthetic_root, tmp_path, capsys
     assert _PATCH_NORMS == PATCH_NORMS
     cfg = tmp_path / "c.yaml"
     cfg.write_text("model:\n  learner: nkm\n  coder: n\n  n_components: 8\n  max_train_patches: 5000\n")
-    rc, _, _ = _run(["train", "--data", synthetic_root, "--config", cfg, "--out", tmp_path / "m",
-                     "--no-progress", "--hard-negatives", 0, "--patch-norm",
+    rc, _, _ = _run(["train", "--data", synthetic_root, "--config", cfg, "--out", tmp_path / "m", "--no-progress", "--patch-norm",
                      "standardize"], capsys)
     meta = json.loads((tmp_path / "m" / "model.json").read_text())
     assert rc == 0 and meta["config"]["patch_norm"] == "standardize"
     normed = tmp_path / "normed.yaml"  # as configs/recognition/*.yaml: --patch-norm none gives the paper's setting
     normed.write_text(cfg.read_text() + "  patch_norm: standardize\n")
-    rc, _, _ = _run(["train", "--data", synthetic_root, "--config", normed, "--out", tmp_path / "p",
-                     "--no-progress", "--hard-negatives", 0, "--patch-norm",
+    rc, _, _ = _run(["train", "--data", synthetic_root, "--config", normed, "--out", tmp_path / "p", "--no-progress", "--patch-norm",
                      "none"], capsys)
     assert rc == 0 and json.loads((tmp_path / "p" / "model.json").read_text())["config"]["patch_norm"] == "none"
     rc, _, _ = _run(["cv", "--task", "recognition", "--data", synthetic_root, "--config", cfg, "--folds", 2, "--inner-folds", 2,
@@ -909,8 +904,7 @@ def test_train_and_evaluate_over_many_images_compile_their_coders(synthetic_root
     cfg = tmp_path / "c.yaml"
     cfg.write_text("model:\n  learner: nkm\n  coder: omp\n  n_components: 16\n  n_nonzero_coefs: 2\n  max_train_patches: 10000\n")
     monkeypatch.setenv("DLSR_COMPILE", "0")
-    rc, _, _ = _run(["train", "--data", synthetic_root, "--config", cfg, "--out", tmp_path / "m",
-                     "--no-progress", "--hard-negatives", 0], capsys)
+    rc, _, _ = _run(["train", "--data", synthetic_root, "--config", cfg, "--out", tmp_path / "m", "--no-progress"], capsys)
     assert rc == 0 and not calls
     rc, _, _ = _run(["evaluate", "--task", "recognition", "--model", tmp_path / "m", "--data", synthetic_root, "--no-progress",
                      "--json", tmp_path / "eager.json"], capsys)
@@ -922,6 +916,5 @@ def test_train_and_evaluate_over_many_images_compile_their_coders(synthetic_root
     eager, compiled = (json.loads((tmp_path / f"{n}.json").read_text()) for n in ("eager", "compiled"))
     assert compiled["accuracy"] == eager["accuracy"]
     n = len(calls)
-    rc, _, _ = _run(["train", "--data", synthetic_root, "--config", cfg, "--out", tmp_path / "m2",
-                     "--no-progress", "--hard-negatives", 0], capsys)
+    rc, _, _ = _run(["train", "--data", synthetic_root, "--config", cfg, "--out", tmp_path / "m2", "--no-progress"], capsys)
     assert rc == 0 and len(calls) > n
