@@ -469,9 +469,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     mine_top = args.mine_top
     if mine_top is None:  # a cascade's mining scores the proposals' best (PROPOSAL_CODERS), the others score all
         from dlsr_torch.detection.cascade import PROPOSAL_CODERS
-        from dlsr_torch.pipeline import GraspRecognizer
 
-        cascade = GraspRecognizer(config).features.coder.name in PROPOSAL_CODERS
+        cascade = config.coder_spec().name in PROPOSAL_CODERS
         mine_top = DETECTION_TRAINING["mine_top"] if cascade and args.hard_negatives else 0
     model, info = train_recognizer(args.data, config, progress=not args.no_progress, depth_source=args.depth_source,
                                    device=device, hard_negatives=args.hard_negatives, mine_top=mine_top)

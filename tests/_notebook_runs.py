@@ -111,12 +111,6 @@ def result(kind: str, stem: str):
     return nbformat.read(executed, as_version=4)
 
 
-def out_dir(kind: str, stem: str) -> Path:
-    """The folder run ``(kind, stem)`` writes into (``DLSR_NOTEBOOK_OUT``); the missing Cornell
-    folder of a ``"no_cornell"`` run is ``out_dir(...) / NO_CORNELL``."""
-    return Path(_state["tmp"]) / f"{kind}-{stem}"
-
-
 def stop() -> None:
     """Cancel the queued runs, kill the running one with its kernel, remove the runs' folder."""
     with _lock:
