@@ -141,9 +141,9 @@ def measure(args, work: Path, size: dict) -> tuple[str, str]:
     steps.append(["`data-info --check`", args.n, info_s, info_gb])
     train = {}
     for name, root, n in (("subset", sub, args.subset), ("full", full, args.n)):
-        s, gb, _ = run_step(["train", "--data", str(root), "--config", args.config, "--out", str(work / f"model_{name}"),
-                             "--no-progress", "--json", str(work / f"train_{name}.json")], work / f"train_{name}.log")
-        train[name] = (s, json.loads((work / f"train_{name}.json").read_text()))
+        s, gb, summary_json = run_step(["train", "--data", str(root), "--config", args.config, "--out", str(work / f"model_{name}"),
+                                       "--no-progress", "--json", str(work / f"train_{name}.json")], work / f"train_{name}.log")
+        train[name] = (s, summary_json)
         steps.append([f"`train`, {'the subset' if name == 'subset' else 'every image'}", n, s, gb])
     det_s, det_gb, det = run_step(["evaluate", "--task", "detection", "--model", str(work / "model_full"), "--data", str(held),
                                    "--detector", "fast", "--no-progress", "--json", str(work / "det.json")], work / "det.log")
