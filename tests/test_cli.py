@@ -163,6 +163,47 @@ def test_depth_without_normals_is_a_data_error_naming_the_file(tmp_path, capsys)
         rgbd_to_channels(torch.zeros(3, 240, 320, dtype=torch.uint8), depth, sparse)
 
 
+def test_depth_whose_normals_underflow_is_a_data_error_naming_the_file(tmp_path, capsys):
+    """Depth that passes the neighbour rule can still have no float32 normal: here the only pixels
+    with neighbours along both axes hold absurdly small values (the rest, isolated, keep a
+    plausible median, so check_depth_values lets the file through). Loading it, data-info --check
+    and detect name the file, not rgbd_to_channels' bare ValueError."""
+    from dlsr_torch.data import CornellDataset, read_depth_tiff, write_depth_tiff, write_synthetic_dataset
+    from dlsr_torch.errors import DataFormatError, DataWarning
+
+    root = write_synthetic_dataset(tmp_path / "s", n_images=2, seed=1, height=240, width=320)
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("model:\n  learner: nkm\n  coder: n\n  n_components: 8\n  max_train_patches: 2000\n  random_negatives: 2\n")
+    rc, _, err = _run(["train", "--data", root, "--config", cfg, "--out", tmp_path / "m", "--no-progress"], capsys)
+    assert rc == 0, err
+    d = root / "01"
+    tiff = d / "pcd0100d.tiff"
+    depth, mask = read_depth_tiff(tiff)
+    sparse = torch.zeros_like(mask)
+    sparse[::2, ::2] = mask[::2, ::2]  # isolated pixels, plausible values
+    sparse[99:106, 99:106] = False  # an empty ring around a 3 x 3 block of tiny values
+    sparse[101:104, 101:104] = True
+    depth = depth.clone()
+    depth[101:104, 101:104] = 1e-25
+    write_depth_tiff(tiff, depth, sparse)
+    again, again_mask = read_depth_tiff(tiff)
+    assert torch.equal(again_mask, sparse)
+    with pytest.raises(DataFormatError, match=r"pcd0100d\.tiff: depth file has no surface normal .* underflow"):
+        CornellDataset(root)[0]
+    with pytest.warns(DataWarning, match=r"1 of 2 image\(s\) cannot be read: .*pcd0100d\.tiff"):
+        rc, _, _ = _run(["data-info", "--data", root, "--check", "--no-progress", "--json", tmp_path / "c.json"], capsys)
+    check = json.loads((tmp_path / "c.json").read_text())["check"]
+    assert rc == 1 and [Path(b["path"]).name for b in check["unreadable"]] == [tiff.name]
+    assert "another unit" in check["unreadable"][0]["error"]
+    rc, _, err = _run(["detect", "--model", tmp_path / "m", "--rgb", d / "pcd0100r.png", "--depth", tiff, "--out", tmp_path / "o.png",
+                       "--sizes", "20", "--angles", "0,90", "--stride", 40], capsys)
+    assert rc == 2 and f"{tiff}: depth file has no surface normal" in err and not (tmp_path / "o.png").exists(), err
+    from dlsr_torch.channels import rgbd_to_channels
+
+    with pytest.raises(ValueError, match="no valid normal .* underflows to 0 .* another unit"):
+        rgbd_to_channels(torch.zeros(3, 240, 320, dtype=torch.uint8), again, again_mask)
+
+
 def test_draw_from_files(cornell_root, tmp_path, capsys):
     d = cornell_root / "01"
     rc, out, _ = _run(["draw", "--rgb", d / "pcd0100r.png", "--pos", d / "pcd0100cpos.txt", "--out", tmp_path / "x.png"], capsys)

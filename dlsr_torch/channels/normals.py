@@ -24,13 +24,15 @@ Symbols: ``B`` images, ``H``, ``W`` height and width.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import torch
 import torch.nn.functional as F
 
 from dlsr_torch.channels.camera import KINECT_V1, CameraIntrinsics
 from dlsr_torch.errors import DTypeError, ShapeError, check_float, check_same_device, check_shape
 
-__all__ = ["depth_normals", "depth_to_points", "resolve_intrinsics"]
+__all__ = ["any_normal", "depth_normals", "depth_to_points", "normal_support", "resolve_intrinsics"]
 
 
 def resolve_intrinsics(intrinsics: CameraIntrinsics | None, height: int, width: int) -> CameraIntrinsics:
@@ -71,6 +73,21 @@ def _norm3(x: torch.Tensor) -> torch.Tensor:
     return torch.sqrt(x[:, 0] * x[:, 0] + x[:, 1] * x[:, 1] + x[:, 2] * x[:, 2])
 
 
+def _neighbours(x: torch.Tensor, axis: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The next and previous neighbours along ``axis`` (0: columns ``u``, 1: rows ``v``) of every
+    pixel of ``x (..., H + 2, W + 2)``, padded by one pixel all round: two ``(..., H, W)`` views."""
+    if axis == 0:
+        return x[..., 1:-1, 2:], x[..., 1:-1, :-2]
+    return x[..., 2:, 1:-1], x[..., :-2, 1:-1]
+
+
+def _axis_support(valid: torch.Tensor, padded: torch.Tensor, axis: int) -> torch.Tensor:
+    """The neighbour rule along one axis: a tangent exists at a valid pixel with a valid
+    neighbour along ``axis`` (``padded``: ``valid`` padded by one invalid pixel all round)."""
+    v_nxt, v_prv = _neighbours(padded, axis)
+    return valid & (v_nxt | v_prv)
+
+
 def _tangents(points: torch.Tensor, valid: torch.Tensor):
     """Central differences along columns (``u``) and rows (``v``) of ``(B, 3, H, W)`` points,
     one-sided where a neighbour is invalid; also where each tangent exists ``(B, H, W)``."""
@@ -79,14 +96,54 @@ def _tangents(points: torch.Tensor, valid: torch.Tensor):
     p = F.pad(points, (1, 1, 1, 1))
     m = F.pad(valid, (1, 1, 1, 1), value=False)
     out = []
-    for nxt, prv, v_nxt, v_prv in (
-        (p[..., 1:-1, 2:], p[..., 1:-1, :-2], m[..., 1:-1, 2:], m[..., 1:-1, :-2]),  # along u
-        (p[..., 2:, 1:-1], p[..., :-2, 1:-1], m[..., 2:, 1:-1], m[..., :-2, 1:-1]),  # along v
-    ):
+    for axis in (0, 1):
+        nxt, prv = _neighbours(p, axis)
+        v_nxt, v_prv = _neighbours(m, axis)
         both = (v_nxt & v_prv)[:, None]
         t = torch.where(both, 0.5 * (nxt - prv), torch.where(v_nxt[:, None], nxt - points, points - prv))
-        out.append((t, valid & (v_nxt | v_prv)))
+        out.append((t, _axis_support(valid, m, axis)))
     return out
+
+
+def normal_support(valid: torch.Tensor) -> torch.Tensor:
+    """``(B, H, W)`` bool: the pixels of ``valid (B, H, W)`` where the neighbour rule admits a
+    normal (a valid neighbour along the row and along the column; module docstring, step 2).
+    A normal also needs non-parallel tangents (:func:`any_normal`)."""
+    m = F.pad(valid, (1, 1, 1, 1), value=False)
+    return _axis_support(valid, m, 0) & _axis_support(valid, m, 1)
+
+
+def any_normal(depth: torch.Tensor, mask: torch.Tensor, intrinsics: CameraIntrinsics | None = None, *,
+               dtype: torch.dtype = torch.float32) -> bool:
+    """Whether some pixel of one range image has a surface normal, computed in ``dtype`` as
+    :func:`dlsr_torch.channels.rgbd_to_channels` computes them (its default float32).
+
+    Depth that passes the neighbour rule (:func:`normal_support`) can still have none: tiny or
+    huge values (a corrupt file, another unit) make every tangents' cross product underflow to 0
+    or overflow. The first row with support is computed alone, as the middle row of a 3-row
+    strip (central differences read only the rows beside it, so its normals are the whole
+    image's), and the whole image only when that row has none.
+
+    Args:
+        depth: ``(H, W)`` range in metres; values where ``mask`` is False are ignored.
+        mask: ``(H, W)`` bool, True where ``depth`` is valid (finite and > 0 there).
+        intrinsics: the camera; None for the Kinect v1 default scaled to ``H x W``.
+    """
+    check_shape(depth, "depth", ("H", "W"))
+    check_shape(mask, "mask", tuple(depth.shape))
+    support = normal_support(mask[None])[0]
+    rows = support.any(dim=1).nonzero().flatten()
+    if rows.numel() == 0:
+        return False
+    h, w = depth.shape
+    cam = resolve_intrinsics(intrinsics, h, w)
+    depth = depth.to(dtype)
+    r = int(rows[0])
+    r0, r1 = max(r - 1, 0), min(r + 2, h)
+    strip = replace(cam, cy=cam.cy - r0, height=r1 - r0)
+    if bool(_depth_normals(depth[None, r0:r1], mask[None, r0:r1], strip)[1][0, r - r0].any()):
+        return True
+    return bool(_depth_normals(depth[None], mask[None], cam)[1].any())
 
 
 def _depth_normals(depth: torch.Tensor, mask: torch.Tensor, intrinsics: CameraIntrinsics) -> tuple[torch.Tensor, torch.Tensor]:

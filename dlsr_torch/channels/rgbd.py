@@ -133,8 +133,10 @@ def _rgbd_to_channels(
     if no_normal:
         raise ValueError(
             f"image(s) {no_normal} of the batch have valid depth but no valid normal "
-            "(no valid pixel has valid neighbours along both axes): the depth is too sparse for surface normals; fill "
-            "its holes, or use denser depth (dlsr_torch.data.check_depth_normals names the file of a dataset's depth)"
+            "(no valid pixel has valid neighbours along both axes, or every tangents' cross product underflows to 0 or "
+            "overflows in this dtype): the depth is too sparse for surface normals (fill its holes, or use denser depth), or "
+            "its values are corrupt or in another unit than metres (dlsr_torch.data.check_depth_normals names the file of "
+            "a dataset's depth and which it is)"
         )
     d = torch.where(valid, depth, torch.zeros((), dtype=dtype, device=depth.device))
     channels = torch.cat([colour, gray[:, None], d[:, None], normals], dim=1)

@@ -117,27 +117,40 @@ def check_depth_values(depth: torch.Tensor, mask: torch.Tensor, path: str | os.P
 def check_depth_normals(depth: torch.Tensor, mask: torch.Tensor, path: str | os.PathLike | None = None, *,
                         name: str | None = None) -> None:
     """Refuse a depth image on which no surface normal exists, so no Nx, Ny, Nz channels
-    (:mod:`dlsr_torch.channels.normals`): a normal needs a valid pixel with a valid neighbour
-    along its row and along its column, which depth valid only on isolated pixels (every other
-    row and column, say) has nowhere. ``rgbd_to_channels`` would refuse it with a ValueError
-    naming no file; this names ``path``. Arguments as :func:`check_depth_values`.
+    (:mod:`dlsr_torch.channels.normals`). ``rgbd_to_channels`` would refuse it with a ValueError
+    naming no file; this names ``path``. Arguments as :func:`check_depth_values`. Two causes:
+
+    * a normal needs a valid pixel with a valid neighbour along its row and along its column
+      (:func:`~dlsr_torch.channels.normals.normal_support`), which depth valid only on isolated
+      pixels (every other row and column, say) has nowhere;
+    * with such pixels, the tangents' cross products must neither underflow to 0 nor overflow
+      in float32 (:func:`~dlsr_torch.channels.normals.any_normal`, with the default Kinect v1
+      camera): depth values of about 1e-17 m or 1e25 m have none, the signs of a corrupt file
+      or of another unit. This costs one 3-row strip of normals per image (the whole image
+      only when that strip has none).
 
     Raises:
-        DataFormatError: no valid pixel has a valid neighbour along both axes.
+        DataFormatError: no pixel has a surface normal.
     """
+    from dlsr_torch.channels.normals import any_normal, normal_support
+
     valid = mask & torch.isfinite(depth) & (depth > 0)
-    along_row = torch.zeros_like(valid)
-    along_row[:, 1:] |= valid[:, :-1]
-    along_row[:, :-1] |= valid[:, 1:]
-    along_column = torch.zeros_like(valid)
-    along_column[1:] |= valid[:-1]
-    along_column[:-1] |= valid[1:]
-    if not bool((valid & along_row & along_column).any()):
-        what = name or ("depth" if path is None else "depth file")
+    what = name or ("depth" if path is None else "depth file")
+    support = normal_support(valid[None])[0]
+    if not bool(support.any()):
         raise DataFormatError(
             f"{what} is valid on {int(valid.sum())} isolated pixels but on none with a valid neighbour along its row and its "
             "column, so no surface normal (the Nx, Ny, Nz channels) exists: the depth is too sparse; fill its holes, or "
             "read a denser depth (e.g. the pcdXXXXd.tiff rather than the point cloud)",
+            path,
+        )
+    if not any_normal(depth, valid):
+        values = depth[support]
+        raise DataFormatError(
+            f"{what} has no surface normal (the Nx, Ny, Nz channels): on the {int(support.sum())} valid pixels with valid "
+            f"neighbours along both axes its values, {float(values.min()):.3g} to {float(values.max()):.3g} m, make every "
+            "tangents' cross product underflow to 0 or overflow in float32 (Cornell depth is mostly 0.7-2 m): a corrupt "
+            "file, or depth in another unit",
             path,
         )
 

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from dlsr_torch.channels.camera import CameraIntrinsics
-from dlsr_torch.channels.normals import depth_normals, depth_to_points
+from dlsr_torch.channels.normals import any_normal, depth_normals, depth_to_points, normal_support
 from dlsr_torch.errors import DTypeError, ShapeError
 
 K = CameraIntrinsics(fx=120.0, fy=110.0, cx=31.5, cy=23.0, width=64, height=48)
@@ -99,6 +99,51 @@ def test_isolated_pixels_have_no_normal():
     normals, ok = depth_normals(d[None], mask[None], K)
     assert not bool(ok.any())
     assert bool((normals == 0).all())
+
+
+def test_normal_support_is_where_a_plane_gets_normals():
+    """On a plane no tangent pair is degenerate, so the normals exist exactly where the
+    neighbour rule says (random holes, borders included)."""
+    d, _ = plane_range((0.3, -0.2, -1.0), -1.0)
+    g = torch.Generator().manual_seed(0)
+    for keep in (0.9, 0.5, 0.25):
+        mask = torch.rand(2, 48, 64, generator=g) < keep
+        _, ok = depth_normals(d.expand(2, 48, 64), mask, K)
+        support = normal_support(mask)
+        assert support.dtype == torch.bool and torch.equal(support, ok)
+        assert 0 < int(support.sum()) < int(mask.sum())
+
+
+def test_any_normal_finds_the_degenerate_depth():
+    """Depth that passes the neighbour rule may still have no normal: values so small that the
+    float32 cross products underflow. The first supported row is checked alone, then the image."""
+    k = CameraIntrinsics().scaled(48, 64)
+    d, _ = plane_range((0.1, 0.1, -1.0), -1.0, k)
+    d = d.float()
+    full_mask = full((48, 64))
+    assert any_normal(d, full_mask) and any_normal(d, full_mask, k)
+    tiny = d * 1e-25
+    assert not bool(depth_normals(tiny[None], full_mask[None])[1].any())
+    assert not any_normal(tiny, full_mask)
+    assert any_normal(tiny, full_mask, dtype=torch.float64)  # float64 keeps them
+    # the first supported rows degenerate, the rest fine: found by the whole-image pass
+    mixed = torch.where(torch.arange(48)[:, None] < 10, tiny, d)
+    ok = depth_normals(mixed[None], full_mask[None])[1][0]
+    assert not bool(ok[0].any()) and bool(ok[20:].all())
+    assert any_normal(mixed, full_mask)
+    # and the other way round: decided by the strip alone, the middle row's normals being the image's
+    mixed = torch.where(torch.arange(48)[:, None] >= 10, tiny, d)
+    assert any_normal(mixed, full_mask)
+    # the neighbour rule: isolated pixels have none
+    sparse = torch.zeros(48, 64, dtype=torch.bool)
+    sparse[::2, ::2] = True
+    assert not any_normal(d, sparse) and not bool(normal_support(sparse[None]).any())
+    # a single supported row (the strip at the image's top edge)
+    corner = torch.zeros(48, 64, dtype=torch.bool)
+    corner[0, :3] = corner[1, 0] = True
+    assert any_normal(d, corner) and int(normal_support(corner[None]).sum()) == 1
+    with pytest.raises(ShapeError):
+        any_normal(d[None], full_mask[None])
 
 
 def test_batch_is_independent_and_default_intrinsics():
