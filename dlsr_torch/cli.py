@@ -538,10 +538,12 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         ds = _dataset(args.data, args.depth_source)
         if ds.summary()["n_positive"] == 0:
             raise DataFormatError("no image has a grasp rectangle (pcdXXXXcpos.txt): detection accuracy is undefined", ds.root)
+        negatives = _training_negatives(args.model, model)
         result = evaluate_detection(model, ds, detector=args.detector, progress=not args.no_progress, **_detector_kwargs(args),
                                     **_consensus_kwargs(args))
         per_image = result.pop("per_image", None)
         payload = {k: result[k] for k in ("task", "detector", "n_images", "accuracy", "seconds_per_image")}
+        payload["training_negatives"] = negatives
         # and what else the evaluation measured: warmup_seconds (a compiled detector's one-off
         # build), accuracy_score_top1 (with consensus: the same run's highest-score top-1s)
         payload.update({k: v for k, v in result.items() if k not in payload})
@@ -590,6 +592,27 @@ def _model_size_prior(folder, weight: float):
         return SizePrior.from_dict(stored).with_weight(weight)
     except ConfigError as exc:
         raise DataFormatError(f"extra.size_prior: {exc}", Path(folder) / CONFIG_FILE) from None
+
+
+def _training_negatives(folder, model) -> dict:
+    """The non-grasps a model folder's SVM learned from beyond the labelled ones, per training image:
+    ``{"random": N, "mined": M}`` (``mined`` None when the folder does not say: a model saved
+    by the library rather than ``train``). A detection model without them finds fewer grasps:
+    ``train``'s default (the labelled rectangles only) gave 68.75 % image-wise in the detection
+    CV against 85.00 % with 20 random and 20 mined (README, "More negatives"), and a note says so."""
+    from dlsr_torch.io import model_extra
+
+    training = model_extra(folder).get("training")
+    random = int(getattr(model.config, "random_negatives", 0) or 0)
+    mined = None
+    if isinstance(training, dict):
+        hard = training.get("hard_negatives")
+        mined = int(hard.get("per_image", 0)) if isinstance(hard, dict) else 0
+    if random == 0 and mined == 0:
+        print(f"note: {folder} was trained on the labelled rectangles only (no random or mined non-grasps), the weaker "
+              "detector: train it with --random-negatives 20 --hard-negatives 20 for Table 2's model (README, More negatives)",
+              file=sys.stderr)
+    return {"random": random, "mined": mined}
 
 
 #: the folder inside a model folder where `train` stores the proposal model of a LARS, masked
@@ -744,6 +767,7 @@ def cmd_detect(args: argparse.Namespace) -> int:
         raise DataFormatError(f"the depth is {tuple(depth.shape)} but rgb {args.rgb} is {tuple(rgb.shape[1:])}", args.depth)
     check_depth_values(depth, mask, args.depth)
     check_depth_normals(depth, mask, args.depth)
+    negatives = _training_negatives(args.model, model)
     if args.detector == "fast":
         from dlsr_torch.detection.fast import FastDetector as Detector
     else:
@@ -758,6 +782,7 @@ def cmd_detect(args: argparse.Namespace) -> int:
                 + [f"{r}: score {s:.2f}" for r, s in zip(ranks, det.scores.tolist())])
     path = save_png(args.out, picture)
     payload = {"detector": args.detector, "overlay": str(path), "n_candidates": det.n_candidates, "seconds": det.seconds,
+               "training_negatives": negatives,
                "top_k": [{"rank": i + 1, "score": float(s), "rect": r, "corners": c}
                          for i, (s, r, c) in enumerate(zip(det.scores.tolist(), det.rects.tolist(), det.corners.tolist()))]}
     if args.detector == "fast":  # what the fast detector coded

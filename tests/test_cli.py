@@ -385,6 +385,40 @@ def test_train_negatives_default_to_the_labelled_rectangles(synthetic_root, tmp_
                     (7, 0, 0), (20, 20, 0), (7, 5, 9)]
 
 
+def test_detection_verbs_say_which_negatives_the_model_learned(synthetic_root, tmp_path, capsys):
+    """detect and evaluate --task detection report the non-grasps a model folder learned from
+    (``training_negatives``), and a note says when it learned the labelled rectangles only: the
+    weaker detector, which the contract's JSON could not tell apart otherwise."""
+    from dlsr_torch.io import load_model, save_model
+
+    cfg_file = PROJECT_ROOT / "configs" / "recognition" / "tiny.yaml"
+    d = synthetic_root / "01"
+    grid = ["--sizes", "20", "--angles", "0,90", "--stride", 40]
+
+    def detect(model_dir):
+        rc, _, err = _run(["detect", "--model", model_dir, "--rgb", d / "pcd0100r.png", "--depth", d / "pcd0100d.tiff",
+                           "--out", tmp_path / "o.png", "--json", tmp_path / "d.json", *grid], capsys)
+        assert rc == 0, err
+        return json.loads((tmp_path / "d.json").read_text())["training_negatives"], err
+
+    note = "was trained on the labelled rectangles only"
+    for name, extra, expected in (("plain", [], {"random": 0, "mined": 0}),
+                                  ("mined", ["--random-negatives", 2, "--hard-negatives", 2], {"random": 2, "mined": 2}),
+                                  ("random", ["--random-negatives", 3], {"random": 3, "mined": 0})):
+        rc, _, err = _run(["train", "--data", synthetic_root, "--config", cfg_file, "--out", tmp_path / name, "--no-progress", *extra],
+                          capsys)
+        assert rc == 0, err
+        negatives, err = detect(tmp_path / name)
+        assert negatives == expected and ((note in err) == (name == "plain")), (name, err)
+    rc, _, err = _run(["evaluate", "--task", "detection", "--model", tmp_path / "plain", "--data", synthetic_root, "--json",
+                       tmp_path / "e.json", "--no-progress", *grid], capsys)
+    assert rc == 0 and note in err and json.loads((tmp_path / "e.json").read_text())["training_negatives"] == {"random": 0, "mined": 0}
+    # a folder saved by the library, not by train: whether it mined is unknown, so no note
+    save_model(load_model(tmp_path / "plain"), tmp_path / "lib")
+    negatives, err = detect(tmp_path / "lib")
+    assert negatives == {"random": 0, "mined": None} and note not in err
+
+
 def test_train_mining_flags_are_checked(synthetic_root, tmp_path, capsys):
     cfg = PROJECT_ROOT / "configs" / "recognition" / "tiny.yaml"
     base = ["train", "--data", synthetic_root, "--config", cfg, "--out", tmp_path / "m", "--no-progress"]
@@ -533,7 +567,8 @@ def test_detection_verbs_keep_their_contract(tmp_path, capsys, monkeypatch):
     e = json.loads((tmp_path / "e.json").read_text())
     contract = {"task", "detector", "n_images", "accuracy", "seconds_per_image"}
     # with consensus (the default), also the accuracy of the same run's highest-score top-1s
-    assert rc == 0 and set(e) == contract | {"per_image", "accuracy_score_top1"}
+    assert rc == 0 and set(e) == contract | {"per_image", "accuracy_score_top1", "training_negatives"}
+    assert e["training_negatives"] == {"random": 5, "mined": 0}  # the config's random ones, none mined
     assert e["task"] == "detection" and e["detector"] == "fast" and e["n_images"] == 4 and 0 <= e["accuracy"] <= 1
     rc, _, _ = _run(["evaluate", "--task", "detection", "--model", tmp_path / "m", "--data", root, "--detector", "fast",
                      "--json", tmp_path / "e0.json", "--no-progress", "--per-image", "--consensus", 0, *grid], capsys)
@@ -541,7 +576,7 @@ def test_detection_verbs_keep_their_contract(tmp_path, capsys, monkeypatch):
     # the consensus run's highest-score top-1 is what --consensus 0 returns
     assert [p["success_score_top1"] for p in e["per_image"]] == [p["success"] for p in e0["per_image"]]
     assert all("success_score_top1" not in p for p in e0["per_image"])
-    assert set(e0) == contract | {"per_image"} and e["accuracy_score_top1"] == e0["accuracy"]
+    assert set(e0) == contract | {"per_image", "training_negatives"} and e["accuracy_score_top1"] == e0["accuracy"]
     # a compiled detector's warm-up time is kept too (faked here: compiling takes minutes)
     from dlsr_torch.evaluation import detection
 
@@ -550,7 +585,7 @@ def test_detection_verbs_keep_their_contract(tmp_path, capsys, monkeypatch):
     rc, _, _ = _run(["evaluate", "--task", "detection", "--model", tmp_path / "m", "--data", root, "--json", tmp_path / "ew.json",
                      "--no-progress", *grid], capsys)
     ew = json.loads((tmp_path / "ew.json").read_text())
-    assert rc == 0 and set(ew) == contract | {"accuracy_score_top1", "warmup_seconds"} and ew["warmup_seconds"] == 1.5
+    assert rc == 0 and set(ew) == contract | {"accuracy_score_top1", "warmup_seconds", "training_negatives"} and ew["warmup_seconds"] == 1.5
     assert ew["detector"] == "fast" and ew["accuracy"] == e["accuracy"]  # the defaults of the flags not given
     monkeypatch.setattr(detection, "evaluate_detection", real)
     d = root / "01"
