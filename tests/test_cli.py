@@ -1,6 +1,7 @@
 """The dlsr-grasp command line, run in-process through dlsr_torch.cli.main."""
 
 import json
+import re
 from pathlib import Path
 
 import pytest
@@ -126,10 +127,34 @@ def test_data_info_check_reads_every_image_and_lists_the_bad_ones(tmp_path, caps
     assert rc == 2 and "pcd0100r.png" in err
 
 
-def test_depth_without_normals_is_a_data_error_naming_the_file(tmp_path, capsys):
-    """Depth valid only on isolated pixels (every other row and column) has no surface normal:
-    data-info --check lists its file, and train and detect stop with an error naming it, not a
-    bare ValueError of rgbd_to_channels."""
+def _isolated_pixels(depth, mask):
+    """Depth valid only on every other row and column: no pixel has the neighbours a normal needs."""
+    sparse = torch.zeros_like(mask)
+    sparse[::2, ::2] = mask[::2, ::2]
+    return depth, sparse
+
+
+def _underflowing_block(depth, mask):
+    """The isolated pixels (plausible values, so check_depth_values passes the file) and one 3 x 3
+    block, ringed by invalid pixels, of values so small that its float32 normals underflow: the
+    neighbour rule passes, and still no normal exists."""
+    depth, sparse = _isolated_pixels(depth, mask)
+    sparse[99:106, 99:106] = False
+    sparse[101:104, 101:104] = True
+    depth = depth.clone()
+    depth[101:104, 101:104] = 1e-25
+    return depth, sparse
+
+
+@pytest.mark.parametrize("breaks, load_error, check_words, channels_error", [
+    (_isolated_pixels, r"depth file is valid on \d+ isolated pixels .* no surface normal", ("no surface normal", "too sparse"),
+     "have valid depth but no valid normal .* too sparse for surface normals"),
+    (_underflowing_block, r"depth file has no surface normal .* underflow", ("no surface normal", "another unit"),
+     "no valid normal .* underflows to 0 .* another unit"),
+], ids=["isolated pixels", "underflow"])
+def test_depth_without_normals_is_a_data_error_naming_the_file(tmp_path, capsys, breaks, load_error, check_words, channels_error):
+    """Depth on which no surface normal exists: data-info --check lists its file, and loading it,
+    train and detect stop with an error naming it, not a bare ValueError of rgbd_to_channels."""
     from dlsr_torch.data import CornellDataset, read_depth_tiff, write_depth_tiff, write_synthetic_dataset
     from dlsr_torch.errors import DataFormatError, DataWarning
 
@@ -140,67 +165,26 @@ def test_depth_without_normals_is_a_data_error_naming_the_file(tmp_path, capsys)
     assert rc == 0, err
     d = root / "01"
     tiff = d / "pcd0100d.tiff"
-    depth, mask = read_depth_tiff(tiff)
-    sparse = torch.zeros_like(mask)
-    sparse[::2, ::2] = mask[::2, ::2]
-    write_depth_tiff(tiff, depth, sparse)
-    with pytest.raises(DataFormatError, match=r"pcd0100d\.tiff: depth file is valid on \d+ isolated pixels .* no surface normal"):
+    depth, mask = breaks(*read_depth_tiff(tiff))
+    write_depth_tiff(tiff, depth, mask)
+    again, again_mask = read_depth_tiff(tiff)
+    assert torch.equal(again_mask, mask)
+    with pytest.raises(DataFormatError, match=r"pcd0100d\.tiff: " + load_error):
         CornellDataset(root)[0]
     with pytest.warns(DataWarning, match=r"1 of 2 image\(s\) cannot be read: .*pcd0100d\.tiff"):
         rc, _, _ = _run(["data-info", "--data", root, "--check", "--no-progress", "--json", tmp_path / "c.json"], capsys)
     check = json.loads((tmp_path / "c.json").read_text())["check"]
     assert rc == 1 and check["n_read"] == 1 and [(b["id"], Path(b["path"]).name) for b in check["unreadable"]] == [("0100", tiff.name)]
-    assert "no surface normal" in check["unreadable"][0]["error"] and "too sparse" in check["unreadable"][0]["error"]
+    assert all(w in check["unreadable"][0]["error"] for w in check_words)
     rc, _, err = _run(["train", "--data", root, "--config", cfg, "--out", tmp_path / "m2", "--no-progress"], capsys)
-    assert rc == 2 and f"{tiff}: depth file is valid on" in err and "no surface normal" in err, err
+    assert rc == 2 and re.search(re.escape(f"{tiff}: ") + load_error, err), err
     rc, _, err = _run(["detect", "--model", tmp_path / "m", "--rgb", d / "pcd0100r.png", "--depth", tiff, "--out", tmp_path / "o.png",
                        "--sizes", "20", "--angles", "0,90", "--stride", 40], capsys)
-    assert rc == 2 and f"{tiff}: depth file is valid on" in err and not (tmp_path / "o.png").exists(), err
-    # arrays keep rgbd_to_channels's ValueError, which now says what to do
+    assert rc == 2 and re.search(re.escape(f"{tiff}: ") + load_error, err) and not (tmp_path / "o.png").exists(), err
+    # arrays keep rgbd_to_channels's ValueError, which says what to do
     from dlsr_torch.channels import rgbd_to_channels
 
-    with pytest.raises(ValueError, match="have valid depth but no valid normal .* too sparse for surface normals"):
-        rgbd_to_channels(torch.zeros(3, 240, 320, dtype=torch.uint8), depth, sparse)
-
-
-def test_depth_whose_normals_underflow_is_a_data_error_naming_the_file(tmp_path, capsys):
-    """Depth that passes the neighbour rule can still have no float32 normal: here the only pixels
-    with neighbours along both axes hold absurdly small values (the rest, isolated, keep a
-    plausible median, so check_depth_values lets the file through). Loading it, data-info --check
-    and detect name the file, not rgbd_to_channels' bare ValueError."""
-    from dlsr_torch.data import CornellDataset, read_depth_tiff, write_depth_tiff, write_synthetic_dataset
-    from dlsr_torch.errors import DataFormatError, DataWarning
-
-    root = write_synthetic_dataset(tmp_path / "s", n_images=2, seed=1, height=240, width=320)
-    cfg = tmp_path / "c.yaml"
-    cfg.write_text("model:\n  learner: nkm\n  coder: n\n  n_components: 8\n  max_train_patches: 2000\n  random_negatives: 2\n")
-    rc, _, err = _run(["train", "--data", root, "--config", cfg, "--out", tmp_path / "m", "--no-progress"], capsys)
-    assert rc == 0, err
-    d = root / "01"
-    tiff = d / "pcd0100d.tiff"
-    depth, mask = read_depth_tiff(tiff)
-    sparse = torch.zeros_like(mask)
-    sparse[::2, ::2] = mask[::2, ::2]  # isolated pixels, plausible values
-    sparse[99:106, 99:106] = False  # an empty ring around a 3 x 3 block of tiny values
-    sparse[101:104, 101:104] = True
-    depth = depth.clone()
-    depth[101:104, 101:104] = 1e-25
-    write_depth_tiff(tiff, depth, sparse)
-    again, again_mask = read_depth_tiff(tiff)
-    assert torch.equal(again_mask, sparse)
-    with pytest.raises(DataFormatError, match=r"pcd0100d\.tiff: depth file has no surface normal .* underflow"):
-        CornellDataset(root)[0]
-    with pytest.warns(DataWarning, match=r"1 of 2 image\(s\) cannot be read: .*pcd0100d\.tiff"):
-        rc, _, _ = _run(["data-info", "--data", root, "--check", "--no-progress", "--json", tmp_path / "c.json"], capsys)
-    check = json.loads((tmp_path / "c.json").read_text())["check"]
-    assert rc == 1 and [Path(b["path"]).name for b in check["unreadable"]] == [tiff.name]
-    assert "another unit" in check["unreadable"][0]["error"]
-    rc, _, err = _run(["detect", "--model", tmp_path / "m", "--rgb", d / "pcd0100r.png", "--depth", tiff, "--out", tmp_path / "o.png",
-                       "--sizes", "20", "--angles", "0,90", "--stride", 40], capsys)
-    assert rc == 2 and f"{tiff}: depth file has no surface normal" in err and not (tmp_path / "o.png").exists(), err
-    from dlsr_torch.channels import rgbd_to_channels
-
-    with pytest.raises(ValueError, match="no valid normal .* underflows to 0 .* another unit"):
+    with pytest.raises(ValueError, match=channels_error):
         rgbd_to_channels(torch.zeros(3, 240, 320, dtype=torch.uint8), again, again_mask)
 
 
