@@ -364,15 +364,13 @@ def train_recognizer(data: str, config, *, progress: bool = True, depth_source: 
     (:func:`dlsr_torch.detection.mining.fit_with_hard_negatives`, the random source) and refit
     the SVM, as ``cv --task detection --hard-negatives`` trains each fold (Table 2's models);
     ``mine_top`` (a proposal model's coder only): the proposal model ranks each image's random
-    candidates and the model scores its best ``mine_top``. CPU only."""
+    candidates and the model scores its best ``mine_top``. The images are read and their
+    candidates cut on the CPU, and scored and coded on ``device``."""
     from dlsr_torch.crops import n_copies
     from dlsr_torch.errors import ConfigError, DataFormatError, resolve_device
     from dlsr_torch.pipeline import GraspRecognizer, labelled_crops
 
     dev = resolve_device(device)
-    if hard_negatives and dev.type != "cpu":
-        raise ConfigError(f"hard negative mining reads and scores the images on the CPU; train with --hard-negatives on the CPU, "
-                          f"not {dev}")
     t0 = time.perf_counter()
     ds = _dataset(data, depth_source, config)
     counts = ds.summary()

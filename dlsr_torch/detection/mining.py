@@ -72,8 +72,9 @@ def hard_negative_crops(
             ``per_image``).
 
     Returns:
-        ``crops (n, C, S, S)``, ``crop_mask (n, S, S)`` and the number of kept candidates that
-        the model scored as grasps (score > 0), ``n <= per_image`` (times the copies).
+        ``crops (n, C, S, S)``, ``crop_mask (n, S, S)`` on the model's device (cut on the
+        sample's, scored on the model's) and the number of kept candidates that the model
+        scored as grasps (score > 0), ``n <= per_image`` (times the copies).
 
     Raises:
         ConfigError: ``rescore_top`` below ``per_image`` with ``proposals``, or proposals whose
@@ -110,16 +111,19 @@ def _random_negatives(model: Any, sample: Any, *, n_candidates: int, per_image: 
         raise NotFittedError("hard negative mining needs a fitted GraspRecognizer")
     h, w = sample.depth.shape
     cand = random_negative_rectangles(sample.positives, n_candidates, image_size=(h, w), generator=generator, radius=radius)
-    crops, mask = rectangle_crops(sample, cand, size=model.config.crop_size)
+    crops, mask = rectangle_crops(sample, cand, size=model.config.crop_size)  # cut where the sample is (the CPU)
+    # scored where the model is; the kept crops and features stay there, as the training ones
+    dev = model.features.dictionary.device
+    crops, mask = crops.to(dev), mask.to(dev)
     if cand.shape[0] == 0:
         return crops, mask, None, 0
     if proposals is not None:  # the cascade: the proposals' best, then the model's best of them
         first = torch.sort(proposals.decision_function(crops, mask), descending=True, stable=True).indices[:rescore_top]
-        crops, mask, cand = crops[first], mask[first], cand[first]
+        crops, mask, cand = crops[first], mask[first], cand[first.to(cand.device)]
     feats = model.features(crops, mask)
     scores = model.svm.decision_function(feats.double())
     top = torch.sort(scores, descending=True, stable=True).indices[:per_image]
-    kept, kept_mask, _ = _with_copies(crops[top], mask[top], cand[top], augment)
+    kept, kept_mask, _ = _with_copies(crops[top], mask[top], cand[top.to(cand.device)], augment)
     return kept, kept_mask, None if augment else feats[top], int((scores[top] > 0).sum())
 
 
@@ -131,8 +135,8 @@ def _with_copies(crops: torch.Tensor, mask: torch.Tensor, corners: torch.Tensor,
     from dlsr_torch.geometry import corners_to_centre
 
     if not augment:
-        return crops, mask, torch.arange(crops.shape[0])
-    return symmetry_copies(crops, mask, corners_to_centre(corners.double())[:, 2], augment)
+        return crops, mask, torch.arange(crops.shape[0], device=crops.device)
+    return symmetry_copies(crops, mask, corners_to_centre(corners.to(crops.device).double())[:, 2], augment)
 
 
 def detector_negative_crops(detector: Any, sample: Any, *, per_image: int = 10) -> tuple[torch.Tensor, torch.Tensor, int]:
@@ -274,7 +278,8 @@ def fit_with_hard_negatives(
         y = labels.clone()
     if not (hasattr(samples, "__len__") and hasattr(samples, "__getitem__")):
         samples = list(samples)  # a sequence is kept as it is: a lazy one reads an image at a time
-    g = torch.Generator().manual_seed(seed)
+    g = torch.Generator().manual_seed(seed)  # candidates are drawn on the CPU, as the samples are read
+    dev = model.features.dictionary.device  # and scored and coded on the model's device
     mined, fps, mined_pos = [], [], []
     for _ in range(rounds):
         new_f, new_y, n_fp = [], [], 0
@@ -301,14 +306,15 @@ def fit_with_hard_negatives(
                                                 augment=model.config.augment, proposals=proposals, rescore_top=rescore_top)
                 lab = torch.zeros(c.shape[0], dtype=torch.bool)
             if c.shape[0]:
-                new_f.append(model.features(c, m) if f is None else f)  # the random source's scores were computed from f
+                # the random source's scores were computed from f; the detector's crops are the sample's (the CPU)
+                new_f.append(model.features(c.to(dev), m.to(dev)) if f is None else f)
                 new_y.append(lab)
             n_fp += fp
         if not new_f:
             break
         extra, extra_y = torch.cat(new_f), torch.cat(new_y)
         feats = torch.cat([feats, extra])
-        y = torch.cat([y, extra_y.to(y.dtype)])
+        y = torch.cat([y, extra_y.to(y.device, y.dtype)])
         model.fit_head(feats, y)
         copies = n_copies(model.config.augment)  # the records count mined rectangles, not their copies
         mined.append(int((~extra_y).sum()) // copies)

@@ -183,6 +183,11 @@ def test_cli_device_flag(tiny_model, tiny_dataset, tmp_path, capsys):
     info = json.loads((tmp_path / "t.json").read_text())
     assert info["device"] == str(DEVICE) and info["train_accuracy"] > 0.5
     assert load_model(tmp_path / "t").features.dictionary.device.type == "cpu"
+    # with mining (Table 2's detection model): the candidates cut on the CPU, scored on the device
+    assert main([str(a) for a in ["train", "--data", root, "--config", cfg, "--out", tmp_path / "h", "--no-progress", "--device", str(DEVICE),
+                                  "--hard-negatives", 2, "--json", tmp_path / "h.json"]]) == 0
+    mined = json.loads((tmp_path / "h.json").read_text())["hard_negatives"]
+    assert mined["per_image"] == 2 and mined["mined"] > 0
     capsys.readouterr()
 
 
@@ -198,3 +203,21 @@ def test_detector_mining_with_a_model_on_the_device(tiny_model, moved, tiny_data
     assert torch.equal(got[2], ref[2]) and got[3] == ref[3]
     assert got[0].device == got[1].device == got[2].device == s.positives.device
     torch.testing.assert_close(got[0], ref[0], rtol=0, atol=1e-5)
+
+
+def test_random_mining_with_a_model_on_the_device(tiny_model, moved, tiny_dataset):
+    """Hard negative mining from random candidates (train --hard-negatives, the detection CV's
+    folds) with a model on the device: the candidates drawn and cut on the CPU, scored and coded
+    there; the CPU's mined counts and refitted SVM, the features on the device."""
+    from dlsr_torch.detection.mining import fit_with_hard_negatives
+
+    samples = [tiny_dataset[i] for i in (0, 1, 2)]
+    crops, mask, labels, _ = labelled_crops(samples)
+    ref_model, dev_model = copy.deepcopy(tiny_model), copy.deepcopy(moved)
+    ref = fit_with_hard_negatives(ref_model, crops, mask, labels, samples, per_image=3, seed=0)
+    got = fit_with_hard_negatives(dev_model, crops.to(DEVICE), mask.to(DEVICE), labels.to(DEVICE), samples, per_image=3, seed=0)
+    assert got["mined"] == ref["mined"] and got["n_train"] == ref["n_train"] > labels.numel()
+    assert _on_device(got["features"][0]) and _on_device(got["features"][1])
+    torch.testing.assert_close(got["features"][1].cpu(), ref["features"][1])
+    coef = ref_model.svm.coef_
+    torch.testing.assert_close(dev_model.svm.coef_.cpu(), coef, rtol=0, atol=1e-3 * coef.abs().max().item())
