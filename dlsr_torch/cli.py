@@ -594,23 +594,24 @@ def _model_size_prior(folder, weight: float):
 
 def _training_negatives(folder, model) -> dict:
     """The non-grasps a model folder's SVM learned from beyond the labelled ones, per training image:
-    ``{"random": N, "mined": M}`` (``mined`` None when the folder does not say: a model saved
-    by the library rather than ``train``). A detection model without them finds fewer grasps:
-    ``train``'s default (the labelled rectangles only) gave 68.75 % image-wise in the detection
-    CV against 85.00 % with 20 random and 20 mined (README, "More negatives"), and a note says so."""
+    ``{"random": N, "rotated": R, "mined": M}`` (the config's ``random_negatives`` and
+    ``rotated_negatives``; ``mined`` None when the folder does not say: a model saved by the
+    library rather than ``train``). A detection model without any finds fewer grasps: ``train``'s
+    default (the labelled rectangles only) gave 68.75 % image-wise in the detection CV against
+    85.00 % with 20 random and 20 mined (README, "More negatives"), and a note says so."""
     from dlsr_torch.io import model_extra
 
     training = model_extra(folder).get("training")
-    random = int(getattr(model.config, "random_negatives", 0) or 0)
+    made = {name: int(getattr(model.config, f"{name}_negatives", 0) or 0) for name in ("random", "rotated")}
     mined = None
     if isinstance(training, dict):
         hard = training.get("hard_negatives")
         mined = int(hard.get("per_image", 0)) if isinstance(hard, dict) else 0
-    if random == 0 and mined == 0:
-        print(f"note: {folder} was trained on the labelled rectangles only (no random or mined non-grasps), the weaker "
-              "detector: train it with --random-negatives 20 --hard-negatives 20 for Table 2's model (README, More negatives)",
-              file=sys.stderr)
-    return {"random": random, "mined": mined}
+    if mined == 0 and not any(made.values()):
+        print(f"note: {folder} was trained on the labelled rectangles only (no random, rotated or mined non-grasps), the "
+              "weaker detector: train it with --random-negatives 20 --hard-negatives 20 for Table 2's model (README, More "
+              "negatives)", file=sys.stderr)
+    return {**made, "mined": mined}
 
 
 #: the folder inside a model folder where `train` stores the proposal model of a LARS, masked

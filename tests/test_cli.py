@@ -386,21 +386,26 @@ def test_detection_verbs_say_which_negatives_the_model_learned(synthetic_root, t
         return json.loads((tmp_path / "d.json").read_text())["training_negatives"], err
 
     note = "was trained on the labelled rectangles only"
-    for name, extra, expected in (("plain", [], {"random": 0, "mined": 0}),
-                                  ("mined", ["--random-negatives", 2, "--hard-negatives", 2], {"random": 2, "mined": 2}),
-                                  ("random", ["--random-negatives", 3], {"random": 3, "mined": 0})):
-        rc, _, err = _run(["train", "--data", synthetic_root, "--config", cfg_file, "--out", tmp_path / name, "--no-progress", *extra],
+    rotated = tmp_path / "rotated.yaml"  # tiny.yaml with turned copies of the positives as negatives
+    rotated.write_text(cfg_file.read_text().replace("  seed: 0\n", "  seed: 0\n  rotated_negatives: 1\n", 1))
+    for name, config, extra, expected in (
+        ("plain", cfg_file, [], {"random": 0, "rotated": 0, "mined": 0}),
+        ("turned", rotated, [], {"random": 0, "rotated": 1, "mined": 0}),
+        ("mined", cfg_file, ["--random-negatives", 2, "--hard-negatives", 2], {"random": 2, "rotated": 0, "mined": 2}),
+        ("random", cfg_file, ["--random-negatives", 3], {"random": 3, "rotated": 0, "mined": 0}),
+    ):
+        rc, _, err = _run(["train", "--data", synthetic_root, "--config", config, "--out", tmp_path / name, "--no-progress", *extra],
                           capsys)
         assert rc == 0, err
         negatives, err = detect(tmp_path / name)
         assert negatives == expected and ((note in err) == (name == "plain")), (name, err)
     rc, _, err = _run(["evaluate", "--task", "detection", "--model", tmp_path / "plain", "--data", synthetic_root, "--json",
                        tmp_path / "e.json", "--no-progress", *grid], capsys)
-    assert rc == 0 and note in err and json.loads((tmp_path / "e.json").read_text())["training_negatives"] == {"random": 0, "mined": 0}
+    assert rc == 0 and note in err and json.loads((tmp_path / "e.json").read_text())["training_negatives"] == {"random": 0, "rotated": 0, "mined": 0}
     # a folder saved by the library, not by train: whether it mined is unknown, so no note
     save_model(load_model(tmp_path / "plain"), tmp_path / "lib")
     negatives, err = detect(tmp_path / "lib")
-    assert negatives == {"random": 0, "mined": None} and note not in err
+    assert negatives == {"random": 0, "rotated": 0, "mined": None} and note not in err
 
 
 def test_train_mining_flags_are_checked(synthetic_root, tmp_path, capsys):
@@ -552,7 +557,7 @@ def test_detection_verbs_keep_their_contract(tmp_path, capsys, monkeypatch):
     contract = {"task", "detector", "n_images", "accuracy", "seconds_per_image"}
     # with consensus (the default), also the accuracy of the same run's highest-score top-1s
     assert rc == 0 and set(e) == contract | {"per_image", "accuracy_score_top1", "training_negatives"}
-    assert e["training_negatives"] == {"random": 5, "mined": 0}  # the config's random ones, none mined
+    assert e["training_negatives"] == {"random": 5, "rotated": 0, "mined": 0}  # the config's random ones, none mined
     assert e["task"] == "detection" and e["detector"] == "fast" and e["n_images"] == 4 and 0 <= e["accuracy"] <= 1
     rc, _, _ = _run(["evaluate", "--task", "detection", "--model", tmp_path / "m", "--data", root, "--detector", "fast",
                      "--json", tmp_path / "e0.json", "--no-progress", "--per-image", "--consensus", 0, *grid], capsys)
