@@ -119,3 +119,20 @@ def section_patch_norm(configs, override: str | None = None) -> str | None:
         raise SystemExit(f"the configs mix patch_norm settings {sorted(modes)}; pass --patch-norm to run them with one")
     mode = modes.pop()
     return None if mode == "none" else mode
+
+
+#: the coarse candidate grid of the detection cross-validation benchmarks' ``--quick`` smoke runs
+QUICK_GRID = {"stride": 20, "sizes": (10, 20, 40), "angles_deg": (0, 90)}
+
+
+def quick_detection_data(prefix: str, cfg):
+    """A detection CV benchmark's ``--quick`` smoke run: 10 synthetic 240 x 320 scenes written to
+    a new temporary folder (its name starting with ``prefix``), ``cfg`` at K = 32 with at most
+    20,000 training patches, and :data:`QUICK_GRID`. Returns ``(root, cfg, grid)``."""
+    import tempfile
+
+    from dlsr_torch.data import write_synthetic_dataset
+
+    root = Path(tempfile.mkdtemp(prefix=prefix))
+    write_synthetic_dataset(root, n_images=10, height=240, width=320)
+    return root, cfg.replace(n_components=32, max_train_patches=20000), dict(QUICK_GRID)

@@ -44,7 +44,7 @@ from dlsr_torch.evaluation.detection import detection_success, fit_detection_mod
 from dlsr_torch.evaluation.recognition import _folds, crops_of_dataset, fold_seed  # noqa: E402
 from dlsr_torch.evaluation.tables import combination_label, patch_norm_suffix  # noqa: E402
 from dlsr_torch.pipeline import PipelineConfig  # noqa: E402
-from tests.benchmarks._report import markdown_table, section_patch_norm, write_section  # noqa: E402
+from tests.benchmarks._report import markdown_table, quick_detection_data, section_patch_norm, write_section  # noqa: E402
 
 SECTION = "detection: min_spacing sweep"
 
@@ -124,15 +124,8 @@ def main() -> None:
     grid: dict = {}
     cfg = PipelineConfig.from_yaml(ROOT / "configs" / "recognition" / f"{args.config}.yaml").replace(random_negatives=20)
     if args.quick:
-        import tempfile
-
-        from dlsr_torch.data import write_synthetic_dataset
-
-        root = Path(tempfile.mkdtemp(prefix="bench_min_spacing_"))
-        write_synthetic_dataset(root, n_images=10, height=240, width=320)
+        root, cfg, grid = quick_detection_data("bench_min_spacing_", cfg)
         args.root, args.out = str(root), str(root / "ckpt")
-        cfg = cfg.replace(n_components=32, max_train_patches=20000)
-        grid = {"stride": 20, "sizes": (10, 20, 40), "angles_deg": (0, 90)}
     ds = CornellDataset(args.root)
     norm = section_patch_norm([cfg])
     object_ids = list(getattr(ds, "object_ids", None) or []) or None

@@ -43,7 +43,7 @@ from dlsr_torch.evaluation.recognition import _folds, crops_of_dataset, fold_see
 from dlsr_torch.evaluation.tables import combination_label  # noqa: E402
 from dlsr_torch.geometry import centre_to_corners  # noqa: E402
 from dlsr_torch.pipeline import PipelineConfig  # noqa: E402
-from tests.benchmarks._report import markdown_table, section_patch_norm, write_section  # noqa: E402
+from tests.benchmarks._report import markdown_table, quick_detection_data, section_patch_norm, write_section  # noqa: E402
 
 SECTION = "detection: size prior weight sweep"
 CONSENSUS = 300
@@ -118,15 +118,8 @@ def main() -> None:
     grid: dict = {}
     cfg = PipelineConfig.from_yaml(ROOT / "configs" / "recognition" / f"{args.config}.yaml").replace(random_negatives=20)
     if args.quick:
-        import tempfile
-
-        from dlsr_torch.data import write_synthetic_dataset
-
-        root = Path(tempfile.mkdtemp(prefix="bench_size_prior_"))
-        write_synthetic_dataset(root, n_images=10, height=240, width=320)
+        root, cfg, grid = quick_detection_data("bench_size_prior_", cfg)
         args.root = str(root)
-        cfg = cfg.replace(n_components=32, max_train_patches=20000)
-        grid = {"stride": 20, "sizes": (10, 20, 40), "angles_deg": (0, 90)}
     ds = CornellDataset(args.root)
     object_ids = list(getattr(ds, "object_ids", None) or []) or None
     n_folds = 2 if args.quick else 5
